@@ -1,0 +1,25 @@
+# The two commands: `make demo` (main job) and `make test` (whole suite).
+# Each creates .venv/ at the repo root and installs zigloc into it by itself.
+PYTHON ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed-stamp
+ARGS ?=
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install --quiet --upgrade pip
+	$(VENV)/bin/pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+.PHONY: demo test lint bench install
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/zigloc demo $(ARGS)
+
+test: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/pytest
+
+bench: $(STAMP)
+	$(VENV)/bin/python bench/run_all.py

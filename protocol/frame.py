@@ -1,0 +1,213 @@
+"""ZNP (TI MT over UART) framing: ``FE | LEN | CMD0 | CMD1 | DATA | FCS``, sans-I/O.
+
+:class:`FrameParser` turns byte chunks into :class:`Frame` objects. It never raises on input and
+never reads a clock: the caller passes ``now`` (monotonic seconds) so a stalled partial frame can
+be abandoned after :data:`PARTIAL_FRAME_TIMEOUT_S`.
+
+Resynchronisation follows zigpy-znp: on a bad start byte, a length over 250 or a bad FCS, the
+parser restarts its search for SOF at the byte *after* the failed start, never past the claimed
+length (skipping the claimed length lost an SRSP plus confirm in zigbee2mqtt#26015).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from protocol.commands import LAYOUTS, CommandDef, CommandType, Subsystem, decode_fields
+from protocol.wire import PayloadError
+
+SOF = 0xFE
+MAX_PAYLOAD = 250
+# A whole 255-byte frame takes ~22 ms at 115200 baud; 100 ms of mid-frame silence means the
+# "frame" was a stray FE plus a plausible length. Shorter risks cutting frames on a loaded USB
+# serial adapter; longer delays the frames that follow the junk.
+PARTIAL_FRAME_TIMEOUT_S = 0.1
+
+
+def fcs(data: bytes | bytearray | memoryview) -> int:
+    """XOR of all bytes (the MT frame check sequence over LEN, CMD0, CMD1, DATA)."""
+    x = int.from_bytes(data, "little")
+    width = len(data) * 8
+    while width > 8:
+        width = (width + 15) // 16 * 8  # half, rounded up to a whole byte
+        x = (x >> width) ^ (x & ((1 << width) - 1))
+    return x & 0xFF
+
+
+@dataclass(frozen=True, slots=True)
+class Decoded:
+    """A frame's meaning from the command table, or why it has none (``error``)."""
+
+    command: CommandDef | None
+    fields: dict[str, Any] | None
+    is_response: bool = False
+    error: str | None = None
+
+
+class Frame:
+    """One MT frame. ``payload`` is the DATA field; ``decode()`` reads the command table."""
+
+    __slots__ = ("cmd0", "cmd1", "payload")
+
+    def __init__(self, cmd0: int, cmd1: int, payload: bytes = b"") -> None:
+        if len(payload) > MAX_PAYLOAD:
+            raise ValueError(f"payload {len(payload)} B exceeds {MAX_PAYLOAD}")
+        self.cmd0 = cmd0
+        self.cmd1 = cmd1
+        self.payload = bytes(payload)
+
+    def __repr__(self) -> str:
+        return f"Frame({self.name}, {self.payload.hex()})"
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, Frame)
+            and (self.cmd0, self.cmd1, self.payload) == (other.cmd0, other.cmd1, other.payload)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.cmd0, self.cmd1, self.payload))
+
+    @property
+    def type(self) -> CommandType:
+        return CommandType(self.cmd0 >> 5)
+
+    @property
+    def subsystem(self) -> Subsystem | int:
+        try:
+            return Subsystem(self.cmd0 & 0x1F)
+        except ValueError:
+            return self.cmd0 & 0x1F
+
+    @property
+    def command(self) -> CommandDef | None:
+        layout = LAYOUTS.get((self.cmd0, self.cmd1))
+        return layout.command if layout else None
+
+    @property
+    def name(self) -> str:
+        c = self.command
+        sub = self.subsystem
+        sub_name = sub.name if isinstance(sub, Subsystem) else f"0x{sub:02x}"
+        return c.full_name if c else f"{self.type.name}:{sub_name}:0x{self.cmd1:02x}"
+
+    def decode(self) -> Decoded:
+        """Decode fields by the table; unknown or misfitting payloads give ``error``, no raise."""
+        layout = LAYOUTS.get((self.cmd0, self.cmd1))
+        if layout is None:
+            return Decoded(None, None, error="unknown command")
+        try:
+            values = decode_fields(layout.fields, self.payload, layout.optional_tail)
+        except PayloadError as exc:
+            return Decoded(layout.command, None, layout.is_response, f"bad payload: {exc}")
+        return Decoded(layout.command, values, layout.is_response)
+
+    def to_bytes(self) -> bytes:
+        body = bytes((len(self.payload), self.cmd0, self.cmd1)) + self.payload
+        return bytes((SOF,)) + body + bytes((fcs(body),))
+
+
+def encode_frame(cmd0: int, cmd1: int, payload: bytes = b"") -> bytes:
+    """Bytes of one frame."""
+    return Frame(cmd0, cmd1, payload).to_bytes()
+
+
+DROP_REASONS = ("bad_fcs", "bad_length", "skipped_bytes", "stale_partial")
+
+
+class FrameParser:
+    """Streaming, lossless-resync frame parser. ``feed(chunk, now) -> list[Frame]``."""
+
+    def __init__(self, partial_timeout_s: float = PARTIAL_FRAME_TIMEOUT_S) -> None:
+        self._buf = bytearray()
+        self._partial_since: float | None = None
+        self._head_moved = False
+        self.partial_timeout_s = partial_timeout_s
+        self.frames = 0
+        self.bad_fcs = 0
+        self.bad_length = 0
+        self.skipped_bytes = 0
+        self.stale_partial = 0
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return {
+            "frames": self.frames,
+            "bad_fcs": self.bad_fcs,
+            "bad_length": self.bad_length,
+            "skipped_bytes": self.skipped_bytes,
+            "stale_partial": self.stale_partial,
+        }
+
+    @property
+    def pending(self) -> int:
+        """Bytes held for an incomplete frame."""
+        return len(self._buf)
+
+    def feed(self, chunk: bytes, now: float | None = None) -> list[Frame]:
+        """Add bytes; return the complete frames. ``now`` enables the stale-partial timeout."""
+        out: list[Frame] = []
+        if now is not None:
+            out = self.expire(now)
+        self._buf += chunk
+        out += self._scan()
+        self._stamp(now)
+        return out
+
+    def expire(self, now: float) -> list[Frame]:
+        """Abandon a partial frame held longer than the timeout; return frames found after it."""
+        if not self._buf or self._partial_since is None:
+            return []
+        if now - self._partial_since < self.partial_timeout_s:
+            return []
+        # The held bytes start with SOF: drop it and resync from the byte after it.
+        self.stale_partial += 1
+        del self._buf[:1]
+        self._partial_since = None
+        out = self._scan()
+        self._stamp(now)
+        return out
+
+    def _stamp(self, now: float | None) -> None:
+        if not self._buf:
+            self._partial_since = None
+        elif self._partial_since is None or self._head_moved:
+            self._partial_since = now
+
+    def _scan(self) -> list[Frame]:
+        buf = self._buf
+        n = len(buf)
+        pos = 0
+        out: list[Frame] = []
+        find = buf.find
+        while pos < n:
+            if buf[pos] != SOF:
+                j = find(b"\xfe", pos)
+                if j < 0:
+                    self.skipped_bytes += n - pos
+                    pos = n
+                    break
+                self.skipped_bytes += j - pos
+                pos = j
+            if n - pos < 2:
+                break
+            length = buf[pos + 1]
+            if length > MAX_PAYLOAD:
+                self.bad_length += 1
+                pos += 1
+                continue
+            end = pos + length + 5
+            if end > n:
+                break
+            if fcs(buf[pos + 1 : end - 1]) != buf[end - 1]:
+                self.bad_fcs += 1
+                pos += 1
+                continue
+            out.append(Frame(buf[pos + 2], buf[pos + 3], bytes(buf[pos + 4 : end - 1])))
+            pos = end
+        self._head_moved = pos > 0
+        if pos:
+            del buf[:pos]
+        self.frames += len(out)
+        return out
