@@ -1,0 +1,118 @@
+"""Loader for the UTIAS MRCLAM data set (raw ``.dat`` files), as event streams.
+
+Leung, Halpern, Barfoot, Liu, "The UTIAS Multi-Robot Cooperative Localization and Mapping
+Dataset", IJRR 30(8):969-974, 2011, doi:10.1177/0278364911398404.
+
+Measurements name *barcodes*; they are mapped to *subjects* through ``Barcodes.dat``
+(subjects 1-5 robots, 6-20 landmarks). Unknown barcodes are dropped and counted. Times are the
+data set's own clock (Unix epoch seconds).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+ROBOT_SUBJECTS = range(1, 6)
+
+
+@dataclass
+class RobotData:
+    robot: int
+    odometry: np.ndarray  # (K,3) t, v m/s, w rad/s
+    measurements: np.ndarray  # (M,4) t, subject, range m, bearing rad
+    groundtruth: np.ndarray  # (G,4) t, x, y, theta (theta unwrapped)
+
+
+@dataclass
+class MrclamData:
+    path: Path
+    robots: dict[int, RobotData]
+    landmarks: dict[int, np.ndarray]  # subject -> (x, y)
+    unknown_barcodes: dict[int, int] = field(default_factory=dict)
+
+    @property
+    def start_time(self) -> float:
+        return min(float(r.odometry[0, 0]) for r in self.robots.values())
+
+    def initial_pose(self, robot: int) -> tuple[float, np.ndarray]:
+        """Ground-truth pose interpolated at the robot's first odometry time."""
+        r = self.robots[robot]
+        t0 = float(r.odometry[0, 0])
+        return t0, interp_pose(r.groundtruth, np.array([t0]))[0]
+
+
+def _load(path: Path) -> np.ndarray:
+    return np.atleast_2d(np.loadtxt(path, comments="#"))
+
+
+def load(directory: str | Path, robots: list[int] | None = None, duration: float | None = None
+         ) -> MrclamData:
+    d = Path(directory)
+    if not (d / "Barcodes.dat").exists():
+        raise FileNotFoundError(f"{d} has no Barcodes.dat: not an MRCLAM data set directory")
+    bc = _load(d / "Barcodes.dat").astype(int)
+    barcode_to_subject = {int(b): int(s) for s, b in bc}
+    lm = _load(d / "Landmark_Groundtruth.dat")
+    landmarks = {int(row[0]): row[1:3].copy() for row in lm}
+    ids = robots or list(ROBOT_SUBJECTS)
+    out: dict[int, RobotData] = {}
+    unknown: dict[int, int] = {}
+    t_start = None
+    for rid in ids:
+        odo = _load(d / f"Robot{rid}_Odometry.dat")
+        meas = _load(d / f"Robot{rid}_Measurement.dat")
+        gt = _load(d / f"Robot{rid}_Groundtruth.dat")
+        subj = np.array([barcode_to_subject.get(int(b), -1) for b in meas[:, 1]])
+        unknown[rid] = int(np.sum(subj < 0))
+        meas = np.column_stack([meas[:, 0], subj, meas[:, 2], meas[:, 3]])[subj >= 0]
+        gt = gt.copy()
+        gt[:, 3] = np.unwrap(gt[:, 3])
+        out[rid] = RobotData(rid, odo, meas, gt)
+        t0 = float(odo[0, 0])
+        t_start = t0 if t_start is None else min(t_start, t0)
+    if duration is not None and t_start is not None:
+        t_end = t_start + duration
+        for r in out.values():
+            r.odometry = r.odometry[r.odometry[:, 0] <= t_end]
+            r.measurements = r.measurements[r.measurements[:, 0] <= t_end]
+            r.groundtruth = r.groundtruth[r.groundtruth[:, 0] <= t_end + 1.0]
+    return MrclamData(d, out, landmarks, unknown)
+
+
+def interp_pose(gt: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Ground truth (t, x, y, unwrapped theta) interpolated at times ``t`` -> (len(t), 3)."""
+    x = np.interp(t, gt[:, 0], gt[:, 1])
+    y = np.interp(t, gt[:, 0], gt[:, 2])
+    th = np.interp(t, gt[:, 0], gt[:, 3])
+    return np.column_stack([x, y, (th + np.pi) % (2 * np.pi) - np.pi])
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """One data-set event: odometry (v, w) or a batch of measurements at one time."""
+
+    t: float
+    kind: int  # 0 odometry, 1 measurements (odometry first on equal times)
+    robot: int
+    v: float = 0.0
+    w: float = 0.0
+    obs: tuple[tuple[int, float, float], ...] = ()  # (subject, range, bearing)
+
+
+def events(data: MrclamData) -> list[Event]:
+    """All robots' events merged by time; ties: odometry first, then robot id."""
+    evs: list[Event] = []
+    for rid, r in data.robots.items():
+        evs.extend(Event(float(t), 0, rid, float(v), float(w)) for t, v, w in r.odometry)
+        m = r.measurements
+        if len(m):
+            times, starts = np.unique(m[:, 0], return_index=True)
+            bounds = [*starts[1:], len(m)]
+            for t, a, b in zip(times, starts, bounds, strict=True):
+                obs = tuple((int(s), float(rg), float(br)) for _, s, rg, br in m[a:b])
+                evs.append(Event(float(t), 1, rid, obs=obs))
+    evs.sort(key=lambda e: (e.t, e.kind, e.robot))
+    return evs

@@ -1,0 +1,90 @@
+"""Shared types for estimator back ends: observations, estimates, the back-end interface."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gateway.estimator.config import FilterConfig, SensorNoise
+from gateway.estimator.models import range_sigma
+
+
+class EstimatorError(ValueError):
+    """Caller error: a bad value or an impossible event. The estimator state is untouched."""
+
+
+@dataclass(frozen=True, slots=True)
+class Obs:
+    """One range/bearing observation: metres, radians in the observer's body frame."""
+
+    subject: int
+    is_robot: bool
+    range: float
+    bearing: float
+
+
+@dataclass(frozen=True, slots=True)
+class RobotEstimate:
+    """World-frame pose (x m, y m, yaw rad), its 3x3 covariance, and filter health."""
+
+    robot: int
+    t: float
+    mean: np.ndarray
+    cov: np.ndarray
+    n_eff: float = 1.0
+    updates: int = 0
+
+
+@dataclass(slots=True)
+class UpdateStats:
+    pso_iterations: int = 0
+    pso_moved_m: float = 0.0
+    resampled: bool = False
+    rejected: int = 0
+    n_eff: float = 0.0
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+def obs_arrays(obs: list[Obs], sensor: SensorNoise, factor: float = 1.0) -> tuple[np.ndarray, ...]:
+    """(z (K,2), r11 (K,), r22 (K,)) with range bias removed and variances scaled by ``factor``."""
+    z = np.array([[o.range - sensor.range_bias_m, o.bearing] for o in obs], dtype=float)
+    sr = range_sigma(z[:, 0], sensor)
+    r11 = factor * sr * sr
+    r22 = np.full(len(obs), factor * sensor.sigma_bearing_rad**2)
+    return z, r11, r22
+
+
+class Backend(ABC):
+    """An estimator over all robots and landmarks, fed in time order by the stream front end."""
+
+    name: str = "backend"
+
+    def __init__(self, config: FilterConfig) -> None:
+        self.config = config
+        self.robot_sensor = config.robot_sensor or config.sensor
+
+    @abstractmethod
+    def add_robot(self, rid: int, t: float, pose: np.ndarray, cov: np.ndarray) -> None: ...
+
+    @abstractmethod
+    def predict(self, rid: int, dt: float, v: float, w: float) -> None:
+        """Advance robot ``rid`` by ``dt`` s under command (v m/s, w rad/s)."""
+
+    @abstractmethod
+    def update(self, rid: int, t: float, obs: list[Obs]) -> UpdateStats:
+        """Fuse one batch of observations taken by ``rid`` at time ``t``."""
+
+    @abstractmethod
+    def robot_estimate(self, rid: int, t: float) -> RobotEstimate: ...
+
+    @abstractmethod
+    def landmarks(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Landmark id -> (mean (2,), covariance (2,2)), world frame."""
+
+    def robots(self) -> list[int]:
+        return sorted(self._robot_ids())
+
+    @abstractmethod
+    def _robot_ids(self) -> list[int]: ...

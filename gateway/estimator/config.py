@@ -1,0 +1,85 @@
+"""Estimator configuration (pydantic): noise models, PSO, resampling. No constants in code.
+
+Units: metres, radians, seconds. Process noise is continuous-time: the variance of a travelled
+distance grows as ``(alpha_v * v**2 + q_v) * dt`` and of a heading change as
+``(alpha_w * w**2 + q_w) * dt``, so results do not depend on the odometry rate.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class MotionNoise(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    alpha_v: float = Field(0.05, ge=0, description="distance variance per (m/s)^2 per s")
+    q_v: float = Field(0.0004, ge=0, description="distance variance floor, m^2/s")
+    alpha_w: float = Field(0.05, ge=0, description="heading variance per (rad/s)^2 per s")
+    q_w: float = Field(0.0025, ge=0, description="heading variance floor, rad^2/s")
+    q_xy: float = Field(0.0, ge=0, description="additive position diffusion, m^2/s (eq. 7 w_x, w_y)")
+    command_delay_s: float = Field(0.0, ge=0, le=2, description="odometry command lead, s")
+
+
+class SensorNoise(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    sigma_range_m: float = Field(0.1, gt=0, description="range sigma at 0 m")
+    sigma_range_per_m: float = Field(0.0, ge=0, description="added range sigma per metre of range")
+    sigma_bearing_rad: float = Field(0.02, gt=0)
+    range_bias_m: float = Field(0.0, description="subtracted from every measured range")
+    max_range_m: float = Field(1e9, gt=0, description="observations beyond are ignored")
+    gate_nis: float = Field(1e9, gt=0, description="reject innovations with NIS above (chi2_2)")
+
+
+class PSOConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    enabled: bool = True
+    mode: Literal["proposal", "move", "laplace-only"] = Field(
+        "proposal",
+        description=(
+            "proposal: PSO finds each particle's posterior mode, a Laplace Gaussian around it is "
+            "the proposal and weights are prior*likelihood/proposal (unbiased, default); "
+            "move: particles are moved to the PSO result and weighted by likelihood alone "
+            "(the paper's scheme, biased; ablation); laplace-only: the same corrected proposal "
+            "linearised at the prior mean without PSO (ablation, ~FastSLAM 2.0)"
+        ),
+    )
+    iterations: int = Field(8, ge=0, le=500)
+    inertia_start: float = Field(0.9, ge=0, le=1.5)
+    inertia_end: float = Field(0.4, ge=0, le=1.5)
+    c1: float = Field(1.49445, ge=0)
+    c2: float = Field(1.49445, ge=0)
+    v_max_sigma: float = Field(1.0, gt=0, description="velocity clamp in prior sigmas")
+    early_stop_tol: float = Field(1e-3, ge=0, description="stop when gbest log-fitness gains less")
+
+
+class FilterConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    particles: int = Field(100, ge=1, le=100_000)
+    resample_threshold: float = Field(0.5, gt=0, le=1, description="resample when N_eff < this*N")
+    motion: MotionNoise = MotionNoise()
+    sensor: SensorNoise = SensorNoise()
+    robot_sensor: SensorNoise | None = Field(
+        None, description="noise of robot-robot observations (default: sensor)"
+    )
+    pso: PSOConfig = PSOConfig()
+    cooperative: bool = Field(True, description="fuse robot-robot observations")
+    reorder_window_s: float = Field(0.0, ge=0, le=10, description="events held to sort by time")
+    max_event_age_s: float = Field(5.0, ge=0, description="older events are rejected as late")
+    initial_sigma_xy: float = Field(0.01, ge=0)
+    initial_sigma_theta: float = Field(0.01, ge=0)
+    seed: int = 0
+
+
+def mrclam_config(**overrides: object) -> FilterConfig:
+    """Noise measured on MRCLAM dataset 7 (see ``../shared/notes/estimation.md``)."""
+    base = FilterConfig(
+        motion=MotionNoise(alpha_v=0.1, q_v=0.0001, alpha_w=0.05, q_w=0.004, q_xy=0.0001),
+        sensor=SensorNoise(
+            sigma_range_m=0.04, sigma_range_per_m=0.045, sigma_bearing_rad=0.025,
+            range_bias_m=-0.03, gate_nis=30.0,
+        ),
+        robot_sensor=SensorNoise(sigma_range_m=0.11, sigma_bearing_rad=0.025, gate_nis=30.0),
+    )
+    return base.model_copy(update=overrides, deep=True) if overrides else base

@@ -1,0 +1,98 @@
+"""Motion (eq. 7) and range/bearing observation (eq. 8) models, vectorised over particles.
+
+Frames: world frame, metres; heading yaw in radians, CCW from +x; bearings in the robot's body
+frame, CCW positive. Arrays are structure-of-arrays: poses ``(N, 3)`` = ``x, y, theta``.
+
+Motion: the paper's eq. 7 advances the position along ``theta + w*dt`` (the heading at the end of
+the step); we use the midpoint heading ``theta + w*dt/2``, which is second-order accurate for the
+same cost. A run of odometry segments is integrated in one shot with cumulative sums, and its
+linearised noise is returned as ``(G, Q)`` with ``Sigma_new = G Sigma G^T + Q``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gateway.estimator.config import MotionNoise, SensorNoise
+
+TWO_PI = 2.0 * np.pi
+LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+def wrap(a: np.ndarray | float) -> np.ndarray:
+    """Wrap angles to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % TWO_PI - np.pi
+
+
+def integrate(
+    pose: np.ndarray, segs: np.ndarray, noise: MotionNoise
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integrate ``segs`` (K, 3) rows ``dt, v, w`` from ``pose`` (N, 3).
+
+    Returns ``(pose_T (N,3), G (N,3,3), Q (N,3,3))``: the deterministic end pose, the Jacobian of
+    the end pose w.r.t. the start pose, and the accumulated process noise covariance.
+    """
+    dt, v, w = segs[:, 0:1], segs[:, 1:2], segs[:, 2:3]  # (K,1) broadcast over N
+    dth = w * dt
+    theta0 = pose[:, 2]
+    th_end = theta0 + np.cumsum(dth, axis=0)  # (K,N)
+    th_mid = th_end - 0.5 * dth
+    ds = v * dt
+    c, s = np.cos(th_mid), np.sin(th_mid)
+    px = pose[:, 0] + np.cumsum(ds * c, axis=0)
+    py = pose[:, 1] + np.cumsum(ds * s, axis=0)
+    xT, yT, tT = px[-1], py[-1], th_end[-1]
+    n = pose.shape[0]
+    G = np.zeros((n, 3, 3))
+    G[:, 0, 0] = G[:, 1, 1] = G[:, 2, 2] = 1.0
+    G[:, 0, 2] = -(yT - pose[:, 1])
+    G[:, 1, 2] = xT - pose[:, 0]
+    var_s = (noise.alpha_v * v * v + noise.q_v) * dt  # (K,1)
+    var_t = (noise.alpha_w * w * w + noise.q_w) * dt
+    # Lever arm from each step's end to the final position, rotated by +90 degrees.
+    lx, ly = -(yT - py), xT - px
+    Q = np.empty((n, 3, 3))
+    Q[:, 0, 0] = (var_s * c * c + var_t * lx * lx).sum(0)
+    Q[:, 1, 1] = (var_s * s * s + var_t * ly * ly).sum(0)
+    Q[:, 0, 1] = Q[:, 1, 0] = (var_s * c * s + var_t * lx * ly).sum(0)
+    Q[:, 0, 2] = Q[:, 2, 0] = (var_t * lx).sum(0)
+    Q[:, 1, 2] = Q[:, 2, 1] = (var_t * ly).sum(0)
+    Q[:, 2, 2] = var_t.sum()
+    qxy = noise.q_xy * float(dt.sum())
+    Q[:, 0, 0] += qxy
+    Q[:, 1, 1] += qxy
+    out = np.stack([xT, yT, wrap(tT)], axis=1)
+    return out, G, Q
+
+
+def range_sigma(r: np.ndarray, sensor: SensorNoise) -> np.ndarray:
+    return sensor.sigma_range_m + sensor.sigma_range_per_m * np.abs(r)
+
+
+def predict_obs(pose: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Predicted range/bearing of targets (..., 2) from poses (..., 3), with Jacobians.
+
+    Returns ``(r, b, dx, dy, q)``; the Jacobian w.r.t. the target is
+    ``[[dx/r, dy/r], [-dy/q, dx/q]]`` and w.r.t. the pose ``[[-dx/r, -dy/r, 0], [dy/q, -dx/q, -1]]``.
+    """
+    dx = target[..., 0] - pose[..., 0]
+    dy = target[..., 1] - pose[..., 1]
+    q = np.maximum(dx * dx + dy * dy, 1e-12)
+    r = np.sqrt(q)
+    b = wrap(np.arctan2(dy, dx) - pose[..., 2])
+    return r, b, dx, dy, q
+
+
+def sym2_inv(a: np.ndarray, b: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Inverse and log-determinant of symmetric 2x2 ``[[a, b], [b, d]]`` (elementwise arrays)."""
+    det = np.maximum(a * d - b * b, 1e-300)
+    inv = 1.0 / det
+    return d * inv, -b * inv, a * inv, np.log(det)
+
+
+def gauss3_logpdf(e: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """log N(e; 0, P) for e (N,3), P (N,3,3)."""
+    L = np.linalg.cholesky(P)
+    y = np.linalg.solve(L, e[..., None])[..., 0]
+    logdet = 2.0 * np.log(np.diagonal(L, axis1=-2, axis2=-1)).sum(-1)
+    return -0.5 * ((y * y).sum(-1) + logdet + 3 * LOG_2PI)

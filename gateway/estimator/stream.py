@@ -1,0 +1,180 @@
+"""Streaming event API over any back end: ``odometry``, ``observe``, ``estimate``.
+
+Events carry gateway time (seconds, any epoch). Robots may appear at any time; odometry is a
+zero-order hold (a command applies until the next one, across gaps). Events are held for
+``reorder_window_s`` and released in time order (ties: odometry before observations, then
+arrival order), so moderately out-of-order input is sorted; an event older than what was already
+released for its robot is *late*: counted and dropped. An exact duplicate (same robot, kind, time)
+is counted and dropped. Bad values raise :class:`EstimatorError` before anything changes.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gateway.estimator.base import Backend, EstimatorError, Obs, RobotEstimate
+from gateway.estimator.config import FilterConfig
+from gateway.estimator.ekfslam import DeadReckoningBackend, EkfSlamBackend
+from gateway.estimator.fastslam import ParticleBackend
+
+ESTIMATORS = ("pso-fastslam", "fastslam", "ekf-slam", "dead-reckoning")
+DUPLICATE_MEMORY = 4096  # recent event keys remembered for duplicate detection
+
+
+def make_backend(name: str, config: FilterConfig) -> Backend:
+    if name == "pso-fastslam":
+        return ParticleBackend(config.model_copy(update={"pso": config.pso.model_copy(
+            update={"enabled": True})}))
+    if name == "fastslam":
+        return ParticleBackend(config.model_copy(update={"pso": config.pso.model_copy(
+            update={"enabled": False})}))
+    if name == "ekf-slam":
+        return EkfSlamBackend(config)
+    if name == "dead-reckoning":
+        return DeadReckoningBackend(config)
+    raise EstimatorError(f"unknown estimator {name!r}; choose one of {', '.join(ESTIMATORS)}")
+
+
+@dataclass(slots=True)
+class _RobotClock:
+    t: float
+    v: float = 0.0
+    w: float = 0.0
+
+
+@dataclass
+class StreamCounters:
+    odometry: int = 0
+    observations: int = 0
+    late: int = 0
+    duplicates: int = 0
+    invalid: int = 0
+    robots_added: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
+
+
+class StreamingEstimator:
+    """Time-ordered event front end. All times in seconds; ranges m; angles rad."""
+
+    def __init__(self, config: FilterConfig | None = None, estimator: str = "pso-fastslam"):
+        self.config = config or FilterConfig()
+        self.backend = make_backend(estimator, self.config)
+        self.estimator = estimator
+        self.clocks: dict[int, _RobotClock] = {}
+        self.counters = StreamCounters()
+        self._heap: list[tuple[float, int, int, str, int, object]] = []
+        self._seq = 0
+        self._newest = -math.inf
+        self._recent: deque[tuple[str, int, float]] = deque(maxlen=DUPLICATE_MEMORY)
+        self._recent_set: set[tuple[str, int, float]] = set()
+        self.last_update_stats: dict[int, object] = {}
+
+    # --- robots ------------------------------------------------------------------------
+    def add_robot(
+        self, robot: int, t: float, pose: Iterable[float], cov: np.ndarray | None = None
+    ) -> None:
+        """Start tracking ``robot`` at ``pose`` (x m, y m, yaw rad) at time ``t``."""
+        p = np.asarray(list(pose), float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)) or not math.isfinite(t):
+            raise EstimatorError(f"bad initial pose {p!r} at t={t}")
+        if robot in self.clocks:
+            raise EstimatorError(f"robot {robot} already tracked")
+        if cov is None:
+            sxy, sth = self.config.initial_sigma_xy, self.config.initial_sigma_theta
+            cov = np.diag([sxy**2, sxy**2, sth**2])
+        self.backend.add_robot(robot, t, p, np.asarray(cov, float))
+        self.clocks[robot] = _RobotClock(t)
+        self.counters.robots_added += 1
+
+    def has_robot(self, robot: int) -> bool:
+        return robot in self.clocks
+
+    # --- events ------------------------------------------------------------------------
+    def odometry(self, robot: int, t: float, v: float, w: float) -> None:
+        """Command (v m/s, w rad/s) holding from ``t`` (gateway s) until the next one."""
+        if not all(math.isfinite(x) for x in (t, v, w)):
+            self.counters.invalid += 1
+            raise EstimatorError(f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})")
+        self._push(t + self.config.motion.command_delay_s, 0, "odometry", robot, (v, w))
+
+    def observe(self, robot: int, t: float, observations: Iterable[Obs]) -> None:
+        """One batch of range/bearing observations taken by ``robot`` at ``t``."""
+        obs = list(observations)
+        for o in obs:
+            if not (math.isfinite(o.range) and math.isfinite(o.bearing)) or o.range < 0:
+                self.counters.invalid += 1
+                raise EstimatorError(
+                    f"observation by robot {robot} of {o.subject}: range must be finite and "
+                    f">= 0, bearing finite (got {o.range}, {o.bearing})"
+                )
+        if not math.isfinite(t):
+            self.counters.invalid += 1
+            raise EstimatorError(f"observation time {t} is not finite")
+        if obs:
+            self._push(t, 1, "observe", robot, obs)
+
+    def _push(self, t: float, prio: int, kind: str, robot: int, payload: object) -> None:
+        key = (kind, robot, round(t, 6))
+        if key in self._recent_set:
+            self.counters.duplicates += 1
+            return
+        if len(self._recent) == self._recent.maxlen:
+            self._recent_set.discard(self._recent[0])
+        self._recent.append(key)
+        self._recent_set.add(key)
+        self._seq += 1
+        heapq.heappush(self._heap, (t, prio, self._seq, kind, robot, payload))
+        self._newest = max(self._newest, t)
+        self._release(self._newest - self.config.reorder_window_s)
+
+    def flush(self) -> None:
+        """Release every held event (end of a replay, or before a final estimate)."""
+        self._release(math.inf)
+
+    def _release(self, until: float) -> None:
+        heap = self._heap
+        while heap and heap[0][0] <= until:
+            t, _, _, kind, robot, payload = heapq.heappop(heap)
+            self._apply(t, kind, robot, payload)
+
+    def _apply(self, t: float, kind: str, robot: int, payload: object) -> None:
+        clock = self.clocks.get(robot)
+        if clock is None:
+            self.add_robot(robot, t, (0.0, 0.0, 0.0), np.diag([1.0, 1.0, 0.5]))
+            clock = self.clocks[robot]
+        if t < clock.t - 1e-9:
+            self.counters.late += 1
+            return
+        if t - clock.t > 0:
+            self.backend.predict(robot, t - clock.t, clock.v, clock.w)
+            clock.t = t
+        if kind == "odometry":
+            clock.v, clock.w = payload  # type: ignore[misc]
+            self.counters.odometry += 1
+        else:
+            for o in payload:  # type: ignore[attr-defined]
+                if o.is_robot and o.subject in self.clocks and o.subject != robot:
+                    self._advance(o.subject, t)
+            self.last_update_stats[robot] = self.backend.update(robot, t, payload)  # type: ignore[arg-type]
+            self.counters.observations += 1
+
+    def _advance(self, robot: int, t: float) -> None:
+        clock = self.clocks[robot]
+        if t > clock.t:
+            self.backend.predict(robot, t - clock.t, clock.v, clock.w)
+            clock.t = t
+
+    # --- outputs -----------------------------------------------------------------------
+    def estimate(self, robot: int | None = None) -> dict[int, RobotEstimate]:
+        """Current estimate per robot (at each robot's latest released time)."""
+        ids = [robot] if robot is not None else sorted(self.clocks)
+        return {r: self.backend.robot_estimate(r, self.clocks[r].t) for r in ids if r in self.clocks}
+
+    def landmarks(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        return self.backend.landmarks()
