@@ -1,14 +1,16 @@
-"""``zigloc eval mrclam``: run an estimator over the MRCLAM data set and score it."""
+"""``zigloc eval mrclam`` and ``zigloc sim``: run an estimator over an event stream and score it."""
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from gateway.datasets import mrclam
+from gateway.datasets.mrclam import Event
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig, mrclam_config
 from gateway.estimator.metrics import Track, landmark_rmse, summarize, track_metrics
@@ -16,63 +18,54 @@ from gateway.estimator.stream import StreamingEstimator
 from gateway.tum import write_tum
 
 SAMPLE_PERIOD_S = 0.5  # estimates are scored on this grid for every robot
-ROBOT_SUBJECT_MAX = 5
 
 
-def to_obs(obs: tuple[tuple[int, float, float], ...]) -> list[Obs]:
-    return [Obs(s, s <= ROBOT_SUBJECT_MAX, r, b) for s, r, b in obs]
+def to_obs(obs: tuple[tuple[int, float, float], ...], robots: Sequence[int],
+           landmark_min: int) -> list[Obs]:
+    """Data-set tuples -> Obs; subjects that are neither known robots nor landmarks are dropped."""
+    return [Obs(s, s in robots, r, b) for s, r, b in obs if s in robots or s >= landmark_min]
 
 
-def run_mrclam(
-    directory: str | Path,
-    estimator: str = "pso-fastslam",
-    config: FilterConfig | None = None,
-    robots: list[int] | None = None,
-    duration: float | None = None,
+def run_events(
+    events: Sequence[Event],
+    initial: dict[int, tuple[float, np.ndarray]],
+    truth_at: Callable[[int, np.ndarray], np.ndarray],
+    landmarks_truth: dict[int, np.ndarray],
+    estimator: str,
+    cfg: FilterConfig,
+    landmark_min: int,
     trajectory_dir: str | Path | None = None,
+    on_sample: Callable[[StreamingEstimator], None] | None = None,
 ) -> dict[str, Any]:
-    data = mrclam.load(directory, robots, duration)
-    cfg = config or mrclam_config()
     est = StreamingEstimator(cfg, estimator)
-    for rid in data.robots:
-        t0, pose = data.initial_pose(rid)
+    for rid, (t0, pose) in initial.items():
         est.add_robot(rid, t0, pose)
-    evs = mrclam.events(data)
-    tracks = {rid: Track.empty() for rid in data.robots}
-    next_sample = data.start_time
+    robots = list(initial)
+    tracks = {rid: Track.empty() for rid in robots}
+    t_start = min(t for t, _ in initial.values())
+    next_sample = t_start
     wall0 = time.perf_counter()
-    for e in evs:
+    for e in events:
         if e.t >= next_sample:
             _sample(est, tracks)
             next_sample += SAMPLE_PERIOD_S
+            if on_sample:
+                on_sample(est)
         if e.kind == 0:
             est.odometry(e.robot, e.t, e.v, e.w)
         else:
-            est.observe(e.robot, e.t, [o for o in to_obs(e.obs) if o.subject in data.robots
-                                        or o.subject > ROBOT_SUBJECT_MAX])
+            est.observe(e.robot, e.t, to_obs(e.obs, robots, landmark_min))
     est.flush()
     _sample(est, tracks)
     wall = time.perf_counter() - wall0
-    return score(data, est, tracks, wall, estimator, cfg, trajectory_dir)
-
-
-def _sample(est: StreamingEstimator, tracks: dict[int, Track]) -> None:
-    for rid, e in est.estimate().items():
-        tracks[rid].add(e.t, e.mean, e.cov)
-
-
-def score(data: mrclam.MrclamData, est: StreamingEstimator, tracks: dict[int, Track],
-          wall: float, estimator: str, cfg: FilterConfig, trajectory_dir: str | Path | None
-          ) -> dict[str, Any]:
     per_robot = {}
     for rid, tr in tracks.items():
-        truth = mrclam.interp_pose(data.robots[rid].groundtruth, np.asarray(tr.t))
-        per_robot[rid] = track_metrics(tr, truth)
+        per_robot[rid] = track_metrics(tr, truth_at(rid, np.asarray(tr.t)))
         if trajectory_dir is not None:
             write_tum(Path(trajectory_dir) / f"robot{rid}.tum", tr)
-    lm_rmse, n_lm = landmark_rmse(est.landmarks(), data.landmarks)
-    span = max(float(r.odometry[-1, 0]) for r in data.robots.values()) - data.start_time
-    out: dict[str, Any] = {
+    lm_rmse, n_lm = landmark_rmse(est.landmarks(), landmarks_truth)
+    span = (events[-1].t - t_start) if events else 0.0
+    return {
         "estimator": estimator,
         "particles": cfg.particles if estimator in ("pso-fastslam", "fastslam") else None,
         **summarize(per_robot),
@@ -84,5 +77,63 @@ def score(data: mrclam.MrclamData, est: StreamingEstimator, tracks: dict[int, Tr
         "data_s": span,
         "realtime_factor": span / wall if wall > 0 else float("inf"),
         "robots": {str(k): v for k, v in per_robot.items()},
+        "_estimator": est,
+        "_tracks": tracks,
     }
-    return out
+
+
+def _sample(est: StreamingEstimator, tracks: dict[int, Track]) -> None:
+    for rid, e in est.estimate().items():
+        tracks[rid].add(e.t, e.mean, e.cov)
+
+
+def run_mrclam(
+    directory: str | Path,
+    estimator: str = "pso-fastslam",
+    config: FilterConfig | None = None,
+    robots: list[int] | None = None,
+    duration: float | None = None,
+    trajectory_dir: str | Path | None = None,
+) -> dict[str, Any]:
+    data = mrclam.load(directory, robots, duration)
+    initial = {rid: data.initial_pose(rid) for rid in data.robots}
+    return run_events(
+        mrclam.events(data), initial,
+        lambda rid, t: mrclam.interp_pose(data.robots[rid].groundtruth, t),
+        data.landmarks, estimator, config or mrclam_config(), 6, trajectory_dir,
+    )
+
+
+def run_sim(scenario: str, estimator: str = "pso-fastslam", robots: int | None = None,
+            particles: int = 100, iterations: int | None = None, seed: int = 0,
+            duration: float | None = None, trajectory_dir: str | Path | None = None,
+            pso_mode: str | None = None) -> dict[str, Any]:
+    from gateway.sim import LANDMARK_SUBJECT_BASE, simulate
+
+    run = simulate(scenario, robots, seed, duration, particles=particles)
+    cfg = run.config
+    pso = cfg.pso
+    if iterations is not None:
+        pso = pso.model_copy(update={"iterations": iterations})
+    if pso_mode is not None:
+        pso = pso.model_copy(update={"mode": pso_mode})
+    cfg = cfg.model_copy(update={"pso": pso})
+
+    def truth_at(rid: int, t: np.ndarray) -> np.ndarray:
+        tr = run.truth[rid]
+        th = np.unwrap(tr[:, 3])
+        out = np.column_stack([np.interp(t, tr[:, 0], tr[:, 1]), np.interp(t, tr[:, 0], tr[:, 2]),
+                               np.interp(t, tr[:, 0], th)])
+        out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        return out
+
+    res = run_events(run.events, run.initial, truth_at, run.landmarks, estimator, cfg,
+                     LANDMARK_SUBJECT_BASE + 1, trajectory_dir)
+    res["scenario"] = scenario
+    res["seed"] = seed
+    return res
+
+
+def public(result: dict[str, Any]) -> dict[str, Any]:
+    """The JSON-safe part of a result."""
+    return {k: v for k, v in result.items() if not k.startswith("_")}

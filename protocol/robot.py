@@ -263,3 +263,10 @@ def _count(body: bytes, max_n: int, item_size: int, field: str) -> int:
         raise _Invalid(f"{field}.count", f"{n} exceeds {max_n}")
     _exact(body[1:], n * item_size, field)
     return n
+
+
+# Where robot messages travel (SPEC.md section 2): a private profile, a manufacturer cluster.
+ZIGLOC_ENDPOINT = 0x0A
+ZIGLOC_PROFILE_ID = 0xC25D
+ZIGLOC_DEVICE_ID = 0x0001
+ZIGLOC_CLUSTER_ID = 0xFC10

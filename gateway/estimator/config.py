@@ -51,6 +51,7 @@ class PSOConfig(BaseModel):
     c1: float = Field(1.49445, ge=0)
     c2: float = Field(1.49445, ge=0)
     v_max_sigma: float = Field(1.0, gt=0, description="velocity clamp in prior sigmas")
+    gauss_newton_steps: int = Field(2, ge=1, le=10, description="refinement of the proposal mean")
     early_stop_tol: float = Field(1e-3, ge=0, description="stop when gbest log-fitness gains less")
 
 

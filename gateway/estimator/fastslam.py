@@ -258,18 +258,23 @@ class ParticleBackend(Backend):
             if pso.mode == "move":
                 ps.logw += loglik(res.pbest, tg)
                 return res.pbest
-            lin = res.pbest
-        # Laplace proposal around the linearisation point, one Gauss-Newton step.
-        inn = innovate(lin, tg)
-        info, grad = pose_information(inn)
+            # Start Gauss-Newton from the better of the prior mean and the swarm's best.
+            f_prior = loglik(ps.xbar, tg)
+            f_best = res.pbest_fit
+            lin = np.where((f_best > f_prior)[:, None], res.pbest, ps.xbar)
+        # Laplace proposal: Gauss-Newton steps on log prior + log likelihood from ``lin``.
         prec = np.linalg.inv(sigma)
-        e = lin - ps.xbar
-        e[:, 2] = wrap(e[:, 2])
-        prec_post = prec + info
-        cov_q = np.linalg.inv(prec_post)
-        cov_q = 0.5 * (cov_q + cov_q.transpose(0, 2, 1))
-        step = np.einsum("nab,nb->na", cov_q, grad - np.einsum("nab,nb->na", prec, e))
-        mean_q = lin + step
+        mean_q = lin
+        for _ in range(max(1, pso.gauss_newton_steps)):
+            inn = innovate(mean_q, tg)
+            info, grad = pose_information(inn)
+            e = mean_q - ps.xbar
+            e[:, 2] = wrap(e[:, 2])
+            cov_q = np.linalg.inv(prec + info)
+            cov_q = 0.5 * (cov_q + cov_q.transpose(0, 2, 1))
+            step = np.einsum("nab,nb->na", cov_q, grad - np.einsum("nab,nb->na", prec, e))
+            mean_q = mean_q + step
+            mean_q[:, 2] = wrap(mean_q[:, 2])
         Lq = np.linalg.cholesky(cov_q)
         eq = self.rng.standard_normal(ps.xbar.shape)
         x = mean_q + np.einsum("nab,nb->na", Lq, eq)

@@ -1,0 +1,199 @@
+"""Async ZNP client over an asyncio transport: one SREQ in flight, waiters registered first.
+
+The protocol layer (``protocol/``) parses; this module owns the transport, the clock and the
+timers. Every wait has a timeout whose error says what it waited for.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import structlog
+
+from protocol.commands import RPC_ERROR, CommandType
+from protocol.frame import Decoded, Frame, FrameParser
+from protocol.znp import command, request
+
+log = structlog.get_logger("zigloc.radio")
+
+# Z-Stack answers an SREQ within milliseconds; zigbee-herdsman waits 6 s, zigpy-znp 15 s. A
+# longer wait only delays recovery of a hung radio; a shorter one misfires on a busy CC2530.
+SREQ_TIMEOUT_S = 6.0
+# A callback (STATE_CHANGE_IND, RESET_IND, BDB notification) can take tens of seconds.
+CALLBACK_TIMEOUT_S = 30.0
+PARTIAL_EXPIRE_TICK_S = 0.05
+
+
+class ZnpTimeout(TimeoutError):
+    """No answer in time; the message names the command waited for."""
+
+
+class ZnpRpcError(RuntimeError):
+    """The device answered an SREQ with the RPC error SRSP (60 00)."""
+
+
+@dataclass
+class _Waiter:
+    match: Callable[[Frame, Decoded], bool]
+    future: asyncio.Future[tuple[Frame, Decoded]]
+    what: str
+
+
+@dataclass
+class ClientCounters:
+    frames_in: int = 0
+    frames_out: int = 0
+    unexpected: int = 0
+    undecodable: int = 0
+    timeouts: int = 0
+    rpc_errors: int = 0
+    by_command: dict[str, int] = field(default_factory=dict)
+
+
+class ZnpClient(asyncio.Protocol):
+    """asyncio Protocol speaking ZNP. ``on_areq(frame, decoded)`` gets every unsolicited frame."""
+
+    def __init__(
+        self,
+        on_areq: Callable[[Frame, Decoded], None],
+        on_lost: Callable[[Exception | None], None] | None = None,
+        on_bytes: Callable[[bytes], None] | None = None,
+    ) -> None:
+        self.parser = FrameParser()
+        self.on_areq = on_areq
+        self.on_lost = on_lost
+        self.on_bytes = on_bytes
+        self.transport: asyncio.BaseTransport | None = None
+        self._waiters: list[_Waiter] = []
+        self._sreq_lock = asyncio.Lock()
+        self.counters = ClientCounters()
+        self.last_frame_at = 0.0
+        self._ticker: asyncio.Task[None] | None = None
+        self.closed = asyncio.Event()
+
+    # --- asyncio.Protocol ----------------------------------------------------------------
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport
+        self._ticker = asyncio.get_running_loop().create_task(self._tick())
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.transport = None
+        if self._ticker:
+            self._ticker.cancel()
+        for w in self._waiters:
+            if not w.future.done():
+                w.future.set_exception(ConnectionError(f"port lost while waiting for {w.what}"))
+        self._waiters.clear()
+        self.closed.set()
+        if self.on_lost:
+            self.on_lost(exc)
+
+    def data_received(self, data: bytes) -> None:
+        if self.on_bytes:
+            self.on_bytes(data)
+        for frame in self.parser.feed(data, now=time.monotonic()):
+            self._dispatch(frame)
+
+    async def _tick(self) -> None:
+        while True:
+            await asyncio.sleep(PARTIAL_EXPIRE_TICK_S)
+            for frame in self.parser.expire(time.monotonic()):
+                self._dispatch(frame)
+
+    def _dispatch(self, frame: Frame) -> None:
+        self.counters.frames_in += 1
+        self.last_frame_at = time.monotonic()
+        dec = frame.decode()
+        name = frame.name
+        self.counters.by_command[name] = self.counters.by_command.get(name, 0) + 1
+        if dec.error:
+            self.counters.undecodable += 1
+            log.warning("frame_undecodable", command=name, reason=dec.error,
+                        payload=frame.payload.hex())
+        for w in self._waiters:
+            if not w.future.done() and w.match(frame, dec):
+                w.future.set_result((frame, dec))
+                self._waiters.remove(w)
+                return
+        if frame.type == CommandType.SRSP:
+            self.counters.unexpected += 1
+            log.warning("srsp_unexpected", command=name)
+            return
+        self.on_areq(frame, dec)
+
+    # --- requests ------------------------------------------------------------------------
+    def write(self, frame: Frame) -> None:
+        if self.transport is None:
+            raise ConnectionError("serial port is not open")
+        self.transport.write(frame.to_bytes())  # type: ignore[attr-defined]
+        self.counters.frames_out += 1
+
+    def write_raw(self, data: bytes) -> None:
+        if self.transport is None:
+            raise ConnectionError("serial port is not open")
+        self.transport.write(data)  # type: ignore[attr-defined]
+
+    def expect(self, name: str, match: Callable[[dict[str, Any]], bool] | None = None,
+               ) -> _Waiter:
+        """Register a waiter for an AREQ ``name`` (before writing what triggers it)."""
+        c = command(name)
+        fut: asyncio.Future[tuple[Frame, Decoded]] = asyncio.get_running_loop().create_future()
+
+        def m(f: Frame, d: Decoded) -> bool:
+            return (f.cmd0, f.cmd1) == (c.cmd0, c.cmd_id) and (
+                match is None or (d.fields is not None and match(d.fields)))
+
+        w = _Waiter(m, fut, name)
+        self._waiters.append(w)
+        return w
+
+    async def wait(self, waiter: _Waiter, timeout: float = CALLBACK_TIMEOUT_S) -> dict[str, Any]:
+        try:
+            _, dec = await asyncio.wait_for(waiter.future, timeout)
+        except TimeoutError:
+            self.counters.timeouts += 1
+            if waiter in self._waiters:
+                self._waiters.remove(waiter)
+            raise ZnpTimeout(f"no {waiter.what} within {timeout:g} s") from None
+        return dec.fields or {}
+
+    async def request(self, name: str, timeout: float = SREQ_TIMEOUT_S, **fields: Any
+                      ) -> dict[str, Any]:
+        """Send SREQ ``name`` and return its SRSP fields; RPC error -> ZnpRpcError."""
+        c = command(name)
+        if c.type != CommandType.SREQ:
+            raise ValueError(f"{name} is not an SREQ; use send()")
+        async with self._sreq_lock:
+            fut: asyncio.Future[tuple[Frame, Decoded]] = (
+                asyncio.get_running_loop().create_future())
+
+            def m(f: Frame, d: Decoded) -> bool:
+                if (f.cmd0, f.cmd1) == (c.srsp_cmd0, c.cmd_id):
+                    return True
+                return (f.cmd0, f.cmd1) == (RPC_ERROR.cmd0, RPC_ERROR.cmd_id) and bool(
+                    d.fields and (d.fields["req_cmd0"], d.fields["req_cmd1"]) == (c.cmd0, c.cmd_id))
+
+            w = _Waiter(m, fut, f"SRSP to {name}")
+            self._waiters.append(w)
+            self.write(request(name, **fields))
+            try:
+                f, dec = await asyncio.wait_for(fut, timeout)
+            except TimeoutError:
+                self.counters.timeouts += 1
+                if w in self._waiters:
+                    self._waiters.remove(w)
+                raise ZnpTimeout(f"no SRSP to {name} within {timeout:g} s") from None
+            if f.cmd0 == RPC_ERROR.cmd0 and f.cmd1 == RPC_ERROR.cmd_id:
+                self.counters.rpc_errors += 1
+                raise ZnpRpcError(f"{name} rejected by the radio (RPC error {dec.fields})")
+            if dec.error:
+                raise ZnpRpcError(f"SRSP to {name} undecodable: {dec.error}")
+            return dec.fields or {}
+
+    def send(self, name: str, **fields: Any) -> None:
+        """Send an AREQ (e.g. SYS_RESET_REQ)."""
+        self.write(request(name, **fields))
