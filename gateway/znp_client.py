@@ -74,10 +74,12 @@ class ZnpClient(asyncio.Protocol):
         self.last_frame_at = 0.0
         self._ticker: asyncio.Task[None] | None = None
         self.closed = asyncio.Event()
+        self.connected = asyncio.Event()
 
     # --- asyncio.Protocol ----------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport
+        self.connected.set()
         self._ticker = asyncio.get_running_loop().create_task(self._tick())
 
     def connection_lost(self, exc: Exception | None) -> None:

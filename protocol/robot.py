@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field
 SPEC_VERSION = 1
 MAX_MESSAGE_BYTES = 80
 HEADER = struct.Struct("<BBBHI")  # version, type, robot_id, seq, t_ms
-HELLO = struct.Struct("<HHHBB")  # fw_version, max_range_mm, fov_mrad, odom_rate_hz, flags
+HELLO = struct.Struct("<HHHBBiih")  # fw, max_range_mm, fov_mrad, odom_hz, flags, start x, y, yaw
 STATUS = struct.Struct("<HHHH")  # battery_mv, error_flags, odom_dropped, tx_retries
 ODOM_SAMPLE = struct.Struct("<Hhh")  # offset_ms, v_mm_s, w_mrad_s
 OBS_ITEM = struct.Struct("<BBHh")  # subject_id, kind, range_mm, bearing_mrad
@@ -32,6 +32,7 @@ MAX_ODOM_SAMPLES = (MAX_MESSAGE_BYTES - HEADER.size - 1) // ODOM_SAMPLE.size  # 
 MAX_OBSERVATIONS = (MAX_MESSAGE_BYTES - HEADER.size - 1) // OBS_ITEM.size  # 11
 INVALID_I16 = -32768  # "no value" (NaN) sentinel for signed fields
 INVALID_RANGE_MM = 0xFFFF
+INVALID_I32 = -(2**31)  # "unknown" start position
 MAX_BEARING_MRAD = 3142  # |bearing| <= pi, rounded up
 MIN_ROBOT_ID, MAX_ROBOT_ID = 1, 254
 
@@ -66,6 +67,9 @@ class Hello(Header):
     fov_rad: float = Field(ge=0, le=6.283)
     odom_rate_hz: int = Field(ge=0, le=255)
     flags: int = Field(default=0, ge=0, le=255)
+    start_pose: tuple[float, float, float] | None = Field(
+        None, description="where the operator placed the robot: x m, y m, yaw rad (world frame)"
+    )
 
 
 class OdomSample(BaseModel):
@@ -141,6 +145,7 @@ def encode_message(msg: RobotMessage) -> bytes:
             _round(msg.fov_rad, 1000, "fov_rad", 0, 6283),
             msg.odom_rate_hz,
             msg.flags,
+            *_start_pose(msg.start_pose),
         )
     elif isinstance(msg, Odometry):
         out.append(len(msg.samples))
@@ -162,6 +167,16 @@ def encode_message(msg: RobotMessage) -> bytes:
     else:
         out += STATUS.pack(msg.battery_mv, msg.error_flags, msg.odom_dropped, msg.tx_retries)
     return bytes(out)
+
+
+def _start_pose(p: tuple[float, float, float] | None) -> tuple[int, int, int]:
+    if p is None:
+        return INVALID_I32, INVALID_I32, INVALID_I16
+    return (
+        _round(p[0], 1000, "start_x", -(2**31) + 1, 2**31 - 1),
+        _round(p[1], 1000, "start_y", -(2**31) + 1, 2**31 - 1),
+        _round(p[2], 1000, "start_yaw", -MAX_BEARING_MRAD, MAX_BEARING_MRAD),
+    )
 
 
 def decode_message(data: bytes) -> RobotMessage | RobotMessageError:
@@ -196,14 +211,20 @@ def _decode(data: bytes) -> RobotMessage:
     body = data[HEADER.size :]
     if mtype == MsgType.HELLO:
         _exact(body, HELLO.size, "hello")
-        fw, rng, fov, rate, flags = HELLO.unpack(body)
+        fw, rng, fov, rate, flags, sx, sy, syaw = HELLO.unpack(body)
         if rng == INVALID_RANGE_MM:
             raise _Invalid("max_range_mm", "invalid value 0xFFFF")
         if fov > 6283:
             raise _Invalid("fov_mrad", f"{fov} exceeds 2*pi")
+        unknown = (sx == INVALID_I32, sy == INVALID_I32, syaw == INVALID_I16)
+        if any(unknown) and not all(unknown):
+            raise _Invalid("start_pose", "partly unknown: all three or none must be the sentinel")
+        if not any(unknown) and abs(syaw) > MAX_BEARING_MRAD:
+            raise _Invalid("start_yaw_mrad", f"{syaw} outside [-3142, 3142]")
+        start = None if all(unknown) else (sx / 1000, sy / 1000, syaw / 1000)
         return Hello(
             **head, fw_version=fw, max_range_m=rng / 1000, fov_rad=fov / 1000,
-            odom_rate_hz=rate, flags=flags,
+            odom_rate_hz=rate, flags=flags, start_pose=start,
         )
     if mtype == MsgType.ODOMETRY:
         n = _count(body, MAX_ODOM_SAMPLES, ODOM_SAMPLE.size, "samples")

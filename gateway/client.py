@@ -1,0 +1,60 @@
+"""A small blocking client of the daemon's socket (used by the CLI and tests)."""
+
+from __future__ import annotations
+
+import json
+import socket
+from collections.abc import Iterator
+from typing import Any
+
+
+class DaemonNotRunning(ConnectionError):
+    pass
+
+
+class DaemonClient:
+    def __init__(self, address: str, timeout: float = 5.0) -> None:
+        self.address = address
+        try:
+            if ":" in address and not address.startswith("/"):
+                host, _, port = address.rpartition(":")
+                self.sock = socket.create_connection((host.strip("[]"), int(port)), timeout)
+            else:
+                self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                self.sock.settimeout(timeout)
+                self.sock.connect(address)
+        except (FileNotFoundError, ConnectionRefusedError, PermissionError) as exc:
+            raise DaemonNotRunning(f"cannot connect to {address}: {exc.strerror or exc}") from None
+        self.file = self.sock.makefile("rb")
+        self.version = self.read()
+
+    def read(self) -> dict[str, Any]:
+        line = self.file.readline()
+        if not line:
+            raise ConnectionError("daemon closed the connection")
+        return json.loads(line)
+
+    def send(self, obj: dict[str, Any] | str) -> None:
+        data = obj if isinstance(obj, str) else json.dumps(obj)
+        self.sock.sendall(data.encode() + b"\n")
+
+    def request(self, cls: str, **kw: Any) -> dict[str, Any]:
+        self.send({"class": cls, **kw})
+        while True:
+            obj = self.read()
+            if obj.get("class") in (cls.upper(), "ERROR"):
+                return obj
+
+    def stream(self) -> Iterator[dict[str, Any]]:
+        while True:
+            yield self.read()
+
+    def close(self) -> None:
+        self.file.close()
+        self.sock.close()
+
+    def __enter__(self) -> DaemonClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,158 @@
+"""Daemon configuration: a TOML file (``/etc/zigloc/zigloc.toml``), ``ZIGLOC_*`` environment
+variables, then command-line flags, each overriding the one before. A bad file fails with a
+message naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from gateway.estimator.config import FilterConfig, mrclam_config
+
+DEFAULT_CONFIG_PATH = Path("/etc/zigloc/zigloc.toml")
+DEFAULT_SOCKET = "/run/zigloc/zigloc.sock"
+DEFAULT_STATE_DIR = "/var/lib/zigloc"
+
+
+class ConfigError(ValueError):
+    """The configuration is invalid; the message names the source and key."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SerialConfig(_Section):
+    device: str = Field("/dev/ttyUSB0", description="tty path, /dev/serial/by-id/..., or socket://host:port")
+    baudrate: int = Field(115200, gt=0)
+    rtscts: bool = Field(False, description="TI stock ZNP images need it on; most builds off")
+    boot_toggle: bool = Field(True, description="DTR/RTS bootloader toggling (best-effort)")
+    exclusive: bool = True
+    reconnect_min_s: float = Field(0.5, gt=0)
+    reconnect_max_s: float = Field(30.0, gt=0)
+
+
+class RadioConfig(_Section):
+    protocol: Literal["znp", "at"] = "znp"
+    sreq_timeout_s: float = Field(6.0, gt=0)
+    probe_ping_timeout_s: float = Field(0.5, gt=0)
+    skip_bootloader_wait_s: float = Field(2.5, ge=0)
+    probe_total_s: float = Field(10.0, gt=0)
+    startup_timeout_s: float = Field(30.0, gt=0)
+    ping_interval_s: float = Field(30.0, gt=0, description="watchdog ping period")
+    max_failed_pings: int = Field(2, ge=1)
+    soft_reset_on_start: bool = True
+
+
+class ServerConfig(_Section):
+    socket: str = DEFAULT_SOCKET
+    socket_mode: int = 0o660
+    tcp: str | None = Field(None, description="host:port; loopback unless allow_remote")
+    allow_remote: bool = False
+    max_clients: int = Field(64, ge=1)
+    max_line_bytes: int = Field(4096, ge=64)
+    client_queue: int = Field(256, ge=4)
+    stall_timeout_s: float = Field(5.0, gt=0)
+    idle_timeout_s: float = Field(900.0, gt=0, description="non-watching clients")
+    default_watch_hz: float = Field(10.0, gt=0)
+
+
+class RegistryConfig(_Section):
+    stale_after_s: float = Field(5.0, gt=0)
+    offline_after_s: float = Field(30.0, gt=0)
+
+
+class EstimatorSettings(_Section):
+    name: Literal["pso-fastslam", "fastslam", "ekf-slam", "dead-reckoning"] = "pso-fastslam"
+    profile: Literal["default", "mrclam"] = "mrclam"
+    filter: dict[str, Any] = Field(default_factory=dict, description="FilterConfig overrides")
+    queue_size: int = Field(20000, ge=16)
+    publish_hz: float = Field(20.0, gt=0)
+    reorder_window_s: float = Field(0.3, ge=0)
+    clock_scale: float = Field(1.0, gt=0, description="robot seconds per gateway second (replays)")
+
+    def filter_config(self) -> FilterConfig:
+        base = mrclam_config() if self.profile == "mrclam" else FilterConfig()
+        data = base.model_dump()
+        _deep_update(data, self.filter)
+        data.setdefault("reorder_window_s", self.reorder_window_s)
+        if "reorder_window_s" not in self.filter:
+            data["reorder_window_s"] = self.reorder_window_s
+        return FilterConfig.model_validate(data)
+
+
+class StateConfig(_Section):
+    state_dir: str = DEFAULT_STATE_DIR
+    snapshot_interval_s: float = Field(10.0, gt=0)
+    journal: bool = True
+    journal_max_bytes: int = Field(16 * 1024 * 1024, ge=4096)
+    journal_files: int = Field(4, ge=1)
+
+
+class LogConfig(_Section):
+    level: str = "info"
+    format: Literal["auto", "json", "console"] = "auto"
+    levels: dict[str, str] = Field(default_factory=dict, description="per component, e.g. radio")
+
+
+class DaemonConfig(_Section):
+    serial: SerialConfig = SerialConfig()
+    radio: RadioConfig = RadioConfig()
+    server: ServerConfig = ServerConfig()
+    registry: RegistryConfig = RegistryConfig()
+    estimator: EstimatorSettings = EstimatorSettings()
+    state: StateConfig = StateConfig()
+    log: LogConfig = LogConfig()
+
+
+def _deep_update(base: dict[str, Any], upd: dict[str, Any]) -> None:
+    for k, v in upd.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            _deep_update(base[k], v)
+        else:
+            base[k] = v
+
+
+def _env_overrides(env: dict[str, str]) -> dict[str, Any]:
+    """``ZIGLOC_SERIAL__DEVICE=/dev/ttyACM0`` -> {"serial": {"device": ...}}."""
+    out: dict[str, Any] = {}
+    for key, value in env.items():
+        if not key.startswith("ZIGLOC_") or "__" not in key:
+            continue
+        path = key[len("ZIGLOC_"):].lower().split("__")
+        node = out
+        for p in path[:-1]:
+            node = node.setdefault(p, {})
+        node[path[-1]] = value
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None,
+                env: dict[str, str] | None = None) -> DaemonConfig:
+    """Read the TOML file (missing default file = defaults), environment, then overrides."""
+    data: dict[str, Any] = {}
+    source = "defaults"
+    p = Path(path) if path else DEFAULT_CONFIG_PATH
+    if path is not None or p.exists():
+        source = str(p)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{p}: no such file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    _deep_update(data, _env_overrides(dict(os.environ if env is None else env)))
+    _deep_update(data, overrides or {})
+    try:
+        return DaemonConfig.model_validate(data)
+    except ValidationError as exc:
+        msgs = []
+        for err in exc.errors():
+            key = ".".join(str(x) for x in err["loc"])
+            msgs.append(f"{source}: {key}: {err['msg']}")
+        raise ConfigError("; ".join(msgs)) from None

@@ -1,0 +1,228 @@
+"""A CC2530 running Z-Stack Home 1.2 (or 3.x) as the host sees it over UART, sans-I/O.
+
+``FakeRadio.receive(data)`` takes host bytes and returns ``[(delay_s, bytes), ...]`` to write
+back; ``incoming(...)`` builds the AF_INCOMING_MSG a robot's packet becomes. Every frame it
+reads or writes comes from the command table in ``protocol/``.
+
+Modelled: the serial bootloader that waits for the 0xEF skip byte (then boots, sending
+SYS_RESET_IND), SYS_PING/VERSION/RESET_REQ, NV read/write, ZDO_STARTUP_FROM_APP with the
+state-change callbacks 8 then 9, BDB commissioning on 3.x, AF_REGISTER (0xB8 for a duplicate
+endpoint), AF_DATA_REQUEST with SRSP then AF_DATA_CONFIRM, UTIL_GET_DEVICE_INFO, ZDO_MGMT_LQI,
+and the RPC error SRSP for any SREQ it does not know. Bad-FCS frames are dropped silently;
+AREQs it does not know vanish (as MT_UART does).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from protocol.commands import LAYOUTS, CommandType, decode_fields
+from protocol.frame import Frame, FrameParser
+from protocol.wire import PayloadError
+from protocol.znp import request, response, rpc_error
+
+SKIP_BOOTLOADER = 0xEF
+NV_ZDO_DIRECT_CB = 0x008F
+NV_LOGICAL_TYPE = 0x0087
+IEEE = "00:12:4b:00:1c:a1:b2:c3"
+BOOT_DELAY_S = 0.05  # app start after the skip byte or a reset
+STATE_DELAYS_S = (0.02, 0.05)  # STATE 8 (starting) then 9 (coordinator up)
+CONFIRM_DELAY_S = 0.005
+Z_STACK_HOME = 0
+Z_STACK_3 = 1
+
+
+Out = list[tuple[float, bytes]]
+
+
+@dataclass
+class FaultState:
+    frozen: bool = False  # stops answering anything
+    buffer_full: int = 0  # next N AF_DATA_REQUESTs answer 0x11 BUFFER_FULL
+    mac_failures: int = 0  # next N confirms report 0xE9 MAC_NO_ACK
+
+
+@dataclass
+class FakeRadio:
+    product: int = Z_STACK_HOME
+    bootloader: bool = False  # waits for 0xEF before the app runs
+    version: tuple[int, int, int, int, int] = (2, 0, 2, 6, 3)
+    nv: dict[int, bytes] = field(default_factory=dict)
+    endpoints: dict[int, dict[str, Any]] = field(default_factory=dict)
+    state: int = 0
+    in_app: bool = True
+    faults: FaultState = field(default_factory=FaultState)
+    counters: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.in_app = not self.bootloader
+        self.parser = FrameParser()
+        self.nv.setdefault(NV_LOGICAL_TYPE, b"\x00")
+        self.nv.setdefault(NV_ZDO_DIRECT_CB, b"\x00")
+
+    def _count(self, key: str) -> None:
+        self.counters[key] = self.counters.get(key, 0) + 1
+
+    @property
+    def network_up(self) -> bool:
+        return self.state == 9
+
+    # --- host -> device ------------------------------------------------------------------
+    def receive(self, data: bytes) -> Out:
+        if self.faults.frozen:
+            self._count("ignored_frozen")
+            return []
+        if not self.in_app:
+            if SKIP_BOOTLOADER in data:
+                self.in_app = True
+                self._count("bootloader_skipped")
+                return [(BOOT_DELAY_S, self._reset_ind(reason=0))]
+            return []
+        out: Out = []
+        for frame in self.parser.feed(data):
+            out += self._handle(frame)
+        return out
+
+    def _handle(self, frame: Frame) -> Out:
+        layout = LAYOUTS.get((frame.cmd0, frame.cmd1))
+        is_sreq = frame.type == CommandType.SREQ
+        if layout is None or layout.is_response:
+            self._count("unknown")
+            if is_sreq:
+                sub_ok = any(k[0] == frame.cmd0 for k in LAYOUTS)
+                return [(0.0, rpc_error(2 if sub_ok else 1, frame.cmd0, frame.cmd1).to_bytes())]
+            return []
+        try:
+            fields = decode_fields(layout.fields, frame.payload, layout.optional_tail)
+        except PayloadError:
+            self._count("bad_param")
+            return [(0.0, rpc_error(3, frame.cmd0, frame.cmd1).to_bytes())] if is_sreq else []
+        name = layout.command.full_name
+        self._count(name)
+        handler = getattr(self, "_on_" + name.lower(), None)
+        if handler is None:
+            return [(0.0, rpc_error(2, frame.cmd0, frame.cmd1).to_bytes())] if is_sreq else []
+        return handler(fields)
+
+    def _srsp(self, name: str, **fields: Any) -> tuple[float, bytes]:
+        return (0.0, response(name, **fields).to_bytes())
+
+    def _areq(self, delay: float, name: str, **fields: Any) -> tuple[float, bytes]:
+        return (delay, request(name, **fields).to_bytes())
+
+    def _reset_ind(self, reason: int) -> bytes:
+        t, p, ma, mi, mt = self.version
+        self.state = 0
+        self.endpoints.clear()
+        return request("SYS_RESET_IND", reason=reason, transport_rev=t, product_id=p,
+                       major_rel=ma, minor_rel=mi, maint_rel=mt).to_bytes()
+
+    def reset(self, reason: int = 1) -> Out:
+        """A coordinator reset (watchdog, brown-out, or the host's SYS_RESET_REQ)."""
+        self._count("resets")
+        return [(BOOT_DELAY_S, self._reset_ind(reason))]
+
+    def _on_sys_ping(self, f: dict[str, Any]) -> Out:
+        caps = 0x0059 | 0x0020 | 0x0100 | (0x0400 if self.product != Z_STACK_HOME else 0)
+        return [self._srsp("SYS_PING", capabilities=caps)]
+
+    def _on_sys_version(self, f: dict[str, Any]) -> Out:
+        t, _, ma, mi, mt = self.version
+        return [self._srsp("SYS_VERSION", transport_rev=t, product_id=self.product,
+                           major_rel=ma, minor_rel=mi, maint_rel=mt, code_revision=20190608,
+                           bootloader_build_type=0, bootloader_revision=0xFFFFFFFF)]
+
+    def _on_sys_reset_req(self, f: dict[str, Any]) -> Out:
+        return self.reset(reason=2 if f["type"] == 0 else 1)
+
+    def _on_sys_osal_nv_read(self, f: dict[str, Any]) -> Out:
+        v = self.nv.get(f["id"])
+        if v is None:
+            return [self._srsp("SYS_OSAL_NV_READ", status=0x0A, value=b"")]
+        return [self._srsp("SYS_OSAL_NV_READ", status=0, value=v[f["offset"]:])]
+
+    def _on_sys_osal_nv_write(self, f: dict[str, Any]) -> Out:
+        old = bytearray(self.nv.get(f["id"], b""))
+        end = f["offset"] + len(f["value"])
+        if len(old) < end:
+            old.extend(b"\x00" * (end - len(old)))
+        old[f["offset"]:end] = f["value"]
+        self.nv[f["id"]] = bytes(old)
+        return [self._srsp("SYS_OSAL_NV_WRITE", status=0)]
+
+    def _on_zdo_startup_from_app(self, f: dict[str, Any]) -> Out:
+        if self.state == 9:
+            return [self._srsp("ZDO_STARTUP_FROM_APP", state=0)]
+        d = f["start_delay"] / 1000.0
+        self.state = 9
+        return [
+            self._srsp("ZDO_STARTUP_FROM_APP", state=1),
+            self._areq(d + STATE_DELAYS_S[0], "ZDO_STATE_CHANGE_IND", state=8),
+            self._areq(d + STATE_DELAYS_S[1], "ZDO_STATE_CHANGE_IND", state=9),
+        ]
+
+    def _on_app_cnf_bdb_start_commissioning(self, f: dict[str, Any]) -> Out:
+        if self.product == Z_STACK_HOME:
+            return [(0.0, rpc_error(1, 0x2F, 0x05).to_bytes())]
+        self.state = 9
+        return [
+            self._srsp("APP_CNF_BDB_START_COMMISSIONING", status=0),
+            self._areq(STATE_DELAYS_S[0], "ZDO_STATE_CHANGE_IND", state=9),
+            self._areq(STATE_DELAYS_S[1], "APP_CNF_BDB_COMMISSIONING_NOTIFICATION",
+                       status=0, mode=f["mode"], remaining_modes=0),
+        ]
+
+    def _on_af_register(self, f: dict[str, Any]) -> Out:
+        if f["endpoint"] in self.endpoints:
+            return [self._srsp("AF_REGISTER", status=0xB8)]
+        self.endpoints[f["endpoint"]] = f
+        return [self._srsp("AF_REGISTER", status=0)]
+
+    def _on_af_data_request(self, f: dict[str, Any]) -> Out:
+        if self.faults.buffer_full > 0:
+            self.faults.buffer_full -= 1
+            return [self._srsp("AF_DATA_REQUEST", status=0x11)]
+        status = 0
+        if self.faults.mac_failures > 0:
+            self.faults.mac_failures -= 1
+            status = 0xE9
+        return [
+            self._srsp("AF_DATA_REQUEST", status=0),
+            self._areq(CONFIRM_DELAY_S, "AF_DATA_CONFIRM", status=status,
+                       endpoint=f["src_endpoint"], trans_id=f["trans_id"]),
+        ]
+
+    def _on_zdo_msg_cb_register(self, f: dict[str, Any]) -> Out:
+        return [self._srsp("ZDO_MSG_CB_REGISTER", status=0)]
+
+    def _on_util_get_device_info(self, f: dict[str, Any]) -> Out:
+        return [self._srsp("UTIL_GET_DEVICE_INFO", status=0, ieee_addr=IEEE, short_addr=0,
+                           device_type=7, device_state=self.state, assoc_devices=[])]
+
+    def _on_zdo_mgmt_lqi_req(self, f: dict[str, Any]) -> Out:
+        return [
+            self._srsp("ZDO_MGMT_LQI_REQ", status=0),
+            self._areq(0.01, "ZDO_MGMT_LQI_RSP", src_addr=f["dst_addr"], status=0,
+                       neighbor_table_entries=0, start_index=f["start_index"],
+                       neighbor_table_list=[]),
+        ]
+
+    # --- device -> host ------------------------------------------------------------------
+    def incoming(self, src_addr: int, lqi: int, payload: bytes, timestamp: int, seq: int,
+                 endpoint: int, cluster: int, mac_src: int | None = None) -> bytes | None:
+        """AF_INCOMING_MSG for a robot packet, or None if nothing would reach the host."""
+        if self.faults.frozen or not self.in_app or endpoint not in self.endpoints:
+            return None
+        return request(
+            "AF_INCOMING_MSG", group_id=0, cluster_id=cluster, src_addr=src_addr,
+            src_endpoint=endpoint, dst_endpoint=endpoint, was_broadcast=0, link_quality=lqi,
+            security_use=0, timestamp=timestamp & 0xFFFFFFFF, trans_seq_number=seq & 0xFF,
+            data=payload, mac_src_addr=src_addr if mac_src is None else mac_src, radius=0x1D,
+        ).to_bytes()
+
+    def announce(self, nwk: int, ieee: str) -> bytes | None:
+        if not self.network_up or self.faults.frozen:
+            return None
+        return request("ZDO_END_DEVICE_ANNCE_IND", src_addr=nwk, nwk_addr=nwk, ieee_addr=ieee,
+                       capabilities=0x8E).to_bytes()

@@ -1,0 +1,113 @@
+"""Turn a world's event stream into the radio messages robot firmware would send (SPEC.md).
+
+Odometry is batched (up to :data:`ODOM_BATCH` samples or :data:`ODOM_BATCH_SPAN_S` of time) and a
+robot's pending odometry is always sent before its next observation message, as firmware does.
+Robot clocks count milliseconds from ``epoch`` (the world's start).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from gateway.datasets.mrclam import Event
+from protocol.robot import (
+    MAX_OBSERVATIONS,
+    Hello,
+    Observation,
+    Observations,
+    OdomSample,
+    Odometry,
+    RobotMessage,
+    Status,
+    SubjectKind,
+    encode_message,
+)
+
+ODOM_BATCH = 10
+ODOM_BATCH_SPAN_S = 0.15
+STATUS_PERIOD_S = 10.0
+FIRMWARE_VERSION = 0x0100
+
+
+@dataclass(frozen=True, slots=True)
+class Packet:
+    """A robot message leaving robot ``robot`` at world time ``t`` (s)."""
+
+    t: float
+    robot: int
+    payload: bytes
+    message: RobotMessage
+
+
+def robot_packets(
+    events: Iterable[Event],
+    initial: dict[int, tuple[float, np.ndarray]],
+    robots: set[int],
+    epoch: float,
+    max_range_m: float = 30.0,
+    odom_rate_hz: int = 67,
+    robot_subjects: set[int] | None = None,
+) -> Iterator[Packet]:
+    """Packets for ``robots``; subjects in ``robot_subjects`` (default: robots) are robots."""
+    robot_ids = robot_subjects if robot_subjects is not None else robots
+    seq = {r: 0 for r in robots}
+    pending: dict[int, list[Event]] = {r: [] for r in robots}
+    next_status = {r: epoch for r in robots}
+
+    def next_seq(r: int) -> int:
+        s = seq[r]
+        seq[r] = (s + 1) & 0xFFFF
+        return s
+
+    def packet(t: float, r: int, msg: RobotMessage) -> Packet:
+        return Packet(t, r, encode_message(msg), msg)
+
+    def flush(r: int) -> Iterator[Packet]:
+        batch = pending[r]
+        if not batch:
+            return
+        t0 = batch[0].t
+        samples = [OdomSample(dt=round(e.t - t0, 3), v=e.v, w=e.w) for e in batch]
+        msg = Odometry(robot_id=r, seq=next_seq(r), t=round(t0 - epoch, 3), samples=samples)
+        pending[r] = []
+        yield packet(batch[-1].t, r, msg)
+
+    for r in sorted(robots):
+        t0, pose = initial[r]
+        yield packet(epoch, r, Hello(
+            robot_id=r, seq=next_seq(r), t=round(max(t0, epoch) - epoch, 3),
+            fw_version=FIRMWARE_VERSION, max_range_m=max_range_m, fov_rad=6.283,
+            odom_rate_hz=odom_rate_hz,
+            start_pose=(float(pose[0]), float(pose[1]), float((pose[2] + np.pi) % (2 * np.pi) - np.pi)),
+        ))
+    for e in events:
+        r = e.robot
+        if r not in robots:
+            continue
+        if e.t >= next_status[r]:
+            next_status[r] = e.t + STATUS_PERIOD_S
+            yield packet(e.t, r, Status(robot_id=r, seq=next_seq(r), t=round(e.t - epoch, 3),
+                                        battery_mv=14400, error_flags=0, odom_dropped=0,
+                                        tx_retries=0))
+        if e.kind == 0:
+            batch = pending[r]
+            if batch and (len(batch) >= ODOM_BATCH or e.t - batch[0].t > ODOM_BATCH_SPAN_S
+                          or e.t - batch[0].t > 65.0):
+                yield from flush(r)
+            pending[r].append(e)
+        else:
+            yield from flush(r)
+            items = [
+                Observation(subject=s, kind=SubjectKind.ROBOT if s in robot_ids else SubjectKind.LANDMARK,
+                            range=min(rg, 65.0), bearing=float(np.clip(b, -3.142, 3.142)))
+                for s, rg, b in e.obs if 0 <= s <= 255
+            ]
+            for c in range(0, len(items), MAX_OBSERVATIONS):
+                yield packet(e.t, r, Observations(robot_id=r, seq=next_seq(r),
+                                                  t=round(e.t - epoch, 3),
+                                                  items=items[c : c + MAX_OBSERVATIONS]))
+    for r in sorted(robots):
+        yield from flush(r)
