@@ -1,0 +1,205 @@
+"""``zigloc demo``: a fake coordinator with robots, the daemon on it, and a live terminal view.
+
+Both run as real processes (``python -m gateway fake-coordinator`` and ``python -m gateway
+run``) talking over a pseudo-terminal; the view is a client of the daemon's socket and of the
+fake's control socket (for ground truth). Ctrl-C stops everything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from gateway.client import DaemonClient, DaemonNotRunning
+
+REFRESH_S = 0.5
+STARTUP_TIMEOUT_S = 30.0
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    return repr(v)
+
+
+def write_config(path: Path, filter_overrides: dict[str, Any], estimator: str) -> None:
+    lines = ["[estimator]", f'name = "{estimator}"', 'profile = "default"', ""]
+
+    def section(prefix: str, d: dict[str, Any]) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        if scalars:
+            lines.append(f"[{prefix}]")
+            lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items() if v is not None)
+            lines.append("")
+        for k, v in d.items():
+            if isinstance(v, dict):
+                section(f"{prefix}.{k}", v)
+
+    section("estimator.filter", filter_overrides)
+    lines += ["[registry]", "stale_after_s = 3.0", "offline_after_s = 15.0", ""]
+    path.write_text("\n".join(lines))
+
+
+def control(path: Path, cmd: str) -> dict[str, Any]:
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(2.0)
+        s.connect(str(path))
+        s.sendall(cmd.encode() + b"\n")
+        buf = b""
+        while not buf.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+    return json.loads(buf)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    tmp = Path(tempfile.mkdtemp(prefix="zigloc-demo-"))
+    tty, ctl, sock = tmp / "ttyZIGLOC", tmp / "fake.ctl", tmp / "zigloc.sock"
+    if args.mrclam:
+        world = f"mrclam:{args.mrclam}"
+        speed = args.speed or 5.0
+        filter_over: dict[str, Any] = {}
+        profile = "mrclam"
+    else:
+        from gateway.sim import scenario_config
+
+        world = "sim:paper-multi"
+        speed = args.speed or 1.0
+        filter_over = scenario_config("paper-multi").model_dump(
+            include={"motion", "sensor", "robot_sensor"})
+        profile = "default"
+    cfg_path = tmp / "zigloc.toml"
+    write_config(cfg_path, filter_over, args.estimator)
+    if profile == "mrclam":
+        cfg_path.write_text(cfg_path.read_text().replace('profile = "default"',
+                                                         'profile = "mrclam"'))
+    py = sys.executable
+    fake_cmd = [py, "-m", "gateway", "fake-coordinator", "--world", world, "--speed", str(speed),
+                "--link", str(tty), "--control", str(ctl)]
+    if args.robots:
+        fake_cmd += ["--robots", str(args.robots)]
+    if not args.mrclam:
+        fake_cmd += ["--loop"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    flog = (tmp / "fake.log").open("w")
+    dlog = (tmp / "daemon.log").open("w")
+    fake = subprocess.Popen(fake_cmd, stdout=flog, stderr=subprocess.STDOUT, env=env)
+    daemon = None
+    try:
+        _wait_for(lambda: tty.exists() and ctl.exists(), "fake coordinator", fake)
+        daemon = subprocess.Popen(
+            [py, "-m", "gateway", "run", "--config", str(cfg_path), "--device", str(tty),
+             "--socket", str(sock), "--state-dir", str(tmp / "state"), "--clock-scale",
+             str(speed), "--log-format", "json"], stdout=dlog, stderr=subprocess.STDOUT, env=env)
+        _wait_for(sock.exists, "daemon socket", daemon)
+        return _view(sock, ctl, args, world, tmp, daemon)
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        for p in (daemon, fake):
+            if p and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in (daemon, fake):
+            if p:
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        print(f"logs: {tmp}", file=sys.stderr)
+
+
+def _wait_for(cond: Any, what: str, proc: subprocess.Popen[bytes]) -> None:
+    t_end = time.monotonic() + STARTUP_TIMEOUT_S
+    while not cond():
+        if proc.poll() is not None:
+            raise SystemExit(f"zigloc demo: {what} exited with {proc.returncode}")
+        if time.monotonic() > t_end:
+            raise SystemExit(f"zigloc demo: {what} did not come up in {STARTUP_TIMEOUT_S:g} s")
+        time.sleep(0.05)
+
+
+def _view(sock: Path, ctl: Path, args: argparse.Namespace, world: str, tmp: Path,
+          daemon: subprocess.Popen[bytes]) -> int:
+    tty_out = sys.stdout.isatty() and not args.no_view
+    t0 = time.monotonic()
+    t_end = t0 + args.duration if args.duration else math.inf
+    errors: dict[int, list[float]] = {}
+    last: dict[str, Any] = {}
+    client: DaemonClient | None = None
+    while time.monotonic() < t_end:
+        if daemon.poll() is not None:
+            print(f"zigloc demo: daemon exited with {daemon.returncode}", file=sys.stderr)
+            return 1
+        try:
+            client = client or DaemonClient(str(sock))
+            status = client.request("STATUS")
+            robots = client.request("ROBOTS")["robots"]
+            poses = {p["robot"]: p for p in client.request("POSES")["poses"]}
+            truth = control(ctl, "truth")
+        except (DaemonNotRunning, OSError, ValueError):
+            client = None
+            time.sleep(REFRESH_S)
+            continue
+        rows = []
+        for r in robots:
+            rid = r["robot"]
+            p = poses.get(rid)
+            tr = truth.get("robots", {}).get(str(rid))
+            err = math.hypot(p["x"] - tr[0], p["y"] - tr[1]) if p and tr else None
+            if err is not None:
+                errors.setdefault(rid, []).append(err)
+            rows.append((r, p, err))
+        last = {"status": status, "rows": rows}
+        if tty_out:
+            _render(status, rows, world, time.monotonic() - t0)
+        time.sleep(REFRESH_S)
+    _summary(last, errors, tmp)
+    return 0
+
+
+def _render(status: dict[str, Any], rows: list[Any], world: str, elapsed: float) -> None:
+    c = status["counters"]
+    out = ["\x1b[H\x1b[J", f"zigloc demo — world {world} — {elapsed:.0f} s — Ctrl-C to stop\n",
+           f"radio: {status['status']}   estimator: {status['estimator']}\n",
+           f"frames in {c['client'].get('frames_in', 0)}  bad FCS {c['parser'].get('bad_fcs', 0)}"
+           f"  lost {c['registry']['lost']}  dup {c['registry']['duplicates']}  queue "
+           f"{c['feed']['depth']}  p99 frame->pose {c['feed'].get('latency_p99_ms', 0)} ms\n\n",
+           f"{'robot':>5} {'state':>7} {'LQI':>4} {'RSSI':>6} {'msgs':>6} {'x m':>9} {'y m':>9}"
+           f" {'yaw°':>7} {'σxy m':>6} {'err m':>6}\n"]
+    for r, p, err in rows:
+        if p:
+            sd = math.sqrt(max(0.0, (p["cov"][0] + p["cov"][4]) / 2))
+            pose = f"{p['x']:>9.2f} {p['y']:>9.2f} {math.degrees(p['yaw']):>7.1f} {sd:>6.2f}"
+        else:
+            pose = f"{'-':>9} {'-':>9} {'-':>7} {'-':>6}"
+        e = f"{err:>6.2f}" if err is not None else f"{'-':>6}"
+        out.append(f"{r['robot']:>5} {r['state']:>7} {r.get('lqi', '-'):>4} "
+                   f"{r.get('rssi_dbm', '-'):>6} {r['messages']:>6} {pose} {e}\n")
+    sys.stdout.write("".join(out))
+    sys.stdout.flush()
+
+
+def _summary(last: dict[str, Any], errors: dict[int, list[float]], tmp: Path) -> None:
+    rows = last.get("rows", [])
+    print("\nzigloc demo summary")
+    for r, _, _ in rows:
+        e = errors.get(r["robot"], [])
+        rmse = math.sqrt(sum(x * x for x in e) / len(e)) if e else float("nan")
+        print(f"  robot {r['robot']}: {r['messages']} messages, lost {r['lost']}, "
+              f"position error RMSE {rmse:.2f} m over {len(e)} samples")
+    if not rows:
+        print(f"  no robots seen; see the logs in {tmp}")

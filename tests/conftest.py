@@ -1,0 +1,134 @@
+"""Shared fixtures: paths to the shared data, and real processes (fake coordinator, daemon)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = (ROOT / ".." / "shared").resolve()
+MRCLAM = SHARED / "datasets" / "mrclam7"
+WEBMAP = SHARED / "datasets" / "paper-webmap" / "webmap.txt"
+
+
+def h(s: str) -> bytes:
+    return bytes.fromhex(s.replace(" ", ""))
+
+
+def wait_for(cond, timeout: float = 20.0, what: str = "condition", interval: float = 0.05):
+    t_end = time.monotonic() + timeout
+    last_exc = None
+    while time.monotonic() < t_end:
+        try:
+            v = cond()
+            if v:
+                return v
+        except Exception as exc:  # noqa: BLE001 - polling until the deadline
+            last_exc = exc
+        time.sleep(interval)
+    raise AssertionError(f"timed out waiting for {what} (last error: {last_exc})")
+
+
+class Proc:
+    def __init__(self, args: list[str], log: Path, env: dict[str, str] | None = None) -> None:
+        self.log = log
+        self.fh = log.open("w")
+        self.p = subprocess.Popen([sys.executable, "-m", "gateway", *args], stdout=self.fh,
+                                  stderr=subprocess.STDOUT, cwd=ROOT,
+                                  env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
+
+    def alive(self) -> bool:
+        return self.p.poll() is None
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 15.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+            try:
+                self.p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait()
+        self.fh.close()
+        return self.p.returncode
+
+    def text(self) -> str:
+        return self.log.read_text()
+
+
+def control(path: Path, cmd: str) -> dict:
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(10)
+        s.connect(str(path))
+        s.sendall(cmd.encode() + b"\n")
+        buf = b""
+        while not buf.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+    return json.loads(buf)
+
+
+class Rig:
+    """A fake coordinator and a daemon, real processes on a pseudo-terminal."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.tty = tmp / "tty"
+        self.ctl = tmp / "fake.ctl"
+        self.sock = tmp / "zigloc.sock"
+        self.state = tmp / "state"
+        self.fake: Proc | None = None
+        self.daemon: Proc | None = None
+
+    def start_fake(self, *args: str) -> Proc:
+        self.fake = Proc(["fake-coordinator", "--link", str(self.tty), "--control", str(self.ctl),
+                          *args], self.tmp / "fake.log")
+        wait_for(lambda: self.tty.exists() and self.ctl.exists(), 30, "fake coordinator")
+        return self.fake
+
+    def start_daemon(self, *args: str, config: Path | None = None) -> Proc:
+        cfg = config or self.tmp / "zigloc.toml"
+        if config is None:
+            cfg.write_text("[radio]\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\n"
+                           "probe_total_s = 5.0\n[serial]\nreconnect_max_s = 1.0\n"
+                           "[state]\nsnapshot_interval_s = 1.0\n")
+        self.daemon = Proc(["run", "--config", str(cfg), "--device", str(self.tty), "--socket",
+                            str(self.sock), "--state-dir", str(self.state), "--log-format",
+                            "json", *args], self.tmp / "daemon.log")
+        wait_for(self.sock.exists, 30, "daemon socket")
+        return self.daemon
+
+    def client(self):
+        from gateway.client import DaemonClient
+
+        return DaemonClient(str(self.sock), timeout=10)
+
+    def request(self, cls: str, **kw):
+        with self.client() as c:
+            return c.request(cls, **kw)
+
+    def wait_running(self, timeout: float = 30.0) -> dict:
+        return wait_for(lambda: (s := self.request("STATUS"))["phase"] == "running" and s,
+                        timeout, "radio running")
+
+    def stop(self) -> None:
+        for p in (self.daemon, self.fake):
+            if p:
+                p.stop()
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Iterator[Rig]:
+    r = Rig(tmp_path)
+    yield r
+    r.stop()
