@@ -15,7 +15,17 @@ import enum
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocol.wire import EUI64, U8, U16, U32, CountedList, LenBytes, PayloadError, Struct
+from protocol.wire import (
+    EUI64,
+    U8,
+    U16,
+    U32,
+    CountedList,
+    LenBytes,
+    PayloadError,
+    RestBytes,
+    Struct,
+)
 
 
 class CommandType(enum.IntEnum):
@@ -253,6 +263,15 @@ COMMANDS: tuple[CommandDef, ...] = (
             ("device_state", U8),
             ("assoc_devices", U16_LIST),
         ),
+    ),
+    CommandDef(
+        UTIL,
+        "ASSOC_FIND_DEVICE",
+        0x49,
+        S,
+        (("index", U8),),
+        (("device", RestBytes()),),
+        doc="raw associated_devices_t: 28 B packed (Home 1.2), 36 B aligned (3.x)",
     ),
     CommandDef(APP_CNF, "BDB_START_COMMISSIONING", 0x05, S, (("mode", U8),), STATUS),
     CommandDef(

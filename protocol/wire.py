@@ -150,3 +150,19 @@ class Struct:
 
     def example(self, rng: random.Random) -> dict[str, Any]:
         return {k: t.example(rng) for k, t in self.fields}
+
+
+@dataclass(frozen=True, slots=True)
+class RestBytes:
+    """All remaining payload bytes (e.g. a raw C struct the firmware writes with sizeof)."""
+
+    name: str = "rest"
+
+    def encode(self, value: Any) -> bytes:
+        return bytes(value)
+
+    def decode(self, data: bytes, offset: int) -> tuple[bytes, int]:
+        return bytes(data[offset:]), len(data)
+
+    def example(self, rng: random.Random) -> bytes:
+        return bytes(rng.randrange(256) for _ in range(rng.choice((28, 36))))

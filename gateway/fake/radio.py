@@ -200,6 +200,10 @@ class FakeRadio:
         return [self._srsp("UTIL_GET_DEVICE_INFO", status=0, ieee_addr=IEEE, short_addr=0,
                            device_type=7, device_state=self.state, assoc_devices=[])]
 
+    def _on_util_assoc_find_device(self, f: dict[str, Any]) -> Out:
+        size = 28 if self.product == Z_STACK_HOME else 36  # packed vs aligned struct
+        return [self._srsp("UTIL_ASSOC_FIND_DEVICE", device=b"\xff\xff" + bytes(size - 2))]
+
     def _on_zdo_mgmt_lqi_req(self, f: dict[str, Any]) -> Out:
         return [
             self._srsp("ZDO_MGMT_LQI_REQ", status=0),
