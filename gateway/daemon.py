@@ -65,6 +65,7 @@ class Daemon:
                                   cfg.estimator.queue_size, self._publish_poses,
                                   cfg.estimator.publish_hz)
         self.feed.fleet_now = lambda: time.monotonic() * cfg.estimator.clock_scale
+        self.feed.robot_time = self._robot_time
         self.pipeline = Pipeline(self.registry, self.feed, cfg.estimator.clock_scale,
                                  on_reset=self._on_reset_ind, on_link=self._broadcast_link)
         self.notifier = Notifier()
@@ -79,6 +80,12 @@ class Daemon:
         self._last_serial_progress = time.monotonic()
         self._loop: asyncio.AbstractEventLoop | None = None
         self.parser_totals: dict[str, int] = {}
+
+    def _robot_time(self, rid: int, t: float) -> float | None:
+        link = self.registry.robots.get(rid)
+        if link is None or link.clock.offset is None:
+            return None
+        return t - link.clock.offset
 
     # --- lifecycle -----------------------------------------------------------------------
     async def run(self) -> int:

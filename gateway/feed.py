@@ -71,9 +71,13 @@ class FeedCounters:
         return out
 
 
-def pose_json(e: RobotEstimate, fleet_now: float, mode: int = 3) -> dict[str, Any]:
-    """A POSE object: world frame, metres, radians; ``cov`` 3x3 row-major, 1-sigma^2 units."""
-    return {
+def pose_json(e: RobotEstimate, fleet_now: float, mode: int = 3,
+              robot_time: float | None = None) -> dict[str, Any]:
+    """A POSE object: world frame, metres, radians; ``cov`` 3x3 row-major, 1-sigma^2 units.
+
+    ``time`` is fleet time (s); ``robot_time`` the same instant on the robot's own clock.
+    """
+    out = {
         "class": "POSE", "robot": e.robot, "time": round(e.t, 4), "frame": "world",
         "mode": mode, "x": round(float(e.mean[0]), 4), "y": round(float(e.mean[1]), 4),
         "yaw": round(float(e.mean[2]), 5),
@@ -81,6 +85,9 @@ def pose_json(e: RobotEstimate, fleet_now: float, mode: int = 3) -> dict[str, An
         "n_eff": round(e.n_eff, 1), "updates": e.updates,
         "age": round(max(0.0, fleet_now - e.t), 3),
     }
+    if robot_time is not None:
+        out["robot_time"] = round(robot_time, 4)
+    return out
 
 
 class EstimatorFeed:
@@ -103,6 +110,7 @@ class EstimatorFeed:
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="zigloc-estimator", daemon=True)
         self.fleet_now: Callable[[], float] = lambda: 0.0
+        self.robot_time: Callable[[int, float], float | None] = lambda rid, t: None
 
     def start(self) -> None:
         self._thread.start()
@@ -188,7 +196,7 @@ class EstimatorFeed:
                     continue
                 e = self.est.estimate(rid)[rid]
                 self.last_published[rid] = now
-                p = pose_json(e, self.fleet_now())
+                p = pose_json(e, self.fleet_now(), robot_time=self.robot_time(e.robot, e.t))
                 self.poses[rid] = p
                 out.append(p)
                 self.counters.latency_ms.append((self.clock() - arrival) * 1000.0)
@@ -200,7 +208,7 @@ class EstimatorFeed:
     def current_poses(self) -> list[dict[str, Any]]:
         with self._lock:
             ests = self.est.estimate()
-            return [pose_json(e, self.fleet_now()) for e in ests.values()]
+            return [pose_json(e, self.fleet_now(), robot_time=self.robot_time(e.robot, e.t)) for e in ests.values()]
 
     def landmark_map(self) -> list[dict[str, Any]]:
         with self._lock:

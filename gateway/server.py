@@ -200,10 +200,12 @@ class Server:
                         for obj in unpacker:
                             self._request(c, obj)
                         continue
-                    rest = await asyncio.wait_for(reader.readline(), timeout)
-                    line = head + rest
+                    rest = await asyncio.wait_for(_read_line(reader), timeout)
+                    line = head + rest if rest is not None else None
                 else:
-                    line = await asyncio.wait_for(reader.readline(), timeout)
+                    line = await asyncio.wait_for(_read_line(reader), timeout)
+                if line is None:
+                    raise ValueError("overlong")
                 if not line:
                     return
             except TimeoutError:
@@ -212,7 +214,6 @@ class Server:
             except (ValueError, asyncio.LimitOverrunError):
                 self.counters["overlong"] += 1
                 c.enqueue(_error(f"request longer than {self.cfg.max_line_bytes} bytes"))
-                await _discard_line(reader)
                 continue
             except (ConnectionError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError):
                 return
@@ -288,12 +289,22 @@ def _error(message: str) -> dict[str, Any]:
     return {"class": "ERROR", "message": message}
 
 
-async def _discard_line(reader: asyncio.StreamReader) -> None:
-    with contextlib.suppress(Exception):
-        while True:
-            chunk = await reader.read(4096)
-            if not chunk or b"\n" in chunk:
-                return
+async def _read_line(reader: asyncio.StreamReader) -> bytes | None:
+    """One line (b"" at EOF); None for a line over the reader's limit, dropped whole."""
+    overlong = False
+    while True:
+        try:
+            line = await reader.readuntil(b"\n")
+        except asyncio.IncompleteReadError as exc:
+            return None if overlong else exc.partial
+        except asyncio.LimitOverrunError as exc:
+            overlong = True
+            await reader.readexactly(exc.consumed)
+            if "is found" in str(exc):  # the separator is next: drop it, the line is over
+                await reader.readexactly(1)
+                return None
+            continue
+        return None if overlong else line
 
 
 def _is_loopback(host: str) -> bool:

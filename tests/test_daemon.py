@@ -1,0 +1,237 @@
+"""The real daemon process against the fake coordinator on a pseudo-terminal, talked to only
+through its socket and CLI: start-up, robots, poses, faults, slow and malformed clients,
+bad configuration."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+
+from tests.conftest import MRCLAM, ROOT, Rig, control, wait_for
+
+MRCLAM_WORLD = ["--world", f"mrclam:{MRCLAM}", "--duration", "40", "--speed", "4"]
+
+
+def cli(rig: Rig, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "gateway", *args, "--socket", str(rig.sock)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=60)
+
+
+def start(rig: Rig, *fake_args: str, daemon_args: tuple[str, ...] = ("--clock-scale", "4")) -> None:
+    rig.start_fake(*(fake_args or MRCLAM_WORLD))
+    rig.start_daemon(*daemon_args)
+    rig.wait_running()
+
+
+def robots_online(rig: Rig, n: int) -> list[dict]:
+    return wait_for(lambda: (r := rig.request("ROBOTS")["robots"])
+                    and sum(x["state"] == "online" for x in r) >= n and r, 30, f"{n} robots")
+
+
+def test_startup_robots_poses_and_cli(rig: Rig) -> None:
+    start(rig)
+    st = rig.request("STATUS")
+    assert st["device"]["firmware"] == "2.6.3" and st["device"]["activated"]
+    robots = robots_online(rig, 5)
+    assert {r["robot"] for r in robots} == {1, 2, 3, 4, 5}
+    r1 = robots[0]
+    assert r1["nwk_addr"] == "0x1001" and r1["ieee_addr"] == "00:12:4b:00:00:00:00:01"
+    assert 0 < r1["lqi"] <= 255 and r1["firmware"] == "1.0" and r1["relayed"] is False
+    poses = wait_for(lambda: len(p := rig.request("POSES")["poses"]) == 5 and p, 20, "poses")
+    for p in poses:
+        assert p["class"] == "POSE" and p["frame"] == "world" and len(p["cov"]) == 9
+        assert "robot_time" in p and p["n_eff"] > 0
+    # CLI: human tables, JSON, exit codes.
+    out = cli(rig, "robots")
+    assert out.returncode == 0 and "online" in out.stdout
+    out = cli(rig, "poses", "--json")
+    assert out.returncode == 0 and len(json.loads(out.stdout)) == 5
+    out = cli(rig, "status")
+    assert out.returncode == 0 and "radio: up" in out.stdout
+    out = cli(rig, "watch", "--json", "--count", "8")
+    objs = [json.loads(x) for x in out.stdout.splitlines()]
+    assert objs[0]["class"] == "WATCH" and objs[1]["class"] == "DEVICES"
+    assert any(o["class"] == "POSE" for o in objs)
+    assert cli(rig, "map").returncode in (0, 1)
+
+
+def test_cli_exit_code_when_daemon_not_running(tmp_path: Path) -> None:
+    p = subprocess.run([sys.executable, "-m", "gateway", "status", "--socket",
+                        str(tmp_path / "none.sock")], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 3 and "not running" in p.stderr
+
+
+def test_port_unplug_and_return_keeps_state(rig: Rig) -> None:
+    start(rig)
+    robots_online(rig, 5)
+    before = {p["robot"]: p for p in rig.request("POSES")["poses"]}
+    with rig.client() as watcher:  # a connected client survives the unplug
+        watcher.send({"class": "WATCH", "events": ["link"]})
+        assert control(rig.ctl, "unplug 1.5")["ok"]
+        wait_for(lambda: rig.request("STATUS")["counters"]["link"]["port_lost"] >= 1, 20,
+                 "port loss noticed")
+        st = rig.wait_running(30)
+        assert st["counters"]["link"]["port_opens"] >= 2
+        seen = []
+        t_end = time.monotonic() + 10
+        while time.monotonic() < t_end and not any(o.get("class") == "DEVICE" and o["activated"]
+                                                   for o in seen):
+            seen.append(watcher.read())
+        assert any(o.get("class") == "DEVICE" and not o["activated"] for o in seen)
+        assert any(o.get("class") == "DEVICE" and o["activated"] for o in seen)
+    after = {p["robot"]: p for p in rig.request("POSES")["poses"]}
+    assert set(after) == set(before)  # no robot state lost
+    robots_online(rig, 5)
+
+
+def test_coordinator_reset_reruns_startup_and_counts_losses(rig: Rig) -> None:
+    start(rig)
+    robots_online(rig, 5)
+    assert control(rig.ctl, "reset")["ok"]
+    wait_for(lambda: rig.request("STATUS")["counters"]["link"]["resets_seen"] >= 1, 20, "reset")
+    st = rig.wait_running(30)
+    assert st["counters"]["link"]["startups"] >= 2
+    wait_for(lambda: control(rig.ctl, "stats")["finished"], 60, "world finished")
+    time.sleep(1.0)
+    fake = control(rig.ctl, "stats")
+    reg = rig.request("STATUS")["counters"]["registry"]
+    # Every packet the radio could not deliver while it restarted shows up as a sequence gap.
+    assert reg["lost"] == fake["dropped_radio"]
+    assert reg["messages"] == fake["sent"]
+    assert len(rig.request("POSES")["poses"]) == 5
+
+
+def test_line_faults_counted_and_survived(rig: Rig) -> None:
+    start(rig)
+    robots_online(rig, 5)
+    for cmd in ("garbage 300", "bad-fcs 4", "truncated 2"):
+        assert control(rig.ctl, cmd)["ok"]
+    wait_for(lambda: rig.request("STATUS")["counters"]["parser"]["bad_fcs"] >= 4, 20, "bad fcs")
+    st = rig.request("STATUS")
+    p = st["counters"]["parser"]
+    # Each injected bad frame is one failure: a bad FCS, or for a truncated frame either a bad
+    # FCS (the next frame's bytes completed its claimed length) or a stale partial.
+    assert p["bad_fcs"] >= 4
+    assert p["bad_fcs"] + p["stale_partial"] == 4 + 2
+    assert p["skipped_bytes"] >= 300
+    assert st["phase"] == "running"
+    wait_for(lambda: control(rig.ctl, "stats")["finished"], 60, "world finished")
+    time.sleep(1.0)
+    fake = control(rig.ctl, "stats")
+    reg = rig.request("STATUS")["counters"]["registry"]
+    assert reg["messages"] == fake["sent"] and reg["lost"] == 0  # no valid frame lost
+
+
+def test_frozen_radio_recovers(rig: Rig) -> None:
+    start(rig)
+    robots_online(rig, 5)
+    assert control(rig.ctl, "freeze 3")["ok"]
+    wait_for(lambda: rig.request("STATUS")["counters"]["link"]["pings_failed"] >= 1, 20,
+             "ping failure")
+    st = rig.wait_running(30)
+    assert st["counters"]["link"]["recoveries"] + st["counters"]["link"]["pings_failed"] >= 1
+    robots_online(rig, 5)
+
+
+def test_bootloader_wait_is_skipped(rig: Rig) -> None:
+    start(rig, *MRCLAM_WORLD, "--bootloader")
+    st = rig.request("STATUS")
+    assert st["device"]["bootloader_skipped"] is True
+    robots_online(rig, 5)
+
+
+def test_malformed_requests_get_errors_and_connection_survives(rig: Rig) -> None:
+    start(rig)
+    with rig.client() as c:
+        assert c.version["class"] == "VERSION" and c.version["proto_major"] == 1
+        for bad in ('{"class": "STATUS"', "nonsense", '{"no": "class"}', "[1,2]",
+                    '{"class":"WATCH","rate":-1}'):
+            c.send(bad)
+            reply = c.read()
+            assert reply["class"] == "ERROR", bad
+        c.send("x" * 10000)  # over the line limit
+        assert c.read()["class"] == "ERROR"
+        wait_for(lambda: c.request("STATUS")["class"] == "STATUS", 10, "status after errors")
+        assert c.request("version")["release"]
+
+
+def test_msgpack_mode(rig: Rig) -> None:
+    start(rig)
+    robots_online(rig, 1)
+    with socket.socket(socket.AF_UNIX) as s:
+        s.settimeout(10)
+        s.connect(str(rig.sock))
+        f = s.makefile("rb")
+        assert json.loads(f.readline())["class"] == "VERSION"  # always a JSON line on connect
+        s.sendall(msgpack.packb({"class": "POLL"}))
+        unp = msgpack.Unpacker(raw=False)
+        got = []
+        while not got:
+            unp.feed(s.recv(65536))
+            got += list(unp)
+    assert got[0]["class"] == "POLL" and got[0]["robots"]
+
+
+def test_slow_client_is_disconnected_others_unaffected(rig: Rig) -> None:
+    start(rig)
+    cfg = rig.tmp / "zigloc.toml"
+    assert cfg.exists()
+    slow = socket.socket(socket.AF_UNIX)
+    slow.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    slow.connect(str(rig.sock))
+    slow.sendall(b"status\n" * 3000)  # ~6 MB of replies it never reads
+    t0 = time.monotonic()
+    # Meanwhile another client is served promptly.
+    for _ in range(5):
+        t = time.monotonic()
+        assert rig.request("STATUS")["class"] == "STATUS"
+        assert time.monotonic() - t < 2.0
+    wait_for(lambda: rig.request("STATUS")["counters"]["server"]["stalled"] >= 1, 30,
+             "stalled client dropped")
+    assert time.monotonic() - t0 < 30
+    slow.close()
+
+
+def test_bad_config_file_names_the_key(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[serial]\nbaudrate = \"fast\"\n[radio]\nnope = 1\n")
+    p = subprocess.run([sys.executable, "-m", "gateway", "run", "--config", str(bad)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert p.returncode == 2
+    assert "serial.baudrate" in p.stderr and "radio.nope" in p.stderr
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[serial\n")
+    p = subprocess.run([sys.executable, "-m", "gateway", "run", "--config", str(broken)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert p.returncode == 2 and "not valid TOML" in p.stderr
+
+
+def test_missing_device_keeps_daemon_serving(rig: Rig) -> None:
+    rig.start_daemon()  # no fake coordinator: the port does not exist
+    st = wait_for(lambda: (s := rig.request("STATUS"))["counters"]["link"]["port_open_failures"]
+                  >= 2 and s, 20, "retries")
+    assert st["phase"] == "disconnected" and "retrying" in st["status"]
+    # The coordinator appears later: the daemon picks it up.
+    rig.start_fake(*MRCLAM_WORLD)
+    rig.wait_running(30)
+    robots_online(rig, 5)
+
+
+def test_sigterm_writes_snapshot_and_restart_restores(rig: Rig) -> None:
+    start(rig)
+    robots_online(rig, 5)
+    wait_for(lambda: rig.request("STATUS")["counters"]["registry"]["messages"] > 300, 30, "data")
+    assert rig.daemon is not None
+    assert rig.daemon.stop() == 0
+    snap = json.loads((rig.state / "snapshot.json").read_text())
+    assert len(snap["poses"]) == 5
+    assert (rig.state / "raw.journal").stat().st_size > 1000
+    rig.start_daemon("--clock-scale", "4")
+    poses = rig.request("POSES")["poses"]
+    assert {p["robot"] for p in poses} == {1, 2, 3, 4, 5}  # restored before any radio traffic
