@@ -115,9 +115,13 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--estimator", choices=ESTIMATOR_CHOICES, default="pso-fastslam")
     rp.add_argument("--config")
 
-    for name, helptext in (("status", "daemon and radio status"), ("robots", "robot links"),
-                           ("poses", "pose estimates"), ("map", "landmark map"),
-                           ("watch", "stream poses and link events")):
+    for name, helptext in (
+        ("status", "daemon and radio status"),
+        ("robots", "robot links"),
+        ("poses", "pose estimates"),
+        ("map", "landmark map"),
+        ("watch", "stream poses and link events"),
+    ):
         c = sub.add_parser(name, help=helptext)
         c.add_argument("--socket", default=None)
         c.add_argument("--json", action="store_true")
@@ -210,9 +214,12 @@ def cmd_decode(args: argparse.Namespace) -> int:
         }
         if dec.fields is not None:
             obj["fields"] = _jsonable(dec.fields)
-            if (c and c.full_name == "AF_INCOMING_MSG"
-                    and dec.fields["dst_endpoint"] == ZIGLOC_ENDPOINT
-                    and dec.fields["cluster_id"] == ZIGLOC_CLUSTER_ID):
+            if (
+                c
+                and c.full_name == "AF_INCOMING_MSG"
+                and dec.fields["dst_endpoint"] == ZIGLOC_ENDPOINT
+                and dec.fields["cluster_id"] == ZIGLOC_CLUSTER_ID
+            ):
                 obj.update(robot_json(dec.fields["data"]))
         elif dec.error:
             obj["error"] = dec.error
@@ -253,7 +260,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_fake_coordinator(args: argparse.Namespace) -> int:
     import asyncio
 
-    from gateway.fake.coordinator import Fault, FakeCoordinator, Impairments
+    from gateway.fake.coordinator import FakeCoordinator, Fault, Impairments
     from gateway.fake.worlds import parse_world
     from gateway.logs import setup_logging
 
@@ -272,9 +279,19 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
     if args.protocol == "at":
         from gateway.fake.at_coordinator import AtFakeCoordinator as Fake
     else:
-        Fake = FakeCoordinator  # noqa: N806
-    fake = Fake(world, args.speed, args.bootloader, 1 if args.z_stack_3 else 0, imp, faults,
-                args.seed, args.link, tcp, args.loop)
+        Fake = FakeCoordinator
+    fake = Fake(
+        world,
+        args.speed,
+        args.bootloader,
+        1 if args.z_stack_3 else 0,
+        imp,
+        faults,
+        args.seed,
+        args.link,
+        tcp,
+        args.loop,
+    )
 
     def ready(path: str) -> None:
         print(path, flush=True)
@@ -305,15 +322,21 @@ def _print_result(res: dict[str, Any], as_json: bool) -> None:
     if as_json:
         print(json.dumps(pub, default=_jsonable))
         return
-    print(f"estimator {pub['estimator']}  particles {pub.get('particles')}  "
-          f"steps {pub['steps']}  wall {pub['wall_s']:.2f} s  realtime x{pub['realtime_factor']:.0f}")
+    print(
+        f"estimator {pub['estimator']}  particles {pub.get('particles')}  "
+        f"steps {pub['steps']}  wall {pub['wall_s']:.2f} s  realtime x{pub['realtime_factor']:.0f}"
+    )
     print(f"{'robot':>6} {'pos RMSE m':>11} {'head RMSE deg':>14} {'max m':>7} {'NEES':>7}")
     for rid, m in pub["robots"].items():
-        print(f"{rid:>6} {m['rmse_position_m']:>11.3f} {math.degrees(m['rmse_heading_rad']):>14.2f}"
-              f" {m['max_position_m']:>7.2f} {m['nees_mean']:>7.2f}")
-    print(f"{'all':>6} {pub['rmse_position_m']:>11.3f} {math.degrees(pub['rmse_heading_rad']):>14.2f}"
-          f" {'':>7} {pub['nees_mean']:>7.2f}   landmarks {pub['landmarks_estimated']} "
-          f"RMSE {pub['rmse_landmark_m']:.3f} m")
+        print(
+            f"{rid:>6} {m['rmse_position_m']:>11.3f} {math.degrees(m['rmse_heading_rad']):>14.2f}"
+            f" {m['max_position_m']:>7.2f} {m['nees_mean']:>7.2f}"
+        )
+    print(
+        f"{'all':>6} {pub['rmse_position_m']:>11.3f} {math.degrees(pub['rmse_heading_rad']):>14.2f}"
+        f" {'':>7} {pub['nees_mean']:>7.2f}   landmarks {pub['landmarks_estimated']} "
+        f"RMSE {pub['rmse_landmark_m']:.3f} m"
+    )
 
 
 def _with_pso(cfg: Any, iterations: int | None, mode: str | None) -> Any:
@@ -330,11 +353,22 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from gateway.sim import SCENARIOS
 
     if args.scenario not in SCENARIOS:
-        print(f"zigloc sim: unknown scenario {args.scenario!r}; one of {', '.join(SCENARIOS)}",
-              file=sys.stderr)
+        print(
+            f"zigloc sim: unknown scenario {args.scenario!r}; one of {', '.join(SCENARIOS)}",
+            file=sys.stderr,
+        )
         return EXIT_USAGE
-    res = run_sim(args.scenario, args.estimator, args.robots, args.particles, args.iterations,
-                  args.seed, args.duration, args.trajectory_dir, args.pso_mode)
+    res = run_sim(
+        args.scenario,
+        args.estimator,
+        args.robots,
+        args.particles,
+        args.iterations,
+        args.seed,
+        args.duration,
+        args.trajectory_dir,
+        args.pso_mode,
+    )
     _print_result(res, args.json)
     if args.plot:
         from gateway.plots import plot_result
@@ -347,8 +381,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from gateway.estimator.config import mrclam_config
     from gateway.evaluate import run_mrclam
 
-    cfg = _with_pso(mrclam_config(particles=args.particles, seed=args.seed), args.iterations,
-                    args.pso_mode)
+    cfg = _with_pso(
+        mrclam_config(particles=args.particles, seed=args.seed), args.iterations, args.pso_mode
+    )
     robots = [int(r) for r in args.robots.split(",")] if args.robots else None
     try:
         res = run_mrclam(args.dir, args.estimator, cfg, robots, args.duration, args.trajectory_dir)
@@ -426,14 +461,20 @@ def cmd_status(args: argparse.Namespace) -> int:
     r = rep["robots"]
     print(f"robots  {r['online']} online, {r['stale']} stale, {r['offline']} offline")
     c = rep["counters"]
-    print(f"frames  in {c['client'].get('frames_in', 0)}  bad_fcs {c['parser'].get('bad_fcs', 0)}"
-          f"  skipped {c['parser'].get('skipped_bytes', 0)}  reconnects {c['link']['port_opens']}")
+    print(
+        f"frames  in {c['client'].get('frames_in', 0)}  bad_fcs {c['parser'].get('bad_fcs', 0)}"
+        f"  skipped {c['parser'].get('skipped_bytes', 0)}  reconnects {c['link']['port_opens']}"
+    )
     reg = c["registry"]
-    print(f"messages {reg['messages']}  lost {reg['lost']}  duplicates {reg['duplicates']}  "
-          f"invalid {reg['invalid']}")
+    print(
+        f"messages {reg['messages']}  lost {reg['lost']}  duplicates {reg['duplicates']}  "
+        f"invalid {reg['invalid']}"
+    )
     f = c["feed"]
-    print(f"estimator queue {f['depth']}  dropped obs {f['dropped_observations']} "
-          f"odo {f['dropped_odometry']}  p99 latency {f.get('latency_p99_ms', 0)} ms")
+    print(
+        f"estimator queue {f['depth']}  dropped obs {f['dropped_observations']} "
+        f"odo {f['dropped_odometry']}  p99 latency {f.get('latency_p99_ms', 0)} ms"
+    )
     return EXIT_OK
 
 
@@ -445,13 +486,17 @@ def cmd_robots(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(robots))
     else:
-        print(f"{'robot':>5} {'state':>8} {'nwk':>7} {'lqi':>4} {'rssi':>6} {'age s':>6} "
-              f"{'msgs':>6} {'lost':>5} {'dup':>4} {'fw':>5}")
+        print(
+            f"{'robot':>5} {'state':>8} {'nwk':>7} {'lqi':>4} {'rssi':>6} {'age s':>6} "
+            f"{'msgs':>6} {'lost':>5} {'dup':>4} {'fw':>5}"
+        )
         for r in robots:
-            print(f"{r['robot']:>5} {r['state']:>8} {r.get('nwk_addr', '-'):>7} "
-                  f"{r.get('lqi', '-'):>4} {r.get('rssi_dbm', '-'):>6} {r.get('age_s', '-'):>6} "
-                  f"{r['messages']:>6} {r['lost']:>5} {r['duplicates']:>4} "
-                  f"{r.get('firmware', '-'):>5}")
+            print(
+                f"{r['robot']:>5} {r['state']:>8} {r.get('nwk_addr', '-'):>7} "
+                f"{r.get('lqi', '-'):>4} {r.get('rssi_dbm', '-'):>6} {r.get('age_s', '-'):>6} "
+                f"{r['messages']:>6} {r['lost']:>5} {r['duplicates']:>4} "
+                f"{r.get('firmware', '-'):>5}"
+            )
     return EXIT_OK if robots else EXIT_EMPTY
 
 
@@ -466,8 +511,10 @@ def cmd_poses(args: argparse.Namespace) -> int:
         print(f"{'robot':>5} {'x m':>9} {'y m':>9} {'yaw deg':>8} {'sd xy m':>8} {'N_eff':>6}")
         for p in poses:
             sd = math.sqrt(max(0.0, (p["cov"][0] + p["cov"][4]) / 2))
-            print(f"{p['robot']:>5} {p['x']:>9.3f} {p['y']:>9.3f} {math.degrees(p['yaw']):>8.1f}"
-                  f" {sd:>8.3f} {p['n_eff']:>6.0f}")
+            print(
+                f"{p['robot']:>5} {p['x']:>9.3f} {p['y']:>9.3f} {math.degrees(p['yaw']):>8.1f}"
+                f" {sd:>8.3f} {p['n_eff']:>6.0f}"
+            )
     return EXIT_OK if poses else EXIT_EMPTY
 
 
@@ -508,8 +555,11 @@ def cmd_watch(args: argparse.Namespace) -> int:
             if args.json:
                 print(json.dumps(obj), flush=True)
             elif obj.get("class") == "POSE":
-                print(f"POSE robot {obj['robot']}: x {obj['x']:.3f} y {obj['y']:.3f} "
-                      f"yaw {math.degrees(obj['yaw']):.1f} deg", flush=True)
+                print(
+                    f"POSE robot {obj['robot']}: x {obj['x']:.3f} y {obj['y']:.3f} "
+                    f"yaw {math.degrees(obj['yaw']):.1f} deg",
+                    flush=True,
+                )
             else:
                 print(json.dumps(obj), flush=True)
     except ConnectionError:

@@ -28,7 +28,9 @@ class _Section(BaseModel):
 
 
 class SerialConfig(_Section):
-    device: str = Field("/dev/ttyUSB0", description="tty path, /dev/serial/by-id/..., or socket://host:port")
+    device: str = Field(
+        "/dev/ttyUSB0", description="tty path, /dev/serial/by-id/..., or socket://host:port"
+    )
     baudrate: int = Field(115200, gt=0)
     rtscts: bool = Field(False, description="TI stock ZNP images need it on; most builds off")
     boot_toggle: bool = Field(True, description="DTR/RTS bootloader toggling (best-effort)")
@@ -124,7 +126,7 @@ def _env_overrides(env: dict[str, str]) -> dict[str, Any]:
     for key, value in env.items():
         if not key.startswith("ZIGLOC_") or "__" not in key:
             continue
-        path = key[len("ZIGLOC_"):].lower().split("__")
+        path = key[len("ZIGLOC_") :].lower().split("__")
         node = out
         for p in path[:-1]:
             node = node.setdefault(p, {})
@@ -132,8 +134,11 @@ def _env_overrides(env: dict[str, str]) -> dict[str, Any]:
     return out
 
 
-def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None,
-                env: dict[str, str] | None = None) -> DaemonConfig:
+def load_config(
+    path: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    env: dict[str, str] | None = None,
+) -> DaemonConfig:
     """Read the TOML file (missing default file = defaults), environment, then overrides."""
     data: dict[str, Any] = {}
     source = "defaults"

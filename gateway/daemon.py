@@ -49,8 +49,12 @@ JOURNAL_NAME = "raw.journal"
 
 
 class Daemon:
-    def __init__(self, cfg: DaemonConfig, config_path: str | None = None,
-                 overrides: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        cfg: DaemonConfig,
+        config_path: str | None = None,
+        overrides: dict[str, Any] | None = None,
+    ) -> None:
         self.cfg = cfg
         self.config_path = config_path
         self.overrides = overrides or {}
@@ -61,20 +65,41 @@ class Daemon:
         self.client: ZnpClient | None = None
         self.registry = Registry(cfg.registry.stale_after_s, cfg.registry.offline_after_s)
         self.server = Server(cfg.server, self._handle_request)
-        self.feed = EstimatorFeed(cfg.estimator.filter_config(), cfg.estimator.name,
-                                  cfg.estimator.queue_size, self._publish_poses,
-                                  cfg.estimator.publish_hz)
+        self.feed = EstimatorFeed(
+            cfg.estimator.filter_config(),
+            cfg.estimator.name,
+            cfg.estimator.queue_size,
+            self._publish_poses,
+            cfg.estimator.publish_hz,
+        )
         self.feed.fleet_now = lambda: time.monotonic() * cfg.estimator.clock_scale
         self.feed.robot_time = self._robot_time
-        self.pipeline = Pipeline(self.registry, self.feed, cfg.estimator.clock_scale,
-                                 on_reset=self._on_reset_ind, on_link=self._broadcast_link)
+        self.pipeline = Pipeline(
+            self.registry,
+            self.feed,
+            cfg.estimator.clock_scale,
+            on_reset=self._on_reset_ind,
+            on_link=self._broadcast_link,
+        )
         self.notifier = Notifier()
         self.state_dir = Path(cfg.state.state_dir)
-        self.journal = (Journal(self.state_dir / JOURNAL_NAME, cfg.state.journal_max_bytes,
-                                cfg.state.journal_files) if cfg.state.journal else None)
-        self.counters: dict[str, int] = {"port_opens": 0, "port_open_failures": 0,
-                                         "port_lost": 0, "startups": 0, "startup_failures": 0,
-                                         "resets_seen": 0, "recoveries": 0, "pings_failed": 0}
+        self.journal = (
+            Journal(
+                self.state_dir / JOURNAL_NAME, cfg.state.journal_max_bytes, cfg.state.journal_files
+            )
+            if cfg.state.journal
+            else None
+        )
+        self.counters: dict[str, int] = {
+            "port_opens": 0,
+            "port_open_failures": 0,
+            "port_lost": 0,
+            "startups": 0,
+            "startup_failures": 0,
+            "resets_seen": 0,
+            "recoveries": 0,
+            "pings_failed": 0,
+        }
         self._stop = asyncio.Event()
         self._restart_session = asyncio.Event()
         self._last_serial_progress = time.monotonic()
@@ -94,9 +119,13 @@ class Daemon:
             self._loop.add_signal_handler(sig, self._stop.set)
         self._loop.add_signal_handler(signal.SIGHUP, self._reload)
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        restored = self.feed.restore(self.state_dir / SNAPSHOT_NAME,
-                                     time.monotonic() * self.cfg.estimator.clock_scale) \
-            if (self.state_dir / SNAPSHOT_NAME).exists() else 0
+        restored = (
+            self.feed.restore(
+                self.state_dir / SNAPSHOT_NAME, time.monotonic() * self.cfg.estimator.clock_scale
+            )
+            if (self.state_dir / SNAPSHOT_NAME).exists()
+            else 0
+        )
         self.feed.start()
         listen_fd = _socket_activation_fd()
         try:
@@ -105,12 +134,20 @@ class Daemon:
             log.error("server_start_failed", error=str(exc), unlimited=True)
             self.feed.stop()
             return 1
-        log.info("daemon_started", socket=self.server.addresses, device=self.cfg.serial.device,
-                 estimator=self.cfg.estimator.name, restored_robots=restored, pid=os.getpid())
+        log.info(
+            "daemon_started",
+            socket=self.server.addresses,
+            device=self.cfg.serial.device,
+            estimator=self.cfg.estimator.name,
+            restored_robots=restored,
+            pid=os.getpid(),
+        )
         self.notifier.notify(ready=1, status="radio: connecting")
-        tasks = [asyncio.create_task(self._link_loop(), name="link"),
-                 asyncio.create_task(self._notify_loop(), name="notify"),
-                 asyncio.create_task(self._snapshot_loop(), name="snapshot")]
+        tasks = [
+            asyncio.create_task(self._link_loop(), name="link"),
+            asyncio.create_task(self._notify_loop(), name="notify"),
+            asyncio.create_task(self._snapshot_loop(), name="snapshot"),
+        ]
         await self._stop.wait()
         log.info("daemon_stopping")
         self.notifier.notify(stopping=1)
@@ -147,8 +184,9 @@ class Daemon:
         self.registry.offline_after_s = new.registry.offline_after_s
         self.cfg.server.default_watch_hz = new.server.default_watch_hz
         self.cfg.server.stall_timeout_s = new.server.stall_timeout_s
-        restart = [k for k in ("serial", "estimator", "state")
-                   if getattr(new, k) != getattr(self.cfg, k)]
+        restart = [
+            k for k in ("serial", "estimator", "state") if getattr(new, k) != getattr(self.cfg, k)
+        ]
         if restart:
             log.warning("reload_restart_required", sections=restart)
         log.info("reloaded", restart_required=restart)
@@ -160,23 +198,24 @@ class Daemon:
         loop = asyncio.get_running_loop()
 
         def make() -> ZnpClient:
-            return ZnpClient(self.pipeline_areq, on_lost=self._on_port_lost,
-                             on_bytes=self._on_bytes)
+            return ZnpClient(
+                self.pipeline_areq, on_lost=self._on_port_lost, on_bytes=self._on_bytes
+            )
 
         if s.device.startswith("socket://"):
-            host, _, port = s.device[len("socket://"):].rpartition(":")
+            host, _, port = s.device[len("socket://") :].rpartition(":")
             transport, client = await loop.create_connection(make, host, int(port))
         else:
             transport, client = await serial_asyncio_fast.create_serial_connection(
-                loop, make, s.device, baudrate=s.baudrate, rtscts=s.rtscts,
-                exclusive=s.exclusive)
+                loop, make, s.device, baudrate=s.baudrate, rtscts=s.rtscts, exclusive=s.exclusive
+            )
         try:
             await asyncio.wait_for(client.connected.wait(), 5.0)
         except TimeoutError:
             transport.close()
             raise OSError("serial transport did not come up within 5 s") from None
         if not s.device.startswith("socket://") and s.boot_toggle:
-                await self._boot_toggle(client)
+            await self._boot_toggle(client)
         return client
 
     async def _boot_toggle(self, client: ZnpClient) -> None:
@@ -219,10 +258,15 @@ class Daemon:
                 self.counters["port_opens"] += 1
             except (OSError, serial.SerialException, ValueError) as exc:
                 self.counters["port_open_failures"] += 1
-                log.warning("port_open_failed", device=s.device, error=str(exc),
-                            retry_in_s=round(backoff, 2))
-                self._set_phase(Phase.DISCONNECTED,
-                                f"radio: disconnected, retrying in {backoff:.0f}s")
+                log.warning(
+                    "port_open_failed",
+                    device=s.device,
+                    error=str(exc),
+                    retry_in_s=round(backoff, 2),
+                )
+                self._set_phase(
+                    Phase.DISCONNECTED, f"radio: disconnected, retrying in {backoff:.0f}s"
+                )
                 await asyncio.sleep(backoff)
                 backoff = min(backoff * 2, s.reconnect_max_s)
                 continue
@@ -271,8 +315,9 @@ class Daemon:
         while True:
             lost = asyncio.ensure_future(client.closed.wait())
             restart = asyncio.ensure_future(self._restart_session.wait())
-            done, pending = await asyncio.wait({lost, restart}, timeout=cfg.ping_interval_s,
-                                               return_when=asyncio.FIRST_COMPLETED)
+            done, pending = await asyncio.wait(
+                {lost, restart}, timeout=cfg.ping_interval_s, return_when=asyncio.FIRST_COMPLETED
+            )
             for p in pending:
                 p.cancel()
             if lost in done:
@@ -297,9 +342,7 @@ class Daemon:
             self.counters["recoveries"] += 1
             self._set_phase(Phase.RECOVERING, "radio: not answering, recovering")
             self._broadcast_device(False)
-            if await self._recover(client):
-                return True
-            return False
+            return await self._recover(client)
 
     async def _recover(self, client: ZnpClient) -> bool:
         """Recovery ladder: skip-boot burst + ping, soft reset; False = reopen the port."""
@@ -342,10 +385,13 @@ class Daemon:
         self.server.broadcast([{**self._device(), "activated": up}], kind="device")
 
     def _device(self) -> dict[str, Any]:
-        d: dict[str, Any] = {"class": "DEVICE", "path": self.cfg.serial.device,
-                             "protocol": self.cfg.radio.protocol,
-                             "activated": self.phase == Phase.RUNNING,
-                             "phase": self.phase.value}
+        d: dict[str, Any] = {
+            "class": "DEVICE",
+            "path": self.cfg.serial.device,
+            "protocol": self.cfg.radio.protocol,
+            "activated": self.phase == Phase.RUNNING,
+            "phase": self.phase.value,
+        }
         d.update(self.radio.to_json())
         return d
 
@@ -354,8 +400,15 @@ class Daemon:
         cls = req["class"]
         now = time.monotonic()
         if cls == "VERSION":
-            return [{"class": "VERSION", "release": RELEASE, "rev": RELEASE,
-                     "proto_major": PROTO_MAJOR, "proto_minor": PROTO_MINOR}]
+            return [
+                {
+                    "class": "VERSION",
+                    "release": RELEASE,
+                    "rev": RELEASE,
+                    "proto_major": PROTO_MAJOR,
+                    "proto_minor": PROTO_MINOR,
+                }
+            ]
         if cls == "STATUS":
             return [self.status()]
         if cls == "DEVICES":
@@ -369,9 +422,15 @@ class Daemon:
         if cls == "POLL":
             poses = self.feed.current_poses()
             robots = self.registry.snapshot(now)
-            return [{"class": "POLL", "time": round(time.time(), 3),
-                     "active": sum(1 for r in robots if r["state"] == "online"),
-                     "poses": poses, "robots": robots}]
+            return [
+                {
+                    "class": "POLL",
+                    "time": round(time.time(), 3),
+                    "active": sum(1 for r in robots if r["state"] == "online"),
+                    "poses": poses,
+                    "robots": robots,
+                }
+            ]
         if cls == "WATCH":
             enable = bool(req.get("enable", True))
             c.watch = enable
@@ -383,13 +442,22 @@ class Daemon:
             c.min_gap = 1.0 / rate
             events = req.get("events", ["pose", "link"])
             c.want_pose, c.want_link = "pose" in events, "link" in events
-            out: list[dict[str, Any]] = [{"class": "WATCH", "enable": enable, "rate": rate,
-                                          "events": list(events),
-                                          **({"robots": sorted(c.robots)} if c.robots else {})},
-                                         {"class": "DEVICES", "devices": [self._device()]}]
+            out: list[dict[str, Any]] = [
+                {
+                    "class": "WATCH",
+                    "enable": enable,
+                    "rate": rate,
+                    "events": list(events),
+                    **({"robots": sorted(c.robots)} if c.robots else {}),
+                },
+                {"class": "DEVICES", "devices": [self._device()]},
+            ]
             if enable:
-                out += [p for p in self.feed.current_poses()
-                        if c.robots is None or p["robot"] in c.robots]
+                out += [
+                    p
+                    for p in self.feed.current_poses()
+                    if c.robots is None or p["robot"] in c.robots
+                ]
             return out
         raise ValueError(f"unhandled class {cls}")
 
@@ -404,23 +472,37 @@ class Daemon:
                 parser[k] = parser.get(k, 0) + v
         pc = self.pipeline.counters
         return {
-            "class": "STATUS", "release": RELEASE, "uptime_s": round(now - self.started, 1),
-            "phase": self.phase.value, "status": self.status_text,
-            "device": self._device(), "estimator": self.cfg.estimator.name,
+            "class": "STATUS",
+            "release": RELEASE,
+            "uptime_s": round(now - self.started, 1),
+            "phase": self.phase.value,
+            "status": self.status_text,
+            "device": self._device(),
+            "estimator": self.cfg.estimator.name,
             "robots": states,
             "counters": {
                 "link": dict(self.counters),
                 "parser": parser,
-                "client": ({"frames_in": self.client.counters.frames_in,
-                            "frames_out": self.client.counters.frames_out,
-                            "timeouts": self.client.counters.timeouts,
-                            "unexpected": self.client.counters.unexpected,
-                            "undecodable": self.client.counters.undecodable}
-                           if self.client else {}),
-                "pipeline": {"af_messages": pc.af_messages, "robot_errors": pc.robot_errors,
-                             "duplicates_dropped": pc.duplicates_dropped,
-                             "other_endpoint": pc.other_endpoint, "unhandled": pc.unhandled,
-                             "resets": pc.resets, "errors_by_field": pc.errors_by_field},
+                "client": (
+                    {
+                        "frames_in": self.client.counters.frames_in,
+                        "frames_out": self.client.counters.frames_out,
+                        "timeouts": self.client.counters.timeouts,
+                        "unexpected": self.client.counters.unexpected,
+                        "undecodable": self.client.counters.undecodable,
+                    }
+                    if self.client
+                    else {}
+                ),
+                "pipeline": {
+                    "af_messages": pc.af_messages,
+                    "robot_errors": pc.robot_errors,
+                    "duplicates_dropped": pc.duplicates_dropped,
+                    "other_endpoint": pc.other_endpoint,
+                    "unhandled": pc.unhandled,
+                    "resets": pc.resets,
+                    "errors_by_field": pc.errors_by_field,
+                },
                 "registry": self.registry.totals(),
                 "feed": {**self.feed.counters.to_json(), "depth": self.feed.depth()},
                 "estimator": vars(self.feed.est.counters) | {},
@@ -434,9 +516,9 @@ class Daemon:
         while True:
             await asyncio.sleep(period)
             now = time.monotonic()
-            serial_ok = (self.phase != Phase.RUNNING
-                         or now - self._last_serial_progress < max(WATCHDOG_PROGRESS_S,
-                                                                   2 * self.cfg.radio.ping_interval_s))
+            serial_ok = self.phase != Phase.RUNNING or now - self._last_serial_progress < max(
+                WATCHDOG_PROGRESS_S, 2 * self.cfg.radio.ping_interval_s
+            )
             estimator_ok = now - self.feed.heartbeat < WATCHDOG_PROGRESS_S
             if serial_ok and estimator_ok and self.notifier.watchdog_interval_s():
                 self.notifier.notify(watchdog=1)

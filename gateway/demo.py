@@ -80,16 +80,30 @@ def run_demo(args: argparse.Namespace) -> int:
         world = "sim:paper-multi"
         speed = args.speed or 1.0
         filter_over = scenario_config("paper-multi").model_dump(
-            include={"motion", "sensor", "robot_sensor"})
+            include={"motion", "sensor", "robot_sensor"}
+        )
         profile = "default"
     cfg_path = tmp / "zigloc.toml"
     write_config(cfg_path, filter_over, args.estimator)
     if profile == "mrclam":
-        cfg_path.write_text(cfg_path.read_text().replace('profile = "default"',
-                                                         'profile = "mrclam"'))
+        cfg_path.write_text(
+            cfg_path.read_text().replace('profile = "default"', 'profile = "mrclam"')
+        )
     py = sys.executable
-    fake_cmd = [py, "-m", "gateway", "fake-coordinator", "--world", world, "--speed", str(speed),
-                "--link", str(tty), "--control", str(ctl)]
+    fake_cmd = [
+        py,
+        "-m",
+        "gateway",
+        "fake-coordinator",
+        "--world",
+        world,
+        "--speed",
+        str(speed),
+        "--link",
+        str(tty),
+        "--control",
+        str(ctl),
+    ]
     if args.robots:
         fake_cmd += ["--robots", str(args.robots)]
     if not args.mrclam:
@@ -102,9 +116,28 @@ def run_demo(args: argparse.Namespace) -> int:
     try:
         _wait_for(lambda: tty.exists() and ctl.exists(), "fake coordinator", fake)
         daemon = subprocess.Popen(
-            [py, "-m", "gateway", "run", "--config", str(cfg_path), "--device", str(tty),
-             "--socket", str(sock), "--state-dir", str(tmp / "state"), "--clock-scale",
-             str(speed), "--log-format", "json"], stdout=dlog, stderr=subprocess.STDOUT, env=env)
+            [
+                py,
+                "-m",
+                "gateway",
+                "run",
+                "--config",
+                str(cfg_path),
+                "--device",
+                str(tty),
+                "--socket",
+                str(sock),
+                "--state-dir",
+                str(tmp / "state"),
+                "--clock-scale",
+                str(speed),
+                "--log-format",
+                "json",
+            ],
+            stdout=dlog,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
         _wait_for(sock.exists, "daemon socket", daemon)
         return _view(sock, ctl, args, world, tmp, daemon)
     except KeyboardInterrupt:
@@ -132,8 +165,14 @@ def _wait_for(cond: Any, what: str, proc: subprocess.Popen[bytes]) -> None:
         time.sleep(0.05)
 
 
-def _view(sock: Path, ctl: Path, args: argparse.Namespace, world: str, tmp: Path,
-          daemon: subprocess.Popen[bytes]) -> int:
+def _view(
+    sock: Path,
+    ctl: Path,
+    args: argparse.Namespace,
+    world: str,
+    tmp: Path,
+    daemon: subprocess.Popen[bytes],
+) -> int:
     tty_out = sys.stdout.isatty() and not args.no_view
     t0 = time.monotonic()
     t_end = t0 + args.duration if args.duration else math.inf
@@ -173,13 +212,16 @@ def _view(sock: Path, ctl: Path, args: argparse.Namespace, world: str, tmp: Path
 
 def _render(status: dict[str, Any], rows: list[Any], world: str, elapsed: float) -> None:
     c = status["counters"]
-    out = ["\x1b[H\x1b[J", f"zigloc demo — world {world} — {elapsed:.0f} s — Ctrl-C to stop\n",
-           f"radio: {status['status']}   estimator: {status['estimator']}\n",
-           f"frames in {c['client'].get('frames_in', 0)}  bad FCS {c['parser'].get('bad_fcs', 0)}"
-           f"  lost {c['registry']['lost']}  dup {c['registry']['duplicates']}  queue "
-           f"{c['feed']['depth']}  p99 frame->pose {c['feed'].get('latency_p99_ms', 0)} ms\n\n",
-           f"{'robot':>5} {'state':>7} {'LQI':>4} {'RSSI':>6} {'msgs':>6} {'x m':>9} {'y m':>9}"
-           f" {'yaw°':>7} {'σxy m':>6} {'err m':>6}\n"]
+    out = [
+        "\x1b[H\x1b[J",
+        f"zigloc demo — world {world} — {elapsed:.0f} s — Ctrl-C to stop\n",
+        f"radio: {status['status']}   estimator: {status['estimator']}\n",
+        f"frames in {c['client'].get('frames_in', 0)}  bad FCS {c['parser'].get('bad_fcs', 0)}"
+        f"  lost {c['registry']['lost']}  dup {c['registry']['duplicates']}  queue "
+        f"{c['feed']['depth']}  p99 frame->pose {c['feed'].get('latency_p99_ms', 0)} ms\n\n",
+        f"{'robot':>5} {'state':>7} {'LQI':>4} {'RSSI':>6} {'msgs':>6} {'x m':>9} {'y m':>9}"
+        f" {'yaw°':>7} {'σxy m':>6} {'err m':>6}\n",
+    ]
     for r, p, err in rows:
         if p:
             sd = math.sqrt(max(0.0, (p["cov"][0] + p["cov"][4]) / 2))
@@ -187,8 +229,10 @@ def _render(status: dict[str, Any], rows: list[Any], world: str, elapsed: float)
         else:
             pose = f"{'-':>9} {'-':>9} {'-':>7} {'-':>6}"
         e = f"{err:>6.2f}" if err is not None else f"{'-':>6}"
-        out.append(f"{r['robot']:>5} {r['state']:>7} {r.get('lqi', '-'):>4} "
-                   f"{r.get('rssi_dbm', '-'):>6} {r['messages']:>6} {pose} {e}\n")
+        out.append(
+            f"{r['robot']:>5} {r['state']:>7} {r.get('lqi', '-'):>4} "
+            f"{r.get('rssi_dbm', '-'):>6} {r['messages']:>6} {pose} {e}\n"
+        )
     sys.stdout.write("".join(out))
     sys.stdout.flush()
 
@@ -199,7 +243,9 @@ def _summary(last: dict[str, Any], errors: dict[int, list[float]], tmp: Path) ->
     for r, _, _ in rows:
         e = errors.get(r["robot"], [])
         rmse = math.sqrt(sum(x * x for x in e) / len(e)) if e else float("nan")
-        print(f"  robot {r['robot']}: {r['messages']} messages, lost {r['lost']}, "
-              f"position error RMSE {rmse:.2f} m over {len(e)} samples")
+        print(
+            f"  robot {r['robot']}: {r['messages']} messages, lost {r['lost']}, "
+            f"position error RMSE {rmse:.2f} m over {len(e)} samples"
+        )
     if not rows:
         print(f"  no robots seen; see the logs in {tmp}")

@@ -20,8 +20,9 @@ from gateway.tum import write_tum
 SAMPLE_PERIOD_S = 0.5  # estimates are scored on this grid for every robot
 
 
-def to_obs(obs: tuple[tuple[int, float, float], ...], robots: Sequence[int],
-           landmark_min: int) -> list[Obs]:
+def to_obs(
+    obs: tuple[tuple[int, float, float], ...], robots: Sequence[int], landmark_min: int
+) -> list[Obs]:
     """Data-set tuples -> Obs; subjects that are neither known robots nor landmarks are dropped."""
     return [Obs(s, s in robots, r, b) for s, r, b in obs if s in robots or s >= landmark_min]
 
@@ -98,16 +99,28 @@ def run_mrclam(
     data = mrclam.load(directory, robots, duration)
     initial = {rid: data.initial_pose(rid) for rid in data.robots}
     return run_events(
-        mrclam.events(data), initial,
+        mrclam.events(data),
+        initial,
         lambda rid, t: mrclam.interp_pose(data.robots[rid].groundtruth, t),
-        data.landmarks, estimator, config or mrclam_config(), 6, trajectory_dir,
+        data.landmarks,
+        estimator,
+        config or mrclam_config(),
+        6,
+        trajectory_dir,
     )
 
 
-def run_sim(scenario: str, estimator: str = "pso-fastslam", robots: int | None = None,
-            particles: int = 100, iterations: int | None = None, seed: int = 0,
-            duration: float | None = None, trajectory_dir: str | Path | None = None,
-            pso_mode: str | None = None) -> dict[str, Any]:
+def run_sim(
+    scenario: str,
+    estimator: str = "pso-fastslam",
+    robots: int | None = None,
+    particles: int = 100,
+    iterations: int | None = None,
+    seed: int = 0,
+    duration: float | None = None,
+    trajectory_dir: str | Path | None = None,
+    pso_mode: str | None = None,
+) -> dict[str, Any]:
     from gateway.sim import LANDMARK_SUBJECT_BASE, simulate
 
     run = simulate(scenario, robots, seed, duration, particles=particles)
@@ -122,13 +135,26 @@ def run_sim(scenario: str, estimator: str = "pso-fastslam", robots: int | None =
     def truth_at(rid: int, t: np.ndarray) -> np.ndarray:
         tr = run.truth[rid]
         th = np.unwrap(tr[:, 3])
-        out = np.column_stack([np.interp(t, tr[:, 0], tr[:, 1]), np.interp(t, tr[:, 0], tr[:, 2]),
-                               np.interp(t, tr[:, 0], th)])
+        out = np.column_stack(
+            [
+                np.interp(t, tr[:, 0], tr[:, 1]),
+                np.interp(t, tr[:, 0], tr[:, 2]),
+                np.interp(t, tr[:, 0], th),
+            ]
+        )
         out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
         return out
 
-    res = run_events(run.events, run.initial, truth_at, run.landmarks, estimator, cfg,
-                     LANDMARK_SUBJECT_BASE + 1, trajectory_dir)
+    res = run_events(
+        run.events,
+        run.initial,
+        truth_at,
+        run.landmarks,
+        estimator,
+        cfg,
+        LANDMARK_SUBJECT_BASE + 1,
+        trajectory_dir,
+    )
     res["scenario"] = scenario
     res["seed"] = seed
     return res

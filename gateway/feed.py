@@ -60,10 +60,13 @@ class FeedCounters:
     def to_json(self) -> dict[str, Any]:
         lat = np.asarray(self.latency_ms) if self.latency_ms else None
         out: dict[str, Any] = {
-            "queued": self.queued, "processed": self.processed,
+            "queued": self.queued,
+            "processed": self.processed,
             "dropped_observations": self.dropped_observations,
-            "dropped_odometry": self.dropped_odometry, "rejected": self.rejected,
-            "max_queue_depth": self.max_depth, "published": self.published,
+            "dropped_odometry": self.dropped_odometry,
+            "rejected": self.rejected,
+            "max_queue_depth": self.max_depth,
+            "published": self.published,
         }
         if lat is not None:
             out["latency_p50_ms"] = round(float(np.percentile(lat, 50)), 3)
@@ -71,18 +74,25 @@ class FeedCounters:
         return out
 
 
-def pose_json(e: RobotEstimate, fleet_now: float, mode: int = 3,
-              robot_time: float | None = None) -> dict[str, Any]:
+def pose_json(
+    e: RobotEstimate, fleet_now: float, mode: int = 3, robot_time: float | None = None
+) -> dict[str, Any]:
     """A POSE object: world frame, metres, radians; ``cov`` 3x3 row-major, 1-sigma^2 units.
 
     ``time`` is fleet time (s); ``robot_time`` the same instant on the robot's own clock.
     """
     out = {
-        "class": "POSE", "robot": e.robot, "time": round(e.t, 4), "frame": "world",
-        "mode": mode, "x": round(float(e.mean[0]), 4), "y": round(float(e.mean[1]), 4),
+        "class": "POSE",
+        "robot": e.robot,
+        "time": round(e.t, 4),
+        "frame": "world",
+        "mode": mode,
+        "x": round(float(e.mean[0]), 4),
+        "y": round(float(e.mean[1]), 4),
         "yaw": round(float(e.mean[2]), 5),
         "cov": [round(float(v), 8) for v in e.cov.reshape(-1)],
-        "n_eff": round(e.n_eff, 1), "updates": e.updates,
+        "n_eff": round(e.n_eff, 1),
+        "updates": e.updates,
         "age": round(max(0.0, fleet_now - e.t), 3),
     }
     if robot_time is not None:
@@ -91,9 +101,15 @@ def pose_json(e: RobotEstimate, fleet_now: float, mode: int = 3,
 
 
 class EstimatorFeed:
-    def __init__(self, config: FilterConfig, estimator: str, queue_size: int,
-                 publish: Callable[[list[dict[str, Any]]], None], publish_hz: float = 20.0,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        config: FilterConfig,
+        estimator: str,
+        queue_size: int,
+        publish: Callable[[list[dict[str, Any]]], None],
+        publish_hz: float = 20.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.est = StreamingEstimator(config, estimator)
         self.name = estimator
         self.queue: deque[FeedEvent] = deque()
@@ -208,14 +224,23 @@ class EstimatorFeed:
     def current_poses(self) -> list[dict[str, Any]]:
         with self._lock:
             ests = self.est.estimate()
-            return [pose_json(e, self.fleet_now(), robot_time=self.robot_time(e.robot, e.t)) for e in ests.values()]
+            return [
+                pose_json(e, self.fleet_now(), robot_time=self.robot_time(e.robot, e.t))
+                for e in ests.values()
+            ]
 
     def landmark_map(self) -> list[dict[str, Any]]:
         with self._lock:
             lms = self.est.landmarks()
-        return [{"id": k, "x": round(float(m[0]), 4), "y": round(float(m[1]), 4),
-                 "cov": [round(float(v), 8) for v in c.reshape(-1)]}
-                for k, (m, c) in sorted(lms.items())]
+        return [
+            {
+                "id": k,
+                "x": round(float(m[0]), 4),
+                "y": round(float(m[1]), 4),
+                "cov": [round(float(v), 8) for v in c.reshape(-1)],
+            }
+            for k, (m, c) in sorted(lms.items())
+        ]
 
     def flush(self) -> None:
         with self._lock:
@@ -224,8 +249,12 @@ class EstimatorFeed:
     # --- persistence ---------------------------------------------------------------------
     def snapshot(self, path: Path) -> None:
         """Write poses and map atomically (tmp file + rename)."""
-        data = {"estimator": self.name, "time": time.time(), "poses": self.current_poses(),
-                "landmarks": self.landmark_map()}
+        data = {
+            "estimator": self.name,
+            "time": time.time(),
+            "poses": self.current_poses(),
+            "landmarks": self.landmark_map(),
+        }
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(data))
         os.replace(tmp, path)
@@ -246,9 +275,13 @@ class EstimatorFeed:
                 cov = np.asarray(p["cov"], float).reshape(3, 3) + np.diag([0.01, 0.01, 0.005])
                 self.est.add_robot(rid, fleet_t, (p["x"], p["y"], p["yaw"]), cov)
                 n += 1
-            lms = {int(lm["id"]): (np.array([lm["x"], lm["y"]]),
-                                   np.asarray(lm["cov"], float).reshape(2, 2))
-                   for lm in data.get("landmarks", [])}
+            lms = {
+                int(lm["id"]): (
+                    np.array([lm["x"], lm["y"]]),
+                    np.asarray(lm["cov"], float).reshape(2, 2),
+                )
+                for lm in data.get("landmarks", [])
+            }
             seed = getattr(self.est.backend, "seed_landmarks", None)
             if seed and lms:
                 seed(lms)

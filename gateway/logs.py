@@ -38,12 +38,16 @@ class RateLimiter:
         return event
 
 
-def setup_logging(level: str = "info", fmt: str = "auto", levels: dict[str, str] | None = None,
-                  stream: Any = None) -> None:
+def setup_logging(
+    level: str = "info", fmt: str = "auto", levels: dict[str, str] | None = None, stream: Any = None
+) -> None:
     stream = stream or sys.stderr
     use_console = fmt == "console" or (fmt == "auto" and stream.isatty())
-    renderer: Any = (structlog.dev.ConsoleRenderer(colors=stream.isatty()) if use_console
-                     else structlog.processors.JSONRenderer())
+    renderer: Any = (
+        structlog.dev.ConsoleRenderer(colors=stream.isatty())
+        if use_console
+        else structlog.processors.JSONRenderer()
+    )
     handler = logging.StreamHandler(stream)
     handler.setFormatter(logging.Formatter("%(message)s"))
     root = logging.getLogger("zigloc")

@@ -42,9 +42,14 @@ class PipelineCounters:
 
 
 class Pipeline:
-    def __init__(self, registry: Registry, feed: EstimatorFeed, clock_scale: float = 1.0,
-                 on_reset: Callable[[dict[str, Any]], None] | None = None,
-                 on_link: Callable[[dict[str, Any]], None] | None = None) -> None:
+    def __init__(
+        self,
+        registry: Registry,
+        feed: EstimatorFeed,
+        clock_scale: float = 1.0,
+        on_reset: Callable[[dict[str, Any]], None] | None = None,
+        on_link: Callable[[dict[str, Any]], None] | None = None,
+    ) -> None:
         self.registry = registry
         self.feed = feed
         self.scale = clock_scale
@@ -72,8 +77,12 @@ class Pipeline:
             self.counters.data_confirms += 1
             if f["status"]:
                 self.counters.data_confirm_failures += 1
-        elif name in ("ZDO_STATE_CHANGE_IND", "APP_CNF_BDB_COMMISSIONING_NOTIFICATION",
-                      "ZDO_TC_DEV_IND", "ZDO_MGMT_LQI_RSP"):
+        elif name in (
+            "ZDO_STATE_CHANGE_IND",
+            "APP_CNF_BDB_COMMISSIONING_NOTIFICATION",
+            "ZDO_TC_DEV_IND",
+            "ZDO_MGMT_LQI_RSP",
+        ):
             log.debug("radio_event", command=name, **f)
         else:
             self.counters.unhandled += 1
@@ -88,10 +97,16 @@ class Pipeline:
         if isinstance(msg, RobotMessageError):
             self.counters.robot_errors += 1
             self.counters.errors_by_field[msg.field] = (
-                self.counters.errors_by_field.get(msg.field, 0) + 1)
+                self.counters.errors_by_field.get(msg.field, 0) + 1
+            )
             self.registry.invalid(f["src_addr"])
-            log.warning("robot_message_invalid", src=f"0x{f['src_addr']:04x}", field=msg.field,
-                        reason=msg.reason, data=f["data"].hex())
+            log.warning(
+                "robot_message_invalid",
+                src=f"0x{f['src_addr']:04x}",
+                field=msg.field,
+                reason=msg.reason,
+                data=f["data"].hex(),
+            )
             return
         link_known = msg.robot_id in self.registry.robots
         if not self.registry.accept(msg, f["src_addr"], f["link_quality"], f["mac_src_addr"], now):
@@ -109,8 +124,9 @@ class Pipeline:
             for s in msg.samples:
                 self.feed.put(FeedEvent("odometry", rid, t + s.dt, now, v=s.v, w=s.w))
         elif isinstance(msg, Observations):
-            obs = tuple(Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing)
-                        for o in msg.items)
+            obs = tuple(
+                Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing) for o in msg.items
+            )
             self.feed.put(FeedEvent("observe", rid, t, now, obs=obs))
 
     def fleet_now(self, now: float) -> float:

@@ -163,8 +163,10 @@ class Registry:
             self.unknown_sources += 1
 
     def snapshot(self, now: float) -> list[dict[str, Any]]:
-        return [r.to_json(now, self.stale_after_s, self.offline_after_s)
-                for _, r in sorted(self.robots.items())]
+        return [
+            r.to_json(now, self.stale_after_s, self.offline_after_s)
+            for _, r in sorted(self.robots.items())
+        ]
 
     def totals(self) -> dict[str, int]:
         t = {"messages": 0, "lost": 0, "duplicates": 0, "reordered": 0, "invalid": 0}

@@ -78,14 +78,23 @@ class Client:
 
 
 class Server:
-    def __init__(self, cfg: ServerConfig, handler: Callable[[Client, dict[str, Any]], list[dict[str, Any]]]):
+    def __init__(
+        self, cfg: ServerConfig, handler: Callable[[Client, dict[str, Any]], list[dict[str, Any]]]
+    ):
         self.cfg = cfg
         self.handler = handler
         self.clients: dict[int, Client] = {}
         self._next = 0
         self.servers: list[asyncio.Server] = []
-        self.counters = {"connections": 0, "rejected_full": 0, "stalled": 0, "bad_requests": 0,
-                         "overlong": 0, "dropped_messages": 0, "idle_closed": 0}
+        self.counters = {
+            "connections": 0,
+            "rejected_full": 0,
+            "stalled": 0,
+            "bad_requests": 0,
+            "overlong": 0,
+            "dropped_messages": 0,
+            "idle_closed": 0,
+        }
         self.last_accept_tick = time.monotonic()
         self.addresses: list[str] = []
 
@@ -101,8 +110,9 @@ class Server:
             path.parent.mkdir(parents=True, exist_ok=True)
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
-            srv = await asyncio.start_unix_server(self._accept, str(path),
-                                                  limit=self.cfg.max_line_bytes)
+            srv = await asyncio.start_unix_server(
+                self._accept, str(path), limit=self.cfg.max_line_bytes
+            )
             os.chmod(path, self.cfg.socket_mode)
             self.servers.append(srv)
             self.addresses.append(str(path))
@@ -110,10 +120,13 @@ class Server:
             host, _, port = self.cfg.tcp.rpartition(":")
             host = host.strip("[]") or "127.0.0.1"
             if not self.cfg.allow_remote and not _is_loopback(host):
-                raise ValueError(f"server.tcp {self.cfg.tcp!r} is not loopback; set "
-                                 "server.allow_remote = true to bind another address")
-            srv = await asyncio.start_server(self._accept, host, int(port),
-                                             limit=self.cfg.max_line_bytes)
+                raise ValueError(
+                    f"server.tcp {self.cfg.tcp!r} is not loopback; set "
+                    "server.allow_remote = true to bind another address"
+                )
+            srv = await asyncio.start_server(
+                self._accept, host, int(port), limit=self.cfg.max_line_bytes
+            )
             self.servers.append(srv)
             self.addresses.append(f"{host}:{srv.sockets[0].getsockname()[1]}")
 
@@ -194,8 +207,9 @@ class Server:
                     first = False
                     if head[0] in range(0x80, 0x90) or head[0] in (0xDE, 0xDF):
                         c.msgpack = True
-                        unpacker = msgpack.Unpacker(raw=False,
-                                                    max_buffer_size=self.cfg.max_line_bytes * 4)
+                        unpacker = msgpack.Unpacker(
+                            raw=False, max_buffer_size=self.cfg.max_line_bytes * 4
+                        )
                         unpacker.feed(head)
                         for obj in unpacker:
                             self._request(c, obj)
@@ -236,13 +250,16 @@ class Server:
         c.last_request = time.monotonic()
         if not isinstance(obj, dict) or not isinstance(obj.get("class"), str):
             self.counters["bad_requests"] += 1
-            c.enqueue(_error("a request is a JSON object with a \"class\""))
+            c.enqueue(_error('a request is a JSON object with a "class"'))
             return
         cls = obj["class"].strip().lstrip("?").upper()
         if cls not in REQUEST_CLASSES:
             self.counters["bad_requests"] += 1
-            c.enqueue(_error(f"Unrecognized request '{obj['class']}'; one of "
-                             + ", ".join(REQUEST_CLASSES)))
+            c.enqueue(
+                _error(
+                    f"Unrecognized request '{obj['class']}'; one of " + ", ".join(REQUEST_CLASSES)
+                )
+            )
             return
         try:
             replies = self.handler(c, {**obj, "class": cls})
@@ -276,8 +293,11 @@ class Server:
                     await asyncio.wait_for(w.drain(), self.cfg.stall_timeout_s)
                 except TimeoutError:
                     self.counters["stalled"] += 1
-                    log.warning("client_stalled_disconnected", client=c.id,
-                                stall_timeout_s=self.cfg.stall_timeout_s)
+                    log.warning(
+                        "client_stalled_disconnected",
+                        client=c.id,
+                        stall_timeout_s=self.cfg.stall_timeout_s,
+                    )
                     c.closed = True
                     w.transport.abort()
                     return

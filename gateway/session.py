@@ -14,6 +14,7 @@ registered, is fine) -> ZDO_MSG_CB_REGISTER.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import enum
 import time
 from dataclasses import dataclass
@@ -57,8 +58,11 @@ class RadioInfo:
     ieee_addr: str | None = None
 
     def to_json(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"capabilities": self.capabilities, "z_stack_3": self.z_stack_3,
-                               "bootloader_skipped": self.bootloader_skipped}
+        out: dict[str, Any] = {
+            "capabilities": self.capabilities,
+            "z_stack_3": self.z_stack_3,
+            "bootloader_skipped": self.bootloader_skipped,
+        }
         if self.version:
             v = self.version
             out["firmware"] = f"{v['major_rel']}.{v['minor_rel']}.{v['maint_rel']}"
@@ -97,20 +101,32 @@ async def probe(client: ZnpClient, cfg: RadioConfig) -> RadioInfo:
     if client.counters.frames_in or seen["skipped_bytes"] or seen["bad_fcs"]:
         raise SessionError(
             f"probe: bytes but no ZNP answer within {cfg.probe_total_s:g} s (parser {seen}); "
-            "wrong baud rate, AT-mode firmware (try radio.protocol = \"at\"), or RTS/CTS mismatch")
+            'wrong baud rate, AT-mode firmware (try radio.protocol = "at"), or RTS/CTS mismatch'
+        )
     raise SessionError(
         f"probe: the port is silent for {cfg.probe_total_s:g} s; check the device path, power, "
-        "the P2.0 UART/SPI strap, and radio rtscts")
+        "the P2.0 UART/SPI strap, and radio rtscts"
+    )
 
 
 async def start_network(client: ZnpClient, cfg: RadioConfig, info: RadioInfo) -> None:
     """Bring the coordinator up and register zigloc's endpoint."""
     step = "nv_write"
     try:
-        await client.request("SYS_OSAL_NV_WRITE", id=NV_LOGICAL_TYPE, offset=0, value=b"\x00",
-                             timeout=cfg.sreq_timeout_s)
-        await client.request("SYS_OSAL_NV_WRITE", id=NV_ZDO_DIRECT_CB, offset=0, value=b"\x01",
-                             timeout=cfg.sreq_timeout_s)
+        await client.request(
+            "SYS_OSAL_NV_WRITE",
+            id=NV_LOGICAL_TYPE,
+            offset=0,
+            value=b"\x00",
+            timeout=cfg.sreq_timeout_s,
+        )
+        await client.request(
+            "SYS_OSAL_NV_WRITE",
+            id=NV_ZDO_DIRECT_CB,
+            offset=0,
+            value=b"\x01",
+            timeout=cfg.sreq_timeout_s,
+        )
         if cfg.soft_reset_on_start:
             step = "soft_reset"
             w = client.expect("SYS_RESET_IND")
@@ -125,18 +141,20 @@ async def start_network(client: ZnpClient, cfg: RadioConfig, info: RadioInfo) ->
         up = client.expect("ZDO_STATE_CHANGE_IND", lambda f: f["state"] == STATE_COORDINATOR)
         if info.z_stack_3:
             done = client.expect("APP_CNF_BDB_COMMISSIONING_NOTIFICATION")
-            await client.request("APP_CNF_BDB_START_COMMISSIONING",
-                                 mode=BDB_MODE_NETWORK_FORMATION, timeout=cfg.sreq_timeout_s)
+            await client.request(
+                "APP_CNF_BDB_START_COMMISSIONING",
+                mode=BDB_MODE_NETWORK_FORMATION,
+                timeout=cfg.sreq_timeout_s,
+            )
             await client.wait(done, cfg.startup_timeout_s)
             up.future.cancel()
         else:
-            rsp = await client.request("ZDO_STARTUP_FROM_APP", start_delay=100,
-                                       timeout=cfg.sreq_timeout_s)
+            rsp = await client.request(
+                "ZDO_STARTUP_FROM_APP", start_delay=100, timeout=cfg.sreq_timeout_s
+            )
             if rsp["state"] == 0:  # restored an existing network: may already be up
-                try:
+                with contextlib.suppress(ZnpTimeout):
                     await client.wait(up, 1.0)
-                except ZnpTimeout:
-                    pass
             else:
                 await client.wait(up, cfg.startup_timeout_s)
         step = "device_info"
@@ -144,10 +162,16 @@ async def start_network(client: ZnpClient, cfg: RadioConfig, info: RadioInfo) ->
         info.ieee_addr = dev.get("ieee_addr")
         step = "af_register"
         rsp = await client.request(
-            "AF_REGISTER", endpoint=ZIGLOC_ENDPOINT, profile_id=ZIGLOC_PROFILE_ID,
-            device_id=ZIGLOC_DEVICE_ID, device_version=1, latency_req=0,
-            input_clusters=[ZIGLOC_CLUSTER_ID], output_clusters=[ZIGLOC_CLUSTER_ID],
-            timeout=cfg.sreq_timeout_s)
+            "AF_REGISTER",
+            endpoint=ZIGLOC_ENDPOINT,
+            profile_id=ZIGLOC_PROFILE_ID,
+            device_id=ZIGLOC_DEVICE_ID,
+            device_version=1,
+            latency_req=0,
+            input_clusters=[ZIGLOC_CLUSTER_ID],
+            output_clusters=[ZIGLOC_CLUSTER_ID],
+            timeout=cfg.sreq_timeout_s,
+        )
         if rsp["status"] not in (0, AF_ALREADY_REGISTERED):
             raise SessionError(f"af_register: status 0x{rsp['status']:02x}")
         step = "msg_cb_register"

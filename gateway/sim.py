@@ -49,7 +49,9 @@ SCENARIOS: dict[str, dict[str, float | int]] = {
 def load_webmap(path: str | Path | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(landmarks (35,2), waypoints (17,2)) from the text webmap."""
     p = Path(path) if path else find_webmap()
-    lines = [ln.split() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    lines = [
+        ln.split() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")
+    ]
     blocks: dict[str, np.ndarray] = {}
     i = 0
     while i < len(lines):
@@ -81,17 +83,27 @@ def scenario_config(name: str, particles: int = 100, seed: int = 0) -> FilterCon
     # Filter noise = simulated noise (discrete white noise per control step -> per-second rate).
     q_v = SIGMA_V**2 * DT_CONTROL
     q_w = (SPEED * SIGMA_G / WHEEL_BASE) ** 2 * DT_CONTROL
-    sensor = SensorNoise(sigma_range_m=float(sc["sigma_r"]), sigma_bearing_rad=float(sc["sigma_b"]),
-                         gate_nis=50.0)
+    sensor = SensorNoise(
+        sigma_range_m=float(sc["sigma_r"]), sigma_bearing_rad=float(sc["sigma_b"]), gate_nis=50.0
+    )
     return FilterConfig(
-        particles=particles, seed=seed,
+        particles=particles,
+        seed=seed,
         motion=MotionNoise(alpha_v=0.0, q_v=2 * q_v, alpha_w=0.0, q_w=2 * q_w),
-        sensor=sensor, robot_sensor=sensor,
+        sensor=sensor,
+        robot_sensor=sensor,
     )
 
 
-def simulate(name: str, robots: int | None = None, seed: int = 0, duration: float | None = None,
-             loops: int = 1, particles: int = 100, map_path: str | Path | None = None) -> SimRun:
+def simulate(
+    name: str,
+    robots: int | None = None,
+    seed: int = 0,
+    duration: float | None = None,
+    loops: int = 1,
+    particles: int = 100,
+    map_path: str | Path | None = None,
+) -> SimRun:
     """Simulate ``name``; returns events (robots 1..R, landmarks 101..), truth, config."""
     sc = SCENARIOS[name]
     n_rob = int(robots or sc["robots"])
@@ -104,8 +116,9 @@ def simulate(name: str, robots: int | None = None, seed: int = 0, duration: floa
         start = wps[w0 - 1] if w0 else np.array([0.0, 0.0])
         nxt = wps[w0]
         th = float(np.arctan2(*(nxt - start)[::-1]))
-        states.append({"x": np.array([start[0], start[1], th]), "g": 0.0, "wp": w0,
-                       "laps": 0, "done": False})
+        states.append(
+            {"x": np.array([start[0], start[1], th]), "g": 0.0, "wp": w0, "laps": 0, "done": False}
+        )
     t = 0.0
     evs: list[Event] = []
     truth: dict[int, list[list[float]]] = {k + 1: [] for k in range(n_rob)}
@@ -161,14 +174,17 @@ def simulate(name: str, robots: int | None = None, seed: int = 0, duration: floa
                     evs.append(Event(t, 1, k + 1, obs=tuple(obs[c : c + 11])))
     evs.sort(key=lambda e: (e.t, e.kind, e.robot))
     return SimRun(
-        evs, {k: np.array(v) for k, v in truth.items()}, initial,
+        evs,
+        {k: np.array(v) for k, v in truth.items()},
+        initial,
         {LANDMARK_SUBJECT_BASE + j + 1: lm for j, lm in enumerate(lms)},
         scenario_config(name, particles, seed),
     )
 
 
-def _observe(x: np.ndarray, target: np.ndarray, sr: float, sb: float,
-             rng: np.random.Generator) -> tuple[float, float] | None:
+def _observe(
+    x: np.ndarray, target: np.ndarray, sr: float, sb: float, rng: np.random.Generator
+) -> tuple[float, float] | None:
     dx, dy = target[0] - x[0], target[1] - x[1]
     r = float(np.hypot(dx, dy))
     if r > MAX_RANGE:

@@ -14,8 +14,9 @@ def write_tum(path: Path, track: Track) -> None:
     with path.open("w") as f:
         for t, m in zip(track.t, track.mean, strict=True):
             yaw = float(m[2])
-            f.write(f"{t:.6f} {m[0]:.6f} {m[1]:.6f} 0 0 0 {np.sin(yaw / 2):.9f} "
-                    f"{np.cos(yaw / 2):.9f}\n")
+            f.write(
+                f"{t:.6f} {m[0]:.6f} {m[1]:.6f} 0 0 0 {np.sin(yaw / 2):.9f} {np.cos(yaw / 2):.9f}\n"
+            )
 
 
 def read_tum(path: Path) -> np.ndarray:

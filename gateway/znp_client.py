@@ -114,8 +114,9 @@ class ZnpClient(asyncio.Protocol):
         self.counters.by_command[name] = self.counters.by_command.get(name, 0) + 1
         if dec.error:
             self.counters.undecodable += 1
-            log.warning("frame_undecodable", command=name, reason=dec.error,
-                        payload=frame.payload.hex())
+            log.warning(
+                "frame_undecodable", command=name, reason=dec.error, payload=frame.payload.hex()
+            )
         for w in self._waiters:
             if not w.future.done() and w.match(frame, dec):
                 w.future.set_result((frame, dec))
@@ -139,15 +140,19 @@ class ZnpClient(asyncio.Protocol):
             raise ConnectionError("serial port is not open")
         self.transport.write(data)  # type: ignore[attr-defined]
 
-    def expect(self, name: str, match: Callable[[dict[str, Any]], bool] | None = None,
-               ) -> _Waiter:
+    def expect(
+        self,
+        name: str,
+        match: Callable[[dict[str, Any]], bool] | None = None,
+    ) -> _Waiter:
         """Register a waiter for an AREQ ``name`` (before writing what triggers it)."""
         c = command(name)
         fut: asyncio.Future[tuple[Frame, Decoded]] = asyncio.get_running_loop().create_future()
 
         def m(f: Frame, d: Decoded) -> bool:
             return (f.cmd0, f.cmd1) == (c.cmd0, c.cmd_id) and (
-                match is None or (d.fields is not None and match(d.fields)))
+                match is None or (d.fields is not None and match(d.fields))
+            )
 
         w = _Waiter(m, fut, name)
         self._waiters.append(w)
@@ -163,21 +168,22 @@ class ZnpClient(asyncio.Protocol):
             raise ZnpTimeout(f"no {waiter.what} within {timeout:g} s") from None
         return dec.fields or {}
 
-    async def request(self, name: str, timeout: float = SREQ_TIMEOUT_S, **fields: Any
-                      ) -> dict[str, Any]:
+    async def request(
+        self, name: str, timeout: float = SREQ_TIMEOUT_S, **fields: Any
+    ) -> dict[str, Any]:
         """Send SREQ ``name`` and return its SRSP fields; RPC error -> ZnpRpcError."""
         c = command(name)
         if c.type != CommandType.SREQ:
             raise ValueError(f"{name} is not an SREQ; use send()")
         async with self._sreq_lock:
-            fut: asyncio.Future[tuple[Frame, Decoded]] = (
-                asyncio.get_running_loop().create_future())
+            fut: asyncio.Future[tuple[Frame, Decoded]] = asyncio.get_running_loop().create_future()
 
             def m(f: Frame, d: Decoded) -> bool:
                 if (f.cmd0, f.cmd1) == (c.srsp_cmd0, c.cmd_id):
                     return True
                 return (f.cmd0, f.cmd1) == (RPC_ERROR.cmd0, RPC_ERROR.cmd_id) and bool(
-                    d.fields and (d.fields["req_cmd0"], d.fields["req_cmd1"]) == (c.cmd0, c.cmd_id))
+                    d.fields and (d.fields["req_cmd0"], d.fields["req_cmd1"]) == (c.cmd0, c.cmd_id)
+                )
 
             w = _Waiter(m, fut, f"SRSP to {name}")
             self._waiters.append(w)

@@ -66,29 +66,60 @@ class AtDef:
     doc: str = ""
 
 
-COMMANDS: dict[str, AtDef] = {d.name: d for d in (
-    AtDef("RESET", (), "soft reset; OK, then +BOOT"),
-    AtDef("VER", (), "query: +VER=<firmware>,<spec>"),
-    AtDef("NETINFO", (), "query: +NETINFO=<role>,<channel>,<panid>,<short>"),
-    AtDef("PJOIN", (("seconds", _dec8, DEC),), "permit joining for N s (0 closes)"),
-    AtDef("SEND", (("dst_addr", _hex16, HEX16), ("endpoint", _dec8, DEC),
-                   ("cluster_id", _hex16, HEX16), ("data", _hexbytes, HEXB)),
-          "unicast; OK when queued, then +SENT"),
-)}
-EVENTS: dict[str, AtDef] = {d.name: d for d in (
-    AtDef("RX", (("src_addr", _hex16, HEX16), ("endpoint", _dec8, DEC),
-                 ("cluster_id", _hex16, HEX16), ("link_quality", _dec8, DEC),
-                 ("data", _hexbytes, HEXB)), "received data"),
-    AtDef("JOIN", (("nwk_addr", _hex16, HEX16), ("ieee_addr", _ieee, IEEE)), "device joined"),
-    AtDef("LEAVE", (("nwk_addr", _hex16, HEX16), ("ieee_addr", _ieee, IEEE)), "device left"),
-    AtDef("SENT", (("trans_id", _dec8, DEC), ("status", _dec8, DEC)), "send confirmation"),
-    AtDef("BOOT", (("firmware", _text, TXT),), "module (re)started"),
-)}
-VALUES: dict[str, AtDef] = {d.name: d for d in (
-    AtDef("VER", (("firmware", _text, TXT), ("spec", _dec8, DEC))),
-    AtDef("NETINFO", (("role", _text, TXT), ("channel", _dec8, DEC), ("pan_id", _hex16, HEX16),
-                      ("short_addr", _hex16, HEX16))),
-)}
+COMMANDS: dict[str, AtDef] = {
+    d.name: d
+    for d in (
+        AtDef("RESET", (), "soft reset; OK, then +BOOT"),
+        AtDef("VER", (), "query: +VER=<firmware>,<spec>"),
+        AtDef("NETINFO", (), "query: +NETINFO=<role>,<channel>,<panid>,<short>"),
+        AtDef("PJOIN", (("seconds", _dec8, DEC),), "permit joining for N s (0 closes)"),
+        AtDef(
+            "SEND",
+            (
+                ("dst_addr", _hex16, HEX16),
+                ("endpoint", _dec8, DEC),
+                ("cluster_id", _hex16, HEX16),
+                ("data", _hexbytes, HEXB),
+            ),
+            "unicast; OK when queued, then +SENT",
+        ),
+    )
+}
+EVENTS: dict[str, AtDef] = {
+    d.name: d
+    for d in (
+        AtDef(
+            "RX",
+            (
+                ("src_addr", _hex16, HEX16),
+                ("endpoint", _dec8, DEC),
+                ("cluster_id", _hex16, HEX16),
+                ("link_quality", _dec8, DEC),
+                ("data", _hexbytes, HEXB),
+            ),
+            "received data",
+        ),
+        AtDef("JOIN", (("nwk_addr", _hex16, HEX16), ("ieee_addr", _ieee, IEEE)), "device joined"),
+        AtDef("LEAVE", (("nwk_addr", _hex16, HEX16), ("ieee_addr", _ieee, IEEE)), "device left"),
+        AtDef("SENT", (("trans_id", _dec8, DEC), ("status", _dec8, DEC)), "send confirmation"),
+        AtDef("BOOT", (("firmware", _text, TXT),), "module (re)started"),
+    )
+}
+VALUES: dict[str, AtDef] = {
+    d.name: d
+    for d in (
+        AtDef("VER", (("firmware", _text, TXT), ("spec", _dec8, DEC))),
+        AtDef(
+            "NETINFO",
+            (
+                ("role", _text, TXT),
+                ("channel", _dec8, DEC),
+                ("pan_id", _hex16, HEX16),
+                ("short_addr", _hex16, HEX16),
+            ),
+        ),
+    )
+}
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -191,8 +222,9 @@ class AtLineParser:
     max_line: int = MAX_LINE
     buf: bytearray = field(default_factory=bytearray)
     discarding: bool = False
-    counters: dict[str, int] = field(default_factory=lambda: {
-        "lines": 0, "overlong": 0, "noise": 0, "malformed": 0})
+    counters: dict[str, int] = field(
+        default_factory=lambda: {"lines": 0, "overlong": 0, "noise": 0, "malformed": 0}
+    )
 
     def feed(self, data: bytes) -> list[AtMessage]:
         out: list[AtMessage] = []

@@ -61,9 +61,10 @@ class Frame:
         return f"Frame({self.name}, {self.payload.hex()})"
 
     def __eq__(self, other: object) -> bool:
-        return (
-            isinstance(other, Frame)
-            and (self.cmd0, self.cmd1, self.payload) == (other.cmd0, other.cmd1, other.payload)
+        return isinstance(other, Frame) and (self.cmd0, self.cmd1, self.payload) == (
+            other.cmd0,
+            other.cmd1,
+            other.payload,
         )
 
     def __hash__(self) -> int:

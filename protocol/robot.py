@@ -223,8 +223,13 @@ def _decode(data: bytes) -> RobotMessage:
             raise _Invalid("start_yaw_mrad", f"{syaw} outside [-3142, 3142]")
         start = None if all(unknown) else (sx / 1000, sy / 1000, syaw / 1000)
         return Hello(
-            **head, fw_version=fw, max_range_m=rng / 1000, fov_rad=fov / 1000,
-            odom_rate_hz=rate, flags=flags, start_pose=start,
+            **head,
+            fw_version=fw,
+            max_range_m=rng / 1000,
+            fov_rad=fov / 1000,
+            odom_rate_hz=rate,
+            flags=flags,
+            start_pose=start,
         )
     if mtype == MsgType.ODOMETRY:
         n = _count(body, MAX_ODOM_SAMPLES, ODOM_SAMPLE.size, "samples")
@@ -255,7 +260,9 @@ def _decode(data: bytes) -> RobotMessage:
                 raise _Invalid(f"items[{i}].bearing_mrad", f"{bearing} outside [-3142, 3142]")
             items.append(
                 Observation(
-                    subject=subject, kind=SubjectKind(kind), range=rng / 1000,
+                    subject=subject,
+                    kind=SubjectKind(kind),
+                    range=rng / 1000,
                     bearing=bearing / 1000,
                 )
             )

@@ -32,6 +32,7 @@ def response(name: str, **fields: Any) -> Frame:
 
 def rpc_error(error_code: int, req_cmd0: int, req_cmd1: int) -> Frame:
     """The RPC error SRSP (60 00) for an SREQ the device could not handle."""
-    payload = encode_fields(RPC_ERROR.response, {
-        "error_code": error_code, "req_cmd0": req_cmd0, "req_cmd1": req_cmd1})
+    payload = encode_fields(
+        RPC_ERROR.response, {"error_code": error_code, "req_cmd0": req_cmd0, "req_cmd1": req_cmd1}
+    )
     return Frame(RPC_ERROR.cmd0, RPC_ERROR.cmd_id, payload)

@@ -32,7 +32,7 @@ def wait_for(cond, timeout: float = 20.0, what: str = "condition", interval: flo
             v = cond()
             if v:
                 return v
-        except Exception as exc:  # noqa: BLE001 - polling until the deadline
+        except Exception as exc:
             last_exc = exc
         time.sleep(interval)
     raise AssertionError(f"timed out waiting for {what} (last error: {last_exc})")
@@ -42,9 +42,13 @@ class Proc:
     def __init__(self, args: list[str], log: Path, env: dict[str, str] | None = None) -> None:
         self.log = log
         self.fh = log.open("w")
-        self.p = subprocess.Popen([sys.executable, "-m", "gateway", *args], stdout=self.fh,
-                                  stderr=subprocess.STDOUT, cwd=ROOT,
-                                  env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
+        self.p = subprocess.Popen(
+            [sys.executable, "-m", "gateway", *args],
+            stdout=self.fh,
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
+            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+        )
 
     def alive(self) -> bool:
         return self.p.poll() is None
@@ -91,20 +95,38 @@ class Rig:
         self.daemon: Proc | None = None
 
     def start_fake(self, *args: str) -> Proc:
-        self.fake = Proc(["fake-coordinator", "--link", str(self.tty), "--control", str(self.ctl),
-                          *args], self.tmp / "fake.log")
+        self.fake = Proc(
+            ["fake-coordinator", "--link", str(self.tty), "--control", str(self.ctl), *args],
+            self.tmp / "fake.log",
+        )
         wait_for(lambda: self.tty.exists() and self.ctl.exists(), 30, "fake coordinator")
         return self.fake
 
     def start_daemon(self, *args: str, config: Path | None = None) -> Proc:
         cfg = config or self.tmp / "zigloc.toml"
         if config is None:
-            cfg.write_text("[radio]\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\n"
-                           "probe_total_s = 5.0\n[serial]\nreconnect_max_s = 1.0\n"
-                           "[state]\nsnapshot_interval_s = 1.0\n")
-        self.daemon = Proc(["run", "--config", str(cfg), "--device", str(self.tty), "--socket",
-                            str(self.sock), "--state-dir", str(self.state), "--log-format",
-                            "json", *args], self.tmp / "daemon.log")
+            cfg.write_text(
+                "[radio]\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\n"
+                "probe_total_s = 5.0\n[serial]\nreconnect_max_s = 1.0\n"
+                "[state]\nsnapshot_interval_s = 1.0\n"
+            )
+        self.daemon = Proc(
+            [
+                "run",
+                "--config",
+                str(cfg),
+                "--device",
+                str(self.tty),
+                "--socket",
+                str(self.sock),
+                "--state-dir",
+                str(self.state),
+                "--log-format",
+                "json",
+                *args,
+            ],
+            self.tmp / "daemon.log",
+        )
         wait_for(self.sock.exists, 30, "daemon socket")
         return self.daemon
 
@@ -118,8 +140,11 @@ class Rig:
             return c.request(cls, **kw)
 
     def wait_running(self, timeout: float = 30.0) -> dict:
-        return wait_for(lambda: (s := self.request("STATUS"))["phase"] == "running" and s,
-                        timeout, "radio running")
+        return wait_for(
+            lambda: (s := self.request("STATUS"))["phase"] == "running" and s,
+            timeout,
+            "radio running",
+        )
 
     def stop(self) -> None:
         for p in (self.daemon, self.fake):

@@ -17,11 +17,25 @@ zigpy_frames = pytest.importorskip("zigpy_znp.frames")
 zigpy_uart = pytest.importorskip("zigpy_znp.uart")
 
 REQUIRED = {
-    "SYS_PING", "SYS_VERSION", "SYS_RESET_REQ", "SYS_RESET_IND", "SYS_OSAL_NV_READ",
-    "SYS_OSAL_NV_WRITE", "ZDO_STARTUP_FROM_APP", "ZDO_STATE_CHANGE_IND", "ZDO_MSG_CB_REGISTER",
-    "ZDO_END_DEVICE_ANNCE_IND", "ZDO_LEAVE_IND", "ZDO_MGMT_LQI_REQ", "ZDO_MGMT_LQI_RSP",
-    "AF_REGISTER", "AF_DATA_REQUEST", "AF_DATA_CONFIRM", "AF_INCOMING_MSG",
-    "UTIL_GET_DEVICE_INFO", "APP_CNF_BDB_START_COMMISSIONING",
+    "SYS_PING",
+    "SYS_VERSION",
+    "SYS_RESET_REQ",
+    "SYS_RESET_IND",
+    "SYS_OSAL_NV_READ",
+    "SYS_OSAL_NV_WRITE",
+    "ZDO_STARTUP_FROM_APP",
+    "ZDO_STATE_CHANGE_IND",
+    "ZDO_MSG_CB_REGISTER",
+    "ZDO_END_DEVICE_ANNCE_IND",
+    "ZDO_LEAVE_IND",
+    "ZDO_MGMT_LQI_REQ",
+    "ZDO_MGMT_LQI_RSP",
+    "AF_REGISTER",
+    "AF_DATA_REQUEST",
+    "AF_DATA_CONFIRM",
+    "AF_INCOMING_MSG",
+    "UTIL_GET_DEVICE_INFO",
+    "APP_CNF_BDB_START_COMMISSIONING",
     "APP_CNF_BDB_COMMISSIONING_NOTIFICATION",
 }
 
@@ -74,7 +88,7 @@ def _norm(v):
 def test_cross_implementation_random_instances() -> None:
     rng = random.Random(1234)
     checked = 0
-    for (cmd0, cmd1), layout, cls in _layouts_both_declare():
+    for _key, layout, cls in _layouts_both_declare():
         for _ in range(30):
             values = {name: t.example(rng) for name, t in layout.fields}
             payload = encode_fields(layout.fields, values)
@@ -112,12 +126,17 @@ def _zigpy_parse(stream: bytes) -> list[tuple[int, int, bytes]]:
     return col.frames
 
 
-frames_st = st.builds(Frame, st.sampled_from([0x21, 0x44, 0x45, 0x61, 0x64, 0x41]),
-                      st.integers(0, 255), st.binary(max_size=60))
+frames_st = st.builds(
+    Frame,
+    st.sampled_from([0x21, 0x44, 0x45, 0x61, 0x64, 0x41]),
+    st.integers(0, 255),
+    st.binary(max_size=60),
+)
 noise_st = st.one_of(
     st.binary(max_size=30),
-    st.builds(lambda f, i: f.to_bytes()[: max(1, i % len(f.to_bytes()))], frames_st,
-              st.integers(1, 100)),  # truncated copy
+    st.builds(
+        lambda f, i: f.to_bytes()[: max(1, i % len(f.to_bytes()))], frames_st, st.integers(1, 100)
+    ),  # truncated copy
     st.builds(lambda f: f.to_bytes()[:-1] + bytes([f.to_bytes()[-1] ^ 0x55]), frames_st),  # bad FCS
 )
 

@@ -19,8 +19,13 @@ MRCLAM_WORLD = ["--world", f"mrclam:{MRCLAM}", "--duration", "40", "--speed", "4
 
 
 def cli(rig: Rig, *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "gateway", *args, "--socket", str(rig.sock)],
-                          capture_output=True, text=True, cwd=ROOT, timeout=60)
+    return subprocess.run(
+        [sys.executable, "-m", "gateway", *args, "--socket", str(rig.sock)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
 
 
 def start(rig: Rig, *fake_args: str, daemon_args: tuple[str, ...] = ("--clock-scale", "4")) -> None:
@@ -30,8 +35,15 @@ def start(rig: Rig, *fake_args: str, daemon_args: tuple[str, ...] = ("--clock-sc
 
 
 def robots_online(rig: Rig, n: int) -> list[dict]:
-    return wait_for(lambda: (r := rig.request("ROBOTS")["robots"])
-                    and sum(x["state"] == "online" for x in r) >= n and r, 30, f"{n} robots")
+    return wait_for(
+        lambda: (
+            (r := rig.request("ROBOTS")["robots"])
+            and sum(x["state"] == "online" for x in r) >= n
+            and r
+        ),
+        30,
+        f"{n} robots",
+    )
 
 
 def test_startup_robots_poses_and_cli(rig: Rig) -> None:
@@ -62,8 +74,12 @@ def test_startup_robots_poses_and_cli(rig: Rig) -> None:
 
 
 def test_cli_exit_code_when_daemon_not_running(tmp_path: Path) -> None:
-    p = subprocess.run([sys.executable, "-m", "gateway", "status", "--socket",
-                        str(tmp_path / "none.sock")], capture_output=True, text=True, cwd=ROOT)
+    p = subprocess.run(
+        [sys.executable, "-m", "gateway", "status", "--socket", str(tmp_path / "none.sock")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert p.returncode == 3 and "not running" in p.stderr
 
 
@@ -74,14 +90,18 @@ def test_port_unplug_and_return_keeps_state(rig: Rig) -> None:
     with rig.client() as watcher:  # a connected client survives the unplug
         watcher.send({"class": "WATCH", "events": ["link"]})
         assert control(rig.ctl, "unplug 1.5")["ok"]
-        wait_for(lambda: rig.request("STATUS")["counters"]["link"]["port_lost"] >= 1, 20,
-                 "port loss noticed")
+        wait_for(
+            lambda: rig.request("STATUS")["counters"]["link"]["port_lost"] >= 1,
+            20,
+            "port loss noticed",
+        )
         st = rig.wait_running(30)
         assert st["counters"]["link"]["port_opens"] >= 2
         seen = []
         t_end = time.monotonic() + 10
-        while time.monotonic() < t_end and not any(o.get("class") == "DEVICE" and o["activated"]
-                                                   for o in seen):
+        while time.monotonic() < t_end and not any(
+            o.get("class") == "DEVICE" and o["activated"] for o in seen
+        ):
             seen.append(watcher.read())
         assert any(o.get("class") == "DEVICE" and not o["activated"] for o in seen)
         assert any(o.get("class") == "DEVICE" and o["activated"] for o in seen)
@@ -132,8 +152,9 @@ def test_frozen_radio_recovers(rig: Rig) -> None:
     start(rig)
     robots_online(rig, 5)
     assert control(rig.ctl, "freeze 3")["ok"]
-    wait_for(lambda: rig.request("STATUS")["counters"]["link"]["pings_failed"] >= 1, 20,
-             "ping failure")
+    wait_for(
+        lambda: rig.request("STATUS")["counters"]["link"]["pings_failed"] >= 1, 20, "ping failure"
+    )
     st = rig.wait_running(30)
     assert st["counters"]["link"]["recoveries"] + st["counters"]["link"]["pings_failed"] >= 1
     robots_online(rig, 5)
@@ -150,8 +171,13 @@ def test_malformed_requests_get_errors_and_connection_survives(rig: Rig) -> None
     start(rig)
     with rig.client() as c:
         assert c.version["class"] == "VERSION" and c.version["proto_major"] == 1
-        for bad in ('{"class": "STATUS"', "nonsense", '{"no": "class"}', "[1,2]",
-                    '{"class":"WATCH","rate":-1}'):
+        for bad in (
+            '{"class": "STATUS"',
+            "nonsense",
+            '{"no": "class"}',
+            "[1,2]",
+            '{"class":"WATCH","rate":-1}',
+        ):
             c.send(bad)
             reply = c.read()
             assert reply["class"] == "ERROR", bad
@@ -192,30 +218,46 @@ def test_slow_client_is_disconnected_others_unaffected(rig: Rig) -> None:
         t = time.monotonic()
         assert rig.request("STATUS")["class"] == "STATUS"
         assert time.monotonic() - t < 2.0
-    wait_for(lambda: rig.request("STATUS")["counters"]["server"]["stalled"] >= 1, 30,
-             "stalled client dropped")
+    wait_for(
+        lambda: rig.request("STATUS")["counters"]["server"]["stalled"] >= 1,
+        30,
+        "stalled client dropped",
+    )
     assert time.monotonic() - t0 < 30
     slow.close()
 
 
 def test_bad_config_file_names_the_key(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
-    bad.write_text("[serial]\nbaudrate = \"fast\"\n[radio]\nnope = 1\n")
-    p = subprocess.run([sys.executable, "-m", "gateway", "run", "--config", str(bad)],
-                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    bad.write_text('[serial]\nbaudrate = "fast"\n[radio]\nnope = 1\n')
+    p = subprocess.run(
+        [sys.executable, "-m", "gateway", "run", "--config", str(bad)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
     assert p.returncode == 2
     assert "serial.baudrate" in p.stderr and "radio.nope" in p.stderr
     broken = tmp_path / "broken.toml"
     broken.write_text("[serial\n")
-    p = subprocess.run([sys.executable, "-m", "gateway", "run", "--config", str(broken)],
-                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    p = subprocess.run(
+        [sys.executable, "-m", "gateway", "run", "--config", str(broken)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
     assert p.returncode == 2 and "not valid TOML" in p.stderr
 
 
 def test_missing_device_keeps_daemon_serving(rig: Rig) -> None:
     rig.start_daemon()  # no fake coordinator: the port does not exist
-    st = wait_for(lambda: (s := rig.request("STATUS"))["counters"]["link"]["port_open_failures"]
-                  >= 2 and s, 20, "retries")
+    st = wait_for(
+        lambda: (s := rig.request("STATUS"))["counters"]["link"]["port_open_failures"] >= 2 and s,
+        20,
+        "retries",
+    )
     assert st["phase"] == "disconnected" and "retrying" in st["status"]
     # The coordinator appears later: the daemon picks it up.
     rig.start_fake(*MRCLAM_WORLD)

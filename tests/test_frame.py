@@ -13,36 +13,100 @@ from tests.conftest import h
 VECTORS = {
     "FE 00 21 01 20": ("SYS_PING", False, {}),
     "FE 02 61 01 11 00 73": ("SYS_PING", True, {"capabilities": 0x0011}),
-    "FE 05 61 02 02 00 02 06 03 63": ("SYS_VERSION", True, {
-        "transport_rev": 2, "product_id": 0, "major_rel": 2, "minor_rel": 6, "maint_rel": 3}),
+    "FE 05 61 02 02 00 02 06 03 63": (
+        "SYS_VERSION",
+        True,
+        {"transport_rev": 2, "product_id": 0, "major_rel": 2, "minor_rel": 6, "maint_rel": 3},
+    ),
     "FE 01 41 00 01 41": ("SYS_RESET_REQ", False, {"type": 1}),
-    "FE 06 41 80 00 02 00 02 06 03 C2": ("SYS_RESET_IND", False, {
-        "reason": 0, "transport_rev": 2, "product_id": 0, "major_rel": 2, "minor_rel": 6,
-        "maint_rel": 3}),
+    "FE 06 41 80 00 02 00 02 06 03 C2": (
+        "SYS_RESET_IND",
+        False,
+        {
+            "reason": 0,
+            "transport_rev": 2,
+            "product_id": 0,
+            "major_rel": 2,
+            "minor_rel": 6,
+            "maint_rel": 3,
+        },
+    ),
     "FE 02 25 40 64 00 03": ("ZDO_STARTUP_FROM_APP", False, {"start_delay": 100}),
     "FE 01 65 40 00 24": ("ZDO_STARTUP_FROM_APP", True, {"state": 0}),
     "FE 01 45 C0 09 8D": ("ZDO_STATE_CHANGE_IND", False, {"state": 9}),
-    "FE 0B 24 00 01 04 01 05 00 00 00 01 00 00 00 2F": ("AF_REGISTER", False, {
-        "endpoint": 1, "profile_id": 0x0104, "device_id": 5, "device_version": 0,
-        "latency_req": 0, "input_clusters": [0], "output_clusters": []}),
-    "FE 0C 24 01 34 12 01 01 06 00 07 10 1E 02 AA BB 13": ("AF_DATA_REQUEST", False, {
-        "dst_addr": 0x1234, "dst_endpoint": 1, "src_endpoint": 1, "cluster_id": 6,
-        "trans_id": 7, "options": 0x10, "radius": 0x1E, "data": b"\xaa\xbb"}),
+    "FE 0B 24 00 01 04 01 05 00 00 00 01 00 00 00 2F": (
+        "AF_REGISTER",
+        False,
+        {
+            "endpoint": 1,
+            "profile_id": 0x0104,
+            "device_id": 5,
+            "device_version": 0,
+            "latency_req": 0,
+            "input_clusters": [0],
+            "output_clusters": [],
+        },
+    ),
+    "FE 0C 24 01 34 12 01 01 06 00 07 10 1E 02 AA BB 13": (
+        "AF_DATA_REQUEST",
+        False,
+        {
+            "dst_addr": 0x1234,
+            "dst_endpoint": 1,
+            "src_endpoint": 1,
+            "cluster_id": 6,
+            "trans_id": 7,
+            "options": 0x10,
+            "radius": 0x1E,
+            "data": b"\xaa\xbb",
+        },
+    ),
     "FE 01 64 01 00 64": ("AF_DATA_REQUEST", True, {"status": 0}),
-    "FE 03 44 80 00 01 07 C1": ("AF_DATA_CONFIRM", False, {
-        "status": 0, "endpoint": 1, "trans_id": 7}),
+    "FE 03 44 80 00 01 07 C1": (
+        "AF_DATA_CONFIRM",
+        False,
+        {"status": 0, "endpoint": 1, "trans_id": 7},
+    ),
     "FE 17 44 81 00 00 06 00 34 12 01 01 00 9C 00 EF CD AB 00 2A 03 01 02 03 34 12 1D F5": (
-        "AF_INCOMING_MSG", False, {
-            "group_id": 0, "cluster_id": 6, "src_addr": 0x1234, "src_endpoint": 1,
-            "dst_endpoint": 1, "was_broadcast": 0, "link_quality": 0x9C, "security_use": 0,
-            "timestamp": 0x00ABCDEF, "trans_seq_number": 0x2A, "data": b"\x01\x02\x03",
-            "mac_src_addr": 0x1234, "radius": 0x1D}),
-    "FE 0D 45 C1 34 12 34 12 04 03 02 01 00 4B 12 00 80 54": ("ZDO_END_DEVICE_ANNCE_IND", False, {
-        "src_addr": 0x1234, "nwk_addr": 0x1234, "ieee_addr": "00:12:4b:00:01:02:03:04",
-        "capabilities": 0x80}),
-    "FE 0D 45 C9 34 12 04 03 02 01 00 4B 12 00 00 00 00 FA": ("ZDO_LEAVE_IND", False, {
-        "src_addr": 0x1234, "ext_addr": "00:12:4b:00:01:02:03:04", "request": 0, "remove": 0,
-        "rejoin": 0}),
+        "AF_INCOMING_MSG",
+        False,
+        {
+            "group_id": 0,
+            "cluster_id": 6,
+            "src_addr": 0x1234,
+            "src_endpoint": 1,
+            "dst_endpoint": 1,
+            "was_broadcast": 0,
+            "link_quality": 0x9C,
+            "security_use": 0,
+            "timestamp": 0x00ABCDEF,
+            "trans_seq_number": 0x2A,
+            "data": b"\x01\x02\x03",
+            "mac_src_addr": 0x1234,
+            "radius": 0x1D,
+        },
+    ),
+    "FE 0D 45 C1 34 12 34 12 04 03 02 01 00 4B 12 00 80 54": (
+        "ZDO_END_DEVICE_ANNCE_IND",
+        False,
+        {
+            "src_addr": 0x1234,
+            "nwk_addr": 0x1234,
+            "ieee_addr": "00:12:4b:00:01:02:03:04",
+            "capabilities": 0x80,
+        },
+    ),
+    "FE 0D 45 C9 34 12 04 03 02 01 00 4B 12 00 00 00 00 FA": (
+        "ZDO_LEAVE_IND",
+        False,
+        {
+            "src_addr": 0x1234,
+            "ext_addr": "00:12:4b:00:01:02:03:04",
+            "request": 0,
+            "remove": 0,
+            "rejoin": 0,
+        },
+    ),
     "FE 03 25 31 00 00 00 17": ("ZDO_MGMT_LQI_REQ", False, {"dst_addr": 0, "start_index": 0}),
     "FE 00 27 00 27": ("UTIL_GET_DEVICE_INFO", False, {}),
 }
@@ -63,7 +127,11 @@ def test_vectors_decode_and_encode_byte_exact() -> None:
 
 def test_rpc_error_and_lqi_rsp() -> None:
     assert rpc_error(2, 0x21, 0x01).to_bytes() == h("FE 03 60 00 02 21 01 41")
-    raw = h("FE 1C 45 B1 00 00 00 01 00 01" + " DD" * 8 + " 04 03 02 01 00 4B 12 00 34 12 12 00 01 C8 48")
+    raw = h(
+        "FE 1C 45 B1 00 00 00 01 00 01"
+        + " DD" * 8
+        + " 04 03 02 01 00 4B 12 00 34 12 12 00 01 C8 48"
+    )
     (f,) = FrameParser().feed(raw)
     d = f.decode()
     assert d.command.full_name == "ZDO_MGMT_LQI_RSP"

@@ -21,8 +21,8 @@ from protocol.robot import (
     Hello,
     Observation,
     Observations,
-    OdomSample,
     Odometry,
+    OdomSample,
     RobotEncodeError,
     RobotMessageError,
     Status,
@@ -59,60 +59,110 @@ def test_invalid_vectors_name_the_field(vec: dict) -> None:
 
 
 def test_worst_case_sizes_as_listed_in_spec() -> None:
-    full_obs = Observations(robot_id=1, seq=0, t=0, items=[
-        Observation(subject=255, kind=1, range=65.534, bearing=-3.142)] * MAX_OBSERVATIONS)
-    full_odo = Odometry(robot_id=1, seq=0, t=0, samples=[
-        OdomSample(dt=65.535, v=-32.767, w=32.767)] * MAX_ODOM_SAMPLES)
-    hello = Hello(robot_id=1, seq=0, t=0, fw_version=1, max_range_m=1, fov_rad=1,
-                  odom_rate_hz=1, start_pose=(1.0, 2.0, 3.0))
-    status = Status(robot_id=1, seq=0, t=0, battery_mv=1, error_flags=1, odom_dropped=1,
-                    tx_retries=1)
-    sizes = {"observations": len(encode_message(full_obs)),
-             "odometry": len(encode_message(full_odo)),
-             "hello": len(encode_message(hello)), "status": len(encode_message(status))}
+    full_obs = Observations(
+        robot_id=1,
+        seq=0,
+        t=0,
+        items=[Observation(subject=255, kind=1, range=65.534, bearing=-3.142)] * MAX_OBSERVATIONS,
+    )
+    full_odo = Odometry(
+        robot_id=1,
+        seq=0,
+        t=0,
+        samples=[OdomSample(dt=65.535, v=-32.767, w=32.767)] * MAX_ODOM_SAMPLES,
+    )
+    hello = Hello(
+        robot_id=1,
+        seq=0,
+        t=0,
+        fw_version=1,
+        max_range_m=1,
+        fov_rad=1,
+        odom_rate_hz=1,
+        start_pose=(1.0, 2.0, 3.0),
+    )
+    status = Status(
+        robot_id=1, seq=0, t=0, battery_mv=1, error_flags=1, odom_dropped=1, tx_retries=1
+    )
+    sizes = {
+        "observations": len(encode_message(full_obs)),
+        "odometry": len(encode_message(full_odo)),
+        "hello": len(encode_message(hello)),
+        "status": len(encode_message(status)),
+    }
     assert sizes == {"observations": 76, "odometry": 76, "hello": 27, "status": 17}
     spec = (SPEC / "SPEC.md").read_text()
     for kind, n in sizes.items():
         assert f"| {kind} | {n} |" in spec, kind
     # The msgpack alternative for the same full observation message (ints in mm/mrad; the
     # cheapest msgpack layout) against the same budget, as SPEC.md section 4 reports.
-    packed = msgpack.packb([1, 3, 1, 0xFFFF, 0xFFFFFFFF,
-                            [[255, 1, 65534, -3142] for _ in range(MAX_OBSERVATIONS)]])
+    packed = msgpack.packb(
+        [1, 3, 1, 0xFFFF, 0xFFFFFFFF, [[255, 1, 65534, -3142] for _ in range(MAX_OBSERVATIONS)]]
+    )
     assert len(packed) > MAX_MESSAGE_BYTES
     assert f"msgpack: {len(packed)} bytes" in spec
 
 
 def test_encoder_rejects_unrepresentable_values() -> None:
-    bad = Odometry.model_construct(robot_id=1, seq=0, t=0.0, type="odometry",
-                                   samples=[OdomSample.model_construct(dt=0.0, v=float("nan"),
-                                                                       w=0.0)])
+    bad = Odometry.model_construct(
+        robot_id=1,
+        seq=0,
+        t=0.0,
+        type="odometry",
+        samples=[OdomSample.model_construct(dt=0.0, v=float("nan"), w=0.0)],
+    )
     with pytest.raises(RobotEncodeError, match="v is not finite"):
         encode_message(bad)
 
 
 finite = dict(allow_nan=False, allow_infinity=False)
-hdr = dict(robot_id=st.integers(1, 254), seq=st.integers(0, 0xFFFF),
-           t=st.integers(0, 2**32 - 1).map(lambda ms: ms / 1000))
+hdr = dict(
+    robot_id=st.integers(1, 254),
+    seq=st.integers(0, 0xFFFF),
+    t=st.integers(0, 2**32 - 1).map(lambda ms: ms / 1000),
+)
 mm = st.integers(-32767, 32767).map(lambda v: v / 1000)
-obs_st = st.builds(Observation, subject=st.integers(0, 255), kind=st.integers(0, 1),
-                   range=st.integers(0, 65534).map(lambda v: v / 1000),
-                   bearing=st.integers(-3142, 3142).map(lambda v: v / 1000))
+obs_st = st.builds(
+    Observation,
+    subject=st.integers(0, 255),
+    kind=st.integers(0, 1),
+    range=st.integers(0, 65534).map(lambda v: v / 1000),
+    bearing=st.integers(-3142, 3142).map(lambda v: v / 1000),
+)
 msg_st = st.one_of(
-    st.builds(Hello, **hdr, fw_version=st.integers(0, 0xFFFF),
-              max_range_m=st.integers(0, 65534).map(lambda v: v / 1000),
-              fov_rad=st.integers(0, 6283).map(lambda v: v / 1000),
-              odom_rate_hz=st.integers(0, 255), flags=st.integers(0, 255),
-              start_pose=st.none() | st.tuples(
-                  st.integers(-10**6, 10**6).map(lambda v: v / 1000),
-                  st.integers(-10**6, 10**6).map(lambda v: v / 1000),
-                  st.integers(-3142, 3142).map(lambda v: v / 1000))),
-    st.builds(Odometry, **hdr, samples=st.lists(st.integers(0, 65535), min_size=1,
-                                                max_size=MAX_ODOM_SAMPLES).flatmap(
-        lambda offs: st.tuples(*[st.builds(OdomSample, dt=st.just(o / 1000), v=mm, w=mm)
-                                 for o in sorted(offs)]).map(list))),
+    st.builds(
+        Hello,
+        **hdr,
+        fw_version=st.integers(0, 0xFFFF),
+        max_range_m=st.integers(0, 65534).map(lambda v: v / 1000),
+        fov_rad=st.integers(0, 6283).map(lambda v: v / 1000),
+        odom_rate_hz=st.integers(0, 255),
+        flags=st.integers(0, 255),
+        start_pose=st.none()
+        | st.tuples(
+            st.integers(-(10**6), 10**6).map(lambda v: v / 1000),
+            st.integers(-(10**6), 10**6).map(lambda v: v / 1000),
+            st.integers(-3142, 3142).map(lambda v: v / 1000),
+        ),
+    ),
+    st.builds(
+        Odometry,
+        **hdr,
+        samples=st.lists(st.integers(0, 65535), min_size=1, max_size=MAX_ODOM_SAMPLES).flatmap(
+            lambda offs: st.tuples(
+                *[st.builds(OdomSample, dt=st.just(o / 1000), v=mm, w=mm) for o in sorted(offs)]
+            ).map(list)
+        ),
+    ),
     st.builds(Observations, **hdr, items=st.lists(obs_st, min_size=1, max_size=MAX_OBSERVATIONS)),
-    st.builds(Status, **hdr, battery_mv=st.integers(0, 0xFFFF), error_flags=st.integers(0, 0xFFFF),
-              odom_dropped=st.integers(0, 0xFFFF), tx_retries=st.integers(0, 0xFFFF)),
+    st.builds(
+        Status,
+        **hdr,
+        battery_mv=st.integers(0, 0xFFFF),
+        error_flags=st.integers(0, 0xFFFF),
+        odom_dropped=st.integers(0, 0xFFFF),
+        tx_retries=st.integers(0, 0xFFFF),
+    ),
 )
 
 
@@ -135,5 +185,17 @@ def test_arbitrary_bytes_never_raise(data: bytes) -> None:
 def test_c_header_compiles(tmp_path: Path) -> None:
     src = tmp_path / "t.c"
     src.write_text('#include "zigloc_msg.h"\nint main(void) { return 0; }\n')
-    subprocess.run(["gcc", "-fsyntax-only", "-Wall", "-Wextra", "-Werror", "-std=c99",
-                    "-I", str(SPEC), str(src)], check=True)
+    subprocess.run(
+        [
+            "gcc",
+            "-fsyntax-only",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-std=c99",
+            "-I",
+            str(SPEC),
+            str(src),
+        ],
+        check=True,
+    )

@@ -16,26 +16,51 @@ conf = pytest.importorskip("zigpy_znp.config")
 
 
 async def _session(path: str) -> dict:
-    config = conf.CONFIG_SCHEMA({conf.CONF_DEVICE: {conf.CONF_DEVICE_PATH: path,
-                                                    "baudrate": 115200, "flow_control": None}})
+    config = conf.CONFIG_SCHEMA(
+        {conf.CONF_DEVICE: {conf.CONF_DEVICE_PATH: path, "baudrate": 115200, "flow_control": None}}
+    )
     znp = zigpy_znp_api.ZNP(config)
     await asyncio.wait_for(znp.connect(), 20)
     try:
         ping = await znp.request(c.SYS.Ping.Req())
         version = await znp.request(c.SYS.Version.Req())
         nv = await znp.request(c.SYS.OSALNVRead.Req(Id=0x008F, Offset=0))
-        w = await znp.request(c.SYS.OSALNVWrite.Req(Id=0x008F, Offset=0,
-                                                    Value=zt.ShortBytes(b"\x01")))
+        w = await znp.request(
+            c.SYS.OSALNVWrite.Req(Id=0x008F, Offset=0, Value=zt.ShortBytes(b"\x01"))
+        )
         nv2 = await znp.request(c.SYS.OSALNVRead.Req(Id=0x008F, Offset=0))
-        reg = await znp.request(c.AF.Register.Req(
-            Endpoint=0x0A, ProfileId=0xC25D, DeviceId=1, DeviceVersion=1,
-            LatencyReq=c.af.LatencyReq.NoLatencyReqs, InputClusters=[0xFC10],
-            OutputClusters=[0xFC10]))
-        dup = await znp.request(c.AF.Register.Req(
-            Endpoint=0x0A, ProfileId=0xC25D, DeviceId=1, DeviceVersion=1,
-            LatencyReq=c.af.LatencyReq.NoLatencyReqs, InputClusters=[], OutputClusters=[]))
-        return {"ping": ping, "version": version, "nv": nv, "write": w, "nv2": nv2, "reg": reg,
-                "dup": dup, "zstack": znp.version}
+        reg = await znp.request(
+            c.AF.Register.Req(
+                Endpoint=0x0A,
+                ProfileId=0xC25D,
+                DeviceId=1,
+                DeviceVersion=1,
+                LatencyReq=c.af.LatencyReq.NoLatencyReqs,
+                InputClusters=[0xFC10],
+                OutputClusters=[0xFC10],
+            )
+        )
+        dup = await znp.request(
+            c.AF.Register.Req(
+                Endpoint=0x0A,
+                ProfileId=0xC25D,
+                DeviceId=1,
+                DeviceVersion=1,
+                LatencyReq=c.af.LatencyReq.NoLatencyReqs,
+                InputClusters=[],
+                OutputClusters=[],
+            )
+        )
+        return {
+            "ping": ping,
+            "version": version,
+            "nv": nv,
+            "write": w,
+            "nv2": nv2,
+            "reg": reg,
+            "dup": dup,
+            "zstack": znp.version,
+        }
     finally:
         znp.close()
 

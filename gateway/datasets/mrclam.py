@@ -48,8 +48,9 @@ def _load(path: Path) -> np.ndarray:
     return np.atleast_2d(np.loadtxt(path, comments="#"))
 
 
-def load(directory: str | Path, robots: list[int] | None = None, duration: float | None = None
-         ) -> MrclamData:
+def load(
+    directory: str | Path, robots: list[int] | None = None, duration: float | None = None
+) -> MrclamData:
     d = Path(directory)
     if not (d / "Barcodes.dat").exists():
         raise FileNotFoundError(f"{d} has no Barcodes.dat: not an MRCLAM data set directory")

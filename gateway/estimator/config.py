@@ -18,7 +18,9 @@ class MotionNoise(BaseModel):
     q_v: float = Field(0.0004, ge=0, description="distance variance floor, m^2/s")
     alpha_w: float = Field(0.05, ge=0, description="heading variance per (rad/s)^2 per s")
     q_w: float = Field(0.0025, ge=0, description="heading variance floor, rad^2/s")
-    q_xy: float = Field(0.0, ge=0, description="additive position diffusion, m^2/s (eq. 7 w_x, w_y)")
+    q_xy: float = Field(
+        0.0, ge=0, description="additive position diffusion, m^2/s (eq. 7 w_x, w_y)"
+    )
     command_delay_s: float = Field(0.0, ge=0, le=2, description="odometry command lead, s")
 
 
@@ -78,8 +80,11 @@ def mrclam_config(**overrides: object) -> FilterConfig:
     base = FilterConfig(
         motion=MotionNoise(alpha_v=0.1, q_v=0.0001, alpha_w=0.05, q_w=0.004, q_xy=0.0001),
         sensor=SensorNoise(
-            sigma_range_m=0.04, sigma_range_per_m=0.045, sigma_bearing_rad=0.025,
-            range_bias_m=-0.03, gate_nis=30.0,
+            sigma_range_m=0.04,
+            sigma_range_per_m=0.045,
+            sigma_bearing_rad=0.025,
+            range_bias_m=-0.03,
+            gate_nis=30.0,
         ),
         robot_sensor=SensorNoise(sigma_range_m=0.11, sigma_bearing_rad=0.025, gate_nis=30.0),
     )

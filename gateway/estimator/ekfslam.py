@@ -76,8 +76,12 @@ class EkfSlamBackend(Backend):
         self._flush(rid)
         i = self.robot_index[rid]
         return RobotEstimate(
-            rid, self.t[rid], self.x[i : i + 3].copy(), self.P[i : i + 3, i : i + 3].copy(),
-            1.0, self.updates[rid],
+            rid,
+            self.t[rid],
+            self.x[i : i + 3].copy(),
+            self.P[i : i + 3, i : i + 3].copy(),
+            1.0,
+            self.updates[rid],
         )
 
     def landmarks(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:

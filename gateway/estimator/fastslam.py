@@ -219,12 +219,19 @@ class ParticleBackend(Backend):
         mu = np.concatenate(parts_mu, axis=1)
         P = np.concatenate(parts_P, axis=1)
         return Targets(
-            mu, P[..., 0, 0], P[..., 0, 1], P[..., 1, 1],
-            np.concatenate(zs), np.concatenate(r11s), np.concatenate(r22s),
+            mu,
+            P[..., 0, 0],
+            P[..., 0, 1],
+            P[..., 1, 1],
+            np.concatenate(zs),
+            np.concatenate(r11s),
+            np.concatenate(r22s),
             self.config.sensor.gate_nis,
         )
 
-    def _sample_pose(self, ps: RobotParticles, tg: Targets | None, stats: UpdateStats) -> np.ndarray:
+    def _sample_pose(
+        self, ps: RobotParticles, tg: Targets | None, stats: UpdateStats
+    ) -> np.ndarray:
         """Draw each particle's pose at the observation time and update its log-weight."""
         sigma = ps.sigma + SIGMA_FLOOR
         L = np.linalg.cholesky(sigma)
@@ -249,9 +256,7 @@ class ParticleBackend(Backend):
             lin = ps.xbar.copy()
         else:
             vmax = pso.v_max_sigma * np.sqrt(np.diagonal(sigma, axis1=1, axis2=2))
-            res = run_swarm(
-                prior_draw, lambda x: loglik(x, tg) + log_prior(x), vmax, pso, self.rng
-            )
+            res = run_swarm(prior_draw, lambda x: loglik(x, tg) + log_prior(x), vmax, pso, self.rng)
             self.last_swarm_history = res.history
             stats.pso_iterations = res.iterations
             stats.pso_moved_m = float(np.mean(np.hypot(*(res.pbest - prior_draw)[:, :2].T)))
@@ -291,7 +296,7 @@ class ParticleBackend(Backend):
         z, r11, r22 = obs_arrays(seen, self.config.sensor)
         tg = Targets(mu, P[..., 0, 0], P[..., 0, 1], P[..., 1, 1], z, r11, r22, 1e9)
         inn = innovate(x, tg)
-        H = np.empty(mu.shape[:2] + (2, 2))
+        H = np.empty((*mu.shape[:2], 2, 2))
         H[..., 0, 0] = inn.dx / inn.r
         H[..., 0, 1] = inn.dy / inn.r
         H[..., 1, 0] = -inn.dy / inn.q

@@ -83,14 +83,14 @@ def pose_information(inn: Innovation) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Newton terms w.r.t. the pose: ``(sum H^T S^-1 H (N,3,3), sum H^T S^-1 nu (N,3))``."""
     r, q, dx, dy = inn.r, inn.q, inn.dx, inn.dy
     # Pose Jacobian rows: range [-dx/r, -dy/r, 0], bearing [dy/q, -dx/q, -1].
-    H = np.empty(r.shape + (2, 3))
+    H = np.empty((*r.shape, 2, 3))
     H[..., 0, 0] = -dx / r
     H[..., 0, 1] = -dy / r
     H[..., 0, 2] = 0.0
     H[..., 1, 0] = dy / q
     H[..., 1, 1] = -dx / q
     H[..., 1, 2] = -1.0
-    Si = np.empty(r.shape + (2, 2))
+    Si = np.empty((*r.shape, 2, 2))
     Si[..., 0, 0] = inn.si11
     Si[..., 0, 1] = Si[..., 1, 0] = inn.si12
     Si[..., 1, 1] = inn.si22

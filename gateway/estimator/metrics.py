@@ -54,8 +54,9 @@ def track_metrics(track: Track, truth: np.ndarray) -> dict[str, float]:
     }
 
 
-def landmark_rmse(estimates: dict[int, tuple[np.ndarray, np.ndarray]],
-                  truth: dict[int, np.ndarray]) -> tuple[float, int]:
+def landmark_rmse(
+    estimates: dict[int, tuple[np.ndarray, np.ndarray]], truth: dict[int, np.ndarray]
+) -> tuple[float, int]:
     """RMSE (m) over landmarks both estimated and known, and how many were estimated."""
     common = [k for k in estimates if k in truth]
     if not common:

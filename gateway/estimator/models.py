@@ -73,7 +73,7 @@ def predict_obs(pose: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, ...]:
     """Predicted range/bearing of targets (..., 2) from poses (..., 3), with Jacobians.
 
     Returns ``(r, b, dx, dy, q)``; the Jacobian w.r.t. the target is
-    ``[[dx/r, dy/r], [-dy/q, dx/q]]`` and w.r.t. the pose ``[[-dx/r, -dy/r, 0], [dy/q, -dx/q, -1]]``.
+    ``[[dx/r, dy/r], [-dy/q, dx/q]]``; w.r.t. the pose ``[[-dx/r, -dy/r, 0], [dy/q, -dx/q, -1]]``.
     """
     dx = target[..., 0] - pose[..., 0]
     dy = target[..., 1] - pose[..., 1]

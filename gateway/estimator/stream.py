@@ -29,11 +29,13 @@ DUPLICATE_MEMORY = 4096  # recent event keys remembered for duplicate detection
 
 def make_backend(name: str, config: FilterConfig) -> Backend:
     if name == "pso-fastslam":
-        return ParticleBackend(config.model_copy(update={"pso": config.pso.model_copy(
-            update={"enabled": True})}))
+        return ParticleBackend(
+            config.model_copy(update={"pso": config.pso.model_copy(update={"enabled": True})})
+        )
     if name == "fastslam":
-        return ParticleBackend(config.model_copy(update={"pso": config.pso.model_copy(
-            update={"enabled": False})}))
+        return ParticleBackend(
+            config.model_copy(update={"pso": config.pso.model_copy(update={"enabled": False})})
+        )
     if name == "ekf-slam":
         return EkfSlamBackend(config)
     if name == "dead-reckoning":
@@ -100,7 +102,9 @@ class StreamingEstimator:
         """Command (v m/s, w rad/s) holding from ``t`` (gateway s) until the next one."""
         if not all(math.isfinite(x) for x in (t, v, w)):
             self.counters.invalid += 1
-            raise EstimatorError(f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})")
+            raise EstimatorError(
+                f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})"
+            )
         self._push(t + self.config.motion.command_delay_s, 0, "odometry", robot, (v, w))
 
     def observe(self, robot: int, t: float, observations: Iterable[Obs]) -> None:
@@ -174,7 +178,9 @@ class StreamingEstimator:
     def estimate(self, robot: int | None = None) -> dict[int, RobotEstimate]:
         """Current estimate per robot (at each robot's latest released time)."""
         ids = [robot] if robot is not None else sorted(self.clocks)
-        return {r: self.backend.robot_estimate(r, self.clocks[r].t) for r in ids if r in self.clocks}
+        return {
+            r: self.backend.robot_estimate(r, self.clocks[r].t) for r in ids if r in self.clocks
+        }
 
     def landmarks(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         return self.backend.landmarks()

@@ -3,8 +3,8 @@
 The world clock starts when the host registers zigloc's endpoint (AF_REGISTER), so a replay
 loses nothing to start-up; after that packets go out at ``t / speed``. Link impairments (loss,
 duplication, reordering, latency) and faults (garbage, bad FCS, truncated frames, coordinator
-reset, unplug, freeze, BUFFER_FULL, MAC failures) are applied on a schedule (``--fault T:KIND[:ARG]``)
-or on command over the control socket (``--control PATH``: one command a line, e.g. ``reset``,
+reset, unplug, freeze, BUFFER_FULL, MAC failures) are applied on a schedule
+(``--fault T:KIND[:ARG]``) or on command over the control socket (``--control PATH``: one command a line, e.g. ``reset``,
 ``unplug 2``, ``truth``, ``stats``; answers are one JSON line).
 """
 
@@ -31,8 +31,16 @@ from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_ENDPOINT
 log = structlog.get_logger("zigloc.fake")
 
 RADIO_TICKS_PER_S = 3125  # AF TimeStamp: 320 us per tick
-FAULT_KINDS = ("garbage", "bad-fcs", "truncated", "reset", "unplug", "freeze", "buffer-full",
-               "mac-failure")
+FAULT_KINDS = (
+    "garbage",
+    "bad-fcs",
+    "truncated",
+    "reset",
+    "unplug",
+    "freeze",
+    "buffer-full",
+    "mac-failure",
+)
 
 
 @dataclass
@@ -175,10 +183,19 @@ class TcpPort:
 
 
 class FakeCoordinator:
-    def __init__(self, world: World, speed: float = 1.0, bootloader: bool = False,
-                 product: int = 0, impairments: Impairments | None = None,
-                 faults: list[Fault] | None = None, seed: int = 0, link: str | None = None,
-                 tcp: tuple[str, int] | None = None, loop_world: bool = False) -> None:
+    def __init__(
+        self,
+        world: World,
+        speed: float = 1.0,
+        bootloader: bool = False,
+        product: int = 0,
+        impairments: Impairments | None = None,
+        faults: list[Fault] | None = None,
+        seed: int = 0,
+        link: str | None = None,
+        tcp: tuple[str, int] | None = None,
+        loop_world: bool = False,
+    ) -> None:
         self.world = world
         self.speed = speed
         self.bootloader = bootloader
@@ -193,10 +210,23 @@ class FakeCoordinator:
         self.loop_world = loop_world
         self.world_t0: float | None = None  # loop time of world time ``epoch``
         self.announced: set[int] = set()
-        self.stats: dict[str, int] = {k: 0 for k in (
-            "packets", "sent", "lost_injected", "duplicated", "reordered", "dropped_radio",
-            "garbage_bytes", "bad_fcs_frames", "truncated_frames", "resets", "unplugs",
-            "freezes")}
+        self.stats: dict[str, int] = {
+            k: 0
+            for k in (
+                "packets",
+                "sent",
+                "lost_injected",
+                "duplicated",
+                "reordered",
+                "dropped_radio",
+                "garbage_bytes",
+                "bad_fcs_frames",
+                "truncated_frames",
+                "resets",
+                "unplugs",
+                "freezes",
+            )
+        }
         self.ready = asyncio.Event()
         self._held: list[bytes] = []
         self._stop = asyncio.Event()
@@ -252,8 +282,15 @@ class FakeCoordinator:
                 self.port.write(ann)
                 self.announced.add(robot)
         ticks = int(t * RADIO_TICKS_PER_S)
-        frame = self.radio.incoming(nwk, self.world.lqi(robot, t, self.np_rng), payload, ticks,
-                                    self.stats["packets"], ZIGLOC_ENDPOINT, ZIGLOC_CLUSTER_ID)
+        frame = self.radio.incoming(
+            nwk,
+            self.world.lqi(robot, t, self.np_rng),
+            payload,
+            ticks,
+            self.stats["packets"],
+            ZIGLOC_ENDPOINT,
+            ZIGLOC_CLUSTER_ID,
+        )
         if frame is None or not self.port_open:
             self.stats["dropped_radio"] += 1
             return
@@ -334,8 +371,9 @@ class FakeCoordinator:
             await self.inject(f)
 
     # --- control socket ------------------------------------------------------------------
-    async def _control_client(self, reader: asyncio.StreamReader,
-                              writer: asyncio.StreamWriter) -> None:
+    async def _control_client(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
         try:
             while line := await reader.readline():
                 cmd = line.decode(errors="replace").strip()
@@ -353,11 +391,20 @@ class FakeCoordinator:
             t = self.world_time()
             if t is None:
                 return {"ok": True, "t": None, "robots": {}}
-            return {"ok": True, "t": t - self.world.epoch, "robots": {
-                str(r): [float(v) for v in self.world.pose(r, t)] for r in self.world.robots}}
+            return {
+                "ok": True,
+                "t": t - self.world.epoch,
+                "robots": {
+                    str(r): [float(v) for v in self.world.pose(r, t)] for r in self.world.robots
+                },
+            }
         if cmd == "stats":
-            return {"ok": True, **self.stats, "radio": self.radio.counters,
-                    "finished": self.finished.is_set()}
+            return {
+                "ok": True,
+                **self.stats,
+                "radio": self.radio.counters,
+                "finished": self.finished.is_set(),
+            }
         if cmd == "path":
             return {"ok": True, "path": self.port.path}
         return await self.inject(Fault.parse(cmd, timed=False))
@@ -373,13 +420,20 @@ class FakeCoordinator:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(control)
             servers.append(await asyncio.start_unix_server(self._control_client, control))
-        log.info("fake_coordinator_ready", path=path, world=self.world.name,
-                 robots=self.world.robots, bootloader=self.bootloader)
+        log.info(
+            "fake_coordinator_ready",
+            path=path,
+            world=self.world.name,
+            robots=self.world.robots,
+            bootloader=self.bootloader,
+        )
         if on_ready:
             on_ready(path)
         self.ready.set()
-        tasks = [asyncio.create_task(self._world_loop()),
-                 asyncio.create_task(self._fault_schedule())]
+        tasks = [
+            asyncio.create_task(self._world_loop()),
+            asyncio.create_task(self._fault_schedule()),
+        ]
         try:
             await self._stop.wait()
         finally:

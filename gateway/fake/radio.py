@@ -115,8 +115,15 @@ class FakeRadio:
         t, p, ma, mi, mt = self.version
         self.state = 0
         self.endpoints.clear()
-        return request("SYS_RESET_IND", reason=reason, transport_rev=t, product_id=p,
-                       major_rel=ma, minor_rel=mi, maint_rel=mt).to_bytes()
+        return request(
+            "SYS_RESET_IND",
+            reason=reason,
+            transport_rev=t,
+            product_id=p,
+            major_rel=ma,
+            minor_rel=mi,
+            maint_rel=mt,
+        ).to_bytes()
 
     def reset(self, reason: int = 1) -> Out:
         """A coordinator reset (watchdog, brown-out, or the host's SYS_RESET_REQ)."""
@@ -129,9 +136,19 @@ class FakeRadio:
 
     def _on_sys_version(self, f: dict[str, Any]) -> Out:
         t, _, ma, mi, mt = self.version
-        return [self._srsp("SYS_VERSION", transport_rev=t, product_id=self.product,
-                           major_rel=ma, minor_rel=mi, maint_rel=mt, code_revision=20190608,
-                           bootloader_build_type=0, bootloader_revision=0xFFFFFFFF)]
+        return [
+            self._srsp(
+                "SYS_VERSION",
+                transport_rev=t,
+                product_id=self.product,
+                major_rel=ma,
+                minor_rel=mi,
+                maint_rel=mt,
+                code_revision=20190608,
+                bootloader_build_type=0,
+                bootloader_revision=0xFFFFFFFF,
+            )
+        ]
 
     def _on_sys_reset_req(self, f: dict[str, Any]) -> Out:
         return self.reset(reason=2 if f["type"] == 0 else 1)
@@ -140,14 +157,14 @@ class FakeRadio:
         v = self.nv.get(f["id"])
         if v is None:
             return [self._srsp("SYS_OSAL_NV_READ", status=0x0A, value=b"")]
-        return [self._srsp("SYS_OSAL_NV_READ", status=0, value=v[f["offset"]:])]
+        return [self._srsp("SYS_OSAL_NV_READ", status=0, value=v[f["offset"] :])]
 
     def _on_sys_osal_nv_write(self, f: dict[str, Any]) -> Out:
         old = bytearray(self.nv.get(f["id"], b""))
         end = f["offset"] + len(f["value"])
         if len(old) < end:
             old.extend(b"\x00" * (end - len(old)))
-        old[f["offset"]:end] = f["value"]
+        old[f["offset"] : end] = f["value"]
         self.nv[f["id"]] = bytes(old)
         return [self._srsp("SYS_OSAL_NV_WRITE", status=0)]
 
@@ -169,8 +186,13 @@ class FakeRadio:
         return [
             self._srsp("APP_CNF_BDB_START_COMMISSIONING", status=0),
             self._areq(STATE_DELAYS_S[0], "ZDO_STATE_CHANGE_IND", state=9),
-            self._areq(STATE_DELAYS_S[1], "APP_CNF_BDB_COMMISSIONING_NOTIFICATION",
-                       status=0, mode=f["mode"], remaining_modes=0),
+            self._areq(
+                STATE_DELAYS_S[1],
+                "APP_CNF_BDB_COMMISSIONING_NOTIFICATION",
+                status=0,
+                mode=f["mode"],
+                remaining_modes=0,
+            ),
         ]
 
     def _on_af_register(self, f: dict[str, Any]) -> Out:
@@ -189,16 +211,30 @@ class FakeRadio:
             status = 0xE9
         return [
             self._srsp("AF_DATA_REQUEST", status=0),
-            self._areq(CONFIRM_DELAY_S, "AF_DATA_CONFIRM", status=status,
-                       endpoint=f["src_endpoint"], trans_id=f["trans_id"]),
+            self._areq(
+                CONFIRM_DELAY_S,
+                "AF_DATA_CONFIRM",
+                status=status,
+                endpoint=f["src_endpoint"],
+                trans_id=f["trans_id"],
+            ),
         ]
 
     def _on_zdo_msg_cb_register(self, f: dict[str, Any]) -> Out:
         return [self._srsp("ZDO_MSG_CB_REGISTER", status=0)]
 
     def _on_util_get_device_info(self, f: dict[str, Any]) -> Out:
-        return [self._srsp("UTIL_GET_DEVICE_INFO", status=0, ieee_addr=IEEE, short_addr=0,
-                           device_type=7, device_state=self.state, assoc_devices=[])]
+        return [
+            self._srsp(
+                "UTIL_GET_DEVICE_INFO",
+                status=0,
+                ieee_addr=IEEE,
+                short_addr=0,
+                device_type=7,
+                device_state=self.state,
+                assoc_devices=[],
+            )
+        ]
 
     def _on_util_assoc_find_device(self, f: dict[str, Any]) -> Out:
         size = 28 if self.product == Z_STACK_HOME else 36  # packed vs aligned struct
@@ -207,26 +243,56 @@ class FakeRadio:
     def _on_zdo_mgmt_lqi_req(self, f: dict[str, Any]) -> Out:
         return [
             self._srsp("ZDO_MGMT_LQI_REQ", status=0),
-            self._areq(0.01, "ZDO_MGMT_LQI_RSP", src_addr=f["dst_addr"], status=0,
-                       neighbor_table_entries=0, start_index=f["start_index"],
-                       neighbor_table_list=[]),
+            self._areq(
+                0.01,
+                "ZDO_MGMT_LQI_RSP",
+                src_addr=f["dst_addr"],
+                status=0,
+                neighbor_table_entries=0,
+                start_index=f["start_index"],
+                neighbor_table_list=[],
+            ),
         ]
 
     # --- device -> host ------------------------------------------------------------------
-    def incoming(self, src_addr: int, lqi: int, payload: bytes, timestamp: int, seq: int,
-                 endpoint: int, cluster: int, mac_src: int | None = None) -> bytes | None:
+    def incoming(
+        self,
+        src_addr: int,
+        lqi: int,
+        payload: bytes,
+        timestamp: int,
+        seq: int,
+        endpoint: int,
+        cluster: int,
+        mac_src: int | None = None,
+    ) -> bytes | None:
         """AF_INCOMING_MSG for a robot packet, or None if nothing would reach the host."""
         if self.faults.frozen or not self.in_app or endpoint not in self.endpoints:
             return None
         return request(
-            "AF_INCOMING_MSG", group_id=0, cluster_id=cluster, src_addr=src_addr,
-            src_endpoint=endpoint, dst_endpoint=endpoint, was_broadcast=0, link_quality=lqi,
-            security_use=0, timestamp=timestamp & 0xFFFFFFFF, trans_seq_number=seq & 0xFF,
-            data=payload, mac_src_addr=src_addr if mac_src is None else mac_src, radius=0x1D,
+            "AF_INCOMING_MSG",
+            group_id=0,
+            cluster_id=cluster,
+            src_addr=src_addr,
+            src_endpoint=endpoint,
+            dst_endpoint=endpoint,
+            was_broadcast=0,
+            link_quality=lqi,
+            security_use=0,
+            timestamp=timestamp & 0xFFFFFFFF,
+            trans_seq_number=seq & 0xFF,
+            data=payload,
+            mac_src_addr=src_addr if mac_src is None else mac_src,
+            radius=0x1D,
         ).to_bytes()
 
     def announce(self, nwk: int, ieee: str) -> bytes | None:
         if not self.network_up or self.faults.frozen:
             return None
-        return request("ZDO_END_DEVICE_ANNCE_IND", src_addr=nwk, nwk_addr=nwk, ieee_addr=ieee,
-                       capabilities=0x8E).to_bytes()
+        return request(
+            "ZDO_END_DEVICE_ANNCE_IND",
+            src_addr=nwk,
+            nwk_addr=nwk,
+            ieee_addr=ieee,
+            capabilities=0x8E,
+        ).to_bytes()

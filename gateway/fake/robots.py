@@ -18,8 +18,8 @@ from protocol.robot import (
     Hello,
     Observation,
     Observations,
-    OdomSample,
     Odometry,
+    OdomSample,
     RobotMessage,
     Status,
     SubjectKind,
@@ -77,37 +77,74 @@ def robot_packets(
 
     for r in sorted(robots):
         t0, pose = initial[r]
-        yield packet(epoch, r, Hello(
-            robot_id=r, seq=next_seq(r), t=round(max(t0, epoch) - epoch, 3),
-            fw_version=FIRMWARE_VERSION, max_range_m=max_range_m, fov_rad=6.283,
-            odom_rate_hz=odom_rate_hz,
-            start_pose=(float(pose[0]), float(pose[1]), float((pose[2] + np.pi) % (2 * np.pi) - np.pi)),
-        ))
+        yield packet(
+            epoch,
+            r,
+            Hello(
+                robot_id=r,
+                seq=next_seq(r),
+                t=round(max(t0, epoch) - epoch, 3),
+                fw_version=FIRMWARE_VERSION,
+                max_range_m=max_range_m,
+                fov_rad=6.283,
+                odom_rate_hz=odom_rate_hz,
+                start_pose=(
+                    float(pose[0]),
+                    float(pose[1]),
+                    float((pose[2] + np.pi) % (2 * np.pi) - np.pi),
+                ),
+            ),
+        )
     for e in events:
         r = e.robot
         if r not in robots:
             continue
         if e.t >= next_status[r]:
             next_status[r] = e.t + STATUS_PERIOD_S
-            yield packet(e.t, r, Status(robot_id=r, seq=next_seq(r), t=round(e.t - epoch, 3),
-                                        battery_mv=14400, error_flags=0, odom_dropped=0,
-                                        tx_retries=0))
+            yield packet(
+                e.t,
+                r,
+                Status(
+                    robot_id=r,
+                    seq=next_seq(r),
+                    t=round(e.t - epoch, 3),
+                    battery_mv=14400,
+                    error_flags=0,
+                    odom_dropped=0,
+                    tx_retries=0,
+                ),
+            )
         if e.kind == 0:
             batch = pending[r]
-            if batch and (len(batch) >= ODOM_BATCH or e.t - batch[0].t > ODOM_BATCH_SPAN_S
-                          or e.t - batch[0].t > 65.0):
+            if batch and (
+                len(batch) >= ODOM_BATCH
+                or e.t - batch[0].t > ODOM_BATCH_SPAN_S
+                or e.t - batch[0].t > 65.0
+            ):
                 yield from flush(r)
             pending[r].append(e)
         else:
             yield from flush(r)
             items = [
-                Observation(subject=s, kind=SubjectKind.ROBOT if s in robot_ids else SubjectKind.LANDMARK,
-                            range=min(rg, 65.0), bearing=float(np.clip(b, -3.142, 3.142)))
-                for s, rg, b in e.obs if 0 <= s <= 255
+                Observation(
+                    subject=s,
+                    kind=SubjectKind.ROBOT if s in robot_ids else SubjectKind.LANDMARK,
+                    range=min(rg, 65.0),
+                    bearing=float(np.clip(b, -3.142, 3.142)),
+                )
+                for s, rg, b in e.obs
+                if 0 <= s <= 255
             ]
             for c in range(0, len(items), MAX_OBSERVATIONS):
-                yield packet(e.t, r, Observations(robot_id=r, seq=next_seq(r),
-                                                  t=round(e.t - epoch, 3),
-                                                  items=items[c : c + MAX_OBSERVATIONS]))
+                yield packet(
+                    e.t,
+                    r,
+                    Observations(
+                        robot_id=r,
+                        seq=next_seq(r),
+                        t=round(e.t - epoch, 3),
+                        items=items[c : c + MAX_OBSERVATIONS],
+                    ),
+                )
     for r in sorted(robots):
         yield from flush(r)

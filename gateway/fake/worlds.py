@@ -48,25 +48,39 @@ class World:
         return int(np.clip(q, 1, 255))
 
 
-def mrclam_world(directory: str | Path, robots: list[int] | None = None,
-                 duration: float | None = None) -> World:
+def mrclam_world(
+    directory: str | Path, robots: list[int] | None = None, duration: float | None = None
+) -> World:
     data = mrclam.load(directory, robots, duration)
     initial = {r: data.initial_pose(r) for r in data.robots}
     epoch = data.start_time
-    pk = list(robot_packets(mrclam.events(data), initial, set(data.robots), epoch,
-                            max_range_m=6.0, odom_rate_hz=67, robot_subjects=set(range(1, 6))))
+    pk = list(
+        robot_packets(
+            mrclam.events(data),
+            initial,
+            set(data.robots),
+            epoch,
+            max_range_m=6.0,
+            odom_rate_hz=67,
+            robot_subjects=set(range(1, 6)),
+        )
+    )
     truth = {r: d.groundtruth for r, d in data.robots.items()}
     return World("mrclam", pk, truth, data.landmarks, epoch, lqi_scale_m=10.0)
 
 
-def sim_world(scenario: str = "paper-multi", robots: int | None = None, seed: int = 0,
-              duration: float | None = None, loops: int = 2) -> World:
+def sim_world(
+    scenario: str = "paper-multi",
+    robots: int | None = None,
+    seed: int = 0,
+    duration: float | None = None,
+    loops: int = 2,
+) -> World:
     from gateway.sim import simulate
 
     run = simulate(scenario, robots, seed, duration, loops=loops)
     ids = set(run.truth)
-    pk = list(robot_packets(run.events, run.initial, ids, 0.0, max_range_m=30.0,
-                            odom_rate_hz=40))
+    pk = list(robot_packets(run.events, run.initial, ids, 0.0, max_range_m=30.0, odom_rate_hz=40))
     truth = {}
     for r, tr in run.truth.items():
         tr = tr.copy()
@@ -75,8 +89,9 @@ def sim_world(scenario: str = "paper-multi", robots: int | None = None, seed: in
     return World(f"sim:{scenario}", pk, truth, run.landmarks, 0.0, lqi_scale_m=150.0)
 
 
-def parse_world(spec: str, robots: int | None = None, duration: float | None = None,
-                seed: int = 0) -> World:
+def parse_world(
+    spec: str, robots: int | None = None, duration: float | None = None, seed: int = 0
+) -> World:
     """``sim:NAME`` or ``mrclam:DIR``."""
     kind, _, arg = spec.partition(":")
     if kind == "sim":
