@@ -4,8 +4,8 @@ The world clock starts when the host registers zigloc's endpoint (AF_REGISTER), 
 loses nothing to start-up; after that packets go out at ``t / speed``. Link impairments (loss,
 duplication, reordering, latency) and faults (garbage, bad FCS, truncated frames, coordinator
 reset, unplug, freeze, BUFFER_FULL, MAC failures) are applied on a schedule
-(``--fault T:KIND[:ARG]``) or on command over the control socket (``--control PATH``: one command a line, e.g. ``reset``,
-``unplug 2``, ``truth``, ``stats``; answers are one JSON line).
+(``--fault T:KIND[:ARG]``) or on command over the control socket (``--control PATH``: one
+command a line, e.g. ``reset``, ``unplug 2``, ``truth``, ``stats``; answers are one JSON line).
 """
 
 from __future__ import annotations
