@@ -78,7 +78,9 @@ class FilterConfig(BaseModel):
 def mrclam_config(**overrides: object) -> FilterConfig:
     """Noise measured on MRCLAM dataset 7 (see ``../shared/notes/estimation.md``)."""
     base = FilterConfig(
-        motion=MotionNoise(alpha_v=0.1, q_v=0.0001, alpha_w=0.05, q_w=0.004, q_xy=0.0001),
+        motion=MotionNoise(
+            alpha_v=0.1, q_v=0.0001, alpha_w=0.05, q_w=0.004, q_xy=0.0001, command_delay_s=0.2
+        ),
         sensor=SensorNoise(
             sigma_range_m=0.04,
             sigma_range_per_m=0.045,

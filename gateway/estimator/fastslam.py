@@ -156,8 +156,7 @@ class ParticleBackend(Backend):
     # --- observation update ------------------------------------------------------------
     def update(self, rid: int, t: float, obs: list[Obs]) -> UpdateStats:
         ps = self.sets[rid]
-        for other in self.sets.values():
-            self._flush(other)
+        self._flush(ps)
         stats = UpdateStats()
         lm_obs = [o for o in obs if not o.is_robot]
         rb_obs = [o for o in obs if o.is_robot and o.subject in self.sets and o.subject != rid]

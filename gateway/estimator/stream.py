@@ -76,6 +76,8 @@ class StreamingEstimator:
         self._recent: deque[tuple[str, int, float]] = deque(maxlen=DUPLICATE_MEMORY)
         self._recent_set: set[tuple[str, int, float]] = set()
         self.last_update_stats: dict[int, object] = {}
+        # Delayed commands land in the future: hold events at least that long to keep order.
+        self.window = max(self.config.reorder_window_s, self.config.motion.command_delay_s)
 
     # --- robots ------------------------------------------------------------------------
     def add_robot(
@@ -132,10 +134,14 @@ class StreamingEstimator:
             self._recent_set.discard(self._recent[0])
         self._recent.append(key)
         self._recent_set.add(key)
+        if not self._heap and self.window == 0 and t >= self._newest:
+            self._newest = t  # in order and nothing held: no need to queue
+            self._apply(t, kind, robot, payload)
+            return
         self._seq += 1
         heapq.heappush(self._heap, (t, prio, self._seq, kind, robot, payload))
         self._newest = max(self._newest, t)
-        self._release(self._newest - self.config.reorder_window_s)
+        self._release(self._newest - self.window)
 
     def flush(self) -> None:
         """Release every held event (end of a replay, or before a final estimate)."""
