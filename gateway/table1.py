@@ -8,13 +8,14 @@ the square (-2, -2)...(2, 2) around the optimum.
 Our set-up: the paper's map (35 landmarks); the robot stands still at one of the 17 waypoints
 (trial k uses waypoint k mod 17), heading known to +-0.1 rad; it observes every landmark within
 30 m once, with the simulator's own sensor noise (``paper-small-noise``: sigma_r 0.1 m,
-sigma_b 1 deg, from the map's SOURCE.md); the landmark map is known. The PSO particle filter starts its particles uniformly
-over a 4 m x 4 m square around the true position (heading uniform in +-0.1 rad), moves them with
-PSO (eq. 4-5, fitness eq. 9 = the observation likelihood) for the given number of iterations
-with no early stop, weights them by the likelihood (eq. 11, 14) and takes the weighted mean (eq. 18).
-The errors are at the maximum-likelihood limit of this geometry (a Gauss-Newton polish of the
-result does not change them). Accuracy = mean position error over the trials (m); time = wall time of the whole cell
-(all trials), to compare with the paper's per-cell time.
+sigma_b 1 deg, from the map's SOURCE.md); the landmark map is known. The PSO particle filter
+starts its particles uniformly over a 4 m x 4 m square around the true position (heading
+uniform in +-0.1 rad), moves them with PSO (eq. 4-5, fitness eq. 9 = the observation
+likelihood) for the given number of iterations with no early stop, weights them by the
+likelihood (eq. 11, 14) and takes the weighted mean (eq. 18). The errors sit at the
+maximum-likelihood limit of this geometry (a Gauss-Newton polish of the result does not change
+them). Accuracy = mean position error over the trials (m); time = wall time of one
+localization run (the cell's total over its trials), the paper's "algorithm running time".
 """
 
 from __future__ import annotations
@@ -44,7 +45,12 @@ HEADING_SPREAD_RAD = 0.1
 
 
 def localize_once(
-    landmarks: np.ndarray, truth: np.ndarray, n: int, iters: int, sr: float, sb: float,
+    landmarks: np.ndarray,
+    truth: np.ndarray,
+    n: int,
+    iters: int,
+    sr: float,
+    sb: float,
     rng: np.random.Generator,
 ) -> float:
     d = landmarks - truth[:2]
@@ -88,21 +94,36 @@ def run_table1(trials: int = 20, seed: int = 0) -> dict[str, Any]:
             wall = time.perf_counter() - t0
             pa, pt = PAPER[n][j]
             per_run = wall / trials
-            cells.append({
-                "particles": n, "iterations": iters, "accuracy_m": float(np.mean(errs)),
-                "median_m": float(np.median(errs)), "time_s": per_run, "cell_total_s": wall,
-                "trials": trials, "paper_accuracy_m": pa, "paper_time_s": pt,
-                "time_ratio_vs_paper": per_run / pt,
-            })
+            cells.append(
+                {
+                    "particles": n,
+                    "iterations": iters,
+                    "accuracy_m": float(np.mean(errs)),
+                    "median_m": float(np.median(errs)),
+                    "time_s": per_run,
+                    "cell_total_s": wall,
+                    "trials": trials,
+                    "paper_accuracy_m": pa,
+                    "paper_time_s": pt,
+                    "time_ratio_vs_paper": per_run / pt,
+                }
+            )
     return {"cells": cells, "noise": {"sigma_r_m": sr, "sigma_b_rad": sb}, "trials": trials}
 
 
 def print_table(res: dict[str, Any]) -> None:
-    print(f"Table 1, ours | paper: mean position error m (time s per run; {res['trials']} "
-          "trials per cell)")
+    print(
+        f"Table 1, ours | paper: mean position error m (time s per run; {res['trials']} "
+        "trials per cell)"
+    )
     print(f"{'particles':>9} " + " ".join(f"{'iter ' + str(i):>26}" for i in ITERATIONS))
     for n in PARTICLES:
         row = [c for c in res["cells"] if c["particles"] == n]
-        print(f"{n:>9} " + " ".join(
-            f"{c['accuracy_m']:.3f} ({c['time_s']:.4f}s)|{c['paper_accuracy_m']:.3f}"
-            f" ({c['paper_time_s']:.1f}s)".rjust(26) for c in row))
+        print(
+            f"{n:>9} "
+            + " ".join(
+                f"{c['accuracy_m']:.3f} ({c['time_s']:.4f}s)|{c['paper_accuracy_m']:.3f}"
+                f" ({c['paper_time_s']:.1f}s)".rjust(26)
+                for c in row
+            )
+        )
