@@ -112,8 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser("replay", help="feed a raw-traffic journal through the pipeline")
     rp.add_argument("file")
-    rp.add_argument("--estimator", choices=ESTIMATOR_CHOICES, default="pso-fastslam")
+    rp.add_argument("--estimator", choices=ESTIMATOR_CHOICES)
     rp.add_argument("--config")
+    rp.add_argument("--clock-scale", type=float, help="the daemon's clock scale when captured")
 
     for name, helptext in (
         ("status", "daemon and radio status"),
@@ -418,7 +419,7 @@ def cmd_doctor(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from gateway.replay import replay_journal
 
-    res = replay_journal(Path(args.file), args.estimator, args.config)
+    res = replay_journal(Path(args.file), args.estimator, args.config, args.clock_scale)
     print(json.dumps(res))
     return EXIT_OK
 

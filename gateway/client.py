@@ -25,14 +25,21 @@ class DaemonClient:
                 self.sock.connect(address)
         except (FileNotFoundError, ConnectionRefusedError, PermissionError) as exc:
             raise DaemonNotRunning(f"cannot connect to {address}: {exc.strerror or exc}") from None
-        self.file = self.sock.makefile("rb")
+        self._buf = bytearray()
         self.version = self.read()
 
     def read(self) -> dict[str, Any]:
-        line = self.file.readline()
-        if not line:
-            raise ConnectionError("daemon closed the connection")
-        return json.loads(line)
+        """The next JSON object; a socket timeout raises TimeoutError and loses nothing."""
+        while True:
+            i = self._buf.find(b"\n")
+            if i >= 0:
+                line = bytes(self._buf[: i + 1])
+                del self._buf[: i + 1]
+                return json.loads(line)
+            chunk = self.sock.recv(65536)
+            if not chunk:
+                raise ConnectionError("daemon closed the connection")
+            self._buf += chunk
 
     def send(self, obj: dict[str, Any] | str) -> None:
         data = obj if isinstance(obj, str) else json.dumps(obj)
@@ -50,7 +57,6 @@ class DaemonClient:
             yield self.read()
 
     def close(self) -> None:
-        self.file.close()
         self.sock.close()
 
     def __enter__(self) -> DaemonClient:

@@ -58,6 +58,7 @@ class RobotParticles:
     pending: list[tuple[float, float, float]] = field(default_factory=list)
     t: float = 0.0
     updates: int = 0
+    rng: np.random.Generator = field(default_factory=np.random.default_rng)
 
     @property
     def n(self) -> int:
@@ -85,7 +86,6 @@ class ParticleBackend(Backend):
     def __init__(self, config: FilterConfig) -> None:
         super().__init__(config)
         self.name = "pso-fastslam" if config.pso.enabled else "fastslam"
-        self.rng = np.random.default_rng(config.seed)
         self.sets: dict[int, RobotParticles] = {}
         self.last_swarm_history: list[float] = []
 
@@ -97,8 +97,16 @@ class ParticleBackend(Backend):
         n = self.config.particles
         xbar = np.tile(np.asarray(pose, float), (n, 1))
         sigma = np.tile(np.asarray(cov, float), (n, 1, 1))
+        # One random stream per robot: a robot's draws do not depend on how the events of
+        # other robots interleave with its own (replays through the radio reproduce eval).
         self.sets[rid] = RobotParticles(
-            xbar, sigma, np.zeros(n), np.zeros((n, 8, 2)), np.zeros((n, 8, 2, 2)), t=t
+            xbar,
+            sigma,
+            np.zeros(n),
+            np.zeros((n, 8, 2)),
+            np.zeros((n, 8, 2, 2)),
+            t=t,
+            rng=np.random.default_rng([self.config.seed, rid]),
         )
 
     def predict(self, rid: int, dt: float, v: float, w: float) -> None:
@@ -234,7 +242,7 @@ class ParticleBackend(Backend):
         """Draw each particle's pose at the observation time and update its log-weight."""
         sigma = ps.sigma + SIGMA_FLOOR
         L = np.linalg.cholesky(sigma)
-        eps = self.rng.standard_normal(ps.xbar.shape)
+        eps = ps.rng.standard_normal(ps.xbar.shape)
         prior_draw = ps.xbar + np.einsum("nab,nb->na", L, eps)
         prior_draw[:, 2] = wrap(prior_draw[:, 2])
         pso = self.config.pso
@@ -255,7 +263,7 @@ class ParticleBackend(Backend):
             lin = ps.xbar.copy()
         else:
             vmax = pso.v_max_sigma * np.sqrt(np.diagonal(sigma, axis1=1, axis2=2))
-            res = run_swarm(prior_draw, lambda x: loglik(x, tg) + log_prior(x), vmax, pso, self.rng)
+            res = run_swarm(prior_draw, lambda x: loglik(x, tg) + log_prior(x), vmax, pso, ps.rng)
             self.last_swarm_history = res.history
             stats.pso_iterations = res.iterations
             stats.pso_moved_m = float(np.mean(np.hypot(*(res.pbest - prior_draw)[:, :2].T)))
@@ -280,7 +288,7 @@ class ParticleBackend(Backend):
             mean_q = mean_q + step
             mean_q[:, 2] = wrap(mean_q[:, 2])
         Lq = np.linalg.cholesky(cov_q)
-        eq = self.rng.standard_normal(ps.xbar.shape)
+        eq = ps.rng.standard_normal(ps.xbar.shape)
         x = mean_q + np.einsum("nab,nb->na", Lq, eq)
         x[:, 2] = wrap(x[:, 2])
         # log q(x) relative to log prior: both normalisers differ by their log-determinants.
@@ -358,7 +366,7 @@ class ParticleBackend(Backend):
         n_eff = float(1.0 / np.sum(w * w))
         if n_eff >= self.config.resample_threshold * ps.n:
             return False, n_eff
-        idx = low_variance_indices(w, self.rng)
+        idx = low_variance_indices(w, ps.rng)
         ps.xbar, ps.sigma = ps.xbar[idx], ps.sigma[idx]
         ps.lm_mu, ps.lm_P = ps.lm_mu[idx], ps.lm_P[idx]
         ps.logw = np.zeros(ps.n)

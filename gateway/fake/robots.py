@@ -65,7 +65,7 @@ def robot_packets(
     def packet(t: float, r: int, msg: RobotMessage) -> Packet:
         return Packet(t, r, encode_message(msg), msg)
 
-    def flush(r: int) -> Iterator[Packet]:
+    def flush(r: int, at: float | None = None) -> Iterator[Packet]:
         batch = pending[r]
         if not batch:
             return
@@ -73,29 +73,38 @@ def robot_packets(
         samples = [OdomSample(dt=round(e.t - t0, 3), v=e.v, w=e.w) for e in batch]
         msg = Odometry(robot_id=r, seq=next_seq(r), t=round(t0 - epoch, 3), samples=samples)
         pending[r] = []
-        yield packet(batch[-1].t, r, msg)
+        yield packet(batch[-1].t if at is None else at, r, msg)
 
+    hellos = []
     for r in sorted(robots):
         t0, pose = initial[r]
-        yield packet(
-            epoch,
-            r,
-            Hello(
-                robot_id=r,
-                seq=next_seq(r),
-                t=round(max(t0, epoch) - epoch, 3),
-                fw_version=FIRMWARE_VERSION,
-                max_range_m=max_range_m,
-                fov_rad=6.283,
-                odom_rate_hz=odom_rate_hz,
-                start_pose=(
-                    float(pose[0]),
-                    float(pose[1]),
-                    float((pose[2] + np.pi) % (2 * np.pi) - np.pi),
+        t_send = max(t0, epoch)  # firmware stamps a message with its send time
+        yaw = float((pose[2] + np.pi) % (2 * np.pi) - np.pi)
+        hellos.append(
+            packet(
+                t_send,
+                r,
+                Hello(
+                    robot_id=r,
+                    seq=next_seq(r),
+                    t=round(t_send - epoch, 3),
+                    fw_version=FIRMWARE_VERSION,
+                    max_range_m=max_range_m,
+                    fov_rad=6.283,
+                    odom_rate_hz=odom_rate_hz,
+                    start_pose=(float(pose[0]), float(pose[1]), yaw),
                 ),
-            ),
+            )
         )
+    hellos.sort(key=lambda p: p.t)
+    events = list(events)
+    pending_hellos = list(hellos)
     for e in events:
+        while pending_hellos and pending_hellos[0].t <= e.t:
+            yield pending_hellos.pop(0)
+        for r in pending:  # the firmware's batch timer: never hold samples past the span
+            if pending[r] and e.t - pending[r][0].t > ODOM_BATCH_SPAN_S:
+                yield from flush(r, at=pending[r][0].t + ODOM_BATCH_SPAN_S)
         r = e.robot
         if r not in robots:
             continue
@@ -146,5 +155,6 @@ def robot_packets(
                         items=items[c : c + MAX_OBSERVATIONS],
                     ),
                 )
+    yield from pending_hellos
     for r in sorted(robots):
         yield from flush(r)

@@ -1,0 +1,56 @@
+"""``zigloc replay FILE``: a raw-traffic journal fed back through the live pipeline.
+
+Bytes go through the same FrameParser, Pipeline, Registry and estimator feed as in the daemon,
+with the journal's timestamps as the clock, so a field capture reproduces the daemon's state.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from gateway.config import load_config
+from gateway.feed import EstimatorFeed
+from gateway.journal import read_journal
+from gateway.pipeline import Pipeline
+from gateway.registry import Registry
+from protocol.frame import FrameParser
+
+
+def replay_journal(
+    path: Path,
+    estimator: str | None = None,
+    config: str | None = None,
+    clock_scale: float | None = None,
+) -> dict[str, Any]:
+    cfg = load_config(config)
+    name = estimator or cfg.estimator.name
+    scale = clock_scale if clock_scale is not None else cfg.estimator.clock_scale
+    registry = Registry(cfg.registry.stale_after_s, cfg.registry.offline_after_s)
+    feed = EstimatorFeed(
+        cfg.estimator.filter_config(), name, 10**9, lambda poses: None, cfg.estimator.publish_hz
+    )
+    pipeline = Pipeline(registry, feed, scale)
+    parser = FrameParser()
+    now = 0.0
+    for t_ns, data in read_journal(path):
+        now = t_ns / 1e9
+        frames = parser.feed(data, now=now)
+        for f in frames:
+            pipeline.handle(f, f.decode(), now)
+        if feed.queue:
+            batch = list(feed.queue)
+            feed.queue.clear()
+            feed._process(batch)
+    feed.flush()
+    return {
+        "parser": parser.counters,
+        "registry": registry.totals(),
+        "pipeline": {
+            "af_messages": pipeline.counters.af_messages,
+            "robot_errors": pipeline.counters.robot_errors,
+        },
+        "estimator": vars(feed.est.counters),
+        "poses": feed.current_poses(),
+        "landmarks": len(feed.landmark_map()),
+    }

@@ -1,0 +1,72 @@
+"""Real robot data through the whole radio path: MRCLAM7 replayed by the fake coordinator as
+firmware_spec messages in AF_INCOMING_MSG frames over a pty, into the daemon, poses read back
+from its socket, scored against Vicon ground truth and against ``zigloc eval mrclam`` on the
+same data: the pipeline must lose nothing on the way."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from gateway.datasets import mrclam
+from gateway.evaluate import SAMPLE_PERIOD_S, run_mrclam
+from tests.conftest import MRCLAM, Rig, control
+
+DURATION_S = 120.0
+SPEED = 8.0
+# The deterministic estimator makes this a sharp test of the pipeline: EKF-SLAM's output moves
+# smoothly with its input, so a lost, duplicated, reordered or mangled message shows, while a
+# particle filter's realisation changes with microsecond timing differences alone (run-to-run
+# spread of PSO-FastSLAM per-robot RMSE over 120 s is 10-40 %; see bench/mrclam.py).
+ESTIMATOR = "ekf-slam"
+
+
+def test_mrclam_through_the_radio_matches_offline_eval(rig: Rig) -> None:
+    rig.start_fake(
+        "--world", f"mrclam:{MRCLAM}", "--duration", str(DURATION_S), "--speed", str(SPEED)
+    )
+    cfg = rig.tmp / "zigloc.toml"  # defaults: the estimator settings of the offline eval
+    cfg.write_text("")
+    rig.start_daemon("--clock-scale", str(SPEED), "--estimator", ESTIMATOR, config=cfg)
+    poses: dict[int, list[tuple[float, float, float]]] = {}
+    with rig.client() as c:
+        c.sock.settimeout(1.0)
+        c.send({"class": "WATCH", "rate": 1000, "events": ["pose"]})
+        t_end = time.monotonic() + DURATION_S / SPEED + 60
+        last_pose = time.monotonic()
+        while time.monotonic() < t_end:
+            try:
+                obj = c.read()
+            except TimeoutError:
+                if control(rig.ctl, "stats")["finished"] and time.monotonic() - last_pose > 3:
+                    break
+                continue
+            if obj.get("class") == "POSE" and "robot_time" in obj:
+                last_pose = time.monotonic()
+                poses.setdefault(obj["robot"], []).append((obj["robot_time"], obj["x"], obj["y"]))
+    status = rig.request("STATUS")
+    fake = control(rig.ctl, "stats")
+    reg = status["counters"]["registry"]
+    feed = status["counters"]["feed"]
+    assert reg["messages"] == fake["sent"] and reg["lost"] == 0 and reg["duplicates"] == 0
+    assert feed["dropped_observations"] == 0 and feed["dropped_odometry"] == 0
+    assert status["counters"]["estimator"]["late"] == 0
+
+    data = mrclam.load(MRCLAM, duration=DURATION_S)
+    grid = np.arange(data.start_time, data.start_time + DURATION_S, SAMPLE_PERIOD_S)
+    radio_rmse = {}
+    for rid, rows in poses.items():
+        a = np.array(sorted(rows))
+        t = a[:, 0] + data.start_time  # robot clock zero = the world's epoch
+        # Score like the offline eval: on its 0.5 s grid, the latest estimate at each point.
+        idx = np.searchsorted(t, grid, side="right") - 1
+        idx = np.unique(idx[idx >= 0])
+        truth = mrclam.interp_pose(data.robots[rid].groundtruth, t[idx])
+        err = np.hypot(a[idx, 1] - truth[:, 0], a[idx, 2] - truth[:, 1])
+        radio_rmse[rid] = float(np.sqrt(np.mean(err**2)))
+    offline = run_mrclam(MRCLAM, ESTIMATOR, duration=DURATION_S)
+    assert set(radio_rmse) == {1, 2, 3, 4, 5}
+    for rid, rmse in radio_rmse.items():
+        ref = offline["robots"][str(rid)]["rmse_position_m"]
+        assert abs(rmse - ref) <= 0.10 * ref, (rid, rmse, ref)
