@@ -25,14 +25,23 @@ MAX_PAYLOAD = 250
 PARTIAL_FRAME_TIMEOUT_S = 0.1
 
 
+# Fold widths (bits) and masks for XOR-folding an integer of up to 256 bytes down to one byte.
+_FOLDS = tuple((w, (1 << w) - 1) for w in (1024, 512, 256, 128, 64, 32, 16, 8))
+
+
 def fcs(data: bytes | bytearray | memoryview) -> int:
-    """XOR of all bytes (the MT frame check sequence over LEN, CMD0, CMD1, DATA)."""
+    """XOR of all bytes (the MT frame check sequence over LEN, CMD0, CMD1, DATA).
+
+    The bytes are read as one integer and XOR-folded in halves: a few big-integer operations
+    instead of a Python loop over bytes.
+    """
     x = int.from_bytes(data, "little")
-    width = len(data) * 8
-    while width > 8:
-        width = (width + 15) // 16 * 8  # half, rounded up to a whole byte
-        x = (x >> width) ^ (x & ((1 << width) - 1))
-    return x & 0xFF
+    bits = x.bit_length()
+    for w, mask in _FOLDS:
+        if bits > w:
+            x = (x >> w) ^ (x & mask)
+            bits = w
+    return x
 
 
 @dataclass(frozen=True, slots=True)
@@ -182,6 +191,8 @@ class FrameParser:
         pos = 0
         out: list[Frame] = []
         find = buf.find
+        new = object.__new__
+        check = fcs
         while pos < n:
             if buf[pos] != SOF:
                 j = find(b"\xfe", pos)
@@ -201,11 +212,15 @@ class FrameParser:
             end = pos + length + 5
             if end > n:
                 break
-            if fcs(buf[pos + 1 : end - 1]) != buf[end - 1]:
+            if check(buf[pos + 1 : end]):  # XOR over LEN..FCS is 0 for a good frame
                 self.bad_fcs += 1
                 pos += 1
                 continue
-            out.append(Frame(buf[pos + 2], buf[pos + 3], bytes(buf[pos + 4 : end - 1])))
+            f = new(Frame)
+            f.cmd0 = buf[pos + 2]
+            f.cmd1 = buf[pos + 3]
+            f.payload = bytes(buf[pos + 4 : end - 1])
+            out.append(f)
             pos = end
         self._head_moved = pos > 0
         if pos:
