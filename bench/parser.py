@@ -12,7 +12,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from protocol.frame import Frame, FrameParser  # noqa: E402
+from protocol.frame import Frame, FrameParser
 
 CHUNK = 64
 

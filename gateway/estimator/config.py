@@ -47,12 +47,18 @@ class PSOConfig(BaseModel):
             "linearised at the prior mean without PSO (ablation, ~FastSLAM 2.0)"
         ),
     )
-    iterations: int = Field(8, ge=0, le=500)
+    iterations: int = Field(6, ge=0, le=500)
     inertia_start: float = Field(0.9, ge=0, le=1.5)
     inertia_end: float = Field(0.4, ge=0, le=1.5)
     c1: float = Field(1.49445, ge=0)
     c2: float = Field(1.49445, ge=0)
     v_max_sigma: float = Field(1.0, gt=0, description="velocity clamp in prior sigmas")
+    trigger_nis: float = Field(
+        4.0,
+        ge=0,
+        description="run the swarm when the mean NIS per observation at the prior "
+        "mean exceeds this (2 = consistent); 0 = always",
+    )
     gauss_newton_steps: int = Field(2, ge=1, le=10, description="refinement of the proposal mean")
     early_stop_tol: float = Field(1e-3, ge=0, description="stop when gbest log-fitness gains less")
 

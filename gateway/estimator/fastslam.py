@@ -259,7 +259,13 @@ class ParticleBackend(Backend):
             y = np.einsum("nab,nb->na", Linv, e)
             return -0.5 * (y * y).sum(1)
 
-        if pso.mode == "laplace-only":
+        # The swarm runs only where the prior misses the likelihood: when the particles' own
+        # prediction already explains the observations (mean NIS per observation at the prior
+        # mean below ``trigger_nis``), the Laplace proposal at the prior mean is as good.
+        at_prior = innovate(ps.xbar, tg)
+        prior_fit = at_prior.loglik.sum(axis=1)
+        missed = float(np.mean(at_prior.nis)) > pso.trigger_nis
+        if pso.mode == "laplace-only" or (pso.mode == "proposal" and not missed):
             lin = ps.xbar.copy()
         else:
             vmax = pso.v_max_sigma * np.sqrt(np.diagonal(sigma, axis1=1, axis2=2))
@@ -271,9 +277,7 @@ class ParticleBackend(Backend):
                 ps.logw += loglik(res.pbest, tg)
                 return res.pbest
             # Start Gauss-Newton from the better of the prior mean and the swarm's best.
-            f_prior = loglik(ps.xbar, tg)
-            f_best = res.pbest_fit
-            lin = np.where((f_best > f_prior)[:, None], res.pbest, ps.xbar)
+            lin = np.where((res.pbest_fit > prior_fit)[:, None], res.pbest, ps.xbar)
         # Laplace proposal: Gauss-Newton steps on log prior + log likelihood from ``lin``.
         prec = np.linalg.inv(sigma)
         mean_q = lin

@@ -45,6 +45,7 @@ def run_swarm(
     gbest, gfit = pbest[g].copy(), float(pfit[g])
     history = [gfit]
     done = 0
+    stalled = 0
     for k in range(iters):
         w = cfg.inertia_start + (cfg.inertia_end - cfg.inertia_start) * k / max(iters - 1, 1)
         r1 = rng.random(x.shape)
@@ -66,6 +67,7 @@ def run_swarm(
         gbest, gfit = pbest[g].copy(), float(pfit[g])
         history.append(gfit)
         done = k + 1
-        if k >= 1 and gain < cfg.early_stop_tol and float(np.mean(better)) < 0.05:
+        stalled = stalled + 1 if gain < cfg.early_stop_tol else 0
+        if stalled >= 2:  # no gbest improvement twice in a row
             break
     return SwarmResult(pbest, pfit, gbest, done, history)

@@ -1,0 +1,184 @@
+"""The estimator: models, resampling, streaming semantics, consistency, baselines, data loader."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gateway.datasets import mrclam
+from gateway.estimator.base import EstimatorError, Obs
+from gateway.estimator.config import FilterConfig, MotionNoise, SensorNoise
+from gateway.estimator.fastslam import ParticleBackend, low_variance_indices
+from gateway.estimator.models import integrate, wrap
+from gateway.estimator.stream import StreamingEstimator
+from gateway.evaluate import run_sim
+from tests.conftest import MRCLAM
+
+
+def step_by_step(pose: np.ndarray, segs: np.ndarray, noise: MotionNoise):
+    """Reference: one segment at a time with the textbook EKF prediction G P G^T + V M V^T."""
+    x = pose.astype(float).copy()
+    P = np.zeros((3, 3))
+    for dt, v, w in segs:
+        th = x[2] + w * dt / 2
+        G = np.array([[1, 0, -v * dt * np.sin(th)], [0, 1, v * dt * np.cos(th)], [0, 0, 1]])
+        V = np.array(
+            [
+                [np.cos(th), -0.5 * v * dt * np.sin(th)],
+                [np.sin(th), 0.5 * v * dt * np.cos(th)],
+                [0, 1],
+            ]
+        )
+        M = np.diag(
+            [(noise.alpha_v * v * v + noise.q_v) * dt, (noise.alpha_w * w * w + noise.q_w) * dt]
+        )
+        x = x + np.array([v * dt * np.cos(th), v * dt * np.sin(th), w * dt])
+        P = G @ P @ G.T + V @ M @ V.T
+    x[2] = wrap(x[2])
+    return x, P
+
+
+def test_batched_integration_matches_step_by_step() -> None:
+    rng = np.random.default_rng(0)
+    noise = MotionNoise(alpha_v=0.1, q_v=0.001, alpha_w=0.1, q_w=0.01)
+    segs = np.column_stack([np.full(200, 0.01), rng.uniform(0, 0.3, 200), rng.uniform(-1, 1, 200)])
+    pose = np.array([[1.0, -2.0, 3.0]])
+    out, G, Q = integrate(pose, segs, noise)
+    ref_x, ref_P = step_by_step(pose[0], segs, noise)
+    np.testing.assert_allclose(out[0], ref_x, atol=1e-9)
+    # The batched noise drops the half-step lever of the heading noise (second order in dt).
+    np.testing.assert_allclose(Q[0], ref_P, rtol=0.02, atol=1e-7)
+    # G carries an initial heading error into position with the chord as lever arm.
+    chord = ref_x[:2] - pose[0, :2]
+    np.testing.assert_allclose(G[0, :2, 2], [-chord[1], chord[0]], atol=1e-9)
+
+
+def test_split_integration_equals_one_batch() -> None:
+    rng = np.random.default_rng(1)
+    noise = MotionNoise()
+    segs = np.column_stack([np.full(50, 0.02), rng.uniform(0, 0.2, 50), rng.uniform(-1, 1, 50)])
+    pose = rng.normal(size=(7, 3))
+    S0 = np.tile(np.diag([0.01, 0.02, 0.003]), (7, 1, 1))
+    x1, G1, Q1 = integrate(pose, segs, noise)
+    xa, Ga, Qa = integrate(pose, segs[:20], noise)
+    xb, Gb, Qb = integrate(xa, segs[20:], noise)
+    np.testing.assert_allclose(x1, xb, atol=1e-12)
+    one = G1 @ S0 @ G1.transpose(0, 2, 1) + Q1
+    two = Gb @ (Ga @ S0 @ Ga.transpose(0, 2, 1) + Qa) @ Gb.transpose(0, 2, 1) + Qb
+    np.testing.assert_allclose(one, two, atol=1e-12)
+
+
+def test_low_variance_resampling_keeps_proportions_by_index() -> None:
+    rng = np.random.default_rng(2)
+    w = np.array([0.5, 0.5, 0.0, 0.0])
+    idx = low_variance_indices(w, rng)
+    assert sorted(idx.tolist()) == [0, 0, 1, 1]  # both halves survive (no aliasing)
+    w = rng.dirichlet(np.ones(50))
+    counts = np.bincount(low_variance_indices(w, rng), minlength=50)
+    assert np.all(np.abs(counts - w * 50) <= 1.0)
+
+
+def _est(estimator: str = "pso-fastslam", **kw) -> StreamingEstimator:
+    cfg = FilterConfig(
+        particles=50, sensor=SensorNoise(sigma_range_m=0.1, sigma_bearing_rad=0.02), **kw
+    )
+    e = StreamingEstimator(cfg, estimator)
+    e.add_robot(1, 0.0, (0.0, 0.0, 0.0))
+    return e
+
+
+def test_bad_values_are_rejected_and_leave_state_untouched() -> None:
+    e = _est()
+    e.odometry(1, 0.1, 0.1, 0.0)
+    before = e.estimate()[1]
+    with pytest.raises(EstimatorError, match="non-finite"):
+        e.odometry(1, 0.2, float("nan"), 0.0)
+    with pytest.raises(EstimatorError, match="range must be finite and >= 0"):
+        e.observe(1, 0.2, [Obs(7, False, 1.0, 0.1), Obs(8, False, -1.0, 0.0)])
+    with pytest.raises(EstimatorError, match="range must be finite"):
+        e.observe(1, 0.2, [Obs(7, False, float("inf"), 0.0)])
+    with pytest.raises(EstimatorError, match="bad initial pose"):
+        e.add_robot(2, 0.0, (0.0, float("nan"), 0.0))
+    after = e.estimate()[1]
+    np.testing.assert_array_equal(before.mean, after.mean)
+    np.testing.assert_array_equal(before.cov, after.cov)
+    assert e.counters.invalid == 4 or e.counters.invalid == 3
+    assert e.landmarks() == {}
+    assert not e.has_robot(2)
+
+
+def test_out_of_order_duplicates_gaps_and_new_robots() -> None:
+    cfg = FilterConfig(particles=20, reorder_window_s=0.5)
+    e = StreamingEstimator(cfg, "fastslam")
+    e.add_robot(1, 0.0, (0.0, 0.0, 0.0))
+    e.odometry(1, 0.0, 1.0, 0.0)
+    e.odometry(1, 0.2, 1.0, 0.0)
+    e.odometry(1, 0.1, 1.0, 0.0)  # out of order, inside the window: sorted
+    e.odometry(1, 0.2, 1.0, 0.0)  # duplicate
+    e.odometry(1, 3.0, 0.0, 0.0)  # a 2.8 s gap: the command holds across it
+    e.odometry(3, 3.0, 0.0, 0.0)  # a robot appearing late (no start pose: origin, wide)
+    e.flush()
+    assert e.counters.duplicates == 1 and e.counters.late == 0
+    est = e.estimate()
+    np.testing.assert_allclose(est[1].mean[:2], [3.0, 0.0], atol=1e-9)
+    assert est[3].cov[0, 0] >= 1.0
+    e.odometry(1, 0.05, 1.0, 0.0)  # far behind what was released: late
+    e.flush()
+    assert e.counters.late == 1
+
+
+def test_single_robot_localizes_and_maps_consistently_in_simulation() -> None:
+    res = run_sim("paper-small-noise", "pso-fastslam", duration=30.0, particles=50)
+    assert res["rmse_position_m"] < 1.0
+    assert res["landmarks_estimated"] >= 5
+    assert res["rmse_landmark_m"] < 1.5
+    dr = run_sim("paper-small-noise", "dead-reckoning", duration=30.0)
+    ekf = run_sim("paper-small-noise", "ekf-slam", duration=30.0)
+    assert ekf["rmse_position_m"] < dr["rmse_position_m"]
+    assert 0.5 < ekf["nees_mean"] < 6.0  # EKF-SLAM is consistent on its own model
+
+
+def test_robot_robot_observation_updates_both_without_double_counting() -> None:
+    cfg = FilterConfig(
+        particles=200, sensor=SensorNoise(sigma_range_m=0.05, sigma_bearing_rad=0.01)
+    )
+    be = ParticleBackend(cfg)
+    wide = np.diag([1.0, 1.0, 1e-6])
+    be.add_robot(1, 0.0, np.array([0.0, 0.0, 0.0]), np.diag([1e-4, 1e-4, 1e-6]))
+    be.add_robot(2, 0.0, np.array([2.5, 0.3, 0.0]), wide)  # truth (2, 0)
+    before = be.robot_estimate(2, 0.0)
+    be.update(1, 0.0, [Obs(2, True, 2.0, 0.0)])
+    after = be.robot_estimate(2, 0.0)
+    # Robot 2 learns where it is from robot 1's sighting: error and covariance shrink.
+    assert np.hypot(*(after.mean[:2] - [2.0, 0.0])) < 0.5 * np.hypot(*(before.mean[:2] - [2, 0]))
+    assert np.trace(after.cov[:2, :2]) < 0.1 * np.trace(before.cov[:2, :2])
+    # Half the information: the fix is no tighter than the split (2R) measurement allows.
+    assert after.cov[0, 0] >= 2 * 0.05**2 * 0.9
+
+
+def test_mrclam_loader_counts() -> None:
+    d = mrclam.load(MRCLAM)
+    counts = {r: (len(x.odometry), len(x.groundtruth)) for r, x in d.robots.items()}
+    assert counts == {
+        1: (58598, 58389),
+        2: (60936, 56529),
+        3: (55085, 53545),
+        4: (62207, 63081),
+        5: (59787, 58414),
+    }
+    assert d.unknown_barcodes == {1: 0, 2: 0, 3: 9, 4: 0, 5: 0}
+    assert sum(len(x.measurements) for x in d.robots.values()) == 20282 - 9
+    assert len(d.landmarks) == 15
+    evs = mrclam.events(d)
+    assert sum(e.kind == 1 for e in evs) == 2032 + 2585 + 2717 + 1463 + 2767
+    t0, pose = d.initial_pose(1)
+    assert t0 == d.robots[1].odometry[0, 0] and np.all(np.isfinite(pose))
+
+
+def test_pso_fastslam_beats_fastslam_on_mrclam() -> None:
+    from gateway.evaluate import run_mrclam
+
+    pso = run_mrclam(MRCLAM, "pso-fastslam", duration=240.0)
+    fs = run_mrclam(MRCLAM, "fastslam", duration=240.0)
+    assert pso["rmse_position_m"] < fs["rmse_position_m"]
+    assert pso["rmse_position_m"] < 0.2
