@@ -175,10 +175,52 @@ def test_mrclam_loader_counts() -> None:
     assert t0 == d.robots[1].odometry[0, 0] and np.all(np.isfinite(pose))
 
 
-def test_pso_fastslam_beats_fastslam_on_mrclam() -> None:
-    from gateway.evaluate import run_mrclam
+def _one_update(pso_enabled: bool, mode: str = "proposal", seed: int = 0):
+    """One observation of 6 well-mapped landmarks by a robot whose prediction is 3 sigma off."""
+    cfg = FilterConfig(particles=300, seed=seed,
+                       sensor=SensorNoise(sigma_range_m=0.05, sigma_bearing_rad=0.01))
+    cfg = cfg.model_copy(update={"pso": cfg.pso.model_copy(
+        update={"enabled": pso_enabled, "mode": mode, "trigger_nis": 0.0})})
+    be = ParticleBackend(cfg)
+    truth = np.array([0.0, 0.0, 0.0])
+    prior_mean = np.array([0.3, -0.3, 0.05])  # 3 sigma off in each coordinate
+    prior_cov = np.diag([0.1**2, 0.1**2, 0.0167**2])
+    be.add_robot(1, 0.0, prior_mean, prior_cov)
+    ps = be.sets[1]
+    lms = np.array([[3, 0], [0, 3], [-3, 0], [0, -3], [2, 2], [-2, 2]], float)
+    for j, m in enumerate(lms):  # a well-known map in every particle
+        slot = ps.slot(10 + j)
+        ps.lm_mu[:, slot] = m
+        ps.lm_P[:, slot] = np.eye(2) * 1e-6
+    obs = []
+    for j, m in enumerate(lms):
+        d = m - truth[:2]
+        obs.append(Obs(10 + j, False, float(np.hypot(*d)), float(np.arctan2(d[1], d[0]))))
+    ps.logw[:] = 0.0
+    be.config = cfg.model_copy(update={"resample_threshold": 1e-9})  # look before resampling
+    stats = be.update(1, 0.0, obs)
+    return be.robot_estimate(1, 0.0), stats
 
-    pso = run_mrclam(MRCLAM, "pso-fastslam", duration=240.0)
-    fs = run_mrclam(MRCLAM, "fastslam", duration=240.0)
-    assert pso["rmse_position_m"] < fs["rmse_position_m"]
-    assert pso["rmse_position_m"] < 0.2
+
+def test_pso_proposal_lifts_n_eff_and_stays_unbiased() -> None:
+    """When the prediction misses the likelihood, FastSLAM 1.0 wastes its particles; the
+    PSO-located, weight-corrected proposal keeps them useful and its estimate is correct."""
+    fs_est, fs = _one_update(False)
+    pso_est, pso = _one_update(True)
+    assert pso.n_eff > 5 * fs.n_eff
+    assert pso.pso_iterations >= 1
+    # The posterior is dominated by the 6 precise observations: the mean sits near the truth,
+    # and the reported covariance covers the error (the weights were corrected, not ignored).
+    err = pso_est.mean - np.zeros(3)
+    assert np.hypot(err[0], err[1]) < 0.05
+    nees = float(err @ np.linalg.inv(pso_est.cov) @ err)
+    assert nees < 16.3  # chi2_3(0.999)
+
+
+def test_move_only_ablation_is_overconfident_compared_with_corrected_proposal() -> None:
+    spreads = {}
+    for mode in ("move", "proposal"):
+        est, _ = _one_update(True, mode)
+        spreads[mode] = np.trace(est.cov[:2, :2])
+    # Moving particles to the swarm's optimum without correction collapses the spread.
+    assert spreads["move"] < spreads["proposal"]

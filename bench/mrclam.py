@@ -1,0 +1,84 @@
+"""Estimators on MRCLAM dataset 7 (map unknown, all five robots, cooperative), over seeds.
+
+Prints per estimator the median over seeds of: team position RMSE, worst robot's RMSE, heading
+RMSE, mean NEES, landmark RMSE and the real-time factor, all measured in this one run (two
+worker processes). Includes the ablation of PSO-FastSLAM's two ingredients:
+``move`` (PSO moves particles, weights by likelihood only: the paper's scheme) and
+``laplace-only`` (the weight-corrected proposal without the swarm).
+
+Run: ``.venv/bin/python bench/mrclam.py [--duration S] [--seeds N] [--particles N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+MRCLAM = (ROOT / ".." / "shared" / "datasets" / "mrclam7").resolve()
+
+VARIANTS = {
+    "pso-fastslam": ("pso-fastslam", None),
+    "fastslam": ("fastslam", None),
+    "ekf-slam": ("ekf-slam", None),
+    "dead-reckoning": ("dead-reckoning", None),
+    "ablation: PSO move only (paper)": ("pso-fastslam", "move"),
+    "ablation: weight correction only": ("pso-fastslam", "laplace-only"),
+}
+DETERMINISTIC = {"ekf-slam", "dead-reckoning"}
+
+
+def one(args: tuple[str, str, str | None, int, float, int]) -> tuple[str, dict]:
+    label, est, mode, seed, duration, particles = args
+    from gateway.estimator.config import mrclam_config
+    from gateway.evaluate import public, run_mrclam
+
+    cfg = mrclam_config(seed=seed, particles=particles)
+    if mode:
+        cfg = cfg.model_copy(update={"pso": cfg.pso.model_copy(update={"mode": mode})})
+    return label, public(run_mrclam(MRCLAM, est, cfg, duration=duration))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=None, help="seconds of data (all: 900)")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--particles", type=int, default=100)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    jobs = []
+    for label, (est, mode) in VARIANTS.items():
+        for seed in range(1 if est in DETERMINISTIC else a.seeds):
+            jobs.append((label, est, mode, seed, a.duration, a.particles))
+    results: dict[str, list[dict]] = {}
+    with ProcessPoolExecutor(2) as pool:
+        for label, res in pool.map(one, jobs):
+            results.setdefault(label, []).append(res)
+    rows = {}
+    for label, rs in results.items():
+        med = {k: statistics.median(r[k] for r in rs) for k in (
+            "rmse_position_m", "max_robot_rmse_position_m", "rmse_heading_rad", "nees_mean",
+            "rmse_landmark_m", "realtime_factor")}
+        med["runs"] = len(rs)
+        med["per_run_rmse_position_m"] = [round(r["rmse_position_m"], 3) for r in rs]
+        rows[label] = med
+    if a.json:
+        print(json.dumps(rows))
+        return
+    print(f"MRCLAM7, {a.duration or 900:.0f} s, {a.particles} particles, median over seeds")
+    print(f"{'estimator':<34} {'pos m':>6} {'worst':>6} {'head deg':>8} {'NEES':>6} "
+          f"{'map m':>6} {'x RT':>6}  runs")
+    for label, m in rows.items():
+        print(f"{label:<34} {m['rmse_position_m']:>6.3f} {m['max_robot_rmse_position_m']:>6.3f} "
+              f"{m['rmse_heading_rad'] * 57.2958:>8.2f} {m['nees_mean']:>6.1f} "
+              f"{m['rmse_landmark_m']:>6.3f} {m['realtime_factor']:>6.1f}  "
+              f"{m['per_run_rmse_position_m']}")
+
+
+if __name__ == "__main__":
+    main()
