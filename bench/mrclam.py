@@ -61,9 +61,17 @@ def main() -> None:
             results.setdefault(label, []).append(res)
     rows = {}
     for label, rs in results.items():
-        med = {k: statistics.median(r[k] for r in rs) for k in (
-            "rmse_position_m", "max_robot_rmse_position_m", "rmse_heading_rad", "nees_mean",
-            "rmse_landmark_m", "realtime_factor")}
+        med = {
+            k: statistics.median(r[k] for r in rs)
+            for k in (
+                "rmse_position_m",
+                "max_robot_rmse_position_m",
+                "rmse_heading_rad",
+                "nees_mean",
+                "rmse_landmark_m",
+                "realtime_factor",
+            )
+        }
         med["runs"] = len(rs)
         med["per_run_rmse_position_m"] = [round(r["rmse_position_m"], 3) for r in rs]
         rows[label] = med
@@ -71,13 +79,17 @@ def main() -> None:
         print(json.dumps(rows))
         return
     print(f"MRCLAM7, {a.duration or 900:.0f} s, {a.particles} particles, median over seeds")
-    print(f"{'estimator':<34} {'pos m':>6} {'worst':>6} {'head deg':>8} {'NEES':>6} "
-          f"{'map m':>6} {'x RT':>6}  runs")
+    print(
+        f"{'estimator':<34} {'pos m':>6} {'worst':>6} {'head deg':>8} {'NEES':>6} "
+        f"{'map m':>6} {'x RT':>6}  runs"
+    )
     for label, m in rows.items():
-        print(f"{label:<34} {m['rmse_position_m']:>6.3f} {m['max_robot_rmse_position_m']:>6.3f} "
-              f"{m['rmse_heading_rad'] * 57.2958:>8.2f} {m['nees_mean']:>6.1f} "
-              f"{m['rmse_landmark_m']:>6.3f} {m['realtime_factor']:>6.1f}  "
-              f"{m['per_run_rmse_position_m']}")
+        print(
+            f"{label:<34} {m['rmse_position_m']:>6.3f} {m['max_robot_rmse_position_m']:>6.3f} "
+            f"{m['rmse_heading_rad'] * 57.2958:>8.2f} {m['nees_mean']:>6.1f} "
+            f"{m['rmse_landmark_m']:>6.3f} {m['realtime_factor']:>6.1f}  "
+            f"{m['per_run_rmse_position_m']}"
+        )
 
 
 if __name__ == "__main__":

@@ -135,6 +135,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.cmd not in ("run", "fake-coordinator"):
+        from gateway.logs import setup_logging
+
+        setup_logging("warning", "auto", stream=sys.stderr)  # stdout is for results
     handler = globals()["cmd_" + args.cmd.replace("-", "_")]
     try:
         return int(handler(args) or 0)

@@ -60,8 +60,10 @@ def run_events(
     _sample(est, tracks)
     wall = time.perf_counter() - wall0
     per_robot = {}
+    truths = {}
     for rid, tr in tracks.items():
-        per_robot[rid] = track_metrics(tr, truth_at(rid, np.asarray(tr.t)))
+        truths[rid] = truth_at(rid, np.asarray(tr.t))
+        per_robot[rid] = track_metrics(tr, truths[rid])
         if trajectory_dir is not None:
             write_tum(Path(trajectory_dir) / f"robot{rid}.tum", tr)
     lm_rmse, n_lm = landmark_rmse(est.landmarks(), landmarks_truth)
@@ -80,6 +82,8 @@ def run_events(
         "robots": {str(k): v for k, v in per_robot.items()},
         "_estimator": est,
         "_tracks": tracks,
+        "_truth": truths,
+        "_landmarks_truth": landmarks_truth,
     }
 
 

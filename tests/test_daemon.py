@@ -277,3 +277,24 @@ def test_sigterm_writes_snapshot_and_restart_restores(rig: Rig) -> None:
     rig.start_daemon("--clock-scale", "4")
     poses = rig.request("POSES")["poses"]
     assert {p["robot"] for p in poses} == {1, 2, 3, 4, 5}  # restored before any radio traffic
+
+
+def test_doctor_reports_the_fake_radio_and_a_missing_port(rig: Rig, tmp_path: Path) -> None:
+    rig.start_fake(*MRCLAM_WORLD, "--bootloader")
+    p = subprocess.run(
+        [sys.executable, "-m", "gateway", "doctor", "--device", str(rig.tty)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
+    rep = json.loads(p.stdout)
+    assert p.returncode == 0 and rep["protocol"] == "znp" and rep["firmware"] == "2.6.3"
+    assert rep["bootloader_skipped"] is True and rep["product"] == "Z-Stack Home 1.2"
+    p = subprocess.run(
+        [sys.executable, "-m", "gateway", "doctor", "--device", str(tmp_path / "nope")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert p.returncode == 1 and json.loads(p.stdout)["problem"] == "no such device"

@@ -177,10 +177,16 @@ def test_mrclam_loader_counts() -> None:
 
 def _one_update(pso_enabled: bool, mode: str = "proposal", seed: int = 0):
     """One observation of 6 well-mapped landmarks by a robot whose prediction is 3 sigma off."""
-    cfg = FilterConfig(particles=300, seed=seed,
-                       sensor=SensorNoise(sigma_range_m=0.05, sigma_bearing_rad=0.01))
-    cfg = cfg.model_copy(update={"pso": cfg.pso.model_copy(
-        update={"enabled": pso_enabled, "mode": mode, "trigger_nis": 0.0})})
+    cfg = FilterConfig(
+        particles=300, seed=seed, sensor=SensorNoise(sigma_range_m=0.05, sigma_bearing_rad=0.01)
+    )
+    cfg = cfg.model_copy(
+        update={
+            "pso": cfg.pso.model_copy(
+                update={"enabled": pso_enabled, "mode": mode, "trigger_nis": 0.0}
+            )
+        }
+    )
     be = ParticleBackend(cfg)
     truth = np.array([0.0, 0.0, 0.0])
     prior_mean = np.array([0.3, -0.3, 0.05])  # 3 sigma off in each coordinate

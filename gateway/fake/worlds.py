@@ -99,4 +99,63 @@ def parse_world(
     if kind == "mrclam":
         ids = list(range(1, robots + 1)) if robots else None
         return mrclam_world(arg, ids, duration)
-    raise ValueError(f"unknown world {spec!r}: use sim:NAME or mrclam:DIR")
+    if kind == "load":
+        return load_world(int(arg or robots or 50), duration or 60.0, seed=seed)
+    raise ValueError(f"unknown world {spec!r}: use sim:NAME, mrclam:DIR or load:N")
+
+
+def load_world(
+    robots: int = 50,
+    duration: float = 60.0,
+    odom_hz: float = 10.0,
+    obs_hz: float = 2.0,
+    seed: int = 0,
+) -> World:
+    """A synthetic load: ``robots`` robots circling in a 40 m field with 60 landmarks, odometry
+    at ``odom_hz`` and observations of the 3 nearest landmarks at ``obs_hz`` (benchmarks)."""
+    from gateway.datasets.mrclam import Event
+
+    rng = np.random.default_rng(seed)
+    lms = rng.uniform(-20, 20, (60, 2))
+    evs: list[Event] = []
+    truth: dict[int, list[list[float]]] = {}
+    initial = {}
+    dt = 1.0 / odom_hz
+    every = max(1, round(odom_hz / obs_hz))
+    for r in range(1, robots + 1):
+        x = np.array([rng.uniform(-15, 15), rng.uniform(-15, 15), rng.uniform(-np.pi, np.pi)])
+        v, w = 0.3 + 0.2 * rng.random(), rng.uniform(-0.3, 0.3)
+        initial[r] = (0.0, x.copy())
+        tr = truth[r] = []
+        for k in range(int(duration * odom_hz)):
+            t = k * dt
+            tr.append([t, *x])
+            evs.append(Event(t, 0, r, v, w))
+            if k % every == r % every:
+                d = lms - x[:2]
+                rr = np.hypot(d[:, 0], d[:, 1])
+                idx = np.argsort(rr)[:3]
+                b = np.arctan2(d[idx, 1], d[idx, 0]) - x[2]
+                b = (b + np.pi) % (2 * np.pi) - np.pi
+                evs.append(
+                    Event(
+                        t,
+                        1,
+                        r,
+                        obs=tuple(
+                            (100 + int(j), float(rr[j]), float(bj))
+                            for j, bj in zip(idx, b, strict=True)
+                        ),
+                    )
+                )
+            x[2] += w * dt
+            x[0] += v * dt * np.cos(x[2])
+            x[1] += v * dt * np.sin(x[2])
+    evs.sort(key=lambda e: (e.t, e.kind, e.robot))
+    pk = list(
+        robot_packets(evs, initial, set(initial), 0.0, max_range_m=40.0, odom_rate_hz=int(odom_hz))
+    )
+    tru = {r: np.array(v) for r, v in truth.items()}
+    return World(
+        f"load:{robots}", pk, tru, {100 + j: m for j, m in enumerate(lms)}, 0.0, lqi_scale_m=60.0
+    )

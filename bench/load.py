@@ -1,0 +1,148 @@
+"""Load: N simulated robots (default 50) at 10 Hz odometry + 2 Hz observations, through the
+fake coordinator (a pty) into the real daemon process. Reports frames lost (target 0), the
+daemon's frame->pose latency p50/p99 (target p99 <= 5 ms), estimator drops, CPU and peak RSS.
+
+Run: ``.venv/bin/python bench/load.py [--robots 50] [--seconds 60] [--particles 100]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gateway.client import DaemonClient  # noqa: E402
+
+TICKS = os.sysconf("SC_CLK_TCK")
+
+
+def control(path: Path, cmd: str) -> dict:
+    with socket.socket(socket.AF_UNIX) as s:
+        s.settimeout(10)
+        s.connect(str(path))
+        s.sendall(cmd.encode() + b"\n")
+        buf = b""
+        while not buf.endswith(b"\n"):
+            buf += s.recv(65536)
+    return json.loads(buf)
+
+
+def cpu_s(pid: int) -> float:
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / TICKS
+
+
+def peak_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def wait(cond, timeout: float) -> None:
+    t_end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > t_end:
+            raise TimeoutError
+        time.sleep(0.1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--robots", type=int, default=50)
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--particles", type=int, default=100)
+    ap.add_argument("--estimator", default="pso-fastslam")
+    a = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="zigloc-load-"))
+    tty, ctl, sock = tmp / "tty", tmp / "ctl", tmp / "sock"
+    cfg = tmp / "zigloc.toml"
+    cfg.write_text(
+        f'[estimator]\nname = "{a.estimator}"\nprofile = "default"\n'
+        f"[estimator.filter]\nparticles = {a.particles}\n"
+        "[estimator.filter.sensor]\nsigma_range_m = 0.1\nsigma_bearing_rad = 0.02\n"
+    )
+    py = [sys.executable, "-m", "gateway"]
+    fake = subprocess.Popen(
+        [
+            *py,
+            "fake-coordinator",
+            "--world",
+            f"load:{a.robots}",
+            "--duration",
+            str(a.seconds),
+            "--link",
+            str(tty),
+            "--control",
+            str(ctl),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=ROOT,
+    )
+    wait(lambda: tty.exists() and ctl.exists(), 120)
+    daemon = subprocess.Popen(
+        [
+            *py,
+            "run",
+            "--config",
+            str(cfg),
+            "--device",
+            str(tty),
+            "--socket",
+            str(sock),
+            "--state-dir",
+            str(tmp / "state"),
+            "--log-format",
+            "json",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=(tmp / "daemon.log").open("w"),
+        cwd=ROOT,
+    )
+    try:
+        wait(sock.exists, 60)
+        c0 = cpu_s(daemon.pid)
+        t0 = time.monotonic()
+        wait(lambda: control(ctl, "stats")["finished"], a.seconds + 120)
+        with DaemonClient(str(sock)) as c:
+            wait(lambda: c.request("STATUS")["counters"]["feed"]["depth"] == 0, 300)
+            st = c.request("STATUS")
+        wall = time.monotonic() - t0
+        cpu = cpu_s(daemon.pid) - c0
+        rss = peak_rss_mb(daemon.pid)
+        fk = control(ctl, "stats")
+    finally:
+        for p in (daemon, fake):
+            p.send_signal(signal.SIGTERM)
+            p.wait(20)
+    reg, feed = st["counters"]["registry"], st["counters"]["feed"]
+    print(f"{a.robots} robots, {a.seconds:.0f} s, {a.estimator} x {a.particles} particles")
+    print(
+        f"frames sent by the fake {fk['sent']}, received as robot messages {reg['messages']}, "
+        f"lost {fk['sent'] - reg['messages']} (sequence gaps {reg['lost']})"
+    )
+    print(
+        f"frame->pose latency p50 {feed.get('latency_p50_ms')} ms, p99 "
+        f"{feed.get('latency_p99_ms')} ms; estimator drops: observations "
+        f"{feed['dropped_observations']}, odometry {feed['dropped_odometry']}; "
+        f"max queue {feed['max_queue_depth']}"
+    )
+    print(
+        f"daemon CPU {cpu:.1f} s over {wall:.1f} s wall ({100 * cpu / wall:.0f} % of one core), "
+        f"peak RSS {rss:.0f} MB"
+    )
+
+
+if __name__ == "__main__":
+    main()

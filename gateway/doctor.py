@@ -1,0 +1,108 @@
+"""``zigloc doctor --device PATH``: probe a port and say what was found and what to fix."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import stat
+from typing import Any
+
+import serial
+import serial_asyncio_fast
+
+from gateway.config import RadioConfig
+from gateway.session import probe
+from gateway.znp_client import ZnpClient, ZnpRpcError, ZnpTimeout
+from protocol.at import AtLineParser, AtOk
+
+
+async def _probe(device: str, baudrate: int, rtscts: bool, timeout: float) -> dict[str, Any]:
+    report: dict[str, Any] = {"device": device}
+    if not device.startswith("socket://"):
+        if not os.path.exists(device):
+            report["problem"] = "no such device"
+            report["fix"] = (
+                "check the path (ls /dev/serial/by-id/), the cable, and the udev "
+                "rule in systemd/99-zigloc-coordinator.rules"
+            )
+            return report
+        st = os.stat(device)
+        report["mode"] = oct(stat.S_IMODE(st.st_mode))
+        if not os.access(device, os.R_OK | os.W_OK):
+            report["problem"] = "permission denied"
+            report["fix"] = "add the user to the dialout group (the unit file does)"
+            return report
+    loop = asyncio.get_running_loop()
+    frames: list[str] = []
+    raw = bytearray()
+
+    def on_areq(frame: Any, dec: Any) -> None:
+        frames.append(frame.name)
+
+    try:
+        if device.startswith("socket://"):
+            host, _, port = device[len("socket://") :].rpartition(":")
+            transport, client = await loop.create_connection(
+                lambda: ZnpClient(on_areq, on_bytes=raw.extend), host, int(port)
+            )
+        else:
+            transport, client = await serial_asyncio_fast.create_serial_connection(
+                loop,
+                lambda: ZnpClient(on_areq, on_bytes=raw.extend),
+                device,
+                baudrate=baudrate,
+                rtscts=rtscts,
+                exclusive=True,
+            )
+        await asyncio.wait_for(client.connected.wait(), 5)
+    except (OSError, serial.SerialException) as exc:
+        report["problem"] = f"cannot open: {exc}"
+        report["fix"] = (
+            "another program holds the port (ModemManager? a second zigloc?): "
+            'stop it, or set ENV{ID_MM_DEVICE_IGNORE}="1" in udev'
+        )
+        return report
+    try:
+        info = await probe(client, RadioConfig(probe_total_s=timeout))
+        report["protocol"] = "znp"
+        report["capabilities"] = f"0x{info.capabilities:04x}"
+        report["bootloader_skipped"] = info.bootloader_skipped
+        try:
+            v = await client.request("SYS_VERSION", timeout=2.0)
+            report["firmware"] = f"{v['major_rel']}.{v['minor_rel']}.{v['maint_rel']}"
+            report["product"] = {0: "Z-Stack Home 1.2", 1: "Z-Stack 3.x.0", 2: "Z-Stack 3.0.x"}.get(
+                v["product_id"], f"product {v['product_id']}"
+            )
+            dev = await client.request("UTIL_GET_DEVICE_INFO", timeout=2.0)
+            report["ieee_addr"] = dev["ieee_addr"]
+            report["device_state"] = dev["device_state"]
+            report["ok"] = True
+        except (ZnpTimeout, ZnpRpcError) as exc:
+            report["problem"] = f"answers ping but not version: {exc}"
+            report["fix"] = "reflash a ZNP coordinator image (Koenkk/Z-Stack-firmware)"
+    except Exception as exc:
+        report["problem"] = str(exc)
+        at = AtLineParser()
+        client.write_raw(b"AT\r\n")
+        await asyncio.sleep(0.5)
+        if any(isinstance(m, AtOk) for m in at.feed(bytes(raw))):
+            report["protocol"] = "at"
+            report["fix"] = 'an AT-mode firmware answered: set radio.protocol = "at"'
+        else:
+            report["fix"] = (
+                "check baud rate (115200), rtscts (TI stock images need it), the "
+                "P2.0 UART strap, and power"
+            )
+    finally:
+        transport.close()
+    report["frames_seen"] = frames[:10]
+    return report
+
+
+def run_doctor(
+    device: str, baudrate: int = 115200, rtscts: bool = False, timeout: float = 10.0
+) -> int:
+    report = asyncio.run(_probe(device, baudrate, rtscts, timeout))
+    print(json.dumps(report, indent=1))
+    return 0 if report.get("ok") else 1
