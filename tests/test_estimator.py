@@ -211,7 +211,7 @@ def _one_update(pso_enabled: bool, mode: str = "proposal", seed: int = 0):
 def test_pso_proposal_lifts_n_eff_and_stays_unbiased() -> None:
     """When the prediction misses the likelihood, FastSLAM 1.0 wastes its particles; the
     PSO-located, weight-corrected proposal keeps them useful and its estimate is correct."""
-    fs_est, fs = _one_update(False)
+    _, fs = _one_update(False)
     pso_est, pso = _one_update(True)
     assert pso.n_eff > 5 * fs.n_eff
     assert pso.pso_iterations >= 1
