@@ -22,6 +22,7 @@ import serial
 import serial_asyncio_fast
 import structlog
 
+from gateway.at_client import AtClient, AtCommandError, AtTimeout
 from gateway.config import ConfigError, DaemonConfig, load_config
 from gateway.feed import EstimatorFeed
 from gateway.journal import Journal
@@ -62,7 +63,7 @@ class Daemon:
         self.phase = Phase.DISCONNECTED
         self.status_text = "starting"
         self.radio = RadioInfo()
-        self.client: ZnpClient | None = None
+        self.client: ZnpClient | AtClient | None = None
         self.registry = Registry(cfg.registry.stale_after_s, cfg.registry.offline_after_s)
         self.server = Server(cfg.server, self._handle_request)
         self.feed = EstimatorFeed(
@@ -105,6 +106,7 @@ class Daemon:
         self._last_serial_progress = time.monotonic()
         self._loop: asyncio.AbstractEventLoop | None = None
         self.parser_totals: dict[str, int] = {}
+        self.at_info: dict[str, Any] = {}
 
     def _robot_time(self, rid: int, t: float) -> float | None:
         link = self.registry.robots.get(rid)
@@ -193,11 +195,17 @@ class Daemon:
         self.notifier.notify(ready=1)
 
     # --- serial link ---------------------------------------------------------------------
-    async def _open(self) -> ZnpClient:
+    async def _open(self) -> ZnpClient | AtClient:
         s = self.cfg.serial
         loop = asyncio.get_running_loop()
 
-        def make() -> ZnpClient:
+        def make() -> ZnpClient | AtClient:
+            if self.cfg.radio.protocol == "at":
+                return AtClient(
+                    lambda ev: self.pipeline.handle_at(ev, time.monotonic()),
+                    on_lost=self._on_port_lost,
+                    on_bytes=self._on_bytes,
+                )
             return ZnpClient(
                 self.pipeline_areq, on_lost=self._on_port_lost, on_bytes=self._on_bytes
             )
@@ -289,12 +297,73 @@ class Daemon:
                 self.client = None
             await asyncio.sleep(min(backoff, 0.2))
 
-    def _merge_parser(self, client: ZnpClient) -> None:
+    def _merge_parser(self, client: ZnpClient | AtClient) -> None:
         for k, v in client.parser.counters.items():
             self.parser_totals[k] = self.parser_totals.get(k, 0) + v
         client.parser.__init__()  # type: ignore[misc]
 
-    async def _session(self, client: ZnpClient) -> None:
+    async def _at_session(self, client: AtClient) -> None:
+        """AT transport: AT -> OK, version, network state; then ping with AT."""
+        cfg = self.cfg.radio
+        while True:
+            self._set_phase(Phase.PROBING, "radio: probing (AT)")
+            try:
+                await client.command("", timeout=cfg.probe_ping_timeout_s * 4)
+                ver = await client.command("VER", query=True)
+                net = await client.command("NETINFO", query=True)
+            except (AtTimeout, AtCommandError) as exc:
+                raise SessionError(f"AT probe: {exc}") from None
+            self._restart_session.clear()
+            fw = ver[0].fields.get("firmware") if ver else None
+            self.radio = RadioInfo()
+            self.at_info = {"firmware": fw, **(net[0].fields if net else {})}
+            self.counters["startups"] += 1
+            self._set_phase(Phase.RUNNING, "radio: up (AT)")
+            log.info("coordinator_up", protocol="at", **self.at_info)
+            self._broadcast_device(True)
+            if not await self._at_health(client):
+                return
+
+    async def _at_health(self, client: AtClient) -> bool:
+        """True = re-run the AT start-up (module rebooted), False = reopen the port."""
+        cfg = self.cfg.radio
+        failures = 0
+        while True:
+            lost = asyncio.ensure_future(client.closed.wait())
+            restart = asyncio.ensure_future(self._restart_session.wait())
+            done, pending = await asyncio.wait(
+                {lost, restart}, timeout=cfg.ping_interval_s, return_when=asyncio.FIRST_COMPLETED
+            )
+            for p in pending:
+                p.cancel()
+            if lost in done:
+                raise ConnectionError("serial port closed")
+            if restart in done:
+                self._broadcast_device(False)
+                return True
+            if time.monotonic() - client.last_frame_at < cfg.ping_interval_s:
+                continue
+            try:
+                # The health ping asks for the network state, not just "AT": a module that
+                # rebooted without us hearing +BOOT still answers AT but has no network.
+                net = await client.command("NETINFO", query=True, timeout=cfg.sreq_timeout_s)
+                failures = 0
+                if not net or net[0].fields.get("role") != "COORD":
+                    log.warning("at_network_down_restarting")
+                    return True
+            except AtCommandError:
+                return True
+            except AtTimeout:
+                failures += 1
+                self.counters["pings_failed"] += 1
+                if failures >= cfg.max_failed_pings:
+                    self.counters["recoveries"] += 1
+                    return False
+
+    async def _session(self, client: ZnpClient | AtClient) -> None:
+        if isinstance(client, AtClient):
+            await self._at_session(client)
+            return
         while True:
             self._set_phase(Phase.PROBING, "radio: probing")
             self.radio = await probe(client, self.cfg.radio)
@@ -393,6 +462,8 @@ class Daemon:
             "phase": self.phase.value,
         }
         d.update(self.radio.to_json())
+        if self.cfg.radio.protocol == "at":
+            d.update({k: v for k, v in self.at_info.items() if v is not None})
         return d
 
     # --- request handling ----------------------------------------------------------------
@@ -483,17 +554,7 @@ class Daemon:
             "counters": {
                 "link": dict(self.counters),
                 "parser": parser,
-                "client": (
-                    {
-                        "frames_in": self.client.counters.frames_in,
-                        "frames_out": self.client.counters.frames_out,
-                        "timeouts": self.client.counters.timeouts,
-                        "unexpected": self.client.counters.unexpected,
-                        "undecodable": self.client.counters.undecodable,
-                    }
-                    if self.client
-                    else {}
-                ),
+                "client": self._client_counters(),
                 "pipeline": {
                     "af_messages": pc.af_messages,
                     "robot_errors": pc.robot_errors,
@@ -509,6 +570,20 @@ class Daemon:
                 "server": {**self.server.counters, "clients": len(self.server.clients)},
             },
         }
+
+    def _client_counters(self) -> dict[str, int]:
+        c = self.client
+        if isinstance(c, ZnpClient):
+            return {
+                "frames_in": c.counters.frames_in,
+                "frames_out": c.counters.frames_out,
+                "timeouts": c.counters.timeouts,
+                "unexpected": c.counters.unexpected,
+                "undecodable": c.counters.undecodable,
+            }
+        if isinstance(c, AtClient):
+            return {"frames_in": c.counters["lines_in"], **c.counters}
+        return {}
 
     # --- housekeeping --------------------------------------------------------------------
     async def _notify_loop(self) -> None:

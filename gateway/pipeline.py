@@ -88,6 +88,34 @@ class Pipeline:
             self.counters.unhandled += 1
             log.info("frame_unhandled", command=frame.name)
 
+    def handle_at(self, ev: Any, now: float) -> None:
+        """An unsolicited AT event (``+RX``, ``+JOIN``, ``+LEAVE``, ``+BOOT``)."""
+        f = ev.fields
+        if ev.name == "RX":
+            self._incoming(
+                {
+                    "dst_endpoint": f["endpoint"],
+                    "cluster_id": f["cluster_id"],
+                    "src_addr": f["src_addr"],
+                    "link_quality": f["link_quality"],
+                    "mac_src_addr": f["src_addr"],
+                    "data": f["data"],
+                },
+                now,
+            )
+        elif ev.name == "JOIN":
+            self.registry.announce(f["nwk_addr"], f["ieee_addr"])
+        elif ev.name == "LEAVE":
+            self.registry.leave(f["nwk_addr"])
+        elif ev.name == "BOOT":
+            self.counters.resets += 1
+            if self.on_reset:
+                self.on_reset({"reason": "boot"})
+        elif ev.name == "SENT":
+            self.counters.data_confirms += 1
+        else:
+            self.counters.unhandled += 1
+
     def _incoming(self, f: dict[str, Any], now: float) -> None:
         if f["dst_endpoint"] != ZIGLOC_ENDPOINT or f["cluster_id"] != ZIGLOC_CLUSTER_ID:
             self.counters.other_endpoint += 1

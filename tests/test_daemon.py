@@ -298,3 +298,33 @@ def test_doctor_reports_the_fake_radio_and_a_missing_port(rig: Rig, tmp_path: Pa
         cwd=ROOT,
     )
     assert p.returncode == 1 and json.loads(p.stdout)["problem"] == "no such device"
+
+
+def test_at_dialect_transport_end_to_end(rig: Rig) -> None:
+    rig.start_fake(*MRCLAM_WORLD, "--protocol", "at")
+    cfg = rig.tmp / "at.toml"
+    cfg.write_text(
+        '[radio]\nprotocol = "at"\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\n'
+        "[serial]\nreconnect_max_s = 1.0\n"
+    )
+    rig.start_daemon("--clock-scale", "4", config=cfg)
+    st = rig.wait_running()
+    assert st["device"]["protocol"] == "at" and st["device"]["firmware"] == "zigloc-at-1.0"
+    robots = robots_online(rig, 5)
+    assert robots[0]["ieee_addr"] == "00:12:4b:00:00:00:00:01"
+    assert control(rig.ctl, "reset")["ok"]  # +BOOT: start-up runs again
+    wait_for(lambda: rig.request("STATUS")["counters"]["link"]["startups"] >= 2, 20, "re-start")
+    assert control(rig.ctl, "garbage 200")["ok"]  # binary noise on an AT line
+    wait_for(lambda: control(rig.ctl, "stats")["finished"], 60, "world finished")
+    time.sleep(1.0)
+    fake = control(rig.ctl, "stats")
+    st = rig.request("STATUS")
+    reg = st["counters"]["registry"]
+    # The garbage burst corrupts at most the line it lands in: that message is a counted loss.
+    assert reg["messages"] + reg["lost"] == fake["sent"] + fake["dropped_radio"]
+    assert fake["sent"] - reg["messages"] <= 1
+    assert (
+        st["counters"]["parser"].get("noise", 0) + st["counters"]["parser"].get("overlong", 0) >= 1
+        or fake["sent"] == reg["messages"]
+    )
+    assert len(rig.request("POSES")["poses"]) == 5
