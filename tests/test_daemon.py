@@ -5,6 +5,7 @@ bad configuration."""
 from __future__ import annotations
 
 import json
+import signal
 import socket
 import subprocess
 import sys
@@ -328,3 +329,87 @@ def test_at_dialect_transport_end_to_end(rig: Rig) -> None:
         or fake["sent"] == reg["messages"]
     )
     assert len(rig.request("POSES")["poses"]) == 5
+
+
+def test_z_stack_3_scheduled_fault_tcp_and_systemd_notify(rig: Rig, tmp_path: Path) -> None:
+    rig.start_fake(*MRCLAM_WORLD, "--z-stack-3", "--fault", "1:garbage:100")
+    notify = tmp_path / "notify.sock"
+    ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    ns.bind(str(notify))
+    ns.settimeout(10)
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    cfg = tmp_path / "z3.toml"
+    cfg.write_text(f'[server]\ntcp = "127.0.0.1:{port}"\n[radio]\nping_interval_s = 1.0\n')
+    rig.daemon = None
+    from tests.conftest import Proc
+
+    rig.daemon = Proc(
+        [
+            "run",
+            "--config",
+            str(cfg),
+            "--device",
+            str(rig.tty),
+            "--socket",
+            str(rig.sock),
+            "--state-dir",
+            str(rig.state),
+            "--clock-scale",
+            "4",
+        ],
+        tmp_path / "d.log",
+        env={"NOTIFY_SOCKET": str(notify), "WATCHDOG_USEC": "2000000"},
+    )
+    msgs = []
+    t_end = time.monotonic() + 20
+    while time.monotonic() < t_end and not any("WATCHDOG=1" in m for m in msgs):
+        msgs.append(ns.recv(4096).decode())
+    assert any("READY=1" in m for m in msgs) and any("WATCHDOG=1" in m for m in msgs)
+    assert any("STATUS=radio" in m for m in msgs)
+    st = rig.wait_running()
+    assert st["device"]["z_stack_3"] is True
+    from gateway.client import DaemonClient
+
+    with DaemonClient(f"127.0.0.1:{port}") as c:  # the loopback TCP listener
+        assert c.version["class"] == "VERSION"
+        wait_for(
+            lambda: c.request("STATUS")["counters"]["parser"]["skipped_bytes"] >= 100,
+            20,
+            "scheduled garbage",
+        )
+    rig.daemon.p.send_signal(signal.SIGHUP)
+    got = []
+    t_end = time.monotonic() + 10
+    while time.monotonic() < t_end and not any("READY=1" in m for m in got):
+        got.append(ns.recv(4096).decode())
+    assert any("RELOADING=1" in m for m in got)
+    assert rig.request("STATUS")["phase"] == "running"  # still serving after the reload
+    ns.close()
+
+
+def test_tcp_refuses_non_loopback_without_allow_remote(tmp_path: Path) -> None:
+    cfg = tmp_path / "remote.toml"
+    cfg.write_text('[server]\ntcp = "0.0.0.0:2948"\n')
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gateway",
+            "run",
+            "--config",
+            str(cfg),
+            "--socket",
+            str(tmp_path / "s.sock"),
+            "--state-dir",
+            str(tmp_path / "st"),
+            "--device",
+            str(tmp_path / "none"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
+    assert p.returncode == 1 and "allow_remote" in (p.stdout + p.stderr)
