@@ -8,10 +8,8 @@ Run: ``.venv/bin/python bench/load.py [--robots 50] [--seconds 60] [--particles 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -22,19 +20,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from gateway.client import DaemonClient  # noqa: E402
+from gateway.fake.coordinator import control  # noqa: E402
 
 TICKS = os.sysconf("SC_CLK_TCK")
-
-
-def control(path: Path, cmd: str) -> dict:
-    with socket.socket(socket.AF_UNIX) as s:
-        s.settimeout(10)
-        s.connect(str(path))
-        s.sendall(cmd.encode() + b"\n")
-        buf = b""
-        while not buf.endswith(b"\n"):
-            buf += s.recv(65536)
-    return json.loads(buf)
 
 
 def cpu_s(pid: int) -> float:

@@ -324,22 +324,31 @@ class Daemon:
             if not await self._at_health(client):
                 return
 
+    async def _quiet_period(self, client: ZnpClient | AtClient) -> bool:
+        """Wait up to one ping interval; True = the radio reset (re-run start-up).
+        Raises ConnectionError when the port goes away."""
+        lost = asyncio.ensure_future(client.closed.wait())
+        restart = asyncio.ensure_future(self._restart_session.wait())
+        done, pending = await asyncio.wait(
+            {lost, restart},
+            timeout=self.cfg.radio.ping_interval_s,
+            return_when=asyncio.FIRST_COMPLETED,
+        )
+        for p in pending:
+            p.cancel()
+        if lost in done:
+            raise ConnectionError("serial port closed")
+        if restart in done:
+            self._broadcast_device(False)
+            return True
+        return False
+
     async def _at_health(self, client: AtClient) -> bool:
         """True = re-run the AT start-up (module rebooted), False = reopen the port."""
         cfg = self.cfg.radio
         failures = 0
         while True:
-            lost = asyncio.ensure_future(client.closed.wait())
-            restart = asyncio.ensure_future(self._restart_session.wait())
-            done, pending = await asyncio.wait(
-                {lost, restart}, timeout=cfg.ping_interval_s, return_when=asyncio.FIRST_COMPLETED
-            )
-            for p in pending:
-                p.cancel()
-            if lost in done:
-                raise ConnectionError("serial port closed")
-            if restart in done:
-                self._broadcast_device(False)
+            if await self._quiet_period(client):
                 return True
             if time.monotonic() - client.last_frame_at < cfg.ping_interval_s:
                 continue
@@ -382,17 +391,7 @@ class Daemon:
         cfg = self.cfg.radio
         failures = 0
         while True:
-            lost = asyncio.ensure_future(client.closed.wait())
-            restart = asyncio.ensure_future(self._restart_session.wait())
-            done, pending = await asyncio.wait(
-                {lost, restart}, timeout=cfg.ping_interval_s, return_when=asyncio.FIRST_COMPLETED
-            )
-            for p in pending:
-                p.cancel()
-            if lost in done:
-                raise ConnectionError("serial port closed")
-            if restart in done:
-                self._broadcast_device(False)
+            if await self._quiet_period(client):
                 return True
             if time.monotonic() - client.last_frame_at < cfg.ping_interval_s:
                 failures = 0

@@ -12,7 +12,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -21,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from gateway.client import DaemonClient, DaemonNotRunning
+from gateway.fake.coordinator import control
 
 REFRESH_S = 0.5
 STARTUP_TIMEOUT_S = 30.0
@@ -50,20 +50,6 @@ def write_config(path: Path, filter_overrides: dict[str, Any], estimator: str) -
     section("estimator.filter", filter_overrides)
     lines += ["[registry]", "stale_after_s = 3.0", "offline_after_s = 15.0", ""]
     path.write_text("\n".join(lines))
-
-
-def control(path: Path, cmd: str) -> dict[str, Any]:
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(2.0)
-        s.connect(str(path))
-        s.sendall(cmd.encode() + b"\n")
-        buf = b""
-        while not buf.endswith(b"\n"):
-            chunk = s.recv(65536)
-            if not chunk:
-                break
-            buf += chunk
-    return json.loads(buf)
 
 
 def run_demo(args: argparse.Namespace) -> int:

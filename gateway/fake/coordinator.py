@@ -182,6 +182,23 @@ class TcpPort:
             self.transport = None
 
 
+def control(path: str | Path, cmd: str, timeout: float = 10.0) -> dict[str, Any]:
+    """Send one command to a running fake's control socket; return its JSON answer."""
+    import socket
+
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(timeout)
+        s.connect(str(path))
+        s.sendall(cmd.encode() + b"\n")
+        buf = b""
+        while not buf.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+    return json.loads(buf)
+
+
 class FakeCoordinator:
     def __init__(
         self,
