@@ -113,8 +113,16 @@ class Rig:
             ],
             self.tmp / "daemon.log",
         )
-        wait_for(self.sock.exists, 30, "daemon socket")
+        wait_for(self._answers, 30, "daemon socket")  # listening, not merely bound
         return self.daemon
+
+    def _answers(self) -> bool:
+        from gateway.client import DaemonClient
+
+        if not self.sock.exists():
+            return False
+        with DaemonClient(str(self.sock), timeout=5) as c:
+            return c.version["class"] == "VERSION"
 
     def client(self):
         from gateway.client import DaemonClient

@@ -174,6 +174,10 @@ class ParticleBackend(Backend):
         partners = {o.subject: self.robot_estimate(o.subject, t) for o in rb_obs}
         me = self.robot_estimate(rid, t) if rb_obs else None
 
+        if self.config.share_map:
+            for o in lm_obs:
+                if o.subject not in ps.slots:
+                    self._adopt_shared_landmark(rid, ps, o.subject)
         seen = [o for o in lm_obs if o.subject in ps.slots]
         new = [o for o in lm_obs if o.subject not in ps.slots]
         # A landmark seen twice in one batch: the second sighting waits for the next pass.
@@ -325,6 +329,32 @@ class ParticleBackend(Backend):
         P_new = np.where(gated[..., None], 0.5 * (P_new + P_new.transpose(0, 1, 3, 2)), P)
         ps.lm_mu[:, idx] = mu_new
         ps.lm_P[:, idx] = P_new
+
+    def _adopt_shared_landmark(self, rid: int, ps: RobotParticles, lid: int) -> None:
+        """First sighting by ``rid`` of a landmark other robots have mapped: start every
+        particle's EKF from their fused estimate, covariance doubled, so this sighting both
+        localizes the robot against the shared map and refines it. Each robot adopts a
+        landmark once, so information shared this way is counted at most once per robot, and
+        the doubling keeps the adopted prior conservative (as for robot-robot observations)."""
+        infos = []
+        for other, po in self.sets.items():
+            s = po.slots.get(lid)
+            if other == rid or s is None:
+                continue
+            w = po.weights()
+            mu = po.lm_mu[:, s]
+            m = w @ mu
+            e = mu - m
+            P = np.einsum("n,nab->ab", w, po.lm_P[:, s]) + np.einsum("n,na,nb->ab", w, e, e)
+            infos.append((np.linalg.inv(P), m))
+        if not infos:
+            return
+        info = sum(i for i, _ in infos)
+        cov = np.linalg.inv(info)
+        mean = cov @ sum(i @ m for i, m in infos)
+        s = ps.slot(lid)
+        ps.lm_mu[:, s] = mean
+        ps.lm_P[:, s] = ROBOT_OBS_SPLIT * cov
 
     def _init_landmark(self, ps: RobotParticles, x: np.ndarray, o: Obs) -> None:
         s = ps.slot(o.subject)
