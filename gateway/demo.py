@@ -200,13 +200,13 @@ def _render(status: dict[str, Any], rows: list[Any], world: str, elapsed: float)
     c = status["counters"]
     out = [
         "\x1b[H\x1b[J",
-        f"zigloc demo — world {world} — {elapsed:.0f} s — Ctrl-C to stop\n",
-        f"radio: {status['status']}   estimator: {status['estimator']}\n",
+        f"zigloc demo — world {world} — {elapsed:.0f} s — Ctrl-C to stop\r\n",
+        f"radio: {status['status']}   estimator: {status['estimator']}\r\n",
         f"frames in {c['client'].get('frames_in', 0)}  bad FCS {c['parser'].get('bad_fcs', 0)}"
         f"  lost {c['registry']['lost']}  dup {c['registry']['duplicates']}  queue "
-        f"{c['feed']['depth']}  p99 frame->pose {c['feed'].get('latency_p99_ms', 0)} ms\n\n",
+        f"{c['feed']['depth']}  p99 frame->pose {c['feed'].get('latency_p99_ms', 0)} ms\r\n\r\n",
         f"{'robot':>5} {'state':>7} {'LQI':>4} {'RSSI':>6} {'msgs':>6} {'x m':>9} {'y m':>9}"
-        f" {'yaw°':>7} {'σxy m':>6} {'err m':>6}\n",
+        f" {'yaw°':>7} {'σxy m':>6} {'err m':>6}\r\n",
     ]
     for r, p, err in rows:
         if p:
@@ -217,7 +217,7 @@ def _render(status: dict[str, Any], rows: list[Any], world: str, elapsed: float)
         e = f"{err:>6.2f}" if err is not None else f"{'-':>6}"
         out.append(
             f"{r['robot']:>5} {r['state']:>7} {r.get('lqi', '-'):>4} "
-            f"{r.get('rssi_dbm', '-'):>6} {r['messages']:>6} {pose} {e}\n"
+            f"{r.get('rssi_dbm', '-'):>6} {r['messages']:>6} {pose} {e}\r\n"
         )
     sys.stdout.write("".join(out))
     sys.stdout.flush()
