@@ -230,3 +230,12 @@ def test_move_only_ablation_is_overconfident_compared_with_corrected_proposal() 
         spreads[mode] = np.trace(est.cov[:2, :2])
     # Moving particles to the swarm's optimum without correction collapses the spread.
     assert spreads["move"] < spreads["proposal"]
+
+
+def test_sym3_inv_matches_numpy() -> None:
+    from gateway.estimator.models import sym3_inv
+
+    rng = np.random.default_rng(3)
+    M = rng.normal(size=(50, 3, 3))
+    A = M @ M.transpose(0, 2, 1) + np.eye(3) * 0.1
+    np.testing.assert_allclose(sym3_inv(A), np.linalg.inv(A), rtol=1e-9, atol=1e-9)

@@ -38,7 +38,7 @@ import numpy as np
 from gateway.estimator.base import Backend, Obs, RobotEstimate, UpdateStats, obs_arrays
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.likelihood import Targets, innovate, loglik, pose_information
-from gateway.estimator.models import integrate, wrap
+from gateway.estimator.models import integrate, sym3_inv, wrap
 from gateway.estimator.pso import run_swarm
 
 SIGMA_FLOOR = np.diag([1e-6, 1e-6, 1e-6])  # keeps a just-updated particle's Gaussian invertible
@@ -283,14 +283,14 @@ class ParticleBackend(Backend):
             # Start Gauss-Newton from the better of the prior mean and the swarm's best.
             lin = np.where((res.pbest_fit > prior_fit)[:, None], res.pbest, ps.xbar)
         # Laplace proposal: Gauss-Newton steps on log prior + log likelihood from ``lin``.
-        prec = np.linalg.inv(sigma)
+        prec = sym3_inv(sigma)
         mean_q = lin
         for _ in range(max(1, pso.gauss_newton_steps)):
             inn = innovate(mean_q, tg)
             info, grad = pose_information(inn)
             e = mean_q - ps.xbar
             e[:, 2] = wrap(e[:, 2])
-            cov_q = np.linalg.inv(prec + info)
+            cov_q = sym3_inv(prec + info)
             cov_q = 0.5 * (cov_q + cov_q.transpose(0, 2, 1))
             step = np.einsum("nab,nb->na", cov_q, grad - np.einsum("nab,nb->na", prec, e))
             mean_q = mean_q + step
