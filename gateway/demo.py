@@ -52,7 +52,14 @@ def write_config(path: Path, filter_overrides: dict[str, Any], estimator: str) -
     path.write_text("\n".join(lines))
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def run_demo(args: argparse.Namespace) -> int:
+    # A closed terminal (SIGHUP) or a kill (SIGTERM) stops the children like Ctrl-C does.
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _interrupt)
     tmp = Path(tempfile.mkdtemp(prefix="zigloc-demo-"))
     tty, ctl, sock = tmp / "ttyZIGLOC", tmp / "fake.ctl", tmp / "zigloc.sock"
     if args.mrclam:
