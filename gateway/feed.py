@@ -124,6 +124,7 @@ class EstimatorFeed:
         self.poses: dict[int, dict[str, Any]] = {}
         self._lock = threading.Lock()
         self._stop = False
+        self._busy = False
         self._thread = threading.Thread(target=self._run, name="zigloc-estimator", daemon=True)
         self.fleet_now: Callable[[], float] = lambda: 0.0
         self.robot_time: Callable[[int, float], float | None] = lambda rid, t: None
@@ -159,12 +160,6 @@ class EstimatorFeed:
 
     def depth(self) -> int:
         return len(self.queue)
-
-    def idle(self) -> bool:
-        with self.cv:
-            return not self.queue and not self._busy
-
-    _busy = False
 
     # --- worker --------------------------------------------------------------------------
     def _run(self) -> None:

@@ -10,8 +10,13 @@ from tests.conftest import ROOT
 
 
 def test_demo_runs_and_summarises() -> None:
-    p = subprocess.run([sys.executable, "-m", "gateway", "demo", "--duration", "8", "--no-view"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    p = subprocess.run(
+        [sys.executable, "-m", "gateway", "demo", "--duration", "8", "--no-view"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert p.returncode == 0, p.stderr
     robots = re.findall(r"robot (\d+): (\d+) messages, lost (\d+)", p.stdout)
     assert {r for r, _, _ in robots} == {"1", "2", "3"}

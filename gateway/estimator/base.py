@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -44,7 +44,6 @@ class UpdateStats:
     resampled: bool = False
     rejected: int = 0
     n_eff: float = 0.0
-    extra: dict[str, float] = field(default_factory=dict)
 
 
 def obs_arrays(obs: list[Obs], sensor: SensorNoise, factor: float = 1.0) -> tuple[np.ndarray, ...]:

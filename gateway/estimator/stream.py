@@ -14,7 +14,7 @@ import heapq
 import math
 from collections import deque
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -58,7 +58,6 @@ class StreamCounters:
     duplicates: int = 0
     invalid: int = 0
     robots_added: int = 0
-    extra: dict[str, int] = field(default_factory=dict)
 
 
 class StreamingEstimator:
