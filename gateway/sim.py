@@ -36,7 +36,7 @@ SIGMA_V = 0.3
 SIGMA_G = np.deg2rad(3)
 MAX_RANGE = 30.0
 WAYPOINT_SWITCH_M = 1.0
-ROBOT_SUBJECT_OFFSET = 0  # robots are subjects 1..R; landmarks 101..135
+# Subjects: robots are 1..R, landmarks 101..135.
 LANDMARK_SUBJECT_BASE = 100
 
 SCENARIOS: dict[str, dict[str, float | int]] = {
