@@ -413,3 +413,21 @@ def test_tcp_refuses_non_loopback_without_allow_remote(tmp_path: Path) -> None:
         timeout=60,
     )
     assert p.returncode == 1 and "allow_remote" in (p.stdout + p.stderr)
+
+
+def test_journal_replays_through_the_same_pipeline(rig: Rig) -> None:
+    start(rig)
+    wait_for(lambda: control(rig.ctl, "stats")["finished"], 60, "world finished")
+    time.sleep(1.0)
+    live = rig.request("STATUS")["counters"]["registry"]
+    assert rig.daemon is not None and rig.daemon.stop() == 0
+    p = subprocess.run([sys.executable, "-m", "gateway", "replay",
+                        str(rig.state / "raw.journal"), "--clock-scale", "4",
+                        "--estimator", "ekf-slam"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["registry"]["messages"] == live["messages"]
+    assert out["registry"]["lost"] == live["lost"] == 0
+    assert out["parser"]["bad_fcs"] == 0
+    assert {q["robot"] for q in out["poses"]} == {1, 2, 3, 4, 5}
