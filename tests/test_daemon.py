@@ -421,10 +421,23 @@ def test_journal_replays_through_the_same_pipeline(rig: Rig) -> None:
     time.sleep(1.0)
     live = rig.request("STATUS")["counters"]["registry"]
     assert rig.daemon is not None and rig.daemon.stop() == 0
-    p = subprocess.run([sys.executable, "-m", "gateway", "replay",
-                        str(rig.state / "raw.journal"), "--clock-scale", "4",
-                        "--estimator", "ekf-slam"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gateway",
+            "replay",
+            str(rig.state / "raw.journal"),
+            "--clock-scale",
+            "4",
+            "--estimator",
+            "ekf-slam",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert out["registry"]["messages"] == live["messages"]
