@@ -97,6 +97,7 @@ class Server:
         }
         self.last_accept_tick = time.monotonic()
         self.addresses: list[str] = []
+        self._bound_path: Path | None = None  # ours to remove (not a socket systemd passed us)
 
     async def start(self, sock_fd: int | None = None) -> None:
         if sock_fd is not None:  # systemd socket activation
@@ -114,6 +115,7 @@ class Server:
                 self._accept, str(path), limit=self.cfg.max_line_bytes
             )
             os.chmod(path, self.cfg.socket_mode)
+            self._bound_path = path
             self.servers.append(srv)
             self.addresses.append(str(path))
         if self.cfg.tcp:
@@ -136,9 +138,9 @@ class Server:
         for c in list(self.clients.values()):
             c.closed = True
             c.writer.close()
-        if self.cfg.socket:
+        if self._bound_path is not None:
             with contextlib.suppress(FileNotFoundError):
-                Path(self.cfg.socket).unlink()
+                self._bound_path.unlink()
 
     def broadcast(self, objs: list[dict[str, Any]], kind: str = "pose") -> None:
         """Fan out to watching clients; never awaits (queues only)."""

@@ -444,3 +444,47 @@ def test_journal_replays_through_the_same_pipeline(rig: Rig) -> None:
     assert out["registry"]["lost"] == live["lost"] == 0
     assert out["parser"]["bad_fcs"] == 0
     assert {q["robot"] for q in out["poses"]} == {1, 2, 3, 4, 5}
+
+
+def test_systemd_socket_activation(tmp_path: Path) -> None:
+    import shutil
+
+    if shutil.which("systemd-socket-activate") is None:
+        import pytest
+
+        pytest.skip("systemd-socket-activate not installed")
+    act = tmp_path / "activated.sock"
+    p = subprocess.Popen(
+        [
+            "systemd-socket-activate",
+            "-l",
+            str(act),
+            sys.executable,
+            "-m",
+            "gateway",
+            "run",
+            "--device",
+            str(tmp_path / "none"),
+            "--socket",
+            str(tmp_path / "unused.sock"),
+            "--state-dir",
+            str(tmp_path / "st"),
+            "--log-format",
+            "json",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        from gateway.client import DaemonClient
+
+        wait_for(act.exists, 20, "activation socket")
+        c = wait_for(lambda: DaemonClient(str(act), timeout=10), 30, "activated daemon")
+        assert c.version["class"] == "VERSION"
+        assert c.request("STATUS")["class"] == "STATUS"
+        c.close()
+        assert not (tmp_path / "unused.sock").exists()  # it did not bind its own socket
+    finally:
+        p.terminate()
+        p.wait(20)
