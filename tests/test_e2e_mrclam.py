@@ -26,8 +26,8 @@ def test_mrclam_through_the_radio_matches_offline_eval(rig: Rig) -> None:
     rig.start_fake(
         "--world", f"mrclam:{MRCLAM}", "--duration", str(DURATION_S), "--speed", str(SPEED)
     )
-    cfg = rig.tmp / "zigloc.toml"  # defaults: the estimator settings of the offline eval
-    cfg.write_text("")
+    cfg = rig.tmp / "zigloc.toml"  # the offline eval's estimator settings; a wider reorder
+    cfg.write_text("[estimator]\nreorder_window_s = 1.0\n")  # hold absorbs scheduler jitter x8
     rig.start_daemon("--clock-scale", str(SPEED), "--estimator", ESTIMATOR, config=cfg)
     poses: dict[int, list[tuple[float, float, float]]] = {}
     with rig.client() as c:
