@@ -88,8 +88,11 @@ def run_events(
 
 
 def _sample(est: StreamingEstimator, tracks: dict[int, Track]) -> None:
+    """Record each robot's estimate, once per estimate time (TUM files need increasing t)."""
     for rid, e in est.estimate().items():
-        tracks[rid].add(e.t, e.mean, e.cov)
+        tr = tracks[rid]
+        if not tr.t or e.t > tr.t[-1]:
+            tr.add(e.t, e.mean, e.cov)
 
 
 def run_mrclam(
