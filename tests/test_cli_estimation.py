@@ -67,7 +67,7 @@ def test_sim_and_table1_json() -> None:
         "30",
         "--json",
     )
-    assert KEYS <= set(out) and out["steps"] > 800
+    assert set(out) >= KEYS and out["steps"] > 800
     t1 = zigloc("table1", "--trials", "2", "--json")
     assert len(t1["cells"]) == 16
     assert {c["particles"] for c in t1["cells"]} == {20, 30, 40, 50}
