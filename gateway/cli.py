@@ -483,59 +483,62 @@ def cmd_status(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def cmd_robots(args: argparse.Namespace) -> int:
-    code, rep = _client_cmd(args, "ROBOTS")
+def _show(args: argparse.Namespace, cls: str, key: str, header: str, row: Any) -> int:
+    """Request ``cls``, print ``rep[key]`` as JSON or as a table; exit 1 when it is empty."""
+    code, rep = _client_cmd(args, cls)
     if rep is None:
         return code
-    robots = rep["robots"]
+    items = rep[key]
     if args.json:
-        print(json.dumps(robots))
+        print(json.dumps(items))
     else:
-        print(
-            f"{'robot':>5} {'state':>8} {'nwk':>7} {'lqi':>4} {'rssi':>6} {'age s':>6} "
-            f"{'msgs':>6} {'lost':>5} {'dup':>4} {'fw':>5}"
-        )
-        for r in robots:
-            print(
-                f"{r['robot']:>5} {r['state']:>8} {r.get('nwk_addr', '-'):>7} "
-                f"{r.get('lqi', '-'):>4} {r.get('rssi_dbm', '-'):>6} {r.get('age_s', '-'):>6} "
-                f"{r['messages']:>6} {r['lost']:>5} {r['duplicates']:>4} "
-                f"{r.get('firmware', '-'):>5}"
-            )
-    return EXIT_OK if robots else EXIT_EMPTY
+        print(header)
+        for it in items:
+            print(row(it))
+    return EXIT_OK if items else EXIT_EMPTY
+
+
+def _sd(cov: list[float], i: int, j: int) -> float:
+    return math.sqrt(max(0.0, (cov[i] + cov[j]) / 2))
+
+
+def cmd_robots(args: argparse.Namespace) -> int:
+    return _show(
+        args,
+        "ROBOTS",
+        "robots",
+        f"{'robot':>5} {'state':>8} {'nwk':>7} {'lqi':>4} {'rssi':>6} {'age s':>6} "
+        f"{'msgs':>6} {'lost':>5} {'dup':>4} {'fw':>5}",
+        lambda r: (
+            f"{r['robot']:>5} {r['state']:>8} {r.get('nwk_addr', '-'):>7} "
+            f"{r.get('lqi', '-'):>4} {r.get('rssi_dbm', '-'):>6} {r.get('age_s', '-'):>6} "
+            f"{r['messages']:>6} {r['lost']:>5} {r['duplicates']:>4} "
+            f"{r.get('firmware', '-'):>5}"
+        ),
+    )
 
 
 def cmd_poses(args: argparse.Namespace) -> int:
-    code, rep = _client_cmd(args, "POSES")
-    if rep is None:
-        return code
-    poses = rep["poses"]
-    if args.json:
-        print(json.dumps(poses))
-    else:
-        print(f"{'robot':>5} {'x m':>9} {'y m':>9} {'yaw deg':>8} {'sd xy m':>8} {'N_eff':>6}")
-        for p in poses:
-            sd = math.sqrt(max(0.0, (p["cov"][0] + p["cov"][4]) / 2))
-            print(
-                f"{p['robot']:>5} {p['x']:>9.3f} {p['y']:>9.3f} {math.degrees(p['yaw']):>8.1f}"
-                f" {sd:>8.3f} {p['n_eff']:>6.0f}"
-            )
-    return EXIT_OK if poses else EXIT_EMPTY
+    return _show(
+        args,
+        "POSES",
+        "poses",
+        f"{'robot':>5} {'x m':>9} {'y m':>9} {'yaw deg':>8} {'sd xy m':>8} {'N_eff':>6}",
+        lambda p: (
+            f"{p['robot']:>5} {p['x']:>9.3f} {p['y']:>9.3f} {math.degrees(p['yaw']):>8.1f}"
+            f" {_sd(p['cov'], 0, 4):>8.3f} {p['n_eff']:>6.0f}"
+        ),
+    )
 
 
 def cmd_map(args: argparse.Namespace) -> int:
-    code, rep = _client_cmd(args, "MAP")
-    if rep is None:
-        return code
-    lms = rep["landmarks"]
-    if args.json:
-        print(json.dumps(lms))
-    else:
-        print(f"{'id':>4} {'x m':>9} {'y m':>9} {'sd m':>7}")
-        for lm in lms:
-            sd = math.sqrt(max(0.0, (lm["cov"][0] + lm["cov"][3]) / 2))
-            print(f"{lm['id']:>4} {lm['x']:>9.3f} {lm['y']:>9.3f} {sd:>7.3f}")
-    return EXIT_OK if lms else EXIT_EMPTY
+    return _show(
+        args,
+        "MAP",
+        "landmarks",
+        f"{'id':>4} {'x m':>9} {'y m':>9} {'sd m':>7}",
+        lambda lm: f"{lm['id']:>4} {lm['x']:>9.3f} {lm['y']:>9.3f} {_sd(lm['cov'], 0, 3):>7.3f}",
+    )
 
 
 def cmd_watch(args: argparse.Namespace) -> int:

@@ -317,12 +317,16 @@ class Daemon:
             fw = ver[0].fields.get("firmware") if ver else None
             self.radio = RadioInfo()
             self.at_info = {"firmware": fw, **(net[0].fields if net else {})}
-            self.counters["startups"] += 1
-            self._set_phase(Phase.RUNNING, "radio: up (AT)")
-            log.info("coordinator_up", protocol="at", **self.at_info)
-            self._broadcast_device(True)
+            self._radio_up("radio: up (AT)", protocol="at", **self.at_info)
             if not await self._at_health(client):
                 return
+
+    def _radio_up(self, status: str, **info: Any) -> None:
+        """The start-up finished (either transport): count it, say so, tell watchers."""
+        self.counters["startups"] += 1
+        self._set_phase(Phase.RUNNING, status)
+        log.info("coordinator_up", **info)
+        self._broadcast_device(True)
 
     async def _quiet_period(self, client: ZnpClient | AtClient) -> bool:
         """Wait up to one ping interval; True = the radio reset (re-run start-up).
@@ -379,10 +383,7 @@ class Daemon:
             self._set_phase(Phase.STARTING, "radio: starting network")
             self._restart_session.clear()
             await start_network(client, self.cfg.radio, self.radio)
-            self.counters["startups"] += 1
-            self._set_phase(Phase.RUNNING, "radio: up")
-            log.info("coordinator_up", **self.radio.to_json())
-            self._broadcast_device(True)
+            self._radio_up("radio: up", **self.radio.to_json())
             if not await self._health(client):
                 return
 
