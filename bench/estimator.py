@@ -75,13 +75,13 @@ def vectorised_vs_loop(n: int = 100, k: int = 8, reps: int = 20) -> None:
         return out
 
     be.update(1, 0.0, obs_of(np.zeros(3)))  # initialise the landmarks
-    ps = be.sets[1]
+    ps = be.team
     t0 = time.perf_counter()
     for _ in range(reps):
         be.predict(1, 0.1, 0.1, 0.0)
         be.update(1, 0.1, obs_of(np.zeros(3)))
     t_vec = (time.perf_counter() - t0) / reps
-    poses = ps.xbar.copy()
+    poses = be.poses[1].xbar.copy()
     lm_mu = [{j: ps.lm_mu[i, ps.slots[100 + j]].copy() for j in range(k)} for i in range(n)]
     lm_P = [{j: ps.lm_P[i, ps.slots[100 + j]].copy() for j in range(k)} for i in range(n)]
     w = np.ones(n) / n

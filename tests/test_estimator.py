@@ -139,21 +139,27 @@ def test_single_robot_localizes_and_maps_consistently_in_simulation() -> None:
 
 
 def test_robot_robot_observation_updates_both_without_double_counting() -> None:
+    """One sighting of a poorly known robot 2 by a well-known robot 1, in the joint particle set:
+    robot 2's posterior is the linear-Gaussian answer (its fix is as tight as the measurement
+    plus robot 1's uncertainty, no tighter: the observation is used once), and robot 1, which
+    cannot learn from a robot it barely knows, keeps its own uncertainty."""
     cfg = FilterConfig(
-        particles=200, sensor=SensorNoise(sigma_range_m=0.05, sigma_bearing_rad=0.01)
+        particles=400, sensor=SensorNoise(sigma_range_m=0.05, sigma_bearing_rad=0.01)
     )
     be = ParticleBackend(cfg)
-    wide = np.diag([1.0, 1.0, 1e-6])
-    be.add_robot(1, 0.0, np.array([0.0, 0.0, 0.0]), np.diag([1e-4, 1e-4, 1e-6]))
-    be.add_robot(2, 0.0, np.array([2.5, 0.3, 0.0]), wide)  # truth (2, 0)
+    p1 = np.diag([1e-4, 1e-4, 1e-6])
+    be.add_robot(1, 0.0, np.array([0.0, 0.0, 0.0]), p1)
+    be.add_robot(2, 0.0, np.array([2.5, 0.3, 0.0]), np.diag([1.0, 1.0, 1e-6]))  # truth (2, 0)
     before = be.robot_estimate(2, 0.0)
     be.update(1, 0.0, [Obs(2, True, 2.0, 0.0)])
     after = be.robot_estimate(2, 0.0)
-    # Robot 2 learns where it is from robot 1's sighting: error and covariance shrink.
-    assert np.hypot(*(after.mean[:2] - [2.0, 0.0])) < 0.5 * np.hypot(*(before.mean[:2] - [2, 0]))
-    assert np.trace(after.cov[:2, :2]) < 0.1 * np.trace(before.cov[:2, :2])
-    # Half the information: the fix is no tighter than the split (2R) measurement allows.
-    assert after.cov[0, 0] >= 2 * 0.05**2 * 0.9
+    assert np.hypot(*(after.mean[:2] - [2.0, 0.0])) < 0.1 * np.hypot(*(before.mean[:2] - [2, 0]))
+    expected_xx = 0.05**2 + p1[0, 0]
+    expected_yy = (2.0 * 0.01) ** 2 + p1[1, 1] + 2.0**2 * p1[2, 2]
+    assert 0.8 * expected_xx < after.cov[0, 0] < 1.25 * expected_xx
+    assert 0.8 * expected_yy < after.cov[1, 1] < 1.25 * expected_yy
+    me = be.robot_estimate(1, 0.0)
+    assert np.trace(me.cov[:2, :2]) > 0.7 * np.trace(p1[:2, :2])
 
 
 def test_mrclam_loader_counts() -> None:
@@ -192,7 +198,7 @@ def _one_update(pso_enabled: bool, mode: str = "proposal", seed: int = 0):
     prior_mean = np.array([0.3, -0.3, 0.05])  # 3 sigma off in each coordinate
     prior_cov = np.diag([0.1**2, 0.1**2, 0.0167**2])
     be.add_robot(1, 0.0, prior_mean, prior_cov)
-    ps = be.sets[1]
+    ps = be.team
     lms = np.array([[3, 0], [0, 3], [-3, 0], [0, -3], [2, 2], [-2, 2]], float)
     for j, m in enumerate(lms):  # a well-known map in every particle
         slot = ps.slot(10 + j)

@@ -31,37 +31,49 @@ def integrate(
 
     Returns ``(pose_T (N,3), G (N,3,3), Q (N,3,3))``: the deterministic end pose, the Jacobian of
     the end pose w.r.t. the start pose, and the accumulated process noise covariance.
+
+    The commands are the same for every particle, so the path is integrated once in the frame
+    of the start heading (O(K)) and rotated into each particle's frame (O(N)): exact, and
+    independent of the number of segments per particle.
     """
-    dt, v, w = segs[:, 0:1], segs[:, 1:2], segs[:, 2:3]  # (K,1) broadcast over N
+    dt, v, w = segs[:, 0], segs[:, 1], segs[:, 2]
     dth = w * dt
-    theta0 = pose[:, 2]
-    th_end = theta0 + np.cumsum(dth, axis=0)  # (K,N)
-    th_mid = th_end - 0.5 * dth
+    phi_end = np.cumsum(dth)
+    phi_mid = phi_end - 0.5 * dth
     ds = v * dt
-    c, s = np.cos(th_mid), np.sin(th_mid)
-    px = pose[:, 0] + np.cumsum(ds * c, axis=0)
-    py = pose[:, 1] + np.cumsum(ds * s, axis=0)
-    xT, yT, tT = px[-1], py[-1], th_end[-1]
+    cb, sb = np.cos(phi_mid), np.sin(phi_mid)
+    pxb = np.cumsum(ds * cb)  # body-frame positions after each segment
+    pyb = np.cumsum(ds * sb)
+    PX, PY = float(pxb[-1]), float(pyb[-1])
+    var_s = (noise.alpha_v * v * v + noise.q_v) * dt
+    var_t = (noise.alpha_w * w * w + noise.q_w) * dt
+    # Lever arm from each step's end to the final position, rotated by +90 degrees.
+    lx, ly = -(PY - pyb), PX - pxb
+    bxx = float(var_s @ (cb * cb) + var_t @ (lx * lx))
+    byy = float(var_s @ (sb * sb) + var_t @ (ly * ly))
+    bxy = float(var_s @ (cb * sb) + var_t @ (lx * ly))
+    bxt = float(var_t @ lx)
+    byt = float(var_t @ ly)
+    btt = float(var_t.sum())
+    c0, s0 = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    dxw = c0 * PX - s0 * PY
+    dyw = s0 * PX + c0 * PY
     n = pose.shape[0]
     G = np.zeros((n, 3, 3))
     G[:, 0, 0] = G[:, 1, 1] = G[:, 2, 2] = 1.0
-    G[:, 0, 2] = -(yT - pose[:, 1])
-    G[:, 1, 2] = xT - pose[:, 0]
-    var_s = (noise.alpha_v * v * v + noise.q_v) * dt  # (K,1)
-    var_t = (noise.alpha_w * w * w + noise.q_w) * dt
-    # Lever arm from each step's end to the final position, rotated by +90 degrees.
-    lx, ly = -(yT - py), xT - px
-    Q = np.empty((n, 3, 3))
-    Q[:, 0, 0] = (var_s * c * c + var_t * lx * lx).sum(0)
-    Q[:, 1, 1] = (var_s * s * s + var_t * ly * ly).sum(0)
-    Q[:, 0, 1] = Q[:, 1, 0] = (var_s * c * s + var_t * lx * ly).sum(0)
-    Q[:, 0, 2] = Q[:, 2, 0] = (var_t * lx).sum(0)
-    Q[:, 1, 2] = Q[:, 2, 1] = (var_t * ly).sum(0)
-    Q[:, 2, 2] = var_t.sum()
+    G[:, 0, 2] = -dyw
+    G[:, 1, 2] = dxw
+    # Q_xy = R0 B R0^T, Q_xt = R0 b; the isotropic q_xy is rotation invariant.
     qxy = noise.q_xy * float(dt.sum())
-    Q[:, 0, 0] += qxy
-    Q[:, 1, 1] += qxy
-    out = np.stack([xT, yT, wrap(tT)], axis=1)
+    cc, ss, cs = c0 * c0, s0 * s0, c0 * s0
+    Q = np.empty((n, 3, 3))
+    Q[:, 0, 0] = cc * bxx - 2 * cs * bxy + ss * byy + qxy
+    Q[:, 1, 1] = ss * bxx + 2 * cs * bxy + cc * byy + qxy
+    Q[:, 0, 1] = Q[:, 1, 0] = cs * (bxx - byy) + (cc - ss) * bxy
+    Q[:, 0, 2] = Q[:, 2, 0] = c0 * bxt - s0 * byt
+    Q[:, 1, 2] = Q[:, 2, 1] = s0 * bxt + c0 * byt
+    Q[:, 2, 2] = btt
+    out = np.stack([pose[:, 0] + dxw, pose[:, 1] + dyw, wrap(pose[:, 2] + phi_end[-1])], axis=1)
     return out, G, Q
 
 
