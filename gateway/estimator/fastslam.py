@@ -50,8 +50,9 @@ import numpy as np
 
 from gateway.estimator.base import Backend, Obs, RobotEstimate, UpdateStats, obs_arrays
 from gateway.estimator.config import FilterConfig
-from gateway.estimator.likelihood import Targets, innovate, loglik, pose_information
-from gateway.estimator.models import integrate, sym2_inv, sym3_inv, wrap
+from gateway.estimator import kernels
+from gateway.estimator.likelihood import Targets, loglik, mean_nis
+from gateway.estimator.models import wrap
 from gateway.estimator.pso import run_swarm
 
 SIGMA_FLOOR = np.diag([1e-6, 1e-6, 1e-6])  # keeps a just-updated particle's Gaussian invertible
@@ -139,8 +140,9 @@ class ParticleBackend(Backend):
             return
         segs = np.asarray(rp.pending)
         rp.pending.clear()
-        rp.xbar, G, Q = integrate(rp.xbar, segs, self.config.motion)
-        rp.sigma = G @ rp.sigma @ G.transpose(0, 2, 1) + Q
+        mo = self.config.motion
+        m = kernels.path_moments(segs, mo.alpha_v, mo.q_v, mo.alpha_w, mo.q_w)
+        kernels.propagate(rp.xbar, rp.sigma, m, mo.q_xy)
 
     # --- estimates ---------------------------------------------------------------------
     def robot_estimate(self, rid: int, t: float) -> RobotEstimate:
@@ -220,16 +222,13 @@ class ParticleBackend(Backend):
             parts_P.append(P + TARGET_FLOOR * np.eye(2))
             z, r11, r22 = obs_arrays(rb_obs, self.robot_sensor)
             zs.append(z), r11s.append(r11), r22s.append(r22)
-        mu = np.concatenate(parts_mu, axis=1)
-        P = np.concatenate(parts_P, axis=1)
-        return Targets(
-            mu,
-            P[..., 0, 0],
-            P[..., 0, 1],
-            P[..., 1, 1],
-            np.concatenate(zs),
-            np.concatenate(r11s),
-            np.concatenate(r22s),
+        cat = np.concatenate
+        return Targets.of(
+            cat(parts_mu, axis=1) if len(parts_mu) > 1 else parts_mu[0],
+            cat(parts_P, axis=1) if len(parts_P) > 1 else parts_P[0],
+            cat(zs),
+            cat(r11s),
+            cat(r22s),
             self.config.sensor.gate_nis,
         )
 
@@ -239,91 +238,43 @@ class ParticleBackend(Backend):
         """Draw each particle's pose of the observer at the observation time; return it with
         the log-weight increment (N,)."""
         sigma = rp.sigma + SIGMA_FLOOR
-        L = np.linalg.cholesky(sigma)
         eps = rp.rng.standard_normal(rp.xbar.shape)
-        prior_draw = rp.xbar + np.einsum("nab,nb->na", L, eps)
-        prior_draw[:, 2] = wrap(prior_draw[:, 2])
+        prior_draw, prec = kernels.prior_sample(rp.xbar, sigma, eps)
         pso = self.config.pso
         if tg is None:
             return prior_draw, np.zeros(rp.xbar.shape[0])
         if not pso.enabled:
             return prior_draw, loglik(prior_draw, tg)
-        Linv = np.linalg.inv(L)
-
-        def log_prior(x: np.ndarray) -> np.ndarray:
-            e = x - rp.xbar
-            e[:, 2] = wrap(e[:, 2])
-            y = np.einsum("nab,nb->na", Linv, e)
-            return -0.5 * (y * y).sum(1)
-
         # The swarm runs only where the prior misses the likelihood: when the particles' own
         # prediction already explains the observations (mean NIS per observation at the prior
         # mean below ``trigger_nis``), the Laplace proposal at the prior mean is as good.
-        at_prior = innovate(rp.xbar, tg)
-        prior_fit = at_prior.loglik.sum(axis=1)
-        missed = float(np.mean(at_prior.nis)) > pso.trigger_nis
-        if pso.mode == "laplace-only" or (pso.mode == "proposal" and not missed):
-            lin = rp.xbar.copy()
-            inn = at_prior
-        else:
+        missed = pso.mode != "laplace-only" and mean_nis(rp.xbar, tg) > pso.trigger_nis
+        lin = rp.xbar
+        if missed or pso.mode == "move":
             vmax = pso.v_max_sigma * np.sqrt(np.diagonal(sigma, axis1=1, axis2=2))
-            res = run_swarm(prior_draw, lambda x: loglik(x, tg) + log_prior(x), vmax, pso, rp.rng)
+            args = (rp.xbar, prec, *tg.args(), tg.gate)
+            res = run_swarm(prior_draw, lambda x: kernels.log_posterior(x, *args), vmax, pso, rp.rng)
             self.last_swarm_history = res.history
             stats.pso_iterations = res.iterations
             stats.pso_moved_m = float(np.mean(np.hypot(*(res.pbest - prior_draw)[:, :2].T)))
             if pso.mode == "move":
                 return res.pbest, loglik(res.pbest, tg)
             # Start Gauss-Newton from the better of the prior mean and the swarm's best.
+            prior_fit = kernels.log_posterior(rp.xbar, *args)
             lin = np.where((res.pbest_fit > prior_fit)[:, None], res.pbest, rp.xbar)
-            inn = innovate(lin, tg)
-        # Laplace proposal: Gauss-Newton steps on log prior + log likelihood from ``lin``.
-        prec = sym3_inv(sigma)
-        mean_q = lin
-        for k in range(max(1, pso.gauss_newton_steps)):
-            if k:
-                inn = innovate(mean_q, tg)
-            info, grad = pose_information(inn)
-            e = mean_q - rp.xbar
-            e[:, 2] = wrap(e[:, 2])
-            cov_q = sym3_inv(prec + info)
-            cov_q = 0.5 * (cov_q + cov_q.transpose(0, 2, 1))
-            step = np.einsum("nab,nb->na", cov_q, grad - np.einsum("nab,nb->na", prec, e))
-            mean_q = mean_q + step
-            mean_q[:, 2] = wrap(mean_q[:, 2])
-        Lq = np.linalg.cholesky(cov_q)
+        # Laplace proposal: Gauss-Newton steps on log prior + log likelihood from ``lin``,
+        # a draw from it, and the weight prior * likelihood / proposal.
         eq = rp.rng.standard_normal(rp.xbar.shape)
-        x = mean_q + np.einsum("nab,nb->na", Lq, eq)
-        x[:, 2] = wrap(x[:, 2])
-        # log q(x) relative to log prior: both normalisers differ by their log-determinants.
-        log_q = -0.5 * (eq * eq).sum(1) - np.log(np.diagonal(Lq, axis1=1, axis2=2)).sum(1)
-        log_p = log_prior(x) - np.log(np.diagonal(L, axis1=1, axis2=2)).sum(1)
-        return x, loglik(x, tg) + log_p - log_q
+        return kernels.laplace_sample(
+            rp.xbar, sigma, prec, np.ascontiguousarray(lin), *tg.args(), tg.gate,
+            pso.gauss_newton_steps, eq,
+        )  # fmt: skip
 
     def _update_landmarks(self, x: np.ndarray, seen: list[Obs]) -> None:
         tm = self.team
-        idx = np.array([tm.slots[o.subject] for o in seen])
-        mu, P = tm.lm_mu[:, idx], tm.lm_P[:, idx]
+        idx = np.array([tm.slots[o.subject] for o in seen], dtype=np.int64)
         z, r11, r22 = obs_arrays(seen, self.config.sensor)
-        tg = Targets(mu, P[..., 0, 0], P[..., 0, 1], P[..., 1, 1], z, r11, r22, 1e9)
-        inn = innovate(x, tg)
-        H = np.empty((*mu.shape[:2], 2, 2))
-        H[..., 0, 0] = inn.dx / inn.r
-        H[..., 0, 1] = inn.dy / inn.r
-        H[..., 1, 0] = -inn.dy / inn.q
-        H[..., 1, 1] = inn.dx / inn.q
-        Si = np.empty_like(H)
-        Si[..., 0, 0] = inn.si11
-        Si[..., 0, 1] = Si[..., 1, 0] = inn.si12
-        Si[..., 1, 1] = inn.si22
-        K = P @ H.transpose(0, 1, 3, 2) @ Si  # (N,K,2,2)
-        gated = (inn.nis <= self.config.sensor.gate_nis)[..., None]
-        nu = np.stack([inn.nu_r, inn.nu_b], axis=-1)
-        mu_new = mu + gated * np.einsum("nkab,nkb->nka", K, nu)
-        IKH = np.eye(2) - K @ H
-        P_new = IKH @ P
-        P_new = np.where(gated[..., None], 0.5 * (P_new + P_new.transpose(0, 1, 3, 2)), P)
-        tm.lm_mu[:, idx] = mu_new
-        tm.lm_P[:, idx] = P_new
+        kernels.update_landmarks(x, tm.lm_mu, tm.lm_P, idx, z, r11, r22, self.config.sensor.gate_nis)
 
     def _init_landmark(self, x: np.ndarray, o: Obs) -> None:
         tm = self.team
@@ -344,24 +295,10 @@ class ParticleBackend(Backend):
         """Robot b's Gaussian in each particle, conditioned on "a at ``x`` saw b at (r, bearing)":
         a linear update with the position fix ``x + r (cos, sin)(theta + bearing)``."""
         z, r11, r22 = obs_arrays([o], self.robot_sensor)
-        r, b = z[0]
-        phi = x[:, 2] + b
-        c, sn = np.cos(phi), np.sin(phi)
-        fix = x[:, :2] + r * np.stack([c, sn], axis=1)
-        # Fix covariance G R G^T, G = d(fix)/d(r, bearing), plus b's own position covariance.
-        s11 = c * c * r11[0] + (r * sn) ** 2 * r22[0] + rb.sigma[:, 0, 0] + TARGET_FLOOR
-        s12 = c * sn * r11[0] - (r * r) * sn * c * r22[0] + rb.sigma[:, 0, 1]
-        s22 = sn * sn * r11[0] + (r * c) ** 2 * r22[0] + rb.sigma[:, 1, 1] + TARGET_FLOOR
-        i11, i12, i22, _ = sym2_inv(s11, s12, s22)
-        nu = fix - rb.xbar[:, :2]
-        nis = nu[:, 0] ** 2 * i11 + 2 * nu[:, 0] * nu[:, 1] * i12 + nu[:, 1] ** 2 * i22
-        keep = (nis <= self.robot_sensor.gate_nis)[:, None]  # outliers leave b untouched
-        Si = np.stack([np.stack([i11, i12], 1), np.stack([i12, i22], 1)], 1)
-        K = rb.sigma[:, :, :2] @ Si  # (N,3,2)
-        rb.xbar = rb.xbar + keep * np.einsum("nab,nb->na", K, nu)
-        rb.xbar[:, 2] = wrap(rb.xbar[:, 2])
-        sig = rb.sigma - keep[..., None] * (K @ rb.sigma[:, :2, :])
-        rb.sigma = 0.5 * (sig + sig.transpose(0, 2, 1))
+        kernels.condition_on_sighting(
+            rb.xbar, rb.sigma, x, z[0, 0], z[0, 1], r11[0], r22[0], TARGET_FLOOR,
+            self.robot_sensor.gate_nis,
+        )  # fmt: skip
 
     def _maybe_resample(self, rng: np.random.Generator) -> tuple[bool, float]:
         tm = self.team

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from gateway.estimator.config import MotionNoise, SensorNoise
+from gateway.estimator.kernels import path_moments
 
 TWO_PI = 2.0 * np.pi
 LOG_2PI = float(np.log(2.0 * np.pi))
@@ -36,35 +37,19 @@ def integrate(
     of the start heading (O(K)) and rotated into each particle's frame (O(N)): exact, and
     independent of the number of segments per particle.
     """
-    dt, v, w = segs[:, 0], segs[:, 1], segs[:, 2]
-    dth = w * dt
-    phi_end = np.cumsum(dth)
-    phi_mid = phi_end - 0.5 * dth
-    ds = v * dt
-    cb, sb = np.cos(phi_mid), np.sin(phi_mid)
-    pxb = np.cumsum(ds * cb)  # body-frame positions after each segment
-    pyb = np.cumsum(ds * sb)
-    PX, PY = float(pxb[-1]), float(pyb[-1])
-    var_s = (noise.alpha_v * v * v + noise.q_v) * dt
-    var_t = (noise.alpha_w * w * w + noise.q_w) * dt
-    # Lever arm from each step's end to the final position, rotated by +90 degrees.
-    lx, ly = -(PY - pyb), PX - pxb
-    bxx = float(var_s @ (cb * cb) + var_t @ (lx * lx))
-    byy = float(var_s @ (sb * sb) + var_t @ (ly * ly))
-    bxy = float(var_s @ (cb * sb) + var_t @ (lx * ly))
-    bxt = float(var_t @ lx)
-    byt = float(var_t @ ly)
-    btt = float(var_t.sum())
+    px, py, phi, bxx, bxy, byy, bxt, byt, btt, duration = path_moments(
+        np.ascontiguousarray(segs, dtype=float), noise.alpha_v, noise.q_v, noise.alpha_w, noise.q_w
+    )
     c0, s0 = np.cos(pose[:, 2]), np.sin(pose[:, 2])
-    dxw = c0 * PX - s0 * PY
-    dyw = s0 * PX + c0 * PY
+    dxw = c0 * px - s0 * py
+    dyw = s0 * px + c0 * py
     n = pose.shape[0]
     G = np.zeros((n, 3, 3))
     G[:, 0, 0] = G[:, 1, 1] = G[:, 2, 2] = 1.0
     G[:, 0, 2] = -dyw
     G[:, 1, 2] = dxw
     # Q_xy = R0 B R0^T, Q_xt = R0 b; the isotropic q_xy is rotation invariant.
-    qxy = noise.q_xy * float(dt.sum())
+    qxy = noise.q_xy * duration
     cc, ss, cs = c0 * c0, s0 * s0, c0 * s0
     Q = np.empty((n, 3, 3))
     Q[:, 0, 0] = cc * bxx - 2 * cs * bxy + ss * byy + qxy
@@ -73,7 +58,7 @@ def integrate(
     Q[:, 0, 2] = Q[:, 2, 0] = c0 * bxt - s0 * byt
     Q[:, 1, 2] = Q[:, 2, 1] = s0 * bxt + c0 * byt
     Q[:, 2, 2] = btt
-    out = np.stack([pose[:, 0] + dxw, pose[:, 1] + dyw, wrap(pose[:, 2] + phi_end[-1])], axis=1)
+    out = np.stack([pose[:, 0] + dxw, pose[:, 1] + dyw, wrap(pose[:, 2] + phi)], axis=1)
     return out, G, Q
 
 

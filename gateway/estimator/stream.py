@@ -101,7 +101,7 @@ class StreamingEstimator:
     # --- events ------------------------------------------------------------------------
     def odometry(self, robot: int, t: float, v: float, w: float) -> None:
         """Command (v m/s, w rad/s) holding from ``t`` (gateway s) until the next one."""
-        if not all(math.isfinite(x) for x in (t, v, w)):
+        if not (math.isfinite(t) and math.isfinite(v) and math.isfinite(w)):
             self.counters.invalid += 1
             raise EstimatorError(
                 f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})"
