@@ -48,9 +48,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gateway.estimator import kernels
 from gateway.estimator.base import Backend, Obs, RobotEstimate, UpdateStats, obs_arrays
 from gateway.estimator.config import FilterConfig
-from gateway.estimator import kernels
 from gateway.estimator.likelihood import Targets, loglik, mean_nis
 from gateway.estimator.models import wrap
 from gateway.estimator.pso import run_swarm
@@ -253,7 +253,8 @@ class ParticleBackend(Backend):
         if missed or pso.mode == "move":
             vmax = pso.v_max_sigma * np.sqrt(np.diagonal(sigma, axis1=1, axis2=2))
             args = (rp.xbar, prec, *tg.args(), tg.gate)
-            res = run_swarm(prior_draw, lambda x: kernels.log_posterior(x, *args), vmax, pso, rp.rng)
+            fitness = lambda x: kernels.log_posterior(x, *args)  # noqa: E731
+            res = run_swarm(prior_draw, fitness, vmax, pso, rp.rng)
             self.last_swarm_history = res.history
             stats.pso_iterations = res.iterations
             stats.pso_moved_m = float(np.mean(np.hypot(*(res.pbest - prior_draw)[:, :2].T)))
@@ -274,7 +275,8 @@ class ParticleBackend(Backend):
         tm = self.team
         idx = np.array([tm.slots[o.subject] for o in seen], dtype=np.int64)
         z, r11, r22 = obs_arrays(seen, self.config.sensor)
-        kernels.update_landmarks(x, tm.lm_mu, tm.lm_P, idx, z, r11, r22, self.config.sensor.gate_nis)
+        gate = self.config.sensor.gate_nis
+        kernels.update_landmarks(x, tm.lm_mu, tm.lm_P, idx, z, r11, r22, gate)
 
     def _init_landmark(self, x: np.ndarray, o: Obs) -> None:
         tm = self.team

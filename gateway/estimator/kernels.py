@@ -213,9 +213,7 @@ def laplace_sample(xbar, sigma, prec, lin, mu, p11, p12, p22, z, r11, r22, gate,
         x_out[i, 0], x_out[i, 1], x_out[i, 2] = x0, x1, x2
         log_q = -0.5 * (e0 * e0 + e1 * e1 + e2 * e2) - math.log(l00 * l11 * l22)
         s = sigma[i]
-        p00, p10, p11_, p20, p21, p22_ = _chol3(
-            s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2]
-        )
+        p00, _, p11_, _, _, p22_ = _chol3(s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2])
         d0, d1, d2 = x0 - xbar[i, 0], x1 - xbar[i, 1], _wrap(x2 - xbar[i, 2])
         log_p = -0.5 * _quad(pr, d0, d1, d2) - math.log(p00 * p11_ * p22_)
         ll = 0.0
