@@ -75,6 +75,8 @@ def vectorised_vs_loop(n: int = 100, k: int = 8, reps: int = 20) -> None:
         return out
 
     be.update(1, 0.0, obs_of(np.zeros(3)))  # initialise the landmarks
+    be.predict(1, 0.1, 0.1, 0.0)
+    be.update(1, 0.05, obs_of(np.zeros(3)))  # warm: compiled kernels loaded before timing
     ps = be.team
     t0 = time.perf_counter()
     for _ in range(reps):

@@ -2,7 +2,7 @@
 
 Prints per estimator the median over seeds of: team position RMSE, worst robot's RMSE, heading
 RMSE, mean NEES, landmark RMSE and the real-time factor, all measured in this one run (two
-worker processes). Includes the ablation of PSO-FastSLAM's two ingredients:
+worker processes), then the particle filters' real-time factor with one process alone. Includes the ablation of PSO-FastSLAM's two ingredients:
 ``move`` (PSO moves particles, weights by likelihood only: the paper's scheme) and
 ``laplace-only`` (the weight-corrected proposal without the swarm).
 
@@ -75,6 +75,10 @@ def main() -> None:
         med["runs"] = len(rs)
         med["per_run_rmse_position_m"] = [round(r["rmse_position_m"], 3) for r in rs]
         rows[label] = med
+    # Real-time factor without a second worker competing for the machine: one run alone.
+    for est in ("pso-fastslam", "fastslam"):
+        _, alone = one((est, est, None, 0, a.duration, a.particles))
+        rows[est]["realtime_factor_alone"] = alone["realtime_factor"]
     if a.json:
         print(json.dumps(rows))
         return
@@ -90,6 +94,8 @@ def main() -> None:
             f"{m['rmse_landmark_m']:>6.3f} {m['realtime_factor']:>6.1f}  "
             f"{m['per_run_rmse_position_m']}"
         )
+    for est in ("pso-fastslam", "fastslam"):
+        print(f"{est}: {rows[est]['realtime_factor_alone']:.0f}x real time running alone")
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ import structlog
 
 from gateway.at_client import AtClient, AtCommandError, AtTimeout
 from gateway.config import ConfigError, DaemonConfig, load_config
+from gateway.estimator.fastslam import warm_up as warm_up_estimator
 from gateway.feed import EstimatorFeed
 from gateway.journal import Journal
 from gateway.logs import setup_logging
@@ -128,6 +129,10 @@ class Daemon:
             if (self.state_dir / SNAPSHOT_NAME).exists()
             else 0
         )
+        # Compile/load the estimator's kernels now, not on the first robot message (a stall
+        # there would fill the queue); on a new machine this is the slow part of start-up.
+        warm_s = await asyncio.to_thread(warm_up_estimator)
+        log.info("estimator_kernels_ready", seconds=round(warm_s, 2))
         self.feed.start()
         listen_fd = _socket_activation_fd()
         try:

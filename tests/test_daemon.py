@@ -278,6 +278,10 @@ def test_sigterm_writes_snapshot_and_restart_restores(rig: Rig) -> None:
     rig.start_daemon("--clock-scale", "4")
     poses = rig.request("POSES")["poses"]
     assert {p["robot"] for p in poses} == {1, 2, 3, 4, 5}  # restored before any radio traffic
+    mapped = {lm["id"]: lm for lm in rig.request("MAP")["landmarks"]}
+    assert snap["landmarks"] and set(mapped) == {lm["id"] for lm in snap["landmarks"]}
+    for lm in snap["landmarks"]:  # the map comes back where it was
+        assert abs(mapped[lm["id"]]["x"] - lm["x"]) < 1e-3
 
 
 def test_doctor_reports_the_fake_radio_and_a_missing_port(rig: Rig, tmp_path: Path) -> None:

@@ -52,6 +52,13 @@ class EkfSlamBackend(Backend):
         self.t[rid] = t
         self.updates[rid] = 0
 
+    def seed_landmarks(self, lms: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
+        """Start unmapped landmarks from known estimates (mean (2,), covariance (2,2), world
+        frame, m), uncorrelated with the rest of the state (e.g. a restored snapshot)."""
+        for lid, (mean, cov) in lms.items():
+            if lid not in self.lm_index:
+                self.lm_index[lid] = self._grow(np.asarray(mean, float), np.asarray(cov, float))
+
     def predict(self, rid: int, dt: float, v: float, w: float) -> None:
         self.pending[rid].append((dt, v, w))
         self.t[rid] += dt

@@ -169,6 +169,17 @@ class ParticleBackend(Backend):
         P = np.einsum("n,nlab->lab", w, tm.lm_P[:, idx]) + np.einsum("n,nla,nlb->lab", w, e, e)
         return {lid: (m[k], P[k]) for k, lid in enumerate(ids)}
 
+    def seed_landmarks(self, lms: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
+        """Start unmapped landmarks from known estimates (mean (2,), covariance (2,2), world
+        frame, m), e.g. a restored snapshot: every particle gets the same EKF."""
+        tm = self.team
+        for lid, (mean, cov) in lms.items():
+            if lid in tm.slots:
+                continue
+            s = tm.slot(lid)
+            tm.lm_mu[:, s] = mean
+            tm.lm_P[:, s] = cov
+
     # --- observation update ------------------------------------------------------------
     def update(self, rid: int, t: float, obs: list[Obs]) -> UpdateStats:
         rp, tm = self.poses[rid], self.team
@@ -342,3 +353,27 @@ def _unique_subjects(obs: list[Obs]) -> tuple[list[Obs], list[Obs]]:
         else:
             first[o.subject] = o
     return list(first.values()), later
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's cache) every kernel the particle filter uses, with the
+    argument types of real use, by running a tiny two-robot filter through each code path.
+    Returns the seconds it took (first run on a new machine: seconds; cached: ~0.5 s)."""
+    import time
+
+    t0 = time.perf_counter()
+    cfg = FilterConfig(particles=4)
+    for pso in (
+        cfg.pso.model_copy(update={"trigger_nis": 0.0}),
+        cfg.pso.model_copy(update={"enabled": False}),
+        cfg.pso.model_copy(update={"mode": "move", "iterations": 1}),
+    ):
+        be = ParticleBackend(cfg.model_copy(update={"pso": pso}))
+        be.add_robot(1, 0.0, np.zeros(3), np.eye(3) * 1e-4)
+        be.add_robot(2, 0.0, np.array([1.0, 0.0, 0.0]), np.eye(3) * 1e-4)
+        be.predict(1, 0.1, 0.1, 0.1)
+        be.update(1, 0.1, [Obs(10, False, 2.0, 0.1), Obs(2, True, 1.0, 0.0)])
+        be.predict(1, 0.1, 0.1, 0.1)
+        be.update(1, 0.2, [Obs(10, False, 2.0, 0.1)])
+        be.robot_estimate(2, 0.2)
+    return time.perf_counter() - t0
