@@ -2,9 +2,10 @@
 
 Prints per estimator the median over seeds of: team position RMSE, worst robot's RMSE, heading
 RMSE, mean NEES, landmark RMSE and the real-time factor, all measured in this one run (two
-worker processes), then the particle filters' real-time factor with one process alone. Includes the ablation of PSO-FastSLAM's two ingredients:
-``move`` (PSO moves particles, weights by likelihood only: the paper's scheme) and
-``laplace-only`` (the weight-corrected proposal without the swarm).
+worker processes), then the particle filters' real-time factor with one process alone.
+Includes the ablation of PSO-FastSLAM's two ingredients: ``move`` (PSO moves particles, weights
+by likelihood only: the paper's scheme) and ``laplace-only`` (the weight-corrected proposal
+without the swarm).
 
 Run: ``.venv/bin/python bench/mrclam.py [--duration S] [--seeds N] [--particles N]``.
 """
