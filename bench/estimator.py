@@ -95,7 +95,7 @@ def vectorised_vs_loop(n: int = 100, k: int = 8, reps: int = 20) -> None:
         reference_step(poses, lm_mu, lm_P, w, o, R, rng)
     t_ref = (time.perf_counter() - t0) / reps_ref
     print(
-        f"FastSLAM observation step, N={n}, K={k}: vectorised {t_vec * 1e3:.2f} ms "
+        f"FastSLAM observation step, N={n}, K={k}: zigloc {t_vec * 1e3:.2f} ms "
         f"(incl. sampling, resampling), loop-per-particle {t_ref * 1e3:.1f} ms "
         f"-> {t_ref / t_vec:.0f}x"
     )

@@ -23,25 +23,28 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 MRCLAM = (ROOT / ".." / "shared" / "datasets" / "mrclam7").resolve()
 
-VARIANTS = {
-    "pso-fastslam": ("pso-fastslam", None),
-    "fastslam": ("fastslam", None),
-    "ekf-slam": ("ekf-slam", None),
-    "dead-reckoning": ("dead-reckoning", None),
-    "ablation: PSO move only (paper)": ("pso-fastslam", "move"),
-    "ablation: weight correction only": ("pso-fastslam", "laplace-only"),
+VARIANTS: dict[str, tuple[str, dict]] = {
+    "pso-fastslam": ("pso-fastslam", {}),
+    "fastslam": ("fastslam", {}),
+    "ekf-slam": ("ekf-slam", {}),
+    "dead-reckoning": ("dead-reckoning", {}),
+    "ablation: PSO move only (paper)": ("pso-fastslam", {"mode": "move"}),
+    "ablation: weight correction only": ("pso-fastslam", {"mode": "laplace-only"}),
+    "ablation: no robot-robot fusion": ("pso-fastslam", {"cooperative": False}),
 }
 DETERMINISTIC = {"ekf-slam", "dead-reckoning"}
 
 
-def one(args: tuple[str, str, str | None, int, float, int]) -> tuple[str, dict]:
-    label, est, mode, seed, duration, particles = args
+def one(args: tuple[str, str, dict, int, float | None, int]) -> tuple[str, dict]:
+    label, est, change, seed, duration, particles = args
     from gateway.estimator.config import mrclam_config
     from gateway.evaluate import public, run_mrclam
 
     cfg = mrclam_config(seed=seed, particles=particles)
-    if mode:
-        cfg = cfg.model_copy(update={"pso": cfg.pso.model_copy(update={"mode": mode})})
+    if "mode" in change:
+        cfg = cfg.model_copy(update={"pso": cfg.pso.model_copy(update={"mode": change["mode"]})})
+    if "cooperative" in change:
+        cfg = cfg.model_copy(update={"cooperative": change["cooperative"]})
     return label, public(run_mrclam(MRCLAM, est, cfg, duration=duration))
 
 
@@ -53,9 +56,9 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     jobs = []
-    for label, (est, mode) in VARIANTS.items():
+    for label, (est, change) in VARIANTS.items():
         for seed in range(1 if est in DETERMINISTIC else a.seeds):
-            jobs.append((label, est, mode, seed, a.duration, a.particles))
+            jobs.append((label, est, change, seed, a.duration, a.particles))
     results: dict[str, list[dict]] = {}
     with ProcessPoolExecutor(2) as pool:
         for label, res in pool.map(one, jobs):
@@ -78,7 +81,7 @@ def main() -> None:
         rows[label] = med
     # Real-time factor without a second worker competing for the machine: one run alone.
     for est in ("pso-fastslam", "fastslam"):
-        _, alone = one((est, est, None, 0, a.duration, a.particles))
+        _, alone = one((est, est, {}, 0, a.duration, a.particles))
         rows[est]["realtime_factor_alone"] = alone["realtime_factor"]
     if a.json:
         print(json.dumps(rows))

@@ -5,7 +5,7 @@ median and IQR over seeds of position RMSE and mean NEES for PSO-FastSLAM, FastS
 at equal particle count; then the Table 1 grid with our accuracy and per-run time as a fraction
 of the paper's MATLAB time.
 
-Run: ``.venv/bin/python bench/paper.py [--seeds 5] [--particles 100]``.
+Run: ``.venv/bin/python bench/paper.py [--seeds 30] [--particles 100]``.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def q(xs: list[float], p: float) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--seeds", type=int, default=30)
     ap.add_argument("--particles", type=int, default=100)
     a = ap.parse_args()
     jobs = [

@@ -74,11 +74,6 @@ class FilterConfig(BaseModel):
     )
     pso: PSOConfig = PSOConfig()
     cooperative: bool = Field(True, description="fuse robot-robot observations")
-    share_map: bool = Field(
-        True,
-        description="a robot's first sighting of a landmark others mapped starts from "
-        "their estimate (covariance doubled)",
-    )
     reorder_window_s: float = Field(0.0, ge=0, le=10, description="events held to sort by time")
     max_event_age_s: float = Field(5.0, ge=0, description="older events are rejected as late")
     initial_sigma_xy: float = Field(0.01, ge=0)
