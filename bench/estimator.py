@@ -149,7 +149,7 @@ def event_latency(
                     Obs(
                         100 + int(j),
                         False,
-                        float(rr[j] + rng.normal(0, 0.1)),
+                        float(abs(rr[j] + rng.normal(0, 0.1))),
                         float(wrap(np.arctan2(d[j, 1], d[j, 0]) - p[2] + rng.normal(0, 0.02))),
                     )
                     for j in idx

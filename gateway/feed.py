@@ -199,18 +199,23 @@ class EstimatorFeed:
                 self.counters.processed += 1
                 touched[ev.robot] = max(touched.get(ev.robot, 0.0), ev.arrival)
             now = self.clock()
+            due = [
+                rid
+                for rid in touched
+                if now - self.last_published.get(rid, -math.inf) >= self.min_publish_gap
+                and self.est.has_robot(rid)
+            ]
             out = []
-            for rid, arrival in touched.items():
-                if now - self.last_published.get(rid, -math.inf) < self.min_publish_gap:
-                    continue
-                if not self.est.has_robot(rid):
-                    continue
-                e = self.est.estimate(rid)[rid]
+            ests = self.est.estimate(robots=due)  # one pass over the particles for all of them
+            fleet_now = self.fleet_now()
+            for rid, e in ests.items():
                 self.last_published[rid] = now
-                p = pose_json(e, self.fleet_now(), robot_time=self.robot_time(e.robot, e.t))
+                p = pose_json(e, fleet_now, robot_time=self.robot_time(e.robot, e.t))
                 self.poses[rid] = p
                 out.append(p)
-                self.counters.latency_ms.append((self.clock() - arrival) * 1000.0)
+            done = self.clock()
+            for rid in ests:
+                self.counters.latency_ms.append((done - touched[rid]) * 1000.0)
         if out:
             self.counters.published += len(out)
             self.publish(out)

@@ -146,6 +146,15 @@ class Rig:
                 p.stop()
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_estimator_kernels() -> None:
+    """Compile the numba kernels once into their on-disk cache before any test starts a
+    daemon (on a new machine that takes seconds; every process after loads the cache)."""
+    from gateway.estimator.fastslam import warm_up
+
+    warm_up()
+
+
 @pytest.fixture
 def rig(tmp_path: Path) -> Iterator[Rig]:
     r = Rig(tmp_path)

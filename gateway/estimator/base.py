@@ -78,6 +78,10 @@ class Backend(ABC):
     @abstractmethod
     def robot_estimate(self, rid: int, t: float) -> RobotEstimate: ...
 
+    def robot_estimates(self, rids: list[int]) -> dict[int, RobotEstimate]:
+        """Estimates of several robots (a back end may do them in one pass)."""
+        return {r: self.robot_estimate(r, 0.0) for r in rids}
+
     @abstractmethod
     def landmarks(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """Landmark id -> (mean (2,), covariance (2,2)), world frame."""

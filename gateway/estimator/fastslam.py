@@ -146,14 +146,29 @@ class ParticleBackend(Backend):
 
     # --- estimates ---------------------------------------------------------------------
     def robot_estimate(self, rid: int, t: float) -> RobotEstimate:
-        rp = self.poses[rid]
-        self._flush(rp)
+        return self.robot_estimates([rid])[rid]
+
+    def robot_estimates(self, rids: list[int]) -> dict[int, RobotEstimate]:
+        """Weighted mean pose (circular mean heading) and mixture covariance (particle spread
+        plus each particle's own Gaussian, eq. 18-19) of several robots in one pass."""
+        if not rids:
+            return {}
+        for r in rids:
+            self._flush(self.poses[r])
         w = self.team.weights()
-        mean = _weighted_pose_mean(rp.xbar, w)
-        e = rp.xbar - mean
-        e[:, 2] = wrap(e[:, 2])
-        cov = np.einsum("n,na,nb->ab", w, e, e) + np.einsum("n,nab->ab", w, rp.sigma)
-        return RobotEstimate(rid, rp.t, mean, cov, float(1.0 / np.sum(w * w)), rp.updates)
+        X = np.stack([self.poses[r].xbar for r in rids], axis=1)  # (N,R,3)
+        S = np.stack([self.poses[r].sigma for r in rids], axis=1)  # (N,R,3,3)
+        mean = np.empty((len(rids), 3))
+        mean[:, :2] = np.einsum("n,nra->ra", w, X[..., :2])
+        mean[:, 2] = np.arctan2(w @ np.sin(X[..., 2]), w @ np.cos(X[..., 2]))
+        e = X - mean
+        e[..., 2] = wrap(e[..., 2])
+        cov = np.einsum("n,nra,nrb->rab", w, e, e) + np.einsum("n,nrab->rab", w, S)
+        n_eff = float(1.0 / np.sum(w * w))
+        return {
+            r: RobotEstimate(r, self.poses[r].t, mean[k], cov[k], n_eff, self.poses[r].updates)
+            for k, r in enumerate(rids)
+        }
 
     def landmarks(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """Each landmark's particle-mixture mean and covariance (world frame, m)."""
@@ -335,13 +350,6 @@ def low_variance_indices(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     cum = np.cumsum(w)
     cum[-1] = 1.0
     return np.searchsorted(cum, positions, side="right")
-
-
-def _weighted_pose_mean(x: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Weighted mean with a circular mean for the heading."""
-    return np.array(
-        [w @ x[:, 0], w @ x[:, 1], np.arctan2(w @ np.sin(x[:, 2]), w @ np.cos(x[:, 2]))]
-    )
 
 
 def _unique_subjects(obs: list[Obs]) -> tuple[list[Obs], list[Obs]]:

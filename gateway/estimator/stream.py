@@ -180,12 +180,16 @@ class StreamingEstimator:
             clock.t = t
 
     # --- outputs -----------------------------------------------------------------------
-    def estimate(self, robot: int | None = None) -> dict[int, RobotEstimate]:
-        """Current estimate per robot (at each robot's latest released time)."""
-        ids = [robot] if robot is not None else sorted(self.clocks)
-        return {
-            r: self.backend.robot_estimate(r, self.clocks[r].t) for r in ids if r in self.clocks
-        }
+    def estimate(
+        self, robot: int | None = None, robots: Iterable[int] | None = None
+    ) -> dict[int, RobotEstimate]:
+        """Current estimate of ``robot``, of ``robots``, or of every robot (at each robot's
+        latest released time)."""
+        if robot is not None:
+            ids = [robot]
+        else:
+            ids = sorted(self.clocks) if robots is None else list(robots)
+        return self.backend.robot_estimates([r for r in ids if r in self.clocks])
 
     def landmarks(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         return self.backend.landmarks()
