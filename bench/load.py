@@ -2,7 +2,8 @@
 fake coordinator (a pty) into the real daemon process. Reports frames lost (target 0), the
 daemon's frame->pose latency p50/p99 (target p99 <= 5 ms), estimator drops, CPU and peak RSS.
 
-Run: ``.venv/bin/python bench/load.py [--robots 50] [--seconds 60] [--particles 100]``.
+Run: ``.venv/bin/python bench/load.py [--robots 50] [--seconds 60] [--particles 100]
+[--synchronized]`` (robots tick at independent random phases unless ``--synchronized``).
 """
 
 from __future__ import annotations
@@ -51,6 +52,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--particles", type=int, default=100)
     ap.add_argument("--estimator", default="pso-fastslam")
+    ap.add_argument(
+        "--synchronized", action="store_true", help="every robot ticks at the same instants"
+    )
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="zigloc-load-"))
     tty, ctl, sock = tmp / "tty", tmp / "ctl", tmp / "sock"
@@ -66,7 +70,7 @@ def main() -> None:
             *py,
             "fake-coordinator",
             "--world",
-            f"load:{a.robots}",
+            f"{'load-sync' if a.synchronized else 'load'}:{a.robots}",
             "--duration",
             str(a.seconds),
             "--link",
@@ -115,7 +119,10 @@ def main() -> None:
             p.send_signal(signal.SIGTERM)
             p.wait(20)
     reg, feed = st["counters"]["registry"], st["counters"]["feed"]
-    print(f"{a.robots} robots, {a.seconds:.0f} s, {a.estimator} x {a.particles} particles")
+    print(
+        f"{a.robots} robots{' (synchronized)' if a.synchronized else ''}, {a.seconds:.0f} s, "
+        f"{a.estimator} x {a.particles} particles"
+    )
     print(
         f"frames sent by the fake {fk['sent']}, received as robot messages {reg['messages']}, "
         f"lost {fk['sent'] - reg['messages']} (sequence gaps {reg['lost']})"

@@ -99,9 +99,10 @@ def parse_world(
     if kind == "mrclam":
         ids = list(range(1, robots + 1)) if robots else None
         return mrclam_world(arg, ids, duration)
-    if kind == "load":
-        return load_world(int(arg or robots or 50), duration or 60.0, seed=seed)
-    raise ValueError(f"unknown world {spec!r}: use sim:NAME, mrclam:DIR or load:N")
+    if kind in ("load", "load-sync"):
+        n = int(arg or robots or 50)
+        return load_world(n, duration or 60.0, seed=seed, synchronized=kind == "load-sync")
+    raise ValueError(f"unknown world {spec!r}: use sim:NAME, mrclam:DIR, load:N or load-sync:N")
 
 
 def load_world(
@@ -110,9 +111,12 @@ def load_world(
     odom_hz: float = 10.0,
     obs_hz: float = 2.0,
     seed: int = 0,
+    synchronized: bool = False,
 ) -> World:
     """A synthetic load: ``robots`` robots circling in a 40 m field with 60 landmarks, odometry
-    at ``odom_hz`` and observations of the 3 nearest landmarks at ``obs_hz`` (benchmarks)."""
+    at ``odom_hz`` and observations of the 3 nearest landmarks at ``obs_hz`` (benchmarks).
+    Robots' clocks are independent, as on real robots: each one ticks at its own random phase
+    (``synchronized=True`` makes every robot tick at the same instants, the worst case)."""
     from gateway.datasets.mrclam import Event
 
     rng = np.random.default_rng(seed)
@@ -127,8 +131,9 @@ def load_world(
         v, w = 0.3 + 0.2 * rng.random(), rng.uniform(-0.3, 0.3)
         initial[r] = (0.0, x.copy())
         tr = truth[r] = []
+        phase = 0.0 if synchronized else float(rng.uniform(0.0, dt))
         for k in range(int(duration * odom_hz)):
-            t = k * dt
+            t = k * dt + phase
             tr.append([t, *x])
             evs.append(Event(t, 0, r, v, w))
             if k % every == r % every:
