@@ -245,3 +245,29 @@ def test_sym3_inv_matches_numpy() -> None:
     M = rng.normal(size=(50, 3, 3))
     A = M @ M.transpose(0, 2, 1) + np.eye(3) * 0.1
     np.testing.assert_allclose(sym3_inv(A), np.linalg.inv(A), rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("estimator", ["pso-fastslam", "fastslam", "ekf-slam"])
+def test_extreme_but_valid_observations_keep_every_estimate_finite(estimator: str) -> None:
+    """Ranges of 0, 1e-9 and 1e6 m, bearings of +-10 rad, wild commands: accepted (they are
+    valid values) and the filter stays finite."""
+    rng = np.random.default_rng(3)
+    est = StreamingEstimator(FilterConfig(particles=30), estimator)
+    est.add_robot(1, 0.0, (0, 0, 0))
+    est.add_robot(2, 0.0, (1, 0, 0))
+    t = 0.0
+    for k in range(600):
+        t += 0.05
+        est.odometry(1, t, rng.normal(0, 1), rng.normal(0, 2))
+        est.odometry(2, t, rng.normal(0, 1), rng.normal(0, 2))
+        if k % 3 == 0:
+            obs = []
+            for _ in range(int(rng.integers(1, 5))):
+                subject = int(rng.choice([2, 10, 11, 12]))
+                r = float(rng.choice([0.0, 1e-9, rng.uniform(0, 20), 1e6]))
+                obs.append(Obs(subject, subject == 2, r, float(rng.uniform(-10, 10))))
+            est.observe(1, t, obs)
+    for e in est.estimate().values():
+        assert np.all(np.isfinite(e.mean)) and np.all(np.isfinite(e.cov))
+    for m, P in est.landmarks().values():
+        assert np.all(np.isfinite(m)) and np.all(np.isfinite(P))

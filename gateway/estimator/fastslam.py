@@ -215,6 +215,10 @@ class ParticleBackend(Backend):
         new, later_new = _unique_subjects(new)
         targets = self._targets(seen, rb_obs)
         x, dlogw = self._sample_pose(rp, targets, stats)
+        bad = ~np.isfinite(dlogw)
+        if bad.any():  # a degenerate geometry: such particles lose their weight, not the filter
+            dlogw = np.where(bad, -np.inf, dlogw) if not bad.all() else np.zeros_like(dlogw)
+            stats.rejected += int(bad.sum())
         tm.logw += dlogw
         if seen:
             self._update_landmarks(x, seen)
