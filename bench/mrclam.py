@@ -31,6 +31,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "ablation: PSO move only (paper)": ("pso-fastslam", {"mode": "move"}),
     "ablation: weight correction only": ("pso-fastslam", {"mode": "laplace-only"}),
     "ablation: no robot-robot fusion": ("pso-fastslam", {"cooperative": False}),
+    "reporting: no map consider term": ("pso-fastslam", {"map_consider": False}),
 }
 DETERMINISTIC = {"ekf-slam", "dead-reckoning"}
 
@@ -43,8 +44,9 @@ def one(args: tuple[str, str, dict, int, float | None, int]) -> tuple[str, dict]
     cfg = mrclam_config(seed=seed, particles=particles)
     if "mode" in change:
         cfg = cfg.model_copy(update={"pso": cfg.pso.model_copy(update={"mode": change["mode"]})})
-    if "cooperative" in change:
-        cfg = cfg.model_copy(update={"cooperative": change["cooperative"]})
+    for key in ("cooperative", "map_consider"):
+        if key in change:
+            cfg = cfg.model_copy(update={key: change[key]})
     return label, public(run_mrclam(MRCLAM, est, cfg, duration=duration))
 
 

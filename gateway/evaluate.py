@@ -127,6 +127,7 @@ def run_sim(
     duration: float | None = None,
     trajectory_dir: str | Path | None = None,
     pso_mode: str | None = None,
+    map_consider: bool | None = None,
 ) -> dict[str, Any]:
     from gateway.sim import LANDMARK_SUBJECT_BASE, simulate
 
@@ -138,6 +139,8 @@ def run_sim(
     if pso_mode is not None:
         pso = pso.model_copy(update={"mode": pso_mode})
     cfg = cfg.model_copy(update={"pso": pso})
+    if map_consider is not None:
+        cfg = cfg.model_copy(update={"map_consider": map_consider})
 
     def truth_at(rid: int, t: np.ndarray) -> np.ndarray:
         tr = run.truth[rid]

@@ -271,3 +271,34 @@ def test_extreme_but_valid_observations_keep_every_estimate_finite(estimator: st
         assert np.all(np.isfinite(e.mean)) and np.all(np.isfinite(e.cov))
     for m, P in est.landmarks().values():
         assert np.all(np.isfinite(m)) and np.all(np.isfinite(P))
+
+
+def test_map_consider_term_adds_correlated_pose_and_averaged_measurement_variance() -> None:
+    from gateway.estimator.fastslam import MapConsider
+
+    mc = MapConsider()
+    r, r11, r22 = np.array([2.0]), np.array([0.01]), np.array([0.0001])
+    meas = 0.5 * (0.01 + 4.0 * 0.0001)
+    for _ in range(100):  # the same observer accuracy every time: pose errors do not average
+        mc.sighted(1, 0.03**2, [10], r, r11, r22)
+    assert mc.landmark_var(10) == pytest.approx(0.03**2 + meas / 100)
+    assert mc.robot_var[1] == pytest.approx(mc.landmark_var(10))
+    assert mc.landmark_var(99) == 0.0
+
+
+def test_map_consider_changes_reported_covariances_only() -> None:
+    """The consider term is reporting: the same seed gives the same means with it on or off,
+    and covariances that are larger by exactly the term."""
+    outs = {}
+    for on in (True, False):
+        res = run_sim(
+            "paper-small-noise", "pso-fastslam", duration=15.0, particles=30, map_consider=on
+        )
+        outs[on] = res
+    est_on, est_off = outs[True]["_estimator"], outs[False]["_estimator"]
+    a, b = est_on.estimate()[1], est_off.estimate()[1]
+    np.testing.assert_allclose(a.mean, b.mean)
+    extra = est_on.backend.consider.robot_var[1]
+    assert extra > 0
+    np.testing.assert_allclose(a.cov - b.cov, np.diag([extra, extra, 0.0]), atol=1e-12)
+    assert outs[True]["nees_mean"] < outs[False]["nees_mean"]

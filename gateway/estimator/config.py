@@ -74,6 +74,12 @@ class FilterConfig(BaseModel):
     )
     pso: PSOConfig = PSOConfig()
     cooperative: bool = Field(True, description="fuse robot-robot observations")
+    map_consider: bool = Field(
+        True,
+        description="particle filters: report pose and landmark covariances with the map's "
+        "own uncertainty added (a consider term; the particles' shared ancestry no longer "
+        "carries it); the filter itself is unchanged",
+    )
     reorder_window_s: float = Field(0.0, ge=0, le=10, description="events held to sort by time")
     max_event_age_s: float = Field(5.0, ge=0, description="older events are rejected as late")
     initial_sigma_xy: float = Field(0.01, ge=0)

@@ -40,6 +40,19 @@ which counts the same measurement twice; the joint particle avoids that by const
 Resampling: low-variance (systematic), when ``N_eff = 1 / sum w^2 < threshold * N`` (eq. 17), by
 index copy of every array (all robots' poses and the map together). Weights are kept in log
 space.
+
+Reported covariances (eq. 18-19 and the map consider term, ``FilterConfig.map_consider``): the
+particle mixture (spread plus each particle's Gaussian) is the pose's uncertainty *relative to
+the particles' map*. Once lineages coalesce the particles share one map, whose per-particle EKFs
+have averaged hundreds of sightings as if the observers' pose errors were independent (on
+MRCLAM7 after 900 s: landmark sigma 5 mm against a 75 mm error), so the map's error is missing
+from every reported covariance (Bailey et al. 2006). :class:`MapConsider` puts it back, as a
+Schmidt-style consider term that changes no estimate: each landmark's world-frame variance is
+taken as ``(mean observer position sigma over its sightings)^2`` (pose errors at the sightings
+are treated as fully correlated, so they do not average out) ``+ 1 / sum(1 / measurement
+variance)`` (measurement errors do); a robot's reported position covariance adds the mean of
+that over the landmarks of its latest observation, and each landmark's reported covariance adds
+its own. No free parameter; NEES against ground truth checks it.
 """
 
 from __future__ import annotations
@@ -101,6 +114,40 @@ class TeamMap:
         return s
 
 
+class MapConsider:
+    """The map's world-frame uncertainty that coalesced particles no longer carry (see the
+    module docstring): per landmark, the observers' mean position sigma (m) and the summed
+    measurement information (1/m^2); per robot, the variance (m^2, per axis) added to its
+    reported position covariance."""
+
+    def __init__(self) -> None:
+        self.pose_sd_sum: dict[int, float] = {}
+        self.sightings: dict[int, int] = {}
+        self.info: dict[int, float] = {}
+        self.robot_var: dict[int, float] = {}
+
+    def landmark_var(self, lid: int) -> float:
+        n = self.sightings.get(lid, 0)
+        if not n:
+            return 0.0
+        return (self.pose_sd_sum[lid] / n) ** 2 + 1.0 / self.info[lid]
+
+    def sighted(
+        self, rid: int, position_var: float, lids: list[int], r: np.ndarray, r11: np.ndarray,
+        r22: np.ndarray,
+    ) -> None:  # fmt: skip
+        """Robot ``rid`` (particle position variance per axis, m^2) saw landmarks ``lids`` at
+        ranges ``r`` (m) with range/bearing variances ``r11``, ``r22``."""
+        sd = float(np.sqrt(max(position_var, 0.0)))
+        # Per-axis variance of a sighting's position fix: range along, r*bearing across.
+        meas = 0.5 * (r11 + r * r * r22)
+        for lid, m in zip(lids, meas, strict=True):
+            self.pose_sd_sum[lid] = self.pose_sd_sum.get(lid, 0.0) + sd
+            self.sightings[lid] = self.sightings.get(lid, 0) + 1
+            self.info[lid] = self.info.get(lid, 0.0) + 1.0 / float(m)
+        self.robot_var[rid] = float(np.mean([self.landmark_var(lid) for lid in lids]))
+
+
 class ParticleBackend(Backend):
     """PSO-FastSLAM (``config.pso.enabled``) or plain FastSLAM 1.0 over all robots."""
 
@@ -112,6 +159,7 @@ class ParticleBackend(Backend):
         self.poses: dict[int, RobotPoses] = {}
         self.last_swarm_history: list[float] = []
         self.resamples = 0
+        self.consider = MapConsider()
 
     # --- robots and motion -------------------------------------------------------------
     def _robot_ids(self) -> list[int]:
@@ -164,6 +212,10 @@ class ParticleBackend(Backend):
         e = X - mean
         e[..., 2] = wrap(e[..., 2])
         cov = np.einsum("n,nra,nrb->rab", w, e, e) + np.einsum("n,nrab->rab", w, S)
+        if self.config.map_consider:
+            extra = np.array([self.consider.robot_var.get(r, 0.0) for r in rids])
+            cov[:, 0, 0] += extra
+            cov[:, 1, 1] += extra
         n_eff = float(1.0 / np.sum(w * w))
         return {
             r: RobotEstimate(r, self.poses[r].t, mean[k], cov[k], n_eff, self.poses[r].updates)
@@ -182,6 +234,10 @@ class ParticleBackend(Backend):
         m = np.einsum("n,nla->la", w, mu)
         e = mu - m
         P = np.einsum("n,nlab->lab", w, tm.lm_P[:, idx]) + np.einsum("n,nla,nlb->lab", w, e, e)
+        if self.config.map_consider:
+            P = P + np.array([self.consider.landmark_var(i) for i in ids])[:, None, None] * np.eye(
+                2
+            )
         return {lid: (m[k], P[k]) for k, lid in enumerate(ids)}
 
     def seed_landmarks(self, lms: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
@@ -213,6 +269,8 @@ class ParticleBackend(Backend):
         # A landmark seen twice in one batch: the second sighting waits for the next pass.
         seen, later = _unique_subjects(seen)
         new, later_new = _unique_subjects(new)
+        if lm_obs:
+            self._record_sightings(rid, rp, lm_obs)
         targets = self._targets(seen, rb_obs)
         x, dlogw = self._sample_pose(rp, targets, stats)
         bad = ~np.isfinite(dlogw)
@@ -233,6 +291,16 @@ class ParticleBackend(Backend):
         rp.updates += 1
         stats.resampled, stats.n_eff = self._maybe_resample(rp.rng)
         return stats
+
+    def _record_sightings(self, rid: int, rp: RobotPoses, lm_obs: list[Obs]) -> None:
+        """Feed :class:`MapConsider` with the observer's particle position variance (per axis,
+        m^2, before this update) and the sightings' measurement variances."""
+        w = self.team.weights()
+        xy = rp.xbar[:, :2]
+        e = xy - w @ xy
+        var = float(w @ (e * e).sum(1) + w @ (rp.sigma[:, 0, 0] + rp.sigma[:, 1, 1])) / 2.0
+        z, r11, r22 = obs_arrays(lm_obs, self.config.sensor)
+        self.consider.sighted(rid, var, [o.subject for o in lm_obs], z[:, 0], r11, r22)
 
     def _targets(self, seen: list[Obs], rb_obs: list[Obs]) -> Targets | None:
         if not seen and not rb_obs:
