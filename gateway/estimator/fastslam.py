@@ -116,21 +116,38 @@ class TeamMap:
 
 class MapConsider:
     """The map's world-frame uncertainty that coalesced particles no longer carry (see the
-    module docstring): per landmark, the observers' mean position sigma (m) and the summed
-    measurement information (1/m^2); per robot, the variance (m^2, per axis) added to its
-    reported position covariance."""
+    module docstring): per landmark, the observers' summed position sigma (m), its sighting
+    count and the summed measurement information (1/m^2); per robot, the variance (m^2, per
+    axis) added to its reported position covariance."""
 
     def __init__(self) -> None:
-        self.pose_sd_sum: dict[int, float] = {}
-        self.sightings: dict[int, int] = {}
-        self.info: dict[int, float] = {}
+        self.index: dict[int, int] = {}
+        self.pose_sd_sum = np.zeros(16)
+        self.sightings = np.zeros(16)
+        self.info = np.zeros(16)
         self.robot_var: dict[int, float] = {}
 
+    def _slots(self, lids: list[int]) -> np.ndarray:
+        for lid in lids:
+            if lid not in self.index:
+                self.index[lid] = len(self.index)
+        if len(self.index) > self.info.shape[0]:
+            grow = len(self.index)
+            self.pose_sd_sum, self.sightings, self.info = (
+                np.concatenate([a, np.zeros(grow)])
+                for a in (self.pose_sd_sum, self.sightings, self.info)
+            )
+        return np.array([self.index[lid] for lid in lids])
+
+    def _var(self, idx: np.ndarray) -> np.ndarray:
+        n = self.sightings[idx]
+        return (self.pose_sd_sum[idx] / n) ** 2 + 1.0 / self.info[idx]
+
     def landmark_var(self, lid: int) -> float:
-        n = self.sightings.get(lid, 0)
-        if not n:
+        i = self.index.get(lid)
+        if i is None or not self.sightings[i]:
             return 0.0
-        return (self.pose_sd_sum[lid] / n) ** 2 + 1.0 / self.info[lid]
+        return float(self._var(np.array([i]))[0])
 
     def sighted(
         self, rid: int, position_var: float, lids: list[int], r: np.ndarray, r11: np.ndarray,
@@ -138,14 +155,12 @@ class MapConsider:
     ) -> None:  # fmt: skip
         """Robot ``rid`` (particle position variance per axis, m^2) saw landmarks ``lids`` at
         ranges ``r`` (m) with range/bearing variances ``r11``, ``r22``."""
-        sd = float(np.sqrt(max(position_var, 0.0)))
+        idx = self._slots(lids)
         # Per-axis variance of a sighting's position fix: range along, r*bearing across.
-        meas = 0.5 * (r11 + r * r * r22)
-        for lid, m in zip(lids, meas, strict=True):
-            self.pose_sd_sum[lid] = self.pose_sd_sum.get(lid, 0.0) + sd
-            self.sightings[lid] = self.sightings.get(lid, 0) + 1
-            self.info[lid] = self.info.get(lid, 0.0) + 1.0 / float(m)
-        self.robot_var[rid] = float(np.mean([self.landmark_var(lid) for lid in lids]))
+        np.add.at(self.pose_sd_sum, idx, np.sqrt(max(position_var, 0.0)))
+        np.add.at(self.sightings, idx, 1.0)
+        np.add.at(self.info, idx, 2.0 / (r11 + r * r * r22))
+        self.robot_var[rid] = float(self._var(idx).mean())
 
 
 class ParticleBackend(Backend):
