@@ -156,10 +156,17 @@ class MapConsider:
         """Robot ``rid`` (particle position variance per axis, m^2) saw landmarks ``lids`` at
         ranges ``r`` (m) with range/bearing variances ``r11``, ``r22``."""
         idx = self._slots(lids)
-        # Per-axis variance of a sighting's position fix: range along, r*bearing across.
-        np.add.at(self.pose_sd_sum, idx, np.sqrt(max(position_var, 0.0)))
-        np.add.at(self.sightings, idx, 1.0)
-        np.add.at(self.info, idx, 2.0 / (r11 + r * r * r22))
+        sd = np.sqrt(max(position_var, 0.0))
+        # Per-axis information of a sighting's position fix: range along, r*bearing across.
+        info = 2.0 / (r11 + r * r * r22)
+        if len(set(lids)) == len(lids):
+            self.pose_sd_sum[idx] += sd
+            self.sightings[idx] += 1.0
+            self.info[idx] += info
+        else:  # a landmark twice in one batch: unbuffered adds
+            np.add.at(self.pose_sd_sum, idx, sd)
+            np.add.at(self.sightings, idx, 1.0)
+            np.add.at(self.info, idx, info)
         self.robot_var[rid] = float(self._var(idx).mean())
 
 
@@ -312,8 +319,9 @@ class ParticleBackend(Backend):
         m^2, before this update) and the sightings' measurement variances."""
         w = self.team.weights()
         xy = rp.xbar[:, :2]
-        e = xy - w @ xy
-        var = float(w @ (e * e).sum(1) + w @ (rp.sigma[:, 0, 0] + rp.sigma[:, 1, 1])) / 2.0
+        m = w @ xy
+        spread = w @ (xy * xy).sum(1) - m @ m  # E|x|^2 - |E x|^2
+        var = 0.5 * float(spread + w @ (rp.sigma[:, 0, 0] + rp.sigma[:, 1, 1]))
         z, r11, r22 = obs_arrays(lm_obs, self.config.sensor)
         self.consider.sighted(rid, var, [o.subject for o in lm_obs], z[:, 0], r11, r22)
 
