@@ -8,6 +8,7 @@ fake's control socket (for ground truth). Ctrl-C stops everything.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -191,6 +192,11 @@ def _view(
             rid = r["robot"]
             p = poses.get(rid)
             tr = truth.get("robots", {}).get(str(rid))
+            if p and p.get("robot_time") is not None:
+                # Score the pose against the truth at the pose's own time, not at "now": an
+                # estimate is as old as its reorder hold, and the sim's robots drive 3 m/s.
+                with contextlib.suppress(OSError, ValueError):
+                    tr = control(ctl, f"truth {p['robot_time']}").get("robots", {}).get(str(rid))
             err = math.hypot(p["x"] - tr[0], p["y"] - tr[1]) if p and tr else None
             if err is not None:
                 errors.setdefault(rid, []).append(err)

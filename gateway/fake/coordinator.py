@@ -404,8 +404,9 @@ class FakeCoordinator:
             writer.close()
 
     async def command(self, cmd: str) -> dict[str, Any]:
-        if cmd == "truth":
-            t = self.world_time()
+        if cmd == "truth" or cmd.startswith("truth "):
+            # ``truth`` now, or ``truth T`` at T s after the world's start (a robot's clock).
+            t = self.world_time() if cmd == "truth" else self.world.epoch + float(cmd.split()[1])
             if t is None:
                 return {"ok": True, "t": None, "robots": {}}
             return {
