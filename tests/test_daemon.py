@@ -275,13 +275,16 @@ def test_sigterm_writes_snapshot_and_restart_restores(rig: Rig) -> None:
     snap = json.loads((rig.state / "snapshot.json").read_text())
     assert len(snap["poses"]) == 5
     assert (rig.state / "raw.journal").stat().st_size > 1000
+    assert rig.fake is not None
+    rig.fake.stop()  # no radio traffic after the restart: what is served is what was restored
     rig.start_daemon("--clock-scale", "4")
     poses = rig.request("POSES")["poses"]
-    assert {p["robot"] for p in poses} == {1, 2, 3, 4, 5}  # restored before any radio traffic
+    assert {p["robot"] for p in poses} == {1, 2, 3, 4, 5}
     mapped = {lm["id"]: lm for lm in rig.request("MAP")["landmarks"]}
     assert snap["landmarks"] and set(mapped) == {lm["id"] for lm in snap["landmarks"]}
     for lm in snap["landmarks"]:  # the map comes back where it was
         assert abs(mapped[lm["id"]]["x"] - lm["x"]) < 1e-3
+        assert abs(mapped[lm["id"]]["y"] - lm["y"]) < 1e-3
 
 
 def test_doctor_reports_the_fake_radio_and_a_missing_port(rig: Rig, tmp_path: Path) -> None:
