@@ -125,22 +125,27 @@ class StreamingEstimator:
             self._push(t, 1, "observe", robot, obs)
 
     def _push(self, t: float, prio: int, kind: str, robot: int, payload: object) -> None:
-        key = (kind, robot, round(t, 6))
-        if key in self._recent_set:
+        # A duplicate is a repeated frame: the same robot, kind and (bit-identical) time.
+        key = (kind, robot, t)
+        recent = self._recent_set
+        if key in recent:
             self.counters.duplicates += 1
             return
-        if len(self._recent) == self._recent.maxlen:
-            self._recent_set.discard(self._recent[0])
+        if len(self._recent) == DUPLICATE_MEMORY:
+            recent.discard(self._recent[0])
         self._recent.append(key)
-        self._recent_set.add(key)
-        if not self._heap and self.window == 0 and t >= self._newest:
+        recent.add(key)
+        heap = self._heap
+        if not heap and self.window == 0 and t >= self._newest:
             self._newest = t  # in order and nothing held: no need to queue
             self._apply(t, kind, robot, payload)
             return
         self._seq += 1
-        heapq.heappush(self._heap, (t, prio, self._seq, kind, robot, payload))
-        self._newest = max(self._newest, t)
-        self._release(self._newest - self.window)
+        heapq.heappush(heap, (t, prio, self._seq, kind, robot, payload))
+        if t > self._newest:
+            self._newest = t
+        if heap[0][0] <= self._newest - self.window:
+            self._release(self._newest - self.window)
 
     def flush(self) -> None:
         """Release every held event (end of a replay, or before a final estimate)."""
