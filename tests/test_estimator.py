@@ -238,15 +238,6 @@ def test_move_only_ablation_is_overconfident_compared_with_corrected_proposal() 
     assert spreads["move"] < spreads["proposal"]
 
 
-def test_sym3_inv_matches_numpy() -> None:
-    from gateway.estimator.models import sym3_inv
-
-    rng = np.random.default_rng(3)
-    M = rng.normal(size=(50, 3, 3))
-    A = M @ M.transpose(0, 2, 1) + np.eye(3) * 0.1
-    np.testing.assert_allclose(sym3_inv(A), np.linalg.inv(A), rtol=1e-9, atol=1e-9)
-
-
 @pytest.mark.parametrize("estimator", ["pso-fastslam", "fastslam", "ekf-slam"])
 def test_extreme_but_valid_observations_keep_every_estimate_finite(estimator: str) -> None:
     """Ranges of 0, 1e-9 and 1e6 m, bearings of +-10 rad, wild commands: accepted (they are

@@ -56,20 +56,27 @@ def _innovation(x, y, th, mx, my, p11, p12, p22, zr, zb, r11, r22):
     return nu_r, nu_b, dx, dy, r, q, i11, i12, i22, math.log(det), nis
 
 
+@njit(inline="always", **KERNEL_OPTIONS)
+def _particle_loglik(x, y, th, i, mu, p11, p12, p22, z, r11, r22, gate):
+    """Robust log-likelihood of all K observations for particle ``i`` at pose (x, y, th)."""
+    acc = 0.0
+    for j in range(mu.shape[1]):
+        inn = _innovation(
+            x, y, th, mu[i, j, 0], mu[i, j, 1], p11[i, j], p12[i, j], p22[i, j],
+            z[j, 0], z[j, 1], r11[j], r22[j],
+        )  # fmt: skip
+        acc += -0.5 * (min(inn[10], gate) + inn[9] + 2.0 * LOG_2PI)
+    return acc
+
+
 @njit(**KERNEL_OPTIONS)
 def loglik(pose, mu, p11, p12, p22, z, r11, r22, gate):
     """Total robust log-likelihood of the K observations per pose: ``(N,)``."""
-    n, k = mu.shape[0], mu.shape[1]
-    out = np.empty(n)
-    for i in range(n):
-        acc = 0.0
-        for j in range(k):
-            inn = _innovation(
-                pose[i, 0], pose[i, 1], pose[i, 2], mu[i, j, 0], mu[i, j, 1],
-                p11[i, j], p12[i, j], p22[i, j], z[j, 0], z[j, 1], r11[j], r22[j],
-            )  # fmt: skip
-            acc += -0.5 * (min(inn[10], gate) + inn[9] + 2.0 * LOG_2PI)
-        out[i] = acc
+    out = np.empty(mu.shape[0])
+    for i in range(mu.shape[0]):
+        out[i] = _particle_loglik(
+            pose[i, 0], pose[i, 1], pose[i, 2], i, mu, p11, p12, p22, z, r11, r22, gate
+        )
     return out
 
 
@@ -216,13 +223,7 @@ def laplace_sample(xbar, sigma, prec, lin, mu, p11, p12, p22, z, r11, r22, gate,
         p00, _, p11_, _, _, p22_ = _chol3(s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2])
         d0, d1, d2 = x0 - xbar[i, 0], x1 - xbar[i, 1], _wrap(x2 - xbar[i, 2])
         log_p = -0.5 * _quad(pr, d0, d1, d2) - math.log(p00 * p11_ * p22_)
-        ll = 0.0
-        for j in range(k):
-            inn = _innovation(
-                x0, x1, x2, mu[i, j, 0], mu[i, j, 1], p11[i, j], p12[i, j], p22[i, j],
-                z[j, 0], z[j, 1], r11[j], r22[j],
-            )  # fmt: skip
-            ll += -0.5 * (min(inn[10], gate) + inn[9] + 2.0 * LOG_2PI)
+        ll = _particle_loglik(x0, x1, x2, i, mu, p11, p12, p22, z, r11, r22, gate)
         dlogw[i] = ll + log_p - log_q
     return x_out, dlogw
 

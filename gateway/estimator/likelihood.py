@@ -45,10 +45,6 @@ class Targets:
             c(mu), c(P[..., 0, 0]), c(P[..., 0, 1]), c(P[..., 1, 1]), c(z), c(r11), c(r22), gate
         )
 
-    @property
-    def k(self) -> int:
-        return self.z.shape[0]
-
     def args(self) -> tuple:
         return self.mu, self.p11, self.p12, self.p22, self.z, self.r11, self.r22
 

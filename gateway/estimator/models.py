@@ -17,7 +17,6 @@ from gateway.estimator.config import MotionNoise, SensorNoise
 from gateway.estimator.kernels import path_moments
 
 TWO_PI = 2.0 * np.pi
-LOG_2PI = float(np.log(2.0 * np.pi))
 
 
 def wrap(a: np.ndarray | float) -> np.ndarray:
@@ -78,38 +77,3 @@ def predict_obs(pose: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, ...]:
     r = np.sqrt(q)
     b = wrap(np.arctan2(dy, dx) - pose[..., 2])
     return r, b, dx, dy, q
-
-
-def sym2_inv(a: np.ndarray, b: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Inverse and log-determinant of symmetric 2x2 ``[[a, b], [b, d]]`` (elementwise arrays)."""
-    det = np.maximum(a * d - b * b, 1e-300)
-    inv = 1.0 / det
-    return d * inv, -b * inv, a * inv, np.log(det)
-
-
-def gauss3_logpdf(e: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """log N(e; 0, P) for e (N,3), P (N,3,3)."""
-    L = np.linalg.cholesky(P)
-    y = np.linalg.solve(L, e[..., None])[..., 0]
-    logdet = 2.0 * np.log(np.diagonal(L, axis1=-2, axis2=-1)).sum(-1)
-    return -0.5 * ((y * y).sum(-1) + logdet + 3 * LOG_2PI)
-
-
-def sym3_inv(A: np.ndarray) -> np.ndarray:
-    """Inverse of symmetric positive-definite 3x3 matrices (..., 3, 3) by the adjugate: a few
-    elementwise products instead of a batched LAPACK call (3x faster at N = 100)."""
-    a, b, c = A[..., 0, 0], A[..., 0, 1], A[..., 0, 2]
-    d, e, f = A[..., 1, 1], A[..., 1, 2], A[..., 2, 2]
-    c00 = d * f - e * e
-    c01 = c * e - b * f
-    c02 = b * e - c * d
-    det = a * c00 + b * c01 + c * c02
-    inv_det = 1.0 / det
-    out = np.empty_like(A)
-    out[..., 0, 0] = c00 * inv_det
-    out[..., 0, 1] = out[..., 1, 0] = c01 * inv_det
-    out[..., 0, 2] = out[..., 2, 0] = c02 * inv_det
-    out[..., 1, 1] = (a * f - c * c) * inv_det
-    out[..., 1, 2] = out[..., 2, 1] = (b * c - a * e) * inv_det
-    out[..., 2, 2] = (a * d - b * b) * inv_det
-    return out
