@@ -308,24 +308,55 @@ def path_moments(segs, alpha_v, q_v, alpha_w, q_w):
     return px, py, phi, bxx, bxy, byy, bxt, byt, btt, duration
 
 
+@njit(inline="always", **KERNEL_OPTIONS)
+def _in_frame(theta, m, q_xy):
+    """Path moments ``m`` rotated into the frame of a start heading ``theta`` (rad): world-frame
+    displacement ``(dx, dy)`` and noise ``Q`` entries ``q00, q01, q11, q02, q12`` (``Q_xy = R B
+    R^T``, ``Q_xt = R b``; the isotropic ``q_xy`` diffusion is rotation invariant)."""
+    px, py, _, bxx, bxy, byy, bxt, byt, _, duration = m
+    qxy = q_xy * duration
+    c0, s0 = math.cos(theta), math.sin(theta)
+    cc, ss, cs = c0 * c0, s0 * s0, c0 * s0
+    return (
+        c0 * px - s0 * py,
+        s0 * px + c0 * py,
+        cc * bxx - 2.0 * cs * bxy + ss * byy + qxy,
+        cs * (bxx - byy) + (cc - ss) * bxy,
+        ss * bxx + 2.0 * cs * bxy + cc * byy + qxy,
+        c0 * bxt - s0 * byt,
+        s0 * bxt + c0 * byt,
+    )
+
+
+@njit(**KERNEL_OPTIONS)
+def motion_in_frames(pose, m, q_xy):
+    """End poses (N,3), Jacobians G (N,3,3) and process noise Q (N,3,3) of a path with moments
+    ``m`` started from each of ``pose`` (N,3) (EKF-SLAM needs G and Q themselves)."""
+    n = pose.shape[0]
+    end = np.empty((n, 3))
+    G = np.zeros((n, 3, 3))
+    Q = np.empty((n, 3, 3))
+    for i in range(n):
+        dx, dy, q00, q01, q11, q02, q12 = _in_frame(pose[i, 2], m, q_xy)
+        end[i, 0], end[i, 1] = pose[i, 0] + dx, pose[i, 1] + dy
+        end[i, 2] = _wrap(pose[i, 2] + m[2])
+        G[i, 0, 0] = G[i, 1, 1] = G[i, 2, 2] = 1.0
+        G[i, 0, 2], G[i, 1, 2] = -dy, dx
+        Q[i, 0, 0], Q[i, 0, 1], Q[i, 0, 2] = q00, q01, q02
+        Q[i, 1, 0], Q[i, 1, 1], Q[i, 1, 2] = q01, q11, q12
+        Q[i, 2, 0], Q[i, 2, 1], Q[i, 2, 2] = q02, q12, m[8]
+    return end, G, Q
+
+
 @njit(**KERNEL_OPTIONS)
 def propagate(xbar, sigma, m, q_xy):
     """Move every particle's pose Gaussian along a path with moments ``m`` (from
     :func:`path_moments`): ``xbar <- f(xbar)``, ``sigma <- G sigma G^T + Q`` in place, where the
     start-frame moments are rotated into each particle's heading (exact: the commands are the
     same for every particle)."""
-    px, py, phi, bxx, bxy, byy, bxt, byt, btt, duration = m
-    qxy = q_xy * duration
+    btt, phi = m[8], m[2]
     for i in range(xbar.shape[0]):
-        c0, s0 = math.cos(xbar[i, 2]), math.sin(xbar[i, 2])
-        dx = c0 * px - s0 * py
-        dy = s0 * px + c0 * py
-        cc, ss, cs = c0 * c0, s0 * s0, c0 * s0
-        q00 = cc * bxx - 2.0 * cs * bxy + ss * byy + qxy
-        q11 = ss * bxx + 2.0 * cs * bxy + cc * byy + qxy
-        q01 = cs * (bxx - byy) + (cc - ss) * bxy
-        q02 = c0 * bxt - s0 * byt
-        q12 = s0 * bxt + c0 * byt
+        dx, dy, q00, q01, q11, q02, q12 = _in_frame(xbar[i, 2], m, q_xy)
         # G = I + e_x (-dy) e_theta^T + e_y dx e_theta^T
         S = sigma[i]
         a00, a01, a02 = S[0, 0], S[0, 1], S[0, 2]

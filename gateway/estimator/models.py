@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from gateway.estimator.config import MotionNoise, SensorNoise
-from gateway.estimator.kernels import path_moments
+from gateway.estimator.kernels import motion_in_frames, path_moments
 
 TWO_PI = 2.0 * np.pi
 
@@ -36,29 +36,10 @@ def integrate(
     of the start heading (O(K)) and rotated into each particle's frame (O(N)): exact, and
     independent of the number of segments per particle.
     """
-    px, py, phi, bxx, bxy, byy, bxt, byt, btt, duration = path_moments(
+    m = path_moments(
         np.ascontiguousarray(segs, dtype=float), noise.alpha_v, noise.q_v, noise.alpha_w, noise.q_w
     )
-    c0, s0 = np.cos(pose[:, 2]), np.sin(pose[:, 2])
-    dxw = c0 * px - s0 * py
-    dyw = s0 * px + c0 * py
-    n = pose.shape[0]
-    G = np.zeros((n, 3, 3))
-    G[:, 0, 0] = G[:, 1, 1] = G[:, 2, 2] = 1.0
-    G[:, 0, 2] = -dyw
-    G[:, 1, 2] = dxw
-    # Q_xy = R0 B R0^T, Q_xt = R0 b; the isotropic q_xy is rotation invariant.
-    qxy = noise.q_xy * duration
-    cc, ss, cs = c0 * c0, s0 * s0, c0 * s0
-    Q = np.empty((n, 3, 3))
-    Q[:, 0, 0] = cc * bxx - 2 * cs * bxy + ss * byy + qxy
-    Q[:, 1, 1] = ss * bxx + 2 * cs * bxy + cc * byy + qxy
-    Q[:, 0, 1] = Q[:, 1, 0] = cs * (bxx - byy) + (cc - ss) * bxy
-    Q[:, 0, 2] = Q[:, 2, 0] = c0 * bxt - s0 * byt
-    Q[:, 1, 2] = Q[:, 2, 1] = s0 * bxt + c0 * byt
-    Q[:, 2, 2] = btt
-    out = np.stack([pose[:, 0] + dxw, pose[:, 1] + dyw, wrap(pose[:, 2] + phi)], axis=1)
-    return out, G, Q
+    return motion_in_frames(np.ascontiguousarray(pose, dtype=float), m, noise.q_xy)
 
 
 def range_sigma(r: np.ndarray, sensor: SensorNoise) -> np.ndarray:
