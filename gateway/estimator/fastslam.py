@@ -293,7 +293,8 @@ class ParticleBackend(Backend):
         new, later_new = _unique_subjects(new)
         if lm_obs:
             self._record_sightings(rid, rp, lm_obs)
-        targets = self._targets(seen, rb_obs)
+        seen_z = obs_arrays(seen, self.config.sensor) if seen else None  # (z, r11, r22)
+        targets = self._targets(seen, seen_z, rb_obs)
         x, dlogw = self._sample_pose(rp, targets, stats)
         bad = ~np.isfinite(dlogw)
         if bad.any():  # a degenerate geometry: such particles lose their weight, not the filter
@@ -301,7 +302,7 @@ class ParticleBackend(Backend):
             stats.rejected += int(bad.sum())
         tm.logw += dlogw
         if seen:
-            self._update_landmarks(x, seen)
+            self._update_landmarks(x, seen, seen_z)
         rp.xbar = x
         rp.sigma = np.zeros_like(rp.sigma)
         for o in new:
@@ -325,7 +326,9 @@ class ParticleBackend(Backend):
         z, r11, r22 = obs_arrays(lm_obs, self.config.sensor)
         self.consider.sighted(rid, var, [o.subject for o in lm_obs], z[:, 0], r11, r22)
 
-    def _targets(self, seen: list[Obs], rb_obs: list[Obs]) -> Targets | None:
+    def _targets(
+        self, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None, rb_obs: list[Obs]
+    ) -> Targets | None:
         if not seen and not rb_obs:
             return None
         tm = self.team
@@ -334,7 +337,8 @@ class ParticleBackend(Backend):
             idx = np.array([tm.slots[o.subject] for o in seen])
             parts_mu.append(tm.lm_mu[:, idx])
             parts_P.append(tm.lm_P[:, idx])
-            z, r11, r22 = obs_arrays(seen, self.config.sensor)
+            assert seen_z is not None
+            z, r11, r22 = seen_z
             zs.append(z), r11s.append(r11), r22s.append(r22)
         if rb_obs:
             # Each particle's own pose of the observed robot (its Gaussian) is the target.
@@ -392,10 +396,12 @@ class ParticleBackend(Backend):
             pso.gauss_newton_steps, eq,
         )  # fmt: skip
 
-    def _update_landmarks(self, x: np.ndarray, seen: list[Obs]) -> None:
+    def _update_landmarks(
+        self, x: np.ndarray, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None = None
+    ) -> None:
         tm = self.team
         idx = np.array([tm.slots[o.subject] for o in seen], dtype=np.int64)
-        z, r11, r22 = obs_arrays(seen, self.config.sensor)
+        z, r11, r22 = seen_z or obs_arrays(seen, self.config.sensor)
         gate = self.config.sensor.gate_nis
         kernels.update_landmarks(x, tm.lm_mu, tm.lm_P, idx, z, r11, r22, gate)
 
