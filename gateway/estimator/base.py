@@ -47,8 +47,15 @@ class UpdateStats:
 
 
 def obs_arrays(obs: list[Obs], sensor: SensorNoise, factor: float = 1.0) -> tuple[np.ndarray, ...]:
-    """(z (K,2), r11 (K,), r22 (K,)) with range bias removed and variances scaled by ``factor``."""
-    z = np.array([[o.range - sensor.range_bias_m, o.bearing] for o in obs], dtype=float)
+    """(z (K,2), r11 (K,), r22 (K,)): ranges calibrated, variances scaled by ``factor``.
+
+    The calibration inverts the sensor model ``r_measured = r * (1 + k0 + k2 * b**2) + bias``
+    (b the bearing, measured far more precisely than the range, so dividing by the factor
+    adds no noise worth modelling); ``range_sigma`` is then taken at the calibrated range.
+    """
+    z = np.array([[o.range, o.bearing] for o in obs], dtype=float)
+    scale = 1.0 + sensor.range_scale_error + sensor.range_scale_per_rad2 * z[:, 1] ** 2
+    z[:, 0] = (z[:, 0] - sensor.range_bias_m) / scale
     sr = range_sigma(z[:, 0], sensor)
     r11 = factor * sr * sr
     r22 = np.full(len(obs), factor * sensor.sigma_bearing_rad**2)

@@ -30,6 +30,12 @@ class SensorNoise(BaseModel):
     sigma_range_per_m: float = Field(0.0, ge=0, description="added range sigma per metre of range")
     sigma_bearing_rad: float = Field(0.02, gt=0)
     range_bias_m: float = Field(0.0, description="subtracted from every measured range")
+    range_scale_error: float = Field(
+        0.0, gt=-0.5, lt=0.5, description="k0: measured range = true * (1 + k0 + k2 * bearing^2)"
+    )
+    range_scale_per_rad2: float = Field(
+        0.0, ge=-2.0, le=2.0, description="k2 (1/rad^2): off-axis range distortion, see k0"
+    )
     max_range_m: float = Field(1e9, gt=0, description="observations beyond are ignored")
     gate_nis: float = Field(1e9, gt=0, description="reject innovations with NIS above (chi2_2)")
 
@@ -88,7 +94,19 @@ class FilterConfig(BaseModel):
 
 
 def mrclam_config(**overrides: object) -> FilterConfig:
-    """Noise measured on MRCLAM dataset 7 (see ``../shared/notes/estimation.md``)."""
+    """Noise and camera calibration measured on MRCLAM dataset 7.
+
+    Noise: ``../shared/notes/estimation.md``. Range calibration: the data set's camera reports
+    ``r * (1 + k0 + k2 * b**2)`` for a target at range r and bearing b; ``k2`` near -1/2 is
+    the signature of a pinhole camera that measures depth along its axis (``r cos b``) rather
+    than range. Fitted by least squares to Vicon residuals over the **first 300 s only**
+    (landmarks k0 0.028, k2 -0.45, 5,628 sightings; robots 0.046, -0.47, 1,625), so the last
+    600 s of the run are held out; the fit over all 900 s differs by <= 0.002 in k0 and 0.02
+    in k2. It takes the landmark range residual from 0.174 m to 0.059 m (sd). Each robot's
+    camera keeps a scale of its own (k0 0.02-0.05, i.e. +-0.07 m at 3 m); that is absorbed
+    in ``sigma_range_*`` rather than fitted per robot. ``bench/calibration.py`` recomputes
+    all of it.
+    """
     base = FilterConfig(
         motion=MotionNoise(
             alpha_v=0.1, q_v=0.0001, alpha_w=0.05, q_w=0.004, q_xy=0.0001, command_delay_s=0.2
@@ -97,9 +115,17 @@ def mrclam_config(**overrides: object) -> FilterConfig:
             sigma_range_m=0.04,
             sigma_range_per_m=0.045,
             sigma_bearing_rad=0.025,
-            range_bias_m=-0.03,
+            range_scale_error=0.028,
+            range_scale_per_rad2=-0.45,
             gate_nis=30.0,
         ),
-        robot_sensor=SensorNoise(sigma_range_m=0.11, sigma_bearing_rad=0.025, gate_nis=30.0),
+        robot_sensor=SensorNoise(
+            sigma_range_m=0.04,
+            sigma_range_per_m=0.02,
+            sigma_bearing_rad=0.025,
+            range_scale_error=0.046,
+            range_scale_per_rad2=-0.47,
+            gate_nis=30.0,
+        ),
     )
     return base.model_copy(update=overrides, deep=True) if overrides else base
