@@ -1,6 +1,7 @@
 """The paper's simulations over seeds, and Table 1 timing against the paper's, in one run.
 
-For ``paper-small-noise`` and ``paper-large-noise`` (one loop of the 17 waypoints), prints the
+For ``paper-small-noise``, ``paper-medium-noise`` and ``paper-large-noise`` (one loop of the 17
+waypoints; noise in ``gateway/sim.py``), prints the
 median and IQR over seeds of position RMSE and mean NEES for PSO-FastSLAM, FastSLAM and EKF-SLAM
 at equal particle count; then the Table 1 grid with our accuracy and per-run time as a fraction
 of the paper's MATLAB time.
@@ -42,7 +43,7 @@ def main() -> None:
     a = ap.parse_args()
     jobs = [
         (sc, e, s, a.particles)
-        for sc in ("paper-small-noise", "paper-large-noise")
+        for sc in ("paper-small-noise", "paper-medium-noise", "paper-large-noise")
         for e in ESTIMATORS
         for s in range(a.seeds)
     ]

@@ -9,10 +9,12 @@ Deviation, on purpose: the true vehicle moves as a unicycle driven by the bicycl
 (a slip angle the (v, w) odometry of eq. 7 cannot express); keeping truth and model in one
 family makes the comparison between estimators about the estimators.
 
-Scenarios: ``paper-small-noise`` (sigma_r 0.1 m, sigma_b 1 deg), ``paper-large-noise`` (the
-paper does not state its values; we use sigma_r 1.0 m, sigma_b 5 deg: ten and five times the
-small noise), ``paper-multi`` (large noise, robots start spread along the waypoint loop and
-observe each other within range).
+Scenarios: ``paper-small-noise`` (sigma_r 0.1 m, sigma_b 1 deg, Bailey's defaults),
+``paper-large-noise`` (the paper does not state its values; we use ten times the small noise in
+both: sigma_r 1.0 m, sigma_b 10 deg), ``paper-medium-noise`` (sigma_r 1.0 m, sigma_b 5 deg: our
+first choice of "large", kept because the ranking of the estimators turns between it and the
+large one, see ``bench/paper.py``), ``paper-multi`` (medium noise, robots start spread along the
+waypoint loop and observe each other within range; the daemon's demo world).
 """
 
 from __future__ import annotations
@@ -41,7 +43,8 @@ LANDMARK_SUBJECT_BASE = 100
 
 SCENARIOS: dict[str, dict[str, float | int]] = {
     "paper-small-noise": {"sigma_r": 0.1, "sigma_b": np.deg2rad(1.0), "robots": 1},
-    "paper-large-noise": {"sigma_r": 1.0, "sigma_b": np.deg2rad(5.0), "robots": 1},
+    "paper-medium-noise": {"sigma_r": 1.0, "sigma_b": np.deg2rad(5.0), "robots": 1},
+    "paper-large-noise": {"sigma_r": 1.0, "sigma_b": np.deg2rad(10.0), "robots": 1},
     "paper-multi": {"sigma_r": 1.0, "sigma_b": np.deg2rad(5.0), "robots": 3},
 }
 
