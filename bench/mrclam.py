@@ -5,7 +5,8 @@ RMSE, mean NEES, landmark RMSE and the real-time factor, all measured in this on
 worker processes), then the particle filters' real-time factor with one process alone.
 Includes the ablation of PSO-FastSLAM's two ingredients: ``move`` (PSO moves particles, weights
 by likelihood only: the paper's scheme) and ``laplace-only`` (the weight-corrected proposal
-without the swarm).
+without the swarm), and a diagnosis of the gap to EKF-SLAM: the same estimators localizing
+against the surveyed map, with and without robot-robot fusion.
 
 Run: ``.venv/bin/python bench/mrclam.py [--duration S] [--seeds N] [--particles N]``.
 """
@@ -32,6 +33,15 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "ablation: weight correction only": ("pso-fastslam", {"mode": "laplace-only"}),
     "ablation: no robot-robot fusion": ("pso-fastslam", {"cooperative": False}),
     "reporting: no map consider term": ("pso-fastslam", {"map_consider": False}),
+    # Where the gap to EKF-SLAM comes from: localization against the surveyed map, with and
+    # without robot-robot fusion (without it the five robots are independent problems).
+    "known map: EKF-SLAM": ("ekf-slam", {"known_map": True}),
+    "known map: PSO-FastSLAM": ("pso-fastslam", {"known_map": True}),
+    "known map, no fusion: EKF-SLAM": ("ekf-slam", {"known_map": True, "cooperative": False}),
+    "known map, no fusion: PSO-FastSLAM": (
+        "pso-fastslam",
+        {"known_map": True, "cooperative": False},
+    ),
 }
 DETERMINISTIC = {"ekf-slam", "dead-reckoning"}
 
@@ -47,13 +57,14 @@ def one(args: tuple[str, str, dict, int, float | None, int]) -> tuple[str, dict]
     for key in ("cooperative", "map_consider"):
         if key in change:
             cfg = cfg.model_copy(update={key: change[key]})
-    return label, public(run_mrclam(MRCLAM, est, cfg, duration=duration))
+    known = bool(change.get("known_map", False))
+    return label, public(run_mrclam(MRCLAM, est, cfg, duration=duration, known_map=known))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=None, help="seconds of data (all: 900)")
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--particles", type=int, default=100)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()

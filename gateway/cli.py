@@ -95,6 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--robots", help="comma-separated robot ids")
     e.add_argument("--duration", type=float)
     e.add_argument("--seed", type=int, default=0)
+    e.add_argument(
+        "--known-map",
+        action="store_true",
+        help="localize against the surveyed landmarks instead of mapping them",
+    )
+    e.add_argument("--no-fusion", action="store_true", help="ignore robot-robot observations")
     e.add_argument("--json", action="store_true")
     e.add_argument("--trajectory-dir")
     e.add_argument("--plot")
@@ -389,9 +395,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     cfg = _with_pso(
         mrclam_config(particles=args.particles, seed=args.seed), args.iterations, args.pso_mode
     )
+    if args.no_fusion:
+        cfg = cfg.model_copy(update={"cooperative": False})
     robots = [int(r) for r in args.robots.split(",")] if args.robots else None
     try:
-        res = run_mrclam(args.dir, args.estimator, cfg, robots, args.duration, args.trajectory_dir)
+        res = run_mrclam(
+            args.dir, args.estimator, cfg, robots, args.duration, args.trajectory_dir,
+            known_map=args.known_map,
+        )  # fmt: skip
     except FileNotFoundError as exc:
         print(f"zigloc eval: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -18,6 +18,7 @@ from gateway.estimator.stream import StreamingEstimator
 from gateway.tum import write_tum
 
 SAMPLE_PERIOD_S = 0.5  # estimates are scored on this grid for every robot
+KNOWN_MAP_SIGMA_FLOOR_M = 0.001
 
 
 def to_obs(
@@ -37,8 +38,12 @@ def run_events(
     landmark_min: int,
     trajectory_dir: str | Path | None = None,
     on_sample: Callable[[StreamingEstimator], None] | None = None,
+    known_map: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> dict[str, Any]:
     est = StreamingEstimator(cfg, estimator)
+    seed = getattr(est.backend, "seed_landmarks", None)
+    if known_map and seed is not None:  # localization against a surveyed map
+        seed(known_map)
     for rid, (t0, pose) in initial.items():
         est.add_robot(rid, t0, pose)
     robots = list(initial)
@@ -102,9 +107,18 @@ def run_mrclam(
     robots: list[int] | None = None,
     duration: float | None = None,
     trajectory_dir: str | Path | None = None,
+    known_map: bool = False,
 ) -> dict[str, Any]:
+    """Replay MRCLAM; ``known_map`` starts every landmark at its surveyed position (the data
+    set's Vicon sigma, floored at 1 mm) instead of mapping it (SLAM, the default)."""
     data = mrclam.load(directory, robots, duration)
     initial = {rid: data.initial_pose(rid) for rid in data.robots}
+    surveyed = None
+    if known_map:
+        surveyed = {
+            lid: (xy, np.diag(np.maximum(data.landmark_sigma[lid], KNOWN_MAP_SIGMA_FLOOR_M) ** 2))
+            for lid, xy in data.landmarks.items()
+        }
     return run_events(
         mrclam.events(data),
         initial,
@@ -114,6 +128,7 @@ def run_mrclam(
         config or mrclam_config(),
         6,
         trajectory_dir,
+        known_map=surveyed,
     )
 
 

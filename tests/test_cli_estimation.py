@@ -54,6 +54,16 @@ def test_eval_mrclam_json_and_tum_trajectories(tmp_path: Path) -> None:
         assert np.sqrt(np.mean(np.hypot(*(tr[:, 1:3] - gt[:, :2]).T) ** 2)) < 0.5
 
 
+def test_eval_mrclam_known_map_localizes_against_the_survey() -> None:
+    args = ["eval", "mrclam", str(MRCLAM), "--duration", "60", "--json", "--particles", "30"]
+    slam = zigloc(*args)
+    known = zigloc(*args, "--known-map")
+    alone = zigloc(*args, "--known-map", "--no-fusion", "--estimator", "ekf-slam")
+    assert known["landmarks_estimated"] == 15 and known["rmse_landmark_m"] < 0.01
+    assert slam["rmse_landmark_m"] > 5 * known["rmse_landmark_m"]
+    assert known["rmse_position_m"] < 0.3 and alone["rmse_position_m"] < 0.3
+
+
 def test_sim_and_table1_json() -> None:
     out = zigloc(
         "sim",

@@ -32,6 +32,7 @@ class MrclamData:
     robots: dict[int, RobotData]
     landmarks: dict[int, np.ndarray]  # subject -> (x, y)
     unknown_barcodes: dict[int, int] = field(default_factory=dict)
+    landmark_sigma: dict[int, np.ndarray] = field(default_factory=dict)  # Vicon (sx, sy), m
 
     @property
     def start_time(self) -> float:
@@ -58,6 +59,7 @@ def load(
     barcode_to_subject = {int(b): int(s) for s, b in bc}
     lm = _load(d / "Landmark_Groundtruth.dat")
     landmarks = {int(row[0]): row[1:3].copy() for row in lm}
+    landmark_sigma = {int(row[0]): row[3:5].copy() for row in lm}
     ids = robots or list(ROBOT_SUBJECTS)
     out: dict[int, RobotData] = {}
     unknown: dict[int, int] = {}
@@ -80,7 +82,7 @@ def load(
             r.odometry = r.odometry[r.odometry[:, 0] <= t_end]
             r.measurements = r.measurements[r.measurements[:, 0] <= t_end]
             r.groundtruth = r.groundtruth[r.groundtruth[:, 0] <= t_end + 1.0]
-    return MrclamData(d, out, landmarks, unknown)
+    return MrclamData(d, out, landmarks, unknown, landmark_sigma)
 
 
 def interp_pose(gt: np.ndarray, t: np.ndarray) -> np.ndarray:
