@@ -23,7 +23,7 @@ MRCLAM = (ROOT / ".." / "shared" / "datasets" / "mrclam7").resolve()
 
 def main() -> None:
     from gateway.datasets import mrclam
-    from gateway.datasets.calibration import calibrated_range, fit_range_model, sightings
+    from gateway.datasets.calibration import calibrated_ranges, fit_range_model, sightings
     from gateway.estimator.config import mrclam_config
 
     ap = argparse.ArgumentParser()
@@ -34,16 +34,18 @@ def main() -> None:
     cfg = mrclam_config()
     for of_robots, sensor in ((False, cfg.sensor), (True, cfg.robot_sensor or cfg.sensor)):
         kind = "robot-robot" if of_robots else "landmark"
-        fit = fit_range_model(sightings(fit_data, of_robots))
+        s_fit = sightings(fit_data, of_robots)
+        fit = fit_range_model(s_fit)
         full = fit_range_model(sightings(all_data, of_robots))
         print(
             f"{kind}: first {a.fit_seconds:.0f} s k0 {fit.k0:+.4f} k2 {fit.k2:+.3f} "
-            f"(n {fit.n}); all 900 s k0 {full.k0:+.4f} k2 {full.k2:+.3f}; "
+            f"(n {fit.n}, {s_fit.outliers} outliers dropped); "
+            f"all 900 s k0 {full.k0:+.4f} k2 {full.k2:+.3f}; "
             f"config k0 {sensor.range_scale_error:+.3f} k2 {sensor.range_scale_per_rad2:+.2f}"
         )
         s = sightings(all_data, of_robots)
         late = s.t > all_data.start_time + a.fit_seconds
-        cal = calibrated_range(s, sensor.range_scale_error, sensor.range_scale_per_rad2)
+        cal = calibrated_ranges(s, sensor)
         raw_res = (s.range_measured - s.range_true)[late]
         res = (cal - s.range_true)[late]
         print(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from gateway.datasets import mrclam
-from gateway.datasets.calibration import Sightings, calibrated_range, fit_range_model, sightings
+from gateway.datasets.calibration import Sightings, calibrated_ranges, fit_range_model, sightings
 from gateway.estimator.base import Obs, obs_arrays
 from gateway.estimator.config import SensorNoise, mrclam_config
 from tests.conftest import MRCLAM
@@ -42,7 +42,8 @@ def test_fit_recovers_a_known_range_model_from_noisy_sightings() -> None:
     fit = fit_range_model(s)
     assert abs(fit.k0 - 0.04) < 0.003 and abs(fit.k2 + 0.5) < 0.02
     assert fit.residual_sd_after_m < 0.035 < fit.residual_sd_before_m
-    assert np.std(calibrated_range(s, fit.k0, fit.k2) - r) < 0.035
+    fitted = SensorNoise(range_scale_error=fit.k0, range_scale_per_rad2=fit.k2)
+    assert np.std(calibrated_ranges(s, fitted) - r) < 0.035
 
 
 def test_mrclam_config_is_the_fit_over_the_first_300_s_and_holds_on_the_rest() -> None:
@@ -57,6 +58,6 @@ def test_mrclam_config_is_the_fit_over_the_first_300_s_and_holds_on_the_rest() -
         s = sightings(full, of_robots)
         late = s.t > full.start_time + 300.0
         raw = np.std((s.range_measured - s.range_true)[late])
-        cal = calibrated_range(s, sensor.range_scale_error, sensor.range_scale_per_rad2)
+        cal = calibrated_ranges(s, sensor)
         held_out = np.std((cal - s.range_true)[late])
         assert held_out < 0.4 * raw  # the held-out 600 s: 0.169 -> 0.061 m, 0.111 -> 0.040 m

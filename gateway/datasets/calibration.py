@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.datasets.mrclam import MrclamData, interp_pose
+from gateway.estimator.config import SensorNoise
+from gateway.estimator.models import calibrated_range
 
 OUTLIER_RANGE_M = 1.0
 OUTLIER_BEARING_RAD = 0.3
@@ -82,6 +84,6 @@ def fit_range_model(s: Sightings) -> RangeModel:
     return RangeModel(float(k0), float(k2), float(np.std(dr)), float(np.std(after)), len(dr))
 
 
-def calibrated_range(s: Sightings, k0: float, k2: float) -> np.ndarray:
-    """The estimator's inversion of the model, applied to measured ranges (m)."""
-    return s.range_measured / (1.0 + k0 + k2 * s.bearing_measured**2)
+def calibrated_ranges(s: Sightings, sensor: SensorNoise) -> np.ndarray:
+    """The sightings' ranges (m) as the estimator sees them with ``sensor``'s calibration."""
+    return calibrated_range(s.range_measured, s.bearing_measured, sensor)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.estimator.config import FilterConfig, SensorNoise
-from gateway.estimator.models import range_sigma
+from gateway.estimator.models import calibrated_range, range_sigma
 
 
 class EstimatorError(ValueError):
@@ -54,8 +54,7 @@ def obs_arrays(obs: list[Obs], sensor: SensorNoise, factor: float = 1.0) -> tupl
     adds no noise worth modelling); ``range_sigma`` is then taken at the calibrated range.
     """
     z = np.array([[o.range, o.bearing] for o in obs], dtype=float)
-    scale = 1.0 + sensor.range_scale_error + sensor.range_scale_per_rad2 * z[:, 1] ** 2
-    z[:, 0] = (z[:, 0] - sensor.range_bias_m) / scale
+    z[:, 0] = calibrated_range(z[:, 0], z[:, 1], sensor)
     sr = range_sigma(z[:, 0], sensor)
     r11 = factor * sr * sr
     r22 = np.full(len(obs), factor * sensor.sigma_bearing_rad**2)

@@ -42,6 +42,13 @@ def integrate(
     return motion_in_frames(np.ascontiguousarray(pose, dtype=float), m, noise.q_xy)
 
 
+def calibrated_range(r: np.ndarray, b: np.ndarray, sensor: SensorNoise) -> np.ndarray:
+    """True range (m) from measured ranges ``r`` (m) at bearings ``b`` (rad): the inverse of
+    ``r_measured = r * (1 + k0 + k2 * b**2) + bias`` (``SensorNoise.range_*``)."""
+    scale = 1.0 + sensor.range_scale_error + sensor.range_scale_per_rad2 * b * b
+    return (r - sensor.range_bias_m) / scale
+
+
 def range_sigma(r: np.ndarray, sensor: SensorNoise) -> np.ndarray:
     return sensor.sigma_range_m + sensor.sigma_range_per_m * np.abs(r)
 
