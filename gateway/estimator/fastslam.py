@@ -37,6 +37,13 @@ of the position fix ``x_a + r (cos, sin)(theta_a + b)``). Each observation enter
 posterior exactly once (the paper's eq. 11-14 weight robot a by b's estimate and b by a's,
 which counts the same measurement twice; the joint particle avoids that by construction).
 
+The joint set's price is dimension: a resampling triggered by one robot duplicates every
+robot's pose. Measured on MRCLAM7 with the map known and no robot-robot fusion (five independent
+problems): 0.173 m at 100 particles against EKF localization's 0.132 m, while one robot alone
+matches the EKF (0.125 vs 0.124 m). Resampling each robot by its own weights (a block particle
+filter) closes that case but decouples poses from the map they built and loses in SLAM
+(0.115 vs 0.103 m), so it is not used (``bench/mrclam.py`` has the diagnosis rows).
+
 Resampling: low-variance (systematic), when ``N_eff = 1 / sum w^2 < threshold * N`` (eq. 17), by
 index copy of every array (all robots' poses and the map together). Weights are kept in log
 space.
