@@ -10,13 +10,21 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from gateway.estimator.config import FilterConfig, mrclam_config
 
 DEFAULT_CONFIG_PATH = Path("/etc/zigloc/zigloc.toml")
 DEFAULT_SOCKET = "/run/zigloc/zigloc.sock"
 DEFAULT_STATE_DIR = "/var/lib/zigloc"
+
+
+def _deep_update(base: dict[str, Any], upd: dict[str, Any]) -> None:
+    for k, v in upd.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            _deep_update(base[k], v)
+        else:
+            base[k] = v
 
 
 class ConfigError(ValueError):
@@ -78,6 +86,20 @@ class EstimatorSettings(_Section):
     reorder_window_s: float = Field(0.3, ge=0)
     clock_scale: float = Field(1.0, gt=0, description="robot seconds per gateway second (replays)")
 
+    @model_validator(mode="after")
+    def _filter_overrides_are_valid(self) -> EstimatorSettings:
+        """Refuse bad ``[estimator.filter]`` keys when the file is read, not when the daemon
+        builds its estimator (a traceback then)."""
+        try:
+            self.filter_config()
+        except ValidationError as exc:
+            raise ValueError(
+                "; ".join(
+                    f"filter.{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors()
+                )
+            ) from None
+        return self
+
     def filter_config(self) -> FilterConfig:
         base = mrclam_config() if self.profile == "mrclam" else FilterConfig()
         data = base.model_dump()
@@ -110,14 +132,6 @@ class DaemonConfig(_Section):
     estimator: EstimatorSettings = EstimatorSettings()
     state: StateConfig = StateConfig()
     log: LogConfig = LogConfig()
-
-
-def _deep_update(base: dict[str, Any], upd: dict[str, Any]) -> None:
-    for k, v in upd.items():
-        if isinstance(v, dict) and isinstance(base.get(k), dict):
-            _deep_update(base[k], v)
-        else:
-            base[k] = v
 
 
 def _env_overrides(env: dict[str, str]) -> dict[str, Any]:

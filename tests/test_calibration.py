@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
+from pydantic import ValidationError
 
 from gateway.datasets import mrclam
 from gateway.datasets.calibration import Sightings, calibrated_ranges, fit_range_model, sightings
@@ -16,6 +18,7 @@ def test_obs_arrays_invert_the_range_model_and_take_sigma_at_the_calibrated_rang
         range_bias_m=0.01,
         range_scale_error=0.03,
         range_scale_per_rad2=-0.45,
+        range_calibration_max_bearing_rad=0.6,
         sigma_range_m=0.02,
         sigma_range_per_m=0.01,
     )
@@ -32,6 +35,16 @@ def test_obs_arrays_invert_the_range_model_and_take_sigma_at_the_calibrated_rang
     np.testing.assert_array_equal(plain[:, 0], measured)
 
 
+def test_calibration_holds_at_its_bearing_limit_and_refuses_a_scale_that_collapses() -> None:
+    sensor = mrclam_config().sensor  # fitted within the camera's +-0.6 rad field of view
+    behind = [Obs(6, False, 3.0, 2.5), Obs(6, False, 3.0, -3.1), Obs(6, False, 3.0, 0.6)]
+    z = obs_arrays(behind, sensor)[0]  # a 360-degree sensor on the same profile
+    assert np.all(z[:, 0] > 0) and np.allclose(z[:, 0], z[2, 0])
+    with pytest.raises(ValidationError, match="range_calibration_max_bearing_rad"):
+        SensorNoise(range_scale_per_rad2=-0.45)  # k2 with the default limit of pi/2
+    SensorNoise(range_scale_per_rad2=-0.45, range_calibration_max_bearing_rad=0.6)
+
+
 def test_fit_recovers_a_known_range_model_from_noisy_sightings() -> None:
     rng = np.random.default_rng(1)
     n = 4000
@@ -42,7 +55,9 @@ def test_fit_recovers_a_known_range_model_from_noisy_sightings() -> None:
     fit = fit_range_model(s)
     assert abs(fit.k0 - 0.04) < 0.003 and abs(fit.k2 + 0.5) < 0.02
     assert fit.residual_sd_after_m < 0.035 < fit.residual_sd_before_m
-    fitted = SensorNoise(range_scale_error=fit.k0, range_scale_per_rad2=fit.k2)
+    fitted = SensorNoise(
+        range_scale_error=fit.k0, range_scale_per_rad2=fit.k2, range_calibration_max_bearing_rad=0.6
+    )
     assert np.std(calibrated_ranges(s, fitted) - r) < 0.035
 
 

@@ -59,6 +59,24 @@ def test_example_config_loads_and_env_overrides() -> None:
         load_config(ROOT / "systemd" / "zigloc.toml.example", {"estimator": {"name": "x"}}, env={})
 
 
+def test_bad_estimator_filter_keys_are_a_configuration_error_at_load(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[estimator.filter]\nparticles = -3\n")
+    with pytest.raises(ConfigError, match=r"filter\.particles"):
+        load_config(bad, env={})
+    bad.write_text("[estimator.filter.sensor]\nrange_scale_per_rad2 = -0.45\n")
+    with pytest.raises(ConfigError, match="range_calibration_max_bearing_rad"):
+        load_config(bad, env={"ZIGLOC_ESTIMATOR__PROFILE": "default"})
+    bad.write_text('[estimator]\nprofile = "default"\n[estimator.filter.sensor]\n'
+                   "range_scale_per_rad2 = -0.45\n")  # fmt: skip
+    p = subprocess.run(
+        [sys.executable, "-m", "gateway", "run", "--config", str(bad), "--device", "/nonexistent"],
+        capture_output=True, text=True, timeout=60, cwd=ROOT,
+    )  # fmt: skip
+    assert p.returncode == 2 and p.stderr.startswith("zigloc: configuration error:")
+    assert "Traceback" not in p.stderr
+
+
 def test_sd_notify_datagrams(tmp_path: Path) -> None:
     path = tmp_path / "notify.sock"
     with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:

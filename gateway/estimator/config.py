@@ -7,9 +7,10 @@ distance grows as ``(alpha_v * v**2 + q_v) * dt`` and of a heading change as
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class MotionNoise(BaseModel):
@@ -24,6 +25,9 @@ class MotionNoise(BaseModel):
     command_delay_s: float = Field(0.0, ge=0, le=2, description="odometry command lead, s")
 
 
+MIN_RANGE_SCALE = 0.5  # a calibration that halves ranges is a configuration error
+
+
 class SensorNoise(BaseModel):
     model_config = ConfigDict(extra="forbid")
     sigma_range_m: float = Field(0.1, gt=0, description="range sigma at 0 m")
@@ -36,8 +40,27 @@ class SensorNoise(BaseModel):
     range_scale_per_rad2: float = Field(
         0.0, ge=-2.0, le=2.0, description="k2 (1/rad^2): off-axis range distortion, see k0"
     )
+    range_calibration_max_bearing_rad: float = Field(
+        math.pi / 2,
+        gt=0,
+        le=math.pi,
+        description="the calibration's validity (a camera's half field of view): beyond it, "
+        "the correction at this bearing applies",
+    )
     max_range_m: float = Field(1e9, gt=0, description="observations beyond are ignored")
     gate_nis: float = Field(1e9, gt=0, description="reject innovations with NIS above (chi2_2)")
+
+    @model_validator(mode="after")
+    def _calibration_stays_positive(self) -> SensorNoise:
+        b = self.range_calibration_max_bearing_rad
+        scale = 1.0 + self.range_scale_error + self.range_scale_per_rad2 * b * b
+        if scale < MIN_RANGE_SCALE:
+            raise ValueError(
+                f"range calibration scale 1 + k0 + k2 b^2 = {scale:.3f} at the calibration's "
+                f"max bearing {b:.3f} rad (must be >= {MIN_RANGE_SCALE}): lower "
+                "range_calibration_max_bearing_rad to the sensor's half field of view"
+            )
+        return self
 
 
 class PSOConfig(BaseModel):
@@ -93,6 +116,9 @@ class FilterConfig(BaseModel):
     seed: int = 0
 
 
+MRCLAM_HALF_FOV_RAD = 0.6  # largest |bearing| in the data set: 0.589 rad
+
+
 def mrclam_config(**overrides: object) -> FilterConfig:
     """Noise and camera calibration measured on MRCLAM dataset 7.
 
@@ -117,6 +143,7 @@ def mrclam_config(**overrides: object) -> FilterConfig:
             sigma_bearing_rad=0.025,
             range_scale_error=0.028,
             range_scale_per_rad2=-0.45,
+            range_calibration_max_bearing_rad=MRCLAM_HALF_FOV_RAD,
             gate_nis=30.0,
         ),
         robot_sensor=SensorNoise(
@@ -125,6 +152,7 @@ def mrclam_config(**overrides: object) -> FilterConfig:
             sigma_bearing_rad=0.025,
             range_scale_error=0.046,
             range_scale_per_rad2=-0.47,
+            range_calibration_max_bearing_rad=MRCLAM_HALF_FOV_RAD,
             gate_nis=30.0,
         ),
     )

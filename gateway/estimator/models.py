@@ -44,8 +44,10 @@ def integrate(
 
 def calibrated_range(r: np.ndarray, b: np.ndarray, sensor: SensorNoise) -> np.ndarray:
     """True range (m) from measured ranges ``r`` (m) at bearings ``b`` (rad): the inverse of
-    ``r_measured = r * (1 + k0 + k2 * b**2) + bias`` (``SensorNoise.range_*``)."""
-    scale = 1.0 + sensor.range_scale_error + sensor.range_scale_per_rad2 * b * b
+    ``r_measured = r * (1 + k0 + k2 * b**2) + bias`` (``SensorNoise.range_*``), with |b| held
+    at the calibration's validity limit (the config guarantees a scale >= 0.5 there)."""
+    bc = np.minimum(np.abs(b), sensor.range_calibration_max_bearing_rad)
+    scale = 1.0 + sensor.range_scale_error + sensor.range_scale_per_rad2 * bc * bc
     return (r - sensor.range_bias_m) / scale
 
 
