@@ -31,6 +31,7 @@ def test_obs_arrays_invert_the_range_model_and_take_sigma_at_the_calibrated_rang
     np.testing.assert_allclose(z[:, 0], true_r, rtol=1e-12)
     np.testing.assert_array_equal(z[:, 1], bearing)
     np.testing.assert_allclose(np.sqrt(r11), 0.02 + 0.01 * true_r)
+    assert obs_arrays([Obs(6, False, 0.005, 0.0)], sensor)[0][0, 0] == 0.0  # bias > range
     plain = obs_arrays(obs, SensorNoise())[0]  # defaults: no calibration at all
     np.testing.assert_array_equal(plain[:, 0], measured)
 
