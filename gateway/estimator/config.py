@@ -8,7 +8,7 @@ distance grows as ``(alpha_v * v**2 + q_v) * dt`` and of a heading change as
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -50,10 +50,14 @@ class SensorNoise(BaseModel):
     max_range_m: float = Field(1e9, gt=0, description="observations beyond are ignored")
     gate_nis: float = Field(1e9, gt=0, description="reject innovations with NIS above (chi2_2)")
 
+    def range_scale(self, b: Any) -> Any:
+        """``1 + k0 + k2 * b**2`` at bearings ``b`` (rad; a float or an array), unclipped."""
+        return 1.0 + self.range_scale_error + self.range_scale_per_rad2 * b * b
+
     @model_validator(mode="after")
     def _calibration_stays_positive(self) -> SensorNoise:
         b = self.range_calibration_max_bearing_rad
-        scale = 1.0 + self.range_scale_error + self.range_scale_per_rad2 * b * b
+        scale = self.range_scale(b)
         if scale < MIN_RANGE_SCALE:
             raise ValueError(
                 f"range calibration scale 1 + k0 + k2 b^2 = {scale:.3f} at the calibration's "
@@ -133,27 +137,22 @@ def mrclam_config(**overrides: object) -> FilterConfig:
     in ``sigma_range_*`` rather than fitted per robot. ``bench/calibration.py`` recomputes
     all of it.
     """
+    camera = {
+        "sigma_range_m": 0.04,
+        "sigma_bearing_rad": 0.025,
+        "range_calibration_max_bearing_rad": MRCLAM_HALF_FOV_RAD,
+        "gate_nis": 30.0,
+    }
     base = FilterConfig(
         motion=MotionNoise(
             alpha_v=0.1, q_v=0.0001, alpha_w=0.05, q_w=0.004, q_xy=0.0001, command_delay_s=0.2
         ),
+        # One camera model for landmarks and robots; each target kind has its own fit.
         sensor=SensorNoise(
-            sigma_range_m=0.04,
-            sigma_range_per_m=0.045,
-            sigma_bearing_rad=0.025,
-            range_scale_error=0.028,
-            range_scale_per_rad2=-0.45,
-            range_calibration_max_bearing_rad=MRCLAM_HALF_FOV_RAD,
-            gate_nis=30.0,
+            **camera, sigma_range_per_m=0.045, range_scale_error=0.028, range_scale_per_rad2=-0.45
         ),
         robot_sensor=SensorNoise(
-            sigma_range_m=0.04,
-            sigma_range_per_m=0.02,
-            sigma_bearing_rad=0.025,
-            range_scale_error=0.046,
-            range_scale_per_rad2=-0.47,
-            range_calibration_max_bearing_rad=MRCLAM_HALF_FOV_RAD,
-            gate_nis=30.0,
+            **camera, sigma_range_per_m=0.02, range_scale_error=0.046, range_scale_per_rad2=-0.47
         ),
     )
     return base.model_copy(update=overrides, deep=True) if overrides else base

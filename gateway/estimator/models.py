@@ -47,8 +47,7 @@ def calibrated_range(r: np.ndarray, b: np.ndarray, sensor: SensorNoise) -> np.nd
     ``r_measured = r * (1 + k0 + k2 * b**2) + bias`` (``SensorNoise.range_*``), with |b| held
     at the calibration's validity limit (the config guarantees a scale >= 0.5 there)."""
     bc = np.minimum(np.abs(b), sensor.range_calibration_max_bearing_rad)
-    scale = 1.0 + sensor.range_scale_error + sensor.range_scale_per_rad2 * bc * bc
-    return np.maximum(r - sensor.range_bias_m, 0.0) / scale  # a bias larger than r: 0 m
+    return np.maximum(r - sensor.range_bias_m, 0.0) / sensor.range_scale(bc)  # bias > r: 0 m
 
 
 def range_sigma(r: np.ndarray, sensor: SensorNoise) -> np.ndarray:
