@@ -20,7 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gateway.client import DaemonClient  # noqa: E402
+from gateway.api.client import DaemonClient  # noqa: E402
 from gateway.fake.coordinator import control  # noqa: E402
 
 TICKS = os.sysconf("SC_CLK_TCK")

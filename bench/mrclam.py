@@ -49,7 +49,7 @@ DETERMINISTIC = {"ekf-slam", "dead-reckoning"}
 def one(args: tuple[str, str, dict, int, float | None, int]) -> tuple[str, dict]:
     label, est, change, seed, duration, particles = args
     from gateway.estimator.config import mrclam_config
-    from gateway.evaluate import public, run_mrclam
+    from gateway.tools.evaluate import public, run_mrclam
 
     cfg = mrclam_config(seed=seed, particles=particles)
     if "mode" in change:

@@ -1,7 +1,7 @@
 """The paper's simulations over seeds, and Table 1 timing against the paper's, in one run.
 
 For ``paper-small-noise``, ``paper-medium-noise`` and ``paper-large-noise`` (one loop of the 17
-waypoints; noise in ``gateway/sim.py``), prints the
+waypoints; noise in ``gateway/tools/sim.py``), prints the
 median and IQR over seeds of position RMSE and mean NEES for PSO-FastSLAM, FastSLAM and EKF-SLAM
 at equal particle count; then the Table 1 grid with our accuracy and per-run time as a fraction
 of the paper's MATLAB time.
@@ -24,7 +24,7 @@ ESTIMATORS = ("pso-fastslam", "fastslam", "ekf-slam")
 
 def one(job: tuple[str, str, int, int]) -> tuple[str, str, dict]:
     scenario, est, seed, particles = job
-    from gateway.evaluate import public, run_sim
+    from gateway.tools.evaluate import public, run_sim
 
     return scenario, est, public(run_sim(scenario, est, seed=seed, particles=particles))
 
@@ -63,7 +63,7 @@ def main() -> None:
             f"  {sc:<18} {e:<13} {statistics.median(rm):7.3f} [{q(rm, 0.25):.3f}, "
             f"{q(rm, 0.75):.3f}]  NEES {statistics.median(ne):7.1f}  wall {wall:5.2f}"
         )
-    from gateway.table1 import print_table, run_table1
+    from gateway.tools.table1 import print_table, run_table1
 
     t1 = run_table1()
     print_table(t1)

@@ -117,7 +117,7 @@ class Rig:
         return self.daemon
 
     def _answers(self) -> bool:
-        from gateway.client import DaemonClient
+        from gateway.api.client import DaemonClient
 
         if not self.sock.exists():
             return False
@@ -125,7 +125,7 @@ class Rig:
             return c.version["class"] == "VERSION"
 
     def client(self):
-        from gateway.client import DaemonClient
+        from gateway.api.client import DaemonClient
 
         return DaemonClient(str(self.sock), timeout=10)
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from gateway.datasets import mrclam
-from gateway.tum import read_tum
+from gateway.tools.tum import read_tum
 from tests.conftest import MRCLAM, ROOT
 
 KEYS = {"rmse_position_m", "rmse_heading_rad", "rmse_landmark_m", "nees_mean", "steps", "wall_s"}

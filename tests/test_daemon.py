@@ -377,7 +377,7 @@ def test_z_stack_3_scheduled_fault_tcp_and_systemd_notify(rig: Rig, tmp_path: Pa
     assert any("STATUS=radio" in m for m in msgs)
     st = rig.wait_running()
     assert st["device"]["z_stack_3"] is True
-    from gateway.client import DaemonClient
+    from gateway.api.client import DaemonClient
 
     with DaemonClient(f"127.0.0.1:{port}") as c:  # the loopback TCP listener
         assert c.version["class"] == "VERSION"
@@ -484,7 +484,7 @@ def test_systemd_socket_activation(tmp_path: Path) -> None:
         stderr=subprocess.PIPE,
     )
     try:
-        from gateway.client import DaemonClient
+        from gateway.api.client import DaemonClient
 
         wait_for(act.exists, 20, "activation socket")
         c = wait_for(lambda: DaemonClient(str(act), timeout=10), 30, "activated daemon")

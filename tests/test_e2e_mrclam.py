@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from gateway.datasets import mrclam
-from gateway.evaluate import SAMPLE_PERIOD_S, run_mrclam
+from gateway.tools.evaluate import SAMPLE_PERIOD_S, run_mrclam
 from tests.conftest import MRCLAM, Rig, control
 
 DURATION_S = 120.0

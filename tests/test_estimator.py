@@ -11,7 +11,7 @@ from gateway.estimator.config import FilterConfig, MotionNoise, SensorNoise
 from gateway.estimator.fastslam import ParticleBackend, low_variance_indices
 from gateway.estimator.models import integrate, wrap
 from gateway.estimator.stream import StreamingEstimator
-from gateway.evaluate import run_sim
+from gateway.tools.evaluate import run_sim
 from tests.conftest import MRCLAM
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from gateway.config import ConfigError, load_config
-from gateway.notify import Notifier
+from gateway.runtime.notify import Notifier
 from tests.conftest import ROOT
 
 

@@ -76,7 +76,7 @@ def sim_world(
     duration: float | None = None,
     loops: int = 2,
 ) -> World:
-    from gateway.sim import simulate
+    from gateway.tools.sim import simulate
 
     run = simulate(scenario, robots, seed, duration, loops=loops)
     ids = set(run.truth)

@@ -10,10 +10,10 @@ from pathlib import Path
 from typing import Any
 
 from gateway.config import load_config
-from gateway.feed import EstimatorFeed
-from gateway.journal import read_journal
-from gateway.pipeline import Pipeline
-from gateway.registry import Registry
+from gateway.core.pipeline import Pipeline
+from gateway.core.registry import Registry
+from gateway.runtime.feed import EstimatorFeed
+from gateway.runtime.journal import read_journal
 from protocol.frame import FrameParser
 
 

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gateway.client import DaemonClient, DaemonNotRunning
+from gateway.api.client import DaemonClient, DaemonNotRunning
 from gateway.fake.coordinator import control
 
 REFRESH_S = 0.5
@@ -69,7 +69,7 @@ def run_demo(args: argparse.Namespace) -> int:
         filter_over: dict[str, Any] = {}
         profile = "mrclam"
     else:
-        from gateway.sim import scenario_config
+        from gateway.tools.sim import scenario_config
 
         world = "sim:paper-multi"
         speed = args.speed or 1.0

@@ -10,9 +10,9 @@ from typing import Any
 
 import structlog
 
+from gateway.core.registry import Registry
 from gateway.estimator.base import Obs
-from gateway.feed import EstimatorFeed, FeedEvent
-from gateway.registry import Registry
+from gateway.runtime.feed import EstimatorFeed, FeedEvent
 from protocol.frame import Decoded, Frame
 from protocol.robot import (
     ZIGLOC_CLUSTER_ID,

@@ -15,7 +15,7 @@ from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig, mrclam_config
 from gateway.estimator.metrics import Track, landmark_rmse, summarize, track_metrics
 from gateway.estimator.stream import StreamingEstimator
-from gateway.tum import write_tum
+from gateway.tools.tum import write_tum
 
 SAMPLE_PERIOD_S = 0.5  # estimates are scored on this grid for every robot
 KNOWN_MAP_SIGMA_FLOOR_M = 0.001
@@ -144,7 +144,7 @@ def run_sim(
     pso_mode: str | None = None,
     map_consider: bool | None = None,
 ) -> dict[str, Any]:
-    from gateway.sim import LANDMARK_SUBJECT_BASE, simulate
+    from gateway.tools.sim import LANDMARK_SUBJECT_BASE, simulate
 
     run = simulate(scenario, robots, seed, duration, particles=particles)
     cfg = run.config

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from gateway.clock import ClockMap
+from gateway.core.clock import ClockMap
 from protocol.robot import Hello, Odometry, RobotMessage, Status
 
 SEQ_WINDOW = 64  # sequence numbers remembered for duplicate detection

@@ -23,7 +23,7 @@ from typing import Any
 import structlog
 
 from gateway.config import RadioConfig
-from gateway.znp_client import ZnpClient, ZnpRpcError, ZnpTimeout
+from gateway.radio.znp_client import ZnpClient, ZnpRpcError, ZnpTimeout
 from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_DEVICE_ID, ZIGLOC_ENDPOINT, ZIGLOC_PROFILE_ID
 
 log = structlog.get_logger("zigloc.radio")

@@ -12,8 +12,8 @@ import serial
 import serial_asyncio_fast
 
 from gateway.config import RadioConfig
-from gateway.session import probe
-from gateway.znp_client import ZnpClient, ZnpRpcError, ZnpTimeout
+from gateway.radio.znp_client import ZnpClient, ZnpRpcError, ZnpTimeout
+from gateway.radio.znp_session import probe
 from protocol.at import AtLineParser, AtOk
 
 

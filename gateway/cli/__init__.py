@@ -244,7 +244,7 @@ def cmd_decode(args: argparse.Namespace) -> int:
 # --- daemon ------------------------------------------------------------------------------
 def cmd_run(args: argparse.Namespace) -> int:
     from gateway.config import ConfigError, load_config
-    from gateway.daemon import run_daemon
+    from gateway.runtime.daemon import run_daemon
 
     overrides: dict[str, Any] = {}
 
@@ -320,14 +320,14 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from gateway.demo import run_demo
+    from gateway.tools.demo import run_demo
 
     return run_demo(args)
 
 
 # --- estimation --------------------------------------------------------------------------
 def _print_result(res: dict[str, Any], as_json: bool) -> None:
-    from gateway.evaluate import public
+    from gateway.tools.evaluate import public
 
     pub = public(res)
     if as_json:
@@ -360,8 +360,8 @@ def _with_pso(cfg: Any, iterations: int | None, mode: str | None) -> Any:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from gateway.evaluate import run_sim
-    from gateway.sim import SCENARIOS
+    from gateway.tools.evaluate import run_sim
+    from gateway.tools.sim import SCENARIOS
 
     if args.scenario not in SCENARIOS:
         print(
@@ -382,7 +382,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     )
     _print_result(res, args.json)
     if args.plot:
-        from gateway.plots import plot_result
+        from gateway.tools.plots import plot_result
 
         plot_result(res, args.plot)
     return EXIT_OK
@@ -390,7 +390,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from gateway.estimator.config import mrclam_config
-    from gateway.evaluate import run_mrclam
+    from gateway.tools.evaluate import run_mrclam
 
     cfg = _with_pso(
         mrclam_config(particles=args.particles, seed=args.seed), args.iterations, args.pso_mode
@@ -408,14 +408,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     _print_result(res, args.json)
     if args.plot:
-        from gateway.plots import plot_result
+        from gateway.tools.plots import plot_result
 
         plot_result(res, args.plot)
     return EXIT_OK
 
 
 def cmd_table1(args: argparse.Namespace) -> int:
-    from gateway.table1 import print_table, run_table1
+    from gateway.tools.table1 import print_table, run_table1
 
     res = run_table1(trials=args.trials, seed=args.seed)
     if args.json:
@@ -426,13 +426,13 @@ def cmd_table1(args: argparse.Namespace) -> int:
 
 
 def cmd_doctor(args: argparse.Namespace) -> int:
-    from gateway.doctor import run_doctor
+    from gateway.tools.doctor import run_doctor
 
     return run_doctor(args.device, args.baudrate, args.rtscts, args.timeout)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from gateway.replay import replay_journal
+    from gateway.tools.replay import replay_journal
 
     res = replay_journal(Path(args.file), args.estimator, args.config, args.clock_scale)
     print(json.dumps(res))
@@ -441,13 +441,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 # --- clients -----------------------------------------------------------------------------
 def _connect(args: argparse.Namespace) -> Any:
-    from gateway.client import DaemonClient
+    from gateway.api.client import DaemonClient
 
     return DaemonClient(args.socket or _default_socket())
 
 
 def _client_cmd(args: argparse.Namespace, cls: str) -> tuple[int, dict[str, Any] | None]:
-    from gateway.client import DaemonNotRunning
+    from gateway.api.client import DaemonNotRunning
 
     try:
         with _connect(args) as c:
@@ -553,7 +553,7 @@ def cmd_map(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
-    from gateway.client import DaemonNotRunning
+    from gateway.api.client import DaemonNotRunning
 
     try:
         c = _connect(args)

@@ -22,17 +22,15 @@ import serial
 import serial_asyncio_fast
 import structlog
 
-from gateway.at_client import AtClient, AtCommandError, AtTimeout
+from gateway.api.server import PROTO_MAJOR, PROTO_MINOR, RELEASE, Client, Server
 from gateway.config import ConfigError, DaemonConfig, load_config
+from gateway.core.pipeline import Pipeline
+from gateway.core.registry import Registry
 from gateway.estimator.fastslam import warm_up as warm_up_estimator
-from gateway.feed import EstimatorFeed
-from gateway.journal import Journal
 from gateway.logs import setup_logging
-from gateway.notify import Notifier
-from gateway.pipeline import Pipeline
-from gateway.registry import Registry
-from gateway.server import PROTO_MAJOR, PROTO_MINOR, RELEASE, Client, Server
-from gateway.session import (
+from gateway.radio.at_client import AtClient, AtCommandError, AtTimeout
+from gateway.radio.znp_client import ZnpClient, ZnpTimeout
+from gateway.radio.znp_session import (
     SKIP_BOOTLOADER_BURST,
     Phase,
     RadioInfo,
@@ -40,7 +38,9 @@ from gateway.session import (
     probe,
     start_network,
 )
-from gateway.znp_client import ZnpClient, ZnpTimeout
+from gateway.runtime.feed import EstimatorFeed
+from gateway.runtime.journal import Journal
+from gateway.runtime.notify import Notifier
 
 log = structlog.get_logger("zigloc.daemon")
 
