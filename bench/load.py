@@ -2,7 +2,7 @@
 fake coordinator (a pty) into the real daemon process. Reports frames lost (target 0), the
 daemon's frame->pose latency p50/p99 (target p99 <= 5 ms), estimator drops, CPU and peak RSS.
 
-Run: ``.venv/bin/python bench/load.py [--robots 50] [--seconds 60] [--particles 100]
+Run: ``.venv/bin/python bench/load.py [--robot-count 50] [--seconds 60] [--particles 100]
 [--synchronized]`` (robots tick at independent random phases unless ``--synchronized``).
 """
 
@@ -48,7 +48,7 @@ def wait(cond, timeout: float) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--robots", type=int, default=50)
+    ap.add_argument("--robot-count", type=int, default=50)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--particles", type=int, default=100)
     ap.add_argument("--estimator", default="pso-fastslam")
@@ -70,7 +70,7 @@ def main() -> None:
             *py,
             "fake-coordinator",
             "--world",
-            f"{'load-sync' if a.synchronized else 'load'}:{a.robots}",
+            f"{'load-sync' if a.synchronized else 'load'}:{a.robot_count}",
             "--duration",
             str(a.seconds),
             "--link",
@@ -120,7 +120,7 @@ def main() -> None:
             p.wait(20)
     reg, feed = st["counters"]["registry"], st["counters"]["feed"]
     print(
-        f"{a.robots} robots{' (synchronized)' if a.synchronized else ''}, {a.seconds:.0f} s, "
+        f"{a.robot_count} robots{' (synchronized)' if a.synchronized else ''}, {a.seconds:.0f} s, "
         f"{a.estimator} x {a.particles} particles"
     )
     print(

@@ -12,7 +12,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from gateway.estimator.config import FilterConfig, mrclam_config
+from gateway.estimator.config import EstimatorName, FilterConfig, mrclam_config
 
 DEFAULT_CONFIG_PATH = Path("/etc/zigloc/zigloc.toml")
 DEFAULT_SOCKET = "/run/zigloc/zigloc.sock"
@@ -78,7 +78,7 @@ class RegistryConfig(_Section):
 
 
 class EstimatorSettings(_Section):
-    name: Literal["pso-fastslam", "fastslam", "ekf-slam", "dead-reckoning"] = "pso-fastslam"
+    name: EstimatorName = "pso-fastslam"
     profile: Literal["default", "mrclam"] = "mrclam"
     filter: dict[str, Any] = Field(default_factory=dict, description="FilterConfig overrides")
     queue_size: int = Field(20000, ge=16)

@@ -290,7 +290,7 @@ def test_sigterm_writes_snapshot_and_restart_restores(rig: Rig) -> None:
 def test_doctor_reports_the_fake_radio_and_a_missing_port(rig: Rig, tmp_path: Path) -> None:
     rig.start_fake(*MRCLAM_WORLD, "--bootloader")
     p = subprocess.run(
-        [sys.executable, "-m", "gateway", "doctor", "--device", str(rig.tty)],
+        [sys.executable, "-m", "gateway", "doctor", "--device", str(rig.tty), "--json"],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -300,7 +300,7 @@ def test_doctor_reports_the_fake_radio_and_a_missing_port(rig: Rig, tmp_path: Pa
     assert p.returncode == 0 and rep["protocol"] == "znp" and rep["firmware"] == "2.6.3"
     assert rep["bootloader_skipped"] is True and rep["product"] == "Z-Stack Home 1.2"
     p = subprocess.run(
-        [sys.executable, "-m", "gateway", "doctor", "--device", str(tmp_path / "nope")],
+        [sys.executable, "-m", "gateway", "doctor", "--device", str(tmp_path / "nope"), "--json"],
         capture_output=True,
         text=True,
         cwd=ROOT,

@@ -24,10 +24,14 @@ GOLDEN = Path(__file__).parent / "data" / "session.golden.json"
 # Numbers whose value is part of the contract; every other number is normalised to its type.
 EXACT_NUMBERS = {"robot", "mode", "proto_major", "proto_minor", "product_id", "rate"}
 VOLATILE_STRINGS = {"path", "time_iso", "nwk_addr", "last_hop"}
+# Counters labelled by what was seen (which commands arrived so far): the label set is timing.
+LABELLED_COUNTS = {"by_command", "rpc_errors_by_command", "errors_by_field"}
 
 
 def normalise(obj: Any, key: str | None = None) -> Any:
     if isinstance(obj, dict):
+        if key in LABELLED_COUNTS:
+            return "<counts>"
         return {k: normalise(v, k) for k, v in sorted(obj.items())}
     if isinstance(obj, list):
         items = [normalise(v, key) for v in obj]

@@ -7,6 +7,8 @@ import socket
 from collections.abc import Iterator
 from typing import Any
 
+from gateway.core.addresses import parse_host_port
+
 
 class DaemonNotRunning(ConnectionError):
     pass
@@ -17,8 +19,7 @@ class DaemonClient:
         self.address = address
         try:
             if ":" in address and not address.startswith("/"):
-                host, _, port = address.rpartition(":")
-                self.sock = socket.create_connection((host.strip("[]"), int(port)), timeout)
+                self.sock = socket.create_connection(parse_host_port(address), timeout)
             else:
                 self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
                 self.sock.settimeout(timeout)

@@ -1,108 +1,105 @@
-"""The local socket API: newline-delimited JSON (gpsd-like), or msgpack for programs.
+"""The local socket API server (asyncio): Unix socket, optional loopback TCP.
 
-On connect the server sends a ``VERSION`` object. Requests are JSON objects with a ``class``
-(``VERSION``, ``STATUS``, ``DEVICES``, ``ROBOTS``, ``POSES``, ``MAP``, ``POLL``, ``WATCH``), or that
-class as a bare word (``status``) for typing into socat. A client whose first byte is a msgpack
-map gets msgpack both ways. Every reply carries ``class``; errors are ``ERROR`` objects.
-
-Each client has a bounded queue: the latest ``POSE`` per robot replaces an older unsent one,
-other objects drop oldest-first (counted). A writer whose output does not drain within
-``stall_timeout_s`` is disconnected; no client can slow another or the daemon.
+Wire format in ``gateway.api.codec``, replies in ``gateway.api.handlers``, pacing in
+``gateway.api.watch``. The server subscribes to the state bus: poses, robots joining and the
+radio going up or down are streamed to watching clients. Each client has a bounded queue
+(latest ``POSE`` per robot wins, other objects drop oldest-first, counted); a writer whose
+output does not drain within ``stall_timeout_s`` is disconnected, so no client can slow
+another or the daemon.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import ipaddress
-import json
 import os
+import socket
 import time
-from collections import OrderedDict, deque
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import structlog
 
+from gateway.api import schema
+from gateway.api.codec import BadRequest, Closed, Request, RequestDecoder, encode
+from gateway.api.handlers import GatewayState, handle
+from gateway.api.watch import Subscription
 from gateway.config import ServerConfig
+from gateway.core.addresses import is_loopback, parse_host_port
+from gateway.core.bus import DeviceChanged, PosesEstimated, RobotJoined, StateBus
+from gateway.core.counters import Counters
 
 log = structlog.get_logger("zigloc.server")
 
-PROTO_MAJOR = 1
-PROTO_MINOR = 0
-RELEASE = "0.1.0"
-REQUEST_CLASSES = ("VERSION", "STATUS", "DEVICES", "ROBOTS", "POSES", "MAP", "POLL", "WATCH")
+READ_CHUNK_BYTES = 4096
+REJECT_DRAIN_S = 1.0  # time given to a rejected client to read why
+
+SERVER_COUNTERS = (
+    "connections",
+    "rejected_full",
+    "stalled",
+    "bad_requests",
+    "overlong",
+    "dropped_messages",
+    "idle_closed",
+)
 
 
-class Client:
+class Client(Subscription):
     def __init__(self, cid: int, writer: asyncio.StreamWriter, cfg: ServerConfig) -> None:
+        super().__init__(cfg.client_queue, cfg.default_watch_hz)
         self.id = cid
         self.writer = writer
-        self.cfg = cfg
-        self.msgpack = False
-        self.watch = False
-        self.robots: set[int] | None = None
-        self.want_pose = True
-        self.want_link = True
-        self.min_gap = 1.0 / cfg.default_watch_hz
-        self.last_sent: dict[int, float] = {}
-        self.poses: OrderedDict[int, dict[str, Any]] = OrderedDict()
-        self.other: deque[dict[str, Any]] = deque()
-        self.dropped = 0
+        self.decoder = RequestDecoder(cfg.max_line_bytes)
         self.wake = asyncio.Event()
         self.last_request = time.monotonic()
         self.closed = False
 
-    def enqueue(self, obj: dict[str, Any]) -> None:
-        if self.closed:
-            return
-        if obj.get("class") == "POSE":
-            rid = obj["robot"]
-            if rid in self.poses:
-                self.dropped += 1  # superseded by a newer pose: latest wins
-            self.poses[rid] = obj
-            self.poses.move_to_end(rid)
-        else:
-            if len(self.other) >= self.cfg.client_queue:
-                self.other.popleft()
-                self.dropped += 1
-            self.other.append(obj)
-        self.wake.set()
+    @property
+    def watch(self) -> bool:
+        return self.policy.enable
 
-    def encode(self, obj: dict[str, Any]) -> bytes:
-        if self.msgpack:
-            return msgpack.packb(obj, use_bin_type=True)
-        return (json.dumps(obj, separators=(",", ":")) + "\n").encode()
+    def send(self, obj: dict[str, Any]) -> None:
+        if not self.closed:
+            self.queue.put(obj)
+            self.wake.set()
 
 
 class Server:
-    def __init__(
-        self, cfg: ServerConfig, handler: Callable[[Client, dict[str, Any]], list[dict[str, Any]]]
-    ):
+    def __init__(self, cfg: ServerConfig, state: GatewayState, bus: StateBus) -> None:
         self.cfg = cfg
-        self.handler = handler
+        self.state = state
         self.clients: dict[int, Client] = {}
         self._next = 0
         self.servers: list[asyncio.Server] = []
-        self.counters = {
-            "connections": 0,
-            "rejected_full": 0,
-            "stalled": 0,
-            "bad_requests": 0,
-            "overlong": 0,
-            "dropped_messages": 0,
-            "idle_closed": 0,
-        }
+        self.counters = Counters(SERVER_COUNTERS)
         self.last_accept_tick = time.monotonic()
         self.addresses: list[str] = []
         self._bound_path: Path | None = None  # ours to remove (not a socket systemd passed us)
+        bus.subscribe("socket", self._on_poses, PosesEstimated)
+        bus.subscribe("socket", self._on_joined, RobotJoined)
+        bus.subscribe("socket", self._on_device, DeviceChanged)
 
+    # --- bus subscriber ------------------------------------------------------------------
+    def _on_poses(self, ev: PosesEstimated) -> None:
+        self.broadcast(list(ev.poses))
+
+    def _on_joined(self, ev: RobotJoined) -> None:
+        self.broadcast([schema.link_object(ev.robot)])
+
+    def _on_device(self, ev: DeviceChanged) -> None:
+        self.broadcast([ev.device])
+
+    def broadcast(self, objs: list[dict[str, Any]]) -> None:
+        """Fan out to watching clients; never awaits (queues only)."""
+        now = time.monotonic()
+        for c in self.clients.values():
+            if c.offer(objs, now):
+                c.wake.set()
+
+    # --- listening -----------------------------------------------------------------------
     async def start(self, sock_fd: int | None = None) -> None:
         if sock_fd is not None:  # systemd socket activation
-            import socket
-
             s = socket.socket(fileno=sock_fd)
             self.servers.append(await asyncio.start_unix_server(self._accept, sock=s))
             self.addresses.append(f"fd:{sock_fd}")
@@ -111,24 +108,19 @@ class Server:
             path.parent.mkdir(parents=True, exist_ok=True)
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
-            srv = await asyncio.start_unix_server(
-                self._accept, str(path), limit=self.cfg.max_line_bytes
-            )
+            srv = await asyncio.start_unix_server(self._accept, str(path))
             os.chmod(path, self.cfg.socket_mode)
             self._bound_path = path
             self.servers.append(srv)
             self.addresses.append(str(path))
         if self.cfg.tcp:
-            host, _, port = self.cfg.tcp.rpartition(":")
-            host = host.strip("[]") or "127.0.0.1"
-            if not self.cfg.allow_remote and not _is_loopback(host):
+            host, port = parse_host_port(self.cfg.tcp)
+            if not self.cfg.allow_remote and not is_loopback(host):
                 raise ValueError(
                     f"server.tcp {self.cfg.tcp!r} is not loopback; set "
                     "server.allow_remote = true to bind another address"
                 )
-            srv = await asyncio.start_server(
-                self._accept, host, int(port), limit=self.cfg.max_line_bytes
-            )
+            srv = await asyncio.start_server(self._accept, host, port)
             self.servers.append(srv)
             self.addresses.append(f"{host}:{srv.sockets[0].getsockname()[1]}")
 
@@ -142,34 +134,14 @@ class Server:
             with contextlib.suppress(FileNotFoundError):
                 self._bound_path.unlink()
 
-    def broadcast(self, objs: list[dict[str, Any]], kind: str = "pose") -> None:
-        """Fan out to watching clients; never awaits (queues only)."""
-        now = time.monotonic()
-        for c in self.clients.values():
-            if not c.watch:
-                continue
-            for o in objs:
-                rid = o.get("robot")
-                if c.robots is not None and rid is not None and rid not in c.robots:
-                    continue
-                if o.get("class") == "POSE":
-                    if not c.want_pose:
-                        continue
-                    if now - c.last_sent.get(rid, -1e9) < c.min_gap:
-                        c.poses[rid] = o  # keep the newest; the writer sends it when due
-                        c.wake.set()
-                        continue
-                elif not c.want_link:
-                    continue
-                c.enqueue(o)
-
+    # --- one connection ------------------------------------------------------------------
     async def _accept(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self.last_accept_tick = time.monotonic()
         if len(self.clients) >= self.cfg.max_clients:
             self.counters["rejected_full"] += 1
-            writer.write(b'{"class":"ERROR","message":"too many clients"}\n')
+            writer.write(encode(schema.error_object("too many clients"), False))
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(writer.drain(), 1.0)
+                await asyncio.wait_for(writer.drain(), REJECT_DRAIN_S)
             writer.close()
             return
         self._next += 1
@@ -177,99 +149,48 @@ class Server:
         self.clients[c.id] = c
         self.counters["connections"] += 1
         wtask = asyncio.create_task(self._writer(c))
-        c.enqueue(self.handler(c, {"class": "VERSION"})[0])
+        c.send(schema.version_object())
         try:
             await self._reader(c, reader)
         finally:
             c.closed = True
             self.clients.pop(c.id, None)
-            self.counters["dropped_messages"] += c.dropped
+            self.counters["dropped_messages"] += c.queue.dropped
             wtask.cancel()
             with contextlib.suppress(Exception):
                 writer.close()
 
     async def _reader(self, c: Client, reader: asyncio.StreamReader) -> None:
-        unpacker: msgpack.Unpacker | None = None
-        first = True
         while not c.closed:
             timeout = None if c.watch else self.cfg.idle_timeout_s
             try:
-                if unpacker is not None:
-                    chunk = await asyncio.wait_for(reader.read(4096), timeout)
-                    if not chunk:
-                        return
-                    unpacker.feed(chunk)
-                    for obj in unpacker:
-                        self._request(c, obj if isinstance(obj, dict) else {"class": obj})
-                    continue
-                if first:
-                    head = await asyncio.wait_for(reader.read(1), timeout)
-                    if not head:
-                        return
-                    first = False
-                    if head[0] in range(0x80, 0x90) or head[0] in (0xDE, 0xDF):
-                        c.msgpack = True
-                        unpacker = msgpack.Unpacker(
-                            raw=False, max_buffer_size=self.cfg.max_line_bytes * 4
-                        )
-                        unpacker.feed(head)
-                        for obj in unpacker:
-                            self._request(c, obj)
-                        continue
-                    rest = await asyncio.wait_for(_read_line(reader), timeout)
-                    line = head + rest if rest is not None else None
-                else:
-                    line = await asyncio.wait_for(_read_line(reader), timeout)
-                if line is None:
-                    raise ValueError("overlong")
-                if not line:
-                    return
+                chunk = await asyncio.wait_for(reader.read(READ_CHUNK_BYTES), timeout)
             except TimeoutError:
                 self.counters["idle_closed"] += 1
                 return
-            except (ValueError, asyncio.LimitOverrunError):
-                self.counters["overlong"] += 1
-                c.enqueue(_error(f"request longer than {self.cfg.max_line_bytes} bytes"))
-                continue
-            except (ConnectionError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError):
+            except ConnectionError:
                 return
-            if len(line) > self.cfg.max_line_bytes:
-                self.counters["overlong"] += 1
-                c.enqueue(_error(f"request longer than {self.cfg.max_line_bytes} bytes"))
-                continue
-            text = line.decode("utf-8", errors="replace").strip()
-            if not text:
-                continue
-            try:
-                obj = json.loads(text) if text.startswith("{") else {"class": text}
-            except json.JSONDecodeError as exc:
-                self.counters["bad_requests"] += 1
-                c.enqueue(_error(f"malformed JSON: {exc.msg} at column {exc.colno}"))
-                continue
-            self._request(c, obj)
+            items = c.decoder.feed(chunk) if chunk else c.decoder.finish()
+            for item in items:
+                if isinstance(item, Closed):
+                    return
+                if isinstance(item, BadRequest):
+                    self.counters[item.counter] += 1
+                    c.send(schema.error_object(item.message))
+                    continue
+                self._request(c, item)
+            if not chunk:
+                return
 
-    def _request(self, c: Client, obj: Any) -> None:
+    def _request(self, c: Client, req: Request) -> None:
         c.last_request = time.monotonic()
-        if not isinstance(obj, dict) or not isinstance(obj.get("class"), str):
-            self.counters["bad_requests"] += 1
-            c.enqueue(_error('a request is a JSON object with a "class"'))
-            return
-        cls = obj["class"].strip().lstrip("?").upper()
-        if cls not in REQUEST_CLASSES:
-            self.counters["bad_requests"] += 1
-            c.enqueue(
-                _error(
-                    f"Unrecognized request '{obj['class']}'; one of " + ", ".join(REQUEST_CLASSES)
-                )
-            )
-            return
         try:
-            replies = self.handler(c, {**obj, "class": cls})
-        except (ValueError, TypeError, KeyError) as exc:
+            replies = handle(self.state, c, req.cls, req.fields, self.cfg.default_watch_hz)
+        except (ValueError, TypeError, KeyError, OverflowError) as exc:
             self.counters["bad_requests"] += 1
-            replies = [_error(f"bad {cls} request: {exc}")]
+            replies = [schema.error_object(f"bad {req.cls} request: {exc}")]
         for r in replies:
-            c.enqueue(r)
+            c.send(r)
 
     async def _writer(self, c: Client) -> None:
         w = c.writer
@@ -277,20 +198,13 @@ class Server:
             while not c.closed:
                 await c.wake.wait()
                 c.wake.clear()
-                now = time.monotonic()
-                out = bytearray()
-                while c.other:
-                    out += c.encode(c.other.popleft())
-                due = [rid for rid in c.poses if now - c.last_sent.get(rid, -1e9) >= c.min_gap]
-                for rid in due:
-                    out += c.encode(c.poses.pop(rid))
-                    c.last_sent[rid] = now
-                if c.poses:  # some poses are not due yet: come back when the first is
-                    nxt = min(c.last_sent.get(r, now) + c.min_gap for r in c.poses)
-                    asyncio.get_running_loop().call_later(max(0.0, nxt - now), c.wake.set)
-                if not out:
+                objs, wake_in = c.queue.take(time.monotonic())
+                if wake_in is not None:  # some poses are not due yet: come back when one is
+                    asyncio.get_running_loop().call_later(wake_in, c.wake.set)
+                if not objs:
                     continue
-                w.write(bytes(out))
+                use_msgpack = bool(c.decoder.msgpack)
+                w.write(b"".join(encode(o, use_msgpack) for o in objs))
                 try:
                     await asyncio.wait_for(w.drain(), self.cfg.stall_timeout_s)
                 except TimeoutError:
@@ -305,34 +219,3 @@ class Server:
                     return
         except (ConnectionError, asyncio.CancelledError):
             return
-
-
-def _error(message: str) -> dict[str, Any]:
-    return {"class": "ERROR", "message": message}
-
-
-async def _read_line(reader: asyncio.StreamReader) -> bytes | None:
-    """One line (b"" at EOF); None for a line over the reader's limit, dropped whole."""
-    overlong = False
-    while True:
-        try:
-            line = await reader.readuntil(b"\n")
-        except asyncio.IncompleteReadError as exc:
-            return None if overlong else exc.partial
-        except asyncio.LimitOverrunError as exc:
-            overlong = True
-            await reader.readexactly(exc.consumed)
-            if "is found" in str(exc):  # the separator is next: drop it, the line is over
-                await reader.readexactly(1)
-                return None
-            continue
-        return None if overlong else line
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False

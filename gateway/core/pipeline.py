@@ -1,18 +1,28 @@
 """Frames -> robot messages -> registry -> estimator events: the pipeline shared by the live
 daemon and ``zigloc replay``. No I/O: the caller supplies the clock (monotonic seconds).
+
+Estimator events go to a sink (``put(event) -> bool``; the daemon's estimator feed); what a
+client can see (a robot joined or left, an invalid message, a coordinator reset) is published
+on the state bus.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import structlog
 
+from gateway.core.bus import (
+    CoordinatorReset,
+    InvalidMessage,
+    RobotJoined,
+    RobotLeft,
+    StateBus,
+)
+from gateway.core.counters import Counters
 from gateway.core.registry import Registry
 from gateway.estimator.base import Obs
-from gateway.runtime.feed import EstimatorFeed, FeedEvent
 from protocol.frame import Decoded, Frame
 from protocol.robot import (
     ZIGLOC_CLUSTER_ID,
@@ -28,34 +38,50 @@ from protocol.robot import (
 log = structlog.get_logger("zigloc.pipeline")
 
 
-@dataclass
-class PipelineCounters:
-    af_messages: int = 0
-    other_endpoint: int = 0
-    robot_errors: int = 0
-    duplicates_dropped: int = 0
-    data_confirms: int = 0
-    data_confirm_failures: int = 0
-    unhandled: int = 0
-    resets: int = 0
-    errors_by_field: dict[str, int] = field(default_factory=dict)
+@dataclass(frozen=True, slots=True)
+class FeedEvent:
+    """One estimator event. Times: fleet seconds (``t``), gateway monotonic s (``arrival``)."""
+
+    kind: str  # "add" | "odometry" | "observe"
+    robot: int
+    t: float  # fleet time, s
+    arrival: float  # gateway monotonic s when the frame arrived
+    v: float = 0.0
+    w: float = 0.0
+    pose: tuple[float, float, float] | None = None
+    obs: tuple[Obs, ...] = ()
+
+
+class EventSink(Protocol):
+    def put(self, ev: FeedEvent) -> bool: ...
+
+
+PIPELINE_COUNTERS = (
+    "af_messages",
+    "robot_errors",
+    "duplicates_dropped",
+    "other_endpoint",
+    "unhandled",
+    "resets",
+    "data_confirms",
+    "data_confirm_failures",
+)
 
 
 class Pipeline:
     def __init__(
         self,
         registry: Registry,
-        feed: EstimatorFeed,
+        feed: EventSink,
         clock_scale: float = 1.0,
-        on_reset: Callable[[dict[str, Any]], None] | None = None,
-        on_link: Callable[[dict[str, Any]], None] | None = None,
+        bus: StateBus | None = None,
     ) -> None:
         self.registry = registry
         self.feed = feed
         self.scale = clock_scale
-        self.on_reset = on_reset
-        self.on_link = on_link
-        self.counters = PipelineCounters()
+        self.bus = bus or StateBus()
+        self.counters = Counters(PIPELINE_COUNTERS)
+        self.counters.group("errors_by_field")
 
     def handle(self, frame: Frame, dec: Decoded, now: float) -> None:
         name = dec.command.full_name if dec.command else None
@@ -67,16 +93,13 @@ class Pipeline:
         elif name == "ZDO_END_DEVICE_ANNCE_IND":
             self.registry.announce(f["nwk_addr"], f["ieee_addr"])
         elif name == "ZDO_LEAVE_IND":
-            rid = self.registry.leave(f["src_addr"])
-            log.info("device_left", nwk=f["src_addr"], robot=rid, rejoin=f["rejoin"])
+            self._left(f["src_addr"], bool(f["rejoin"]))
         elif name == "SYS_RESET_IND":
-            self.counters.resets += 1
-            if self.on_reset:
-                self.on_reset(f)
+            self._reset(f.get("reason"))
         elif name == "AF_DATA_CONFIRM":
-            self.counters.data_confirms += 1
+            self.counters["data_confirms"] += 1
             if f["status"]:
-                self.counters.data_confirm_failures += 1
+                self.counters["data_confirm_failures"] += 1
         elif name in (
             "ZDO_STATE_CHANGE_IND",
             "APP_CNF_BDB_COMMISSIONING_NOTIFICATION",
@@ -85,8 +108,17 @@ class Pipeline:
         ):
             log.debug("radio_event", command=name, **f)
         else:
-            self.counters.unhandled += 1
+            self.counters["unhandled"] += 1
             log.info("frame_unhandled", command=frame.name)
+
+    def _left(self, nwk: int, rejoin: bool) -> None:
+        rid = self.registry.leave(nwk)
+        log.info("device_left", nwk=nwk, robot=rid, rejoin=rejoin)
+        self.bus.publish(RobotLeft(nwk=nwk, robot=rid, rejoin=rejoin))
+
+    def _reset(self, reason: Any) -> None:
+        self.counters["resets"] += 1
+        self.bus.publish(CoordinatorReset(reason=reason))
 
     def handle_at(self, ev: Any, now: float) -> None:
         """An unsolicited AT event (``+RX``, ``+JOIN``, ``+LEAVE``, ``+BOOT``)."""
@@ -106,28 +138,24 @@ class Pipeline:
         elif ev.name == "JOIN":
             self.registry.announce(f["nwk_addr"], f["ieee_addr"])
         elif ev.name == "LEAVE":
-            self.registry.leave(f["nwk_addr"])
+            self._left(f["nwk_addr"], False)
         elif ev.name == "BOOT":
-            self.counters.resets += 1
-            if self.on_reset:
-                self.on_reset({"reason": "boot"})
+            self._reset("boot")
         elif ev.name == "SENT":
-            self.counters.data_confirms += 1
+            self.counters["data_confirms"] += 1
         else:
-            self.counters.unhandled += 1
+            self.counters["unhandled"] += 1
 
     def _incoming(self, f: dict[str, Any], now: float) -> None:
         if f["dst_endpoint"] != ZIGLOC_ENDPOINT or f["cluster_id"] != ZIGLOC_CLUSTER_ID:
-            self.counters.other_endpoint += 1
+            self.counters["other_endpoint"] += 1
             return
-        self.counters.af_messages += 1
+        self.counters["af_messages"] += 1
         msg = decode_message(f["data"])
         if isinstance(msg, RobotMessageError):
-            self.counters.robot_errors += 1
-            self.counters.errors_by_field[msg.field] = (
-                self.counters.errors_by_field.get(msg.field, 0) + 1
-            )
-            self.registry.invalid(f["src_addr"])
+            self.counters["robot_errors"] += 1
+            self.counters.by("errors_by_field", msg.field)
+            rid = self.registry.invalid(f["src_addr"])
             log.warning(
                 "robot_message_invalid",
                 src=f"0x{f['src_addr']:04x}",
@@ -135,13 +163,16 @@ class Pipeline:
                 reason=msg.reason,
                 data=f["data"].hex(),
             )
+            self.bus.publish(
+                InvalidMessage(nwk=f["src_addr"], robot=rid, field=msg.field, reason=msg.reason)
+            )
             return
         link_known = msg.robot_id in self.registry.robots
         if not self.registry.accept(msg, f["src_addr"], f["link_quality"], f["mac_src_addr"], now):
-            self.counters.duplicates_dropped += 1
+            self.counters["duplicates_dropped"] += 1
             return
-        if not link_known and self.on_link:
-            self.on_link({"class": "LINK", "robot": msg.robot_id, "state": "online"})
+        if not link_known:
+            self.bus.publish(RobotJoined(robot=msg.robot_id))
         link = self.registry.robots[msg.robot_id]
         t = link.clock.to_fleet(msg.t, now * self.scale)
         rid = msg.robot_id

@@ -10,7 +10,6 @@ online / stale / offline derived from ``stale_after_s`` / ``offline_after_s``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 from gateway.core.clock import ClockMap
 from protocol.robot import Hello, Odometry, RobotMessage, Status
@@ -59,34 +58,6 @@ class RobotLink:
         if age <= stale_after:
             return "online"
         return "stale" if age <= offline_after else "offline"
-
-    def to_json(self, now: float, stale_after: float, offline_after: float) -> dict[str, Any]:
-        out: dict[str, Any] = {
-            "class": "ROBOT",
-            "robot": self.robot,
-            "state": self.state(now, stale_after, offline_after),
-            "messages": self.messages,
-            "lost": self.lost,
-            "duplicates": self.duplicates,
-            "reordered": self.reordered,
-            "invalid": self.invalid,
-            "relayed": self.relayed,
-        }
-        opt = {
-            "nwk_addr": f"0x{self.nwk_addr:04x}" if self.nwk_addr is not None else None,
-            "ieee_addr": self.ieee_addr,
-            "lqi": self.lqi,
-            "rssi_dbm": lqi_to_rssi(self.lqi) if self.lqi is not None else None,
-            "last_hop": f"0x{self.last_hop:04x}" if self.last_hop is not None else None,
-            "age_s": round(now - self.last_heard, 3) if self.last_heard is not None else None,
-            "firmware": self.firmware,
-            "battery_mv": self.battery_mv,
-            "error_flags": self.error_flags or None,
-            "v": self.odometry[0] if self.odometry else None,
-            "w": self.odometry[1] if self.odometry else None,
-        }
-        out.update({k: v for k, v in opt.items() if v is not None})  # absent, never null
-        return out
 
 
 class Registry:
@@ -155,18 +126,22 @@ class Registry:
             link.error_flags = msg.error_flags
         return True
 
-    def invalid(self, nwk: int) -> None:
+    def invalid(self, nwk: int) -> int | None:
+        """Count an invalid message from ``nwk``; returns its robot id when known."""
         rid = self.by_nwk.get(nwk)
         if rid is not None:
             self.robots[rid].invalid += 1
         else:
             self.unknown_sources += 1
+        return rid
 
-    def snapshot(self, now: float) -> list[dict[str, Any]]:
-        return [
-            r.to_json(now, self.stale_after_s, self.offline_after_s)
-            for _, r in sorted(self.robots.items())
-        ]
+    def state(self, link: RobotLink, now: float) -> str:
+        """``online`` / ``stale`` / ``offline`` at gateway monotonic ``now`` (s)."""
+        return link.state(now, self.stale_after_s, self.offline_after_s)
+
+    def links(self) -> list[RobotLink]:
+        """Every robot's link, by robot id."""
+        return [r for _, r in sorted(self.robots.items())]
 
     def totals(self) -> dict[str, int]:
         t = {"messages": 0, "lost": 0, "duplicates": 0, "reordered": 0, "invalid": 0}

@@ -8,7 +8,7 @@ distance grows as ``(alpha_v * v**2 + q_v) * dt`` and of a heading change as
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -67,10 +67,16 @@ class SensorNoise(BaseModel):
         return self
 
 
+EstimatorName = Literal["pso-fastslam", "fastslam", "ekf-slam", "dead-reckoning"]
+ESTIMATORS: tuple[str, ...] = get_args(EstimatorName)  # the one list; CLI and config read it
+PsoMode = Literal["proposal", "move", "laplace-only"]
+PSO_MODES: tuple[str, ...] = get_args(PsoMode)
+
+
 class PSOConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     enabled: bool = True
-    mode: Literal["proposal", "move", "laplace-only"] = Field(
+    mode: PsoMode = Field(
         "proposal",
         description=(
             "proposal: PSO finds each particle's posterior mode, a Laplace Gaussian around it is "

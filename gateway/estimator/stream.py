@@ -19,11 +19,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.estimator.base import Backend, EstimatorError, Obs, RobotEstimate
-from gateway.estimator.config import FilterConfig
+from gateway.estimator.config import ESTIMATORS, FilterConfig
 from gateway.estimator.ekfslam import DeadReckoningBackend, EkfSlamBackend
 from gateway.estimator.fastslam import ParticleBackend
 
-ESTIMATORS = ("pso-fastslam", "fastslam", "ekf-slam", "dead-reckoning")
 DUPLICATE_MEMORY = 4096  # recent event keys remembered for duplicate detection
 
 

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import structlog
 
+from gateway.core.addresses import SOCKET_SCHEME
 from gateway.fake.radio import FakeRadio
 from gateway.fake.worlds import World
 from protocol.frame import encode_frame
@@ -169,7 +170,7 @@ class TcpPort:
 
         self.server = await asyncio.get_running_loop().create_server(P, self.host, self.port)
         self.port = self.server.sockets[0].getsockname()[1]
-        self.path = f"socket://{self.host}:{self.port}"
+        self.path = f"{SOCKET_SCHEME}{self.host}:{self.port}"
         return self.path
 
     def write(self, data: bytes) -> None:

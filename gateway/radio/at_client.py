@@ -5,12 +5,12 @@ with a timeout; replies (``+NAME=`` values, then ``OK``/``ERROR``) matched to it
 from __future__ import annotations
 
 import asyncio
-import time
 from collections.abc import Callable
 from typing import Any
 
 import structlog
 
+from gateway.radio.base import RadioClient
 from protocol.at import (
     AtError,
     AtEvent,
@@ -34,47 +34,34 @@ class AtCommandError(RuntimeError):
     pass
 
 
-class AtClient(asyncio.Protocol):
+AT_COUNTERS = ("lines_in", "commands", "errors", "timeouts", "malformed")
+
+
+class AtClient(RadioClient):
     def __init__(
         self,
         on_event: Callable[[AtEvent], None],
         on_lost: Callable[[Exception | None], None] | None = None,
         on_bytes: Callable[[bytes], None] | None = None,
     ) -> None:
+        super().__init__(on_lost, on_bytes, AT_COUNTERS)
         self.parser = AtLineParser()
         self.on_event = on_event
-        self.on_lost = on_lost
-        self.on_bytes = on_bytes
-        self.transport: asyncio.BaseTransport | None = None
-        self.connected = asyncio.Event()
-        self.closed = asyncio.Event()
         self._lock = asyncio.Lock()
         self._pending: asyncio.Future[list[AtValue]] | None = None
         self._values: list[AtValue] = []
-        self.last_frame_at = 0.0
-        self.counters = {"lines_in": 0, "commands": 0, "errors": 0, "timeouts": 0, "malformed": 0}
 
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.transport = transport
-        self.connected.set()
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self.transport = None
+    def _lost(self) -> None:
         if self._pending and not self._pending.done():
             self._pending.set_exception(ConnectionError("port lost"))
-        self.closed.set()
-        if self.on_lost:
-            self.on_lost(exc)
 
-    def data_received(self, data: bytes) -> None:
-        if self.on_bytes:
-            self.on_bytes(data)
+    def _received(self, data: bytes) -> None:
         for msg in self.parser.feed(data):
             self._dispatch(msg)
 
     def _dispatch(self, msg: AtMessage) -> None:
         self.counters["lines_in"] += 1
-        self.last_frame_at = time.monotonic()
+        self._heard()
         if isinstance(msg, AtEvent):
             self.on_event(msg)
         elif isinstance(msg, AtValue):
@@ -92,11 +79,6 @@ class AtClient(asyncio.Protocol):
         elif isinstance(msg, AtMalformed):
             self.counters["malformed"] += 1
             log.warning("at_line_malformed", line=msg.line[:80], reason=msg.reason)
-
-    def write_raw(self, data: bytes) -> None:
-        if self.transport is None:
-            raise ConnectionError("serial port is not open")
-        self.transport.write(data)  # type: ignore[attr-defined]
 
     async def command(
         self, name: str, *args: Any, query: bool = False, timeout: float = AT_TIMEOUT_S

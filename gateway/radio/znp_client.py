@@ -9,11 +9,12 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import structlog
 
+from gateway.radio.base import RadioClient
 from protocol.commands import RPC_ERROR, CommandType
 from protocol.frame import Decoded, Frame, FrameParser
 from protocol.znp import command, request
@@ -43,19 +44,15 @@ class _Waiter:
     what: str
 
 
-@dataclass
-class ClientCounters:
-    frames_in: int = 0
-    frames_out: int = 0
-    unexpected: int = 0
-    undecodable: int = 0
-    timeouts: int = 0
-    rpc_errors: int = 0
-    by_command: dict[str, int] = field(default_factory=dict)
+CLIENT_COUNTERS = ("frames_in", "frames_out", "timeouts", "unexpected", "undecodable", "rpc_errors")
 
 
-class ZnpClient(asyncio.Protocol):
-    """asyncio Protocol speaking ZNP. ``on_areq(frame, decoded)`` gets every unsolicited frame."""
+class ZnpClient(RadioClient):
+    """asyncio Protocol speaking ZNP. ``on_areq(frame, decoded)`` gets every unsolicited frame.
+
+    Counters: frames in/out, timeouts, unexpected SRSPs, undecodable frames, RPC errors, and
+    ``by_command`` (frames in) and ``rpc_errors_by_command`` (SREQs the radio rejected).
+    """
 
     def __init__(
         self,
@@ -63,40 +60,25 @@ class ZnpClient(asyncio.Protocol):
         on_lost: Callable[[Exception | None], None] | None = None,
         on_bytes: Callable[[bytes], None] | None = None,
     ) -> None:
+        super().__init__(on_lost, on_bytes, CLIENT_COUNTERS)
         self.parser = FrameParser()
         self.on_areq = on_areq
-        self.on_lost = on_lost
-        self.on_bytes = on_bytes
-        self.transport: asyncio.BaseTransport | None = None
         self._waiters: list[_Waiter] = []
         self._sreq_lock = asyncio.Lock()
-        self.counters = ClientCounters()
-        self.last_frame_at = 0.0
         self._ticker: asyncio.Task[None] | None = None
-        self.closed = asyncio.Event()
-        self.connected = asyncio.Event()
 
-    # --- asyncio.Protocol ----------------------------------------------------------------
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.transport = transport
-        self.connected.set()
+    def _made(self) -> None:
         self._ticker = asyncio.get_running_loop().create_task(self._tick())
 
-    def connection_lost(self, exc: Exception | None) -> None:
-        self.transport = None
+    def _lost(self) -> None:
         if self._ticker:
             self._ticker.cancel()
         for w in self._waiters:
             if not w.future.done():
                 w.future.set_exception(ConnectionError(f"port lost while waiting for {w.what}"))
         self._waiters.clear()
-        self.closed.set()
-        if self.on_lost:
-            self.on_lost(exc)
 
-    def data_received(self, data: bytes) -> None:
-        if self.on_bytes:
-            self.on_bytes(data)
+    def _received(self, data: bytes) -> None:
         for frame in self.parser.feed(data, now=time.monotonic()):
             self._dispatch(frame)
 
@@ -107,13 +89,13 @@ class ZnpClient(asyncio.Protocol):
                 self._dispatch(frame)
 
     def _dispatch(self, frame: Frame) -> None:
-        self.counters.frames_in += 1
-        self.last_frame_at = time.monotonic()
+        self.counters["frames_in"] += 1
+        self._heard()
         dec = frame.decode()
         name = frame.name
-        self.counters.by_command[name] = self.counters.by_command.get(name, 0) + 1
+        self.counters.by("by_command", name)
         if dec.error:
-            self.counters.undecodable += 1
+            self.counters["undecodable"] += 1
             log.warning(
                 "frame_undecodable", command=name, reason=dec.error, payload=frame.payload.hex()
             )
@@ -123,7 +105,7 @@ class ZnpClient(asyncio.Protocol):
                 self._waiters.remove(w)
                 return
         if frame.type == CommandType.SRSP:
-            self.counters.unexpected += 1
+            self.counters["unexpected"] += 1
             log.warning("srsp_unexpected", command=name)
             return
         self.on_areq(frame, dec)
@@ -133,12 +115,7 @@ class ZnpClient(asyncio.Protocol):
         if self.transport is None:
             raise ConnectionError("serial port is not open")
         self.transport.write(frame.to_bytes())  # type: ignore[attr-defined]
-        self.counters.frames_out += 1
-
-    def write_raw(self, data: bytes) -> None:
-        if self.transport is None:
-            raise ConnectionError("serial port is not open")
-        self.transport.write(data)  # type: ignore[attr-defined]
+        self.counters["frames_out"] += 1
 
     def expect(
         self,
@@ -162,7 +139,7 @@ class ZnpClient(asyncio.Protocol):
         try:
             _, dec = await asyncio.wait_for(waiter.future, timeout)
         except TimeoutError:
-            self.counters.timeouts += 1
+            self.counters["timeouts"] += 1
             if waiter in self._waiters:
                 self._waiters.remove(waiter)
             raise ZnpTimeout(f"no {waiter.what} within {timeout:g} s") from None
@@ -191,12 +168,13 @@ class ZnpClient(asyncio.Protocol):
             try:
                 f, dec = await asyncio.wait_for(fut, timeout)
             except TimeoutError:
-                self.counters.timeouts += 1
+                self.counters["timeouts"] += 1
                 if w in self._waiters:
                     self._waiters.remove(w)
                 raise ZnpTimeout(f"no SRSP to {name} within {timeout:g} s") from None
             if f.cmd0 == RPC_ERROR.cmd0 and f.cmd1 == RPC_ERROR.cmd_id:
-                self.counters.rpc_errors += 1
+                self.counters["rpc_errors"] += 1
+                self.counters.by("rpc_errors_by_command", name)
                 raise ZnpRpcError(f"{name} rejected by the radio (RPC error {dec.fields})")
             if dec.error:
                 raise ZnpRpcError(f"SRSP to {name} undecodable: {dec.error}")

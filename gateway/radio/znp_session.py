@@ -98,7 +98,7 @@ async def probe(client: ZnpClient, cfg: RadioConfig) -> RadioInfo:
         except ZnpRpcError as exc:
             raise SessionError(f"probe: radio rejects SYS_PING ({exc})") from None
     seen = client.parser.counters
-    if client.counters.frames_in or seen["skipped_bytes"] or seen["bad_fcs"]:
+    if client.counters["frames_in"] or seen["skipped_bytes"] or seen["bad_fcs"]:
         raise SessionError(
             f"probe: bytes but no ZNP answer within {cfg.probe_total_s:g} s (parser {seen}); "
             'wrong baud rate, AT-mode firmware (try radio.protocol = "at"), or RTS/CTS mismatch'

@@ -18,14 +18,16 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import structlog
 
-from gateway.estimator.base import EstimatorError, Obs, RobotEstimate
+from gateway.api.schema import landmark_object, pose_object
+from gateway.core.counters import Counters
+from gateway.core.pipeline import FeedEvent
+from gateway.estimator.base import EstimatorError
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.stream import StreamingEstimator
 
@@ -34,70 +36,31 @@ log = structlog.get_logger("zigloc.estimator")
 LATENCY_SAMPLES = 20000
 
 
-@dataclass(frozen=True, slots=True)
-class FeedEvent:
-    kind: str  # "add" | "odometry" | "observe"
-    robot: int
-    t: float  # fleet time, s
-    arrival: float  # gateway monotonic s when the frame arrived
-    v: float = 0.0
-    w: float = 0.0
-    pose: tuple[float, float, float] | None = None
-    obs: tuple[Obs, ...] = ()
+FEED_COUNTERS = (
+    "queued",
+    "processed",
+    "dropped_observations",
+    "dropped_odometry",
+    "rejected",
+    "max_queue_depth",
+    "published",
+)
 
 
-@dataclass
-class FeedCounters:
-    queued: int = 0
-    processed: int = 0
-    dropped_observations: int = 0
-    dropped_odometry: int = 0
-    rejected: int = 0
-    max_depth: int = 0
-    published: int = 0
-    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=LATENCY_SAMPLES))
+class FeedCounters(Counters):
+    """The feed's counters, and the last ``LATENCY_SAMPLES`` frame->pose latencies (ms)."""
+
+    def __init__(self) -> None:
+        super().__init__(FEED_COUNTERS)
+        self.latency_ms: deque[float] = deque(maxlen=LATENCY_SAMPLES)
 
     def to_json(self) -> dict[str, Any]:
-        lat = np.asarray(self.latency_ms) if self.latency_ms else None
-        out: dict[str, Any] = {
-            "queued": self.queued,
-            "processed": self.processed,
-            "dropped_observations": self.dropped_observations,
-            "dropped_odometry": self.dropped_odometry,
-            "rejected": self.rejected,
-            "max_queue_depth": self.max_depth,
-            "published": self.published,
-        }
-        if lat is not None:
+        out: dict[str, Any] = dict(self)
+        if self.latency_ms:
+            lat = np.asarray(self.latency_ms)
             out["latency_p50_ms"] = round(float(np.percentile(lat, 50)), 3)
             out["latency_p99_ms"] = round(float(np.percentile(lat, 99)), 3)
         return out
-
-
-def pose_json(
-    e: RobotEstimate, fleet_now: float, mode: int = 3, robot_time: float | None = None
-) -> dict[str, Any]:
-    """A POSE object: world frame, metres, radians; ``cov`` 3x3 row-major, 1-sigma^2 units.
-
-    ``time`` is fleet time (s); ``robot_time`` the same instant on the robot's own clock.
-    """
-    out = {
-        "class": "POSE",
-        "robot": e.robot,
-        "time": round(e.t, 4),
-        "frame": "world",
-        "mode": mode,
-        "x": round(float(e.mean[0]), 4),
-        "y": round(float(e.mean[1]), 4),
-        "yaw": round(float(e.mean[2]), 5),
-        "cov": [round(float(v), 8) for v in e.cov.reshape(-1)],
-        "n_eff": round(e.n_eff, 1),
-        "updates": e.updates,
-        "age": round(max(0.0, fleet_now - e.t), 3),
-    }
-    if robot_time is not None:
-        out["robot_time"] = round(robot_time, 4)
-    return out
 
 
 class EstimatorFeed:
@@ -145,16 +108,17 @@ class EstimatorFeed:
                 victim = next((i for i, q in enumerate(self.queue) if q.kind == "observe"), None)
                 if victim is not None:
                     del self.queue[victim]
-                    self.counters.dropped_observations += 1
+                    self.counters["dropped_observations"] += 1
                 elif ev.kind == "observe":
-                    self.counters.dropped_observations += 1
+                    self.counters["dropped_observations"] += 1
                     return False
                 else:
-                    self.counters.dropped_odometry += 1
+                    self.counters["dropped_odometry"] += 1
                     return False
             self.queue.append(ev)
-            self.counters.queued += 1
-            self.counters.max_depth = max(self.counters.max_depth, len(self.queue))
+            self.counters["queued"] += 1
+            c = self.counters
+            c["max_queue_depth"] = max(c["max_queue_depth"], len(self.queue))
             self.cv.notify()
         return True
 
@@ -194,9 +158,9 @@ class EstimatorFeed:
                     else:
                         self.est.observe(ev.robot, ev.t, ev.obs)
                 except EstimatorError as exc:
-                    self.counters.rejected += 1
+                    self.counters["rejected"] += 1
                     log.warning("event_rejected", robot=ev.robot, kind=ev.kind, reason=str(exc))
-                self.counters.processed += 1
+                self.counters["processed"] += 1
                 touched[ev.robot] = max(touched.get(ev.robot, 0.0), ev.arrival)
             now = self.clock()
             due = [
@@ -210,14 +174,14 @@ class EstimatorFeed:
             fleet_now = self.fleet_now()
             for rid, e in ests.items():
                 self.last_published[rid] = now
-                p = pose_json(e, fleet_now, robot_time=self.robot_time(e.robot, e.t))
+                p = pose_object(e, fleet_now, robot_time=self.robot_time(e.robot, e.t))
                 self.poses[rid] = p
                 out.append(p)
             done = self.clock()
             for rid in ests:
                 self.counters.latency_ms.append((done - touched[rid]) * 1000.0)
         if out:
-            self.counters.published += len(out)
+            self.counters["published"] += len(out)
             self.publish(out)
 
     # --- queries (any thread) ------------------------------------------------------------
@@ -225,22 +189,22 @@ class EstimatorFeed:
         with self._lock:
             ests = self.est.estimate()
             return [
-                pose_json(e, self.fleet_now(), robot_time=self.robot_time(e.robot, e.t))
+                pose_object(e, self.fleet_now(), robot_time=self.robot_time(e.robot, e.t))
                 for e in ests.values()
             ]
 
     def landmark_map(self) -> list[dict[str, Any]]:
         with self._lock:
             lms = self.est.landmarks()
-        return [
-            {
-                "id": k,
-                "x": round(float(m[0]), 4),
-                "y": round(float(m[1]), 4),
-                "cov": [round(float(v), 8) for v in c.reshape(-1)],
-            }
-            for k, (m, c) in sorted(lms.items())
-        ]
+        return [landmark_object(k, m, c) for k, (m, c) in sorted(lms.items())]
+
+    def process_pending(self) -> None:
+        """Process what is queued on the caller's thread (offline replays; no worker)."""
+        with self.cv:
+            batch = list(self.queue)
+            self.queue.clear()
+        if batch:
+            self._process(batch)
 
     def flush(self) -> None:
         with self._lock:

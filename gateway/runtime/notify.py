@@ -10,7 +10,7 @@ class Notifier:
     def __init__(self, address: str | None = None) -> None:
         addr = address if address is not None else os.environ.get("NOTIFY_SOCKET")
         self.address = addr
-        self.sent: list[str] = []
+        self.sent = 0  # datagrams delivered (a count: the daemon lives for months)
 
     @property
     def enabled(self) -> bool:
@@ -27,7 +27,7 @@ class Notifier:
             with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
                 s.connect(target)
                 s.sendall(msg.encode())
-            self.sent.append(msg)
+            self.sent += 1
         except OSError:
             pass
 

@@ -35,8 +35,12 @@ def _toml_value(v: Any) -> str:
     return repr(v)
 
 
-def write_config(path: Path, filter_overrides: dict[str, Any], estimator: str) -> None:
-    lines = ["[estimator]", f'name = "{estimator}"', 'profile = "default"', ""]
+def write_config(
+    path: Path, filter_overrides: dict[str, Any], estimator: str, profile: str = "default"
+) -> None:
+    """The demo daemon's TOML: estimator, profile, the world's noise, short registry timeouts."""
+    lines = ["[estimator]", f"name = {_toml_value(estimator)}", f"profile = {_toml_value(profile)}"]
+    lines.append("")
 
     def section(prefix: str, d: dict[str, Any]) -> None:
         scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
@@ -78,11 +82,7 @@ def run_demo(args: argparse.Namespace) -> int:
         )
         profile = "default"
     cfg_path = tmp / "zigloc.toml"
-    write_config(cfg_path, filter_over, args.estimator)
-    if profile == "mrclam":
-        cfg_path.write_text(
-            cfg_path.read_text().replace('profile = "default"', 'profile = "mrclam"')
-        )
+    write_config(cfg_path, filter_over, args.estimator, profile)
     py = sys.executable
     fake_cmd = [
         py,
@@ -98,8 +98,8 @@ def run_demo(args: argparse.Namespace) -> int:
         "--control",
         str(ctl),
     ]
-    if args.robots:
-        fake_cmd += ["--robots", str(args.robots)]
+    if args.robot_count:
+        fake_cmd += ["--robot-count", str(args.robot_count)]
     if not args.mrclam:
         fake_cmd += ["--loop"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}

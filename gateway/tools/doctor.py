@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import asyncio
-import json
 import os
 import stat
 from typing import Any
 
 import serial
-import serial_asyncio_fast
 
 from gateway.config import RadioConfig
+from gateway.radio.ports import open_port, parse_device
 from gateway.radio.znp_client import ZnpClient, ZnpRpcError, ZnpTimeout
 from gateway.radio.znp_session import probe
 from protocol.at import AtLineParser, AtOk
@@ -19,7 +18,13 @@ from protocol.at import AtLineParser, AtOk
 
 async def _probe(device: str, baudrate: int, rtscts: bool, timeout: float) -> dict[str, Any]:
     report: dict[str, Any] = {"device": device}
-    if not device.startswith("socket://"):
+    try:
+        spec = parse_device(device)
+    except ValueError as exc:
+        report["problem"] = str(exc)
+        report["fix"] = "a device is a path (/dev/ttyUSB0) or socket://host:port"
+        return report
+    if spec.is_serial:
         if not os.path.exists(device):
             report["problem"] = "no such device"
             report["fix"] = (
@@ -33,7 +38,6 @@ async def _probe(device: str, baudrate: int, rtscts: bool, timeout: float) -> di
             report["problem"] = "permission denied"
             report["fix"] = "add the user to the dialout group (the unit file does)"
             return report
-    loop = asyncio.get_running_loop()
     frames: list[str] = []
     raw = bytearray()
 
@@ -41,22 +45,10 @@ async def _probe(device: str, baudrate: int, rtscts: bool, timeout: float) -> di
         frames.append(frame.name)
 
     try:
-        if device.startswith("socket://"):
-            host, _, port = device[len("socket://") :].rpartition(":")
-            transport, client = await loop.create_connection(
-                lambda: ZnpClient(on_areq, on_bytes=raw.extend), host, int(port)
-            )
-        else:
-            transport, client = await serial_asyncio_fast.create_serial_connection(
-                loop,
-                lambda: ZnpClient(on_areq, on_bytes=raw.extend),
-                device,
-                baudrate=baudrate,
-                rtscts=rtscts,
-                exclusive=True,
-            )
-        await asyncio.wait_for(client.connected.wait(), 5)
-    except (OSError, serial.SerialException) as exc:
+        transport, client = await open_port(
+            spec, lambda: ZnpClient(on_areq, on_bytes=raw.extend), baudrate=baudrate, rtscts=rtscts
+        )
+    except (OSError, serial.SerialException, ValueError) as exc:
         report["problem"] = f"cannot open: {exc}"
         report["fix"] = (
             "another program holds the port (ModemManager? a second zigloc?): "
@@ -102,7 +94,6 @@ async def _probe(device: str, baudrate: int, rtscts: bool, timeout: float) -> di
 
 def run_doctor(
     device: str, baudrate: int = 115200, rtscts: bool = False, timeout: float = 10.0
-) -> int:
-    report = asyncio.run(_probe(device, baudrate, rtscts, timeout))
-    print(json.dumps(report, indent=1))
-    return 0 if report.get("ok") else 1
+) -> dict[str, Any]:
+    """Probe ``device``; the report has ``ok`` true, or a ``problem`` and its ``fix``."""
+    return asyncio.run(_probe(device, baudrate, rtscts, timeout))

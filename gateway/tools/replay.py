@@ -38,17 +38,14 @@ def replay_journal(
         frames = parser.feed(data, now=now)
         for f in frames:
             pipeline.handle(f, f.decode(), now)
-        if feed.queue:
-            batch = list(feed.queue)
-            feed.queue.clear()
-            feed._process(batch)
+        feed.process_pending()
     feed.flush()
     return {
         "parser": parser.counters,
         "registry": registry.totals(),
         "pipeline": {
-            "af_messages": pipeline.counters.af_messages,
-            "robot_errors": pipeline.counters.robot_errors,
+            "af_messages": pipeline.counters["af_messages"],
+            "robot_errors": pipeline.counters["robot_errors"],
         },
         "estimator": vars(feed.est.counters),
         "poses": feed.current_poses(),

@@ -1,0 +1,86 @@
+"""Request handlers of the socket API: one function per request class, read from a table.
+
+Handlers read the gateway's state through ``GatewayState`` (implemented by the daemon) and
+build their replies with ``gateway.api.schema``. A handler raises ``ValueError``/``TypeError``/
+``KeyError`` for a bad request; the server answers that with an ``ERROR``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Protocol
+
+from gateway.api import schema
+from gateway.api.watch import Subscription, WatchPolicy
+
+
+class GatewayState(Protocol):
+    """What the outputs may read of the daemon (every value is a schema object)."""
+
+    def status(self) -> dict[str, Any]: ...
+    def device(self) -> dict[str, Any]: ...
+    def robots(self) -> list[dict[str, Any]]: ...
+    def poses(self) -> list[dict[str, Any]]: ...
+    def landmarks(self) -> list[dict[str, Any]]: ...
+
+
+Handler = Callable[[GatewayState, Subscription, dict[str, Any], float], list[dict[str, Any]]]
+
+
+def _version(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [schema.version_object()]
+
+
+def _status(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [st.status()]
+
+
+def _devices(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [schema.devices_object([st.device()])]
+
+
+def _robots(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [schema.robots_object(st.robots())]
+
+
+def _poses(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [schema.poses_object(st.poses())]
+
+
+def _map(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [schema.map_object(st.landmarks())]
+
+
+def _poll(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [schema.poll_object(st.poses(), st.robots())]
+
+
+def _watch(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    policy = WatchPolicy.from_request(req, hz)
+    sub.set_policy(policy)
+    out: list[dict[str, Any]] = [policy.echo(), schema.devices_object([st.device()])]
+    if policy.enable:
+        out += [
+            p for p in st.poses() if policy.robots is None or p["robot"] in policy.robots
+        ]
+    return out
+
+
+HANDLERS: dict[str, Handler] = {
+    "VERSION": _version,
+    "STATUS": _status,
+    "DEVICES": _devices,
+    "ROBOTS": _robots,
+    "POSES": _poses,
+    "MAP": _map,
+    "POLL": _poll,
+    "WATCH": _watch,
+}
+assert set(HANDLERS) == set(schema.REQUEST_CLASSES)
+
+
+def handle(
+    state: GatewayState, sub: Subscription, cls: str, req: dict[str, Any], default_hz: float
+) -> list[dict[str, Any]]:
+    """Replies to one request of class ``cls`` (already validated by the codec)."""
+    return HANDLERS[cls](state, sub, req, default_hz)

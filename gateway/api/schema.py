@@ -1,0 +1,208 @@
+"""Every object a client can receive, built in one place (gpsd keeps all of its JSON in
+``gpsd_json.c``). The socket API, the MQTT bridge, the web map and the CLI all read these.
+
+Units and frames: metres and radians in the world frame; ``yaw`` CCW from +x in (-pi, pi];
+covariances row-major in 1-sigma^2 units (not 95 %); times in seconds. Every object carries
+``class``; a field with no value is omitted, never ``null``.
+"""
+
+from __future__ import annotations
+
+import time
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any
+
+from gateway.core.registry import RobotLink, lqi_to_rssi
+from gateway.estimator.base import RobotEstimate
+
+PROTO_MAJOR = 1  # incompatible changes
+PROTO_MINOR = 0  # compatible additions
+REQUEST_CLASSES = ("VERSION", "STATUS", "DEVICES", "ROBOTS", "POSES", "MAP", "POLL", "WATCH")
+
+
+def _release() -> str:
+    try:
+        return version("zigloc")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "0+unknown"
+
+
+RELEASE = _release()
+
+
+def _present(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in d.items() if v is not None}
+
+
+def version_object() -> dict[str, Any]:
+    return {
+        "class": "VERSION",
+        "release": RELEASE,
+        "rev": RELEASE,
+        "proto_major": PROTO_MAJOR,
+        "proto_minor": PROTO_MINOR,
+    }
+
+
+def error_object(message: str) -> dict[str, Any]:
+    return {"class": "ERROR", "message": message}
+
+
+def pose_object(
+    e: RobotEstimate, fleet_now: float, mode: int = 3, robot_time: float | None = None
+) -> dict[str, Any]:
+    """A ``POSE``: world frame, metres, radians; ``cov`` 3x3 row-major of (x, y, yaw).
+
+    ``time`` is fleet time (s); ``robot_time`` the same instant on the robot's own clock.
+    """
+    out = {
+        "class": "POSE",
+        "robot": e.robot,
+        "time": round(e.t, 4),
+        "frame": "world",
+        "mode": mode,
+        "x": round(float(e.mean[0]), 4),
+        "y": round(float(e.mean[1]), 4),
+        "yaw": round(float(e.mean[2]), 5),
+        "cov": [round(float(v), 8) for v in e.cov.reshape(-1)],
+        "n_eff": round(e.n_eff, 1),
+        "updates": e.updates,
+        "age": round(max(0.0, fleet_now - e.t), 3),
+    }
+    if robot_time is not None:
+        out["robot_time"] = round(robot_time, 4)
+    return out
+
+
+def poses_object(poses: list[dict[str, Any]]) -> dict[str, Any]:
+    return {"class": "POSES", "poses": poses}
+
+
+def robot_object(link: RobotLink, state: str, now: float) -> dict[str, Any]:
+    """A ``ROBOT``: link accounting at gateway monotonic ``now`` (s)."""
+    out: dict[str, Any] = {
+        "class": "ROBOT",
+        "robot": link.robot,
+        "state": state,
+        "messages": link.messages,
+        "lost": link.lost,
+        "duplicates": link.duplicates,
+        "reordered": link.reordered,
+        "invalid": link.invalid,
+        "relayed": link.relayed,
+    }
+    out.update(
+        _present(
+            {
+                "nwk_addr": f"0x{link.nwk_addr:04x}" if link.nwk_addr is not None else None,
+                "ieee_addr": link.ieee_addr,
+                "lqi": link.lqi,
+                "rssi_dbm": lqi_to_rssi(link.lqi) if link.lqi is not None else None,
+                "last_hop": f"0x{link.last_hop:04x}" if link.last_hop is not None else None,
+                "age_s": round(now - link.last_heard, 3) if link.last_heard is not None else None,
+                "firmware": link.firmware,
+                "battery_mv": link.battery_mv,
+                "error_flags": link.error_flags or None,
+                "v": link.odometry[0] if link.odometry else None,
+                "w": link.odometry[1] if link.odometry else None,
+            }
+        )
+    )
+    return out
+
+
+def robots_object(robots: list[dict[str, Any]]) -> dict[str, Any]:
+    return {"class": "ROBOTS", "robots": robots}
+
+
+def link_object(robot: int, state: str = "online") -> dict[str, Any]:
+    """A ``LINK`` event: a robot appeared (watch stream)."""
+    return {"class": "LINK", "robot": robot, "state": state}
+
+
+def landmark_object(lid: int, mean: Any, cov: Any) -> dict[str, Any]:
+    """One landmark: position (m, world) and its 2x2 covariance, row-major."""
+    return {
+        "id": lid,
+        "x": round(float(mean[0]), 4),
+        "y": round(float(mean[1]), 4),
+        "cov": [round(float(v), 8) for v in cov.reshape(-1)],
+    }
+
+
+def map_object(landmarks: list[dict[str, Any]]) -> dict[str, Any]:
+    return {"class": "MAP", "frame": "world", "landmarks": landmarks}
+
+
+def device_object(
+    path: str, protocol: str, phase: str, info: dict[str, Any], activated: bool | None = None
+) -> dict[str, Any]:
+    """A ``DEVICE``: the coordinator; ``activated`` is true while the radio is running."""
+    d: dict[str, Any] = {
+        "class": "DEVICE",
+        "path": path,
+        "protocol": protocol,
+        "activated": phase == "running" if activated is None else activated,
+        "phase": phase,
+    }
+    d.update(_present(info))
+    return d
+
+
+def devices_object(devices: list[dict[str, Any]]) -> dict[str, Any]:
+    return {"class": "DEVICES", "devices": devices}
+
+
+def robot_states(robots: list[dict[str, Any]]) -> dict[str, int]:
+    states = {"online": 0, "stale": 0, "offline": 0}
+    for r in robots:
+        states[r["state"]] += 1
+    return states
+
+
+def status_object(
+    *,
+    uptime_s: float,
+    phase: str,
+    status: str,
+    device: dict[str, Any],
+    estimator: str,
+    robots: list[dict[str, Any]],
+    counters: dict[str, Any],
+) -> dict[str, Any]:
+    """``STATUS``: the health of the daemon; ``counters`` by component."""
+    return {
+        "class": "STATUS",
+        "release": RELEASE,
+        "uptime_s": round(uptime_s, 1),
+        "phase": phase,
+        "status": status,
+        "device": device,
+        "estimator": estimator,
+        "robots": robot_states(robots),
+        "counters": counters,
+    }
+
+
+def poll_object(poses: list[dict[str, Any]], robots: list[dict[str, Any]]) -> dict[str, Any]:
+    """``POLL``: the latest pose of every robot and every link, at wall-clock ``time`` (s)."""
+    return {
+        "class": "POLL",
+        "time": round(time.time(), 3),
+        "active": sum(1 for r in robots if r["state"] == "online"),
+        "poses": poses,
+        "robots": robots,
+    }
+
+
+def watch_object(
+    enable: bool, rate: float, events: list[str], robots: set[int] | None
+) -> dict[str, Any]:
+    """The ``WATCH`` policy echoed back: ``rate`` Hz per robot, ``events`` streamed."""
+    return {
+        "class": "WATCH",
+        "enable": enable,
+        "rate": rate,
+        "events": list(events),
+        **({"robots": sorted(robots)} if robots else {}),
+    }

@@ -1,0 +1,247 @@
+"""Offline commands: ``decode``, ``replay``, ``sim``, ``eval``, ``table1`` (no daemon)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from gateway.cli.common import EXIT_OK, EXIT_USAGE, jsonable
+from gateway.estimator import ESTIMATORS, PSO_MODES
+
+
+def register(sub: Any) -> None:
+    d = sub.add_parser("decode", help="decode captured raw bytes, one JSON object per frame")
+    d.add_argument("file", nargs="?", default="-")
+    d.add_argument("--format", choices=("znp", "at"), default="znp")
+    d.set_defaults(run=cmd_decode)
+
+    rp = sub.add_parser("replay", help="feed a raw-traffic journal through the pipeline")
+    rp.add_argument("file")
+    rp.add_argument("--estimator", choices=ESTIMATORS)
+    rp.add_argument("--config")
+    rp.add_argument("--clock-scale", type=float, help="the daemon's clock scale when captured")
+    rp.set_defaults(run=cmd_replay)
+
+    s = sub.add_parser("sim", help="run an estimator on a simulated scenario")
+    s.add_argument("--scenario", default="paper-large-noise")
+    s.add_argument("--estimator", choices=ESTIMATORS, default="pso-fastslam")
+    s.add_argument("--robot-count", type=int, help="how many robots")
+    s.add_argument("--particles", type=int, default=100)
+    s.add_argument("--iterations", type=int)
+    s.add_argument("--pso-mode", choices=PSO_MODES)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--duration", type=float)
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--trajectory-dir")
+    s.add_argument("--plot")
+    s.set_defaults(run=cmd_sim)
+
+    e = sub.add_parser("eval", help="score an estimator on a data set")
+    e.add_argument("dataset", choices=("mrclam",))
+    e.add_argument("dir")
+    e.add_argument("--estimator", choices=ESTIMATORS, default="pso-fastslam")
+    e.add_argument("--particles", type=int, default=100)
+    e.add_argument("--iterations", type=int)
+    e.add_argument("--pso-mode", choices=PSO_MODES)
+    e.add_argument("--robots", help="comma-separated robot ids")
+    e.add_argument("--duration", type=float)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument(
+        "--known-map",
+        action="store_true",
+        help="localize against the surveyed landmarks instead of mapping them",
+    )
+    e.add_argument("--no-fusion", action="store_true", help="ignore robot-robot observations")
+    e.add_argument("--json", action="store_true")
+    e.add_argument("--trajectory-dir")
+    e.add_argument("--plot")
+    e.set_defaults(run=cmd_eval)
+
+    t = sub.add_parser("table1", help="the paper's Table 1 experiment")
+    t.add_argument("--trials", type=int, default=20)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--json", action="store_true")
+    t.set_defaults(run=cmd_table1)
+
+
+def robot_json(data: bytes) -> dict[str, Any]:
+    from protocol.robot import RobotMessageError, decode_message
+
+    msg = decode_message(data)
+    if isinstance(msg, RobotMessageError):
+        return {"robot_error": {"field": msg.field, "reason": msg.reason}}
+    return {"robot": jsonable(msg.model_dump(mode="json"))}
+
+
+def cmd_decode(args: argparse.Namespace) -> int:
+    data = sys.stdin.buffer.read() if args.file == "-" else Path(args.file).read_bytes()
+    out = sys.stdout
+    if args.format == "at":
+        from protocol.at import AtError, AtEvent, AtLineParser, AtMalformed, AtOk, AtValue
+
+        ap = AtLineParser()
+        counts: dict[str, int] = {}
+        for msg in ap.feed(data + b"\n"):
+            kind = type(msg).__name__
+            counts[kind] = counts.get(kind, 0) + 1
+            obj: dict[str, Any] = {"type": kind.removeprefix("At").upper()}
+            if isinstance(msg, AtEvent | AtValue):
+                obj.update(name=msg.name, fields=jsonable(msg.fields))
+                if isinstance(msg, AtEvent) and msg.name == "RX":
+                    obj.update(robot_json(msg.fields["data"]))
+            elif isinstance(msg, AtError):
+                obj["code"] = msg.code
+            elif isinstance(msg, AtMalformed):
+                obj.update(line=msg.line, reason=msg.reason)
+            elif isinstance(msg, AtOk):
+                pass
+            out.write(json.dumps(obj) + "\n")
+        print(json.dumps({"summary": {**counts, **ap.counters}}), file=sys.stderr)
+        return EXIT_OK
+    from protocol.frame import FrameParser
+    from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_ENDPOINT
+
+    parser = FrameParser()
+    by_cmd: dict[str, int] = {}
+    frames = []
+    for i in range(0, len(data), 4096):
+        frames += parser.feed(data[i : i + 4096])
+    for fr in frames:
+        dec = fr.decode()
+        c = dec.command
+        sub = fr.subsystem
+        obj = {
+            "type": fr.type.name,
+            "subsystem": sub.name if hasattr(sub, "name") else sub,
+            "command": c.name if c else None,
+            "cmd0": fr.cmd0,
+            "cmd1": fr.cmd1,
+            "payload": fr.payload.hex(),
+        }
+        if dec.fields is not None:
+            obj["fields"] = jsonable(dec.fields)
+            if (
+                c
+                and c.full_name == "AF_INCOMING_MSG"
+                and dec.fields["dst_endpoint"] == ZIGLOC_ENDPOINT
+                and dec.fields["cluster_id"] == ZIGLOC_CLUSTER_ID
+            ):
+                obj.update(robot_json(dec.fields["data"]))
+        elif dec.error:
+            obj["error"] = dec.error
+        by_cmd[fr.name] = by_cmd.get(fr.name, 0) + 1
+        out.write(json.dumps(obj) + "\n")
+    summary = {**parser.counters, "pending_bytes": parser.pending, "by_command": by_cmd}
+    print(json.dumps({"summary": summary}), file=sys.stderr)
+    return EXIT_OK
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from gateway.tools.replay import replay_journal
+
+    res = replay_journal(Path(args.file), args.estimator, args.config, args.clock_scale)
+    print(json.dumps(res))
+    return EXIT_OK
+
+
+def _print_result(res: dict[str, Any], as_json: bool) -> None:
+    from gateway.tools.evaluate import public
+
+    pub = public(res)
+    if as_json:
+        print(json.dumps(pub, default=jsonable))
+        return
+    print(
+        f"estimator {pub['estimator']}  particles {pub.get('particles')}  "
+        f"steps {pub['steps']}  wall {pub['wall_s']:.2f} s  realtime x{pub['realtime_factor']:.0f}"
+    )
+    print(f"{'robot':>6} {'pos RMSE m':>11} {'head RMSE deg':>14} {'max m':>7} {'NEES':>7}")
+    for rid, m in pub["robots"].items():
+        print(
+            f"{rid:>6} {m['rmse_position_m']:>11.3f} {math.degrees(m['rmse_heading_rad']):>14.2f}"
+            f" {m['max_position_m']:>7.2f} {m['nees_mean']:>7.2f}"
+        )
+    print(
+        f"{'all':>6} {pub['rmse_position_m']:>11.3f} {math.degrees(pub['rmse_heading_rad']):>14.2f}"
+        f" {'':>7} {pub['nees_mean']:>7.2f}   landmarks {pub['landmarks_estimated']} "
+        f"RMSE {pub['rmse_landmark_m']:.3f} m"
+    )
+
+
+def _with_pso(cfg: Any, iterations: int | None, mode: str | None) -> Any:
+    upd: dict[str, Any] = {}
+    if iterations is not None:
+        upd["iterations"] = iterations
+    if mode is not None:
+        upd["mode"] = mode
+    return cfg.model_copy(update={"pso": cfg.pso.model_copy(update=upd)}) if upd else cfg
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from gateway.tools.evaluate import run_sim
+    from gateway.tools.sim import SCENARIOS
+
+    if args.scenario not in SCENARIOS:
+        print(
+            f"zigloc sim: unknown scenario {args.scenario!r}; one of {', '.join(SCENARIOS)}",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    res = run_sim(
+        args.scenario,
+        args.estimator,
+        args.robot_count,
+        args.particles,
+        args.iterations,
+        args.seed,
+        args.duration,
+        args.trajectory_dir,
+        args.pso_mode,
+    )
+    _print_result(res, args.json)
+    if args.plot:
+        from gateway.tools.plots import plot_result
+
+        plot_result(res, args.plot)
+    return EXIT_OK
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from gateway.estimator.config import mrclam_config
+    from gateway.tools.evaluate import run_mrclam
+
+    cfg = _with_pso(
+        mrclam_config(particles=args.particles, seed=args.seed), args.iterations, args.pso_mode
+    )
+    if args.no_fusion:
+        cfg = cfg.model_copy(update={"cooperative": False})
+    robots = [int(r) for r in args.robots.split(",")] if args.robots else None
+    try:
+        res = run_mrclam(
+            args.dir, args.estimator, cfg, robots, args.duration, args.trajectory_dir,
+            known_map=args.known_map,
+        )  # fmt: skip
+    except FileNotFoundError as exc:
+        print(f"zigloc eval: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    _print_result(res, args.json)
+    if args.plot:
+        from gateway.tools.plots import plot_result
+
+        plot_result(res, args.plot)
+    return EXIT_OK
+
+
+def cmd_table1(args: argparse.Namespace) -> int:
+    from gateway.tools.table1 import print_table, run_table1
+
+    res = run_table1(trials=args.trials, seed=args.seed)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print_table(res)
+    return EXIT_OK

@@ -1,0 +1,74 @@
+"""The asyncio protocol plumbing both radio clients (ZNP, AT) share: the transport, the
+connected/closed events, the raw-byte tap (journal), port loss, and the time of the last
+complete frame or line. Subclasses parse in ``_received`` and fail their waiters in
+``_lost``.
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+import time
+from collections.abc import Callable
+from typing import Any
+
+from gateway.core.counters import Counters
+
+
+class RadioClient(asyncio.Protocol, abc.ABC):
+    parser: Any  # the sans-I/O parser (protocol.frame.FrameParser, protocol.at.AtLineParser)
+
+    def __init__(
+        self,
+        on_lost: Callable[[Exception | None], None] | None = None,
+        on_bytes: Callable[[bytes], None] | None = None,
+        counter_names: tuple[str, ...] = (),
+    ) -> None:
+        self.on_lost = on_lost
+        self.on_bytes = on_bytes
+        self.transport: asyncio.BaseTransport | None = None
+        self.connected = asyncio.Event()
+        self.closed = asyncio.Event()
+        self.last_frame_at = 0.0  # gateway monotonic s of the last complete frame/line
+        self.counters = Counters(counter_names)
+
+    # --- asyncio.Protocol ----------------------------------------------------------------
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport
+        self.connected.set()
+        self._made()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.transport = None
+        self._lost()
+        self.closed.set()
+        if self.on_lost:
+            self.on_lost(exc)
+
+    def data_received(self, data: bytes) -> None:
+        if self.on_bytes:
+            self.on_bytes(data)
+        self._received(data)
+
+    # --- for subclasses ------------------------------------------------------------------
+    def _made(self) -> None:
+        """The transport is up."""
+
+    def _lost(self) -> None:
+        """The transport is gone: fail whatever waits for an answer."""
+
+    @abc.abstractmethod
+    def _received(self, data: bytes) -> None:
+        """Parse ``data`` and dispatch what is complete."""
+
+    def _heard(self) -> None:
+        self.last_frame_at = time.monotonic()
+
+    def write_raw(self, data: bytes) -> None:
+        if self.transport is None:
+            raise ConnectionError("serial port is not open")
+        self.transport.write(data)  # type: ignore[attr-defined]
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
