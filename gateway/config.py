@@ -6,6 +6,7 @@ message naming the file and the key.
 from __future__ import annotations
 
 import os
+import socket
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
@@ -124,6 +125,44 @@ class LogConfig(_Section):
     levels: dict[str, str] = Field(default_factory=dict, description="per component, e.g. radio")
 
 
+def _default_gateway_id() -> str:
+    return socket.gethostname().split(".")[0] or "zigloc"
+
+
+class MqttConfig(_Section):
+    """The MQTT bridge (``gateway.outputs.mqtt``); the section absent = the bridge is off."""
+
+    url: str = Field("mqtt://127.0.0.1:1883", description="mqtt://host:port or mqtts://host:port")
+    base_topic: str = Field("zigloc", min_length=1)
+    gateway_id: str = Field(default_factory=_default_gateway_id, pattern=r"^[A-Za-z0-9_-]+$")
+    keepalive_s: int = Field(30, ge=2, le=65535)
+    discovery_prefix: str = Field("homeassistant", description="empty turns discovery off")
+    username: str | None = None
+    password: str | None = None
+    tls_ca_file: str | None = None
+    tls_cert_file: str | None = None
+    tls_key_file: str | None = None
+    tls_insecure: bool = Field(False, description="skip the broker certificate's host check")
+    pose_hz: float = Field(1.0, gt=0, le=50, description="robot state publishes per robot per s")
+    map_interval_s: float = Field(5.0, gt=0, description="the map at most this often")
+    queue_size: int = Field(1000, ge=16, description="events waiting for the broker")
+    reconnect_max_s: float = Field(30.0, gt=0)
+
+    @model_validator(mode="after")
+    def _url_is_mqtt(self) -> MqttConfig:
+        scheme, sep, rest = self.url.partition("://")
+        if not sep or scheme not in ("mqtt", "mqtts") or not rest:
+            raise ValueError(f"url {self.url!r}: use mqtt://host[:port] or mqtts://host[:port]")
+        return self
+
+
+class MetricsConfig(_Section):
+    """The Prometheus endpoint (``gateway.outputs.metrics``); absent = off."""
+
+    listen: str = Field("127.0.0.1:9108", description="host:port; loopback unless allow_remote")
+    allow_remote: bool = False
+
+
 class DaemonConfig(_Section):
     serial: SerialConfig = SerialConfig()
     radio: RadioConfig = RadioConfig()
@@ -132,6 +171,8 @@ class DaemonConfig(_Section):
     estimator: EstimatorSettings = EstimatorSettings()
     state: StateConfig = StateConfig()
     log: LogConfig = LogConfig()
+    mqtt: MqttConfig | None = None
+    metrics: MetricsConfig | None = None
 
 
 def _env_overrides(env: dict[str, str]) -> dict[str, Any]:

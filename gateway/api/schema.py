@@ -206,3 +206,63 @@ def watch_object(
         "events": list(events),
         **({"robots": sorted(robots)} if robots else {}),
     }
+
+
+# --- objects published on MQTT (gateway.outputs.mqtt) ---------------------------------------
+ROBOT_STATE_LINK_FIELDS = ("state", "lqi", "rssi_dbm", "battery_mv", "messages", "lost", "age_s")
+ROBOT_STATE_POSE_FIELDS = ("x", "y", "yaw", "cov", "time", "n_eff", "mode", "robot_time")
+
+
+def robot_state_object(
+    robot: int, gateway: str, link: dict[str, Any] | None, pose: dict[str, Any] | None
+) -> dict[str, Any]:
+    """A robot's MQTT state (``<base>/<gateway>/robot_<id>``): its pose (world frame, m, rad,
+    ``cov`` 3x3 row-major 1-sigma^2) and link (LQI, RSSI dBm, state, battery mV); ``wall_time``
+    (Unix s) is when it was published, for ages across machines."""
+    out: dict[str, Any] = {"robot": robot, "gateway": gateway, "wall_time": round(time.time(), 3)}
+    if pose is not None:
+        out.update({k: pose[k] for k in ROBOT_STATE_POSE_FIELDS if k in pose})
+    else:
+        out["mode"] = 1  # no estimate
+    if link is not None:
+        out.update({k: link[k] for k in ROBOT_STATE_LINK_FIELDS if k in link})
+    return out
+
+
+def bridge_state_object(online: bool) -> dict[str, Any]:
+    return {"state": "online" if online else "offline"}
+
+
+def availability_object(online: bool) -> dict[str, Any]:
+    return {"state": "online" if online else "offline"}
+
+
+def bridge_info_object(
+    gateway: str, device: dict[str, Any], estimator: str, config: dict[str, Any]
+) -> dict[str, Any]:
+    """``bridge/info``: version, coordinator firmware and network, estimator, config summary."""
+    return {
+        "version": RELEASE,
+        "gateway_id": gateway,
+        "coordinator": {
+            k: device[k]
+            for k in ("path", "protocol", "phase", "activated", "firmware", "ieee_addr")
+            if k in device
+        },
+        "estimator": estimator,
+        "config": config,
+    }
+
+
+def bridge_event_object(kind: str, **data: Any) -> dict[str, Any]:
+    """``bridge/event``: ``robot_joined``, ``robot_left``, ``invalid_message``,
+    ``coordinator_reset``, ``radio_up``, ``radio_down``."""
+    return {"type": kind, "data": _present(data), "wall_time": round(time.time(), 3)}
+
+
+def bridge_response_object(
+    status: str, data: Any = None, error: str | None = None, transaction: Any = None
+) -> dict[str, Any]:
+    """``bridge/response/<name>``: ``status`` ok/error, ``data`` or ``error``, ``transaction``
+    echoed when the request had one."""
+    return _present({"status": status, "data": data, "error": error, "transaction": transaction})
