@@ -18,6 +18,7 @@ demo: $(STAMP)
 	$(VENV)/bin/zigloc demo $(ARGS)
 
 test: $(STAMP)
+	bash scripts/system-packages.sh
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/pytest
 

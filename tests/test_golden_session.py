@@ -25,7 +25,7 @@ GOLDEN = Path(__file__).parent / "data" / "session.golden.json"
 EXACT_NUMBERS = {"robot", "mode", "proto_major", "proto_minor", "product_id", "rate"}
 VOLATILE_STRINGS = {"path", "time_iso", "nwk_addr", "last_hop"}
 # Counters labelled by what was seen (which commands arrived so far): the label set is timing.
-LABELLED_COUNTS = {"by_command", "rpc_errors_by_command", "errors_by_field"}
+LABELLED_COUNTS = {"by_command", "rpc_errors_by_command", "errors_by_field", "by_type"}
 
 
 def normalise(obj: Any, key: str | None = None) -> Any:

@@ -31,3 +31,28 @@ class Counters(Counter[str]):
         for g, c in self.groups.items():
             out[g] = dict(c)
         return out
+
+
+LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
+
+
+class Histogram:
+    """Cumulative bucket counts of observations (Prometheus semantics), thread-safe enough for
+    one writer: ``observe`` from the worker thread, ``snapshot`` from a scrape."""
+
+    def __init__(self, buckets: tuple[float, ...] = LATENCY_BUCKETS_S) -> None:
+        self.bounds = buckets
+        self.counts = [0] * (len(buckets) + 1)  # the last is +Inf
+        self.sum = 0.0
+
+    def observe(self, value: float) -> None:
+        i = next((k for k, b in enumerate(self.bounds) if value <= b), len(self.bounds))
+        self.counts[i] += 1
+        self.sum += value
+
+    def snapshot(self) -> tuple[list[tuple[str, int]], float]:
+        out, run = [], 0
+        for b, n in zip((*map(str, self.bounds), "+Inf"), self.counts, strict=True):
+            run += n
+            out.append((b, run))
+        return out, self.sum

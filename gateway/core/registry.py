@@ -10,6 +10,7 @@ online / stale / offline derived from ``stale_after_s`` / ``offline_after_s``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from gateway.core.clock import ClockMap
 from protocol.robot import Hello, Odometry, RobotMessage, Status
@@ -143,10 +144,14 @@ class Registry:
         """Every robot's link, by robot id."""
         return [r for _, r in sorted(self.robots.items())]
 
-    def totals(self) -> dict[str, int]:
+    def totals(self) -> dict[str, Any]:
         t = {"messages": 0, "lost": 0, "duplicates": 0, "reordered": 0, "invalid": 0}
         for r in self.robots.values():
             for k in t:
                 t[k] += getattr(r, k)
         t["invalid"] += self.unknown_sources
-        return t
+        by_type: dict[str, int] = {}
+        for r in self.robots.values():
+            for k, n in r.by_type.items():
+                by_type[k] = by_type.get(k, 0) + n
+        return {**t, "by_type": by_type}

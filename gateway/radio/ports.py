@@ -6,7 +6,6 @@ addresses (``gateway.core.addresses``), and the reconnect backoff.
 from __future__ import annotations
 
 import asyncio
-import random
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TypeVar
@@ -14,10 +13,12 @@ from typing import TypeVar
 import serial_asyncio_fast
 
 from gateway.core.addresses import SOCKET_SCHEME, parse_host_port
+from gateway.core.backoff import Backoff
 
 TRANSPORT_UP_TIMEOUT_S = 5.0  # a transport that has not called connection_made by then is dead
 
 P = TypeVar("P", bound=asyncio.Protocol)
+__all__ = ["Backoff", "PortSpec", "open_port", "parse_device", "socket_url"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,24 +72,3 @@ async def open_port(
                 f"serial transport did not come up within {TRANSPORT_UP_TIMEOUT_S:g} s"
             ) from None
     return transport, proto
-
-
-class Backoff:
-    """Capped exponential backoff (s): ``min_s``, doubling to ``max_s``; ``reset()`` after a
-    success. ``jitter`` spreads many gateways' retries (0 = none)."""
-
-    def __init__(self, min_s: float, max_s: float, jitter: float = 0.0) -> None:
-        self.min_s, self.max_s, self.jitter = min_s, max_s, jitter
-        self.current = min_s
-
-    def next(self) -> float:
-        """The delay to wait now; the one after it doubles."""
-        delay = self.current
-        self.current = min(self.current * 2, self.max_s)
-        return delay * (1 + random.uniform(-self.jitter, self.jitter)) if self.jitter else delay
-
-    def peek(self) -> float:
-        return self.current
-
-    def reset(self) -> None:
-        self.current = self.min_s

@@ -92,6 +92,20 @@ class Daemon:
             },
         )
         self.server = Server(cfg.server, self.state, self.bus)
+        # Outputs beyond the socket: each a bus subscriber in its own module, off by default.
+        self.mqtt = None
+        if cfg.mqtt is not None:
+            from gateway.outputs.mqtt import MqttBridge
+
+            self.mqtt = MqttBridge(cfg.mqtt, self.state, self.bus, cfg.estimator.name)
+            self.state.counter_sources["mqtt"] = self.mqtt.report
+        self.metrics = None
+        if cfg.metrics is not None:
+            from gateway.outputs.metrics import MetricsServer
+
+            self.metrics = MetricsServer(
+                cfg.metrics, self.state, self.feed.counters.latency_hist
+            )
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -123,9 +137,12 @@ class Daemon:
         listen_fd = _socket_activation_fd()
         try:
             await self.server.start(listen_fd)
+            if self.metrics is not None:
+                self.metrics.start()
         except (OSError, ValueError) as exc:
             log.error("server_start_failed", error=str(exc), unlimited=True)
             self.feed.stop()
+            await self.server.close()
             return 1
         log.info(
             "daemon_started",
@@ -134,6 +151,8 @@ class Daemon:
             estimator=self.cfg.estimator.name,
             restored_robots=restored,
             pid=os.getpid(),
+            metrics=self.metrics.address if self.metrics else None,
+            mqtt=self.cfg.mqtt.url if self.cfg.mqtt else None,
         )
         self.notifier.notify(ready=1, status="radio: connecting")
         tasks = [
@@ -141,9 +160,13 @@ class Daemon:
             asyncio.create_task(self._notify_loop(), name="notify"),
             asyncio.create_task(self._snapshot_loop(), name="snapshot"),
         ]
+        if self.mqtt is not None:
+            tasks.append(asyncio.create_task(self.mqtt.run(), name="mqtt"))
         await self._stop.wait()
         log.info("daemon_stopping")
         self.notifier.notify(stopping=1)
+        if self.mqtt is not None:
+            await self.mqtt.stop()
         for t in tasks:
             t.cancel()
         for t in tasks:
@@ -156,6 +179,8 @@ class Daemon:
         if self.journal:
             self.journal.close()
         await self.server.close()
+        if self.metrics is not None:
+            self.metrics.stop()
         log.info("daemon_stopped")
         return 0
 

@@ -25,7 +25,7 @@ import numpy as np
 import structlog
 
 from gateway.api.schema import landmark_object, pose_object
-from gateway.core.counters import Counters
+from gateway.core.counters import Counters, Histogram
 from gateway.core.pipeline import FeedEvent
 from gateway.estimator.base import EstimatorError
 from gateway.estimator.config import FilterConfig
@@ -53,6 +53,7 @@ class FeedCounters(Counters):
     def __init__(self) -> None:
         super().__init__(FEED_COUNTERS)
         self.latency_ms: deque[float] = deque(maxlen=LATENCY_SAMPLES)
+        self.latency_hist = Histogram()  # seconds, for the metrics endpoint
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = dict(self)
@@ -179,7 +180,9 @@ class EstimatorFeed:
                 out.append(p)
             done = self.clock()
             for rid in ests:
-                self.counters.latency_ms.append((done - touched[rid]) * 1000.0)
+                lat_s = done - touched[rid]
+                self.counters.latency_ms.append(lat_s * 1000.0)
+                self.counters.latency_hist.observe(lat_s)
         if out:
             self.counters["published"] += len(out)
             self.publish(out)
