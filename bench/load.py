@@ -55,7 +55,41 @@ def main() -> None:
     ap.add_argument(
         "--synchronized", action="store_true", help="every robot ticks at the same instants"
     )
+    ap.add_argument(
+        "--mqtt",
+        action="store_true",
+        help="also run with the MQTT bridge on (a local Mosquitto), side by side with it off",
+    )
     a = ap.parse_args()
+    if not a.mqtt:
+        report(a, run_once(a, None))
+        return
+    broker = start_mosquitto(Path(tempfile.mkdtemp(prefix="zigloc-load-mqtt-")))
+    try:
+        for mqtt in (None, broker[1], None, broker[1]):  # off/on twice, interleaved
+            print(f"--- MQTT {'on' if mqtt else 'off'}")
+            report(a, run_once(a, mqtt))
+    finally:
+        broker[0].terminate()
+        broker[0].wait(10)
+
+
+def start_mosquitto(tmp: Path) -> tuple[subprocess.Popen[bytes], str]:
+    import shutil
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    conf = tmp / "mosquitto.conf"
+    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
+    exe = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+    p = subprocess.Popen([exe, "-c", str(conf)], stderr=subprocess.DEVNULL)
+    time.sleep(0.5)
+    return p, f"mqtt://127.0.0.1:{port}"
+
+
+def run_once(a: argparse.Namespace, mqtt_url: str | None) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="zigloc-load-"))
     tty, ctl, sock = tmp / "tty", tmp / "ctl", tmp / "sock"
     cfg = tmp / "zigloc.toml"
@@ -63,6 +97,7 @@ def main() -> None:
         f'[estimator]\nname = "{a.estimator}"\nprofile = "default"\n'
         f"[estimator.filter]\nparticles = {a.particles}\n"
         "[estimator.filter.sensor]\nsigma_range_m = 0.1\nsigma_bearing_rad = 0.02\n"
+        + (f'[mqtt]\nurl = "{mqtt_url}"\ngateway_id = "load"\n' if mqtt_url else "")
     )
     py = [sys.executable, "-m", "gateway"]
     fake = subprocess.Popen(
@@ -118,6 +153,11 @@ def main() -> None:
         for p in (daemon, fake):
             p.send_signal(signal.SIGTERM)
             p.wait(20)
+    return {"status": st, "fake": fk, "cpu": cpu, "wall": wall, "rss": rss}
+
+
+def report(a: argparse.Namespace, r: dict) -> None:
+    st, fk, cpu, wall, rss = r["status"], r["fake"], r["cpu"], r["wall"], r["rss"]
     reg, feed = st["counters"]["registry"], st["counters"]["feed"]
     print(
         f"{a.robot_count} robots{' (synchronized)' if a.synchronized else ''}, {a.seconds:.0f} s, "
@@ -137,6 +177,12 @@ def main() -> None:
         f"daemon CPU {cpu:.1f} s over {wall:.1f} s wall ({100 * cpu / wall:.0f} % of one core), "
         f"peak RSS {rss:.0f} MB"
     )
+    if "mqtt" in st["counters"]:
+        m = st["counters"]["mqtt"]
+        print(
+            f"MQTT published {m['published']} ({m['published'] / wall:.0f}/s), dropped "
+            f"{m['publish_dropped']}, connected {m['connected']}"
+        )
 
 
 if __name__ == "__main__":
