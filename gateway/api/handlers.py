@@ -60,9 +60,7 @@ def _watch(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) 
     sub.set_policy(policy)
     out: list[dict[str, Any]] = [policy.echo(), schema.devices_object([st.device()])]
     if policy.enable:
-        out += [
-            p for p in st.poses() if policy.robots is None or p["robot"] in policy.robots
-        ]
+        out += [p for p in st.poses() if policy.robots is None or p["robot"] in policy.robots]
     return out
 
 

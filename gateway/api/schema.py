@@ -229,11 +229,8 @@ def robot_state_object(
     return out
 
 
-def bridge_state_object(online: bool) -> dict[str, Any]:
-    return {"state": "online" if online else "offline"}
-
-
-def availability_object(online: bool) -> dict[str, Any]:
+def online_object(online: bool) -> dict[str, Any]:
+    """``bridge/state`` and ``robot_<id>/availability``: ``{"state": "online"|"offline"}``."""
     return {"state": "online" if online else "offline"}
 
 

@@ -11,6 +11,7 @@ error kinds, message types and validation fields from fixed lists.
 
 from __future__ import annotations
 
+import asyncio
 import math
 import threading
 from collections.abc import Iterator
@@ -41,13 +42,38 @@ def _counter(name: str, doc: str, value: float, labels: dict[str, str] | None = 
     return m
 
 
+SCRAPE_TIMEOUT_S = 5.0  # a daemon loop this busy is reported as a failed scrape
+
+
 class GatewayCollector(Collector):
-    def __init__(self, state: GatewayState, latency: Any = None) -> None:
+    """Runs on the HTTP thread; the state is read on the daemon's event loop (the registry
+    and the server change there), once per scrape."""
+
+    def __init__(
+        self,
+        state: GatewayState,
+        loop: asyncio.AbstractEventLoop | None = None,
+        latency: Any = None,
+    ) -> None:
         self.state = state
-        self.latency = latency  # a LatencyHistogram (runtime.feed), read at scrape time
+        self.loop = loop
+        self.latency = latency  # a core.counters.Histogram (runtime.feed), read at scrape time
+
+    def _read(self) -> tuple[dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
+        return self.state.status(), self.state.robots(), self.state.poses()
+
+    def _snapshot(self) -> tuple[dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
+        if self.loop is None or not self.loop.is_running():
+            return self._read()
+
+        async def read() -> tuple[dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
+            return self._read()
+
+        fut = asyncio.run_coroutine_threadsafe(read(), self.loop)
+        return fut.result(SCRAPE_TIMEOUT_S)
 
     def collect(self) -> Iterator[Any]:
-        st = self.state.status()
+        st, robots, poses = self._snapshot()
         c = st["counters"]
         info = InfoMetricFamily("zigloc_build", "zigloc release and protocol")
         info.add_metric([], {"version": schema.RELEASE, "proto": f"{schema.PROTO_MAJOR}"})
@@ -89,14 +115,13 @@ class GatewayCollector(Collector):
         for field, n in sorted(pipe.get("errors_by_field", {}).items()):
             inval.add_metric([field], n)
         yield inval
-        robots = self.state.robots()
         by_type = CounterMetricFamily(
             "zigloc_robot_messages_total", "robot messages accepted, by type", labels=["type"]
         )
         for t, n in sorted(c.get("registry", {}).get("by_type", {}).items()):
             by_type.add_metric([t], n)
         yield by_type
-        yield from self._robots(robots)
+        yield from self._robots(robots, {p["robot"]: p for p in poses})
         feed = c.get("feed", {})
         yield GaugeMetricFamily(
             "zigloc_estimator_queue_depth", "events waiting", value=feed.get("depth", 0)
@@ -136,7 +161,9 @@ class GatewayCollector(Collector):
                 "zigloc_mqtt_queue_depth", "MQTT messages waiting", value=m["queue_depth"]
             )
 
-    def _robots(self, robots: list[dict[str, Any]]) -> Iterator[Any]:
+    def _robots(
+        self, robots: list[dict[str, Any]], poses: dict[int, dict[str, Any]]
+    ) -> Iterator[Any]:
         lab = ["robot"]
         lqi = GaugeMetricFamily("zigloc_robot_lqi", "LQI of the last hop", labels=lab)
         rssi = GaugeMetricFamily("zigloc_robot_rssi_dbm", "RSSI estimate, dBm", labels=lab)
@@ -151,7 +178,6 @@ class GatewayCollector(Collector):
         sd = GaugeMetricFamily(
             "zigloc_robot_position_sd_meters", "1-sigma position (sqrt of mean var)", labels=lab
         )  # fmt: skip
-        poses = {p["robot"]: p for p in self.state.poses()}
         for r in robots:
             rid = [str(r["robot"])]
             if "lqi" in r:
@@ -175,15 +201,24 @@ class MetricsServer:
     """``/metrics`` on its own thread (prometheus_client's HTTP server): a scrape never runs on
     the daemon's event loop."""
 
-    def __init__(self, cfg: MetricsConfig, state: GatewayState, latency: Any = None) -> None:
+    def __init__(
+        self,
+        cfg: MetricsConfig,
+        state: GatewayState,
+        latency: Any = None,
+        loop: asyncio.AbstractEventLoop | None = None,
+    ) -> None:
         self.cfg = cfg
         self.registry = CollectorRegistry()
-        self.registry.register(GatewayCollector(state, latency))
+        self.collector = GatewayCollector(state, loop, latency)
+        self.registry.register(self.collector)
         self._server: Any = None
         self._thread: threading.Thread | None = None
         self.address = ""
 
-    def start(self) -> None:
+    def start(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
+        if loop is not None:
+            self.collector.loop = loop
         host, port = parse_host_port(self.cfg.listen)
         if not self.cfg.allow_remote and not is_loopback(host):
             raise ValueError(

@@ -225,6 +225,7 @@ class MqttBridge:
         self._availability: dict[int, bool] = {}
         self._devices_key: tuple[Any, ...] = ()
         self._discovered: set[int] = set()
+        self._posed: set[int] = set()  # robots whose state topic carries a pose
         self._last_map = -1e9
         self._map_key: tuple[Any, ...] = ()
         bus.subscribe("mqtt", self._on_event)
@@ -284,7 +285,7 @@ class MqttBridge:
             "password": self.cfg.password,
             "will": aiomqtt.Will(
                 self.topics.state,
-                json.dumps(schema.bridge_state_object(False)),
+                json.dumps(schema.online_object(False)),
                 qos=1,
                 retain=True,
             ),
@@ -337,7 +338,7 @@ class MqttBridge:
                 await asyncio.wait_for(
                     client.publish(
                         self.topics.state,
-                        json.dumps(schema.bridge_state_object(False)),
+                        json.dumps(schema.online_object(False)),
                         qos=1,
                         retain=True,
                     ),
@@ -355,12 +356,13 @@ class MqttBridge:
         await client.subscribe(f"{t.request}+")
         if self.cfg.discovery_prefix:
             await client.subscribe(f"{self.cfg.discovery_prefix}/status")
-        await self._publish(t.state, schema.bridge_state_object(True), retain=True, qos=1)
+        await self._publish(t.state, schema.online_object(True), retain=True, qos=1)
         self._info_dirty = True
         self._availability.clear()
         self._devices_key = ()
         self._map_key = ()
         self._discovered.clear()
+        self._posed.clear()
         await self._publish_discovery(bridge_too=True)
         for p in self.state.poses():
             self.poses.put(p)
@@ -412,21 +414,24 @@ class MqttBridge:
                 await asyncio.wait_for(self._wake.wait(), LINK_POLL_S)
             self._wake.clear()
             now = time.monotonic()
-            robots = {r["robot"]: r for r in self.state.robots()}
+            poses, wake_in = self.poses.take(now)
+            poll = now - last_poll >= LINK_POLL_S
+            # The ROBOT list is built once per pass, and only when something needs it.
+            robots = {r["robot"]: r for r in self.state.robots()} if poses or poll else {}
             if self._info_dirty:
                 self._info_dirty = False
                 await self._publish(self.topics.info, self._info(), retain=True, qos=1)
             while self.events:
                 await self._publish(self.topics.event, self.events.popleft())
-            if now - last_poll >= LINK_POLL_S:
+            if poll:
                 last_poll = now
                 await self._publish_links(robots)
                 await self._maybe_map(now)
-            poses, wake_in = self.poses.take(now)
             for p in poses:
                 rid = p["robot"]
                 obj = schema.robot_state_object(rid, self.cfg.gateway_id, robots.get(rid), p)
                 await self._publish(self.topics.robot(rid), obj, retain=True)
+                self._posed.add(rid)
             if wake_in is not None:
                 asyncio.get_running_loop().call_later(wake_in, self._wake.set)
 
@@ -440,11 +445,11 @@ class MqttBridge:
                 self._availability[rid] = online
                 await self._publish(
                     self.topics.availability(rid),
-                    schema.availability_object(online),
+                    schema.online_object(online),
                     retain=True,
                     qos=1,
                 )
-                if rid not in {p["robot"] for p in self.state.poses()}:
+                if rid not in self._posed:  # no estimate yet: publish the link alone
                     obj = schema.robot_state_object(rid, self.cfg.gateway_id, r, None)
                     await self._publish(self.topics.robot(rid), obj, retain=True)
         key = tuple((rid, r["state"], r.get("firmware")) for rid, r in sorted(robots.items()))

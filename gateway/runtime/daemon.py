@@ -138,7 +138,7 @@ class Daemon:
         try:
             await self.server.start(listen_fd)
             if self.metrics is not None:
-                self.metrics.start()
+                self.metrics.start(self._loop)
         except (OSError, ValueError) as exc:
             log.error("server_start_failed", error=str(exc), unlimited=True)
             self.feed.stop()
