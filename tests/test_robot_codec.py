@@ -182,7 +182,7 @@ def test_arbitrary_bytes_never_raise(data: bytes) -> None:
 
 
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not installed")
-def test_c_header_compiles(tmp_path: Path) -> None:
+def test_c_library_header_compiles(tmp_path: Path) -> None:
     src = tmp_path / "t.c"
     src.write_text('#include "zigloc_msg.h"\nint main(void) { return 0; }\n')
     subprocess.run(
@@ -194,7 +194,7 @@ def test_c_header_compiles(tmp_path: Path) -> None:
             "-Werror",
             "-std=c99",
             "-I",
-            str(SPEC),
+            str(SPEC / "c"),
             str(src),
         ],
         check=True,
