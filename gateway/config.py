@@ -163,6 +163,18 @@ class MetricsConfig(_Section):
     allow_remote: bool = False
 
 
+class WebConfig(_Section):
+    """The live web map (``gateway.outputs.web``); absent = off (``zigloc demo`` turns it on)."""
+
+    listen: str = Field("127.0.0.1:8080", description="host:port; loopback unless allow_remote")
+    allow_remote: bool = False
+    pose_hz: float = Field(10.0, gt=0, le=60, description="poses per robot per s per browser")
+    client_queue: int = Field(256, ge=8)
+    truth_control: str | None = Field(
+        None, description="a fake coordinator's control socket: draw the true poses (demo)"
+    )
+
+
 class DaemonConfig(_Section):
     serial: SerialConfig = SerialConfig()
     radio: RadioConfig = RadioConfig()
@@ -173,6 +185,7 @@ class DaemonConfig(_Section):
     log: LogConfig = LogConfig()
     mqtt: MqttConfig | None = None
     metrics: MetricsConfig | None = None
+    web: WebConfig | None = None
 
 
 def _env_overrides(env: dict[str, str]) -> dict[str, Any]:

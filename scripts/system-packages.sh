@@ -10,6 +10,7 @@ command -v mosquitto_sub >/dev/null 2>&1 || need+=(mosquitto-clients)
 command -v sdcc >/dev/null 2>&1 || need+=(sdcc)
 command -v s51 >/dev/null 2>&1 || need+=(sdcc-ucsim)
 command -v chromium >/dev/null 2>&1 || need+=(chromium)
+command -v chromedriver >/dev/null 2>&1 || need+=(chromium-driver)
 [ ${#need[@]} -eq 0 ] && exit 0
 if [ "$(id -u)" -ne 0 ]; then
   echo "system packages missing: ${need[*]} (as root: apt-get install ${need[*]})" >&2

@@ -263,3 +263,21 @@ def bridge_response_object(
     """``bridge/response/<name>``: ``status`` ok/error, ``data`` or ``error``, ``transaction``
     echoed when the request had one."""
     return _present({"status": status, "data": data, "error": error, "transaction": transaction})
+
+
+# --- objects streamed to the web map (gateway.outputs.web) ----------------------------------
+def sighting_object(robot: int, seen: list[int]) -> dict[str, Any]:
+    """``SIGHTING``: robot ``robot`` measured range and bearing to the robots ``seen``."""
+    return {"class": "SIGHTING", "robot": robot, "seen": list(seen)}
+
+
+def truth_object(t: float | None, robots: dict[str, list[float]]) -> dict[str, Any]:
+    """``TRUTH``: true poses (x m, y m, yaw rad, world frame) where a simulator knows them,
+    at ``t`` s of the world's clock."""
+    return _present(
+        {
+            "class": "TRUTH",
+            "time": round(t, 3) if t is not None else None,
+            "robots": {k: [round(v, 4) for v in p] for k, p in robots.items()},
+        }
+    )

@@ -54,6 +54,14 @@ class InvalidMessage:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class RobotSighted:
+    """Robot ``robot`` saw the robots ``seen`` in one sensor frame (range/bearing)."""
+
+    robot: int
+    seen: tuple[int, ...]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class CoordinatorReset:
     """The coordinator reported a reset (SYS_RESET_IND, +BOOT)."""
 
@@ -68,7 +76,15 @@ class DeviceChanged:
     device: dict[str, Any]
 
 
-Event = PosesEstimated | RobotJoined | RobotLeft | InvalidMessage | CoordinatorReset | DeviceChanged
+Event = (
+    PosesEstimated
+    | RobotJoined
+    | RobotLeft
+    | InvalidMessage
+    | RobotSighted
+    | CoordinatorReset
+    | DeviceChanged
+)
 Subscriber = Callable[[Any], None]
 
 

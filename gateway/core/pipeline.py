@@ -18,6 +18,7 @@ from gateway.core.bus import (
     InvalidMessage,
     RobotJoined,
     RobotLeft,
+    RobotSighted,
     StateBus,
 )
 from gateway.core.counters import Counters
@@ -187,6 +188,9 @@ class Pipeline:
                 Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing) for o in msg.items
             )
             self.feed.put(FeedEvent("observe", rid, t, now, obs=obs))
+            seen = tuple(o.subject for o in msg.items if o.kind == SubjectKind.ROBOT)
+            if seen:
+                self.bus.publish(RobotSighted(robot=rid, seen=seen))
 
     def fleet_now(self, now: float) -> float:
         return now * self.scale

@@ -106,6 +106,12 @@ class Daemon:
             self.metrics = MetricsServer(
                 cfg.metrics, self.state, self.feed.counters.latency_hist
             )
+        self.web = None
+        if cfg.web is not None:
+            from gateway.outputs.web import WebMap
+
+            self.web = WebMap(cfg.web, self.state, self.bus)
+            self.state.counter_sources["web"] = self.web.report
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -139,6 +145,8 @@ class Daemon:
             await self.server.start(listen_fd)
             if self.metrics is not None:
                 self.metrics.start(self._loop)
+            if self.web is not None:
+                await self.web.start()
         except (OSError, ValueError) as exc:
             log.error("server_start_failed", error=str(exc), unlimited=True)
             self.feed.stop()
@@ -153,6 +161,7 @@ class Daemon:
             pid=os.getpid(),
             metrics=self.metrics.address if self.metrics else None,
             mqtt=self.cfg.mqtt.url if self.cfg.mqtt else None,
+            web=f"http://{self.web.address}/" if self.web else None,
         )
         self.notifier.notify(ready=1, status="radio: connecting")
         tasks = [
@@ -179,6 +188,8 @@ class Daemon:
         if self.journal:
             self.journal.close()
         await self.server.close()
+        if self.web is not None:
+            await self.web.close()
         if self.metrics is not None:
             self.metrics.stop()
         log.info("daemon_stopped")

@@ -82,6 +82,7 @@ class EstimatorFeed:
         self.publish = publish
         self.min_publish_gap = 1.0 / publish_hz
         self.last_published: dict[int, float] = {}
+        self._held: dict[int, float] = {}  # robot -> arrival of its newest unpublished event
         self.counters = FeedCounters()
         self.heartbeat = time.monotonic()
         self.clock = clock
@@ -131,8 +132,12 @@ class EstimatorFeed:
         while True:
             with self.cv:
                 while not self.queue and not self._stop:
-                    self.cv.wait(timeout=1.0)
+                    # Held poses (rate-limited) go out when their gap has passed, even if no
+                    # further event arrives: the last estimate of a robot is always published.
+                    self.cv.wait(timeout=self.min_publish_gap if self._held else 1.0)
                     self.heartbeat = time.monotonic()
+                    if self._held and not self.queue:
+                        break
                 if self._stop:
                     return
                 batch = list(self.queue)
@@ -163,12 +168,14 @@ class EstimatorFeed:
                     log.warning("event_rejected", robot=ev.robot, kind=ev.kind, reason=str(exc))
                 self.counters["processed"] += 1
                 touched[ev.robot] = max(touched.get(ev.robot, 0.0), ev.arrival)
+            for rid, arrival in touched.items():  # the newest unpublished arrival per robot
+                if self.est.has_robot(rid):
+                    self._held[rid] = max(self._held.get(rid, arrival), arrival)
             now = self.clock()
             due = [
                 rid
-                for rid in touched
+                for rid in self._held
                 if now - self.last_published.get(rid, -math.inf) >= self.min_publish_gap
-                and self.est.has_robot(rid)
             ]
             out = []
             ests = self.est.estimate(robots=due)  # one pass over the particles for all of them
@@ -180,7 +187,7 @@ class EstimatorFeed:
                 out.append(p)
             done = self.clock()
             for rid in ests:
-                lat_s = done - touched[rid]
+                lat_s = done - self._held.pop(rid)
                 self.counters.latency_ms.append(lat_s * 1000.0)
                 self.counters.latency_hist.observe(lat_s)
         if out:

@@ -1,0 +1,213 @@
+"""The live web map: the page at ``/`` and its WebSocket at ``/ws`` (aiohttp, on the daemon's
+event loop), a subscriber of the state bus. Off unless ``[web]`` is configured (``zigloc demo``
+turns it on); loopback unless ``allow_remote``.
+
+On connect a browser gets the full state with the socket API's own objects (``VERSION``,
+``STATUS``, ``ROBOTS``, ``MAP``, the current ``POSE`` of every robot), then the stream: ``POSE``
+(at most ``pose_hz`` per robot, latest wins), ``LINK``, ``DEVICE``, ``SIGHTING`` (a robot saw
+another), and once a second ``STATUS``, ``ROBOTS`` (link state ages), ``MAP`` and, where a
+simulator knows it, ``TRUTH``. Each browser has a bounded queue (``OutboundQueue``): a slow one
+loses superseded poses, never the daemon's time. The page and its assets are package data
+(``web_static/``): no CDN, no build step.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import time
+from importlib.resources import files
+from typing import Any
+
+import structlog
+from aiohttp import WSMsgType, web
+
+from gateway.api import schema
+from gateway.api.handlers import GatewayState
+from gateway.api.watch import Subscription, WatchPolicy
+from gateway.config import WebConfig
+from gateway.core.addresses import is_loopback, parse_host_port
+from gateway.core.bus import DeviceChanged, PosesEstimated, RobotJoined, RobotSighted, StateBus
+from gateway.core.counters import Counters
+
+log = structlog.get_logger("zigloc.web")
+
+STATE_PERIOD_S = 1.0  # STATUS, ROBOTS, MAP and TRUTH pushed this often
+SEND_TIMEOUT_S = 5.0  # a browser whose socket does not drain this long is closed
+STATIC = files("gateway.outputs") / "web_static"
+CONTENT_TYPES = {".html": "text/html", ".js": "text/javascript", ".css": "text/css"}
+WEB_COUNTERS = ("connections", "disconnects", "messages_sent", "dropped", "stalled")
+
+
+class Browser(Subscription):
+    def __init__(self, ws: web.WebSocketResponse, cfg: WebConfig) -> None:
+        super().__init__(cfg.client_queue, cfg.pose_hz)
+        self.ws = ws
+        self.set_policy(WatchPolicy(enable=True, rate_hz=cfg.pose_hz, events=["pose", "link"]))
+        self.wake = asyncio.Event()
+
+
+async def _truth(path: str, at: float | None) -> dict[str, Any] | None:
+    """Ask a fake coordinator's control socket for the true poses (``truth [T]``)."""
+    try:
+        reader, writer = await asyncio.wait_for(asyncio.open_unix_connection(path), 1.0)
+    except (OSError, TimeoutError):
+        return None
+    try:
+        writer.write(f"truth {at:.3f}\n".encode() if at is not None else b"truth\n")
+        line = await asyncio.wait_for(reader.readline(), 1.0)
+        reply = json.loads(line)
+        return schema.truth_object(reply.get("t"), reply.get("robots", {}))
+    except (OSError, TimeoutError, ValueError):
+        return None
+    finally:
+        writer.close()
+
+
+class WebMap:
+    def __init__(self, cfg: WebConfig, state: GatewayState, bus: StateBus) -> None:
+        self.cfg = cfg
+        self.state = state
+        self.browsers: set[Browser] = set()
+        self.counters = Counters(WEB_COUNTERS)
+        self.address = ""
+        self._runner: web.AppRunner | None = None
+        self._ticker: asyncio.Task[None] | None = None
+        bus.subscribe(
+            "web", self._on_event, PosesEstimated, RobotJoined, DeviceChanged, RobotSighted
+        )
+
+    # --- bus subscriber ------------------------------------------------------------------
+    def _on_event(self, ev: Any) -> None:
+        if isinstance(ev, PosesEstimated):
+            objs = list(ev.poses)
+        elif isinstance(ev, RobotJoined):
+            objs = [schema.link_object(ev.robot)]
+        elif isinstance(ev, DeviceChanged):
+            objs = [ev.device]
+        else:
+            objs = [schema.sighting_object(ev.robot, list(ev.seen))]
+        self._fan_out(objs)
+
+    def _fan_out(self, objs: list[dict[str, Any]]) -> None:
+        now = time.monotonic()
+        for b in self.browsers:
+            for o in objs:
+                b.queue.put(o, now if o.get("class") == "POSE" else None)
+            b.wake.set()
+
+    def report(self) -> dict[str, Any]:
+        dropped = self.counters["dropped"] + sum(b.queue.dropped for b in self.browsers)
+        return {**self.counters, "dropped": dropped, "browsers": len(self.browsers)}
+
+    # --- HTTP ----------------------------------------------------------------------------
+    async def start(self) -> None:
+        host, port = parse_host_port(self.cfg.listen)
+        if not self.cfg.allow_remote and not is_loopback(host):
+            raise ValueError(
+                f"web.listen {self.cfg.listen!r} is not loopback; set "
+                "web.allow_remote = true to bind another address"
+            )
+        app = web.Application()
+        app.router.add_get("/", self._index)
+        app.router.add_get("/ws", self._ws)
+        app.router.add_get("/static/{name}", self._static)
+        self._runner = web.AppRunner(app, access_log=None, handle_signals=False)
+        await self._runner.setup()
+        site = web.TCPSite(self._runner, host, port)
+        await site.start()
+        sock = site._server.sockets[0]  # type: ignore[union-attr]
+        self.address = f"{host}:{sock.getsockname()[1]}"
+        self._ticker = asyncio.create_task(self._tick(), name="web-state")
+        log.info("web_map_listening", url=f"http://{self.address}/")
+
+    async def close(self) -> None:
+        if self._ticker:
+            self._ticker.cancel()
+        for b in list(self.browsers):
+            with contextlib.suppress(Exception):
+                await b.ws.close()
+        if self._runner:
+            await self._runner.cleanup()
+
+    async def _index(self, request: web.Request) -> web.Response:
+        return web.Response(text=(STATIC / "index.html").read_text(), content_type="text/html")
+
+    async def _static(self, request: web.Request) -> web.Response:
+        name = request.match_info["name"]
+        suffix = name[name.rfind(".") :] if "." in name else ""
+        res = STATIC / name
+        if "/" in name or suffix not in CONTENT_TYPES or not res.is_file():
+            raise web.HTTPNotFound()
+        return web.Response(text=res.read_text(), content_type=CONTENT_TYPES[suffix])
+
+    # --- one browser ---------------------------------------------------------------------
+    def _full_state(self) -> list[dict[str, Any]]:
+        return [
+            schema.version_object(),
+            self.state.status(),
+            schema.robots_object(self.state.robots()),
+            schema.map_object(self.state.landmarks()),
+            *self.state.poses(),
+        ]
+
+    async def _ws(self, request: web.Request) -> web.WebSocketResponse:
+        ws = web.WebSocketResponse(heartbeat=20.0)
+        await ws.prepare(request)
+        b = Browser(ws, self.cfg)
+        for o in self._full_state():
+            b.queue.put(o)
+        self.browsers.add(b)
+        self.counters["connections"] += 1
+        writer = asyncio.create_task(self._writer(b))
+        try:
+            async for msg in ws:  # the page sends nothing we need; read to see it close
+                if msg.type == WSMsgType.ERROR:
+                    break
+        finally:
+            self.browsers.discard(b)
+            self.counters["disconnects"] += 1
+            self.counters["dropped"] += b.queue.dropped
+            writer.cancel()
+        return ws
+
+    async def _writer(self, b: Browser) -> None:
+        b.wake.set()
+        while not b.ws.closed:
+            await b.wake.wait()
+            b.wake.clear()
+            objs, wake_in = b.queue.take(time.monotonic())
+            if wake_in is not None:
+                asyncio.get_running_loop().call_later(wake_in, b.wake.set)
+            if not objs:
+                continue
+            try:
+                await asyncio.wait_for(
+                    b.ws.send_str(json.dumps(objs, separators=(",", ":"))), SEND_TIMEOUT_S
+                )
+                self.counters["messages_sent"] += len(objs)
+            except TimeoutError:
+                self.counters["stalled"] += 1
+                await b.ws.close()
+                return
+            except (ConnectionError, RuntimeError):
+                return
+
+    async def _tick(self) -> None:
+        while True:
+            await asyncio.sleep(STATE_PERIOD_S)
+            if not self.browsers:
+                continue
+            objs = [
+                self.state.status(),
+                schema.robots_object(self.state.robots()),
+                schema.map_object(self.state.landmarks()),
+            ]
+            if self.cfg.truth_control:
+                poses = self.state.poses()
+                times = [p["robot_time"] for p in poses if "robot_time" in p]
+                truth = await _truth(self.cfg.truth_control, max(times) if times else None)
+                if truth is not None:
+                    objs.append(truth)
+            self._fan_out(objs)
