@@ -45,6 +45,14 @@ def register(sub: Any) -> None:
 
     m = sub.add_parser("demo", help="fake coordinator + daemon + live view")
     m.add_argument("--mrclam", help="replay this MRCLAM directory instead of simulated robots")
+    m.add_argument(
+        "--world",
+        choices=("mrclam-arena", "paper-multi"),
+        default="mrclam-arena",
+        help="simulated world: MRCLAM's geometry and noise (default), or the paper's map",
+    )
+    m.add_argument("--web-port", type=int, default=8080, help="the live map's port (0: any)")
+    m.add_argument("--no-web", action="store_true", help="no web map")
     m.add_argument("--robot-count", type=int, help="how many simulated robots")
     m.add_argument("--speed", type=float, default=None)
     m.add_argument("--duration", type=float, help="stop after S seconds (wall)")

@@ -80,13 +80,24 @@ def sim_world(
 
     run = simulate(scenario, robots, seed, duration, loops=loops)
     ids = set(run.truth)
-    pk = list(robot_packets(run.events, run.initial, ids, 0.0, max_range_m=30.0, odom_rate_hz=40))
+    arena = scenario == "mrclam-arena"  # MRCLAM-sized: 5 m camera, 50 Hz odometry, 10 m hall
+    pk = list(
+        robot_packets(
+            run.events,
+            run.initial,
+            ids,
+            0.0,
+            max_range_m=5.0 if arena else 30.0,
+            odom_rate_hz=50 if arena else 40,
+        )
+    )
     truth = {}
     for r, tr in run.truth.items():
         tr = tr.copy()
         tr[:, 3] = np.unwrap(tr[:, 3])
         truth[r] = tr
-    return World(f"sim:{scenario}", pk, truth, run.landmarks, 0.0, lqi_scale_m=150.0)
+    lqi_scale = 15.0 if arena else 150.0
+    return World(f"sim:{scenario}", pk, truth, run.landmarks, 0.0, lqi_scale_m=lqi_scale)
 
 
 def parse_world(

@@ -33,7 +33,8 @@ from gateway.core.counters import Counters
 
 log = structlog.get_logger("zigloc.web")
 
-STATE_PERIOD_S = 1.0  # STATUS, ROBOTS, MAP and TRUTH pushed this often
+STATE_PERIOD_S = 1.0  # STATUS, ROBOTS and MAP pushed this often
+TRUTH_PERIOD_S = 0.2  # TRUTH (simulators only) this often: ghosts keep up with the robots
 SEND_TIMEOUT_S = 5.0  # a browser whose socket does not drain this long is closed
 STATIC = files("gateway.outputs") / "web_static"
 CONTENT_TYPES = {".html": "text/html", ".js": "text/javascript", ".css": "text/css"}
@@ -74,6 +75,7 @@ class WebMap:
         self.address = ""
         self._runner: web.AppRunner | None = None
         self._ticker: asyncio.Task[None] | None = None
+        self._last_pose: dict[int, dict[str, Any]] = {}  # newest published POSE per robot
         bus.subscribe(
             "web", self._on_event, PosesEstimated, RobotJoined, DeviceChanged, RobotSighted
         )
@@ -82,6 +84,8 @@ class WebMap:
     def _on_event(self, ev: Any) -> None:
         if isinstance(ev, PosesEstimated):
             objs = list(ev.poses)
+            for p in objs:
+                self._last_pose[p["robot"]] = p
         elif isinstance(ev, RobotJoined):
             objs = [schema.link_object(ev.robot)]
         elif isinstance(ev, DeviceChanged):
@@ -195,19 +199,28 @@ class WebMap:
                 return
 
     async def _tick(self) -> None:
+        n = 0
         while True:
-            await asyncio.sleep(STATE_PERIOD_S)
+            await asyncio.sleep(TRUTH_PERIOD_S)
+            n += 1
             if not self.browsers:
                 continue
-            objs = [
-                self.state.status(),
-                schema.robots_object(self.state.robots()),
-                schema.map_object(self.state.landmarks()),
-            ]
+            objs: list[dict[str, Any]] = []
+            if n % round(STATE_PERIOD_S / TRUTH_PERIOD_S) == 0:
+                objs += [
+                    self.state.status(),
+                    schema.robots_object(self.state.robots()),
+                    schema.map_object(self.state.landmarks()),
+                ]
             if self.cfg.truth_control:
-                poses = self.state.poses()
-                times = [p["robot_time"] for p in poses if "robot_time" in p]
+                # The truth at the newest estimate's instant on the robots' clock (the sim's
+                # robots share one clock), so the page compares like with like.
+                times = [p["robot_time"] for p in self._latest_poses() if "robot_time" in p]
                 truth = await _truth(self.cfg.truth_control, max(times) if times else None)
                 if truth is not None:
                     objs.append(truth)
-            self._fan_out(objs)
+            if objs:
+                self._fan_out(objs)
+
+    def _latest_poses(self) -> list[dict[str, Any]]:
+        return list(self._last_pose.values())

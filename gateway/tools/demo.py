@@ -13,6 +13,7 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -25,6 +26,20 @@ from gateway.fake.coordinator import control
 
 REFRESH_S = 0.5
 STARTUP_TIMEOUT_S = 30.0
+# Replay speed per simulated world: MRCLAM-sized robots drive ~0.1 m/s, shown 3x faster.
+SIM_SPEEDS = {"mrclam-arena": 3.0, "paper-multi": 1.0}
+
+
+def _web_port(wanted: int) -> int:
+    """``wanted`` if it is free on loopback (0: any), else a free one."""
+    for port in (wanted, 0):
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return s.getsockname()[1]
+    raise SystemExit("zigloc demo: no free loopback port for the web map")
 
 
 def _toml_value(v: Any) -> str:
@@ -36,11 +51,22 @@ def _toml_value(v: Any) -> str:
 
 
 def write_config(
-    path: Path, filter_overrides: dict[str, Any], estimator: str, profile: str = "default"
+    path: Path,
+    filter_overrides: dict[str, Any],
+    estimator: str,
+    profile: str = "default",
+    web_port: int | None = None,
+    truth_control: Path | None = None,
 ) -> None:
-    """The demo daemon's TOML: estimator, profile, the world's noise, short registry timeouts."""
+    """The demo daemon's TOML: estimator, profile, the world's noise, short registry timeouts,
+    and the web map (with the fake's true poses as ghosts)."""
     lines = ["[estimator]", f"name = {_toml_value(estimator)}", f"profile = {_toml_value(profile)}"]
     lines.append("")
+    if web_port is not None:
+        lines += ["[web]", f"listen = {_toml_value(f'127.0.0.1:{web_port}')}"]
+        if truth_control is not None:
+            lines.append(f"truth_control = {_toml_value(str(truth_control))}")
+        lines.append("")
 
     def section(prefix: str, d: dict[str, Any]) -> None:
         scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
@@ -75,14 +101,16 @@ def run_demo(args: argparse.Namespace) -> int:
     else:
         from gateway.tools.sim import scenario_config
 
-        world = "sim:paper-multi"
-        speed = args.speed or 1.0
-        filter_over = scenario_config("paper-multi").model_dump(
+        scenario = args.world
+        world = f"sim:{scenario}"
+        speed = args.speed or SIM_SPEEDS.get(scenario, 1.0)
+        filter_over = scenario_config(scenario).model_dump(
             include={"motion", "sensor", "robot_sensor"}
         )
         profile = "default"
     cfg_path = tmp / "zigloc.toml"
-    write_config(cfg_path, filter_over, args.estimator, profile)
+    web_port = None if args.no_web else _web_port(args.web_port)
+    write_config(cfg_path, filter_over, args.estimator, profile, web_port, ctl)
     py = sys.executable
     fake_cmd = [
         py,
@@ -133,6 +161,8 @@ def run_demo(args: argparse.Namespace) -> int:
             env=env,
         )
         _wait_for(sock.exists, "daemon socket", daemon)
+        if web_port is not None:
+            print(f"zigloc demo: live map at http://127.0.0.1:{web_port}/", flush=True)
         return _view(sock, ctl, args, world, tmp, daemon)
     except KeyboardInterrupt:
         return 0

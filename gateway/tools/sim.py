@@ -46,6 +46,8 @@ SCENARIOS: dict[str, dict[str, float | int]] = {
     "paper-medium-noise": {"sigma_r": 1.0, "sigma_b": np.deg2rad(5.0), "robots": 1},
     "paper-large-noise": {"sigma_r": 1.0, "sigma_b": np.deg2rad(10.0), "robots": 1},
     "paper-multi": {"sigma_r": 1.0, "sigma_b": np.deg2rad(5.0), "robots": 3},
+    # MRCLAM's geometry and noise (gateway/tools/arena.py): the default demo world.
+    "mrclam-arena": {"sigma_r": 0.04, "sigma_b": 0.025, "robots": 5},
 }
 
 
@@ -82,6 +84,10 @@ class SimRun:
 
 
 def scenario_config(name: str, particles: int = 100, seed: int = 0) -> FilterConfig:
+    if name == "mrclam-arena":
+        from gateway.tools import arena
+
+        return arena.config(particles, seed)
     sc = SCENARIOS[name]
     # Filter noise = simulated noise (discrete white noise per control step -> per-second rate).
     q_v = SIGMA_V**2 * DT_CONTROL
@@ -108,6 +114,11 @@ def simulate(
     map_path: str | Path | None = None,
 ) -> SimRun:
     """Simulate ``name``; returns events (robots 1..R, landmarks 101..), truth, config."""
+    if name == "mrclam-arena":
+        from gateway.tools import arena
+
+        evs, truth, initial, landmarks = arena.simulate_arena(robots, seed, duration)
+        return SimRun(evs, truth, initial, landmarks, arena.config(particles, seed))
     sc = SCENARIOS[name]
     n_rob = int(robots or sc["robots"])
     lms, wps = load_webmap(map_path)

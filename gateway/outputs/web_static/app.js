@@ -70,7 +70,7 @@ function handle(o) {
     case "POSE": {
       state.poses.set(o.robot, o);
       const t = state.trails.get(o.robot) || [];
-      t.push([o.x, o.y]);
+      t.push([o.x, o.y, o.robot_time]);
       if (t.length > TRAIL_POINTS) t.splice(0, t.length - TRAIL_POINTS);
       state.trails.set(o.robot, t);
       break;
@@ -161,15 +161,15 @@ function drawGrid() {
 
 function drawRobots() {
   const robots = $("robots"), trails = $("trails"), labels = $("labels");
-  const r = Math.max(0.12, 6 / view.scale);
+  const r = 5 / view.scale;  // a 5 px marker: the ellipse, not the marker, is the uncertainty
   const keep = new Set();
   for (const [id, p] of state.poses) {
     keep.add(String(id));
     const link = state.robots.get(id) || {};
     const g = keyed(robots, "robot", id, () => {
       const g = el("g", { class: "robot" });
-      el("ellipse", { class: "cov", fill: color(id), stroke: color(id) }, g);
       el("circle", { class: "body", fill: color(id) }, g);
+      el("ellipse", { class: "cov", fill: color(id), stroke: color(id) }, g);
       el("line", { class: "heading" }, g);
       return g;
     });
@@ -179,7 +179,7 @@ function drawRobots() {
     g.dataset.state = link.state || "online";
     g.setAttribute("transform", `translate(${p.x} ${p.y})`);
     const e = ellipse(p.cov, 0, 1, 4);
-    const [cov, body, head] = g.children;
+    const [body, cov, head] = g.children;
     cov.setAttribute("rx", e.rx);
     cov.setAttribute("ry", e.ry);
     cov.setAttribute("transform", `rotate(${e.deg})`);
@@ -187,7 +187,7 @@ function drawRobots() {
     head.setAttribute("x2", 2 * r * Math.cos(p.yaw));
     head.setAttribute("y2", 2 * r * Math.sin(p.yaw));
     const line = keyed(trails, "trail", id, () => el("polyline", { class: "trail", stroke: color(id) }));
-    line.setAttribute("points", (state.trails.get(id) || []).map((q) => q.join(",")).join(" "));
+    line.setAttribute("points", (state.trails.get(id) || []).map((q) => `${q[0]},${q[1]}`).join(" "));
     const [sx, sy] = toScreen(p.x, p.y);
     el("text", { x: sx + 8, y: sy - 8, class: "tag", fill: color(id) }, labels).textContent = `${id}`;
   }
@@ -197,7 +197,7 @@ function drawRobots() {
 
 function drawGhosts() {
   const ghosts = $("ghosts"), keep = new Set();
-  const r = Math.max(0.12, 6 / view.scale);
+  const r = 5 / view.scale;
   if (state.truth) {
     for (const [id, t] of Object.entries(state.truth.robots)) {
       keep.add(id);
@@ -220,7 +220,7 @@ function drawGhosts() {
 
 function drawLandmarks() {
   const layer = $("landmarks"), keep = new Set();
-  const s = Math.max(0.1, 5 / view.scale);
+  const s = 8 / view.scale;  // an 8 px square
   for (const l of state.landmarks) {
     keep.add(String(l.id));
     const g = keyed(layer, "landmark", l.id, () => {
@@ -260,6 +260,20 @@ function cell(v, digits) {
   return typeof v === "number" && digits !== undefined ? v.toFixed(digits) : String(v);
 }
 
+function errorAt(id, truePose) {
+  // The position error against the truth at the truth's own time: the estimate nearest that
+  // instant on the robot's clock (the trail keeps robot_time), not the newest one.
+  const trail = state.trails.get(id) || [];
+  const at = state.truth.time;
+  let best = null;
+  for (const q of trail) {
+    if (q[2] === undefined) continue;
+    if (best === null || Math.abs(q[2] - at) < Math.abs(best[2] - at)) best = q;
+  }
+  if (best === null || Math.abs(best[2] - at) > 0.5) return undefined;
+  return Math.hypot(best[0] - truePose[0], best[1] - truePose[1]);
+}
+
 function drawTable() {
   const body = $("table").tBodies[0];
   const ids = [...new Set([...state.robots.keys(), ...state.poses.keys()])].sort((a, b) => a - b);
@@ -268,7 +282,7 @@ function drawTable() {
     const r = state.robots.get(id) || {}, p = state.poses.get(id);
     const t = state.truth && state.truth.robots[String(id)];
     const sd = p ? Math.sqrt(Math.max((p.cov[0] + p.cov[4]) / 2, 0)) : undefined;
-    const err = p && t ? Math.hypot(p.x - t[0], p.y - t[1]) : undefined;
+    const err = t ? errorAt(id, t) : undefined;
     const tr = document.createElement("tr");
     tr.dataset.robot = id;
     tr.dataset.state = r.state || "online";
