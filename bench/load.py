@@ -15,6 +15,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,7 +90,14 @@ def start_mosquitto(tmp: Path) -> tuple[subprocess.Popen[bytes], str]:
     return p, f"mqtt://127.0.0.1:{port}"
 
 
-def run_once(a: argparse.Namespace, mqtt_url: str | None) -> dict:
+def run_once(
+    a: argparse.Namespace,
+    mqtt_url: str | None,
+    extra_toml: str = "",
+    during: Callable[[Path], Callable[[], dict]] | None = None,
+) -> dict:
+    """One run. ``during(tmp)`` is called once the daemon is up and returns a function that
+    is called when the world has ended; its result is returned under ``"during"``."""
     tmp = Path(tempfile.mkdtemp(prefix="zigloc-load-"))
     tty, ctl, sock = tmp / "tty", tmp / "ctl", tmp / "sock"
     cfg = tmp / "zigloc.toml"
@@ -98,6 +106,7 @@ def run_once(a: argparse.Namespace, mqtt_url: str | None) -> dict:
         f"[estimator.filter]\nparticles = {a.particles}\n"
         "[estimator.filter.sensor]\nsigma_range_m = 0.1\nsigma_bearing_rad = 0.02\n"
         + (f'[mqtt]\nurl = "{mqtt_url}"\ngateway_id = "load"\n' if mqtt_url else "")
+        + extra_toml
     )
     py = [sys.executable, "-m", "gateway"]
     fake = subprocess.Popen(
@@ -139,9 +148,11 @@ def run_once(a: argparse.Namespace, mqtt_url: str | None) -> dict:
     )
     try:
         wait(sock.exists, 60)
+        finish = during(tmp) if during else None
         c0 = cpu_s(daemon.pid)
         t0 = time.monotonic()
         wait(lambda: control(ctl, "stats")["finished"], a.seconds + 120)
+        extra = finish() if finish else None
         with DaemonClient(str(sock)) as c:
             wait(lambda: c.request("STATUS")["counters"]["feed"]["depth"] == 0, 300)
             st = c.request("STATUS")
@@ -153,7 +164,7 @@ def run_once(a: argparse.Namespace, mqtt_url: str | None) -> dict:
         for p in (daemon, fake):
             p.send_signal(signal.SIGTERM)
             p.wait(20)
-    return {"status": st, "fake": fk, "cpu": cpu, "wall": wall, "rss": rss}
+    return {"status": st, "fake": fk, "cpu": cpu, "wall": wall, "rss": rss, "during": extra}
 
 
 def report(a: argparse.Namespace, r: dict) -> None:

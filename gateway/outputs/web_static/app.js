@@ -11,6 +11,7 @@ const TRAIL_POINTS = 300;       // poses kept per robot for its fading trail
 const SIGHTING_MS = 800;        // how long a robot-robot sighting line stays
 const GRID_STEPS = [0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500];
 const MIN_GRID_PX = 60;         // grid lines at least this far apart on screen
+const TABLE_PERIOD_MS = 500;    // the side table and status line refresh at most this often
 
 const state = {
   robots: new Map(),    // id -> ROBOT
@@ -124,22 +125,35 @@ function toScreen(x, y) {
 }
 
 // --- drawing ---------------------------------------------------------------------------------
+const drawnElements = new Map();  // "kind:id" -> element (no DOM queries per frame)
+
 function keyed(parent, kind, id, build) {
-  let g = parent.querySelector(`[data-${kind}="${id}"]`);
-  if (!g) { g = build(); g.setAttribute(`data-${kind}`, id); parent.appendChild(g); }
+  const key = `${kind}:${id}`;
+  let g = drawnElements.get(key);
+  if (!g) {
+    g = build();
+    g.setAttribute(`data-${kind}`, id);
+    parent.appendChild(g);
+    drawnElements.set(key, g);
+  }
   return g;
 }
 
 function prune(parent, kind, keep) {
-  for (const g of [...parent.querySelectorAll(`[data-${kind}]`)]) {
-    if (!keep.has(g.getAttribute(`data-${kind}`))) g.remove();
+  for (const [key, g] of drawnElements) {
+    const [k, id] = key.split(":");
+    if (k === kind && !keep.has(id)) { g.remove(); drawnElements.delete(key); }
   }
 }
 
+let gridKey = "";
 function drawGrid() {
   const w = svg.clientWidth || 800, h = svg.clientHeight || 600;
+  const key = [view.cx, view.cy, view.scale, w, h].join();
+  if (key === gridKey) return;
+  gridKey = key;
   const step = GRID_STEPS.find((s) => s * view.scale >= MIN_GRID_PX) || 1000;
-  const grid = $("grid"), labels = $("labels");
+  const grid = $("grid"), labels = $("gridlabels");
   grid.replaceChildren();
   labels.replaceChildren();
   grid.setAttribute("class", "grid");
@@ -189,10 +203,17 @@ function drawRobots() {
     const line = keyed(trails, "trail", id, () => el("polyline", { class: "trail", stroke: color(id) }));
     line.setAttribute("points", (state.trails.get(id) || []).map((q) => `${q[0]},${q[1]}`).join(" "));
     const [sx, sy] = toScreen(p.x, p.y);
-    el("text", { x: sx + 8, y: sy - 8, class: "tag", fill: color(id) }, labels).textContent = `${id}`;
+    const tag = keyed(labels, "tag", id, () => {
+      const t = el("text", { class: "tag", fill: color(id) });
+      t.textContent = `${id}`;
+      return t;
+    });
+    tag.setAttribute("x", sx + 8);
+    tag.setAttribute("y", sy - 8);
   }
   prune(robots, "robot", keep);
   prune(trails, "trail", keep);
+  prune(labels, "tag", keep);
 }
 
 function drawGhosts() {
@@ -319,9 +340,16 @@ function render() {
   drawGhosts();
   drawRobots();
   drawSightings();
-  drawTable();
-  drawStatus();
+  const now = Date.now();
+  if (now - lastTable >= TABLE_PERIOD_MS) {
+    lastTable = now;
+    drawTable();
+    drawStatus();
+  } else if (!tableTimer) {
+    tableTimer = setTimeout(() => { tableTimer = null; dirty = true; }, TABLE_PERIOD_MS);
+  }
 }
+let lastTable = 0, tableTimer = null;
 
 function frame() {
   if (dirty) {
