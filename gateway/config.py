@@ -11,7 +11,14 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from gateway.estimator.config import EstimatorName, FilterConfig, mrclam_config
 
@@ -62,7 +69,11 @@ class RadioConfig(_Section):
 
 class ServerConfig(_Section):
     socket: str = DEFAULT_SOCKET
-    socket_mode: int = 0o660
+    socket_mode: str = Field(
+        "0660",
+        pattern=r"^0?[0-7]{3}$",
+        description='permissions of the Unix socket, an octal string such as "0660"',
+    )
     tcp: str | None = Field(None, description="host:port; loopback unless allow_remote")
     allow_remote: bool = False
     max_clients: int = Field(64, ge=1)
@@ -71,6 +82,34 @@ class ServerConfig(_Section):
     stall_timeout_s: float = Field(5.0, gt=0)
     idle_timeout_s: float = Field(900.0, gt=0, description="non-watching clients")
     default_watch_hz: float = Field(10.0, gt=0)
+
+
+    @field_validator("socket_mode", mode="before")
+    @classmethod
+    def _mode_is_an_octal_string(cls, v: Any) -> Any:
+        if not isinstance(v, str):
+            raise ValueError(
+                f'write the mode as an octal string, e.g. socket_mode = "0660" (got {v!r}: '
+                "a number is ambiguous, 660 would be read as decimal)"
+            )
+        return v
+
+    @model_validator(mode="after")
+    def _tcp_is_loopback_unless_allowed(self) -> ServerConfig:
+        """Refuse a non-loopback ``tcp`` when the file is read, not after start-up."""
+        if self.tcp:
+            from gateway.core.addresses import is_loopback, parse_host_port
+
+            host, _ = parse_host_port(self.tcp)
+            if not self.allow_remote and not is_loopback(host):
+                raise ValueError(
+                    f"tcp {self.tcp!r} is not loopback; set allow_remote = true to bind it"
+                )
+        return self
+
+    @property
+    def socket_mode_bits(self) -> int:
+        return int(self.socket_mode, 8)
 
 
 class RegistryConfig(_Section):
@@ -202,6 +241,25 @@ def _env_overrides(env: dict[str, str]) -> dict[str, Any]:
     return out
 
 
+def _read_toml(p: Path) -> dict[str, Any]:
+    """The file as TOML; every way it can fail is a ``ConfigError`` naming the file."""
+    if not p.exists():
+        raise ConfigError(f"{p}: no such file")
+    if not p.is_file():  # a directory, or a FIFO that would block start-up forever
+        kind = "a directory" if p.is_dir() else "not a regular file"
+        raise ConfigError(f"{p}: {kind}")
+    try:
+        return tomllib.loads(p.read_bytes().decode("utf-8"))
+    except PermissionError:
+        raise ConfigError(f"{p}: permission denied (the service user must read it)") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+
+
 def load_config(
     path: str | Path | None = None,
     overrides: dict[str, Any] | None = None,
@@ -213,12 +271,7 @@ def load_config(
     p = Path(path) if path else DEFAULT_CONFIG_PATH
     if path is not None or p.exists():
         source = str(p)
-        try:
-            data = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: no such file") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+        data = _read_toml(p)
     _deep_update(data, _env_overrides(dict(os.environ if env is None else env)))
     _deep_update(data, overrides or {})
     try:

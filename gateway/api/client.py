@@ -14,6 +14,10 @@ class DaemonNotRunning(ConnectionError):
     pass
 
 
+class DaemonRefused(ConnectionError):
+    """The daemon answered the connection with an ERROR (e.g. too many clients)."""
+
+
 class DaemonClient:
     def __init__(self, address: str, timeout: float = 5.0) -> None:
         self.address = address
@@ -27,7 +31,14 @@ class DaemonClient:
         except (FileNotFoundError, ConnectionRefusedError, PermissionError) as exc:
             raise DaemonNotRunning(f"cannot connect to {address}: {exc.strerror or exc}") from None
         self._buf = bytearray()
-        self.version = self.read()
+        try:
+            self.version = self.read()
+        except ConnectionError:
+            self.sock.close()
+            raise
+        if self.version.get("class") == "ERROR":
+            self.sock.close()
+            raise DaemonRefused(f"the daemon refused the connection: {self.version['message']}")
 
     def read(self) -> dict[str, Any]:
         """The next JSON object; a socket timeout raises TimeoutError and loses nothing."""

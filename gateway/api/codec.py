@@ -4,7 +4,8 @@ A connection is JSON lines (newline-delimited, at most ``max_line_bytes`` a line
 newline) unless its first byte opens a msgpack map (fixmap 0x80-0x8f, map16 0xde, map32 0xdf):
 then both directions are msgpack. A JSON line that starts with ``{`` is an object; anything
 else is a bare class word (``status``), for typing into socat. Over-long lines are dropped
-whole and answered once; nothing here raises on bad input.
+whole and answered once; malformed msgpack is answered and the buffer dropped; nothing here
+raises on bad input, and nothing closes the connection.
 """
 
 from __future__ import annotations
@@ -38,14 +39,7 @@ class BadRequest:
     message: str
 
 
-@dataclass(frozen=True, slots=True)
-class Closed:
-    """Input after which the connection cannot go on (a corrupt msgpack stream)."""
-
-    reason: str
-
-
-Input = Request | BadRequest | Closed
+Input = Request | BadRequest
 
 
 def encode(obj: dict[str, Any], use_msgpack: bool) -> bytes:
@@ -77,6 +71,15 @@ class RequestDecoder:
         self._discarding = False  # inside an over-long line, up to its newline
         self._unpacker: msgpack.Unpacker | None = None
 
+    def _new_unpacker(self) -> msgpack.Unpacker:
+        # strict_map_key=False: a map with integer keys is a bad request (answered), not a
+        # corrupt stream (closed).
+        return msgpack.Unpacker(
+            raw=False,
+            strict_map_key=False,
+            max_buffer_size=self.max_line_bytes * MSGPACK_BUFFER_LINES,
+        )
+
     def _overlong(self) -> BadRequest:
         return BadRequest("overlong", f"request longer than {self.max_line_bytes} bytes")
 
@@ -86,9 +89,7 @@ class RequestDecoder:
         if self.msgpack is None:
             self.msgpack = data[0] in MSGPACK_MAP_FIRST_BYTES
             if self.msgpack:
-                self._unpacker = msgpack.Unpacker(
-                    raw=False, max_buffer_size=self.max_line_bytes * MSGPACK_BUFFER_LINES
-                )
+                self._unpacker = self._new_unpacker()
         return self._feed_msgpack(data) if self.msgpack else self._feed_lines(data)
 
     def _feed_msgpack(self, data: bytes) -> list[Input]:
@@ -97,15 +98,16 @@ class RequestDecoder:
         try:
             self._unpacker.feed(data)
         except msgpack.BufferFull:
-            self._unpacker = msgpack.Unpacker(
-                raw=False, max_buffer_size=self.max_line_bytes * MSGPACK_BUFFER_LINES
-            )
+            self._unpacker = self._new_unpacker()
             return [self._overlong()]
         try:
             for obj in self._unpacker:
                 out.append(classify(obj if isinstance(obj, dict) else {"class": obj}))
         except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
-            out.append(Closed(f"corrupt msgpack: {exc}"))
+            # Garbage (or a map past the limits): answer it, forget what is buffered, go on
+            # with the next bytes. The connection stays; a flood costs one reply per chunk.
+            self._unpacker = self._new_unpacker()
+            out.append(BadRequest("bad_requests", f"malformed msgpack: {exc}"))
         return out
 
     def _feed_lines(self, data: bytes) -> list[Input]:

@@ -21,7 +21,7 @@ from typing import Any
 import structlog
 
 from gateway.api import schema
-from gateway.api.codec import BadRequest, Closed, Request, RequestDecoder, encode
+from gateway.api.codec import BadRequest, Request, RequestDecoder, encode
 from gateway.api.handlers import GatewayState, handle
 from gateway.api.watch import Subscription
 from gateway.config import ServerConfig
@@ -42,6 +42,7 @@ SERVER_COUNTERS = (
     "overlong",
     "dropped_messages",
     "idle_closed",
+    "internal_errors",
 )
 
 
@@ -106,10 +107,12 @@ class Server:
         elif self.cfg.socket:
             path = Path(self.cfg.socket)
             path.parent.mkdir(parents=True, exist_ok=True)
+            if _answers(path):  # a live daemon: never take its socket away
+                raise OSError(f"{path}: another zigloc daemon is serving on this socket")
             with contextlib.suppress(FileNotFoundError):
-                path.unlink()
+                path.unlink()  # a stale socket left by a crash
             srv = await asyncio.start_unix_server(self._accept, str(path))
-            os.chmod(path, self.cfg.socket_mode)
+            os.chmod(path, self.cfg.socket_mode_bits)
             self._bound_path = path
             self.servers.append(srv)
             self.addresses.append(str(path))
@@ -125,6 +128,7 @@ class Server:
             self.addresses.append(f"{host}:{srv.sockets[0].getsockname()[1]}")
 
     async def close(self) -> None:
+        """Stop listening; remove the socket file only if this server bound it."""
         for s in self.servers:
             s.close()
         for c in list(self.clients.values()):
@@ -172,8 +176,6 @@ class Server:
                 return
             items = c.decoder.feed(chunk) if chunk else c.decoder.finish()
             for item in items:
-                if isinstance(item, Closed):
-                    return
                 if isinstance(item, BadRequest):
                     self.counters[item.counter] += 1
                     c.send(schema.error_object(item.message))
@@ -189,6 +191,10 @@ class Server:
         except (ValueError, TypeError, KeyError, OverflowError) as exc:
             self.counters["bad_requests"] += 1
             replies = [schema.error_object(f"bad {req.cls} request: {exc}")]
+        except Exception as exc:  # a bug must cost one reply, not the connection or the log
+            self.counters["internal_errors"] += 1
+            log.error("request_failed", request=req.cls, error=repr(exc)[:200])
+            replies = [schema.error_object(f"{req.cls} failed inside the daemon: {exc!r}"[:300])]
         for r in replies:
             c.send(r)
 
@@ -219,3 +225,16 @@ class Server:
                     return
         except (ConnectionError, asyncio.CancelledError):
             return
+
+
+def _answers(path: Path) -> bool:
+    """Whether something accepts connections on the Unix socket at ``path``."""
+    if not path.exists():
+        return False
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(1.0)
+        try:
+            s.connect(str(path))
+        except OSError:
+            return False
+    return True

@@ -160,6 +160,9 @@ def cmd_watch(args: argparse.Namespace) -> int:
     except DaemonNotRunning as exc:
         print(f"zigloc: daemon not running: {exc}", file=sys.stderr)
         return EXIT_NO_DAEMON
+    except OSError as exc:  # DaemonRefused (too many clients) and other socket errors
+        print(f"zigloc: {exc}", file=sys.stderr)
+        return EXIT_DAEMON_ERROR
     n = 0
     t_end = time.monotonic() + args.seconds if args.seconds else math.inf
     c.sock.settimeout(1.0)

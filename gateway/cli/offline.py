@@ -141,9 +141,21 @@ def cmd_decode(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from gateway.config import ConfigError
     from gateway.tools.replay import replay_journal
 
-    res = replay_journal(Path(args.file), args.estimator, args.config, args.clock_scale)
+    try:
+        res = replay_journal(Path(args.file), args.estimator, args.config, args.clock_scale)
+    except (OSError, ValueError, ConfigError) as exc:
+        print(f"zigloc replay: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    j = res["journal"]
+    if j["skipped_bytes"]:
+        print(
+            f"zigloc replay: skipped {j['skipped_bytes']} bytes in {j['gaps']} place(s) that were "
+            f"not complete records (a torn write, e.g. after kill -9); replayed {j['records']}",
+            file=sys.stderr,
+        )
     print(json.dumps(res))
     return EXIT_OK
 

@@ -11,6 +11,7 @@ frame-arrival -> pose-published latency.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -19,10 +20,11 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import structlog
+from pydantic import BaseModel, Field
 
 from gateway.api.schema import landmark_object, pose_object
 from gateway.core.counters import Counters, Histogram
@@ -37,6 +39,7 @@ LATENCY_SAMPLES = 20000
 
 
 FEED_COUNTERS = (
+    "snapshot_rejected",
     "queued",
     "processed",
     "dropped_observations",
@@ -234,29 +237,68 @@ class EstimatorFeed:
         os.replace(tmp, path)
 
     def restore(self, path: Path, fleet_t: float) -> int:
-        """Start robots at their snapshotted poses (covariance kept) and seed the map."""
+        """Start robots at their snapshotted poses (covariance kept) and seed the map.
+
+        A snapshot that is not valid JSON, or valid JSON with the wrong content, is logged,
+        kept aside as ``<name>.bad`` for a person to look at, and the daemon starts empty: a
+        bad file must not keep the service down.
+        """
         try:
-            data = json.loads(path.read_text())
+            snap = Snapshot.model_validate_json(path.read_bytes())
         except (OSError, ValueError) as exc:
-            log.warning("snapshot_unreadable", path=str(path), error=str(exc))
+            aside = path.with_name(path.name + ".bad")
+            log.warning(
+                "snapshot_invalid_starting_empty",
+                path=str(path),
+                kept_as=str(aside),
+                error=str(exc).splitlines()[0][:300],
+            )
+            with contextlib.suppress(OSError):
+                os.replace(path, aside)
+            self.counters["snapshot_rejected"] += 1
             return 0
         n = 0
         with self._lock:
-            for p in data.get("poses", []):
-                rid = int(p["robot"])
-                if self.est.has_robot(rid):
+            for p in snap.poses:
+                if self.est.has_robot(p.robot):
                     continue
-                cov = np.asarray(p["cov"], float).reshape(3, 3) + np.diag([0.01, 0.01, 0.005])
-                self.est.add_robot(rid, fleet_t, (p["x"], p["y"], p["yaw"]), cov)
+                cov = np.asarray(p.cov).reshape(3, 3) + np.diag([0.01, 0.01, 0.005])
+                try:
+                    self.est.add_robot(p.robot, fleet_t, (p.x, p.y, p.yaw), cov)
+                except EstimatorError as exc:
+                    log.warning("snapshot_pose_rejected", robot=p.robot, error=str(exc))
+                    continue
                 n += 1
             lms = {
-                int(lm["id"]): (
-                    np.array([lm["x"], lm["y"]]),
-                    np.asarray(lm["cov"], float).reshape(2, 2),
-                )
-                for lm in data.get("landmarks", [])
+                lm.id: (np.array([lm.x, lm.y]), np.asarray(lm.cov).reshape(2, 2))
+                for lm in snap.landmarks
             }
             seed = getattr(self.est.backend, "seed_landmarks", None)
             if seed and lms:
                 seed(lms)
         return n
+
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _SnapPose(BaseModel):
+    robot: int = Field(ge=1, le=254)
+    x: Finite
+    y: Finite
+    yaw: Finite
+    cov: list[Finite] = Field(min_length=9, max_length=9)
+
+
+class _SnapLandmark(BaseModel):
+    id: int = Field(ge=0, le=65535)
+    x: Finite
+    y: Finite
+    cov: list[Finite] = Field(min_length=4, max_length=4)
+
+
+class Snapshot(BaseModel):
+    """The snapshot file: poses (world frame, m, rad, 3x3 covariance) and the landmark map."""
+
+    poses: list[_SnapPose] = Field(default_factory=list)
+    landmarks: list[_SnapLandmark] = Field(default_factory=list)

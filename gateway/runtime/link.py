@@ -63,6 +63,7 @@ class RadioLink:
         self.parser_totals: Counters = Counters()
         self.last_progress = time.monotonic()
         self._restart_session = asyncio.Event()
+        self._backoff = Backoff(cfg.serial.reconnect_min_s, cfg.serial.reconnect_max_s)
         bus.subscribe("link", self._on_reset, CoordinatorReset)
 
     # --- what the outputs read -----------------------------------------------------------
@@ -145,7 +146,7 @@ class RadioLink:
 
     async def run(self) -> None:
         s = self.cfg.serial
-        backoff = Backoff(s.reconnect_min_s, s.reconnect_max_s)
+        backoff = self._backoff = Backoff(s.reconnect_min_s, s.reconnect_max_s)
         while True:
             self._set_phase(Phase.DISCONNECTED, "radio: connecting")
             try:
@@ -192,6 +193,9 @@ class RadioLink:
             self._restart_session.clear()
             info = await d.start(client)
             self.counters["startups"] += 1
+            # A radio that came up resets the backoff, however its session ends later (a lost
+            # port raises, it does not return): one unplug after a bad hour must not wait 30 s.
+            self._backoff.reset()
             self._set_phase(Phase.RUNNING, d.up_status)
             log.info("coordinator_up", **info)
             self._device_changed(True)

@@ -13,7 +13,7 @@ from gateway.config import load_config
 from gateway.core.pipeline import Pipeline
 from gateway.core.registry import Registry
 from gateway.runtime.feed import EstimatorFeed
-from gateway.runtime.journal import read_journal
+from gateway.runtime.journal import JournalReader
 from protocol.frame import FrameParser
 
 
@@ -33,7 +33,8 @@ def replay_journal(
     pipeline = Pipeline(registry, feed, scale)
     parser = FrameParser()
     now = 0.0
-    for t_ns, data in read_journal(path):
+    journal = JournalReader(path)
+    for t_ns, data in journal:
         now = t_ns / 1e9
         frames = parser.feed(data, now=now)
         for f in frames:
@@ -41,6 +42,11 @@ def replay_journal(
         feed.process_pending()
     feed.flush()
     return {
+        "journal": {
+            "records": journal.records,
+            "skipped_bytes": journal.skipped,
+            "gaps": journal.gaps,
+        },
         "parser": parser.counters,
         "registry": registry.totals(),
         "pipeline": {
