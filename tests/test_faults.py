@@ -256,3 +256,70 @@ def test_the_cli_says_too_many_clients(rig: Rig) -> None:
 
 def test_journal_record_layout_is_what_the_reader_expects() -> None:
     assert RECORD.size == struct.calcsize("<QI") == 12
+
+
+# --- 2 and 5: one robot's data affects only that robot; a reboot without its hello ---------
+def _rx(pipeline, msg, nwk: int, now: float) -> None:
+    from protocol.at import AtEvent
+    from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_ENDPOINT, encode_message
+
+    fields = {
+        "endpoint": ZIGLOC_ENDPOINT,
+        "cluster_id": ZIGLOC_CLUSTER_ID,
+        "src_addr": nwk,
+        "link_quality": 200,
+        "data": encode_message(msg),
+    }
+    pipeline.handle_at(AtEvent(name="RX", fields=fields, raw=""), now)
+
+
+def test_a_valid_odometry_sample_far_in_the_future_costs_only_its_robot() -> None:
+    from gateway.core.pipeline import Pipeline
+    from gateway.core.registry import Registry
+    from gateway.estimator.config import FilterConfig
+    from gateway.runtime.feed import EstimatorFeed
+    from protocol.robot import Hello, Observation, Observations, Odometry, OdomSample
+
+    feed = EstimatorFeed(FilterConfig(), "pso-fastslam", 10**6, lambda p: None)
+    pipe = Pipeline(Registry(), feed)
+    seq = {10: 0, 11: 0, 12: 0}
+
+    def send(rid: int, msg_cls, t: float, now: float, **kw) -> None:
+        _rx(pipe, msg_cls(robot_id=rid, seq=seq[rid], t=t, **kw), 0x1000 + rid, now)
+        seq[rid] += 1
+
+    for rid in seq:
+        send(rid, Hello, 0.0, 100.0, fw_version=1, max_range_m=5, fov_rad=1, odom_rate_hz=10,
+             start_pose=(float(rid), 0.0, 0.0))  # fmt: skip
+    for k in range(1, 60):
+        t, now = k * 0.1, 100.0 + k * 0.1
+        samples = [OdomSample(dt=0.0, v=0.1, w=0.0)]
+        if k == 5:  # SPEC 3.3 allows offsets up to 65 535 ms
+            samples.append(OdomSample(dt=65.535, v=0.1, w=0.0))
+        send(12, Odometry, t, now, samples=samples)
+        for rid in (10, 11):
+            send(rid, Odometry, t, now, samples=[OdomSample(dt=0.0, v=0.1, w=0.0)])
+            item = Observation(subject=1, kind=0, range=3.0, bearing=0.1)
+            send(rid, Observations, t, now, items=[item])
+        feed.process_pending()
+    c = feed.est.counters
+    assert c.late == 0, c  # before the fix: robot 12's own stream after the sample was late
+    assert c.observations == 2 * 59
+    assert pipe.counters["future_samples"] == 1
+
+
+def test_a_reboot_whose_hello_was_lost_is_a_restart_not_reordering() -> None:
+    from gateway.core.registry import Registry
+    from protocol.robot import Odometry, OdomSample
+
+    reg = Registry()
+    s = [OdomSample(dt=0.0, v=0.0, w=0.0)]
+    for i, seq in enumerate(range(1000, 1071)):
+        assert reg.accept(
+            Odometry(robot_id=7, seq=seq, t=100.0 + i * 0.15, samples=s), 1, 200, 1, i
+        )
+    for i, seq in enumerate(range(5, 75)):  # rebooted: seq and clock start again, no hello
+        assert reg.accept(Odometry(robot_id=7, seq=seq, t=0.5 + i * 0.15, samples=s), 1, 200, 1, i)
+    link = reg.robots[7]
+    assert link.duplicates == 0 and link.reordered == 0 and link.lost == 0
+    assert link.restarts == 1 and link.messages == 71 + 70

@@ -57,7 +57,9 @@ class EventSink(Protocol):
     def put(self, ev: FeedEvent) -> bool: ...
 
 
+FUTURE_TOLERANCE_S = 1.0  # a sample may be this far past its arrival (clock offset learning)
 PIPELINE_COUNTERS = (
+    "future_samples",
     "af_messages",
     "robot_errors",
     "duplicates_dropped",
@@ -181,7 +183,19 @@ class Pipeline:
             if msg.start_pose is not None:
                 self.feed.put(FeedEvent("add", rid, t, now, pose=msg.start_pose))
         elif isinstance(msg, Odometry):
+            horizon = now * self.scale + FUTURE_TOLERANCE_S
             for s in msg.samples:
+                if t + s.dt > horizon:
+                    # A sample "after" it arrived (SPEC allows offsets to 65.535 s; a robot
+                    # cannot report the future). Applied, it would move the estimator's clock
+                    # for every robot; dropped, it costs this robot this sample.
+                    self.counters["future_samples"] += 1
+                    log.warning(
+                        "odometry_sample_in_the_future",
+                        robot=rid,
+                        ahead_s=round(t + s.dt - now * self.scale, 3),
+                    )
+                    continue
                 self.feed.put(FeedEvent("odometry", rid, t + s.dt, now, v=s.v, w=s.w))
         elif isinstance(msg, Observations):
             obs = tuple(

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from gateway.core.clock import ClockMap
+from gateway.core.clock import REBOOT_JUMP_S, ClockMap
 from protocol.robot import Hello, Odometry, RobotMessage, Status
 
 SEQ_WINDOW = 64  # sequence numbers remembered for duplicate detection
@@ -50,6 +50,8 @@ class RobotLink:
     battery_mv: int | None = None
     error_flags: int = 0
     clock: ClockMap = field(default_factory=ClockMap)
+    last_t: float | None = None  # the robot's clock in its newest message, s
+    restarts: int = 0  # reboots detected from sequence and clock (hello lost)
     by_type: dict[str, int] = field(default_factory=dict)
 
     def state(self, now: float, stale_after: float, offline_after: float) -> str:
@@ -97,6 +99,18 @@ class Registry:
         if isinstance(msg, Hello) and (link.last_seq is None or seq < 4):
             link.last_seq = None  # a robot (re)booting restarts its sequence
             link.recent.clear()
+        elif (
+            link.last_seq is not None
+            and link.last_t is not None
+            and ((seq - link.last_seq) & 0xFFFF) >= 0x8000
+            and msg.t < link.last_t - REBOOT_JUMP_S
+        ):
+            # The sequence and the robot's clock went back together: a reboot whose hello was
+            # lost, not 1000 reordered messages (nor 64 duplicates).
+            link.restarts += 1
+            link.last_seq = None
+            link.recent.clear()
+        link.last_t = msg.t
         if link.last_seq is not None:
             delta = (seq - link.last_seq) & 0xFFFF
             if delta == 0 or seq in link.recent:
@@ -145,7 +159,7 @@ class Registry:
         return [r for _, r in sorted(self.robots.items())]
 
     def totals(self) -> dict[str, Any]:
-        t = {"messages": 0, "lost": 0, "duplicates": 0, "reordered": 0, "invalid": 0}
+        t = {"messages": 0, "lost": 0, "duplicates": 0, "reordered": 0, "invalid": 0, "restarts": 0}
         for r in self.robots.values():
             for k in t:
                 t[k] += getattr(r, k)
