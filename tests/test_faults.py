@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import msgpack
+import numpy as np
 
 from gateway.runtime.journal import MAGIC, RECORD, Journal, JournalReader
 from tests.conftest import MRCLAM, ROOT, Proc, Rig, control, wait_for
@@ -323,3 +324,54 @@ def test_a_reboot_whose_hello_was_lost_is_a_restart_not_reordering() -> None:
     link = reg.robots[7]
     assert link.duplicates == 0 and link.reordered == 0 and link.lost == 0
     assert link.restarts == 1 and link.messages == 71 + 70
+
+
+# --- 4. late events within SPEC 7's 5 s ---------------------------------------------------
+def test_observations_up_to_5_s_late_are_applied_with_the_motion_as_noise() -> None:
+    from gateway.estimator.base import Obs
+    from gateway.estimator.stream import StreamingEstimator
+
+    e = StreamingEstimator(None, "pso-fastslam")
+    e.add_robot(1, 0.0, (0.0, 0.0, 0.0))
+    lm = [Obs(7, False, 3.0, 0.0)]
+    for k in range(1, 101):
+        e.odometry(1, k * 0.1, 0.1, 0.0)
+        if k % 5 == 0:
+            e.observe(1, k * 0.1, lm)
+    before = e.estimate(1)[1].cov.copy()
+    e.observe(1, 10.0 - 1.03, [Obs(7, False, 2.9, 0.0)])  # 1 s behind the robot's stream
+    e.observe(1, 10.0 - 3.03, [Obs(7, False, 2.7, 0.0)])  # 3 s behind
+    e.observe(1, 10.0 - 6.03, [Obs(7, False, 2.4, 0.0)])  # past the tolerance
+    e.flush()
+    assert e.counters.late_applied == 2 and e.counters.late == 1
+    assert np.all(np.isfinite(e.estimate(1)[1].cov)) and before.shape == (3, 3)
+
+
+def test_a_robot_clock_stepped_back_2_s_loses_no_event() -> None:
+    from gateway.core.pipeline import Pipeline
+    from gateway.core.registry import Registry
+    from gateway.estimator.config import FilterConfig
+    from gateway.runtime.feed import EstimatorFeed
+    from protocol.robot import Hello, Observation, Observations, Odometry, OdomSample
+
+    feed = EstimatorFeed(FilterConfig(reorder_window_s=0.3), "pso-fastslam", 10**6, lambda p: None)
+    pipe = Pipeline(Registry(), feed)
+    seq = 0
+
+    def send(msg_cls, t: float, now: float, **kw) -> None:
+        nonlocal seq
+        _rx(pipe, msg_cls(robot_id=3, seq=seq, t=t, **kw), 0x1003, now)
+        seq += 1
+        feed.process_pending()
+
+    send(Hello, 0.0, 50.0, fw_version=1, max_range_m=5, fov_rad=1, odom_rate_hz=10,
+         start_pose=(0.0, 0.0, 0.0))  # fmt: skip
+    item = [Observation(subject=1, kind=0, range=3.0, bearing=0.0)]
+    for k in range(1, 41):
+        robot_t = k * 0.15 - (2.0 if k > 20 else 0.0)  # the robot's clock steps back 2 s
+        now = 50.0 + k * 0.15
+        send(Odometry, robot_t, now, samples=[OdomSample(dt=0.0, v=0.1, w=0.0)])
+        send(Observations, robot_t, now, items=item)
+    feed.flush()
+    assert feed.est.counters.late == 0, feed.est.counters  # before: 14 of 20 lost
+    assert pipe.registry.robots[3].clock.steps == 1

@@ -23,6 +23,10 @@ class Obs:
     is_robot: bool
     range: float
     bearing: float
+    # Variance added to the sensor's (m^2, rad^2): what the observer may have moved since the
+    # observation was taken, for one applied late (``StreamingEstimator``); 0 otherwise.
+    extra_range_var: float = 0.0
+    extra_bearing_var: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,6 +62,9 @@ def obs_arrays(obs: list[Obs], sensor: SensorNoise, factor: float = 1.0) -> tupl
     sr = range_sigma(z[:, 0], sensor)
     r11 = factor * sr * sr
     r22 = np.full(len(obs), factor * sensor.sigma_bearing_rad**2)
+    if any(o.extra_range_var or o.extra_bearing_var for o in obs):
+        r11 = r11 + np.array([o.extra_range_var for o in obs])
+        r22 = r22 + np.array([o.extra_bearing_var for o in obs])
     return z, r11, r22
 
 

@@ -120,6 +120,13 @@ class FilterConfig(BaseModel):
         "carries it); the filter itself is unchanged",
     )
     reorder_window_s: float = Field(0.0, ge=0, le=10, description="events held to sort by time")
+    late_tolerance_s: float = Field(
+        5.0,
+        ge=0,
+        le=60,
+        description="an observation up to this late (behind its robot's stream) is applied at "
+        "the robot's current time with the motion since as extra noise; older ones are dropped",
+    )
     max_event_age_s: float = Field(5.0, ge=0, description="older events are rejected as late")
     initial_sigma_xy: float = Field(0.01, ge=0)
     initial_sigma_theta: float = Field(0.01, ge=0)

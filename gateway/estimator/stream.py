@@ -4,8 +4,11 @@ Events carry gateway time (seconds, any epoch). Robots may appear at any time; o
 zero-order hold (a command applies until the next one, across gaps). Events are held for
 ``reorder_window_s`` and released in time order (ties: odometry before observations, then
 arrival order), so moderately out-of-order input is sorted; an event older than what was already
-released for its robot is *late*: counted and dropped. An exact duplicate (same robot, kind, time)
-is counted and dropped. Bad values raise :class:`EstimatorError` before anything changes.
+released for its robot is *late*: a late observation within ``late_tolerance_s`` (SPEC.md 7:
+5 s) is applied at the robot's current time with the motion since as extra variance
+(``late_applied``); a late command, or an older observation, is counted and dropped. An exact
+duplicate (same robot, kind, time) is counted and dropped. Bad values raise
+:class:`EstimatorError` before anything changes.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import heapq
 import math
 from collections import deque
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -49,11 +52,23 @@ class _RobotClock:
     w: float = 0.0
 
 
+def _aged(o: Obs, lag: float, v: float, w: float) -> Obs:
+    """``o`` taken ``lag`` s ago, applied now: the observer moved up to ``|v| lag`` and turned
+    up to ``|w| lag`` since (the command holding), added to its range and bearing variance."""
+    moved, turned = abs(v) * lag, abs(w) * lag
+    return replace(
+        o,
+        extra_range_var=o.extra_range_var + moved**2,
+        extra_bearing_var=o.extra_bearing_var + turned**2 + (moved / max(o.range, 0.3)) ** 2,
+    )
+
+
 @dataclass
 class StreamCounters:
     odometry: int = 0
     observations: int = 0
     late: int = 0
+    late_applied: int = 0
     duplicates: int = 0
     invalid: int = 0
     robots_added: int = 0
@@ -162,8 +177,15 @@ class StreamingEstimator:
             self.add_robot(robot, t, (0.0, 0.0, 0.0), np.diag([1.0, 1.0, 0.5]))
             clock = self.clocks[robot]
         if t < clock.t - 1e-9:
-            self.counters.late += 1
-            return
+            lag = clock.t - t
+            if kind == "odometry" or lag > self.config.late_tolerance_s:
+                # A late command is superseded by the newer one already holding; an observation
+                # past the tolerance would say more about the delay than about the world.
+                self.counters.late += 1
+                return
+            payload = [_aged(o, lag, clock.v, clock.w) for o in payload]  # type: ignore[attr-defined]
+            t = clock.t
+            self.counters.late_applied += 1
         if t - clock.t > 0:
             self.backend.predict(robot, t - clock.t, clock.v, clock.w)
             clock.t = t
