@@ -419,7 +419,8 @@ def test_tcp_refuses_non_loopback_without_allow_remote(tmp_path: Path) -> None:
         cwd=ROOT,
         timeout=60,
     )
-    assert p.returncode == 1 and "allow_remote" in (p.stdout + p.stderr)
+    # Refused when the configuration is read (exit 2, issue 13), not after start-up (was 1).
+    assert p.returncode == 2 and "allow_remote" in (p.stdout + p.stderr)
 
 
 def test_journal_replays_through_the_same_pipeline(rig: Rig) -> None:
