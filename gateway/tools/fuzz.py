@@ -128,8 +128,9 @@ def robot_payload(rng: random.Random, seq: int) -> tuple[int, bytes]:
     t = rng.uniform(0, 1000)
     kind = rng.randrange(6)
     if kind == 0:
+        start = rng.choice([None, (1.0, 2.0, 0.5)])
         msg: Any = Hello(robot_id=rid, seq=seq, t=t, fw_version=1, max_range_m=5.0, fov_rad=1.0,
-                         odom_rate_hz=10, start_pose=rng.choice([None, (1.0, 2.0, 0.5)]))  # fmt: skip
+                         odom_rate_hz=10, start_pose=start)  # fmt: skip
     elif kind == 1:
         n = rng.randrange(1, 12)
         offs = sorted(rng.uniform(0, 65) for _ in range(n))
