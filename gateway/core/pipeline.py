@@ -51,6 +51,7 @@ class FeedEvent:
     w: float = 0.0
     pose: tuple[float, float, float] | None = None
     obs: tuple[Obs, ...] = ()
+    after_loss: bool = False  # the robot's messages just before this one were lost (radio)
 
 
 class EventSink(Protocol):
@@ -85,6 +86,7 @@ class Pipeline:
         self.bus = bus or StateBus()
         self.counters = Counters(PIPELINE_COUNTERS)
         self.counters.group("errors_by_field")
+        self._after_loss: set[int] = set()  # robots whose next command follows a radio loss
 
     def handle(self, frame: Frame, dec: Decoded, now: float) -> None:
         name = dec.command.full_name if dec.command else None
@@ -171,12 +173,15 @@ class Pipeline:
             )
             return
         link_known = msg.robot_id in self.registry.robots
+        lost_before = self.registry.robots[msg.robot_id].lost if link_known else 0
         if not self.registry.accept(msg, f["src_addr"], f["link_quality"], f["mac_src_addr"], now):
             self.counters["duplicates_dropped"] += 1
             return
         if not link_known:
             self.bus.publish(RobotJoined(robot=msg.robot_id))
         link = self.registry.robots[msg.robot_id]
+        if link.lost > lost_before:  # messages of this robot were lost just before this one
+            self._after_loss.add(msg.robot_id)
         t = link.clock.to_fleet(msg.t, now * self.scale)
         rid = msg.robot_id
         if isinstance(msg, Hello):
@@ -196,7 +201,12 @@ class Pipeline:
                         ahead_s=round(t + s.dt - now * self.scale, 3),
                     )
                     continue
-                self.feed.put(FeedEvent("odometry", rid, t + s.dt, now, v=s.v, w=s.w))
+                # The first command after a radio loss marks the gap (the next ones do not).
+                after_loss = rid in self._after_loss
+                self._after_loss.discard(rid)
+                self.feed.put(
+                    FeedEvent("odometry", rid, t + s.dt, now, v=s.v, w=s.w, after_loss=after_loss)
+                )
         elif isinstance(msg, Observations):
             obs = tuple(
                 Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing) for o in msg.items

@@ -89,6 +89,11 @@ class Backend(ABC):
         """Fuse one batch of observations taken by ``rid`` at time ``t``."""
 
     @abstractmethod
+    def diffuse(self, rid: int, cov: np.ndarray) -> None:
+        """Add ``cov`` (3x3, m^2 / rad^2) to robot ``rid``'s pose uncertainty: motion the
+        odometry did not see (a radio gap)."""
+
+    @abstractmethod
     def robot_estimate(self, rid: int, t: float) -> RobotEstimate: ...
 
     def robot_estimates(self, rids: list[int]) -> dict[int, RobotEstimate]:

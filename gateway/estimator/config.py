@@ -23,6 +23,12 @@ class MotionNoise(BaseModel):
         0.0, ge=0, description="additive position diffusion, m^2/s (eq. 7 w_x, w_y)"
     )
     command_delay_s: float = Field(0.0, ge=0, le=2, description="odometry command lead, s")
+    # A radio outage is a gap in odometry: what the robot did meanwhile is unknown. The hold
+    # of its last command stays the mean; the pose's covariance grows by what a robot this
+    # fast could have done in the gap, so observations after it are believed, not gated away.
+    gap_s: float = Field(0.5, gt=0, description="odometry silence that counts as a gap, s")
+    max_speed_m_s: float = Field(1.0, gt=0, description="the robots' top speed, m/s")
+    max_turn_rad_s: float = Field(1.0, gt=0, description="the robots' top turn rate, rad/s")
 
 
 MIN_RANGE_SCALE = 0.5  # a calibration that halves ranges is a configuration error
@@ -158,7 +164,14 @@ def mrclam_config(**overrides: object) -> FilterConfig:
     }
     base = FilterConfig(
         motion=MotionNoise(
-            alpha_v=0.1, q_v=0.0001, alpha_w=0.05, q_w=0.004, q_xy=0.0001, command_delay_s=0.2
+            alpha_v=0.1,
+            q_v=0.0001,
+            alpha_w=0.05,
+            q_w=0.004,
+            q_xy=0.0001,
+            command_delay_s=0.2,
+            max_speed_m_s=0.2,  # MRCLAM's robots drive <= 0.09 m/s and turn <= 0.57 rad/s
+            max_turn_rad_s=0.6,
         ),
         # One camera model for landmarks and robots; each target kind has its own fit.
         sensor=SensorNoise(

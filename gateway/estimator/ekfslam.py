@@ -79,6 +79,11 @@ class EkfSlamBackend(Backend):
         self.P[:, s] = self.P[:, s] @ g.T
         self.P[s, s] += Q[0]
 
+    def diffuse(self, rid: int, cov: np.ndarray) -> None:
+        self._flush(rid)
+        i = self.robot_index[rid]
+        self.P[i : i + 3, i : i + 3] += np.asarray(cov, float)
+
     def robot_estimate(self, rid: int, t: float) -> RobotEstimate:
         self._flush(rid)
         i = self.robot_index[rid]

@@ -221,6 +221,16 @@ class ParticleBackend(Backend):
         m = kernels.path_moments(segs, mo.alpha_v, mo.q_v, mo.alpha_w, mo.q_w)
         kernels.propagate(rp.xbar, rp.sigma, m, mo.q_xy)
 
+    def diffuse(self, rid: int, cov: np.ndarray) -> None:
+        """Unseen motion: half of ``cov`` scatters the particles (diversity for the swarm to
+        search), half widens each particle's own Gaussian (the prior the proposal uses)."""
+        rp = self.poses[rid]
+        self._flush(rp)
+        half = 0.5 * np.asarray(cov, float)
+        rp.xbar += rp.rng.multivariate_normal(np.zeros(3), half, size=len(rp.xbar))
+        rp.xbar[:, 2] = wrap(rp.xbar[:, 2])
+        rp.sigma += half
+
     # --- estimates ---------------------------------------------------------------------
     def robot_estimate(self, rid: int, t: float) -> RobotEstimate:
         return self.robot_estimates([rid])[rid]

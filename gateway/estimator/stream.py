@@ -50,6 +50,7 @@ class _RobotClock:
     t: float
     v: float = 0.0
     w: float = 0.0
+    odom_t: float | None = None  # time of the newest command applied
 
 
 def _aged(o: Obs, lag: float, v: float, w: float) -> Obs:
@@ -69,6 +70,7 @@ class StreamCounters:
     observations: int = 0
     late: int = 0
     late_applied: int = 0
+    gaps: int = 0
     duplicates: int = 0
     invalid: int = 0
     robots_added: int = 0
@@ -113,14 +115,23 @@ class StreamingEstimator:
         return robot in self.clocks
 
     # --- events ------------------------------------------------------------------------
-    def odometry(self, robot: int, t: float, v: float, w: float) -> None:
-        """Command (v m/s, w rad/s) holding from ``t`` (gateway s) until the next one."""
+    def odometry(
+        self, robot: int, t: float, v: float, w: float, after_loss: bool = False
+    ) -> None:
+        """Command (v m/s, w rad/s) holding from ``t`` (gateway s) until the next one.
+
+        ``after_loss``: the radio lost this robot's messages just before this one. If the
+        odometry also went silent for more than ``motion.gap_s``, what the robot did meanwhile
+        is unknown, and its pose uncertainty grows accordingly (``_gap``). A quiet log with no
+        loss (MRCLAM's own gaps) is a held command, not a gap."""
         if not (math.isfinite(t) and math.isfinite(v) and math.isfinite(w)):
             self.counters.invalid += 1
             raise EstimatorError(
                 f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})"
             )
-        self._push(t + self.config.motion.command_delay_s, 0, "odometry", robot, (v, w))
+        self._push(
+            t + self.config.motion.command_delay_s, 0, "odometry", robot, (v, w, after_loss)
+        )
 
     def observe(self, robot: int, t: float, observations: Iterable[Obs]) -> None:
         """One batch of range/bearing observations taken by ``robot`` at ``t``."""
@@ -190,7 +201,12 @@ class StreamingEstimator:
             self.backend.predict(robot, t - clock.t, clock.v, clock.w)
             clock.t = t
         if kind == "odometry":
-            clock.v, clock.w = payload  # type: ignore[misc]
+            v, w, after_loss = payload  # type: ignore[misc]
+            gap = t - clock.odom_t if clock.odom_t is not None else 0.0
+            if after_loss and gap > self.config.motion.gap_s:
+                self._gap(robot, gap)
+            clock.odom_t = t
+            clock.v, clock.w = v, w
             self.counters.odometry += 1
         else:
             for o in payload:  # type: ignore[attr-defined]
@@ -198,6 +214,16 @@ class StreamingEstimator:
                     self._advance(o.subject, t)
             self.last_update_stats[robot] = self.backend.update(robot, t, payload)  # type: ignore[arg-type]
             self.counters.observations += 1
+
+    def _gap(self, robot: int, gap: float) -> None:
+        """Odometry resumed after ``gap`` s of silence: the robot could have been anywhere a
+        robot of ``max_speed_m_s`` reaches (sigma half the distance) and turned as far as
+        ``max_turn_rad_s`` allows (at most a uniform heading)."""
+        mo = self.config.motion
+        s_xy = 0.5 * mo.max_speed_m_s * gap
+        s_th = min(0.5 * mo.max_turn_rad_s * gap, math.pi / math.sqrt(3))
+        self.backend.diffuse(robot, np.diag([s_xy**2, s_xy**2, s_th**2]))
+        self.counters.gaps += 1
 
     def _advance(self, robot: int, t: float) -> None:
         clock = self.clocks[robot]

@@ -163,7 +163,7 @@ class EstimatorFeed:
                         if not self.est.has_robot(ev.robot):
                             self.est.add_robot(ev.robot, ev.t, ev.pose or (0.0, 0.0, 0.0))
                     elif ev.kind == "odometry":
-                        self.est.odometry(ev.robot, ev.t, ev.v, ev.w)
+                        self.est.odometry(ev.robot, ev.t, ev.v, ev.w, after_loss=ev.after_loss)
                     else:
                         self.est.observe(ev.robot, ev.t, ev.obs)
                 except EstimatorError as exc:

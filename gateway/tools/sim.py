@@ -98,7 +98,14 @@ def scenario_config(name: str, particles: int = 100, seed: int = 0) -> FilterCon
     return FilterConfig(
         particles=particles,
         seed=seed,
-        motion=MotionNoise(alpha_v=0.0, q_v=2 * q_v, alpha_w=0.0, q_w=2 * q_w),
+        motion=MotionNoise(
+            alpha_v=0.0,
+            q_v=2 * q_v,
+            alpha_w=0.0,
+            q_w=2 * q_w,
+            max_speed_m_s=1.2 * SPEED,
+            max_turn_rad_s=float(SPEED * np.sin(MAX_STEER) / WHEEL_BASE),
+        ),
         sensor=sensor,
         robot_sensor=sensor,
     )
