@@ -48,6 +48,7 @@ class UpdateStats:
     resampled: bool = False
     rejected: int = 0
     n_eff: float = 0.0
+    nis: float = 0.0  # mean normalised innovation squared per observation at the prior (2: fit)
 
 
 def obs_arrays(obs: list[Obs], sensor: SensorNoise, factor: float = 1.0) -> tuple[np.ndarray, ...]:

@@ -126,6 +126,15 @@ class FilterConfig(BaseModel):
         "carries it); the filter itself is unchanged",
     )
     reorder_window_s: float = Field(0.0, ge=0, le=10, description="events held to sort by time")
+    relocalize_nis: float = Field(
+        25.0,
+        gt=0,
+        description="observations that disagree this much (mean NIS per observation, 2 = "
+        "consistent) for relocalize_frames frames in a row: the robot is lost or was moved",
+    )
+    relocalize_frames: int = Field(3, ge=1)
+    relocalize_sigma_m: float = Field(1.0, gt=0, description="spread of the re-localization")
+    relocalize_sigma_rad: float = Field(0.6, gt=0)
     late_tolerance_s: float = Field(
         5.0,
         ge=0,

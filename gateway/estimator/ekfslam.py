@@ -109,6 +109,7 @@ class EkfSlamBackend(Backend):
         for r in self.robot_index:
             self._flush(r)
         i = self.robot_index[rid]
+        nis_sum, nis_n = 0.0, 0
         for o in obs:
             if o.is_robot:
                 if not self.config.cooperative or o.subject not in self.robot_index:
@@ -132,7 +133,9 @@ class EkfSlamBackend(Backend):
             S = H @ self.P @ H.T + np.diag([r11[0], r22[0]])
             nu = np.array([z[0, 0] - r, wrap(z[0, 1] - b)])
             Si = np.linalg.inv(S)
-            if float(nu @ Si @ nu) > sensor.gate_nis:
+            nis = float(nu @ Si @ nu)
+            nis_sum, nis_n = nis_sum + nis, nis_n + 1
+            if nis > sensor.gate_nis:
                 stats.rejected += 1
                 continue
             K = self.P @ H.T @ Si
@@ -143,6 +146,7 @@ class EkfSlamBackend(Backend):
             IKH = np.eye(self.x.size) - K @ H
             self.P = IKH @ self.P @ IKH.T + K @ np.diag([r11[0], r22[0]]) @ K.T
         self.updates[rid] += 1
+        stats.nis = nis_sum / nis_n if nis_n else 0.0
         return stats
 
     def _init_landmark(self, i: int, o: Obs) -> None:

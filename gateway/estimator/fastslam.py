@@ -386,11 +386,13 @@ class ParticleBackend(Backend):
         if tg is None:
             return prior_draw, np.zeros(rp.xbar.shape[0])
         if not pso.enabled:
+            stats.nis = mean_nis(rp.xbar, tg)
             return prior_draw, loglik(prior_draw, tg)
         # The swarm runs only where the prior misses the likelihood: when the particles' own
         # prediction already explains the observations (mean NIS per observation at the prior
         # mean below ``trigger_nis``), the Laplace proposal at the prior mean is as good.
-        missed = pso.mode != "laplace-only" and mean_nis(rp.xbar, tg) > pso.trigger_nis
+        stats.nis = mean_nis(rp.xbar, tg)
+        missed = pso.mode != "laplace-only" and stats.nis > pso.trigger_nis
         lin = rp.xbar
         if missed or pso.mode == "move":
             vmax = pso.v_max_sigma * np.sqrt(np.diagonal(sigma, axis1=1, axis2=2))

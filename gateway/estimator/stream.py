@@ -51,6 +51,7 @@ class _RobotClock:
     v: float = 0.0
     w: float = 0.0
     odom_t: float | None = None  # time of the newest command applied
+    disagreeing: int = 0  # observation frames in a row that disagree with the prediction
 
 
 def _aged(o: Obs, lag: float, v: float, w: float) -> Obs:
@@ -71,6 +72,7 @@ class StreamCounters:
     late: int = 0
     late_applied: int = 0
     gaps: int = 0
+    relocalizations: int = 0
     duplicates: int = 0
     invalid: int = 0
     robots_added: int = 0
@@ -212,8 +214,23 @@ class StreamingEstimator:
             for o in payload:  # type: ignore[attr-defined]
                 if o.is_robot and o.subject in self.clocks and o.subject != robot:
                     self._advance(o.subject, t)
-            self.last_update_stats[robot] = self.backend.update(robot, t, payload)  # type: ignore[arg-type]
+            stats = self.backend.update(robot, t, payload)  # type: ignore[arg-type]
+            self.last_update_stats[robot] = stats
             self.counters.observations += 1
+            self._check_lost(robot, clock, stats.nis)
+
+    def _check_lost(self, robot: int, clock: _RobotClock, nis: float) -> None:
+        """Observations that disagree with the prediction frame after frame (a clear NIS
+        test, not one outlier): the robot is lost or was moved while silent. Its pose spreads
+        by ``relocalize_sigma_*`` so the observations that follow re-localize it, instead of
+        being gated away while the map is dragged along."""
+        cfg = self.config
+        clock.disagreeing = clock.disagreeing + 1 if nis > cfg.relocalize_nis else 0
+        if clock.disagreeing >= cfg.relocalize_frames:
+            clock.disagreeing = 0
+            s_xy, s_th = cfg.relocalize_sigma_m, cfg.relocalize_sigma_rad
+            self.backend.diffuse(robot, np.diag([s_xy**2, s_xy**2, s_th**2]))
+            self.counters.relocalizations += 1
 
     def _gap(self, robot: int, gap: float) -> None:
         """Odometry resumed after ``gap`` s of silence: the robot could have been anywhere a
