@@ -126,6 +126,12 @@ class FilterConfig(BaseModel):
         "carries it); the filter itself is unchanged",
     )
     reorder_window_s: float = Field(0.0, ge=0, le=10, description="events held to sort by time")
+    relocalize_window_s: float = Field(
+        30.0,
+        ge=0,
+        description="after a radio gap, this long the robot is watched for disagreeing "
+        "observations (a robot moved while silent); outside it no re-localization happens",
+    )
     relocalize_nis: float = Field(
         25.0,
         gt=0,

@@ -52,6 +52,7 @@ class _RobotClock:
     w: float = 0.0
     odom_t: float | None = None  # time of the newest command applied
     disagreeing: int = 0  # observation frames in a row that disagree with the prediction
+    suspect_until: float = -math.inf  # watched for a kidnapping until then (after a gap)
 
 
 def _aged(o: Obs, lag: float, v: float, w: float) -> Obs:
@@ -220,11 +221,13 @@ class StreamingEstimator:
             self._check_lost(robot, clock, stats.nis)
 
     def _check_lost(self, robot: int, clock: _RobotClock, nis: float) -> None:
-        """Observations that disagree with the prediction frame after frame (a clear NIS
-        test, not one outlier): the robot is lost or was moved while silent. Its pose spreads
-        by ``relocalize_sigma_*`` so the observations that follow re-localize it, instead of
-        being gated away while the map is dragged along."""
+        """After a radio gap, observations that disagree with the prediction frame after frame
+        (a clear NIS test, not one outlier): the robot was moved while silent, or got lost.
+        Its pose spreads by ``relocalize_sigma_*`` so the observations that follow
+        re-localize it, instead of being gated away while the map is dragged along."""
         cfg = self.config
+        if clock.t > clock.suspect_until:
+            return  # no gap lately: disagreement is the filter's business, not a kidnapping
         clock.disagreeing = clock.disagreeing + 1 if nis > cfg.relocalize_nis else 0
         if clock.disagreeing >= cfg.relocalize_frames:
             clock.disagreeing = 0
@@ -241,6 +244,8 @@ class StreamingEstimator:
         s_th = min(0.5 * mo.max_turn_rad_s * gap, math.pi / math.sqrt(3))
         self.backend.diffuse(robot, np.diag([s_xy**2, s_xy**2, s_th**2]))
         self.counters.gaps += 1
+        clock = self.clocks[robot]
+        clock.suspect_until = clock.t + self.config.relocalize_window_s
 
     def _advance(self, robot: int, t: float) -> None:
         clock = self.clocks[robot]
