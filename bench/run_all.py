@@ -8,6 +8,15 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 
-for name in ("parser.py", "estimator.py", "paper.py", "mrclam.py", "load.py"):
+for name in (
+    "parser.py",
+    "estimator.py",
+    "paper.py",
+    "mrclam.py",
+    "load.py",
+    "web.py",
+    "faults.py",
+    "fuzz.py",
+):
     print(f"\n=== bench/{name} ===", flush=True)
     subprocess.run([sys.executable, str(HERE / name)], check=False)
