@@ -77,3 +77,24 @@ def test_mrclam_config_is_the_fit_over_the_first_300_s_and_holds_on_the_rest() -
         cal = calibrated_ranges(s, sensor)
         held_out = np.std((cal - s.range_true)[late])
         assert held_out < 0.4 * raw  # the held-out 600 s: 0.169 -> 0.061 m, 0.111 -> 0.040 m
+
+
+def test_an_mrclam_format_directory_with_three_robots_evaluates(tmp_path) -> None:
+    """Robots are the subjects with robot files, landmarks the surveyed rest (issue 12)."""
+    import shutil
+
+    from gateway.fake.worlds import parse_world
+    from gateway.tools.evaluate import run_mrclam
+
+    for f in ["Barcodes.dat", "Landmark_Groundtruth.dat"] + [
+        f"Robot{r}_{k}.dat" for r in (1, 2, 3) for k in ("Odometry", "Measurement", "Groundtruth")
+    ]:
+        shutil.copy(MRCLAM / f, tmp_path / f)
+    data = mrclam.load(tmp_path, duration=30)
+    assert set(data.robots) == data.robot_subjects == {1, 2, 3} and len(data.landmarks) == 15
+    res = run_mrclam(tmp_path, "ekf-slam", duration=30)
+    assert set(map(int, res["robots"])) == {1, 2, 3} and res["rmse_position_m"] < 0.5
+    world = parse_world(f"mrclam:{tmp_path}", duration=10)
+    assert sorted(world.robots) == [1, 2, 3]
+    with pytest.raises(FileNotFoundError, match="no robot 4"):
+        mrclam.load(tmp_path, robots=[4])

@@ -53,9 +53,10 @@ def sightings(data: MrclamData, of_robots: bool) -> Sightings:
     rows: list[tuple[np.ndarray, ...]] = []
     for rid, r in data.robots.items():
         m = r.measurements
-        m = m[(m[:, 1] <= 5) if of_robots else (m[:, 1] > 5)]
         if of_robots:
             m = m[np.isin(m[:, 1], list(data.robots))]
+        else:
+            m = m[np.isin(m[:, 1], list(data.landmarks))]
         if not len(m):
             continue
         pose = interp_pose(r.groundtruth, m[:, 0])

@@ -3,19 +3,22 @@
 Leung, Halpern, Barfoot, Liu, "The UTIAS Multi-Robot Cooperative Localization and Mapping
 Dataset", IJRR 30(8):969-974, 2011, doi:10.1177/0278364911398404.
 
-Measurements name *barcodes*; they are mapped to *subjects* through ``Barcodes.dat``
-(subjects 1-5 robots, 6-20 landmarks). Unknown barcodes are dropped and counted. Times are the
+Measurements name *barcodes*; they are mapped to *subjects* through ``Barcodes.dat``. The
+robots are the subjects that have ``Robot<N>_*.dat`` files (MRCLAM: 1-5), however many; the
+landmarks are the subjects of ``Landmark_Groundtruth.dat`` (MRCLAM: 6-20). Unknown barcodes are
+dropped and counted. Times are the
 data set's own clock (Unix epoch seconds).
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-ROBOT_SUBJECTS = range(1, 6)
+ROBOT_FILE = re.compile(r"^Robot(\d+)_Odometry\.dat$")
 
 
 @dataclass
@@ -33,6 +36,7 @@ class MrclamData:
     landmarks: dict[int, np.ndarray]  # subject -> (x, y)
     unknown_barcodes: dict[int, int] = field(default_factory=dict)
     landmark_sigma: dict[int, np.ndarray] = field(default_factory=dict)  # Vicon (sx, sy), m
+    robot_subjects: set[int] = field(default_factory=set)  # every robot of the set, loaded or not
 
     @property
     def start_time(self) -> float:
@@ -60,7 +64,13 @@ def load(
     lm = _load(d / "Landmark_Groundtruth.dat")
     landmarks = {int(row[0]): row[1:3].copy() for row in lm}
     landmark_sigma = {int(row[0]): row[3:5].copy() for row in lm}
-    ids = robots or list(ROBOT_SUBJECTS)
+    fleet = sorted(int(m.group(1)) for f in d.iterdir() if (m := ROBOT_FILE.match(f.name)))
+    if not fleet:
+        raise FileNotFoundError(f"{d} has no Robot<N>_Odometry.dat: no robots in it")
+    missing = [r for r in robots or [] if r not in fleet]
+    if missing:
+        raise FileNotFoundError(f"{d} has no robot {', '.join(map(str, missing))}; robots: {fleet}")
+    ids = robots or fleet
     out: dict[int, RobotData] = {}
     unknown: dict[int, int] = {}
     t_start = None
@@ -82,7 +92,7 @@ def load(
             r.odometry = r.odometry[r.odometry[:, 0] <= t_end]
             r.measurements = r.measurements[r.measurements[:, 0] <= t_end]
             r.groundtruth = r.groundtruth[r.groundtruth[:, 0] <= t_end + 1.0]
-    return MrclamData(d, out, landmarks, unknown, landmark_sigma)
+    return MrclamData(d, out, landmarks, unknown, landmark_sigma, set(fleet))
 
 
 def interp_pose(gt: np.ndarray, t: np.ndarray) -> np.ndarray:

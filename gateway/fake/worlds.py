@@ -62,7 +62,7 @@ def mrclam_world(
             epoch,
             max_range_m=6.0,
             odom_rate_hz=67,
-            robot_subjects=set(range(1, 6)),
+            robot_subjects=data.robot_subjects,
         )
     )
     truth = {r: d.groundtruth for r, d in data.robots.items()}

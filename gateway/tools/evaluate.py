@@ -126,7 +126,7 @@ def run_mrclam(
         data.landmarks,
         estimator,
         config or mrclam_config(),
-        6,
+        min(data.landmarks, default=max(data.robot_subjects) + 1),
         trajectory_dir,
         known_map=surveyed,
     )
