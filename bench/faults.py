@@ -26,6 +26,8 @@ sys.path.insert(0, str(ROOT))
 
 from gateway.api.client import DaemonClient  # noqa: E402
 from gateway.fake.coordinator import control  # noqa: E402
+from gateway.tools.demo import write_config  # noqa: E402
+from gateway.tools.sim import scenario_config  # noqa: E402
 
 SAMPLE_S = 0.5
 
@@ -63,7 +65,11 @@ def run(a: argparse.Namespace, faults: int) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="zigloc-faults-"))
     tty, ctl, sock = tmp / "tty", tmp / "ctl", tmp / "sock"
     cfg = tmp / "z.toml"
-    cfg.write_text("[radio]\nping_interval_s = 2.0\n[registry]\nstale_after_s = 2.0\n")
+    # The demo's configuration for a simulated world (its noise; no MRCLAM range calibration).
+    scenario = a.world.removeprefix("sim:")
+    over = scenario_config(scenario).model_dump(include={"motion", "sensor", "robot_sensor"})
+    write_config(cfg, over, "pso-fastslam", "default")
+    cfg.write_text(cfg.read_text() + "\n[radio]\nping_interval_s = 2.0\n")
     py = [sys.executable, "-m", "gateway"]
     fake = subprocess.Popen(
         [*py, "fake-coordinator", "--world", a.world, "--speed", str(a.speed),
