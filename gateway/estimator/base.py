@@ -82,6 +82,11 @@ class Backend(ABC):
     def add_robot(self, rid: int, t: float, pose: np.ndarray, cov: np.ndarray) -> None: ...
 
     @abstractmethod
+    def reset_robot(self, rid: int, t: float, pose: np.ndarray, cov: np.ndarray) -> None:
+        """Robot ``rid`` is re-found at ``pose`` with ``cov`` at time ``t``: its old estimate
+        (and, for a joint filter, its correlation with the map) is forgotten."""
+
+    @abstractmethod
     def predict(self, rid: int, dt: float, v: float, w: float) -> None:
         """Advance robot ``rid`` by ``dt`` s under command (v m/s, w rad/s)."""
 

@@ -108,6 +108,57 @@ class PSOConfig(BaseModel):
     early_stop_tol: float = Field(1e-3, ge=0, description="stop when gbest log-fitness gains less")
 
 
+class JoinConfig(BaseModel):
+    """Joining without a start pose and re-finding a robot after a long silence
+    (``gateway.estimator.joining``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    min_observations: int = Field(
+        4, ge=2, description="anchors (observations of known points) the pose must explain"
+    )
+    min_inlier_fraction: float = Field(0.6, gt=0, le=1)
+    max_sigma_m: float = Field(0.3, gt=0, description="join only when this certain (1 sigma)")
+    max_sigma_rad: float = Field(0.2, gt=0)
+    margin: float = Field(
+        16.0, gt=0, description="every other mode's NIS sum must be this much higher"
+    )
+    gate_nis: float = Field(16.0, gt=0, description="an anchor's NIS counts at most this much")
+    candidates: int = Field(600, ge=16, le=20000, description="swarm members")
+    swarm_iterations: int = Field(25, ge=0, le=500)
+    gauss_newton_steps: int = Field(6, ge=1, le=50)
+    max_modes: int = Field(6, ge=2)
+    mode_separation_m: float = Field(0.5, gt=0, description="poses this far apart are two modes")
+    retry_s: float = Field(1.0, ge=0, description="data seconds between searches")
+    max_anchors: int = Field(160, ge=8, description="the newest this many anchors are used")
+    max_hold_s: float = Field(
+        90.0, gt=0, description="events older than this are let go while a robot is held"
+    )
+    prior_inflation: float = Field(
+        2.0,
+        ge=1,
+        description="the joined robot starts with the search's covariance times this, and its "
+        "held observations are replayed on top: about 2/3 of the search's covariance in all "
+        "(the replay counts those observations a second time). A tighter start depletes the "
+        "joint particle set (MRCLAM7, FastSLAM: 1: a robot diverges; 2: 0.10-0.12 m; 4: "
+        "PSO-FastSLAM 0.13-0.17 m)",
+    )
+    rejoin_gap_s: float = Field(
+        10.0,
+        gt=0,
+        description="odometry silent this long after a radio loss: the robot is re-found (held "
+        "and searched) instead of only spread",
+    )
+    kept_nis: float = Field(
+        4.0,
+        gt=0,
+        description="a re-found robot whose prediction explains its observations this well "
+        "(mean NIS per anchor, 2 = consistent) keeps its track",
+    )
+    frame_sigma_m: float = Field(
+        0.001, gt=0, description="the robot that defines the world frame starts this certain"
+    )
+
+
 class FilterConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     particles: int = Field(100, ge=1, le=100_000)
@@ -149,6 +200,7 @@ class FilterConfig(BaseModel):
         "the robot's current time with the motion since as extra noise; older ones are dropped",
     )
     max_event_age_s: float = Field(5.0, ge=0, description="older events are rejected as late")
+    join: JoinConfig = JoinConfig()
     initial_sigma_xy: float = Field(0.01, ge=0)
     initial_sigma_theta: float = Field(0.01, ge=0)
     seed: int = 0

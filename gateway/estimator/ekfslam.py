@@ -52,6 +52,16 @@ class EkfSlamBackend(Backend):
         self.t[rid] = t
         self.updates[rid] = 0
 
+    def reset_robot(self, rid: int, t: float, pose: np.ndarray, cov: np.ndarray) -> None:
+        self.pending[rid].clear()
+        i = self.robot_index[rid]
+        s = slice(i, i + 3)
+        self.x[s] = pose
+        self.P[s, :] = 0.0
+        self.P[:, s] = 0.0
+        self.P[s, s] = cov
+        self.t[rid] = t
+
     def seed_landmarks(self, lms: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
         """Start unmapped landmarks from known estimates (mean (2,), covariance (2,2), world
         frame, m), uncorrelated with the rest of the state (e.g. a restored snapshot)."""

@@ -205,6 +205,13 @@ class ParticleBackend(Backend):
             rng=np.random.default_rng([self.config.seed, rid]),
         )
 
+    def reset_robot(self, rid: int, t: float, pose: np.ndarray, cov: np.ndarray) -> None:
+        rp = self.poses[rid]
+        rp.pending.clear()
+        rp.xbar = np.tile(np.asarray(pose, float), (self.config.particles, 1))
+        rp.sigma = np.tile(np.asarray(cov, float), (self.config.particles, 1, 1))
+        rp.t = t
+
     def predict(self, rid: int, dt: float, v: float, w: float) -> None:
         rp = self.poses[rid]
         rp.pending.append((dt, v, w))

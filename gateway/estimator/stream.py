@@ -9,6 +9,18 @@ released for its robot is *late*: a late observation within ``late_tolerance_s``
 (``late_applied``); a late command, or an older observation, is counted and dropped. An exact
 duplicate (same robot, kind, time) is counted and dropped. Bad values raise
 :class:`EstimatorError` before anything changes.
+
+Frames and joining (``gateway.estimator.joining``): with a surveyed map
+(:meth:`StreamingEstimator.set_surveyed_map`) every pose is in the map's frame; without one, the
+first robot to report defines the world frame at its start (the origin, heading +x), and the
+others join it. A robot added without a start pose is not guessed: its events are held and its
+start pose searched against what is known until one pose explains them unambiguously; it is
+then added with the search's covariance and its held events are replayed (its robot-robot
+sightings, used by the search with the other robot's pose *at that instant*, are not replayed:
+the other robot has moved on since). A robot that reboots, or whose odometry resumes after a
+radio loss of more than ``join.rejoin_gap_s``, is held the same way: if its prediction explains
+its new observations it keeps its track (``rejoins_kept``), otherwise it is re-localized by the
+search (``rejoins_relocalized``); either way it no longer drags the map with a wrong pose.
 """
 
 from __future__ import annotations
@@ -17,14 +29,15 @@ import heapq
 import math
 from collections import deque
 from collections.abc import Iterable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gateway.estimator.base import Backend, EstimatorError, Obs, RobotEstimate
+from gateway.estimator.base import Backend, EstimatorError, Obs, RobotEstimate, obs_arrays
 from gateway.estimator.config import ESTIMATORS, FilterConfig
 from gateway.estimator.ekfslam import DeadReckoningBackend, EkfSlamBackend
 from gateway.estimator.fastslam import ParticleBackend
+from gateway.estimator.joining import SEEN, SEES, Anchor, prior_cost, relative_path, search
 
 DUPLICATE_MEMORY = 4096  # recent event keys remembered for duplicate detection
 
@@ -55,6 +68,38 @@ class _RobotClock:
     suspect_until: float = -math.inf  # watched for a kidnapping until then (after a gap)
 
 
+@dataclass
+class _Held:
+    """A robot whose pose is being searched: its events since ``t0`` (s), held in time order,
+    the commands among them, and the anchors they gave."""
+
+    t0: float
+    v0: float = 0.0
+    w0: float = 0.0
+    t: float = -math.inf  # newest held time
+    events: list[tuple[float, str, object]] = field(default_factory=list)
+    commands: list[tuple[float, float, float]] = field(default_factory=list)
+    anchors: list[Anchor] = field(default_factory=list)
+    first_observation: float | None = None
+    last_try: float = -math.inf
+    prior: tuple[np.ndarray, np.ndarray] | None = None  # re-finding: the prediction at t0
+    rejoin: bool = False
+    reason: str = "waiting for observations of known landmarks or robots"
+
+
+@dataclass(frozen=True, slots=True)
+class JoinRecord:
+    """When a robot joined (or was re-found): data times (s) of its first held observation
+    and of the join, the search's position sigma (m), and how: ``joined`` / ``kept`` /
+    ``relocalized``."""
+
+    robot: int
+    first_observation: float
+    joined: float
+    sigma_m: float
+    how: str
+
+
 def _aged(o: Obs, lag: float, v: float, w: float) -> Obs:
     """``o`` taken ``lag`` s ago, applied now: the observer moved up to ``|v| lag`` and turned
     up to ``|w| lag`` since (the command holding), added to its range and bearing variance."""
@@ -74,6 +119,11 @@ class StreamCounters:
     late_applied: int = 0
     gaps: int = 0
     relocalizations: int = 0
+    joined: int = 0
+    rejoins_kept: int = 0
+    rejoins_relocalized: int = 0
+    join_searches: int = 0
+    held_dropped: int = 0
     duplicates: int = 0
     invalid: int = 0
     robots_added: int = 0
@@ -94,14 +144,36 @@ class StreamingEstimator:
         self._recent: deque[tuple[str, int, float]] = deque(maxlen=DUPLICATE_MEMORY)
         self._recent_set: set[tuple[str, int, float]] = set()
         self.last_update_stats: dict[int, object] = {}
+        self.joining: dict[int, _Held] = {}
+        self.joins: list[JoinRecord] = []
+        self.surveyed: set[int] = set()
+        self._rng = np.random.default_rng([self.config.seed, 7919])
         # Delayed commands land in the future: hold events at least that long to keep order.
         self.window = max(self.config.reorder_window_s, self.config.motion.command_delay_s)
 
     # --- robots ------------------------------------------------------------------------
     def add_robot(
-        self, robot: int, t: float, pose: Iterable[float], cov: np.ndarray | None = None
+        self,
+        robot: int,
+        t: float,
+        pose: Iterable[float] | None,
+        cov: np.ndarray | None = None,
     ) -> None:
-        """Start tracking ``robot`` at ``pose`` (x m, y m, yaw rad) at time ``t``."""
+        """Start tracking ``robot`` at ``pose`` (x m, y m, yaw rad) at time ``t``.
+
+        ``pose`` None: no start pose. The robot is held and searched (it joins when found), or
+        defines the world frame if nothing else does yet. For a robot already tracked it is a
+        reboot: the robot is re-found from time ``t`` (in time order with its events)."""
+        if pose is None:
+            if not math.isfinite(t):
+                raise EstimatorError(f"bad time t={t}")
+            if robot in self.clocks:
+                self._push(t, 0, "reboot", robot, None)
+            elif robot not in self.joining and not self._frame_defined():
+                self._define_frame(robot, t)
+            elif robot not in self.joining:
+                self.joining[robot] = _Held(t0=t, t=t)
+            return
         p = np.asarray(list(pose), float)
         if p.shape != (3,) or not np.all(np.isfinite(p)) or not math.isfinite(t):
             raise EstimatorError(f"bad initial pose {p!r} at t={t}")
@@ -115,7 +187,38 @@ class StreamingEstimator:
         self.counters.robots_added += 1
 
     def has_robot(self, robot: int) -> bool:
-        return robot in self.clocks
+        """Tracked or being searched."""
+        return robot in self.clocks or robot in self.joining
+
+    def set_surveyed_map(self, landmarks: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
+        """Landmarks surveyed in the world frame (id -> mean (2,) m, covariance (2,2) m^2):
+        every pose is in their frame, robots without start poses join against them."""
+        seed = getattr(self.backend, "seed_landmarks", None)
+        if seed is None:
+            raise EstimatorError(f"{self.estimator} cannot take a surveyed map")
+        seed({k: (np.asarray(m, float), np.asarray(c, float)) for k, (m, c) in landmarks.items()})
+        self.surveyed |= set(landmarks)
+
+    def _frame_defined(self) -> bool:
+        return bool(self.clocks) or bool(self.surveyed)
+
+    def _define_frame(self, robot: int, t: float) -> None:
+        s = self.config.join.frame_sigma_m
+        self.add_robot(robot, t, (0.0, 0.0, 0.0), np.diag([s * s, s * s, s * s]))
+        self.joins.append(JoinRecord(robot, t, t, 0.0, "frame"))
+
+    def joining_status(self) -> dict[int, dict[str, object]]:
+        """Robots without a pose yet: data time, held anchors, why they are not joined."""
+        return {
+            r: {
+                "t": h.t,
+                "since": h.t0,
+                "anchors": len(h.anchors),
+                "reason": h.reason,
+                "rejoin": h.rejoin,
+            }
+            for r, h in self.joining.items()
+        }
 
     # --- events ------------------------------------------------------------------------
     def odometry(
@@ -186,10 +289,27 @@ class StreamingEstimator:
             self._apply(t, kind, robot, payload)
 
     def _apply(self, t: float, kind: str, robot: int, payload: object) -> None:
+        if robot in self.joining:
+            self._hold(robot, t, kind, payload)
+            return
         clock = self.clocks.get(robot)
         if clock is None:
-            self.add_robot(robot, t, (0.0, 0.0, 0.0), np.diag([1.0, 1.0, 0.5]))
+            if kind == "reboot":
+                return
+            if self._frame_defined():
+                self.joining[robot] = _Held(t0=t, t=t)
+                self._hold(robot, t, kind, payload)
+                return
+            self._define_frame(robot, t)
             clock = self.clocks[robot]
+        if kind == "reboot":
+            if t > clock.t:
+                self.backend.predict(robot, t - clock.t, clock.v, clock.w)
+                clock.t = t
+            gap = t - clock.odom_t if clock.odom_t is not None else 0.0
+            self._gap(robot, max(gap, self.config.motion.gap_s))
+            self._start_rejoin(robot, clock, 0.0, 0.0)
+            return
         if t < clock.t - 1e-9:
             lag = clock.t - t
             if kind == "odometry" or lag > self.config.late_tolerance_s:
@@ -211,14 +331,171 @@ class StreamingEstimator:
             clock.odom_t = t
             clock.v, clock.w = v, w
             self.counters.odometry += 1
+            if after_loss and gap > self.config.join.rejoin_gap_s:
+                self._start_rejoin(robot, clock, v, w)
         else:
+            obs = []
             for o in payload:  # type: ignore[attr-defined]
+                if o.is_robot and o.subject in self.joining:
+                    continue  # an anchor of the held robot, below
                 if o.is_robot and o.subject in self.clocks and o.subject != robot:
                     self._advance(o.subject, t)
-            stats = self.backend.update(robot, t, payload)  # type: ignore[arg-type]
-            self.last_update_stats[robot] = stats
-            self.counters.observations += 1
-            self._check_lost(robot, clock, stats.nis)
+                obs.append(o)
+            if obs:
+                stats = self.backend.update(robot, t, obs)
+                self.last_update_stats[robot] = stats
+                self.counters.observations += 1
+                self._check_lost(robot, clock, stats.nis)
+            for o in payload:  # type: ignore[attr-defined]
+                if o.is_robot and o.subject in self.joining and o.subject != robot:
+                    self._sighted_held(robot, t, o)
+
+    # --- held robots (joining without a start pose, re-finding) ------------------------
+    def _hold(self, robot: int, t: float, kind: str, payload: object) -> None:
+        h = self.joining[robot]
+        if kind == "reboot":
+            return
+        if not h.events and not h.rejoin and kind == "odometry":
+            h.t0 = t
+        h.t = max(h.t, t)
+        h.events.append((t, kind, payload))
+        if kind == "odometry":
+            v, w, _ = payload  # type: ignore[misc]
+            if t <= h.t0 and not h.commands:
+                h.v0, h.w0 = v, w
+            else:
+                h.commands.append((t, v, w))
+            self.counters.odometry += 1
+            self._prune(h)
+            return
+        self.counters.observations += 1
+        for o in payload:  # type: ignore[attr-defined]
+            if o.is_robot:
+                if o.subject == robot or o.subject not in self.clocks:
+                    continue
+                if o.subject in self.joining or not self.config.cooperative:
+                    continue
+                self._advance(o.subject, t)
+                e = self.backend.robot_estimate(o.subject, t)
+                z, r11, r22 = obs_arrays([o], self.backend.robot_sensor)
+                h.anchors.append(
+                    Anchor(t, SEES, e.mean[:2].copy(), e.cov[:2, :2].copy(), None,
+                           (float(z[0, 0]), float(z[0, 1])), float(r11[0]), float(r22[0]))
+                )  # fmt: skip
+            else:
+                z, r11, r22 = obs_arrays([o], self.config.sensor)
+                h.anchors.append(
+                    Anchor(t, SEES, None, None, o.subject, (float(z[0, 0]), float(z[0, 1])),
+                           float(r11[0]), float(r22[0]))
+                )  # fmt: skip
+        if h.first_observation is None:
+            h.first_observation = t
+        self._try_join(robot, h)
+
+    def _sighted_held(self, observer: int, t: float, o: Obs) -> None:
+        """``observer`` (tracked, at ``t``) saw held robot ``o.subject``: a fix on its position."""
+        if not self.config.cooperative:
+            return
+        h = self.joining[o.subject]
+        e = self.backend.robot_estimate(observer, t)
+        z, r11, r22 = obs_arrays([o], self.backend.robot_sensor)
+        r, b = float(z[0, 0]), float(z[0, 1])
+        phi = float(e.mean[2]) + b
+        c, s = math.cos(phi), math.sin(phi)
+        fix = e.mean[:2] + r * np.array([c, s])
+        Jx = np.array([[1.0, 0.0, -r * s], [0.0, 1.0, r * c]])
+        Jz = np.array([[c, -r * s], [s, r * c]])
+        cov = Jx @ e.cov @ Jx.T + Jz @ np.diag([r11[0], r22[0]]) @ Jz.T
+        if t >= h.t0:
+            h.anchors.append(Anchor(t, SEEN, fix, cov))
+            self._try_join(o.subject, h)
+
+    def _prune(self, h: _Held) -> None:
+        """Let go of what is older than ``join.max_hold_s`` (its anchors drift too much)."""
+        jc = self.config.join
+        if h.t - h.t0 <= jc.max_hold_s:
+            return
+        cut = h.t - 0.5 * jc.max_hold_s
+        for tc, v, w in h.commands:
+            if tc > cut:
+                break
+            h.v0, h.w0 = v, w
+        h.commands = [c for c in h.commands if c[0] > cut]
+        kept = [e for e in h.events if e[0] >= cut]
+        self.counters.held_dropped += len(h.events) - len(kept)
+        h.events = kept
+        h.anchors = [a for a in h.anchors if a.t >= cut]
+        h.t0, h.prior = cut, None
+
+    def _try_join(self, robot: int, h: _Held) -> None:
+        jc = self.config.join
+        if h.t - h.last_try < jc.retry_s or len(h.anchors) < jc.min_observations:
+            return
+        h.last_try = h.t
+        self._prune(h)
+        anchors = h.anchors[-jc.max_anchors :]
+        times = np.array([a.t for a in anchors])
+        rel, pos_var, th_var = relative_path(
+            h.t0, h.v0, h.w0, sorted(h.commands), times, self.config.motion
+        )
+        lms = self.backend.landmarks()
+        if h.prior is not None:
+            mean_nis, n = prior_cost(anchors, lms, rel, pos_var, th_var, h.prior[0], jc.gate_nis)
+            if n >= jc.min_observations and mean_nis <= jc.kept_nis:
+                self._release_held(robot, h, None, "kept")
+                return
+        self.counters.join_searches += 1
+        res = search(anchors, lms, rel, pos_var, th_var, jc, self._rng, h.prior)
+        h.reason = res.reason
+        if res.ok and res.best is not None:
+            self._release_held(robot, h, res.best, "relocalized" if h.rejoin else "joined")
+
+    def _release_held(self, robot: int, h: _Held, mode: object, how: str) -> None:
+        """Join ``robot`` at ``mode`` (None: its prediction kept) and replay its held events."""
+        jc = self.config.join
+        del self.joining[robot]
+        sigma = 0.0
+        if mode is not None:
+            pose0 = mode.pose  # type: ignore[attr-defined]
+            floor = np.diag([0.05**2, 0.05**2, 0.03**2])
+            cov0 = jc.prior_inflation * mode.cov + floor  # type: ignore[attr-defined]
+            sigma = float(np.sqrt(np.linalg.eigvalsh(mode.cov[:2, :2])[-1]))  # type: ignore[attr-defined]
+            if h.rejoin:
+                self.backend.reset_robot(robot, h.t0, pose0, cov0)
+                clock = self.clocks[robot]
+                clock.t = h.t0
+                self.counters.rejoins_relocalized += 1
+            else:
+                self.backend.add_robot(robot, h.t0, pose0, cov0)
+                self.clocks[robot] = _RobotClock(h.t0)
+                self.counters.robots_added += 1
+                self.counters.joined += 1
+        else:
+            self.counters.rejoins_kept += 1
+        clock = self.clocks[robot]
+        clock.v, clock.w, clock.odom_t = h.v0, h.w0, h.t0
+        clock.disagreeing, clock.suspect_until = 0, -math.inf
+        first = h.first_observation if h.first_observation is not None else h.t0
+        self.joins.append(JoinRecord(robot, first, h.t, sigma, how))
+        for t, kind, payload in sorted(h.events, key=lambda e: (e[0], e[1] != "odometry")):
+            if kind == "odometry":
+                v, w, _ = payload  # type: ignore[misc]
+                payload = (v, w, False)
+                self.counters.odometry -= 1  # counted when held
+            else:
+                self.counters.observations -= 1
+                payload = [o for o in payload if not o.is_robot]  # type: ignore[attr-defined]
+                if not payload:
+                    continue
+            self._apply(t, kind, robot, payload)
+
+    def _start_rejoin(self, robot: int, clock: _RobotClock, v: float, w: float) -> None:
+        """Hold ``robot`` from now (its clock time) and re-find it; its prediction (mean and
+        covariance, gap spread included) is the search's prior and the kept-track test."""
+        e = self.backend.robot_estimate(robot, clock.t)
+        self.joining[robot] = _Held(
+            t0=clock.t, v0=v, w0=w, t=clock.t, prior=(e.mean.copy(), e.cov.copy()), rejoin=True
+        )
 
     def _check_lost(self, robot: int, clock: _RobotClock, nis: float) -> None:
         """After a radio gap, observations that disagree with the prediction frame after frame
@@ -249,6 +526,8 @@ class StreamingEstimator:
 
     def _advance(self, robot: int, t: float) -> None:
         clock = self.clocks[robot]
+        if robot in self.joining:
+            return
         if t > clock.t:
             self.backend.predict(robot, t - clock.t, clock.v, clock.w)
             clock.t = t
@@ -263,7 +542,9 @@ class StreamingEstimator:
             ids = [robot]
         else:
             ids = sorted(self.clocks) if robots is None else list(robots)
-        return self.backend.robot_estimates([r for r in ids if r in self.clocks])
+        return self.backend.robot_estimates(
+            [r for r in ids if r in self.clocks and r not in self.joining]
+        )
 
     def landmarks(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         return self.backend.landmarks()

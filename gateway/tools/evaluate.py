@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -13,12 +14,32 @@ from gateway.datasets import mrclam
 from gateway.datasets.mrclam import Event
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig, mrclam_config
-from gateway.estimator.metrics import Track, landmark_rmse, summarize, track_metrics
+from gateway.estimator.metrics import (
+    Track,
+    aligned,
+    landmark_rmse,
+    rigid_fit,
+    summarize,
+    track_metrics,
+)
 from gateway.estimator.stream import StreamingEstimator
 from gateway.tools.tum import write_tum
 
 SAMPLE_PERIOD_S = 0.5  # estimates are scored on this grid for every robot
 KNOWN_MAP_SIGMA_FLOOR_M = 0.001
+UNKNOWN_START_SETTLE_S = 60.0  # unknown starts: scored (and aligned) after this much data
+
+
+@dataclass(frozen=True, slots=True)
+class Silence:
+    """Robot ``robot`` sends nothing from ``start_s`` (data seconds after the start) for
+    ``seconds``, its true motion continuing; ``reboot``: then it says hello without a start
+    pose (a reboot), else it just resumes (moved while silent: a kidnapping)."""
+
+    robot: int
+    start_s: float
+    seconds: float
+    reboot: bool = False
 
 
 def to_obs(
@@ -39,17 +60,29 @@ def run_events(
     trajectory_dir: str | Path | None = None,
     on_sample: Callable[[StreamingEstimator], None] | None = None,
     known_map: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+    unknown_start: bool = False,
+    silences: Sequence[Silence] = (),
 ) -> dict[str, Any]:
+    """Replay ``events``; score every robot against ``truth_at``.
+
+    ``unknown_start``: robots are added without start poses (they join by search; see
+    ``gateway.estimator.joining``) and are scored after the first
+    :data:`UNKNOWN_START_SETTLE_S` of data. Without ``known_map`` the frame is then arbitrary,
+    so estimates are first aligned onto the truth by one rigid 2-D transform (rotation and
+    translation, no scale; least squares over all robots' samples after the settling time
+    together, Kabsch/Umeyama): ``aligned``. With a surveyed map no alignment is done.
+    """
     est = StreamingEstimator(cfg, estimator)
-    seed = getattr(est.backend, "seed_landmarks", None)
-    if known_map and seed is not None:  # localization against a surveyed map
-        seed(known_map)
+    if known_map:  # localization against a surveyed map
+        est.set_surveyed_map(known_map)
     for rid, (t0, pose) in initial.items():
-        est.add_robot(rid, t0, pose)
+        est.add_robot(rid, t0, None if unknown_start else pose)
     robots = list(initial)
     tracks = {rid: Track.empty() for rid in robots}
     t_start = min(t for t, _ in initial.values())
     next_sample = t_start
+    quiet = {s.robot: (t_start + s.start_s, t_start + s.start_s + s.seconds, s) for s in silences}
+    resumed: set[int] = set()
     wall0 = time.perf_counter()
     for e in events:
         if e.t >= next_sample:
@@ -57,8 +90,18 @@ def run_events(
             next_sample += SAMPLE_PERIOD_S
             if on_sample:
                 on_sample(est)
+        q = quiet.get(e.robot)
+        after_loss = False
+        if q is not None and e.t >= q[0]:
+            if e.t < q[1]:
+                continue  # silent: nothing of this robot reaches the gateway
+            if e.robot not in resumed:
+                resumed.add(e.robot)
+                after_loss = True
+                if q[2].reboot:
+                    est.add_robot(e.robot, e.t, None)
         if e.kind == 0:
-            est.odometry(e.robot, e.t, e.v, e.w)
+            est.odometry(e.robot, e.t, e.v, e.w, after_loss=after_loss)
         else:
             est.observe(e.robot, e.t, to_obs(e.obs, robots, landmark_min))
     est.flush()
@@ -66,13 +109,43 @@ def run_events(
     wall = time.perf_counter() - wall0
     per_robot = {}
     truths = {}
+    settle = t_start + (UNKNOWN_START_SETTLE_S if unknown_start else -1.0)
+    scored = {rid: tr.after(settle) for rid, tr in tracks.items()}
     for rid, tr in tracks.items():
         truths[rid] = truth_at(rid, np.asarray(tr.t))
-        per_robot[rid] = track_metrics(tr, truths[rid])
+    alignment = None
+    if unknown_start and not known_map:
+        pairs = [(np.asarray(tr.mean)[:, :2], truth_at(rid, np.asarray(tr.t))[:, :2])
+                 for rid, tr in scored.items() if tr.t]  # fmt: skip
+        if pairs:
+            alignment = rigid_fit(
+                np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
+            )
+            scored = {rid: aligned(tr, *alignment) for rid, tr in scored.items()}
+    for rid, tr in scored.items():
+        if not tr.t:
+            per_robot[rid] = {"rmse_position_m": float("nan"), "samples": 0}
+            continue
+        per_robot[rid] = track_metrics(tr, truth_at(rid, np.asarray(tr.t)))
         if trajectory_dir is not None:
             write_tum(Path(trajectory_dir) / f"robot{rid}.tum", tr)
-    lm_rmse, n_lm = landmark_rmse(est.landmarks(), landmarks_truth)
+    lms = est.landmarks()
+    if alignment is not None:
+        R, tvec = alignment
+        lms = {k: (R @ m + tvec, R @ c @ R.T) for k, (m, c) in lms.items()}
+    lm_rmse, n_lm = landmark_rmse(lms, landmarks_truth)
     span = (events[-1].t - t_start) if events else 0.0
+    joins = {}
+    for j in est.joins:
+        joins.setdefault(str(j.robot), []).append(
+            {
+                "how": j.how,
+                "first_observation_s": round(j.first_observation - t_start, 2),
+                "joined_s": round(j.joined - t_start, 2),
+                "time_to_join_s": round(j.joined - j.first_observation, 2),
+                "sigma_m": round(j.sigma_m, 3),
+            }
+        )
     return {
         "estimator": estimator,
         "particles": cfg.particles if estimator in ("pso-fastslam", "fastslam") else None,
@@ -85,6 +158,18 @@ def run_events(
         "data_s": span,
         "realtime_factor": span / wall if wall > 0 else float("inf"),
         "robots": {str(k): v for k, v in per_robot.items()},
+        "unknown_start": unknown_start,
+        "surveyed_map": bool(known_map),
+        "scored_after_s": max(0.0, settle - t_start),
+        "aligned": alignment is not None,
+        **(
+            {"alignment": {"yaw_rad": float(np.arctan2(alignment[0][1, 0], alignment[0][0, 0])),
+                           "x_m": float(alignment[1][0]), "y_m": float(alignment[1][1])}}
+            if alignment is not None else {}
+        ),  # fmt: skip
+        "joins": joins,
+        "never_joined": sorted(r for r in robots if str(r) not in joins and not tracks[r].t),
+        "counters": {k: v for k, v in vars(est.counters).items()},
         "_estimator": est,
         "_tracks": tracks,
         "_truth": truths,
@@ -108,9 +193,12 @@ def run_mrclam(
     duration: float | None = None,
     trajectory_dir: str | Path | None = None,
     known_map: bool = False,
+    unknown_start: bool = False,
+    silences: Sequence[Silence] = (),
 ) -> dict[str, Any]:
     """Replay MRCLAM; ``known_map`` starts every landmark at its surveyed position (the data
-    set's Vicon sigma, floored at 1 mm) instead of mapping it (SLAM, the default)."""
+    set's Vicon sigma, floored at 1 mm) instead of mapping it (SLAM, the default);
+    ``unknown_start``: no robot gets its Vicon start pose (see :func:`run_events`)."""
     data = mrclam.load(directory, robots, duration)
     initial = {rid: data.initial_pose(rid) for rid in data.robots}
     surveyed = None
@@ -129,6 +217,8 @@ def run_mrclam(
         min(data.landmarks, default=max(data.robot_subjects) + 1),
         trajectory_dir,
         known_map=surveyed,
+        unknown_start=unknown_start,
+        silences=silences,
     )
 
 

@@ -1,0 +1,389 @@
+"""Finding a robot's pose without a start pose: a multimodal swarm search against what is known.
+
+A robot that joins without a start pose (no motion capture), or that comes back from a long
+silence (a reboot, a kidnapping), has its events *held*. Its held odometry gives its path
+relative to the unknown pose ``x0 = (x, y, yaw)`` at the first held time ``t0`` (world frame,
+m, rad); its held observations, and other robots' sightings of it, are **anchors**:
+
+* ``SEES``: it saw a known point at range/bearing ``z`` (a mapped or surveyed landmark, or a
+  localized robot whose pose at that instant was recorded);
+* ``SEEN``: a localized robot saw it, which fixes its position at that instant.
+
+Each anchor is a likelihood of ``x0`` through the relative path; the odometry's drift since
+``t0`` is added to the anchor's noise. One observation of a point leaves a circle of poses (the
+likelihood is a ring, multimodal in ``x0``); two points, or one point seen from two places of
+the path, leave a few isolated modes; more leave one. So the search is global and keeps modes
+apart: candidates are seeded *on* the anchors' rings (a random angle per seed), a ring-topology
+(local-best) particle swarm moves them (each member follows the best of its two neighbours, so
+the swarm does not collapse onto one mode the way the estimator's global-best swarm does),
+and the distinct modes left are polished by Gauss-Newton, which also gives each mode's
+Laplace covariance. The cost is a truncated NIS sum (an anchor contributes at most ``gate``),
+so a misidentified landmark costs a bounded amount instead of pulling the answer.
+
+The robot joins when the best mode is (1) supported by ``min_observations`` inlier anchors
+that are at least ``min_inlier_fraction`` of all, (2) certain (position sigma at most
+``max_sigma_m``, heading at most ``max_sigma_rad``), and (3) unambiguous: every other mode's
+cost is at least ``margin`` higher (a likelihood ratio of ``exp(margin / 2)``). Until then the
+robot stays held and the search runs again as anchors arrive.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gateway.estimator.config import JoinConfig, MotionNoise
+from gateway.estimator.models import wrap
+
+SEES, SEEN = 0, 1
+
+
+@dataclass(slots=True)
+class Anchor:
+    """One constraint on the held robot's pose at time ``t`` (s).
+
+    ``SEES``: calibrated range/bearing ``z`` (m, rad) with variances ``r11``, ``r22`` of a point
+    at ``target`` (world m) with covariance ``target_cov``, or of landmark ``landmark`` (looked
+    up in the map at search time, so the newest estimate is used).
+    ``SEEN``: the robot's position was ``target`` with covariance ``target_cov``.
+    """
+
+    t: float
+    kind: int
+    target: np.ndarray | None = None
+    target_cov: np.ndarray | None = None
+    landmark: int | None = None
+    z: tuple[float, float] = (0.0, 0.0)
+    r11: float = 0.0
+    r22: float = 0.0
+
+
+@dataclass
+class Mode:
+    """One candidate start pose (x0 at t0), its cost (truncated NIS sum), Laplace covariance
+    and how many anchors it explains (NIS below the gate)."""
+
+    pose: np.ndarray
+    cost: float
+    cov: np.ndarray
+    inliers: int
+
+
+@dataclass
+class JoinResult:
+    ok: bool
+    reason: str
+    anchors: int
+    modes: list[Mode] = field(default_factory=list)
+
+    @property
+    def best(self) -> Mode | None:
+        return self.modes[0] if self.modes else None
+
+
+def relative_path(
+    t0: float,
+    v0: float,
+    w0: float,
+    commands: list[tuple[float, float, float]],
+    times: np.ndarray,
+    motion: MotionNoise,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poses at ``times`` (K,) relative to the pose at ``t0`` (in its frame), under the held
+    commands ``(t, v, w)`` (zero-order hold, starting with ``(v0, w0)``), with the drift's
+    position variance (m^2, per axis) and heading variance (rad^2) since ``t0``.
+
+    Midpoint-heading integration, as the filters'. The drift is the same continuous-time
+    noise the filters use: travelled-distance and heading variance grow with time, and a
+    heading error ``e`` moves the end of a path of length ``L`` by about ``L e / sqrt(3)``.
+    """
+    ct = np.array([c[0] for c in commands] or [t0])
+    cv = np.array([c[1] for c in commands] or [v0])
+    cw = np.array([c[2] for c in commands] or [w0])
+    if not commands:
+        ct = np.array([t0])
+    grid = np.union1d(np.union1d(ct[ct > t0], times[times > t0]), [t0])
+    k = np.searchsorted(ct, grid[:-1], side="right") - 1
+    v = np.where(k >= 0, cv[np.maximum(k, 0)], v0)
+    w = np.where(k >= 0, cw[np.maximum(k, 0)], w0)
+    dt = np.diff(grid)
+    th_end = np.concatenate([[0.0], np.cumsum(w * dt)])
+    mid = th_end[:-1] + 0.5 * w * dt
+    x = np.concatenate([[0.0], np.cumsum(v * dt * np.cos(mid))])
+    y = np.concatenate([[0.0], np.cumsum(v * dt * np.sin(mid))])
+    dist_var = np.concatenate(
+        [[0.0], np.cumsum((motion.alpha_v * v * v + motion.q_v + motion.q_xy) * dt)]
+    )
+    th_var = np.concatenate([[0.0], np.cumsum((motion.alpha_w * w * w + motion.q_w) * dt)])
+    length = np.concatenate([[0.0], np.cumsum(np.abs(v) * dt)])
+    idx = np.searchsorted(grid, np.maximum(times, t0))
+    idx = np.minimum(idx, len(grid) - 1)
+    rel = np.column_stack([x[idx], y[idx], th_end[idx]])
+    pos_var = dist_var[idx] + length[idx] ** 2 * th_var[idx] / 3.0
+    return rel, pos_var, th_var[idx]
+
+
+@dataclass
+class _Problem:
+    """Anchors resolved to arrays: ``sees`` rows and ``seen`` rows, each with its relative pose
+    (K,3) and drift variances."""
+
+    s_rel: np.ndarray
+    s_p: np.ndarray  # (Ks,2) target position
+    s_pv: np.ndarray  # (Ks,) target position variance (isotropic, m^2)
+    s_z: np.ndarray  # (Ks,2)
+    s_r11: np.ndarray
+    s_r22: np.ndarray
+    s_posvar: np.ndarray
+    s_thvar: np.ndarray
+    n_rel: np.ndarray
+    n_f: np.ndarray  # (Kn,2) fix
+    n_var: np.ndarray  # (Kn,) fix variance + drift (isotropic, m^2)
+    gate: float
+
+    @property
+    def size(self) -> int:
+        return len(self.s_z) + len(self.n_f)
+
+    def compose(self, x0: np.ndarray, rel: np.ndarray) -> tuple[np.ndarray, ...]:
+        """World poses (M,K) of the anchors' instants for start poses ``x0`` (M,3)."""
+        c, s = np.cos(x0[:, 2:3]), np.sin(x0[:, 2:3])
+        px = x0[:, 0:1] + c * rel[None, :, 0] - s * rel[None, :, 1]
+        py = x0[:, 1:2] + s * rel[None, :, 0] + c * rel[None, :, 1]
+        return px, py, x0[:, 2:3] + rel[None, :, 2]
+
+    def whitened(self, x0: np.ndarray) -> np.ndarray:
+        """Whitened residuals (M, 2*K) of start poses ``x0`` (M,3)."""
+        parts = []
+        if len(self.s_z):
+            px, py, th = self.compose(x0, self.s_rel)
+            dx, dy = self.s_p[None, :, 0] - px, self.s_p[None, :, 1] - py
+            q = np.maximum(dx * dx + dy * dy, 1e-9)
+            r = np.sqrt(q)
+            rng_var = self.s_r11 + self.s_posvar + self.s_pv
+            brg_var = self.s_r22 + self.s_thvar + (self.s_posvar + self.s_pv) / np.maximum(q, 0.09)
+            parts.append((self.s_z[None, :, 0] - r) / np.sqrt(rng_var))
+            parts.append(wrap(self.s_z[None, :, 1] - (np.arctan2(dy, dx) - th)) / np.sqrt(brg_var))
+        if len(self.n_f):
+            px, py, _ = self.compose(x0, self.n_rel)
+            sd = np.sqrt(self.n_var)
+            parts.append((self.n_f[None, :, 0] - px) / sd)
+            parts.append((self.n_f[None, :, 1] - py) / sd)
+        return np.concatenate(parts, axis=1)
+
+    def nis(self, x0: np.ndarray) -> np.ndarray:
+        """NIS (M,K) of every anchor."""
+        e = self.whitened(x0)
+        ks = len(self.s_z)
+        out = [e[:, :ks] ** 2 + e[:, ks : 2 * ks] ** 2] if ks else []
+        if len(self.n_f):
+            kn = len(self.n_f)
+            out.append(e[:, 2 * ks : 2 * ks + kn] ** 2 + e[:, 2 * ks + kn :] ** 2)
+        return np.concatenate(out, axis=1)
+
+    def cost(self, x0: np.ndarray) -> np.ndarray:
+        return np.minimum(self.nis(x0), self.gate).sum(axis=1)
+
+
+def resolve(
+    anchors: list[Anchor],
+    landmarks: dict[int, tuple[np.ndarray, np.ndarray]],
+    rel: np.ndarray,
+    pos_var: np.ndarray,
+    th_var: np.ndarray,
+    gate: float,
+) -> _Problem:
+    """Anchors (with their relative poses) as arrays; landmark anchors take the map's newest
+    estimate, and those of landmarks the map does not hold are left out."""
+    si, ni = [], []
+    s_p, s_pv = [], []
+    for k, a in enumerate(anchors):
+        if a.kind == SEES:
+            if a.landmark is not None:
+                lm = landmarks.get(a.landmark)
+                if lm is None:
+                    continue
+                p, P = lm
+            else:
+                p, P = a.target, a.target_cov
+            si.append(k)
+            s_p.append(p)
+            s_pv.append(0.5 * float(np.trace(P)))
+        else:
+            ni.append(k)
+    si_a, ni_a = np.array(si, int), np.array(ni, int)
+    return _Problem(
+        s_rel=rel[si_a],
+        s_p=np.array(s_p, float).reshape(-1, 2),
+        s_pv=np.array(s_pv, float),
+        s_z=np.array([anchors[k].z for k in si], float).reshape(-1, 2),
+        s_r11=np.array([anchors[k].r11 for k in si], float),
+        s_r22=np.array([anchors[k].r22 for k in si], float),
+        s_posvar=pos_var[si_a],
+        s_thvar=th_var[si_a],
+        n_rel=rel[ni_a],
+        n_f=np.array([anchors[k].target for k in ni], float).reshape(-1, 2),
+        n_var=np.array([0.5 * float(np.trace(anchors[k].target_cov)) for k in ni], float)
+        + pos_var[ni_a],
+        gate=gate,
+    )
+
+
+def _seed(pb: _Problem, m: int, rng: np.random.Generator, prior: tuple | None) -> np.ndarray:
+    """``m`` start poses on the anchors' rings (a random anchor, a random angle each)."""
+    out = np.empty((m, 3))
+    n_prior = m // 4 if prior is not None else 0
+    if n_prior:
+        mean, cov = prior
+        out[:n_prior] = rng.multivariate_normal(mean, cov, size=n_prior)
+    rest = m - n_prior
+    ks, kn = len(pb.s_z), len(pb.n_f)
+    pick = rng.integers(0, ks + kn, rest)
+    phi = rng.uniform(-np.pi, np.pi, rest)
+    pose = np.empty((rest, 3))
+    rel = np.empty((rest, 3))
+    s = pick < ks
+    i = pick[s]
+    r = pb.s_z[i, 0] + rng.normal(0, 1, i.size) * np.sqrt(pb.s_r11[i] + pb.s_posvar[i])
+    pose[s, 0] = pb.s_p[i, 0] - r * np.cos(phi[s])
+    pose[s, 1] = pb.s_p[i, 1] - r * np.sin(phi[s])
+    pose[s, 2] = phi[s] - pb.s_z[i, 1]
+    rel[s] = pb.s_rel[i]
+    j = pick[~s] - ks
+    sd = np.sqrt(pb.n_var[j])[:, None]
+    pose[~s, :2] = pb.n_f[j] + rng.normal(0, 1, (j.size, 2)) * sd
+    pose[~s, 2] = phi[~s]
+    rel[~s] = pb.n_rel[j]
+    th0 = pose[:, 2] - rel[:, 2]
+    c, sn = np.cos(th0), np.sin(th0)
+    out[n_prior:, 0] = pose[:, 0] - (c * rel[:, 0] - sn * rel[:, 1])
+    out[n_prior:, 1] = pose[:, 1] - (sn * rel[:, 0] + c * rel[:, 1])
+    out[n_prior:, 2] = th0
+    out[:, 2] = wrap(out[:, 2])
+    return out
+
+
+def _ring_swarm(
+    pb: _Problem, x: np.ndarray, iterations: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Local-best PSO (ring of three) minimising the cost; returns each member's best pose
+    and cost. Constriction-form coefficients (Clerc and Kennedy 2002)."""
+    chi, c = 0.7298, 2.05
+    vmax = np.array([0.5, 0.5, 0.4])
+    vel = np.zeros_like(x)
+    pbest, pcost = x.copy(), pb.cost(x)
+    for _ in range(iterations):
+        left, right = np.roll(pcost, 1), np.roll(pcost, -1)
+        nb = np.where(left < right, np.roll(np.arange(len(x)), 1), np.roll(np.arange(len(x)), -1))
+        nb = np.where(np.minimum(left, right) < pcost, nb, np.arange(len(x)))
+        d_p, d_l = pbest - x, pbest[nb] - x
+        d_p[:, 2], d_l[:, 2] = wrap(d_p[:, 2]), wrap(d_l[:, 2])
+        vel = chi * (vel + c * rng.random(x.shape) * d_p + c * rng.random(x.shape) * d_l)
+        np.clip(vel, -vmax, vmax, out=vel)
+        x = x + vel
+        x[:, 2] = wrap(x[:, 2])
+        f = pb.cost(x)
+        better = f < pcost
+        pbest[better], pcost[better] = x[better], f[better]
+    return pbest, pcost
+
+
+def _distinct(poses: np.ndarray, costs: np.ndarray, limit: int, sep_m: float, sep_rad: float):
+    order = np.argsort(costs)
+    keep: list[int] = []
+    for i in order:
+        p = poses[i]
+        if all(
+            np.hypot(*(p[:2] - poses[j][:2])) > sep_m or abs(wrap(p[2] - poses[j][2])) > sep_rad
+            for j in keep
+        ):
+            keep.append(int(i))
+            if len(keep) == limit:
+                break
+    return keep
+
+
+def _polish(pb: _Problem, x0: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton on the inlier anchors from each of ``x0`` (M,3); returns the poses and
+    their Laplace covariances (M,3,3)."""
+    x = x0.copy()
+    h = np.array([1e-4, 1e-4, 1e-5])
+    cov = np.tile(np.eye(3) * 1e6, (len(x), 1, 1))
+    for step in range(steps + 1):
+        e = pb.whitened(x)
+        nis = pb.nis(x)
+        inl = np.concatenate(
+            [nis[:, : len(pb.s_z)]] * 2 + [nis[:, len(pb.s_z) :]] * 2, axis=1
+        ) < pb.gate
+        J = np.stack([(pb.whitened(x + h[d] * np.eye(3)[d]) - e) / h[d] for d in range(3)], -1)
+        J = np.where(inl[..., None], J, 0.0)
+        e = np.where(inl, e, 0.0)
+        A = np.einsum("mki,mkj->mij", J, J) + 1e-9 * np.eye(3)
+        g = np.einsum("mki,mk->mi", J, e)
+        try:
+            cov = np.linalg.inv(A)
+        except np.linalg.LinAlgError:
+            cov = np.linalg.pinv(A)
+        if step == steps:
+            break
+        delta = -np.einsum("mij,mj->mi", cov, g)
+        delta = np.clip(delta, [-1.0, -1.0, -0.5], [1.0, 1.0, 0.5])
+        x = x + delta
+        x[:, 2] = wrap(x[:, 2])
+    return x, cov
+
+
+def search(
+    anchors: list[Anchor],
+    landmarks: dict[int, tuple[np.ndarray, np.ndarray]],
+    rel: np.ndarray,
+    pos_var: np.ndarray,
+    th_var: np.ndarray,
+    cfg: JoinConfig,
+    rng: np.random.Generator,
+    prior: tuple[np.ndarray, np.ndarray] | None = None,
+) -> JoinResult:
+    """Search the start pose ``x0`` explaining ``anchors`` (see the module docstring)."""
+    pb = resolve(anchors, landmarks, rel, pos_var, th_var, cfg.gate_nis)
+    if pb.size < cfg.min_observations:
+        return JoinResult(False, "waiting for observations of known landmarks or robots", pb.size)
+    x = _seed(pb, cfg.candidates, rng, prior)
+    pbest, pcost = _ring_swarm(pb, x, cfg.swarm_iterations, rng)
+    keep = _distinct(pbest, pcost, cfg.max_modes * 2, cfg.mode_separation_m, 0.5)
+    poses, covs = _polish(pb, pbest[keep], cfg.gauss_newton_steps)
+    costs = pb.cost(poses)
+    nis = pb.nis(poses)
+    order = _distinct(poses, costs, cfg.max_modes, cfg.mode_separation_m, 0.5)
+    modes = [
+        Mode(poses[i], float(costs[i]), covs[i], int((nis[i] < pb.gate).sum())) for i in order
+    ]
+    best = modes[0]
+    if best.inliers < cfg.min_observations or best.inliers < cfg.min_inlier_fraction * pb.size:
+        return JoinResult(False, f"no pose explains the observations ({best.inliers} of "
+                          f"{pb.size} agree)", pb.size, modes)  # fmt: skip
+    sig_xy = float(np.sqrt(np.linalg.eigvalsh(best.cov[:2, :2])[-1]))
+    sig_th = float(np.sqrt(best.cov[2, 2]))
+    if sig_xy > cfg.max_sigma_m or sig_th > cfg.max_sigma_rad:
+        return JoinResult(False, f"uncertain (sigma {sig_xy:.2f} m, {sig_th:.2f} rad)",
+                          pb.size, modes)  # fmt: skip
+    rivals = [m for m in modes[1:] if m.cost - best.cost < cfg.margin]
+    if rivals:
+        return JoinResult(False, f"ambiguous: {len(rivals) + 1} poses fit", pb.size, modes)
+    return JoinResult(True, "joined", pb.size, modes)
+
+
+def prior_cost(
+    anchors: list[Anchor],
+    landmarks: dict[int, tuple[np.ndarray, np.ndarray]],
+    rel: np.ndarray,
+    pos_var: np.ndarray,
+    th_var: np.ndarray,
+    pose: np.ndarray,
+    gate: float,
+) -> tuple[float, int]:
+    """Mean NIS per anchor (truncated at ``gate``) of one start pose, and the anchor count."""
+    pb = resolve(anchors, landmarks, rel, pos_var, th_var, gate)
+    if not pb.size:
+        return 0.0, 0
+    return float(pb.cost(pose[None])[0]) / pb.size, pb.size
