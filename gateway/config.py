@@ -83,7 +83,6 @@ class ServerConfig(_Section):
     idle_timeout_s: float = Field(900.0, gt=0, description="non-watching clients")
     default_watch_hz: float = Field(10.0, gt=0)
 
-
     @field_validator("socket_mode", mode="before")
     @classmethod
     def _mode_is_an_octal_string(cls, v: Any) -> Any:

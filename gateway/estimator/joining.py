@@ -313,9 +313,10 @@ def _polish(pb: _Problem, x0: np.ndarray, steps: int) -> tuple[np.ndarray, np.nd
     for step in range(steps + 1):
         e = pb.whitened(x)
         nis = pb.nis(x)
-        inl = np.concatenate(
-            [nis[:, : len(pb.s_z)]] * 2 + [nis[:, len(pb.s_z) :]] * 2, axis=1
-        ) < pb.gate
+        inl = (
+            np.concatenate([nis[:, : len(pb.s_z)]] * 2 + [nis[:, len(pb.s_z) :]] * 2, axis=1)
+            < pb.gate
+        )
         J = np.stack([(pb.whitened(x + h[d] * np.eye(3)[d]) - e) / h[d] for d in range(3)], -1)
         J = np.where(inl[..., None], J, 0.0)
         e = np.where(inl, e, 0.0)
@@ -355,9 +356,7 @@ def search(
     costs = pb.cost(poses)
     nis = pb.nis(poses)
     order = _distinct(poses, costs, cfg.max_modes, cfg.mode_separation_m, 0.5)
-    modes = [
-        Mode(poses[i], float(costs[i]), covs[i], int((nis[i] < pb.gate).sum())) for i in order
-    ]
+    modes = [Mode(poses[i], float(costs[i]), covs[i], int((nis[i] < pb.gate).sum())) for i in order]
     best = modes[0]
     if best.inliers < cfg.min_observations or best.inliers < cfg.min_inlier_fraction * pb.size:
         return JoinResult(False, f"no pose explains the observations ({best.inliers} of "

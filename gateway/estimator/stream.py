@@ -221,9 +221,7 @@ class StreamingEstimator:
         }
 
     # --- events ------------------------------------------------------------------------
-    def odometry(
-        self, robot: int, t: float, v: float, w: float, after_loss: bool = False
-    ) -> None:
+    def odometry(self, robot: int, t: float, v: float, w: float, after_loss: bool = False) -> None:
         """Command (v m/s, w rad/s) holding from ``t`` (gateway s) until the next one.
 
         ``after_loss``: the radio lost this robot's messages just before this one. If the
@@ -235,9 +233,7 @@ class StreamingEstimator:
             raise EstimatorError(
                 f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})"
             )
-        self._push(
-            t + self.config.motion.command_delay_s, 0, "odometry", robot, (v, w, after_loss)
-        )
+        self._push(t + self.config.motion.command_delay_s, 0, "odometry", robot, (v, w, after_loss))
 
     def observe(self, robot: int, t: float, observations: Iterable[Obs]) -> None:
         """One batch of range/bearing observations taken by ``robot`` at ``t``."""

@@ -103,9 +103,7 @@ class Daemon:
         if cfg.metrics is not None:
             from gateway.outputs.metrics import MetricsServer
 
-            self.metrics = MetricsServer(
-                cfg.metrics, self.state, self.feed.counters.latency_hist
-            )
+            self.metrics = MetricsServer(cfg.metrics, self.state, self.feed.counters.latency_hist)
         self.web = None
         if cfg.web is not None:
             from gateway.outputs.web import WebMap

@@ -162,11 +162,7 @@ def run_events(
         "surveyed_map": bool(known_map),
         "scored_after_s": max(0.0, settle - t_start),
         "aligned": alignment is not None,
-        **(
-            {"alignment": {"yaw_rad": float(np.arctan2(alignment[0][1, 0], alignment[0][0, 0])),
-                           "x_m": float(alignment[1][0]), "y_m": float(alignment[1][1])}}
-            if alignment is not None else {}
-        ),  # fmt: skip
+        **_alignment_json(alignment),
         "joins": joins,
         "never_joined": sorted(r for r in robots if str(r) not in joins and not tracks[r].t),
         "counters": {k: v for k, v in vars(est.counters).items()},
@@ -175,6 +171,14 @@ def run_events(
         "_truth": truths,
         "_landmarks_truth": landmarks_truth,
     }
+
+
+def _alignment_json(alignment: tuple[np.ndarray, np.ndarray] | None) -> dict[str, Any]:
+    if alignment is None:
+        return {}
+    R, t = alignment
+    yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+    return {"alignment": {"yaw_rad": yaw, "x_m": float(t[0]), "y_m": float(t[1])}}
 
 
 def _sample(est: StreamingEstimator, tracks: dict[int, Track]) -> None:
