@@ -15,6 +15,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    PrivateAttr,
     ValidationError,
     field_validator,
     model_validator,
@@ -116,9 +117,18 @@ class RegistryConfig(_Section):
     offline_after_s: float = Field(30.0, gt=0)
 
 
+Profile = Literal["generic", "mrclam", "default"]
+PROFILES: tuple[str, ...] = ("generic", "mrclam")
+
+
 class EstimatorSettings(_Section):
+    """``profile``: the sensor and motion model the filter starts from. ``generic`` (the
+    default; ``default`` is its old name): no range calibration, 0.1 m / 0.02 rad sensor, 1 m/s
+    robots. ``mrclam``: the UTIAS MRCLAM robots and cameras, their bearing-dependent range
+    correction included; pick it for MRCLAM replays only (``zigloc calibrate`` fits your own)."""
+
     name: EstimatorName = "pso-fastslam"
-    profile: Literal["default", "mrclam"] = "mrclam"
+    profile: Profile = "generic"
     filter: dict[str, Any] = Field(default_factory=dict, description="FilterConfig overrides")
     queue_size: int = Field(20000, ge=16)
     publish_hz: float = Field(20.0, gt=0)
@@ -140,7 +150,7 @@ class EstimatorSettings(_Section):
         return self
 
     def filter_config(self) -> FilterConfig:
-        base = mrclam_config() if self.profile == "mrclam" else FilterConfig()
+        base = mrclam_config() if self.profile == "mrclam" else FilterConfig()  # generic
         data = base.model_dump()
         _deep_update(data, self.filter)
         data.setdefault("reorder_window_s", self.reorder_window_s)
@@ -213,6 +223,30 @@ class WebConfig(_Section):
     )
 
 
+class MapConfig(_Section):
+    """A surveyed map (``[map] landmarks = "FILE"``, CSV ``id,x,y[,sigma_x,sigma_y]``,
+    ``gateway.datasets.survey``): every pose is in its frame. Read when the config is."""
+
+    landmarks: str | None = Field(None, description="CSV file; relative to the config file")
+    default_sigma_m: float = Field(0.01, gt=0, description="sigma of rows without one, m")
+    _surveyed: dict[int, Any] = PrivateAttr(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _read_the_survey(self) -> MapConfig:
+        if self.landmarks is not None:
+            from gateway.datasets.survey import SurveyError, load_survey
+
+            try:
+                self._surveyed = load_survey(self.landmarks, self.default_sigma_m)
+            except SurveyError as exc:
+                raise ValueError(str(exc)) from None
+        return self
+
+    def surveyed(self) -> dict[int, Any]:
+        """Landmark id -> (position (2,) m, covariance (2,2) m^2); empty without a map."""
+        return dict(self._surveyed)
+
+
 class DaemonConfig(_Section):
     serial: SerialConfig = SerialConfig()
     radio: RadioConfig = RadioConfig()
@@ -224,6 +258,7 @@ class DaemonConfig(_Section):
     mqtt: MqttConfig | None = None
     metrics: MetricsConfig | None = None
     web: WebConfig | None = None
+    map: MapConfig = MapConfig()
 
 
 def _env_overrides(env: dict[str, str]) -> dict[str, Any]:
@@ -273,6 +308,9 @@ def load_config(
         data = _read_toml(p)
     _deep_update(data, _env_overrides(dict(os.environ if env is None else env)))
     _deep_update(data, overrides or {})
+    survey = data.get("map", {}).get("landmarks") if isinstance(data.get("map"), dict) else None
+    if isinstance(survey, str) and source != "defaults" and not Path(survey).is_absolute():
+        data["map"]["landmarks"] = str(p.parent / survey)
     try:
         return DaemonConfig.model_validate(data)
     except ValidationError as exc:

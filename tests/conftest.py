@@ -91,7 +91,8 @@ class Rig:
     def start_daemon(self, *args: str, config: Path | None = None) -> Proc:
         cfg = config or self.tmp / "zigloc.toml"
         if config is None:
-            cfg.write_text(
+            cfg.write_text(  # the rig's worlds are MRCLAM's: its profile, picked explicitly
+                '[estimator]\nprofile = "mrclam"\n'
                 "[radio]\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\n"
                 "probe_total_s = 5.0\n[serial]\nreconnect_max_s = 1.0\n"
                 "[state]\nsnapshot_interval_s = 1.0\n"

@@ -27,7 +27,9 @@ def test_mrclam_through_the_radio_matches_offline_eval(rig: Rig) -> None:
         "--world", f"mrclam:{MRCLAM}", "--duration", str(DURATION_S), "--speed", str(SPEED)
     )
     cfg = rig.tmp / "zigloc.toml"  # the offline eval's estimator settings; a wider reorder
-    cfg.write_text("[estimator]\nreorder_window_s = 1.0\n")  # hold absorbs scheduler jitter x8
+    cfg.write_text(
+        '[estimator]\nprofile = "mrclam"\nreorder_window_s = 1.0\n'
+    )  # hold absorbs scheduler jitter x8
     rig.start_daemon("--clock-scale", str(SPEED), "--estimator", ESTIMATOR, config=cfg)
     poses: dict[int, list[tuple[float, float, float]]] = {}
     with rig.client() as c:

@@ -116,12 +116,13 @@ def test_out_of_order_duplicates_gaps_and_new_robots() -> None:
     e.odometry(1, 0.1, 1.0, 0.0)  # out of order, inside the window: sorted
     e.odometry(1, 0.2, 1.0, 0.0)  # duplicate
     e.odometry(1, 3.0, 0.0, 0.0)  # a 2.8 s gap: the command holds across it
-    e.odometry(3, 3.0, 0.0, 0.0)  # a robot appearing late (no start pose: origin, wide)
+    e.odometry(3, 3.0, 0.0, 0.0)  # a robot appearing late, no start pose: held, not guessed
     e.flush()
     assert e.counters.duplicates == 1 and e.counters.late == 0
     est = e.estimate()
     np.testing.assert_allclose(est[1].mean[:2], [3.0, 0.0], atol=1e-9)
-    assert est[3].cov[0, 0] >= 1.0
+    assert 3 not in est and e.has_robot(3)
+    assert e.joining_status()[3]["anchors"] == 0
     e.odometry(1, 0.05, 1.0, 0.0)  # far behind what was released: late
     e.flush()
     assert e.counters.late == 1

@@ -36,7 +36,9 @@ def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]
 # --- 1. the reconnect backoff resets once the radio is up again ----------------------------
 def test_backoff_resets_after_every_recovered_unplug(rig: Rig) -> None:
     cfg = rig.tmp / "z.toml"  # the shipped backoff: 0.5 s doubling to 30 s
-    cfg.write_text("[radio]\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\n")
+    cfg.write_text(
+        '[estimator]\nprofile = "mrclam"\n[radio]\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\n'
+    )
     rig.start_fake(*WORLD)
     rig.start_daemon("--clock-scale", "1", config=cfg)
     rig.wait_running()

@@ -75,9 +75,7 @@ def _session(rig: Rig) -> list[dict[str, Any]]:
             {
                 "stream_classes": sorted({o["class"] for o in stream}),
                 "stream_robots": sorted({o.get("robot") for o in stream}),
-                "stream_shape": sorted(
-                    {json.dumps(normalise(o), sort_keys=True) for o in stream}
-                ),
+                "stream_shape": sorted({json.dumps(normalise(o), sort_keys=True) for o in stream}),
             }
         )
     return [normalise(x) for x in out]

@@ -67,6 +67,7 @@ def test_live_map_in_a_real_browser(rig: Rig, page: webdriver.Chrome, tmp_path: 
     port = free_port()
     cfg = tmp_path / "web.toml"
     cfg.write_text(
+        '[estimator]\nprofile = "mrclam"\n'
         "[radio]\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\n[serial]\nreconnect_max_s = 1.0\n"
         "[state]\nsnapshot_interval_s = 1.0\n[registry]\nstale_after_s = 1.0\n"
         f'offline_after_s = 3.0\n[web]\nlisten = "127.0.0.1:{port}"\n'
@@ -96,9 +97,7 @@ def test_live_map_in_a_real_browser(rig: Rig, page: webdriver.Chrome, tmp_path: 
     rows = page.find_elements(By.CSS_SELECTOR, "#table tbody tr")
     assert len(rows) == 5
     # Silent robots go offline on the page (the registry's offline_after_s is 3 s here).
-    wait_for(
-        lambda: {s for _, _, s in drawn(page, "robot").values()} == {"offline"}, 20, "offline"
-    )
+    wait_for(lambda: {s for _, _, s in drawn(page, "robot").values()} == {"offline"}, 20, "offline")
     shot = tmp_path / "map.png"
     page.save_screenshot(str(shot))
     assert shot.stat().st_size > 10_000

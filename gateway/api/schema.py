@@ -8,6 +8,7 @@ covariances row-major in 1-sigma^2 units (not 95 %); times in seconds. Every obj
 
 from __future__ import annotations
 
+import math
 import time
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
@@ -74,6 +75,25 @@ def pose_object(
     return out
 
 
+def no_fix_pose_object(
+    robot: int, t: float, fleet_now: float, reason: str, anchors: int, rejoin: bool
+) -> dict[str, Any]:
+    """A ``POSE`` with ``mode`` 1 (no fix): the robot is held while its pose is searched
+    (no start pose, or re-found after a reboot or a long silence). No position is given;
+    ``reason`` says what the search waits for, ``anchors`` how many observations it has."""
+    return {
+        "class": "POSE",
+        "robot": robot,
+        "time": round(t, 4) if math.isfinite(t) else None,
+        "frame": "world",
+        "mode": 1,
+        "status": "relocalizing" if rejoin else "joining",
+        "reason": reason,
+        "anchors": anchors,
+        "age": round(max(0.0, fleet_now - t), 3) if math.isfinite(t) else None,
+    }
+
+
 def poses_object(poses: list[dict[str, Any]]) -> dict[str, Any]:
     return {"class": "POSES", "poses": poses}
 
@@ -120,14 +140,18 @@ def link_object(robot: int, state: str = "online") -> dict[str, Any]:
     return {"class": "LINK", "robot": robot, "state": state}
 
 
-def landmark_object(lid: int, mean: Any, cov: Any) -> dict[str, Any]:
-    """One landmark: position (m, world) and its 2x2 covariance, row-major."""
-    return {
+def landmark_object(lid: int, mean: Any, cov: Any, surveyed: bool = False) -> dict[str, Any]:
+    """One landmark: position (m, world) and its 2x2 covariance, row-major; ``surveyed``: it
+    came from the configured surveyed map (``[map] landmarks``) and defines the frame."""
+    out = {
         "id": lid,
         "x": round(float(mean[0]), 4),
         "y": round(float(mean[1]), 4),
         "cov": [round(float(v), 8) for v in cov.reshape(-1)],
     }
+    if surveyed:
+        out["surveyed"] = True
+    return out
 
 
 def map_object(landmarks: list[dict[str, Any]]) -> dict[str, Any]:

@@ -135,10 +135,16 @@ def cmd_poses(args: argparse.Namespace) -> int:
         "POSES",
         "poses",
         f"{'robot':>5} {'x m':>9} {'y m':>9} {'yaw deg':>8} {'sd xy m':>8} {'N_eff':>6}",
-        lambda p: (
-            f"{p['robot']:>5} {p['x']:>9.3f} {p['y']:>9.3f} {math.degrees(p['yaw']):>8.1f}"
-            f" {_sd(p['cov'], 0, 4):>8.3f} {p['n_eff']:>6.0f}"
-        ),
+        _pose_row,
+    )
+
+
+def _pose_row(p: dict[str, Any]) -> str:
+    if p.get("mode", 3) < 2:  # held while its pose is searched: no position to show
+        return f"{p['robot']:>5} {'no fix':>9} ({p.get('status', '')}: {p.get('reason', '')})"
+    return (
+        f"{p['robot']:>5} {p['x']:>9.3f} {p['y']:>9.3f} {math.degrees(p['yaw']):>8.1f}"
+        f" {_sd(p['cov'], 0, 4):>8.3f} {p['n_eff']:>6.0f}"
     )
 
 
@@ -148,7 +154,10 @@ def cmd_map(args: argparse.Namespace) -> int:
         "MAP",
         "landmarks",
         f"{'id':>4} {'x m':>9} {'y m':>9} {'sd m':>7}",
-        lambda lm: f"{lm['id']:>4} {lm['x']:>9.3f} {lm['y']:>9.3f} {_sd(lm['cov'], 0, 3):>7.3f}",
+        lambda lm: (
+            f"{lm['id']:>4} {lm['x']:>9.3f} {lm['y']:>9.3f} {_sd(lm['cov'], 0, 3):>7.3f}"
+            + ("  surveyed" if lm.get("surveyed") else "")
+        ),
     )
 
 
@@ -176,6 +185,8 @@ def cmd_watch(args: argparse.Namespace) -> int:
             n += 1
             if args.json:
                 print(json.dumps(obj), flush=True)
+            elif obj.get("class") == "POSE" and obj.get("mode", 3) < 2:
+                print(f"POSE robot {obj['robot']}: no fix ({obj.get('reason')})", flush=True)
             elif obj.get("class") == "POSE":
                 print(
                     f"POSE robot {obj['robot']}: x {obj['x']:.3f} y {obj['y']:.3f} "

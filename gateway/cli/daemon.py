@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Any
 
 from gateway.cli.common import EXIT_OK, EXIT_USAGE
+from gateway.config import PROFILES
 from gateway.estimator import ESTIMATORS
 
 
@@ -18,6 +20,10 @@ def register(sub: Any) -> None:
     r.add_argument("--tcp", help="also listen on host:port (loopback unless allowed)")
     r.add_argument("--state-dir")
     r.add_argument("--estimator", choices=ESTIMATORS)
+    r.add_argument(
+        "--profile", choices=PROFILES, help="sensor profile (default: generic; mrclam: UTIAS)"
+    )
+    r.add_argument("--map", help="surveyed landmarks CSV (id,x,y[,sigma_x,sigma_y])")
     r.add_argument("--clock-scale", type=float, help="replay speed of the radio's world")
     r.add_argument("--log-level")
     r.add_argument("--log-format", choices=("auto", "json", "console"))
@@ -41,6 +47,11 @@ def register(sub: Any) -> None:
     f.add_argument("--control", help="control socket path")
     f.add_argument("--loop", action="store_true", help="start the world again when it ends")
     f.add_argument("--seed", type=int, default=0)
+    f.add_argument(
+        "--no-start-poses",
+        action="store_true",
+        help="hellos carry no start pose (no motion capture): robots join by search",
+    )
     f.set_defaults(run=cmd_fake_coordinator, own_logging=True)
 
     m = sub.add_parser("demo", help="fake coordinator + daemon + live view")
@@ -77,6 +88,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     put("state", "state_dir", args.state_dir)
     put("estimator", "name", args.estimator)
     put("estimator", "clock_scale", args.clock_scale)
+    put("estimator", "profile", args.profile)
+    put("map", "landmarks", args.map and str(Path(args.map).resolve()))
     put("log", "level", args.log_level)
     put("log", "format", args.log_format)
     try:
@@ -96,7 +109,9 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
 
     setup_logging("info")
     try:
-        world = parse_world(args.world, args.robot_count, args.duration, args.seed)
+        world = parse_world(
+            args.world, args.robot_count, args.duration, args.seed, args.no_start_poses
+        )
         faults = [Fault.parse(s) for s in args.fault]
     except (ValueError, FileNotFoundError) as exc:
         print(f"zigloc fake-coordinator: {exc}", file=sys.stderr)

@@ -56,6 +56,20 @@ def register(sub: Any) -> None:
         help="localize against the surveyed landmarks instead of mapping them",
     )
     e.add_argument("--no-fusion", action="store_true", help="ignore robot-robot observations")
+    e.add_argument(
+        "--unknown-start",
+        action="store_true",
+        help="no Vicon start poses: robots join by search; scored after 60 s (aligned onto the "
+        "truth by one rigid 2-D transform unless --known-map)",
+    )
+    e.add_argument(
+        "--silence",
+        action="append",
+        default=[],
+        metavar="ROBOT:START:SECONDS[:reboot]",
+        help="the robot sends nothing for SECONDS from START (data s), then resumes (a "
+        "kidnapping) or reboots without a start pose; repeatable",
+    )
     e.add_argument("--json", action="store_true")
     e.add_argument("--trajectory-dir")
     e.add_argument("--plot")
@@ -171,12 +185,28 @@ def _print_result(res: dict[str, Any], as_json: bool) -> None:
         f"estimator {pub['estimator']}  particles {pub.get('particles')}  "
         f"steps {pub['steps']}  wall {pub['wall_s']:.2f} s  realtime x{pub['realtime_factor']:.0f}"
     )
-    print(f"{'robot':>6} {'pos RMSE m':>11} {'head RMSE deg':>14} {'max m':>7} {'NEES':>7}")
+    if pub.get("unknown_start"):
+        how = "aligned (one rigid 2-D transform of all robots)" if pub["aligned"] else "plain"
+        print(f"unknown starts: scored after {pub['scored_after_s']:.0f} s of data, {how}")
+    print(
+        f"{'robot':>6} {'pos RMSE m':>11} {'head RMSE deg':>14} {'max m':>7} {'NEES':>7}"
+        f" {'join s':>7}"
+    )
     for rid, m in pub["robots"].items():
+        joins = pub.get("joins", {}).get(rid, [])
+        first = next((j for j in joins if j["how"] == "joined"), None)
+        join = f"{first['time_to_join_s']:>7.1f}" if first else f"{'-':>7}"
+        if not m["samples"]:
+            print(f"{rid:>6} {'never joined':>11}")
+            continue
         print(
             f"{rid:>6} {m['rmse_position_m']:>11.3f} {math.degrees(m['rmse_heading_rad']):>14.2f}"
-            f" {m['max_position_m']:>7.2f} {m['nees_mean']:>7.2f}"
+            f" {m['max_position_m']:>7.2f} {m['nees_mean']:>7.2f} {join}"
         )
+    for rid, joins in pub.get("joins", {}).items():
+        for j in joins:
+            if j["how"] in ("kept", "relocalized"):
+                print(f"robot {rid} re-found ({j['how']}) at {j['joined_s']:.1f} s")
     print(
         f"{'all':>6} {pub['rmse_position_m']:>11.3f} {math.degrees(pub['rmse_heading_rad']):>14.2f}"
         f" {'':>7} {pub['nees_mean']:>7.2f}   landmarks {pub['landmarks_estimated']} "
@@ -233,9 +263,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         cfg = cfg.model_copy(update={"cooperative": False})
     robots = [int(r) for r in args.robots.split(",")] if args.robots else None
     try:
+        silences = [_silence(s) for s in args.silence]
+    except ValueError as exc:
+        print(f"zigloc eval: --silence {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
         res = run_mrclam(
             args.dir, args.estimator, cfg, robots, args.duration, args.trajectory_dir,
-            known_map=args.known_map,
+            known_map=args.known_map, unknown_start=args.unknown_start, silences=silences,
         )  # fmt: skip
     except FileNotFoundError as exc:
         print(f"zigloc eval: {exc}", file=sys.stderr)
@@ -246,6 +281,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
         plot_result(res, args.plot)
     return EXIT_OK
+
+
+def _silence(spec: str) -> Any:
+    from gateway.tools.evaluate import Silence
+
+    parts = spec.split(":")
+    if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] != "reboot"):
+        raise ValueError(f"{spec!r}: use ROBOT:START:SECONDS or ROBOT:START:SECONDS:reboot")
+    return Silence(int(parts[0]), float(parts[1]), float(parts[2]), len(parts) == 4)
 
 
 def cmd_table1(args: argparse.Namespace) -> int:

@@ -185,8 +185,9 @@ class Pipeline:
         t = link.clock.to_fleet(msg.t, now * self.scale)
         rid = msg.robot_id
         if isinstance(msg, Hello):
-            if msg.start_pose is not None:
-                self.feed.put(FeedEvent("add", rid, t, now, pose=msg.start_pose))
+            # Without a start pose the robot joins by search; for a tracked robot a hello
+            # without one is a reboot, and the estimator checks its track.
+            self.feed.put(FeedEvent("add", rid, t, now, pose=msg.start_pose))
         elif isinstance(msg, Odometry):
             horizon = now * self.scale + FUTURE_TOLERANCE_S
             for s in msg.samples:

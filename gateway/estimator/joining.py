@@ -124,6 +124,44 @@ def relative_path(
     return rel, pos_var, th_var[idx]
 
 
+def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pose ``a`` (..., 3) followed by ``b`` (..., 3) expressed in ``a``'s frame."""
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    return np.stack(
+        [a[..., 0] + c * b[..., 0] - s * b[..., 1], a[..., 1] + s * b[..., 0] + c * b[..., 1],
+         wrap(a[..., 2] + b[..., 2])], axis=-1,
+    )  # fmt: skip
+
+
+def inverse(b: np.ndarray) -> np.ndarray:
+    """The relative pose undoing ``b`` (3,): ``compose(compose(a, b), inverse(b)) == a``."""
+    c, s = np.cos(b[2]), np.sin(b[2])
+    return np.array([-c * b[0] - s * b[1], s * b[0] - c * b[1], -b[2]])
+
+
+def rebase(
+    rel: np.ndarray, pos_var: np.ndarray, th_var: np.ndarray, ref: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Relative poses and drift re-expressed about anchor ``ref`` instead of ``t0``: the search
+    solves for the pose at the newest anchor, which the newest observations pin down, rather
+    than for the start, which the odometry's drift since makes loose."""
+    back = inverse(rel[ref])
+    out = compose(np.broadcast_to(back, rel.shape), rel)
+    return out, np.abs(pos_var - pos_var[ref]), np.abs(th_var - th_var[ref])
+
+
+def start_from(
+    x_ref: np.ndarray, cov_ref: np.ndarray, rel_ref: np.ndarray, pos_var: float, th_var: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The start pose (at ``t0``) and its covariance from the pose found at the reference
+    anchor (``rel_ref`` after the start, with drift ``pos_var`` m^2, ``th_var`` rad^2)."""
+    u = inverse(rel_ref)
+    x0 = compose(x_ref, u)
+    c, s = np.cos(x_ref[2]), np.sin(x_ref[2])
+    J = np.array([[1.0, 0.0, -s * u[0] - c * u[1]], [0.0, 1.0, c * u[0] - s * u[1]], [0, 0, 1.0]])
+    return x0, J @ cov_ref @ J.T + np.diag([pos_var, pos_var, th_var])
+
+
 @dataclass
 class _Problem:
     """Anchors resolved to arrays: ``sees`` rows and ``seen`` rows, each with its relative pose

@@ -37,7 +37,17 @@ from gateway.estimator.base import Backend, EstimatorError, Obs, RobotEstimate, 
 from gateway.estimator.config import ESTIMATORS, FilterConfig
 from gateway.estimator.ekfslam import DeadReckoningBackend, EkfSlamBackend
 from gateway.estimator.fastslam import ParticleBackend
-from gateway.estimator.joining import SEEN, SEES, Anchor, prior_cost, relative_path, search
+from gateway.estimator.joining import (
+    SEEN,
+    SEES,
+    Anchor,
+    compose,
+    prior_cost,
+    rebase,
+    relative_path,
+    search,
+    start_from,
+)
 
 DUPLICATE_MEMORY = 4096  # recent event keys remembered for duplicate detection
 
@@ -441,21 +451,34 @@ class StreamingEstimator:
                 self._release_held(robot, h, None, "kept")
                 return
         self.counters.join_searches += 1
-        res = search(anchors, lms, rel, pos_var, th_var, jc, self._rng, h.prior)
+        ref = int(np.argmax(times))  # solve for the pose at the newest anchor
+        rel_r, pv_r, tv_r = rebase(rel, pos_var, th_var, ref)
+        prior = None
+        if h.prior is not None:
+            prior = (
+                compose(h.prior[0], rel[ref]),
+                h.prior[1] + np.diag([pos_var[ref]] * 2 + [th_var[ref]]),
+            )
+        res = search(anchors, lms, rel_r, pv_r, tv_r, jc, self._rng, prior)
         h.reason = res.reason
         if res.ok and res.best is not None:
-            self._release_held(robot, h, res.best, "relocalized" if h.rejoin else "joined")
+            x0, c0 = start_from(res.best.pose, res.best.cov, rel[ref], pos_var[ref], th_var[ref])
+            sigma = float(np.sqrt(np.linalg.eigvalsh(res.best.cov[:2, :2])[-1]))
+            self._release_held(robot, h, (x0, c0, sigma), "relocalized" if h.rejoin else "joined")
 
-    def _release_held(self, robot: int, h: _Held, mode: object, how: str) -> None:
-        """Join ``robot`` at ``mode`` (None: its prediction kept) and replay its held events."""
+    def _release_held(
+        self, robot: int, h: _Held, found: tuple[np.ndarray, np.ndarray, float] | None, how: str
+    ) -> None:
+        """Join ``robot`` at ``found`` = (start pose at ``h.t0``, its covariance, the search's
+        position sigma at the newest anchor) or, None, keep its prediction; replay its held
+        events."""
         jc = self.config.join
         del self.joining[robot]
         sigma = 0.0
-        if mode is not None:
-            pose0 = mode.pose  # type: ignore[attr-defined]
+        if found is not None:
+            pose0, cov, sigma = found
             floor = np.diag([0.05**2, 0.05**2, 0.03**2])
-            cov0 = jc.prior_inflation * mode.cov + floor  # type: ignore[attr-defined]
-            sigma = float(np.sqrt(np.linalg.eigvalsh(mode.cov[:2, :2])[-1]))  # type: ignore[attr-defined]
+            cov0 = jc.prior_inflation * cov + floor
             if h.rejoin:
                 self.backend.reset_robot(robot, h.t0, pose0, cov0)
                 clock = self.clocks[robot]

@@ -50,8 +50,10 @@ def robot_packets(
     max_range_m: float = 30.0,
     odom_rate_hz: int = 67,
     robot_subjects: set[int] | None = None,
+    start_poses: bool = True,
 ) -> Iterator[Packet]:
-    """Packets for ``robots``; subjects in ``robot_subjects`` (default: robots) are robots."""
+    """Packets for ``robots``; subjects in ``robot_subjects`` (default: robots) are robots;
+    ``start_poses`` False: hellos carry none (no motion capture)."""
     robot_ids = robot_subjects if robot_subjects is not None else robots
     seq = {r: 0 for r in robots}
     pending: dict[int, list[Event]] = {r: [] for r in robots}
@@ -92,7 +94,7 @@ def robot_packets(
                     max_range_m=max_range_m,
                     fov_rad=6.283,
                     odom_rate_hz=odom_rate_hz,
-                    start_pose=(float(pose[0]), float(pose[1]), yaw),
+                    start_pose=(float(pose[0]), float(pose[1]), yaw) if start_poses else None,
                 ),
             )
         )

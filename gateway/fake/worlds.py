@@ -49,7 +49,10 @@ class World:
 
 
 def mrclam_world(
-    directory: str | Path, robots: list[int] | None = None, duration: float | None = None
+    directory: str | Path,
+    robots: list[int] | None = None,
+    duration: float | None = None,
+    start_poses: bool = True,
 ) -> World:
     data = mrclam.load(directory, robots, duration)
     initial = {r: data.initial_pose(r) for r in data.robots}
@@ -63,6 +66,7 @@ def mrclam_world(
             max_range_m=6.0,
             odom_rate_hz=67,
             robot_subjects=data.robot_subjects,
+            start_poses=start_poses,
         )
     )
     truth = {r: d.groundtruth for r, d in data.robots.items()}
@@ -75,6 +79,7 @@ def sim_world(
     seed: int = 0,
     duration: float | None = None,
     loops: int = 2,
+    start_poses: bool = True,
 ) -> World:
     from gateway.tools.sim import simulate
 
@@ -89,6 +94,7 @@ def sim_world(
             0.0,
             max_range_m=5.0 if arena else 30.0,
             odom_rate_hz=50 if arena else 40,
+            start_poses=start_poses,
         )
     )
     truth = {}
@@ -101,15 +107,22 @@ def sim_world(
 
 
 def parse_world(
-    spec: str, robots: int | None = None, duration: float | None = None, seed: int = 0
+    spec: str,
+    robots: int | None = None,
+    duration: float | None = None,
+    seed: int = 0,
+    no_start_poses: bool = False,
 ) -> World:
-    """``sim:NAME`` or ``mrclam:DIR``."""
+    """``sim:NAME`` or ``mrclam:DIR``; ``no_start_poses``: hellos without start poses (no
+    motion capture), MRCLAM and sim worlds."""
     kind, _, arg = spec.partition(":")
     if kind == "sim":
-        return sim_world(arg or "paper-multi", robots, seed, duration)
+        return sim_world(
+            arg or "paper-multi", robots, seed, duration, start_poses=not no_start_poses
+        )
     if kind == "mrclam":
         ids = list(range(1, robots + 1)) if robots else None
-        return mrclam_world(arg, ids, duration)
+        return mrclam_world(arg, ids, duration, start_poses=not no_start_poses)
     if kind in ("load", "load-sync"):
         n = int(arg or robots or 50)
         return load_world(n, duration or 60.0, seed=seed, synchronized=kind == "load-sync")

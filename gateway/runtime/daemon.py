@@ -60,6 +60,7 @@ class Daemon:
             cfg.estimator.queue_size,
             self._publish_poses,
             cfg.estimator.publish_hz,
+            surveyed=cfg.map.surveyed(),
         )
         self.feed.fleet_now = lambda: time.monotonic() * cfg.estimator.clock_scale
         self.feed.robot_time = self._robot_time

@@ -26,7 +26,7 @@ import numpy as np
 import structlog
 from pydantic import BaseModel, Field
 
-from gateway.api.schema import landmark_object, pose_object
+from gateway.api.schema import landmark_object, no_fix_pose_object, pose_object
 from gateway.core.counters import Counters, Histogram
 from gateway.core.pipeline import FeedEvent
 from gateway.estimator.base import EstimatorError
@@ -76,8 +76,11 @@ class EstimatorFeed:
         publish: Callable[[list[dict[str, Any]]], None],
         publish_hz: float = 20.0,
         clock: Callable[[], float] = time.monotonic,
+        surveyed: dict[int, Any] | None = None,
     ) -> None:
         self.est = StreamingEstimator(config, estimator)
+        if surveyed:  # every pose in the surveyed map's frame
+            self.est.set_surveyed_map(surveyed)
         self.name = estimator
         self.queue: deque[FeedEvent] = deque()
         self.queue_size = queue_size
@@ -160,8 +163,10 @@ class EstimatorFeed:
             for ev in batch:
                 try:
                     if ev.kind == "add":
-                        if not self.est.has_robot(ev.robot):
-                            self.est.add_robot(ev.robot, ev.t, ev.pose or (0.0, 0.0, 0.0))
+                        if ev.pose is None:  # no start pose: joins by search (or a reboot)
+                            self.est.add_robot(ev.robot, ev.t, None)
+                        elif not self.est.has_robot(ev.robot):
+                            self.est.add_robot(ev.robot, ev.t, ev.pose)
                     elif ev.kind == "odometry":
                         self.est.odometry(ev.robot, ev.t, ev.v, ev.w, after_loss=ev.after_loss)
                     else:
@@ -188,8 +193,15 @@ class EstimatorFeed:
                 p = pose_object(e, fleet_now, robot_time=self.robot_time(e.robot, e.t))
                 self.poses[rid] = p
                 out.append(p)
+            held = self.est.joining_status()
+            for rid in due:
+                if rid in held:
+                    self.last_published[rid] = now
+                    p = _no_fix(rid, held[rid], fleet_now)
+                    self.poses[rid] = p
+                    out.append(p)
             done = self.clock()
-            for rid in ests:
+            for rid in [*ests, *(r for r in due if r in held)]:
                 lat_s = done - self._held.pop(rid)
                 self.counters.latency_ms.append(lat_s * 1000.0)
                 self.counters.latency_hist.observe(lat_s)
@@ -199,17 +211,21 @@ class EstimatorFeed:
 
     # --- queries (any thread) ------------------------------------------------------------
     def current_poses(self) -> list[dict[str, Any]]:
+        """Every robot's pose: mode 3 with the estimate, mode 1 while it is being searched."""
         with self._lock:
             ests = self.est.estimate()
-            return [
-                pose_object(e, self.fleet_now(), robot_time=self.robot_time(e.robot, e.t))
-                for e in ests.values()
+            now = self.fleet_now()
+            out = [
+                pose_object(e, now, robot_time=self.robot_time(e.robot, e.t)) for e in ests.values()
             ]
+            out += [_no_fix(r, s, now) for r, s in self.est.joining_status().items()]
+        return sorted(out, key=lambda p: p["robot"])
 
     def landmark_map(self) -> list[dict[str, Any]]:
         with self._lock:
             lms = self.est.landmarks()
-        return [landmark_object(k, m, c) for k, (m, c) in sorted(lms.items())]
+            surveyed = self.est.surveyed
+        return [landmark_object(k, m, c, k in surveyed) for k, (m, c) in sorted(lms.items())]
 
     def process_pending(self) -> None:
         """Process what is queued on the caller's thread (offline replays; no worker)."""
@@ -229,7 +245,7 @@ class EstimatorFeed:
         data = {
             "estimator": self.name,
             "time": time.time(),
-            "poses": self.current_poses(),
+            "poses": [p for p in self.current_poses() if p["mode"] == 3],
             "landmarks": self.landmark_map(),
         }
         tmp = path.with_suffix(".tmp")
@@ -277,6 +293,12 @@ class EstimatorFeed:
             if seed and lms:
                 seed(lms)
         return n
+
+
+def _no_fix(robot: int, status: dict[str, Any], fleet_now: float) -> dict[str, Any]:
+    return no_fix_pose_object(
+        robot, status["t"], fleet_now, status["reason"], status["anchors"], status["rejoin"]
+    )
 
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]

@@ -54,7 +54,7 @@ def write_config(
     path: Path,
     filter_overrides: dict[str, Any],
     estimator: str,
-    profile: str = "default",
+    profile: str = "generic",
     web_port: int | None = None,
     truth_control: Path | None = None,
 ) -> None:
@@ -107,7 +107,7 @@ def run_demo(args: argparse.Namespace) -> int:
         filter_over = scenario_config(scenario).model_dump(
             include={"motion", "sensor", "robot_sensor"}
         )
-        profile = "default"
+        profile = "generic"
     cfg_path = tmp / "zigloc.toml"
     web_port = None if args.no_web else _web_port(args.web_port)
     write_config(cfg_path, filter_over, args.estimator, profile, web_port, ctl)
@@ -211,7 +211,7 @@ def _view(
             client = client or DaemonClient(str(sock))
             status = client.request("STATUS")
             robots = client.request("ROBOTS")["robots"]
-            poses = {p["robot"]: p for p in client.request("POSES")["poses"]}
+            poses = {p["robot"]: p for p in client.request("POSES")["poses"] if p["mode"] == 3}
             truth = control(ctl, "truth")
         except (DaemonNotRunning, OSError, ValueError):
             client = None

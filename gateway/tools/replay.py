@@ -28,7 +28,12 @@ def replay_journal(
     scale = clock_scale if clock_scale is not None else cfg.estimator.clock_scale
     registry = Registry(cfg.registry.stale_after_s, cfg.registry.offline_after_s)
     feed = EstimatorFeed(
-        cfg.estimator.filter_config(), name, 10**9, lambda poses: None, cfg.estimator.publish_hz
+        cfg.estimator.filter_config(),
+        name,
+        10**9,
+        lambda poses: None,
+        cfg.estimator.publish_hz,
+        surveyed=cfg.map.surveyed(),
     )
     pipeline = Pipeline(registry, feed, scale)
     parser = FrameParser()

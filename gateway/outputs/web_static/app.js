@@ -15,7 +15,8 @@ const TABLE_PERIOD_MS = 500;    // the side table and status line refresh at mos
 
 const state = {
   robots: new Map(),    // id -> ROBOT
-  poses: new Map(),     // id -> POSE
+  poses: new Map(),     // id -> POSE (mode 3)
+  noFix: new Map(),     // id -> POSE with mode 1: held while its pose is searched
   trails: new Map(),    // id -> [[x, y], ...]
   landmarks: [],        // MAP.landmarks
   truth: null,          // TRUTH
@@ -69,6 +70,13 @@ function setConnected(up) {
 function handle(o) {
   switch (o.class) {
     case "POSE": {
+      if (o.mode < 2) {
+        // Held while its pose is searched (no start pose, or re-found): no position to draw.
+        state.poses.delete(o.robot);
+        state.noFix.set(o.robot, o);
+        break;
+      }
+      state.noFix.delete(o.robot);
       state.poses.set(o.robot, o);
       const t = state.trails.get(o.robot) || [];
       t.push([o.x, o.y, o.robot_time]);
@@ -307,7 +315,12 @@ function drawTable() {
     const tr = document.createElement("tr");
     tr.dataset.robot = id;
     tr.dataset.state = r.state || "online";
-    const vals = [id, r.state, r.lqi, r.rssi_dbm, r.battery_mv !== undefined ? r.battery_mv / 1000 : undefined,
+    const nf = state.noFix.get(id);
+    if (nf) {
+      tr.dataset.fix = "none";
+      tr.title = nf.reason || "";
+    }
+    const vals = [id, nf ? nf.status : r.state, r.lqi, r.rssi_dbm, r.battery_mv !== undefined ? r.battery_mv / 1000 : undefined,
       r.messages, r.lost, r.age_s, sd, err];
     const digits = [undefined, undefined, undefined, 1, 2, undefined, undefined, 1, 3, 2];
     vals.forEach((v, i) => {
