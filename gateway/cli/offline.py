@@ -75,6 +75,18 @@ def register(sub: Any) -> None:
     e.add_argument("--plot")
     e.set_defaults(run=cmd_eval)
 
+    c = sub.add_parser(
+        "calibrate", help="fit the range sensor from a journal against a surveyed map"
+    )
+    c.add_argument("journal", help="the daemon's raw.journal (its state directory)")
+    c.add_argument("--map", required=True, help="surveyed landmarks CSV (id,x,y[,sx,sy])")
+    c.add_argument("--config", help="the daemon's config (its estimator settings)")
+    c.add_argument("--profile", choices=("generic", "mrclam"), help="start from this profile")
+    c.add_argument("--passes", type=int, default=2, help="replays; each uses the last fit")
+    c.add_argument("--write", help="write the [estimator.filter.sensor] section to this file")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(run=cmd_calibrate)
+
     t = sub.add_parser("table1", help="the paper's Table 1 experiment")
     t.add_argument("--trials", type=int, default=20)
     t.add_argument("--seed", type=int, default=0)
@@ -280,6 +292,40 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from gateway.tools.plots import plot_result
 
         plot_result(res, args.plot)
+    return EXIT_OK
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from gateway.config import ConfigError
+    from gateway.datasets.survey import SurveyError
+    from gateway.tools.calibrate import calibrate
+
+    try:
+        fits = calibrate(args.journal, args.map, args.config, args.passes, args.profile)
+    except (OSError, ValueError, ConfigError, SurveyError) as exc:
+        print(f"zigloc calibrate: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    fit = fits[-1]
+    if args.write:
+        Path(args.write).write_text(fit.toml())
+    if args.json:
+        print(json.dumps({"passes": [asdict(f) for f in fits], "sensor": fit.sensor_overrides()}))
+        return EXIT_OK
+    for i, f in enumerate(fits, 1):
+        print(
+            f"pass {i}: k0 {f.k0:+.4f}  k2 {f.k2:+.3f} /rad^2  bias {f.bias_m:+.3f} m  "
+            f"({f.n} sightings, {f.outliers} dropped)  range residual sd "
+            f"{f.residual_sd_before_m:.3f} -> {f.residual_sd_after_m:.3f} m"
+        )
+    print("residual sd by range: " + ", ".join(
+        f"{lo:g}-{hi:g} m {sd:.3f} (n {n})" for lo, hi, sd, n in fit.bands
+    ))  # fmt: skip
+    print(f"bearing residual sd {fit.sigma_bearing_rad:.4f} rad\n")
+    print(fit.toml(), end="")
+    if args.write:
+        print(f"# written to {args.write}")
     return EXIT_OK
 
 
