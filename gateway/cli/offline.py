@@ -83,6 +83,7 @@ def register(sub: Any) -> None:
     c.add_argument("--config", help="the daemon's config (its estimator settings)")
     c.add_argument("--profile", choices=("generic", "mrclam"), help="start from this profile")
     c.add_argument("--passes", type=int, default=2, help="replays; each uses the last fit")
+    c.add_argument("--clock-scale", type=float, help="as the daemon ran (a sped-up replay)")
     c.add_argument("--write", help="write the [estimator.filter.sensor] section to this file")
     c.add_argument("--json", action="store_true")
     c.set_defaults(run=cmd_calibrate)
@@ -303,7 +304,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from gateway.tools.calibrate import calibrate
 
     try:
-        fits = calibrate(args.journal, args.map, args.config, args.passes, args.profile)
+        fits = calibrate(
+            args.journal, args.map, args.config, args.passes, args.profile,
+            clock_scale=args.clock_scale,
+        )  # fmt: skip
     except (OSError, ValueError, ConfigError, SurveyError) as exc:
         print(f"zigloc calibrate: {exc}", file=sys.stderr)
         return EXIT_USAGE

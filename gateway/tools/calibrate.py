@@ -47,6 +47,7 @@ class SensorFit:
     sigma_range_m: float
     sigma_range_per_m: float
     sigma_bearing_rad: float
+    max_bearing_rad: float  # the largest |bearing| seen: the fit's validity (half field of view)
     n: int
     outliers: int
     residual_sd_before_m: float
@@ -61,6 +62,7 @@ class SensorFit:
             "sigma_range_m": round(self.sigma_range_m, 4),
             "sigma_range_per_m": round(self.sigma_range_per_m, 4),
             "sigma_bearing_rad": round(self.sigma_bearing_rad, 4),
+            "range_calibration_max_bearing_rad": round(self.max_bearing_rad, 3),
         }
 
     def toml(self) -> str:
@@ -71,7 +73,7 @@ class SensorFit:
 
 def _replay(
     journal: Path, config: str | None, surveyed: dict[int, Any], sensor: dict[str, float] | None,
-    profile: str | None, estimator: str,
+    profile: str | None, estimator: str, clock_scale: float | None,
 ) -> tuple[list[tuple[int, float, int, float, float]], dict[int, np.ndarray]]:  # fmt: skip
     """Replay; return the landmark sightings (robot, t, landmark, range, bearing) and each
     robot's estimated track (T,4: t, x, y, yaw)."""
@@ -97,7 +99,7 @@ def _replay(
         return put(ev)
 
     feed.put = record  # type: ignore[method-assign]
-    pipeline = Pipeline(registry, feed, cfg.estimator.clock_scale)
+    pipeline = Pipeline(registry, feed, clock_scale or cfg.estimator.clock_scale)
     parser = FrameParser()
     tracks: dict[int, list[tuple[float, float, float, float]]] = {}
     for t_ns, data in JournalReader(journal):
@@ -166,7 +168,7 @@ def fit_sensor(
         slope, icpt = 0.0, float(np.std(res))
     return SensorFit(
         float(k0), float(k2), float(bias), icpt, slope, float(np.std(wrap(bm - b_true))),
-        len(rm), int((~ok).sum()), float(np.std(dr)), float(np.std(res)), bands,
+        min(float(np.max(np.abs(bm))) + 0.01, float(np.pi)), len(rm), int((~ok).sum()), float(np.std(dr)), float(np.std(res)), bands,
     )  # fmt: skip
 
 
@@ -177,6 +179,7 @@ def calibrate(
     passes: int = 2,
     profile: str | None = None,
     estimator: str = "ekf-slam",
+    clock_scale: float | None = None,
 ) -> list[SensorFit]:
     """Fit the sensor from ``journal`` against ``survey``; one fit per pass (the last is the
     answer). EKF-SLAM by default: deterministic, so two runs of the same journal agree."""
@@ -184,9 +187,14 @@ def calibrate(
     fits: list[SensorFit] = []
     sensor: dict[str, float] | None = None
     for _ in range(max(1, passes)):
-        seen, tracks = _replay(Path(journal), config, surveyed, sensor, profile, estimator)
+        seen, tracks = _replay(
+            Path(journal), config, surveyed, sensor, profile, estimator, clock_scale
+        )
         fit = fit_sensor(seen, tracks, surveyed)
         fits.append(fit)
-        sensor = fit.sensor_overrides()
-        SensorNoise(**sensor)  # a fit the estimator refuses is an error here, not at start-up
+        SensorNoise(**fit.sensor_overrides())  # one the estimator refuses: an error here
+        # The next replay corrects the ranges by this fit; its noise stays the profile's: the
+        # fitted noise carries the pose error, and a filter told so trusts its sensor less,
+        # localizes worse and inflates the next fit (measured: residual 0.13 -> 0.17 m).
+        sensor = {k: v for k, v in fit.sensor_overrides().items() if not k.startswith("sigma")}
     return fits
