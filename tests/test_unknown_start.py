@@ -286,3 +286,45 @@ def test_surveyed_map_through_the_radio_frames_every_pose(rig: Rig) -> None:
     for pose in rig.request("POSES")["poses"]:
         tr = truth[str(pose["robot"])]
         assert np.hypot(pose["x"] - tr[0], pose["y"] - tr[1]) < 0.3, pose
+
+
+def test_calibrate_from_a_journal_matches_the_vicon_fit(rig: Rig) -> None:
+    """``zigloc calibrate`` on a journal the daemon recorded (no start poses, generic profile),
+    against the surveyed map only, finds the camera model the Vicon-based fit finds."""
+    from gateway.config import load_config
+    from gateway.datasets.calibration import sightings
+
+    seconds, speed = 200.0, 8.0
+    data = mrclam.load(MRCLAM, duration=seconds)
+    survey = rig.tmp / "hall.csv"
+    survey.write_text(format_survey({k: (v, np.eye(2) * 1e-6) for k, v in data.landmarks.items()}))
+    rig.start_fake("--world", f"mrclam:{MRCLAM}", "--duration", str(seconds), "--speed",
+                   str(speed), "--no-start-poses")  # fmt: skip
+    rig.start_daemon("--clock-scale", str(speed))
+    wait_for(lambda: control(rig.ctl, "stats")["finished"], 90, "world finished")
+    time.sleep(1.0)
+    out = rig.tmp / "sensor.toml"
+    p = subprocess.run(
+        [sys.executable, "-m", "gateway", "calibrate", str(rig.state / "raw.journal"), "--map",
+         str(survey), "--profile", "generic", "--clock-scale", str(speed), "--json",
+         "--write", str(out)],
+        capture_output=True, text=True, cwd=ROOT, timeout=300,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    fit = json.loads(p.stdout)["passes"][-1]
+    s = sightings(data, False)  # the Vicon-based fit, same model (scale, bearing term, bias)
+    A = np.column_stack([s.range_true, s.range_true * s.bearing_measured**2, np.ones(len(s.t))])
+    (k0, k2, bias), *_ = np.linalg.lstsq(A, s.range_measured - s.range_true, rcond=None)
+    assert abs(fit["k0"] - k0) < 0.015 and abs(fit["k2"] - k2) < 0.06, (fit, k0, k2)
+    assert abs(fit["bias_m"] - bias) < 0.03
+    assert fit["residual_sd_after_m"] < 0.6 * fit["residual_sd_before_m"]
+    assert fit["n"] > 2000
+    cfg = rig.tmp / "calibrated.toml"
+    cfg.write_text(out.read_text())
+    sensor = load_config(cfg, env={}).estimator.filter_config().sensor
+    assert sensor.range_scale_error == pytest.approx(fit["k0"], abs=1e-3)
+    bad = subprocess.run(
+        [sys.executable, "-m", "gateway", "calibrate", str(rig.tmp / "nope.journal"), "--map",
+         str(survey)], capture_output=True, text=True, cwd=ROOT, timeout=60,
+    )  # fmt: skip
+    assert bad.returncode != 0 and "zigloc calibrate:" in bad.stderr
