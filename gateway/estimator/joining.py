@@ -410,6 +410,23 @@ def search(
     return JoinResult(True, "joined", pb.size, modes)
 
 
+def laplace_at(
+    anchors: list[Anchor],
+    landmarks: dict[int, tuple[np.ndarray, np.ndarray]],
+    rel: np.ndarray,
+    pos_var: np.ndarray,
+    th_var: np.ndarray,
+    pose: np.ndarray,
+    gate: float,
+    steps: int = 2,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton from ``pose`` (3,) and the Laplace covariance there: the posterior of the
+    start pose given every anchor (each anchor's drift counted from the start)."""
+    pb = resolve(anchors, landmarks, rel, pos_var, th_var, gate)
+    x, cov = _polish(pb, pose[None].astype(float), steps)
+    return x[0], cov[0]
+
+
 def prior_cost(
     anchors: list[Anchor],
     landmarks: dict[int, tuple[np.ndarray, np.ndarray]],

@@ -42,6 +42,7 @@ from gateway.estimator.joining import (
     SEES,
     Anchor,
     compose,
+    laplace_at,
     prior_cost,
     rebase,
     relative_path,
@@ -462,7 +463,11 @@ class StreamingEstimator:
         res = search(anchors, lms, rel_r, pv_r, tv_r, jc, self._rng, prior)
         h.reason = res.reason
         if res.ok and res.best is not None:
-            x0, c0 = start_from(res.best.pose, res.best.cov, rel[ref], pos_var[ref], th_var[ref])
+            x0, _ = start_from(res.best.pose, res.best.cov, rel[ref], pos_var[ref], th_var[ref])
+            # The start's own posterior (drift counted from the start), for the replay's prior:
+            # tighter than the newest pose's covariance carried back through the drift
+            # (MRCLAM7, PSO-FastSLAM, 5 seeds: worst robot 0.10-0.15 m against 0.12-0.16 m).
+            x0, c0 = laplace_at(anchors, lms, rel, pos_var, th_var, x0, jc.gate_nis)
             sigma = float(np.sqrt(np.linalg.eigvalsh(res.best.cov[:2, :2])[-1]))
             self._release_held(robot, h, (x0, c0, sigma), "relocalized" if h.rejoin else "joined")
 

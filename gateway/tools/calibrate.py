@@ -168,7 +168,8 @@ def fit_sensor(
         slope, icpt = 0.0, float(np.std(res))
     return SensorFit(
         float(k0), float(k2), float(bias), icpt, slope, float(np.std(wrap(bm - b_true))),
-        min(float(np.max(np.abs(bm))) + 0.01, float(np.pi)), len(rm), int((~ok).sum()), float(np.std(dr)), float(np.std(res)), bands,
+        min(float(np.max(np.abs(bm))) + 0.01, float(np.pi)), len(rm), int((~ok).sum()),
+        float(np.std(dr)), float(np.std(res)), bands,
     )  # fmt: skip
 
 
