@@ -122,6 +122,30 @@ def test_without_a_map_the_first_robot_defines_the_frame_and_a_second_joins_it()
     assert np.hypot(*(e[1].mean[:2] - want_a)) < 0.15
 
 
+@pytest.mark.parametrize("estimator", ["pso-fastslam", "ekf-slam"])
+def test_a_reboot_that_agrees_keeps_the_track_and_a_moved_robot_is_relocalized(estimator):
+    rng = np.random.default_rng(4)
+    cfg = FilterConfig(particles=40, sensor={"sigma_range_m": 0.02, "sigma_bearing_rad": 0.01})
+    est = StreamingEstimator(cfg, estimator)
+    est.set_surveyed_map({k: (np.array(v), np.eye(2) * 1e-4) for k, v in LANDMARKS.items()})
+    start = np.array([1.0, 1.0, 0.3])
+    est.add_robot(1, 0.0, start)
+    end = _drive(est, 1, start, 0.0, 10.0, LANDMARKS, rng)
+    est.add_robot(1, 10.0, None)  # a hello without a start pose: rebooted where it stood
+    end = _drive(est, 1, end, 10.0, 5.0, LANDMARKS, rng)
+    est.flush()
+    assert est.counters.rejoins_kept == 1 and est.counters.rejoins_relocalized == 0
+    assert [j.how for j in est.joins] == ["kept"]
+    assert np.hypot(*(est.estimate()[1].mean[:2] - end[:2])) < 0.1
+    # Carried 2 m away while silent (a kidnapping): re-found where it is, not dragged.
+    moved = end + np.array([-1.5, 1.2, 1.0])
+    est.odometry(1, 30.0, 0.0, 0.0, after_loss=True)
+    end = _drive(est, 1, moved, 30.0, 5.0, LANDMARKS, rng)
+    est.flush()
+    assert est.counters.rejoins_relocalized == 1, est.joining_status()
+    assert np.hypot(*(est.estimate()[1].mean[:2] - end[:2])) < 0.1
+
+
 def test_survey_csv_is_parsed_with_clear_errors() -> None:
     text = "# the hall, surveyed 2026-12-01\nid,x,y,sigma_x,sigma_y\n6,1.0,2.0,0.01,0.02\n7,3,4\n"
     m = parse_survey(text, default_sigma_m=0.05)

@@ -148,12 +148,13 @@ class JoinConfig(BaseModel):
         description="odometry silent this long after a radio loss: the robot is re-found (held "
         "and searched) instead of only spread",
     )
-    kept_nis: float = Field(
-        4.0,
+    kept_m: float = Field(
+        0.25,
         gt=0,
-        description="a re-found robot whose prediction explains its observations this well "
-        "(mean NIS per anchor, 2 = consistent) keeps its track",
+        description="a re-found robot found this close to its prediction (or within the "
+        "search's 3 sigma) keeps its track; farther, it is re-localized",
     )
+    kept_rad: float = Field(0.2, gt=0, description="the same for heading")
     frame_sigma_m: float = Field(
         0.001, gt=0, description="the robot that defines the world frame starts this certain"
     )

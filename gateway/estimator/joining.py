@@ -425,19 +425,3 @@ def laplace_at(
     pb = resolve(anchors, landmarks, rel, pos_var, th_var, gate)
     x, cov = _polish(pb, pose[None].astype(float), steps)
     return x[0], cov[0]
-
-
-def prior_cost(
-    anchors: list[Anchor],
-    landmarks: dict[int, tuple[np.ndarray, np.ndarray]],
-    rel: np.ndarray,
-    pos_var: np.ndarray,
-    th_var: np.ndarray,
-    pose: np.ndarray,
-    gate: float,
-) -> tuple[float, int]:
-    """Mean NIS per anchor (truncated at ``gate``) of one start pose, and the anchor count."""
-    pb = resolve(anchors, landmarks, rel, pos_var, th_var, gate)
-    if not pb.size:
-        return 0.0, 0
-    return float(pb.cost(pose[None])[0]) / pb.size, pb.size

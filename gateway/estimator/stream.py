@@ -43,12 +43,12 @@ from gateway.estimator.joining import (
     Anchor,
     compose,
     laplace_at,
-    prior_cost,
     rebase,
     relative_path,
     search,
     start_from,
 )
+from gateway.estimator.models import wrap
 
 DUPLICATE_MEMORY = 4096  # recent event keys remembered for duplicate detection
 
@@ -446,11 +446,6 @@ class StreamingEstimator:
             h.t0, h.v0, h.w0, sorted(h.commands), times, self.config.motion
         )
         lms = self.backend.landmarks()
-        if h.prior is not None:
-            mean_nis, n = prior_cost(anchors, lms, rel, pos_var, th_var, h.prior[0], jc.gate_nis)
-            if n >= jc.min_observations and mean_nis <= jc.kept_nis:
-                self._release_held(robot, h, None, "kept")
-                return
         self.counters.join_searches += 1
         ref = int(np.argmax(times))  # solve for the pose at the newest anchor
         rel_r, pv_r, tv_r = rebase(rel, pos_var, th_var, ref)
@@ -462,6 +457,18 @@ class StreamingEstimator:
             )
         res = search(anchors, lms, rel_r, pv_r, tv_r, jc, self._rng, prior)
         h.reason = res.reason
+        if res.ok and res.best is not None and prior is not None:
+            # Re-found: where the search puts it agrees with the track's prediction (within
+            # the search's 3 sigma, at least join.kept_m / kept_rad): the track is kept and
+            # the held events continue it; otherwise it is re-localized at the found pose.
+            d = res.best.pose - prior[0]
+            s_xy = 3.0 * float(np.sqrt(np.linalg.eigvalsh(res.best.cov[:2, :2])[-1]))
+            s_th = 3.0 * float(np.sqrt(res.best.cov[2, 2]))
+            if math.hypot(d[0], d[1]) <= max(s_xy, jc.kept_m) and abs(float(wrap(d[2]))) <= max(
+                s_th, jc.kept_rad
+            ):
+                self._release_held(robot, h, None, "kept")
+                return
         if res.ok and res.best is not None:
             x0, _ = start_from(res.best.pose, res.best.cov, rel[ref], pos_var[ref], th_var[ref])
             # The start's own posterior (drift counted from the start), for the replay's prior:
