@@ -108,8 +108,9 @@ def main() -> None:
         extra = ""
         if "refound" in rs[0]:
             base = statistics.median(r["landmarks"] for r in baseline[est])
-            extra = (f" {med('refound'):>10.1f} {med('jump'):>7.2f}  map {med('landmarks') / base:.2f}x"
-                     f" of no silence ({', '.join(r.get('how', '-') for r in rs)})")  # fmt: skip
+            ratio = med("landmarks") / base
+            hows = ", ".join(r.get("how", "-") for r in rs)
+            extra = f" {med('refound'):>10.1f} {med('jump'):>7.2f}  map {ratio:.2f}x ({hows})"
         print(f"{case:<30} {est:<13} {med('rmse'):>7.3f} {med('worst'):>8.3f} "
               f"{med('landmarks'):>7.3f} {med('join'):>7.1f}{extra}")  # fmt: skip
         if any(r["never"] for r in rs):

@@ -48,6 +48,14 @@ def register(sub: Any) -> None:
     f.add_argument("--loop", action="store_true", help="start the world again when it ends")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument(
+        "--silence",
+        action="append",
+        default=[],
+        metavar="ROBOT:START:SECONDS[:reboot]",
+        help="the robot sends nothing for SECONDS from START (world s), then resumes (moved "
+        "while silent) or reboots (hello without a start pose, clock and sequence from 0)",
+    )
+    f.add_argument(
         "--no-start-poses",
         action="store_true",
         help="hellos carry no start pose (no motion capture): robots join by search",
@@ -104,7 +112,7 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
     import asyncio
 
     from gateway.fake.coordinator import FakeCoordinator, Fault, Impairments
-    from gateway.fake.worlds import parse_world
+    from gateway.fake.worlds import parse_world, silence
     from gateway.logs import setup_logging
 
     setup_logging("info")
@@ -112,6 +120,8 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
         world = parse_world(
             args.world, args.robot_count, args.duration, args.seed, args.no_start_poses
         )
+        for spec in args.silence:
+            world = silence(world, spec)
         faults = [Fault.parse(s) for s in args.fault]
     except (ValueError, FileNotFoundError) as exc:
         print(f"zigloc fake-coordinator: {exc}", file=sys.stderr)

@@ -73,6 +73,49 @@ def mrclam_world(
     return World("mrclam", pk, truth, data.landmarks, epoch, lqi_scale_m=10.0)
 
 
+def silence(world: World, spec: str) -> World:
+    """``ROBOT:START:SECONDS[:reboot]``: the robot's packets from ``START`` (world s) for
+    ``SECONDS`` are never sent (its true motion continues); with ``reboot`` it then boots
+    again: a hello without a start pose, its sequence from 0 and its clock from 0 (a
+    real reboot; the hello may be lost, the gateway also sees sequence and clock go back)."""
+    from protocol.robot import Hello, encode_message
+
+    parts = spec.split(":")
+    if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] != "reboot"):
+        raise ValueError(f"silence {spec!r}: use ROBOT:START:SECONDS[:reboot]")
+    rid, start, seconds = int(parts[0]), float(parts[1]), float(parts[2])
+    reboot = len(parts) == 4
+    t_off, t_on = world.epoch + start, world.epoch + start + seconds
+    out: list[Packet] = []
+    seq = 0
+    booted = False
+    for p in world.packets:
+        if p.robot != rid or p.t < t_off:
+            out.append(p)
+            continue
+        if p.t < t_on:
+            continue
+        if not reboot:
+            out.append(p)
+            continue
+        if not booted:
+            booted = True
+            hello = next(q.message for q in world.packets if q.robot == rid and
+                         isinstance(q.message, Hello))  # fmt: skip
+            msg = hello.model_copy(update={"seq": 0, "t": 0.0, "start_pose": None})
+            out.append(Packet(t_on, rid, encode_message(msg), msg))
+            seq = 1
+        msg = p.message.model_copy(
+            update={
+                "seq": seq & 0xFFFF,
+                "t": round(max(0.0, p.message.t - (t_on - world.epoch)), 3),
+            }
+        )
+        seq += 1
+        out.append(Packet(p.t, rid, encode_message(msg), msg))
+    return World(world.name, out, world.truth, world.landmarks, world.epoch, world.lqi_scale_m)
+
+
 def sim_world(
     scenario: str = "paper-multi",
     robots: int | None = None,
