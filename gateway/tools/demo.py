@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from gateway.api.client import DaemonClient, DaemonNotRunning
 from gateway.fake.coordinator import control
 
@@ -57,11 +59,14 @@ def write_config(
     profile: str = "generic",
     web_port: int | None = None,
     truth_control: Path | None = None,
+    survey: Path | None = None,
 ) -> None:
     """The demo daemon's TOML: estimator, profile, the world's noise, short registry timeouts,
     and the web map (with the fake's true poses as ghosts)."""
     lines = ["[estimator]", f"name = {_toml_value(estimator)}", f"profile = {_toml_value(profile)}"]
     lines.append("")
+    if survey is not None:
+        lines += ["[map]", f"landmarks = {_toml_value(str(survey))}", ""]
     if web_port is not None:
         lines += ["[web]", f"listen = {_toml_value(f'127.0.0.1:{web_port}')}"]
         if truth_control is not None:
@@ -110,7 +115,17 @@ def run_demo(args: argparse.Namespace) -> int:
         profile = "generic"
     cfg_path = tmp / "zigloc.toml"
     web_port = None if args.no_web else _web_port(args.web_port)
-    write_config(cfg_path, filter_over, args.estimator, profile, web_port, ctl)
+    survey = None
+    if args.no_start_poses:
+        # No start poses: the site's surveyed landmarks frame the poses (the world's own), so
+        # the robots join by search and the errors stay comparable with the truth.
+        from gateway.datasets.survey import format_survey
+        from gateway.fake.worlds import parse_world
+
+        lms = parse_world(world).landmarks
+        survey = tmp / "hall.csv"
+        survey.write_text(format_survey({k: (v, 1e-6 * np.eye(2)) for k, v in lms.items()}))
+    write_config(cfg_path, filter_over, args.estimator, profile, web_port, ctl, survey)
     py = sys.executable
     fake_cmd = [
         py,
@@ -128,6 +143,8 @@ def run_demo(args: argparse.Namespace) -> int:
     ]
     if args.robot_count:
         fake_cmd += ["--robot-count", str(args.robot_count)]
+    if args.no_start_poses:  # no motion capture: the robots join by search (mode 1 until then)
+        fake_cmd += ["--no-start-poses"]
     if not args.mrclam:
         fake_cmd += ["--loop"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
