@@ -155,6 +155,12 @@ class JoinConfig(BaseModel):
         "search's 3 sigma) keeps its track; farther, it is re-localized",
     )
     kept_rad: float = Field(0.2, gt=0, description="the same for heading")
+    lost_frames: int = Field(
+        8,
+        ge=1,
+        description="observation frames in a row disagreeing (mean NIS above relocalize_nis) "
+        "outside a gap's watch window: the robot is lost, held and re-found",
+    )
     frame_sigma_m: float = Field(
         0.001, gt=0, description="the robot that defines the world frame starts this certain"
     )

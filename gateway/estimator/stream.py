@@ -76,6 +76,7 @@ class _RobotClock:
     w: float = 0.0
     odom_t: float | None = None  # time of the newest command applied
     disagreeing: int = 0  # observation frames in a row that disagree with the prediction
+    lost: int = 0  # the same, outside a gap's watch window
     suspect_until: float = -math.inf  # watched for a kidnapping until then (after a gap)
 
 
@@ -133,6 +134,7 @@ class StreamCounters:
     joined: int = 0
     rejoins_kept: int = 0
     rejoins_relocalized: int = 0
+    lost: int = 0
     join_searches: int = 0
     held_dropped: int = 0
     duplicates: int = 0
@@ -505,7 +507,7 @@ class StreamingEstimator:
             self.counters.rejoins_kept += 1
         clock = self.clocks[robot]
         clock.v, clock.w, clock.odom_t = h.v0, h.w0, h.t0
-        clock.disagreeing, clock.suspect_until = 0, -math.inf
+        clock.disagreeing, clock.lost, clock.suspect_until = 0, 0, -math.inf
         first = h.first_observation if h.first_observation is not None else h.t0
         self.joins.append(JoinRecord(robot, first, h.t, sigma, how))
         for t, kind, payload in sorted(h.events, key=lambda e: (e[0], e[1] != "odometry")):
@@ -535,7 +537,16 @@ class StreamingEstimator:
         re-localize it, instead of being gated away while the map is dragged along."""
         cfg = self.config
         if clock.t > clock.suspect_until:
-            return  # no gap lately: disagreement is the filter's business, not a kidnapping
+            # No gap lately. A robot whose observations disagree for ``join.lost_frames``
+            # frames in a row is lost all the same (a particle filter whose every sample misses
+            # a robust likelihood cannot correct itself, and its robot drifts blind): it is held
+            # and re-found by the search, like a robot back from a silence.
+            clock.lost = clock.lost + 1 if nis > cfg.relocalize_nis else 0
+            if clock.lost >= cfg.join.lost_frames:
+                clock.lost = 0
+                self.counters.lost += 1
+                self._start_rejoin(robot, clock, clock.v, clock.w)
+            return
         clock.disagreeing = clock.disagreeing + 1 if nis > cfg.relocalize_nis else 0
         if clock.disagreeing >= cfg.relocalize_frames:
             clock.disagreeing = 0
