@@ -3,7 +3,8 @@ from the fake coordinator (hellos without start poses) through the real daemon, 
 the poses it streams (``WATCH``), as ``bench/unknown_start.py`` scores ``zigloc eval``.
 
 Per robot: position RMSE (m) after the first 60 s, against the truth at each pose's own
-robot time; without a surveyed map after one rigid 2-D alignment of all robots together.
+robot time; unknown starts without a surveyed map after one rigid 2-D alignment of all robots
+together. The silence cases start from the Vicon poses, as in ``bench/unknown_start.py``.
 "join" is the data time (s) of each robot's first mode-3 pose; silence rows add robot 3's
 largest error in the 60 s after it is back, and its first pose time after the silence.
 
@@ -35,9 +36,11 @@ from gateway.fake.coordinator import control  # noqa: E402
 
 SETTLE_S = 60.0
 SILENT = (3, 300.0, 60.0)
+# The silence cases start from the Vicon poses (as in bench/unknown_start.py): what they test
+# is the re-finding; the rebooted robot's hello carries no start pose.
 CASES = {
-    "unknown": [],
-    "map": [],
+    "unknown": ["--no-start-poses"],
+    "map": ["--no-start-poses"],
     "reboot": ["--silence", f"{SILENT[0]}:{SILENT[1]}:{SILENT[2]}:reboot"],
     "kidnap": ["--silence", f"{SILENT[0]}:{SILENT[1]}:{SILENT[2]}"],
 }
@@ -70,7 +73,7 @@ def run(case: str, a: argparse.Namespace) -> dict:
     py = [sys.executable, "-m", "gateway"]
     fake = subprocess.Popen(
         [*py, "fake-coordinator", "--world", f"mrclam:{MRCLAM}", "--duration", str(a.seconds),
-         "--speed", str(a.speed), "--no-start-poses", *CASES[case],
+         "--speed", str(a.speed), *CASES[case],
          "--link", str(tty), "--control", str(ctl)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT,
     )  # fmt: skip
@@ -118,7 +121,7 @@ def run(case: str, a: argparse.Namespace) -> dict:
         late = arr[:, 0] > SETTLE_S
         E.append(arr[late, 1:3]), T.append(truth[late, :2])
     R, t = (np.eye(2), np.zeros(2))
-    if case != "map":
+    if case == "unknown":
         R, t = rigid_fit(np.concatenate(E), np.concatenate(T))
     out = {"case": case, "robots": {}, "counters": est_counters}
     for rid, (arr, truth) in sorted(per.items()):

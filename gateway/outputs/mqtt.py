@@ -138,9 +138,11 @@ def discovery_configs(
             "unique_id": f"{uid}_tracker",
             "value_template": "{{ 'home' if value_json.state == 'online' else 'not_home' }}",
             "json_attributes_topic": state_topic,
+            # A robot still being searched (no start pose, or re-found) has mode 1 and no x/y.
             "json_attributes_template": (
-                "{{ {'x': value_json.x, 'y': value_json.y, 'yaw': value_json.yaw,"
-                " 'cov': value_json.cov, 'frame': 'world'} | tojson }}"
+                "{{ {'x': value_json.x | default(none), 'y': value_json.y | default(none),"
+                " 'yaw': value_json.yaw | default(none), 'cov': value_json.cov | default(none),"
+                " 'mode': value_json.mode | default(1), 'frame': 'world'} | tojson }}"
             ),
             "source_type": "router",
         },
