@@ -305,6 +305,9 @@ def test_surveyed_map_through_the_radio_frames_every_pose(rig: Rig) -> None:
     p = subprocess.run([sys.executable, "-m", "gateway", "map", "--socket", str(rig.sock)],
                        capture_output=True, text=True, cwd=ROOT, timeout=30)  # fmt: skip
     assert "surveyed" in p.stdout
+    cmd = [sys.executable, "-m", "gateway", "map", "--csv", "--socket", str(rig.sock)]
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=30)
+    assert set(parse_survey(p.stdout)) == set(data.landmarks)  # a map kept as the next survey
     wait_for(lambda: all(p["mode"] == 3 for p in rig.request("POSES")["poses"]), 20, "joined")
     truth = control(rig.ctl, "truth")["robots"]
     for pose in rig.request("POSES")["poses"]:

@@ -36,6 +36,12 @@ def register(sub: Any) -> None:
             c.add_argument("--count", type=int, help="stop after N objects")
             c.add_argument("--seconds", type=float, help="stop after S seconds")
             c.add_argument("--rate", type=float, default=2.0)
+        if name == "map":
+            c.add_argument(
+                "--csv",
+                action="store_true",
+                help="as a surveyed-map CSV (id,x,y,sigma_x,sigma_y) for [map] landmarks",
+            )
         c.set_defaults(run=run)
 
 
@@ -149,6 +155,22 @@ def _pose_row(p: dict[str, Any]) -> str:
 
 
 def cmd_map(args: argparse.Namespace) -> int:
+    if getattr(args, "csv", False):
+        # A mapped run kept as the site's survey: the next daemon joins its robots against it.
+        import numpy as np
+
+        from gateway.datasets.survey import format_survey
+
+        code, rep = _client_cmd(args, "MAP")
+        if rep is None:
+            return code
+        lms = {
+            lm["id"]: (np.array([lm["x"], lm["y"]]), np.array(lm["cov"]).reshape(2, 2))
+            for lm in rep["landmarks"]
+        }
+        if lms:
+            print(format_survey(lms), end="")
+        return EXIT_OK if lms else EXIT_EMPTY
     return _show(
         args,
         "MAP",
