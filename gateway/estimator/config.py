@@ -123,13 +123,18 @@ class JoinConfig(BaseModel):
         16.0, gt=0, description="every other mode's NIS sum must be this much higher"
     )
     gate_nis: float = Field(16.0, gt=0, description="an anchor's NIS counts at most this much")
-    candidates: int = Field(600, ge=16, le=20000, description="swarm members")
+    candidates: int = Field(400, ge=16, le=20000, description="swarm members")
     swarm_iterations: int = Field(25, ge=0, le=500)
     gauss_newton_steps: int = Field(6, ge=1, le=50)
     max_modes: int = Field(6, ge=2)
     mode_separation_m: float = Field(0.5, gt=0, description="poses this far apart are two modes")
-    retry_s: float = Field(1.0, ge=0, description="data seconds between searches")
-    max_anchors: int = Field(160, ge=8, description="the newest this many anchors are used")
+    retry_s: float = Field(
+        1.0,
+        ge=0,
+        description="data seconds between searches of one robot; with more than 4 robots held "
+        "at once, times (held robots / 4), so the search costs at most ~4 per data second",
+    )
+    max_anchors: int = Field(100, ge=8, description="the newest this many anchors are used")
     max_hold_s: float = Field(
         90.0, gt=0, description="events older than this are let go while a robot is held"
     )

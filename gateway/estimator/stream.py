@@ -94,6 +94,7 @@ class _Held:
     anchors: list[Anchor] = field(default_factory=list)
     first_observation: float | None = None
     last_try: float = -math.inf
+    tried_with: int = 0  # anchors at the last search
     prior: tuple[np.ndarray, np.ndarray] | None = None  # re-finding: the prediction at t0
     rejoin: bool = False
     reason: str = "waiting for observations of known landmarks or robots"
@@ -434,13 +435,17 @@ class StreamingEstimator:
         self.counters.held_dropped += len(h.events) - len(kept)
         h.events = kept
         h.anchors = [a for a in h.anchors if a.t >= cut]
+        h.tried_with = 0
         h.t0, h.prior = cut, None
 
     def _try_join(self, robot: int, h: _Held) -> None:
         jc = self.config.join
-        if h.t - h.last_try < jc.retry_s or len(h.anchors) < jc.min_observations:
+        spacing = jc.retry_s * max(1.0, len(self.joining) / 4.0)
+        if h.t - h.last_try < spacing or len(h.anchors) < jc.min_observations:
             return
-        h.last_try = h.t
+        if len(h.anchors) - h.tried_with < 2:
+            return  # nothing new to search with
+        h.last_try, h.tried_with = h.t, len(h.anchors)
         self._prune(h)
         anchors = h.anchors[-jc.max_anchors :]
         times = np.array([a.t for a in anchors])
