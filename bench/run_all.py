@@ -17,6 +17,8 @@ for name in (
     "web.py",
     "faults.py",
     "fuzz.py",
+    "unknown_start.py",
+    "unknown_start_radio.py",
 ):
     print(f"\n=== bench/{name} ===", flush=True)
     subprocess.run([sys.executable, str(HERE / name)], check=False)

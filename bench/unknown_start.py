@@ -79,6 +79,31 @@ def one(args: tuple[str, str, int, int]) -> tuple[str, str, dict]:
     return case, est, out
 
 
+def search_cost(repeats: int = 10) -> float:
+    """Milliseconds per join search with the default budget on a synthetic problem (15
+    landmarks, 100 observations of them along a held path)."""
+    import time
+
+    from gateway.estimator.config import JoinConfig, MotionNoise
+    from gateway.estimator.joining import SEES, Anchor, relative_path, search
+
+    rng = np.random.default_rng(0)
+    lms = {i: (rng.uniform(-5, 5, 2), np.eye(2) * 1e-4) for i in range(15)}
+    cfg = JoinConfig()
+    anchors = [
+        Anchor(k * 0.3, SEES, None, None, int(rng.integers(0, 15)),
+               (float(rng.uniform(1, 4)), float(rng.uniform(-0.5, 0.5))), 0.01, 0.001)
+        for k in range(cfg.max_anchors)
+    ]  # fmt: skip
+    times = np.array([a.t for a in anchors])
+    rel, pv, tv = relative_path(0.0, 0.1, 0.05, [], times, MotionNoise())
+    search(anchors, lms, rel, pv, tv, cfg, rng)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        search(anchors, lms, rel, pv, tv, cfg, rng)
+    return (time.perf_counter() - t0) / repeats * 1000.0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=3)
@@ -95,6 +120,7 @@ def main() -> None:
     with ProcessPoolExecutor(a.jobs) as pool:
         for case, est, out in pool.map(one, jobs):
             runs.setdefault((case, est), []).append(out)
+    print(f"join search: {search_cost():.0f} ms per search (default budget, one process)")
     print(f"MRCLAM7, 900 s, {a.particles} particles, median of {a.seeds} seeds (EKF: one run)")
     print(f"{'case':<30} {'estimator':<13} {'RMSE m':>7} {'worst m':>8} {'map m':>7} "
           f"{'join s':>7} {'refound s':>10} {'jump m':>7}")  # fmt: skip
