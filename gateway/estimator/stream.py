@@ -447,11 +447,15 @@ class StreamingEstimator:
             return  # nothing new to search with
         h.last_try, h.tried_with = h.t, len(h.anchors)
         self._prune(h)
-        anchors = h.anchors[-jc.max_anchors :]
-        times = np.array([a.t for a in anchors])
-        rel, pos_var, th_var = relative_path(
-            h.t0, h.v0, h.w0, sorted(h.commands), times, self.config.motion
+        times_all = np.array([a.t for a in h.anchors])
+        rel_all, pv_all, tv_all = relative_path(
+            h.t0, h.v0, h.w0, sorted(h.commands), times_all, self.config.motion
         )
+        # The search looks at the newest anchors (its cost grows with them); the start pose's
+        # posterior below uses all of them (one Gauss-Newton solve).
+        k = max(0, len(h.anchors) - jc.max_anchors)
+        anchors = h.anchors[k:]
+        times, rel, pos_var, th_var = times_all[k:], rel_all[k:], pv_all[k:], tv_all[k:]
         lms = self.backend.landmarks()
         self.counters.join_searches += 1
         ref = int(np.argmax(times))  # solve for the pose at the newest anchor
@@ -481,7 +485,7 @@ class StreamingEstimator:
             # The start's own posterior (drift counted from the start), for the replay's prior:
             # tighter than the newest pose's covariance carried back through the drift
             # (MRCLAM7, PSO-FastSLAM, 5 seeds: worst robot 0.10-0.15 m against 0.12-0.16 m).
-            x0, c0 = laplace_at(anchors, lms, rel, pos_var, th_var, x0, jc.gate_nis)
+            x0, c0 = laplace_at(h.anchors, lms, rel_all, pv_all, tv_all, x0, jc.gate_nis)
             sigma = float(np.sqrt(np.linalg.eigvalsh(res.best.cov[:2, :2])[-1]))
             self._release_held(robot, h, (x0, c0, sigma), "relocalized" if h.rejoin else "joined")
 
