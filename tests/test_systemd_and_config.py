@@ -51,6 +51,7 @@ def test_example_config_loads_and_env_overrides() -> None:
     cfg = load_config(ROOT / "systemd" / "zigloc.toml.example", env={})
     assert cfg.serial.device == "/dev/zigbee-coordinator"
     assert cfg.estimator.filter_config().particles == 100
+    assert cfg.estimator.profile == "generic"  # a site copying it gets no MRCLAM calibration
     cfg = load_config(
         ROOT / "systemd" / "zigloc.toml.example", env={"ZIGLOC_SERIAL__DEVICE": "/dev/ttyACM0"}
     )
