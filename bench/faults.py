@@ -68,7 +68,7 @@ def run(a: argparse.Namespace, faults: int) -> dict:
     # The demo's configuration for a simulated world (its noise; no MRCLAM range calibration).
     scenario = a.world.removeprefix("sim:")
     over = scenario_config(scenario).model_dump(include={"motion", "sensor", "robot_sensor"})
-    write_config(cfg, over, "pso-fastslam", "default")
+    write_config(cfg, over, "pso-fastslam", "generic")
     cfg.write_text(cfg.read_text() + "\n[radio]\nping_interval_s = 2.0\n")
     py = [sys.executable, "-m", "gateway"]
     fake = subprocess.Popen(

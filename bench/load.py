@@ -102,7 +102,7 @@ def run_once(
     tty, ctl, sock = tmp / "tty", tmp / "ctl", tmp / "sock"
     cfg = tmp / "zigloc.toml"
     cfg.write_text(
-        f'[estimator]\nname = "{a.estimator}"\nprofile = "default"\n'
+        f'[estimator]\nname = "{a.estimator}"\nprofile = "generic"\n'
         f"[estimator.filter]\nparticles = {a.particles}\n"
         "[estimator.filter.sensor]\nsigma_range_m = 0.1\nsigma_bearing_rad = 0.02\n"
         + (f'[mqtt]\nurl = "{mqtt_url}"\ngateway_id = "load"\n' if mqtt_url else "")
