@@ -24,24 +24,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _util import wait  # noqa: E402
+
 from gateway.api.client import DaemonClient  # noqa: E402
 from gateway.fake.coordinator import control  # noqa: E402
 from gateway.tools.demo import write_config  # noqa: E402
 from gateway.tools.sim import scenario_config  # noqa: E402
 
 SAMPLE_S = 0.5
-
-
-def wait(cond, timeout: float, what: str) -> None:
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        try:
-            if cond():
-                return
-        except (OSError, ValueError):
-            pass
-        time.sleep(0.05)
-    raise TimeoutError(what)
 
 
 def scores(c: DaemonClient, ctl: Path) -> list[tuple[float, float]]:

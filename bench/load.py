@@ -21,6 +21,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _util import wait  # noqa: E402
+
 from gateway.api.client import DaemonClient  # noqa: E402
 from gateway.fake.coordinator import control  # noqa: E402
 
@@ -37,14 +39,6 @@ def peak_rss_mb(pid: int) -> float:
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) / 1024
     return float("nan")
-
-
-def wait(cond, timeout: float) -> None:
-    t_end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > t_end:
-            raise TimeoutError
-        time.sleep(0.1)
 
 
 def main() -> None:

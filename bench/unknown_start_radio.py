@@ -26,6 +26,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _util import wait  # noqa: E402
+
 MRCLAM = (ROOT / ".." / "shared" / "datasets" / "mrclam7").resolve()
 
 from gateway.api.client import DaemonClient  # noqa: E402
@@ -44,18 +47,6 @@ CASES = {
     "reboot": ["--silence", f"{SILENT[0]}:{SILENT[1]}:{SILENT[2]}:reboot"],
     "kidnap": ["--silence", f"{SILENT[0]}:{SILENT[1]}:{SILENT[2]}"],
 }
-
-
-def wait(cond, timeout: float, what: str) -> None:
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        try:
-            if cond():
-                return
-        except (OSError, ValueError):
-            pass
-        time.sleep(0.1)
-    raise TimeoutError(what)
 
 
 def run(case: str, a: argparse.Namespace) -> dict:
