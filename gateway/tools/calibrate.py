@@ -25,14 +25,13 @@ from typing import Any
 import numpy as np
 
 from gateway.config import load_config
-from gateway.core.pipeline import FeedEvent, Pipeline
+from gateway.core.pipeline import FeedEvent
 from gateway.core.registry import Registry
 from gateway.datasets.survey import load_survey
 from gateway.estimator.config import SensorNoise
 from gateway.estimator.models import wrap
 from gateway.runtime.feed import EstimatorFeed
-from gateway.runtime.journal import JournalReader
-from protocol.frame import FrameParser
+from gateway.tools.replay import feed_journal
 
 OUTLIER_RANGE_M = 1.0
 OUTLIER_BEARING_RAD = 0.3
@@ -99,19 +98,15 @@ def _replay(
         return put(ev)
 
     feed.put = record  # type: ignore[method-assign]
-    pipeline = Pipeline(registry, feed, clock_scale or cfg.estimator.clock_scale)
-    parser = FrameParser()
     tracks: dict[int, list[tuple[float, float, float, float]]] = {}
-    for t_ns, data in JournalReader(journal):
-        now = t_ns / 1e9
-        for f in parser.feed(data, now=now):
-            pipeline.handle(f, f.decode(), now)
-        feed.process_pending()
+
+    def sample() -> None:
         for rid, e in feed.est.estimate().items():
             tr = tracks.setdefault(rid, [])
             if not tr or e.t > tr[-1][0]:
                 tr.append((e.t, float(e.mean[0]), float(e.mean[1]), float(e.mean[2])))
-    feed.flush()
+
+    feed_journal(journal, registry, feed, clock_scale or cfg.estimator.clock_scale, sample)
     return seen, {r: np.array(v) for r, v in tracks.items() if len(v) > 1}
 
 

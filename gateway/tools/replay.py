@@ -6,6 +6,8 @@ with the journal's timestamps as the clock, so a field capture reproduces the da
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +17,39 @@ from gateway.core.registry import Registry
 from gateway.runtime.feed import EstimatorFeed
 from gateway.runtime.journal import JournalReader
 from protocol.frame import FrameParser
+
+
+@dataclass
+class Replayed:
+    """What a journal went through: its reader (records, skips), the parser and pipeline."""
+
+    journal: JournalReader
+    parser: FrameParser
+    pipeline: Pipeline
+
+
+def feed_journal(
+    path: Path,
+    registry: Registry,
+    feed: EstimatorFeed,
+    clock_scale: float,
+    after_record: Callable[[], None] | None = None,
+) -> Replayed:
+    """Every record of the journal at ``path`` through a frame parser and the pipeline into
+    ``feed``, processed record by record with the journal's timestamps as the clock;
+    ``after_record`` runs after each. The feed is flushed at the end."""
+    pipeline = Pipeline(registry, feed, clock_scale)
+    parser = FrameParser()
+    journal = JournalReader(path)
+    for t_ns, data in journal:
+        now = t_ns / 1e9
+        for f in parser.feed(data, now=now):
+            pipeline.handle(f, f.decode(), now)
+        feed.process_pending()
+        if after_record is not None:
+            after_record()
+    feed.flush()
+    return Replayed(journal, parser, pipeline)
 
 
 def replay_journal(
@@ -35,17 +70,8 @@ def replay_journal(
         cfg.estimator.publish_hz,
         surveyed=cfg.map.surveyed(),
     )
-    pipeline = Pipeline(registry, feed, scale)
-    parser = FrameParser()
-    now = 0.0
-    journal = JournalReader(path)
-    for t_ns, data in journal:
-        now = t_ns / 1e9
-        frames = parser.feed(data, now=now)
-        for f in frames:
-            pipeline.handle(f, f.decode(), now)
-        feed.process_pending()
-    feed.flush()
+    r = feed_journal(path, registry, feed, scale)
+    journal, parser, pipeline = r.journal, r.parser, r.pipeline
     return {
         "journal": {
             "records": journal.records,
