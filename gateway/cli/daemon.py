@@ -117,6 +117,7 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
     from gateway.fake.coordinator import FakeCoordinator, Fault, Impairments
     from gateway.fake.worlds import parse_world, silence
     from gateway.logs import setup_logging
+    from gateway.tools.evaluate import Silence
 
     setup_logging("info")
     try:
@@ -124,7 +125,7 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
             args.world, args.robot_count, args.duration, args.seed, args.no_start_poses
         )
         for spec in args.silence:
-            world = silence(world, spec)
+            world = silence(world, Silence.parse(spec))
         faults = [Fault.parse(s) for s in args.fault]
     except (ValueError, FileNotFoundError) as exc:
         print(f"zigloc fake-coordinator: {exc}", file=sys.stderr)

@@ -267,7 +267,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from gateway.estimator.config import mrclam_config
-    from gateway.tools.evaluate import run_mrclam
+    from gateway.tools.evaluate import Silence, run_mrclam
 
     cfg = _with_pso(
         mrclam_config(particles=args.particles, seed=args.seed), args.iterations, args.pso_mode
@@ -276,7 +276,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         cfg = cfg.model_copy(update={"cooperative": False})
     robots = [int(r) for r in args.robots.split(",")] if args.robots else None
     try:
-        silences = [_silence(s) for s in args.silence]
+        silences = [Silence.parse(s) for s in args.silence]
     except ValueError as exc:
         print(f"zigloc eval: --silence {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -331,15 +331,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.write:
         print(f"# written to {args.write}")
     return EXIT_OK
-
-
-def _silence(spec: str) -> Any:
-    from gateway.tools.evaluate import Silence
-
-    parts = spec.split(":")
-    if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] != "reboot"):
-        raise ValueError(f"{spec!r}: use ROBOT:START:SECONDS or ROBOT:START:SECONDS:reboot")
-    return Silence(int(parts[0]), float(parts[1]), float(parts[2]), len(parts) == 4)
 
 
 def cmd_table1(args: argparse.Namespace) -> int:

@@ -8,11 +8,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from gateway.datasets import mrclam
 from gateway.fake.robots import Packet, robot_packets
+
+if TYPE_CHECKING:
+    from gateway.tools.evaluate import Silence
 
 COORDINATOR_XY = (0.0, 0.0)  # where the coordinator stands, for LQI (m, world frame)
 
@@ -73,18 +77,14 @@ def mrclam_world(
     return World("mrclam", pk, truth, data.landmarks, epoch, lqi_scale_m=10.0)
 
 
-def silence(world: World, spec: str) -> World:
-    """``ROBOT:START:SECONDS[:reboot]``: the robot's packets from ``START`` (world s) for
-    ``SECONDS`` are never sent (its true motion continues); with ``reboot`` it then boots
-    again: a hello without a start pose, its sequence from 0 and its clock from 0 (a
-    real reboot; the hello may be lost, the gateway also sees sequence and clock go back)."""
+def silence(world: World, s: Silence) -> World:
+    """Robot ``s.robot``'s packets from ``s.start_s`` (world s) for ``s.seconds`` are never
+    sent (its true motion continues); with ``s.reboot`` it then boots again: a hello without
+    a start pose, its sequence from 0 and its clock from 0 (a real reboot; the hello may be
+    lost, the gateway also sees sequence and clock go back)."""
     from protocol.robot import Hello, encode_message
 
-    parts = spec.split(":")
-    if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] != "reboot"):
-        raise ValueError(f"silence {spec!r}: use ROBOT:START:SECONDS[:reboot]")
-    rid, start, seconds = int(parts[0]), float(parts[1]), float(parts[2])
-    reboot = len(parts) == 4
+    rid, start, seconds, reboot = s.robot, s.start_s, s.seconds, s.reboot
     t_off, t_on = world.epoch + start, world.epoch + start + seconds
     out: list[Packet] = []
     seq = 0

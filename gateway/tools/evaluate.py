@@ -41,6 +41,14 @@ class Silence:
     seconds: float
     reboot: bool = False
 
+    @classmethod
+    def parse(cls, spec: str) -> Silence:
+        """``ROBOT:START:SECONDS[:reboot]`` (the CLI's ``--silence``)."""
+        parts = spec.split(":")
+        if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] != "reboot"):
+            raise ValueError(f"{spec!r}: use ROBOT:START:SECONDS or ROBOT:START:SECONDS:reboot")
+        return cls(int(parts[0]), float(parts[1]), float(parts[2]), len(parts) == 4)
+
 
 def to_obs(
     obs: tuple[tuple[int, float, float], ...], robots: Sequence[int], landmark_min: int
