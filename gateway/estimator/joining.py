@@ -101,8 +101,6 @@ def relative_path(
     ct = np.array([c[0] for c in commands] or [t0])
     cv = np.array([c[1] for c in commands] or [v0])
     cw = np.array([c[2] for c in commands] or [w0])
-    if not commands:
-        ct = np.array([t0])
     grid = np.union1d(np.union1d(ct[ct > t0], times[times > t0]), [t0])
     k = np.searchsorted(ct, grid[:-1], side="right") - 1
     v = np.where(k >= 0, cv[np.maximum(k, 0)], v0)
@@ -212,7 +210,10 @@ class _Problem:
 
     def nis(self, x0: np.ndarray) -> np.ndarray:
         """NIS (M,K) of every anchor."""
-        e = self.whitened(x0)
+        return self.nis_of(self.whitened(x0))
+
+    def nis_of(self, e: np.ndarray) -> np.ndarray:
+        """NIS (M,K) from whitened residuals ``e`` (M,2K)."""
         ks = len(self.s_z)
         out = [e[:, :ks] ** 2 + e[:, ks : 2 * ks] ** 2] if ks else []
         if len(self.n_f):
@@ -221,7 +222,11 @@ class _Problem:
         return np.concatenate(out, axis=1)
 
     def cost(self, x0: np.ndarray) -> np.ndarray:
-        return np.minimum(self.nis(x0), self.gate).sum(axis=1)
+        return self.cost_of(self.nis(x0))
+
+    def cost_of(self, nis: np.ndarray) -> np.ndarray:
+        """Truncated NIS sum (M,) from per-anchor NIS (M,K)."""
+        return np.minimum(nis, self.gate).sum(axis=1)
 
 
 def resolve(
@@ -350,7 +355,7 @@ def _polish(pb: _Problem, x0: np.ndarray, steps: int) -> tuple[np.ndarray, np.nd
     cov = np.tile(np.eye(3) * 1e6, (len(x), 1, 1))
     for step in range(steps + 1):
         e = pb.whitened(x)
-        nis = pb.nis(x)
+        nis = pb.nis_of(e)
         inl = (
             np.concatenate([nis[:, : len(pb.s_z)]] * 2 + [nis[:, len(pb.s_z) :]] * 2, axis=1)
             < pb.gate
@@ -391,8 +396,8 @@ def search(
     pbest, pcost = _ring_swarm(pb, x, cfg.swarm_iterations, rng)
     keep = _distinct(pbest, pcost, cfg.max_modes * 2, cfg.mode_separation_m, 0.5)
     poses, covs = _polish(pb, pbest[keep], cfg.gauss_newton_steps)
-    costs = pb.cost(poses)
     nis = pb.nis(poses)
+    costs = pb.cost_of(nis)
     order = _distinct(poses, costs, cfg.max_modes, cfg.mode_separation_m, 0.5)
     modes = [Mode(poses[i], float(costs[i]), covs[i], int((nis[i] < pb.gate).sum())) for i in order]
     best = modes[0]
