@@ -119,11 +119,13 @@ def run_events(
     truths = {}
     settle = t_start + (UNKNOWN_START_SETTLE_S if unknown_start else -1.0)
     scored = {rid: tr.after(settle) for rid, tr in tracks.items()}
+    scored_truth = {}
     for rid, tr in tracks.items():
         truths[rid] = truth_at(rid, np.asarray(tr.t))
+        scored_truth[rid] = truths[rid][np.asarray(tr.t) > settle]  # Track.after's samples
     alignment = None
     if unknown_start and not known_map:
-        pairs = [(np.asarray(tr.mean)[:, :2], truth_at(rid, np.asarray(tr.t))[:, :2])
+        pairs = [(np.asarray(tr.mean)[:, :2], scored_truth[rid][:, :2])
                  for rid, tr in scored.items() if tr.t]  # fmt: skip
         if pairs:
             alignment = rigid_fit(
@@ -134,7 +136,7 @@ def run_events(
         if not tr.t:
             per_robot[rid] = {"rmse_position_m": float("nan"), "samples": 0}
             continue
-        per_robot[rid] = track_metrics(tr, truth_at(rid, np.asarray(tr.t)))
+        per_robot[rid] = track_metrics(tr, scored_truth[rid])
         if trajectory_dir is not None:
             write_tum(Path(trajectory_dir) / f"robot{rid}.tum", tr)
     lms = est.landmarks()
