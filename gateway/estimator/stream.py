@@ -380,24 +380,23 @@ class StreamingEstimator:
             return
         self.counters.observations += 1
         for o in payload:  # type: ignore[attr-defined]
-            if o.is_robot:
+            target = cov = lid = None
+            if o.is_robot:  # a localized robot: its pose at this instant is the target
                 if o.subject == robot or o.subject not in self.clocks:
                     continue
                 if o.subject in self.joining or not self.config.cooperative:
                     continue
                 self._advance(o.subject, t)
                 e = self.backend.robot_estimate(o.subject, t)
-                z, r11, r22 = obs_arrays([o], self.backend.robot_sensor)
-                h.anchors.append(
-                    Anchor(t, SEES, e.mean[:2].copy(), e.cov[:2, :2].copy(), None,
-                           (float(z[0, 0]), float(z[0, 1])), float(r11[0]), float(r22[0]))
-                )  # fmt: skip
-            else:
-                z, r11, r22 = obs_arrays([o], self.config.sensor)
-                h.anchors.append(
-                    Anchor(t, SEES, None, None, o.subject, (float(z[0, 0]), float(z[0, 1])),
-                           float(r11[0]), float(r22[0]))
-                )  # fmt: skip
+                target, cov = e.mean[:2].copy(), e.cov[:2, :2].copy()
+            else:  # a landmark: looked up in the map when searched
+                lid = o.subject
+            sensor = self.backend.robot_sensor if o.is_robot else self.config.sensor
+            z, r11, r22 = obs_arrays([o], sensor)
+            h.anchors.append(
+                Anchor(t, SEES, target, cov, lid, (float(z[0, 0]), float(z[0, 1])),
+                       float(r11[0]), float(r22[0]))
+            )  # fmt: skip
         if h.first_observation is None:
             h.first_observation = t
         self._try_join(robot, h)
