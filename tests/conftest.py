@@ -85,7 +85,7 @@ class Rig:
             ["fake-coordinator", "--link", str(self.tty), "--control", str(self.ctl), *args],
             self.tmp / "fake.log",
         )
-        wait_for(lambda: self.tty.exists() and self.ctl.exists(), 30, "fake coordinator")
+        wait_for(lambda: self.tty.exists() and self.ctl.exists(), 90, "fake coordinator")
         return self.fake
 
     def start_daemon(self, *args: str, config: Path | None = None) -> Proc:

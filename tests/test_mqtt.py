@@ -271,6 +271,33 @@ def test_bridge_requests_answer_and_malformed_ones_change_nothing(rig: Rig, brok
         sub.close()
 
 
+def test_deep_and_huge_json_requests_get_error_replies_and_the_bridge_lives(
+    rig: Rig, broker: Broker
+) -> None:
+    """A request too deep for the JSON parser, or too large, is answered with an error; the
+    bridge goes on answering and publishing."""
+    sub = Subscriber(broker, "zigloc/lab/bridge/response/#", "zigloc/lab/robot_1")
+    try:
+        mqtt_daemon(rig, broker, "lab")
+        wait_for(lambda: len(rig.request("POSES")["poses"]) == 3, 30, "poses")
+        req = "zigloc/lab/bridge/request/health_check"
+        sub.publish(req, "[" * 100_000)
+        sub.publish(req, "[" * 50_000)
+        sub.publish(req, json.dumps({"transaction": "after"}))
+        wait_for(lambda: len(sub.on(r".*/response/health_check")) >= 3, 20, "three responses")
+        replies = [p for _, p in sub.on(r".*/response/health_check")]
+        assert [r["status"] for r in replies] == ["error", "error", "ok"]
+        assert "at most" in replies[0]["error"] and "too deep" in replies[1]["error"]
+        assert replies[2]["transaction"] == "after"
+        n = len(sub.on(r"zigloc/lab/robot_1"))
+        wait_for(lambda: len(sub.on(r"zigloc/lab/robot_1")) > n, 10, "poses still published")
+        mq = rig.request("STATUS")["counters"]["mqtt"]
+        assert mq["bad_requests"] == 2 and mq["connected"] == 1 and mq["task_restarts"] == 0
+        assert all(line.startswith("{") for line in rig.daemon.text().splitlines())
+    finally:
+        sub.close()
+
+
 def test_unreachable_broker_is_retried_and_logged_once(rig: Rig, tmp_path: Path) -> None:
     b = Broker(tmp_path)  # configured, never started: the port refuses
     mqtt_daemon(rig, b, "lab")

@@ -34,6 +34,7 @@ from gateway.runtime.journal import Journal
 from gateway.runtime.link import RadioLink
 from gateway.runtime.notify import Notifier
 from gateway.runtime.state import DaemonState
+from gateway.runtime.supervise import Supervisor
 
 log = structlog.get_logger("zigloc.daemon")
 
@@ -94,12 +95,16 @@ class Daemon:
         )
         self.server = Server(cfg.server, self.state, self.bus)
         # Outputs beyond the socket: each a bus subscriber in its own module, off by default.
+        self.supervisor = Supervisor()
         self.mqtt = None
         if cfg.mqtt is not None:
             from gateway.outputs.mqtt import MqttBridge
 
-            self.mqtt = MqttBridge(cfg.mqtt, self.state, self.bus, cfg.estimator.name)
-            self.state.counter_sources["mqtt"] = self.mqtt.report
+            mqtt = self.mqtt = MqttBridge(cfg.mqtt, self.state, self.bus, cfg.estimator.name)
+            self.state.counter_sources["mqtt"] = lambda: {
+                **mqtt.report(),
+                "task_restarts": self.supervisor.restarts["mqtt"],
+            }
         self.metrics = None
         if cfg.metrics is not None:
             from gateway.outputs.metrics import MetricsServer
@@ -169,7 +174,9 @@ class Daemon:
             asyncio.create_task(self._snapshot_loop(), name="snapshot"),
         ]
         if self.mqtt is not None:
-            tasks.append(asyncio.create_task(self.mqtt.run(), name="mqtt"))
+            tasks.append(
+                asyncio.create_task(self.supervisor.run("mqtt", self.mqtt.run), name="mqtt")
+            )
         await self._stop.wait()
         log.info("daemon_stopping")
         self.notifier.notify(stopping=1)
