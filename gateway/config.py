@@ -209,6 +209,8 @@ class MetricsConfig(_Section):
 
     listen: str = Field("127.0.0.1:9108", description="host:port; loopback unless allow_remote")
     allow_remote: bool = False
+    max_connections: int = Field(64, ge=1, description="open scrapes at once; more get 503")
+    header_timeout_s: float = Field(10.0, gt=0, description="a request's headers within this")
 
 
 class WebConfig(_Section):
@@ -216,6 +218,8 @@ class WebConfig(_Section):
 
     listen: str = Field("127.0.0.1:8080", description="host:port; loopback unless allow_remote")
     allow_remote: bool = False
+    max_connections: int = Field(64, ge=1, description="open connections at once; more get 503")
+    header_timeout_s: float = Field(10.0, gt=0, description="a request's headers within this")
     pose_hz: float = Field(10.0, gt=0, le=60, description="poses per robot per s per browser")
     client_queue: int = Field(256, ge=8)
     truth_control: str | None = Field(

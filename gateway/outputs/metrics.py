@@ -1,9 +1,12 @@
 """Prometheus metrics at ``/metrics`` (prometheus_client's text format), loopback by default.
 Off unless ``[metrics]`` is configured.
 
-A custom collector reads the gateway's state (``GatewayState``: STATUS counters, ROBOT and
-POSE objects) at scrape time, so nothing is counted twice and the hot paths do no extra work;
-the only bus subscription keeps the per-robot position standard deviation current. Names
+``GatewayCollector`` is the policy, without I/O: it turns the gateway's state (``GatewayState``:
+STATUS counters, ROBOT and POSE objects), read once per scrape, into metric families, so nothing
+is counted twice and the hot paths do no extra work. ``MetricsServer`` is the shell: aiohttp on
+the daemon's event loop (the state is read where it changes, no thread, no lock), behind the
+listener limits of ``gateway.api.listener`` (connection cap, header deadline). A held robot
+(mode 1, no ``cov``) has ``zigloc_robot_fix{mode="1"}`` and no sigma. Names
 follow Prometheus conventions: ``zigloc_`` prefix, base units (seconds, dBm as reported),
 ``_total`` for counters. Labels are bounded: robot ids (at most 254 on one network), frame
 error kinds, message types and validation fields from fixed lists.
@@ -11,13 +14,13 @@ error kinds, message types and validation fields from fixed lists.
 
 from __future__ import annotations
 
-import asyncio
 import math
-import threading
 from collections.abc import Iterator
 from typing import Any
 
-from prometheus_client import start_http_server
+import structlog
+from aiohttp import web
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from prometheus_client.core import (
     CounterMetricFamily,
     GaugeMetricFamily,
@@ -28,12 +31,16 @@ from prometheus_client.registry import Collector, CollectorRegistry
 
 from gateway.api import schema
 from gateway.api.handlers import GatewayState
+from gateway.api.listener import ListenerLimits, serve
 from gateway.config import MetricsConfig
 from gateway.core.addresses import is_loopback, parse_host_port
 
 PHASES = ("disconnected", "probing", "starting", "running", "recovering")
 ROBOT_STATES = ("online", "stale", "offline")
 PARSER_ERRORS = ("bad_fcs", "bad_length", "stale_partial")
+FIX_MODES = (1, 3)  # a POSE's mode: 1 no fix (held: joining or relocalizing), 3 a fix
+
+log = structlog.get_logger("zigloc.metrics")
 
 
 def _counter(name: str, doc: str, value: float, labels: dict[str, str] | None = None) -> Any:
@@ -42,38 +49,15 @@ def _counter(name: str, doc: str, value: float, labels: dict[str, str] | None = 
     return m
 
 
-SCRAPE_TIMEOUT_S = 5.0  # a daemon loop this busy is reported as a failed scrape
-
-
 class GatewayCollector(Collector):
-    """Runs on the HTTP thread; the state is read on the daemon's event loop (the registry
-    and the server change there), once per scrape."""
+    """Metric families of the gateway's state, read once per ``collect`` (on the event loop)."""
 
-    def __init__(
-        self,
-        state: GatewayState,
-        loop: asyncio.AbstractEventLoop | None = None,
-        latency: Any = None,
-    ) -> None:
+    def __init__(self, state: GatewayState, latency: Any = None) -> None:
         self.state = state
-        self.loop = loop
         self.latency = latency  # a core.counters.Histogram (runtime.feed), read at scrape time
 
-    def _read(self) -> tuple[dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
-        return self.state.status(), self.state.robots(), self.state.poses()
-
-    def _snapshot(self) -> tuple[dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
-        if self.loop is None or not self.loop.is_running():
-            return self._read()
-
-        async def read() -> tuple[dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
-            return self._read()
-
-        fut = asyncio.run_coroutine_threadsafe(read(), self.loop)
-        return fut.result(SCRAPE_TIMEOUT_S)
-
     def collect(self) -> Iterator[Any]:
-        st, robots, poses = self._snapshot()
+        st, robots, poses = self.state.status(), self.state.robots(), self.state.poses()
         c = st["counters"]
         info = InfoMetricFamily("zigloc_build", "zigloc release and protocol")
         info.add_metric([], {"version": schema.RELEASE, "proto": f"{schema.PROTO_MAJOR}"})
@@ -178,6 +162,10 @@ class GatewayCollector(Collector):
         sd = GaugeMetricFamily(
             "zigloc_robot_position_sd_meters", "1-sigma position (sqrt of mean var)", labels=lab
         )  # fmt: skip
+        fix = GaugeMetricFamily(
+            "zigloc_robot_fix", "1 for the pose's mode (1 held, no fix; 3 fix)",
+            labels=["robot", "mode"],
+        )  # fmt: skip
         for r in robots:
             rid = [str(r["robot"])]
             if "lqi" in r:
@@ -191,44 +179,61 @@ class GatewayCollector(Collector):
             lost.add_metric(rid, r["lost"])
             dup.add_metric(rid, r["duplicates"])
             p = poses.get(r["robot"])
-            if p is not None:
-                cov = p["cov"]
+            if p is None:
+                continue
+            for mode in FIX_MODES:
+                fix.add_metric([rid[0], str(mode)], 1.0 if p.get("mode") == mode else 0.0)
+            cov = p.get("cov")
+            if cov is not None:  # a held robot has no covariance: no sigma
                 sd.add_metric(rid, math.sqrt(max(0.0, (cov[0] + cov[4]) / 2)))
-        yield from (lqi, rssi, state, age, lost, dup, sd)
+        yield from (lqi, rssi, state, age, lost, dup, sd, fix)
 
 
 class MetricsServer:
-    """``/metrics`` on its own thread (prometheus_client's HTTP server): a scrape never runs on
-    the daemon's event loop."""
+    """``/metrics`` over aiohttp on the daemon's event loop, behind the listener limits."""
 
-    def __init__(
-        self,
-        cfg: MetricsConfig,
-        state: GatewayState,
-        latency: Any = None,
-        loop: asyncio.AbstractEventLoop | None = None,
-    ) -> None:
+    def __init__(self, cfg: MetricsConfig, state: GatewayState, latency: Any = None) -> None:
         self.cfg = cfg
         self.registry = CollectorRegistry()
-        self.collector = GatewayCollector(state, loop, latency)
+        self.collector = GatewayCollector(state, latency)
         self.registry.register(self.collector)
+        self.limits = ListenerLimits(cfg.max_connections, cfg.header_timeout_s)
+        self._runner: web.AppRunner | None = None
         self._server: Any = None
-        self._thread: threading.Thread | None = None
         self.address = ""
 
-    def start(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
-        if loop is not None:
-            self.collector.loop = loop
+    async def start(self) -> None:
         host, port = parse_host_port(self.cfg.listen)
         if not self.cfg.allow_remote and not is_loopback(host):
             raise ValueError(
                 f"metrics.listen {self.cfg.listen!r} is not loopback; set "
                 "metrics.allow_remote = true to bind another address"
             )
-        self._server, self._thread = start_http_server(port, addr=host, registry=self.registry)
-        self.address = f"{host}:{self._server.server_address[1]}"
+        app = web.Application(middlewares=[self.limits.middleware])
+        app.router.add_get("/metrics", self._scrape)
+        self._runner = web.AppRunner(app, access_log=None, handle_signals=False)
+        await self._runner.setup()
+        self._server = await serve(self._runner, host, port, self.limits)
+        self.address = f"{host}:{self._server.sockets[0].getsockname()[1]}"
 
-    def stop(self) -> None:
+    async def _scrape(self, request: web.Request) -> web.Response:
+        try:
+            body = generate_latest(self.registry)
+        except Exception:  # a fault in the collector: logged, counted, answered 500
+            self.limits.counters["scrape_failures"] += 1
+            log.exception("metrics_scrape_failed")
+            return web.Response(status=500, text="scrape failed; see the gateway's log\n")
+        return web.Response(body=body, headers={"Content-Type": CONTENT_TYPE_LATEST})
+
+    def report(self) -> dict[str, int]:
+        return self.limits.report()
+
+    async def close(self) -> None:
         if self._server is not None:
-            self._server.shutdown()
-            self._server.server_close()
+            self._server.close()
+        if self._runner is not None:
+            await self._runner.cleanup()
+        if self._server is not None:
+            for t in list(self.limits.open):
+                t.abort()
+            await self._server.wait_closed()

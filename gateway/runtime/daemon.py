@@ -110,6 +110,7 @@ class Daemon:
             from gateway.outputs.metrics import MetricsServer
 
             self.metrics = MetricsServer(cfg.metrics, self.state, self.feed.counters.latency_hist)
+            self.state.counter_sources["metrics"] = self.metrics.report
         self.web = None
         if cfg.web is not None:
             from gateway.outputs.web import WebMap
@@ -148,7 +149,7 @@ class Daemon:
         try:
             await self.server.start(listen_fd)
             if self.metrics is not None:
-                self.metrics.start(self._loop)
+                await self.metrics.start()
             if self.web is not None:
                 await self.web.start()
         except (OSError, ValueError) as exc:
@@ -197,7 +198,7 @@ class Daemon:
         if self.web is not None:
             await self.web.close()
         if self.metrics is not None:
-            self.metrics.stop()
+            await self.metrics.close()
         log.info("daemon_stopped")
         return 0
 
