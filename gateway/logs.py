@@ -1,6 +1,10 @@
 """structlog set-up: a human console on a TTY, JSON lines otherwise; per-component levels
 (loggers are named ``zigloc.<component>``); repeats of one event rate-limited so a vanished
 device cannot flood the journal ("suppressed N similar" is reported when it speaks again).
+
+Records of other libraries' loggers (aiohttp, asyncio, aiomqtt) go through the same renderer:
+one JSON line each, a traceback as one ``exception`` field; an HTTP request the parser refused
+is one ``http_bad_request`` line with the parser's reason, not a traceback.
 """
 
 from __future__ import annotations
@@ -38,6 +42,51 @@ class RateLimiter:
         return event
 
 
+def _http_parse_errors(logger: Any, method: str, event: dict[str, Any]) -> dict[str, Any]:
+    """aiohttp's "Error handling request" for a request its parser refused: the reason only."""
+    exc_info = event.get("exc_info")
+    exc = exc_info[1] if isinstance(exc_info, tuple) else exc_info
+    if isinstance(exc, BaseException) and type(exc).__module__ == "aiohttp.http_exceptions":
+        del event["exc_info"]
+        _, _, peer = str(event["event"]).rpartition(" from ")
+        event.update(
+            event="http_bad_request",
+            level="warning",  # the client's fault, answered 400
+            error=" ".join(str(exc).split())[:200],
+            peer=peer or None,
+        )
+    return event
+
+
+class ForeignRateLimit(logging.Filter):
+    """The same repeat limit for other libraries' records (a filter: a dropped record must not
+    raise into the library that logged it)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.limiter = RateLimiter()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        event = {"logger": record.name, "event": str(record.msg)}
+        try:
+            self.limiter(None, record.levelname.lower(), event)
+        except structlog.DropEvent:
+            return False
+        if "suppressed_similar" in event:
+            record.suppressed_similar = event["suppressed_similar"]
+        return True
+
+
+def _foreign_level(logger: Any, method: str, event: dict[str, Any]) -> dict[str, Any]:
+    record = event.get("_record")
+    if record is not None:
+        event["logger"] = record.name
+        event["level"] = record.levelname.lower()
+        if hasattr(record, "suppressed_similar"):
+            event["suppressed_similar"] = record.suppressed_similar
+    return event
+
+
 def setup_logging(
     level: str = "info", fmt: str = "auto", levels: dict[str, str] | None = None, stream: Any = None
 ) -> None:
@@ -54,6 +103,24 @@ def setup_logging(
     root.handlers[:] = [handler]
     root.setLevel(level.upper())
     root.propagate = False
+    foreign = logging.StreamHandler(stream)
+    foreign.setFormatter(
+        structlog.stdlib.ProcessorFormatter(
+            foreign_pre_chain=[
+                _foreign_level,
+                _http_parse_errors,
+                structlog.processors.TimeStamper(fmt="iso", utc=True),
+            ],
+            processors=[
+                structlog.stdlib.ProcessorFormatter.remove_processors_meta,
+                structlog.processors.format_exc_info,
+                renderer,
+            ],
+        )
+    )
+    foreign.addFilter(ForeignRateLimit())
+    logging.root.handlers[:] = [foreign]
+    logging.root.setLevel(logging.WARNING)
     for comp, lvl in (levels or {}).items():
         logging.getLogger(f"zigloc.{comp}").setLevel(lvl.upper())
     structlog.configure(

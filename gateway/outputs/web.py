@@ -25,6 +25,7 @@ from aiohttp import WSMsgType, web
 
 from gateway.api import schema
 from gateway.api.handlers import GatewayState
+from gateway.api.listener import ListenerLimits, serve
 from gateway.api.watch import Subscription, WatchPolicy
 from gateway.config import WebConfig
 from gateway.core.addresses import is_loopback, parse_host_port
@@ -73,6 +74,8 @@ class WebMap:
         self.browsers: set[Browser] = set()
         self.counters = Counters(WEB_COUNTERS)
         self.address = ""
+        self.limits = ListenerLimits(cfg.max_connections, cfg.header_timeout_s)
+        self._server: asyncio.Server | None = None
         self._runner: web.AppRunner | None = None
         self._ticker: asyncio.Task[None] | None = None
         self._last_pose: dict[int, dict[str, Any]] = {}  # newest published POSE per robot
@@ -103,7 +106,12 @@ class WebMap:
 
     def report(self) -> dict[str, Any]:
         dropped = self.counters["dropped"] + sum(b.queue.dropped for b in self.browsers)
-        return {**self.counters, "dropped": dropped, "browsers": len(self.browsers)}
+        return {
+            **self.counters,
+            "dropped": dropped,
+            "browsers": len(self.browsers),
+            "listener": self.limits.report(),
+        }
 
     # --- HTTP ----------------------------------------------------------------------------
     async def start(self) -> None:
@@ -113,16 +121,14 @@ class WebMap:
                 f"web.listen {self.cfg.listen!r} is not loopback; set "
                 "web.allow_remote = true to bind another address"
             )
-        app = web.Application()
+        app = web.Application(middlewares=[self.limits.middleware])
         app.router.add_get("/", self._index)
         app.router.add_get("/ws", self._ws)
         app.router.add_get("/static/{name}", self._static)
         self._runner = web.AppRunner(app, access_log=None, handle_signals=False)
         await self._runner.setup()
-        site = web.TCPSite(self._runner, host, port)
-        await site.start()
-        sock = site._server.sockets[0]  # type: ignore[union-attr]
-        self.address = f"{host}:{sock.getsockname()[1]}"
+        self._server = await serve(self._runner, host, port, self.limits)
+        self.address = f"{host}:{self._server.sockets[0].getsockname()[1]}"
         self._ticker = asyncio.create_task(self._tick(), name="web-state")
         log.info("web_map_listening", url=f"http://{self.address}/")
 
@@ -132,8 +138,14 @@ class WebMap:
         for b in list(self.browsers):
             with contextlib.suppress(Exception):
                 await b.ws.close()
+        if self._server is not None:
+            self._server.close()
         if self._runner:
             await self._runner.cleanup()
+        if self._server is not None:
+            for t in list(self.limits.open):
+                t.abort()
+            await self._server.wait_closed()
 
     async def _index(self, request: web.Request) -> web.Response:
         return web.Response(text=(STATIC / "index.html").read_text(), content_type="text/html")
