@@ -221,6 +221,9 @@ def test_home_assistant_discovery_birth_message_and_broker_restart(
         broker.stop()
         wait_for(lambda: rig.request("STATUS")["counters"]["mqtt"]["connected"] == 0, 20, "down")
         assert rig.request("STATUS")["phase"] == "running"  # the daemon keeps serving
+        time.sleep(1.0)  # aiomqtt's futures of the lost connection are collected by now
+        for line in rig.daemon.text().splitlines():  # every line in the JSON log
+            assert line.startswith("{") and json.loads(line), line
         broker.start()
         fresh = Subscriber(broker, "homeassistant/#", "zigloc/#")
         try:

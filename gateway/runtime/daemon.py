@@ -129,6 +129,7 @@ class Daemon:
     # --- lifecycle -----------------------------------------------------------------------
     async def run(self) -> int:
         self._loop = asyncio.get_running_loop()
+        self._loop.set_exception_handler(log_loop_exception)
         for sig in (signal.SIGTERM, signal.SIGINT):
             self._loop.add_signal_handler(sig, self._stop.set)
         self._loop.add_signal_handler(signal.SIGHUP, self._reload)
@@ -269,6 +270,18 @@ class Daemon:
             self.feed.snapshot(self.state_dir / SNAPSHOT_NAME)
         except OSError as exc:
             log.warning("snapshot_failed", error=str(exc))
+
+
+def log_loop_exception(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+    """asyncio's unhandled errors (e.g. "Future exception was never retrieved" from a client
+    library on a broker loss) as one structlog event, the exception's text included."""
+    exc = context.get("exception")
+    log.warning(
+        "asyncio_unhandled",
+        message=context.get("message"),
+        error=f"{type(exc).__name__}: {exc}" if exc is not None else None,
+        where=repr(context.get("future") or context.get("task") or context.get("handle"))[:200],
+    )
 
 
 def _socket_activation_fd() -> int | None:
