@@ -49,6 +49,25 @@ def _counter(name: str, doc: str, value: float, labels: dict[str, str] | None = 
     return m
 
 
+def _state_files(state: dict[str, Any]) -> Iterator[Any]:
+    """The state directory's writers (journal, snapshot): failing or not, errors, bytes lost."""
+    failing = GaugeMetricFamily(
+        "zigloc_state_write_failing", "1 while writes of the file fail (e.g. a full disk)",
+        labels=["file"],
+    )  # fmt: skip
+    errors = CounterMetricFamily(
+        "zigloc_state_write_errors_total", "failed writes", labels=["file"]
+    )
+    dropped = CounterMetricFamily(
+        "zigloc_state_dropped_bytes_total", "bytes not written", labels=["file"]
+    )
+    for name, w in sorted(state.items()):
+        failing.add_metric([name], 1.0 if w.get("state") == "failing" else 0.0)
+        errors.add_metric([name], w.get("write_errors", 0))
+        dropped.add_metric([name], w.get("dropped_bytes", 0))
+    yield from (failing, errors, dropped)
+
+
 class GatewayCollector(Collector):
     """Metric families of the gateway's state, read once per ``collect`` (on the event loop)."""
 
@@ -132,6 +151,7 @@ class GatewayCollector(Collector):
             "zigloc_socket_dropped_messages_total", "objects dropped for slow clients",
             server.get("dropped_messages", 0),
         )  # fmt: skip
+        yield from _state_files(c.get("state", {}))
         if "mqtt" in c:
             m = c["mqtt"]
             yield GaugeMetricFamily(

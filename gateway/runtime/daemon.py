@@ -29,6 +29,7 @@ from gateway.core.registry import Registry
 from gateway.estimator.fastslam import warm_up as warm_up_estimator
 from gateway.logs import setup_logging
 from gateway.radio.znp_session import Phase
+from gateway.runtime.disk import StateHealth
 from gateway.runtime.feed import EstimatorFeed
 from gateway.runtime.journal import Journal
 from gateway.runtime.link import RadioLink
@@ -68,9 +69,13 @@ class Daemon:
         self.pipeline = Pipeline(self.registry, self.feed, cfg.estimator.clock_scale, self.bus)
         self.notifier = Notifier()
         self.state_dir = Path(cfg.state.state_dir)
+        self.disk = StateHealth()
         self.journal = (
             Journal(
-                self.state_dir / JOURNAL_NAME, cfg.state.journal_max_bytes, cfg.state.journal_files
+                self.state_dir / JOURNAL_NAME,
+                cfg.state.journal_max_bytes,
+                cfg.state.journal_files,
+                self.disk,
             )
             if cfg.state.journal
             else None
@@ -91,6 +96,7 @@ class Daemon:
                 "estimator": lambda: vars(self.feed.est.counters) | {},
                 "server": lambda: {**self.server.counters, "clients": len(self.server.clients)},
                 "bus": lambda: self.bus.counters.to_json(),
+                "state": self.disk.report,
             },
         )
         self.server = Server(cfg.server, self.state, self.bus)
@@ -134,6 +140,7 @@ class Daemon:
             self._loop.add_signal_handler(sig, self._stop.set)
         self._loop.add_signal_handler(signal.SIGHUP, self._reload)
         self.state_dir.mkdir(parents=True, exist_ok=True)
+        self._check_snapshot_age()
         restored = (
             self.feed.restore(
                 self.state_dir / SNAPSHOT_NAME, time.monotonic() * self.cfg.estimator.clock_scale
@@ -192,9 +199,9 @@ class Daemon:
         if self.link.client:
             self.link.client.close()
         self.feed.stop()
-        self._write_snapshot()
         if self.journal:
             self.journal.close()
+        self._write_snapshot()  # after the journal's last write: a fresh snapshot is newer
         await self.server.close()
         if self.web is not None:
             await self.web.close()
@@ -266,10 +273,26 @@ class Daemon:
             await asyncio.get_running_loop().run_in_executor(None, self._write_snapshot)
 
     def _write_snapshot(self) -> None:
+        path = self.state_dir / SNAPSHOT_NAME
         try:
-            self.feed.snapshot(self.state_dir / SNAPSHOT_NAME)
+            self.feed.snapshot(path)
         except OSError as exc:
-            log.warning("snapshot_failed", error=str(exc))
+            with contextlib.suppress(OSError):  # a partial temporary file only takes room
+                path.with_suffix(".tmp").unlink()
+            self.disk.failed("snapshot", exc, str(path))
+        else:
+            self.disk.ok("snapshot", str(path))
+
+    def _check_snapshot_age(self) -> None:
+        """A snapshot older than the journal's last write (its writes failed, or the daemon
+        was killed between two) restores poses older than the last data: say so."""
+        snap, journal = self.state_dir / SNAPSHOT_NAME, self.state_dir / JOURNAL_NAME
+        try:
+            behind = journal.stat().st_mtime - snap.stat().st_mtime
+        except OSError:
+            return  # one of them is missing: nothing to compare
+        if behind > 0:
+            log.warning("snapshot_stale", path=str(snap), behind_journal_s=round(behind, 1))
 
 
 def log_loop_exception(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:

@@ -9,19 +9,32 @@ record before it appends (so a restart never writes after a torn one), and write
 in one call. The reader replays every complete record; where a record is implausible (a length
 over ``MAX_RECORD_BYTES``, time running backwards) it skips forward to the next plausible one
 and reports what it skipped.
+
+A write that fails (a full disk: ``ENOSPC``) suspends the journal: the file is closed (a torn
+record it left is cut off when it is opened again), records are dropped and counted, and every
+``retry_s``, once the disk has ``RESUME_FREE_BYTES`` free, one is tried again; the first that
+succeeds resumes it. Failures and the resume
+are reported to a ``StateHealth`` (logged once per change of state). ``close`` never raises.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 import struct
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
+
+from gateway.runtime.disk import StateHealth
 
 MAGIC = b"ZLJ1"
 RECORD = struct.Struct("<QI")
 MAX_RECORD_BYTES = 1 << 16  # one serial read is at most a few KiB
 MAX_GAP_NS = 7 * 86400 * 10**9  # a record more than a week after the previous one is not one
+RETRY_S = 5.0  # a suspended journal tries to write again this often
+RESUME_FREE_BYTES = 16 * 1024  # ... once the disk has this much room
 
 
 def complete_length(data: bytes) -> int:
@@ -36,22 +49,32 @@ def complete_length(data: bytes) -> int:
 
 
 class Journal:
-    def __init__(self, path: Path, max_bytes: int, files: int) -> None:
+    def __init__(
+        self,
+        path: Path,
+        max_bytes: int,
+        files: int,
+        health: StateHealth | None = None,
+        retry_s: float = RETRY_S,
+    ) -> None:
         self.path = path
         self.max_bytes = max_bytes
         self.files = files
+        self.health = health or StateHealth()
+        self.retry_s = retry_s
         self.f: BinaryIO | None = None
         self.size = 0
         self.rotations = 0
         self.errors = 0
         self.truncated = 0  # bytes of torn records cut off at open
+        self.suspended_until: float | None = None  # monotonic s; None: writing
 
     def _open(self) -> BinaryIO:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.path.exists() and self.path.stat().st_size:
             data = self.path.read_bytes()
             keep = complete_length(data) if data.startswith(MAGIC) else 0
-            if keep < len(data):  # a torn record (kill -9), or not a journal: cut it off
+            if keep < len(data):  # a torn record (kill -9, a full disk), or not a journal
                 self.truncated += len(data) - keep
                 with self.path.open("r+b") as f:
                     f.truncate(keep)
@@ -62,20 +85,61 @@ class Journal:
         return f
 
     def write(self, t_ns: int, data: bytes) -> None:
+        record = RECORD.pack(t_ns, len(data)) + data  # one write: no torn header
+        if self.suspended_until is not None and not self._may_resume():
+            self.health.dropped("journal", len(record))
+            return
         try:
             if self.f is None:
                 self.f = self._open()
-            if self.size + RECORD.size + len(data) > self.max_bytes:
+            if self.size + len(record) > self.max_bytes:
                 self._rotate()
             assert self.f is not None
-            self.f.write(RECORD.pack(t_ns, len(data)) + data)  # one write: no torn header
-            self.size += RECORD.size + len(data)
+            self.f.write(record)
+            self.size += len(record)
+            if self.suspended_until is not None:
+                self.f.flush()  # resumed only once the disk took it
+                self.suspended_until = None
+                self.health.ok("journal", str(self.path))
+        except OSError as exc:
+            self._suspend(exc, len(record))
+
+    def _may_resume(self) -> bool:
+        """Whether to try writing again: the retry time has come and the disk has room for
+        more than a few records (so a nearly full disk does not flap between the states)."""
+        now = time.monotonic()
+        assert self.suspended_until is not None
+        if now < self.suspended_until:
+            return False
+        try:
+            st = os.statvfs(self.path.parent)
+            room = st.f_bavail * st.f_frsize >= RESUME_FREE_BYTES
         except OSError:
-            self.errors += 1
+            room = False
+        if not room:
+            self.suspended_until = now + self.retry_s
+        return room
+
+    def _suspend(self, exc: OSError, dropped: int) -> None:
+        self.errors += 1
+        self._discard()
+        self.suspended_until = time.monotonic() + self.retry_s
+        self.health.failed("journal", exc, str(self.path), dropped)
+
+    def _discard(self) -> None:
+        """Close the file; buffered bytes that cannot be written are lost (and cut off as a
+        torn record when the file is opened again)."""
+        f, self.f = self.f, None
+        if f is not None:
+            with contextlib.suppress(OSError):  # close() closes even when its flush fails
+                f.close()
 
     def flush(self) -> None:
         if self.f:
-            self.f.flush()
+            try:
+                self.f.flush()
+            except OSError as exc:
+                self._suspend(exc, 0)
 
     def _rotate(self) -> None:
         assert self.f is not None
@@ -95,9 +159,9 @@ class Journal:
         self.f = self._open()
 
     def close(self) -> None:
-        if self.f:
-            self.f.close()
-            self.f = None
+        """Flush and close; a failure is reported like a failed write, never raised."""
+        self.flush()
+        self._discard()
 
 
 class JournalReader:
