@@ -50,11 +50,16 @@ def error_object(message: str) -> dict[str, Any]:
 
 
 def pose_object(
-    e: RobotEstimate, fleet_now: float, mode: int = 3, robot_time: float | None = None
+    e: RobotEstimate,
+    fleet_now: float,
+    mode: int = 3,
+    robot_time: float | None = None,
+    restarts: int = 0,
 ) -> dict[str, Any]:
     """A ``POSE``: world frame, metres, radians; ``cov`` 3x3 row-major of (x, y, yaw).
 
-    ``time`` is fleet time (s); ``robot_time`` the same instant on the robot's own clock.
+    ``time`` is fleet time (s); ``robot_time`` the same instant on the robot's own clock (s
+    since its last boot); ``robot_restarts``, present once the robot rebooted, how often.
     """
     out = {
         "class": "POSE",
@@ -72,6 +77,8 @@ def pose_object(
     }
     if robot_time is not None:
         out["robot_time"] = round(robot_time, 4)
+    if restarts:
+        out["robot_restarts"] = restarts
     return out
 
 
@@ -234,7 +241,9 @@ def watch_object(
 
 # --- objects published on MQTT (gateway.outputs.mqtt) ---------------------------------------
 ROBOT_STATE_LINK_FIELDS = ("state", "lqi", "rssi_dbm", "battery_mv", "messages", "lost", "age_s")
-ROBOT_STATE_POSE_FIELDS = ("x", "y", "yaw", "cov", "time", "n_eff", "mode", "robot_time")
+ROBOT_STATE_POSE_FIELDS = (
+    "x", "y", "yaw", "cov", "time", "n_eff", "mode", "robot_time", "robot_restarts"
+)  # fmt: skip
 
 
 def robot_state_object(

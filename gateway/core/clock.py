@@ -7,7 +7,8 @@ its messages: the message that travelled fastest bounds the offset best (radio l
 positive and mostly small). The AF TimeStamp (320 us ticks) is the radio's clock, not the
 robot's, and is not used for this. A robot clock that jumps back by more than
 ``CLOCK_STEP_S`` was stepped (or, past ``REBOOT_JUMP_S``, the robot rebooted): its offset is
-learned again, so its events are not all 'late' by the size of the step.
+learned again, so its events are not all 'late' by the size of the step. A clock going back
+is a wrap only when the arrival times say so; a reboot restarts the unwrapping from 0.
 """
 
 from __future__ import annotations
@@ -19,32 +20,43 @@ REBOOT_JUMP_S = 5.0
 # Radio reordering moves a robot's messages by well under a second; a robot clock going back
 # by more than this was stepped. (Keeping the old offset made every event late by the step.)
 CLOCK_STEP_S = 1.5
+# A clock going back is a wrap of the counter only if going forward across the wrap matches the
+# arrival times this closely (s); otherwise it restarted (a reboot after > 24.8 days up looks
+# like a wrap by its values alone).
+WRAP_MATCH_S = 30.0
 
 
 @dataclass
 class ClockMap:
     offset: float | None = None
     last_raw: float = 0.0
+    last_arrival: float = 0.0
     wraps: int = 0
     reboots: int = 0
     steps: int = 0
 
-    def unwrap(self, t_robot: float) -> float:
-        if self.offset is not None and t_robot < self.last_raw - WRAP_S / 2:
-            self.wraps += 1
-        self.last_raw = t_robot
-        return t_robot + self.wraps * WRAP_S
+    def _wrapped(self, t_robot: float, arrival: float) -> bool:
+        """Whether a clock that went back is the counter wrapping: the way forward across
+        the wrap matches the time that passed between the two arrivals."""
+        forward = WRAP_S - self.last_raw + t_robot
+        return abs(forward - (arrival - self.last_arrival)) <= WRAP_MATCH_S
 
     def to_fleet(self, t_robot: float, arrival: float) -> float:
-        """Fleet time of robot time ``t_robot`` (s), given the fleet time of arrival."""
-        prev_raw = self.last_raw
-        t = self.unwrap(t_robot)
-        if self.offset is not None and t_robot < prev_raw - CLOCK_STEP_S and self.wraps == 0:
-            self.offset = None
-            if t_robot < prev_raw - REBOOT_JUMP_S:
-                self.reboots += 1
+        """Fleet time of robot time ``t_robot`` (s), given the fleet time of arrival. A clock
+        that restarted (a reboot) or was stepped is learned again; after a reboot the robot's
+        clock counts from its new boot (``wraps`` from 0, ``reboots`` counts them)."""
+        if self.offset is not None and t_robot < self.last_raw - CLOCK_STEP_S:
+            if self._wrapped(t_robot, arrival):
+                self.wraps += 1
             else:
-                self.steps += 1
+                if t_robot < self.last_raw - REBOOT_JUMP_S:
+                    self.reboots += 1
+                    self.wraps = 0
+                else:
+                    self.steps += 1
+                self.offset = None
+        self.last_raw, self.last_arrival = t_robot, arrival
+        t = t_robot + self.wraps * WRAP_S
         candidate = arrival - t
         if self.offset is None or candidate < self.offset:
             self.offset = candidate

@@ -66,6 +66,7 @@ class Daemon:
         )
         self.feed.fleet_now = lambda: time.monotonic() * cfg.estimator.clock_scale
         self.feed.robot_time = self._robot_time
+        self.feed.robot_restarts = self._robot_restarts
         self.pipeline = Pipeline(self.registry, self.feed, cfg.estimator.clock_scale, self.bus)
         self.notifier = Notifier()
         self.state_dir = Path(cfg.state.state_dir)
@@ -131,6 +132,10 @@ class Daemon:
         if link is None or link.clock.offset is None:
             return None
         return t - link.clock.offset
+
+    def _robot_restarts(self, rid: int) -> int:
+        link = self.registry.robots.get(rid)
+        return link.clock.reboots if link is not None else 0
 
     # --- lifecycle -----------------------------------------------------------------------
     async def run(self) -> int:

@@ -99,6 +99,7 @@ class EstimatorFeed:
         self._thread = threading.Thread(target=self._run, name="zigloc-estimator", daemon=True)
         self.fleet_now: Callable[[], float] = lambda: 0.0
         self.robot_time: Callable[[int, float], float | None] = lambda rid, t: None
+        self.robot_restarts: Callable[[int], int] = lambda rid: 0  # reboots seen on its clock
 
     def start(self) -> None:
         self._thread.start()
@@ -190,7 +191,7 @@ class EstimatorFeed:
             fleet_now = self.fleet_now()
             for rid, e in ests.items():
                 self.last_published[rid] = now
-                p = pose_object(e, fleet_now, robot_time=self.robot_time(e.robot, e.t))
+                p = self._pose(e, fleet_now)
                 self.poses[rid] = p
                 out.append(p)
             held = self.est.joining_status()
@@ -209,15 +210,19 @@ class EstimatorFeed:
             self.counters["published"] += len(out)
             self.publish(out)
 
+    def _pose(self, e: Any, fleet_now: float) -> dict[str, Any]:
+        rid = e.robot
+        return pose_object(
+            e, fleet_now, robot_time=self.robot_time(rid, e.t), restarts=self.robot_restarts(rid)
+        )
+
     # --- queries (any thread) ------------------------------------------------------------
     def current_poses(self) -> list[dict[str, Any]]:
         """Every robot's pose: mode 3 with the estimate, mode 1 while it is being searched."""
         with self._lock:
             ests = self.est.estimate()
             now = self.fleet_now()
-            out = [
-                pose_object(e, now, robot_time=self.robot_time(e.robot, e.t)) for e in ests.values()
-            ]
+            out = [self._pose(e, now) for e in ests.values()]
             out += [_no_fix(r, s, now) for r, s in self.est.joining_status().items()]
         return sorted(out, key=lambda p: p["robot"])
 
