@@ -223,6 +223,41 @@ class WebConfig(_Section):
     )
 
 
+class FoxgloveConfig(_Section):
+    """The Foxglove WebSocket server (``gateway.outputs.foxglove``); absent = off."""
+
+    listen: str = Field("127.0.0.1:8765", description="host:port; loopback unless allow_remote")
+    allow_remote: bool = False
+    pose_hz: float = Field(10.0, gt=0, le=60, description="poses and scene per robot per s")
+    queue: int = Field(1024, ge=16, description="bus events waiting for the Foxglove worker")
+    client_backlog: int = Field(1024, ge=16, description="messages buffered per slow client")
+    truth_control: str | None = Field(
+        None, description="a fake coordinator's control socket: publish the true poses (sims)"
+    )
+
+    @model_validator(mode="after")
+    def _listen_is_loopback_unless_allowed(self) -> FoxgloveConfig:
+        from gateway.core.addresses import is_loopback, parse_host_port
+
+        host, _ = parse_host_port(self.listen)
+        if not self.allow_remote and not is_loopback(host):
+            raise ValueError(
+                f"listen {self.listen!r} is not loopback; set allow_remote = true to bind it"
+            )
+        return self
+
+
+class RecordConfig(_Section):
+    """Rotating MCAP recordings of the Foxglove channels (``[record] mcap = "DIR"``)."""
+
+    mcap: str = Field(description="directory for zigloc-*.mcap files")
+    file_bytes: int = Field(64 * 1024 * 1024, ge=64 * 1024, description="a file rotates here")
+    file_age_s: float = Field(3600.0, gt=0, description="or when it is this old")
+    keep_files: int = Field(48, ge=1, description="the oldest beyond this many are deleted")
+    chunk_bytes: int = Field(128 * 1024, ge=4096, description="a kill -9 loses one chunk")
+    queue: int = Field(8192, ge=16, description="messages waiting for the disk")
+
+
 class MapConfig(_Section):
     """A surveyed map (``[map] landmarks = "FILE"``, CSV ``id,x,y[,sigma_x,sigma_y]``,
     ``gateway.datasets.survey``): every pose is in its frame. Read when the config is."""
@@ -259,6 +294,8 @@ class DaemonConfig(_Section):
     metrics: MetricsConfig | None = None
     web: WebConfig | None = None
     map: MapConfig = MapConfig()
+    foxglove: FoxgloveConfig | None = None
+    record: RecordConfig | None = None
 
 
 def _env_overrides(env: dict[str, str]) -> dict[str, Any]:

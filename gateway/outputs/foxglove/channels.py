@@ -1,0 +1,323 @@
+"""zigloc's state as Foxglove channels: the socket API's objects (``POSE``, ``MAP``,
+``ROBOTS``, ``STATUS``, ``SIGHTING``, ``TRUTH``, faults) in, ``Message`` values (topic, schema,
+JSON message, stamp) out. Shared by the live server, the MCAP recorder and ``zigloc export``.
+No I/O, no clock: the caller says the time.
+
+Frames and units: everything is in the frame ``map`` (zigloc's world frame: metres, yaw CCW
+from +x), z = 0; each robot also has the frame ``robot_<id>`` (``FrameTransform`` map ->
+robot_<id>). Stamps are nanoseconds of ``fleet time + epoch_s`` (fleet time is the
+estimator's time axis; the live daemon picks ``epoch_s`` so stamps read as Unix time, an
+export keeps fleet time). Ellipses are 1 sigma: a flat cylinder whose diameters are twice the
+square roots of the position covariance's eigenvalues, turned along its major axis.
+
+Topics (``TOPICS`` lists them with their schemas):
+
+- ``/robots/<id>/pose`` ``foxglove.PoseInFrame``, ``/tf`` ``foxglove.FrameTransform``;
+- ``/zigloc/estimates`` ``zigloc.Estimate``: every pose with its covariance and sigmas (plots);
+- ``/scene/robots``, ``/scene/landmarks``, ``/scene/sightings`` ``foxglove.SceneUpdate``;
+- ``/zigloc/links`` (``ROBOTS``), ``/zigloc/status`` (``STATUS``) JSON;
+- ``/zigloc/log`` ``foxglove.Log`` (faults: invalid messages, leaves, resets, radio down);
+- ``/truth/robots/<id>/pose`` ``foxglove.PoseInFrame`` (simulations: the true poses);
+- ``/zigloc/raw/znp``, ``/zigloc/raw/robot`` (``zigloc export --raw``: decoded frames).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from gateway.outputs.foxglove import schemas
+from gateway.outputs.foxglove.schemas import ChannelSchema
+
+MAP_FRAME = "map"
+SIGHTING_LIFETIME_S = 0.5  # a robot-robot sighting's line stays this long
+ROBOT_COLOR = {"r": 0.15, "g": 0.45, "b": 0.95, "a": 0.35}
+SURVEYED_COLOR = {"r": 0.45, "g": 0.45, "b": 0.45, "a": 0.45}
+MAPPED_COLOR = {"r": 0.95, "g": 0.55, "b": 0.1, "a": 0.45}
+SIGHTING_COLOR = {"r": 0.1, "g": 0.8, "b": 0.3, "a": 0.9}
+TEXT_COLOR = {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0}
+LOG_INFO, LOG_WARNING, LOG_ERROR = 2, 3, 4
+
+TOPICS: dict[str, ChannelSchema] = {
+    "/robots/<id>/pose": schemas.POSE_IN_FRAME,
+    "/tf": schemas.FRAME_TRANSFORM,
+    "/zigloc/estimates": schemas.ESTIMATE,
+    "/scene/robots": schemas.SCENE_UPDATE,
+    "/scene/landmarks": schemas.SCENE_UPDATE,
+    "/scene/sightings": schemas.SCENE_UPDATE,
+    "/zigloc/links": schemas.LINKS,
+    "/zigloc/status": schemas.STATUS,
+    "/zigloc/log": schemas.LOG,
+    "/truth/robots/<id>/pose": schemas.POSE_IN_FRAME,
+    "/zigloc/raw/znp": schemas.RAW_FRAME,
+    "/zigloc/raw/robot": schemas.RAW_ROBOT,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """One message for one channel: ``stamp_ns`` is its log time (ns)."""
+
+    topic: str
+    schema: ChannelSchema
+    message: dict[str, Any]
+    stamp_ns: int
+
+
+def pose_topic(robot: int) -> str:
+    return f"/robots/{robot}/pose"
+
+
+def truth_topic(robot: int) -> str:
+    return f"/truth/robots/{robot}/pose"
+
+
+def robot_frame(robot: int) -> str:
+    return f"robot_{robot}"
+
+
+def stamp(ns: int) -> dict[str, int]:
+    """A Foxglove time ``{sec, nsec}`` of ``ns`` nanoseconds."""
+    sec, nsec = divmod(ns, 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def yaw_quaternion(yaw: float) -> dict[str, float]:
+    """A rotation of ``yaw`` rad about +z."""
+    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}
+
+
+def planar_pose(x: float, y: float, yaw: float = 0.0, z: float = 0.0) -> dict[str, Any]:
+    return {"position": {"x": x, "y": y, "z": z}, "orientation": yaw_quaternion(yaw)}
+
+
+def ellipse(cov: list[float], n: int) -> tuple[float, float, float]:
+    """The 1-sigma ellipse of the top-left 2x2 of the ``n`` x ``n`` row-major ``cov``:
+    (major sigma m, minor sigma m, angle of the major axis rad)."""
+    a, b, d = cov[0], cov[1], cov[n + 1]
+    mean, diff = (a + d) / 2, (a - d) / 2
+    r = math.hypot(diff, b)
+    return (
+        math.sqrt(max(mean + r, 0.0)),
+        math.sqrt(max(mean - r, 0.0)),
+        0.5 * math.atan2(2 * b, a - d),
+    )
+
+
+def ellipse_cylinder(x: float, y: float, cov: list[float], n: int, color: dict) -> dict[str, Any]:
+    major, minor, angle = ellipse(cov, n)
+    return {
+        "pose": planar_pose(x, y, angle),
+        "size": {"x": 2 * major, "y": 2 * minor, "z": 0.01},
+        "bottom_scale": 1.0,
+        "top_scale": 1.0,
+        "color": color,
+    }
+
+
+def _text(x: float, y: float, text: str) -> dict[str, Any]:
+    return {
+        "pose": planar_pose(x, y, 0.0, 0.3),
+        "billboard": True,
+        "font_size": 14.0,
+        "scale_invariant": True,
+        "color": TEXT_COLOR,
+        "text": text,
+    }
+
+
+def scene_update(entities: list[dict[str, Any]], deletions: list | None = None) -> dict:
+    return {"deletions": deletions or [], "entities": entities}
+
+
+def _entity(eid: str, ts: dict[str, int], **primitives: Any) -> dict[str, Any]:
+    return {"timestamp": ts, "frame_id": MAP_FRAME, "id": eid, "frame_locked": False, **primitives}
+
+
+class ChannelBuilder:
+    """Turns zigloc objects into ``Message`` values. ``epoch_s`` is added to fleet times to
+    make stamps. It remembers the newest pose of each robot (a sighting's line joins them)
+    and the landmarks drawn (so one that disappears is deleted)."""
+
+    def __init__(self, epoch_s: float = 0.0) -> None:
+        self.epoch_s = epoch_s
+        self.poses: dict[int, dict[str, Any]] = {}
+        self._landmarks: set[int] = set()
+
+    def ns(self, fleet_t: float) -> int:
+        return round((fleet_t + self.epoch_s) * 1e9)
+
+    def pose(self, p: dict[str, Any]) -> list[Message]:
+        """A ``POSE``: with a fix (mode 3), its PoseInFrame, FrameTransform, scene entity
+        and estimate; without one (mode 1) only its estimate (the reason it is held)."""
+        rid = p["robot"]
+        t = p.get("time")
+        ns = self.ns(t if t is not None else 0.0)
+        est = {k: v for k, v in p.items() if k != "class"}
+        if p.get("mode", 3) < 2:
+            return [Message("/zigloc/estimates", schemas.ESTIMATE, est, ns)]
+        self.poses[rid] = p
+        ts = stamp(ns)
+        cov = p["cov"]
+        est["sigma_xy_m"] = math.sqrt(max(0.0, (cov[0] + cov[4]) / 2))
+        est["sigma_yaw_rad"] = math.sqrt(max(0.0, cov[8]))
+        pose = planar_pose(p["x"], p["y"], p["yaw"])
+        tf = {
+            "timestamp": ts,
+            "parent_frame_id": MAP_FRAME,
+            "child_frame_id": robot_frame(rid),
+            "translation": pose["position"],
+            "rotation": pose["orientation"],
+        }
+        entity = _entity(
+            robot_frame(rid),
+            ts,
+            cylinders=[ellipse_cylinder(p["x"], p["y"], cov, 3, ROBOT_COLOR)],
+            arrows=[
+                {"pose": pose, "shaft_length": 0.25, "shaft_diameter": 0.04,
+                 "head_length": 0.1, "head_diameter": 0.1, "color": ROBOT_COLOR}
+            ],
+            texts=[_text(p["x"], p["y"], f"robot {rid}")],
+            metadata=[{"key": "robot", "value": str(rid)}],
+        )  # fmt: skip
+        return [
+            Message(pose_topic(rid), schemas.POSE_IN_FRAME,
+                    {"timestamp": ts, "frame_id": MAP_FRAME, "pose": pose}, ns),
+            Message("/tf", schemas.FRAME_TRANSFORM, tf, ns),
+            Message("/zigloc/estimates", schemas.ESTIMATE, est, ns),
+            Message("/scene/robots", schemas.SCENE_UPDATE, scene_update([entity]), ns),
+        ]  # fmt: skip
+
+    def landmarks(self, map_obj: dict[str, Any], fleet_t: float) -> list[Message]:
+        """A ``MAP``: one SceneUpdate with every landmark's ellipse, marker and label (grey:
+        surveyed, orange: mapped), deleting those no longer in the map."""
+        ns = self.ns(fleet_t)
+        ts = stamp(ns)
+        entities = []
+        ids = set()
+        for lm in map_obj["landmarks"]:
+            ids.add(lm["id"])
+            surveyed = bool(lm.get("surveyed"))
+            color = SURVEYED_COLOR if surveyed else MAPPED_COLOR
+            marker = ellipse_cylinder(lm["x"], lm["y"], [0.0025, 0.0, 0.0, 0.0025], 2, color)
+            entities.append(
+                _entity(
+                    f"landmark_{lm['id']}",
+                    ts,
+                    cylinders=[ellipse_cylinder(lm["x"], lm["y"], lm["cov"], 2, color), marker],
+                    texts=[_text(lm["x"], lm["y"], f"L{lm['id']}")],
+                    metadata=[
+                        {"key": "landmark", "value": str(lm["id"])},
+                        {"key": "kind", "value": "surveyed" if surveyed else "mapped"},
+                    ],
+                )
+            )
+        deletions = [
+            {"timestamp": ts, "type": 0, "id": f"landmark_{i}"}
+            for i in sorted(self._landmarks - ids)
+        ]
+        self._landmarks = ids
+        update = {"deletions": deletions, "entities": entities}
+        return [Message("/scene/landmarks", schemas.SCENE_UPDATE, update, ns)]
+
+    def sighting(self, robot: int, seen: list[int], fleet_t: float) -> list[Message]:
+        """Robot ``robot`` saw ``seen``: a line from it to each, between their newest poses,
+        gone after ``SIGHTING_LIFETIME_S``."""
+        a = self.poses.get(robot)
+        if a is None:
+            return []
+        ns = self.ns(fleet_t)
+        ts = stamp(ns)
+        life = stamp(round(SIGHTING_LIFETIME_S * 1e9))
+        entities = []
+        for s in seen:
+            b = self.poses.get(s)
+            if b is None:
+                continue
+            line = {
+                "type": 0,
+                "pose": planar_pose(0.0, 0.0),
+                "thickness": 0.03,
+                "scale_invariant": False,
+                "points": [
+                    {"x": a["x"], "y": a["y"], "z": 0.05},
+                    {"x": b["x"], "y": b["y"], "z": 0.05},
+                ],
+                "color": SIGHTING_COLOR,
+            }
+            entities.append(
+                {**_entity(f"sighting_{robot}_{s}", ts, lines=[line]), "lifetime": life}
+            )
+        if not entities:
+            return []
+        return [
+            Message(
+                "/scene/sightings",
+                schemas.SCENE_UPDATE,
+                {"deletions": [], "entities": entities},
+                ns,
+            )
+        ]
+
+    def links(self, robots_obj: dict[str, Any], fleet_t: float) -> list[Message]:
+        """A ``ROBOTS`` object (LQI, RSSI, lost, battery per robot) on ``/zigloc/links``."""
+        return [Message("/zigloc/links", schemas.LINKS, robots_obj, self.ns(fleet_t))]
+
+    def status(self, status_obj: dict[str, Any], fleet_t: float) -> list[Message]:
+        """A ``STATUS`` object (estimator and link counters) on ``/zigloc/status``."""
+        return [Message("/zigloc/status", schemas.STATUS, status_obj, self.ns(fleet_t))]
+
+    def log(self, level: int, name: str, text: str, fleet_t: float) -> list[Message]:
+        """A fault as a ``foxglove.Log`` on ``/zigloc/log``."""
+        ns = self.ns(fleet_t)
+        msg = {"timestamp": stamp(ns), "level": level, "message": text, "name": name,
+               "file": "", "line": 0}  # fmt: skip
+        return [Message("/zigloc/log", schemas.LOG, msg, ns)]
+
+    def truth(self, truth_obj: dict[str, Any], fleet_t: float) -> list[Message]:
+        """A ``TRUTH`` object (a simulator's true poses) as a PoseInFrame per robot."""
+        ns = self.ns(fleet_t)
+        ts = stamp(ns)
+        out = []
+        for rid, (x, y, yaw) in sorted(
+            truth_obj.get("robots", {}).items(), key=lambda kv: int(kv[0])
+        ):
+            msg = {"timestamp": ts, "frame_id": MAP_FRAME, "pose": planar_pose(x, y, yaw)}
+            out.append(Message(truth_topic(int(rid)), schemas.POSE_IN_FRAME, msg, ns))
+        return out
+
+    def raw_frame(self, obj: dict[str, Any], fleet_t: float) -> list[Message]:
+        """A decoded ZNP frame (as ``zigloc decode`` prints it) on ``/zigloc/raw/znp``."""
+        return [Message("/zigloc/raw/znp", schemas.RAW_FRAME, obj, self.ns(fleet_t))]
+
+    def raw_robot(self, obj: dict[str, Any], fleet_t: float) -> list[Message]:
+        """A decoded robot message (or its validation error) on ``/zigloc/raw/robot``."""
+        return [Message("/zigloc/raw/robot", schemas.RAW_ROBOT, obj, self.ns(fleet_t))]
+
+
+def fault_log(ev: Any) -> tuple[int, str, str] | None:
+    """The ``/zigloc/log`` entry (level, logger name, text) of a bus event that is a fault,
+    or None. Events are matched by class name, so this module needs no bus import."""
+    kind = type(ev).__name__
+    if kind == "InvalidMessage":
+        who = f"robot {ev.robot}" if ev.robot is not None else f"nwk 0x{ev.nwk:04x}"
+        return (
+            LOG_WARNING,
+            "zigloc.pipeline",
+            f"invalid message from {who}: {ev.field}: {ev.reason}",
+        )
+    if kind == "RobotLeft":
+        who = f"robot {ev.robot}" if ev.robot is not None else f"nwk 0x{ev.nwk:04x}"
+        return (
+            LOG_WARNING,
+            "zigloc.pipeline",
+            f"{who} left the network" + (" (to rejoin)" if ev.rejoin else ""),
+        )
+    if kind == "CoordinatorReset":
+        return LOG_ERROR, "zigloc.radio", f"coordinator reset ({ev.reason})"
+    if kind == "DeviceChanged":
+        if ev.up:
+            return LOG_INFO, "zigloc.radio", "radio up"
+        return LOG_ERROR, "zigloc.radio", "radio down"
+    return None
