@@ -111,6 +111,14 @@ class Daemon:
 
             self.web = WebMap(cfg.web, self.state, self.bus)
             self.state.counter_sources["web"] = self.web.report
+        self.foxglove = None
+        if cfg.foxglove is not None or cfg.record is not None:
+            from gateway.outputs.foxglove.output import FoxgloveOutput
+
+            self.foxglove = FoxgloveOutput(
+                cfg.foxglove, cfg.record, self.state, self.bus, self.feed.fleet_now
+            )
+            self.state.counter_sources["foxglove"] = self.foxglove.report
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -146,6 +154,8 @@ class Daemon:
                 self.metrics.start(self._loop)
             if self.web is not None:
                 await self.web.start()
+            if self.foxglove is not None:
+                await self.foxglove.start()
         except (OSError, ValueError) as exc:
             log.error("server_start_failed", error=str(exc), unlimited=True)
             self.feed.stop()
@@ -161,6 +171,7 @@ class Daemon:
             metrics=self.metrics.address if self.metrics else None,
             mqtt=self.cfg.mqtt.url if self.cfg.mqtt else None,
             web=f"http://{self.web.address}/" if self.web else None,
+            foxglove=self.foxglove.url if self.foxglove else None,
         )
         self.notifier.notify(ready=1, status="radio: connecting")
         tasks = [
@@ -189,6 +200,8 @@ class Daemon:
         await self.server.close()
         if self.web is not None:
             await self.web.close()
+        if self.foxglove is not None:
+            await self.foxglove.close()
         if self.metrics is not None:
             self.metrics.stop()
         log.info("daemon_stopped")
