@@ -1,4 +1,5 @@
-"""Offline commands: ``decode``, ``replay``, ``sim``, ``eval``, ``table1`` (no daemon)."""
+"""Offline commands: ``decode``, ``replay``, ``export``, ``sim``, ``eval``, ``table1`` (no
+daemon), and ``record`` (a client of the daemon's Foxglove server)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from gateway.cli.common import EXIT_OK, EXIT_USAGE, jsonable
+from gateway.cli.common import EXIT_NO_DAEMON, EXIT_OK, EXIT_USAGE, jsonable
 from gateway.estimator import ESTIMATORS, PSO_MODES
 
 
@@ -24,7 +25,24 @@ def register(sub: Any) -> None:
     rp.add_argument("--estimator", choices=ESTIMATORS)
     rp.add_argument("--config")
     rp.add_argument("--clock-scale", type=float, help="the daemon's clock scale when captured")
+    rp.add_argument("--trajectory-dir", help="write every published pose as TUM, per robot")
     rp.set_defaults(run=cmd_replay)
+
+    x = sub.add_parser("export", help="replay a raw journal into an MCAP file (Foxglove)")
+    x.add_argument("journal")
+    x.add_argument("--mcap", required=True, help="the MCAP file to write")
+    x.add_argument("--raw", action="store_true", help="also decoded ZNP frames, robot messages")
+    x.add_argument("--estimator", choices=ESTIMATORS)
+    x.add_argument("--config")
+    x.add_argument("--clock-scale", type=float, help="the daemon's clock scale when captured")
+    x.set_defaults(run=cmd_export)
+
+    rc = sub.add_parser("record", help="record a running daemon's Foxglove channels to MCAP")
+    rc.add_argument("file", help="the MCAP file to write")
+    rc.add_argument("--url", help="the daemon's Foxglove server (default: [foxglove] listen)")
+    rc.add_argument("--config")
+    rc.add_argument("--seconds", type=float, help="stop after S seconds (default: Ctrl-C)")
+    rc.set_defaults(run=cmd_record)
 
     s = sub.add_parser("sim", help="run an estimator on a simulated scenario")
     s.add_argument("--scenario", default="paper-large-noise")
@@ -172,7 +190,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from gateway.tools.replay import replay_journal
 
     try:
-        res = replay_journal(Path(args.file), args.estimator, args.config, args.clock_scale)
+        res = replay_journal(
+            Path(args.file), args.estimator, args.config, args.clock_scale,
+            Path(args.trajectory_dir) if args.trajectory_dir else None,
+        )  # fmt: skip
     except (OSError, ValueError, ConfigError) as exc:
         print(f"zigloc replay: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -183,6 +204,46 @@ def cmd_replay(args: argparse.Namespace) -> int:
             f"not complete records (a torn write, e.g. after kill -9); replayed {j['records']}",
             file=sys.stderr,
         )
+    print(json.dumps(res))
+    return EXIT_OK
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from gateway.config import ConfigError
+    from gateway.tools.export import export_journal
+
+    try:
+        res = export_journal(
+            Path(args.journal), Path(args.mcap), args.estimator, args.config, args.clock_scale,
+            raw=args.raw,
+        )  # fmt: skip
+    except (OSError, ValueError, ConfigError) as exc:
+        print(f"zigloc export: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print(json.dumps(res))
+    return EXIT_OK
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from gateway.config import ConfigError, load_config
+    from gateway.tools.record import record
+
+    url = args.url
+    if url is None:
+        try:
+            cfg = load_config(args.config)
+        except ConfigError as exc:
+            print(f"zigloc record: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        if cfg.foxglove is None:
+            print("zigloc record: no --url and no [foxglove] listen in the config", file=sys.stderr)
+            return EXIT_USAGE
+        url = f"ws://{cfg.foxglove.listen}"
+    try:
+        res = record(url, Path(args.file), args.seconds)
+    except (OSError, ValueError) as exc:
+        print(f"zigloc record: {exc}", file=sys.stderr)
+        return EXIT_NO_DAEMON
     print(json.dumps(res))
     return EXIT_OK
 

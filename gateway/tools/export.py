@@ -1,0 +1,174 @@
+"""``zigloc export JOURNAL --mcap OUT.mcap``: a raw journal replayed through the real pipeline
+and estimator (as ``zigloc replay`` does, on the journal's clock) into an MCAP file with the
+live Foxglove channels (``gateway.outputs.foxglove.channels``): poses, transforms, scene,
+estimates, links and the map once a second of journal time, faults. ``raw``: also every
+decoded ZNP frame and every robot message as JSON (protocol debugging). Stamps are fleet
+time (the journal's monotonic clock times the clock scale), not Unix time.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from gateway.api import schema
+from gateway.config import load_config
+from gateway.core.bus import (
+    CoordinatorReset,
+    InvalidMessage,
+    RobotLeft,
+    RobotSighted,
+    StateBus,
+)
+from gateway.core.registry import Registry
+from gateway.outputs.foxglove.channels import ChannelBuilder, Message, fault_log
+from gateway.outputs.foxglove.recording import McapFile
+from gateway.tools.replay import feed_journal, journal_feed
+from protocol.frame import Decoded, Frame
+from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_ENDPOINT, RobotMessageError, decode_message
+
+STATE_PERIOD_S = 1.0  # journal seconds between links / map messages
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, bytes | bytearray):
+        return bytes(v).hex()
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    if hasattr(v, "value") and hasattr(v, "name"):
+        return v.name.lower()
+    return v
+
+
+def frame_json(fr: Frame, dec: Decoded) -> dict[str, Any]:
+    """A decoded frame as ``zigloc decode`` prints it."""
+    sub = fr.subsystem
+    obj: dict[str, Any] = {
+        "type": fr.type.name,
+        "subsystem": sub.name if hasattr(sub, "name") else sub,
+        "command": dec.command.name if dec.command else None,
+        "cmd0": fr.cmd0,
+        "cmd1": fr.cmd1,
+        "payload": fr.payload.hex(),
+    }
+    if dec.fields is not None:
+        obj["fields"] = _jsonable(dec.fields)
+    elif dec.error:
+        obj["error"] = dec.error
+    return obj
+
+
+def robot_json(fields: dict[str, Any]) -> dict[str, Any] | None:
+    """An AF_INCOMING_MSG's robot message (or why it is invalid), with its radio source."""
+    if (
+        fields.get("dst_endpoint") != ZIGLOC_ENDPOINT
+        or fields.get("cluster_id") != ZIGLOC_CLUSTER_ID
+    ):
+        return None
+    msg = decode_message(fields["data"])
+    out: dict[str, Any] = {"nwk": fields["src_addr"], "lqi": fields.get("link_quality")}
+    if isinstance(msg, RobotMessageError):
+        out["robot_error"] = {"field": msg.field, "reason": msg.reason}
+    else:
+        out["robot"] = _jsonable(msg.model_dump(mode="json"))
+        out["type"] = type(msg).__name__
+    return out
+
+
+class _Exporter:
+    """The journal's state as messages, written to one MCAP file."""
+
+    def __init__(self, out: McapFile, registry: Registry, scale: float, raw: bool) -> None:
+        self.out = out
+        self.registry = registry
+        self.scale = scale
+        self.raw = raw
+        self.builder = ChannelBuilder(epoch_s=0.0)
+        self.clock = [0.0]
+        self.next_state = -1.0
+        self.feed: Any = None
+
+    def t(self) -> float:
+        return self.clock[0] * self.scale
+
+    def write(self, msgs: list[Message]) -> None:
+        for m in msgs:
+            self.out.write(m.topic, m.schema, json.dumps(m.message, separators=(",", ":")).encode(),
+                           m.stamp_ns)  # fmt: skip
+
+    def poses(self, poses: list[dict[str, Any]]) -> None:
+        for p in poses:
+            self.write(self.builder.pose(p))
+
+    def event(self, ev: Any) -> None:
+        if isinstance(ev, RobotSighted):
+            self.write(self.builder.sighting(ev.robot, list(ev.seen), self.t()))
+        elif (fault := fault_log(ev)) is not None:
+            self.write(self.builder.log(*fault, self.t()))
+
+    def frame(self, fr: Frame, dec: Decoded, now: float) -> None:
+        self.write(self.builder.raw_frame(frame_json(fr, dec), now * self.scale))
+        if dec.fields is not None and dec.command and dec.command.full_name == "AF_INCOMING_MSG":
+            rob = robot_json(dec.fields)
+            if rob is not None:
+                self.write(self.builder.raw_robot(rob, now * self.scale))
+
+    def after_record(self) -> None:
+        t = self.t()
+        if t < self.next_state:
+            return
+        self.next_state = t + STATE_PERIOD_S
+        now = self.clock[0]
+        robots = [
+            schema.robot_object(link, self.registry.state(link, now), now)
+            for link in self.registry.links()
+        ]
+        self.write(self.builder.links(schema.robots_object(robots), t))
+        self.write(self.builder.landmarks(schema.map_object(self.feed.landmark_map()), t))
+
+
+def export_journal(
+    journal: Path,
+    out: Path,
+    estimator: str | None = None,
+    config: str | None = None,
+    clock_scale: float | None = None,
+    raw: bool = False,
+) -> dict[str, Any]:
+    """Write ``out``; returns what was replayed and written. ``ValueError`` (one line) for a
+    file that is not a journal or has no records."""
+    cfg = load_config(config)
+    name = estimator or cfg.estimator.name
+    scale = clock_scale if clock_scale is not None else cfg.estimator.clock_scale
+    with journal.open("rb") as f:
+        head = f.read(4)
+    if not head:
+        raise ValueError(f"{journal} is empty: no records to export")
+    registry = Registry(cfg.registry.stale_after_s, cfg.registry.offline_after_s)
+    mcap = McapFile(out)
+    try:
+        ex = _Exporter(mcap, registry, scale, raw)
+        feed = journal_feed(cfg, name, registry, ex.poses, scale, ex.clock)
+        ex.feed = feed
+        bus = StateBus()
+        bus.subscribe("export", ex.event, RobotSighted, InvalidMessage, RobotLeft, CoordinatorReset)
+        r = feed_journal(
+            journal, registry, feed, scale, ex.after_record, bus=bus,
+            on_frame=ex.frame if raw else None, clock=ex.clock,
+        )  # fmt: skip
+        ex.next_state = -1.0
+        ex.after_record()  # the final links and map
+    except BaseException:
+        mcap.close()
+        out.unlink(missing_ok=True)
+        raise
+    mcap.close()
+    return {
+        "journal": {"records": r.journal.records, "skipped_bytes": r.journal.skipped},
+        "messages": mcap.messages,
+        "bytes": out.stat().st_size,
+        "robots": sorted(ex.builder.poses),
+    }
