@@ -1,0 +1,349 @@
+"""Foxglove: the live WebSocket server read by a client that is not zigloc's (the
+``websockets`` library speaking ws-protocol: advertise -> subscribe -> decode), the MCAP
+recordings read back with the ``mcap`` package's readers (a clean close, and a ``kill -9``),
+``zigloc export`` of an MRCLAM7 journal against ``zigloc replay``'s TUM export, and the bad
+inputs that must each be one line."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import websockets
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
+
+from gateway.outputs.foxglove.channels import ChannelBuilder, ellipse, fault_log
+from tests.conftest import MRCLAM, ROOT, Rig, control, free_port, wait_for
+
+SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]  # the SDK answers the second
+TOL = 1e-6
+
+
+def _zigloc(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "gateway", *args], capture_output=True, text=True, cwd=ROOT,
+        timeout=120, check=check,
+    )  # fmt: skip
+
+
+def _yaw(q: dict[str, float]) -> float:
+    return 2 * math.atan2(q["z"], q["w"])
+
+
+def _cov_of_ellipse(cyl: dict[str, Any]) -> np.ndarray:
+    """The 2x2 covariance a 1-sigma ellipse cylinder stands for."""
+    a, b = cyl["size"]["x"] / 2, cyl["size"]["y"] / 2
+    th = _yaw(cyl["pose"]["orientation"])
+    r = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    return r @ np.diag([a * a, b * b]) @ r.T
+
+
+class FoxgloveClient:
+    """A ws-protocol client written from the protocol, not from zigloc's code: it subscribes
+    to every channel advertised, and keeps every message it receives (topic, log time,
+    decoded JSON). ``stall`` subscribes and then never reads."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.channels: dict[int, dict[str, Any]] = {}
+        self.subs: dict[int, dict[str, Any]] = {}
+        self.messages: list[tuple[str, int, dict[str, Any]]] = []
+        self.subprotocol: str | None = None
+
+    async def run(self, until: asyncio.Event, stall: bool = False) -> None:
+        async with websockets.connect(
+            self.url, subprotocols=SUBPROTOCOLS, max_size=None, max_queue=1 if stall else 16
+        ) as ws:
+            self.subprotocol = ws.subprotocol
+            while not until.is_set():
+                if stall and self.subs:
+                    await asyncio.sleep(0.1)  # subscribed, reads nothing more
+                    continue
+                try:
+                    m = await asyncio.wait_for(ws.recv(), 0.2)
+                except TimeoutError:
+                    continue
+                if isinstance(m, str):
+                    op = json.loads(m)
+                    if op["op"] == "advertise":
+                        new = []
+                        for c in op["channels"]:
+                            self.channels[c["id"]] = c
+                            sid = len(self.subs) + 1
+                            self.subs[sid] = c
+                            new.append({"id": sid, "channelId": c["id"]})
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                    continue
+                assert m[0] == 0x01  # Message Data: opcode, u32 subscription, u64 log time
+                sid, log_ns = struct.unpack_from("<IQ", m, 1)
+                self.messages.append((self.subs[sid]["topic"], log_ns, json.loads(m[13:])))
+
+    def last(self, prefix: str) -> dict[str, dict[str, Any]]:
+        out = {}
+        for topic, _, msg in self.messages:
+            if topic.startswith(prefix):
+                out[topic] = msg
+        return out
+
+
+def read_mcap_stream(path: Path) -> tuple[dict[int, Schema], dict[int, Channel], list[Message]]:
+    """Every record up to the last complete one (a torn file has no summary)."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    messages: list[Message] = []
+    with path.open("rb") as f:
+        try:
+            for rec in StreamReader(f).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    messages.append(rec)
+        except (McapError, EOFError):
+            pass  # the torn end
+    return schemas, channels, messages
+
+
+def _pose_rows(items: list[tuple[str, int, dict[str, Any]]]) -> dict[tuple[str, int], tuple]:
+    out = {}
+    for topic, _, msg in items:
+        if topic.startswith("/robots/"):
+            ts = msg["timestamp"]
+            p = msg["pose"]
+            out[(topic, ts["sec"] * 10**9 + ts["nsec"])] = (
+                p["position"]["x"], p["position"]["y"], _yaw(p["orientation"]),
+            )  # fmt: skip
+    return out
+
+
+def test_a_foxglove_client_sees_zigloc_poses_and_map_and_the_recording_matches(rig: Rig) -> None:
+    port = free_port()
+    rec = rig.tmp / "rec"
+    cfg = rig.tmp / "zigloc.toml"
+    cfg.write_text(
+        '[estimator]\nprofile = "generic"\n'
+        f'[foxglove]\nlisten = "127.0.0.1:{port}"\n[record]\nmcap = "{rec}"\n'
+    )
+    rig.start_fake("--world", "sim:mrclam-arena", "--duration", "24", "--speed", "3")
+    rig.start_daemon("--clock-scale", "3", config=cfg)
+    url = f"ws://127.0.0.1:{port}"
+    good, stalled = FoxgloveClient(url), FoxgloveClient(url)
+    recorder_file = rig.tmp / "recorded.mcap"
+    done: dict[str, Any] = {}
+
+    async def session() -> None:
+        stop = asyncio.Event()
+        tasks = [asyncio.create_task(good.run(stop)), asyncio.create_task(stalled.run(stop, True))]
+        recorder = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "gateway", "record", str(recorder_file), "--url", url, cwd=ROOT
+        )
+        await asyncio.sleep(6)
+        recorder.send_signal(signal.SIGKILL)  # the recorder dies mid-chunk
+        await recorder.wait()
+        while not control(rig.ctl, "stats")["finished"]:
+            await asyncio.sleep(0.2)
+        # The world has ended; once the estimator is idle and a snapshot tick has gone out,
+        # what a client last saw is the daemon's current state.
+        while rig.request("STATUS")["counters"]["feed"]["depth"]:
+            await asyncio.sleep(0.1)
+        await asyncio.sleep(2.5)
+        done["poses"] = json.loads(_zigloc("poses", "--json", "--socket", str(rig.sock)).stdout)
+        done["map"] = json.loads(_zigloc("map", "--json", "--socket", str(rig.sock)).stdout)
+        await asyncio.sleep(1.5)
+        done["status"] = rig.request("STATUS")
+        stop.set()
+        await asyncio.gather(*tasks)
+
+    asyncio.run(session())
+    assert rig.daemon is not None and rig.daemon.stop() == 0  # SIGTERM: the recording is closed
+
+    # What the client was offered: Foxglove's own schema names, the frames map -> robot_<id>.
+    names = {c["topic"]: c["schemaName"] for c in good.channels.values()}
+    assert good.subprotocol in SUBPROTOCOLS
+    assert names["/robots/1/pose"] == "foxglove.PoseInFrame"
+    assert names["/tf"] == "foxglove.FrameTransform"
+    assert names["/scene/landmarks"] == names["/scene/robots"] == "foxglove.SceneUpdate"
+    assert names["/zigloc/log"] == "foxglove.Log"
+    assert {"/zigloc/links", "/zigloc/status", "/zigloc/estimates"} <= set(names)
+    tfs = good.last("/tf")
+    assert tfs["/tf"]["parent_frame_id"] == "map"
+
+    # Poses: the last each robot's topic carried is `zigloc poses --json`, to 1e-6.
+    last = good.last("/robots/")
+    fixed = [p for p in done["poses"] if p["mode"] == 3]
+    assert len(fixed) >= 3
+    for p in fixed:
+        msg = last[f"/robots/{p['robot']}/pose"]
+        assert msg["frame_id"] == "map"
+        pos = msg["pose"]["position"]
+        assert abs(pos["x"] - p["x"]) <= TOL and abs(pos["y"] - p["y"]) <= TOL
+        assert abs(math.remainder(_yaw(msg["pose"]["orientation"]) - p["yaw"], math.tau)) <= TOL
+        ts = msg["timestamp"]
+        assert ts["sec"] > 1.7e9  # Unix time
+
+    # Landmarks: the last map update is `zigloc map --json`: position and 1-sigma ellipse.
+    scene = good.last("/scene/landmarks")["/scene/landmarks"]
+    ents = {e["id"]: e for e in scene["entities"]}
+    assert done["map"] and len(ents) == len(done["map"])
+    for lm in done["map"]:
+        e = ents[f"landmark_{lm['id']}"]
+        cyl = e["cylinders"][0]
+        assert abs(cyl["pose"]["position"]["x"] - lm["x"]) <= TOL
+        assert abs(cyl["pose"]["position"]["y"] - lm["y"]) <= TOL
+        assert np.abs(_cov_of_ellipse(cyl) - np.reshape(lm["cov"], (2, 2))).max() <= TOL
+        kind = {kv["key"]: kv["value"] for kv in e["metadata"]}["kind"]
+        assert kind == ("surveyed" if lm.get("surveyed") else "mapped")
+
+    # The stalled client did not hold the others back: the good one got poses all along,
+    # and the daemon's own socket and estimator kept up.
+    t_poses = sorted(ns for topic, ns, _ in good.messages if topic.startswith("/robots/"))
+    gaps = np.diff(np.array(t_poses)) / 1e9
+    assert len(t_poses) > 100 and gaps.max() < 2.0
+    feed = done["status"]["counters"]["feed"]
+    assert feed["dropped_observations"] == 0 and feed["dropped_odometry"] == 0
+    fox = done["status"]["counters"]["foxglove"]
+    assert fox["build_errors"] == 0 and "dropped" in fox
+
+    # The daemon's recording, closed cleanly: every channel has its schema, and its poses are
+    # the socket's at the same times.
+    files = sorted(rec.glob("zigloc-*.mcap"))
+    assert len(files) == 1
+    with files[0].open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        for ch in summary.channels.values():
+            assert ch.schema_id in summary.schemas and summary.schemas[ch.schema_id].name
+        recorded = [
+            (ch.topic, m.log_time, json.loads(m.data)) for _, ch, m in reader.iter_messages()
+        ]
+    socket_poses = _pose_rows(good.messages)
+    file_poses = _pose_rows(recorded)
+    common = set(socket_poses) & set(file_poses)
+    assert len(common) >= 0.9 * len(socket_poses)
+    for key in common:
+        assert np.allclose(socket_poses[key], file_poses[key], atol=TOL, rtol=0)
+
+    # `zigloc record`, killed with -9: readable up to its last complete chunk.
+    schemas, channels, messages = read_mcap_stream(recorder_file)
+    assert len(messages) > 50
+    for m in messages:
+        ch = channels[m.channel_id]
+        assert ch.schema_id in schemas and schemas[ch.schema_id].name
+    killed = _pose_rows([(channels[m.channel_id].topic, 0, json.loads(m.data)) for m in messages])
+    assert killed and set(killed) <= set(file_poses)
+    for key, v in killed.items():
+        assert np.allclose(v, file_poses[key], atol=TOL, rtol=0)
+
+
+def test_export_of_an_mrclam7_journal_is_replays_trajectory(rig: Rig, tmp_path: Path) -> None:
+    """A journal recorded through the radio (30 s of MRCLAM7 at 10x), exported to MCAP, has
+    the trajectory `zigloc replay --trajectory-dir` writes as TUM, to 1e-6."""
+    from gateway.tools.export import export_journal
+    from gateway.tools.replay import replay_journal
+    from gateway.tools.tum import read_tum
+
+    rig.start_fake("--world", f"mrclam:{MRCLAM}", "--duration", "30", "--speed", "10")
+    rig.start_daemon("--clock-scale", "10")
+    wait_for(lambda: control(rig.ctl, "stats")["finished"], 60, "the world's end")
+    time.sleep(0.5)
+    rig.stop()
+    journal = rig.state / "raw.journal"
+    cfg = str(rig.tmp / "zigloc.toml")
+    out = tmp_path / "mrclam7.mcap"
+    res = export_journal(journal, out, config=cfg, clock_scale=10.0, raw=True)
+    assert res["robots"] == [1, 2, 3, 4, 5]
+    replay_journal(journal, config=cfg, clock_scale=10.0, trajectory_dir=tmp_path / "tum")
+
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        topics = {c.topic for c in summary.channels.values()}
+        assert {"/zigloc/raw/znp", "/zigloc/raw/robot", "/scene/landmarks"} <= topics
+        rows = _pose_rows(
+            [(ch.topic, 0, json.loads(m.data)) for _, ch, m in reader.iter_messages()]
+        )
+    for rid in range(1, 6):
+        tum = read_tum(tmp_path / "tum" / f"robot{rid}.tum")
+        mine = sorted(
+            (ns / 1e9, *v) for (topic, ns), v in rows.items() if topic == f"/robots/{rid}/pose"
+        )
+        a = np.array(mine)
+        assert a.shape == tum.shape and len(a) > 20
+        assert np.abs(a[:, :3] - tum[:, :3]).max() <= TOL
+        assert np.abs(np.remainder(a[:, 3] - tum[:, 3] + np.pi, 2 * np.pi) - np.pi).max() <= TOL
+
+
+def test_bad_input_is_one_line(tmp_path: Path) -> None:
+    remote = tmp_path / "remote.toml"
+    remote.write_text('[foxglove]\nlisten = "0.0.0.0:8765"\n')
+    p = _zigloc("run", "--config", str(remote), "--state-dir", str(tmp_path), check=False)
+    assert p.returncode == 2 and "allow_remote" in p.stderr and p.stderr.count("\n") == 1
+
+    not_journal = tmp_path / "notes.txt"
+    not_journal.write_text("not a journal\n")
+    p = _zigloc("export", str(not_journal), "--mcap", str(tmp_path / "o.mcap"), check=False)
+    assert p.returncode == 2 and "not a zigloc journal" in p.stderr
+    assert p.stderr.count("\n") == 1 and not (tmp_path / "o.mcap").exists()
+
+    p = _zigloc("record", str(tmp_path / "r.mcap"), "--url", f"ws://127.0.0.1:{free_port()}",
+                check=False)  # fmt: skip
+    assert p.returncode == 3 and "no Foxglove server" in p.stderr and p.stderr.count("\n") == 1
+
+
+def test_unwritable_record_directory_stops_the_start_with_one_line(rig: Rig) -> None:
+    cfg = rig.tmp / "zigloc.toml"
+    cfg.write_text('[estimator]\nprofile = "mrclam"\n[record]\nmcap = "/proc/zigloc-records"\n')
+    rig.start_fake()
+    p = _zigloc(
+        "run", "--config", str(cfg), "--device", str(rig.tty), "--socket", str(rig.sock),
+        "--state-dir", str(rig.state), "--log-format", "json", check=False,
+    )  # fmt: skip
+    assert p.returncode == 1
+    errors = [json.loads(line) for line in p.stdout.splitlines() + p.stderr.splitlines()
+              if '"error"' in line and "server_start_failed" in line]  # fmt: skip
+    assert len(errors) == 1 and "not writable" in errors[0]["error"]
+
+
+def test_channels_are_pure_values() -> None:
+    """The ellipse is the covariance's 1 sigma; faults become Log levels; landmarks that
+    leave the map are deleted from the scene."""
+    cov = [0.09, 0.03, 0.0, 0.03, 0.04, 0.0, 0.0, 0.0, 0.01]
+    major, minor, angle = ellipse(cov, 3)
+    r = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    back = r @ np.diag([major**2, minor**2]) @ r.T
+    assert np.allclose(back, [[0.09, 0.03], [0.03, 0.04]], atol=1e-12)
+    b = ChannelBuilder(epoch_s=100.0)
+    pose = {"class": "POSE", "robot": 2, "time": 1.5, "mode": 3, "x": 1.0, "y": 2.0,
+            "yaw": 0.5, "cov": cov}  # fmt: skip
+    msgs = b.pose(pose)
+    assert [m.topic for m in msgs] == ["/robots/2/pose", "/tf", "/zigloc/estimates",
+                                       "/scene/robots"]  # fmt: skip
+    assert msgs[0].stamp_ns == 101_500_000_000
+    assert msgs[1].message["child_frame_id"] == "robot_2"
+    lm = {"id": 7, "x": 0.0, "y": 0.0, "cov": [0.01, 0, 0, 0.01]}
+    b.landmarks({"landmarks": [lm, {**lm, "id": 8}]}, 2.0)
+    upd = b.landmarks({"landmarks": [lm]}, 3.0)[0].message
+    assert [d["id"] for d in upd["deletions"]] == ["landmark_8"]
+    assert b.sighting(2, [9], 2.0) == []  # no pose of robot 9: no line
+
+    from gateway.core.bus import CoordinatorReset, InvalidMessage, RobotJoined
+
+    assert fault_log(RobotJoined(robot=1)) is None
+    assert fault_log(CoordinatorReset(reason="watchdog"))[0] == 4  # type: ignore[index]
+    level, _, text = fault_log(InvalidMessage(nwk=1, robot=3, field="seq", reason="bad"))  # type: ignore[misc]
+    assert level == 3 and "robot 3" in text
