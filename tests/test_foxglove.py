@@ -61,6 +61,7 @@ class FoxgloveClient:
         self.subs: dict[int, dict[str, Any]] = {}
         self.messages: list[tuple[str, int, dict[str, Any]]] = []
         self.subprotocol: str | None = None
+        self.pose_arrivals: list[float] = []  # monotonic s when each pose came
 
     async def run(self, until: asyncio.Event, stall: bool = False) -> None:
         async with websockets.connect(
@@ -88,7 +89,10 @@ class FoxgloveClient:
                     continue
                 assert m[0] == 0x01  # Message Data: opcode, u32 subscription, u64 log time
                 sid, log_ns = struct.unpack_from("<IQ", m, 1)
-                self.messages.append((self.subs[sid]["topic"], log_ns, json.loads(m[13:])))
+                topic = self.subs[sid]["topic"]
+                self.messages.append((topic, log_ns, json.loads(m[13:])))
+                if topic.startswith("/robots/"):
+                    self.pose_arrivals.append(time.monotonic())
 
     def last(self, prefix: str) -> dict[str, dict[str, Any]]:
         out = {}
@@ -137,7 +141,7 @@ def test_a_foxglove_client_sees_zigloc_poses_and_map_and_the_recording_matches(r
         '[estimator]\nprofile = "generic"\n'
         f'[foxglove]\nlisten = "127.0.0.1:{port}"\n[record]\nmcap = "{rec}"\n'
     )
-    rig.start_fake("--world", "sim:mrclam-arena", "--duration", "24", "--speed", "3")
+    rig.start_fake("--world", "sim:mrclam-arena", "--duration", "45", "--speed", "3")
     rig.start_daemon("--clock-scale", "3", config=cfg)
     url = f"ws://127.0.0.1:{port}"
     good, stalled = FoxgloveClient(url), FoxgloveClient(url)
@@ -150,11 +154,17 @@ def test_a_foxglove_client_sees_zigloc_poses_and_map_and_the_recording_matches(r
         recorder = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "gateway", "record", str(recorder_file), "--url", url, cwd=ROOT
         )
-        await asyncio.sleep(6)
+        t_end = time.monotonic() + 40
+        while time.monotonic() < t_end and (
+            not recorder_file.exists() or recorder_file.stat().st_size < 3 * 8192
+        ):
+            await asyncio.sleep(0.2)  # a few chunks written
+        await asyncio.sleep(0.3)
         recorder.send_signal(signal.SIGKILL)  # the recorder dies mid-chunk
         await recorder.wait()
         while not control(rig.ctl, "stats")["finished"]:
             await asyncio.sleep(0.2)
+        done["world_end"] = time.monotonic()
         # The world has ended; once the estimator is idle and a snapshot tick has gone out,
         # what a client last saw is the daemon's current state.
         while rig.request("STATUS")["counters"]["feed"]["depth"]:
@@ -209,9 +219,9 @@ def test_a_foxglove_client_sees_zigloc_poses_and_map_and_the_recording_matches(r
 
     # The stalled client did not hold the others back: the good one got poses all along,
     # and the daemon's own socket and estimator kept up.
-    t_poses = sorted(ns for topic, ns, _ in good.messages if topic.startswith("/robots/"))
-    gaps = np.diff(np.array(t_poses)) / 1e9
-    assert len(t_poses) > 100 and gaps.max() < 2.0
+    arrivals = np.array([t for t in good.pose_arrivals if t < done["world_end"] - 1.0])
+    assert len(arrivals) > 100 and np.diff(arrivals).max() < 5.0  # 2 cores, loaded: no stall
+    assert len(stalled.messages) < len(good.messages) / 2
     feed = done["status"]["counters"]["feed"]
     assert feed["dropped_observations"] == 0 and feed["dropped_odometry"] == 0
     fox = done["status"]["counters"]["foxglove"]

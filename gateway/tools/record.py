@@ -24,6 +24,7 @@ from gateway.outputs.foxglove.schemas import ChannelSchema
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 MESSAGE_DATA = 0x01
 FLUSH_PERIOD_S = 0.5
+CHUNK_BYTES = 32 * 1024  # uncompressed; what a kill -9 can lose at most
 
 
 class _Session:
@@ -88,7 +89,7 @@ async def _record(url: str, out: McapFile, seconds: float | None) -> None:
 
 
 def record(url: str, path: Path, seconds: float | None = None) -> dict[str, Any]:
-    out = McapFile(path)
+    out = McapFile(path, CHUNK_BYTES)
     try:
         asyncio.run(_record(url, out, seconds))
     finally:
