@@ -1,0 +1,163 @@
+"""Foxglove and MCAP recording cost: ``bench/load.py``'s world (N simulated robots, default 50,
+10 Hz odometry + 2 Hz observations through the fake coordinator into the real daemon) run
+side by side in one process of this script with
+
+1. Foxglove off,
+2. ``[foxglove]`` on, no client,
+3. on, one client subscribed to every channel (the ``websockets`` library, ws-protocol),
+4. on with that client and ``[record] mcap`` recording,
+
+and for each: daemon CPU (% of one core), frame->pose p50/p99 and what the client received.
+The recording run also gives MCAP bytes per robot-hour. The modes run interleaved
+(``--rounds``) so a load change on the machine hits them alike.
+
+Run: ``nice -n 5 .venv/bin/python bench/foxglove.py [--robot-count 50] [--seconds 40]
+[--rounds 1]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import socket
+import struct
+import sys
+import threading
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+from load import run_once  # noqa: E402
+
+MODES = ("off", "on, no client", "on, one client", "on, one client, recording")
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Client(threading.Thread):
+    """A Foxglove client on its own thread: subscribes to everything, counts what it gets."""
+
+    def __init__(self, url: str) -> None:
+        super().__init__(daemon=True)
+        self.url = url
+        self.messages = 0
+        self.bytes = 0
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        asyncio.run(self._run())
+
+    async def _run(self) -> None:
+        import websockets
+
+        for _ in range(100):
+            try:
+                ws = await websockets.connect(
+                    self.url, subprotocols=["foxglove.sdk.v1"], max_size=None
+                )
+                break
+            except OSError:
+                await asyncio.sleep(0.2)
+        else:
+            return
+        async with ws:
+            n = 0
+            while not self.stop.is_set():
+                try:
+                    m = await asyncio.wait_for(ws.recv(), 0.5)
+                except TimeoutError:
+                    continue
+                if isinstance(m, str):
+                    op = json.loads(m)
+                    if op["op"] == "advertise":
+                        subs = []
+                        for c in op["channels"]:
+                            n += 1
+                            subs.append({"id": n, "channelId": c["id"]})
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                elif m[0] == 1:
+                    struct.unpack_from("<IQ", m, 1)
+                    self.messages += 1
+                    self.bytes += len(m)
+
+
+def run_mode(a: argparse.Namespace, mode: str) -> dict:
+    port = _port()
+    toml = "" if mode == "off" else f'[foxglove]\nlisten = "127.0.0.1:{port}"\n'
+    rec: list[Path] = []
+    if "recording" in mode:
+        toml += '[record]\nmcap = "RECDIR"\n'
+
+    def during(tmp: Path):  # type: ignore[no-untyped-def]
+        client = None
+        if "one client" in mode:
+            client = Client(f"ws://127.0.0.1:{port}")
+            client.start()
+
+        def finish() -> dict:
+            if client is None:
+                return {}
+            client.stop.set()
+            client.join(5)
+            return {"messages": client.messages, "bytes": client.bytes}
+
+        return finish
+
+    if "recording" in mode:
+        import tempfile
+
+        d = Path(tempfile.mkdtemp(prefix="zigloc-fox-rec-"))
+        rec.append(d)
+        toml = toml.replace("RECDIR", str(d))
+    r = run_once(a, None, toml, during)
+    if rec:
+        r["mcap_bytes"] = sum(f.stat().st_size for f in rec[0].glob("*.mcap"))
+    return r
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--robot-count", type=int, default=50)
+    ap.add_argument("--seconds", type=float, default=40.0)
+    ap.add_argument("--particles", type=int, default=100)
+    ap.add_argument("--estimator", default="pso-fastslam")
+    ap.add_argument("--rounds", type=int, default=1)
+    a = ap.parse_args()
+    a.synchronized = False
+    rows: dict[str, list[dict]] = {m: [] for m in MODES}
+    for _ in range(a.rounds):
+        for mode in MODES:
+            rows[mode].append(run_mode(a, mode))
+    print(f"{a.robot_count} robots, {a.seconds:.0f} s world, {a.estimator} x {a.particles}")
+    print(
+        f"{'mode':<28} {'CPU %':>6} {'vs off':>7} {'p50 ms':>7} {'p99 ms':>7} {'client msg/s':>12}"
+    )
+    base = sum(r["cpu"] / r["wall"] for r in rows["off"]) / len(rows["off"])
+    for mode in MODES:
+        for r in rows[mode]:
+            feed = r["status"]["counters"]["feed"]
+            cpu = r["cpu"] / r["wall"]
+            d = r.get("during") or {}
+            rate = d.get("messages", 0) / r["wall"] if d else 0.0
+            print(
+                f"{mode:<28} {100 * cpu:>6.1f} {100 * (cpu - base):>+7.1f} "
+                f"{feed.get('latency_p50_ms', 0):>7.2f} {feed.get('latency_p99_ms', 0):>7.2f} "
+                f"{rate:>12.0f}"
+            )
+            if "mcap_bytes" in r:
+                per = r["mcap_bytes"] / (a.robot_count * r["wall"] / 3600.0)
+                fox = r["status"]["counters"].get("foxglove", {})
+                print(
+                    f"{'':<28} MCAP {r['mcap_bytes']} bytes in {r['wall']:.0f} s: "
+                    f"{per / 1e6:.1f} MB per robot-hour; recorder {fox.get('record')}"
+                )
+
+
+if __name__ == "__main__":
+    main()
