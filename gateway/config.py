@@ -223,6 +223,18 @@ class WebConfig(_Section):
     )
 
 
+def _foxglove_extra_installed(section: str) -> None:
+    """A one-line error when the ``foxglove`` extra is missing (not a traceback at start)."""
+    from importlib.util import find_spec
+
+    missing = [m for m in ("foxglove", "mcap") if find_spec(m) is None]
+    if missing:
+        raise ValueError(
+            f"[{section}] needs the foxglove extra ({', '.join(missing)} missing): "
+            "pip install 'zigloc[foxglove]'"
+        )
+
+
 class FoxgloveConfig(_Section):
     """The Foxglove WebSocket server (``gateway.outputs.foxglove``); absent = off."""
 
@@ -244,6 +256,7 @@ class FoxgloveConfig(_Section):
             raise ValueError(
                 f"listen {self.listen!r} is not loopback; set allow_remote = true to bind it"
             )
+        _foxglove_extra_installed("foxglove")
         return self
 
 
@@ -256,6 +269,11 @@ class RecordConfig(_Section):
     keep_files: int = Field(48, ge=1, description="the oldest beyond this many are deleted")
     chunk_bytes: int = Field(128 * 1024, ge=4096, description="a kill -9 loses one chunk")
     queue: int = Field(8192, ge=16, description="messages waiting for the disk")
+
+    @model_validator(mode="after")
+    def _extra_installed(self) -> RecordConfig:
+        _foxglove_extra_installed("record")
+        return self
 
 
 class MapConfig(_Section):

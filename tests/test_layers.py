@@ -8,6 +8,9 @@
   tools, the fake coordinator or the CLI (a daemon must not need them).
 - ``gateway/outputs/`` (MQTT, metrics, web) are bus subscribers: they may import api and core,
   never runtime, radio, tools or each other.
+- ``gateway/outputs/foxglove/`` is one output in a folder: its modules import each other, api
+  and core, never runtime, radio, tools, the CLI or another output; its channel building
+  (``channels.py``, ``schemas.py``) does no I/O (live, record and export share it).
 """
 
 from __future__ import annotations
@@ -58,7 +61,13 @@ RULES: dict[str, tuple[set[str], bool]] = {
         False,
     ),
     "gateway/runtime": ({"gateway.tools", "gateway.cli", "gateway.fake"}, False),
+    "gateway/outputs/foxglove": (
+        {"gateway.runtime", "gateway.radio", "gateway.tools", "gateway.cli", "gateway.fake",
+         "gateway.outputs.mqtt", "gateway.outputs.web", "gateway.outputs.metrics"},
+        False,
+    ),
 }  # fmt: skip
+PURE_FOXGLOVE = ("channels.py", "schemas.py")
 
 
 def imports_of(path: Path) -> set[str]:
@@ -103,6 +112,16 @@ def test_outputs_are_independent_bus_subscribers() -> None:
             )
             others = {f"gateway.outputs.{m}" for m in mods - {f.stem}}
             assert mod not in others, f"{f.name} imports another output, {mod}"
+
+
+def test_foxglove_channel_building_is_pure() -> None:
+    folder = ROOT / "gateway" / "outputs" / "foxglove"
+    for name in PURE_FOXGLOVE:
+        for mod in imports_of(folder / name):
+            assert mod.split(".")[0] not in IO_MODULES | {"foxglove", "mcap", "websockets"}, mod
+            assert not mod.startswith("gateway.") or mod.startswith(
+                ("gateway.outputs.foxglove", "gateway.api", "gateway.core")
+            ), mod
 
 
 def test_the_checker_sees_a_violation(tmp_path: Path) -> None:

@@ -210,8 +210,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     from gateway.config import ConfigError
-    from gateway.tools.export import export_journal
 
+    try:
+        from gateway.tools.export import export_journal
+    except ImportError as exc:
+        print(f"zigloc export: {exc.name} missing: pip install 'zigloc[foxglove]'", file=sys.stderr)
+        return EXIT_USAGE
     try:
         res = export_journal(
             Path(args.journal), Path(args.mcap), args.estimator, args.config, args.clock_scale,
@@ -226,7 +230,12 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def cmd_record(args: argparse.Namespace) -> int:
     from gateway.config import ConfigError, load_config
-    from gateway.tools.record import record
+
+    try:
+        from gateway.tools.record import record
+    except ImportError as exc:
+        print(f"zigloc record: {exc.name} missing: pip install 'zigloc[foxglove]'", file=sys.stderr)
+        return EXIT_USAGE
 
     url = args.url
     if url is None:
