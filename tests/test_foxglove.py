@@ -357,3 +357,42 @@ def test_channels_are_pure_values() -> None:
     assert fault_log(CoordinatorReset(reason="watchdog"))[0] == 4  # type: ignore[index]
     level, _, text = fault_log(InvalidMessage(nwk=1, robot=3, field="seq", reason="bad"))  # type: ignore[misc]
     assert level == 3 and "robot 3" in text
+
+
+FULL_DISK_SCRIPT = r"""
+import os, resource, sys, time
+from pathlib import Path
+from types import SimpleNamespace
+from gateway.logs import setup_logging
+from gateway.outputs.foxglove.recording import RotatingRecorder
+from gateway.outputs.foxglove.schemas import ESTIMATE
+
+setup_logging("info", "json", stream=sys.stdout)
+# The disk is "full" at 256 KiB: writes past it fail with EFBIG (Python ignores SIGXFSZ).
+resource.setrlimit(resource.RLIMIT_FSIZE, (256 * 1024, 256 * 1024))
+cfg = SimpleNamespace(queue=100000, file_bytes=1 << 30, file_age_s=3600.0, keep_files=4,
+                      chunk_bytes=16 * 1024)
+rec = RotatingRecorder(Path(sys.argv[1]), cfg)
+rec.start()
+for i in range(3000):  # ~3 MB of incompressible messages, in batches
+    rec.write("/zigloc/estimates", ESTIMATE, b'{"n":"%s"}' % os.urandom(500).hex().encode(), i)
+    if i % 100 == 0:
+        time.sleep(0.01)
+rec.stop()
+print("REPORT", rec.report(), rec.wants("/tf"))
+"""
+
+
+def test_a_full_disk_is_logged_once_and_recording_stops(tmp_path: Path) -> None:
+    p = subprocess.run(
+        [sys.executable, "-c", FULL_DISK_SCRIPT, str(tmp_path / "rec")], capture_output=True,
+        text=True, cwd=ROOT, timeout=120,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    stopped = [line for line in p.stdout.splitlines() if "recording_stopped" in line]
+    assert len(stopped) == 1 and "File too large" in stopped[0]
+    report = next(line for line in p.stdout.splitlines() if line.startswith("REPORT"))
+    assert "'write_errors': 1" in report and "'stopped'" in report and report.endswith("False")
+    files = list((tmp_path / "rec").glob("zigloc-*.mcap"))
+    schemas, channels, messages = read_mcap_stream(files[0])
+    assert messages and all(channels[m.channel_id].schema_id in schemas for m in messages)
