@@ -73,6 +73,9 @@ def register(sub: Any) -> None:
     m.add_argument("--web-port", type=int, default=8080, help="the live map's port (0: any)")
     m.add_argument("--no-web", action="store_true", help="no web map")
     m.add_argument(
+        "--foxglove-port", type=int, help="also serve Foxglove on this loopback port (0: any)"
+    )
+    m.add_argument(
         "--no-start-poses", action="store_true", help="robots without start poses join by search"
     )
     m.add_argument("--robot-count", type=int, help="how many simulated robots")

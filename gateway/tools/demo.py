@@ -60,6 +60,7 @@ def write_config(
     web_port: int | None = None,
     truth_control: Path | None = None,
     survey: Path | None = None,
+    foxglove_port: int | None = None,
 ) -> None:
     """The demo daemon's TOML: estimator, profile, the world's noise, short registry timeouts,
     and the web map (with the fake's true poses as ghosts)."""
@@ -69,6 +70,11 @@ def write_config(
         lines += ["[map]", f"landmarks = {_toml_value(str(survey))}", ""]
     if web_port is not None:
         lines += ["[web]", f"listen = {_toml_value(f'127.0.0.1:{web_port}')}"]
+        if truth_control is not None:
+            lines.append(f"truth_control = {_toml_value(str(truth_control))}")
+        lines.append("")
+    if foxglove_port is not None:
+        lines += ["[foxglove]", f"listen = {_toml_value(f'127.0.0.1:{foxglove_port}')}"]
         if truth_control is not None:
             lines.append(f"truth_control = {_toml_value(str(truth_control))}")
         lines.append("")
@@ -125,7 +131,10 @@ def run_demo(args: argparse.Namespace) -> int:
         lms = parse_world(world).landmarks
         survey = tmp / "hall.csv"
         survey.write_text(format_survey({k: (v, 1e-6 * np.eye(2)) for k, v in lms.items()}))
-    write_config(cfg_path, filter_over, args.estimator, profile, web_port, ctl, survey)
+    fox_port = None
+    if getattr(args, "foxglove_port", None) is not None:
+        fox_port = _web_port(args.foxglove_port)
+    write_config(cfg_path, filter_over, args.estimator, profile, web_port, ctl, survey, fox_port)
     py = sys.executable
     fake_cmd = [
         py,
@@ -180,6 +189,8 @@ def run_demo(args: argparse.Namespace) -> int:
         _wait_for(sock.exists, "daemon socket", daemon)
         if web_port is not None:
             print(f"zigloc demo: live map at http://127.0.0.1:{web_port}/", flush=True)
+        if fox_port is not None:
+            print(f"zigloc demo: Foxglove at ws://127.0.0.1:{fox_port}", flush=True)
         return _view(sock, ctl, args, world, tmp, daemon)
     except KeyboardInterrupt:
         return 0
