@@ -8,7 +8,9 @@ from +x), z = 0; each robot also has the frame ``robot_<id>`` (``FrameTransform`
 robot_<id>). Stamps are nanoseconds of ``fleet time + epoch_s`` (fleet time is the
 estimator's time axis; the live daemon picks ``epoch_s`` so stamps read as Unix time, an
 export keeps fleet time). Ellipses are 1 sigma: a flat cylinder whose diameters are twice the
-square roots of the position covariance's eigenvalues, turned along its major axis.
+square roots of the position covariance's eigenvalues, turned along its major axis. A robot's
+ellipse, arrow and label are one entity locked to its frame ``robot_<id>``: the transform
+moves it at the pose rate, the entity is re-sent when its ellipse changes (or once a second).
 
 Topics (``TOPICS`` lists them with their schemas):
 
@@ -32,6 +34,8 @@ from gateway.outputs.foxglove.schemas import ChannelSchema
 
 MAP_FRAME = "map"
 SIGHTING_LIFETIME_S = 0.5  # a robot-robot sighting's line stays this long
+SCENE_PERIOD_S = 1.0  # a robot's scene entity is sent again at least this often (fleet s)
+SCENE_CHANGE = 0.1  # or when an axis of its ellipse changed by this fraction
 ROBOT_COLOR = {"r": 0.15, "g": 0.45, "b": 0.95, "a": 0.35}
 SURVEYED_COLOR = {"r": 0.45, "g": 0.45, "b": 0.45, "a": 0.45}
 MAPPED_COLOR = {"r": 0.95, "g": 0.55, "b": 0.1, "a": 0.45}
@@ -144,13 +148,14 @@ class ChannelBuilder:
         self.epoch_s = epoch_s
         self.poses: dict[int, dict[str, Any]] = {}
         self._landmarks: set[int] = set()
+        self._scene: dict[int, tuple[int, float, float]] = {}  # robot -> entity sent (ns, sigmas)
 
     def ns(self, fleet_t: float) -> int:
         return round((fleet_t + self.epoch_s) * 1e9)
 
     def pose(self, p: dict[str, Any]) -> list[Message]:
-        """A ``POSE``: with a fix (mode 3), its PoseInFrame, FrameTransform, scene entity
-        and estimate; without one (mode 1) only its estimate (the reason it is held)."""
+        """A ``POSE``: with a fix (mode 3), its PoseInFrame, FrameTransform and estimate, and
+        when due its scene entity; without one (mode 1) only its estimate (why it is held)."""
         rid = p["robot"]
         t = p.get("time")
         ns = self.ns(t if t is not None else 0.0)
@@ -170,24 +175,52 @@ class ChannelBuilder:
             "translation": pose["position"],
             "rotation": pose["orientation"],
         }
-        entity = _entity(
-            robot_frame(rid),
-            ts,
-            cylinders=[ellipse_cylinder(p["x"], p["y"], cov, 3, ROBOT_COLOR)],
-            arrows=[
-                {"pose": pose, "shaft_length": 0.25, "shaft_diameter": 0.04,
-                 "head_length": 0.1, "head_diameter": 0.1, "color": ROBOT_COLOR}
-            ],
-            texts=[_text(p["x"], p["y"], f"robot {rid}")],
-            metadata=[{"key": "robot", "value": str(rid)}],
-        )  # fmt: skip
-        return [
+        out = [
             Message(pose_topic(rid), schemas.POSE_IN_FRAME,
                     {"timestamp": ts, "frame_id": MAP_FRAME, "pose": pose}, ns),
             Message("/tf", schemas.FRAME_TRANSFORM, tf, ns),
             Message("/zigloc/estimates", schemas.ESTIMATE, est, ns),
-            Message("/scene/robots", schemas.SCENE_UPDATE, scene_update([entity]), ns),
         ]  # fmt: skip
+        if self._scene_due(rid, ns, cov):
+            out.append(self._robot_entity(rid, p, ts, ns))
+        return out
+
+    def _scene_due(self, rid: int, ns: int, cov: list[float]) -> bool:
+        """A robot's entity rides on its frame (``frame_locked``): the transform moves it at
+        the pose rate, the entity itself is sent again only when its ellipse changed by more
+        than ``SCENE_CHANGE`` or ``SCENE_PERIOD_S`` has passed (fleet time)."""
+        last = self._scene.get(rid)
+        major, minor, _ = ellipse(cov, 3)
+        if last is not None:
+            t0, m0, n0 = last
+            same = abs(major - m0) <= SCENE_CHANGE * m0 and abs(minor - n0) <= SCENE_CHANGE * n0
+            if same and ns - t0 < SCENE_PERIOD_S * 1e9:
+                return False
+        self._scene[rid] = (ns, major, minor)
+        return True
+
+    def _robot_entity(self, rid: int, p: dict[str, Any], ts: dict[str, int], ns: int) -> Message:
+        """The robot's 1-sigma ellipse, heading arrow and label, in its own frame."""
+        major, minor, angle = ellipse(p["cov"], 3)
+        cyl = {
+            "pose": planar_pose(0.0, 0.0, angle - p["yaw"]),
+            "size": {"x": 2 * major, "y": 2 * minor, "z": 0.01},
+            "bottom_scale": 1.0,
+            "top_scale": 1.0,
+            "color": ROBOT_COLOR,
+        }
+        entity = {
+            **_entity(robot_frame(rid), ts, cylinders=[cyl]),
+            "frame_id": robot_frame(rid),
+            "frame_locked": True,
+            "arrows": [
+                {"pose": planar_pose(0.0, 0.0), "shaft_length": 0.25, "shaft_diameter": 0.04,
+                 "head_length": 0.1, "head_diameter": 0.1, "color": ROBOT_COLOR}
+            ],
+            "texts": [_text(0.0, 0.0, f"robot {rid}")],
+            "metadata": [{"key": "robot", "value": str(rid)}],
+        }  # fmt: skip
+        return Message("/scene/robots", schemas.SCENE_UPDATE, scene_update([entity]), ns)
 
     def landmarks(self, map_obj: dict[str, Any], fleet_t: float) -> list[Message]:
         """A ``MAP``: one SceneUpdate with every landmark's ellipse, marker and label (grey:
