@@ -1,15 +1,16 @@
 """The Foxglove output: a subscriber of the state bus that feeds the live WebSocket server
 (``[foxglove]``) and the rotating MCAP recorder (``[record]``), either or both.
 
-On the event loop it only queues: the bus handler puts poses, sightings and faults into one
-bounded ``OutboundQueue`` (the newest unsent pose of a robot replaces the older one, counted
-as a drop; poses are paced to ``pose_hz`` per robot; other objects drop oldest-first past the
-limit, counted). Once a second the loop adds the links and status (the registry lives on the
-loop), every 0.2 s the true poses where a simulator knows them. A worker thread turns what is
-queued into messages (``channels.ChannelBuilder``), reads the map and the current poses
-(thread-safe through the estimator feed), JSON-encodes each message once and hands it to the
-sinks; neither sink blocks it (the SDK queues per client, the recorder per disk). With no
-client subscribed and no recording nothing is built.
+On the event loop it only queues (and with no client subscribed and no recording, not even
+that: a new robot's pose topic is advertised, nothing is built): the bus handler puts poses,
+sightings and faults into one bounded ``OutboundQueue`` (the newest unsent pose of a robot
+replaces the older one, counted as a drop; poses are paced to ``pose_hz`` per robot; other
+objects drop oldest-first past the limit, counted). Once a second the loop adds the links and
+status (the registry lives on the loop), every 0.2 s the true poses where a simulator knows
+them. A worker thread turns what is queued into messages (``channels.ChannelBuilder``), reads
+the map and the current poses (thread-safe through the estimator feed), JSON-encodes each
+message once and hands it to the sinks; neither sink blocks it (the SDK queues per client,
+the recorder per disk).
 """
 
 from __future__ import annotations
@@ -148,6 +149,12 @@ class FoxgloveOutput:
 
     # --- bus subscriber (event loop) -----------------------------------------------------
     def _on_event(self, ev: Any) -> None:
+        if not self.active():  # nobody reads: only new robots' topics are advertised
+            if isinstance(ev, PosesEstimated):
+                for p in ev.poses:
+                    if p["robot"] not in self._advertised:
+                        self._advertise(p)
+            return
         now = time.monotonic()
         with self.lock:
             if isinstance(ev, PosesEstimated):
@@ -208,11 +215,9 @@ class FoxgloveOutput:
     def _emit(self, objs: list[dict[str, Any]]) -> None:
         active = self.active()
         for o in objs:
-            cls = o.get("class")
-            if cls == "POSE" and not active:
-                self._advertise(o)
-                continue
-            if not active:
+            if not active:  # the last client left while these were queued
+                if o.get("class") == "POSE":
+                    self._advertise(o)
                 continue
             for m in self._messages(o):
                 self._send(m)
