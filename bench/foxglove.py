@@ -145,10 +145,13 @@ def main() -> None:
             cpu = r["cpu"] / r["wall"]
             d = r.get("during") or {}
             rate = d.get("messages", 0) / r["wall"] if d else 0.0
+            lost = r["fake"]["sent"] - r["status"]["counters"]["registry"]["messages"]
+            dropped = r["status"]["counters"].get("foxglove", {}).get("dropped", 0)
             print(
                 f"{mode:<28} {100 * cpu:>6.1f} {100 * (cpu - base):>+7.1f} "
+                f"{100 * (cpu / base - 1):>+5.0f}% "
                 f"{feed.get('latency_p50_ms', 0):>7.2f} {feed.get('latency_p99_ms', 0):>7.2f} "
-                f"{rate:>12.0f}"
+                f"{rate:>12.0f} {lost:>5} {dropped:>7}"
             )
             if "mcap_bytes" in r:
                 per = r["mcap_bytes"] / (a.robot_count * r["wall"] / 3600.0)
