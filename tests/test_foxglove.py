@@ -396,3 +396,27 @@ def test_a_full_disk_is_logged_once_and_recording_stops(tmp_path: Path) -> None:
     files = list((tmp_path / "rec").glob("zigloc-*.mcap"))
     schemas, channels, messages = read_mcap_stream(files[0])
     assert messages and all(channels[m.channel_id].schema_id in schemas for m in messages)
+
+
+def test_the_layout_and_the_demo_config_name_real_channels(tmp_path: Path) -> None:
+    """``docs/foxglove-layout.json`` opens on ``map`` and reads only topics zigloc serves;
+    ``zigloc demo --foxglove-port`` writes a config the daemon accepts."""
+    import re
+
+    from gateway.config import load_config
+    from gateway.outputs.foxglove.channels import TOPICS
+    from gateway.tools.demo import write_config
+
+    layout = json.loads((ROOT / "docs" / "foxglove-layout.json").read_text())
+    panels = layout["configById"]
+    assert panels["3D!zigloc-map"]["followTf"] == "map"
+    patterns = [re.compile("^" + re.escape(t).replace("<id>", r"\d+") + "$") for t in TOPICS]
+    topics = set(panels["3D!zigloc-map"]["topics"])
+    topics |= {p["value"].split("{")[0] for p in panels["Plot!zigloc-sigma"]["paths"]}
+    topics.add(panels["Table!zigloc-links"]["topicPath"].split(".")[0])
+    topics.add(panels["RosOut!zigloc-log"]["topicToRender"])
+    assert topics and all(any(p.match(t) for p in patterns) for t in topics), topics
+    cfg = tmp_path / "demo.toml"
+    write_config(cfg, {}, "pso-fastslam", foxglove_port=8765, truth_control=tmp_path / "ctl")
+    fox = load_config(cfg).foxglove
+    assert fox is not None and fox.listen == "127.0.0.1:8765" and fox.truth_control
