@@ -247,6 +247,78 @@ class MapConfig(_Section):
         return dict(self._surveyed)
 
 
+class SiteConfig(_Section):
+    """The site (``gateway.site``): a floor plan under the web map and named zones, all in the
+    map frame (metres). Files are read, and every polygon and placement checked, when the
+    config is: a bad one is a one-line error at load."""
+
+    floorplan: str | None = Field(None, description="PNG or SVG; relative to the config file")
+    reference_points: list[dict[str, Any]] | None = Field(
+        None, description="2 or 3 of {pixel = [u, v], map = [x, y]} (pixels from the top-left)"
+    )
+    metres_per_pixel: float | None = Field(None, description="with origin_pixel, rotation_deg")
+    origin_pixel: tuple[float, float] = Field((0.0, 0.0), description="the pixel at map (0, 0)")
+    rotation_deg: float = Field(0.0, description="the image's +u from map +x, CCW")
+    zones: list[dict[str, Any]] = Field(default_factory=list, description="name, points [[x, y]]")
+    zones_file: str | None = Field(None, description="GeoJSON polygons in map metres")
+    enter_probability: float = Field(0.7, gt=0, le=1, description="P(inside) to enter")
+    leave_probability: float = Field(0.3, ge=0, lt=1, description="P(inside) to leave")
+    min_dwell_s: float = Field(0.5, ge=0, description="a change must hold this long, s")
+    _plan: Any = PrivateAttr(default=None)
+    _zones: list[Any] = PrivateAttr(default_factory=list)
+
+    @model_validator(mode="after")
+    def _read_the_site(self) -> SiteConfig:
+        from gateway.site.plan import PlanError, load_plan
+        from gateway.site.zones import (
+            ZoneError,
+            check_unique,
+            zones_from_geojson,
+            zones_from_tables,
+        )
+
+        if self.leave_probability >= self.enter_probability:
+            raise ValueError("leave_probability must be below enter_probability (hysteresis)")
+        try:
+            if self.floorplan is not None:
+                self._plan = load_plan(
+                    self.floorplan,
+                    self.reference_points,
+                    self.metres_per_pixel,
+                    self.origin_pixel,
+                    self.rotation_deg,
+                )
+            zones = zones_from_tables(self.zones)
+            if self.zones_file is not None:
+                zones += zones_from_geojson(self.zones_file)
+            self._zones = check_unique(zones)
+        except (PlanError, ZoneError) as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+    def plan(self) -> Any:
+        """The placed ``gateway.site.plan.FloorPlan``, or None."""
+        return self._plan
+
+    def zone_list(self) -> list[Any]:
+        """The validated ``gateway.site.zones.Zone`` list (configuration order)."""
+        return list(self._zones)
+
+
+class HistoryConfig(_Section):
+    """The pose history (``gateway.runtime.history``): mode-3 poses in SQLite in the state
+    directory, at most one row per robot per ``min_interval_s``, written every
+    ``batch_interval_s``; rows older than ``max_age_h`` or past ``max_bytes`` are deleted."""
+
+    enabled: bool = True
+    file: str = Field("history.sqlite", description="relative to the state directory")
+    min_interval_s: float = Field(1.0, ge=0, description="per robot; 0 keeps every pose")
+    batch_interval_s: float = Field(1.0, gt=0, le=60)
+    max_age_h: float = Field(36.0, gt=0)
+    max_bytes: int = Field(256 * 1024 * 1024, ge=1024 * 1024)
+    max_rows_per_query: int = Field(200_000, ge=1)
+
+
 class DaemonConfig(_Section):
     serial: SerialConfig = SerialConfig()
     radio: RadioConfig = RadioConfig()
@@ -259,6 +331,8 @@ class DaemonConfig(_Section):
     metrics: MetricsConfig | None = None
     web: WebConfig | None = None
     map: MapConfig = MapConfig()
+    site: SiteConfig = SiteConfig()
+    history: HistoryConfig = HistoryConfig()
 
 
 def _env_overrides(env: dict[str, str]) -> dict[str, Any]:
@@ -311,6 +385,11 @@ def load_config(
     survey = data.get("map", {}).get("landmarks") if isinstance(data.get("map"), dict) else None
     if isinstance(survey, str) and source != "defaults" and not Path(survey).is_absolute():
         data["map"]["landmarks"] = str(p.parent / survey)
+    site = data.get("site")
+    if isinstance(site, dict) and source != "defaults":
+        for key in ("floorplan", "zones_file"):  # relative to the config file, like the survey
+            if isinstance(site.get(key), str) and not Path(site[key]).is_absolute():
+                site[key] = str(p.parent / site[key])
     try:
         return DaemonConfig.model_validate(data)
     except ValidationError as exc:

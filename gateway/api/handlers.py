@@ -22,6 +22,9 @@ class GatewayState(Protocol):
     def robots(self) -> list[dict[str, Any]]: ...
     def poses(self) -> list[dict[str, Any]]: ...
     def landmarks(self) -> list[dict[str, Any]]: ...
+    def zones(self) -> dict[str, Any]: ...
+    def site_object(self) -> dict[str, Any]: ...
+    def history(self, req: dict[str, Any]) -> dict[str, Any]: ...
 
 
 Handler = Callable[[GatewayState, Subscription, dict[str, Any], float], list[dict[str, Any]]]
@@ -64,6 +67,14 @@ def _watch(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) 
     return out
 
 
+def _zones(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [st.zones()]
+
+
+def _history(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [st.history(req)]
+
+
 HANDLERS: dict[str, Handler] = {
     "VERSION": _version,
     "STATUS": _status,
@@ -73,6 +84,8 @@ HANDLERS: dict[str, Handler] = {
     "MAP": _map,
     "POLL": _poll,
     "WATCH": _watch,
+    "ZONES": _zones,
+    "HISTORY": _history,
 }
 assert set(HANDLERS) == set(schema.REQUEST_CLASSES)
 

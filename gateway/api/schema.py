@@ -18,7 +18,10 @@ from gateway.estimator.base import RobotEstimate
 
 PROTO_MAJOR = 1  # incompatible changes
 PROTO_MINOR = 0  # compatible additions
-REQUEST_CLASSES = ("VERSION", "STATUS", "DEVICES", "ROBOTS", "POSES", "MAP", "POLL", "WATCH")
+REQUEST_CLASSES = (
+    "VERSION", "STATUS", "DEVICES", "ROBOTS", "POSES", "MAP", "POLL", "WATCH",
+    "ZONES", "HISTORY",
+)  # fmt: skip
 
 
 def _release() -> str:
@@ -305,3 +308,62 @@ def truth_object(t: float | None, robots: dict[str, list[float]]) -> dict[str, A
             "robots": {k: [round(v, 4) for v in p] for k, p in robots.items()},
         }
     )
+
+
+# --- the site: zones and the pose history (gateway.site, gateway.runtime.history) -----------
+def zone_object(
+    robot: int,
+    zone: str,
+    event: str,
+    time_s: float,
+    probability: float,
+    robot_time: float | None = None,
+    decided: float | None = None,
+) -> dict[str, Any]:
+    """``ZONE``: robot ``robot`` ``entered`` or ``left`` zone ``zone`` at fleet ``time`` (s,
+    when the probability first crossed the threshold; ``decided`` when the dwell had passed),
+    ``robot_time`` the same instant on the robot's clock; ``probability`` of being inside."""
+    return _present(
+        {
+            "class": "ZONE",
+            "robot": robot,
+            "zone": zone,
+            "event": event,
+            "time": round(time_s, 4),
+            "robot_time": round(robot_time, 4) if robot_time is not None else None,
+            "decided": round(decided, 4) if decided is not None else None,
+            "probability": round(probability, 3),
+        }
+    )
+
+
+def zone_event_object(ev: Any) -> dict[str, Any]:
+    """A ``ZONE`` from a bus ``ZoneCrossed`` event."""
+    return zone_object(
+        ev.robot, ev.zone, ev.kind, ev.time, ev.probability, ev.robot_time, ev.decided
+    )
+
+
+def zones_object(zones: list[dict[str, Any]], robots: list[dict[str, Any]]) -> dict[str, Any]:
+    """``ZONES``: every zone (``name``, ``points`` [[x, y]] m in the map frame, ``area_m2``,
+    ``robots`` in it now) and every robot's ``zones`` and ``probabilities`` (zone -> P(inside))."""
+    return {"class": "ZONES", "zones": zones, "robots": robots}
+
+
+def history_object(
+    query: dict[str, Any], poses: list[dict[str, Any]], truncated: bool = False
+) -> dict[str, Any]:
+    """``HISTORY``: stored poses (``robot``, Unix ``time`` s, ``x``/``y`` m, ``yaw`` rad, ``cov``
+    the 2x2 position covariance m^2, ``yaw_sd`` rad) for ``query`` (``robot``/``from``/``to``
+    or ``at``, Unix s); ``truncated`` when the row limit cut it short."""
+    out = {"class": "HISTORY", **query, "poses": poses}
+    if truncated:
+        out["truncated"] = True
+    return out
+
+
+def site_object(plan: dict[str, Any] | None, zones: list[dict[str, Any]]) -> dict[str, Any]:
+    """``SITE`` (web map): the floor plan (``url``, ``width_px``, ``height_px``, ``matrix``
+    [a, b, c, d, e, f] with x = a u + c v + e, y = b u + d v + f from pixels (u right, v down)
+    to map metres, ``corners`` [[x, y]], ``reference_points``) and the zones."""
+    return _present({"class": "SITE", "floorplan": plan, "zones": zones})

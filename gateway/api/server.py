@@ -26,7 +26,7 @@ from gateway.api.handlers import GatewayState, handle
 from gateway.api.watch import Subscription
 from gateway.config import ServerConfig
 from gateway.core.addresses import is_loopback, parse_host_port
-from gateway.core.bus import DeviceChanged, PosesEstimated, RobotJoined, StateBus
+from gateway.core.bus import DeviceChanged, PosesEstimated, RobotJoined, StateBus, ZoneCrossed
 from gateway.core.counters import Counters
 
 log = structlog.get_logger("zigloc.server")
@@ -80,6 +80,7 @@ class Server:
         bus.subscribe("socket", self._on_poses, PosesEstimated)
         bus.subscribe("socket", self._on_joined, RobotJoined)
         bus.subscribe("socket", self._on_device, DeviceChanged)
+        bus.subscribe("socket", self._on_zone, ZoneCrossed)
 
     # --- bus subscriber ------------------------------------------------------------------
     def _on_poses(self, ev: PosesEstimated) -> None:
@@ -90,6 +91,9 @@ class Server:
 
     def _on_device(self, ev: DeviceChanged) -> None:
         self.broadcast([ev.device])
+
+    def _on_zone(self, ev: ZoneCrossed) -> None:
+        self.broadcast([schema.zone_event_object(ev)])
 
     def broadcast(self, objs: list[dict[str, Any]]) -> None:
         """Fan out to watching clients; never awaits (queues only)."""

@@ -17,7 +17,8 @@ from typing import Any
 
 from gateway.api.schema import watch_object
 
-EVENT_KINDS = ("pose", "link")
+EVENT_KINDS = ("pose", "link")  # the default stream
+OPTIONAL_EVENT_KINDS = ("zone",)  # asked for by name: "events": ["pose", "link", "zone"]
 MAX_RATE_HZ = 1000.0
 
 
@@ -63,6 +64,8 @@ class WatchPolicy:
             return False
         if obj.get("class") == "POSE":
             return "pose" in self.events
+        if obj.get("class") == "ZONE":
+            return "zone" in self.events
         return "link" in self.events
 
 

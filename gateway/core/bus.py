@@ -76,6 +76,20 @@ class DeviceChanged:
     device: dict[str, Any]
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ZoneCrossed:
+    """A robot ``entered`` or ``left`` a zone (``gateway.site.tracker.ZoneEvent``): ``time``
+    the crossing (fleet s), ``decided`` when the dwell passed, ``probability`` of inside."""
+
+    robot: int
+    zone: str
+    kind: str
+    time: float
+    decided: float
+    probability: float
+    robot_time: float | None = None
+
+
 Event = (
     PosesEstimated
     | RobotJoined
@@ -84,6 +98,7 @@ Event = (
     | RobotSighted
     | CoordinatorReset
     | DeviceChanged
+    | ZoneCrossed
 )
 Subscriber = Callable[[Any], None]
 

@@ -28,7 +28,14 @@ from gateway.api.handlers import GatewayState
 from gateway.api.watch import Subscription, WatchPolicy
 from gateway.config import WebConfig
 from gateway.core.addresses import is_loopback, parse_host_port
-from gateway.core.bus import DeviceChanged, PosesEstimated, RobotJoined, RobotSighted, StateBus
+from gateway.core.bus import (
+    DeviceChanged,
+    PosesEstimated,
+    RobotJoined,
+    RobotSighted,
+    StateBus,
+    ZoneCrossed,
+)
 from gateway.core.counters import Counters
 
 log = structlog.get_logger("zigloc.web")
@@ -79,6 +86,7 @@ class WebMap:
         bus.subscribe(
             "web", self._on_event, PosesEstimated, RobotJoined, DeviceChanged, RobotSighted
         )
+        bus.subscribe("web", self._on_zone, ZoneCrossed)
 
     # --- bus subscriber ------------------------------------------------------------------
     def _on_event(self, ev: Any) -> None:
@@ -93,6 +101,9 @@ class WebMap:
         else:
             objs = [schema.sighting_object(ev.robot, list(ev.seen))]
         self._fan_out(objs)
+
+    def _on_zone(self, ev: ZoneCrossed) -> None:
+        self._fan_out([schema.zone_event_object(ev), self.state.site_object()])
 
     def _fan_out(self, objs: list[dict[str, Any]]) -> None:
         now = time.monotonic()
@@ -117,6 +128,8 @@ class WebMap:
         app.router.add_get("/", self._index)
         app.router.add_get("/ws", self._ws)
         app.router.add_get("/static/{name}", self._static)
+        app.router.add_get("/site/plan", self._plan)
+        app.router.add_get("/history", self._history)
         self._runner = web.AppRunner(app, access_log=None, handle_signals=False)
         await self._runner.setup()
         site = web.TCPSite(self._runner, host, port)
@@ -146,6 +159,26 @@ class WebMap:
             raise web.HTTPNotFound()
         return web.Response(text=res.read_text(), content_type=CONTENT_TYPES[suffix])
 
+    async def _plan(self, request: web.Request) -> web.Response:
+        """The floor plan's image file (``[site] floorplan``), as configured."""
+        plan = self.state.site_object().get("floorplan")
+        site = getattr(self.state, "site", None)
+        if plan is None or site is None or site.plan is None:
+            raise web.HTTPNotFound()
+        data = await asyncio.to_thread(site.plan.path.read_bytes)
+        return web.Response(body=data, content_type=plan["media_type"])
+
+    async def _history(self, request: web.Request) -> web.Response:
+        """``HISTORY`` over HTTP for the page's time scrubber: the query string's ``at``,
+        ``robot``, ``from``, ``to`` as the socket request takes them; ``span=1`` adds the
+        oldest and newest stored times."""
+        req: dict[str, Any] = dict(request.query)
+        try:
+            reply = await asyncio.to_thread(self.state.history, req)
+        except (ValueError, TypeError) as exc:
+            return web.json_response(schema.error_object(str(exc)), status=400)
+        return web.json_response(reply)
+
     # --- one browser ---------------------------------------------------------------------
     def _full_state(self) -> list[dict[str, Any]]:
         return [
@@ -153,6 +186,7 @@ class WebMap:
             self.state.status(),
             schema.robots_object(self.state.robots()),
             schema.map_object(self.state.landmarks()),
+            self.state.site_object(),
             *self.state.poses(),
         ]
 

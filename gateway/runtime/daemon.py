@@ -30,9 +30,11 @@ from gateway.estimator.fastslam import warm_up as warm_up_estimator
 from gateway.logs import setup_logging
 from gateway.radio.znp_session import Phase
 from gateway.runtime.feed import EstimatorFeed
+from gateway.runtime.history import HistoryStore
 from gateway.runtime.journal import Journal
 from gateway.runtime.link import RadioLink
 from gateway.runtime.notify import Notifier
+from gateway.runtime.site import SiteService
 from gateway.runtime.state import DaemonState
 
 log = structlog.get_logger("zigloc.daemon")
@@ -93,6 +95,16 @@ class Daemon:
             },
         )
         self.server = Server(cfg.server, self.state, self.bus)
+        # The site (floor plan, zones) and the pose history: bus subscribers of their own.
+        self.site = SiteService(cfg.site, self.bus)
+        self.state.site = self.site
+        self.state.counter_sources["zones"] = self.site.counters.to_json
+        self.history = None
+        if cfg.history.enabled:
+            self.history = HistoryStore(self.state_dir / cfg.history.file, cfg.history)
+            self.bus.subscribe("history", self._record_history, PosesEstimated)
+            self.state.history_store = self.history
+            self.state.counter_sources["history"] = self.history.report
         # Outputs beyond the socket: each a bus subscriber in its own module, off by default.
         self.mqtt = None
         if cfg.mqtt is not None:
@@ -139,6 +151,8 @@ class Daemon:
         warm_s = await asyncio.to_thread(warm_up_estimator)
         log.info("estimator_kernels_ready", seconds=round(warm_s, 2))
         self.feed.start()
+        if self.history is not None:
+            self.history.start()
         listen_fd = _socket_activation_fd()
         try:
             await self.server.start(listen_fd)
@@ -170,6 +184,8 @@ class Daemon:
         ]
         if self.mqtt is not None:
             tasks.append(asyncio.create_task(self.mqtt.run(), name="mqtt"))
+        if self.history is not None:
+            tasks.append(asyncio.create_task(self._history_loop(), name="history"))
         await self._stop.wait()
         log.info("daemon_stopping")
         self.notifier.notify(stopping=1)
@@ -183,6 +199,8 @@ class Daemon:
         if self.link.client:
             self.link.client.close()
         self.feed.stop()
+        if self.history is not None:
+            await asyncio.to_thread(self.history.close)
         self._write_snapshot()
         if self.journal:
             self.journal.close()
@@ -235,6 +253,19 @@ class Daemon:
         if loop is not None and not loop.is_closed():
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self.bus.publish, PosesEstimated(poses=tuple(poses)))
+
+    def _record_history(self, ev: PosesEstimated) -> None:
+        if self.history is not None:
+            scale = self.cfg.estimator.clock_scale
+            now = time.time()
+            for p in ev.poses:  # its wall time: now, less its age on the fleet clock
+                self.history.add((p,), now - p.get("age", 0.0) / scale)
+
+    async def _history_loop(self) -> None:
+        assert self.history is not None
+        while True:
+            await asyncio.sleep(self.cfg.history.batch_interval_s)
+            self.history.flush()
 
     # --- housekeeping --------------------------------------------------------------------
     async def _notify_loop(self) -> None:

@@ -7,6 +7,7 @@ form ``gateway.core.counters.Counters`` gives them (name -> int, labelled groups
 
 from __future__ import annotations
 
+import sqlite3
 import time
 from collections.abc import Callable
 from typing import Any
@@ -34,6 +35,8 @@ class DaemonState:
         self.counter_sources = counter_sources
         self.clock = clock
         self.started = clock()
+        self.site: Any = None  # gateway.runtime.site.SiteService, set by the daemon
+        self.history_store: Any = None  # gateway.runtime.history.HistoryStore, or None (off)
 
     def device(self) -> dict[str, Any]:
         return self.link.device()
@@ -64,3 +67,24 @@ class DaemonState:
             robots=self.robots(),
             counters=self.counters(),
         )
+
+    def zones(self) -> dict[str, Any]:
+        if self.site is None:
+            return schema.zones_object([], [])
+        return self.site.zones()
+
+    def site_object(self) -> dict[str, Any]:
+        if self.site is None:
+            return schema.site_object(None, [])
+        return self.site.site()
+
+    def history(self, req: dict[str, Any]) -> dict[str, Any]:
+        """The ``HISTORY`` reply; ``ValueError`` (an ERROR to the client) when it is off."""
+        if self.history_store is None:
+            raise ValueError("the pose history is off ([history] enabled = false)")
+        try:
+            return self.history_store.answer(req)
+        except LookupError as exc:
+            raise ValueError(str(exc)) from None
+        except sqlite3.Error as exc:
+            raise ValueError(f"the history database cannot be read: {exc}") from None

@@ -1,0 +1,161 @@
+"""Zone membership from a pose and its covariance, with hysteresis and a minimum dwell.
+
+``membership`` gives the probability that a robot whose position is N(mean, cov) (map frame,
+m, m^2) is inside a zone: the share of a fixed set of Gaussian samples (``SAMPLES`` of them,
+drawn once, symmetric) that fall inside the polygon, vectorized over the samples.
+
+``ZoneTracker.update(robot, t, mean, cov)`` turns a stream of poses into ``ZoneEvent``
+values. A robot outside a zone *enters* when its probability has stayed >= ``enter`` for
+``dwell_s`` seconds; one inside *leaves* when it has stayed <= ``leave`` for ``dwell_s``. Between
+the two thresholds nothing changes (hysteresis), and a robot never gets two events for one
+zone less than ``dwell_s`` apart, so a robot parked on a boundary does not flap. An event's
+``time`` is the pose time when the probability first crossed the threshold (when the robot
+crossed), ``decided`` the pose time when the dwell had passed. Times are the caller's
+(seconds, any clock); no I/O and no clock of its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from gateway.site.zones import Zone
+
+SAMPLES = 256
+SIGMA_SPAN = 4.0  # samples beyond this many sigma are ignored by the bounding-box test
+_Z = np.random.default_rng(20250611).standard_normal((SAMPLES // 2, 2))
+STANDARD_SAMPLES = np.concatenate([_Z, -_Z])  # (SAMPLES, 2), mean exactly 0
+
+
+@dataclass(frozen=True, slots=True)
+class ZoneEvent:
+    """``robot`` ``kind`` (entered/left) ``zone`` at pose time ``time`` (s); ``probability``
+    of being inside when it was decided, at ``decided`` (s); ``robot_time`` (s on the robot's
+    clock) of the crossing, where the pose carried one."""
+
+    robot: int
+    zone: str
+    kind: Literal["entered", "left"]
+    time: float
+    decided: float
+    probability: float
+    robot_time: float | None = None
+
+
+def membership(zone: Zone, mean: np.ndarray, cov: np.ndarray) -> float:
+    """P(position inside ``zone``) for a position N(mean, cov), mean (2,) m, cov (2, 2) m^2."""
+    mean = np.asarray(mean, float)[:2]
+    cov = np.asarray(cov, float)[:2, :2]
+    sx, sy = np.sqrt(max(cov[0, 0], 0.0)), np.sqrt(max(cov[1, 1], 0.0))
+    x0, y0, x1, y1 = zone.bbox
+    span_x, span_y = SIGMA_SPAN * sx, SIGMA_SPAN * sy
+    if (
+        mean[0] + span_x < x0
+        or mean[0] - span_x > x1
+        or mean[1] + span_y < y0
+        or mean[1] - span_y > y1
+    ):
+        return 0.0
+    try:
+        chol = np.linalg.cholesky(cov + 1e-12 * np.eye(2))
+    except np.linalg.LinAlgError:
+        chol = np.diag([sx, sy])
+    pts = mean + STANDARD_SAMPLES @ chol.T
+    return float(np.count_nonzero(zone.contains(pts[:, 0], pts[:, 1]))) / len(pts)
+
+
+@dataclass
+class _Membership:
+    inside: bool = False
+    probability: float = 0.0
+    since: float | None = None  # pose time the pending change's condition started
+    since_robot_time: float | None = None
+    last_event: float = -np.inf
+
+
+@dataclass
+class ZoneTracker:
+    """Per robot and zone, the hysteresis state machine described in the module docstring."""
+
+    zones: list[Zone]
+    enter: float = 0.7
+    leave: float = 0.3
+    dwell_s: float = 0.5
+    _state: dict[tuple[int, str], _Membership] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.leave < self.enter <= 1.0:
+            raise ValueError(
+                f"need 0 <= leave < enter <= 1 (got leave {self.leave}, enter {self.enter})"
+            )
+        if self.dwell_s < 0:
+            raise ValueError("dwell_s must be >= 0")
+
+    def update(
+        self,
+        robot: int,
+        t: float,
+        mean: np.ndarray,
+        cov: np.ndarray,
+        robot_time: float | None = None,
+    ) -> list[ZoneEvent]:
+        """One pose of ``robot`` at time ``t`` (s): the events it completes, in zone order."""
+        out = []
+        for z in self.zones:
+            m = self._state.setdefault((robot, z.name), _Membership())
+            p = membership(z, mean, cov)
+            m.probability = p
+            crossing = p <= self.leave if m.inside else p >= self.enter
+            if not crossing:
+                m.since = m.since_robot_time = None
+                continue
+            if m.since is None:
+                m.since, m.since_robot_time = t, robot_time
+            if t - m.since >= self.dwell_s and t - m.last_event >= self.dwell_s:
+                m.inside = not m.inside
+                m.last_event = t
+                out.append(
+                    ZoneEvent(
+                        robot,
+                        z.name,
+                        "entered" if m.inside else "left",
+                        m.since,
+                        t,
+                        round(p, 3),
+                        m.since_robot_time,
+                    )
+                )
+                m.since = m.since_robot_time = None
+        return out
+
+    def forget(self, robot: int, t: float) -> list[ZoneEvent]:
+        """The robot is gone (offline): it leaves every zone it was in, at ``t``."""
+        out = []
+        for z in self.zones:
+            m = self._state.pop((robot, z.name), None)
+            if m is not None and m.inside:
+                out.append(ZoneEvent(robot, z.name, "left", t, t, 0.0))
+        return out
+
+    def zones_of(self, robot: int) -> list[str]:
+        """The zones ``robot`` is in now, in configuration order."""
+        return [z.name for z in self.zones if self._get(robot, z.name).inside]
+
+    def probabilities(self, robot: int) -> dict[str, float]:
+        return {z.name: round(self._get(robot, z.name).probability, 3) for z in self.zones}
+
+    def robots(self) -> list[int]:
+        return sorted({r for r, _ in self._state})
+
+    def occupancy(self) -> dict[str, list[int]]:
+        """Zone name -> the robots in it now (sorted)."""
+        occ: dict[str, list[int]] = {z.name: [] for z in self.zones}
+        for (rid, name), m in sorted(self._state.items()):
+            if m.inside:
+                occ[name].append(rid)
+        return occ
+
+    def _get(self, robot: int, name: str) -> _Membership:
+        return self._state.get((robot, name)) or _Membership()
