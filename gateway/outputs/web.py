@@ -245,6 +245,7 @@ class WebMap:
                     self.state.status(),
                     schema.robots_object(self.state.robots()),
                     schema.map_object(self.state.landmarks()),
+                    self.state.site_object(),
                 ]
             if self.cfg.truth_control:
                 # The truth at the newest estimate's instant on the robots' clock (the sim's

@@ -30,6 +30,17 @@ REFRESH_S = 0.5
 STARTUP_TIMEOUT_S = 30.0
 # Replay speed per simulated world: MRCLAM-sized robots drive ~0.1 m/s, shown 3x faster.
 SIM_SPEEDS = {"mrclam-arena": 3.0, "paper-multi": 1.0}
+DEMO_SITE = Path(__file__).with_name("demo_site")  # the arena's floor plan and zones
+
+
+def site_toml(world: str) -> str:
+    """The demo hall's ``[site]`` (floor plan and zones) for the arena world, else nothing."""
+    if world != "sim:mrclam-arena":
+        return ""
+    text = (DEMO_SITE / "site.toml").read_text()
+    return text.replace(
+        'floorplan = "plan.svg"', f"floorplan = {json.dumps(str(DEMO_SITE / 'plan.svg'))}"
+    )
 
 
 def _web_port(wanted: int) -> int:
@@ -126,6 +137,8 @@ def run_demo(args: argparse.Namespace) -> int:
         survey = tmp / "hall.csv"
         survey.write_text(format_survey({k: (v, 1e-6 * np.eye(2)) for k, v in lms.items()}))
     write_config(cfg_path, filter_over, args.estimator, profile, web_port, ctl, survey)
+    with cfg_path.open("a") as f:
+        f.write("\n" + site_toml(world))
     py = sys.executable
     fake_cmd = [
         py,

@@ -23,9 +23,12 @@ const state = {
   status: null,         // STATUS
   sightings: [],        // {from, to, until}
   connected: false,
+  replay: null,         // id -> stored pose while the time scrubber shows the past (site.js)
 };
 const view = { cx: 0, cy: 0, scale: 20, auto: true };  // scale: pixels per metre
-window.zigloc = { frames: 0, messages: 0, state, view };
+// Extensions (site.js: floor plan, zones, time scrubber) add {handle(o), draw(), points()}.
+window.zigloc = { frames: 0, messages: 0, state, view, extensions: [], redraw: () => { dirty = true; } };
+const shownPoses = () => state.replay || state.poses;
 let dirty = true;
 
 const $ = (id) => document.getElementById(id);
@@ -97,7 +100,9 @@ function handle(o) {
     case "SIGHTING":
       for (const s of o.seen) state.sightings.push({ from: o.robot, to: s, until: Date.now() + SIGHTING_MS });
       break;
-    default: break;  // VERSION and anything newer
+    default:  // VERSION and anything newer, or an extension's
+      for (const x of window.zigloc.extensions) if (x.handle) x.handle(o);
+      break;
   }
 }
 
@@ -115,9 +120,15 @@ function ellipse(cov, i, j, k) {
 
 function fit() {
   const pts = [];
-  for (const p of state.poses.values()) pts.push([p.x, p.y]);
+  for (const p of shownPoses().values()) pts.push([p.x, p.y]);
+  for (const x of window.zigloc.extensions) if (x.points) pts.push(...x.points());
   for (const l of state.landmarks) pts.push([l.x, l.y]);
   if (state.truth) for (const p of Object.values(state.truth.robots)) pts.push([p[0], p[1]]);
+  fitPoints(pts);
+}
+
+function fitPoints(pts) {
+  // The view that shows every point of pts ([x, y] m) with a margin.
   if (!pts.length) return;
   const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
   const x0 = Math.min(...xs), x1 = Math.max(...xs), y0 = Math.min(...ys), y1 = Math.max(...ys);
@@ -185,7 +196,7 @@ function drawRobots() {
   const robots = $("robots"), trails = $("trails"), labels = $("labels");
   const r = 5 / view.scale;  // a 5 px marker: the ellipse, not the marker, is the uncertainty
   const keep = new Set();
-  for (const [id, p] of state.poses) {
+  for (const [id, p] of shownPoses()) {
     keep.add(String(id));
     const link = state.robots.get(id) || {};
     const g = keyed(robots, "robot", id, () => {
@@ -278,7 +289,7 @@ function drawSightings() {
   state.sightings = state.sightings.filter((s) => s.until > now);
   layer.replaceChildren();
   for (const s of state.sightings) {
-    const a = state.poses.get(s.from), b = state.poses.get(s.to);
+    const a = shownPoses().get(s.from), b = shownPoses().get(s.to);
     if (a && b) el("line", { class: "sighting", x1: a.x, y1: a.y, x2: b.x, y2: b.y }, layer);
   }
   if (state.sightings.length) dirty = true;  // fade them out
@@ -353,6 +364,7 @@ function render() {
   drawGhosts();
   drawRobots();
   drawSightings();
+  for (const x of window.zigloc.extensions) if (x.draw) x.draw();
   const now = Date.now();
   if (now - lastTable >= TABLE_PERIOD_MS) {
     lastTable = now;
@@ -397,6 +409,8 @@ window.addEventListener("mousemove", (ev) => {
   dirty = true;
 });
 svg.addEventListener("dblclick", () => { view.auto = true; dirty = true; });
+window.zigloc.fitTo = (pts) => { fitPoints(pts); view.auto = false; dirty = true; };
+window.zigloc.fitAll = () => { view.auto = true; dirty = true; };
 window.addEventListener("resize", () => { dirty = true; });
 
 connect();
