@@ -130,8 +130,9 @@ class _Writer(threading.Thread):
                 break
             self._write(batch)
             s.batches.task_done()
-        if self.db is not None:
+        if self.db is not None:  # a last pass of the bounds, then close
             with contextlib.suppress(sqlite3.Error):
+                s.counters["rows_pruned"] += prune(self.db, s.cfg, s.clock())
                 self.db.close()
         s.batches.task_done()
 

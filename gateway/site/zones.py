@@ -129,8 +129,6 @@ def make_zone(name: Any, points: Any) -> Zone:
         raise ZoneError(f"zone {name!r}: a polygon needs at least 3 corners, got {len(p)}")
     if not np.isfinite(p).all():
         raise ZoneError(f"zone {name!r}: a corner is not a finite number")
-    if abs(_signed_area(p)) < 1e-9:
-        raise ZoneError(f"zone {name!r}: the polygon has no area (its corners are collinear)")
     hit = self_intersection(p)
     if hit is not None:
         i, j = hit
@@ -138,6 +136,8 @@ def make_zone(name: Any, points: Any) -> Zone:
             f"zone {name!r}: the polygon intersects itself (edge {i}-{i + 1} crosses edge "
             f"{j}-{(j + 1) % len(p)}); list the corners in order around the zone"
         )
+    if abs(_signed_area(p)) < 1e-9:
+        raise ZoneError(f"zone {name!r}: the polygon has no area (its corners are collinear)")
     return Zone(name.strip(), tuple((float(x), float(y)) for x, y in p))
 
 
