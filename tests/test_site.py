@@ -4,6 +4,7 @@ and dwell (poses and times in, frozen ``ZoneEvent`` values out). No sockets, no 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import struct
 import zlib
@@ -41,8 +42,8 @@ def png(path: Path, w: int, h: int) -> Path:
 
 # --- floor plan ------------------------------------------------------------------------------
 def test_two_reference_points_place_the_plan_by_similarity(tmp_path: Path) -> None:
-    p = load_plan(png(tmp_path / "p.png", 200, 100), [
-        {"pixel": [0, 0], "map": [10.0, 20.0]}, {"pixel": [200, 0], "map": [10.0, 24.0]}])  # fmt: skip
+    refs = [{"pixel": [0, 0], "map": [10.0, 20.0]}, {"pixel": [200, 0], "map": [10.0, 24.0]}]
+    p = load_plan(png(tmp_path / "p.png", 200, 100), refs)
     # +u runs along map +y (the image turned 90 degrees CCW), 2 cm a pixel; unmirrored, so
     # v (down in the image) is +u turned clockwise: map +x.
     assert p.to_map(0, 0) == pytest.approx((10.0, 20.0))
@@ -105,7 +106,7 @@ def test_svg_size_from_width_height_or_viewbox(tmp_path: Path) -> None:
                 ]
             },
             "one line",
-        ),  # fmt: skip
+        ),
         ({"reference_points": [{"pixel": [0, 0], "map": [0, 0]}]}, "2 or 3"),
         (
             {
@@ -140,9 +141,12 @@ def test_bad_plan_files_are_refused(tmp_path: Path) -> None:
 
 def test_config_reads_the_site_relative_to_the_file_and_fails_in_one_line(tmp_path: Path) -> None:
     png(tmp_path / "plan.png", 100, 100)
-    (tmp_path / "z.geojson").write_text(json.dumps({"type": "FeatureCollection", "features": [
-        {"type": "Feature", "properties": {"name": "dock"},
-         "geometry": {"type": "Polygon", "coordinates": [[[5, 5], [6, 5], [6, 6], [5, 6], [5, 5]]]}}]}))  # fmt: skip
+    ring = [[5, 5], [6, 5], [6, 6], [5, 6], [5, 5]]
+    dock = {"type": "Feature", "properties": {"name": "dock"},
+            "geometry": {"type": "Polygon", "coordinates": [ring]}}  # fmt: skip
+    (tmp_path / "z.geojson").write_text(
+        json.dumps({"type": "FeatureCollection", "features": [dock]})
+    )
     cfg = tmp_path / "z.toml"
     cfg.write_text(
         '[site]\nfloorplan = "plan.png"\nmetres_per_pixel = 0.05\nzones_file = "z.geojson"\n'
@@ -243,7 +247,7 @@ def test_a_robot_parked_on_the_boundary_does_not_flap() -> None:
     ev = run(tr, track)
     gaps = np.diff([e.decided for e in ev])
     assert len(ev) <= 120 / 2.0 and (gaps >= 2.0).all()
-    assert all(a.kind != b.kind for a, b in zip(ev, ev[1:], strict=False))
+    assert all(a.kind != b.kind for a, b in itertools.pairwise(ev))
 
 
 def test_hysteresis_holds_between_the_thresholds() -> None:
