@@ -31,7 +31,7 @@ def fill(store: HistoryStore, seconds: int, robots: int = 3, hz: float = 1.0) ->
     for k in range(int(seconds * hz)):
         store.add([pose(r, k / hz) for r in range(1, robots + 1)], T0 + k / hz)
         if k % 10 == 9:
-            store.flush()
+            store.flush(T0 + k / hz)
             if store.batches.qsize() > 8:  # a writer that lags drops batches; wait for it here
                 store.batches.join()
     store.flush()
@@ -52,7 +52,8 @@ def test_rows_round_trip_thinned_and_queried(store: HistoryStore) -> None:
     fill(store, 60, hz=4.0)  # 4 Hz offered, min_interval 0.5 s: every second pose kept
     store.add([pose(1, 9.0, mode=1)], T0 + 61)  # no fix: never stored
     c = store.counters
-    assert c["rows_offered"] == 720 and c["rows_written"] == 360 and c["rows_thinned"] == 360
+    # every second pose, and each robot's last one (held back until its interval passed)
+    assert c["rows_offered"] == 720 and c["rows_written"] == 363 and c["rows_thinned"] == 357
     rows = store.query_robot(2, T0 + 10, T0 + 20)
     assert len(rows) == 21 and rows[0]["time"] == T0 + 10 and rows[-1]["time"] == T0 + 20
     r = rows[0]
@@ -63,8 +64,8 @@ def test_rows_round_trip_thinned_and_queried(store: HistoryStore) -> None:
     assert [(p["robot"], p["time"]) for p in at] == [(1, T0 + 30), (2, T0 + 30), (3, T0 + 30)]
     assert store.query_at(T0 - 10) == []
     rep = store.answer({"robot": 1, "from": T0, "to": "now", "span": True})
-    assert rep["class"] == "HISTORY" and len(rep["poses"]) == 120
-    assert rep["span"] == [T0, T0 + 59.5]
+    assert rep["class"] == "HISTORY" and len(rep["poses"]) == 121
+    assert rep["span"] == [T0, T0 + 59.75] and rep["poses"][-1]["x"] == 59.75
     with pytest.raises(ValueError, match="unknown time format 'teatime'"):
         store.answer({"at": "teatime"})
     with pytest.raises(ValueError, match='give "robot"'):

@@ -228,6 +228,7 @@ class HistoryStore:
         self.batches: queue.Queue[list[Row] | None] = queue.Queue(QUEUE_BATCHES)
         self._buffer: list[Row] = []
         self._last_t: dict[int, float] = {}
+        self._held: dict[int, Row] = {}  # per robot, its newest thinned row
         self._reader: sqlite3.Connection | None = None
         self._lock = threading.Lock()  # one query at a time on the read connection
         self._writer = _Writer(self)
@@ -247,12 +248,23 @@ class HistoryStore:
             rid = row[0]
             if now - self._last_t.get(rid, -math.inf) < self.cfg.min_interval_s:
                 self.counters["rows_thinned"] += 1
+                self._held[rid] = row  # the newest one is kept back for flush()
                 continue
             self._last_t[rid] = now
+            self._held.pop(rid, None)
             self._buffer.append(row)
 
-    def flush(self) -> int:
-        """Hand the buffered rows to the writer as one batch; returns how many."""
+    def flush(self, wall_now: float | None = None) -> int:
+        """Hand the buffered rows to the writer as one batch; returns how many. A robot's
+        newest thinned pose is added once its interval has passed, so the last pose before a
+        robot stops is stored too."""
+        now = self.clock() if wall_now is None else wall_now
+        for rid, row in list(self._held.items()):
+            if now - self._last_t.get(rid, -math.inf) >= self.cfg.min_interval_s:
+                del self._held[rid]
+                self.counters["rows_thinned"] -= 1  # stored after all
+                self._last_t[rid] = row[1] / 1000
+                self._buffer.append(row)
         if not self._buffer:
             return 0
         batch, self._buffer = self._buffer, []

@@ -9,9 +9,9 @@ values. A robot outside a zone *enters* when its probability has stayed >= ``ent
 ``dwell_s`` seconds; one inside *leaves* when it has stayed <= ``leave`` for ``dwell_s``. Between
 the two thresholds nothing changes (hysteresis), and a robot never gets two events for one
 zone less than ``dwell_s`` apart, so a robot parked on a boundary does not flap. An event's
-``time`` is the pose time when the probability first crossed the threshold (when the robot
-crossed), ``decided`` the pose time when the dwell had passed. Times are the caller's
-(seconds, any clock); no I/O and no clock of its own.
+``time`` is the pose time when the probability last crossed 0.5 towards the new side (when
+the estimate crossed the boundary), ``decided`` the pose time when the dwell had passed. Times
+are the caller's (seconds, any clock); no I/O and no clock of its own.
 """
 
 from __future__ import annotations
@@ -72,6 +72,7 @@ class _Membership:
     probability: float = 0.0
     since: float | None = None  # pose time the pending change's condition started
     since_robot_time: float | None = None
+    half: tuple[float, float | None] | None = None  # (t, robot_time) P last crossed 0.5
     last_event: float = -np.inf
 
 
@@ -107,6 +108,11 @@ class ZoneTracker:
             m = self._state.setdefault((robot, z.name), _Membership())
             p = membership(z, mean, cov)
             m.probability = p
+            over_half = p < 0.5 if m.inside else p >= 0.5
+            if not over_half:
+                m.half = None
+            elif m.half is None:
+                m.half = (t, robot_time)
             crossing = p <= self.leave if m.inside else p >= self.enter
             if not crossing:
                 m.since = m.since_robot_time = None
@@ -116,18 +122,10 @@ class ZoneTracker:
             if t - m.since >= self.dwell_s and t - m.last_event >= self.dwell_s:
                 m.inside = not m.inside
                 m.last_event = t
-                out.append(
-                    ZoneEvent(
-                        robot,
-                        z.name,
-                        "entered" if m.inside else "left",
-                        m.since,
-                        t,
-                        round(p, 3),
-                        m.since_robot_time,
-                    )
-                )
-                m.since = m.since_robot_time = None
+                at, at_robot = m.half or (m.since, m.since_robot_time)
+                kind: Literal["entered", "left"] = "entered" if m.inside else "left"
+                out.append(ZoneEvent(robot, z.name, kind, at, t, round(p, 3), at_robot))
+                m.since = m.since_robot_time = m.half = None
         return out
 
     def forget(self, robot: int, t: float) -> list[ZoneEvent]:

@@ -1,0 +1,145 @@
+"""The pose history's cost and speed.
+
+1. Daemon cost: 50 robots (``load:50``) at 10 Hz odometry through the fake coordinator into
+   the real daemon, with the history off and on, interleaved in one run (off, on, off, on):
+   p99 frame->pose latency and daemon CPU (``bench/load.py``'s run).
+2. Size: bytes per robot-hour of a database written through the store's own path at the
+   default one row per robot per second.
+3. Queries on that database, 24 h x 50 robots: one robot over one hour (``--robot --from
+   --to``) and every robot at one instant (``--at``), median and worst of repeated queries at
+   random times.
+
+Run: ``nice -n 5 .venv/bin/python bench/history.py [--robot-count 50] [--seconds 40]
+[--hours 24] [--skip-daemon]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from load import run_once  # noqa: E402
+
+from gateway.config import HistoryConfig  # noqa: E402
+from gateway.runtime.history import HistoryStore, pose_row  # noqa: E402
+
+T0 = 1_800_000_000.0
+
+
+def daemon_runs(a: argparse.Namespace) -> None:
+    rows = []
+    for on in (False, True, False, True):
+        toml = "[history]\nenabled = true\n" if on else "[history]\nenabled = false\n"
+        r = run_once(a, None, toml)
+        feed = r["status"]["counters"]["feed"]
+        hist = r["status"]["counters"].get("history", {})
+        cpu_pct = 100 * r["cpu"] / r["wall"]
+        rows.append((on, feed.get("latency_p99_ms"), cpu_pct, hist.get("rows_written", 0)))
+        print(
+            f"history {'on ' if on else 'off'}: p99 frame->pose {feed.get('latency_p99_ms')} ms, "
+            f"daemon CPU {cpu_pct:.1f} % of a core, rows written {hist.get('rows_written', 0)}, "
+            f"write errors {hist.get('write_errors', 0)}",
+            flush=True,
+        )
+    off = [c for on, _, c, _ in rows if not on]
+    on_ = [c for on, _, c, _ in rows if on]
+    p99_off = [p for on, p, _, _ in rows if not on]
+    p99_on = [p for on, p, _, _ in rows if on]
+    c_off, c_on = statistics.mean(off), statistics.mean(on_)
+    print(
+        f"mean daemon CPU off {c_off:.1f} %, on {c_on:.1f} % (the history's share: "
+        f"{100 * (c_on - c_off) / c_on:.1f} % of the daemon's CPU); p99 off {p99_off}, "
+        f"on {p99_on} ms"
+    )
+
+
+def build(path: Path, robots: int, hours: float) -> float:
+    """A database of ``robots`` x ``hours`` at one row per robot per second, through the
+    store's writer; returns the seconds it took."""
+    cfg = HistoryConfig(min_interval_s=1.0, max_age_h=hours + 1, max_bytes=8 * 1024**3)
+    s = HistoryStore(path, cfg, clock=lambda: T0 + hours * 3600)
+    s.start()
+    t = time.perf_counter()
+    rng = random.Random(0)
+    seconds = int(hours * 3600)
+    for k in range(seconds):
+        now = T0 + k
+        for r in range(1, robots + 1):
+            x, y = 20 * rng.random(), 20 * rng.random()
+            p = {"robot": r, "mode": 3, "x": x, "y": y, "yaw": 0.3,
+                 "cov": [4e-4, 1e-5, 0, 1e-5, 5e-4, 0, 0, 0, 1e-3]}  # fmt: skip
+            row = pose_row(p, now)
+            assert row is not None
+            s._buffer.append(row)
+        if k % 60 == 59:  # a batch a minute here (the daemon: a second), same rows
+            s.flush()
+            if s.batches.qsize() > 4:
+                s.batches.join()
+    s.close(timeout=600)
+    return time.perf_counter() - t
+
+
+def timed(fn, n: int) -> tuple[float, float]:
+    ts = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        ts.append(1000 * (time.perf_counter() - t))
+    return statistics.median(ts), max(ts)
+
+
+def queries(a: argparse.Namespace) -> None:
+    tmp = Path(tempfile.mkdtemp(prefix="zigloc-history-bench-"))
+    db = tmp / "history.sqlite"
+    took = build(db, a.robot_count, a.hours)
+    size = sum(f.stat().st_size for f in tmp.iterdir())
+    robot_hours = a.robot_count * a.hours
+    print(
+        f"database: {a.robot_count} robots x {a.hours:g} h at 1 row/robot/s, built in "
+        f"{took:.0f} s: {size / 1e6:.1f} MB, {size / robot_hours / 1e3:.1f} kB per robot-hour"
+    )
+    s = HistoryStore(db, HistoryConfig(), clock=lambda: T0 + a.hours * 3600)
+    rng = random.Random(1)
+    span = a.hours * 3600
+
+    def one_robot() -> None:
+        t0 = T0 + rng.uniform(0, span - 3600)
+        rows = s.query_robot(rng.randint(1, a.robot_count), t0, t0 + 3600)
+        assert len(rows) >= 3599, len(rows)
+
+    def at() -> None:
+        rows = s.query_at(T0 + rng.uniform(60, span))
+        assert len(rows) == a.robot_count
+
+    med, worst = timed(one_robot, 30)
+    print(f"query one robot over one hour (3600 rows): median {med:.1f} ms, worst {worst:.1f} ms")
+    med, worst = timed(at, 30)
+    print(f"query --at T over {a.robot_count} robots: median {med:.1f} ms, worst {worst:.1f} ms")
+    s.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--robot-count", type=int, default=50)
+    ap.add_argument("--seconds", type=float, default=40.0)
+    ap.add_argument("--hours", type=float, default=24.0)
+    ap.add_argument("--particles", type=int, default=100)
+    ap.add_argument("--skip-daemon", action="store_true")
+    a = ap.parse_args()
+    a.estimator, a.synchronized = "pso-fastslam", False
+    if not a.skip_daemon:
+        daemon_runs(a)
+    queries(a)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,154 @@
+"""The site against the real daemon and fake coordinator on the demo world, whose truth is
+known: every true zone crossing gives one ZONE event within 1 s, with no flapping; ZONES,
+HISTORY and the CLI answer; a kill -9 keeps every committed history batch."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from gateway.fake.worlds import parse_world
+from gateway.tools.demo import site_toml, write_config
+from gateway.tools.sim import scenario_config
+from tests.conftest import ROOT, Proc, Rig, control, wait_for
+
+WORLD = "sim:mrclam-arena"
+DURATION_S = 90.0
+SPEED = 3.0
+TOLERANCE_S = 1.0
+BRIEF_S = 1.0  # true visits shorter than this may be skipped (the dwell is 0.5 s)
+SHALLOW_M = 0.1  # ... and visits never deeper than this (about 2.5 sigma of the estimate)
+
+
+def boundary_distance(zone, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Distance (m) from each point to the zone's boundary."""
+    p = zone.xy
+    a, b = p, np.roll(p, -1, axis=0)
+    d = b - a
+    q = np.stack([x, y], axis=-1)[:, None, :]
+    u = np.clip(((q - a) * d).sum(-1) / (d * d).sum(-1), 0, 1)
+    return np.linalg.norm(q - (a + u[..., None] * d), axis=-1).min(axis=1)
+
+
+def true_crossings(zones, duration: float) -> list[tuple[int, str, str, float, bool]]:
+    """(robot, zone, entered/left, world time, optional) from the world's own truth. A robot
+    that starts inside a zone enters it at its first instant. The two crossings around a visit
+    (in or out) shorter than BRIEF_S or never deeper than SHALLOW_M are optional: the
+    estimate's own error (3-7 cm) cannot resolve them."""
+    world = parse_world(WORLD, None, duration, 0)
+    out = []
+    for rid, tr in world.truth.items():
+        for z in zones:
+            inside = z.contains(tr[:, 1], tr[:, 2])
+            depth = boundary_distance(z, tr[:, 1], tr[:, 2])
+            edges = [0] if inside[0] else []
+            edges += list(np.flatnonzero(inside[1:] != inside[:-1]) + 1)
+            optional = [False] * len(edges)
+            bounds = [*edges, len(tr)]
+            for k in range(len(edges)):
+                lo, hi = bounds[k], bounds[k + 1]
+                short = tr[hi - 1, 0] - tr[lo, 0] < BRIEF_S
+                if (short or depth[lo:hi].max() < SHALLOW_M) and k + 1 < len(edges):
+                    optional[k] = optional[k + 1] = True
+            out += [(rid, z.name, "entered" if inside[i] else "left", float(tr[i, 0]), opt)
+                    for i, opt in zip(edges, optional, strict=True)]  # fmt: skip
+    return sorted(out, key=lambda c: c[3])
+
+
+def cli(rig: Rig, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "gateway", *args, "--socket", str(rig.sock)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=60)  # fmt: skip
+
+
+def test_zone_events_match_the_truth_and_history_survives_kill_9(rig: Rig, tmp_path: Path) -> None:
+    cfg = tmp_path / "site.toml"
+    filt = scenario_config("mrclam-arena").model_dump(include={"motion", "sensor", "robot_sensor"})
+    write_config(cfg, filt, "pso-fastslam", "generic")
+    with cfg.open("a") as f:
+        f.write("\n[history]\nbatch_interval_s = 0.5\nmin_interval_s = 0.2\n")
+        f.write("[radio]\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\n" + site_toml(WORLD))
+    from gateway.config import load_config
+
+    zones = load_config(cfg, env={}).site.zone_list()
+    rig.fake = Proc(  # the world takes a while to simulate on a busy machine
+        ["fake-coordinator", "--link", str(rig.tty), "--control", str(rig.ctl), "--world", WORLD,
+         "--duration", str(DURATION_S), "--speed", str(SPEED)], rig.tmp / "fake.log")  # fmt: skip
+    wait_for(lambda: rig.tty.exists() and rig.ctl.exists(), 120, "fake coordinator")
+    rig.start_daemon("--clock-scale", str(SPEED), config=cfg)
+    events: list[dict] = []
+    client = rig.client()
+    client.request("WATCH", events=["zone"])
+    client.sock.settimeout(None)  # zone events are minutes apart at times
+
+    def read() -> None:
+        for o in client.stream():
+            if o.get("class") == "ZONE":
+                events.append(o)
+
+    threading.Thread(target=read, daemon=True).start()
+    rig.wait_running(60)
+    wait_for(lambda: control(rig.ctl, "stats")["finished"], 180, "world finished")
+    wait_for(lambda: rig.request("STATUS")["counters"]["feed"]["depth"] == 0, 30, "queue drained")
+    # --- every true crossing: one event, same robot, zone and direction, within 1 s ---------
+    truth = true_crossings(zones, DURATION_S)
+    assert sum(not c[4] for c in truth) >= 5, (
+        truth
+    )  # the world crosses boundaries often enough to mean something
+    unmatched, missed, lags = list(events), [], []
+    for rid, zone, kind, t, optional in truth:
+        near = [e for e in unmatched if (e["robot"], e["zone"], e["event"]) == (rid, zone, kind)
+                and abs(e["robot_time"] - t) <= TOLERANCE_S]  # fmt: skip
+        if len(near) > 1 or (not near and not optional):
+            missed.append((rid, zone, kind, t))
+        elif near:
+            lags.append(near[0]["robot_time"] - t)
+            unmatched.remove(near[0])
+    got = [(e["robot"], e["zone"], e["event"], e["robot_time"]) for e in events]
+    (tmp_path / "zones.json").write_text(json.dumps({"events": got, "truth": truth}))
+    assert missed == [], (missed, got, truth)
+    assert unmatched == [], (unmatched, truth)  # no flapping: no event without a true crossing
+    print("zone event lag vs truth, s:", np.round(lags, 2).tolist())
+    # --- ZONES and the CLI agree with the last event of each robot and zone -----------------
+    zrep = rig.request("ZONES")
+    last = {}
+    for e in events:
+        last[(e["robot"], e["zone"])] = e["event"]
+    for z in zrep["zones"]:
+        assert z["robots"] == sorted(
+            r for (r, n), k in last.items() if n == z["name"] and k == "entered"
+        )
+    out = cli(rig, "zones")
+    assert out.returncode == 0 and "loading bay" in out.stdout
+    # --- HISTORY over the socket and the CLI ------------------------------------------------
+    at = cli(rig, "history", "--at", "now", "--json")
+    assert at.returncode == 0, at.stderr
+    now_rows = json.loads(at.stdout)
+    assert sorted(p["robot"] for p in now_rows) == [1, 2, 3, 4, 5]
+    poses = {p["robot"]: p for p in rig.request("POSES")["poses"]}
+    for p in now_rows:  # the world has stopped: the newest stored pose is the current one
+        assert (
+            abs(p["x"] - poses[p["robot"]]["x"]) < 2e-3
+            and abs(p["y"] - poses[p["robot"]]["y"]) < 2e-3
+        )
+    csv = cli(rig, "history", "--robot", "3", "--from=-10m", "--csv")
+    lines = csv.stdout.splitlines()
+    assert lines[0].startswith("robot,time,x,y,yaw") and len(lines) > 50
+    tum = cli(rig, "history", "--robot", "3", "--from=-10m", "--tum").stdout.splitlines()
+    assert len(tum) == len(lines) - 1 and len(tum[0].split()) == 8
+    bad = cli(rig, "history", "--at", "half past teatime")
+    assert bad.returncode == 2 and "unknown time format 'half past teatime'" in bad.stderr
+    err = rig.request("HISTORY", at="never")
+    assert err["class"] == "ERROR" and "unknown time format" in err["message"]
+    # --- kill -9: every batch the daemon reported committed is in the file ------------------
+    written = rig.request("STATUS")["counters"]["history"]["rows_written"]
+    assert written > 0
+    rig.daemon.stop(signal.SIGKILL)
+    with sqlite3.connect(rig.state / "history.sqlite") as db:
+        assert db.execute("SELECT count(*) FROM poses").fetchone()[0] >= written
