@@ -31,6 +31,7 @@ class Subscriber:
         self.lock = threading.Lock()
         self.c = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=f"t-{time.time_ns()}")
         self.topics = topics
+        self.broker = broker
         self.c.on_message = self._on_message
         self.c.on_connect = lambda c, u, f, rc, p: [c.subscribe(t, qos=1) for t in self.topics]
         self.c.reconnect_delay_set(0.2, 1)

@@ -1,6 +1,8 @@
 """The site against the real daemon and fake coordinator on the demo world, whose truth is
-known: every true zone crossing gives one ZONE event within 1 s, with no flapping; ZONES,
-HISTORY and the CLI answer; a kill -9 keeps every committed history batch."""
+known: every true zone crossing gives one ZONE event within 1 s, with no flapping; the MQTT
+bridge (a real Mosquitto) follows the events on ``robot_<id>/zone``, ``bridge/event``, the
+Home Assistant zone sensor and the tracker's ``in_zones``; ZONES, HISTORY and the CLI answer;
+a kill -9 keeps every committed history batch."""
 
 from __future__ import annotations
 
@@ -17,11 +19,12 @@ import numpy as np
 from gateway.fake.worlds import parse_world
 from gateway.tools.demo import site_toml, write_config
 from gateway.tools.sim import scenario_config
-from tests.conftest import ROOT, Proc, Rig, control, wait_for
+from tests.conftest import ROOT, Broker, Proc, Rig, control, wait_for
+from tests.test_mqtt import Subscriber
 
 WORLD = "sim:mrclam-arena"
 DURATION_S = 90.0
-SPEED = 3.0
+SPEED = 2.0  # replay speed: the estimator keeps up on a busy 2-core machine
 TOLERANCE_S = 1.0
 BRIEF_S = 1.0  # true visits shorter than this may be skipped (the dwell is 0.5 s)
 SHALLOW_M = 0.1  # ... and visits never deeper than this (about 2.5 sigma of the estimate)
@@ -62,21 +65,56 @@ def true_crossings(zones, duration: float) -> list[tuple[int, str, str, float, b
     return sorted(out, key=lambda c: c[3])
 
 
+def check_mqtt(sub: Subscriber, events: list[dict], zones: dict) -> None:
+    """bridge/event has every ZONE in order; robot_<id>/zone, the zone sensor's config and the
+    tracker's in_zones say where each robot is now."""
+    wait_for(lambda: len(sub.on(r"zigloc/hall/bridge/event")) > 0, 10, "bridge events")
+    zone_events = [d for _, d in sub.on(r"zigloc/hall/bridge/event") if d["type"][:5] == "zone_"]
+    bridge = [(d["data"]["robot"], d["data"]["zone"], d["type"]) for d in zone_events]
+    assert bridge == [(e["robot"], e["zone"], "zone_" + e["event"]) for e in events]
+    now = {r["robot"]: r["zones"] for r in zones["robots"]}
+    for rid, inside in now.items():
+        state = sub.last(f"zigloc/hall/robot_{rid}/zone")
+        mine = [e for e in events if e["robot"] == rid]
+        if not mine:
+            continue
+        assert state["in_zones"] == inside, (rid, state)
+        assert state["zone"] == (inside[-1] if inside else "none") or state["zone"] in inside
+        assert state["last_event"]["zone"] == mine[-1]["zone"]
+        wait_for(lambda r=rid, z=inside: sub.last(f"zigloc/hall/robot_{r}")["in_zones"] == z,
+                 10, "in_zones on the tracker's state topic")  # fmt: skip
+        cfg = sub.last(f"homeassistant/sensor/zigloc_hall/robot_{rid}_zone/config")
+        assert cfg["state_topic"] == f"zigloc/hall/robot_{rid}/zone"
+        assert cfg["value_template"] == "{{ value_json.zone }}"
+        tracker = sub.last(f"homeassistant/device_tracker/zigloc_hall/robot_{rid}/config")
+        assert "in_zones" in tracker["json_attributes_template"]
+    late = Subscriber(sub.broker, "zigloc/hall/+/zone")  # joins now: gets the retained states
+    try:
+        wait_for(lambda: len(late.on(r"zigloc/hall/robot_\d+/zone")) >= len(
+            {e["robot"] for e in events}), 10, "retained zone states")  # fmt: skip
+    finally:
+        late.close()
+
+
 def cli(rig: Rig, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "gateway", *args, "--socket", str(rig.sock)],
                           capture_output=True, text=True, cwd=ROOT, timeout=60)  # fmt: skip
 
 
-def test_zone_events_match_the_truth_and_history_survives_kill_9(rig: Rig, tmp_path: Path) -> None:
+def test_zone_events_match_the_truth_and_history_survives_kill_9(
+    rig: Rig, broker: Broker, tmp_path: Path
+) -> None:
     cfg = tmp_path / "site.toml"
     filt = scenario_config("mrclam-arena").model_dump(include={"motion", "sensor", "robot_sensor"})
     write_config(cfg, filt, "pso-fastslam", "generic")
     with cfg.open("a") as f:
         f.write("\n[history]\nbatch_interval_s = 0.5\nmin_interval_s = 0.2\n")
+        f.write(f'[mqtt]\nurl = "{broker.url}"\ngateway_id = "hall"\npose_hz = 2.0\n')
         f.write("[radio]\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\n" + site_toml(WORLD))
     from gateway.config import load_config
 
     zones = load_config(cfg, env={}).site.zone_list()
+    sub = Subscriber(broker, "homeassistant/#", "zigloc/#")
     rig.fake = Proc(  # the world takes a while to simulate on a busy machine
         ["fake-coordinator", "--link", str(rig.tty), "--control", str(rig.ctl), "--world", WORLD,
          "--duration", str(DURATION_S), "--speed", str(SPEED)], rig.tmp / "fake.log")  # fmt: skip
@@ -115,6 +153,8 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(rig: Rig, tmp_p
     assert missed == [], (missed, got, truth)
     assert unmatched == [], (unmatched, truth)  # no flapping: no event without a true crossing
     print("zone event lag vs truth, s:", np.round(lags, 2).tolist())
+    check_mqtt(sub, events, rig.request("ZONES"))
+    sub.close()
     # --- ZONES and the CLI agree with the last event of each robot and zone -----------------
     zrep = rig.request("ZONES")
     last = {}

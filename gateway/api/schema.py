@@ -344,6 +344,23 @@ def zone_event_object(ev: Any) -> dict[str, Any]:
     )
 
 
+def robot_zone_object(
+    robot: int, zone: str, in_zones: list[str], last_event: dict[str, Any] | None
+) -> dict[str, Any]:
+    """MQTT ``robot_<id>/zone`` (retained): ``zone`` the robot's zone (the one it entered
+    last and is still in; ``none`` outside every zone), ``in_zones`` all it is in,
+    ``last_event`` the ``ZONE`` that changed it, ``wall_time`` (Unix s) of the publish."""
+    return _present(
+        {
+            "robot": robot,
+            "zone": zone,
+            "in_zones": list(in_zones),
+            "last_event": last_event,
+            "wall_time": round(time.time(), 3),
+        }
+    )
+
+
 def zones_object(zones: list[dict[str, Any]], robots: list[dict[str, Any]]) -> dict[str, Any]:
     """``ZONES``: every zone (``name``, ``points`` [[x, y]] m in the map frame, ``area_m2``,
     ``robots`` in it now) and every robot's ``zones`` and ``probabilities`` (zone -> P(inside))."""

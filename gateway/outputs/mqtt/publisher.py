@@ -32,6 +32,7 @@ from gateway.core.bus import (
     PosesEstimated,
     RobotJoined,
     RobotLeft,
+    ZoneCrossed,
 )
 from gateway.core.counters import Counters
 from gateway.outputs.mqtt.requests import REQUESTS, BadRequest, parse_request, transaction_of
@@ -108,6 +109,8 @@ class MqttPublisher:
         self.topics = Topics(cfg)
         self.poses = OutboundQueue(cfg.queue_size, 1.0 / cfg.pose_hz)
         self.events: deque[dict[str, Any]] = deque()
+        self.zone_states: dict[int, Publish] = {}  # robot -> its robot_<id>/zone, unsent
+        self.primary_zone: dict[int, str] = {}  # robot -> the zone it entered last, still in
         self.counters = Counters(MQTT_COUNTERS)
         self.published = Published()
         self.offline = Publish.of(self.topics.state, schema.online_object(False), True, 1)
@@ -137,6 +140,8 @@ class MqttPublisher:
             case DeviceChanged(up=up):
                 self.published.info_dirty = True
                 self._event("radio_up" if up else "radio_down")
+            case ZoneCrossed():
+                self._zone_event(ev)
             case _:
                 return False
         return True
@@ -146,6 +151,24 @@ class MqttPublisher:
             self.events.popleft()
             self.counters["publish_dropped"] += 1
         self.events.append(schema.bridge_event_object(kind, **data))
+
+    def _zone_event(self, ev: ZoneCrossed) -> None:
+        """``bridge/event`` ``zone_entered``/``zone_left``, and the robot's zone state."""
+        self._event(f"zone_{ev.kind}", robot=ev.robot, zone=ev.zone, probability=ev.probability)
+        if ev.kind == "entered":
+            self.primary_zone[ev.robot] = ev.zone
+        elif self.primary_zone.get(ev.robot) == ev.zone:
+            del self.primary_zone[ev.robot]
+        self._queue_zone_state(ev.robot, schema.zone_event_object(ev))
+
+    def _in_zones(self) -> dict[int, list[str]]:
+        return {r["robot"]: r["zones"] for r in self.state.zones()["robots"]}
+
+    def _queue_zone_state(self, rid: int, last: dict[str, Any] | None) -> None:
+        inside = self._in_zones().get(rid, [])
+        zone = self.primary_zone.get(rid) or (inside[-1] if inside else "none")
+        obj = schema.robot_zone_object(rid, zone, inside, last)
+        self.zone_states[rid] = Publish.of(self.topics.zone(rid), obj, True, 1)
 
     def subscriptions(self) -> list[str]:
         """Topic filters the shell subscribes to on every connect."""
@@ -172,6 +195,8 @@ class MqttPublisher:
         out = self._discovery(bridge_too=True)
         for p in self.state.poses():
             self.poses.put(p)
+        for rid in self._in_zones():
+            self._queue_zone_state(rid, None)
         return out
 
     # --- requests ------------------------------------------------------------------------
@@ -212,6 +237,9 @@ class MqttPublisher:
             out.append(Publish.of(self.topics.info, self._info(), True, 1))
         while self.events:
             out.append(Publish.of(self.topics.event, self.events.popleft()))
+        out += self.zone_states.values()
+        self.zone_states.clear()
+        in_zones = self._in_zones() if poses and self.state.zones()["zones"] else {}
         if poll:
             seen.last_poll = now
             out += self._links(robots)
@@ -219,6 +247,8 @@ class MqttPublisher:
         for p in poses:
             rid = p["robot"]
             obj = schema.robot_state_object(rid, self.cfg.gateway_id, robots.get(rid), p)
+            if in_zones:
+                obj["in_zones"] = in_zones.get(rid, [])
             out.append(Publish.of(self.topics.robot(rid), obj, True))
             seen.posed.add(rid)
         return out, wake_in
@@ -229,9 +259,10 @@ class MqttPublisher:
         configs: dict[str, dict[str, Any]] = {}
         if bridge_too:
             configs.update(bridge_discovery(self.cfg, self.topics))
+        has_zones = bool(self.state.zones()["zones"])
         for r in self.state.robots():
             if r["robot"] not in self.published.discovered:
-                configs.update(discovery_configs(self.cfg, self.topics, r))
+                configs.update(discovery_configs(self.cfg, self.topics, r, has_zones))
                 self.published.discovered.add(r["robot"])
         self.counters["discovery_published"] += len(configs)
         return [Publish.of(t, c, True, 1) for t, c in configs.items()]

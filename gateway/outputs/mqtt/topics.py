@@ -28,6 +28,9 @@ class Topics:
     def robot(self, rid: int) -> str:
         return f"{self.root}/robot_{rid}"
 
+    def zone(self, rid: int) -> str:
+        return f"{self.robot(rid)}/zone"
+
     def availability(self, rid: int) -> str:
         return f"{self.robot(rid)}/availability"
 
@@ -36,12 +39,14 @@ class Topics:
 
 
 def discovery_configs(
-    cfg: MqttConfig, topics: Topics, robot: dict[str, Any]
+    cfg: MqttConfig, topics: Topics, robot: dict[str, Any], zones: bool = False
 ) -> dict[str, dict[str, Any]]:
     """Home Assistant MQTT discovery for one robot: topic -> retained config payload.
 
-    A device per robot (``via_device`` the gateway) with a ``device_tracker`` (x, y, yaw and
-    covariance as attributes), LQI, RSSI and battery sensors and a connectivity sensor.
+    A device per robot (``via_device`` the gateway) with a ``device_tracker`` (x, y, yaw,
+    covariance and ``in_zones`` as attributes), LQI, RSSI and battery sensors and a
+    connectivity sensor; with ``zones`` (the site has zones), a ``Zone`` sensor whose state is
+    the robot's zone (``robot_<id>/zone``).
     """
     rid = robot["robot"]
     gw = cfg.gateway_id
@@ -74,7 +79,8 @@ def discovery_configs(
             "json_attributes_template": (
                 "{{ {'x': value_json.x | default(none), 'y': value_json.y | default(none),"
                 " 'yaw': value_json.yaw | default(none), 'cov': value_json.cov | default(none),"
-                " 'mode': value_json.mode | default(1), 'frame': 'world'} | tojson }}"
+                " 'mode': value_json.mode | default(1), 'frame': 'world',"
+                " 'in_zones': value_json.in_zones | default([])} | tojson }}"
             ),
             "source_type": "router",
         },
@@ -111,7 +117,28 @@ def discovery_configs(
             "entity_category": "diagnostic",
         },
     }
+    if zones:
+        entities.update(zone_discovery(topics, rid, uid))
     return {t: {**base, **e} for t, e in entities.items()}
+
+
+def zone_discovery(topics: Topics, rid: int, uid: str) -> dict[str, dict[str, Any]]:
+    """The per-robot ``Zone`` sensor: state the zone (``none`` outside every zone), the zones
+    it is in and the last crossing as attributes."""
+    return {
+        topics.discovery("sensor", f"robot_{rid}_zone"): {
+            "name": "Zone",
+            "unique_id": f"{uid}_zone",
+            "state_topic": topics.zone(rid),
+            "value_template": "{{ value_json.zone }}",
+            "json_attributes_topic": topics.zone(rid),
+            "json_attributes_template": (
+                "{{ {'in_zones': value_json.in_zones, 'last_event': value_json.last_event}"
+                " | tojson }}"
+            ),
+            "icon": "mdi:map-marker-radius",
+        }
+    }
 
 
 def bridge_discovery(cfg: MqttConfig, topics: Topics) -> dict[str, dict[str, Any]]:
