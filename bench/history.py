@@ -63,27 +63,28 @@ def daemon_runs(a: argparse.Namespace) -> None:
 
 
 def build(path: Path, robots: int, hours: float) -> float:
-    """A database of ``robots`` x ``hours`` at one row per robot per second, through the
-    store's writer; returns the seconds it took."""
+    """A database of ``robots`` x ``hours`` at one row per robot per second, written through
+    the store's writer thread in one-minute batches (the rows ``pose_row`` makes, generated
+    with numpy here for speed); returns the seconds it took."""
+    import numpy as np
+
     cfg = HistoryConfig(min_interval_s=1.0, max_age_h=hours + 1, max_bytes=8 * 1024**3)
     s = HistoryStore(path, cfg, clock=lambda: T0 + hours * 3600)
     s.start()
     t = time.perf_counter()
-    rng = random.Random(0)
-    seconds = int(hours * 3600)
-    for k in range(seconds):
-        now = T0 + k
-        for r in range(1, robots + 1):
-            x, y = 20 * rng.random(), 20 * rng.random()
-            p = {"robot": r, "mode": 3, "x": x, "y": y, "yaw": 0.3,
-                 "cov": [4e-4, 1e-5, 0, 1e-5, 5e-4, 0, 0, 0, 1e-3]}  # fmt: skip
-            row = pose_row(p, now)
-            assert row is not None
-            s._buffer.append(row)
-        if k % 60 == 59:  # a batch a minute here (the daemon: a second), same rows
-            s.flush()
-            if s.batches.qsize() > 4:
-                s.batches.join()
+    rng = np.random.default_rng(0)
+    sample = pose_row({"robot": 1, "mode": 3, "x": 1.0, "y": 2.0, "yaw": 0.3,
+                       "cov": [4e-4, 1e-5, 0, 1e-5, 5e-4, 0, 0, 0, 1e-3]}, T0)  # fmt: skip
+    assert sample is not None
+    tail = sample[4:]  # yaw and the covariance as the store encodes them
+    for minute in range(int(hours * 60)):
+        k = np.arange(60) + minute * 60
+        t_ms = np.repeat(np.round((T0 + k) * 1000).astype(np.int64), robots)
+        rid = np.tile(np.arange(1, robots + 1), 60)
+        xy = rng.integers(0, 20_000, (60 * robots, 2))
+        batch = [(int(r), int(tm), int(x), int(y), *tail)
+                 for r, tm, (x, y) in zip(rid, t_ms, xy, strict=True)]  # fmt: skip
+        s.batches.put(batch)  # blocks while the writer is 64 batches behind
     s.close(timeout=600)
     return time.perf_counter() - t
 

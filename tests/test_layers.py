@@ -6,6 +6,8 @@
   runtime (api may not import radio; radio may not import api), nor runtime, tools or the CLI.
 - ``gateway/runtime/`` composes api, core, radio and estimator; it never imports the offline
   tools, the fake coordinator or the CLI (a daemon must not need them).
+- ``gateway/site/`` (floor plan, zones, the zone tracker) is geometry: numpy and the standard
+  library only, no I/O modules, no other gateway layer.
 - ``gateway/outputs/`` (MQTT, metrics, web) are bus subscribers: they may import api and core,
   never runtime, radio, tools or each other.
 """
@@ -58,6 +60,12 @@ RULES: dict[str, tuple[set[str], bool]] = {
         False,
     ),
     "gateway/runtime": ({"gateway.tools", "gateway.cli", "gateway.fake"}, False),
+    # the site (floor plan, zones, the zone tracker): geometry only, no I/O, no other layer
+    "gateway/site": (
+        {"gateway.api", "gateway.radio", "gateway.runtime", "gateway.tools", "gateway.cli",
+         "gateway.fake", "gateway.outputs", "gateway.estimator", "gateway.core"},
+        True,
+    ),
 }  # fmt: skip
 
 

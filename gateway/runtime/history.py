@@ -98,17 +98,9 @@ def row_object(r: tuple[Any, ...]) -> dict[str, Any]:
     """A stored row -> a ``HISTORY`` pose: Unix ``time`` s, ``x``/``y`` m, ``yaw`` rad, ``cov``
     the 2x2 position covariance m^2 row-major, ``yaw_sd`` rad."""
     rid, t_ms, x, y, yaw, sx, sy, rho, syaw = r
-    sxm, sym, c = sx / 10000, sy / 10000, rho / 1000
-    return {
-        "robot": rid,
-        "time": t_ms / 1000,
-        "x": x / 1000,
-        "y": y / 1000,
-        "yaw": yaw / 1000,
-        "cov": [round(sxm * sxm, 8), round(c * sxm * sym, 8), round(c * sxm * sym, 8),
-                round(sym * sym, 8)],
-        "yaw_sd": syaw / 1000,
-    }  # fmt: skip
+    sxy = rho * sx * sy / 1e11  # (0.1 mm)^2 x per mille -> m^2
+    return {"robot": rid, "time": t_ms / 1000, "x": x / 1000, "y": y / 1000, "yaw": yaw / 1000,
+            "cov": [sx * sx / 1e8, sxy, sxy, sy * sy / 1e8], "yaw_sd": syaw / 1000}  # fmt: skip
 
 
 class _Writer(threading.Thread):
