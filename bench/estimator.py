@@ -21,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig, MotionNoise, SensorNoise
+from gateway.estimator.events import Observations, Odometry
 from gateway.estimator.fastslam import ParticleBackend
 from gateway.estimator.models import wrap
 from gateway.estimator.stream import StreamingEstimator
@@ -119,18 +120,22 @@ def event_latency(
     t = 0.0
     # Warm-up: see every landmark once so the maps hold all 50.
     for r, p in poses.items():
-        est.observe(
-            r,
-            0.0,
-            [
-                Obs(
-                    100 + j,
-                    False,
-                    float(np.hypot(*(m - p[:2]))),
-                    float(wrap(np.arctan2(*(m - p[:2])[::-1]) - p[2])),
-                )
-                for j, m in enumerate(lms[:11])
-            ],
+        est.push(
+            Observations(
+                0.0,
+                r,
+                tuple(
+                    [
+                        Obs(
+                            100 + j,
+                            False,
+                            float(np.hypot(*(m - p[:2]))),
+                            float(wrap(np.arctan2(*(m - p[:2])[::-1]) - p[2])),
+                        )
+                        for j, m in enumerate(lms[:11])
+                    ]
+                ),
+            )
         )
     while t < seconds:
         t += 0.015
@@ -139,7 +144,7 @@ def event_latency(
             p[2] = wrap(p[2] + w * 0.015)
             p[:2] += 0.015 * v * np.array([np.cos(p[2]), np.sin(p[2])])
             t0 = time.perf_counter()
-            est.odometry(r, t, v, w)
+            est.push(Odometry(t, r, v, w))
             lat_odo.append(time.perf_counter() - t0)
             if int(t / 0.015) % 25 == r:  # ~2.7 Hz per robot, like MRCLAM
                 d = lms - p[:2]
@@ -155,7 +160,7 @@ def event_latency(
                     for j in idx
                 ]
                 t0 = time.perf_counter()
-                est.observe(r, t, obs)
+                est.push(Observations(t, r, tuple(obs)))
                 lat_obs.append(time.perf_counter() - t0)
     lo, lb = np.array(lat_odo) * 1e3, np.array(lat_obs) * 1e3
     print(

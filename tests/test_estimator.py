@@ -8,6 +8,7 @@ import pytest
 from gateway.datasets import mrclam
 from gateway.estimator.base import EstimatorError, Obs
 from gateway.estimator.config import FilterConfig, MotionNoise, SensorNoise
+from gateway.estimator.events import Observations
 from gateway.estimator.fastslam import ParticleBackend, low_variance_indices
 from gateway.estimator.models import integrate, wrap
 from gateway.estimator.stream import StreamingEstimator
@@ -177,7 +178,7 @@ def test_mrclam_loader_counts() -> None:
     assert sum(len(x.measurements) for x in d.robots.values()) == 20282 - 9
     assert len(d.landmarks) == 15
     evs = mrclam.events(d)
-    assert sum(e.kind == 1 for e in evs) == 2032 + 2585 + 2717 + 1463 + 2767
+    assert sum(isinstance(e, Observations) for e in evs) == 2032 + 2585 + 2717 + 1463 + 2767
     t0, pose = d.initial_pose(1)
     assert t0 == d.robots[1].odometry[0, 0] and np.all(np.isfinite(pose))
 

@@ -1,14 +1,14 @@
 """Frames -> robot messages -> registry -> estimator events: the pipeline shared by the live
 daemon and ``zigloc replay``. No I/O: the caller supplies the clock (monotonic seconds).
 
-Estimator events go to a sink (``put(event) -> bool``; the daemon's estimator feed); what a
+Estimator events (``gateway.estimator.events``) go to a sink (``put(event, arrival) -> bool``,
+``arrival`` the gateway monotonic s the frame arrived; the daemon's estimator feed); what a
 client can see (a robot joined or left, an invalid message, a coordinator reset) is published
 on the state bus.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, Protocol
 
 import structlog
@@ -23,6 +23,7 @@ from gateway.core.bus import (
 )
 from gateway.core.counters import Counters
 from gateway.core.registry import Registry
+from gateway.estimator import events as ev
 from gateway.estimator.base import Obs
 from protocol.frame import Decoded, Frame
 from protocol.robot import (
@@ -39,23 +40,8 @@ from protocol.robot import (
 log = structlog.get_logger("zigloc.pipeline")
 
 
-@dataclass(frozen=True, slots=True)
-class FeedEvent:
-    """One estimator event. Times: fleet seconds (``t``), gateway monotonic s (``arrival``)."""
-
-    kind: str  # "add" | "odometry" | "observe"
-    robot: int
-    t: float  # fleet time, s
-    arrival: float  # gateway monotonic s when the frame arrived
-    v: float = 0.0
-    w: float = 0.0
-    pose: tuple[float, float, float] | None = None
-    obs: tuple[Obs, ...] = ()
-    after_loss: bool = False  # the robot's messages just before this one were lost (radio)
-
-
 class EventSink(Protocol):
-    def put(self, ev: FeedEvent) -> bool: ...
+    def put(self, event: ev.EstimatorEvent, arrival: float) -> bool: ...
 
 
 FUTURE_TOLERANCE_S = 1.0  # a sample may be this far past its arrival (clock offset learning)
@@ -187,7 +173,7 @@ class Pipeline:
         if isinstance(msg, Hello):
             # Without a start pose the robot joins by search; for a tracked robot a hello
             # without one is a reboot, and the estimator checks its track.
-            self.feed.put(FeedEvent("add", rid, t, now, pose=msg.start_pose))
+            self.feed.put(ev.AddRobot(t, rid, msg.start_pose), now)
         elif isinstance(msg, Odometry):
             horizon = now * self.scale + FUTURE_TOLERANCE_S
             for s in msg.samples:
@@ -205,14 +191,12 @@ class Pipeline:
                 # The first command after a radio loss marks the gap (the next ones do not).
                 after_loss = rid in self._after_loss
                 self._after_loss.discard(rid)
-                self.feed.put(
-                    FeedEvent("odometry", rid, t + s.dt, now, v=s.v, w=s.w, after_loss=after_loss)
-                )
+                self.feed.put(ev.Odometry(t + s.dt, rid, s.v, s.w, after_loss), now)
         elif isinstance(msg, Observations):
             obs = tuple(
                 Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing) for o in msg.items
             )
-            self.feed.put(FeedEvent("observe", rid, t, now, obs=obs))
+            self.feed.put(ev.Observations(t, rid, obs), now)
             seen = tuple(o.subject for o in msg.items if o.kind == SubjectKind.ROBOT)
             if seen:
                 self.bus.publish(RobotSighted(robot=rid, seen=seen))

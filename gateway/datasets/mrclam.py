@@ -18,6 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from gateway.estimator.base import Obs
+from gateway.estimator.events import Observations, Odometry, time_order
+
 ROBOT_FILE = re.compile(r"^Robot(\d+)_Odometry\.dat$")
 
 
@@ -103,29 +106,21 @@ def interp_pose(gt: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, (th + np.pi) % (2 * np.pi) - np.pi])
 
 
-@dataclass(frozen=True, slots=True)
-class Event:
-    """One data-set event: odometry (v, w) or a batch of measurements at one time."""
-
-    t: float
-    kind: int  # 0 odometry, 1 measurements (odometry first on equal times)
-    robot: int
-    v: float = 0.0
-    w: float = 0.0
-    obs: tuple[tuple[int, float, float], ...] = ()  # (subject, range, bearing)
-
-
-def events(data: MrclamData) -> list[Event]:
-    """All robots' events merged by time; ties: odometry first, then robot id."""
-    evs: list[Event] = []
+def events(data: MrclamData) -> list[Odometry | Observations]:
+    """All robots' events merged by time (:func:`~gateway.estimator.events.time_order`); a
+    subject is a robot if it is one of the data set's robots (loaded or not)."""
+    evs: list[Odometry | Observations] = []
+    robots = data.robot_subjects
     for rid, r in data.robots.items():
-        evs.extend(Event(float(t), 0, rid, float(v), float(w)) for t, v, w in r.odometry)
+        evs.extend(Odometry(float(t), rid, float(v), float(w)) for t, v, w in r.odometry)
         m = r.measurements
         if len(m):
             times, starts = np.unique(m[:, 0], return_index=True)
             bounds = [*starts[1:], len(m)]
             for t, a, b in zip(times, starts, bounds, strict=True):
-                obs = tuple((int(s), float(rg), float(br)) for _, s, rg, br in m[a:b])
-                evs.append(Event(float(t), 1, rid, obs=obs))
-    evs.sort(key=lambda e: (e.t, e.kind, e.robot))
+                obs = tuple(
+                    Obs(int(s), int(s) in robots, float(rg), float(br)) for _, s, rg, br in m[a:b]
+                )
+                evs.append(Observations(float(t), rid, obs))
+    evs.sort(key=time_order)
     return evs

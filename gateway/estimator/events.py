@@ -71,3 +71,8 @@ class Ranges:
 
 
 EstimatorEvent = AddRobot | Odometry | Observations | Ranges
+
+
+def time_order(event: EstimatorEvent) -> tuple[float, int, int]:
+    """Sort key of a merged stream: time, then commands before the rest, then robot id."""
+    return (event.t, 0 if isinstance(event, Odometry) else 1, event.robot)

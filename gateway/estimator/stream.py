@@ -36,6 +36,7 @@ import numpy as np
 from gateway.estimator.base import Backend, EstimatorError, Obs, RobotEstimate, obs_arrays
 from gateway.estimator.config import ESTIMATORS, FilterConfig
 from gateway.estimator.ekfslam import DeadReckoningBackend, EkfSlamBackend
+from gateway.estimator.events import AddRobot, EstimatorEvent, Observations, Odometry, Ranges
 from gateway.estimator.fastslam import ParticleBackend
 from gateway.estimator.joining import (
     SEEN,
@@ -235,6 +236,22 @@ class StreamingEstimator:
         }
 
     # --- events ------------------------------------------------------------------------
+    def push(self, event: EstimatorEvent) -> None:
+        """Take one event. An :class:`AddRobot` with a start pose for a robot already tracked or
+        searched is a repeated hello and changes nothing."""
+        match event:
+            case Odometry(t=t, robot=robot, v=v, w=w, after_loss=after_loss):
+                self.odometry(robot, t, v, w, after_loss)
+            case Observations(t=t, robot=robot, items=items):
+                self.observe(robot, t, items)
+            case AddRobot(t=t, robot=robot, pose=None):
+                self.add_robot(robot, t, None)
+            case AddRobot(t=t, robot=robot, pose=pose):
+                if not self.has_robot(robot):
+                    self.add_robot(robot, t, pose)
+            case Ranges():
+                raise EstimatorError("range-only readings are not supported by the stream yet")
+
     def odometry(self, robot: int, t: float, v: float, w: float, after_loss: bool = False) -> None:
         """Command (v m/s, w rad/s) holding from ``t`` (gateway s) until the next one.
 

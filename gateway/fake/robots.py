@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gateway.datasets.mrclam import Event
+from gateway.estimator import events as ev
 from protocol.robot import (
     MAX_OBSERVATIONS,
     Hello,
@@ -43,20 +43,17 @@ class Packet:
 
 
 def robot_packets(
-    events: Iterable[Event],
+    events: Iterable[ev.Odometry | ev.Observations],
     initial: dict[int, tuple[float, np.ndarray]],
     robots: set[int],
     epoch: float,
     max_range_m: float = 30.0,
     odom_rate_hz: int = 67,
-    robot_subjects: set[int] | None = None,
     start_poses: bool = True,
 ) -> Iterator[Packet]:
-    """Packets for ``robots``; subjects in ``robot_subjects`` (default: robots) are robots;
-    ``start_poses`` False: hellos carry none (no motion capture)."""
-    robot_ids = robot_subjects if robot_subjects is not None else robots
+    """Packets for ``robots``; ``start_poses`` False: hellos carry none (no motion capture)."""
     seq = {r: 0 for r in robots}
-    pending: dict[int, list[Event]] = {r: [] for r in robots}
+    pending: dict[int, list[ev.Odometry]] = {r: [] for r in robots}
     next_status = {r: epoch for r in robots}
 
     def next_seq(r: int) -> int:
@@ -125,38 +122,39 @@ def robot_packets(
                     tx_retries=0,
                 ),
             )
-        if e.kind == 0:
-            batch = pending[r]
-            if batch and (
-                len(batch) >= ODOM_BATCH
-                or e.t - batch[0].t > ODOM_BATCH_SPAN_S
-                or e.t - batch[0].t > 65.0
-            ):
+        match e:
+            case ev.Odometry():
+                batch = pending[r]
+                if batch and (
+                    len(batch) >= ODOM_BATCH
+                    or e.t - batch[0].t > ODOM_BATCH_SPAN_S
+                    or e.t - batch[0].t > 65.0
+                ):
+                    yield from flush(r)
+                pending[r].append(e)
+            case ev.Observations():
                 yield from flush(r)
-            pending[r].append(e)
-        else:
-            yield from flush(r)
-            items = [
-                Observation(
-                    subject=s,
-                    kind=SubjectKind.ROBOT if s in robot_ids else SubjectKind.LANDMARK,
-                    range=min(rg, 65.0),
-                    bearing=float(np.clip(b, -3.142, 3.142)),
-                )
-                for s, rg, b in e.obs
-                if 0 <= s <= 255
-            ]
-            for c in range(0, len(items), MAX_OBSERVATIONS):
-                yield packet(
-                    e.t,
-                    r,
-                    Observations(
-                        robot_id=r,
-                        seq=next_seq(r),
-                        t=round(e.t - epoch, 3),
-                        items=items[c : c + MAX_OBSERVATIONS],
-                    ),
-                )
+                items = [
+                    Observation(
+                        subject=o.subject,
+                        kind=SubjectKind.ROBOT if o.is_robot else SubjectKind.LANDMARK,
+                        range=min(o.range, 65.0),
+                        bearing=float(np.clip(o.bearing, -3.142, 3.142)),
+                    )
+                    for o in e.items
+                    if 0 <= o.subject <= 255
+                ]
+                for c in range(0, len(items), MAX_OBSERVATIONS):
+                    yield packet(
+                        e.t,
+                        r,
+                        Observations(
+                            robot_id=r,
+                            seq=next_seq(r),
+                            t=round(e.t - epoch, 3),
+                            items=items[c : c + MAX_OBSERVATIONS],
+                        ),
+                    )
     yield from pending_hellos
     for r in sorted(robots):
         yield from flush(r)

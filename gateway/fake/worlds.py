@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from gateway.datasets import mrclam
+from gateway.estimator.base import Obs
+from gateway.estimator.events import Observations, Odometry, time_order
 from gateway.fake.robots import Packet, robot_packets
 
 if TYPE_CHECKING:
@@ -69,7 +71,6 @@ def mrclam_world(
             epoch,
             max_range_m=6.0,
             odom_rate_hz=67,
-            robot_subjects=data.robot_subjects,
             start_poses=start_poses,
         )
     )
@@ -184,11 +185,9 @@ def load_world(
     at ``odom_hz`` and observations of the 3 nearest landmarks at ``obs_hz`` (benchmarks).
     Robots' clocks are independent, as on real robots: each one ticks at its own random phase
     (``synchronized=True`` makes every robot tick at the same instants, the worst case)."""
-    from gateway.datasets.mrclam import Event
-
     rng = np.random.default_rng(seed)
     lms = rng.uniform(-20, 20, (60, 2))
-    evs: list[Event] = []
+    evs: list[Odometry | Observations] = []
     truth: dict[int, list[list[float]]] = {}
     initial = {}
     dt = 1.0 / odom_hz
@@ -202,28 +201,22 @@ def load_world(
         for k in range(int(duration * odom_hz)):
             t = k * dt + phase
             tr.append([t, *x])
-            evs.append(Event(t, 0, r, v, w))
+            evs.append(Odometry(t, r, v, w))
             if k % every == r % every:
                 d = lms - x[:2]
                 rr = np.hypot(d[:, 0], d[:, 1])
                 idx = np.argsort(rr)[:3]
                 b = np.arctan2(d[idx, 1], d[idx, 0]) - x[2]
                 b = (b + np.pi) % (2 * np.pi) - np.pi
-                evs.append(
-                    Event(
-                        t,
-                        1,
-                        r,
-                        obs=tuple(
-                            (100 + int(j), float(rr[j]), float(bj))
-                            for j, bj in zip(idx, b, strict=True)
-                        ),
-                    )
+                items = tuple(
+                    Obs(100 + int(j), False, float(rr[j]), float(bj))
+                    for j, bj in zip(idx, b, strict=True)
                 )
+                evs.append(Observations(t, r, items))
             x[2] += w * dt
             x[0] += v * dt * np.cos(x[2])
             x[1] += v * dt * np.sin(x[2])
-    evs.sort(key=lambda e: (e.t, e.kind, e.robot))
+    evs.sort(key=time_order)
     pk = list(
         robot_packets(evs, initial, set(initial), 0.0, max_range_m=40.0, odom_rate_hz=int(odom_hz))
     )

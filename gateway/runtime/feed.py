@@ -28,9 +28,9 @@ from pydantic import BaseModel, Field
 
 from gateway.api.schema import landmark_object, no_fix_pose_object, pose_object
 from gateway.core.counters import Counters, Histogram
-from gateway.core.pipeline import FeedEvent
 from gateway.estimator.base import EstimatorError
 from gateway.estimator.config import FilterConfig
+from gateway.estimator.events import EstimatorEvent, Observations, Ranges
 from gateway.estimator.stream import StreamingEstimator
 
 log = structlog.get_logger("zigloc.estimator")
@@ -82,7 +82,7 @@ class EstimatorFeed:
         if surveyed:  # every pose in the surveyed map's frame
             self.est.set_surveyed_map(surveyed)
         self.name = estimator
-        self.queue: deque[FeedEvent] = deque()
+        self.queue: deque[tuple[EstimatorEvent, float]] = deque()  # (event, arrival s)
         self.queue_size = queue_size
         self.cv = threading.Condition()
         self.publish = publish
@@ -110,20 +110,21 @@ class EstimatorFeed:
         self._thread.join(timeout=5)
 
     # --- producer side (event loop) ------------------------------------------------------
-    def put(self, ev: FeedEvent) -> bool:
+    def put(self, event: EstimatorEvent, arrival: float) -> bool:
+        """Queue ``event`` that arrived at ``arrival`` (gateway monotonic s); False: dropped."""
         with self.cv:
             if len(self.queue) >= self.queue_size:
-                victim = next((i for i, q in enumerate(self.queue) if q.kind == "observe"), None)
+                victim = next((i for i, q in enumerate(self.queue) if _correction(q[0])), None)
                 if victim is not None:
                     del self.queue[victim]
                     self.counters["dropped_observations"] += 1
-                elif ev.kind == "observe":
+                elif _correction(event):
                     self.counters["dropped_observations"] += 1
                     return False
                 else:
                     self.counters["dropped_odometry"] += 1
                     return False
-            self.queue.append(ev)
+            self.queue.append((event, arrival))
             self.counters["queued"] += 1
             c = self.counters
             c["max_queue_depth"] = max(c["max_queue_depth"], len(self.queue))
@@ -157,25 +158,19 @@ class EstimatorFeed:
                 self._busy = False
                 self.heartbeat = time.monotonic()
 
-    def _process(self, batch: list[FeedEvent]) -> None:
+    def _process(self, batch: list[tuple[EstimatorEvent, float]]) -> None:
         touched: dict[int, float] = {}
         with self._lock:
-            for ev in batch:
+            for ev, arrival in batch:
                 try:
-                    if ev.kind == "add":
-                        if ev.pose is None:  # no start pose: joins by search (or a reboot)
-                            self.est.add_robot(ev.robot, ev.t, None)
-                        elif not self.est.has_robot(ev.robot):
-                            self.est.add_robot(ev.robot, ev.t, ev.pose)
-                    elif ev.kind == "odometry":
-                        self.est.odometry(ev.robot, ev.t, ev.v, ev.w, after_loss=ev.after_loss)
-                    else:
-                        self.est.observe(ev.robot, ev.t, ev.obs)
+                    self.est.push(ev)
                 except EstimatorError as exc:
                     self.counters["rejected"] += 1
-                    log.warning("event_rejected", robot=ev.robot, kind=ev.kind, reason=str(exc))
+                    log.warning(
+                        "event_rejected", robot=ev.robot, kind=type(ev).__name__, reason=str(exc)
+                    )
                 self.counters["processed"] += 1
-                touched[ev.robot] = max(touched.get(ev.robot, 0.0), ev.arrival)
+                touched[ev.robot] = max(touched.get(ev.robot, 0.0), arrival)
             for rid, arrival in touched.items():  # the newest unpublished arrival per robot
                 if self.est.has_robot(rid):
                     self._held[rid] = max(self._held.get(rid, arrival), arrival)
@@ -293,6 +288,11 @@ class EstimatorFeed:
             if seed and lms:
                 seed(lms)
         return n
+
+
+def _correction(event: EstimatorEvent) -> bool:
+    """Observations lose only information when dropped; commands and hellos are kept longer."""
+    return isinstance(event, Observations | Ranges)
 
 
 def _no_fix(robot: int, status: dict[str, Any], fleet_now: float) -> dict[str, Any]:

@@ -18,8 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from gateway.datasets.mrclam import Event
+from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig, SensorNoise, mrclam_config
+from gateway.estimator.events import Observations, Odometry, time_order
 from gateway.estimator.models import wrap
 
 NAME = "mrclam-arena"
@@ -78,7 +79,12 @@ def _sight(
 
 def simulate_arena(
     robots: int | None = None, seed: int = 0, duration: float | None = None
-) -> tuple[list[Event], dict[int, np.ndarray], dict[int, tuple[float, np.ndarray]], dict]:
+) -> tuple[
+    list[Odometry | Observations],
+    dict[int, np.ndarray],
+    dict[int, tuple[float, np.ndarray]],
+    dict[int, np.ndarray],
+]:
     """Events (robots 1..R, landmarks 101..115), truth (T, 4: t, x, y, theta), start poses and
     landmark positions; ``duration`` s (default 300)."""
     n = int(robots or ROBOTS)
@@ -92,7 +98,7 @@ def simulate_arena(
     err_w = np.zeros(n)
     initial = {k + 1: (0.0, x[k].copy()) for k in range(n)}
     truth: dict[int, list[list[float]]] = {k + 1: [] for k in range(n)}
-    events: list[Event] = []
+    events: list[Odometry | Observations] = []
     frame_phase = rng.uniform(0, DT_FRAME, size=n)
     next_frame = frame_phase.copy()
     next_noise = 0.0
@@ -114,7 +120,7 @@ def simulate_arena(
             turn = float(wrap(np.arctan2(d[1], d[0]) - x[k, 2]))
             w_cmd = float(np.clip(1.5 * turn, -MAX_TURN, MAX_TURN))
             v_cmd = float(speed[k] * max(0.0, np.cos(turn)))  # slow down to turn on the spot
-            events.append(Event(t, 0, rid, round(v_cmd, 3), round(w_cmd, 3)))
+            events.append(Odometry(t, rid, round(v_cmd, 3), round(w_cmd, 3)))
             v, w = v_cmd * err_v[k], w_cmd + err_w[k]
             mid = x[k, 2] + w * DT_ODOM / 2
             x[k, 0] += v * DT_ODOM * np.cos(mid)
@@ -124,16 +130,16 @@ def simulate_arena(
             if t + 1e-9 < next_frame[k]:
                 continue
             next_frame[k] += DT_FRAME
-            seen = []
+            seen: list[Obs] = []
             for j, lm in enumerate(LANDMARKS):
                 o = _sight(x[k], lm, rng)
                 if o:
-                    seen.append((LANDMARK_SUBJECT_BASE + j + 1, *o))
+                    seen.append(Obs(LANDMARK_SUBJECT_BASE + j + 1, False, *o))
             for k2 in range(n):
                 if k2 != k and (o := _sight(x[k], x[k2, :2], rng)):
-                    seen.append((k2 + 1, *o))
+                    seen.append(Obs(k2 + 1, True, *o))
             for c in range(0, len(seen), 11):
-                events.append(Event(t, 1, k + 1, obs=tuple(seen[c : c + 11])))
-    events.sort(key=lambda e: (e.t, e.kind, e.robot))
+                events.append(Observations(t, k + 1, tuple(seen[c : c + 11])))
+    events.sort(key=time_order)
     landmarks = {LANDMARK_SUBJECT_BASE + j + 1: lm for j, lm in enumerate(LANDMARKS)}
     return events, {k: np.array(v) for k, v in truth.items()}, initial, landmarks

@@ -25,10 +25,10 @@ from typing import Any
 import numpy as np
 
 from gateway.config import load_config
-from gateway.core.pipeline import FeedEvent
 from gateway.core.registry import Registry
 from gateway.datasets.survey import load_survey
 from gateway.estimator.config import SensorNoise
+from gateway.estimator.events import EstimatorEvent, Observations
 from gateway.estimator.models import wrap
 from gateway.runtime.feed import EstimatorFeed
 from gateway.tools.replay import feed_journal
@@ -88,14 +88,14 @@ def _replay(
     seen: list[tuple[int, float, int, float, float]] = []
     put = feed.put
 
-    def record(ev: FeedEvent) -> bool:
-        if ev.kind == "observe":
+    def record(ev: EstimatorEvent, arrival: float) -> bool:
+        if isinstance(ev, Observations):
             seen.extend(
                 (ev.robot, ev.t, o.subject, o.range, o.bearing)
-                for o in ev.obs
+                for o in ev.items
                 if not o.is_robot and o.subject in surveyed
             )
-        return put(ev)
+        return put(ev, arrival)
 
     feed.put = record  # type: ignore[method-assign]
     tracks: dict[int, list[tuple[float, float, float, float]]] = {}

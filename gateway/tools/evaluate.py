@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from gateway.datasets import mrclam
-from gateway.datasets.mrclam import Event
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig, mrclam_config
+from gateway.estimator.events import Observations, Odometry
 from gateway.estimator.metrics import (
     Track,
     aligned,
@@ -50,15 +50,14 @@ class Silence:
         return cls(int(parts[0]), float(parts[1]), float(parts[2]), len(parts) == 4)
 
 
-def to_obs(
-    obs: tuple[tuple[int, float, float], ...], robots: Sequence[int], landmark_min: int
-) -> list[Obs]:
-    """Data-set tuples -> Obs; subjects that are neither known robots nor landmarks are dropped."""
-    return [Obs(s, s in robots, r, b) for s, r, b in obs if s in robots or s >= landmark_min]
+def known_subjects(obs: tuple[Obs, ...], robots: Sequence[int], landmark_min: int) -> list[Obs]:
+    """The observations of robots in ``robots`` and of landmarks (ids from ``landmark_min``);
+    the rest (robots not in the run, unknown subjects) are dropped."""
+    return [o for o in obs if (o.subject in robots if o.is_robot else o.subject >= landmark_min)]
 
 
 def run_events(
-    events: Sequence[Event],
+    events: Sequence[Odometry | Observations],
     initial: dict[int, tuple[float, np.ndarray]],
     truth_at: Callable[[int, np.ndarray], np.ndarray],
     landmarks_truth: dict[int, np.ndarray],
@@ -108,10 +107,11 @@ def run_events(
                 after_loss = True
                 if q[2].reboot:
                     est.add_robot(e.robot, e.t, None)
-        if e.kind == 0:
-            est.odometry(e.robot, e.t, e.v, e.w, after_loss=after_loss)
-        else:
-            est.observe(e.robot, e.t, to_obs(e.obs, robots, landmark_min))
+        match e:
+            case Odometry():
+                est.push(replace(e, after_loss=True) if after_loss else e)
+            case Observations():
+                est.push(replace(e, items=tuple(known_subjects(e.items, robots, landmark_min))))
     est.flush()
     _sample(est, tracks)
     wall = time.perf_counter() - wall0

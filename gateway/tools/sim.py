@@ -24,8 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gateway.datasets.mrclam import Event
+from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig, MotionNoise, SensorNoise
+from gateway.estimator.events import Observations, Odometry, time_order
 from gateway.estimator.models import wrap
 
 SPEED = 3.0
@@ -76,7 +77,7 @@ def find_webmap() -> Path:
 
 @dataclass
 class SimRun:
-    events: list[Event]
+    events: list[Odometry | Observations]
     truth: dict[int, np.ndarray]  # robot -> (T,4) t, x, y, theta
     initial: dict[int, tuple[float, np.ndarray]]
     landmarks: dict[int, np.ndarray]
@@ -141,7 +142,7 @@ def simulate(
             {"x": np.array([start[0], start[1], th]), "g": 0.0, "wp": w0, "laps": 0, "done": False}
         )
     t = 0.0
-    evs: list[Event] = []
+    evs: list[Odometry | Observations] = []
     truth: dict[int, list[list[float]]] = {k + 1: [] for k in range(n_rob)}
     initial = {k + 1: (0.0, states[k]["x"].copy()) for k in range(n_rob)}
     t_end = duration if duration is not None else 1e9
@@ -152,7 +153,7 @@ def simulate(
             x = s["x"]
             truth[rid].append([t, *x])
             if s["done"]:
-                evs.append(Event(t, 0, rid, 0.0, 0.0))
+                evs.append(Odometry(t, rid, 0.0, 0.0))
                 continue
             wp = wps[s["wp"]]
             d = wp - x[:2]
@@ -171,7 +172,7 @@ def simulate(
             w_true = SPEED * np.sin(s["g"]) / WHEEL_BASE
             v_meas = SPEED + rng.normal(0, SIGMA_V)
             w_meas = v_meas * np.sin(s["g"] + rng.normal(0, SIGMA_G)) / WHEEL_BASE
-            evs.append(Event(t, 0, rid, float(v_meas), float(w_meas)))
+            evs.append(Odometry(t, rid, float(v_meas), float(w_meas)))
             mid = x[2] + w_true * DT_CONTROL / 2
             x[0] += SPEED * DT_CONTROL * np.cos(mid)
             x[1] += SPEED * DT_CONTROL * np.sin(mid)
@@ -181,19 +182,19 @@ def simulate(
             next_obs += DT_OBSERVE
             for k, s in enumerate(states):
                 x = s["x"]
-                obs = []
+                obs: list[Obs] = []
                 for j, lm in enumerate(lms):
                     o = _observe(x, lm, sr, sb, rng)
                     if o:
-                        obs.append((LANDMARK_SUBJECT_BASE + j + 1, *o))
+                        obs.append(Obs(LANDMARK_SUBJECT_BASE + j + 1, False, *o))
                 for k2, s2 in enumerate(states):
                     if k2 != k:
                         o = _observe(x, s2["x"][:2], sr, sb, rng)
                         if o:
-                            obs.append((k2 + 1, *o))
+                            obs.append(Obs(k2 + 1, True, *o))
                 for c in range(0, len(obs), 11):
-                    evs.append(Event(t, 1, k + 1, obs=tuple(obs[c : c + 11])))
-    evs.sort(key=lambda e: (e.t, e.kind, e.robot))
+                    evs.append(Observations(t, k + 1, tuple(obs[c : c + 11])))
+    evs.sort(key=time_order)
     return SimRun(
         evs,
         {k: np.array(v) for k, v in truth.items()},
