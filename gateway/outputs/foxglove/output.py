@@ -42,13 +42,13 @@ from gateway.core.bus import (
 from gateway.core.counters import Counters
 from gateway.outputs.foxglove.channels import TOPICS, ChannelBuilder, Message, fault_log, pose_topic
 from gateway.outputs.foxglove.live import WebSocketSink
-from gateway.outputs.foxglove.recording import RotatingRecorder
+from gateway.outputs.foxglove.recording import RotatingRecorder, name_thread
 
 log = structlog.get_logger("zigloc.foxglove")
 
 STATE_PERIOD_S = 1.0  # links, status, map and unsent current poses this often
 TRUTH_PERIOD_S = 0.2
-OUTPUT_COUNTERS = ("messages", "build_errors", "snapshots")
+OUTPUT_COUNTERS = ("messages", "build_errors", "snapshots", "loop_cpu_us")
 FIXED_TOPICS = [t for t in TOPICS if "<id>" not in t and "/raw/" not in t]
 
 
@@ -149,6 +149,13 @@ class FoxgloveOutput:
 
     # --- bus subscriber (event loop) -----------------------------------------------------
     def _on_event(self, ev: Any) -> None:
+        t0 = time.thread_time()
+        try:
+            self._queue_event(ev)
+        finally:
+            self.counters["loop_cpu_us"] += round((time.thread_time() - t0) * 1e6)
+
+    def _queue_event(self, ev: Any) -> None:
         if not self.active():  # nobody reads: only new robots' topics are advertised
             if isinstance(ev, PosesEstimated):
                 for p in ev.poses:
@@ -177,6 +184,7 @@ class FoxgloveOutput:
             n += 1
             if not self.active():
                 continue
+            t0 = time.thread_time()
             objs: list[dict[str, Any]] = []
             if n % per_state == 0:
                 t = self.fleet_now()
@@ -185,8 +193,9 @@ class FoxgloveOutput:
                     {"class": "STATUS", "t": t, "obj": self.state.status()},
                     {"class": "SNAPSHOT", "t": t},  # the worker reads the map and poses
                 ]
+            self.counters["loop_cpu_us"] += round((time.thread_time() - t0) * 1e6)
             truth_path = self.fox.truth_control if self.fox else None
-            if truth_path:
+            if truth_path:  # (its await runs other tasks: not counted as this output's CPU)
                 times = [p["robot_time"] for p in self.builder.poses.values() if "robot_time" in p]
                 truth = await query_truth(truth_path, max(times) if times else None)
                 if truth is not None:
@@ -199,6 +208,7 @@ class FoxgloveOutput:
 
     # --- worker thread -------------------------------------------------------------------
     def _run(self) -> None:
+        name_thread("zigloc-fox")  # its CPU time is told apart in /proc (bench/foxglove.py)
         timeout = 1.0
         while not self._stop:
             self.wake.wait(timeout)

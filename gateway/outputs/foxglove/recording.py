@@ -31,6 +31,18 @@ FILE_PREFIX = "zigloc-"
 RECORDER_COUNTERS = ("written", "dropped", "files", "rotations", "write_errors", "bytes")
 
 
+def name_thread(name: str) -> None:
+    """Give the calling thread an OS name (``/proc/<pid>/task/<tid>/comm``, at most 15
+    bytes), so its CPU time can be told apart from the daemon's other threads. Linux only;
+    elsewhere nothing happens."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
+    except (OSError, AttributeError):
+        pass
+
+
 class McapFile:
     """One MCAP file being written; each schema and channel is registered on first use."""
 
@@ -131,6 +143,7 @@ class RotatingRecorder:
         return out
 
     def _run(self) -> None:
+        name_thread("zigloc-record")
         while True:
             with self.cv:
                 while not self.queue and not self._stop:

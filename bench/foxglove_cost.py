@@ -7,11 +7,13 @@ side by side in one process of this script with
 3. on, one client subscribed to every channel (the ``websockets`` library, ws-protocol),
 4. on with that client and ``[record] mcap`` recording,
 
-and for each: daemon CPU (% of one core), frame->pose p50/p99 and what the client received.
-The recording run also gives MCAP bytes per robot-hour. The modes run interleaved
-(``--rounds``) so a load change on the machine hits them alike.
+and for each: daemon CPU (% of one core, and against the "off" runs), the output's own CPU
+(its worker, recorder and SDK threads from ``/proc``, plus its event-loop time) as a share of
+the rest of the daemon's in the same run, frame->pose p50/p99, frames lost, what the client
+received and the output's drops. The recording run also gives MCAP bytes per robot-hour.
+The modes run interleaved (``--rounds``) so a load change on the machine hits them alike.
 
-Run: ``nice -n 5 .venv/bin/python bench/foxglove.py [--robot-count 50] [--seconds 40]
+Run: ``nice -n 5 .venv/bin/python bench/foxglove_cost.py [--robot-count 50] [--seconds 40]
 [--rounds 1]``.
 """
 
@@ -19,9 +21,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
+import os
+import signal
 import socket
 import struct
+import subprocess
 import sys
 import threading
 from pathlib import Path
@@ -32,6 +38,30 @@ sys.path.insert(0, str(ROOT / "bench"))
 from load import run_once  # noqa: E402
 
 MODES = ("off", "on, no client", "on, one client", "on, one client, recording")
+# The output's threads: its worker, the recorder, and the SDK's (tokio) server threads.
+FOXGLOVE_THREADS = ("zigloc-fox", "zigloc-record", "tokio-rt-worker")
+TICKS = os.sysconf("SC_CLK_TCK")
+
+
+def thread_cpu_s(pid: int, names: tuple[str, ...]) -> float:
+    """CPU seconds of the threads of ``pid`` whose OS name is one of ``names``."""
+    total = 0.0
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            if (task / "comm").read_text().strip() not in names:
+                continue
+            f = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(f[11]) + int(f[12])) / TICKS
+    return total
+
+
+def daemon_pid(tmp: Path) -> int:
+    for line in (tmp / "daemon.log").read_text().splitlines():
+        if '"daemon_started"' in line:
+            return int(json.loads(line)["pid"])
+    raise RuntimeError("no daemon_started line")
 
 
 def _port() -> int:
@@ -94,18 +124,24 @@ def run_mode(a: argparse.Namespace, mode: str) -> dict:
     if "recording" in mode:
         toml += '[record]\nmcap = "RECDIR"\n'
 
+    pids: list[int] = []
+
     def during(tmp: Path):  # type: ignore[no-untyped-def]
         client = None
+        pid = daemon_pid(tmp)
+        pids.append(pid)
+        threads0 = thread_cpu_s(pid, FOXGLOVE_THREADS)
         if "one client" in mode:
             client = Client(f"ws://127.0.0.1:{port}")
             client.start()
 
         def finish() -> dict:
+            out = {"threads_cpu": thread_cpu_s(pid, FOXGLOVE_THREADS) - threads0}
             if client is None:
-                return {}
+                return out
             client.stop.set()
             client.join(5)
-            return {"messages": client.messages, "bytes": client.bytes}
+            return {**out, "messages": client.messages, "bytes": client.bytes}
 
         return finish
 
@@ -115,7 +151,14 @@ def run_mode(a: argparse.Namespace, mode: str) -> dict:
         d = Path(tempfile.mkdtemp(prefix="zigloc-fox-rec-"))
         rec.append(d)
         toml = toml.replace("RECDIR", str(d))
-    r = run_once(a, None, toml, during)
+    try:
+        r = run_once(a, None, toml, during)
+    except subprocess.TimeoutExpired:  # a daemon that did not stop in 20 s: run it again
+        for pid in pids:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+        print(f"--- {mode}: the daemon did not stop on SIGTERM; killed, run again", flush=True)
+        return run_mode(a, mode)
     if rec:
         r["mcap_bytes"] = sum(f.stat().st_size for f in rec[0].glob("*.mcap"))
     return r
@@ -136,29 +179,33 @@ def main() -> None:
             rows[mode].append(run_mode(a, mode))
     print(f"{a.robot_count} robots, {a.seconds:.0f} s world, {a.estimator} x {a.particles}")
     print(
-        f"{'mode':<28} {'CPU %':>6} {'vs off':>7} {'p50 ms':>7} {'p99 ms':>7} {'client msg/s':>12}"
+        f"{'mode':<26} {'CPU %':>6} {'vs off':>7} {'own %':>6} {'p50 ms':>7} {'p99 ms':>8} "
+        f"{'client msg/s':>12} {'lost':>5} {'dropped':>7}"
     )
     base = sum(r["cpu"] / r["wall"] for r in rows["off"]) / len(rows["off"])
     for mode in MODES:
         for r in rows[mode]:
             feed = r["status"]["counters"]["feed"]
+            fox = r["status"]["counters"].get("foxglove", {})
             cpu = r["cpu"] / r["wall"]
             d = r.get("during") or {}
-            rate = d.get("messages", 0) / r["wall"] if d else 0.0
+            # The output's own CPU in this run: its threads plus its work on the event loop,
+            # as a share of the rest of the daemon's CPU (load on the machine cancels out).
+            own = d.get("threads_cpu", 0.0) + fox.get("loop_cpu_us", 0) / 1e6
+            share = own / max(r["cpu"] - own, 1e-9)
+            rate = d.get("messages", 0) / r["wall"]
             lost = r["fake"]["sent"] - r["status"]["counters"]["registry"]["messages"]
-            dropped = r["status"]["counters"].get("foxglove", {}).get("dropped", 0)
             print(
-                f"{mode:<28} {100 * cpu:>6.1f} {100 * (cpu - base):>+7.1f} "
-                f"{100 * (cpu / base - 1):>+5.0f}% "
-                f"{feed.get('latency_p50_ms', 0):>7.2f} {feed.get('latency_p99_ms', 0):>7.2f} "
-                f"{rate:>12.0f} {lost:>5} {dropped:>7}"
+                f"{mode:<26} {100 * cpu:>6.1f} {100 * (cpu / base - 1):>+6.0f}% "
+                f"{100 * share:>5.1f}% {feed.get('latency_p50_ms', 0):>7.2f} "
+                f"{feed.get('latency_p99_ms', 0):>8.2f} {rate:>12.0f} {lost:>5} "
+                f"{fox.get('dropped', 0):>7}"
             )
             if "mcap_bytes" in r:
                 per = r["mcap_bytes"] / (a.robot_count * r["wall"] / 3600.0)
-                fox = r["status"]["counters"].get("foxglove", {})
                 print(
-                    f"{'':<28} MCAP {r['mcap_bytes']} bytes in {r['wall']:.0f} s: "
-                    f"{per / 1e6:.1f} MB per robot-hour; recorder {fox.get('record')}"
+                    f"{'':<26} MCAP {r['mcap_bytes']} bytes in {r['wall']:.0f} s: "
+                    f"{per / 1e6:.2f} MB per robot-hour; recorder {fox.get('record')}"
                 )
 
 
