@@ -30,6 +30,7 @@ import struct
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,9 +59,12 @@ def thread_cpu_s(pid: int, names: tuple[str, ...]) -> float:
 
 
 def daemon_pid(tmp: Path) -> int:
-    for line in (tmp / "daemon.log").read_text().splitlines():
-        if '"daemon_started"' in line:
-            return int(json.loads(line)["pid"])
+    """The daemon's pid from its ``daemon_started`` log line (written just after its socket)."""
+    for _ in range(200):
+        for line in (tmp / "daemon.log").read_text().splitlines():
+            if '"daemon_started"' in line:
+                return int(json.loads(line)["pid"])
+        time.sleep(0.05)
     raise RuntimeError("no daemon_started line")
 
 
