@@ -344,10 +344,18 @@ def test_channels_are_pure_values() -> None:
     assert [m.topic for m in msgs] == ["/robots/2/pose", "/tf", "/zigloc/estimates",
                                        "/scene/robots"]  # fmt: skip
     assert msgs[0].stamp_ns == 101_500_000_000
-    assert msgs[1].message["child_frame_id"] == "robot_2"
+    assert msgs[1].value()["child_frame_id"] == "robot_2"
+    pif = msgs[0].value()  # the format-string JSON is the planar pose, as json.loads reads it
+    assert pif["pose"]["position"] == {"x": 1.0, "y": 2.0, "z": 0.0}
+    assert (
+        abs(2 * math.atan2(pif["pose"]["orientation"]["z"], pif["pose"]["orientation"]["w"]) - 0.5)
+        < 1e-15
+    )
+    assert pif["timestamp"] == {"sec": 101, "nsec": 500_000_000}
+    assert [m.topic for m in b.pose({**pose, "time": 1.6})] == ["/robots/2/pose", "/tf"]
     lm = {"id": 7, "x": 0.0, "y": 0.0, "cov": [0.01, 0, 0, 0.01]}
     b.landmarks({"landmarks": [lm, {**lm, "id": 8}]}, 2.0)
-    upd = b.landmarks({"landmarks": [lm]}, 3.0)[0].message
+    upd = b.landmarks({"landmarks": [lm]}, 3.0)[0].value()
     assert [d["id"] for d in upd["deletions"]] == ["landmark_8"]
     assert b.sighting(2, [9], 2.0) == []  # no pose of robot 9: no line
 

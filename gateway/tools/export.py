@@ -8,7 +8,6 @@ time (the journal's monotonic clock times the clock scale), not Unix time.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -96,8 +95,7 @@ class _Exporter:
 
     def write(self, msgs: list[Message]) -> None:
         for m in msgs:
-            self.out.write(m.topic, m.schema, json.dumps(m.message, separators=(",", ":")).encode(),
-                           m.stamp_ns)  # fmt: skip
+            self.out.write(m.topic, m.schema, m.data(), m.stamp_ns)
 
     def poses(self, poses: list[dict[str, Any]]) -> None:
         for p in poses:

@@ -25,6 +25,7 @@ Topics (``TOPICS`` lists them with their schemas):
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -36,6 +37,7 @@ MAP_FRAME = "map"
 SIGHTING_LIFETIME_S = 0.5  # a robot-robot sighting's line stays this long
 SCENE_PERIOD_S = 1.0  # a robot's scene entity is sent again at least this often (fleet s)
 SCENE_CHANGE = 0.1  # or when an axis of its ellipse changed by this fraction
+ESTIMATE_PERIOD_S = 0.2  # /zigloc/estimates (plots) at most this often per robot (fleet s)
 ROBOT_COLOR = {"r": 0.15, "g": 0.45, "b": 0.95, "a": 0.35}
 SURVEYED_COLOR = {"r": 0.45, "g": 0.45, "b": 0.45, "a": 0.45}
 MAPPED_COLOR = {"r": 0.95, "g": 0.55, "b": 0.1, "a": 0.45}
@@ -61,12 +63,38 @@ TOPICS: dict[str, ChannelSchema] = {
 
 @dataclass(frozen=True, slots=True)
 class Message:
-    """One message for one channel: ``stamp_ns`` is its log time (ns)."""
+    """One message for one channel: ``stamp_ns`` is its log time (ns). ``message`` is the
+    JSON value; the hot ones (a pose and its transform, ten a second per robot) come
+    already encoded as ``encoded`` instead (the same JSON, made by a format string)."""
 
     topic: str
     schema: ChannelSchema
-    message: dict[str, Any]
+    message: dict[str, Any] | None
     stamp_ns: int
+    encoded: bytes | None = None
+
+    def data(self) -> bytes:
+        """The message as compact JSON (UTF-8)."""
+        if self.encoded is not None:
+            return self.encoded
+        return json.dumps(self.message, separators=(",", ":")).encode()
+
+    def value(self) -> dict[str, Any]:
+        """The message as a JSON value."""
+        return self.message if self.message is not None else json.loads(self.data())
+
+
+def _num(v: float) -> str:
+    """A float as ``json.dumps`` writes it (repr), for the format-string messages."""
+    return repr(float(v))
+
+
+def _planar_json(x: float, y: float, yaw: float) -> tuple[str, str]:
+    """A planar pose's position and orientation (about +z) as JSON objects."""
+    position = f'{{"x":{_num(x)},"y":{_num(y)},"z":0.0}}'
+    half = yaw / 2
+    orientation = f'{{"x":0.0,"y":0.0,"z":{_num(math.sin(half))},"w":{_num(math.cos(half))}}}'
+    return position, orientation
 
 
 def pose_topic(robot: int) -> str:
@@ -149,41 +177,55 @@ class ChannelBuilder:
         self.poses: dict[int, dict[str, Any]] = {}
         self._landmarks: set[int] = set()
         self._scene: dict[int, tuple[int, float, float]] = {}  # robot -> entity sent (ns, sigmas)
+        self._estimate_sent: dict[int, int] = {}  # robot -> stamp of its last estimate (ns)
 
     def ns(self, fleet_t: float) -> int:
         return round((fleet_t + self.epoch_s) * 1e9)
 
     def pose(self, p: dict[str, Any]) -> list[Message]:
-        """A ``POSE``: with a fix (mode 3), its PoseInFrame, FrameTransform and estimate, and
-        when due its scene entity; without one (mode 1) only its estimate (why it is held)."""
+        """A ``POSE``: with a fix (mode 3), its PoseInFrame and FrameTransform, and when due
+        its estimate (``ESTIMATE_PERIOD_S``) and scene entity; without one (mode 1) only its
+        estimate (why it is held)."""
         rid = p["robot"]
         t = p.get("time")
         ns = self.ns(t if t is not None else 0.0)
-        est = {k: v for k, v in p.items() if k != "class"}
         if p.get("mode", 3) < 2:
+            est = {k: v for k, v in p.items() if k != "class"}
             return [Message("/zigloc/estimates", schemas.ESTIMATE, est, ns)]
         self.poses[rid] = p
-        ts = stamp(ns)
         cov = p["cov"]
-        est["sigma_xy_m"] = math.sqrt(max(0.0, (cov[0] + cov[4]) / 2))
-        est["sigma_yaw_rad"] = math.sqrt(max(0.0, cov[8]))
-        pose = planar_pose(p["x"], p["y"], p["yaw"])
-        tf = {
-            "timestamp": ts,
-            "parent_frame_id": MAP_FRAME,
-            "child_frame_id": robot_frame(rid),
-            "translation": pose["position"],
-            "rotation": pose["orientation"],
-        }
+        sec, nsec = divmod(ns, 1_000_000_000)
+        ts = f'{{"sec":{sec},"nsec":{nsec}}}'
+        position, orientation = _planar_json(p["x"], p["y"], p["yaw"])
+        in_frame = (
+            f'{{"timestamp":{ts},"frame_id":"{MAP_FRAME}",'
+            f'"pose":{{"position":{position},"orientation":{orientation}}}}}'
+        )
+        tf = (
+            f'{{"timestamp":{ts},"parent_frame_id":"{MAP_FRAME}",'
+            f'"child_frame_id":"{robot_frame(rid)}","translation":{position},'
+            f'"rotation":{orientation}}}'
+        )
         out = [
-            Message(pose_topic(rid), schemas.POSE_IN_FRAME,
-                    {"timestamp": ts, "frame_id": MAP_FRAME, "pose": pose}, ns),
-            Message("/tf", schemas.FRAME_TRANSFORM, tf, ns),
-            Message("/zigloc/estimates", schemas.ESTIMATE, est, ns),
-        ]  # fmt: skip
+            Message(pose_topic(rid), schemas.POSE_IN_FRAME, None, ns, in_frame.encode()),
+            Message("/tf", schemas.FRAME_TRANSFORM, None, ns, tf.encode()),
+        ]
+        if self._due(self._estimate_sent, rid, ns, ESTIMATE_PERIOD_S):
+            est = {k: v for k, v in p.items() if k != "class"}
+            est["sigma_xy_m"] = math.sqrt(max(0.0, (cov[0] + cov[4]) / 2))
+            est["sigma_yaw_rad"] = math.sqrt(max(0.0, cov[8]))
+            out.append(Message("/zigloc/estimates", schemas.ESTIMATE, est, ns))
         if self._scene_due(rid, ns, cov):
-            out.append(self._robot_entity(rid, p, ts, ns))
+            out.append(self._robot_entity(rid, p, stamp(ns), ns))
         return out
+
+    @staticmethod
+    def _due(sent: dict[int, int], rid: int, ns: int, period_s: float) -> bool:
+        last = sent.get(rid)
+        if last is not None and 0 <= ns - last < period_s * 1e9:
+            return False
+        sent[rid] = ns
+        return True
 
     def _scene_due(self, rid: int, ns: int, cov: list[float]) -> bool:
         """A robot's entity rides on its frame (``frame_locked``): the transform moves it at

@@ -273,7 +273,7 @@ class FoxgloveOutput:
         for s in self.sinks:
             if s.wants(m.topic):
                 if data is None:
-                    data = json.dumps(m.message, separators=(",", ":")).encode()
+                    data = m.data()
                 s.write(m.topic, m.schema, data, m.stamp_ns)
         if data is not None:
             self.counters["messages"] += 1
