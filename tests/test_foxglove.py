@@ -139,7 +139,8 @@ def test_a_foxglove_client_sees_zigloc_poses_and_map_and_the_recording_matches(r
     cfg = rig.tmp / "zigloc.toml"
     cfg.write_text(
         '[estimator]\nprofile = "generic"\n'
-        f'[foxglove]\nlisten = "127.0.0.1:{port}"\n[record]\nmcap = "{rec}"\n'
+        f'[foxglove]\nlisten = "127.0.0.1:{port}"\ntruth_control = "{rig.ctl}"\n'
+        f'[record]\nmcap = "{rec}"\n'
     )
     rig.start_fake("--world", "sim:mrclam-arena", "--duration", "45", "--speed", "3")
     rig.start_daemon("--clock-scale", "3", config=cfg)
@@ -190,6 +191,8 @@ def test_a_foxglove_client_sees_zigloc_poses_and_map_and_the_recording_matches(r
     assert {"/zigloc/links", "/zigloc/status", "/zigloc/estimates"} <= set(names)
     tfs = good.last("/tf")
     assert tfs["/tf"]["parent_frame_id"] == "map"
+    truth = good.last("/truth/robots/")  # the simulator's true poses, on their own topics
+    assert names["/truth/robots/1/pose"] == "foxglove.PoseInFrame" and len(truth) >= 3
 
     # Poses: the last each robot's topic carried is `zigloc poses --json`, to 1e-6.
     last = good.last("/robots/")
@@ -428,3 +431,37 @@ def test_the_layout_and_the_demo_config_name_real_channels(tmp_path: Path) -> No
     write_config(cfg, {}, "pso-fastslam", foxglove_port=8765, truth_control=tmp_path / "ctl")
     fox = load_config(cfg).foxglove
     assert fox is not None and fox.listen == "127.0.0.1:8765" and fox.truth_control
+
+
+def test_the_recorder_rotates_by_size_and_age_and_keeps_the_newest(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    from gateway.outputs.foxglove.recording import RotatingRecorder
+    from gateway.outputs.foxglove.schemas import ESTIMATE
+
+    cfg = SimpleNamespace(queue=10000, file_bytes=20_000, file_age_s=3600.0, keep_files=3,
+                          chunk_bytes=4096)  # fmt: skip
+    rec = RotatingRecorder(tmp_path / "rec", cfg)
+    rec.start()
+    rng = np.random.default_rng(0)
+    for i in range(400):  # ~400 KB of incompressible messages: rotations by size
+        rec.write("/zigloc/estimates", ESTIMATE, b'{"n":"%s"}' % rng.bytes(500).hex().encode(), i)
+        if i % 50 == 0:
+            time.sleep(0.05)
+    rec.stop()
+    files = sorted((tmp_path / "rec").glob("zigloc-*.mcap"))
+    report = rec.report()
+    assert report["rotations"] >= 5 and report["files"] == report["rotations"] + 1
+    assert len(files) == 3  # keep_files: the oldest were deleted
+    for f in files:
+        with f.open("rb") as fh:
+            summary = make_reader(fh).get_summary()
+        assert summary is not None and summary.statistics.message_count > 0
+    cfg.file_age_s = 0.2  # and by age
+    rec = RotatingRecorder(tmp_path / "age", cfg)
+    rec.start()
+    for i in range(6):
+        rec.write("/zigloc/estimates", ESTIMATE, b'{"n":1}', i)
+        time.sleep(0.15)
+    rec.stop()
+    assert rec.report()["rotations"] >= 2
