@@ -247,7 +247,10 @@ def cmd_record(args: argparse.Namespace) -> int:
         if cfg.foxglove is None:
             print("zigloc record: no --url and no [foxglove] listen in the config", file=sys.stderr)
             return EXIT_USAGE
-        url = f"ws://{cfg.foxglove.listen}"
+        from gateway.core.addresses import parse_host_port
+
+        host, port = parse_host_port(cfg.foxglove.listen)
+        url = f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
     try:
         res = record(url, Path(args.file), args.seconds)
     except (OSError, ValueError) as exc:
