@@ -180,5 +180,5 @@ def load_plan(
         raise PlanError("floor plan: place it with reference_points or metres_per_pixel")
     if np.linalg.det(m[:, :2]) > 0:  # a v-down image kept unmirrored has a negative determinant
         raise PlanError("floor plan: the placement mirrors the image (check the reference points)")
-    row0, row1 = (tuple(float(v) for v in m[i]) for i in (0, 1))
-    return FloorPlan(p, media, w, h, (row0, row1))  # type: ignore[arg-type]
+    (a, b, c), (d, e, f) = (float(v) for v in m[0]), (float(v) for v in m[1])
+    return FloorPlan(p, media, w, h, ((a, b, c), (d, e, f)))

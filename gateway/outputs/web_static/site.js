@@ -25,7 +25,10 @@
     if (o.class === "SITE") {
       const planChanged = JSON.stringify(o.floorplan || null) !== JSON.stringify(site.plan);
       site.plan = o.floorplan || null;
+      const zonesChanged = JSON.stringify((o.zones || []).map((z) => [z.name, z.points])) !==
+        JSON.stringify(site.zones.map((z) => [z.name, z.points]));
       site.zones = o.zones || [];
+      if (zonesChanged) buildZones();
       site.occupancy = new Map(site.zones.map((z) => [z.name, z.robots || []]));
       if (planChanged) drawPlan();
       drawZoneTable();
@@ -59,23 +62,34 @@
     });
   }
 
-  function draw() {
+  const zoneEls = new Map();  // name -> {poly, label}: built when the zones change, then updated
+
+  function buildZones() {
     const layer = $("zones"), labels = $("zonelabels");
     layer.replaceChildren();
     labels.replaceChildren();
-    const m = $("world").getCTM();
+    zoneEls.clear();
     for (const z of site.zones) {
-      const occ = site.occupancy.get(z.name) || [];
       const poly = el("polygon", { points: z.points.map((q) => q.join(",")).join(" "), class: "zone" }, layer);
       poly.dataset.zone = z.name;
-      poly.dataset.occupants = occ.join(",");
-      poly.dataset.occupied = occ.length ? "true" : "false";
+      const label = el("text", { class: "zonelabel" }, labels);
       const cx = z.points.reduce((s, q) => s + q[0], 0) / z.points.length;
       const cy = z.points.reduce((s, q) => s + q[1], 0) / z.points.length;
+      zoneEls.set(z.name, { poly, label, cx, cy });
+    }
+  }
+
+  function draw() {
+    const m = $("world").getCTM();
+    for (const [name, { poly, label, cx, cy }] of zoneEls) {
+      const occ = site.occupancy.get(name) || [];
+      poly.dataset.occupants = occ.join(",");
+      poly.dataset.occupied = occ.length ? "true" : "false";
       if (m) {
-        const t = el("text", { x: m.a * cx + m.c * cy + m.e, y: m.b * cx + m.d * cy + m.f, class: "zonelabel" }, labels);
-        t.textContent = occ.length ? `${z.name} · ${occ.join(", ")}` : z.name;
+        label.setAttribute("x", m.a * cx + m.c * cy + m.e);
+        label.setAttribute("y", m.b * cx + m.d * cy + m.f);
       }
+      label.textContent = occ.length ? `${name} · ${occ.join(", ")}` : name;
     }
     const r = 6 / Z.view.scale;
     for (const g of $("plan").querySelectorAll(".refpoint circle")) g.setAttribute("r", r);
