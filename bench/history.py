@@ -62,6 +62,33 @@ def daemon_runs(a: argparse.Namespace) -> None:
     )
 
 
+def store_cost(robots: int, hz: float = 10.0, seconds: int = 300) -> None:
+    """The history's own CPU, measured as CPU time (so a busy machine does not skew it): the
+    poses of ``robots`` at ``hz`` for ``seconds`` of simulated time through ``add`` (the bus
+    callback) and ``flush`` (once a second), the writer thread included."""
+    tmp = Path(tempfile.mkdtemp(prefix="zigloc-history-cost-"))
+    s = HistoryStore(tmp / "h.sqlite", HistoryConfig(), clock=lambda: T0)
+    s.start()
+    cov = [4e-4, 1e-5, 0, 1e-5, 5e-4, 0, 0, 0, 1e-3]
+    poses = [{"robot": r, "mode": 3, "x": 1.0, "y": 2.0, "yaw": 0.3, "cov": cov}
+             for r in range(1, robots + 1)]  # fmt: skip
+    c0 = time.process_time()
+    steps = int(seconds * hz)
+    for k in range(steps):
+        now = T0 + k / hz
+        for p in poses:  # the daemon hands each pose over with its own wall time
+            s.add((p,), now)
+        if k % int(hz) == 0:
+            s.flush(now)
+    s.close(timeout=120)
+    cpu = time.process_time() - c0
+    print(
+        f"history CPU (in-process, CPU time): {robots} robots x {hz:g} Hz for {seconds} s of "
+        f"poses: {cpu:.2f} s = {100 * cpu / seconds:.2f} % of a core; rows written "
+        f"{s.counters['rows_written']}"
+    )
+
+
 def build(path: Path, robots: int, hours: float) -> float:
     """A database of ``robots`` x ``hours`` at one row per robot per second, written through
     the store's writer thread in one-minute batches (the rows ``pose_row`` makes, generated
@@ -139,6 +166,7 @@ def main() -> None:
     a.estimator, a.synchronized = "pso-fastslam", False
     if not a.skip_daemon:
         daemon_runs(a)
+    store_cost(a.robot_count)
     queries(a)
 
 
