@@ -47,7 +47,8 @@ SPEED_ERROR, TURN_NOISE = 0.05, 0.03
 
 
 def config(particles: int = 100, seed: int = 0) -> FilterConfig:
-    """The filter for this world: MRCLAM's motion noise, this camera's (calibrated) noise."""
+    """The filter for this world: MRCLAM's motion noise without its command lead, this
+    camera's (calibrated) noise."""
     camera = SensorNoise(
         sigma_range_m=SIGMA_R0,
         sigma_range_per_m=SIGMA_R_PER_M,
@@ -55,7 +56,10 @@ def config(particles: int = 100, seed: int = 0) -> FilterConfig:
         gate_nis=30.0,
     )
     base = mrclam_config(particles=particles, seed=seed)
-    return base.model_copy(update={"sensor": camera, "robot_sensor": camera})
+    # These robots execute a command the moment it is sent (``simulate_arena``): no command
+    # lead, unlike MRCLAM's robots (0.2 s). Left at 0.2 s, every estimate trailed the truth.
+    motion = base.motion.model_copy(update={"command_delay_s": 0.0})
+    return base.model_copy(update={"sensor": camera, "robot_sensor": camera, "motion": motion})
 
 
 def _waypoint(rng: np.random.Generator) -> np.ndarray:
