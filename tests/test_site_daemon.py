@@ -6,6 +6,7 @@ a kill -9 keeps every committed history batch."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import sqlite3
@@ -126,9 +127,10 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     client.sock.settimeout(None)  # zone events are minutes apart at times
 
     def read() -> None:
-        for o in client.stream():
-            if o.get("class") == "ZONE":
-                events.append(o)
+        with contextlib.suppress(ConnectionError, OSError):  # the kill -9 at the end
+            for o in client.stream():
+                if o.get("class") == "ZONE":
+                    events.append(o)
 
     threading.Thread(target=read, daemon=True).start()
     rig.wait_running(60)
