@@ -47,6 +47,12 @@ def register(sub: Any) -> None:
     f.add_argument("--control", help="control socket path")
     f.add_argument("--loop", action="store_true", help="start the world again when it ends")
     f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--nv", help="start from this NV image (JSON, the control command 'nv' writes)")
+    f.add_argument(
+        "--unpaired",
+        action="store_true",
+        help="the world's robots join only while joining is permitted (default: paired already)",
+    )
     f.add_argument(
         "--silence",
         action="append",
@@ -140,6 +146,15 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
         from gateway.fake.at_coordinator import AtFakeCoordinator as Fake
     else:
         Fake = FakeCoordinator
+    nv = None
+    if args.nv:
+        from gateway.fake.zstack import ZStackNv
+
+        try:
+            nv = ZStackNv.from_image(args.nv, args.seed)
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"zigloc fake-coordinator: --nv {args.nv}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     fake = Fake(
         world,
         args.speed,
@@ -151,6 +166,8 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
         args.link,
         tcp,
         args.loop,
+        nv=nv,
+        paired=not args.unpaired,
     )
 
     def ready(path: str) -> None:

@@ -22,6 +22,7 @@ class AtFakeCoordinator(FakeCoordinator):
         super().__init__(*args, **kw)
         self.lines = AtLineParser()
         self.at_up = False
+        self.announced: set[int] = set()
 
     def _from_host(self, data: bytes) -> None:
         if self.radio.faults.frozen:

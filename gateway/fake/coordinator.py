@@ -24,8 +24,11 @@ import numpy as np
 import structlog
 
 from gateway.core.addresses import SOCKET_SCHEME
-from gateway.fake.radio import FakeRadio
+from gateway.fake.network_control import NetworkControl
+from gateway.fake.nodes import Node, Nodes
+from gateway.fake.radio import IEEE, FakeRadio
 from gateway.fake.worlds import World
+from gateway.fake.zstack import ZStackNv
 from protocol.frame import encode_frame
 from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_ENDPOINT
 
@@ -213,21 +216,28 @@ class FakeCoordinator:
         link: str | None = None,
         tcp: tuple[str, int] | None = None,
         loop_world: bool = False,
+        nv: ZStackNv | None = None,
+        paired: bool = True,
     ) -> None:
         self.world = world
         self.speed = speed
         self.bootloader = bootloader
         self.product = product
-        self.radio = FakeRadio(product=product, bootloader=bootloader)
+        self.seed = seed
         self.imp = impairments or Impairments()
         self.faults = sorted(faults or [])
         self.rng = random.Random(seed)
         self.np_rng = np.random.default_rng(seed)
+        # Channel energy (ED, 0-255) the coordinator measures: a 2.4 GHz band with Wi-Fi on some.
+        energy_rng = random.Random(seed ^ 0xED)
+        self.energies = {c: energy_rng.randrange(5, 200) for c in range(11, 27)}
+        self.nodes = Nodes(lambda: self.radio, self._node_lqi, paired, seed)
+        self.net = NetworkControl(self)
+        self.radio = self.new_radio(nv or ZStackNv.blank(product != 0, IEEE, seed))
         self.port: PtyPort | TcpPort = TcpPort(*tcp) if tcp else PtyPort(link)
         self.port.on_data = self._from_host
         self.loop_world = loop_world
         self.world_t0: float | None = None  # loop time of world time ``epoch``
-        self.announced: set[int] = set()
         self.stats: dict[str, int] = {
             k: 0
             for k in (
@@ -250,6 +260,28 @@ class FakeCoordinator:
         self._stop = asyncio.Event()
         self.finished = asyncio.Event()
 
+    def new_radio(self, nv: ZStackNv) -> FakeRadio:
+        return FakeRadio(
+            product=self.product,
+            bootloader=self.bootloader,
+            nv=nv,
+            energies=self.energies,
+            air=self.nodes,
+        )
+
+    def reopen_port(self) -> None:
+        path = self.port.open() if isinstance(self.port, PtyPort) else self.port.path
+        log.info("replugged", path=path)
+
+    def count(self, key: str, n: int = 1) -> None:
+        self.stats[key] = self.stats.get(key, 0) + n
+
+    def _node_lqi(self, node: Node) -> int:
+        t = self.world_time()
+        if node.robot is None or t is None or node.robot not in self.world.truth:
+            return 120
+        return self.world.lqi(node.robot, t, self.np_rng)
+
     # --- host side -----------------------------------------------------------------------
     def _from_host(self, data: bytes) -> None:
         for delay, out in self.radio.receive(data):
@@ -257,6 +289,8 @@ class FakeCoordinator:
         if self.world_t0 is None and ZIGLOC_ENDPOINT in self.radio.endpoints:
             self.world_t0 = asyncio.get_running_loop().time()
             log.info("world_started", world=self.world.name, speed=self.speed)
+            for frame in self.nodes.pair_world(self.world.robots):
+                self.port.write(frame)
 
     def _send_later(self, delay: float, data: bytes) -> None:
         loop = asyncio.get_running_loop()
@@ -288,29 +322,40 @@ class FakeCoordinator:
         self.finished.set()
         log.info("world_finished", **self.stats)
 
-    def _deliver(self, robot: int, payload: bytes, t: float) -> None:
-        self.stats["packets"] += 1
-        if self.imp.loss and self.rng.random() < self.imp.loss:
-            self.stats["lost_injected"] += 1
-            return
-        nwk = 0x1000 + robot
-        if robot not in self.announced:
-            ann = self.radio.announce(nwk, f"00:12:4b:00:00:00:00:{robot:02x}")
-            if ann:
-                self.port.write(ann)
-                self.announced.add(robot)
-        ticks = int(t * RADIO_TICKS_PER_S)
-        frame = self.radio.incoming(
-            nwk,
-            self.world.lqi(robot, t, self.np_rng),
+    def incoming_frame(self, node: Node, payload: bytes, lqi: int, ticks: int) -> bytes | None:
+        """The AF_INCOMING_MSG of a frame from ``node`` (relayed by its parent, if any)."""
+        assert node.nwk is not None
+        return self.radio.incoming(
+            node.nwk,
+            lqi,
             payload,
             ticks,
             self.stats["packets"],
             ZIGLOC_ENDPOINT,
             ZIGLOC_CLUSTER_ID,
+            mac_src=node.parent or None,
         )
-        if frame is None or not self.port_open:
+
+    def _deliver(self, robot: int, payload: bytes, t: float) -> None:
+        self.stats["packets"] += 1
+        if self.imp.loss and self.rng.random() < self.imp.loss:
+            self.stats["lost_injected"] += 1
+            return
+        node = self.nodes.robot(robot)
+        if node.network is None and not self.nodes.paired:
+            for f in self.nodes.try_join(node):
+                self.port.write(f)
+        why = self.nodes.uplink(node) if self.port_open else "port_closed"
+        if why is not None:
             self.stats["dropped_radio"] += 1
+            self.count(f"dropped_{why}")
+            return
+        ticks = int(t * RADIO_TICKS_PER_S)
+        lqi = self.world.lqi(robot, t, self.np_rng)
+        frame = self.incoming_frame(node, payload, lqi, ticks)
+        if frame is None:
+            self.stats["dropped_radio"] += 1
+            self.count("dropped_no_endpoint")
             return
         copies = [frame]
         if self.imp.duplicate and self.rng.random() < self.imp.duplicate:
@@ -328,6 +373,7 @@ class FakeCoordinator:
             self._send_later(delay, h)
             self.stats["sent"] += 1
         self._held.clear()
+        self.net.after_delivery(robot, payload, lqi, ticks)
 
     @property
     def port_open(self) -> bool:
@@ -363,9 +409,8 @@ class FakeCoordinator:
             self.port.close()
             self.stats["unplugs"] += 1
             await asyncio.sleep(f.arg or 1.0)
-            self.radio = FakeRadio(product=self.product, bootloader=self.bootloader)
-            path = self.port.open() if isinstance(self.port, PtyPort) else self.port.path
-            log.info("replugged", path=path)
+            self.radio = self.new_radio(self.radio.nv)  # flash survives a power cycle
+            self.reopen_port()
         elif f.kind == "freeze":
             self.radio.faults.frozen = True
             self.stats["freezes"] += 1
@@ -423,9 +468,15 @@ class FakeCoordinator:
                 **self.stats,
                 "radio": self.radio.counters,
                 "finished": self.finished.is_set(),
+                "network": {k: v for k, v in self.nodes.stats.items()},
             }
         if cmd == "path":
             return {"ok": True, "path": self.port.path}
+        if cmd == "energy":
+            return {"ok": True, "energies": {str(c): e for c, e in self.energies.items()}}
+        out = await self.net.command(cmd)
+        if out is not None:
+            return out
         return await self.inject(Fault.parse(cmd, timed=False))
 
     # --- run -----------------------------------------------------------------------------
@@ -456,6 +507,7 @@ class FakeCoordinator:
         try:
             await self._stop.wait()
         finally:
+            self.net.stop()
             for t in tasks:
                 t.cancel()
             for s in servers:
