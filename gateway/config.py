@@ -247,6 +247,47 @@ class MapConfig(_Section):
         return dict(self._surveyed)
 
 
+class NetworkConfig(_Section):
+    """The ZigBee network zigloc forms and guards (``gateway.runtime.network``)."""
+
+    manage: bool = Field(
+        True, description="form/restore/check the coordinator's network (ZNP); off: use as is"
+    )
+    channel: int | None = Field(
+        None, ge=11, le=26, description="the channel of a new network; unset: the quietest"
+    )
+    scan_channels: list[int] = Field(
+        default_factory=lambda: [11, 15, 20, 25],
+        description="channels an energy scan may pick (Zigbee Light Link's, clear of Wi-Fi 1/6/11)",
+    )
+    allow: list[str] | None = Field(
+        None, description="IEEE addresses allowed to join; others are asked to leave"
+    )
+    frame_counter_margin: int = Field(10000, ge=0, description="added on a restore (as zigpy)")
+    backups_kept: int = Field(10, ge=1)
+    form_new: bool = Field(False, description="replace a foreign network (CLI --form-new)")
+
+    @field_validator("scan_channels")
+    @classmethod
+    def _channels(cls, v: list[int]) -> list[int]:
+        if not v or any(not 11 <= c <= 26 for c in v):
+            raise ValueError("scan_channels: one or more channels 11-26")
+        return v
+
+    @field_validator("allow")
+    @classmethod
+    def _ieee_list(cls, v: list[str] | None) -> list[str] | None:
+        if v is None:
+            return v
+        out = []
+        for a in v:
+            h = a.replace(":", "").replace("-", "").lower()
+            if len(h) != 16 or any(ch not in "0123456789abcdef" for ch in h):
+                raise ValueError(f"allow: {a!r} is not an IEEE address (00:12:4b:00:...)")
+            out.append(":".join(h[i : i + 2] for i in range(0, 16, 2)))
+        return out
+
+
 class DaemonConfig(_Section):
     serial: SerialConfig = SerialConfig()
     radio: RadioConfig = RadioConfig()
@@ -259,6 +300,7 @@ class DaemonConfig(_Section):
     metrics: MetricsConfig | None = None
     web: WebConfig | None = None
     map: MapConfig = MapConfig()
+    network: NetworkConfig = NetworkConfig()
 
 
 def _env_overrides(env: dict[str, str]) -> dict[str, Any]:

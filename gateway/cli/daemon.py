@@ -27,6 +27,11 @@ def register(sub: Any) -> None:
     r.add_argument("--clock-scale", type=float, help="replay speed of the radio's world")
     r.add_argument("--log-level")
     r.add_argument("--log-format", choices=("auto", "json", "console"))
+    r.add_argument(
+        "--form-new",
+        action="store_true",
+        help="form zigloc's own network even over one the coordinator already holds",
+    )
     r.set_defaults(run=cmd_run, own_logging=True)
 
     f = sub.add_parser("fake-coordinator", help="a fake CC2530 on a pty or TCP")
@@ -109,6 +114,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     put("map", "landmarks", args.map and str(Path(args.map).resolve()))
     put("log", "level", args.log_level)
     put("log", "format", args.log_format)
+    put("network", "form_new", True if args.form_new else None)
     try:
         cfg = load_config(args.config, overrides)
     except ConfigError as exc:

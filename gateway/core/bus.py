@@ -76,6 +76,24 @@ class DeviceChanged:
     device: dict[str, Any]
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class NodeJoined:
+    """A node joined or rejoined the network (ZDO_TC_DEV_IND / END_DEVICE_ANNCE)."""
+
+    nwk: int
+    ieee: str
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MessageRejected:
+    """A message for ``robot`` came from a node that is not the one bound to it."""
+
+    robot: int
+    nwk: int
+    ieee: str | None
+    bound_to: str | None
+
+
 Event = (
     PosesEstimated
     | RobotJoined
@@ -84,6 +102,8 @@ Event = (
     | RobotSighted
     | CoordinatorReset
     | DeviceChanged
+    | NodeJoined
+    | MessageRejected
 )
 Subscriber = Callable[[Any], None]
 

@@ -13,9 +13,12 @@ from typing import Any, Protocol
 
 import structlog
 
+from gateway.core.bindings import Bindings
 from gateway.core.bus import (
     CoordinatorReset,
     InvalidMessage,
+    MessageRejected,
+    NodeJoined,
     RobotJoined,
     RobotLeft,
     RobotSighted,
@@ -69,6 +72,7 @@ PIPELINE_COUNTERS = (
     "resets",
     "data_confirms",
     "data_confirm_failures",
+    "rejected_wrong_node",
 )
 
 
@@ -79,8 +83,10 @@ class Pipeline:
         feed: EventSink,
         clock_scale: float = 1.0,
         bus: StateBus | None = None,
+        bindings: Bindings | None = None,
     ) -> None:
         self.registry = registry
+        self.bindings = bindings
         self.feed = feed
         self.scale = clock_scale
         self.bus = bus or StateBus()
@@ -96,7 +102,9 @@ class Pipeline:
         if name == "AF_INCOMING_MSG":
             self._incoming(f, now)
         elif name == "ZDO_END_DEVICE_ANNCE_IND":
-            self.registry.announce(f["nwk_addr"], f["ieee_addr"])
+            self._joined(f["nwk_addr"], f["ieee_addr"])
+        elif name == "ZDO_TC_DEV_IND":
+            self._joined(f["src_nwk_addr"], f["src_ieee_addr"])
         elif name == "ZDO_LEAVE_IND":
             self._left(f["src_addr"], bool(f["rejoin"]))
         elif name == "SYS_RESET_IND":
@@ -108,15 +116,26 @@ class Pipeline:
         elif name in (
             "ZDO_STATE_CHANGE_IND",
             "APP_CNF_BDB_COMMISSIONING_NOTIFICATION",
-            "ZDO_TC_DEV_IND",
             "ZDO_MGMT_LQI_RSP",
+            "ZDO_MGMT_LEAVE_RSP",
+            "ZDO_MGMT_PERMIT_JOIN_RSP",
+            "ZDO_PERMIT_JOIN_IND",
+            "ZDO_MGMT_NWK_UPDATE_NOTIFY",
         ):
             log.debug("radio_event", command=name, **f)
         else:
             self.counters["unhandled"] += 1
             log.info("frame_unhandled", command=frame.name)
 
+    def _joined(self, nwk: int, ieee: str) -> None:
+        self.registry.announce(nwk, ieee)
+        if self.bindings is not None:
+            self.bindings.learn(nwk, ieee)
+        self.bus.publish(NodeJoined(nwk=nwk, ieee=ieee))
+
     def _left(self, nwk: int, rejoin: bool) -> None:
+        if self.bindings is not None and not rejoin:
+            self.bindings.forget(nwk)
         rid = self.registry.leave(nwk)
         log.info("device_left", nwk=nwk, robot=rid, rejoin=rejoin)
         self.bus.publish(RobotLeft(nwk=nwk, robot=rid, rejoin=rejoin))
@@ -141,7 +160,7 @@ class Pipeline:
                 now,
             )
         elif ev.name == "JOIN":
-            self.registry.announce(f["nwk_addr"], f["ieee_addr"])
+            self._joined(f["nwk_addr"], f["ieee_addr"])
         elif ev.name == "LEAVE":
             self._left(f["nwk_addr"], False)
         elif ev.name == "BOOT":
@@ -171,6 +190,8 @@ class Pipeline:
             self.bus.publish(
                 InvalidMessage(nwk=f["src_addr"], robot=rid, field=msg.field, reason=msg.reason)
             )
+            return
+        if self.bindings is not None and self._rejected(msg.robot_id, f["src_addr"]):
             return
         link_known = msg.robot_id in self.registry.robots
         lost_before = self.registry.robots[msg.robot_id].lost if link_known else 0
@@ -216,6 +237,24 @@ class Pipeline:
             seen = tuple(o.subject for o in msg.items if o.kind == SubjectKind.ROBOT)
             if seen:
                 self.bus.publish(RobotSighted(robot=rid, seen=seen))
+
+    def _rejected(self, robot: int, nwk: int) -> bool:
+        """A message for ``robot`` from a node not bound to it: count, log, drop (no registry,
+        no estimator)."""
+        assert self.bindings is not None
+        r = self.bindings.check(robot, nwk)
+        if r is None:
+            return False
+        self.counters["rejected_wrong_node"] += 1
+        log.warning(
+            "message_rejected_wrong_node",
+            robot=robot,
+            src=f"0x{nwk:04x}",
+            src_ieee=r.ieee,
+            bound_to=r.bound_to,
+        )
+        self.bus.publish(MessageRejected(robot=robot, nwk=nwk, ieee=r.ieee, bound_to=r.bound_to))
+        return True
 
     def fleet_now(self, now: float) -> float:
         return now * self.scale

@@ -7,9 +7,10 @@ reads or writes comes from the command table in ``protocol/``.
 Modelled: the NV memory (``gateway.fake.zstack``: the items a backup reads and writes, Home
 1.2 and 3.x, with Z-Stack's reset and formation behaviour), permit-join, leave requests, energy
 scans and LQI tables (the nodes themselves live in ``gateway.fake.nodes``), the serial
-bootloader that waits for the 0xEF skip byte (then boots, sending SYS_RESET_IND), SYS_PING/VERSION/RESET_REQ, NV read/write, ZDO_STARTUP_FROM_APP with the
-state-change callbacks 8 then 9, BDB commissioning on 3.x, AF_REGISTER (0xB8 for a duplicate
-endpoint), AF_DATA_REQUEST with SRSP then AF_DATA_CONFIRM, UTIL_GET_DEVICE_INFO, ZDO_MGMT_LQI,
+bootloader that waits for the 0xEF skip byte (then boots, sending SYS_RESET_IND),
+SYS_PING/VERSION/RESET_REQ, ZDO_STARTUP_FROM_APP with the state-change callbacks 8 then 9,
+BDB commissioning on 3.x, AF_REGISTER (0xB8 for a duplicate endpoint), AF_DATA_REQUEST with
+SRSP then AF_DATA_CONFIRM, UTIL_GET_DEVICE_INFO, ZDO_MGMT_LQI,
 and the RPC error SRSP for any SREQ it does not know. Bad-FCS frames are dropped silently;
 AREQs it does not know vanish (as MT_UART does).
 """

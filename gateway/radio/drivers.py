@@ -20,6 +20,7 @@ import structlog
 from gateway.config import RadioConfig
 from gateway.radio.at_client import AtClient, AtCommandError, AtTimeout
 from gateway.radio.base import RadioClient
+from gateway.radio.forming import NetworkKeeper
 from gateway.radio.znp_client import ZnpClient, ZnpTimeout
 from gateway.radio.znp_session import (
     SKIP_BOOTLOADER_BURST,
@@ -94,6 +95,7 @@ class ZnpDriver(RadioDriver):
     def __init__(self, cfg: RadioConfig) -> None:
         super().__init__(cfg)
         self.radio = RadioInfo()
+        self.keeper: NetworkKeeper | None = None  # set by the daemon: zigloc owns the network
 
     def new_client(self, sink, on_lost, on_bytes) -> ZnpClient:  # type: ignore[no-untyped-def]
         return ZnpClient(
@@ -106,7 +108,7 @@ class ZnpDriver(RadioDriver):
         self.radio = await probe(client, self.cfg)
 
     async def start(self, client: ZnpClient) -> dict[str, Any]:
-        await start_network(client, self.cfg, self.radio)
+        await start_network(client, self.cfg, self.radio, self.keeper)
         return self.radio.to_json()
 
     async def check(self, client: ZnpClient) -> Health:

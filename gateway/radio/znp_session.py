@@ -23,7 +23,10 @@ from typing import Any
 import structlog
 
 from gateway.config import RadioConfig
+from gateway.network.settings import NetworkSettings
+from gateway.radio.forming import NetworkKeeper, confirm_network, prepare_network
 from gateway.radio.znp_client import ZnpClient, ZnpRpcError, ZnpTimeout
+from gateway.radio.znp_nv import NvError
 from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_DEVICE_ID, ZIGLOC_ENDPOINT, ZIGLOC_PROFILE_ID
 
 log = structlog.get_logger("zigloc.radio")
@@ -56,6 +59,7 @@ class RadioInfo:
     z_stack_3: bool = False
     bootloader_skipped: bool = False
     ieee_addr: str | None = None
+    network: NetworkSettings | None = None  # the network it runs (when zigloc keeps one)
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -71,6 +75,8 @@ class RadioInfo:
                 out["code_revision"] = v["code_revision"]
         if self.ieee_addr:
             out["ieee_addr"] = self.ieee_addr
+        if self.network is not None:
+            out["network"] = self.network.public()
         return out
 
 
@@ -109,8 +115,11 @@ async def probe(client: ZnpClient, cfg: RadioConfig) -> RadioInfo:
     )
 
 
-async def start_network(client: ZnpClient, cfg: RadioConfig, info: RadioInfo) -> None:
-    """Bring the coordinator up and register zigloc's endpoint."""
+async def start_network(
+    client: ZnpClient, cfg: RadioConfig, info: RadioInfo, keeper: NetworkKeeper | None = None
+) -> None:
+    """Bring the coordinator up (holding zigloc's network when a ``keeper`` is given: formed,
+    restored or resumed, joining closed) and register zigloc's endpoint."""
     step = "nv_write"
     try:
         await client.request(
@@ -137,6 +146,8 @@ async def start_network(client: ZnpClient, cfg: RadioConfig, info: RadioInfo) ->
         ping = await client.request("SYS_PING", timeout=cfg.sreq_timeout_s)
         info.capabilities = ping["capabilities"]
         info.z_stack_3 = bool(info.capabilities & CAP_APP_CNF)
+        step = "network"
+        net = await prepare_network(client, cfg, info.z_stack_3, keeper) if keeper else None
         step = "network_start"
         up = client.expect("ZDO_STATE_CHANGE_IND", lambda f: f["state"] == STATE_COORDINATOR)
         if info.z_stack_3:
@@ -176,5 +187,8 @@ async def start_network(client: ZnpClient, cfg: RadioConfig, info: RadioInfo) ->
             raise SessionError(f"af_register: status 0x{rsp['status']:02x}")
         step = "msg_cb_register"
         await client.request("ZDO_MSG_CB_REGISTER", cluster_id=0xFFFF, timeout=cfg.sreq_timeout_s)
-    except (ZnpTimeout, ZnpRpcError) as exc:
+        if keeper is not None and net is not None:
+            step = "network_check"
+            info.network = await confirm_network(client, net, keeper)
+    except (ZnpTimeout, ZnpRpcError, NvError) as exc:
         raise SessionError(f"startup step {step}: {exc}") from None

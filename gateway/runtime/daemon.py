@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import os
 import signal
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ from gateway.radio.znp_session import Phase
 from gateway.runtime.feed import EstimatorFeed
 from gateway.runtime.journal import Journal
 from gateway.runtime.link import RadioLink
+from gateway.runtime.network import NetworkManager
 from gateway.runtime.notify import Notifier
 from gateway.runtime.state import DaemonState
 
@@ -64,7 +66,11 @@ class Daemon:
         )
         self.feed.fleet_now = lambda: time.monotonic() * cfg.estimator.clock_scale
         self.feed.robot_time = self._robot_time
-        self.pipeline = Pipeline(self.registry, self.feed, cfg.estimator.clock_scale, self.bus)
+        # zigloc's network: the state directory's files, bindings, allow list, permit-join.
+        self.network = NetworkManager(cfg, self.bus, self._znp_client)
+        self.pipeline = Pipeline(
+            self.registry, self.feed, cfg.estimator.clock_scale, self.bus, self.network.bindings
+        )
         self.notifier = Notifier()
         self.state_dir = Path(cfg.state.state_dir)
         self.journal = (
@@ -75,6 +81,9 @@ class Daemon:
             else None
         )
         self.link = RadioLink(cfg, self.pipeline, self.bus, self._on_bytes, self._on_phase)
+        if cfg.radio.protocol == "znp" and cfg.network.manage:
+            self.link.driver.keeper = self.network  # type: ignore[attr-defined]
+        self.exit_code = 0
         self.state = DaemonState(
             self.link,
             self.registry,
@@ -90,6 +99,7 @@ class Daemon:
                 "estimator": lambda: vars(self.feed.est.counters) | {},
                 "server": lambda: {**self.server.counters, "clients": len(self.server.clients)},
                 "bus": lambda: self.bus.counters.to_json(),
+                "network": self.network.report,
             },
         )
         self.server = Server(cfg.server, self.state, self.bus)
@@ -113,6 +123,22 @@ class Daemon:
             self.state.counter_sources["web"] = self.web.report
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
+
+    def _znp_client(self) -> Any:
+        """The ZNP client of the running radio session, or None."""
+        if self.cfg.radio.protocol != "znp" or self.link.phase != Phase.RUNNING:
+            return None
+        return self.link.client
+
+    def _link_ended(self, task: asyncio.Task[None]) -> None:
+        """The link loop only ends on a fatal start-up error (a foreign network): say so, stop."""
+        if task.cancelled() or task.exception() is None:
+            return
+        exc = task.exception()
+        log.error("radio_start_refused", error=str(exc), unlimited=True)
+        print(f"zigloc: {exc}", file=sys.stderr, flush=True)
+        self.exit_code = 1
+        self._stop.set()
 
     def _robot_time(self, rid: int, t: float) -> float | None:
         link = self.registry.robots.get(rid)
@@ -163,8 +189,10 @@ class Daemon:
             web=f"http://{self.web.address}/" if self.web else None,
         )
         self.notifier.notify(ready=1, status="radio: connecting")
+        link_task = asyncio.create_task(self.link.run(), name="link")
+        link_task.add_done_callback(self._link_ended)
         tasks = [
-            asyncio.create_task(self.link.run(), name="link"),
+            link_task,
             asyncio.create_task(self._notify_loop(), name="notify"),
             asyncio.create_task(self._snapshot_loop(), name="snapshot"),
         ]
@@ -191,8 +219,9 @@ class Daemon:
             await self.web.close()
         if self.metrics is not None:
             self.metrics.stop()
+        self.network.close()
         log.info("daemon_stopped")
-        return 0
+        return self.exit_code
 
     def stop(self) -> None:
         self._stop.set()
@@ -270,5 +299,17 @@ def _socket_activation_fd() -> int | None:
 
 
 def run_daemon(cfg: DaemonConfig, config_path: str | None, overrides: dict[str, Any]) -> int:
+    from gateway.network.store import StateFileError
+
     setup_logging(cfg.log.level, cfg.log.format, cfg.log.levels)
-    return asyncio.run(Daemon(cfg, config_path, overrides).run())
+
+    async def main() -> int:
+        try:
+            daemon = Daemon(cfg, config_path, overrides)
+        except StateFileError as exc:
+            log.error("state_file_unusable", error=str(exc), unlimited=True)
+            print(f"zigloc: {exc}", file=sys.stderr, flush=True)
+            return 2
+        return await daemon.run()
+
+    return asyncio.run(main())

@@ -22,6 +22,7 @@ from gateway.core.bus import CoordinatorReset, DeviceChanged, StateBus
 from gateway.core.counters import Counters
 from gateway.radio.base import RadioClient
 from gateway.radio.drivers import DRIVERS, FrameSink, Health
+from gateway.radio.forming import SessionFatal
 from gateway.radio.ports import Backoff, open_port, parse_device
 from gateway.radio.znp_session import Phase, SessionError
 
@@ -167,6 +168,9 @@ class RadioLink:
             try:
                 await self._session(client)
                 backoff.reset()
+            except SessionFatal:
+                self.counters["startup_failures"] += 1
+                raise
             except SessionError as exc:
                 self.counters["startup_failures"] += 1
                 log.error("session_failed", error=str(exc))
