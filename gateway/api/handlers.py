@@ -7,7 +7,7 @@ build their replies with ``gateway.api.schema``. A handler raises ``ValueError``
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any, Protocol
 
 from gateway.api import schema
@@ -22,9 +22,13 @@ class GatewayState(Protocol):
     def robots(self) -> list[dict[str, Any]]: ...
     def poses(self) -> list[dict[str, Any]]: ...
     def landmarks(self) -> list[dict[str, Any]]: ...
+    def network_ops(self) -> Any: ...  # gateway.runtime.network.NetworkManager, or None
 
 
-Handler = Callable[[GatewayState, Subscription, dict[str, Any], float], list[dict[str, Any]]]
+Replies = list[dict[str, Any]]
+Handler = Callable[
+    [GatewayState, Subscription, dict[str, Any], float], Replies | Awaitable[Replies]
+]
 
 
 def _version(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
@@ -64,6 +68,42 @@ def _watch(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) 
     return out
 
 
+def _ops(st: GatewayState) -> Any:
+    ops = st.network_ops()
+    if ops is None:
+        raise ValueError("this daemon does not manage the network")
+    return ops
+
+
+async def _permit_join(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    seconds = int(req.get("seconds", 60))
+    if not 0 <= seconds <= 254:
+        raise ValueError("seconds: 0 (close) to 254")
+    await _ops(st).permit_join(seconds)
+    return [schema.permit_join_object(seconds)]
+
+
+async def _backup(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [schema.backup_object(await _ops(st).backup_now())]
+
+
+def _unbind(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    robot = int(req["robot"])
+    b = _ops(st).bindings
+    released = robot if b.unbind(robot) else None
+    if released is None:
+        raise ValueError(f"robot {robot} is not bound")
+    return [schema.bindings_object(b.to_json(), released)]
+
+
+def _bindings(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [schema.bindings_object(_ops(st).bindings.to_json())]
+
+
+async def _network(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [schema.network_object(await _ops(st).network_map())]
+
+
 HANDLERS: dict[str, Handler] = {
     "VERSION": _version,
     "STATUS": _status,
@@ -73,12 +113,18 @@ HANDLERS: dict[str, Handler] = {
     "MAP": _map,
     "POLL": _poll,
     "WATCH": _watch,
+    "PERMIT_JOIN": _permit_join,
+    "BACKUP": _backup,
+    "UNBIND": _unbind,
+    "BINDINGS": _bindings,
+    "NETWORK": _network,
 }
 assert set(HANDLERS) == set(schema.REQUEST_CLASSES)
 
 
 def handle(
     state: GatewayState, sub: Subscription, cls: str, req: dict[str, Any], default_hz: float
-) -> list[dict[str, Any]]:
-    """Replies to one request of class ``cls`` (already validated by the codec)."""
+) -> Replies | Awaitable[Replies]:
+    """Replies to one request of class ``cls`` (already validated by the codec); requests
+    that talk to the radio (PERMIT_JOIN, BACKUP, NETWORK) return an awaitable of them."""
     return HANDLERS[cls](state, sub, req, default_hz)

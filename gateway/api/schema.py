@@ -18,7 +18,21 @@ from gateway.estimator.base import RobotEstimate
 
 PROTO_MAJOR = 1  # incompatible changes
 PROTO_MINOR = 0  # compatible additions
-REQUEST_CLASSES = ("VERSION", "STATUS", "DEVICES", "ROBOTS", "POSES", "MAP", "POLL", "WATCH")
+REQUEST_CLASSES = (
+    "VERSION",
+    "STATUS",
+    "DEVICES",
+    "ROBOTS",
+    "POSES",
+    "MAP",
+    "POLL",
+    "WATCH",
+    "PERMIT_JOIN",
+    "BACKUP",
+    "UNBIND",
+    "BINDINGS",
+    "NETWORK",
+)
 
 
 def _release() -> str:
@@ -305,3 +319,25 @@ def truth_object(t: float | None, robots: dict[str, list[float]]) -> dict[str, A
             "robots": {k: [round(v, 4) for v in p] for k, p in robots.items()},
         }
     )
+
+
+# --- the ZigBee network (gateway.runtime.network) -------------------------------------------
+def permit_join_object(seconds: int) -> dict[str, Any]:
+    """``PERMIT_JOIN``: joining is open for ``seconds`` s (0: closed)."""
+    return {"class": "PERMIT_JOIN", "seconds": seconds}
+
+
+def backup_object(backup: dict[str, Any]) -> dict[str, Any]:
+    """``BACKUP``: an open coordinator backup document (it holds the network key)."""
+    return {"class": "BACKUP", "backup": backup}
+
+
+def bindings_object(bindings: list[dict[str, Any]], released: int | None = None) -> dict[str, Any]:
+    """``BINDINGS``: robot -> the IEEE address allowed to speak for it; ``released`` after an
+    ``UNBIND``."""
+    return _present({"class": "BINDINGS", "bindings": bindings, "released": released})
+
+
+def network_object(network: dict[str, Any]) -> dict[str, Any]:
+    """``NETWORK``: the map from the devices' LQI tables: ``nodes`` and ``links`` (LQI 0-255)."""
+    return {"class": "NETWORK", **network}

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import inspect
 import os
 import socket
 import time
@@ -77,6 +78,7 @@ class Server:
         self.last_accept_tick = time.monotonic()
         self.addresses: list[str] = []
         self._bound_path: Path | None = None  # ours to remove (not a socket systemd passed us)
+        self._pending: set[asyncio.Task[None]] = set()  # requests waiting for the radio
         bus.subscribe("socket", self._on_poses, PosesEstimated)
         bus.subscribe("socket", self._on_joined, RobotJoined)
         bus.subscribe("socket", self._on_device, DeviceChanged)
@@ -187,7 +189,13 @@ class Server:
     def _request(self, c: Client, req: Request) -> None:
         c.last_request = time.monotonic()
         try:
-            replies = handle(self.state, c, req.cls, req.fields, self.cfg.default_watch_hz)
+            out = handle(self.state, c, req.cls, req.fields, self.cfg.default_watch_hz)
+            if inspect.isawaitable(out):  # a request the radio answers: reply when it has
+                task = asyncio.get_running_loop().create_task(self._later(c, req, out))
+                self._pending.add(task)
+                task.add_done_callback(self._pending.discard)
+                return
+            replies = out
         except (ValueError, TypeError, KeyError, OverflowError) as exc:
             self.counters["bad_requests"] += 1
             replies = [schema.error_object(f"bad {req.cls} request: {exc}")]
@@ -195,6 +203,19 @@ class Server:
             self.counters["internal_errors"] += 1
             log.error("request_failed", request=req.cls, error=repr(exc)[:200])
             replies = [schema.error_object(f"{req.cls} failed inside the daemon: {exc!r}"[:300])]
+        for r in replies:
+            c.send(r)
+
+    async def _later(self, c: Client, req: Request, out: Any) -> None:
+        try:
+            replies = await out
+        except (ValueError, TypeError, KeyError, OverflowError, TimeoutError) as exc:
+            self.counters["bad_requests"] += 1
+            replies = [schema.error_object(f"{req.cls} failed: {exc}")]
+        except Exception as exc:  # the radio's errors (timeouts, RPC errors, a lost port)
+            self.counters["internal_errors"] += 1
+            log.error("request_failed", request=req.cls, error=repr(exc)[:200])
+            replies = [schema.error_object(f"{req.cls} failed: {exc}"[:300])]
         for r in replies:
             c.send(r)
 

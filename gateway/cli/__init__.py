@@ -11,9 +11,9 @@ import argparse
 import sys
 
 from gateway.api.schema import RELEASE
-from gateway.cli import clients, daemon, doctor, fleet, offline
+from gateway.cli import clients, daemon, doctor, fleet, network, offline
 
-GROUPS = (daemon, clients, fleet, offline, doctor)
+GROUPS = (daemon, clients, fleet, offline, doctor, network)
 DESCRIPTION = (
     "zigloc: a CC2530 ZigBee coordinator gateway serving multi-robot PSO-FastSLAM "
     "localization. 'zigloc run' is the daemon; status, robots, poses, map and watch talk to it."

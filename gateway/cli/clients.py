@@ -17,6 +17,7 @@ from gateway.cli.common import (
     EXIT_EMPTY,
     EXIT_NO_DAEMON,
     EXIT_OK,
+    EXIT_USAGE,
     default_socket,
 )
 
@@ -32,6 +33,9 @@ def register(sub: Any) -> None:
         c = sub.add_parser(name, help=helptext)
         c.add_argument("--socket", default=None)
         c.add_argument("--json", action="store_true")
+        if name == "robots":
+            c.add_argument("action", nargs="?", choices=("unbind", "bindings"))
+            c.add_argument("robot", nargs="?", type=int, help="the robot to unbind")
         if name == "watch":
             c.add_argument("--count", type=int, help="stop after N objects")
             c.add_argument("--seconds", type=float, help="stop after S seconds")
@@ -120,6 +124,24 @@ def _sd(cov: list[float], i: int, j: int) -> float:
 
 
 def cmd_robots(args: argparse.Namespace) -> int:
+    if args.action == "unbind":
+        if args.robot is None:
+            print("zigloc: robots unbind N", file=sys.stderr)
+            return EXIT_USAGE
+        from gateway.cli.network import _ask
+
+        code, rep = _ask(args, "UNBIND", robot=args.robot)
+        if rep is not None:
+            print(f"robot {args.robot} unbound: the next node heard as robot {args.robot} binds it")
+        return code
+    if args.action == "bindings":
+        return _show(
+            args,
+            "BINDINGS",
+            "bindings",
+            f"{'robot':>5} {'ieee':>23} {'nwk':>7}",
+            lambda b: f"{b['robot']:>5} {b['ieee_addr']:>23} {b.get('nwk_addr', '-'):>7}",
+        )
     return _show(
         args,
         "ROBOTS",

@@ -15,7 +15,7 @@ from gateway.config import RadioConfig
 from gateway.network.backup import BackupError, check_restorable
 from gateway.network.plan import Action, plan
 from gateway.network.settings import NetworkSettings, generate, quietest_channel
-from gateway.radio.znp_client import ZnpClient
+from gateway.radio.znp_client import ZnpClient, ZnpTimeout
 from gateway.radio.znp_nv import (
     NvAccess,
     address_table_size,
@@ -131,3 +131,44 @@ async def ask_to_leave(client: ZnpClient, nwk: int, ieee: str) -> None:
     await client.request(
         "ZDO_MGMT_LEAVE_REQ", dst_addr=nwk, device_addr=ieee, remove_children_rejoin=0
     )
+
+
+LQI_TIMEOUT_S = 3.0  # a router answers in tens of ms; an absent one never does
+MAX_LQI_PAGES = 32
+
+
+async def lqi_table(
+    client: ZnpClient, dst: int, timeout: float = LQI_TIMEOUT_S
+) -> list[dict[str, Any]]:
+    """Every neighbour record of the device at ``dst`` (paged, as ZDO_MGMT_LQI_RSP returns 3 a
+    page); ``ZnpTimeout`` if it does not answer."""
+    out: list[dict[str, Any]] = []
+    for _ in range(MAX_LQI_PAGES):
+        w = client.expect("ZDO_MGMT_LQI_RSP", lambda f, d=dst: f["src_addr"] == d)
+        await client.request("ZDO_MGMT_LQI_REQ", dst_addr=dst, start_index=len(out))
+        f = await client.wait(w, timeout)
+        page = f.get("neighbor_table_list", []) if f.get("status") == 0 else []
+        out += page
+        if not page or len(out) >= f.get("neighbor_table_entries", 0):
+            break
+    return out
+
+
+async def walk_lqi(client: ZnpClient) -> tuple[dict[int, list[dict[str, Any]]], list[int]]:
+    """The coordinator's table, then every router's found in them (end devices are not asked:
+    they sleep and keep no table). Returns (tables by NWK, routers that did not answer)."""
+    tables: dict[int, list[dict[str, Any]]] = {}
+    unreachable: list[int] = []
+    todo = [0]
+    while todo:
+        dst = todo.pop(0)
+        try:
+            tables[dst] = await lqi_table(client, dst)
+        except ZnpTimeout:
+            unreachable.append(dst)
+            continue
+        for r in tables[dst]:
+            nwk = r["network_address"]
+            if r["device_type_rx_relation"] & 0x03 == 1 and nwk not in tables and nwk not in todo:
+                todo.append(nwk)
+    return tables, unreachable

@@ -102,6 +102,7 @@ class Daemon:
                 "network": self.network.report,
             },
         )
+        self.state.network = self.network
         self.server = Server(cfg.server, self.state, self.bus)
         # Outputs beyond the socket: each a bus subscriber in its own module, off by default.
         self.mqtt = None

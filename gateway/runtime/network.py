@@ -167,6 +167,20 @@ class NetworkManager:
         log.warning("permit_join", seconds=seconds)
         return {"permit_join": seconds}
 
+    async def network_map(self) -> dict[str, Any]:
+        """The map from every router's LQI table (socket NETWORK, ``zigloc network``)."""
+        from gateway.network.topology import build_map, to_graphviz
+        from gateway.radio.forming import walk_lqi
+
+        client = self._client()
+        if client is None or self.current is None:
+            raise ValueError("the radio is not running")
+        tables, unreachable = await walk_lqi(client)
+        robots = {b["ieee"]: r for r, b in self.bindings.robots.items()}
+        net = build_map(tables, self.current.coordinator_ieee, robots, unreachable)
+        net["graphviz"] = to_graphviz(net)
+        return net
+
     def _spawn(self, coro: Any) -> None:
         t = asyncio.get_running_loop().create_task(coro)
         self._tasks.add(t)

@@ -34,6 +34,10 @@ class DaemonState:
         self.counter_sources = counter_sources
         self.clock = clock
         self.started = clock()
+        self.network: Any = None  # gateway.runtime.network.NetworkManager (set by the daemon)
+
+    def network_ops(self) -> Any:
+        return self.network
 
     def device(self) -> dict[str, Any]:
         return self.link.device()
