@@ -227,8 +227,8 @@ class ZStackNv:
 
     # --- reset and start-up ----------------------------------------------------------------
     def on_reset(self) -> None:
-        """Apply STARTUP_OPTION as Z-Stack does at boot, then re-create missing items."""
-        self.store_frame_counter()
+        """Apply STARTUP_OPTION as Z-Stack does at boot, then re-create missing items. The RAM
+        frame counter is lost (the next start continues from NV plus the store interval)."""
         opt = self.osal.get(OsalNv.STARTUP_OPTION, b"\x00")[0]
         if opt & nv.STARTUP_CLEAR_STATE:
             defaults = self._defaults()

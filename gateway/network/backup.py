@@ -77,8 +77,9 @@ def to_backup(
         },
         "devices": devices,
     }
-    if s.tclk_seed is not None:
-        out["stack_specific"] = {"zstack": {"tclk_seed": s.tclk_seed.hex()}}
+    # Always present: zigpy-znp 1.1.1's restore tool fails on a backup without it.
+    zstack = {"tclk_seed": s.tclk_seed.hex()} if s.tclk_seed is not None else {}
+    out["stack_specific"] = {"zstack": zstack}
     return out
 
 
