@@ -14,6 +14,7 @@ bytes in stored order.
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -77,6 +78,7 @@ class NvStruct:
     name: str
     fields: tuple[tuple[str, str], ...]
 
+    @functools.cache  # noqa: B019 (a few module-level structs, never freed)
     def _layout(self, aligned: bool) -> tuple[list[tuple[str, str, int]], int]:
         out, off, widest = [], 0, 1
         for fname, kind in self.fields:

@@ -35,6 +35,7 @@ from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_ENDPOINT
 log = structlog.get_logger("zigloc.fake")
 
 RADIO_TICKS_PER_S = 3125  # AF TimeStamp: 320 us per tick
+CATCH_UP_YIELD_EVERY = 16  # packets sent back to back before the host's SREQs get a turn
 FAULT_KINDS = (
     "garbage",
     "bad-fcs",
@@ -310,11 +311,13 @@ class FakeCoordinator:
         while True:
             while self.world_t0 is None:
                 await asyncio.sleep(0.01)
-            for p in self.world.packets:
+            for i, p in enumerate(self.world.packets):
                 due = self.world_t0 + (p.t - self.world.epoch) / self.speed
                 delay = due - loop.time()
                 if delay > 0:
                     await asyncio.sleep(delay)
+                elif i % CATCH_UP_YIELD_EVERY == 0:
+                    await asyncio.sleep(0)  # behind schedule: still answer the host
                 self._deliver(p.robot, p.payload, p.t)
             if not self.loop_world:
                 break

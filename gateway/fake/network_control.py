@@ -34,6 +34,7 @@ if TYPE_CHECKING:
 ROGUE_RETRY_S = 1.0
 REPLACEMENT_IEEE = "00:12:4b:00:2b:c4:d5:e6"  # the new chip's factory address
 REPLACE_DOWN_S = 0.5  # the port is gone this long while the dongle is swapped
+DRAIN_S = 0.3  # the host reads what the dead dongle had sent
 
 
 def forge(payload: bytes) -> bytes | None:
@@ -105,6 +106,10 @@ class NetworkControl:
     async def replace(self) -> None:
         """A dead coordinator swapped for a blank one of the same model."""
         c = self.c
+        # It dies first (forwards nothing more), then its port goes; what it had sent by then
+        # reached the host (a pty, unlike a USB-serial driver, would drop unread bytes).
+        c.radio.faults.frozen = True
+        await asyncio.sleep(DRAIN_S)
         c.port.close()
         c.stats["replacements"] = c.stats.get("replacements", 0) + 1
         await asyncio.sleep(REPLACE_DOWN_S)

@@ -370,8 +370,25 @@ class ZStackNv:
         raw[key * n : (key + 1) * n] = enc
         self.osal[OsalNv.ADDRMGR] = bytes(raw)
 
+    def _addr_key(self) -> Any:
+        if self.z3:
+            return tuple(
+                self.ex.get((nv.SYS_ID_ZSTACK, ExNv.ADDRMGR, i)) for i in range(ADDR_MGR_ROWS[True])
+            )
+        return self.osal.get(OsalNv.ADDRMGR)
+
     def devices(self) -> dict[str, int]:
-        """IEEE -> NWK of every device the coordinator knows (child or keyed)."""
+        """IEEE -> NWK of every device the coordinator knows (child or keyed); every frame a
+        node sends asks this, so it is cached on the table's bytes."""
+        key = self._addr_key()
+        cached = getattr(self, "_devices_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        out = self._read_devices()
+        self._devices_cache = (key, out)
+        return out
+
+    def _read_devices(self) -> dict[str, int]:
         out = {}
         for _, row in self._addr_rows():
             if row["extAddr"] in (nv.EMPTY_IEEE, nv.ZERO_IEEE) or row["type"] in (0, 0xFF):

@@ -29,6 +29,7 @@ log = structlog.get_logger("zigloc.radio")
 
 PACKED_DEVICE_BYTES = 28  # UTIL_ASSOC_FIND_DEVICE reply: a CC253x packs its structs
 ALIGNED_DEVICE_BYTES = 36  # ARM (CC2538, CC26xx/CC13xx) aligns them
+NV_TIMEOUT_S = 6.0  # NV reads at start-up: a busy CC2530 also forwards every robot's frames
 PERMIT_JOIN_BROADCAST = 0xFFFC  # all routers and the coordinator
 ADDR_MODE_BROADCAST = 0x0F
 
@@ -68,8 +69,9 @@ async def prepare_network(
     client: ZnpClient, cfg: RadioConfig, z3: bool, keeper: NetworkKeeper
 ) -> NetworkStep:
     """Before the network starts: make the coordinator hold zigloc's network (or refuse)."""
-    aligned = await struct_alignment(client, cfg.sreq_timeout_s)
-    acc = NvAccess(client, z3, aligned, cfg.sreq_timeout_s)
+    timeout = max(cfg.sreq_timeout_s, NV_TIMEOUT_S)
+    aligned = await struct_alignment(client, timeout)
+    acc = NvAccess(client, z3, aligned, timeout)
     current = await read_network(acc)
     p = plan(current, keeper.ours(), keeper.latest_backup(), keeper.form_new)
     log.info("network_plan", action=p.action.value, reason=p.reason)

@@ -307,8 +307,7 @@ def run_daemon(cfg: DaemonConfig, config_path: str | None, overrides: dict[str, 
     async def main() -> int:
         try:
             daemon = Daemon(cfg, config_path, overrides)
-        except StateFileError as exc:
-            log.error("state_file_unusable", error=str(exc), unlimited=True)
+        except StateFileError as exc:  # one line, before anything is opened or written
             print(f"zigloc: {exc}", file=sys.stderr, flush=True)
             return 2
         return await daemon.run()

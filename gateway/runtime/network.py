@@ -27,6 +27,8 @@ from gateway.radio.znp_client import ZnpClient, ZnpRpcError, ZnpTimeout
 log = structlog.get_logger("zigloc.network")
 
 BACKUP_DEBOUNCE_S = 2.0  # joins come in bursts; one backup after the burst
+NV_TIMEOUT_S = 6.0  # an NV read of a busy CC2530 (it also forwards every robot's frames)
+BACKUP_RETRIES = 3
 NETWORK_COUNTERS = (
     "formed",
     "restored",
@@ -101,20 +103,22 @@ class NetworkManager:
         from gateway.radio.forming import struct_alignment
         from gateway.radio.znp_nv import NvAccess, read_network
 
-        await asyncio.sleep(BACKUP_DEBOUNCE_S)
-        client = self._client()
-        if client is None or self.current is None:
+        for attempt in range(BACKUP_RETRIES):
+            await asyncio.sleep(BACKUP_DEBOUNCE_S * (attempt + 1))
+            client = self._client()
+            if client is None or self.current is None:
+                continue
+            z3 = bool(self.stack.get("zstack", {}).get("version", 1.2) > 1.2)
+            try:
+                aligned = await struct_alignment(client, NV_TIMEOUT_S)
+                s = await read_network(NvAccess(client, z3, aligned, NV_TIMEOUT_S))
+            except (ZnpTimeout, ZnpRpcError, ConnectionError) as exc:
+                log.warning("backup_read_failed", error=str(exc), attempt=attempt + 1)
+                continue
+            if s is not None and s.same_network(self.current):
+                self.current = s
+                self._write_backup()
             return
-        z3 = bool(self.stack.get("zstack", {}).get("version", 1.2) > 1.2)
-        try:
-            acc = NvAccess(client, z3, await struct_alignment(client, 2.0), 2.0)
-            s = await read_network(acc)
-        except (ZnpTimeout, ZnpRpcError, ConnectionError) as exc:
-            log.warning("backup_read_failed", error=str(exc))
-            return
-        if s is not None and s.same_network(self.current):
-            self.current = s
-            self._write_backup()
 
     async def backup_now(self) -> dict[str, Any]:
         """A fresh backup document of the running network (``zigloc backup``, socket BACKUP)."""
@@ -126,8 +130,8 @@ class NetworkManager:
         if client is None or self.current is None:
             raise ValueError("the coordinator is not running a network zigloc keeps")
         z3 = bool(self.stack.get("zstack", {}).get("version", 1.2) > 1.2)
-        acc = NvAccess(client, z3, await struct_alignment(client, 2.0), 2.0)
-        s = await read_network(acc)
+        aligned = await struct_alignment(client, NV_TIMEOUT_S)
+        s = await read_network(NvAccess(client, z3, aligned, NV_TIMEOUT_S))
         if s is None:
             raise ValueError("the coordinator holds no network")
         self.current = s
