@@ -118,14 +118,15 @@ def test_bad_backup_files_are_one_line_errors(tmp_path: Path) -> None:
         with pytest.raises(BackupError) as e:
             read_backup(tmp_path / name)
         assert "\n" not in str(e.value) and name in str(e.value)
-    assert "torn" in str(pytest.raises(BackupError, read_backup, tmp_path / "torn.json").value)
+    with pytest.raises(BackupError, match="torn"):
+        read_backup(tmp_path / "torn.json")
 
 
 def test_backup_for_another_coordinator_model_is_refused() -> None:
     keyed = generate(15, IEEE).with_devices(
         (Device("00:12:4b:00:00:00:00:02", 0x1002, False, LinkKey(bytes(16))),)
     )
-    with pytest.raises(BackupError, match="Home 1.2"):
+    with pytest.raises(BackupError, match=r"Home 1\.2"):
         check_restorable(keyed, z_stack_3=False, capacity=24)
     many = generate(15, IEEE).with_devices(
         tuple(Device(f"00:12:4b:00:00:00:01:{i:02x}", i + 1) for i in range(30))

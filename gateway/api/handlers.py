@@ -90,10 +90,9 @@ async def _backup(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: 
 def _unbind(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
     robot = int(req["robot"])
     b = _ops(st).bindings
-    released = robot if b.unbind(robot) else None
-    if released is None:
+    if not b.unbind(robot):
         raise ValueError(f"robot {robot} is not bound")
-    return [schema.bindings_object(b.to_json(), released)]
+    return [schema.unbind_object(robot, b.to_json())]
 
 
 def _bindings(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:

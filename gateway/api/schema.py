@@ -332,10 +332,14 @@ def backup_object(backup: dict[str, Any]) -> dict[str, Any]:
     return {"class": "BACKUP", "backup": backup}
 
 
-def bindings_object(bindings: list[dict[str, Any]], released: int | None = None) -> dict[str, Any]:
-    """``BINDINGS``: robot -> the IEEE address allowed to speak for it; ``released`` after an
-    ``UNBIND``."""
-    return _present({"class": "BINDINGS", "bindings": bindings, "released": released})
+def bindings_object(bindings: list[dict[str, Any]]) -> dict[str, Any]:
+    """``BINDINGS``: robot -> the IEEE address allowed to speak for it."""
+    return {"class": "BINDINGS", "bindings": bindings}
+
+
+def unbind_object(robot: int, bindings: list[dict[str, Any]]) -> dict[str, Any]:
+    """``UNBIND``: ``robot`` is released (the next node heard as it binds it); the bindings left."""
+    return {"class": "UNBIND", "robot": robot, "bindings": bindings}
 
 
 def network_object(network: dict[str, Any]) -> dict[str, Any]:

@@ -29,13 +29,14 @@ log = structlog.get_logger("zigloc.network")
 BACKUP_DEBOUNCE_S = 2.0  # joins come in bursts; one backup after the burst
 NV_TIMEOUT_S = 6.0  # an NV read of a busy CC2530 (it also forwards every robot's frames)
 BACKUP_RETRIES = 3
+LEAVE_REPEAT_S = 5.0  # a join is announced twice (TC_DEV_IND, END_DEVICE_ANNCE): ask once
 NETWORK_COUNTERS = (
     "formed",
     "restored",
     "resumed",
     "backups_written",
     "backup_failures",
-    "joins",
+    "join_announcements",
     "refused_nodes",
     "leave_requests",
     "permit_join_requests",
@@ -61,6 +62,7 @@ class NetworkManager:
         self._client = client  # () -> the ZnpClient of the running session, or None
         self._backup_task: asyncio.Task[None] | None = None
         self._tasks: set[asyncio.Task[None]] = set()
+        self._asked: dict[str, float] = {}  # IEEE -> loop time it was asked to leave
         bus.subscribe("network", self._on_joined, NodeJoined)
         bus.subscribe("network", self._on_left, RobotLeft)
 
@@ -140,8 +142,12 @@ class NetworkManager:
 
     # --- joins, leaves, permit-join --------------------------------------------------------
     def _on_joined(self, ev: NodeJoined) -> None:
-        self.counters["joins"] += 1
+        self.counters["join_announcements"] += 1
         if self.allow is not None and ev.ieee.lower() not in self.allow:
+            now = asyncio.get_running_loop().time()
+            if now - self._asked.get(ev.ieee, -LEAVE_REPEAT_S) < LEAVE_REPEAT_S:
+                return
+            self._asked[ev.ieee] = now
             self.counters["refused_nodes"] += 1
             log.warning("node_not_allowed_asking_to_leave", nwk=f"0x{ev.nwk:04x}", ieee=ev.ieee)
             self._spawn(self._ask_to_leave(ev.nwk, ev.ieee))
