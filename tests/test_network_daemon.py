@@ -113,7 +113,14 @@ def _pose_error(rig: Rig, robot: int) -> float:
 
 
 def _mrclam_run(rig: Rig, rogue: bool) -> dict:
-    rig.start_fake(*MRCLAM_WORLD, "--duration", "36")
+    try:
+        return _mrclam(rig, rogue)
+    finally:
+        rig.stop()
+
+
+def _mrclam(rig: Rig, rogue: bool) -> dict:
+    rig.start_fake(*MRCLAM_WORLD, "--duration", "48")
     rig.start_daemon("--clock-scale", "4")
     rig.wait_running()
     out: dict = {}
@@ -124,23 +131,26 @@ def _mrclam_run(rig: Rig, rogue: bool) -> dict:
         out["refused_while_closed"] = st["network"].get("joins_refused", 0)
         out["forged_while_closed"] = st.get("forged_sent", 0)
         out["rejected_while_closed"] = counters(rig)["pipeline"]["rejected_wrong_node"]
-    assert cli(rig, "permit-join", "120", "--socket", str(rig.sock)).returncode == 0
+    assert rig.request("PERMIT_JOIN", seconds=120)["seconds"] == 120
     wait_for(lambda: control(rig.ctl, "stats")["finished"], 60, "the world's end")
     time.sleep(1.0)
     out["stats"] = control(rig.ctl, "stats")
     out["counters"] = counters(rig)
     out["error3"] = _pose_error(rig, 3)
     out["robot3"] = next(r for r in rig.request("ROBOTS")["robots"] if r["robot"] == 3)
-    rig.stop()
     return out
 
 
 def test_rogue_node_cannot_join_closed_and_is_rejected_as_robot_3(tmp_path: Path) -> None:
+    (tmp_path / "clean").mkdir()
+    (tmp_path / "rogue").mkdir()
     clean = _mrclam_run(Rig(tmp_path / "clean"), rogue=False)
     attacked = _mrclam_run(Rig(tmp_path / "rogue"), rogue=True)
     assert attacked["refused_while_closed"] >= 2
     assert attacked["forged_while_closed"] == 0 and attacked["rejected_while_closed"] == 0
     forged = attacked["stats"]["forged_sent"]
+    print(f"robot 3 error: {clean['error3']:.3f} m clean, {attacked['error3']:.3f} m under attack; "
+          f"{forged} forged messages rejected")  # fmt: skip
     assert forged > 20  # once joining opened, the rogue spoke as robot 3 all along
     c = attacked["counters"]
     assert c["pipeline"]["rejected_wrong_node"] == forged
