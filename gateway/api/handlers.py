@@ -23,6 +23,9 @@ class GatewayState(Protocol):
     def poses(self) -> list[dict[str, Any]]: ...
     def landmarks(self) -> list[dict[str, Any]]: ...
     def network_ops(self) -> Any: ...  # gateway.runtime.network.NetworkManager, or None
+    def zones(self) -> dict[str, Any]: ...
+    def site_object(self) -> dict[str, Any]: ...
+    def history(self, req: dict[str, Any]) -> dict[str, Any]: ...
 
 
 Replies = list[dict[str, Any]]
@@ -101,6 +104,12 @@ def _bindings(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: floa
 
 async def _network(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
     return [schema.network_object(await _ops(st).network_map())]
+def _zones(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [st.zones()]
+
+
+def _history(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    return [st.history(req)]
 
 
 HANDLERS: dict[str, Handler] = {
@@ -117,6 +126,8 @@ HANDLERS: dict[str, Handler] = {
     "UNBIND": _unbind,
     "BINDINGS": _bindings,
     "NETWORK": _network,
+    "ZONES": _zones,
+    "HISTORY": _history,
 }
 assert set(HANDLERS) == set(schema.REQUEST_CLASSES)
 

@@ -94,6 +94,20 @@ class MessageRejected:
     bound_to: str | None
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ZoneCrossed:
+    """A robot ``entered`` or ``left`` a zone (``gateway.site.tracker.ZoneEvent``): ``time``
+    the crossing (fleet s), ``decided`` when the dwell passed, ``probability`` of inside."""
+
+    robot: int
+    zone: str
+    kind: str
+    time: float
+    decided: float
+    probability: float
+    robot_time: float | None = None
+
+
 Event = (
     PosesEstimated
     | RobotJoined
@@ -104,6 +118,7 @@ Event = (
     | DeviceChanged
     | NodeJoined
     | MessageRejected
+    | ZoneCrossed
 )
 Subscriber = Callable[[Any], None]
 
