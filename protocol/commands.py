@@ -20,6 +20,7 @@ from protocol.wire import (
     U8,
     U16,
     U32,
+    Choice,
     CountedList,
     LenBytes,
     PayloadError,
@@ -106,6 +107,9 @@ VERSION_FIELDS: Fields = (
     ("maint_rel", U8),
 )
 U16_LIST = CountedList(U16, "uint16_list")
+ADDR_MODE = Choice((0x01, 0x02, 0x03, 0x0F), "addr_mode")  # group, NWK, IEEE, broadcast
+BOOL = Choice((0, 1), "bool")
+LEAVE_OPTIONS = Choice((0, 1, 2, 3), "leave_options")  # bit 0 rejoin, bit 1 remove children
 NEIGHBOR = Struct(
     (
         ("extended_pan_id", EUI64),
@@ -273,7 +277,7 @@ COMMANDS: tuple[CommandDef, ...] = (
         "MGMT_LEAVE_REQ",
         0x34,
         S,
-        (("dst_addr", U16), ("device_addr", EUI64), ("remove_children_rejoin", U8)),
+        (("dst_addr", U16), ("device_addr", EUI64), ("remove_children_rejoin", LEAVE_OPTIONS)),
         STATUS,
         doc="remove_children_rejoin: bit 0 rejoin, bit 1 remove children",
     ),
@@ -282,7 +286,7 @@ COMMANDS: tuple[CommandDef, ...] = (
         "MGMT_PERMIT_JOIN_REQ",
         0x36,
         S,
-        (("addr_mode", U8), ("dst_addr", U16), ("duration", U8), ("tc_significance", U8)),
+        (("addr_mode", ADDR_MODE), ("dst_addr", U16), ("duration", U8), ("tc_significance", U8)),
         STATUS,
         doc="addr_mode 0x02 NWK, 0x0F broadcast (dst 0xFFFC); duration s, 0 closes",
     ),
@@ -293,7 +297,7 @@ COMMANDS: tuple[CommandDef, ...] = (
         S,
         (
             ("dst_addr", U16),
-            ("dst_addr_mode", U8),
+            ("dst_addr_mode", ADDR_MODE),
             ("channels", U32),
             ("scan_duration", U8),
             ("scan_count", U8),
@@ -389,7 +393,9 @@ COMMANDS: tuple[CommandDef, ...] = (
         doc="raw associated_devices_t: 28 B packed (Home 1.2), 36 B aligned (3.x)",
     ),
     CommandDef(APP_CNF, "BDB_START_COMMISSIONING", 0x05, S, (("mode", U8),), STATUS),
-    CommandDef(APP_CNF, "BDB_SET_CHANNEL", 0x08, S, (("is_primary", U8), ("channel", U32)), STATUS),
+    CommandDef(
+        APP_CNF, "BDB_SET_CHANNEL", 0x08, S, (("is_primary", BOOL), ("channel", U32)), STATUS
+    ),
     CommandDef(
         APP_CNF,
         "BDB_COMMISSIONING_NOTIFICATION",

@@ -50,6 +50,24 @@ class UInt:
         return rng.randrange(1 << (8 * self.size))
 
 
+@dataclass(frozen=True, slots=True)
+class Choice:
+    """A u8 with a closed set of meanings (an address mode, a boolean, option bits): decoded
+    leniently like any u8, ``values`` documents them and draws the examples."""
+
+    values: tuple[int, ...]
+    name: str
+
+    def encode(self, value: Any) -> bytes:
+        return U8.encode(value)
+
+    def decode(self, data: bytes, offset: int) -> tuple[int, int]:
+        return U8.decode(data, offset)
+
+    def example(self, rng: random.Random) -> int:
+        return rng.choice(self.values)
+
+
 U8 = UInt(1, "uint8")
 U16 = UInt(2, "uint16")
 U32 = UInt(4, "uint32")

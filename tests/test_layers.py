@@ -8,6 +8,8 @@
   tools, the fake coordinator or the CLI (a daemon must not need them).
 - ``gateway/site/`` (floor plan, zones, the zone tracker) is geometry: numpy and the standard
   library only, no I/O modules, no other gateway layer.
+- ``gateway/network/`` (network settings, the backup format, state files, the map) does no
+  I/O beyond its files, and imports nothing of the layers that use it.
 - ``gateway/outputs/`` (MQTT, metrics, web) are bus subscribers: they may import api and core,
   never runtime, radio, tools or each other.
 - ``gateway/outputs/foxglove/`` is one output in a folder: its modules import each other, api
@@ -63,6 +65,13 @@ RULES: dict[str, tuple[set[str], bool]] = {
         False,
     ),
     "gateway/runtime": ({"gateway.tools", "gateway.cli", "gateway.fake"}, False),
+    # zigloc's network (settings, backup format, state files, map): no sockets, serial ports
+    # or event loops (file I/O only); the radio and the daemon use it, never the reverse.
+    "gateway/network": (
+        {"gateway.api", "gateway.radio", "gateway.runtime", "gateway.tools", "gateway.cli",
+         "gateway.fake", "gateway.outputs", "gateway.estimator"},
+        True,
+    ),
     "gateway/outputs/foxglove": (
         {"gateway.runtime", "gateway.radio", "gateway.tools", "gateway.cli", "gateway.fake",
          "gateway.outputs.mqtt", "gateway.outputs.web", "gateway.outputs.metrics"},
