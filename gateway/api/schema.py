@@ -21,6 +21,7 @@ PROTO_MINOR = 0  # compatible additions
 REQUEST_CLASSES = (
     "VERSION", "STATUS", "DEVICES", "ROBOTS", "POSES", "MAP", "POLL", "WATCH",
     "ZONES", "HISTORY",
+    "PERMIT_JOIN", "BACKUP", "UNBIND", "BINDINGS", "NETWORK",
 )  # fmt: skip
 
 
@@ -310,6 +311,30 @@ def truth_object(t: float | None, robots: dict[str, list[float]]) -> dict[str, A
     )
 
 
+# --- the ZigBee network (gateway.runtime.network) -------------------------------------------
+def permit_join_object(seconds: int) -> dict[str, Any]:
+    """``PERMIT_JOIN``: joining is open for ``seconds`` s (0: closed)."""
+    return {"class": "PERMIT_JOIN", "seconds": seconds}
+
+
+def backup_object(backup: dict[str, Any]) -> dict[str, Any]:
+    """``BACKUP``: an open coordinator backup document (it holds the network key)."""
+    return {"class": "BACKUP", "backup": backup}
+
+
+def bindings_object(bindings: list[dict[str, Any]]) -> dict[str, Any]:
+    """``BINDINGS``: robot -> the IEEE address allowed to speak for it."""
+    return {"class": "BINDINGS", "bindings": bindings}
+
+
+def unbind_object(robot: int, bindings: list[dict[str, Any]]) -> dict[str, Any]:
+    """``UNBIND``: ``robot`` is released (the next node heard as it binds it); the bindings left."""
+    return {"class": "UNBIND", "robot": robot, "bindings": bindings}
+
+
+def network_object(network: dict[str, Any]) -> dict[str, Any]:
+    """``NETWORK``: the map from the devices' LQI tables: ``nodes`` and ``links`` (LQI 0-255)."""
+    return {"class": "NETWORK", **network}
 # --- the site: zones and the pose history (gateway.site, gateway.runtime.history) -----------
 def zone_object(
     robot: int,
