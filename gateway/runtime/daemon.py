@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import os
 import signal
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -31,9 +32,12 @@ from gateway.logs import setup_logging
 from gateway.radio.znp_session import Phase
 from gateway.runtime.disk import StateHealth
 from gateway.runtime.feed import EstimatorFeed
+from gateway.runtime.history import HistoryStore
 from gateway.runtime.journal import Journal
 from gateway.runtime.link import RadioLink
+from gateway.runtime.network import NetworkManager
 from gateway.runtime.notify import Notifier
+from gateway.runtime.site import SiteService
 from gateway.runtime.state import DaemonState
 from gateway.runtime.supervise import Supervisor
 
@@ -67,7 +71,11 @@ class Daemon:
         self.feed.fleet_now = lambda: time.monotonic() * cfg.estimator.clock_scale
         self.feed.robot_time = self._robot_time
         self.feed.robot_restarts = self._robot_restarts
-        self.pipeline = Pipeline(self.registry, self.feed, cfg.estimator.clock_scale, self.bus)
+        # zigloc's network: the state directory's files, bindings, allow list, permit-join.
+        self.network = NetworkManager(cfg, self.bus, self._znp_client)
+        self.pipeline = Pipeline(
+            self.registry, self.feed, cfg.estimator.clock_scale, self.bus, self.network.bindings
+        )
         self.notifier = Notifier()
         self.state_dir = Path(cfg.state.state_dir)
         self.disk = StateHealth()
@@ -82,6 +90,9 @@ class Daemon:
             else None
         )
         self.link = RadioLink(cfg, self.pipeline, self.bus, self._on_bytes, self._on_phase)
+        if cfg.radio.protocol == "znp" and cfg.network.manage:
+            self.link.driver.keeper = self.network  # type: ignore[attr-defined]
+        self.exit_code = 0
         self.state = DaemonState(
             self.link,
             self.registry,
@@ -98,9 +109,21 @@ class Daemon:
                 "server": lambda: {**self.server.counters, "clients": len(self.server.clients)},
                 "bus": lambda: self.bus.counters.to_json(),
                 "state": self.disk.report,
+                "network": self.network.report,
             },
         )
+        self.state.network = self.network
         self.server = Server(cfg.server, self.state, self.bus)
+        # The site (floor plan, zones) and the pose history: bus subscribers of their own.
+        self.site = SiteService(cfg.site, self.bus)
+        self.state.site = self.site
+        self.state.counter_sources["zones"] = self.site.counters.to_json
+        self.history = None
+        if cfg.history.enabled:
+            self.history = HistoryStore(self.state_dir / cfg.history.file, cfg.history)
+            self.bus.subscribe("history", self._record_history, PosesEstimated)
+            self.state.history_store = self.history
+            self.state.counter_sources["history"] = self.history.report
         # Outputs beyond the socket: each a bus subscriber in its own module, off by default.
         self.supervisor = Supervisor()
         self.mqtt = None
@@ -124,8 +147,32 @@ class Daemon:
 
             self.web = WebMap(cfg.web, self.state, self.bus)
             self.state.counter_sources["web"] = self.web.report
+        self.foxglove = None
+        if cfg.foxglove is not None or cfg.record is not None:
+            from gateway.outputs.foxglove.output import FoxgloveOutput
+
+            self.foxglove = FoxgloveOutput(
+                cfg.foxglove, cfg.record, self.state, self.bus, self.feed.fleet_now
+            )
+            self.state.counter_sources["foxglove"] = self.foxglove.report
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
+
+    def _znp_client(self) -> Any:
+        """The ZNP client of the running radio session, or None."""
+        if self.cfg.radio.protocol != "znp" or self.link.phase != Phase.RUNNING:
+            return None
+        return self.link.client
+
+    def _link_ended(self, task: asyncio.Task[None]) -> None:
+        """The link loop only ends on a fatal start-up error (a foreign network): say so, stop."""
+        if task.cancelled() or task.exception() is None:
+            return
+        exc = task.exception()
+        log.error("radio_start_refused", error=str(exc), unlimited=True)
+        print(f"zigloc: {exc}", file=sys.stderr, flush=True)
+        self.exit_code = 1
+        self._stop.set()
 
     def _robot_time(self, rid: int, t: float) -> float | None:
         link = self.registry.robots.get(rid)
@@ -158,6 +205,8 @@ class Daemon:
         warm_s = await asyncio.to_thread(warm_up_estimator)
         log.info("estimator_kernels_ready", seconds=round(warm_s, 2))
         self.feed.start()
+        if self.history is not None:
+            self.history.start()
         listen_fd = _socket_activation_fd()
         try:
             await self.server.start(listen_fd)
@@ -165,6 +214,8 @@ class Daemon:
                 await self.metrics.start()
             if self.web is not None:
                 await self.web.start()
+            if self.foxglove is not None:
+                await self.foxglove.start()
         except (OSError, ValueError) as exc:
             log.error("server_start_failed", error=str(exc), unlimited=True)
             self.feed.stop()
@@ -180,10 +231,13 @@ class Daemon:
             metrics=self.metrics.address if self.metrics else None,
             mqtt=self.cfg.mqtt.url if self.cfg.mqtt else None,
             web=f"http://{self.web.address}/" if self.web else None,
+            foxglove=self.foxglove.url if self.foxglove else None,
         )
         self.notifier.notify(ready=1, status="radio: connecting")
+        link_task = asyncio.create_task(self.link.run(), name="link")
+        link_task.add_done_callback(self._link_ended)
         tasks = [
-            asyncio.create_task(self.link.run(), name="link"),
+            link_task,
             asyncio.create_task(self._notify_loop(), name="notify"),
             asyncio.create_task(self._snapshot_loop(), name="snapshot"),
         ]
@@ -191,6 +245,8 @@ class Daemon:
             tasks.append(
                 asyncio.create_task(self.supervisor.run("mqtt", self.mqtt.run), name="mqtt")
             )
+        if self.history is not None:
+            tasks.append(asyncio.create_task(self._history_loop(), name="history"))
         await self._stop.wait()
         log.info("daemon_stopping")
         self.notifier.notify(stopping=1)
@@ -204,16 +260,21 @@ class Daemon:
         if self.link.client:
             self.link.client.close()
         self.feed.stop()
+        if self.history is not None:
+            await asyncio.to_thread(self.history.close)
         if self.journal:
             self.journal.close()
         self._write_snapshot()  # after the journal's last write: a fresh snapshot is newer
         await self.server.close()
         if self.web is not None:
             await self.web.close()
+        if self.foxglove is not None:
+            await self.foxglove.close()
         if self.metrics is not None:
             await self.metrics.close()
+        self.network.close()
         log.info("daemon_stopped")
-        return 0
+        return self.exit_code
 
     def stop(self) -> None:
         self._stop.set()
@@ -256,6 +317,19 @@ class Daemon:
         if loop is not None and not loop.is_closed():
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self.bus.publish, PosesEstimated(poses=tuple(poses)))
+
+    def _record_history(self, ev: PosesEstimated) -> None:
+        if self.history is not None:
+            scale = self.cfg.estimator.clock_scale
+            now = time.time()
+            for p in ev.poses:  # its wall time: now, less its age on the fleet clock
+                self.history.add((p,), now - p.get("age", 0.0) / scale)
+
+    async def _history_loop(self) -> None:
+        assert self.history is not None
+        while True:
+            await asyncio.sleep(self.cfg.history.batch_interval_s)
+            self.history.flush()
 
     # --- housekeeping --------------------------------------------------------------------
     async def _notify_loop(self) -> None:
@@ -319,5 +393,16 @@ def _socket_activation_fd() -> int | None:
 
 
 def run_daemon(cfg: DaemonConfig, config_path: str | None, overrides: dict[str, Any]) -> int:
+    from gateway.network.store import StateFileError
+
     setup_logging(cfg.log.level, cfg.log.format, cfg.log.levels)
-    return asyncio.run(Daemon(cfg, config_path, overrides).run())
+
+    async def main() -> int:
+        try:
+            daemon = Daemon(cfg, config_path, overrides)
+        except StateFileError as exc:  # one line, before anything is opened or written
+            print(f"zigloc: {exc}", file=sys.stderr, flush=True)
+            return 2
+        return await daemon.run()
+
+    return asyncio.run(main())
