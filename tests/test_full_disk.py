@@ -52,6 +52,7 @@ def test_a_full_state_directory_is_reported_once_survived_and_resumed(
     (rig.tmp / "zigloc.toml").write_text(
         "[radio]\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\nprobe_total_s = 5.0\n"
         "[serial]\nreconnect_max_s = 1.0\n[state]\nsnapshot_interval_s = 0.5\n"
+        "[history]\nenabled = false\n"  # the journal and the snapshot are what is tested
     )
     rig.start_fake("--world", "sim:paper-multi", "--robot-count", "3", "--loop", "--speed", "4")
     start(rig)
