@@ -103,29 +103,42 @@ def interp_pose(gt: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, (th + np.pi) % (2 * np.pi) - np.pi])
 
 
+ODOMETRY, SIGHTINGS, RANGES = 0, 1, 2  # Event.kind; odometry first on equal times
+
+
 @dataclass(frozen=True, slots=True)
 class Event:
-    """One data-set event: odometry (v, w) or a batch of measurements at one time."""
+    """One data-set event: odometry (v m/s, w rad/s), a batch of range/bearing sightings, or
+    a batch of range-only readings at one time (s)."""
 
     t: float
-    kind: int  # 0 odometry, 1 measurements (odometry first on equal times)
+    kind: int  # ODOMETRY, SIGHTINGS or RANGES
     robot: int
     v: float = 0.0
     w: float = 0.0
-    obs: tuple[tuple[int, float, float], ...] = ()  # (subject, range, bearing)
+    obs: tuple[tuple[int, float, float], ...] = ()  # (subject, range m, bearing rad)
+    # (subject, range m, the reading's own 1-sigma m or None: the sensor model's)
+    ranges: tuple[tuple[int, float, float | None], ...] = ()
 
 
-def events(data: MrclamData) -> list[Event]:
-    """All robots' events merged by time; ties: odometry first, then robot id."""
+def events(data: MrclamData, range_only: bool = False) -> list[Event]:
+    """All robots' events merged by time; ties: odometry first, then robot id.
+
+    ``range_only``: every sighting's bearing is dropped, its range kept (a range-only fleet:
+    ``RANGES`` events)."""
     evs: list[Event] = []
     for rid, r in data.robots.items():
-        evs.extend(Event(float(t), 0, rid, float(v), float(w)) for t, v, w in r.odometry)
+        evs.extend(Event(float(t), ODOMETRY, rid, float(v), float(w)) for t, v, w in r.odometry)
         m = r.measurements
         if len(m):
             times, starts = np.unique(m[:, 0], return_index=True)
             bounds = [*starts[1:], len(m)]
             for t, a, b in zip(times, starts, bounds, strict=True):
+                if range_only:
+                    rng = tuple((int(s), float(rg), None) for _, s, rg, _ in m[a:b])
+                    evs.append(Event(float(t), RANGES, rid, ranges=rng))
+                    continue
                 obs = tuple((int(s), float(rg), float(br)) for _, s, rg, br in m[a:b])
-                evs.append(Event(float(t), 1, rid, obs=obs))
+                evs.append(Event(float(t), SIGHTINGS, rid, obs=obs))
     evs.sort(key=lambda e: (e.t, e.kind, e.robot))
     return evs
