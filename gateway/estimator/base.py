@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
 
-from gateway.estimator.config import FilterConfig, SensorNoise
+from gateway.estimator.config import FilterConfig, RangeSensor, SensorNoise
 from gateway.estimator.models import calibrated_range, range_sigma
 
 
@@ -27,6 +28,88 @@ class Obs:
     # observation was taken, for one applied late (``StreamingEstimator``); 0 otherwise.
     extra_range_var: float = 0.0
     extra_bearing_var: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class RangeObs:
+    """One range-only reading (UWB two-way ranging, RSSI): metres as measured.
+
+    ``sigma``: the node's own 1-sigma (m), None for the sensor model's; ``rssi``: the received
+    power (dBm) of an RSSI-derived range, which is then weighed in log range by the path-loss
+    model (``gateway.estimator.ranging``) and ``range`` is ignored. ``extra_range_var``
+    (m^2): as :class:`Obs`.
+    """
+
+    subject: int
+    is_robot: bool
+    range: float
+    sigma: float | None = None
+    rssi: float | None = None
+    extra_range_var: float = 0.0
+
+
+LOG_2PI = math.log(2.0 * math.pi)
+LINEAR, LOG_RANGE = 0, 1  # how a range reading is weighed: metres, or log metres (RSSI)
+
+
+def range_arrays(
+    readings: list[RangeObs], sensor: RangeSensor
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(z (K,), var (K,), space (K,) int64): calibrated ranges and their variances.
+
+    A UWB-style reading: ``z = (r - bias) / (1 + scale)`` m (``RangeSensor``), its variance
+    the reading's sigma (``use_reported_sigma``) or the sensor's, plus ``extra_range_var``.
+    An RSSI reading: ``z = ln d_hat`` with ``d_hat`` the path-loss model's range and variance
+    ``sigma_ln^2`` (+ the extra variance over ``d_hat^2``), ``space`` :data:`LOG_RANGE`.
+    """
+    k = len(readings)
+    z, var, space = np.empty(k), np.empty(k), np.zeros(k, dtype=np.int64)
+    pl = sensor.rssi
+    for j, o in enumerate(readings):
+        if o.rssi is not None:
+            d = max(float(pl.range_from_rssi(o.rssi)), 1e-3)
+            z[j], var[j], space[j] = np.log(d), pl.sigma_ln**2 + o.extra_range_var / d**2, LOG_RANGE
+            continue
+        r = max(o.range - sensor.range_bias_m, 0.0) / (1.0 + sensor.range_scale_error)
+        if o.sigma is not None and sensor.use_reported_sigma:
+            sd = o.sigma
+        else:
+            sd = sensor.sigma_range_m + sensor.sigma_range_per_m * r
+        z[j], var[j] = r, sd * sd + o.extra_range_var
+    return z, var, space
+
+
+def robust_params(sensor: RangeSensor) -> np.ndarray:
+    """The robust range likelihood as the kernels take it: ``[kind, a, b]`` (gauss: gate;
+    student-t: dof; mixture: outlier weight, span m)."""
+    if sensor.robust == "student-t":
+        return np.array([1.0, sensor.student_dof, 0.0])
+    if sensor.robust == "mixture":
+        return np.array([2.0, sensor.outlier_weight, sensor.outlier_span_m])
+    return np.array([0.0, sensor.gate_nis, 0.0])
+
+
+def robust_scalar(
+    y: float, s: float, rob: np.ndarray, log_space: bool, z: float
+) -> tuple[float, float]:
+    """(log-density, IRLS weight) of innovation ``y`` with variance ``s`` under the robust
+    likelihood ``rob`` (the same as ``kernels_range._robust``, for the EKF)."""
+    nis = y * y / s
+    kind, a, b = float(rob[0]), float(rob[1]), float(rob[2])
+    if kind == 1.0:
+        ll = (
+            math.lgamma(0.5 * (a + 1.0)) - math.lgamma(0.5 * a) - 0.5 * math.log(a * math.pi * s)
+            - 0.5 * (a + 1.0) * math.log1p(nis / a)
+        )  # fmt: skip
+        return ll, (a + 1.0) / (a + nis)
+    if kind == 2.0:
+        g = math.log1p(-a) - 0.5 * (nis + math.log(s) + LOG_2PI) if a < 1.0 else -math.inf
+        u = math.log(a / b) + (z if log_space else 0.0) if a > 0.0 else -math.inf
+        ll = float(np.logaddexp(g, u))
+        return ll, math.exp(g - ll)
+    if nis > a:
+        return -0.5 * (a + math.log(s) + LOG_2PI), 0.0
+    return -0.5 * (nis + math.log(s) + LOG_2PI), 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,6 +160,7 @@ class Backend(ABC):
     def __init__(self, config: FilterConfig) -> None:
         self.config = config
         self.robot_sensor = config.robot_sensor or config.sensor
+        self.robot_range_sensor = config.robot_range_sensor or config.range_sensor
 
     @abstractmethod
     def add_robot(self, rid: int, t: float, pose: np.ndarray, cov: np.ndarray) -> None: ...
@@ -93,6 +177,10 @@ class Backend(ABC):
     @abstractmethod
     def update(self, rid: int, t: float, obs: list[Obs]) -> UpdateStats:
         """Fuse one batch of observations taken by ``rid`` at time ``t``."""
+
+    def update_ranges(self, rid: int, t: float, readings: list[RangeObs]) -> UpdateStats:
+        """Fuse one batch of range-only readings taken by ``rid`` at time ``t``."""
+        raise NotImplementedError(f"{self.name} does not take range-only readings")
 
     @abstractmethod
     def diffuse(self, rid: int, cov: np.ndarray) -> None:

@@ -12,6 +12,8 @@ from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from gateway.estimator.ranging import PathLoss
+
 
 class MotionNoise(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -71,6 +73,70 @@ class SensorNoise(BaseModel):
                 "range_calibration_max_bearing_rad to the sensor's half field of view"
             )
         return self
+
+
+RobustModel = Literal["gauss", "student-t", "mixture"]
+
+
+class RangeSensor(BaseModel):
+    """A range-only sensor (UWB two-way ranging, RSSI): its calibration, noise and robust
+    likelihood, and how a landmark seen by range alone is initialised.
+
+    Calibration: ``r_measured = r_true * (1 + range_scale_error) + range_bias_m`` (UWB antenna
+    delay: a few percent long); the estimators invert it. Noise: the reading's own sigma when
+    it carries one (``use_reported_sigma``), else ``sigma_range_m + sigma_range_per_m * r``.
+    RSSI-derived readings are weighed in log range with ``rssi``'s ``sigma_ln``.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+    sigma_range_m: float = Field(0.1, gt=0, description="range sigma at 0 m")
+    sigma_range_per_m: float = Field(0.0, ge=0, description="added range sigma per metre")
+    use_reported_sigma: bool = Field(True, description="a reading's own sigma, when it has one")
+    range_bias_m: float = Field(0.0, ge=-5, le=5, description="see the class docstring")
+    range_scale_error: float = Field(0.0, gt=-0.5, lt=0.5, description="see the class docstring")
+    robust: RobustModel = Field(
+        "student-t",
+        description="range likelihood: gauss (NIS capped at gate_nis), student-t (dof "
+        "student_dof: heavy tails for NLOS and multipath) or mixture (Gaussian inliers plus "
+        "outlier_weight of uniform outliers over outlier_span_m)",
+    )
+    student_dof: float = Field(4.0, gt=0.5, le=1000)
+    outlier_weight: float = Field(0.05, ge=0, lt=1)
+    outlier_span_m: float = Field(30.0, gt=0)
+    gate_nis: float = Field(1e9, gt=0, description="gauss: an innovation counts at most this")
+    max_range_m: float = Field(
+        500.0, gt=0, description="a reading beyond this is absurd: the event is refused"
+    )
+    unsurveyed: Literal["error", "map"] = Field(
+        "error",
+        description="with a surveyed map, a range to an anchor not in it: refused (error) or "
+        "mapped like a new landmark (map)",
+    )
+    ring_spacing_m: float = Field(
+        0.5, gt=0, description="particle filters: a landmark's first range is a ring of "
+        "Gaussians this far apart (at least ring_min_modes, at most ring_max_modes)",
+    )  # fmt: skip
+    ring_min_modes: int = Field(16, ge=2, le=256)
+    ring_max_modes: int = Field(64, ge=2, le=512)
+    ring_tangent_ratio: float = Field(
+        2.0, gt=0, description="a ring mode's tangential sigma is its spacing over this"
+    )
+    mode_prune_log: float = Field(
+        12.0, gt=0, description="a ring mode this far (log-weight) below the best is dropped"
+    )
+    collapse_sigma_m: float = Field(
+        0.2, gt=0, description="a ring collapses to one Gaussian once its spread is below this"
+    )
+    triangulation_min_angle_rad: float = Field(
+        0.5, gt=0, lt=math.pi / 2,
+        description="EKF-SLAM: a landmark is initialised once two of its ranges were taken "
+        "from places whose lines of sight to it differ by this much (and a third tells the "
+        "mirror point apart)",
+    )  # fmt: skip
+    triangulation_max_pending: int = Field(
+        60, ge=3, description="EKF-SLAM: ranges kept per uninitialised landmark"
+    )
+    rssi: PathLoss = PathLoss()
 
 
 EstimatorName = Literal["pso-fastslam", "fastslam", "ekf-slam", "dead-reckoning"]
@@ -180,6 +246,10 @@ class FilterConfig(BaseModel):
     robot_sensor: SensorNoise | None = Field(
         None, description="noise of robot-robot observations (default: sensor)"
     )
+    range_sensor: RangeSensor = RangeSensor()
+    robot_range_sensor: RangeSensor | None = Field(
+        None, description="range-only sensor between robots (default: range_sensor)"
+    )
     pso: PSOConfig = PSOConfig()
     cooperative: bool = Field(True, description="fuse robot-robot observations")
     map_consider: bool = Field(
@@ -234,6 +304,11 @@ def mrclam_config(**overrides: object) -> FilterConfig:
     camera keeps a scale of its own (k0 0.02-0.05, i.e. +-0.07 m at 3 m); that is absorbed
     in ``sigma_range_*`` rather than fitted per robot. ``bench/calibration.py`` recomputes
     all of it.
+
+    Range-only (``range_sensor``, the bearings dropped): without the bearing the off-axis term
+    cannot be undone, so the range model is a plain line fitted to the first 300 s
+    (landmarks: measured = 0.978 true + 0.039 m, robots 0.967 true + 0.082 m) and its noise
+    grows with the range (residual sd 0.06 m below 1.5 m, 0.13 m at 3 m, 0.25 m beyond 5 m).
     """
     camera = {
         "sigma_range_m": 0.04,
@@ -258,6 +333,14 @@ def mrclam_config(**overrides: object) -> FilterConfig:
         ),
         robot_sensor=SensorNoise(
             **camera, sigma_range_per_m=0.02, range_scale_error=0.046, range_scale_per_rad2=-0.47
+        ),
+        range_sensor=RangeSensor(
+            sigma_range_m=0.02, sigma_range_per_m=0.04, range_scale_error=-0.022,
+            range_bias_m=0.039, max_range_m=20.0,
+        ),
+        robot_range_sensor=RangeSensor(
+            sigma_range_m=0.02, sigma_range_per_m=0.035, range_scale_error=-0.033,
+            range_bias_m=0.082, max_range_m=20.0,
         ),
     )
     return base.model_copy(update=overrides, deep=True) if overrides else base

@@ -14,10 +14,11 @@ import numpy as np
 
 from gateway.estimator.base import Backend, Obs, RobotEstimate, UpdateStats, obs_arrays
 from gateway.estimator.config import FilterConfig
+from gateway.estimator.ekfslam_range import RangeOnlyEkf
 from gateway.estimator.models import integrate, predict_obs, wrap
 
 
-class EkfSlamBackend(Backend):
+class EkfSlamBackend(RangeOnlyEkf, Backend):
     name = "ekf-slam"
 
     def __init__(self, config: FilterConfig, use_observations: bool = True) -> None:
@@ -30,6 +31,8 @@ class EkfSlamBackend(Backend):
         self.pending: dict[int, list[tuple[float, float, float]]] = {}
         self.t: dict[int, float] = {}
         self.updates: dict[int, int] = {}
+        # Unseen landmarks' ranges: (observer position (2,), its covariance, range m, var m^2)
+        self.range_pending: dict[int, list[tuple[np.ndarray, np.ndarray, float, float]]] = {}
 
     def _robot_ids(self) -> list[int]:
         return list(self.robot_index)

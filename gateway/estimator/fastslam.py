@@ -71,9 +71,11 @@ import numpy as np
 from gateway.estimator import kernels
 from gateway.estimator.base import Backend, Obs, RobotEstimate, UpdateStats, obs_arrays
 from gateway.estimator.config import FilterConfig
-from gateway.estimator.likelihood import Targets, loglik, mean_nis
+from gateway.estimator.fastslam_range import RangeOnlyParticles
+from gateway.estimator.likelihood import RangeTargets, Targets
 from gateway.estimator.models import wrap
 from gateway.estimator.pso import run_swarm
+from gateway.estimator.range_map import RingMap
 
 SIGMA_FLOOR = np.diag([1e-6, 1e-6, 1e-6])  # keeps a just-updated particle's Gaussian invertible
 TARGET_FLOOR = 1e-8  # m^2 added to a robot target's position covariance
@@ -177,7 +179,7 @@ class MapConsider:
         self.robot_var[rid] = float(self._var(idx).mean())
 
 
-class ParticleBackend(Backend):
+class ParticleBackend(RangeOnlyParticles, Backend):
     """PSO-FastSLAM (``config.pso.enabled``) or plain FastSLAM 1.0 over all robots."""
 
     def __init__(self, config: FilterConfig) -> None:
@@ -189,6 +191,7 @@ class ParticleBackend(Backend):
         self.last_swarm_history: list[float] = []
         self.resamples = 0
         self.consider = MapConsider()
+        self.rings = RingMap()
 
     # --- robots and motion -------------------------------------------------------------
     def _robot_ids(self) -> list[int]:
@@ -382,7 +385,7 @@ class ParticleBackend(Backend):
         )
 
     def _sample_pose(
-        self, rp: RobotPoses, tg: Targets | None, stats: UpdateStats
+        self, rp: RobotPoses, tg: Targets | RangeTargets | None, stats: UpdateStats
     ) -> tuple[np.ndarray, np.ndarray]:
         """Draw each particle's pose of the observer at the observation time; return it with
         the log-weight increment (N,)."""
@@ -392,35 +395,31 @@ class ParticleBackend(Backend):
         pso = self.config.pso
         if tg is None:
             return prior_draw, np.zeros(rp.xbar.shape[0])
+        stats.nis = tg.mean_nis(rp.xbar)
         if not pso.enabled:
-            stats.nis = mean_nis(rp.xbar, tg)
-            return prior_draw, loglik(prior_draw, tg)
+            return prior_draw, tg.loglik(prior_draw)
         # The swarm runs only where the prior misses the likelihood: when the particles' own
-        # prediction already explains the observations (mean NIS per observation at the prior
-        # mean below ``trigger_nis``), the Laplace proposal at the prior mean is as good.
-        stats.nis = mean_nis(rp.xbar, tg)
-        missed = pso.mode != "laplace-only" and stats.nis > pso.trigger_nis
+        # prediction already explains the observations (mean NIS per measured dimension at the
+        # prior mean below ``trigger_nis / 2``), the Laplace proposal at the prior mean is as
+        # good.
+        missed = pso.mode != "laplace-only" and stats.nis / tg.dof > pso.trigger_nis / 2
         lin = rp.xbar
         if missed or pso.mode == "move":
             vmax = pso.v_max_sigma * np.sqrt(np.diagonal(sigma, axis1=1, axis2=2))
-            args = (rp.xbar, prec, *tg.args(), tg.gate)
-            fitness = lambda x: kernels.log_posterior(x, *args)  # noqa: E731
+            fitness = lambda x: tg.log_posterior(x, rp.xbar, prec)  # noqa: E731
             res = run_swarm(prior_draw, fitness, vmax, pso, rp.rng)
             self.last_swarm_history = res.history
             stats.pso_iterations = res.iterations
             stats.pso_moved_m = float(np.mean(np.hypot(*(res.pbest - prior_draw)[:, :2].T)))
             if pso.mode == "move":
-                return res.pbest, loglik(res.pbest, tg)
+                return res.pbest, tg.loglik(res.pbest)
             # Start Gauss-Newton from the better of the prior mean and the swarm's best.
-            prior_fit = kernels.log_posterior(rp.xbar, *args)
+            prior_fit = tg.log_posterior(rp.xbar, rp.xbar, prec)
             lin = np.where((res.pbest_fit > prior_fit)[:, None], res.pbest, rp.xbar)
         # Laplace proposal: Gauss-Newton steps on log prior + log likelihood from ``lin``,
         # a draw from it, and the weight prior * likelihood / proposal.
         eq = rp.rng.standard_normal(rp.xbar.shape)
-        return kernels.laplace_sample(
-            rp.xbar, sigma, prec, np.ascontiguousarray(lin), *tg.args(), tg.gate,
-            pso.gauss_newton_steps, eq,
-        )  # fmt: skip
+        return tg.laplace_sample(rp.xbar, sigma, prec, lin, pso.gauss_newton_steps, eq)
 
     def _update_landmarks(
         self, x: np.ndarray, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None = None
@@ -465,6 +464,7 @@ class ParticleBackend(Backend):
         for rp in self.poses.values():
             rp.xbar, rp.sigma = rp.xbar[idx], rp.sigma[idx]
         tm.lm_mu, tm.lm_P = tm.lm_mu[idx], tm.lm_P[idx]
+        self.rings.resample(idx)
         tm.logw = np.zeros(tm.n)
         self.resamples += 1
         return True, n_eff

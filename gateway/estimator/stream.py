@@ -30,10 +30,18 @@ import math
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
+from typing import Protocol, cast
 
 import numpy as np
 
-from gateway.estimator.base import Backend, EstimatorError, Obs, RobotEstimate, obs_arrays
+from gateway.estimator.base import (
+    Backend,
+    EstimatorError,
+    Obs,
+    RangeObs,
+    RobotEstimate,
+    obs_arrays,
+)
 from gateway.estimator.config import ESTIMATORS, FilterConfig
 from gateway.estimator.ekfslam import DeadReckoningBackend, EkfSlamBackend
 from gateway.estimator.fastslam import ParticleBackend
@@ -122,6 +130,27 @@ def _aged(o: Obs, lag: float, v: float, w: float) -> Obs:
         extra_range_var=o.extra_range_var + moved**2,
         extra_bearing_var=o.extra_bearing_var + turned**2 + (moved / max(o.range, 0.3)) ** 2,
     )
+
+
+def _aged_range(o: RangeObs, lag: float, v: float, _w: float) -> RangeObs:
+    """A range taken ``lag`` s ago, applied now: the observer moved up to ``|v| lag``."""
+    return replace(o, extra_range_var=o.extra_range_var + (abs(v) * lag) ** 2)
+
+
+class RangeLike(Protocol):
+    """A range reading of any type with these fields (the wire's ``RangeReading``)."""
+
+    subject: int
+    is_robot: bool
+    range: float
+    sigma: float | None
+    rssi: float | None
+
+
+def _range_obs(o: RangeLike) -> RangeObs:
+    if isinstance(o, RangeObs):
+        return o
+    return RangeObs(int(o.subject), bool(o.is_robot), float(o.range), o.sigma, o.rssi)
 
 
 @dataclass
@@ -265,6 +294,36 @@ class StreamingEstimator:
         if obs:
             self._push(t, 1, "observe", robot, obs)
 
+    def ranges(self, robot: int, t: float, readings: Iterable[RangeLike]) -> None:
+        """One batch of range-only readings taken by ``robot`` at ``t`` (metres as measured;
+        ``gateway.estimator.base.RangeObs``). Refused before anything changes: a range that
+        is not finite, negative or beyond ``range_sensor.max_range_m``, a bad sigma or RSSI,
+        or (with a surveyed map and ``range_sensor.unsurveyed = "error"``) a range to an anchor
+        that is not in the surveyed map."""
+        rs = self.config.range_sensor
+        items = [_range_obs(o) for o in readings]
+        for o in items:
+            bad = ""
+            if not math.isfinite(o.range) or not 0.0 <= o.range <= rs.max_range_m:
+                bad = f"range {o.range} m is not in 0-{rs.max_range_m:g} m"
+            elif o.sigma is not None and not (math.isfinite(o.sigma) and o.sigma > 0):
+                bad = f"sigma {o.sigma} m must be finite and > 0"
+            elif o.rssi is not None and not (math.isfinite(o.rssi) and -150 <= o.rssi <= 30):
+                bad = f"RSSI {o.rssi} dBm is not in -150-30 dBm"
+            elif (
+                not o.is_robot and self.surveyed and rs.unsurveyed == "error"
+                and o.subject not in self.surveyed
+            ):  # fmt: skip
+                bad = "anchor is not in the surveyed map"
+            if bad:
+                self.counters.invalid += 1
+                raise EstimatorError(f"range by robot {robot} to {o.subject}: {bad}")
+        if not math.isfinite(t):
+            self.counters.invalid += 1
+            raise EstimatorError(f"range time {t} is not finite")
+        if items:
+            self._push(t, 1, "ranges", robot, items)
+
     def _push(self, t: float, prio: int, kind: str, robot: int, payload: object) -> None:
         # A duplicate is a repeated frame: the same robot, kind and (bit-identical) time.
         key = (kind, robot, t)
@@ -327,7 +386,8 @@ class StreamingEstimator:
                 # past the tolerance would say more about the delay than about the world.
                 self.counters.late += 1
                 return
-            payload = [_aged(o, lag, clock.v, clock.w) for o in payload]  # type: ignore[attr-defined]
+            age = _aged_range if kind == "ranges" else _aged
+            payload = [age(o, lag, clock.v, clock.w) for o in payload]  # type: ignore[attr-defined]
             t = clock.t
             self.counters.late_applied += 1
         if t - clock.t > 0:
@@ -343,6 +403,8 @@ class StreamingEstimator:
             self.counters.odometry += 1
             if after_loss and gap > self.config.join.rejoin_gap_s:
                 self._start_rejoin(robot, clock, v, w)
+        elif kind == "ranges":
+            self._apply_ranges(robot, t, clock, cast(list[RangeObs], payload))
         else:
             obs = []
             for o in payload:  # type: ignore[attr-defined]
@@ -359,6 +421,19 @@ class StreamingEstimator:
             for o in payload:  # type: ignore[attr-defined]
                 if o.is_robot and o.subject in self.joining and o.subject != robot:
                     self._sighted_held(robot, t, o)
+
+    def _apply_ranges(
+        self, robot: int, t: float, clock: _RobotClock, readings: list[RangeObs]
+    ) -> None:
+        items = [o for o in readings if not (o.is_robot and o.subject in self.joining)]
+        for o in items:
+            if o.is_robot and o.subject in self.clocks and o.subject != robot:
+                self._advance(o.subject, t)
+        if items:
+            stats = self.backend.update_ranges(robot, t, items)
+            self.last_update_stats[robot] = stats
+            self.counters.observations += 1
+            self._check_lost(robot, clock, stats.nis)
 
     # --- held robots (joining without a start pose, re-finding) ------------------------
     def _hold(self, robot: int, t: float, kind: str, payload: object) -> None:
@@ -379,6 +454,8 @@ class StreamingEstimator:
             self._prune(h)
             return
         self.counters.observations += 1
+        if kind == "ranges":
+            return  # replayed when the robot is found; not yet an anchor of the search
         for o in payload:  # type: ignore[attr-defined]
             target = cov = lid = None
             if o.is_robot:  # a localized robot: its pose at this instant is the target
@@ -525,6 +602,7 @@ class StreamingEstimator:
                 self.counters.odometry -= 1  # counted when held
             else:
                 self.counters.observations -= 1
+                # Robot-robot readings were the search's (with the other's pose then).
                 payload = [o for o in payload if not o.is_robot]  # type: ignore[attr-defined]
                 if not payload:
                     continue

@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from gateway.datasets import mrclam
-from gateway.datasets.mrclam import Event
-from gateway.estimator.base import Obs
+from gateway.datasets import librsf, mrclam
+from gateway.datasets.mrclam import ODOMETRY, RANGES, Event
+from gateway.estimator.base import Obs, RangeObs
 from gateway.estimator.config import FilterConfig, mrclam_config
 from gateway.estimator.metrics import (
     Track,
@@ -55,6 +55,14 @@ def to_obs(
 ) -> list[Obs]:
     """Data-set tuples -> Obs; subjects that are neither known robots nor landmarks are dropped."""
     return [Obs(s, s in robots, r, b) for s, r, b in obs if s in robots or s >= landmark_min]
+
+
+def to_ranges(
+    readings: tuple[tuple[int, float, float | None], ...], robots: Sequence[int], landmark_min: int
+) -> list[RangeObs]:
+    """Data-set range tuples -> RangeObs (subjects neither robots nor landmarks dropped)."""
+    return [RangeObs(s, s in robots, r, sd) for s, r, sd in readings
+            if s in robots or s >= landmark_min]  # fmt: skip
 
 
 def run_events(
@@ -108,8 +116,10 @@ def run_events(
                 after_loss = True
                 if q[2].reboot:
                     est.add_robot(e.robot, e.t, None)
-        if e.kind == 0:
+        if e.kind == ODOMETRY:
             est.odometry(e.robot, e.t, e.v, e.w, after_loss=after_loss)
+        elif e.kind == RANGES:
+            est.ranges(e.robot, e.t, to_ranges(e.ranges, robots, landmark_min))
         else:
             est.observe(e.robot, e.t, to_obs(e.obs, robots, landmark_min))
     est.flush()
@@ -209,10 +219,12 @@ def run_mrclam(
     known_map: bool = False,
     unknown_start: bool = False,
     silences: Sequence[Silence] = (),
+    range_only: bool = False,
 ) -> dict[str, Any]:
     """Replay MRCLAM; ``known_map`` starts every landmark at its surveyed position (the data
     set's Vicon sigma, floored at 1 mm) instead of mapping it (SLAM, the default);
-    ``unknown_start``: no robot gets its Vicon start pose (see :func:`run_events`)."""
+    ``unknown_start``: no robot gets its Vicon start pose (see :func:`run_events`);
+    ``range_only``: the bearings are dropped (range-only readings)."""
     data = mrclam.load(directory, robots, duration)
     initial = {rid: data.initial_pose(rid) for rid in data.robots}
     surveyed = None
@@ -222,7 +234,7 @@ def run_mrclam(
             for lid, xy in data.landmarks.items()
         }
     return run_events(
-        mrclam.events(data),
+        mrclam.events(data, range_only=range_only),
         initial,
         lambda rid, t: mrclam.interp_pose(data.robots[rid].groundtruth, t),
         data.landmarks,
@@ -233,6 +245,41 @@ def run_mrclam(
         known_map=surveyed,
         unknown_start=unknown_start,
         silences=silences,
+    )
+
+
+def run_librsf(
+    input_file: str | Path,
+    ground_truth: str | Path,
+    estimator: str = "pso-fastslam",
+    config: FilterConfig | None = None,
+    duration: float | None = None,
+    trajectory_dir: str | Path | None = None,
+    known_map: bool = False,
+    unknown_start: bool = False,
+    anchor_sigma_m: float = KNOWN_MAP_SIGMA_FLOOR_M,
+) -> dict[str, Any]:
+    """Replay a libRSF data set (``gateway.datasets.librsf``) and score it against its ground
+    truth; ``known_map``: the anchors' positions from the file are the surveyed map (sigma
+    ``anchor_sigma_m``), else they are mapped."""
+    data = librsf.load(input_file, ground_truth)
+    assert data.groundtruth is not None
+    gt = data.groundtruth
+    surveyed = None
+    if known_map:
+        cov = np.eye(2) * anchor_sigma_m**2
+        surveyed = {aid: (xy, cov) for aid, xy in data.anchors.items()}
+    return run_events(
+        librsf.events(data, duration),
+        {librsf.ROBOT: data.initial_pose()},
+        lambda rid, t: librsf.interp_truth(gt, t),
+        data.anchors,
+        estimator,
+        config or FilterConfig(),
+        min(data.anchors) if data.anchors else librsf.ROBOT + 1,
+        trajectory_dir,
+        known_map=surveyed,
+        unknown_start=unknown_start,
     )
 
 
