@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from gateway.cli.common import EXIT_OK, EXIT_USAGE, jsonable
+from gateway.config import PROFILES
 from gateway.estimator import ESTIMATORS, PSO_MODES
 
 
@@ -40,20 +41,47 @@ def register(sub: Any) -> None:
     s.add_argument("--plot")
     s.set_defaults(run=cmd_sim)
 
-    e = sub.add_parser("eval", help="score an estimator on a data set")
-    e.add_argument("dataset", choices=("mrclam",))
-    e.add_argument("dir")
-    e.add_argument("--estimator", choices=ESTIMATORS, default="pso-fastslam")
-    e.add_argument("--particles", type=int, default=100)
-    e.add_argument("--iterations", type=int)
-    e.add_argument("--pso-mode", choices=PSO_MODES)
-    e.add_argument("--robots", help="comma-separated robot ids")
-    e.add_argument("--duration", type=float)
-    e.add_argument("--seed", type=int, default=0)
+    e = sub.add_parser(
+        "eval",
+        help="score an estimator on a data set",
+        description="Replay a data set through the streaming estimator and score every robot "
+        "against its ground truth (position RMSE, heading RMSE, NEES, landmark RMSE).",
+    )
+    e.add_argument(
+        "dataset", choices=("mrclam", "librsf"),
+        help="mrclam: a UTIAS MRCLAM directory; librsf: a libRSF text input file",
+    )  # fmt: skip
+    e.add_argument("dir", metavar="PATH", help="the data set (directory or input file)")
+    e.add_argument(
+        "--ground-truth", metavar="GT",
+        help="librsf: the ground-truth file (default: PATH with _Input replaced by _GT)",
+    )  # fmt: skip
+    e.add_argument(
+        "--range-only", action="store_true",
+        help="mrclam: drop every bearing, keep the ranges (a range-only fleet)",
+    )  # fmt: skip
+    e.add_argument("--estimator", choices=ESTIMATORS, default="pso-fastslam", help="back end")
+    e.add_argument(
+        "--config", metavar="FILE",
+        help="a zigloc config file: its [estimator] profile and filter settings (e.g. the "
+        "section zigloc calibrate wrote) are the fleet's sensor model",
+    )  # fmt: skip
+    e.add_argument(
+        "--profile", choices=PROFILES,
+        help="the sensor and motion model to start from (default: mrclam for mrclam, "
+        "generic for librsf, or the --config file's)",
+    )  # fmt: skip
+    e.add_argument("--particles", type=int, help="particles of the particle filters (100)")
+    e.add_argument("--iterations", type=int, help="PSO iterations per update")
+    e.add_argument("--pso-mode", choices=PSO_MODES, help="PSO-FastSLAM's proposal (ablations)")
+    e.add_argument("--robots", help="mrclam: comma-separated robot ids (default: all)")
+    e.add_argument("--duration", type=float, help="seconds of data from the start (default: all)")
+    e.add_argument("--seed", type=int, default=0, help="random seed of the particle filters")
     e.add_argument(
         "--known-map",
         action="store_true",
-        help="localize against the surveyed landmarks instead of mapping them",
+        help="localize against the surveyed landmarks (librsf: the anchors) instead of "
+        "mapping them",
     )
     e.add_argument("--no-fusion", action="store_true", help="ignore robot-robot observations")
     e.add_argument(
@@ -70,9 +98,9 @@ def register(sub: Any) -> None:
         help="the robot sends nothing for SECONDS from START (data s), then resumes (a "
         "kidnapping) or reboots without a start pose; repeatable",
     )
-    e.add_argument("--json", action="store_true")
-    e.add_argument("--trajectory-dir")
-    e.add_argument("--plot")
+    e.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    e.add_argument("--trajectory-dir", help="write each robot's estimate as robotN.tum here")
+    e.add_argument("--plot", help="draw the trajectories into this image file (matplotlib)")
     e.set_defaults(run=cmd_eval)
 
     c = sub.add_parser(
@@ -265,15 +293,35 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    from gateway.estimator.config import mrclam_config
-    from gateway.tools.evaluate import Silence, run_mrclam
+def eval_config(config: str | None, profile: str | None, default_profile: str) -> Any:
+    """The fleet's ``FilterConfig`` for ``zigloc eval``: the profile's (``mrclam`` or
+    ``generic``), with a config file's ``[estimator]`` settings on top when given."""
+    from gateway.config import EstimatorSettings, load_config
+    from gateway.estimator.config import FilterConfig, mrclam_config
 
-    cfg = _with_pso(
-        mrclam_config(particles=args.particles, seed=args.seed), args.iterations, args.pso_mode
-    )
+    if config is None:
+        return mrclam_config() if (profile or default_profile) == "mrclam" else FilterConfig()
+    overrides = {"estimator": {"profile": profile}} if profile else {}
+    settings: EstimatorSettings = load_config(config, overrides).estimator
+    return settings.filter_config()
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from gateway.config import ConfigError
+    from gateway.datasets.librsf import LibrsfError
+    from gateway.tools.evaluate import Silence, run_librsf, run_mrclam
+
+    try:
+        cfg = eval_config(args.config, args.profile, args.dataset)
+    except (OSError, ValueError, ConfigError) as exc:
+        print(f"zigloc eval: --config {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    upd: dict[str, Any] = {"seed": args.seed}
+    if args.particles is not None:
+        upd["particles"] = args.particles
     if args.no_fusion:
-        cfg = cfg.model_copy(update={"cooperative": False})
+        upd["cooperative"] = False
+    cfg = _with_pso(cfg.model_copy(update=upd), args.iterations, args.pso_mode)
     robots = [int(r) for r in args.robots.split(",")] if args.robots else None
     try:
         silences = [Silence.parse(s) for s in args.silence]
@@ -281,11 +329,21 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"zigloc eval: --silence {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        res = run_mrclam(
-            args.dir, args.estimator, cfg, robots, args.duration, args.trajectory_dir,
-            known_map=args.known_map, unknown_start=args.unknown_start, silences=silences,
-        )  # fmt: skip
-    except FileNotFoundError as exc:
+        if args.dataset == "librsf":
+            gt = args.ground_truth or args.dir.replace("_Input", "_GT")
+            if gt == args.dir:
+                raise FileNotFoundError(f"{args.dir}: name the ground truth with --ground-truth")
+            res = run_librsf(
+                args.dir, gt, args.estimator, cfg, args.duration, args.trajectory_dir,
+                known_map=args.known_map, unknown_start=args.unknown_start,
+            )  # fmt: skip
+        else:
+            res = run_mrclam(
+                args.dir, args.estimator, cfg, robots, args.duration, args.trajectory_dir,
+                known_map=args.known_map, unknown_start=args.unknown_start, silences=silences,
+                range_only=args.range_only,
+            )  # fmt: skip
+    except (FileNotFoundError, LibrsfError) as exc:
         print(f"zigloc eval: {exc}", file=sys.stderr)
         return EXIT_USAGE
     _print_result(res, args.json)
