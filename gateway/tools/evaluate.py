@@ -58,11 +58,12 @@ def to_obs(
 
 
 def to_ranges(
-    readings: tuple[tuple[int, float, float | None], ...], robots: Sequence[int], landmark_min: int
+    readings: tuple[tuple, ...], robots: Sequence[int], landmark_min: int
 ) -> list[RangeObs]:
-    """Data-set range tuples -> RangeObs (subjects neither robots nor landmarks dropped)."""
-    return [RangeObs(s, s in robots, r, sd) for s, r, sd in readings
-            if s in robots or s >= landmark_min]  # fmt: skip
+    """Data-set range tuples ``(subject, range m, sigma m or None[, RSSI dBm])`` -> RangeObs
+    (subjects neither robots nor landmarks dropped)."""
+    return [RangeObs(x[0], x[0] in robots, x[1], x[2], x[3] if len(x) > 3 else None)
+            for x in readings if x[0] in robots or x[0] >= landmark_min]  # fmt: skip
 
 
 def run_events(

@@ -1,0 +1,179 @@
+"""Range-only estimation: PSO-FastSLAM, FastSLAM and EKF-SLAM on real and RSSI data.
+
+Cases (each estimator; the particle filters over seeds, median reported, with every robot's
+median RMSE):
+
+* ``mrclam surveyed``: MRCLAM7 with the bearings dropped, the surveyed landmarks, known starts;
+* ``mrclam slam``: the same, mapping the landmarks (known starts);
+* ``mrclam slam, unknown starts``: no start poses, aligned (one rigid 2-D transform) after 60 s;
+* ``mrclam surveyed, unknown starts``: no start poses, the surveyed map frames them;
+* ``labyrinth surveyed`` / ``labyrinth slam``: the libRSF Labyrinth UWB set (one robot, four
+  anchors; CC BY-SA 4.0, Tim Pfeifer, TU Chemnitz);
+* ``rssi world``: MRCLAM7's real trajectories with every range replaced by an RSSI reading
+  drawn from the log-distance path-loss model at the true distance (P0 -45 dBm, n 2.5,
+  sigma 4 dB: ranges off by a factor of 1.44 at 1 sigma), surveyed map, known starts.
+
+The cost per event is the wall time per released event (odometry and readings) and the
+real-time factor, measured in the same run (two worker processes on a two-core machine; a
+Raspberry-Pi-class board is about 4x slower).
+
+Run: ``.venv/bin/python bench/range_only.py [--duration S] [--seeds N] [--particles N]
+[--cases a,b]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+MRCLAM = (ROOT / ".." / "shared" / "datasets" / "mrclam7").resolve()
+LAB = (ROOT / ".." / "shared" / "datasets" / "labyrinth-uwb").resolve()
+ESTIMATORS = ("pso-fastslam", "fastslam", "ekf-slam")
+CASES = {
+    "mrclam surveyed": {"known_map": True},
+    "mrclam slam": {},
+    "mrclam slam, unknown starts": {"unknown_start": True},
+    "mrclam surveyed, unknown starts": {"known_map": True, "unknown_start": True},
+    "labyrinth surveyed": {"librsf": True, "known_map": True},
+    "labyrinth slam": {"librsf": True},
+    "rssi world": {"rssi": True, "known_map": True},
+}
+
+
+def rssi_run(est: str, cfg: Any, duration: float | None) -> dict[str, Any]:
+    """MRCLAM7's trajectories, every range an RSSI reading at the true distance."""
+    import numpy as np
+
+    from gateway.datasets import mrclam
+    from gateway.datasets.mrclam import RANGES, Event
+    from gateway.estimator.ranging import PathLoss
+    from gateway.tools.evaluate import KNOWN_MAP_SIGMA_FLOOR_M, run_events
+
+    pl = PathLoss(p0_dbm=-45.0, exponent=2.5, sigma_db=4.0)
+    rs = cfg.range_sensor.model_copy(update={"rssi": pl})
+    cfg = cfg.model_copy(update={"range_sensor": rs, "robot_range_sensor": rs})
+    data = mrclam.load(MRCLAM, None, duration)
+    rng = np.random.default_rng(cfg.seed + 1000)
+    evs = []
+    for e in mrclam.events(data, range_only=True):
+        if e.kind != RANGES:
+            evs.append(e)
+            continue
+        me = mrclam.interp_pose(data.robots[e.robot].groundtruth, np.array([e.t]))[0, :2]
+        out = []
+        for s, _, _ in e.ranges:
+            if s in data.robots:
+                other = mrclam.interp_pose(data.robots[s].groundtruth, np.array([e.t]))[0, :2]
+            elif s in data.landmarks:
+                other = data.landmarks[s]
+            else:
+                continue
+            rssi = float(pl.sample_rssi(np.hypot(*(other - me)), rng))
+            out.append((s, float(pl.range_from_rssi(rssi)), None, rssi))
+        evs.append(Event(e.t, RANGES, e.robot, ranges=tuple(out)))
+    surveyed = {
+        lid: (xy, np.diag(np.maximum(data.landmark_sigma[lid], KNOWN_MAP_SIGMA_FLOOR_M) ** 2))
+        for lid, xy in data.landmarks.items()
+    }
+    return run_events(
+        evs, {rid: data.initial_pose(rid) for rid in data.robots},
+        lambda rid, t: mrclam.interp_pose(data.robots[rid].groundtruth, t), data.landmarks,
+        est, cfg, min(data.landmarks), known_map=surveyed,
+    )  # fmt: skip
+
+
+def one(args: tuple[str, str, int, float | None, int]) -> tuple[str, str, dict]:
+    case, est, seed, duration, particles = args
+    from gateway.estimator.config import FilterConfig, mrclam_config
+    from gateway.tools.evaluate import public, run_librsf, run_mrclam
+
+    opts = CASES[case]
+    if opts.get("librsf"):
+        cfg = FilterConfig(seed=seed, particles=particles)
+        res = run_librsf(LAB / "Indoor_UWB_Input.txt", LAB / "Indoor_UWB_GT.txt", est, cfg,
+                         known_map=bool(opts.get("known_map")))  # fmt: skip
+    elif opts.get("rssi"):
+        res = rssi_run(est, mrclam_config(seed=seed, particles=particles), duration)
+    else:
+        res = run_mrclam(
+            MRCLAM, est, mrclam_config(seed=seed, particles=particles), duration=duration,
+            known_map=bool(opts.get("known_map")), unknown_start=bool(opts.get("unknown_start")),
+            range_only=True,
+        )  # fmt: skip
+    return case, est, public(res)
+
+
+def summary(rs: list[dict]) -> dict:
+    robots = sorted(rs[0]["robots"])
+    per_robot = {}
+    for r in robots:
+        vals = [x["robots"][r]["rmse_position_m"] for x in rs if x["robots"][r]["samples"]]
+        per_robot[r] = round(statistics.median(vals), 3) if vals else None
+    joins = []
+    for x in rs:
+        for js in x.get("joins", {}).values():
+            first = next((j for j in js if j["how"] == "joined"), None)
+            if first:
+                joins.append(first["time_to_join_s"])
+    steps = statistics.median(x["steps"] for x in rs)
+    wall = statistics.median(x["wall_s"] for x in rs)
+    return {
+        "rmse_position_m": statistics.median(x["rmse_position_m"] for x in rs),
+        "per_robot_m": per_robot,
+        "worst_robot_m": statistics.median(x["max_robot_rmse_position_m"] for x in rs),
+        "nees_mean": statistics.median(x["nees_mean"] for x in rs),
+        "rmse_landmark_m": statistics.median(x["rmse_landmark_m"] for x in rs),
+        "never_joined": statistics.median(len(x["never_joined"]) for x in rs),
+        "max_time_to_join_s": max(joins) if joins else None,
+        "us_per_event": 1e6 * wall / max(steps, 1),
+        "realtime_factor": statistics.median(x["realtime_factor"] for x in rs),
+        "runs": len(rs),
+        "per_run_rmse_position_m": [round(x["rmse_position_m"], 3) for x in rs],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=None, help="seconds of data (all: 900)")
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--particles", type=int, default=100)
+    ap.add_argument("--cases", help="comma-separated case names (default: all)")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    cases = a.cases.split(",") if a.cases else list(CASES)
+    jobs = [
+        (case, est, seed, a.duration, a.particles)
+        for case in cases for est in ESTIMATORS
+        for seed in range(1 if est == "ekf-slam" else a.seeds)
+    ]  # fmt: skip
+    results: dict[tuple[str, str], list[dict]] = {}
+    with ProcessPoolExecutor(2) as pool:
+        for case, est, res in pool.map(one, jobs):
+            results.setdefault((case, est), []).append(res)
+    rows = {f"{c} | {e}": summary(rs) for (c, e), rs in results.items()}
+    if a.json:
+        print(json.dumps(rows))
+        return
+    print(f"range-only, {a.duration or 'all'} s, {a.particles} particles, median of seeds")
+    print(f"{'case | estimator':<48} {'pos m':>6} {'worst':>6} {'NEES':>6} {'map m':>6} "
+          f"{'us/ev':>6} {'x RT':>5}  per robot")  # fmt: skip
+    for label, m in rows.items():
+        join = "" if m["never_joined"] == 0 else f"  never joined {m['never_joined']:g}"
+        if m["max_time_to_join_s"] is not None:
+            join += f"  join <= {m['max_time_to_join_s']:.0f} s"
+        print(
+            f"{label:<48} {m['rmse_position_m']:>6.3f} {m['worst_robot_m']:>6.3f} "
+            f"{m['nees_mean']:>6.1f} {m['rmse_landmark_m']:>6.3f} {m['us_per_event']:>6.0f} "
+            f"{m['realtime_factor']:>5.0f}  {m['per_robot_m']}{join}"
+        )
+
+
+if __name__ == "__main__":
+    main()
