@@ -1,0 +1,152 @@
+"""Range-only readings in every back end, on a small simulated world (short and seeded)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from gateway.estimator.base import EstimatorError, RangeObs
+from gateway.estimator.config import FilterConfig, RangeSensor
+from gateway.estimator.ranging import PathLoss
+from gateway.estimator.stream import StreamingEstimator
+from gateway.estimator.triangulation import triangulate
+
+ANCHORS = {10: (0.0, 0.0), 11: (6.0, 0.0), 12: (6.0, 5.0), 13: (0.0, 5.0)}
+BACKENDS = ("pso-fastslam", "fastslam", "ekf-slam")
+
+
+def circle(t: float) -> np.ndarray:
+    """The true pose on a 1.5 m circle about (3, 2.5) at 0.3 m/s."""
+    w = 0.2
+    a = w * t
+    return np.array([3.0 + 1.5 * math.sin(a), 2.5 - 1.5 * math.cos(a), a])
+
+
+def run(
+    estimator: str, seconds: float = 40.0, surveyed: bool = True, rssi: PathLoss | None = None,
+    outlier_every: int = 0, robust: str = "student-t", seed: int = 0,
+) -> tuple[StreamingEstimator, float]:  # fmt: skip
+    """Drive the circle, ranging to every anchor at 5 Hz (sigma 0.05 m); final position error."""
+    rs = RangeSensor(sigma_range_m=0.05, robust=robust, rssi=rssi or PathLoss())
+    cfg = FilterConfig(particles=60, seed=seed, range_sensor=rs)
+    est = StreamingEstimator(cfg, estimator)
+    if surveyed:
+        est.set_surveyed_map({k: (np.array(v), np.eye(2) * 1e-4) for k, v in ANCHORS.items()})
+    est.add_robot(1, 0.0, circle(0.0))
+    rng = np.random.default_rng(seed)
+    n = 0
+    for k in range(1, int(seconds * 10) + 1):
+        t = k * 0.1
+        est.odometry(1, t - 0.1, 0.3 + rng.normal(0, 0.01), 0.2 + rng.normal(0, 0.02))
+        if k % 2:
+            continue
+        p = circle(t)
+        items = []
+        for aid, xy in ANCHORS.items():
+            d = math.hypot(xy[0] - p[0], xy[1] - p[1])
+            n += 1
+            if rssi is not None:
+                r = float(rssi.sample_rssi(d, rng))
+                items.append(RangeObs(aid, False, float(rssi.range_from_rssi(r)), rssi=r))
+            else:
+                bad = outlier_every and n % outlier_every == 0
+                items.append(RangeObs(aid, False, d + rng.normal(0, 0.05) + (3.0 if bad else 0)))
+        est.ranges(1, t, items)
+    est.flush()
+    e = est.estimate(1)[1]
+    return est, float(np.hypot(*(e.mean[:2] - circle(e.t)[:2])))
+
+
+@pytest.mark.parametrize("estimator", BACKENDS)
+def test_localizes_against_surveyed_anchors(estimator: str) -> None:
+    _, err = run(estimator)
+    assert err < 0.15
+
+
+@pytest.mark.parametrize("estimator", BACKENDS)
+def test_maps_anchors_seen_by_range_alone(estimator: str) -> None:
+    est, err = run(estimator, seconds=60.0, surveyed=False)
+    lms = est.landmarks()
+    assert set(lms) == set(ANCHORS)  # every ring collapsed / every landmark triangulated
+    for aid, (m, _) in lms.items():
+        assert np.hypot(*(m - ANCHORS[aid])) < 0.5, (aid, m)
+    assert err < 0.5
+
+
+def test_ring_is_multimodal_until_seen_from_elsewhere() -> None:
+    from gateway.estimator.fastslam import ParticleBackend
+
+    be = ParticleBackend(FilterConfig(particles=20))
+    be.add_robot(1, 0.0, np.zeros(3), np.eye(3) * 1e-6)
+    be.update_ranges(1, 0.0, [RangeObs(50, False, 4.0)])
+    ring = be.rings.rings[50]
+    r = np.hypot(ring.mu[..., 0], ring.mu[..., 1])
+    assert r == pytest.approx(np.full_like(r, 4.0), abs=0.01)
+    assert ring.lw.shape[1] >= 16 and 50 not in be.landmarks()  # a ring, not a landmark yet
+
+
+@pytest.mark.parametrize("estimator", ("pso-fastslam", "ekf-slam"))
+def test_robust_likelihood_shrugs_off_outliers(estimator: str) -> None:
+    _, robust = run(estimator, outlier_every=7)
+    assert robust < 0.2
+
+
+def test_rssi_readings_are_weighed_in_log_range() -> None:
+    pl = PathLoss(p0_dbm=-40.0, exponent=2.0, sigma_db=2.0)
+    _, err = run("pso-fastslam", rssi=pl)
+    assert err < 0.5
+
+
+def test_triangulation_needs_a_baseline_off_the_line() -> None:
+    p = np.array([2.0, 3.0])
+    line = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])
+    C = np.tile(np.eye(2) * 1e-4, (4, 1, 1))
+    r = np.hypot(*(p - line).T)
+    assert triangulate(line, C, r, np.full(4, 0.01), 0.5) is None  # mirror (2, -3) as good
+    turned = np.vstack([line, [[3.0, 1.5]]])
+    C5 = np.tile(np.eye(2) * 1e-4, (5, 1, 1))
+    fix = triangulate(turned, C5, np.hypot(*(p - turned).T), np.full(5, 0.01), 0.5)
+    assert fix is not None and fix.point == pytest.approx(p, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("reading", "message"),
+    [
+        (RangeObs(10, False, -1.0), "not in 0-"),
+        (RangeObs(10, False, 1e6), "not in 0-"),
+        (RangeObs(10, False, float("nan")), "not in 0-"),
+        (RangeObs(10, False, 2.0, sigma=0.0), "sigma"),
+        (RangeObs(10, False, 2.0, rssi=500.0), "RSSI"),
+        (RangeObs(99, False, 2.0), "not in the surveyed map"),
+    ],
+)
+def test_bad_range_is_refused_and_changes_nothing(reading: RangeObs, message: str) -> None:
+    est, _ = run("pso-fastslam", seconds=2.0)
+    before = est.estimate(1)[1]
+    good = RangeObs(11, False, 3.0)
+    with pytest.raises(EstimatorError, match=message):
+        est.ranges(1, 2.1, [good, reading])
+    est.flush()
+    after = est.estimate(1)[1]
+    assert np.array_equal(before.mean, after.mean) and after.updates == before.updates
+    assert est.counters.invalid == 1
+
+
+def test_robot_robot_ranges_fuse_in_every_backend() -> None:
+    for name in BACKENDS:
+        cfg = FilterConfig(particles=40, range_sensor=RangeSensor(sigma_range_m=0.05))
+        est = StreamingEstimator(cfg, name)
+        est.set_surveyed_map({k: (np.array(v), np.eye(2) * 1e-4) for k, v in ANCHORS.items()})
+        est.add_robot(1, 0.0, (1.0, 1.0, 0.0))
+        # Robot 2 starts 0.5 m off its belief and ranges only to robot 1 (parked) and anchor 10.
+        est.add_robot(2, 0.0, (4.0, 1.0, 0.0), np.diag([0.5, 0.5, 0.01]))
+        true2 = np.array([4.5, 1.0])
+        for k in range(1, 30):
+            t = 0.2 * k
+            est.odometry(1, t - 0.2, 0.0, 0.0)
+            est.odometry(2, t - 0.2, 0.0, 0.0)
+            est.ranges(2, t, [RangeObs(1, True, float(np.hypot(*(true2 - [1.0, 1.0]))))])
+            est.ranges(2, t + 0.1, [RangeObs(13, False, float(np.hypot(*(true2 - [0.0, 5.0]))))])
+        est.flush()
+        e = est.estimate(2)[2]
+        assert np.hypot(*(e.mean[:2] - true2)) < 0.25, name  # from 0.5 m off
