@@ -150,3 +150,24 @@ def test_robot_robot_ranges_fuse_in_every_backend() -> None:
         est.flush()
         e = est.estimate(2)[2]
         assert np.hypot(*(e.mean[:2] - true2)) < 0.25, name  # from 0.5 m off
+
+
+def test_joins_from_ranges_without_a_start_pose() -> None:
+    """No start pose: held, searched from range anchors (rings), joined once it has moved."""
+    rs = RangeSensor(sigma_range_m=0.05)
+    cfg = FilterConfig(particles=40, range_sensor=rs)
+    est = StreamingEstimator(cfg, "ekf-slam")
+    est.set_surveyed_map({k: (np.array(v), np.eye(2) * 1e-4) for k, v in ANCHORS.items()})
+    est.add_robot(1, 0.0, None)
+    rng = np.random.default_rng(3)
+    for k in range(1, 301):
+        t = k * 0.1
+        est.odometry(1, t - 0.1, 0.3, 0.2)
+        if k % 2 == 0:
+            p = circle(t)
+            est.ranges(1, t, [RangeObs(a, False, math.hypot(xy[0] - p[0], xy[1] - p[1])
+                                       + rng.normal(0, 0.05)) for a, xy in ANCHORS.items()])  # fmt: skip
+    est.flush()
+    assert est.counters.joined == 1 and est.joins[-1].joined < 15.0
+    e = est.estimate(1)[1]
+    assert np.hypot(*(e.mean[:2] - circle(e.t)[:2])) < 0.2

@@ -9,6 +9,14 @@ m, rad); its held observations, and other robots' sightings of it, are **anchors
   localized robot whose pose at that instant was recorded);
 * ``SEEN``: a localized robot saw it, which fixes its position at that instant.
 
+A range-only reading is a ``SEES`` anchor without a bearing (bearing variance above
+:data:`BEARING_UNKNOWN_RAD2`): its ring carries no heading, so the search needs three known
+points (or one point seen from three places of the path) where a sighting needs two, and the
+heading comes from the path's shape alone: a robot that has not moved cannot join. With
+anchors on one line (or a straight path past fewer points), the pose and its mirror image
+across that line explain the ranges equally well; the margin test then keeps the robot held
+until a turn or an anchor off the line tells them apart.
+
 Each anchor is a likelihood of ``x0`` through the relative path; the odometry's drift since
 ``t0`` is added to the anchor's noise. One observation of a point leaves a circle of poses (the
 likelihood is a ring, multimodal in ``x0``); two points, or one point seen from two places of
@@ -37,6 +45,7 @@ from gateway.estimator.config import JoinConfig, MotionNoise
 from gateway.estimator.models import wrap
 
 SEES, SEEN = 0, 1
+BEARING_UNKNOWN_RAD2 = 1e4  # a sighting with a bearing variance above this is a range only
 
 
 @dataclass(slots=True)
@@ -292,6 +301,9 @@ def _seed(pb: _Problem, m: int, rng: np.random.Generator, prior: tuple | None) -
     pose[s, 0] = pb.s_p[i, 0] - r * np.cos(phi[s])
     pose[s, 1] = pb.s_p[i, 1] - r * np.sin(phi[s])
     pose[s, 2] = phi[s] - pb.s_z[i, 1]
+    # A range-only anchor (no bearing: a huge bearing variance) says nothing of the heading.
+    blind = pb.s_r22[i] > BEARING_UNKNOWN_RAD2
+    pose[np.flatnonzero(s)[blind], 2] = rng.uniform(-np.pi, np.pi, int(blind.sum()))
     rel[s] = pb.s_rel[i]
     j = pick[~s] - ks
     sd = np.sqrt(pb.n_var[j])[:, None]

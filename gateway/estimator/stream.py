@@ -35,12 +35,14 @@ from typing import Protocol, cast
 import numpy as np
 
 from gateway.estimator.base import (
+    LOG_RANGE,
     Backend,
     EstimatorError,
     Obs,
     RangeObs,
     RobotEstimate,
     obs_arrays,
+    range_arrays,
 )
 from gateway.estimator.config import ESTIMATORS, FilterConfig
 from gateway.estimator.ekfslam import DeadReckoningBackend, EkfSlamBackend
@@ -59,6 +61,7 @@ from gateway.estimator.joining import (
 from gateway.estimator.models import wrap
 
 DUPLICATE_MEMORY = 4096  # recent event keys remembered for duplicate detection
+BEARINGLESS = 1e6  # rad^2: the bearing variance of a range-only anchor (no bearing at all)
 
 
 def make_backend(name: str, config: FilterConfig) -> Backend:
@@ -434,6 +437,15 @@ class StreamingEstimator:
             self.last_update_stats[robot] = stats
             self.counters.observations += 1
             self._check_lost(robot, clock, stats.nis)
+        for o in readings:
+            if o.is_robot and o.subject in self.joining and self.config.cooperative:
+                # Ranged by a localized robot: a ring about it for the held robot's search.
+                h = self.joining[o.subject]
+                e = self.backend.robot_estimate(robot, t)
+                if t >= h.t0:
+                    anchor = self._range_anchor(t, o, e.mean[:2].copy(), e.cov[:2, :2].copy(), None)
+                    h.anchors.append(anchor)
+                    self._try_join(o.subject, h)
 
     # --- held robots (joining without a start pose, re-finding) ------------------------
     def _hold(self, robot: int, t: float, kind: str, payload: object) -> None:
@@ -454,8 +466,6 @@ class StreamingEstimator:
             self._prune(h)
             return
         self.counters.observations += 1
-        if kind == "ranges":
-            return  # replayed when the robot is found; not yet an anchor of the search
         for o in payload:  # type: ignore[attr-defined]
             target = cov = lid = None
             if o.is_robot:  # a localized robot: its pose at this instant is the target
@@ -468,6 +478,9 @@ class StreamingEstimator:
                 target, cov = e.mean[:2].copy(), e.cov[:2, :2].copy()
             else:  # a landmark: looked up in the map when searched
                 lid = o.subject
+            if kind == "ranges":
+                h.anchors.append(self._range_anchor(t, o, target, cov, lid))
+                continue
             sensor = self.backend.robot_sensor if o.is_robot else self.config.sensor
             z, r11, r22 = obs_arrays([o], sensor)
             h.anchors.append(
@@ -477,6 +490,21 @@ class StreamingEstimator:
         if h.first_observation is None:
             h.first_observation = t
         self._try_join(robot, h)
+
+    def _range_anchor(
+        self, t: float, o: RangeObs, target: np.ndarray | None, cov: np.ndarray | None,
+        lid: int | None,
+    ) -> Anchor:  # fmt: skip
+        """A range-only reading as a search anchor: a sighting whose bearing says nothing
+        (variance :data:`BEARINGLESS`), so each is a ring and the search needs three known
+        points, or one seen from several places of the path, to pin the pose down."""
+        sensor = self.backend.robot_range_sensor if o.is_robot else self.config.range_sensor
+        z, var, space = range_arrays([o], sensor)
+        r, v = float(z[0]), float(var[0])
+        if int(space[0]) == LOG_RANGE:
+            r = math.exp(r)
+            v *= r * r
+        return Anchor(t, SEES, target, cov, lid, (r, 0.0), v, BEARINGLESS)
 
     def _sighted_held(self, observer: int, t: float, o: Obs) -> None:
         """``observer`` (tracked, at ``t``) saw held robot ``o.subject``: a fix on its position."""
