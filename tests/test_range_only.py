@@ -165,8 +165,8 @@ def test_joins_from_ranges_without_a_start_pose() -> None:
         est.odometry(1, t - 0.1, 0.3, 0.2)
         if k % 2 == 0:
             p = circle(t)
-            est.ranges(1, t, [RangeObs(a, False, math.hypot(xy[0] - p[0], xy[1] - p[1])
-                                       + rng.normal(0, 0.05)) for a, xy in ANCHORS.items()])  # fmt: skip
+            d = {a: math.hypot(xy[0] - p[0], xy[1] - p[1]) for a, xy in ANCHORS.items()}
+            est.ranges(1, t, [RangeObs(a, False, r + rng.normal(0, 0.05)) for a, r in d.items()])
     est.flush()
     assert est.counters.joined == 1 and est.joins[-1].joined < 15.0
     e = est.estimate(1)[1]
