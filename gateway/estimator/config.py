@@ -335,12 +335,18 @@ def mrclam_config(**overrides: object) -> FilterConfig:
             **camera, sigma_range_per_m=0.02, range_scale_error=0.046, range_scale_per_rad2=-0.47
         ),
         range_sensor=RangeSensor(
-            sigma_range_m=0.02, sigma_range_per_m=0.04, range_scale_error=-0.022,
-            range_bias_m=0.039, max_range_m=20.0,
+            sigma_range_m=0.02,
+            sigma_range_per_m=0.04,
+            range_scale_error=-0.022,
+            range_bias_m=0.039,
+            max_range_m=20.0,
         ),
         robot_range_sensor=RangeSensor(
-            sigma_range_m=0.02, sigma_range_per_m=0.035, range_scale_error=-0.033,
-            range_bias_m=0.082, max_range_m=20.0,
+            sigma_range_m=0.02,
+            sigma_range_per_m=0.035,
+            range_scale_error=-0.033,
+            range_bias_m=0.082,
+            max_range_m=20.0,
         ),
     )
     return base.model_copy(update=overrides, deep=True) if overrides else base
