@@ -106,8 +106,24 @@ def register(sub: Any) -> None:
     c = sub.add_parser(
         "calibrate", help="fit the range sensor from a journal against a surveyed map"
     )
-    c.add_argument("journal", help="the daemon's raw.journal (its state directory)")
-    c.add_argument("--map", required=True, help="surveyed landmarks CSV (id,x,y[,sx,sy])")
+    c.add_argument(
+        "journal", help="the daemon's raw.journal (its state directory), or with --dataset a "
+        "data set (libRSF input file, MRCLAM directory)",
+    )  # fmt: skip
+    c.add_argument(
+        "--map", help="surveyed landmarks CSV (id,x,y[,sx,sy]); a data set's own survey "
+        "(libRSF anchors, MRCLAM landmarks) when omitted with --dataset",
+    )  # fmt: skip
+    c.add_argument(
+        "--dataset", choices=("librsf", "mrclam"),
+        help="fit a range-only sensor's bias and scale (range_sensor) from this data set "
+        "(MRCLAM read with its bearings dropped) instead of a journal's sightings",
+    )  # fmt: skip
+    c.add_argument(
+        "--use-truth", action="store_true",
+        help="with --dataset: the data set's ground truth positions instead of the estimated "
+        "ones (libRSF: the _GT file beside it; MRCLAM: Vicon)",
+    )  # fmt: skip
     c.add_argument("--config", help="the daemon's config (its estimator settings)")
     c.add_argument("--profile", choices=("generic", "mrclam"), help="start from this profile")
     c.add_argument("--passes", type=int, default=2, help="replays; each uses the last fit")
@@ -354,6 +370,41 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_calibrate_ranges(args: argparse.Namespace) -> int:
+    """``zigloc calibrate --dataset``: the range-only sensor's fit (``calibrate_range``)."""
+    from gateway.config import ConfigError
+    from gateway.datasets.librsf import LibrsfError
+    from gateway.datasets.survey import SurveyError, load_survey
+    from gateway.tools.calibrate_range import calibrate_dataset
+
+    try:
+        cfg = eval_config(args.config, args.profile, args.dataset)
+        survey = load_survey(args.map) if args.map else None
+        fits = calibrate_dataset(
+            args.dataset, args.journal, cfg, survey, args.passes, use_truth=args.use_truth
+        )
+    except (OSError, ValueError, ConfigError, SurveyError, LibrsfError) as exc:
+        print(f"zigloc calibrate: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    fit = fits[-1]
+    if args.write:
+        Path(args.write).write_text(fit.toml())
+    if args.json:
+        print(json.dumps({"passes": [f.as_dict() for f in fits], "range_sensor": fit.overrides()}))
+        return EXIT_OK
+    for i, f in enumerate(fits, 1):
+        print(
+            f"pass {i}: scale {f.scale_error:+.4f}  bias {f.bias_m:+.3f} m  ({f.n} ranges, "
+            f"{f.outliers} dropped)  residual sd {f.residual_sd_before_m:.3f} -> "
+            f"{f.residual_sd_after_m:.3f} m"
+        )
+    print()
+    print(fit.toml(), end="")
+    if args.write:
+        print(f"# written to {args.write}")
+    return EXIT_OK
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
@@ -361,6 +412,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from gateway.datasets.survey import SurveyError
     from gateway.tools.calibrate import calibrate
 
+    if args.dataset:
+        return cmd_calibrate_ranges(args)
+    if not args.map:
+        print("zigloc calibrate: --map is required with a journal", file=sys.stderr)
+        return EXIT_USAGE
     try:
         fits = calibrate(
             args.journal, args.map, args.config, args.passes, args.profile,
