@@ -30,10 +30,13 @@ from gateway.estimator.fastslam import warm_up as warm_up_estimator
 from gateway.logs import setup_logging
 from gateway.radio.znp_session import Phase
 from gateway.runtime.feed import EstimatorFeed
+from gateway.runtime.history import HistoryStore
 from gateway.runtime.journal import Journal
 from gateway.runtime.link import RadioLink
 from gateway.runtime.notify import Notifier
+from gateway.runtime.site import SiteService
 from gateway.runtime.state import DaemonState
+from gateway.runtime.supervise import Supervisor
 
 log = structlog.get_logger("zigloc.daemon")
 
@@ -93,13 +96,27 @@ class Daemon:
             },
         )
         self.server = Server(cfg.server, self.state, self.bus)
+        # The site (floor plan, zones) and the pose history: bus subscribers of their own.
+        self.site = SiteService(cfg.site, self.bus)
+        self.state.site = self.site
+        self.state.counter_sources["zones"] = self.site.counters.to_json
+        self.history = None
+        if cfg.history.enabled:
+            self.history = HistoryStore(self.state_dir / cfg.history.file, cfg.history)
+            self.bus.subscribe("history", self._record_history, PosesEstimated)
+            self.state.history_store = self.history
+            self.state.counter_sources["history"] = self.history.report
         # Outputs beyond the socket: each a bus subscriber in its own module, off by default.
+        self.supervisor = Supervisor()
         self.mqtt = None
         if cfg.mqtt is not None:
             from gateway.outputs.mqtt import MqttBridge
 
-            self.mqtt = MqttBridge(cfg.mqtt, self.state, self.bus, cfg.estimator.name)
-            self.state.counter_sources["mqtt"] = self.mqtt.report
+            mqtt = self.mqtt = MqttBridge(cfg.mqtt, self.state, self.bus, cfg.estimator.name)
+            self.state.counter_sources["mqtt"] = lambda: {
+                **mqtt.report(),
+                "task_restarts": self.supervisor.restarts["mqtt"],
+            }
         self.metrics = None
         if cfg.metrics is not None:
             from gateway.outputs.metrics import MetricsServer
@@ -111,6 +128,14 @@ class Daemon:
 
             self.web = WebMap(cfg.web, self.state, self.bus)
             self.state.counter_sources["web"] = self.web.report
+        self.foxglove = None
+        if cfg.foxglove is not None or cfg.record is not None:
+            from gateway.outputs.foxglove.output import FoxgloveOutput
+
+            self.foxglove = FoxgloveOutput(
+                cfg.foxglove, cfg.record, self.state, self.bus, self.feed.fleet_now
+            )
+            self.state.counter_sources["foxglove"] = self.foxglove.report
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -139,6 +164,8 @@ class Daemon:
         warm_s = await asyncio.to_thread(warm_up_estimator)
         log.info("estimator_kernels_ready", seconds=round(warm_s, 2))
         self.feed.start()
+        if self.history is not None:
+            self.history.start()
         listen_fd = _socket_activation_fd()
         try:
             await self.server.start(listen_fd)
@@ -146,6 +173,8 @@ class Daemon:
                 self.metrics.start(self._loop)
             if self.web is not None:
                 await self.web.start()
+            if self.foxglove is not None:
+                await self.foxglove.start()
         except (OSError, ValueError) as exc:
             log.error("server_start_failed", error=str(exc), unlimited=True)
             self.feed.stop()
@@ -161,6 +190,7 @@ class Daemon:
             metrics=self.metrics.address if self.metrics else None,
             mqtt=self.cfg.mqtt.url if self.cfg.mqtt else None,
             web=f"http://{self.web.address}/" if self.web else None,
+            foxglove=self.foxglove.url if self.foxglove else None,
         )
         self.notifier.notify(ready=1, status="radio: connecting")
         tasks = [
@@ -169,7 +199,11 @@ class Daemon:
             asyncio.create_task(self._snapshot_loop(), name="snapshot"),
         ]
         if self.mqtt is not None:
-            tasks.append(asyncio.create_task(self.mqtt.run(), name="mqtt"))
+            tasks.append(
+                asyncio.create_task(self.supervisor.run("mqtt", self.mqtt.run), name="mqtt")
+            )
+        if self.history is not None:
+            tasks.append(asyncio.create_task(self._history_loop(), name="history"))
         await self._stop.wait()
         log.info("daemon_stopping")
         self.notifier.notify(stopping=1)
@@ -183,12 +217,16 @@ class Daemon:
         if self.link.client:
             self.link.client.close()
         self.feed.stop()
+        if self.history is not None:
+            await asyncio.to_thread(self.history.close)
         self._write_snapshot()
         if self.journal:
             self.journal.close()
         await self.server.close()
         if self.web is not None:
             await self.web.close()
+        if self.foxglove is not None:
+            await self.foxglove.close()
         if self.metrics is not None:
             self.metrics.stop()
         log.info("daemon_stopped")
@@ -235,6 +273,19 @@ class Daemon:
         if loop is not None and not loop.is_closed():
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self.bus.publish, PosesEstimated(poses=tuple(poses)))
+
+    def _record_history(self, ev: PosesEstimated) -> None:
+        if self.history is not None:
+            scale = self.cfg.estimator.clock_scale
+            now = time.time()
+            for p in ev.poses:  # its wall time: now, less its age on the fleet clock
+                self.history.add((p,), now - p.get("age", 0.0) / scale)
+
+    async def _history_loop(self) -> None:
+        assert self.history is not None
+        while True:
+            await asyncio.sleep(self.cfg.history.batch_interval_s)
+            self.history.flush()
 
     # --- housekeeping --------------------------------------------------------------------
     async def _notify_loop(self) -> None:
