@@ -69,7 +69,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gateway.estimator import kernels
-from gateway.estimator.base import Backend, Obs, RobotEstimate, UpdateStats, obs_arrays
+from gateway.estimator.base import Backend, Obs, RangeObs, RobotEstimate, UpdateStats, obs_arrays
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.fastslam_range import RangeOnlyParticles
 from gateway.estimator.likelihood import RangeTargets, Targets
@@ -511,4 +511,9 @@ def warm_up() -> float:
         be.predict(1, 0.1, 0.1, 0.1)
         be.update(1, 0.2, [Obs(10, False, 2.0, 0.1)])
         be.robot_estimate(2, 0.2)
+        # Range-only: a mapped landmark, a robot, a new ring, then the ring again.
+        be.update_ranges(1, 0.3, [RangeObs(10, False, 2.0), RangeObs(2, True, 1.0)])
+        be.update_ranges(1, 0.4, [RangeObs(11, False, 3.0, rssi=-60.0)])
+        be.predict(1, 0.1, 0.1, 0.1)
+        be.update_ranges(1, 0.5, [RangeObs(11, False, 3.1), RangeObs(10, False, 2.1)])
     return time.perf_counter() - t0
