@@ -52,7 +52,7 @@ def rssi_run(est: str, cfg: Any, duration: float | None) -> dict[str, Any]:
     import numpy as np
 
     from gateway.datasets import mrclam
-    from gateway.datasets.mrclam import RANGES, Event
+    from gateway.estimator.events import RangeReading, Ranges
     from gateway.estimator.ranging import PathLoss
     from gateway.tools.evaluate import KNOWN_MAP_SIGMA_FLOOR_M, run_events
 
@@ -63,12 +63,13 @@ def rssi_run(est: str, cfg: Any, duration: float | None) -> dict[str, Any]:
     rng = np.random.default_rng(cfg.seed + 1000)
     evs = []
     for e in mrclam.events(data, range_only=True):
-        if e.kind != RANGES:
+        if not isinstance(e, Ranges):
             evs.append(e)
             continue
         me = mrclam.interp_pose(data.robots[e.robot].groundtruth, np.array([e.t]))[0, :2]
         out = []
-        for s, _, _ in e.ranges:
+        for o in e.items:
+            s = o.subject
             if s in data.robots:
                 other = mrclam.interp_pose(data.robots[s].groundtruth, np.array([e.t]))[0, :2]
             elif s in data.landmarks:
@@ -76,8 +77,8 @@ def rssi_run(est: str, cfg: Any, duration: float | None) -> dict[str, Any]:
             else:
                 continue
             rssi = float(pl.sample_rssi(np.hypot(*(other - me)), rng))
-            out.append((s, float(pl.range_from_rssi(rssi)), None, rssi))
-        evs.append(Event(e.t, RANGES, e.robot, ranges=tuple(out)))
+            out.append(RangeReading(s, o.is_robot, float(pl.range_from_rssi(rssi)), None, rssi))
+        evs.append(Ranges(e.t, e.robot, tuple(out)))
     surveyed = {
         lid: (xy, np.diag(np.maximum(data.landmark_sigma[lid], KNOWN_MAP_SIGMA_FLOOR_M) ** 2))
         for lid, xy in data.landmarks.items()

@@ -20,6 +20,7 @@ from protocol.wire import (
     U8,
     U16,
     U32,
+    Choice,
     CountedList,
     LenBytes,
     PayloadError,
@@ -106,6 +107,9 @@ VERSION_FIELDS: Fields = (
     ("maint_rel", U8),
 )
 U16_LIST = CountedList(U16, "uint16_list")
+ADDR_MODE = Choice((0x01, 0x02, 0x03, 0x0F), "addr_mode")  # group, NWK, IEEE, broadcast
+BOOL = Choice((0, 1), "bool")
+LEAVE_OPTIONS = Choice((0, 1, 2, 3), "leave_options")  # bit 0 rejoin, bit 1 remove children
 NEIGHBOR = Struct(
     (
         ("extended_pan_id", EUI64),
@@ -146,6 +150,69 @@ COMMANDS: tuple[CommandDef, ...] = (
     ),
     CommandDef(
         SYS, "OSAL_NV_WRITE", 0x09, S, (("id", U16), ("offset", U8), ("value", LenBytes())), STATUS
+    ),
+    CommandDef(
+        SYS,
+        "OSAL_NV_ITEM_INIT",
+        0x07,
+        S,
+        (("id", U16), ("item_len", U16), ("value", LenBytes())),
+        STATUS,
+        doc="status 0x09 (NV_ITEM_UNINIT) = created, 0 = already there",
+    ),
+    CommandDef(SYS, "OSAL_NV_DELETE", 0x12, S, (("id", U16), ("item_len", U16)), STATUS),
+    CommandDef(SYS, "OSAL_NV_LENGTH", 0x13, S, (("id", U16),), (("item_len", U16),)),
+    CommandDef(
+        SYS,
+        "OSAL_NV_READ_EXT",
+        0x1C,
+        S,
+        (("id", U16), ("offset", U16)),
+        (("status", U8), ("value", LenBytes())),
+    ),
+    CommandDef(
+        SYS,
+        "OSAL_NV_WRITE_EXT",
+        0x1D,
+        S,
+        (("id", U16), ("offset", U16), ("value", LenBytes(2, "long_bytes"))),
+        STATUS,
+    ),
+    CommandDef(
+        SYS,
+        "NV_CREATE",
+        0x30,
+        S,
+        (("sys_id", U8), ("item_id", U16), ("sub_id", U16), ("length", U32)),
+        STATUS,
+        doc="Z-Stack 3.x extended NV (item tables with sub ids)",
+    ),
+    CommandDef(
+        SYS, "NV_DELETE", 0x31, S, (("sys_id", U8), ("item_id", U16), ("sub_id", U16)), STATUS
+    ),
+    CommandDef(
+        SYS,
+        "NV_LENGTH",
+        0x32,
+        S,
+        (("sys_id", U8), ("item_id", U16), ("sub_id", U16)),
+        (("length", U32),),
+    ),
+    CommandDef(
+        SYS,
+        "NV_READ",
+        0x33,
+        S,
+        (("sys_id", U8), ("item_id", U16), ("sub_id", U16), ("offset", U16), ("length", U8)),
+        (("status", U8), ("value", LenBytes())),
+    ),
+    CommandDef(
+        SYS,
+        "NV_WRITE",
+        0x34,
+        S,
+        (("sys_id", U8), ("item_id", U16), ("sub_id", U16), ("offset", U16), ("value", LenBytes())),
+        STATUS,
     ),
     CommandDef(SYS, "RESET_IND", 0x80, A, (("reason", U8), *VERSION_FIELDS)),
     CommandDef(
@@ -205,6 +272,40 @@ COMMANDS: tuple[CommandDef, ...] = (
         doc="timestamp: radio clock, 1 unit = 320 us, wraps",
     ),
     CommandDef(ZDO, "MGMT_LQI_REQ", 0x31, S, (("dst_addr", U16), ("start_index", U8)), STATUS),
+    CommandDef(
+        ZDO,
+        "MGMT_LEAVE_REQ",
+        0x34,
+        S,
+        (("dst_addr", U16), ("device_addr", EUI64), ("remove_children_rejoin", LEAVE_OPTIONS)),
+        STATUS,
+        doc="remove_children_rejoin: bit 0 rejoin, bit 1 remove children",
+    ),
+    CommandDef(
+        ZDO,
+        "MGMT_PERMIT_JOIN_REQ",
+        0x36,
+        S,
+        (("addr_mode", ADDR_MODE), ("dst_addr", U16), ("duration", U8), ("tc_significance", U8)),
+        STATUS,
+        doc="addr_mode 0x02 NWK, 0x0F broadcast (dst 0xFFFC); duration s, 0 closes",
+    ),
+    CommandDef(
+        ZDO,
+        "MGMT_NWK_UPDATE_REQ",
+        0x37,
+        S,
+        (
+            ("dst_addr", U16),
+            ("dst_addr_mode", ADDR_MODE),
+            ("channels", U32),
+            ("scan_duration", U8),
+            ("scan_count", U8),
+            ("nwk_manager_addr", U16),
+        ),
+        STATUS,
+        doc="scan_duration 0-5: energy scan of (2^n+1) x 15.36 ms a channel; 0xFE: change channel",
+    ),
     CommandDef(ZDO, "MSG_CB_REGISTER", 0x3E, S, (("cluster_id", U16),), STATUS),
     CommandDef(ZDO, "STARTUP_FROM_APP", 0x40, S, (("start_delay", U16),), (("state", U8),)),
     CommandDef(
@@ -220,6 +321,23 @@ COMMANDS: tuple[CommandDef, ...] = (
             ("neighbor_table_list", CountedList(NEIGHBOR, "neighbors")),
         ),
         optional_tail=3,
+    ),
+    CommandDef(ZDO, "MGMT_LEAVE_RSP", 0xB4, A, (("src_addr", U16), ("status", U8))),
+    CommandDef(ZDO, "MGMT_PERMIT_JOIN_RSP", 0xB6, A, (("src_addr", U16), ("status", U8))),
+    CommandDef(
+        ZDO,
+        "MGMT_NWK_UPDATE_NOTIFY",
+        0xB8,
+        A,
+        (
+            ("src_addr", U16),
+            ("status", U8),
+            ("scanned_channels", U32),
+            ("total_transmissions", U16),
+            ("transmission_failures", U16),
+            ("energy_values", CountedList(U8, "energies", max_items=16)),
+        ),
+        doc="energy_values: one ED value a scanned channel, lowest channel first (higher = busier)",
     ),
     CommandDef(ZDO, "STATE_CHANGE_IND", 0xC0, A, (("state", U8),)),
     CommandDef(
@@ -249,6 +367,7 @@ COMMANDS: tuple[CommandDef, ...] = (
         A,
         (("src_nwk_addr", U16), ("src_ieee_addr", EUI64), ("parent_nwk_addr", U16)),
     ),
+    CommandDef(ZDO, "PERMIT_JOIN_IND", 0xCB, A, (("duration", U8),)),
     CommandDef(
         UTIL,
         "GET_DEVICE_INFO",
@@ -274,6 +393,9 @@ COMMANDS: tuple[CommandDef, ...] = (
         doc="raw associated_devices_t: 28 B packed (Home 1.2), 36 B aligned (3.x)",
     ),
     CommandDef(APP_CNF, "BDB_START_COMMISSIONING", 0x05, S, (("mode", U8),), STATUS),
+    CommandDef(
+        APP_CNF, "BDB_SET_CHANNEL", 0x08, S, (("is_primary", BOOL), ("channel", U32)), STATUS
+    ),
     CommandDef(
         APP_CNF,
         "BDB_COMMISSIONING_NOTIFICATION",

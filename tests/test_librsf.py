@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from gateway.datasets import librsf, mrclam
+from gateway.estimator.events import Observations, Ranges
 
 LAB = Path("../shared/datasets/labyrinth-uwb")
 MRCLAM = Path("../shared/datasets/mrclam7")
@@ -22,7 +23,7 @@ def test_labyrinth_loads() -> None:
     assert pose[:2] == pytest.approx([1.652, 2.219], abs=1e-3)
     assert abs(abs(pose[2]) - np.pi) < 0.1  # it drives towards -x first
     evs = librsf.events(d)
-    assert sum(e.kind == mrclam.RANGES for e in evs) == 233
+    assert sum(isinstance(e, Ranges) for e in evs) == 233
     assert all(a.t <= b.t for a, b in itertools.pairwise(evs))
 
 
@@ -49,8 +50,10 @@ def test_bad_line_is_named(tmp_path: Path, line: str, message: str) -> None:
 
 def test_mrclam_range_only_drops_bearings() -> None:
     data = mrclam.load(MRCLAM, robots=[1, 2], duration=20.0)
-    full = [e for e in mrclam.events(data) if e.kind == mrclam.SIGHTINGS]
-    ro = [e for e in mrclam.events(data, range_only=True) if e.kind == mrclam.RANGES]
+    full = [e for e in mrclam.events(data) if isinstance(e, Observations)]
+    ro = [e for e in mrclam.events(data, range_only=True) if isinstance(e, Ranges)]
     assert len(full) == len(ro) > 0
-    assert [(s, r) for s, r, _ in full[0].obs] == [(s, r) for s, r, _ in ro[0].ranges]
-    assert all(sd is None for e in ro for _, _, sd in e.ranges)
+    assert [(o.subject, o.range) for o in full[0].items] == [
+        (o.subject, o.range) for o in ro[0].items
+    ]
+    assert all(o.sigma is None and o.rssi is None for e in ro for o in e.items)

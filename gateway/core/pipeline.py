@@ -1,21 +1,24 @@
 """Frames -> robot messages -> registry -> estimator events: the pipeline shared by the live
 daemon and ``zigloc replay``. No I/O: the caller supplies the clock (monotonic seconds).
 
-Estimator events go to a sink (``put(event) -> bool``; the daemon's estimator feed); what a
+Estimator events (``gateway.estimator.events``) go to a sink (``put(event, arrival) -> bool``,
+``arrival`` the gateway monotonic s the frame arrived; the daemon's estimator feed); what a
 client can see (a robot joined or left, an invalid message, a coordinator reset) is published
 on the state bus.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, Protocol
 
 import structlog
 
+from gateway.core.bindings import Bindings
 from gateway.core.bus import (
     CoordinatorReset,
     InvalidMessage,
+    MessageRejected,
+    NodeJoined,
     RobotJoined,
     RobotLeft,
     RobotSighted,
@@ -23,6 +26,7 @@ from gateway.core.bus import (
 )
 from gateway.core.counters import Counters
 from gateway.core.registry import Registry
+from gateway.estimator import events as ev
 from gateway.estimator.base import Obs
 from protocol.frame import Decoded, Frame
 from protocol.robot import (
@@ -39,23 +43,8 @@ from protocol.robot import (
 log = structlog.get_logger("zigloc.pipeline")
 
 
-@dataclass(frozen=True, slots=True)
-class FeedEvent:
-    """One estimator event. Times: fleet seconds (``t``), gateway monotonic s (``arrival``)."""
-
-    kind: str  # "add" | "odometry" | "observe"
-    robot: int
-    t: float  # fleet time, s
-    arrival: float  # gateway monotonic s when the frame arrived
-    v: float = 0.0
-    w: float = 0.0
-    pose: tuple[float, float, float] | None = None
-    obs: tuple[Obs, ...] = ()
-    after_loss: bool = False  # the robot's messages just before this one were lost (radio)
-
-
 class EventSink(Protocol):
-    def put(self, ev: FeedEvent) -> bool: ...
+    def put(self, event: ev.EstimatorEvent, arrival: float) -> bool: ...
 
 
 FUTURE_TOLERANCE_S = 1.0  # a sample may be this far past its arrival (clock offset learning)
@@ -69,6 +58,7 @@ PIPELINE_COUNTERS = (
     "resets",
     "data_confirms",
     "data_confirm_failures",
+    "rejected_wrong_node",
 )
 
 
@@ -79,8 +69,10 @@ class Pipeline:
         feed: EventSink,
         clock_scale: float = 1.0,
         bus: StateBus | None = None,
+        bindings: Bindings | None = None,
     ) -> None:
         self.registry = registry
+        self.bindings = bindings
         self.feed = feed
         self.scale = clock_scale
         self.bus = bus or StateBus()
@@ -96,7 +88,9 @@ class Pipeline:
         if name == "AF_INCOMING_MSG":
             self._incoming(f, now)
         elif name == "ZDO_END_DEVICE_ANNCE_IND":
-            self.registry.announce(f["nwk_addr"], f["ieee_addr"])
+            self._joined(f["nwk_addr"], f["ieee_addr"])
+        elif name == "ZDO_TC_DEV_IND":
+            self._joined(f["src_nwk_addr"], f["src_ieee_addr"])
         elif name == "ZDO_LEAVE_IND":
             self._left(f["src_addr"], bool(f["rejoin"]))
         elif name == "SYS_RESET_IND":
@@ -108,15 +102,26 @@ class Pipeline:
         elif name in (
             "ZDO_STATE_CHANGE_IND",
             "APP_CNF_BDB_COMMISSIONING_NOTIFICATION",
-            "ZDO_TC_DEV_IND",
             "ZDO_MGMT_LQI_RSP",
+            "ZDO_MGMT_LEAVE_RSP",
+            "ZDO_MGMT_PERMIT_JOIN_RSP",
+            "ZDO_PERMIT_JOIN_IND",
+            "ZDO_MGMT_NWK_UPDATE_NOTIFY",
         ):
             log.debug("radio_event", command=name, **f)
         else:
             self.counters["unhandled"] += 1
             log.info("frame_unhandled", command=frame.name)
 
+    def _joined(self, nwk: int, ieee: str) -> None:
+        self.registry.announce(nwk, ieee)
+        if self.bindings is not None:
+            self.bindings.learn(nwk, ieee)
+        self.bus.publish(NodeJoined(nwk=nwk, ieee=ieee))
+
     def _left(self, nwk: int, rejoin: bool) -> None:
+        if self.bindings is not None and not rejoin:
+            self.bindings.forget(nwk)
         rid = self.registry.leave(nwk)
         log.info("device_left", nwk=nwk, robot=rid, rejoin=rejoin)
         self.bus.publish(RobotLeft(nwk=nwk, robot=rid, rejoin=rejoin))
@@ -141,7 +146,7 @@ class Pipeline:
                 now,
             )
         elif ev.name == "JOIN":
-            self.registry.announce(f["nwk_addr"], f["ieee_addr"])
+            self._joined(f["nwk_addr"], f["ieee_addr"])
         elif ev.name == "LEAVE":
             self._left(f["nwk_addr"], False)
         elif ev.name == "BOOT":
@@ -172,6 +177,8 @@ class Pipeline:
                 InvalidMessage(nwk=f["src_addr"], robot=rid, field=msg.field, reason=msg.reason)
             )
             return
+        if self.bindings is not None and self._rejected(msg.robot_id, f["src_addr"]):
+            return
         link_known = msg.robot_id in self.registry.robots
         lost_before = self.registry.robots[msg.robot_id].lost if link_known else 0
         if not self.registry.accept(msg, f["src_addr"], f["link_quality"], f["mac_src_addr"], now):
@@ -187,7 +194,7 @@ class Pipeline:
         if isinstance(msg, Hello):
             # Without a start pose the robot joins by search; for a tracked robot a hello
             # without one is a reboot, and the estimator checks its track.
-            self.feed.put(FeedEvent("add", rid, t, now, pose=msg.start_pose))
+            self.feed.put(ev.AddRobot(t, rid, msg.start_pose), now)
         elif isinstance(msg, Odometry):
             horizon = now * self.scale + FUTURE_TOLERANCE_S
             for s in msg.samples:
@@ -205,17 +212,33 @@ class Pipeline:
                 # The first command after a radio loss marks the gap (the next ones do not).
                 after_loss = rid in self._after_loss
                 self._after_loss.discard(rid)
-                self.feed.put(
-                    FeedEvent("odometry", rid, t + s.dt, now, v=s.v, w=s.w, after_loss=after_loss)
-                )
+                self.feed.put(ev.Odometry(t + s.dt, rid, s.v, s.w, after_loss), now)
         elif isinstance(msg, Observations):
             obs = tuple(
                 Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing) for o in msg.items
             )
-            self.feed.put(FeedEvent("observe", rid, t, now, obs=obs))
+            self.feed.put(ev.Observations(t, rid, obs), now)
             seen = tuple(o.subject for o in msg.items if o.kind == SubjectKind.ROBOT)
             if seen:
                 self.bus.publish(RobotSighted(robot=rid, seen=seen))
+
+    def _rejected(self, robot: int, nwk: int) -> bool:
+        """A message for ``robot`` from a node not bound to it: count, log, drop (no registry,
+        no estimator)."""
+        assert self.bindings is not None
+        r = self.bindings.check(robot, nwk)
+        if r is None:
+            return False
+        self.counters["rejected_wrong_node"] += 1
+        log.warning(
+            "message_rejected_wrong_node",
+            robot=robot,
+            src=f"0x{nwk:04x}",
+            src_ieee=r.ieee,
+            bound_to=r.bound_to,
+        )
+        self.bus.publish(MessageRejected(robot=robot, nwk=nwk, ieee=r.ieee, bound_to=r.bound_to))
+        return True
 
     def fleet_now(self, now: float) -> float:
         return now * self.scale

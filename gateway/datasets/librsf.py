@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gateway.datasets.mrclam import ODOMETRY, RANGES, Event
+from gateway.estimator.events import Odometry, RangeReading, Ranges, time_order
 
 ROBOT = 1
 ANCHOR_MOVED_M = 1e-3  # an anchor's lines may disagree on its position by at most this
@@ -179,17 +179,21 @@ def interp_truth(gt: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.column_stack(cols)
 
 
-def events(data: LibrsfData, duration: float | None = None) -> list[Event]:
+def events(data: LibrsfData, duration: float | None = None) -> list[Odometry | Ranges]:
     """Odometry and range events of the robot (subject :data:`ROBOT`) merged by time; ranges
     taken at one time form one batch, each with the file's own sigma."""
     t_end = data.start_time + duration if duration is not None else math.inf
-    evs = [Event(float(t), ODOMETRY, ROBOT, float(v), float(w))
-           for t, v, w in data.odometry if t <= t_end]  # fmt: skip
+    evs: list[Odometry | Ranges] = [
+        Odometry(float(t), ROBOT, float(v), float(w)) for t, v, w in data.odometry if t <= t_end
+    ]
     r = data.ranges[data.ranges[:, 0] <= t_end]
     if len(r):
         times, starts = np.unique(r[:, 0], return_index=True)
         for t, a, b in zip(times, starts, [*starts[1:], len(r)], strict=True):
-            rng = tuple((int(aid), float(rg), float(sd)) for _, aid, rg, sd in r[a:b])
-            evs.append(Event(float(t), RANGES, ROBOT, ranges=rng))
-    evs.sort(key=lambda e: (e.t, e.kind))
+            items = tuple(
+                RangeReading(int(aid), False, float(rg), float(sd), None)
+                for _, aid, rg, sd in r[a:b]
+            )
+            evs.append(Ranges(float(t), ROBOT, items))
+    evs.sort(key=time_order)
     return evs

@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 
 from gateway.datasets import librsf, mrclam
-from gateway.datasets.mrclam import RANGES, Event
 from gateway.estimator.config import FilterConfig, RangeSensor
+from gateway.estimator.events import Observations, Odometry, Ranges
 from gateway.tools.evaluate import KNOWN_MAP_SIGMA_FLOOR_M, run_events
 
 OUTLIER_M = 0.5
@@ -97,7 +97,7 @@ Truth = dict[int, Any]  # robot -> callable(times (T,)) -> positions (T,2)
 
 def _dataset(
     kind: str, path: str | Path, with_truth: bool
-) -> tuple[list[Event], dict[int, np.ndarray], list[int], Truth | None]:
+) -> tuple[list[Odometry | Observations | Ranges], dict[int, np.ndarray], list[int], Truth | None]:
     """(events, surveyed anchors id -> (x, y), robot ids, ground truth if asked) of a
     range-only data set (a libRSF file's truth: the file beside it, ``_Input`` -> ``_GT``)."""
     if kind == "librsf":
@@ -121,23 +121,23 @@ def _dataset(
 
 
 def _pairs(
-    evs: list[Event], points: dict[int, np.ndarray], where: Truth
+    evs: list[Odometry | Observations | Ranges], points: dict[int, np.ndarray], where: Truth
 ) -> tuple[np.ndarray, np.ndarray]:
     """(measured, true) range of every reading to a surveyed point, the observer at
     ``where[robot](t)``."""
     meas, true = [], []
     for rid, at in where.items():
-        mine = [e for e in evs if e.kind == RANGES and e.robot == rid]
+        mine = [e for e in evs if isinstance(e, Ranges) and e.robot == rid]
         if not mine:
             continue
         pos = at(np.array([e.t for e in mine]))
         for e, p in zip(mine, pos, strict=True):
             if not np.all(np.isfinite(p)):
                 continue
-            for s, r, *_ in e.ranges:
-                if s in points:
-                    meas.append(r)
-                    true.append(float(np.hypot(*(points[s] - p))))
+            for o in e.items:
+                if not o.is_robot and o.subject in points:
+                    meas.append(o.range)
+                    true.append(float(np.hypot(*(points[o.subject] - p))))
     return np.array(meas), np.array(true)
 
 

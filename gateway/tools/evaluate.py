@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from gateway.datasets import librsf, mrclam
-from gateway.datasets.mrclam import ODOMETRY, RANGES, Event
-from gateway.estimator.base import Obs, RangeObs
+from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig, mrclam_config
+from gateway.estimator.events import Observations, Odometry, RangeReading, Ranges
 from gateway.estimator.metrics import (
     Track,
     aligned,
@@ -50,24 +50,23 @@ class Silence:
         return cls(int(parts[0]), float(parts[1]), float(parts[2]), len(parts) == 4)
 
 
-def to_obs(
-    obs: tuple[tuple[int, float, float], ...], robots: Sequence[int], landmark_min: int
-) -> list[Obs]:
-    """Data-set tuples -> Obs; subjects that are neither known robots nor landmarks are dropped."""
-    return [Obs(s, s in robots, r, b) for s, r, b in obs if s in robots or s >= landmark_min]
+def known_subjects(obs: tuple[Obs, ...], robots: Sequence[int], landmark_min: int) -> list[Obs]:
+    """The observations of robots in ``robots`` and of landmarks (ids from ``landmark_min``);
+    the rest (robots not in the run, unknown subjects) are dropped."""
+    return [o for o in obs if (o.subject in robots if o.is_robot else o.subject >= landmark_min)]
 
 
-def to_ranges(
-    readings: tuple[tuple, ...], robots: Sequence[int], landmark_min: int
-) -> list[RangeObs]:
-    """Data-set range tuples ``(subject, range m, sigma m or None[, RSSI dBm])`` -> RangeObs
-    (subjects neither robots nor landmarks dropped)."""
-    return [RangeObs(x[0], x[0] in robots, x[1], x[2], x[3] if len(x) > 3 else None)
-            for x in readings if x[0] in robots or x[0] >= landmark_min]  # fmt: skip
+def known_ranges(
+    items: tuple[RangeReading, ...], robots: Sequence[int], landmark_min: int
+) -> tuple[RangeReading, ...]:
+    """:func:`known_subjects` for range-only readings."""
+    return tuple(
+        o for o in items if (o.subject in robots if o.is_robot else o.subject >= landmark_min)
+    )
 
 
 def run_events(
-    events: Sequence[Event],
+    events: Sequence[Odometry | Observations | Ranges],
     initial: dict[int, tuple[float, np.ndarray]],
     truth_at: Callable[[int, np.ndarray], np.ndarray],
     landmarks_truth: dict[int, np.ndarray],
@@ -117,12 +116,13 @@ def run_events(
                 after_loss = True
                 if q[2].reboot:
                     est.add_robot(e.robot, e.t, None)
-        if e.kind == ODOMETRY:
-            est.odometry(e.robot, e.t, e.v, e.w, after_loss=after_loss)
-        elif e.kind == RANGES:
-            est.ranges(e.robot, e.t, to_ranges(e.ranges, robots, landmark_min))
-        else:
-            est.observe(e.robot, e.t, to_obs(e.obs, robots, landmark_min))
+        match e:
+            case Odometry():
+                est.push(replace(e, after_loss=True) if after_loss else e)
+            case Observations():
+                est.push(replace(e, items=tuple(known_subjects(e.items, robots, landmark_min))))
+            case Ranges():
+                est.push(replace(e, items=known_ranges(e.items, robots, landmark_min)))
     est.flush()
     _sample(est, tracks)
     wall = time.perf_counter() - wall0
