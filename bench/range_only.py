@@ -27,7 +27,7 @@ import argparse
 import json
 import statistics
 import sys
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -156,8 +156,14 @@ def main() -> None:
     ]  # fmt: skip
     results: dict[tuple[str, str], list[dict]] = {}
     with ProcessPoolExecutor(2) as pool:
-        for case, est, res in pool.map(one, jobs):
+        futures = [pool.submit(one, j) for j in jobs]
+        for fut in as_completed(futures):
+            case, est, res = fut.result()
             results.setdefault((case, est), []).append(res)
+            if not a.json:  # each run as it ends: a long bench leaves its partial results
+                per = {k: round(v["rmse_position_m"], 3) for k, v in res["robots"].items()}
+                print(f"# {case} | {est}: {res['rmse_position_m']:.3f} m {per} "
+                      f"wall {res['wall_s']:.0f} s", flush=True)  # fmt: skip
     rows = {f"{c} | {e}": summary(rs) for (c, e), rs in results.items()}
     if a.json:
         print(json.dumps(rows))
