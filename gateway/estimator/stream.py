@@ -44,7 +44,7 @@ from gateway.estimator.base import (
     obs_arrays,
     range_arrays,
 )
-from gateway.estimator.config import ESTIMATORS, FilterConfig
+from gateway.estimator.config import ESTIMATORS, FilterConfig, RangeSensor
 from gateway.estimator.ekfslam import DeadReckoningBackend, EkfSlamBackend
 from gateway.estimator.events import AddRobot, EstimatorEvent, Observations, Odometry, Ranges
 from gateway.estimator.fastslam import ParticleBackend
@@ -155,6 +155,37 @@ def _range_obs(o: RangeLike) -> RangeObs:
     if isinstance(o, RangeObs):
         return o
     return RangeObs(int(o.subject), bool(o.is_robot), float(o.range), o.sigma, o.rssi)
+
+
+def _bad_range(items: list[RangeObs], rs: RangeSensor, surveyed: set[int]) -> str:
+    """Why a batch of range readings is refused ("" if it is not): a range not finite,
+    negative or beyond ``max_range_m``, a bad sigma or RSSI, or (with a surveyed map and
+    ``unsurveyed = "error"``) an anchor that is not in the surveyed map."""
+    for o in items:
+        if not math.isfinite(o.range) or not 0.0 <= o.range <= rs.max_range_m:
+            return f"{o.subject}: range {o.range} m is not in 0-{rs.max_range_m:g} m"
+        if o.sigma is not None and not (math.isfinite(o.sigma) and o.sigma > 0):
+            return f"{o.subject}: sigma {o.sigma} m must be finite and > 0"
+        if o.rssi is not None and not (math.isfinite(o.rssi) and -150 <= o.rssi <= 30):
+            return f"{o.subject}: RSSI {o.rssi} dBm is not in -150-30 dBm"
+        if not o.is_robot and surveyed and rs.unsurveyed == "error" and o.subject not in surveyed:
+            return f"{o.subject}: anchor is not in the surveyed map"
+    return ""
+
+
+def _range_anchor(
+    t: float, o: RangeObs, target: np.ndarray | None, cov: np.ndarray | None, lid: int | None,
+    sensor: RangeSensor,
+) -> Anchor:  # fmt: skip
+    """A range-only reading as a search anchor: a sighting whose bearing says nothing
+    (variance :data:`BEARINGLESS`), so each is a ring and the search needs three known
+    points, or one seen from several places of the path, to pin the pose down."""
+    z, var, space = range_arrays([o], sensor)
+    r, v = float(z[0]), float(var[0])
+    if int(space[0]) == LOG_RANGE:
+        r = math.exp(r)
+        v *= r * r
+    return Anchor(t, SEES, target, cov, lid, (r, 0.0), v, BEARINGLESS)
 
 
 @dataclass
@@ -320,24 +351,11 @@ class StreamingEstimator:
         is not finite, negative or beyond ``range_sensor.max_range_m``, a bad sigma or RSSI,
         or (with a surveyed map and ``range_sensor.unsurveyed = "error"``) a range to an anchor
         that is not in the surveyed map."""
-        rs = self.config.range_sensor
         items = [_range_obs(o) for o in readings]
-        for o in items:
-            bad = ""
-            if not math.isfinite(o.range) or not 0.0 <= o.range <= rs.max_range_m:
-                bad = f"range {o.range} m is not in 0-{rs.max_range_m:g} m"
-            elif o.sigma is not None and not (math.isfinite(o.sigma) and o.sigma > 0):
-                bad = f"sigma {o.sigma} m must be finite and > 0"
-            elif o.rssi is not None and not (math.isfinite(o.rssi) and -150 <= o.rssi <= 30):
-                bad = f"RSSI {o.rssi} dBm is not in -150-30 dBm"
-            elif (
-                not o.is_robot and self.surveyed and rs.unsurveyed == "error"
-                and o.subject not in self.surveyed
-            ):  # fmt: skip
-                bad = "anchor is not in the surveyed map"
-            if bad:
-                self.counters.invalid += 1
-                raise EstimatorError(f"range by robot {robot} to {o.subject}: {bad}")
+        bad = _bad_range(items, self.config.range_sensor, self.surveyed)
+        if bad:
+            self.counters.invalid += 1
+            raise EstimatorError(f"range by robot {robot} to {bad}")
         if not math.isfinite(t):
             self.counters.invalid += 1
             raise EstimatorError(f"range time {t} is not finite")
@@ -442,6 +460,9 @@ class StreamingEstimator:
                 if o.is_robot and o.subject in self.joining and o.subject != robot:
                     self._sighted_held(robot, t, o)
 
+    def _range_sensor(self, o: RangeObs) -> RangeSensor:
+        return self.backend.robot_range_sensor if o.is_robot else self.config.range_sensor
+
     def _apply_ranges(
         self, robot: int, t: float, clock: _RobotClock, readings: list[RangeObs]
     ) -> None:
@@ -460,7 +481,9 @@ class StreamingEstimator:
                 h = self.joining[o.subject]
                 e = self.backend.robot_estimate(robot, t)
                 if t >= h.t0:
-                    anchor = self._range_anchor(t, o, e.mean[:2].copy(), e.cov[:2, :2].copy(), None)
+                    anchor = _range_anchor(
+                        t, o, e.mean[:2].copy(), e.cov[:2, :2].copy(), None, self._range_sensor(o)
+                    )
                     h.anchors.append(anchor)
                     self._try_join(o.subject, h)
 
@@ -496,7 +519,7 @@ class StreamingEstimator:
             else:  # a landmark: looked up in the map when searched
                 lid = o.subject
             if kind == "ranges":
-                h.anchors.append(self._range_anchor(t, o, target, cov, lid))
+                h.anchors.append(_range_anchor(t, o, target, cov, lid, self._range_sensor(o)))
                 continue
             sensor = self.backend.robot_sensor if o.is_robot else self.config.sensor
             z, r11, r22 = obs_arrays([o], sensor)
@@ -507,21 +530,6 @@ class StreamingEstimator:
         if h.first_observation is None:
             h.first_observation = t
         self._try_join(robot, h)
-
-    def _range_anchor(
-        self, t: float, o: RangeObs, target: np.ndarray | None, cov: np.ndarray | None,
-        lid: int | None,
-    ) -> Anchor:  # fmt: skip
-        """A range-only reading as a search anchor: a sighting whose bearing says nothing
-        (variance :data:`BEARINGLESS`), so each is a ring and the search needs three known
-        points, or one seen from several places of the path, to pin the pose down."""
-        sensor = self.backend.robot_range_sensor if o.is_robot else self.config.range_sensor
-        z, var, space = range_arrays([o], sensor)
-        r, v = float(z[0]), float(var[0])
-        if int(space[0]) == LOG_RANGE:
-            r = math.exp(r)
-            v *= r * r
-        return Anchor(t, SEES, target, cov, lid, (r, 0.0), v, BEARINGLESS)
 
     def _sighted_held(self, observer: int, t: float, o: Obs) -> None:
         """``observer`` (tracked, at ``t``) saw held robot ``o.subject``: a fix on its position."""
