@@ -490,9 +490,10 @@ def _unique_subjects(obs: list[Obs]) -> tuple[list[Obs], list[Obs]]:
     return list(first.values()), later
 
 
-def warm_up() -> float:
+def warm_up(ranges: bool = False) -> float:
     """Compile (or load from numba's cache) every kernel the particle filter uses, with the
-    argument types of real use, by running a tiny two-robot filter through each code path.
+    argument types of real use, by running a tiny two-robot filter through each code path
+    (``ranges``: the range-only kernels too; they add about half again to the time).
     Returns the seconds it took (first run on a new machine: seconds; cached: ~0.5 s)."""
     import time
 
@@ -511,6 +512,8 @@ def warm_up() -> float:
         be.predict(1, 0.1, 0.1, 0.1)
         be.update(1, 0.2, [Obs(10, False, 2.0, 0.1)])
         be.robot_estimate(2, 0.2)
+        if not ranges:
+            continue
         # Range-only: a mapped landmark, a robot, a new ring, then the ring again.
         be.update_ranges(1, 0.3, [RangeObs(10, False, 2.0), RangeObs(2, True, 1.0)])
         be.update_ranges(1, 0.4, [RangeObs(11, False, 3.0, rssi=-60.0)])
