@@ -29,7 +29,7 @@ from _util import wait  # noqa: E402
 from gateway.api.client import DaemonClient  # noqa: E402
 from gateway.fake.coordinator import control  # noqa: E402
 from gateway.tools.demo import write_config  # noqa: E402
-from gateway.tools.sim import scenario_config  # noqa: E402
+from gateway.worlds.sim import scenario_config  # noqa: E402
 
 SAMPLE_S = 0.5
 

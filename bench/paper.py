@@ -1,7 +1,7 @@
 """The paper's simulations over seeds, and Table 1 timing against the paper's, in one run.
 
 For ``paper-small-noise``, ``paper-medium-noise`` and ``paper-large-noise`` (one loop of the 17
-waypoints; noise in ``gateway/tools/sim.py``), prints the
+waypoints; noise in ``gateway/worlds/sim.py``), prints the
 median and IQR over seeds of position RMSE and mean NEES for PSO-FastSLAM, FastSLAM and EKF-SLAM
 at equal particle count; then the Table 1 grid with our accuracy and per-run time as a fraction
 of the paper's MATLAB time.

@@ -44,7 +44,8 @@ def one(args: tuple[str, str, int, int]) -> tuple[str, str, dict]:
     case, est, seed, particles = args
     from gateway.datasets import mrclam
     from gateway.estimator.config import mrclam_config
-    from gateway.tools.evaluate import Silence, run_mrclam
+    from gateway.tools.evaluate import run_mrclam
+    from gateway.worlds.silence import Silence
 
     kw = dict(CASES[case])
     cfg = mrclam_config(seed=seed, particles=particles)

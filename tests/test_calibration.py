@@ -83,8 +83,8 @@ def test_an_mrclam_format_directory_with_three_robots_evaluates(tmp_path) -> Non
     """Robots are the subjects with robot files, landmarks the surveyed rest (issue 12)."""
     import shutil
 
-    from gateway.fake.worlds import parse_world
     from gateway.tools.evaluate import run_mrclam
+    from gateway.worlds.world import parse_world
 
     for f in ["Barcodes.dat", "Landmark_Groundtruth.dat"] + [
         f"Robot{r}_{k}.dat" for r in (1, 2, 3) for k in ("Odometry", "Measurement", "Groundtruth")

@@ -386,9 +386,9 @@ def _arena_run(outages: list[tuple[float, float]]) -> tuple[float, float]:
     20 s and the largest median NEES seen, against the simulator's truth."""
     from gateway.core.pipeline import Pipeline
     from gateway.core.registry import Registry
-    from gateway.fake.robots import robot_packets
     from gateway.runtime.feed import EstimatorFeed
-    from gateway.tools import arena
+    from gateway.worlds import arena
+    from gateway.worlds.robots import robot_packets
 
     setup = arena.simulate_arena(duration=100.0, seed=3)
     events, truth, initial, _ = setup

@@ -8,11 +8,16 @@
   tools, the fake coordinator or the CLI (a daemon must not need them).
 - ``gateway/outputs/`` (MQTT, metrics, web) are bus subscribers: they may import api and core,
   never runtime, radio, tools or each other.
+- ``gateway/datasets/`` read data sets for the estimator; ``gateway/worlds/`` (simulated and
+  recorded worlds) build estimator events and robot packets from them; ``gateway/fake/`` (the
+  fake coordinator) plays worlds; ``gateway/tools/`` may use anything but the CLI.
+- Every folder has a rule, and the README's layout table names every module (both checked).
 """
 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -34,30 +39,31 @@ IO_MODULES = {
     "urllib",
 }
 
+G = "gateway."
+EVERY = {
+    G + m for m in "api cli core datasets estimator fake outputs radio runtime tools worlds".split()
+}
+
+
+def _all_but(*allowed: str) -> set[str]:
+    return EVERY - {G + a for a in allowed}
+
+
 RULES: dict[str, tuple[set[str], bool]] = {
     # folder: (packages it must not import, whether it must be free of I/O modules)
     "protocol": ({"gateway"}, True),
-    "gateway/core": (
-        {"gateway.api", "gateway.radio", "gateway.runtime", "gateway.tools", "gateway.cli",
-         "gateway.fake", "gateway.outputs"},
-        True,
-    ),
-    "gateway/estimator": (
-        {"gateway.api", "gateway.radio", "gateway.runtime", "gateway.tools", "gateway.cli",
-         "gateway.fake", "gateway.core", "gateway.outputs"},
-        True,
-    ),
-    "gateway/radio": (
-        {"gateway.api", "gateway.runtime", "gateway.tools", "gateway.cli", "gateway.fake",
-         "gateway.outputs"},
-        False,
-    ),
-    "gateway/api": (
-        {"gateway.radio", "gateway.runtime", "gateway.tools", "gateway.cli", "gateway.fake",
-         "gateway.outputs"},
-        False,
-    ),
-    "gateway/runtime": ({"gateway.tools", "gateway.cli", "gateway.fake"}, False),
+    "gateway": (set(), False),  # config.py, logs.py, __main__.py (checked as files below)
+    "gateway/core": (_all_but("core", "estimator"), True),
+    "gateway/estimator": (_all_but("estimator"), True),
+    "gateway/datasets": (_all_but("datasets", "estimator"), True),
+    "gateway/worlds": (_all_but("worlds", "estimator", "datasets"), True),
+    "gateway/radio": (_all_but("radio", "core", "estimator"), False),
+    "gateway/api": (_all_but("api", "core", "estimator"), False),
+    "gateway/runtime": ({G + "tools", G + "cli", G + "fake", G + "worlds"}, False),
+    "gateway/outputs": (_all_but("outputs", "api", "core", "estimator"), False),
+    "gateway/fake": (_all_but("fake", "worlds", "core", "estimator", "datasets"), False),
+    "gateway/tools": ({G + "cli"}, False),
+    "gateway/cli": (set(), False),
 }  # fmt: skip
 
 
@@ -74,7 +80,8 @@ def imports_of(path: Path) -> set[str]:
 
 def _violations(folder: str, banned: set[str], no_io: bool) -> list[str]:
     bad = []
-    for f in sorted((ROOT / folder).rglob("*.py")):
+    files = (ROOT / folder).glob("*.py") if folder == "gateway" else (ROOT / folder).rglob("*.py")
+    for f in sorted(files):
         for mod in imports_of(f):
             top = mod.split(".")[0]
             if any(mod == b or mod.startswith(b + ".") for b in banned):
@@ -110,3 +117,40 @@ def test_the_checker_sees_a_violation(tmp_path: Path) -> None:
     f = tmp_path / "m.py"
     f.write_text("import asyncio\nfrom gateway.runtime.daemon import Daemon\n")
     assert imports_of(f) == {"asyncio", "gateway.runtime.daemon"}
+
+
+def _packages() -> list[str]:
+    dirs = [ROOT / "protocol", ROOT / "gateway"]
+    dirs += [d for d in (ROOT / "gateway").iterdir() if (d / "__init__.py").exists()]
+    return sorted(str(d.relative_to(ROOT)) for d in dirs)
+
+
+def test_every_folder_has_a_rule() -> None:
+    assert [p for p in _packages() if p not in RULES] == []
+
+
+def _layout_table() -> dict[str, str]:
+    """README's layout table: folder (no trailing slash) -> its "what runs there" cell."""
+    text = (ROOT / "README.md").read_text()
+    section = text.split("\n## Layout\n", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 2 and cells[0].startswith("`"):
+            rows[cells[0].strip("`").rstrip("/")] = cells[1]
+    return rows
+
+
+def test_the_readme_layout_table_names_every_module() -> None:
+    """Each package's row names each of its modules, and names no module that is not there."""
+    rows = _layout_table()
+    problems = []
+    for pkg in _packages():
+        if pkg not in rows:
+            problems.append(f"README layout table has no row for {pkg}/")
+            continue
+        named = set(re.findall(r"`([\w/]+\.py)`", rows[pkg]))
+        present = {f.name for f in (ROOT / pkg).glob("*.py") if f.name != "__init__.py"}
+        problems += [f"{pkg}/{m} is not in the README layout table" for m in present - named]
+        problems += [f"README names {pkg}/{m}, which does not exist" for m in named - present]
+    assert sorted(problems) == []

@@ -17,7 +17,8 @@ from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.metrics import rigid_fit
 from gateway.estimator.stream import StreamingEstimator
-from gateway.tools.evaluate import Silence, public, run_mrclam
+from gateway.tools.evaluate import public, run_mrclam
+from gateway.worlds.silence import Silence
 from tests.conftest import MRCLAM, ROOT, Rig, control, wait_for
 
 LANDMARKS = {10: (0.0, 0.0), 11: (4.0, 0.0), 12: (0.0, 3.0), 13: (4.0, 3.0)}

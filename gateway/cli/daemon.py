@@ -115,9 +115,9 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
     import asyncio
 
     from gateway.fake.coordinator import FakeCoordinator, Fault, Impairments
-    from gateway.fake.worlds import parse_world, silence
     from gateway.logs import setup_logging
-    from gateway.tools.evaluate import Silence
+    from gateway.worlds.silence import Silence, silence
+    from gateway.worlds.world import parse_world
 
     setup_logging("info")
     try:

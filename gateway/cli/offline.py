@@ -238,7 +238,7 @@ def _with_pso(cfg: Any, iterations: int | None, mode: str | None) -> Any:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from gateway.tools.evaluate import run_sim
-    from gateway.tools.sim import SCENARIOS
+    from gateway.worlds.sim import SCENARIOS
 
     if args.scenario not in SCENARIOS:
         print(
@@ -267,7 +267,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from gateway.estimator.config import mrclam_config
-    from gateway.tools.evaluate import Silence, run_mrclam
+    from gateway.tools.evaluate import run_mrclam
+    from gateway.worlds.silence import Silence
 
     cfg = _with_pso(
         mrclam_config(particles=args.particles, seed=args.seed), args.iterations, args.pso_mode

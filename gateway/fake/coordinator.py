@@ -25,7 +25,7 @@ import structlog
 
 from gateway.core.addresses import SOCKET_SCHEME
 from gateway.fake.radio import FakeRadio
-from gateway.fake.worlds import World
+from gateway.worlds.world import World
 from protocol.frame import encode_frame
 from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_ENDPOINT
 

@@ -104,7 +104,7 @@ def run_demo(args: argparse.Namespace) -> int:
         filter_over: dict[str, Any] = {}
         profile = "mrclam"
     else:
-        from gateway.tools.sim import scenario_config
+        from gateway.worlds.sim import scenario_config
 
         scenario = args.world
         world = f"sim:{scenario}"
@@ -120,7 +120,7 @@ def run_demo(args: argparse.Namespace) -> int:
         # No start poses: the site's surveyed landmarks frame the poses (the world's own), so
         # the robots join by search and the errors stay comparable with the truth.
         from gateway.datasets.survey import format_survey
-        from gateway.fake.worlds import parse_world
+        from gateway.worlds.world import parse_world
 
         lms = parse_world(world).landmarks
         survey = tmp / "hall.csv"

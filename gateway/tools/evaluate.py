@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -24,30 +24,11 @@ from gateway.estimator.metrics import (
 )
 from gateway.estimator.stream import StreamingEstimator
 from gateway.tools.tum import write_tum
+from gateway.worlds.silence import Silence
 
 SAMPLE_PERIOD_S = 0.5  # estimates are scored on this grid for every robot
 KNOWN_MAP_SIGMA_FLOOR_M = 0.001
 UNKNOWN_START_SETTLE_S = 60.0  # unknown starts: scored (and aligned) after this much data
-
-
-@dataclass(frozen=True, slots=True)
-class Silence:
-    """Robot ``robot`` sends nothing from ``start_s`` (data seconds after the start) for
-    ``seconds``, its true motion continuing; ``reboot``: then it says hello without a start
-    pose (a reboot), else it just resumes (moved while silent: a kidnapping)."""
-
-    robot: int
-    start_s: float
-    seconds: float
-    reboot: bool = False
-
-    @classmethod
-    def parse(cls, spec: str) -> Silence:
-        """``ROBOT:START:SECONDS[:reboot]`` (the CLI's ``--silence``)."""
-        parts = spec.split(":")
-        if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] != "reboot"):
-            raise ValueError(f"{spec!r}: use ROBOT:START:SECONDS or ROBOT:START:SECONDS:reboot")
-        return cls(int(parts[0]), float(parts[1]), float(parts[2]), len(parts) == 4)
 
 
 def known_subjects(obs: tuple[Obs, ...], robots: Sequence[int], landmark_min: int) -> list[Obs]:
@@ -248,7 +229,7 @@ def run_sim(
     pso_mode: str | None = None,
     map_consider: bool | None = None,
 ) -> dict[str, Any]:
-    from gateway.tools.sim import LANDMARK_SUBJECT_BASE, simulate
+    from gateway.worlds.sim import LANDMARK_SUBJECT_BASE, simulate
 
     run = simulate(scenario, robots, seed, duration, particles=particles)
     cfg = run.config

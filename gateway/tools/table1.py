@@ -29,7 +29,7 @@ from gateway.estimator.config import PSOConfig
 from gateway.estimator.likelihood import Targets, loglik
 from gateway.estimator.models import wrap
 from gateway.estimator.pso import run_swarm
-from gateway.tools.sim import MAX_RANGE, SCENARIOS, load_webmap
+from gateway.worlds.sim import MAX_RANGE, SCENARIOS, load_webmap
 
 PARTICLES = (20, 30, 40, 50)
 ITERATIONS = (50, 60, 70, 80)

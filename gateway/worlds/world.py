@@ -8,17 +8,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from gateway.datasets import mrclam
 from gateway.estimator.base import Obs
 from gateway.estimator.events import Observations, Odometry, time_order
-from gateway.fake.robots import Packet, robot_packets
-
-if TYPE_CHECKING:
-    from gateway.tools.evaluate import Silence
+from gateway.worlds.robots import Packet, robot_packets
 
 COORDINATOR_XY = (0.0, 0.0)  # where the coordinator stands, for LQI (m, world frame)
 
@@ -78,45 +74,6 @@ def mrclam_world(
     return World("mrclam", pk, truth, data.landmarks, epoch, lqi_scale_m=10.0)
 
 
-def silence(world: World, s: Silence) -> World:
-    """Robot ``s.robot``'s packets from ``s.start_s`` (world s) for ``s.seconds`` are never
-    sent (its true motion continues); with ``s.reboot`` it then boots again: a hello without
-    a start pose, its sequence from 0 and its clock from 0 (a real reboot; the hello may be
-    lost, the gateway also sees sequence and clock go back)."""
-    from protocol.robot import Hello, encode_message
-
-    rid, start, seconds, reboot = s.robot, s.start_s, s.seconds, s.reboot
-    t_off, t_on = world.epoch + start, world.epoch + start + seconds
-    out: list[Packet] = []
-    seq = 0
-    booted = False
-    for p in world.packets:
-        if p.robot != rid or p.t < t_off:
-            out.append(p)
-            continue
-        if p.t < t_on:
-            continue
-        if not reboot:
-            out.append(p)
-            continue
-        if not booted:
-            booted = True
-            hello = next(q.message for q in world.packets if q.robot == rid and
-                         isinstance(q.message, Hello))  # fmt: skip
-            msg = hello.model_copy(update={"seq": 0, "t": 0.0, "start_pose": None})
-            out.append(Packet(t_on, rid, encode_message(msg), msg))
-            seq = 1
-        msg = p.message.model_copy(
-            update={
-                "seq": seq & 0xFFFF,
-                "t": round(max(0.0, p.message.t - (t_on - world.epoch)), 3),
-            }
-        )
-        seq += 1
-        out.append(Packet(p.t, rid, encode_message(msg), msg))
-    return World(world.name, out, world.truth, world.landmarks, world.epoch, world.lqi_scale_m)
-
-
 def sim_world(
     scenario: str = "paper-multi",
     robots: int | None = None,
@@ -125,7 +82,7 @@ def sim_world(
     loops: int = 2,
     start_poses: bool = True,
 ) -> World:
-    from gateway.tools.sim import simulate
+    from gateway.worlds.sim import simulate
 
     run = simulate(scenario, robots, seed, duration, loops=loops)
     ids = set(run.truth)

@@ -47,7 +47,7 @@ SCENARIOS: dict[str, dict[str, float | int]] = {
     "paper-medium-noise": {"sigma_r": 1.0, "sigma_b": np.deg2rad(5.0), "robots": 1},
     "paper-large-noise": {"sigma_r": 1.0, "sigma_b": np.deg2rad(10.0), "robots": 1},
     "paper-multi": {"sigma_r": 1.0, "sigma_b": np.deg2rad(5.0), "robots": 3},
-    # MRCLAM's geometry and noise (gateway/tools/arena.py): the default demo world.
+    # MRCLAM's geometry and noise (gateway/worlds/arena.py): the default demo world.
     "mrclam-arena": {"sigma_r": 0.04, "sigma_b": 0.025, "robots": 5},
 }
 
@@ -86,7 +86,7 @@ class SimRun:
 
 def scenario_config(name: str, particles: int = 100, seed: int = 0) -> FilterConfig:
     if name == "mrclam-arena":
-        from gateway.tools import arena
+        from gateway.worlds import arena
 
         return arena.config(particles, seed)
     sc = SCENARIOS[name]
@@ -123,7 +123,7 @@ def simulate(
 ) -> SimRun:
     """Simulate ``name``; returns events (robots 1..R, landmarks 101..), truth, config."""
     if name == "mrclam-arena":
-        from gateway.tools import arena
+        from gateway.worlds import arena
 
         evs, truth, initial, landmarks = arena.simulate_arena(robots, seed, duration)
         return SimRun(evs, truth, initial, landmarks, arena.config(particles, seed))
