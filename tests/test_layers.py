@@ -40,9 +40,8 @@ IO_MODULES = {
 }
 
 G = "gateway."
-EVERY = {
-    G + m for m in "api cli core datasets estimator fake outputs radio runtime tools worlds".split()
-}
+PACKAGES = ("api", "cli", "core", "datasets", "estimator", "fake", "outputs", "radio", "runtime")
+EVERY = {G + m for m in (*PACKAGES, "tools", "worlds")}
 
 
 def _all_but(*allowed: str) -> set[str]:
