@@ -25,11 +25,9 @@ search (``rejoins_relocalized``); either way it no longer drags the map with a w
 
 from __future__ import annotations
 
-import heapq
 import math
-from collections import deque
 from collections.abc import Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -38,20 +36,15 @@ from gateway.estimator.config import ESTIMATORS, FilterConfig
 from gateway.estimator.ekfslam import DeadReckoningBackend, EkfSlamBackend
 from gateway.estimator.events import AddRobot, EstimatorEvent, Observations, Odometry, Ranges
 from gateway.estimator.fastslam import ParticleBackend
-from gateway.estimator.joining import (
-    SEEN,
-    SEES,
-    Anchor,
-    compose,
-    laplace_at,
-    rebase,
-    relative_path,
-    search,
-    start_from,
-)
-from gateway.estimator.models import wrap
+from gateway.estimator.held import HeldRobot, Joined, Waiting
+from gateway.estimator.joining import SEEN, SEES, Anchor
+from gateway.estimator.reorder import ReorderBuffer
+from gateway.estimator.tracks import Track, TrackMonitor, Verdict, advance
 
-DUPLICATE_MEMORY = 4096  # recent event keys remembered for duplicate detection
+CLOCK_EPSILON_S = 1e-9  # times closer than this to a track's clock are not behind it
+MIN_AGED_RANGE_M = 0.3  # a late observation's bearing spread uses at least this range
+JOIN_FLOOR_SIGMA_M = 0.05  # added to a found start pose's position sigma
+JOIN_FLOOR_SIGMA_RAD = 0.03  # and to its heading sigma
 
 
 def make_backend(name: str, config: FilterConfig) -> Backend:
@@ -70,48 +63,38 @@ def make_backend(name: str, config: FilterConfig) -> Backend:
     raise EstimatorError(f"unknown estimator {name!r}; choose one of {', '.join(ESTIMATORS)}")
 
 
-@dataclass(slots=True)
-class _RobotClock:
+@dataclass(frozen=True, slots=True)
+class Reboot:
+    """A tracked robot said hello without a start pose at ``t`` s: relocalize it from then."""
+
     t: float
-    v: float = 0.0
-    w: float = 0.0
-    odom_t: float | None = None  # time of the newest command applied
-    disagreeing: int = 0  # observation frames in a row that disagree with the prediction
-    lost: int = 0  # the same, outside a gap's watch window
-    suspect_until: float = -math.inf  # watched for a kidnapping until then (after a gap)
+    robot: int
 
 
-@dataclass
-class _Held:
-    """A robot whose pose is being searched: its events since ``t0`` (s), held in time order,
-    the commands among them, and the anchors they gave."""
+Released = Odometry | Observations | Reboot
 
-    t0: float
-    v0: float = 0.0
-    w0: float = 0.0
-    t: float = -math.inf  # newest held time
-    events: list[tuple[float, str, object]] = field(default_factory=list)
-    commands: list[tuple[float, float, float]] = field(default_factory=list)
-    anchors: list[Anchor] = field(default_factory=list)
-    first_observation: float | None = None
-    last_try: float = -math.inf
-    tried_with: int = 0  # anchors at the last search
-    prior: tuple[np.ndarray, np.ndarray] | None = None  # re-finding: the prediction at t0
-    rejoin: bool = False
-    reason: str = "waiting for observations of known landmarks or robots"
+
+def _priority(event: Released) -> int:
+    """Equal times: commands (and reboots) before observations."""
+    return 1 if isinstance(event, Observations) else 0
 
 
 @dataclass(frozen=True, slots=True)
 class JoinRecord:
-    """When a robot joined (or was re-found): data times (s) of its first held observation
-    and of the join, the search's position sigma (m), and how: ``joined`` / ``kept`` /
-    ``relocalized``."""
+    """When a robot joined (or was relocalized): data times (s) of its first held observation
+    and of the join, the search's position sigma (m), and how: ``frame`` / ``joined`` /
+    ``kept`` / ``relocalized``."""
 
     robot: int
     first_observation: float
     joined: float
     sigma_m: float
     how: str
+
+
+def _behind(track: Track, t: float) -> float:
+    """How far (s) ``t`` is behind the track's clock; 0 if it is not (to within 1 ns)."""
+    return track.t - t if t < track.t - CLOCK_EPSILON_S else 0.0
 
 
 def _aged(o: Obs, lag: float, v: float, w: float) -> Obs:
@@ -121,21 +104,27 @@ def _aged(o: Obs, lag: float, v: float, w: float) -> Obs:
     return replace(
         o,
         extra_range_var=o.extra_range_var + moved**2,
-        extra_bearing_var=o.extra_bearing_var + turned**2 + (moved / max(o.range, 0.3)) ** 2,
+        extra_bearing_var=o.extra_bearing_var
+        + turned**2
+        + (moved / max(o.range, MIN_AGED_RANGE_M)) ** 2,
     )
 
 
 @dataclass
 class StreamCounters:
+    """Events taken (``odometry``, ``observations``: released in order, for a tracked or held
+    robot, counted once), dropped (``late``, ``duplicates``, ``invalid``, ``held_dropped``),
+    and what the tracks went through."""
+
     odometry: int = 0
     observations: int = 0
     late: int = 0
     late_applied: int = 0
     gaps: int = 0
-    relocalizations: int = 0
+    relocalizations: int = 0  # watched tracks spread after disagreeing
     joined: int = 0
-    rejoins_kept: int = 0
-    rejoins_relocalized: int = 0
+    rejoins_kept: int = 0  # relocalizing robots whose prediction the search confirmed
+    rejoins_relocalized: int = 0  # relocalizing robots moved to where the search found them
     lost: int = 0
     join_searches: int = 0
     held_dropped: int = 0
@@ -145,26 +134,23 @@ class StreamCounters:
 
 
 class StreamingEstimator:
-    """Time-ordered event front end. All times in seconds; ranges m; angles rad."""
+    """Time-ordered event front end over one back end. Times s; ranges m; angles rad."""
 
     def __init__(self, config: FilterConfig | None = None, estimator: str = "pso-fastslam"):
         self.config = config or FilterConfig()
         self.backend = make_backend(estimator, self.config)
         self.estimator = estimator
-        self.clocks: dict[int, _RobotClock] = {}
+        self.tracks: dict[int, Track] = {}
+        self.held: dict[int, HeldRobot] = {}
         self.counters = StreamCounters()
-        self._heap: list[tuple[float, int, int, str, int, object]] = []
-        self._seq = 0
-        self._newest = -math.inf
-        self._recent: deque[tuple[str, int, float]] = deque(maxlen=DUPLICATE_MEMORY)
-        self._recent_set: set[tuple[str, int, float]] = set()
+        self.monitor = TrackMonitor(self.config)
         self.last_update_stats: dict[int, object] = {}
-        self.joining: dict[int, _Held] = {}
         self.joins: list[JoinRecord] = []
         self.surveyed: set[int] = set()
         self._rng = np.random.default_rng([self.config.seed, 7919])
         # Delayed commands land in the future: hold events at least that long to keep order.
-        self.window = max(self.config.reorder_window_s, self.config.motion.command_delay_s)
+        window = max(self.config.reorder_window_s, self.config.motion.command_delay_s)
+        self.buffer: ReorderBuffer[Released] = ReorderBuffer(window, _priority)
 
     # --- robots ------------------------------------------------------------------------
     def add_robot(
@@ -178,32 +164,34 @@ class StreamingEstimator:
 
         ``pose`` None: no start pose. The robot is held and searched (it joins when found), or
         defines the world frame if nothing else does yet. For a robot already tracked it is a
-        reboot: the robot is re-found from time ``t`` (in time order with its events)."""
+        reboot: the robot is relocalized from time ``t`` (in time order with its events)."""
+        if not math.isfinite(t):
+            self.counters.invalid += 1
+            raise EstimatorError(f"bad time t={t}")
         if pose is None:
-            if not math.isfinite(t):
-                raise EstimatorError(f"bad time t={t}")
-            if robot in self.clocks:
-                self._push(t, 0, "reboot", robot, None)
-            elif robot not in self.joining and not self._frame_defined():
+            if robot in self.tracks:
+                self._take_all(self.buffer.push(Reboot(t, robot)))
+            elif robot not in self.held and not self._frame_defined():
                 self._define_frame(robot, t)
-            elif robot not in self.joining:
-                self.joining[robot] = _Held(t0=t, t=t)
+            elif robot not in self.held:
+                self.held[robot] = HeldRobot(t0=t, t=t)
             return
         p = np.asarray(list(pose), float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)) or not math.isfinite(t):
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            self.counters.invalid += 1
             raise EstimatorError(f"bad initial pose {p!r} at t={t}")
-        if robot in self.clocks:
+        if robot in self.tracks:
             raise EstimatorError(f"robot {robot} already tracked")
         if cov is None:
             sxy, sth = self.config.initial_sigma_xy, self.config.initial_sigma_theta
             cov = np.diag([sxy**2, sxy**2, sth**2])
         self.backend.add_robot(robot, t, p, np.asarray(cov, float))
-        self.clocks[robot] = _RobotClock(t)
+        self.tracks[robot] = Track(t)
         self.counters.robots_added += 1
 
     def has_robot(self, robot: int) -> bool:
         """Tracked or being searched."""
-        return robot in self.clocks or robot in self.joining
+        return robot in self.tracks or robot in self.held
 
     def set_surveyed_map(self, landmarks: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
         """Landmarks surveyed in the world frame (id -> mean (2,) m, covariance (2,2) m^2):
@@ -215,7 +203,7 @@ class StreamingEstimator:
         self.surveyed |= set(landmarks)
 
     def _frame_defined(self) -> bool:
-        return bool(self.clocks) or bool(self.surveyed)
+        return bool(self.tracks) or bool(self.surveyed)
 
     def _define_frame(self, robot: int, t: float) -> None:
         s = self.config.join.frame_sigma_m
@@ -223,19 +211,20 @@ class StreamingEstimator:
         self.joins.append(JoinRecord(robot, t, t, 0.0, "frame"))
 
     def joining_status(self) -> dict[int, dict[str, object]]:
-        """Robots without a pose yet: data time, held anchors, why they are not joined."""
+        """Robots without a pose yet: data time, held anchors, why they are not joined, and
+        whether they are relocalizing (else joining)."""
         return {
             r: {
                 "t": h.t,
                 "since": h.t0,
                 "anchors": len(h.anchors),
                 "reason": h.reason,
-                "rejoin": h.rejoin,
+                "rejoin": h.relocalizing,
             }
-            for r, h in self.joining.items()
+            for r, h in self.held.items()
         }
 
-    # --- events ------------------------------------------------------------------------
+    # --- events in -----------------------------------------------------------------------
     def push(self, event: EstimatorEvent) -> None:
         """Take one event. An :class:`AddRobot` with a start pose for a robot already tracked or
         searched is a repeated hello and changes nothing."""
@@ -257,18 +246,19 @@ class StreamingEstimator:
 
         ``after_loss``: the radio lost this robot's messages just before this one. If the
         odometry also went silent for more than ``motion.gap_s``, what the robot did meanwhile
-        is unknown, and its pose uncertainty grows accordingly (``_gap``). A quiet log with no
-        loss (MRCLAM's own gaps) is a held command, not a gap."""
+        is unknown, and its pose uncertainty grows accordingly. A quiet log with no loss
+        (MRCLAM's own gaps) is a held command, not a gap."""
         if not (math.isfinite(t) and math.isfinite(v) and math.isfinite(w)):
             self.counters.invalid += 1
             raise EstimatorError(
                 f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})"
             )
-        self._push(t + self.config.motion.command_delay_s, 0, "odometry", robot, (v, w, after_loss))
+        delay = self.config.motion.command_delay_s
+        self._take_all(self.buffer.push(Odometry(t + delay, robot, v, w, after_loss)))
 
     def observe(self, robot: int, t: float, observations: Iterable[Obs]) -> None:
         """One batch of range/bearing observations taken by ``robot`` at ``t``."""
-        obs = list(observations)
+        obs = tuple(observations)
         for o in obs:
             if not (math.isfinite(o.range) and math.isfinite(o.bearing)) or o.range < 0:
                 self.counters.invalid += 1
@@ -280,149 +270,153 @@ class StreamingEstimator:
             self.counters.invalid += 1
             raise EstimatorError(f"observation time {t} is not finite")
         if obs:
-            self._push(t, 1, "observe", robot, obs)
-
-    def _push(self, t: float, prio: int, kind: str, robot: int, payload: object) -> None:
-        # A duplicate is a repeated frame: the same robot, kind and (bit-identical) time.
-        key = (kind, robot, t)
-        recent = self._recent_set
-        if key in recent:
-            self.counters.duplicates += 1
-            return
-        if len(self._recent) == DUPLICATE_MEMORY:
-            recent.discard(self._recent[0])
-        self._recent.append(key)
-        recent.add(key)
-        heap = self._heap
-        if not heap and self.window == 0 and t >= self._newest:
-            self._newest = t  # in order and nothing held: no need to queue
-            self._apply(t, kind, robot, payload)
-            return
-        self._seq += 1
-        heapq.heappush(heap, (t, prio, self._seq, kind, robot, payload))
-        if t > self._newest:
-            self._newest = t
-        if heap[0][0] <= self._newest - self.window:
-            self._release(self._newest - self.window)
+            self._take_all(self.buffer.push(Observations(t, robot, obs)))
 
     def flush(self) -> None:
         """Release every held event (end of a replay, or before a final estimate)."""
-        self._release(math.inf)
+        self._take_all(self.buffer.flush())
 
-    def _release(self, until: float) -> None:
-        heap = self._heap
-        while heap and heap[0][0] <= until:
-            t, _, _, kind, robot, payload = heapq.heappop(heap)
-            self._apply(t, kind, robot, payload)
-
-    def _apply(self, t: float, kind: str, robot: int, payload: object) -> None:
-        if robot in self.joining:
-            self._hold(robot, t, kind, payload)
+    def _take_all(self, released: list[Released] | None) -> None:
+        if released is None:
+            self.counters.duplicates += 1
             return
-        clock = self.clocks.get(robot)
-        if clock is None:
-            if kind == "reboot":
+        for event in released:
+            self._take(event)
+
+    def _take(self, event: Released) -> None:
+        """One event released in time order: counted here, and only here."""
+        robot = event.robot
+        if robot not in self.tracks and robot not in self.held:
+            if isinstance(event, Reboot):
                 return
             if self._frame_defined():
-                self.joining[robot] = _Held(t0=t, t=t)
-                self._hold(robot, t, kind, payload)
-                return
-            self._define_frame(robot, t)
-            clock = self.clocks[robot]
-        if kind == "reboot":
-            if t > clock.t:
-                self.backend.predict(robot, t - clock.t, clock.v, clock.w)
-                clock.t = t
-            gap = t - clock.odom_t if clock.odom_t is not None else 0.0
-            self._gap(robot, max(gap, self.config.motion.gap_s))
-            self._start_rejoin(robot, clock, 0.0, 0.0)
-            return
-        if t < clock.t - 1e-9:
-            lag = clock.t - t
-            if kind == "odometry" or lag > self.config.late_tolerance_s:
-                # A late command is superseded by the newer one already holding; an observation
-                # past the tolerance would say more about the delay than about the world.
-                self.counters.late += 1
-                return
-            payload = [_aged(o, lag, clock.v, clock.w) for o in payload]  # type: ignore[attr-defined]
-            t = clock.t
-            self.counters.late_applied += 1
-        if t - clock.t > 0:
-            self.backend.predict(robot, t - clock.t, clock.v, clock.w)
-            clock.t = t
-        if kind == "odometry":
-            v, w, after_loss = payload  # type: ignore[misc]
-            gap = t - clock.odom_t if clock.odom_t is not None else 0.0
-            if after_loss and gap > self.config.motion.gap_s:
-                self._gap(robot, gap)
-            clock.odom_t = t
-            clock.v, clock.w = v, w
-            self.counters.odometry += 1
-            if after_loss and gap > self.config.join.rejoin_gap_s:
-                self._start_rejoin(robot, clock, v, w)
-        else:
-            obs = []
-            for o in payload:  # type: ignore[attr-defined]
-                if o.is_robot and o.subject in self.joining:
-                    continue  # an anchor of the held robot, below
-                if o.is_robot and o.subject in self.clocks and o.subject != robot:
-                    self._advance(o.subject, t)
-                obs.append(o)
-            if obs:
-                stats = self.backend.update(robot, t, obs)
-                self.last_update_stats[robot] = stats
-                self.counters.observations += 1
-                self._check_lost(robot, clock, stats.nis)
-            for o in payload:  # type: ignore[attr-defined]
-                if o.is_robot and o.subject in self.joining and o.subject != robot:
-                    self._sighted_held(robot, t, o)
-
-    # --- held robots (joining without a start pose, re-finding) ------------------------
-    def _hold(self, robot: int, t: float, kind: str, payload: object) -> None:
-        h = self.joining[robot]
-        if kind == "reboot":
-            return
-        if not h.events and not h.rejoin and kind == "odometry":
-            h.t0 = t
-        h.t = max(h.t, t)
-        h.events.append((t, kind, payload))
-        if kind == "odometry":
-            v, w, _ = payload  # type: ignore[misc]
-            if t <= h.t0 and not h.commands:
-                h.v0, h.w0 = v, w
+                self.held[robot] = HeldRobot(t0=event.t, t=event.t)
             else:
-                h.commands.append((t, v, w))
-            self.counters.odometry += 1
-            self._prune(h)
+                self._define_frame(robot, event.t)
+        if robot in self.held:
+            if not isinstance(event, Reboot):
+                self._count(event)
+                self._hold(robot, event)
             return
-        self.counters.observations += 1
-        for o in payload:  # type: ignore[attr-defined]
+        track = self.tracks[robot]
+        match event:
+            case Reboot(t=t):
+                self._reboot(robot, track, t)
+            case Odometry() if _behind(track, event.t):
+                self.counters.late += 1  # superseded by the newer command already holding
+            case Odometry():
+                self._count(event)
+                self._command(robot, track, event)
+            case Observations() if _behind(track, event.t) > self.config.late_tolerance_s:
+                self.counters.late += 1  # would say more about the delay than about the world
+            case Observations():
+                if _behind(track, event.t):
+                    self.counters.late_applied += 1
+                self._count(event)
+                self._observations(robot, track, event)
+
+    def _count(self, event: Odometry | Observations) -> None:
+        if isinstance(event, Odometry):
+            self.counters.odometry += 1
+        else:
+            self.counters.observations += 1
+
+    # --- tracked robots ------------------------------------------------------------------
+    def _reboot(self, robot: int, track: Track, t: float) -> None:
+        advance(self.backend, robot, track, t)
+        self._gap(robot, track, max(track.since_command(t), self.config.motion.gap_s))
+        self._relocalize(robot, track, 0.0, 0.0)
+
+    def _command(self, robot: int, track: Track, event: Odometry) -> None:
+        t = event.t
+        advance(self.backend, robot, track, t)
+        gap = track.since_command(t)
+        if event.after_loss and gap > self.config.motion.gap_s:
+            self._gap(robot, track, gap)
+        track.odom_t, track.v, track.w = t, event.v, event.w
+        if event.after_loss and gap > self.config.join.rejoin_gap_s:
+            self._relocalize(robot, track, event.v, event.w)
+
+    def _observations(self, robot: int, track: Track, event: Observations) -> None:
+        t, items = event.t, event.items
+        if lag := _behind(track, t):  # late, within the tolerance: applied now, aged
+            t, items = track.t, tuple(_aged(o, lag, track.v, track.w) for o in items)
+        advance(self.backend, robot, track, t)
+        obs = []
+        for o in items:
+            if o.is_robot and o.subject in self.held:
+                continue  # an anchor of the held robot, below
+            if o.is_robot and o.subject in self.tracks and o.subject != robot:
+                advance(self.backend, o.subject, self.tracks[o.subject], t)
+            obs.append(o)
+        if obs:
+            stats = self.backend.update(robot, t, obs)
+            self.last_update_stats[robot] = stats
+            match self.monitor.observed(track, stats.nis):
+                case Verdict.SPREAD:
+                    self.backend.diffuse(robot, self.monitor.spread())
+                    self.counters.relocalizations += 1
+                case Verdict.LOST:
+                    self.counters.lost += 1
+                    self._relocalize(robot, track, track.v, track.w)
+        for o in items:
+            if o.is_robot and o.subject in self.held and o.subject != robot:
+                self._sighted_held(robot, t, o)
+
+    def _gap(self, robot: int, track: Track, gap: float) -> None:
+        self.backend.diffuse(robot, self.monitor.gap(track, gap))
+        self.counters.gaps += 1
+
+    def _relocalize(self, robot: int, track: Track, v: float, w: float) -> None:
+        """Hold ``robot`` from its clock time and search it; its prediction (mean and
+        covariance, gap spread included) is the search's prior and the kept-track test."""
+        e = self.backend.robot_estimate(robot, track.t)
+        self.held[robot] = HeldRobot(
+            t0=track.t,
+            v0=v,
+            w0=w,
+            t=track.t,
+            prior=(e.mean.copy(), e.cov.copy()),
+            relocalizing=True,
+        )
+
+    # --- held robots ---------------------------------------------------------------------
+    def _hold(self, robot: int, event: Odometry | Observations) -> None:
+        h = self.held[robot]
+        h.hold(event)
+        if isinstance(event, Odometry):
+            self.counters.held_dropped += h.prune(self.config.join.max_hold_s)
+            return
+        h.anchors.extend(self._anchors_seen_by(robot, event))
+        self._try_join(robot, h)
+
+    def _anchors_seen_by(self, robot: int, event: Observations) -> list[Anchor]:
+        """The held robot's sightings of landmarks and of tracked robots (their pose at this
+        instant is the target)."""
+        out = []
+        for o in event.items:
             target = cov = lid = None
-            if o.is_robot:  # a localized robot: its pose at this instant is the target
-                if o.subject == robot or o.subject not in self.clocks:
+            if o.is_robot:
+                if o.subject == robot or o.subject not in self.tracks:
                     continue
-                if o.subject in self.joining or not self.config.cooperative:
+                if o.subject in self.held or not self.config.cooperative:
                     continue
-                self._advance(o.subject, t)
-                e = self.backend.robot_estimate(o.subject, t)
+                advance(self.backend, o.subject, self.tracks[o.subject], event.t)
+                e = self.backend.robot_estimate(o.subject, event.t)
                 target, cov = e.mean[:2].copy(), e.cov[:2, :2].copy()
             else:  # a landmark: looked up in the map when searched
                 lid = o.subject
             sensor = self.backend.robot_sensor if o.is_robot else self.config.sensor
             z, r11, r22 = obs_arrays([o], sensor)
-            h.anchors.append(
-                Anchor(t, SEES, target, cov, lid, (float(z[0, 0]), float(z[0, 1])),
-                       float(r11[0]), float(r22[0]))
-            )  # fmt: skip
-        if h.first_observation is None:
-            h.first_observation = t
-        self._try_join(robot, h)
+            zz = (float(z[0, 0]), float(z[0, 1]))
+            out.append(Anchor(event.t, SEES, target, cov, lid, zz, float(r11[0]), float(r22[0])))
+        return out
 
     def _sighted_held(self, observer: int, t: float, o: Obs) -> None:
         """``observer`` (tracked, at ``t``) saw held robot ``o.subject``: a fix on its position."""
         if not self.config.cooperative:
             return
-        h = self.joining[o.subject]
+        h = self.held[o.subject]
         e = self.backend.robot_estimate(observer, t)
         z, r11, r22 = obs_arrays([o], self.backend.robot_sensor)
         r, b = float(z[0, 0]), float(z[0, 1])
@@ -436,168 +430,60 @@ class StreamingEstimator:
             h.anchors.append(Anchor(t, SEEN, fix, cov))
             self._try_join(o.subject, h)
 
-    def _prune(self, h: _Held) -> None:
-        """Let go of what is older than ``join.max_hold_s`` (its anchors drift too much)."""
-        jc = self.config.join
-        if h.t - h.t0 <= jc.max_hold_s:
+    def _try_join(self, robot: int, h: HeldRobot) -> None:
+        if not h.due(self.config, len(self.held)):
             return
-        cut = h.t - 0.5 * jc.max_hold_s
-        for tc, v, w in h.commands:
-            if tc > cut:
-                break
-            h.v0, h.w0 = v, w
-        h.commands = [c for c in h.commands if c[0] > cut]
-        kept = [e for e in h.events if e[0] >= cut]
-        self.counters.held_dropped += len(h.events) - len(kept)
-        h.events = kept
-        h.anchors = [a for a in h.anchors if a.t >= cut]
-        h.tried_with = 0
-        h.t0, h.prior = cut, None
-
-    def _try_join(self, robot: int, h: _Held) -> None:
-        jc = self.config.join
-        spacing = jc.retry_s * max(1.0, len(self.joining) / 4.0)
-        if h.t - h.last_try < spacing or len(h.anchors) < jc.min_observations:
-            return
-        if len(h.anchors) - h.tried_with < 2:
-            return  # nothing new to search with
-        h.last_try, h.tried_with = h.t, len(h.anchors)
-        self._prune(h)
-        times_all = np.array([a.t for a in h.anchors])
-        rel_all, pv_all, tv_all = relative_path(
-            h.t0, h.v0, h.w0, sorted(h.commands), times_all, self.config.motion
-        )
-        # The search looks at the newest anchors (its cost grows with them); the start pose's
-        # posterior below uses all of them (one Gauss-Newton solve).
-        k = max(0, len(h.anchors) - jc.max_anchors)
-        anchors = h.anchors[k:]
-        times, rel, pos_var, th_var = times_all[k:], rel_all[k:], pv_all[k:], tv_all[k:]
-        lms = self.backend.landmarks()
+        self.counters.held_dropped += h.prune(self.config.join.max_hold_s)
         self.counters.join_searches += 1
-        ref = int(np.argmax(times))  # solve for the pose at the newest anchor
-        rel_r, pv_r, tv_r = rebase(rel, pos_var, th_var, ref)
-        prior = None
-        if h.prior is not None:
-            prior = (
-                compose(h.prior[0], rel[ref]),
-                h.prior[1] + np.diag([pos_var[ref]] * 2 + [th_var[ref]]),
-            )
-        res = search(anchors, lms, rel_r, pv_r, tv_r, jc, self._rng, prior)
-        h.reason = res.reason
-        if res.ok and res.best is not None and prior is not None:
-            # Re-found: where the search puts it agrees with the track's prediction (within
-            # the search's 3 sigma, at least join.kept_m / kept_rad): the track is kept and
-            # the held events continue it; otherwise it is re-localized at the found pose.
-            d = res.best.pose - prior[0]
-            s_xy = 3.0 * float(np.sqrt(np.linalg.eigvalsh(res.best.cov[:2, :2])[-1]))
-            s_th = 3.0 * float(np.sqrt(res.best.cov[2, 2]))
-            if math.hypot(d[0], d[1]) <= max(s_xy, jc.kept_m) and abs(float(wrap(d[2]))) <= max(
-                s_th, jc.kept_rad
-            ):
-                self._release_held(robot, h, None, "kept")
-                return
-        if res.ok and res.best is not None:
-            x0, _ = start_from(res.best.pose, res.best.cov, rel[ref], pos_var[ref], th_var[ref])
-            # The start's own posterior (drift counted from the start), for the replay's prior:
-            # tighter than the newest pose's covariance carried back through the drift
-            # (MRCLAM7, PSO-FastSLAM, 5 seeds: worst robot 0.10-0.15 m against 0.12-0.16 m).
-            x0, c0 = laplace_at(h.anchors, lms, rel_all, pv_all, tv_all, x0, jc.gate_nis)
-            sigma = float(np.sqrt(np.linalg.eigvalsh(res.best.cov[:2, :2])[-1]))
-            self._release_held(robot, h, (x0, c0, sigma), "relocalized" if h.rejoin else "joined")
+        match h.locate(self.backend.landmarks(), self.config, self._rng):
+            case Joined() as found:
+                self._release_held(robot, h, found)
+            case Waiting():
+                pass
 
-    def _release_held(
-        self, robot: int, h: _Held, found: tuple[np.ndarray, np.ndarray, float] | None, how: str
-    ) -> None:
-        """Join ``robot`` at ``found`` = (start pose at ``h.t0``, its covariance, the search's
-        position sigma at the newest anchor) or, None, keep its prediction; replay its held
-        events."""
-        jc = self.config.join
-        del self.joining[robot]
+    def _release_held(self, robot: int, h: HeldRobot, found: Joined) -> None:
+        """Join ``robot`` where ``found`` puts it at ``h.t0`` (or keep its prediction), then
+        replay its held events: commands, and observations of landmarks (its robot-robot
+        sightings were used by the search with the other robot's pose at that instant)."""
+        del self.held[robot]
         sigma = 0.0
-        if found is not None:
-            pose0, cov, sigma = found
-            floor = np.diag([0.05**2, 0.05**2, 0.03**2])
-            cov0 = jc.prior_inflation * cov + floor
-            if h.rejoin:
+        if found.start is not None:
+            pose0, cov, sigma = found.start
+            floor = np.diag([JOIN_FLOOR_SIGMA_M**2] * 2 + [JOIN_FLOOR_SIGMA_RAD**2])
+            cov0 = self.config.join.prior_inflation * cov + floor
+            if h.relocalizing:
                 self.backend.reset_robot(robot, h.t0, pose0, cov0)
-                clock = self.clocks[robot]
-                clock.t = h.t0
+                self.tracks[robot].t = h.t0
                 self.counters.rejoins_relocalized += 1
             else:
                 self.backend.add_robot(robot, h.t0, pose0, cov0)
-                self.clocks[robot] = _RobotClock(h.t0)
+                self.tracks[robot] = Track(h.t0)
                 self.counters.robots_added += 1
                 self.counters.joined += 1
         else:
             self.counters.rejoins_kept += 1
-        clock = self.clocks[robot]
-        clock.v, clock.w, clock.odom_t = h.v0, h.w0, h.t0
-        clock.disagreeing, clock.lost, clock.suspect_until = 0, 0, -math.inf
+        track = self.tracks[robot]
+        track.v, track.w, track.odom_t = h.v0, h.w0, h.t0
+        track.disagreeing, track.lost, track.watched_until = 0, 0, -math.inf
         first = h.first_observation if h.first_observation is not None else h.t0
-        self.joins.append(JoinRecord(robot, first, h.t, sigma, how))
-        for t, kind, payload in sorted(h.events, key=lambda e: (e[0], e[1] != "odometry")):
-            if kind == "odometry":
-                v, w, _ = payload  # type: ignore[misc]
-                payload = (v, w, False)
-                self.counters.odometry -= 1  # counted when held
-            else:
-                self.counters.observations -= 1
-                payload = [o for o in payload if not o.is_robot]  # type: ignore[attr-defined]
-                if not payload:
-                    continue
-            self._apply(t, kind, robot, payload)
+        self.joins.append(JoinRecord(robot, first, h.t, sigma, found.how))
+        for event in sorted(h.events, key=lambda e: (e.t, not isinstance(e, Odometry))):
+            self._replay(robot, event)
 
-    def _start_rejoin(self, robot: int, clock: _RobotClock, v: float, w: float) -> None:
-        """Hold ``robot`` from now (its clock time) and re-find it; its prediction (mean and
-        covariance, gap spread included) is the search's prior and the kept-track test."""
-        e = self.backend.robot_estimate(robot, clock.t)
-        self.joining[robot] = _Held(
-            t0=clock.t, v0=v, w0=w, t=clock.t, prior=(e.mean.copy(), e.cov.copy()), rejoin=True
-        )
-
-    def _check_lost(self, robot: int, clock: _RobotClock, nis: float) -> None:
-        """After a radio gap, observations that disagree with the prediction frame after frame
-        (a clear NIS test, not one outlier): the robot was moved while silent, or got lost.
-        Its pose spreads by ``relocalize_sigma_*`` so the observations that follow
-        re-localize it, instead of being gated away while the map is dragged along."""
-        cfg = self.config
-        if clock.t > clock.suspect_until:
-            # No gap lately. A robot whose observations disagree for ``join.lost_frames``
-            # frames in a row is lost all the same (a particle filter whose every sample misses
-            # a robust likelihood cannot correct itself, and its robot drifts blind): it is held
-            # and re-found by the search, like a robot back from a silence.
-            clock.lost = clock.lost + 1 if nis > cfg.relocalize_nis else 0
-            if clock.lost >= cfg.join.lost_frames:
-                clock.lost = 0
-                self.counters.lost += 1
-                self._start_rejoin(robot, clock, clock.v, clock.w)
+    def _replay(self, robot: int, event: Odometry | Observations) -> None:
+        """A held event applied to the robot's new track (counted when it was held)."""
+        track = self.tracks.get(robot)
+        if track is None or robot in self.held:  # relocalizing again during the replay
+            if robot in self.held:
+                self._hold(robot, event)
             return
-        clock.disagreeing = clock.disagreeing + 1 if nis > cfg.relocalize_nis else 0
-        if clock.disagreeing >= cfg.relocalize_frames:
-            clock.disagreeing = 0
-            s_xy, s_th = cfg.relocalize_sigma_m, cfg.relocalize_sigma_rad
-            self.backend.diffuse(robot, np.diag([s_xy**2, s_xy**2, s_th**2]))
-            self.counters.relocalizations += 1
-
-    def _gap(self, robot: int, gap: float) -> None:
-        """Odometry resumed after ``gap`` s of silence: the robot could have been anywhere a
-        robot of ``max_speed_m_s`` reaches (sigma half the distance) and turned as far as
-        ``max_turn_rad_s`` allows (at most a uniform heading)."""
-        mo = self.config.motion
-        s_xy = 0.5 * mo.max_speed_m_s * gap
-        s_th = min(0.5 * mo.max_turn_rad_s * gap, math.pi / math.sqrt(3))
-        self.backend.diffuse(robot, np.diag([s_xy**2, s_xy**2, s_th**2]))
-        self.counters.gaps += 1
-        clock = self.clocks[robot]
-        clock.suspect_until = clock.t + self.config.relocalize_window_s
-
-    def _advance(self, robot: int, t: float) -> None:
-        clock = self.clocks[robot]
-        if robot in self.joining:
-            return
-        if t > clock.t:
-            self.backend.predict(robot, t - clock.t, clock.v, clock.w)
-            clock.t = t
+        match event:
+            case Odometry() if not _behind(track, event.t):
+                self._command(robot, track, replace(event, after_loss=False))
+            case Observations() if _behind(track, event.t) <= self.config.late_tolerance_s:
+                landmarks = tuple(o for o in event.items if not o.is_robot)
+                if landmarks:
+                    self._observations(robot, track, replace(event, items=landmarks))
 
     # --- outputs -----------------------------------------------------------------------
     def estimate(
@@ -608,9 +494,9 @@ class StreamingEstimator:
         if robot is not None:
             ids = [robot]
         else:
-            ids = sorted(self.clocks) if robots is None else list(robots)
+            ids = sorted(self.tracks) if robots is None else list(robots)
         return self.backend.robot_estimates(
-            [r for r in ids if r in self.clocks and r not in self.joining]
+            [r for r in ids if r in self.tracks and r not in self.held]
         )
 
     def landmarks(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:

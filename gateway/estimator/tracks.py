@@ -1,0 +1,99 @@
+"""Per-robot track state, its one clock advance, and the monitor for gaps and lost robots.
+
+A robot's track is *tracked* (its pose predicted by its commands and corrected by its
+observations), *watched* for ``relocalize_window_s`` after a radio gap (observations that
+disagree frame after frame then *spread* its pose so they can re-localize it), or *lost* (its
+observations disagree for ``join.lost_frames`` frames outside a watch): the stream then
+holds it and relocalizes it by search (``gateway.estimator.held``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from gateway.estimator.base import Backend
+from gateway.estimator.config import FilterConfig
+
+MAX_HEADING_SIGMA_RAD = math.pi / math.sqrt(3)  # the sigma of a uniform heading on (-pi, pi]
+GAP_SIGMA_PER_REACH = 0.5  # a gap's position (heading) sigma: half the distance (turn) reachable
+
+
+@dataclass(slots=True)
+class Track:
+    """A tracked robot: its clock ``t`` (s), the command holding (``v`` m/s, ``w`` rad/s) and
+    when it was applied (``odom_t``), and the monitor's state."""
+
+    t: float
+    v: float = 0.0
+    w: float = 0.0
+    odom_t: float | None = None
+    disagreeing: int = 0  # observation frames in a row that disagree while watched
+    lost: int = 0  # the same, outside a watch
+    watched_until: float = -math.inf  # watched after a gap until then (s)
+
+    def since_command(self, t: float) -> float:
+        """Seconds from the newest applied command to ``t`` (0 before the first one)."""
+        return t - self.odom_t if self.odom_t is not None else 0.0
+
+
+def advance(backend: Backend, robot: int, track: Track, t: float) -> None:
+    """Predict ``robot`` forward to ``t`` (s) with the command holding; never backwards."""
+    if t > track.t:
+        backend.predict(robot, t - track.t, track.v, track.w)
+        track.t = t
+
+
+class Verdict(Enum):
+    """What an observation frame's NIS says about a track."""
+
+    AGREES = "agrees"
+    SPREAD = "spread"  # watched, disagreeing for ``relocalize_frames``: spread the pose
+    LOST = "lost"  # disagreeing for ``join.lost_frames`` outside a watch: relocalize
+
+
+class TrackMonitor:
+    """Gap and lost detection over a track: decisions only, the stream acts on them."""
+
+    def __init__(self, config: FilterConfig) -> None:
+        self.config = config
+
+    def gap(self, track: Track, gap_s: float) -> np.ndarray:
+        """Odometry resumed after ``gap_s`` s of silence: the robot could be anywhere a robot of
+        ``max_speed_m_s`` reaches and turned as far as ``max_turn_rad_s`` allows (at most a
+        uniform heading). Starts the watch; returns the pose spread (3x3, m^2 and rad^2)."""
+        mo = self.config.motion
+        s_xy = GAP_SIGMA_PER_REACH * mo.max_speed_m_s * gap_s
+        s_th = min(GAP_SIGMA_PER_REACH * mo.max_turn_rad_s * gap_s, MAX_HEADING_SIGMA_RAD)
+        track.watched_until = track.t + self.config.relocalize_window_s
+        return np.diag([s_xy**2, s_xy**2, s_th**2])
+
+    def spread(self) -> np.ndarray:
+        """The pose spread of a watched track that disagrees (3x3, m^2 and rad^2)."""
+        s_xy, s_th = self.config.relocalize_sigma_m, self.config.relocalize_sigma_rad
+        return np.diag([s_xy**2, s_xy**2, s_th**2])
+
+    def observed(self, track: Track, nis: float) -> Verdict:
+        """An observation frame with mean NIS ``nis`` was applied to ``track``.
+
+        Watched (after a gap), frames that disagree with the prediction frame after frame (a
+        clear NIS test, not one outlier) mean the robot was moved while silent: its pose is
+        spread so the observations that follow re-localize it. Outside a watch, a robot whose
+        observations disagree for ``lost_frames`` frames in a row is lost all the same (a
+        particle filter whose every sample misses a robust likelihood cannot correct itself)."""
+        cfg = self.config
+        disagrees = nis > cfg.relocalize_nis
+        if track.t > track.watched_until:
+            track.lost = track.lost + 1 if disagrees else 0
+            if track.lost >= cfg.join.lost_frames:
+                track.lost = 0
+                return Verdict.LOST
+            return Verdict.AGREES
+        track.disagreeing = track.disagreeing + 1 if disagrees else 0
+        if track.disagreeing >= cfg.relocalize_frames:
+            track.disagreeing = 0
+            return Verdict.SPREAD
+        return Verdict.AGREES
