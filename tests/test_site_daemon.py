@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gateway.fake.worlds import parse_world
 from gateway.tools.demo import site_toml, write_config
-from gateway.tools.sim import scenario_config
+from gateway.worlds.sim import scenario_config
+from gateway.worlds.world import parse_world
 from tests.conftest import ROOT, Broker, Proc, Rig, control, wait_for
 from tests.test_mqtt import Subscriber
 

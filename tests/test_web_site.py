@@ -14,7 +14,7 @@ from pathlib import Path
 from selenium.webdriver.common.by import By
 
 from gateway.tools.demo import site_toml, write_config
-from gateway.tools.sim import scenario_config
+from gateway.worlds.sim import scenario_config
 from tests.conftest import ROOT, Proc, Rig, free_port, wait_for
 from tests.test_web import browser, drawn
 

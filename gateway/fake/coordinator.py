@@ -27,8 +27,8 @@ from gateway.core.addresses import SOCKET_SCHEME
 from gateway.fake.network_control import NetworkControl
 from gateway.fake.nodes import Node, Nodes
 from gateway.fake.radio import IEEE, FakeRadio
-from gateway.fake.worlds import World
 from gateway.fake.zstack import ZStackNv
+from gateway.worlds.world import World
 from protocol.frame import encode_frame
 from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_ENDPOINT
 
