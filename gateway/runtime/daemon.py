@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import os
 import signal
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ from gateway.runtime.feed import EstimatorFeed
 from gateway.runtime.history import HistoryStore
 from gateway.runtime.journal import Journal
 from gateway.runtime.link import RadioLink
+from gateway.runtime.network import NetworkManager
 from gateway.runtime.notify import Notifier
 from gateway.runtime.site import SiteService
 from gateway.runtime.state import DaemonState
@@ -67,7 +69,11 @@ class Daemon:
         )
         self.feed.fleet_now = lambda: time.monotonic() * cfg.estimator.clock_scale
         self.feed.robot_time = self._robot_time
-        self.pipeline = Pipeline(self.registry, self.feed, cfg.estimator.clock_scale, self.bus)
+        # zigloc's network: the state directory's files, bindings, allow list, permit-join.
+        self.network = NetworkManager(cfg, self.bus, self._znp_client)
+        self.pipeline = Pipeline(
+            self.registry, self.feed, cfg.estimator.clock_scale, self.bus, self.network.bindings
+        )
         self.notifier = Notifier()
         self.state_dir = Path(cfg.state.state_dir)
         self.journal = (
@@ -78,6 +84,9 @@ class Daemon:
             else None
         )
         self.link = RadioLink(cfg, self.pipeline, self.bus, self._on_bytes, self._on_phase)
+        if cfg.radio.protocol == "znp" and cfg.network.manage:
+            self.link.driver.keeper = self.network  # type: ignore[attr-defined]
+        self.exit_code = 0
         self.state = DaemonState(
             self.link,
             self.registry,
@@ -93,8 +102,10 @@ class Daemon:
                 "estimator": lambda: vars(self.feed.est.counters) | {},
                 "server": lambda: {**self.server.counters, "clients": len(self.server.clients)},
                 "bus": lambda: self.bus.counters.to_json(),
+                "network": self.network.report,
             },
         )
+        self.state.network = self.network
         self.server = Server(cfg.server, self.state, self.bus)
         # The site (floor plan, zones) and the pose history: bus subscribers of their own.
         self.site = SiteService(cfg.site, self.bus)
@@ -122,6 +133,7 @@ class Daemon:
             from gateway.outputs.metrics import MetricsServer
 
             self.metrics = MetricsServer(cfg.metrics, self.state, self.feed.counters.latency_hist)
+            self.state.counter_sources["metrics"] = self.metrics.report
         self.web = None
         if cfg.web is not None:
             from gateway.outputs.web import WebMap
@@ -139,6 +151,22 @@ class Daemon:
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
 
+    def _znp_client(self) -> Any:
+        """The ZNP client of the running radio session, or None."""
+        if self.cfg.radio.protocol != "znp" or self.link.phase != Phase.RUNNING:
+            return None
+        return self.link.client
+
+    def _link_ended(self, task: asyncio.Task[None]) -> None:
+        """The link loop only ends on a fatal start-up error (a foreign network): say so, stop."""
+        if task.cancelled() or task.exception() is None:
+            return
+        exc = task.exception()
+        log.error("radio_start_refused", error=str(exc), unlimited=True)
+        print(f"zigloc: {exc}", file=sys.stderr, flush=True)
+        self.exit_code = 1
+        self._stop.set()
+
     def _robot_time(self, rid: int, t: float) -> float | None:
         link = self.registry.robots.get(rid)
         if link is None or link.clock.offset is None:
@@ -148,6 +176,7 @@ class Daemon:
     # --- lifecycle -----------------------------------------------------------------------
     async def run(self) -> int:
         self._loop = asyncio.get_running_loop()
+        self._loop.set_exception_handler(log_loop_exception)
         for sig in (signal.SIGTERM, signal.SIGINT):
             self._loop.add_signal_handler(sig, self._stop.set)
         self._loop.add_signal_handler(signal.SIGHUP, self._reload)
@@ -170,7 +199,7 @@ class Daemon:
         try:
             await self.server.start(listen_fd)
             if self.metrics is not None:
-                self.metrics.start(self._loop)
+                await self.metrics.start()
             if self.web is not None:
                 await self.web.start()
             if self.foxglove is not None:
@@ -193,8 +222,10 @@ class Daemon:
             foxglove=self.foxglove.url if self.foxglove else None,
         )
         self.notifier.notify(ready=1, status="radio: connecting")
+        link_task = asyncio.create_task(self.link.run(), name="link")
+        link_task.add_done_callback(self._link_ended)
         tasks = [
-            asyncio.create_task(self.link.run(), name="link"),
+            link_task,
             asyncio.create_task(self._notify_loop(), name="notify"),
             asyncio.create_task(self._snapshot_loop(), name="snapshot"),
         ]
@@ -228,9 +259,10 @@ class Daemon:
         if self.foxglove is not None:
             await self.foxglove.close()
         if self.metrics is not None:
-            self.metrics.stop()
+            await self.metrics.close()
+        self.network.close()
         log.info("daemon_stopped")
-        return 0
+        return self.exit_code
 
     def stop(self) -> None:
         self._stop.set()
@@ -314,6 +346,18 @@ class Daemon:
             log.warning("snapshot_failed", error=str(exc))
 
 
+def log_loop_exception(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+    """asyncio's unhandled errors (e.g. "Future exception was never retrieved" from a client
+    library on a broker loss) as one structlog event, the exception's text included."""
+    exc = context.get("exception")
+    log.warning(
+        "asyncio_unhandled",
+        message=context.get("message"),
+        error=f"{type(exc).__name__}: {exc}" if exc is not None else None,
+        where=repr(context.get("future") or context.get("task") or context.get("handle"))[:200],
+    )
+
+
 def _socket_activation_fd() -> int | None:
     if os.environ.get("LISTEN_PID") == str(os.getpid()) and int(os.environ.get("LISTEN_FDS", 0)):
         return 3
@@ -321,5 +365,16 @@ def _socket_activation_fd() -> int | None:
 
 
 def run_daemon(cfg: DaemonConfig, config_path: str | None, overrides: dict[str, Any]) -> int:
+    from gateway.network.store import StateFileError
+
     setup_logging(cfg.log.level, cfg.log.format, cfg.log.levels)
-    return asyncio.run(Daemon(cfg, config_path, overrides).run())
+
+    async def main() -> int:
+        try:
+            daemon = Daemon(cfg, config_path, overrides)
+        except StateFileError as exc:  # one line, before anything is opened or written
+            print(f"zigloc: {exc}", file=sys.stderr, flush=True)
+            return 2
+        return await daemon.run()
+
+    return asyncio.run(main())
