@@ -7,6 +7,7 @@ build their replies with ``gateway.api.schema``. A handler raises ``ValueError``
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Awaitable, Callable
 from typing import Any, Protocol
 
@@ -104,12 +105,15 @@ def _bindings(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: floa
 
 async def _network(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
     return [schema.network_object(await _ops(st).network_map())]
+
+
 def _zones(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
     return [st.zones()]
 
 
-def _history(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
-    return [st.history(req)]
+async def _history(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
+    """The SQLite query runs in a worker thread: the event loop never waits on the disk."""
+    return [await asyncio.to_thread(st.history, req)]
 
 
 HANDLERS: dict[str, Handler] = {
@@ -136,5 +140,6 @@ def handle(
     state: GatewayState, sub: Subscription, cls: str, req: dict[str, Any], default_hz: float
 ) -> Replies | Awaitable[Replies]:
     """Replies to one request of class ``cls`` (already validated by the codec); requests
-    that talk to the radio (PERMIT_JOIN, BACKUP, NETWORK) return an awaitable of them."""
+    that talk to the radio (PERMIT_JOIN, BACKUP, NETWORK) or read the history (HISTORY)
+    return an awaitable of them."""
     return HANDLERS[cls](state, sub, req, default_hz)
