@@ -222,6 +222,7 @@ class HistoryStore:
         self._last_t: dict[int, float] = {}
         self._held: dict[int, Row] = {}  # per robot, its newest thinned row
         self._reader: sqlite3.Connection | None = None
+        self._reader_ino = 0
         self._lock = threading.Lock()  # one query at a time on the read connection
         self._writer = _Writer(self)
 
@@ -319,12 +320,19 @@ class HistoryStore:
 
     # --- queries (the caller's thread) --------------------------------------------------
     def _read(self) -> sqlite3.Connection:
+        """The read-only connection, opened again when the file was replaced (set aside)."""
+        try:
+            ino = self.path.stat().st_ino
+        except FileNotFoundError:
+            raise LookupError(f"no history yet ({self.path} does not exist)") from None
+        if self._reader is not None and ino != self._reader_ino:
+            self._reader.close()
+            self._reader = None
         if self._reader is None:
-            if not self.path.exists():
-                raise LookupError(f"no history yet ({self.path} does not exist)")
             self._reader = sqlite3.connect(
                 f"file:{self.path}?mode=ro", uri=True, check_same_thread=False
             )
+            self._reader_ino = ino
         return self._reader
 
     def query_robot(self, robot: int, t0: float, t1: float) -> list[dict[str, Any]]:
