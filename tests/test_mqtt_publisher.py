@@ -38,6 +38,9 @@ class FixedState:
     def landmarks(self) -> list[dict[str, Any]]:
         return list(self.landmark_list)
 
+    def zones(self) -> dict[str, Any]:
+        return {"class": "ZONES", "zones": [], "robots": []}
+
 
 def robot(rid: int, state: str = "online") -> dict[str, Any]:
     return {"class": "ROBOT", "robot": rid, "state": state, "lqi": 200, "lost": 0}
