@@ -355,7 +355,7 @@ def _with_pso(cfg: Any, iterations: int | None, mode: str | None) -> Any:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from gateway.tools.evaluate import run_sim
-    from gateway.tools.sim import SCENARIOS
+    from gateway.worlds.sim import SCENARIOS
 
     if args.scenario not in SCENARIOS:
         print(
@@ -398,7 +398,8 @@ def eval_config(config: str | None, profile: str | None, default_profile: str) -
 def cmd_eval(args: argparse.Namespace) -> int:
     from gateway.config import ConfigError
     from gateway.datasets.librsf import LibrsfError
-    from gateway.tools.evaluate import Silence, run_librsf, run_mrclam
+    from gateway.tools.evaluate import run_librsf, run_mrclam
+    from gateway.worlds.silence import Silence
 
     try:
         cfg = eval_config(args.config, args.profile, args.dataset)
