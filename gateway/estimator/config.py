@@ -309,6 +309,9 @@ def mrclam_config(**overrides: object) -> FilterConfig:
     cannot be undone, so the range model is a plain line fitted to the first 300 s
     (landmarks: measured = 0.978 true + 0.039 m, robots 0.967 true + 0.082 m) and its noise
     grows with the range (residual sd 0.06 m below 1.5 m, 0.13 m at 3 m, 0.25 m beyond 5 m).
+    Its likelihood is a Gaussian gated at NIS 9, not the default Student-t: on the 900 s run
+    with the surveyed map the Student-t's heavy tails keep the skewed, time-correlated errors
+    of this camera in play (PSO-FastSLAM 0.98 m, EKF-SLAM 0.57 m against 0.34 / 0.46 m gated).
     """
     camera = {
         "sigma_range_m": 0.04,
@@ -340,6 +343,8 @@ def mrclam_config(**overrides: object) -> FilterConfig:
             range_scale_error=-0.022,
             range_bias_m=0.039,
             max_range_m=20.0,
+            robust="gauss",
+            gate_nis=9.0,
         ),
         robot_range_sensor=RangeSensor(
             sigma_range_m=0.02,
@@ -347,6 +352,8 @@ def mrclam_config(**overrides: object) -> FilterConfig:
             range_scale_error=-0.033,
             range_bias_m=0.082,
             max_range_m=20.0,
+            robust="gauss",
+            gate_nis=9.0,
         ),
     )
     return base.model_copy(update=overrides, deep=True) if overrides else base
