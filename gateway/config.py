@@ -339,6 +339,8 @@ class NetworkConfig(_Section):
                 raise ValueError(f"allow: {a!r} is not an IEEE address (00:12:4b:00:...)")
             out.append(":".join(h[i : i + 2] for i in range(0, 16, 2)))
         return out
+
+
 class SiteConfig(_Section):
     """The site (``gateway.site``): a floor plan under the web map and named zones, all in the
     map frame (metres). Files are read, and every polygon and placement checked, when the

@@ -104,6 +104,8 @@ def _bindings(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: floa
 
 async def _network(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
     return [schema.network_object(await _ops(st).network_map())]
+
+
 def _zones(st: GatewayState, sub: Subscription, req: dict[str, Any], hz: float) -> list:
     return [st.zones()]
 

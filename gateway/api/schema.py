@@ -335,6 +335,8 @@ def unbind_object(robot: int, bindings: list[dict[str, Any]]) -> dict[str, Any]:
 def network_object(network: dict[str, Any]) -> dict[str, Any]:
     """``NETWORK``: the map from the devices' LQI tables: ``nodes`` and ``links`` (LQI 0-255)."""
     return {"class": "NETWORK", **network}
+
+
 # --- the site: zones and the pose history (gateway.site, gateway.runtime.history) -----------
 def zone_object(
     robot: int,

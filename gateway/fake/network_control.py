@@ -6,6 +6,8 @@
   numbered one past R's, so that R's next real message looks like a duplicate.
 - ``join IEEE``: a stranger that joins once (when permitted) and sends nothing.
 - ``rejoin R``: robot R rejoins and gets a new NWK address (same IEEE).
+- ``relay R VIA``: robot VIA becomes a router and robot R its child: R's frames reach the
+  coordinator through VIA (AF_INCOMING_MSG's last hop), and the LQI tables say so.
 - ``replace``: the coordinator dies and a factory-fresh one (another chip, same model) takes
   its place on the same port; the nodes keep their credentials.
 - ``nodes``: every node, joined or not, and the join / drop counters; ``nv``: the NV image.
@@ -88,6 +90,12 @@ class NetworkControl:
             frames = self.nodes.rejoin(node)
             self._write(frames)
             return {"ok": bool(frames), "nwk": node.nwk}
+        if word == "relay":
+            child, via = self.nodes.robot(int(args[0])), self.nodes.robot(int(args[1]))
+            if via.nwk is None or child.nwk is None:
+                return {"ok": False, "error": "both robots must be joined"}
+            via.router, child.parent = True, via.nwk
+            return {"ok": True, "robot": child.robot, "via": f"0x{via.nwk:04x}"}
         if word == "replace":
             await self.replace()
             return {"ok": True, "coordinator": self.c.radio.nv.hw_ieee}

@@ -10,7 +10,8 @@ Topics under ``<base>/<gateway_id>/`` (objects built by ``gateway.api.schema``):
 - ``robot_<id>``: pose and link, retained, at most ``pose_hz`` per robot (latest wins);
 - ``robot_<id>/availability``, retained; ``map``, retained, at most every ``map_interval_s``;
 - ``bridge/request/<name>`` -> ``bridge/response/<name>`` for ``health_check``, ``robots``,
-  ``map``, ``snapshot``: ``{"status", "data" | "error", "transaction"}``.
+  ``map``, ``snapshot``, ``permit_join`` (``{"time": S}``) and ``networkmap``
+  (``{"type": "raw"|"graphviz"}``): ``{"status", "data" | "error", "transaction"}``.
 
 Discovery (``<prefix>/<component>/zigloc_<gateway>/<object>/config``, retained) is published on
 every connect and again when Home Assistant's birth message (``<prefix>/status`` = ``online``)
@@ -70,6 +71,7 @@ class MqttBridge:
         self._client: aiomqtt.Client | None = None
         self._stopping = False
         self._last_error: str | None = None
+        self._pending: set[asyncio.Task[None]] = set()  # requests the radio is answering
         bus.subscribe("mqtt", self._on_event)
 
     def _on_event(self, ev: Any) -> None:
@@ -165,10 +167,20 @@ class MqttBridge:
             payload = (
                 msg.payload if isinstance(msg.payload, bytes) else str(msg.payload or "").encode()
             )
+            later = self.publisher.deferred(msg.topic.value, payload)
+            if later is not None:  # the radio answers it: do not hold up the other messages
+                task = asyncio.create_task(self._send_later(client, later))
+                self._pending.add(task)
+                task.add_done_callback(self._pending.discard)
+                continue
             replies = self.publisher.on_message(msg.topic.value, payload, time.monotonic())
             await self._send(client, replies)
             assert self._wake is not None
             self._wake.set()
+
+    async def _send_later(self, client: aiomqtt.Client, later: Any) -> None:
+        with contextlib.suppress(aiomqtt.MqttError):
+            await self._send(client, [await later])
 
     async def _publish_loop(self, client: aiomqtt.Client, reader: asyncio.Task[None]) -> None:
         """Publish what is due; ends (raising) when the reader ends, so a session never runs

@@ -35,7 +35,13 @@ from gateway.core.bus import (
     ZoneCrossed,
 )
 from gateway.core.counters import Counters
-from gateway.outputs.mqtt.requests import REQUESTS, BadRequest, parse_request, transaction_of
+from gateway.outputs.mqtt.requests import (
+    ASYNC_REQUESTS,
+    REQUESTS,
+    BadRequest,
+    parse_request,
+    transaction_of,
+)
 from gateway.outputs.mqtt.topics import Topics, bridge_discovery, discovery_configs
 
 log = structlog.get_logger("zigloc.mqtt")
@@ -200,6 +206,35 @@ class MqttPublisher:
         return out
 
     # --- requests ------------------------------------------------------------------------
+    def deferred(self, topic: str, payload: bytes) -> Any:
+        """For a request the radio answers (``ASYNC_REQUESTS``): an awaitable of its reply's
+        ``Publish`` for the shell to await; None for every other message."""
+        if not topic.startswith(self.topics.request):
+            return None
+        name = topic[len(self.topics.request) :]
+        handler = ASYNC_REQUESTS.get(name)
+        if handler is None:
+            return None
+        self.counters["requests"] += 1
+        return self._answer_later(name, handler, payload)
+
+    async def _answer_later(self, name: str, handler: Any, payload: bytes) -> Publish:
+        topic = self.topics.response + name
+        try:
+            req = parse_request(payload)
+            data = await handler(self.state, req)
+            reply = schema.bridge_response_object("ok", data, None, req.get("transaction"))
+            return Publish.of(topic, reply)
+        except (ValueError, TimeoutError) as exc:
+            self.counters["bad_requests"] += 1
+            error = str(exc)
+        except Exception as exc:  # the radio's errors: answered, the bridge goes on
+            self.counters["request_failures"] += 1
+            log.warning("mqtt_request_failed", request=name, error=repr(exc)[:200])
+            error = f"{type(exc).__name__}: {exc}"
+        reply = schema.bridge_response_object("error", None, error, transaction_of(payload))
+        return Publish.of(topic, reply)
+
     def answer(self, name: str, payload: bytes) -> Publish:
         """The reply to one request; a request that cannot be answered gets an error reply."""
         self.counters["requests"] += 1
@@ -208,7 +243,8 @@ class MqttPublisher:
             req = parse_request(payload)
             handler = REQUESTS.get(name)
             if handler is None:
-                raise BadRequest(f"unknown request {name!r}; one of {', '.join(REQUESTS)}")
+                names = ", ".join([*REQUESTS, *ASYNC_REQUESTS])
+                raise BadRequest(f"unknown request {name!r}; one of {names}")
             data = handler(self.state, req)
             reply = schema.bridge_response_object("ok", data, None, req.get("transaction"))
             return Publish.of(topic, reply)

@@ -3,13 +3,15 @@
 A request is an empty payload or a JSON object (at most ``MAX_REQUEST_BYTES``), optionally with
 a ``transaction`` (a string, number, boolean or null, echoed in the reply). Each handler takes
 the gateway state and the parsed request and returns the reply's ``data``; a ``ValueError``
-from a handler is an error reply. Adding a request is adding a row to ``REQUESTS``.
+from a handler is an error reply. Adding a request is adding a row to ``REQUESTS``; one the
+radio must answer (``permit_join``, ``networkmap``) is a row of ``ASYNC_REQUESTS``, whose
+handler returns an awaitable the bridge's shell awaits (the publisher stays sans-I/O).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 from gateway.api import schema
@@ -94,4 +96,43 @@ REQUESTS: dict[str, RequestHandler] = {
     "robots": _robots,
     "map": _map,
     "snapshot": _snapshot,
+}
+
+
+# --- requests the radio answers (the bridge awaits them; zigbee2mqtt's payloads) -------------
+def _network(st: GatewayState) -> Any:
+    ops = st.network_ops()
+    if ops is None:
+        raise ValueError("this gateway does not manage its ZigBee network")
+    return ops
+
+
+async def _permit_join(st: GatewayState, req: dict[str, Any]) -> dict[str, Any]:
+    """``{"time": S}`` opens joining for S s (1-254), ``{"time": 0}`` (or ``"value": false``)
+    closes it; zigbee2mqtt's older ``{"value": true}`` opens it for 254 s."""
+    seconds = req.get("time", 254 if req.get("value", True) else 0)
+    if req.get("value") is False:
+        seconds = 0
+    if not isinstance(seconds, int) or isinstance(seconds, bool) or not 0 <= seconds <= 254:
+        raise ValueError("time: whole seconds, 0 (close) to 254")
+    await _network(st).permit_join(seconds)
+    return {"time": seconds, "value": seconds > 0}
+
+
+async def _networkmap(st: GatewayState, req: dict[str, Any]) -> dict[str, Any]:
+    """``{"type": "raw"|"graphviz"}``: the map from the devices' LQI tables."""
+    kind = req.get("type", "raw")
+    if kind not in ("raw", "graphviz"):
+        raise ValueError("type: raw or graphviz")
+    net = await _network(st).network_map()
+    value = (
+        net["graphviz"] if kind == "graphviz" else {k: v for k, v in net.items() if k != "graphviz"}
+    )
+    return {"type": kind, "routes": False, "value": value}
+
+
+AsyncRequestHandler = Callable[[GatewayState, dict[str, Any]], Awaitable[Any]]
+ASYNC_REQUESTS: dict[str, AsyncRequestHandler] = {
+    "permit_join": _permit_join,
+    "networkmap": _networkmap,
 }
