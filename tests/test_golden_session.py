@@ -23,9 +23,16 @@ GOLDEN = Path(__file__).parent / "data" / "session.golden.json"
 
 # Numbers whose value is part of the contract; every other number is normalised to its type.
 EXACT_NUMBERS = {"robot", "mode", "proto_major", "proto_minor", "product_id", "rate"}
-VOLATILE_STRINGS = {"path", "time_iso", "nwk_addr", "last_hop"}
+VOLATILE_STRINGS = {"path", "time_iso", "nwk_addr", "last_hop", "pan_id", "extended_pan_id"}
 # Counters labelled by what was seen (which commands arrived so far): the label set is timing.
-LABELLED_COUNTS = {"by_command", "rpc_errors_by_command", "errors_by_field", "by_type"}
+LABELLED_COUNTS = {
+    "by_command",
+    "rpc_errors_by_command",
+    "errors_by_field",
+    "by_type",
+    "rejected_by_robot",
+    "rejected_by_source",
+}
 
 
 def normalise(obj: Any, key: str | None = None) -> Any:
