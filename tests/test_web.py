@@ -76,11 +76,15 @@ def test_live_map_in_a_real_browser(rig: Rig, page: webdriver.Chrome, tmp_path: 
     rig.start_fake("--world", f"mrclam:{MRCLAM}", "--duration", "20", "--speed", "4")
     rig.start_daemon("--clock-scale", "4", config=cfg)
     rig.wait_running()
+    # Who relays whom: robot 2 is a router relaying robot 3; the page draws the link.
+    assert control(rig.ctl, "relay 3 2")["ok"]
     page.get(f"http://127.0.0.1:{port}/")
     conn = lambda: page.find_element(By.ID, "connection").get_attribute("data-connection")  # noqa: E731
     wait_for(lambda: conn() == "up", 20, "page connected")
     wait_for(lambda: len(drawn(page, "robot")) == 5, 30, "5 robots drawn")
     assert len(drawn(page, "truth")) == 5  # the simulator's true poses, as ghosts
+    relays = lambda: page.find_elements(By.CSS_SELECTOR, "#relays line.relay")  # noqa: E731
+    wait_for(lambda: len(relays()) == 1, 20, "the relay link drawn")
     # When the world ends the estimates stop moving: the page must match the socket exactly.
     wait_for(lambda: control(rig.ctl, "stats")["finished"], 60, "world finished")
     time.sleep(2.5)  # the last poses and one STATE_PERIOD of MAP

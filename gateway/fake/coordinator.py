@@ -25,12 +25,12 @@ import structlog
 
 from gateway.core.addresses import SOCKET_SCHEME
 from gateway.fake.network_control import NetworkControl
-from gateway.fake.nodes import Node, Nodes
+from gateway.fake.nodes import Nodes
 from gateway.fake.radio import IEEE, FakeRadio
 from gateway.fake.worlds import World
 from gateway.fake.zstack import ZStackNv
 from protocol.frame import encode_frame
-from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_ENDPOINT
+from protocol.robot import ZIGLOC_ENDPOINT
 
 log = structlog.get_logger("zigloc.fake")
 
@@ -232,8 +232,8 @@ class FakeCoordinator:
         # Channel energy (ED, 0-255) the coordinator measures: a 2.4 GHz band with Wi-Fi on some.
         energy_rng = random.Random(seed ^ 0xED)
         self.energies = {c: energy_rng.randrange(5, 200) for c in range(11, 27)}
-        self.nodes = Nodes(lambda: self.radio, self._node_lqi, paired, seed)
         self.net = NetworkControl(self)
+        self.nodes = Nodes(lambda: self.radio, self.net.node_lqi, paired, seed)
         self.radio = self.new_radio(nv or ZStackNv.blank(product != 0, IEEE, seed))
         self.port: PtyPort | TcpPort = TcpPort(*tcp) if tcp else PtyPort(link)
         self.port.on_data = self._from_host
@@ -277,12 +277,6 @@ class FakeCoordinator:
     def count(self, key: str, n: int = 1) -> None:
         self.stats[key] = self.stats.get(key, 0) + n
 
-    def _node_lqi(self, node: Node) -> int:
-        t = self.world_time()
-        if node.robot is None or t is None or node.robot not in self.world.truth:
-            return 120
-        return self.world.lqi(node.robot, t, self.np_rng)
-
     # --- host side -----------------------------------------------------------------------
     def _from_host(self, data: bytes) -> None:
         for delay, out in self.radio.receive(data):
@@ -325,20 +319,6 @@ class FakeCoordinator:
         self.finished.set()
         log.info("world_finished", **self.stats)
 
-    def incoming_frame(self, node: Node, payload: bytes, lqi: int, ticks: int) -> bytes | None:
-        """The AF_INCOMING_MSG of a frame from ``node`` (relayed by its parent, if any)."""
-        assert node.nwk is not None
-        return self.radio.incoming(
-            node.nwk,
-            lqi,
-            payload,
-            ticks,
-            self.stats["packets"],
-            ZIGLOC_ENDPOINT,
-            ZIGLOC_CLUSTER_ID,
-            mac_src=node.parent or None,
-        )
-
     def _deliver(self, robot: int, payload: bytes, t: float) -> None:
         self.stats["packets"] += 1
         if self.imp.loss and self.rng.random() < self.imp.loss:
@@ -355,7 +335,7 @@ class FakeCoordinator:
             return
         ticks = int(t * RADIO_TICKS_PER_S)
         lqi = self.world.lqi(robot, t, self.np_rng)
-        frame = self.incoming_frame(node, payload, lqi, ticks)
+        frame = self.net.incoming_frame(node, payload, lqi, ticks)
         if frame is None:
             self.stats["dropped_radio"] += 1
             self.count("dropped_no_endpoint")

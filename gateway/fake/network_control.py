@@ -18,9 +18,11 @@ from __future__ import annotations
 import asyncio
 from typing import TYPE_CHECKING, Any
 
-from gateway.fake.nodes import ROGUE_IEEE, Node
+from gateway.fake.nodes import ROGUE_IEEE, STRANGER_LQI, Node
 from gateway.fake.zstack import ZStackNv
 from protocol.robot import (
+    ZIGLOC_CLUSTER_ID,
+    ZIGLOC_ENDPOINT,
     Observation,
     Observations,
     Odometry,
@@ -136,10 +138,32 @@ class NetworkControl:
             if why is not None:
                 self.c.count(f"forged_dropped_{why}")
                 continue
-            frame = self.c.incoming_frame(node, forged, lqi, ticks)
+            frame = self.incoming_frame(node, forged, lqi, ticks)
             if frame is not None:
                 self.c.port.write(frame)
                 self.c.count("forged_sent")
+
+    def node_lqi(self, node: Node) -> int:
+        """The LQI the coordinator measures of ``node`` now (the world's, for its robots)."""
+        c = self.c
+        t = c.world_time()
+        if node.robot is None or t is None or node.robot not in c.world.truth:
+            return STRANGER_LQI
+        return c.world.lqi(node.robot, t, c.np_rng)
+
+    def incoming_frame(self, node: Node, payload: bytes, lqi: int, ticks: int) -> bytes | None:
+        """The AF_INCOMING_MSG of a frame from ``node`` (relayed by its parent, if any)."""
+        assert node.nwk is not None
+        return self.c.radio.incoming(
+            node.nwk,
+            lqi,
+            payload,
+            ticks,
+            self.c.stats["packets"],
+            ZIGLOC_ENDPOINT,
+            ZIGLOC_CLUSTER_ID,
+            mac_src=node.parent or None,
+        )
 
     def stop(self) -> None:
         for t in self.tasks:

@@ -23,17 +23,17 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from gateway.fake.nv_commands import NvCommands
+from gateway.fake.zdo_commands import ZdoNetworkCommands
 from gateway.fake.zstack import NetworkView, ZStackNv
 from protocol.commands import LAYOUTS, CommandType, decode_fields
 from protocol.frame import Frame, FrameParser
-from protocol.nv import channels_of
 from protocol.wire import PayloadError
 from protocol.znp import request, response, rpc_error
 
 SKIP_BOOTLOADER = 0xEF
 IEEE = "00:12:4b:00:1c:a1:b2:c3"
 BDB_FORMATION_FAILURE = 0x08  # what BDB answers when the network already exists (resumed)
-ZDO_NOT_SUPPORTED = 0x84
+
 BOOT_DELAY_S = 0.05  # app start after the skip byte or a reset
 STATE_DELAYS_S = (0.02, 0.05)  # STATE 8 (starting) then 9 (coordinator up)
 CONFIRM_DELAY_S = 0.005
@@ -60,7 +60,7 @@ class Air(Protocol):
 
 
 @dataclass
-class FakeRadio(NvCommands):
+class FakeRadio(NvCommands, ZdoNetworkCommands):
     product: int = Z_STACK_HOME
     bootloader: bool = False  # waits for 0xEF before the app runs
     version: tuple[int, int, int, int, int] = (2, 0, 2, 6, 3)
@@ -228,52 +228,6 @@ class FakeRadio(NvCommands):
             self.nv.bdb_primary = f["channel"]
         return [self._srsp("APP_CNF_BDB_SET_CHANNEL", status=0)]
 
-    def _on_zdo_mgmt_permit_join_req(self, f: dict[str, Any]) -> Out:
-        if not self.network_up:
-            return [self._srsp("ZDO_MGMT_PERMIT_JOIN_REQ", status=0xC2)]  # NWK_INVALID_REQUEST
-        self.permit_until = self.clock() + f["duration"] if f["duration"] else 0.0
-        self._count("permit_join_open" if f["duration"] else "permit_join_closed")
-        self.nv.count_frame()  # the broadcast
-        return [
-            self._srsp("ZDO_MGMT_PERMIT_JOIN_REQ", status=0),
-            self._areq(0.005, "ZDO_MGMT_PERMIT_JOIN_RSP", src_addr=0, status=0),
-            self._areq(0.006, "ZDO_PERMIT_JOIN_IND", duration=f["duration"]),
-        ]
-
-    def _on_zdo_mgmt_leave_req(self, f: dict[str, Any]) -> Out:
-        out = [self._srsp("ZDO_MGMT_LEAVE_REQ", status=0)]
-        if self.air is None or not self.network_up:
-            return out
-        self.nv.count_frame()
-        frames = self.air.leave(
-            f["dst_addr"], f["device_addr"], bool(f["remove_children_rejoin"] & 1)
-        )
-        status = 0 if frames else ZDO_NOT_SUPPORTED
-        out.append(self._areq(0.01, "ZDO_MGMT_LEAVE_RSP", src_addr=f["dst_addr"], status=status))
-        out += [(0.012, b) for b in frames]
-        return out
-
-    def _on_zdo_mgmt_nwk_update_req(self, f: dict[str, Any]) -> Out:
-        out = [self._srsp("ZDO_MGMT_NWK_UPDATE_REQ", status=0)]
-        if f["scan_duration"] > 5:
-            return out  # channel change / manager update: not modelled
-        chans = channels_of(f["channels"])
-        scan_s = len(chans) * ((1 << f["scan_duration"]) + 1) * 0.01536 * max(1, f["scan_count"])
-        self._count("energy_scans")
-        return [
-            *out,
-            self._areq(
-                min(scan_s, 0.5),
-                "ZDO_MGMT_NWK_UPDATE_NOTIFY",
-                src_addr=0,
-                status=0,
-                scanned_channels=f["channels"],
-                total_transmissions=0,
-                transmission_failures=0,
-                energy_values=[self.energies.get(c, 0) for c in chans],
-            ),
-        ]
-
     def _on_af_register(self, f: dict[str, Any]) -> Out:
         if f["endpoint"] in self.endpoints:
             return [self._srsp("AF_REGISTER", status=0xB8)]
@@ -319,26 +273,6 @@ class FakeRadio(NvCommands):
     def _on_util_assoc_find_device(self, f: dict[str, Any]) -> Out:
         size = 28 if self.product == Z_STACK_HOME else 36  # packed vs aligned struct
         return [self._srsp("UTIL_ASSOC_FIND_DEVICE", device=b"\xff\xff" + bytes(size - 2))]
-
-    def _on_zdo_mgmt_lqi_req(self, f: dict[str, Any]) -> Out:
-        table = self.air.lqi_table(f["dst_addr"]) if self.air and self.network_up else []
-        out = [self._srsp("ZDO_MGMT_LQI_REQ", status=0)]
-        if table is None:  # no such node, or an end device: it never answers
-            return out
-        start = f["start_index"]
-        page = table[start : start + 3]  # 3 records fit one frame (Z-Stack pages the same)
-        return [
-            *out,
-            self._areq(
-                0.01,
-                "ZDO_MGMT_LQI_RSP",
-                src_addr=f["dst_addr"],
-                status=0,
-                neighbor_table_entries=len(table),
-                start_index=start,
-                neighbor_table_list=page,
-            ),
-        ]
 
     # --- device -> host ------------------------------------------------------------------
     def incoming(

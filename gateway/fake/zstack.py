@@ -100,102 +100,13 @@ class ZStackNv:
     def aligned(self) -> bool:
         return self.z3
 
-    def _defaults(self) -> dict[int, bytes]:
-        a = self.aligned
-        d = {
-            OsalNv.EXTADDR: _ieee(self.hw_ieee),
-            OsalNv.STARTUP_OPTION: b"\x00",
-            OsalNv.NIB: self._blank_nib(),
-            OsalNv.ADDRMGR: b"".join(
-                nv.ADDR_MGR_ENTRY.encode(nv.empty_addr_entry(False), a)
-                for _ in range(ADDR_MGR_ROWS[self.z3])
-            ),
-            OsalNv.EXTENDED_PAN_ID: bytes(8),
-            OsalNv.APS_USE_EXT_PANID: bytes(8),
-            OsalNv.NWK_ACTIVE_KEY_INFO: bytes(17),
-            OsalNv.NWK_ALTERN_KEY_INFO: bytes(17),
-            OsalNv.PRECFGKEY: nv.DEFAULT_NETWORK_KEY,
-            OsalNv.PRECFGKEYS_ENABLE: b"\x01",
-            OsalNv.PANID: DEFAULT_PANID.to_bytes(2, "little"),
-            OsalNv.CHANLIST: DEFAULT_CHANLIST.to_bytes(4, "little"),
-            OsalNv.LOGICAL_TYPE: b"\x00",
-            OsalNv.ZDO_DIRECT_CB: b"\x00",
-        }
-        if self.z3:
-            d[OsalNv.BDBNODEISONANETWORK] = b"\x00"
-            d[OsalNv.TCLK_SEED] = bytes(self.rng.randrange(256) for _ in range(16))
-            d[OsalNv.APS_LINK_KEY_TABLE] = bytes(
-                2 + LINK_KEY_TABLE_ROWS * nv.LINK_KEY_TABLE_ENTRY.size(a)
-            )
-        else:
-            d[OsalNv.NWKKEY] = nv.NWK_ACTIVE_KEY_ITEMS.encode({}, a)
-            d[OsalNv.TCLK_SEED] = nv.TC_LINK_KEY_12.encode(
-                {"ExtAddr": nv.EMPTY_IEEE, "Key": nv.TC_LINK_KEY}, a
-            )
-        return d
-
-    def _ex_defaults(self) -> dict[tuple[int, int, int], bytes]:
-        if not self.z3:
-            return {}
-        a, one = self.aligned, nv.SYS_ID_ZSTACK
-        out: dict[tuple[int, int, int], bytes] = {}
-        for i in range(ADDR_MGR_ROWS[True]):
-            out[(one, ExNv.ADDRMGR, i)] = nv.ADDR_MGR_ENTRY.encode(nv.empty_addr_entry(True), a)
-        for i in range(TCLK_ROWS):
-            out[(one, ExNv.TCLK_TABLE, i)] = nv.TCLK_DEV_ENTRY.encode(
-                {"keyAttributes": nv.KEY_DEFAULT}, a
-            )
-        for i in range(APS_KEY_ROWS):
-            out[(one, ExNv.APS_KEY_DATA_TABLE, i)] = nv.APS_KEY_DATA.encode({}, a)
-        for i in range(SEC_MATERIAL_ROWS):
-            out[(one, ExNv.NWK_SEC_MATERIAL_TABLE, i)] = nv.NWK_SEC_MATERIAL.encode({}, a)
-        return out
-
     def _create_defaults(self) -> None:
         """Items the firmware always has (``osal_nv_item_init`` at boot), if missing."""
-        for k, v in self._defaults().items():
+        for k, v in factory_items(self.z3, self.hw_ieee, self.rng).items():
             self.osal.setdefault(int(k), v)
-        for k, v in self._ex_defaults().items():
+        for k, v in factory_tables(self.z3).items():
             self.ex.setdefault(k, v)
 
-    def _blank_nib(self) -> bytes:
-        return nv.NIB.encode(
-            {
-                "SequenceNum": 0,
-                "PassiveAckTimeout": 5,
-                "MaxBroadcastRetries": 2,
-                "MaxChildren": 20 if not self.z3 else 50,
-                "MaxDepth": 15,
-                "MaxRouters": 20,
-                "BroadcastDeliveryTime": 30,
-                "ReportConstantCost": 0,
-                "RouteDiscRetries": 0,
-                "SecureAllFrames": 1,
-                "SecurityLevel": 5,
-                "TransactionPersistenceTime": 7,
-                "nwkProtocolVersion": 2,
-                "RouteDiscoveryTime": 5,
-                "RouteExpiryTime": 30,
-                "nwkDevAddress": 0xFFFE,
-                "nwkCoordAddress": 0xFFFE,
-                "nwkCoordExtAddress": nv.ZERO_IEEE,
-                "nwkPanId": 0xFFFE,
-                "nwkState": 0,
-                "channelList": DEFAULT_CHANLIST,
-                "beaconOrder": 15,
-                "superFrameOrder": 15,
-                "scanDuration": 0,
-                "nwkLinkStatusPeriod": 15,
-                "nwkRouterAgeLimit": 3,
-                "nwkConcentratorDiscoveryTime": 120,
-                "nwkConcentratorRadius": 10,
-                "nwkAllFresh": 1,
-                "nwkManagerAddr": 0,
-            },
-            self.aligned,
-        )
-
-    # --- structs ---------------------------------------------------------------------------
     def nib(self) -> dict[str, Any]:
         return nv.NIB.decode(self.osal[OsalNv.NIB], self.aligned)
 
@@ -231,16 +142,16 @@ class ZStackNv:
         frame counter is lost (the next start continues from NV plus the store interval)."""
         opt = self.osal.get(OsalNv.STARTUP_OPTION, b"\x00")[0]
         if opt & nv.STARTUP_CLEAR_STATE:
-            defaults = self._defaults()
+            defaults = factory_items(self.z3, self.hw_ieee, self.rng)
             for k in (OsalNv.NIB, OsalNv.ADDRMGR, OsalNv.NWK_ACTIVE_KEY_INFO,
                       OsalNv.NWK_ALTERN_KEY_INFO, OsalNv.NWKKEY, OsalNv.APS_LINK_KEY_TABLE,
                       OsalNv.BDBNODEISONANETWORK):  # fmt: skip
                 if k in defaults:
                     self.osal[int(k)] = defaults[k]
-            self.ex.update(self._ex_defaults())
+            self.ex.update(factory_tables(self.z3))
             self.frame_counter = 0
         if opt & nv.STARTUP_CLEAR_CONFIG:
-            defaults = self._defaults()
+            defaults = factory_items(self.z3, self.hw_ieee, self.rng)
             for k in (OsalNv.PANID, OsalNv.CHANLIST, OsalNv.PRECFGKEY, OsalNv.PRECFGKEYS_ENABLE,
                       OsalNv.APS_USE_EXT_PANID, OsalNv.EXTENDED_PAN_ID):  # fmt: skip
                 self.osal[int(k)] = defaults[k]
@@ -414,6 +325,103 @@ class ZStackNv:
         for key, row in self._addr_rows():
             if row["extAddr"] == ieee:
                 self._put_addr_row(key, nv.empty_addr_entry(self.z3))
+
+
+def factory_items(z3: bool, hw_ieee: str, rng: random.Random) -> dict[int, bytes]:
+    """The OSAL items a factory-fresh chip has, with their defaults."""
+    a = z3
+    d = {
+        OsalNv.EXTADDR: _ieee(hw_ieee),
+        OsalNv.STARTUP_OPTION: b"\x00",
+        OsalNv.NIB: blank_nib(z3),
+        OsalNv.ADDRMGR: b"".join(
+            nv.ADDR_MGR_ENTRY.encode(nv.empty_addr_entry(False), a)
+            for _ in range(ADDR_MGR_ROWS[z3])
+        ),
+        OsalNv.EXTENDED_PAN_ID: bytes(8),
+        OsalNv.APS_USE_EXT_PANID: bytes(8),
+        OsalNv.NWK_ACTIVE_KEY_INFO: bytes(17),
+        OsalNv.NWK_ALTERN_KEY_INFO: bytes(17),
+        OsalNv.PRECFGKEY: nv.DEFAULT_NETWORK_KEY,
+        OsalNv.PRECFGKEYS_ENABLE: b"\x01",
+        OsalNv.PANID: DEFAULT_PANID.to_bytes(2, "little"),
+        OsalNv.CHANLIST: DEFAULT_CHANLIST.to_bytes(4, "little"),
+        OsalNv.LOGICAL_TYPE: b"\x00",
+        OsalNv.ZDO_DIRECT_CB: b"\x00",
+    }
+    if z3:
+        d[OsalNv.BDBNODEISONANETWORK] = b"\x00"
+        d[OsalNv.TCLK_SEED] = bytes(rng.randrange(256) for _ in range(16))
+        d[OsalNv.APS_LINK_KEY_TABLE] = bytes(
+            2 + LINK_KEY_TABLE_ROWS * nv.LINK_KEY_TABLE_ENTRY.size(a)
+        )
+    else:
+        d[OsalNv.NWKKEY] = nv.NWK_ACTIVE_KEY_ITEMS.encode({}, a)
+        d[OsalNv.TCLK_SEED] = nv.TC_LINK_KEY_12.encode(
+            {"ExtAddr": nv.EMPTY_IEEE, "Key": nv.TC_LINK_KEY}, a
+        )
+    return d
+
+
+def factory_tables(z3: bool) -> dict[tuple[int, int, int], bytes]:
+    """Z-Stack 3.x's extended tables on a fresh chip: every row unused."""
+    if not z3:
+        return {}
+    a, one = z3, nv.SYS_ID_ZSTACK
+    out: dict[tuple[int, int, int], bytes] = {}
+    for i in range(ADDR_MGR_ROWS[True]):
+        out[(one, ExNv.ADDRMGR, i)] = nv.ADDR_MGR_ENTRY.encode(nv.empty_addr_entry(True), a)
+    for i in range(TCLK_ROWS):
+        out[(one, ExNv.TCLK_TABLE, i)] = nv.TCLK_DEV_ENTRY.encode(
+            {"keyAttributes": nv.KEY_DEFAULT}, a
+        )
+    for i in range(APS_KEY_ROWS):
+        out[(one, ExNv.APS_KEY_DATA_TABLE, i)] = nv.APS_KEY_DATA.encode({}, a)
+    for i in range(SEC_MATERIAL_ROWS):
+        out[(one, ExNv.NWK_SEC_MATERIAL_TABLE, i)] = nv.NWK_SEC_MATERIAL.encode({}, a)
+    return out
+
+
+def blank_nib(z3: bool) -> bytes:
+    """The NIB before any network: no channel, PAN 0xFFFE, no key loaded."""
+    return nv.NIB.encode(
+        {
+            "SequenceNum": 0,
+            "PassiveAckTimeout": 5,
+            "MaxBroadcastRetries": 2,
+            "MaxChildren": 20 if not z3 else 50,
+            "MaxDepth": 15,
+            "MaxRouters": 20,
+            "BroadcastDeliveryTime": 30,
+            "ReportConstantCost": 0,
+            "RouteDiscRetries": 0,
+            "SecureAllFrames": 1,
+            "SecurityLevel": 5,
+            "TransactionPersistenceTime": 7,
+            "nwkProtocolVersion": 2,
+            "RouteDiscoveryTime": 5,
+            "RouteExpiryTime": 30,
+            "nwkDevAddress": 0xFFFE,
+            "nwkCoordAddress": 0xFFFE,
+            "nwkCoordExtAddress": nv.ZERO_IEEE,
+            "nwkPanId": 0xFFFE,
+            "nwkState": 0,
+            "channelList": DEFAULT_CHANLIST,
+            "beaconOrder": 15,
+            "superFrameOrder": 15,
+            "scanDuration": 0,
+            "nwkLinkStatusPeriod": 15,
+            "nwkRouterAgeLimit": 3,
+            "nwkConcentratorDiscoveryTime": 120,
+            "nwkConcentratorRadius": 10,
+            "nwkAllFresh": 1,
+            "nwkManagerAddr": 0,
+        },
+        z3,
+    )
+
+
+# --- structs ---------------------------------------------------------------------------
 
 
 def _ieee(s: str) -> bytes:

@@ -295,6 +295,20 @@ function drawSightings() {
   if (state.sightings.length) dirty = true;  // fade them out
 }
 
+// Who relays whom: a robot whose last hop is another robot's NWK address (a router) is
+// joined to it by a dashed line, from the ROBOT objects' relayed / last_hop / nwk_addr.
+function drawRelays() {
+  const layer = $("relays");
+  if (!layer) return;
+  layer.replaceChildren();
+  const byNwk = new Map([...state.robots.values()].filter((r) => r.nwk_addr).map((r) => [r.nwk_addr, r.robot]));
+  for (const r of state.robots.values()) {
+    if (!r.relayed || !byNwk.has(r.last_hop)) continue;
+    const a = shownPoses().get(r.robot), b = shownPoses().get(byNwk.get(r.last_hop));
+    if (a && b) el("line", { class: "relay", x1: a.x, y1: a.y, x2: b.x, y2: b.y }, layer);
+  }
+}
+
 function cell(v, digits) {
   if (v === undefined || v === null) return "–";
   return typeof v === "number" && digits !== undefined ? v.toFixed(digits) : String(v);
@@ -363,6 +377,7 @@ function render() {
   drawLandmarks();
   drawGhosts();
   drawRobots();
+  drawRelays();
   drawSightings();
   for (const x of window.zigloc.extensions) if (x.draw) x.draw();
   const now = Date.now();
