@@ -52,6 +52,8 @@ class NetworkManager:
         self.channel = n.channel
         self.scan_channels = tuple(n.scan_channels)
         self.margin = n.frame_counter_margin
+        # Background NV reads give up fast: they share the one SREQ slot with the health ping.
+        self.nv_timeout_s = cfg.radio.sreq_timeout_s
         self.allow = set(n.allow) if n.allow is not None else None
         self.store = NetworkStore(cfg.state.state_dir, f"zigloc@{RELEASE}", n.backups_kept)
         self._ours = self.store.load_network()  # StateFileError: the daemon stops, one line
@@ -111,9 +113,10 @@ class NetworkManager:
             if client is None or self.current is None:
                 continue
             z3 = bool(self.stack.get("zstack", {}).get("version", 1.2) > 1.2)
+            t = self.nv_timeout_s
             try:
-                aligned = await struct_alignment(client, NV_TIMEOUT_S)
-                s = await read_network(NvAccess(client, z3, aligned, NV_TIMEOUT_S))
+                aligned = await struct_alignment(client, t)
+                s = await read_network(NvAccess(client, z3, aligned, t))
             except (ZnpTimeout, ZnpRpcError, ConnectionError) as exc:
                 log.warning("backup_read_failed", error=str(exc), attempt=attempt + 1)
                 continue
@@ -152,10 +155,12 @@ class NetworkManager:
             log.warning("node_not_allowed_asking_to_leave", nwk=f"0x{ev.nwk:04x}", ieee=ev.ieee)
             self._spawn(self._ask_to_leave(ev.nwk, ev.ieee))
             return
-        self._schedule_backup()
+        if self._client() is not None:  # joins during start-up are in its own backup
+            self._schedule_backup()
 
     def _on_left(self, ev: RobotLeft) -> None:
-        self._schedule_backup()
+        if self._client() is not None:
+            self._schedule_backup()
 
     async def _ask_to_leave(self, nwk: int, ieee: str) -> None:
         client = self._client()
