@@ -189,9 +189,10 @@ def test_dead_dongle_replaced_by_a_blank_one_keeps_every_robot(rig: Rig) -> None
     rig.start_daemon("--clock-scale", "4")
     rig.wait_running()
     wait_for(lambda: len(rig.request("ROBOTS")["robots"]) == 5, 30, "five robots")
-    newest = lambda: json.loads(
-        sorted((rig.state / "backups").glob("backup-*.json"))[-1].read_text()
-    )  # noqa: E731
+
+    def newest() -> dict:
+        return json.loads(sorted((rig.state / "backups").glob("backup-*.json"))[-1].read_text())
+
     wait_for(lambda: len(newest()["devices"]) == 5, 15, "a backup holding the five robots")
     assert control(rig.ctl, "replace", timeout=20)["ok"]
     wait_for(lambda: "network_restored" in rig.daemon.text(), 40, "backup restored")
