@@ -101,9 +101,13 @@ class NvAccess:
             await self.c.request("SYS_OSAL_NV_DELETE", id=item, item_len=n, timeout=self.t)
 
     # --- Z-Stack 3.x extended tables -------------------------------------------------------
+    async def ex_length(self, item: int, sub: int) -> int:
+        key = {"sys_id": nv.SYS_ID_ZSTACK, "item_id": item, "sub_id": sub}
+        return (await self.c.request("SYS_NV_LENGTH", timeout=self.t, **key))["length"]
+
     async def ex_read(self, item: int, sub: int) -> bytes | None:
         key = {"sys_id": nv.SYS_ID_ZSTACK, "item_id": item, "sub_id": sub}
-        n = (await self.c.request("SYS_NV_LENGTH", timeout=self.t, **key))["length"]
+        n = await self.ex_length(item, sub)
         if n == 0:
             return None
         data = b""
@@ -352,7 +356,7 @@ async def _write_frame_counter(acc: NvAccess, s: NetworkSettings) -> None:
         )
         return
     for sub in range(MAX_ROWS):
-        if await acc.ex_read(ExNv.NWK_SEC_MATERIAL_TABLE, sub) is None:
+        if not await acc.ex_length(ExNv.NWK_SEC_MATERIAL_TABLE, sub):
             break
         row = (
             {"FrameCounter": s.frame_counter, "ExtendedPanID": s.extended_pan_id}
@@ -400,12 +404,12 @@ async def _write_devices(acc: NvAccess, s: NetworkSettings, seed: bytes) -> None
     empty = nv.empty_addr_entry(acc.z3)
     if acc.z3:
         for sub in range(MAX_ROWS):
-            if await acc.ex_read(ExNv.ADDRMGR, sub) is None:
+            if not await acc.ex_length(ExNv.ADDRMGR, sub):
                 break
             row = rows[sub] if sub < len(rows) else empty
             await acc.ex_write(ExNv.ADDRMGR, sub, nv.ADDR_MGR_ENTRY.encode(row, a))
         for sub in range(MAX_ROWS):
-            if await acc.ex_read(ExNv.TCLK_TABLE, sub) is None:
+            if not await acc.ex_length(ExNv.TCLK_TABLE, sub):
                 break
             row = keyed[sub] if sub < len(keyed) else {"keyAttributes": nv.KEY_DEFAULT}
             await acc.ex_write(ExNv.TCLK_TABLE, sub, nv.TCLK_DEV_ENTRY.encode(row, a))
