@@ -6,6 +6,7 @@ a kill -9 keeps every committed history batch."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import sqlite3
@@ -16,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gateway.fake.worlds import parse_world
 from gateway.tools.demo import site_toml, write_config
-from gateway.tools.sim import scenario_config
+from gateway.worlds.sim import scenario_config
+from gateway.worlds.world import parse_world
 from tests.conftest import ROOT, Broker, Proc, Rig, control, wait_for
 from tests.test_mqtt import Subscriber
 
@@ -126,9 +127,10 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     client.sock.settimeout(None)  # zone events are minutes apart at times
 
     def read() -> None:
-        for o in client.stream():
-            if o.get("class") == "ZONE":
-                events.append(o)
+        with contextlib.suppress(ConnectionError, OSError):  # the kill -9 at the end
+            for o in client.stream():
+                if o.get("class") == "ZONE":
+                    events.append(o)
 
     threading.Thread(target=read, daemon=True).start()
     rig.wait_running(60)

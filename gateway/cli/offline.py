@@ -247,7 +247,10 @@ def cmd_record(args: argparse.Namespace) -> int:
         if cfg.foxglove is None:
             print("zigloc record: no --url and no [foxglove] listen in the config", file=sys.stderr)
             return EXIT_USAGE
-        url = f"ws://{cfg.foxglove.listen}"
+        from gateway.core.addresses import parse_host_port
+
+        host, port = parse_host_port(cfg.foxglove.listen)
+        url = f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
     try:
         res = record(url, Path(args.file), args.seconds)
     except (OSError, ValueError) as exc:
@@ -308,7 +311,7 @@ def _with_pso(cfg: Any, iterations: int | None, mode: str | None) -> Any:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from gateway.tools.evaluate import run_sim
-    from gateway.tools.sim import SCENARIOS
+    from gateway.worlds.sim import SCENARIOS
 
     if args.scenario not in SCENARIOS:
         print(
@@ -337,7 +340,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from gateway.estimator.config import mrclam_config
-    from gateway.tools.evaluate import Silence, run_mrclam
+    from gateway.tools.evaluate import run_mrclam
+    from gateway.worlds.silence import Silence
 
     cfg = _with_pso(
         mrclam_config(particles=args.particles, seed=args.seed), args.iterations, args.pso_mode

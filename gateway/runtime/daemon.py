@@ -133,6 +133,7 @@ class Daemon:
             from gateway.outputs.metrics import MetricsServer
 
             self.metrics = MetricsServer(cfg.metrics, self.state, self.feed.counters.latency_hist)
+            self.state.counter_sources["metrics"] = self.metrics.report
         self.web = None
         if cfg.web is not None:
             from gateway.outputs.web import WebMap
@@ -175,6 +176,7 @@ class Daemon:
     # --- lifecycle -----------------------------------------------------------------------
     async def run(self) -> int:
         self._loop = asyncio.get_running_loop()
+        self._loop.set_exception_handler(log_loop_exception)
         for sig in (signal.SIGTERM, signal.SIGINT):
             self._loop.add_signal_handler(sig, self._stop.set)
         self._loop.add_signal_handler(signal.SIGHUP, self._reload)
@@ -197,7 +199,7 @@ class Daemon:
         try:
             await self.server.start(listen_fd)
             if self.metrics is not None:
-                self.metrics.start(self._loop)
+                await self.metrics.start()
             if self.web is not None:
                 await self.web.start()
             if self.foxglove is not None:
@@ -257,7 +259,7 @@ class Daemon:
         if self.foxglove is not None:
             await self.foxglove.close()
         if self.metrics is not None:
-            self.metrics.stop()
+            await self.metrics.close()
         self.network.close()
         log.info("daemon_stopped")
         return self.exit_code
@@ -342,6 +344,18 @@ class Daemon:
             self.feed.snapshot(self.state_dir / SNAPSHOT_NAME)
         except OSError as exc:
             log.warning("snapshot_failed", error=str(exc))
+
+
+def log_loop_exception(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+    """asyncio's unhandled errors (e.g. "Future exception was never retrieved" from a client
+    library on a broker loss) as one structlog event, the exception's text included."""
+    exc = context.get("exception")
+    log.warning(
+        "asyncio_unhandled",
+        message=context.get("message"),
+        error=f"{type(exc).__name__}: {exc}" if exc is not None else None,
+        where=repr(context.get("future") or context.get("task") or context.get("handle"))[:200],
+    )
 
 
 def _socket_activation_fd() -> int | None:
