@@ -6,6 +6,8 @@
   numbered one past R's, so that R's next real message looks like a duplicate.
 - ``join IEEE``: a stranger that joins once (when permitted) and sends nothing.
 - ``rejoin R``: robot R rejoins and gets a new NWK address (same IEEE).
+- ``relay R VIA``: robot VIA becomes a router and robot R its child: R's frames reach the
+  coordinator through VIA (AF_INCOMING_MSG's last hop), and the LQI tables say so.
 - ``replace``: the coordinator dies and a factory-fresh one (another chip, same model) takes
   its place on the same port; the nodes keep their credentials.
 - ``nodes``: every node, joined or not, and the join / drop counters; ``nv``: the NV image.
@@ -16,9 +18,11 @@ from __future__ import annotations
 import asyncio
 from typing import TYPE_CHECKING, Any
 
-from gateway.fake.nodes import ROGUE_IEEE, Node
+from gateway.fake.nodes import ROGUE_IEEE, STRANGER_LQI, Node
 from gateway.fake.zstack import ZStackNv
 from protocol.robot import (
+    ZIGLOC_CLUSTER_ID,
+    ZIGLOC_ENDPOINT,
     Observation,
     Observations,
     Odometry,
@@ -88,6 +92,12 @@ class NetworkControl:
             frames = self.nodes.rejoin(node)
             self._write(frames)
             return {"ok": bool(frames), "nwk": node.nwk}
+        if word == "relay":
+            child, via = self.nodes.robot(int(args[0])), self.nodes.robot(int(args[1]))
+            if via.nwk is None or child.nwk is None:
+                return {"ok": False, "error": "both robots must be joined"}
+            via.router, child.parent = True, via.nwk
+            return {"ok": True, "robot": child.robot, "via": f"0x{via.nwk:04x}"}
         if word == "replace":
             await self.replace()
             return {"ok": True, "coordinator": self.c.radio.nv.hw_ieee}
@@ -128,10 +138,32 @@ class NetworkControl:
             if why is not None:
                 self.c.count(f"forged_dropped_{why}")
                 continue
-            frame = self.c.incoming_frame(node, forged, lqi, ticks)
+            frame = self.incoming_frame(node, forged, lqi, ticks)
             if frame is not None:
                 self.c.port.write(frame)
                 self.c.count("forged_sent")
+
+    def node_lqi(self, node: Node) -> int:
+        """The LQI the coordinator measures of ``node`` now (the world's, for its robots)."""
+        c = self.c
+        t = c.world_time()
+        if node.robot is None or t is None or node.robot not in c.world.truth:
+            return STRANGER_LQI
+        return c.world.lqi(node.robot, t, c.np_rng)
+
+    def incoming_frame(self, node: Node, payload: bytes, lqi: int, ticks: int) -> bytes | None:
+        """The AF_INCOMING_MSG of a frame from ``node`` (relayed by its parent, if any)."""
+        assert node.nwk is not None
+        return self.c.radio.incoming(
+            node.nwk,
+            lqi,
+            payload,
+            ticks,
+            self.c.stats["packets"],
+            ZIGLOC_ENDPOINT,
+            ZIGLOC_CLUSTER_ID,
+            mac_src=node.parent or None,
+        )
 
     def stop(self) -> None:
         for t in self.tasks:
