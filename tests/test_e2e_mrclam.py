@@ -8,6 +8,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 
 from gateway.datasets import mrclam
 from gateway.tools.evaluate import SAMPLE_PERIOD_S, run_mrclam
@@ -22,6 +23,7 @@ SPEED = 8.0
 ESTIMATOR = "ekf-slam"
 
 
+@pytest.mark.slow
 def test_mrclam_through_the_radio_matches_offline_eval(rig: Rig) -> None:
     rig.start_fake(
         "--world", f"mrclam:{MRCLAM}", "--duration", str(DURATION_S), "--speed", str(SPEED)

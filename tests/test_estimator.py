@@ -103,7 +103,8 @@ def test_bad_values_are_rejected_and_leave_state_untouched() -> None:
     after = e.estimate()[1]
     np.testing.assert_array_equal(before.mean, after.mean)
     np.testing.assert_array_equal(before.cov, after.cov)
-    assert e.counters.invalid == 4 or e.counters.invalid == 3
+    assert e.counters.invalid == 4  # every rejected call counts once, add_robot's too
+    assert not e.has_robot(2)
     assert e.landmarks() == {}
     assert not e.has_robot(2)
 

@@ -317,10 +317,13 @@ def test_metrics_endpoint_scraped_and_parsed(rig: Rig, broker: Broker) -> None:
     for rid in ("1", "2", "3"):
         assert 0 < value("zigloc_robot_lqi", robot=rid) <= 255
         assert value("zigloc_robot_state", robot=rid, state="online") == 1
-        assert value("zigloc_robot_position_sd_meters", robot=rid) >= 0
+        assert 0 < value("zigloc_robot_position_sd_meters", robot=rid) < 1.0  # a tracked robot
     latency = m["zigloc_estimator_update_latency_seconds_bucket"]
     hist = {s.labels["le"]: s.value for s in latency.samples if s.name.endswith("_bucket")}
     assert hist["+Inf"] > 0 and hist["+Inf"] >= hist["0.1"]
-    assert value("zigloc_socket_clients") >= 0
+    with rig.client() as c:  # one client connected while scraping: counted
+        c.request("STATUS")
+        clients = scrape(rig)["zigloc_socket_clients"].samples[0].value
+    assert clients == 1
     wait_for(lambda: scrape(rig)["zigloc_mqtt_connected"].samples[0].value == 1, 20, "mqtt")
     assert value("zigloc_mqtt_published_total") > 0

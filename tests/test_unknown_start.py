@@ -180,6 +180,7 @@ def test_config_reads_the_survey_relative_to_the_config_file(tmp_path) -> None:
 
 
 # --- MRCLAM7 -----------------------------------------------------------------------------
+@pytest.mark.slow
 def test_mrclam_unknown_starts_join_within_60_s_and_align_onto_the_truth() -> None:
     res = public(run_mrclam(MRCLAM, "ekf-slam", duration=180, unknown_start=True))
     assert res["never_joined"] == [] and res["aligned"]
@@ -189,6 +190,7 @@ def test_mrclam_unknown_starts_join_within_60_s_and_align_onto_the_truth() -> No
         assert m["rmse_position_m"] < 0.2, (rid, m)
 
 
+@pytest.mark.slow
 def test_mrclam_unknown_starts_with_the_surveyed_map_need_no_alignment() -> None:
     res = public(run_mrclam(MRCLAM, "pso-fastslam", duration=120, unknown_start=True,
                             known_map=True))  # fmt: skip
@@ -198,6 +200,7 @@ def test_mrclam_unknown_starts_with_the_surveyed_map_need_no_alignment() -> None
         assert m["rmse_position_m"] < 0.15, (rid, m)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("reboot", [True, False], ids=["reboot", "kidnap"])
 def test_mrclam_a_robot_silent_for_60_s_is_refound_not_dragging_the_map(reboot) -> None:
     """Robot 3 sends nothing for 60 s from t = 200 s (it keeps driving), then reboots (a
@@ -244,10 +247,19 @@ def test_eval_cli_reports_join_times_and_the_alignment() -> None:
         capture_output=True, text=True, cwd=ROOT, timeout=300,
     )  # fmt: skip
     assert p.returncode == 0, p.stderr
-    assert "aligned" in p.stdout and "join" in p.stdout
+    lines = p.stdout.splitlines()
+    assert "unknown starts: scored after 60 s of data, aligned" in p.stdout
+    rows = {ln.split()[0]: ln.split()[1:] for ln in lines if ln.split()[:1] in (["1"], ["2"],
+            ["3"], ["4"], ["5"])}  # fmt: skip
+    assert sorted(rows) == ["1", "2", "3", "4", "5"]
+    assert rows["1"][-1] == "-"  # the first robot defines the frame: it does not join
+    for rid in "2345":  # the others join, within the 90 s, after their first observation
+        rmse, join_s = float(rows[rid][0]), float(rows[rid][-1])
+        assert 0.0 < join_s < 90.0 and rmse < 0.25, (rid, rows[rid])
 
 
 # --- through the radio ---------------------------------------------------------------------
+@pytest.mark.slow
 def test_no_start_poses_through_the_radio_mode_1_until_joined(rig: Rig) -> None:
     seconds, speed = 120.0, 4.0
     rig.start_fake("--world", f"mrclam:{MRCLAM}", "--duration", str(seconds), "--speed",
@@ -316,6 +328,7 @@ def test_surveyed_map_through_the_radio_frames_every_pose(rig: Rig) -> None:
         assert np.hypot(pose["x"] - tr[0], pose["y"] - tr[1]) < 0.3, pose
 
 
+@pytest.mark.slow
 def test_calibrate_from_a_journal_matches_the_vicon_fit(rig: Rig) -> None:
     """``zigloc calibrate`` on a journal the daemon recorded (no start poses, generic profile),
     against the surveyed map only, finds the camera model the Vicon-based fit finds."""
