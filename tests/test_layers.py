@@ -11,6 +11,12 @@
 - ``gateway/datasets/`` read data sets for the estimator; ``gateway/worlds/`` (simulated and
   recorded worlds) build estimator events and robot packets from them; ``gateway/fake/`` (the
   fake coordinator) plays worlds; ``gateway/tools/`` may use anything but the CLI.
+- ``gateway/site/`` (floor plan, zones, the zone tracker) is geometry: numpy and the standard
+  library only, no I/O modules, no other gateway layer.
+- ``gateway/network/`` (network settings, the backup format, state files, the map) does no
+  I/O beyond its files, and imports nothing of the layers that use it.
+- ``gateway/outputs/foxglove/`` is one output in a folder: its modules import each other, api
+  and core, never runtime, radio, tools, the CLI or another output.
 - Every folder has a rule, and the README's layout table names every module (both checked).
 """
 
@@ -40,7 +46,10 @@ IO_MODULES = {
 }
 
 G = "gateway."
-PACKAGES = ("api", "cli", "core", "datasets", "estimator", "fake", "outputs", "radio", "runtime")
+PACKAGES = (
+    "api", "cli", "core", "datasets", "estimator", "fake", "network", "outputs", "radio",
+    "runtime", "site",
+)
 EVERY = {G + m for m in (*PACKAGES, "tools", "worlds")}
 
 
@@ -56,14 +65,25 @@ RULES: dict[str, tuple[set[str], bool]] = {
     "gateway/estimator": (_all_but("estimator"), True),
     "gateway/datasets": (_all_but("datasets", "estimator"), True),
     "gateway/worlds": (_all_but("worlds", "estimator", "datasets"), True),
-    "gateway/radio": (_all_but("radio", "core", "estimator"), False),
+    "gateway/radio": (_all_but("radio", "core", "estimator", "network"), False),
     "gateway/api": (_all_but("api", "core", "estimator"), False),
     "gateway/runtime": ({G + "tools", G + "cli", G + "fake", G + "worlds"}, False),
     "gateway/outputs": (_all_but("outputs", "api", "core", "estimator"), False),
     "gateway/fake": (_all_but("fake", "worlds", "core", "estimator", "datasets"), False),
     "gateway/tools": ({G + "cli"}, False),
     "gateway/cli": (set(), False),
+    # zigloc's network (settings, backup format, state files, map): file I/O only, no sockets,
+    # serial ports or event loops; the radio and the daemon use it, never the reverse.
+    "gateway/network": (_all_but("network", "core"), True),
+    # the site (floor plan, zones, the zone tracker): geometry only, no I/O, no other layer
+    "gateway/site": (_all_but("site"), True),
+    "gateway/outputs/foxglove": (
+        _all_but("outputs", "api", "core", "estimator")
+        | {G + "outputs.mqtt", G + "outputs.web", G + "outputs.metrics"},
+        False,
+    ),
 }  # fmt: skip
+PURE_FOXGLOVE = ("channels.py", "schemas.py")
 
 
 def imports_of(path: Path) -> set[str]:
@@ -109,6 +129,16 @@ def test_outputs_are_independent_bus_subscribers() -> None:
             )
             others = {f"gateway.outputs.{m}" for m in mods - {f.stem}}
             assert mod not in others, f"{f.name} imports another output, {mod}"
+
+
+def test_foxglove_channel_building_is_pure() -> None:
+    folder = ROOT / "gateway" / "outputs" / "foxglove"
+    for name in PURE_FOXGLOVE:
+        for mod in imports_of(folder / name):
+            assert mod.split(".")[0] not in IO_MODULES | {"foxglove", "mcap", "websockets"}, mod
+            assert not mod.startswith("gateway.") or mod.startswith(
+                ("gateway.outputs.foxglove", "gateway.api", "gateway.core")
+            ), mod
 
 
 def test_the_checker_sees_a_violation(tmp_path: Path) -> None:

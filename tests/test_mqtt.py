@@ -31,6 +31,7 @@ class Subscriber:
         self.lock = threading.Lock()
         self.c = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=f"t-{time.time_ns()}")
         self.topics = topics
+        self.broker = broker
         self.c.on_message = self._on_message
         self.c.on_connect = lambda c, u, f, rc, p: [c.subscribe(t, qos=1) for t in self.topics]
         self.c.reconnect_delay_set(0.2, 1)
@@ -221,6 +222,9 @@ def test_home_assistant_discovery_birth_message_and_broker_restart(
         broker.stop()
         wait_for(lambda: rig.request("STATUS")["counters"]["mqtt"]["connected"] == 0, 20, "down")
         assert rig.request("STATUS")["phase"] == "running"  # the daemon keeps serving
+        time.sleep(1.0)  # aiomqtt's futures of the lost connection are collected by now
+        for line in rig.daemon.text().splitlines():  # every line in the JSON log
+            assert line.startswith("{") and json.loads(line), line
         broker.start()
         fresh = Subscriber(broker, "homeassistant/#", "zigloc/#")
         try:
@@ -267,6 +271,33 @@ def test_bridge_requests_answer_and_malformed_ones_change_nothing(rig: Rig, brok
         assert bad["status"] == "error" and "unknown request" in bad["error"]
         st = rig.request("STATUS")
         assert st["counters"]["mqtt"]["bad_requests"] == 3 and st["phase"] == "running"
+    finally:
+        sub.close()
+
+
+def test_deep_and_huge_json_requests_get_error_replies_and_the_bridge_lives(
+    rig: Rig, broker: Broker
+) -> None:
+    """A request too deep for the JSON parser, or too large, is answered with an error; the
+    bridge goes on answering and publishing."""
+    sub = Subscriber(broker, "zigloc/lab/bridge/response/#", "zigloc/lab/robot_1")
+    try:
+        mqtt_daemon(rig, broker, "lab")
+        wait_for(lambda: len(rig.request("POSES")["poses"]) == 3, 30, "poses")
+        req = "zigloc/lab/bridge/request/health_check"
+        sub.publish(req, "[" * 100_000)
+        sub.publish(req, "[" * 50_000)
+        sub.publish(req, json.dumps({"transaction": "after"}))
+        wait_for(lambda: len(sub.on(r".*/response/health_check")) >= 3, 20, "three responses")
+        replies = [p for _, p in sub.on(r".*/response/health_check")]
+        assert [r["status"] for r in replies] == ["error", "error", "ok"]
+        assert "at most" in replies[0]["error"] and "too deep" in replies[1]["error"]
+        assert replies[2]["transaction"] == "after"
+        n = len(sub.on(r"zigloc/lab/robot_1"))
+        wait_for(lambda: len(sub.on(r"zigloc/lab/robot_1")) > n, 10, "poses still published")
+        mq = rig.request("STATUS")["counters"]["mqtt"]
+        assert mq["bad_requests"] == 2 and mq["connected"] == 1 and mq["task_restarts"] == 0
+        assert all(line.startswith("{") for line in rig.daemon.text().splitlines())
     finally:
         sub.close()
 

@@ -25,10 +25,18 @@ from aiohttp import WSMsgType, web
 
 from gateway.api import schema
 from gateway.api.handlers import GatewayState
+from gateway.api.listener import ListenerLimits, serve
 from gateway.api.watch import Subscription, WatchPolicy
 from gateway.config import WebConfig
 from gateway.core.addresses import is_loopback, parse_host_port
-from gateway.core.bus import DeviceChanged, PosesEstimated, RobotJoined, RobotSighted, StateBus
+from gateway.core.bus import (
+    DeviceChanged,
+    PosesEstimated,
+    RobotJoined,
+    RobotSighted,
+    StateBus,
+    ZoneCrossed,
+)
 from gateway.core.counters import Counters
 
 log = structlog.get_logger("zigloc.web")
@@ -73,12 +81,15 @@ class WebMap:
         self.browsers: set[Browser] = set()
         self.counters = Counters(WEB_COUNTERS)
         self.address = ""
+        self.limits = ListenerLimits(cfg.max_connections, cfg.header_timeout_s)
+        self._server: asyncio.Server | None = None
         self._runner: web.AppRunner | None = None
         self._ticker: asyncio.Task[None] | None = None
         self._last_pose: dict[int, dict[str, Any]] = {}  # newest published POSE per robot
         bus.subscribe(
             "web", self._on_event, PosesEstimated, RobotJoined, DeviceChanged, RobotSighted
         )
+        bus.subscribe("web", self._on_zone, ZoneCrossed)
 
     # --- bus subscriber ------------------------------------------------------------------
     def _on_event(self, ev: Any) -> None:
@@ -94,6 +105,9 @@ class WebMap:
             objs = [schema.sighting_object(ev.robot, list(ev.seen))]
         self._fan_out(objs)
 
+    def _on_zone(self, ev: ZoneCrossed) -> None:
+        self._fan_out([schema.zone_event_object(ev), self.state.site_object()])
+
     def _fan_out(self, objs: list[dict[str, Any]]) -> None:
         now = time.monotonic()
         for b in self.browsers:
@@ -103,7 +117,12 @@ class WebMap:
 
     def report(self) -> dict[str, Any]:
         dropped = self.counters["dropped"] + sum(b.queue.dropped for b in self.browsers)
-        return {**self.counters, "dropped": dropped, "browsers": len(self.browsers)}
+        return {
+            **self.counters,
+            "dropped": dropped,
+            "browsers": len(self.browsers),
+            "listener": self.limits.report(),
+        }
 
     # --- HTTP ----------------------------------------------------------------------------
     async def start(self) -> None:
@@ -113,16 +132,16 @@ class WebMap:
                 f"web.listen {self.cfg.listen!r} is not loopback; set "
                 "web.allow_remote = true to bind another address"
             )
-        app = web.Application()
+        app = web.Application(middlewares=[self.limits.middleware])
         app.router.add_get("/", self._index)
         app.router.add_get("/ws", self._ws)
         app.router.add_get("/static/{name}", self._static)
+        app.router.add_get("/site/plan", self._plan)
+        app.router.add_get("/history", self._history)
         self._runner = web.AppRunner(app, access_log=None, handle_signals=False)
         await self._runner.setup()
-        site = web.TCPSite(self._runner, host, port)
-        await site.start()
-        sock = site._server.sockets[0]  # type: ignore[union-attr]
-        self.address = f"{host}:{sock.getsockname()[1]}"
+        self._server = await serve(self._runner, host, port, self.limits)
+        self.address = f"{host}:{self._server.sockets[0].getsockname()[1]}"
         self._ticker = asyncio.create_task(self._tick(), name="web-state")
         log.info("web_map_listening", url=f"http://{self.address}/")
 
@@ -132,8 +151,14 @@ class WebMap:
         for b in list(self.browsers):
             with contextlib.suppress(Exception):
                 await b.ws.close()
+        if self._server is not None:
+            self._server.close()
         if self._runner:
             await self._runner.cleanup()
+        if self._server is not None:
+            for t in list(self.limits.open):
+                t.abort()
+            await self._server.wait_closed()
 
     async def _index(self, request: web.Request) -> web.Response:
         return web.Response(text=(STATIC / "index.html").read_text(), content_type="text/html")
@@ -146,6 +171,26 @@ class WebMap:
             raise web.HTTPNotFound()
         return web.Response(text=res.read_text(), content_type=CONTENT_TYPES[suffix])
 
+    async def _plan(self, request: web.Request) -> web.Response:
+        """The floor plan's image file (``[site] floorplan``), as configured."""
+        plan = self.state.site_object().get("floorplan")
+        site = getattr(self.state, "site", None)
+        if plan is None or site is None or site.plan is None:
+            raise web.HTTPNotFound()
+        data = await asyncio.to_thread(site.plan.path.read_bytes)
+        return web.Response(body=data, content_type=plan["media_type"])
+
+    async def _history(self, request: web.Request) -> web.Response:
+        """``HISTORY`` over HTTP for the page's time scrubber: the query string's ``at``,
+        ``robot``, ``from``, ``to`` as the socket request takes them; ``span=1`` adds the
+        oldest and newest stored times."""
+        req: dict[str, Any] = dict(request.query)
+        try:
+            reply = await asyncio.to_thread(self.state.history, req)
+        except (ValueError, TypeError) as exc:
+            return web.json_response(schema.error_object(str(exc)), status=400)
+        return web.json_response(reply)
+
     # --- one browser ---------------------------------------------------------------------
     def _full_state(self) -> list[dict[str, Any]]:
         return [
@@ -153,6 +198,7 @@ class WebMap:
             self.state.status(),
             schema.robots_object(self.state.robots()),
             schema.map_object(self.state.landmarks()),
+            self.state.site_object(),
             *self.state.poses(),
         ]
 
@@ -211,6 +257,7 @@ class WebMap:
                     self.state.status(),
                     schema.robots_object(self.state.robots()),
                     schema.map_object(self.state.landmarks()),
+                    self.state.site_object(),
                 ]
             if self.cfg.truth_control:
                 # The truth at the newest estimate's instant on the robots' clock (the sim's

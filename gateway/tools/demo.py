@@ -30,6 +30,17 @@ REFRESH_S = 0.5
 STARTUP_TIMEOUT_S = 30.0
 # Replay speed per simulated world: MRCLAM-sized robots drive ~0.1 m/s, shown 3x faster.
 SIM_SPEEDS = {"mrclam-arena": 3.0, "paper-multi": 1.0}
+DEMO_SITE = Path(__file__).with_name("demo_site")  # the arena's floor plan and zones
+
+
+def site_toml(world: str) -> str:
+    """The demo hall's ``[site]`` (floor plan and zones) for the arena world, else nothing."""
+    if world != "sim:mrclam-arena":
+        return ""
+    text = (DEMO_SITE / "site.toml").read_text()
+    return text.replace(
+        'floorplan = "plan.svg"', f"floorplan = {json.dumps(str(DEMO_SITE / 'plan.svg'))}"
+    )
 
 
 def _web_port(wanted: int) -> int:
@@ -60,6 +71,7 @@ def write_config(
     web_port: int | None = None,
     truth_control: Path | None = None,
     survey: Path | None = None,
+    foxglove_port: int | None = None,
 ) -> None:
     """The demo daemon's TOML: estimator, profile, the world's noise, short registry timeouts,
     and the web map (with the fake's true poses as ghosts)."""
@@ -69,6 +81,11 @@ def write_config(
         lines += ["[map]", f"landmarks = {_toml_value(str(survey))}", ""]
     if web_port is not None:
         lines += ["[web]", f"listen = {_toml_value(f'127.0.0.1:{web_port}')}"]
+        if truth_control is not None:
+            lines.append(f"truth_control = {_toml_value(str(truth_control))}")
+        lines.append("")
+    if foxglove_port is not None:
+        lines += ["[foxglove]", f"listen = {_toml_value(f'127.0.0.1:{foxglove_port}')}"]
         if truth_control is not None:
             lines.append(f"truth_control = {_toml_value(str(truth_control))}")
         lines.append("")
@@ -125,7 +142,12 @@ def run_demo(args: argparse.Namespace) -> int:
         lms = parse_world(world).landmarks
         survey = tmp / "hall.csv"
         survey.write_text(format_survey({k: (v, 1e-6 * np.eye(2)) for k, v in lms.items()}))
-    write_config(cfg_path, filter_over, args.estimator, profile, web_port, ctl, survey)
+    fox_port = None
+    if getattr(args, "foxglove_port", None) is not None:
+        fox_port = _web_port(args.foxglove_port)
+    write_config(cfg_path, filter_over, args.estimator, profile, web_port, ctl, survey, fox_port)
+    with cfg_path.open("a") as f:
+        f.write("\n" + site_toml(world))
     py = sys.executable
     fake_cmd = [
         py,
@@ -180,6 +202,8 @@ def run_demo(args: argparse.Namespace) -> int:
         _wait_for(sock.exists, "daemon socket", daemon)
         if web_port is not None:
             print(f"zigloc demo: live map at http://127.0.0.1:{web_port}/", flush=True)
+        if fox_port is not None:
+            print(f"zigloc demo: Foxglove at ws://127.0.0.1:{fox_port}", flush=True)
         return _view(sock, ctl, args, world, tmp, daemon)
     except KeyboardInterrupt:
         return 0
