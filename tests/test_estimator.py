@@ -296,3 +296,12 @@ def test_map_consider_changes_reported_covariances_only() -> None:
     assert extra > 0
     np.testing.assert_allclose(a.cov - b.cov, np.diag([extra, extra, 0.0]), atol=1e-12)
     assert outs[True]["nees_mean"] < outs[False]["nees_mean"]
+
+
+def test_a_removed_filter_key_fails_naming_its_replacement() -> None:
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="max_event_age_s was removed: use late_tolerance_s"):
+        FilterConfig(max_event_age_s=5.0)
+    with pytest.raises(ValidationError, match="no_such_key"):
+        FilterConfig(no_such_key=1.0)

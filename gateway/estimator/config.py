@@ -171,6 +171,11 @@ class JoinConfig(BaseModel):
     )
 
 
+REMOVED_FILTER_KEYS = {
+    "max_event_age_s": "late_tolerance_s (an observation older than it is dropped as late)",
+}
+
+
 class FilterConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     particles: int = Field(100, ge=1, le=100_000)
@@ -211,7 +216,16 @@ class FilterConfig(BaseModel):
         description="an observation up to this late (behind its robot's stream) is applied at "
         "the robot's current time with the motion since as extra noise; older ones are dropped",
     )
-    max_event_age_s: float = Field(5.0, ge=0, description="older events are rejected as late")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _removed_keys(cls, data: Any) -> Any:
+        """A key that was removed fails with the setting that does its job now."""
+        if isinstance(data, dict):
+            for key, instead in REMOVED_FILTER_KEYS.items():
+                if key in data:
+                    raise ValueError(f"{key} was removed: use {instead}")
+        return data
     join: JoinConfig = JoinConfig()
     initial_sigma_xy: float = Field(0.01, ge=0)
     initial_sigma_theta: float = Field(0.01, ge=0)
