@@ -7,10 +7,10 @@ sightings and faults into one bounded ``OutboundQueue`` (the newest unsent pose 
 replaces the older one, counted as a drop; poses are paced to ``pose_hz`` per robot; other
 objects drop oldest-first past the limit, counted). Once a second the loop adds the links and
 status (the registry lives on the loop), every 0.2 s the true poses where a simulator knows
-them. A worker thread turns what is queued into messages (``channels.ChannelBuilder``), reads
-the map and the current poses (thread-safe through the estimator feed), JSON-encodes each
-message once and hands it to the sinks; neither sink blocks it (the SDK queues per client,
-the recorder per disk).
+them. A worker thread, every 50 ms (one batch: no thread switch per event), turns what is
+queued into messages (``channels.ChannelBuilder``), reads the map and the current poses
+(thread-safe through the estimator feed), JSON-encodes each message once and hands it to the
+sinks; neither sink blocks it (the SDK queues per client, the recorder per disk).
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ log = structlog.get_logger("zigloc.foxglove")
 
 STATE_PERIOD_S = 1.0  # links, status, map and unsent current poses this often
 TRUTH_PERIOD_S = 0.2
+WORKER_PERIOD_S = 0.05  # the worker takes what is due this often: one batch, no wake per event
 OUTPUT_COUNTERS = ("messages", "build_errors", "snapshots", "loop_cpu_us")
 FIXED_TOPICS = [t for t in TOPICS if "<id>" not in t and "/raw/" not in t]
 
@@ -174,7 +175,6 @@ class FoxgloveOutput:
                 level, name, text = fault
                 self.queue.put({"class": "FAULT", "level": level, "name": name, "text": text,
                                 "t": self.fleet_now()})  # fmt: skip
-        self.wake.set()
 
     async def _tick(self) -> None:
         n = 0
@@ -204,18 +204,14 @@ class FoxgloveOutput:
                 with self.lock:
                     for o in objs:
                         self.queue.put(o)
-                self.wake.set()
 
     # --- worker thread -------------------------------------------------------------------
     def _run(self) -> None:
         name_thread("zigloc-fox")  # its CPU time is told apart in /proc (bench/foxglove.py)
-        timeout = 1.0
         while not self._stop:
-            self.wake.wait(timeout)
-            self.wake.clear()
+            self.wake.wait(WORKER_PERIOD_S)  # set only to stop
             with self.lock:
-                objs, wake_in = self.queue.take(time.monotonic())
-            timeout = wake_in if wake_in is not None else 1.0
+                objs, _ = self.queue.take(time.monotonic())
             try:
                 self._emit(objs)
             except Exception:  # one bad object must not stop the output

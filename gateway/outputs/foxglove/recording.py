@@ -28,6 +28,7 @@ from gateway.outputs.foxglove.schemas import ChannelSchema
 log = structlog.get_logger("zigloc.record")
 
 FILE_PREFIX = "zigloc-"
+WRITE_PERIOD_S = 0.25  # the writer takes what is queued this often
 RECORDER_COUNTERS = ("written", "dropped", "files", "rotations", "write_errors", "bytes")
 
 
@@ -125,7 +126,8 @@ class RotatingRecorder:
                 self.counters["dropped"] += 1
                 return
             self.queue.append((topic, schema, data, log_ns))
-            self.cv.notify()
+            if len(self.queue) >= self.cfg.queue // 2:  # else the writer wakes on its period
+                self.cv.notify()
 
     def stop(self) -> None:
         with self.cv:
@@ -146,8 +148,7 @@ class RotatingRecorder:
         name_thread("zigloc-record")
         while True:
             with self.cv:
-                while not self.queue and not self._stop:
-                    self.cv.wait(timeout=1.0)
+                self.cv.wait(timeout=WRITE_PERIOD_S)  # batches: no wake per message
                 batch = list(self.queue)
                 self.queue.clear()
                 stop = self._stop
