@@ -184,7 +184,7 @@ def main() -> None:
     print(f"{a.robot_count} robots, {a.seconds:.0f} s world, {a.estimator} x {a.particles}")
     print(
         f"{'mode':<26} {'CPU %':>6} {'vs off':>7} {'own %':>6} {'p50 ms':>7} {'p99 ms':>8} "
-        f"{'client msg/s':>12} {'lost':>5} {'dropped':>7}"
+        f"{'client msg/s':>12} {'lost':>5} {'dropped':>7} {'own us/msg':>10}"
     )
     base = sum(r["cpu"] / r["wall"] for r in rows["off"]) / len(rows["off"])
     for mode in MODES:
