@@ -209,6 +209,8 @@ class MetricsConfig(_Section):
 
     listen: str = Field("127.0.0.1:9108", description="host:port; loopback unless allow_remote")
     allow_remote: bool = False
+    max_connections: int = Field(64, ge=1, description="open scrapes at once; more get 503")
+    header_timeout_s: float = Field(10.0, gt=0, description="a request's headers within this")
 
 
 class WebConfig(_Section):
@@ -216,6 +218,8 @@ class WebConfig(_Section):
 
     listen: str = Field("127.0.0.1:8080", description="host:port; loopback unless allow_remote")
     allow_remote: bool = False
+    max_connections: int = Field(64, ge=1, description="open connections at once; more get 503")
+    header_timeout_s: float = Field(10.0, gt=0, description="a request's headers within this")
     pose_hz: float = Field(10.0, gt=0, le=60, description="poses per robot per s per browser")
     client_queue: int = Field(256, ge=8)
     truth_control: str | None = Field(
@@ -300,6 +304,117 @@ class MapConfig(_Section):
         return dict(self._surveyed)
 
 
+class NetworkConfig(_Section):
+    """The ZigBee network zigloc forms and guards (``gateway.runtime.network``)."""
+
+    manage: bool = Field(
+        True, description="form/restore/check the coordinator's network (ZNP); off: use as is"
+    )
+    channel: int | None = Field(
+        None, ge=11, le=26, description="the channel of a new network; unset: the quietest"
+    )
+    scan_channels: list[int] = Field(
+        default_factory=lambda: [11, 15, 20, 25],
+        description="channels an energy scan may pick (Zigbee Light Link's, clear of Wi-Fi 1/6/11)",
+    )
+    allow: list[str] | None = Field(
+        None, description="IEEE addresses allowed to join; others are asked to leave"
+    )
+    frame_counter_margin: int = Field(10000, ge=0, description="added on a restore (as zigpy)")
+    backups_kept: int = Field(10, ge=1)
+    form_new: bool = Field(False, description="replace a foreign network (CLI --form-new)")
+
+    @field_validator("scan_channels")
+    @classmethod
+    def _channels(cls, v: list[int]) -> list[int]:
+        if not v or any(not 11 <= c <= 26 for c in v):
+            raise ValueError("scan_channels: one or more channels 11-26")
+        return v
+
+    @field_validator("allow")
+    @classmethod
+    def _ieee_list(cls, v: list[str] | None) -> list[str] | None:
+        if v is None:
+            return v
+        out = []
+        for a in v:
+            h = a.replace(":", "").replace("-", "").lower()
+            if len(h) != 16 or any(ch not in "0123456789abcdef" for ch in h):
+                raise ValueError(f"allow: {a!r} is not an IEEE address (00:12:4b:00:...)")
+            out.append(":".join(h[i : i + 2] for i in range(0, 16, 2)))
+        return out
+class SiteConfig(_Section):
+    """The site (``gateway.site``): a floor plan under the web map and named zones, all in the
+    map frame (metres). Files are read, and every polygon and placement checked, when the
+    config is: a bad one is a one-line error at load."""
+
+    floorplan: str | None = Field(None, description="PNG or SVG; relative to the config file")
+    reference_points: list[dict[str, Any]] | None = Field(
+        None, description="2 or 3 of {pixel = [u, v], map = [x, y]} (pixels from the top-left)"
+    )
+    metres_per_pixel: float | None = Field(None, description="with origin_pixel, rotation_deg")
+    origin_pixel: tuple[float, float] = Field((0.0, 0.0), description="the pixel at map (0, 0)")
+    rotation_deg: float = Field(0.0, description="the image's +u from map +x, CCW")
+    zones: list[dict[str, Any]] = Field(default_factory=list, description="name, points [[x, y]]")
+    zones_file: str | None = Field(None, description="GeoJSON polygons in map metres")
+    enter_probability: float = Field(0.7, gt=0, le=1, description="P(inside) to enter")
+    leave_probability: float = Field(0.3, ge=0, lt=1, description="P(inside) to leave")
+    min_dwell_s: float = Field(0.5, ge=0, description="a change must hold this long, s")
+    _plan: Any = PrivateAttr(default=None)
+    _zones: list[Any] = PrivateAttr(default_factory=list)
+
+    @model_validator(mode="after")
+    def _read_the_site(self) -> SiteConfig:
+        from gateway.site.plan import PlanError, load_plan
+        from gateway.site.zones import (
+            ZoneError,
+            check_unique,
+            zones_from_geojson,
+            zones_from_tables,
+        )
+
+        if self.leave_probability >= self.enter_probability:
+            raise ValueError("leave_probability must be below enter_probability (hysteresis)")
+        try:
+            if self.floorplan is not None:
+                self._plan = load_plan(
+                    self.floorplan,
+                    self.reference_points,
+                    self.metres_per_pixel,
+                    self.origin_pixel,
+                    self.rotation_deg,
+                )
+            zones = zones_from_tables(self.zones)
+            if self.zones_file is not None:
+                zones += zones_from_geojson(self.zones_file)
+            self._zones = check_unique(zones)
+        except (PlanError, ZoneError) as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+    def plan(self) -> Any:
+        """The placed ``gateway.site.plan.FloorPlan``, or None."""
+        return self._plan
+
+    def zone_list(self) -> list[Any]:
+        """The validated ``gateway.site.zones.Zone`` list (configuration order)."""
+        return list(self._zones)
+
+
+class HistoryConfig(_Section):
+    """The pose history (``gateway.runtime.history``): mode-3 poses in SQLite in the state
+    directory, at most one row per robot per ``min_interval_s``, written every
+    ``batch_interval_s``; rows older than ``max_age_h`` or past ``max_bytes`` are deleted."""
+
+    enabled: bool = True
+    file: str = Field("history.sqlite", description="relative to the state directory")
+    min_interval_s: float = Field(1.0, ge=0, description="per robot; 0 keeps every pose")
+    batch_interval_s: float = Field(1.0, gt=0, le=60)
+    max_age_h: float = Field(36.0, gt=0)
+    max_bytes: int = Field(256 * 1024 * 1024, ge=1024 * 1024)
+    max_rows_per_query: int = Field(200_000, ge=1)
+
+
 class DaemonConfig(_Section):
     serial: SerialConfig = SerialConfig()
     radio: RadioConfig = RadioConfig()
@@ -312,8 +427,11 @@ class DaemonConfig(_Section):
     metrics: MetricsConfig | None = None
     web: WebConfig | None = None
     map: MapConfig = MapConfig()
+    network: NetworkConfig = NetworkConfig()
     foxglove: FoxgloveConfig | None = None
     record: RecordConfig | None = None
+    site: SiteConfig = SiteConfig()
+    history: HistoryConfig = HistoryConfig()
 
 
 def _env_overrides(env: dict[str, str]) -> dict[str, Any]:
@@ -366,6 +484,11 @@ def load_config(
     survey = data.get("map", {}).get("landmarks") if isinstance(data.get("map"), dict) else None
     if isinstance(survey, str) and source != "defaults" and not Path(survey).is_absolute():
         data["map"]["landmarks"] = str(p.parent / survey)
+    site = data.get("site")
+    if isinstance(site, dict) and source != "defaults":
+        for key in ("floorplan", "zones_file"):  # relative to the config file, like the survey
+            if isinstance(site.get(key), str) and not Path(site[key]).is_absolute():
+                site[key] = str(p.parent / site[key])
     try:
         return DaemonConfig.model_validate(data)
     except ValidationError as exc:

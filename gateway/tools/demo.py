@@ -30,6 +30,17 @@ REFRESH_S = 0.5
 STARTUP_TIMEOUT_S = 30.0
 # Replay speed per simulated world: MRCLAM-sized robots drive ~0.1 m/s, shown 3x faster.
 SIM_SPEEDS = {"mrclam-arena": 3.0, "paper-multi": 1.0}
+DEMO_SITE = Path(__file__).with_name("demo_site")  # the arena's floor plan and zones
+
+
+def site_toml(world: str) -> str:
+    """The demo hall's ``[site]`` (floor plan and zones) for the arena world, else nothing."""
+    if world != "sim:mrclam-arena":
+        return ""
+    text = (DEMO_SITE / "site.toml").read_text()
+    return text.replace(
+        'floorplan = "plan.svg"', f"floorplan = {json.dumps(str(DEMO_SITE / 'plan.svg'))}"
+    )
 
 
 def _web_port(wanted: int) -> int:
@@ -135,6 +146,8 @@ def run_demo(args: argparse.Namespace) -> int:
     if getattr(args, "foxglove_port", None) is not None:
         fox_port = _web_port(args.foxglove_port)
     write_config(cfg_path, filter_over, args.estimator, profile, web_port, ctl, survey, fox_port)
+    with cfg_path.open("a") as f:
+        f.write("\n" + site_toml(world))
     py = sys.executable
     fake_cmd = [
         py,
