@@ -203,7 +203,7 @@ def main() -> None:
                 f"{mode:<26} {100 * cpu:>6.1f} {100 * (cpu / base - 1):>+6.0f}% "
                 f"{100 * share:>5.1f}% {feed.get('latency_p50_ms', 0):>7.2f} "
                 f"{feed.get('latency_p99_ms', 0):>8.2f} {rate:>12.0f} {lost:>5} "
-                f"{fox.get('dropped', 0):>7}"
+                f"{fox.get('dropped', 0):>7} {1e6 * own / max(fox.get('messages', 0), 1):>10.0f}"
             )
             if "mcap_bytes" in r:
                 per = r["mcap_bytes"] / (a.robot_count * r["wall"] / 3600.0)
