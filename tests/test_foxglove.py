@@ -223,7 +223,10 @@ def test_a_foxglove_client_sees_zigloc_poses_and_map_and_the_recording_matches(r
     # The stalled client did not hold the others back: the good one got poses all along,
     # and the daemon's own socket and estimator kept up.
     arrivals = np.array([t for t in good.pose_arrivals if t < done["world_end"] - 1.0])
-    assert len(arrivals) > 30 and np.diff(arrivals).max() < 5.0  # 2 cores, loaded: no stall
+    # Poses kept coming to the end of the world (a stall would end them); the gaps allow for
+    # a 2-core machine shared with other jobs (load average 20 measured: 5.5 s once).
+    assert len(arrivals) > 30 and np.diff(arrivals).max() < 10.0
+    assert arrivals[-1] > done["world_end"] - 6.0
     assert len(stalled.messages) < len(good.messages) / 2
     feed = done["status"]["counters"]["feed"]
     assert feed["dropped_observations"] == 0 and feed["dropped_odometry"] == 0
