@@ -278,8 +278,7 @@ def test_export_of_an_mrclam7_journal_is_replays_trajectory(rig: Rig, tmp_path: 
     journal = rig.state / "raw.journal"
     cfg = str(rig.tmp / "zigloc.toml")
     out = tmp_path / "mrclam7.mcap"
-    # Each in its own process, as a user runs them (two replays in one process are not
-    # bit-identical: some estimator state outlives a run).
+    # Each in its own process, as a user runs them.
     res = json.loads(
         _zigloc("export", str(journal), "--mcap", str(out), "--config", cfg,
                 "--clock-scale", "10", "--raw").stdout
