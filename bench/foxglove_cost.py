@@ -184,7 +184,7 @@ def main() -> None:
     print(f"{a.robot_count} robots, {a.seconds:.0f} s world, {a.estimator} x {a.particles}")
     print(
         f"{'mode':<26} {'CPU %':>6} {'vs off':>7} {'own %':>6} {'p50 ms':>7} {'p99 ms':>8} "
-        f"{'client msg/s':>12} {'lost':>5} {'dropped':>7}"
+        f"{'client msg/s':>12} {'lost':>5} {'dropped':>7} {'own us/msg':>10}"
     )
     base = sum(r["cpu"] / r["wall"] for r in rows["off"]) / len(rows["off"])
     for mode in MODES:
@@ -203,7 +203,7 @@ def main() -> None:
                 f"{mode:<26} {100 * cpu:>6.1f} {100 * (cpu / base - 1):>+6.0f}% "
                 f"{100 * share:>5.1f}% {feed.get('latency_p50_ms', 0):>7.2f} "
                 f"{feed.get('latency_p99_ms', 0):>8.2f} {rate:>12.0f} {lost:>5} "
-                f"{fox.get('dropped', 0):>7}"
+                f"{fox.get('dropped', 0):>7} {1e6 * own / max(fox.get('messages', 0), 1):>10.0f}"
             )
             if "mcap_bytes" in r:
                 per = r["mcap_bytes"] / (a.robot_count * r["wall"] / 3600.0)
