@@ -103,7 +103,8 @@ def test_bad_values_are_rejected_and_leave_state_untouched() -> None:
     after = e.estimate()[1]
     np.testing.assert_array_equal(before.mean, after.mean)
     np.testing.assert_array_equal(before.cov, after.cov)
-    assert e.counters.invalid == 4 or e.counters.invalid == 3
+    assert e.counters.invalid == 4  # every rejected call counts once, add_robot's too
+    assert not e.has_robot(2)
     assert e.landmarks() == {}
     assert not e.has_robot(2)
 
@@ -295,3 +296,12 @@ def test_map_consider_changes_reported_covariances_only() -> None:
     assert extra > 0
     np.testing.assert_allclose(a.cov - b.cov, np.diag([extra, extra, 0.0]), atol=1e-12)
     assert outs[True]["nees_mean"] < outs[False]["nees_mean"]
+
+
+def test_a_removed_filter_key_fails_naming_its_replacement() -> None:
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="max_event_age_s was removed: use late_tolerance_s"):
+        FilterConfig(max_event_age_s=5.0)
+    with pytest.raises(ValidationError, match="no_such_key"):
+        FilterConfig(no_such_key=1.0)

@@ -39,7 +39,7 @@ class FixedState:
         return list(self.landmark_list)
 
     def zones(self) -> dict[str, Any]:
-        return {"zones": [], "robots": []}
+        return {"class": "ZONES", "zones": [], "robots": []}
 
     def network_ops(self) -> Any:
         return None

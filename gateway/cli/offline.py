@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from gateway.cli.common import EXIT_NO_DAEMON, EXIT_OK, EXIT_USAGE, jsonable
+from gateway.config import PROFILES
 from gateway.estimator import ESTIMATORS, PSO_MODES
 
 
@@ -58,20 +59,47 @@ def register(sub: Any) -> None:
     s.add_argument("--plot")
     s.set_defaults(run=cmd_sim)
 
-    e = sub.add_parser("eval", help="score an estimator on a data set")
-    e.add_argument("dataset", choices=("mrclam",))
-    e.add_argument("dir")
-    e.add_argument("--estimator", choices=ESTIMATORS, default="pso-fastslam")
-    e.add_argument("--particles", type=int, default=100)
-    e.add_argument("--iterations", type=int)
-    e.add_argument("--pso-mode", choices=PSO_MODES)
-    e.add_argument("--robots", help="comma-separated robot ids")
-    e.add_argument("--duration", type=float)
-    e.add_argument("--seed", type=int, default=0)
+    e = sub.add_parser(
+        "eval",
+        help="score an estimator on a data set",
+        description="Replay a data set through the streaming estimator and score every robot "
+        "against its ground truth (position RMSE, heading RMSE, NEES, landmark RMSE).",
+    )
+    e.add_argument(
+        "dataset", choices=("mrclam", "librsf"),
+        help="mrclam: a UTIAS MRCLAM directory; librsf: a libRSF text input file",
+    )  # fmt: skip
+    e.add_argument("dir", metavar="PATH", help="the data set (directory or input file)")
+    e.add_argument(
+        "--ground-truth", metavar="GT",
+        help="librsf: the ground-truth file (default: PATH with _Input replaced by _GT)",
+    )  # fmt: skip
+    e.add_argument(
+        "--range-only", action="store_true",
+        help="mrclam: drop every bearing, keep the ranges (a range-only fleet)",
+    )  # fmt: skip
+    e.add_argument("--estimator", choices=ESTIMATORS, default="pso-fastslam", help="back end")
+    e.add_argument(
+        "--config", metavar="FILE",
+        help="a zigloc config file: its [estimator] profile and filter settings (e.g. the "
+        "section zigloc calibrate wrote) are the fleet's sensor model",
+    )  # fmt: skip
+    e.add_argument(
+        "--profile", choices=PROFILES,
+        help="the sensor and motion model to start from (default: mrclam for mrclam, "
+        "generic for librsf, or the --config file's)",
+    )  # fmt: skip
+    e.add_argument("--particles", type=int, help="particles of the particle filters (100)")
+    e.add_argument("--iterations", type=int, help="PSO iterations per update")
+    e.add_argument("--pso-mode", choices=PSO_MODES, help="PSO-FastSLAM's proposal (ablations)")
+    e.add_argument("--robots", help="mrclam: comma-separated robot ids (default: all)")
+    e.add_argument("--duration", type=float, help="seconds of data from the start (default: all)")
+    e.add_argument("--seed", type=int, default=0, help="random seed of the particle filters")
     e.add_argument(
         "--known-map",
         action="store_true",
-        help="localize against the surveyed landmarks instead of mapping them",
+        help="localize against the surveyed landmarks (librsf: the anchors) instead of "
+        "mapping them",
     )
     e.add_argument("--no-fusion", action="store_true", help="ignore robot-robot observations")
     e.add_argument(
@@ -88,16 +116,32 @@ def register(sub: Any) -> None:
         help="the robot sends nothing for SECONDS from START (data s), then resumes (a "
         "kidnapping) or reboots without a start pose; repeatable",
     )
-    e.add_argument("--json", action="store_true")
-    e.add_argument("--trajectory-dir")
-    e.add_argument("--plot")
+    e.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    e.add_argument("--trajectory-dir", help="write each robot's estimate as robotN.tum here")
+    e.add_argument("--plot", help="draw the trajectories into this image file (matplotlib)")
     e.set_defaults(run=cmd_eval)
 
     c = sub.add_parser(
         "calibrate", help="fit the range sensor from a journal against a surveyed map"
     )
-    c.add_argument("journal", help="the daemon's raw.journal (its state directory)")
-    c.add_argument("--map", required=True, help="surveyed landmarks CSV (id,x,y[,sx,sy])")
+    c.add_argument(
+        "journal", help="the daemon's raw.journal (its state directory), or with --dataset a "
+        "data set (libRSF input file, MRCLAM directory)",
+    )  # fmt: skip
+    c.add_argument(
+        "--map", help="surveyed landmarks CSV (id,x,y[,sx,sy]); a data set's own survey "
+        "(libRSF anchors, MRCLAM landmarks) when omitted with --dataset",
+    )  # fmt: skip
+    c.add_argument(
+        "--dataset", choices=("librsf", "mrclam"),
+        help="fit a range-only sensor's bias and scale (range_sensor) from this data set "
+        "(MRCLAM read with its bearings dropped) instead of a journal's sightings",
+    )  # fmt: skip
+    c.add_argument(
+        "--use-truth", action="store_true",
+        help="with --dataset: the data set's ground truth positions instead of the estimated "
+        "ones (libRSF: the _GT file beside it; MRCLAM: Vicon)",
+    )  # fmt: skip
     c.add_argument("--config", help="the daemon's config (its estimator settings)")
     c.add_argument("--profile", choices=("generic", "mrclam"), help="start from this profile")
     c.add_argument("--passes", type=int, default=2, help="replays; each uses the last fit")
@@ -311,7 +355,7 @@ def _with_pso(cfg: Any, iterations: int | None, mode: str | None) -> Any:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from gateway.tools.evaluate import run_sim
-    from gateway.tools.sim import SCENARIOS
+    from gateway.worlds.sim import SCENARIOS
 
     if args.scenario not in SCENARIOS:
         print(
@@ -338,15 +382,36 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    from gateway.estimator.config import mrclam_config
-    from gateway.tools.evaluate import Silence, run_mrclam
+def eval_config(config: str | None, profile: str | None, default_profile: str) -> Any:
+    """The fleet's ``FilterConfig`` for ``zigloc eval``: the profile's (``mrclam`` or
+    ``generic``), with a config file's ``[estimator]`` settings on top when given."""
+    from gateway.config import EstimatorSettings, load_config
+    from gateway.estimator.config import FilterConfig, mrclam_config
 
-    cfg = _with_pso(
-        mrclam_config(particles=args.particles, seed=args.seed), args.iterations, args.pso_mode
-    )
+    if config is None:
+        return mrclam_config() if (profile or default_profile) == "mrclam" else FilterConfig()
+    overrides = {"estimator": {"profile": profile}} if profile else {}
+    settings: EstimatorSettings = load_config(config, overrides).estimator
+    return settings.filter_config()
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from gateway.config import ConfigError
+    from gateway.datasets.librsf import LibrsfError
+    from gateway.tools.evaluate import run_librsf, run_mrclam
+    from gateway.worlds.silence import Silence
+
+    try:
+        cfg = eval_config(args.config, args.profile, args.dataset)
+    except (OSError, ValueError, ConfigError) as exc:
+        print(f"zigloc eval: --config {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    upd: dict[str, Any] = {"seed": args.seed}
+    if args.particles is not None:
+        upd["particles"] = args.particles
     if args.no_fusion:
-        cfg = cfg.model_copy(update={"cooperative": False})
+        upd["cooperative"] = False
+    cfg = _with_pso(cfg.model_copy(update=upd), args.iterations, args.pso_mode)
     robots = [int(r) for r in args.robots.split(",")] if args.robots else None
     try:
         silences = [Silence.parse(s) for s in args.silence]
@@ -354,11 +419,21 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"zigloc eval: --silence {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        res = run_mrclam(
-            args.dir, args.estimator, cfg, robots, args.duration, args.trajectory_dir,
-            known_map=args.known_map, unknown_start=args.unknown_start, silences=silences,
-        )  # fmt: skip
-    except FileNotFoundError as exc:
+        if args.dataset == "librsf":
+            gt = args.ground_truth or args.dir.replace("_Input", "_GT")
+            if gt == args.dir:
+                raise FileNotFoundError(f"{args.dir}: name the ground truth with --ground-truth")
+            res = run_librsf(
+                args.dir, gt, args.estimator, cfg, args.duration, args.trajectory_dir,
+                known_map=args.known_map, unknown_start=args.unknown_start,
+            )  # fmt: skip
+        else:
+            res = run_mrclam(
+                args.dir, args.estimator, cfg, robots, args.duration, args.trajectory_dir,
+                known_map=args.known_map, unknown_start=args.unknown_start, silences=silences,
+                range_only=args.range_only,
+            )  # fmt: skip
+    except (FileNotFoundError, LibrsfError) as exc:
         print(f"zigloc eval: {exc}", file=sys.stderr)
         return EXIT_USAGE
     _print_result(res, args.json)
@@ -369,6 +444,41 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_calibrate_ranges(args: argparse.Namespace) -> int:
+    """``zigloc calibrate --dataset``: the range-only sensor's fit (``calibrate_range``)."""
+    from gateway.config import ConfigError
+    from gateway.datasets.librsf import LibrsfError
+    from gateway.datasets.survey import SurveyError, load_survey
+    from gateway.tools.calibrate_range import calibrate_dataset
+
+    try:
+        cfg = eval_config(args.config, args.profile, args.dataset)
+        survey = load_survey(args.map) if args.map else None
+        fits = calibrate_dataset(
+            args.dataset, args.journal, cfg, survey, args.passes, use_truth=args.use_truth
+        )
+    except (OSError, ValueError, ConfigError, SurveyError, LibrsfError) as exc:
+        print(f"zigloc calibrate: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    fit = fits[-1]
+    if args.write:
+        Path(args.write).write_text(fit.toml())
+    if args.json:
+        print(json.dumps({"passes": [f.as_dict() for f in fits], "range_sensor": fit.overrides()}))
+        return EXIT_OK
+    for i, f in enumerate(fits, 1):
+        print(
+            f"pass {i}: scale {f.scale_error:+.4f}  bias {f.bias_m:+.3f} m  ({f.n} ranges, "
+            f"{f.outliers} dropped)  residual sd {f.residual_sd_before_m:.3f} -> "
+            f"{f.residual_sd_after_m:.3f} m"
+        )
+    print()
+    print(fit.toml(), end="")
+    if args.write:
+        print(f"# written to {args.write}")
+    return EXIT_OK
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
@@ -376,6 +486,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from gateway.datasets.survey import SurveyError
     from gateway.tools.calibrate import calibrate
 
+    if args.dataset:
+        return cmd_calibrate_ranges(args)
+    if not args.map:
+        print("zigloc calibrate: --map is required with a journal", file=sys.stderr)
+        return EXIT_USAGE
     try:
         fits = calibrate(
             args.journal, args.map, args.config, args.passes, args.profile,

@@ -19,7 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from gateway.estimator.base import Obs
-from gateway.estimator.events import Observations, Odometry, time_order
+from gateway.estimator.events import (
+    Observations,
+    Odometry,
+    RangeReading,
+    Ranges,
+    time_order,
+)
 
 ROBOT_FILE = re.compile(r"^Robot(\d+)_Odometry\.dat$")
 
@@ -106,10 +112,14 @@ def interp_pose(gt: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, (th + np.pi) % (2 * np.pi) - np.pi])
 
 
-def events(data: MrclamData) -> list[Odometry | Observations]:
+def events(data: MrclamData, range_only: bool = False) -> list[Odometry | Observations | Ranges]:
     """All robots' events merged by time (:func:`~gateway.estimator.events.time_order`); a
-    subject is a robot if it is one of the data set's robots (loaded or not)."""
-    evs: list[Odometry | Observations] = []
+    subject is a robot if it is one of the data set's robots (loaded or not).
+
+    ``range_only``: every sighting's bearing is dropped and its range kept, as the range-only
+    readings of a UWB-like fleet (:class:`~gateway.estimator.events.Ranges`, sigma and RSSI
+    None: the sensor model's)."""
+    evs: list[Odometry | Observations | Ranges] = []
     robots = data.robot_subjects
     for rid, r in data.robots.items():
         evs.extend(Odometry(float(t), rid, float(v), float(w)) for t, v, w in r.odometry)
@@ -118,6 +128,13 @@ def events(data: MrclamData) -> list[Odometry | Observations]:
             times, starts = np.unique(m[:, 0], return_index=True)
             bounds = [*starts[1:], len(m)]
             for t, a, b in zip(times, starts, bounds, strict=True):
+                if range_only:
+                    rng = tuple(
+                        RangeReading(int(s), int(s) in robots, float(rg), None, None)
+                        for _, s, rg, _ in m[a:b]
+                    )
+                    evs.append(Ranges(float(t), rid, rng))
+                    continue
                 obs = tuple(
                     Obs(int(s), int(s) in robots, float(rg), float(br)) for _, s, rg, br in m[a:b]
                 )

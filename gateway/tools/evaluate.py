@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gateway.datasets import mrclam
+from gateway.datasets import librsf, mrclam
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig, mrclam_config
-from gateway.estimator.events import Observations, Odometry
+from gateway.estimator.events import Observations, Odometry, RangeReading, Ranges
 from gateway.estimator.metrics import (
     Track,
     aligned,
@@ -24,30 +24,11 @@ from gateway.estimator.metrics import (
 )
 from gateway.estimator.stream import StreamingEstimator
 from gateway.tools.tum import write_tum
+from gateway.worlds.silence import Silence
 
 SAMPLE_PERIOD_S = 0.5  # estimates are scored on this grid for every robot
 KNOWN_MAP_SIGMA_FLOOR_M = 0.001
 UNKNOWN_START_SETTLE_S = 60.0  # unknown starts: scored (and aligned) after this much data
-
-
-@dataclass(frozen=True, slots=True)
-class Silence:
-    """Robot ``robot`` sends nothing from ``start_s`` (data seconds after the start) for
-    ``seconds``, its true motion continuing; ``reboot``: then it says hello without a start
-    pose (a reboot), else it just resumes (moved while silent: a kidnapping)."""
-
-    robot: int
-    start_s: float
-    seconds: float
-    reboot: bool = False
-
-    @classmethod
-    def parse(cls, spec: str) -> Silence:
-        """``ROBOT:START:SECONDS[:reboot]`` (the CLI's ``--silence``)."""
-        parts = spec.split(":")
-        if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] != "reboot"):
-            raise ValueError(f"{spec!r}: use ROBOT:START:SECONDS or ROBOT:START:SECONDS:reboot")
-        return cls(int(parts[0]), float(parts[1]), float(parts[2]), len(parts) == 4)
 
 
 def known_subjects(obs: tuple[Obs, ...], robots: Sequence[int], landmark_min: int) -> list[Obs]:
@@ -56,8 +37,17 @@ def known_subjects(obs: tuple[Obs, ...], robots: Sequence[int], landmark_min: in
     return [o for o in obs if (o.subject in robots if o.is_robot else o.subject >= landmark_min)]
 
 
+def known_ranges(
+    items: tuple[RangeReading, ...], robots: Sequence[int], landmark_min: int
+) -> tuple[RangeReading, ...]:
+    """:func:`known_subjects` for range-only readings."""
+    return tuple(
+        o for o in items if (o.subject in robots if o.is_robot else o.subject >= landmark_min)
+    )
+
+
 def run_events(
-    events: Sequence[Odometry | Observations],
+    events: Sequence[Odometry | Observations | Ranges],
     initial: dict[int, tuple[float, np.ndarray]],
     truth_at: Callable[[int, np.ndarray], np.ndarray],
     landmarks_truth: dict[int, np.ndarray],
@@ -112,6 +102,8 @@ def run_events(
                 est.push(replace(e, after_loss=True) if after_loss else e)
             case Observations():
                 est.push(replace(e, items=tuple(known_subjects(e.items, robots, landmark_min))))
+            case Ranges():
+                est.push(replace(e, items=known_ranges(e.items, robots, landmark_min)))
     est.flush()
     _sample(est, tracks)
     wall = time.perf_counter() - wall0
@@ -209,10 +201,12 @@ def run_mrclam(
     known_map: bool = False,
     unknown_start: bool = False,
     silences: Sequence[Silence] = (),
+    range_only: bool = False,
 ) -> dict[str, Any]:
     """Replay MRCLAM; ``known_map`` starts every landmark at its surveyed position (the data
     set's Vicon sigma, floored at 1 mm) instead of mapping it (SLAM, the default);
-    ``unknown_start``: no robot gets its Vicon start pose (see :func:`run_events`)."""
+    ``unknown_start``: no robot gets its Vicon start pose (see :func:`run_events`);
+    ``range_only``: the bearings are dropped (range-only readings)."""
     data = mrclam.load(directory, robots, duration)
     initial = {rid: data.initial_pose(rid) for rid in data.robots}
     surveyed = None
@@ -222,7 +216,7 @@ def run_mrclam(
             for lid, xy in data.landmarks.items()
         }
     return run_events(
-        mrclam.events(data),
+        mrclam.events(data, range_only=range_only),
         initial,
         lambda rid, t: mrclam.interp_pose(data.robots[rid].groundtruth, t),
         data.landmarks,
@@ -233,6 +227,41 @@ def run_mrclam(
         known_map=surveyed,
         unknown_start=unknown_start,
         silences=silences,
+    )
+
+
+def run_librsf(
+    input_file: str | Path,
+    ground_truth: str | Path,
+    estimator: str = "pso-fastslam",
+    config: FilterConfig | None = None,
+    duration: float | None = None,
+    trajectory_dir: str | Path | None = None,
+    known_map: bool = False,
+    unknown_start: bool = False,
+    anchor_sigma_m: float = KNOWN_MAP_SIGMA_FLOOR_M,
+) -> dict[str, Any]:
+    """Replay a libRSF data set (``gateway.datasets.librsf``) and score it against its ground
+    truth; ``known_map``: the anchors' positions from the file are the surveyed map (sigma
+    ``anchor_sigma_m``), else they are mapped."""
+    data = librsf.load(input_file, ground_truth)
+    assert data.groundtruth is not None
+    gt = data.groundtruth
+    surveyed = None
+    if known_map:
+        cov = np.eye(2) * anchor_sigma_m**2
+        surveyed = {aid: (xy, cov) for aid, xy in data.anchors.items()}
+    return run_events(
+        librsf.events(data, duration),
+        {librsf.ROBOT: data.initial_pose()},
+        lambda rid, t: librsf.interp_truth(gt, t),
+        data.anchors,
+        estimator,
+        config or FilterConfig(),
+        min(data.anchors) if data.anchors else librsf.ROBOT + 1,
+        trajectory_dir,
+        known_map=surveyed,
+        unknown_start=unknown_start,
     )
 
 
@@ -248,7 +277,7 @@ def run_sim(
     pso_mode: str | None = None,
     map_consider: bool | None = None,
 ) -> dict[str, Any]:
-    from gateway.tools.sim import LANDMARK_SUBJECT_BASE, simulate
+    from gateway.worlds.sim import LANDMARK_SUBJECT_BASE, simulate
 
     run = simulate(scenario, robots, seed, duration, particles=particles)
     cfg = run.config
