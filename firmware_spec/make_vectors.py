@@ -22,6 +22,8 @@ from protocol.robot import (
     Observations,
     Odometry,
     OdomSample,
+    RangeItem,
+    Ranges,
     RobotMessageError,
     Status,
     decode_message,
@@ -187,6 +189,76 @@ def valid() -> list[tuple[str, object]]:
             ),
         ),
         (
+            "ranges_anchors_sigma",
+            Ranges(
+                robot_id=1,
+                seq=14,
+                t=20.25,
+                items=[
+                    RangeItem(subject=a, kind=0, range=r, sigma=0.1)
+                    for a, r in ((1, 1.204), (2, 2.5), (3, 3.141), (4, 0.35))
+                ],
+            ),
+        ),
+        (
+            "ranges_robot_and_anchor_rssi",
+            Ranges(
+                robot_id=2,
+                seq=15,
+                t=21.0,
+                items=[
+                    RangeItem(subject=3, kind=1, range=4.217, rssi=-67.5),
+                    RangeItem(subject=101, kind=0, range=12.0, rssi=-90.0),
+                ],
+            ),
+        ),
+        (
+            "ranges_no_quality",
+            Ranges(robot_id=3, seq=16, t=22.0, items=[RangeItem(subject=7, kind=0, range=0.0)]),
+        ),
+        (
+            "ranges_sigma_extremes",
+            Ranges(
+                robot_id=4,
+                seq=17,
+                t=23.0,
+                items=[
+                    RangeItem(subject=0, kind=0, range=65.534, sigma=0.001),
+                    RangeItem(subject=255, kind=1, range=0.001, sigma=32.767),
+                ],
+            ),
+        ),
+        (
+            "ranges_rssi_extremes",
+            Ranges(
+                robot_id=5,
+                seq=18,
+                t=24.0,
+                items=[
+                    RangeItem(subject=9, kind=0, range=30.0, rssi=-150.0),
+                    RangeItem(subject=10, kind=0, range=0.2, rssi=30.0),
+                    RangeItem(subject=11, kind=0, range=1.0, rssi=-0.01),
+                ],
+            ),
+        ),
+        (
+            "ranges_max_items",
+            Ranges(
+                robot_id=6,
+                seq=19,
+                t=25.0,
+                items=[
+                    RangeItem(
+                        subject=1 + i,
+                        kind=i % 2,
+                        range=0.5 + 0.75 * i,
+                        sigma=round(0.05 + 0.01 * i, 3),
+                    )
+                    for i in range(11)
+                ],
+            ),
+        ),
+        (
             "seq_wrap",
             Odometry(robot_id=7, seq=65535, t=42.0, samples=[OdomSample(dt=0.0, v=0.1, w=0.0)]),
         ),
@@ -240,6 +312,32 @@ def invalid() -> list[tuple[str, bytes]]:
         ),
         ("status_truncated", _hdr(mtype=4) + b"\x00\x00\x00"),
         ("over_80_bytes", _hdr() + b"\x0b" + obs1 * 11 + b"\x00" * 5),
+        *invalid_ranges(),
+    ]
+
+
+def invalid_ranges() -> list[tuple[str, bytes]]:
+    def rng(subject: int = 1, kind: int = 0, mm: int = 1500, quality: int = 100) -> bytes:
+        return struct.pack("<BBHh", subject, kind, mm, quality)
+
+    head = _hdr(mtype=5)
+    return [
+        ("ranges_count_zero", head + b"\x00\x01"),
+        ("ranges_count_missing", head),
+        ("ranges_quality_kind_missing", head + b"\x01"),
+        ("ranges_oversized_count", head + b"\x0c\x01" + rng() * 2),
+        ("ranges_truncated", head + b"\x02\x01" + rng()),
+        ("ranges_trailing_bytes", head + b"\x01\x01" + rng() + b"\x00"),
+        ("ranges_unknown_quality_kind", head + b"\x01\x03" + rng()),
+        ("ranges_unknown_kind", head + b"\x01\x01" + rng(kind=2)),
+        ("ranges_range_invalid", head + b"\x01\x01" + rng(mm=0xFFFF)),
+        ("ranges_sigma_zero", head + b"\x01\x01" + rng(quality=0)),
+        ("ranges_sigma_negative", head + b"\x02\x01" + rng() + rng(quality=-5)),
+        ("ranges_rssi_too_low", head + b"\x01\x02" + rng(quality=-15001)),
+        ("ranges_rssi_too_high", head + b"\x01\x02" + rng(quality=3001)),
+        ("ranges_rssi_nan_sentinel", head + b"\x01\x02" + rng(quality=-32768)),
+        ("ranges_no_quality_but_value", head + b"\x01\x00" + rng(quality=7)),
+        ("ranges_over_80_bytes", head + b"\x0b\x01" + rng() * 11 + b"\x00" * 4),
     ]
 
 

@@ -16,10 +16,11 @@ from __future__ import annotations
 import enum
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 SPEC_VERSION = 1
 MAX_MESSAGE_BYTES = 80
@@ -28,8 +29,12 @@ HELLO = struct.Struct("<HHHBBiih")  # fw, max_range_mm, fov_mrad, odom_hz, flags
 STATUS = struct.Struct("<HHHH")  # battery_mv, error_flags, odom_dropped, tx_retries
 ODOM_SAMPLE = struct.Struct("<Hhh")  # offset_ms, v_mm_s, w_mrad_s
 OBS_ITEM = struct.Struct("<BBHh")  # subject_id, kind, range_mm, bearing_mrad
+RANGE_ITEM = struct.Struct("<BBHh")  # subject_id, kind, range_mm, quality (see RangeQuality)
 MAX_ODOM_SAMPLES = (MAX_MESSAGE_BYTES - HEADER.size - 1) // ODOM_SAMPLE.size  # 11
 MAX_OBSERVATIONS = (MAX_MESSAGE_BYTES - HEADER.size - 1) // OBS_ITEM.size  # 11
+MAX_RANGES = (MAX_MESSAGE_BYTES - HEADER.size - 2) // RANGE_ITEM.size  # 11
+MAX_SIGMA_MM = 32767  # a range sigma is 1..32767 mm
+MIN_RSSI_CDBM, MAX_RSSI_CDBM = -15000, 3000  # RSSI -150.00 .. +30.00 dBm, in 0.01 dBm
 INVALID_I16 = -32768  # "no value" (NaN) sentinel for signed fields
 INVALID_RANGE_MM = 0xFFFF
 INVALID_I32 = -(2**31)  # "unknown" start position
@@ -42,6 +47,7 @@ class MsgType(enum.IntEnum):
     ODOMETRY = 2
     OBSERVATIONS = 3
     STATUS = 4
+    RANGES = 5
 
 
 class SubjectKind(enum.IntEnum):
@@ -97,6 +103,55 @@ class Observations(Header):
     items: list[Observation] = Field(min_length=1, max_length=MAX_OBSERVATIONS)
 
 
+class RangeQuality(enum.IntEnum):
+    """What the items' ``quality`` field of a ranges message holds (one kind per message)."""
+
+    NONE = 0  # nothing: the gateway's configured range noise applies
+    SIGMA = 1  # the range's standard deviation, mm (1..32767)
+    RSSI = 2  # the received signal strength the range was derived from, 0.01 dBm
+
+
+class RangeItem(BaseModel):
+    """One range-only reading: the distance to a landmark (anchor) or robot, no bearing."""
+
+    model_config = _frozen
+    subject: int = Field(ge=0, le=255)
+    kind: SubjectKind
+    range: float = Field(ge=0, le=65.534, description="metres")
+    sigma: float | None = Field(None, ge=0.001, le=32.767, description="range std, metres")
+    rssi: float | None = Field(None, ge=-150.0, le=30.0, description="RSSI, dBm")
+
+    @model_validator(mode="after")
+    def _one_quality(self) -> RangeItem:
+        if self.sigma is not None and self.rssi is not None:
+            raise ValueError("a range item carries a sigma or an RSSI, not both")
+        return self
+
+    @property
+    def quality(self) -> RangeQuality:
+        if self.sigma is not None:
+            return RangeQuality.SIGMA
+        return RangeQuality.NONE if self.rssi is None else RangeQuality.RSSI
+
+
+class Ranges(Header):
+    """A range-only sensor frame (type 5): every item shares the header time and one quality
+    kind (all with a sigma, all with an RSSI, or none)."""
+
+    type: Literal["ranges"] = "ranges"
+    items: list[RangeItem] = Field(min_length=1, max_length=MAX_RANGES)
+
+    @model_validator(mode="after")
+    def _same_quality(self) -> Ranges:
+        if len({o.quality for o in self.items}) > 1:
+            raise ValueError("the items of one ranges message share one quality kind")
+        return self
+
+    @property
+    def quality(self) -> RangeQuality:
+        return self.items[0].quality
+
+
 class Status(Header):
     type: Literal["status"] = "status"
     battery_mv: int = Field(ge=0, le=0xFFFF)
@@ -105,7 +160,7 @@ class Status(Header):
     tx_retries: int = Field(ge=0, le=0xFFFF)
 
 
-RobotMessage = Hello | Odometry | Observations | Status
+RobotMessage = Hello | Odometry | Observations | Status | Ranges
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,39 +189,69 @@ def _round(x: float, scale: float, field: str, lo: int, hi: int) -> int:
 
 def encode_message(msg: RobotMessage) -> bytes:
     """Encode a validated message; rounding is to nearest (ties to even)."""
-    types = {Hello: MsgType.HELLO, Odometry: MsgType.ODOMETRY}
-    types |= {Observations: MsgType.OBSERVATIONS, Status: MsgType.STATUS}
+    mtype, body = _ENCODERS[type(msg)]
     t_ms = _round(msg.t, 1000, "t", 0, 0xFFFFFFFF)
-    out = bytearray(HEADER.pack(SPEC_VERSION, types[type(msg)], msg.robot_id, msg.seq, t_ms))
-    if isinstance(msg, Hello):
-        out += HELLO.pack(
-            msg.fw_version,
-            _round(msg.max_range_m, 1000, "max_range_m", 0, INVALID_RANGE_MM - 1),
-            _round(msg.fov_rad, 1000, "fov_rad", 0, 6283),
-            msg.odom_rate_hz,
-            msg.flags,
-            *_start_pose(msg.start_pose),
+    head = HEADER.pack(SPEC_VERSION, mtype, msg.robot_id, msg.seq, t_ms)
+    return head + body(msg)
+
+
+def _hello_bytes(msg: Hello) -> bytes:
+    return HELLO.pack(
+        msg.fw_version,
+        _round(msg.max_range_m, 1000, "max_range_m", 0, INVALID_RANGE_MM - 1),
+        _round(msg.fov_rad, 1000, "fov_rad", 0, 6283),
+        msg.odom_rate_hz,
+        msg.flags,
+        *_start_pose(msg.start_pose),
+    )
+
+
+def _odometry_bytes(msg: Odometry) -> bytes:
+    out = bytearray([len(msg.samples)])
+    for s in msg.samples:
+        out += ODOM_SAMPLE.pack(
+            _round(s.dt, 1000, "dt", 0, 0xFFFF),
+            _round(s.v, 1000, "v", -32767, 32767),
+            _round(s.w, 1000, "w", -32767, 32767),
         )
-    elif isinstance(msg, Odometry):
-        out.append(len(msg.samples))
-        for s in msg.samples:
-            out += ODOM_SAMPLE.pack(
-                _round(s.dt, 1000, "dt", 0, 0xFFFF),
-                _round(s.v, 1000, "v", -32767, 32767),
-                _round(s.w, 1000, "w", -32767, 32767),
-            )
-    elif isinstance(msg, Observations):
-        out.append(len(msg.items))
-        for o in msg.items:
-            out += OBS_ITEM.pack(
-                o.subject,
-                int(o.kind),
-                _round(o.range, 1000, "range", 0, INVALID_RANGE_MM - 1),
-                _round(o.bearing, 1000, "bearing", -MAX_BEARING_MRAD, MAX_BEARING_MRAD),
-            )
-    else:
-        out += STATUS.pack(msg.battery_mv, msg.error_flags, msg.odom_dropped, msg.tx_retries)
     return bytes(out)
+
+
+def _observations_bytes(msg: Observations) -> bytes:
+    out = bytearray([len(msg.items)])
+    for o in msg.items:
+        out += OBS_ITEM.pack(
+            o.subject,
+            int(o.kind),
+            _round(o.range, 1000, "range", 0, INVALID_RANGE_MM - 1),
+            _round(o.bearing, 1000, "bearing", -MAX_BEARING_MRAD, MAX_BEARING_MRAD),
+        )
+    return bytes(out)
+
+
+def _ranges_bytes(msg: Ranges) -> bytes:
+    quality = msg.quality
+    out = bytearray([len(msg.items), int(quality)])
+    for o in msg.items:
+        out += RANGE_ITEM.pack(
+            o.subject,
+            int(o.kind),
+            _round(o.range, 1000, "range", 0, INVALID_RANGE_MM - 1),
+            _quality_value(o, quality),
+        )
+    return bytes(out)
+
+
+def _quality_value(o: RangeItem, quality: RangeQuality) -> int:
+    if quality == RangeQuality.SIGMA:
+        return _round(o.sigma or 0.0, 1000, "sigma", 1, MAX_SIGMA_MM)
+    if quality == RangeQuality.RSSI:
+        return _round(o.rssi or 0.0, 100, "rssi", MIN_RSSI_CDBM, MAX_RSSI_CDBM)
+    return 0
+
+
+def _status_bytes(msg: Status) -> bytes:
+    return STATUS.pack(msg.battery_mv, msg.error_flags, msg.odom_dropped, msg.tx_retries)
 
 
 def _start_pose(p: tuple[float, float, float] | None) -> tuple[int, int, int]:
@@ -207,73 +292,132 @@ def _decode(data: bytes) -> RobotMessage:
         raise _Invalid("spec_version", f"unsupported version {version} (gateway speaks 1)")
     if not MIN_ROBOT_ID <= robot_id <= MAX_ROBOT_ID:
         raise _Invalid("robot_id", f"{robot_id} is reserved")
+    body_decoder = _DECODERS.get(mtype)
+    if body_decoder is None:
+        raise _Invalid("msg_type", f"unknown message type {mtype}")
     head = {"robot_id": robot_id, "seq": seq, "t": t_ms / 1000}
-    body = data[HEADER.size :]
-    if mtype == MsgType.HELLO:
-        _exact(body, HELLO.size, "hello")
-        fw, rng, fov, rate, flags, sx, sy, syaw = HELLO.unpack(body)
-        if rng == INVALID_RANGE_MM:
-            raise _Invalid("max_range_mm", "invalid value 0xFFFF")
-        if fov > 6283:
-            raise _Invalid("fov_mrad", f"{fov} exceeds 2*pi")
-        unknown = (sx == INVALID_I32, sy == INVALID_I32, syaw == INVALID_I16)
-        if any(unknown) and not all(unknown):
-            raise _Invalid("start_pose", "partly unknown: all three or none must be the sentinel")
-        if not any(unknown) and abs(syaw) > MAX_BEARING_MRAD:
-            raise _Invalid("start_yaw_mrad", f"{syaw} outside [-3142, 3142]")
-        start = None if all(unknown) else (sx / 1000, sy / 1000, syaw / 1000)
-        return Hello(
-            **head,
-            fw_version=fw,
-            max_range_m=rng / 1000,
-            fov_rad=fov / 1000,
-            odom_rate_hz=rate,
-            flags=flags,
-            start_pose=start,
-        )
-    if mtype == MsgType.ODOMETRY:
-        n = _count(body, MAX_ODOM_SAMPLES, ODOM_SAMPLE.size, "samples")
-        samples = []
-        last = -1
-        for i, (off, v, w) in enumerate(ODOM_SAMPLE.iter_unpack(body[1:])):
-            if v == INVALID_I16:
-                raise _Invalid(f"samples[{i}].v", "invalid value (NaN sentinel)")
-            if w == INVALID_I16:
-                raise _Invalid(f"samples[{i}].w", "invalid value (NaN sentinel)")
-            if off < last:
-                raise _Invalid(f"samples[{i}].offset_ms", "offsets must not decrease")
-            last = off
-            samples.append(OdomSample(dt=off / 1000, v=v / 1000, w=w / 1000))
-        assert len(samples) == n
-        return Odometry(**head, samples=samples)
-    if mtype == MsgType.OBSERVATIONS:
-        _count(body, MAX_OBSERVATIONS, OBS_ITEM.size, "items")
-        items = []
-        for i, (subject, kind, rng, bearing) in enumerate(OBS_ITEM.iter_unpack(body[1:])):
-            if kind not in (0, 1):
-                raise _Invalid(f"items[{i}].kind", f"unknown kind {kind}")
-            if rng == INVALID_RANGE_MM:
-                raise _Invalid(f"items[{i}].range_mm", "invalid value 0xFFFF")
-            if bearing == INVALID_I16:
-                raise _Invalid(f"items[{i}].bearing_mrad", "invalid value (NaN sentinel)")
-            if abs(bearing) > MAX_BEARING_MRAD:
-                raise _Invalid(f"items[{i}].bearing_mrad", f"{bearing} outside [-3142, 3142]")
-            items.append(
-                Observation(
-                    subject=subject,
-                    kind=SubjectKind(kind),
-                    range=rng / 1000,
-                    bearing=bearing / 1000,
-                )
+    return body_decoder(data[HEADER.size :], head)
+
+
+def _hello(body: bytes, head: dict) -> Hello:
+    _exact(body, HELLO.size, "hello")
+    fw, rng, fov, rate, flags, sx, sy, syaw = HELLO.unpack(body)
+    if rng == INVALID_RANGE_MM:
+        raise _Invalid("max_range_mm", "invalid value 0xFFFF")
+    if fov > 6283:
+        raise _Invalid("fov_mrad", f"{fov} exceeds 2*pi")
+    unknown = (sx == INVALID_I32, sy == INVALID_I32, syaw == INVALID_I16)
+    if any(unknown) and not all(unknown):
+        raise _Invalid("start_pose", "partly unknown: all three or none must be the sentinel")
+    if not any(unknown) and abs(syaw) > MAX_BEARING_MRAD:
+        raise _Invalid("start_yaw_mrad", f"{syaw} outside [-3142, 3142]")
+    start = None if all(unknown) else (sx / 1000, sy / 1000, syaw / 1000)
+    return Hello(
+        **head,
+        fw_version=fw,
+        max_range_m=rng / 1000,
+        fov_rad=fov / 1000,
+        odom_rate_hz=rate,
+        flags=flags,
+        start_pose=start,
+    )
+
+
+def _odometry(body: bytes, head: dict) -> Odometry:
+    _count(body, 1, MAX_ODOM_SAMPLES, ODOM_SAMPLE.size, "samples")
+    samples = []
+    last = -1
+    for i, (off, v, w) in enumerate(ODOM_SAMPLE.iter_unpack(body[1:])):
+        if v == INVALID_I16:
+            raise _Invalid(f"samples[{i}].v", "invalid value (NaN sentinel)")
+        if w == INVALID_I16:
+            raise _Invalid(f"samples[{i}].w", "invalid value (NaN sentinel)")
+        if off < last:
+            raise _Invalid(f"samples[{i}].offset_ms", "offsets must not decrease")
+        last = off
+        samples.append(OdomSample(dt=off / 1000, v=v / 1000, w=w / 1000))
+    return Odometry(**head, samples=samples)
+
+
+def _subject(i: int, kind: int, rng: int) -> None:
+    if kind not in (0, 1):
+        raise _Invalid(f"items[{i}].kind", f"unknown kind {kind}")
+    if rng == INVALID_RANGE_MM:
+        raise _Invalid(f"items[{i}].range_mm", "invalid value 0xFFFF")
+
+
+def _observations(body: bytes, head: dict) -> Observations:
+    _count(body, 1, MAX_OBSERVATIONS, OBS_ITEM.size, "items")
+    items = []
+    for i, (subject, kind, rng, bearing) in enumerate(OBS_ITEM.iter_unpack(body[1:])):
+        _subject(i, kind, rng)
+        if bearing == INVALID_I16:
+            raise _Invalid(f"items[{i}].bearing_mrad", "invalid value (NaN sentinel)")
+        if abs(bearing) > MAX_BEARING_MRAD:
+            raise _Invalid(f"items[{i}].bearing_mrad", f"{bearing} outside [-3142, 3142]")
+        items.append(
+            Observation(
+                subject=subject, kind=SubjectKind(kind), range=rng / 1000, bearing=bearing / 1000
             )
-        return Observations(**head, items=items)
-    if mtype == MsgType.STATUS:
-        _exact(body, STATUS.size, "status")
-        bat, err, dropped, retries = STATUS.unpack(body)
-        return Status(
-            **head, battery_mv=bat, error_flags=err, odom_dropped=dropped, tx_retries=retries
         )
-    raise _Invalid("msg_type", f"unknown message type {mtype}")
+    return Observations(**head, items=items)
+
+
+def _ranges(body: bytes, head: dict) -> Ranges:
+    _count(body, 2, MAX_RANGES, RANGE_ITEM.size, "items")
+    if body[1] not in RangeQuality.__members__.values():
+        raise _Invalid("quality_kind", f"unknown quality kind {body[1]}")
+    quality = RangeQuality(body[1])
+    items = []
+    for i, (subject, kind, rng, value) in enumerate(RANGE_ITEM.iter_unpack(body[2:])):
+        _subject(i, kind, rng)
+        items.append(
+            RangeItem(
+                subject=subject,
+                kind=SubjectKind(kind),
+                range=rng / 1000,
+                **_quality_fields(i, quality, value),
+            )
+        )
+    return Ranges(**head, items=items)
+
+
+def _quality_fields(i: int, quality: RangeQuality, value: int) -> dict[str, float]:
+    """An item's quality value (wire units) as the model's fields, checked for ``quality``."""
+    if quality == RangeQuality.SIGMA:
+        if value < 1:
+            raise _Invalid(f"items[{i}].quality", f"range sigma {value} mm must be >= 1")
+        return {"sigma": value / 1000}
+    if quality == RangeQuality.RSSI:
+        if not MIN_RSSI_CDBM <= value <= MAX_RSSI_CDBM:
+            raise _Invalid(f"items[{i}].quality", f"RSSI {value / 100} dBm outside [-150, 30] dBm")
+        return {"rssi": value / 100}
+    if value != 0:
+        raise _Invalid(f"items[{i}].quality", f"{value}: must be 0 with quality kind 0 (none)")
+    return {}
+
+
+def _status(body: bytes, head: dict) -> Status:
+    _exact(body, STATUS.size, "status")
+    bat, err, dropped, retries = STATUS.unpack(body)
+    return Status(**head, battery_mv=bat, error_flags=err, odom_dropped=dropped, tx_retries=retries)
+
+
+# The message table: wire type -> body decoder, model -> (wire type, body encoder).
+_DECODERS: dict[int, Callable[[bytes, dict], RobotMessage]] = {
+    MsgType.HELLO: _hello,
+    MsgType.ODOMETRY: _odometry,
+    MsgType.OBSERVATIONS: _observations,
+    MsgType.STATUS: _status,
+    MsgType.RANGES: _ranges,
+}
+_ENCODERS: dict[type, tuple[MsgType, Callable[[Any], bytes]]] = {
+    Hello: (MsgType.HELLO, _hello_bytes),
+    Odometry: (MsgType.ODOMETRY, _odometry_bytes),
+    Observations: (MsgType.OBSERVATIONS, _observations_bytes),
+    Status: (MsgType.STATUS, _status_bytes),
+    Ranges: (MsgType.RANGES, _ranges_bytes),
+}
 
 
 def _exact(body: bytes, size: int, field: str) -> None:
@@ -282,14 +426,16 @@ def _exact(body: bytes, size: int, field: str) -> None:
         raise _Invalid(field, f"{len(body) - size} trailing bytes")
 
 
-def _count(body: bytes, max_n: int, item_size: int, field: str) -> int:
+def _count(body: bytes, head_size: int, max_n: int, item_size: int, field: str) -> int:
+    """A counted body: ``count`` (1..max_n) first, ``head_size`` bytes, then the items."""
     _need(body, 1, f"{field}.count")
     n = body[0]
     if n == 0:
         raise _Invalid(f"{field}.count", "must be at least 1")
     if n > max_n:
         raise _Invalid(f"{field}.count", f"{n} exceeds {max_n}")
-    _exact(body[1:], n * item_size, field)
+    _need(body, head_size, field)
+    _exact(body[head_size:], n * item_size, field)
     return n
 
 

@@ -26,6 +26,8 @@ from protocol.robot import (
     Observations,
     Odometry,
     OdomSample,
+    RangeItem,
+    Ranges,
     RobotMessageError,
     Status,
     SubjectKind,
@@ -91,7 +93,7 @@ rng_mm = st.integers(0, 0xFFFE)
 
 @st.composite
 def wire_message(draw: st.DrawFn) -> list[int]:
-    kind = draw(st.sampled_from([1, 2, 3, 4]))
+    kind = draw(st.sampled_from([1, 2, 3, 4, 5]))
     head = [kind, draw(robot_id), draw(u16), draw(t_ms)]
     if kind == 1:
         pose = draw(
@@ -119,7 +121,18 @@ def wire_message(draw: st.DrawFn) -> list[int]:
         for _ in range(n):
             out += [draw(u8), draw(st.sampled_from([0, 1])), draw(rng_mm), draw(bearing)]
         return out
+    if kind == 5:
+        n = draw(st.integers(1, 11))
+        quality = draw(st.sampled_from([0, 1, 2]))
+        values = {0: st.just(0), 1: st.integers(1, 32767), 2: st.integers(-15000, 3000)}
+        out = [*head, n, quality]
+        for _ in range(n):
+            out += [draw(u8), draw(st.sampled_from([0, 1])), draw(rng_mm), draw(values[quality])]
+        return out
     return [*head, *(draw(u16) for _ in range(4))]
+
+
+QUALITY_FIELD = {1: ("sigma", 1000), 2: ("rssi", 100)}
 
 
 def m(v: int) -> float:
@@ -142,6 +155,13 @@ def to_model(f: list[int]):  # wire units -> the Python codec's model (physical 
                              range=m(f[7 + 4 * i]), bearing=m(f[8 + 4 * i]))
                  for i in range(f[4])]  # fmt: skip
         return Observations(**head, items=items)
+    if kind == 5:
+        q = QUALITY_FIELD.get(f[5])
+        items = [RangeItem(subject=f[6 + 4 * i], kind=SubjectKind(f[7 + 4 * i]),
+                           range=m(f[8 + 4 * i]),
+                           **({q[0]: f[9 + 4 * i] / q[1]} if q else {}))
+                 for i in range(f[4])]  # fmt: skip
+        return Ranges(**head, items=items)
     return Status(**head, battery_mv=f[4], error_flags=f[5], odom_dropped=f[6], tx_retries=f[7])
 
 
@@ -166,6 +186,12 @@ def to_wire(msg) -> list[int]:  # the Python codec's model -> wire units
     if isinstance(msg, Observations):
         return [3, *head, len(msg.items), *[v for o in msg.items
                 for v in (o.subject, int(o.kind), r(o.range), r(o.bearing))]]  # fmt: skip
+    if isinstance(msg, Ranges):
+        out = [5, *head, len(msg.items), int(msg.quality)]
+        for o in msg.items:
+            q = r(o.sigma) if o.sigma is not None else round(o.rssi * 100) if o.rssi is not None else 0
+            out += [o.subject, int(o.kind), r(o.range), q]
+        return out
     return [4, *head, msg.battery_mv, msg.error_flags, msg.odom_dropped, msg.tx_retries]
 
 
@@ -175,7 +201,7 @@ def text(f: list[int]) -> str:
 
 def test_c_codec_passes_the_vectors_and_the_example_node_loop() -> None:
     out = make("test")
-    assert "44 passed, 0 failed" in out and out.count(" 0 failed") == 2, out
+    assert "66 passed, 0 failed" in out and out.count(" 0 failed") == 2, out
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])

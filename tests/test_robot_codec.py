@@ -16,6 +16,7 @@ from protocol.robot import (
     MAX_MESSAGE_BYTES,
     MAX_OBSERVATIONS,
     MAX_ODOM_SAMPLES,
+    MAX_RANGES,
     ZIGLOC_CLUSTER_ID,
     ZIGLOC_ENDPOINT,
     Hello,
@@ -23,6 +24,8 @@ from protocol.robot import (
     Observations,
     Odometry,
     OdomSample,
+    RangeItem,
+    Ranges,
     RobotEncodeError,
     RobotMessageError,
     Status,
@@ -33,7 +36,13 @@ from protocol.robot import (
 SPEC = Path(__file__).resolve().parents[1] / "firmware_spec"
 VALID = json.loads((SPEC / "vectors" / "valid.json").read_text())
 INVALID = json.loads((SPEC / "vectors" / "invalid.json").read_text())
-MODELS = {"hello": Hello, "odometry": Odometry, "observations": Observations, "status": Status}
+MODELS = {
+    "hello": Hello,
+    "odometry": Odometry,
+    "observations": Observations,
+    "status": Status,
+    "ranges": Ranges,
+}
 
 
 def test_vector_counts() -> None:
@@ -84,13 +93,20 @@ def test_worst_case_sizes_as_listed_in_spec() -> None:
     status = Status(
         robot_id=1, seq=0, t=0, battery_mv=1, error_flags=1, odom_dropped=1, tx_retries=1
     )
+    full_ranges = Ranges(
+        robot_id=1,
+        seq=0,
+        t=0,
+        items=[RangeItem(subject=255, kind=1, range=65.534, rssi=-150.0)] * MAX_RANGES,
+    )
     sizes = {
         "observations": len(encode_message(full_obs)),
+        "ranges": len(encode_message(full_ranges)),
         "odometry": len(encode_message(full_odo)),
         "hello": len(encode_message(hello)),
         "status": len(encode_message(status)),
     }
-    assert sizes == {"observations": 76, "odometry": 76, "hello": 27, "status": 17}
+    assert sizes == {"observations": 76, "ranges": 77, "odometry": 76, "hello": 27, "status": 17}
     spec = (SPEC / "SPEC.md").read_text()
     for kind, n in sizes.items():
         assert f"| {kind} | {n} |" in spec, kind
@@ -129,7 +145,32 @@ obs_st = st.builds(
     range=st.integers(0, 65534).map(lambda v: v / 1000),
     bearing=st.integers(-3142, 3142).map(lambda v: v / 1000),
 )
+quality_st = st.sampled_from(
+    [
+        {},
+        {"sigma": st.integers(1, 32767).map(lambda v: v / 1000)},
+        {"rssi": st.integers(-15000, 3000).map(lambda v: v / 100)},
+    ]
+)
+ranges_st = quality_st.flatmap(
+    lambda q: st.builds(
+        Ranges,
+        **hdr,
+        items=st.lists(
+            st.builds(
+                RangeItem,
+                subject=st.integers(0, 255),
+                kind=st.integers(0, 1),
+                range=st.integers(0, 65534).map(lambda v: v / 1000),
+                **q,
+            ),
+            min_size=1,
+            max_size=MAX_RANGES,
+        ),
+    )
+)
 msg_st = st.one_of(
+    ranges_st,
     st.builds(
         Hello,
         **hdr,
@@ -171,6 +212,36 @@ msg_st = st.one_of(
 def test_round_trip_all_message_types(msg) -> None:
     raw = encode_message(msg)
     assert len(raw) <= MAX_MESSAGE_BYTES
+    assert decode_message(raw) == msg
+
+
+def test_ranges_items_share_one_quality_kind() -> None:
+    with pytest.raises(ValueError, match="one quality kind"):
+        Ranges(
+            robot_id=1,
+            seq=0,
+            t=0.0,
+            items=[
+                RangeItem(subject=1, kind=0, range=1.0, sigma=0.1),
+                RangeItem(subject=2, kind=0, range=1.0, rssi=-60.0),
+            ],
+        )
+    with pytest.raises(ValueError, match="not both"):
+        RangeItem(subject=1, kind=0, range=1.0, sigma=0.1, rssi=-60.0)
+
+
+def test_ranges_layout_is_the_specs() -> None:
+    """Section 3.6 byte by byte: count, quality kind, then subject, kind, range, quality."""
+    msg = Ranges(
+        robot_id=7,
+        seq=258,
+        t=1.5,
+        items=[RangeItem(subject=4, kind=1, range=2.049, rssi=-71.25)],
+    )
+    raw = encode_message(msg)
+    assert raw == bytes([1, 5, 7, 2, 1, 0xDC, 0x05, 0, 0, 1, 2, 4, 1]) + (2049).to_bytes(
+        2, "little"
+    ) + (-7125).to_bytes(2, "little", signed=True)
     assert decode_message(raw) == msg
 
 

@@ -3,7 +3,8 @@
  * - Odometry: samples are batched into one message, sent when it holds 11 samples or when its
  *   first sample is 150 ms old (call zl_node_poll() from a timer, e.g. every 10 ms).
  * - Observations: one sensor frame is split into messages of at most 11 items, all with the
- *   frame's time.
+ *   frame's time. Range-only sensors (UWB two-way ranging, RSSI) do the same with ranges
+ *   messages, one quality kind per frame (zl_node_ranges()).
  * - Sequence numbers: +1 per message of any type, wrapping 65535 -> 0 (uint16_t arithmetic).
  * - Clock: t_ms is the robot's millisecond clock; offsets are unsigned differences, so the
  *   2^32 ms wrap needs no special case.
@@ -120,6 +121,29 @@ int16_t zl_node_observations(zl_node_t *n, uint32_t frame_ms, const zl_obs_item_
         }
         done = (uint8_t)(done + m.count);
         r = send(n, zl_encode_observations(&m, tx_buf, sizeof tx_buf));
+        if (r < 0 && r != ZL_NODE_E_RADIO) {
+            return r; /* an item the gateway would reject: a firmware bug, say so */
+        }
+    }
+    return r;
+}
+
+int16_t zl_node_ranges(zl_node_t *n, uint32_t frame_ms, uint8_t quality_kind,
+                       const zl_range_item_t *items, uint8_t count) ZL_REENTRANT
+{
+    static zl_ranges_t m;
+    uint8_t done = 0, k;
+    int16_t r = 0;
+    m.quality_kind = quality_kind;
+    while (done < count) {
+        header(n, &m.h, frame_ms);
+        k = (uint8_t)(count - done);
+        m.count = k > ZL_MAX_ITEMS ? (uint8_t)ZL_MAX_ITEMS : k;
+        for (k = 0; k < m.count; k++) {
+            m.item[k] = items[done + k];
+        }
+        done = (uint8_t)(done + m.count);
+        r = send(n, zl_encode_ranges(&m, tx_buf, sizeof tx_buf));
         if (r < 0 && r != ZL_NODE_E_RADIO) {
             return r; /* an item the gateway would reject: a firmware bug, say so */
         }

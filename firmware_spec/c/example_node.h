@@ -24,5 +24,7 @@ int16_t zl_node_odometry(zl_node_t *n, uint32_t now_ms, int16_t v_mm_s, int16_t 
 int16_t zl_node_poll(zl_node_t *n, uint32_t now_ms);
 int16_t zl_node_observations(zl_node_t *n, uint32_t frame_ms, const zl_obs_item_t *items,
                              uint8_t count);
+int16_t zl_node_ranges(zl_node_t *n, uint32_t frame_ms, uint8_t quality_kind,
+                       const zl_range_item_t *items, uint8_t count) ZL_REENTRANT;
 int16_t zl_node_status(zl_node_t *n, uint32_t now_ms, uint16_t battery_mv, uint16_t errors);
 #endif

@@ -1,6 +1,6 @@
 """Write ``vectors.h`` (for ``test_codec.c``) from ``../vectors/valid.json`` and
 ``invalid.json``: each valid vector as its hex and its message in wire units, converted here
-from the vector's physical units (x 1000, round to nearest, ties to even, SPEC.md section 3),
+from the vector's physical units (x 1000; RSSI x 100; round to nearest, ties to even, SPEC.md 3),
 independently of the hex; each invalid vector as its hex and the field the gateway reports.
 
 Usage: python3 gen_vectors.py OUT.h
@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-TYPES = {"hello": 1, "odometry": 2, "observations": 3, "status": 4}
+TYPES = {"hello": 1, "odometry": 2, "observations": 3, "status": 4, "ranges": 5}
 KINDS = {"landmark": 0, "robot": 1, 0: 0, 1: 1}
 UNKNOWN_I32, UNKNOWN_I16 = -(2**31), -32768
 
@@ -38,9 +38,21 @@ def text(m: dict) -> str:
         f.append(len(m["items"]))
         for o in m["items"]:
             f += [o["subject"], KINDS[o["kind"]], milli(o["range"]), milli(o["bearing"])]
+    elif m["type"] == "ranges":
+        f += [len(m["items"]), *range_quality(m["items"])]
     else:
         f += [m["battery_mv"], m["error_flags"], m["odom_dropped"], m["tx_retries"]]
     return " ".join(str(v) for v in f)
+
+
+def range_quality(items: list[dict]) -> list[int]:
+    """The quality kind, then each item in wire units: sigma in mm, RSSI in 0.01 dBm."""
+    kind = 1 if items[0]["sigma"] is not None else 2 if items[0]["rssi"] is not None else 0
+    out = [kind]
+    for o in items:
+        q = milli(o["sigma"]) if kind == 1 else round(o["rssi"] * 100) if kind == 2 else 0
+        out += [o["subject"], KINDS[o["kind"]], milli(o["range"]), q]
+    return out
 
 
 def main(out: str) -> None:

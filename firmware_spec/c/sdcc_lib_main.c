@@ -14,6 +14,7 @@ void main(void)
     zl_sink += zl_encode_hello(&msg.u.hello, buf, sizeof buf);
     zl_sink += zl_encode_odometry(&msg.u.odometry, buf, sizeof buf);
     zl_sink += zl_encode_observations(&msg.u.observations, buf, sizeof buf);
+    zl_sink += zl_encode_ranges(&msg.u.ranges, buf, sizeof buf);
     zl_sink += zl_decode(buf, ZL_STATUS_SIZE, &msg, 0);
     for (;;) {
     }

@@ -6,6 +6,7 @@ static volatile uint8_t __xdata radio_out[ZL_MAX_MESSAGE];
 static zl_node_t node;
 static zl_hello_t hello;
 static zl_obs_item_t frame[ZL_MAX_ITEMS + 1];
+static zl_range_item_t ranges[ZL_MAX_ITEMS + 1];
 
 int8_t zl_radio_send(const uint8_t *payload, uint8_t len)
 {
@@ -30,6 +31,7 @@ void main(void)
         zl_node_poll(&node, t);
         if ((t & 0x1FFu) == 0u) {
             zl_node_observations(&node, t, frame, ZL_MAX_ITEMS + 1);
+            zl_node_ranges(&node, t, ZL_QUALITY_NONE, ranges, ZL_MAX_ITEMS + 1);
             zl_node_status(&node, t, 14400, 0);
         }
     }

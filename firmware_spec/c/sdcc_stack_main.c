@@ -29,6 +29,17 @@ void main(void)
     }
     ok &= zl_encode(&msg, buf, sizeof buf) == 76;
     ok &= zl_decode(buf, 76, &back, 0) == ZL_OBSERVATIONS;
+    msg.type = ZL_RANGES; /* set every ranges field: the union holds observation bytes */
+    msg.u.ranges.count = ZL_MAX_ITEMS;
+    msg.u.ranges.quality_kind = ZL_QUALITY_RSSI;
+    for (i = 0; i < ZL_MAX_ITEMS; i++) {
+        msg.u.ranges.item[i].subject_id = i;
+        msg.u.ranges.item[i].kind = ZL_LANDMARK;
+        msg.u.ranges.item[i].range_mm = 1000;
+        msg.u.ranges.item[i].quality = -7300;
+    }
+    ok &= zl_encode(&msg, buf, sizeof buf) == 77;
+    ok &= zl_decode(buf, 77, &back, 0) == ZL_RANGES;
     msg.type = ZL_ODOMETRY;
     msg.u.odometry.count = ZL_MAX_ITEMS;
     ok &= zl_encode(&msg, buf, sizeof buf) == 76;

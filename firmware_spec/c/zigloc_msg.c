@@ -114,6 +114,25 @@ static int16_t check_item(const zl_obs_item_t *o)
     return 0;
 }
 
+static int16_t check_range_item(const zl_range_item_t *o, uint8_t quality_kind)
+{
+    if (o->kind > ZL_ROBOT) {
+        return ZL_E_KIND;
+    }
+    if (o->range_mm == ZL_INVALID_RANGE_MM) {
+        return ZL_E_RANGE;
+    }
+    switch (quality_kind) {
+    case ZL_QUALITY_SIGMA:
+        return o->quality < 1 ? ZL_E_QUALITY : 0; /* int16_t: <= 32767 by type */
+    case ZL_QUALITY_RSSI:
+        return (o->quality < ZL_MIN_RSSI_CDBM || o->quality > ZL_MAX_RSSI_CDBM) ? ZL_E_QUALITY
+                                                                                 : 0;
+    default: /* ZL_QUALITY_NONE (the kind is checked before the items) */
+        return o->quality != 0 ? ZL_E_QUALITY : 0;
+    }
+}
+
 /* --- encoders ---------------------------------------------------------------------------- */
 int16_t zl_encode_hello(const zl_hello_t *m, uint8_t *buf, uint8_t cap)
 {
@@ -195,6 +214,40 @@ int16_t zl_encode_observations(const zl_observations_t *m, uint8_t *buf, uint8_t
     return r;
 }
 
+int16_t zl_encode_ranges(const zl_ranges_t *m, uint8_t *buf, uint8_t cap) ZL_REENTRANT
+{
+    uint8_t i;
+    int16_t r;
+    uint8_t *p;
+    if (m->count == 0u || m->count > ZL_MAX_ITEMS) {
+        return ZL_E_COUNT;
+    }
+    if (m->quality_kind > ZL_QUALITY_RSSI) {
+        return ZL_E_QUALITY_KIND;
+    }
+    for (i = 0; i < m->count; i++) {
+        r = check_range_item(&m->item[i], m->quality_kind);
+        if (r < 0) {
+            return r;
+        }
+    }
+    r = put_header(&m->h, ZL_RANGES, buf, cap,
+                   (uint8_t)(ZL_HEADER_SIZE + 2u + ZL_ITEM_SIZE * m->count));
+    if (r < 0) {
+        return r;
+    }
+    buf[9] = m->count;
+    buf[10] = m->quality_kind;
+    p = buf + 11;
+    for (i = 0; i < m->count; i++, p += ZL_ITEM_SIZE) {
+        p[0] = m->item[i].subject_id;
+        p[1] = m->item[i].kind;
+        put_u16(p + 2, m->item[i].range_mm);
+        put_u16(p + 4, (uint16_t)m->item[i].quality);
+    }
+    return r;
+}
+
 int16_t zl_encode_status(const zl_status_t *m, uint8_t *buf, uint8_t cap)
 {
     int16_t r = put_header(&m->h, ZL_STATUS, buf, cap, ZL_STATUS_SIZE);
@@ -219,6 +272,8 @@ int16_t zl_encode(const zl_message_t *m, uint8_t *buf, uint8_t cap)
         return zl_encode_observations(&m->u.observations, buf, cap);
     case ZL_STATUS:
         return zl_encode_status(&m->u.status, buf, cap);
+    case ZL_RANGES:
+        return zl_encode_ranges(&m->u.ranges, buf, cap);
     default:
         return ZL_E_MSG_TYPE;
     }
@@ -234,13 +289,13 @@ static int16_t fail(zl_error_t *err, int16_t code, uint8_t index)
     return code;
 }
 
-/* The body of a counted message: count 1..11, then exactly count items. */
-static int16_t check_count(const uint8_t *body, uint16_t blen, zl_error_t *err)
+/* The body of a counted message: count 1..11, head - 1 more bytes, then exactly count items. */
+static int16_t check_count(const uint8_t *body, uint16_t blen, uint8_t head, zl_error_t *err)
 {
     if (blen < 1u || body[0] == 0u || body[0] > ZL_MAX_ITEMS) {
         return fail(err, ZL_E_COUNT, 0);
     }
-    if (blen - 1u != (uint16_t)(ZL_ITEM_SIZE * body[0])) {
+    if (blen < head || blen - head != (uint16_t)(ZL_ITEM_SIZE * body[0])) {
         return fail(err, ZL_E_BODY, 0);
     }
     return 0;
@@ -269,7 +324,7 @@ int16_t zl_decode(const uint8_t *buf, uint16_t len, zl_message_t *out, zl_error_
     if (buf[2] == 0u || buf[2] == 255u) {
         return fail(err, ZL_E_ROBOT_ID, 0);
     }
-    if (buf[1] < ZL_HELLO || buf[1] > ZL_STATUS) {
+    if (buf[1] < ZL_HELLO || buf[1] > ZL_RANGES) {
         return fail(err, ZL_E_MSG_TYPE, 0);
     }
     if (err) {
@@ -299,7 +354,7 @@ int16_t zl_decode(const uint8_t *buf, uint16_t len, zl_message_t *out, zl_error_
     }
     case ZL_ODOMETRY: {
         zl_odometry_t *m = &out->u.odometry;
-        r = check_count(body, blen, err);
+        r = check_count(body, blen, 1u, err);
         if (r < 0) {
             return r;
         }
@@ -318,7 +373,7 @@ int16_t zl_decode(const uint8_t *buf, uint16_t len, zl_message_t *out, zl_error_
     }
     case ZL_OBSERVATIONS: {
         zl_observations_t *m = &out->u.observations;
-        r = check_count(body, blen, err);
+        r = check_count(body, blen, 1u, err);
         if (r < 0) {
             return r;
         }
@@ -335,6 +390,30 @@ int16_t zl_decode(const uint8_t *buf, uint16_t len, zl_message_t *out, zl_error_
             }
         }
         return ZL_OBSERVATIONS;
+    }
+    case ZL_RANGES: {
+        zl_ranges_t *m = &out->u.ranges;
+        r = check_count(body, blen, 2u, err);
+        if (r < 0) {
+            return r;
+        }
+        m->count = body[0];
+        m->quality_kind = body[1];
+        if (m->quality_kind > ZL_QUALITY_RSSI) {
+            return fail(err, ZL_E_QUALITY_KIND, 0);
+        }
+        for (i = 0; i < m->count; i++) {
+            const uint8_t *p = body + 2 + ZL_ITEM_SIZE * i;
+            m->item[i].subject_id = p[0];
+            m->item[i].kind = p[1];
+            m->item[i].range_mm = get_u16(p + 2);
+            m->item[i].quality = get_i16(p + 4);
+            r = check_range_item(&m->item[i], m->quality_kind);
+            if (r < 0) {
+                return fail(err, r, i);
+            }
+        }
+        return ZL_RANGES;
     }
     default: { /* ZL_STATUS */
         zl_status_t *m = &out->u.status;

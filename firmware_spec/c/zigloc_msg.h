@@ -12,6 +12,14 @@
 
 #include <stdint.h>
 
+/* SDCC: the functions added after the first release keep their locals and spills on the
+ * stack, not in the 8051's scarce directly addressed RAM (DSEG), which firmware needs. */
+#ifdef __SDCC
+#define ZL_REENTRANT __reentrant
+#else
+#define ZL_REENTRANT
+#endif
+
 #define ZL_SPEC_VERSION 1u
 #define ZL_ENDPOINT 0x0Au
 #define ZL_PROFILE_ID 0xC25Du
@@ -22,15 +30,30 @@
 #define ZL_HELLO_SIZE 27u
 #define ZL_STATUS_SIZE 17u
 #define ZL_ITEM_SIZE 6u      /* one odometry sample or one observation */
-#define ZL_MAX_ITEMS 11u     /* (80 - 9 - 1) / 6 */
+#define ZL_MAX_ITEMS 11u     /* (80 - 9 - 1) / 6; ranges: (80 - 9 - 2) / 6 is 11 too */
 #define ZL_INVALID_I16 (-32767 - 1)
 #define ZL_INVALID_I32 (-2147483647L - 1)
 #define ZL_INVALID_RANGE_MM 0xFFFFu
 #define ZL_MAX_BEARING_MRAD 3142
 #define ZL_MAX_FOV_MRAD 6283u
+#define ZL_MAX_SIGMA_MM 32767    /* a range sigma is 1..32767 mm */
+#define ZL_MIN_RSSI_CDBM (-15000) /* RSSI -150.00 .. +30.00 dBm, in 0.01 dBm */
+#define ZL_MAX_RSSI_CDBM 3000
 
-enum zl_msg_type { ZL_HELLO = 1, ZL_ODOMETRY = 2, ZL_OBSERVATIONS = 3, ZL_STATUS = 4 };
+enum zl_msg_type {
+    ZL_HELLO = 1,
+    ZL_ODOMETRY = 2,
+    ZL_OBSERVATIONS = 3,
+    ZL_STATUS = 4,
+    ZL_RANGES = 5            /* range-only readings (UWB two-way ranging, RSSI) */
+};
 enum zl_subject_kind { ZL_LANDMARK = 0, ZL_ROBOT = 1 };
+/* What the items' quality field of a ranges message holds (one kind per message). */
+enum zl_range_quality {
+    ZL_QUALITY_NONE = 0,     /* nothing (0): the gateway's configured range noise applies */
+    ZL_QUALITY_SIGMA = 1,    /* the range's standard deviation, mm, 1..32767 */
+    ZL_QUALITY_RSSI = 2      /* the RSSI the range was derived from, 0.01 dBm, -15000..3000 */
+};
 
 /* Errors, in the order SPEC.md section 5 checks them. The field names of vectors/invalid.json
  * are given by zl_error_field(). */
@@ -52,7 +75,9 @@ enum zl_error {
     ZL_E_KIND = -15,         /* "items[i].kind" */
     ZL_E_RANGE = -16,        /* "items[i].range_mm" */
     ZL_E_BEARING = -17,      /* "items[i].bearing_mrad" */
-    ZL_E_BUFFER = -18        /* encoder: the caller's buffer is too small (local error) */
+    ZL_E_BUFFER = -18,       /* encoder: the caller's buffer is too small (local error) */
+    ZL_E_QUALITY_KIND = -19, /* ranges: unknown quality kind: "quality_kind" */
+    ZL_E_QUALITY = -20       /* ranges: "items[i].quality" outside its kind's range */
 };
 
 typedef struct {
@@ -99,6 +124,20 @@ typedef struct {
 } zl_observations_t;
 
 typedef struct {
+    uint8_t subject_id;      /* anchor (landmark) or robot id */
+    uint8_t kind;            /* enum zl_subject_kind */
+    uint16_t range_mm;       /* 0..65534 */
+    int16_t quality;         /* as the message's quality_kind says */
+} zl_range_item_t;
+
+typedef struct {
+    zl_header_t h;
+    uint8_t count;           /* 1..11 */
+    uint8_t quality_kind;    /* enum zl_range_quality */
+    zl_range_item_t item[ZL_MAX_ITEMS];
+} zl_ranges_t;
+
+typedef struct {
     zl_header_t h;
     uint16_t battery_mv;
     uint16_t error_flags;
@@ -114,6 +153,7 @@ typedef struct {
         zl_odometry_t odometry;
         zl_observations_t observations;
         zl_status_t status;
+        zl_ranges_t ranges;
     } u;
 } zl_message_t;
 
@@ -121,7 +161,7 @@ typedef struct {
 typedef struct {
     int8_t code;             /* enum zl_error, 0 when none */
     uint8_t type;            /* the message type, when known (to name body errors) */
-    uint8_t index;           /* item or sample index for ZL_E_V ... ZL_E_BEARING */
+    uint8_t index;           /* item or sample index for ZL_E_V ... ZL_E_BEARING, ZL_E_QUALITY */
 } zl_error_t;
 
 /* Encoders: write the message into buf (cap bytes); return its length or a negative code.
@@ -130,6 +170,7 @@ int16_t zl_encode_hello(const zl_hello_t *m, uint8_t *buf, uint8_t cap);
 int16_t zl_encode_odometry(const zl_odometry_t *m, uint8_t *buf, uint8_t cap);
 int16_t zl_encode_observations(const zl_observations_t *m, uint8_t *buf, uint8_t cap);
 int16_t zl_encode_status(const zl_status_t *m, uint8_t *buf, uint8_t cap);
+int16_t zl_encode_ranges(const zl_ranges_t *m, uint8_t *buf, uint8_t cap) ZL_REENTRANT;
 int16_t zl_encode(const zl_message_t *m, uint8_t *buf, uint8_t cap);
 
 /* Decoder and validator: fills out and returns the message type, or a negative code with

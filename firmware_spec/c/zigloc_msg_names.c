@@ -66,6 +66,11 @@ uint8_t zl_error_field(const zl_error_t *err, char *name, uint8_t cap)
     case ZL_E_BEARING:
         leaf = "].bearing_mrad";
         break;
+    case ZL_E_QUALITY_KIND:
+        return append(name, 0, cap, "quality_kind");
+    case ZL_E_QUALITY:
+        leaf = "].quality";
+        break;
     default:
         return append(name, 0, cap, "buffer");
     }

@@ -24,7 +24,7 @@ static int next(const char **p, long long *v)
 
 int zl_text_parse(const char *line, zl_message_t *m)
 {
-    long long f[4 + 1 + 4 * ZL_MAX_ITEMS];
+    long long f[4 + 2 + 4 * ZL_MAX_ITEMS];
     const char *p = line;
     int n = 0;
     int i;
@@ -80,6 +80,22 @@ int zl_text_parse(const char *line, zl_message_t *m)
         }
         return 0;
     }
+    case ZL_RANGES: {
+        int count = n > 5 ? (int)f[4] : -1;
+        if (count < 0 || count > (int)ZL_MAX_ITEMS || n != 6 + 4 * count) {
+            return -1;
+        }
+        m->u.ranges.count = (uint8_t)count;
+        m->u.ranges.quality_kind = (uint8_t)f[5];
+        for (i = 0; i < count; i++) {
+            const long long *g = &f[6 + 4 * i];
+            m->u.ranges.item[i].subject_id = (uint8_t)g[0];
+            m->u.ranges.item[i].kind = (uint8_t)g[1];
+            m->u.ranges.item[i].range_mm = (uint16_t)g[2];
+            m->u.ranges.item[i].quality = (int16_t)g[3];
+        }
+        return 0;
+    }
     case ZL_STATUS:
         if (n != 8) {
             return -1;
@@ -122,6 +138,15 @@ void zl_text_format(const zl_message_t *m, char *out, size_t cap)
             const zl_obs_item_t *o = &m->u.observations.item[i];
             k += (size_t)snprintf(out + k, cap - k, " %u %u %u %d", o->subject_id, o->kind,
                                   o->range_mm, o->bearing_mrad);
+        }
+        break;
+    case ZL_RANGES:
+        k += (size_t)snprintf(out + k, cap - k, " %u %u", m->u.ranges.count,
+                              m->u.ranges.quality_kind);
+        for (i = 0; i < m->u.ranges.count && k < cap; i++) {
+            const zl_range_item_t *o = &m->u.ranges.item[i];
+            k += (size_t)snprintf(out + k, cap - k, " %u %u %u %d", o->subject_id, o->kind,
+                                  o->range_mm, o->quality);
         }
         break;
     default: {

@@ -3,7 +3,8 @@
  *   hello        1 robot seq t_ms fw max_range fov rate flags x y yaw
  *   odometry     2 robot seq t_ms n (offset v w) x n
  *   observations 3 robot seq t_ms n (subject kind range bearing) x n
- *   status       4 robot seq t_ms battery errors dropped retries */
+ *   status       4 robot seq t_ms battery errors dropped retries
+ *   ranges       5 robot seq t_ms n quality_kind (subject kind range quality) x n */
 #ifndef ZL_TEXT_H
 #define ZL_TEXT_H
 #include <stddef.h>
