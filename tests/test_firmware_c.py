@@ -189,7 +189,8 @@ def to_wire(msg) -> list[int]:  # the Python codec's model -> wire units
     if isinstance(msg, Ranges):
         out = [5, *head, len(msg.items), int(msg.quality)]
         for o in msg.items:
-            q = r(o.sigma) if o.sigma is not None else round(o.rssi * 100) if o.rssi is not None else 0
+            q = 0 if o.rssi is None else round(o.rssi * 100)
+            q = r(o.sigma) if o.sigma is not None else q
             out += [o.subject, int(o.kind), r(o.range), q]
         return out
     return [4, *head, msg.battery_mv, msg.error_flags, msg.odom_dropped, msg.tx_retries]
