@@ -13,6 +13,8 @@ from protocol.robot import (
     ZIGLOC_ENDPOINT,
     Observation,
     Observations,
+    RangeItem,
+    Ranges,
     encode_message,
 )
 from protocol.znp import request
@@ -122,3 +124,73 @@ def test_decode_at_lines() -> None:
     assert out[1]["robot"]["items"][0]["range"] == 1.682
     assert out[2]["code"] == 60
     assert summary["noise"] == 1
+
+
+def ranges_payload(patch: dict[int, int] | None = None) -> bytes:
+    """A ranges message, with the bytes at the keys of ``patch`` replaced."""
+    msg = Ranges(
+        robot_id=4,
+        seq=9,
+        t=2.25,
+        items=[
+            RangeItem(subject=105, kind=0, range=2.955, rssi=-61.5),
+            RangeItem(subject=2, kind=1, range=1.25, rssi=-55.0),
+        ],
+    )
+    raw = bytearray(encode_message(msg))
+    for offset, value in (patch or {}).items():
+        raw[offset] = value
+    return bytes(raw)
+
+
+def test_decode_ranges_over_znp_and_at() -> None:
+    """A range-only message (type 5) decodes with its items' RSSI; a bad one names its field,
+    over both transports."""
+    af = [
+        request(
+            "AF_INCOMING_MSG",
+            group_id=0,
+            cluster_id=ZIGLOC_CLUSTER_ID,
+            src_addr=0x1004,
+            src_endpoint=ZIGLOC_ENDPOINT,
+            dst_endpoint=ZIGLOC_ENDPOINT,
+            was_broadcast=0,
+            link_quality=180,
+            security_use=0,
+            timestamp=7,
+            trans_seq_number=n,
+            data=payload,
+            mac_src_addr=0x1004,
+            radius=1,
+        ).to_bytes()
+        for n, payload in enumerate([ranges_payload(), ranges_payload({10: 7})])
+    ]
+    out, _ = run_decode(b"".join(af))
+    robot = out[0]["robot"]
+    assert robot["type"] == "ranges" and robot["robot_id"] == 4
+    assert robot["items"][0] == {
+        "subject": 105,
+        "kind": 0,
+        "range": 2.955,
+        "sigma": None,
+        "rssi": -61.5,
+    }
+    assert robot["items"][1]["kind"] == 1 and robot["items"][1]["rssi"] == -55.0
+    assert out[1]["robot_error"]["field"] == "quality_kind"
+    at = b"".join(
+        encode_event("RX", src_addr=0x1004, endpoint=10, cluster_id=0xFC10, link_quality=99, data=p)
+        for p in (ranges_payload(), ranges_payload({13: 0xFF, 14: 0xFF}))
+    )
+    out, _ = run_decode(at, "--format", "at")
+    assert out[0]["robot"]["items"][0]["rssi"] == -61.5
+    assert out[1]["robot_error"]["field"] == "items[0].range_mm"
+
+
+def test_the_at_md_ranges_example_decodes() -> None:
+    line = next(
+        ln.strip() for ln in (ROOT / "firmware_spec" / "AT.md").read_text().splitlines()
+        if ln.strip().startswith("+RX:1004")
+    )  # fmt: skip
+    out, _ = run_decode(line.encode() + b"\r\n", "--format", "at")
+    assert out[0]["robot"]["type"] == "ranges"
+    assert [i["rssi"] for i in out[0]["robot"]["items"]] == [-61.5, -55.0]
