@@ -1,0 +1,171 @@
+"""Range-only MRCLAM *through the radio*: dataset 7 with the bearings dropped, played by the
+fake coordinator as ranges messages (SPEC.md 3.6) in AF_INCOMING_MSG frames over a pty, into
+the real daemon; scored from the poses it streams (``WATCH``) against Vicon, and compared with
+``zigloc eval mrclam --range-only`` on the same data, settings and seed.
+
+Scoring as ``tests/test_e2e_mrclam.py`` and ``zigloc eval``: on eval's 0.5 s grid, the latest
+streamed estimate at each grid time, per-robot position RMSE (m). The issue's target: the radio
+figure stays within 20 % of eval's (``ratio`` = radio / eval; ``ok`` when every robot's ratio
+is within [0.8, 1.2], and the median's).
+
+Run: ``.venv/bin/python bench/range_only_radio.py [--seconds 900] [--speed 8]
+[--estimator pso-fastslam] [--known-map] [--seed 0]``. Needs both halves of issue 21:
+``fake-coordinator --range-only`` and ``eval mrclam --range-only``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from _util import wait  # noqa: E402
+
+from gateway.api.client import DaemonClient  # noqa: E402
+from gateway.datasets import mrclam  # noqa: E402
+from gateway.datasets.survey import format_survey  # noqa: E402
+from gateway.fake.coordinator import control  # noqa: E402
+
+MRCLAM = (ROOT / ".." / "shared" / "datasets" / "mrclam7").resolve()
+SAMPLE_PERIOD_S = 0.5  # zigloc eval's scoring grid
+PY = [sys.executable, "-m", "gateway"]
+
+
+def write_config(tmp: Path, data: mrclam.MrclamData, a: argparse.Namespace) -> Path:
+    cfg = tmp / "z.toml"
+    text = '[estimator]\nprofile = "mrclam"\nreorder_window_s = 1.0\n'
+    text += f"[estimator.filter]\nparticles = {a.particles}\nseed = {a.seed}\n"
+    if a.known_map:
+        survey = tmp / "anchors.csv"
+        sig = {k: np.diag(np.maximum(data.landmark_sigma[k], 0.001) ** 2) for k in data.landmarks}
+        survey.write_text(format_survey({k: (v, sig[k]) for k, v in data.landmarks.items()}))
+        text += f'[map]\nlandmarks = "{survey}"\n'
+    cfg.write_text(text)
+    return cfg
+
+
+def stream_poses(tmp: Path, cfg: Path, a: argparse.Namespace) -> tuple[dict, dict, dict]:
+    """Run the fake coordinator and the daemon; the streamed poses per robot (robot time s,
+    x m, y m), the daemon's STATUS and the fake's stats."""
+    tty, ctl, sock = tmp / "tty", tmp / "ctl", tmp / "sock"
+    fake = subprocess.Popen(
+        [*PY, "fake-coordinator", "--world", f"mrclam:{MRCLAM}", "--range-only",
+         "--duration", str(a.seconds), "--speed", str(a.speed),
+         "--link", str(tty), "--control", str(ctl)],
+        stdout=subprocess.DEVNULL, stderr=(tmp / "fake.log").open("w"), cwd=ROOT,
+    )  # fmt: skip
+    wait(lambda: tty.exists() and ctl.exists(), 120, "fake")
+    daemon = subprocess.Popen(
+        [*PY, "run", "--config", str(cfg), "--device", str(tty), "--socket", str(sock),
+         "--state-dir", str(tmp / "state"), "--clock-scale", str(a.speed),
+         "--estimator", a.estimator, "--log-format", "json"],
+        stdout=subprocess.DEVNULL, stderr=(tmp / "daemon.log").open("w"), cwd=ROOT,
+    )  # fmt: skip
+    poses: dict[int, list[tuple[float, float, float]]] = {}
+    try:
+        wait(lambda: sock.exists(), 60, "daemon socket")
+        c = DaemonClient(str(sock))
+        c.send({"class": "WATCH", "rate": 1000, "events": ["pose"]})
+        c.sock.settimeout(1.0)
+        t_end = time.monotonic() + a.seconds / a.speed + 120
+        last_pose = time.monotonic()
+        while time.monotonic() < t_end:
+            try:
+                o = c.read()
+            except TimeoutError:
+                if control(ctl, "stats")["finished"] and time.monotonic() - last_pose > 3:
+                    break
+                continue
+            if o.get("class") == "POSE" and o.get("mode") == 3 and "robot_time" in o:
+                last_pose = time.monotonic()
+                poses.setdefault(o["robot"], []).append((o["robot_time"], o["x"], o["y"]))
+        status = c.request("STATUS")
+        stats = control(ctl, "stats")
+        c.close()
+    finally:
+        daemon.send_signal(signal.SIGTERM)
+        daemon.wait(30)
+        fake.terminate()
+        fake.wait(30)
+    return poses, status, stats
+
+
+def score(poses: dict, data: mrclam.MrclamData, seconds: float) -> dict[int, float]:
+    """Per-robot RMSE (m) on eval's grid, the latest streamed estimate at each grid time."""
+    grid = np.arange(data.start_time, data.start_time + seconds, SAMPLE_PERIOD_S)
+    out = {}
+    for rid, rows in sorted(poses.items()):
+        arr = np.array(sorted(rows))
+        t = arr[:, 0] + data.start_time  # robot clock zero = the world's epoch
+        idx = np.searchsorted(t, grid, side="right") - 1
+        idx = np.unique(idx[idx >= 0])
+        truth = mrclam.interp_pose(data.robots[rid].groundtruth, t[idx])
+        err = np.hypot(arr[idx, 1] - truth[:, 0], arr[idx, 2] - truth[:, 1])
+        out[rid] = float(np.sqrt(np.mean(err**2)))
+    return out
+
+
+def offline(a: argparse.Namespace) -> dict[int, float]:
+    """``zigloc eval mrclam --range-only`` with the same settings: per-robot RMSE (m)."""
+    cmd = [*PY, "eval", "mrclam", str(MRCLAM), "--range-only", "--json",
+           "--estimator", a.estimator, "--duration", str(a.seconds),
+           "--particles", str(a.particles), "--seed", str(a.seed)]  # fmt: skip
+    if a.known_map:
+        cmd.append("--known-map")
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=True)
+    rep = json.loads(p.stdout)
+    return {int(k): float(v["rmse_position_m"]) for k, v in rep["robots"].items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=900.0)
+    ap.add_argument("--speed", type=float, default=8.0)
+    ap.add_argument("--estimator", default="pso-fastslam")
+    ap.add_argument("--particles", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--known-map", action="store_true", help="surveyed anchors (localization)")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    data = mrclam.load(MRCLAM, duration=a.seconds)
+    tmp = Path(tempfile.mkdtemp(prefix="zigloc-range-radio-"))
+    poses, status, stats = stream_poses(tmp, write_config(tmp, data, a), a)
+    radio = score(poses, data, a.seconds)
+    ref = offline(a)
+    ratio = {r: radio[r] / ref[r] for r in radio if r in ref and ref[r] > 0}
+    med = float(np.median(list(radio.values()))) / float(np.median(list(ref.values())))
+    ok = bool(ratio) and all(0.8 <= q <= 1.2 for q in [*ratio.values(), med])
+    reg = status["counters"]["registry"]
+    rep = {
+        "case": f"MRCLAM7 range-only, {a.seconds:.0f} s at x{a.speed:g}, {a.estimator}, "
+        f"{'surveyed anchors' if a.known_map else 'SLAM'}, known starts",
+        "radio_rmse_m": radio,
+        "eval_rmse_m": ref,
+        "ratio": ratio,
+        "median_ratio": med,
+        "ok": ok,
+        "messages": {"sent": stats["sent"], "received": reg["messages"], "lost": reg["lost"]},
+        "by_type": reg.get("by_type", {}),
+    }
+    if a.json:
+        print(json.dumps(rep))
+        return
+    print(rep["case"])
+    for rid in sorted(radio):
+        print(f"  robot {rid}: radio {radio[rid]:.3f} m  eval {ref.get(rid, float('nan')):.3f} m"
+              f"  ratio {ratio.get(rid, float('nan')):.2f}")  # fmt: skip
+    print(f"  median ratio {med:.2f}; within 20 %: {ok}; messages {rep['messages']}")
+
+
+if __name__ == "__main__":
+    main()
