@@ -30,7 +30,11 @@ def register(sub: Any) -> None:
     r.set_defaults(run=cmd_run, own_logging=True)
 
     f = sub.add_parser("fake-coordinator", help="a fake CC2530 on a pty or TCP")
-    f.add_argument("--world", default="sim:paper-multi", help="sim:NAME or mrclam:DIR")
+    f.add_argument(
+        "--world",
+        default="sim:paper-multi",
+        help="sim:NAME, mrclam:DIR, rssi[:SCENARIO] (ZigBee RSSI ranging), load:N",
+    )
     f.add_argument("--robot-count", type=int, help="how many robots (sim and load worlds)")
     f.add_argument("--duration", type=float, help="world seconds to replay")
     f.add_argument("--speed", type=float, default=1.0)
@@ -59,6 +63,11 @@ def register(sub: Any) -> None:
         "--no-start-poses",
         action="store_true",
         help="hellos carry no start pose (no motion capture): robots join by search",
+    )
+    f.add_argument(
+        "--range-only",
+        action="store_true",
+        help="mrclam: drop the bearings; robots send ranges messages (robot-robot ranges kept)",
     )
     f.set_defaults(run=cmd_fake_coordinator, own_logging=True)
 
@@ -122,7 +131,12 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
     setup_logging("info")
     try:
         world = parse_world(
-            args.world, args.robot_count, args.duration, args.seed, args.no_start_poses
+            args.world,
+            args.robot_count,
+            args.duration,
+            args.seed,
+            args.no_start_poses,
+            range_only=args.range_only,
         )
         for spec in args.silence:
             world = silence(world, Silence.parse(spec))

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.datasets.mrclam import Event
+from gateway.fake.ranges import RangeFrame, range_batches
 from protocol.robot import (
     MAX_OBSERVATIONS,
     Hello,
@@ -20,6 +21,7 @@ from protocol.robot import (
     Observations,
     Odometry,
     OdomSample,
+    Ranges,
     RobotMessage,
     Status,
     SubjectKind,
@@ -43,7 +45,7 @@ class Packet:
 
 
 def robot_packets(
-    events: Iterable[Event],
+    events: Iterable[Event | RangeFrame],
     initial: dict[int, tuple[float, np.ndarray]],
     robots: set[int],
     epoch: float,
@@ -125,7 +127,12 @@ def robot_packets(
                     tx_retries=0,
                 ),
             )
-        if e.kind == 0:
+        if isinstance(e, RangeFrame):  # a range-only sensor frame (UWB, RSSI)
+            yield from flush(r)
+            for items in range_batches(e.readings):
+                msg = Ranges(robot_id=r, seq=next_seq(r), t=round(e.t - epoch, 3), items=items)
+                yield packet(e.t, r, msg)
+        elif e.kind == 0:
             batch = pending[r]
             if batch and (
                 len(batch) >= ODOM_BATCH

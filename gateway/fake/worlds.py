@@ -13,6 +13,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from gateway.datasets import mrclam
+from gateway.fake.ranges import (
+    MAX_WIRE_RANGE_M,
+    PathLossLike,
+    RangeFrame,
+    drop_bearings,
+    rssi_frames,
+)
 from gateway.fake.robots import Packet, robot_packets
 
 if TYPE_CHECKING:
@@ -52,29 +59,41 @@ class World:
         return int(np.clip(q, 1, 255))
 
 
+# MRCLAM's cameras report ranges up to 8.4 m (dataset 7); a range-only robot's hello announces
+# a max range the gateway enforces (SPEC.md 5), so it is set above every range of the set.
+MRCLAM_RANGE_ONLY_MAX_M = 10.0
+
+
 def mrclam_world(
     directory: str | Path,
     robots: list[int] | None = None,
     duration: float | None = None,
     start_poses: bool = True,
+    range_only: bool = False,
 ) -> World:
+    """MRCLAM replayed; ``range_only``: the bearings dropped, every sighting sent as a range
+    (ranges messages), robot-robot ranges kept."""
     data = mrclam.load(directory, robots, duration)
     initial = {r: data.initial_pose(r) for r in data.robots}
     epoch = data.start_time
+    evs: list = mrclam.events(data)
+    if range_only:
+        evs = drop_bearings(evs, data.robot_subjects)
     pk = list(
         robot_packets(
-            mrclam.events(data),
+            evs,
             initial,
             set(data.robots),
             epoch,
-            max_range_m=6.0,
+            max_range_m=MRCLAM_RANGE_ONLY_MAX_M if range_only else 6.0,
             odom_rate_hz=67,
             robot_subjects=data.robot_subjects,
             start_poses=start_poses,
         )
     )
     truth = {r: d.groundtruth for r, d in data.robots.items()}
-    return World("mrclam", pk, truth, data.landmarks, epoch, lqi_scale_m=10.0)
+    name = "mrclam-range-only" if range_only else "mrclam"
+    return World(name, pk, truth, data.landmarks, epoch, lqi_scale_m=10.0)
 
 
 def silence(world: World, s: Silence) -> World:
@@ -149,27 +168,93 @@ def sim_world(
     return World(f"sim:{scenario}", pk, truth, run.landmarks, 0.0, lqi_scale_m=lqi_scale)
 
 
+RSSI_PERIOD_S = 0.5  # each robot hears the anchors' and robots' frames twice a second
+RSSI_SENSITIVITY_DBM = -95.0  # CC2530: -97 dBm; frames below are not heard
+
+
+def rssi_world(
+    scenario: str = "mrclam-arena",
+    robots: int | None = None,
+    seed: int = 0,
+    duration: float | None = None,
+    start_poses: bool = True,
+    path_loss: PathLossLike | None = None,
+) -> World:
+    """A site with nothing but ZigBee radios: the simulated robots of ``scenario`` (their
+    odometry) range to the scenario's landmarks, here ZigBee anchor nodes, and to each other,
+    by the RSSI of their frames (``path_loss``; default: the estimator's default log-distance
+    model). Ranges messages carry the RSSI-derived range and the RSSI of every item."""
+    from gateway.tools.sim import simulate
+
+    if path_loss is None:
+        from gateway.estimator.ranging import PathLoss
+
+        path_loss = PathLoss()
+    model = path_loss
+    run = simulate(scenario, robots, seed, duration)
+    truth = _unwrapped(run.truth)
+    rng = np.random.default_rng(seed + 7919)  # its own stream: the motion stays the sim's
+    frames = rssi_frames(truth, run.landmarks, model, rng, RSSI_PERIOD_S, RSSI_SENSITIVITY_DBM)
+    odometry = [e for e in run.events if e.kind == 0]
+    evs = sorted([*odometry, *frames], key=lambda e: (e.t, isinstance(e, RangeFrame), e.robot))
+    arena = scenario == "mrclam-arena"
+    pk = list(
+        robot_packets(
+            evs,
+            run.initial,
+            set(truth),
+            0.0,
+            max_range_m=MAX_WIRE_RANGE_M,
+            odom_rate_hz=50 if arena else 40,
+            start_poses=start_poses,
+        )
+    )
+    lqi_scale = 15.0 if arena else 150.0
+    return World(f"rssi:{scenario}", pk, truth, run.landmarks, 0.0, lqi_scale_m=lqi_scale)
+
+
+def _unwrapped(truth: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    out = {}
+    for r, tr in truth.items():
+        tr = tr.copy()
+        tr[:, 3] = np.unwrap(tr[:, 3])
+        out[r] = tr
+    return out
+
+
 def parse_world(
     spec: str,
     robots: int | None = None,
     duration: float | None = None,
     seed: int = 0,
     no_start_poses: bool = False,
+    range_only: bool = False,
 ) -> World:
-    """``sim:NAME`` or ``mrclam:DIR``; ``no_start_poses``: hellos without start poses (no
-    motion capture), MRCLAM and sim worlds."""
+    """``sim:NAME``, ``mrclam:DIR``, ``rssi[:NAME]``, ``load:N``; ``no_start_poses``: hellos
+    without start poses (no motion capture), MRCLAM and sim worlds; ``range_only``: MRCLAM
+    with the bearings dropped (ranges messages)."""
     kind, _, arg = spec.partition(":")
+    if range_only and kind != "mrclam":
+        raise ValueError(f"--range-only applies to mrclam worlds, not {kind!r}")
     if kind == "sim":
         return sim_world(
             arg or "paper-multi", robots, seed, duration, start_poses=not no_start_poses
         )
     if kind == "mrclam":
         ids = list(range(1, robots + 1)) if robots else None
-        return mrclam_world(arg, ids, duration, start_poses=not no_start_poses)
+        return mrclam_world(
+            arg, ids, duration, start_poses=not no_start_poses, range_only=range_only
+        )
+    if kind == "rssi":
+        return rssi_world(
+            arg or "mrclam-arena", robots, seed, duration, start_poses=not no_start_poses
+        )
     if kind in ("load", "load-sync"):
         n = int(arg or robots or 50)
         return load_world(n, duration or 60.0, seed=seed, synchronized=kind == "load-sync")
-    raise ValueError(f"unknown world {spec!r}: use sim:NAME, mrclam:DIR, load:N or load-sync:N")
+    raise ValueError(
+        f"unknown world {spec!r}: use sim:NAME, mrclam:DIR, rssi[:NAME], load:N or load-sync:N"
+    )
 
 
 def load_world(

@@ -1,0 +1,154 @@
+"""Range-only robots for the fake coordinator: range readings as the ranges messages firmware
+sends (SPEC.md 3.6), and the RSSI world's readings (robots ranging to ZigBee anchor nodes, and
+to each other, by the received signal strength of their frames).
+
+Units: metres, seconds (world time), dBm.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from gateway.datasets.mrclam import Event
+from protocol.robot import MAX_RANGES, RangeItem, SubjectKind
+
+MAX_WIRE_RANGE_M = 65.534  # range_mm 0..65534
+MIN_WIRE_SIGMA_M, MAX_WIRE_SIGMA_M = 0.001, 32.767
+MIN_WIRE_RSSI_DBM, MAX_WIRE_RSSI_DBM = -150.0, 30.0
+
+
+class RangeReadingLike(Protocol):
+    """One range-only reading as the estimator's events carry it."""
+
+    subject: int
+    is_robot: bool
+    range: float  # m
+    sigma: float | None  # m; None: the sensor model's
+    rssi: float | None  # dBm, for RSSI-derived ranges
+
+
+@dataclass(frozen=True, slots=True)
+class Reading:
+    """A range-only reading the fake's worlds produce (fields as :class:`RangeReadingLike`)."""
+
+    subject: int
+    is_robot: bool
+    range: float
+    sigma: float | None = None
+    rssi: float | None = None
+
+
+def range_item(r: RangeReadingLike) -> RangeItem:
+    """The wire item for a reading: the range clipped to what the wire holds (0..65.534 m), as
+    firmware clips its sensor's output; sigma and RSSI rounded into their wire ranges."""
+    sigma = None if r.sigma is None else float(np.clip(r.sigma, MIN_WIRE_SIGMA_M, MAX_WIRE_SIGMA_M))
+    rssi = None if r.rssi is None else float(np.clip(r.rssi, MIN_WIRE_RSSI_DBM, MAX_WIRE_RSSI_DBM))
+    return RangeItem(
+        subject=r.subject,
+        kind=SubjectKind.ROBOT if r.is_robot else SubjectKind.LANDMARK,
+        range=round(float(np.clip(r.range, 0.0, MAX_WIRE_RANGE_M)), 3),
+        sigma=None if sigma is None else round(sigma, 3),
+        rssi=None if rssi is None else round(rssi, 2),
+    )
+
+
+def range_batches(readings: Iterable[RangeReadingLike]) -> list[list[RangeItem]]:
+    """One sensor frame's readings as the items of its ranges messages: one quality kind per
+    message (σ, RSSI or none), at most :data:`MAX_RANGES` items each, in reading order."""
+    by_kind: dict[int, list[RangeItem]] = {}
+    for r in readings:
+        if 0 <= r.subject <= 255:
+            item = range_item(r)
+            by_kind.setdefault(int(item.quality), []).append(item)
+    return [
+        items[c : c + MAX_RANGES]
+        for _, items in sorted(by_kind.items())
+        for c in range(0, len(items), MAX_RANGES)
+    ]
+
+
+class PathLossLike(Protocol):
+    """A log-distance path-loss model: simulated RSSI (dBm) at distances (m), and its inverse."""
+
+    def sample_rssi(self, d: np.ndarray, rng: np.random.Generator) -> np.ndarray: ...
+
+    def range_from_rssi(self, rssi_dbm: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True, slots=True)
+class RangeFrame:
+    """One range-only sensor frame of robot ``robot`` at world time ``t`` (s)."""
+
+    t: float
+    robot: int
+    readings: tuple[Reading, ...]
+
+
+def drop_bearings(events: Iterable[Event], robot_subjects: set[int]) -> list[Event | RangeFrame]:
+    """A range+bearing event stream as a range-only fleet would report it: every sighting's
+    bearing dropped, its range kept (robot-robot ranges too: subjects in ``robot_subjects``),
+    with no σ of its own (the sensor model's); odometry unchanged."""
+    out: list[Event | RangeFrame] = []
+    for e in events:
+        if e.kind == 0:
+            out.append(e)
+        else:
+            readings = tuple(Reading(s, s in robot_subjects, rg) for s, rg, _ in e.obs)
+            out.append(RangeFrame(e.t, e.robot, readings))
+    return out
+
+
+def rssi_frames(
+    truth: dict[int, np.ndarray],
+    anchors: dict[int, np.ndarray],
+    model: PathLossLike,
+    rng: np.random.Generator,
+    period_s: float = 0.5,
+    sensitivity_dbm: float = -95.0,
+    robot_ranges: bool = True,
+) -> list[RangeFrame]:
+    """Every ``period_s`` (each robot at its own phase) a robot hears every anchor, and with
+    ``robot_ranges`` every other robot, whose frame arrives above ``sensitivity_dbm``: RSSI
+    drawn from ``model`` at the true distance, range = the model inverted (what a robot's
+    firmware computes from its own path-loss parameters). ``truth``: robot -> (T, 4) t, x, y,
+    theta; ``anchors``: id -> (x, y) m."""
+    ids = sorted(truth)
+    t0 = max(float(truth[r][0, 0]) for r in ids)
+    t1 = min(float(truth[r][-1, 0]) for r in ids)
+    anchor_ids = sorted(anchors)
+    anchor_xy = np.array([anchors[a] for a in anchor_ids], float).reshape(-1, 2)
+    frames = []
+    for rid in ids:
+        times = np.arange(t0 + rng.uniform(0, period_s), t1, period_s)
+        xy = _positions(truth[rid], times)
+        others = [o for o in ids if o != rid] if robot_ranges else []
+        subjects = [*((a, False) for a in anchor_ids), *((o, True) for o in others)]
+        targets = np.concatenate(
+            [np.broadcast_to(anchor_xy, (len(times), *anchor_xy.shape)),
+             np.stack([_positions(truth[o], times) for o in others], axis=1)
+             if others else np.zeros((len(times), 0, 2))],
+            axis=1,
+        )  # fmt: skip
+        d = np.hypot(*(targets - xy[:, None, :]).transpose(2, 0, 1))
+        rssi = model.sample_rssi(d, rng)
+        rng_m = model.range_from_rssi(rssi)
+        for k, t in enumerate(times):
+            heard = np.flatnonzero(rssi[k] >= sensitivity_dbm)
+            readings = tuple(
+                Reading(subjects[j][0], subjects[j][1], float(rng_m[k, j]), rssi=float(rssi[k, j]))
+                for j in heard
+            )
+            if readings:
+                frames.append(RangeFrame(round(float(t), 3), rid, readings))
+    frames.sort(key=lambda f: (f.t, f.robot))
+    return frames
+
+
+def _positions(tr: np.ndarray, times: Sequence[float] | np.ndarray) -> np.ndarray:
+    return np.column_stack(
+        [np.interp(times, tr[:, 0], tr[:, 1]), np.interp(times, tr[:, 0], tr[:, 2])]
+    )
