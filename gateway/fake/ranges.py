@@ -45,15 +45,23 @@ class Reading:
 def range_item(r: RangeReadingLike) -> RangeItem:
     """The wire item for a reading: the range clipped to what the wire holds (0..65.534 m), as
     firmware clips its sensor's output; sigma and RSSI rounded into their wire ranges."""
-    sigma = None if r.sigma is None else float(np.clip(r.sigma, MIN_WIRE_SIGMA_M, MAX_WIRE_SIGMA_M))
-    rssi = None if r.rssi is None else float(np.clip(r.rssi, MIN_WIRE_RSSI_DBM, MAX_WIRE_RSSI_DBM))
+    sigma = (
+        r.sigma if r.sigma is None else round(_clip(r.sigma, MIN_WIRE_SIGMA_M, MAX_WIRE_SIGMA_M), 3)
+    )
+    rssi = (
+        r.rssi if r.rssi is None else round(_clip(r.rssi, MIN_WIRE_RSSI_DBM, MAX_WIRE_RSSI_DBM), 2)
+    )
     return RangeItem(
         subject=r.subject,
         kind=SubjectKind.ROBOT if r.is_robot else SubjectKind.LANDMARK,
-        range=round(float(np.clip(r.range, 0.0, MAX_WIRE_RANGE_M)), 3),
-        sigma=None if sigma is None else round(sigma, 3),
-        rssi=None if rssi is None else round(rssi, 2),
+        range=round(_clip(r.range, 0.0, MAX_WIRE_RANGE_M), 3),
+        sigma=sigma,
+        rssi=rssi,
     )
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return min(max(float(x), lo), hi)
 
 
 def range_batches(readings: Iterable[RangeReadingLike]) -> list[list[RangeItem]]:
