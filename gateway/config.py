@@ -247,17 +247,6 @@ class MapConfig(_Section):
         return dict(self._surveyed)
 
 
-class RangesConfig(_Section):
-    """Range-only readings (SPEC.md 3.6): the gateway's limits beyond the codec (SPEC.md 5).
-    A range to an anchor outside ``[map] landmarks`` (when set) is always refused."""
-
-    max_range_m: float | None = Field(
-        None,
-        gt=0,
-        description="refuse ranges beyond this (m); a robot's hello max range applies anyway",
-    )
-
-
 class DaemonConfig(_Section):
     serial: SerialConfig = SerialConfig()
     radio: RadioConfig = RadioConfig()
@@ -270,7 +259,6 @@ class DaemonConfig(_Section):
     metrics: MetricsConfig | None = None
     web: WebConfig | None = None
     map: MapConfig = MapConfig()
-    ranges: RangesConfig = RangesConfig()
 
 
 def _env_overrides(env: dict[str, str]) -> dict[str, Any]:

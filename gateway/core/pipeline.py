@@ -22,8 +22,10 @@ from gateway.core.bus import (
     StateBus,
 )
 from gateway.core.counters import Counters
+from gateway.core.ranges import RangeLimits, readings
 from gateway.core.registry import Registry
 from gateway.estimator.base import Obs
+from gateway.estimator.events import RangeReading
 from protocol.frame import Decoded, Frame
 from protocol.robot import (
     ZIGLOC_CLUSTER_ID,
@@ -31,6 +33,7 @@ from protocol.robot import (
     Hello,
     Observations,
     Odometry,
+    Ranges,
     RobotMessageError,
     SubjectKind,
     decode_message,
@@ -43,7 +46,7 @@ log = structlog.get_logger("zigloc.pipeline")
 class FeedEvent:
     """One estimator event. Times: fleet seconds (``t``), gateway monotonic s (``arrival``)."""
 
-    kind: str  # "add" | "odometry" | "observe"
+    kind: str  # "add" | "odometry" | "observe" | "ranges"
     robot: int
     t: float  # fleet time, s
     arrival: float  # gateway monotonic s when the frame arrived
@@ -51,6 +54,7 @@ class FeedEvent:
     w: float = 0.0
     pose: tuple[float, float, float] | None = None
     obs: tuple[Obs, ...] = ()
+    ranges: tuple[RangeReading, ...] = ()  # kind "ranges": range-only readings
     after_loss: bool = False  # the robot's messages just before this one were lost (radio)
 
 
@@ -79,8 +83,10 @@ class Pipeline:
         feed: EventSink,
         clock_scale: float = 1.0,
         bus: StateBus | None = None,
+        range_limits: RangeLimits | None = None,
     ) -> None:
         self.registry = registry
+        self.range_limits = range_limits or RangeLimits()
         self.feed = feed
         self.scale = clock_scale
         self.bus = bus or StateBus()
@@ -158,19 +164,7 @@ class Pipeline:
         self.counters["af_messages"] += 1
         msg = decode_message(f["data"])
         if isinstance(msg, RobotMessageError):
-            self.counters["robot_errors"] += 1
-            self.counters.by("errors_by_field", msg.field)
-            rid = self.registry.invalid(f["src_addr"])
-            log.warning(
-                "robot_message_invalid",
-                src=f"0x{f['src_addr']:04x}",
-                field=msg.field,
-                reason=msg.reason,
-                data=f["data"].hex(),
-            )
-            self.bus.publish(
-                InvalidMessage(nwk=f["src_addr"], robot=rid, field=msg.field, reason=msg.reason)
-            )
+            self._invalid(f, msg)
             return
         link_known = msg.robot_id in self.registry.robots
         lost_before = self.registry.robots[msg.robot_id].lost if link_known else 0
@@ -183,6 +177,26 @@ class Pipeline:
         if link.lost > lost_before:  # messages of this robot were lost just before this one
             self._after_loss.add(msg.robot_id)
         t = link.clock.to_fleet(msg.t, now * self.scale)
+        self._events(msg, f, t, now)
+
+    def _invalid(self, f: dict[str, Any], err: RobotMessageError) -> None:
+        """An invalid message: counted (per field), logged with its bytes, published."""
+        self.counters["robot_errors"] += 1
+        self.counters.by("errors_by_field", err.field)
+        rid = self.registry.invalid(f["src_addr"])
+        log.warning(
+            "robot_message_invalid",
+            src=f"0x{f['src_addr']:04x}",
+            field=err.field,
+            reason=err.reason,
+            data=f["data"].hex(),
+        )
+        self.bus.publish(
+            InvalidMessage(nwk=f["src_addr"], robot=rid, field=err.field, reason=err.reason)
+        )
+
+    def _events(self, msg: Any, f: dict[str, Any], t: float, now: float) -> None:
+        """The estimator events of an accepted message (fleet time ``t`` s)."""
         rid = msg.robot_id
         if isinstance(msg, Hello):
             # Without a start pose the robot joins by search; for a tracked robot a hello
@@ -213,6 +227,17 @@ class Pipeline:
                 Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing) for o in msg.items
             )
             self.feed.put(FeedEvent("observe", rid, t, now, obs=obs))
+            seen = tuple(o.subject for o in msg.items if o.kind == SubjectKind.ROBOT)
+            if seen:
+                self.bus.publish(RobotSighted(robot=rid, seen=seen))
+        elif isinstance(msg, Ranges):
+            # Beyond the codec: what needs gateway state (SPEC.md 5). Refused whole, counted
+            # per field like a malformed message; the message itself was accounted for.
+            err = self.range_limits.check(msg, self.registry.robots[rid].max_range_m)
+            if err is not None:
+                self._invalid(f, err)
+                return
+            self.feed.put(FeedEvent("ranges", rid, t, now, ranges=readings(msg)))
             seen = tuple(o.subject for o in msg.items if o.kind == SubjectKind.ROBOT)
             if seen:
                 self.bus.publish(RobotSighted(robot=rid, seen=seen))

@@ -11,14 +11,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from gateway.estimator.events import RangeReading
 from protocol.robot import Ranges, RobotMessageError, SubjectKind
 
 
 @dataclass(frozen=True, slots=True)
 class RangeLimits:
-    """``max_range_m``: a cap for every robot (m; None: only the announced ranges apply).
-    ``anchors``: the surveyed map's landmark ids; None (no map, range-only SLAM) accepts any
-    anchor id, an anchor heard first being a new landmark."""
+    """``max_range_m``: a cap for every robot (m; None: only the announced ranges apply; the
+    daemon's is ``[estimator.filter.range_sensor] max_range_m``). ``anchors``: the surveyed
+    map's landmark ids; None (no map, range-only SLAM, or ``range_sensor.unsurveyed = "map"``)
+    accepts any anchor id, an anchor heard first being a new landmark."""
 
     max_range_m: float | None = None
     anchors: frozenset[int] | None = None
@@ -36,7 +38,8 @@ class RangeLimits:
             if self.max_range_m is not None and item.range > self.max_range_m:
                 return RobotMessageError(
                     f"items[{i}].range_mm",
-                    f"absurd range: {item.range} m > [ranges] max_range_m {self.max_range_m} m",
+                    f"absurd range: {item.range} m > the range sensor's max_range_m "
+                    f"{self.max_range_m} m",
                 )
             if item.kind == SubjectKind.LANDMARK:
                 if self.anchors is not None and item.subject not in self.anchors:
@@ -49,3 +52,11 @@ class RangeLimits:
                     f"items[{i}].subject_id", f"range to itself (robot {item.subject})"
                 )
         return None
+
+
+def readings(msg: Ranges) -> tuple[RangeReading, ...]:
+    """A ranges message's items as the estimator's readings (m, dBm; None: not reported)."""
+    return tuple(
+        RangeReading(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.sigma, o.rssi)
+        for o in msg.items
+    )

@@ -25,6 +25,7 @@ from gateway.api.server import Server
 from gateway.config import ConfigError, DaemonConfig, load_config
 from gateway.core.bus import PosesEstimated, StateBus
 from gateway.core.pipeline import Pipeline
+from gateway.core.ranges import RangeLimits
 from gateway.core.registry import Registry
 from gateway.estimator.fastslam import warm_up as warm_up_estimator
 from gateway.logs import setup_logging
@@ -64,7 +65,9 @@ class Daemon:
         )
         self.feed.fleet_now = lambda: time.monotonic() * cfg.estimator.clock_scale
         self.feed.robot_time = self._robot_time
-        self.pipeline = Pipeline(self.registry, self.feed, cfg.estimator.clock_scale, self.bus)
+        self.pipeline = Pipeline(
+            self.registry, self.feed, cfg.estimator.clock_scale, self.bus, range_limits(cfg)
+        )
         self.notifier = Notifier()
         self.state_dir = Path(cfg.state.state_dir)
         self.journal = (
@@ -272,3 +275,9 @@ def _socket_activation_fd() -> int | None:
 def run_daemon(cfg: DaemonConfig, config_path: str | None, overrides: dict[str, Any]) -> int:
     setup_logging(cfg.log.level, cfg.log.format, cfg.log.levels)
     return asyncio.run(Daemon(cfg, config_path, overrides).run())
+
+
+def range_limits(cfg: DaemonConfig) -> RangeLimits:
+    """The pipeline's range limits (SPEC.md 5) from the configuration: the surveyed anchors."""
+    surveyed = cfg.map.surveyed()
+    return RangeLimits(anchors=frozenset(surveyed) if surveyed else None)

@@ -1,8 +1,9 @@
 """The estimator feed: robot messages -> estimator events, run on a worker thread.
 
 The serial loop never waits for the estimator: events go into a bounded queue. When it is full,
-the oldest *observation* event is dropped first (losing a correction only loses information,
-the filter stays consistent); only when none is queued is the new event dropped. Odometry is
+the oldest *observation* event (range/bearing or range-only) is dropped first (losing a
+correction only loses information, the filter stays consistent); only when none is queued is
+the new event dropped. Odometry is
 kept longest because a lost command becomes unmodelled motion. Drops are counted by kind.
 
 The worker publishes poses (at most ``publish_hz`` per robot) through a callback, and measures
@@ -34,6 +35,7 @@ from gateway.estimator.config import FilterConfig
 from gateway.estimator.stream import StreamingEstimator
 
 log = structlog.get_logger("zigloc.estimator")
+SHEDDABLE = ("observe", "ranges")  # a full queue drops these first (odometry is kept longest)
 
 LATENCY_SAMPLES = 20000
 
@@ -113,11 +115,11 @@ class EstimatorFeed:
     def put(self, ev: FeedEvent) -> bool:
         with self.cv:
             if len(self.queue) >= self.queue_size:
-                victim = next((i for i, q in enumerate(self.queue) if q.kind == "observe"), None)
+                victim = next((i for i, q in enumerate(self.queue) if q.kind in SHEDDABLE), None)
                 if victim is not None:
                     del self.queue[victim]
                     self.counters["dropped_observations"] += 1
-                elif ev.kind == "observe":
+                elif ev.kind in SHEDDABLE:
                     self.counters["dropped_observations"] += 1
                     return False
                 else:
@@ -169,6 +171,8 @@ class EstimatorFeed:
                             self.est.add_robot(ev.robot, ev.t, ev.pose)
                     elif ev.kind == "odometry":
                         self.est.odometry(ev.robot, ev.t, ev.v, ev.w, after_loss=ev.after_loss)
+                    elif ev.kind == "ranges":
+                        self.est.ranges(ev.robot, ev.t, ev.ranges)
                     else:
                         self.est.observe(ev.robot, ev.t, ev.obs)
                 except EstimatorError as exc:
