@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from gateway.fake.ranges import Reading, range_batches
+from gateway.estimator.events import RangeReading
+from gateway.fake.ranges import range_batches
 from gateway.fake.worlds import mrclam_world, parse_world
 from protocol.robot import (
     MAX_RANGES,
@@ -46,9 +47,10 @@ def test_mrclam_range_only_sends_every_sighting_as_a_range() -> None:
 
 
 def test_range_batches_split_by_quality_kind_and_size() -> None:
-    readings = [Reading(100 + i, False, 1.0 + i, sigma=0.1) for i in range(14)]
-    readings += [Reading(3, True, 2.5, rssi=-70.123), Reading(4, True, 80.0, rssi=-200.0)]
-    readings += [Reading(300, False, 1.0)]  # no id on the wire: not sent
+    readings = [RangeReading(100 + i, False, 1.0 + i, 0.1, None) for i in range(14)]
+    readings += [RangeReading(3, True, 2.5, None, -70.123)]
+    readings += [RangeReading(4, True, 80.0, None, -200.0)]
+    readings += [RangeReading(300, False, 1.0, None, None)]  # no id on the wire: not sent
     batches = range_batches(readings)
     assert [len(b) for b in batches] == [MAX_RANGES, 3, 2]
     assert {i.quality for i in batches[0] + batches[1]} == {RangeQuality.SIGMA}

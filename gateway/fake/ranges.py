@@ -8,12 +8,12 @@ Units: metres, seconds (world time), dBm.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from gateway.datasets.mrclam import Event
+from gateway.estimator.events import RangeReading, Ranges
 from protocol.robot import MAX_RANGES, RangeItem, SubjectKind
 
 MAX_WIRE_RANGE_M = 65.534  # range_mm 0..65534
@@ -21,28 +21,7 @@ MIN_WIRE_SIGMA_M, MAX_WIRE_SIGMA_M = 0.001, 32.767
 MIN_WIRE_RSSI_DBM, MAX_WIRE_RSSI_DBM = -150.0, 30.0
 
 
-class RangeReadingLike(Protocol):
-    """One range-only reading as the estimator's events carry it."""
-
-    subject: int
-    is_robot: bool
-    range: float  # m
-    sigma: float | None  # m; None: the sensor model's
-    rssi: float | None  # dBm, for RSSI-derived ranges
-
-
-@dataclass(frozen=True, slots=True)
-class Reading:
-    """A range-only reading the fake's worlds produce (fields as :class:`RangeReadingLike`)."""
-
-    subject: int
-    is_robot: bool
-    range: float
-    sigma: float | None = None
-    rssi: float | None = None
-
-
-def range_item(r: RangeReadingLike) -> RangeItem:
+def range_item(r: RangeReading) -> RangeItem:
     """The wire item for a reading: the range clipped to what the wire holds (0..65.534 m), as
     firmware clips its sensor's output; sigma and RSSI rounded into their wire ranges."""
     sigma = (
@@ -64,7 +43,7 @@ def _clip(x: float, lo: float, hi: float) -> float:
     return min(max(float(x), lo), hi)
 
 
-def range_batches(readings: Iterable[RangeReadingLike]) -> list[list[RangeItem]]:
+def range_batches(readings: Iterable[RangeReading]) -> list[list[RangeItem]]:
     """One sensor frame's readings as the items of its ranges messages: one quality kind per
     message (σ, RSSI or none), at most :data:`MAX_RANGES` items each, in reading order."""
     by_kind: dict[int, list[RangeItem]] = {}
@@ -87,26 +66,19 @@ class PathLossLike(Protocol):
     def range_from_rssi(self, rssi_dbm: np.ndarray) -> np.ndarray: ...
 
 
-@dataclass(frozen=True, slots=True)
-class RangeFrame:
-    """One range-only sensor frame of robot ``robot`` at world time ``t`` (s)."""
-
-    t: float
-    robot: int
-    readings: tuple[Reading, ...]
-
-
-def drop_bearings(events: Iterable[Event], robot_subjects: set[int]) -> list[Event | RangeFrame]:
+def drop_bearings(events: Iterable[Event], robot_subjects: set[int]) -> list[Event | Ranges]:
     """A range+bearing event stream as a range-only fleet would report it: every sighting's
     bearing dropped, its range kept (robot-robot ranges too: subjects in ``robot_subjects``),
     with no σ of its own (the sensor model's); odometry unchanged."""
-    out: list[Event | RangeFrame] = []
+    out: list[Event | Ranges] = []
     for e in events:
         if e.kind == 0:
             out.append(e)
         else:
-            readings = tuple(Reading(s, s in robot_subjects, rg) for s, rg, _ in e.obs)
-            out.append(RangeFrame(e.t, e.robot, readings))
+            readings = tuple(
+                RangeReading(s, s in robot_subjects, rg, None, None) for s, rg, _ in e.obs
+            )
+            out.append(Ranges(e.t, e.robot, readings))
     return out
 
 
@@ -118,7 +90,7 @@ def rssi_frames(
     period_s: float = 0.5,
     sensitivity_dbm: float = -95.0,
     robot_ranges: bool = True,
-) -> list[RangeFrame]:
+) -> list[Ranges]:
     """Every ``period_s`` (each robot at its own phase) a robot hears every anchor, and with
     ``robot_ranges`` every other robot, whose frame arrives above ``sensitivity_dbm``: RSSI
     drawn from ``model`` at the true distance, range = the model inverted (what a robot's
@@ -147,11 +119,13 @@ def rssi_frames(
         for k, t in enumerate(times):
             heard = np.flatnonzero(rssi[k] >= sensitivity_dbm)
             readings = tuple(
-                Reading(subjects[j][0], subjects[j][1], float(rng_m[k, j]), rssi=float(rssi[k, j]))
+                RangeReading(
+                    subjects[j][0], subjects[j][1], float(rng_m[k, j]), None, float(rssi[k, j])
+                )
                 for j in heard
             )
             if readings:
-                frames.append(RangeFrame(round(float(t), 3), rid, readings))
+                frames.append(Ranges(round(float(t), 3), rid, readings))
     frames.sort(key=lambda f: (f.t, f.robot))
     return frames
 

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.datasets.mrclam import Event
-from gateway.fake.ranges import RangeFrame, range_batches
+from gateway.estimator import events as ev
+from gateway.fake.ranges import range_batches
 from protocol.robot import (
     MAX_OBSERVATIONS,
     Hello,
@@ -45,7 +46,7 @@ class Packet:
 
 
 def robot_packets(
-    events: Iterable[Event | RangeFrame],
+    events: Iterable[Event | ev.Ranges],
     initial: dict[int, tuple[float, np.ndarray]],
     robots: set[int],
     epoch: float,
@@ -127,9 +128,9 @@ def robot_packets(
                     tx_retries=0,
                 ),
             )
-        if isinstance(e, RangeFrame):  # a range-only sensor frame (UWB, RSSI)
+        if isinstance(e, ev.Ranges):  # a range-only sensor frame (UWB, RSSI)
             yield from flush(r)
-            for items in range_batches(e.readings):
+            for items in range_batches(e.items):
                 msg = Ranges(robot_id=r, seq=next_seq(r), t=round(e.t - epoch, 3), items=items)
                 yield packet(e.t, r, msg)
         elif e.kind == 0:

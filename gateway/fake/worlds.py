@@ -13,10 +13,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from gateway.datasets import mrclam
+from gateway.estimator import events as ev
 from gateway.fake.ranges import (
     MAX_WIRE_RANGE_M,
     PathLossLike,
-    RangeFrame,
     drop_bearings,
     rssi_frames,
 )
@@ -196,7 +196,7 @@ def rssi_world(
     rng = np.random.default_rng(seed + 7919)  # its own stream: the motion stays the sim's
     frames = rssi_frames(truth, run.landmarks, model, rng, RSSI_PERIOD_S, RSSI_SENSITIVITY_DBM)
     odometry = [e for e in run.events if e.kind == 0]
-    evs = sorted([*odometry, *frames], key=lambda e: (e.t, isinstance(e, RangeFrame), e.robot))
+    evs = sorted([*odometry, *frames], key=lambda e: (e.t, isinstance(e, ev.Ranges), e.robot))
     arena = scenario == "mrclam-arena"
     pk = list(
         robot_packets(
