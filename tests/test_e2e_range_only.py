@@ -22,10 +22,18 @@ from gateway.tools.evaluate import SAMPLE_PERIOD_S
 from tests.conftest import MRCLAM, ROOT, Rig, control
 
 DURATION_S = 120.0
-SPEED = 8.0
+SPEED = 4.0
 # Deterministic, as in test_e2e_mrclam.py: a lost or mangled message shows in EKF-SLAM's
 # output, while a particle filter's realisation moves with timing alone.
 ESTIMATOR = "ekf-slam"
+
+
+def finished(rig: Rig) -> bool:
+    """The fake's world has ended (a control reply slow under load counts as not yet)."""
+    try:
+        return bool(control(rig.ctl, "stats", timeout=30.0)["finished"])
+    except (TimeoutError, OSError):
+        return False
 
 
 def watch_poses(rig: Rig, duration_s: float, speed: float) -> dict[int, list[tuple]]:
@@ -41,7 +49,7 @@ def watch_poses(rig: Rig, duration_s: float, speed: float) -> dict[int, list[tup
             try:
                 obj = c.read()
             except TimeoutError:
-                if control(rig.ctl, "stats")["finished"] and time.monotonic() - last_pose > 3:
+                if finished(rig) and time.monotonic() - last_pose > 3:
                     break
                 continue
             if obj.get("class") == "POSE" and obj.get("mode") == 3 and "robot_time" in obj:
