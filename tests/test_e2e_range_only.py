@@ -19,7 +19,7 @@ import numpy as np
 from gateway.datasets import mrclam
 from gateway.datasets.survey import format_survey
 from gateway.tools.evaluate import SAMPLE_PERIOD_S
-from tests.conftest import MRCLAM, ROOT, Rig, control
+from tests.conftest import MRCLAM, ROOT, Rig, control, wait_for
 
 DURATION_S = 120.0
 SPEED = 4.0
@@ -73,8 +73,15 @@ def test_mrclam_range_only_through_the_radio_matches_offline_eval(rig: Rig) -> N
     )  # fmt: skip
     rig.start_daemon("--clock-scale", str(SPEED), "--estimator", ESTIMATOR, config=cfg)
     poses = watch_poses(rig, DURATION_S, SPEED)
-    status = rig.request("STATUS")
-    fake = control(rig.ctl, "stats")
+    fake = control(rig.ctl, "stats", timeout=30.0)
+    # The last frames may still be on their way through the pty on a loaded machine.
+    status = wait_for(
+        lambda: (
+            (s := rig.request("STATUS"))["counters"]["registry"]["messages"] >= fake["sent"] and s
+        ),
+        30,
+        "every message received",
+    )
     reg = status["counters"]["registry"]
     assert reg["messages"] == fake["sent"] and reg["lost"] == 0 and reg["invalid"] == 0
     assert reg["by_type"]["ranges"] > 500 and "observations" not in reg["by_type"]
