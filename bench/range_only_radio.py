@@ -54,6 +54,19 @@ def write_config(tmp: Path, data: mrclam.MrclamData, a: argparse.Namespace) -> P
     return cfg
 
 
+def drained(ctl: Path, sock: Path) -> bool:
+    """The world has ended and the daemon's estimator has worked through its queue (a backlog
+    is one batch whose poses come at its end); a slow reply under load counts as not yet."""
+    try:
+        if not control(ctl, "stats", timeout=30.0)["finished"]:
+            return False
+        with DaemonClient(str(sock), timeout=30) as c:
+            feed = c.request("STATUS")["counters"]["feed"]
+    except (TimeoutError, OSError):
+        return False
+    return feed["depth"] == 0 and feed["processed"] >= feed["queued"]
+
+
 def stream_poses(tmp: Path, cfg: Path, a: argparse.Namespace) -> tuple[dict, dict, dict]:
     """Run the fake coordinator and the daemon; the streamed poses per robot (robot time s,
     x m, y m), the daemon's STATUS and the fake's stats."""
@@ -83,7 +96,7 @@ def stream_poses(tmp: Path, cfg: Path, a: argparse.Namespace) -> tuple[dict, dic
             try:
                 o = c.read()
             except TimeoutError:
-                if control(ctl, "stats")["finished"] and time.monotonic() - last_pose > 3:
+                if drained(ctl, sock) and time.monotonic() - last_pose > 3:
                     break
                 continue
             if o.get("class") == "POSE" and o.get("mode") == 3 and "robot_time" in o:

@@ -29,11 +29,16 @@ ESTIMATOR = "ekf-slam"
 
 
 def finished(rig: Rig) -> bool:
-    """The fake's world has ended (a control reply slow under load counts as not yet)."""
+    """The fake's world has ended and the daemon's estimator has worked through its queue (a
+    backlog is processed in one batch, its poses published at the end; a control reply slow
+    under load counts as not yet)."""
     try:
-        return bool(control(rig.ctl, "stats", timeout=30.0)["finished"])
+        if not control(rig.ctl, "stats", timeout=30.0)["finished"]:
+            return False
+        feed = rig.request("STATUS")["counters"]["feed"]
     except (TimeoutError, OSError):
         return False
+    return feed["depth"] == 0 and feed["processed"] >= feed["queued"]
 
 
 def watch_poses(rig: Rig, duration_s: float, speed: float) -> dict[int, list[tuple]]:
