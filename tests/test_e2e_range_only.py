@@ -106,7 +106,8 @@ def test_mrclam_range_only_through_the_radio_matches_offline_eval(rig: Rig) -> N
         radio[rid] = float(np.sqrt(np.mean(err**2)))
     p = subprocess.run(
         [sys.executable, "-m", "gateway", "eval", "mrclam", str(MRCLAM), "--range-only",
-         "--known-map", "--estimator", ESTIMATOR, "--duration", str(DURATION_S), "--json"],
+         "--known-map", "--estimator", ESTIMATOR, "--duration", str(DURATION_S), "--json",
+         "--config", str(cfg)],  # the daemon's estimator settings
         capture_output=True, text=True, cwd=ROOT, check=True, timeout=600,
     )  # fmt: skip
     offline = {int(k): v["rmse_position_m"] for k, v in json.loads(p.stdout)["robots"].items()}
