@@ -130,7 +130,7 @@ def test_rssi_world_over_the_at_dialect_gives_every_robot_a_fix(rig: Rig) -> Non
         "--world", "rssi", "--protocol", "at", "--duration", str(duration), "--speed", str(speed)
     )
     cfg = rig.tmp / "zigloc.toml"
-    cfg.write_text("[estimator]\nreorder_window_s = 1.0\n")
+    cfg.write_text('[radio]\nprotocol = "at"\n[estimator]\nreorder_window_s = 1.0\n')
     rig.start_daemon("--clock-scale", str(speed), "--estimator", "pso-fastslam", config=cfg)
     poses = watch_poses(rig, duration, speed)
     reg = rig.request("STATUS")["counters"]["registry"]
