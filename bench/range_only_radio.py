@@ -128,9 +128,10 @@ def score(poses: dict, data: mrclam.MrclamData, seconds: float) -> dict[int, flo
     return out
 
 
-def offline(a: argparse.Namespace) -> dict[int, float]:
-    """``zigloc eval mrclam --range-only`` with the same settings: per-robot RMSE (m)."""
-    cmd = [*PY, "eval", "mrclam", str(MRCLAM), "--range-only", "--json",
+def offline(a: argparse.Namespace, cfg: Path) -> dict[int, float]:
+    """``zigloc eval mrclam --range-only`` with the daemon's estimator settings (``cfg``):
+    per-robot RMSE (m)."""
+    cmd = [*PY, "eval", "mrclam", str(MRCLAM), "--range-only", "--json", "--config", str(cfg),
            "--estimator", a.estimator, "--duration", str(a.seconds),
            "--particles", str(a.particles), "--seed", str(a.seed)]  # fmt: skip
     if a.known_map:
@@ -152,9 +153,10 @@ def main() -> None:
     a = ap.parse_args()
     data = mrclam.load(MRCLAM, duration=a.seconds)
     tmp = Path(tempfile.mkdtemp(prefix="zigloc-range-radio-"))
-    poses, status, stats = stream_poses(tmp, write_config(tmp, data, a), a)
+    cfg = write_config(tmp, data, a)
+    poses, status, stats = stream_poses(tmp, cfg, a)
     radio = score(poses, data, a.seconds)
-    ref = offline(a)
+    ref = offline(a, cfg)
     ratio = {r: radio[r] / ref[r] for r in radio if r in ref and ref[r] > 0}
     med = float(np.median(list(radio.values()))) / float(np.median(list(ref.values())))
     ok = bool(ratio) and all(0.8 <= q <= 1.2 for q in [*ratio.values(), med])
