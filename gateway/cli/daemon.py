@@ -33,7 +33,8 @@ def register(sub: Any) -> None:
     f.add_argument(
         "--world",
         default="sim:paper-multi",
-        help="sim:NAME, mrclam:DIR, rssi[:SCENARIO] (ZigBee RSSI ranging), load:N",
+        help="sim:NAME, mrclam:DIR, librsf:INPUT[,GT] (a libRSF UWB data set), rssi[:SCENARIO] "
+        "(ZigBee RSSI ranging), load:N",
     )
     f.add_argument("--robot-count", type=int, help="how many robots (sim and load worlds)")
     f.add_argument("--duration", type=float, help="world seconds to replay")

@@ -168,6 +168,57 @@ def sim_world(
     return World(f"sim:{scenario}", pk, truth, run.landmarks, 0.0, lqi_scale_m=lqi_scale)
 
 
+UWB_MAX_RANGE_M = 30.0  # a UWB module's indoor range, announced in the libRSF robot's hello
+
+
+def librsf_world(
+    input_file: str | Path,
+    ground_truth: str | Path | None = None,
+    duration: float | None = None,
+    start_poses: bool = True,
+) -> World:
+    """A libRSF data set (``range2``/``odom2diff`` lines, ``gateway.datasets.librsf``) as one
+    UWB robot: its odometry, and its ranges to the anchors with the file's σ per range (ranges
+    messages, quality σ). ``ground_truth``: the ``point2`` file (default: the input's name
+    with ``_Input`` replaced by ``_GT``), needed for the start pose and the truth."""
+    from gateway.datasets import librsf
+
+    gt = Path(ground_truth or str(input_file).replace("_Input", "_GT"))
+    data = librsf.load(input_file, gt)
+    epoch = data.start_time
+    t_end = epoch + duration if duration is not None else np.inf
+    robot = librsf.ROBOT
+    evs: list = [
+        mrclam.Event(float(t), 0, robot, float(v), float(w))
+        for t, v, w in data.odometry
+        if t <= t_end
+    ]
+    rows = data.ranges[data.ranges[:, 0] <= t_end]
+    times, starts = np.unique(rows[:, 0], return_index=True)
+    for t, a, b in zip(times, starts, [*starts[1:], len(rows)], strict=True):
+        items = tuple(ev.RangeReading(int(s), False, float(r), float(sd), None)
+                      for _, s, r, sd in rows[a:b])  # fmt: skip
+        evs.append(ev.Ranges(float(t), robot, items))
+    evs.sort(key=lambda e: (e.t, isinstance(e, ev.Ranges)))
+    rate = 1.0 / float(np.median(np.diff(data.odometry[:, 0])))
+    pk = list(
+        robot_packets(
+            evs,
+            {robot: data.initial_pose()},
+            {robot},
+            epoch,
+            max_range_m=UWB_MAX_RANGE_M,
+            odom_rate_hz=min(255, round(rate)),
+            start_poses=start_poses,
+        )
+    )
+    assert data.groundtruth is not None
+    truth = {robot: data.groundtruth}
+    return World(
+        f"librsf:{Path(input_file).name}", pk, truth, data.anchors, epoch, lqi_scale_m=10.0
+    )
+
+
 RSSI_PERIOD_S = 0.5  # each robot hears the anchors' and robots' frames twice a second
 RSSI_SENSITIVITY_DBM = -95.0  # CC2530: -97 dBm; frames below are not heard
 
@@ -230,7 +281,7 @@ def parse_world(
     no_start_poses: bool = False,
     range_only: bool = False,
 ) -> World:
-    """``sim:NAME``, ``mrclam:DIR``, ``rssi[:NAME]``, ``load:N``; ``no_start_poses``: hellos
+    """``sim:NAME``, ``mrclam:DIR``, ``librsf:INPUT[,GT]``, ``rssi[:NAME]``, ``load:N``; ``no_start_poses``: hellos
     without start poses (no motion capture), MRCLAM and sim worlds; ``range_only``: MRCLAM
     with the bearings dropped (ranges messages)."""
     kind, _, arg = spec.partition(":")
@@ -245,6 +296,9 @@ def parse_world(
         return mrclam_world(
             arg, ids, duration, start_poses=not no_start_poses, range_only=range_only
         )
+    if kind == "librsf":
+        input_file, _, gt = arg.partition(",")
+        return librsf_world(input_file, gt or None, duration, start_poses=not no_start_poses)
     if kind == "rssi":
         return rssi_world(
             arg or "mrclam-arena", robots, seed, duration, start_poses=not no_start_poses
@@ -253,7 +307,8 @@ def parse_world(
         n = int(arg or robots or 50)
         return load_world(n, duration or 60.0, seed=seed, synchronized=kind == "load-sync")
     raise ValueError(
-        f"unknown world {spec!r}: use sim:NAME, mrclam:DIR, rssi[:NAME], load:N or load-sync:N"
+        f"unknown world {spec!r}: use sim:NAME, mrclam:DIR, librsf:INPUT[,GT], rssi[:NAME], "
+        "load:N or load-sync:N"
     )
 
 
