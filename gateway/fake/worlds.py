@@ -281,8 +281,8 @@ def parse_world(
     no_start_poses: bool = False,
     range_only: bool = False,
 ) -> World:
-    """``sim:NAME``, ``mrclam:DIR``, ``librsf:INPUT[,GT]``, ``rssi[:NAME]``, ``load:N``; ``no_start_poses``: hellos
-    without start poses (no motion capture), MRCLAM and sim worlds; ``range_only``: MRCLAM
+    """``sim:NAME``, ``mrclam:DIR``, ``librsf:INPUT[,GT]``, ``rssi[:NAME]``, ``load:N``;
+    ``no_start_poses``: hellos without start poses (no motion capture); ``range_only``: MRCLAM
     with the bearings dropped (ranges messages)."""
     kind, _, arg = spec.partition(":")
     if range_only and kind != "mrclam":
