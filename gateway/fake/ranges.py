@@ -103,7 +103,7 @@ def rssi_frames(
     anchor_xy = np.array([anchors[a] for a in anchor_ids], float).reshape(-1, 2)
     frames = []
     for rid in ids:
-        times = np.arange(t0 + rng.uniform(0, period_s), t1, period_s)
+        times = np.round(np.arange(t0 + rng.uniform(0, period_s), t1, period_s), 3)  # ms clock
         xy = _positions(truth[rid], times)
         others = [o for o in ids if o != rid] if robot_ranges else []
         subjects = [*((a, False) for a in anchor_ids), *((o, True) for o in others)]
@@ -125,7 +125,7 @@ def rssi_frames(
                 for j in heard
             )
             if readings:
-                frames.append(Ranges(round(float(t), 3), rid, readings))
+                frames.append(Ranges(float(t), rid, readings))
     frames.sort(key=lambda f: (f.t, f.robot))
     return frames
 
