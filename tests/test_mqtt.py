@@ -31,6 +31,7 @@ class Subscriber:
         self.lock = threading.Lock()
         self.c = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=f"t-{time.time_ns()}")
         self.topics = topics
+        self.broker = broker
         self.c.on_message = self._on_message
         self.c.on_connect = lambda c, u, f, rc, p: [c.subscribe(t, qos=1) for t in self.topics]
         self.c.reconnect_delay_set(0.2, 1)
@@ -221,6 +222,9 @@ def test_home_assistant_discovery_birth_message_and_broker_restart(
         broker.stop()
         wait_for(lambda: rig.request("STATUS")["counters"]["mqtt"]["connected"] == 0, 20, "down")
         assert rig.request("STATUS")["phase"] == "running"  # the daemon keeps serving
+        time.sleep(1.0)  # aiomqtt's futures of the lost connection are collected by now
+        for line in rig.daemon.text().splitlines():  # every line in the JSON log
+            assert line.startswith("{") and json.loads(line), line
         broker.start()
         fresh = Subscriber(broker, "homeassistant/#", "zigloc/#")
         try:

@@ -5,27 +5,31 @@ field, changing nothing downstream."""
 from __future__ import annotations
 
 from gateway.core.bus import InvalidMessage, StateBus
-from gateway.core.pipeline import FeedEvent, Pipeline
+from gateway.core.pipeline import Pipeline
 from gateway.core.ranges import RangeLimits
 from gateway.core.registry import Registry
-from gateway.estimator.events import RangeReading
+from gateway.estimator.events import EstimatorEvent, RangeReading, Ranges
 from protocol.at import AtEvent
 from protocol.robot import (
     ZIGLOC_CLUSTER_ID,
     ZIGLOC_ENDPOINT,
     Hello,
     RangeItem,
-    Ranges,
     encode_message,
+)
+from protocol.robot import (
+    Ranges as RangesMessage,
 )
 
 
 class ListSink:
-    def __init__(self) -> None:
-        self.events: list[FeedEvent] = []
+    """The estimator feed's interface, keeping what it is given: (event, arrival s)."""
 
-    def put(self, ev: FeedEvent) -> bool:
-        self.events.append(ev)
+    def __init__(self) -> None:
+        self.events: list[tuple[EstimatorEvent, float]] = []
+
+    def put(self, event: EstimatorEvent, arrival: float) -> bool:
+        self.events.append((event, arrival))
         return True
 
 
@@ -36,7 +40,7 @@ def rx(pipe: Pipeline, payload: bytes, nwk: int, now: float) -> None:
 
 
 def ranges(robot: int, seq: int, t: float, *items: RangeItem) -> bytes:
-    return encode_message(Ranges(robot_id=robot, seq=seq, t=t, items=list(items)))
+    return encode_message(RangesMessage(robot_id=robot, seq=seq, t=t, items=list(items)))
 
 
 def test_ranges_become_range_readings_and_bad_ones_change_nothing() -> None:
@@ -51,14 +55,13 @@ def test_ranges_become_range_readings_and_bad_ones_change_nothing() -> None:
     rx(pipe, ranges(2, 1, 0.5, uwb, RangeItem(subject=3, kind=1, range=1.25, sigma=0.1)),
        0x2002, 100.5)  # fmt: skip
     rx(pipe, ranges(2, 2, 0.7, RangeItem(subject=7, kind=0, range=4.0, rssi=-71.5)), 0x2002, 100.7)
-    good = [e for e in sink.events if e.kind == "ranges"]
-    assert [e.ranges for e in good] == [
+    good = [(e, at) for e, at in sink.events if isinstance(e, Ranges)]
+    assert [e.items for e, _ in good] == [
         (RangeReading(6, False, 2.5, 0.08, None), RangeReading(3, True, 1.25, 0.1, None)),
         (RangeReading(7, False, 4.0, None, -71.5),),
     ]
-    assert (
-        good[0].robot == 2 and abs(good[1].t - good[0].t - 0.2) < 1e-9 and good[0].arrival == 100.5
-    )
+    (first, arrival), (second, _) = good
+    assert first.robot == 2 and abs(second.t - first.t - 0.2) < 1e-9 and arrival == 100.5
 
     before = len(sink.events)
     bad = [
@@ -85,11 +88,12 @@ def test_ranges_become_range_readings_and_bad_ones_change_nothing() -> None:
     assert pipe.registry.robots[2].invalid == len(bad)
     # The robot's stream goes on: the next good frame is fed.
     rx(pipe, ranges(2, 8, 1.5, uwb), 0x2002, 106.0)
-    assert sink.events[-1].kind == "ranges" and sink.events[-1].ranges[0].subject == 6
+    last = sink.events[-1][0]
+    assert isinstance(last, Ranges) and last.items[0].subject == 6
 
 
 def test_without_a_surveyed_map_any_anchor_is_a_new_landmark() -> None:
     sink = ListSink()
     pipe = Pipeline(Registry(), sink)
     rx(pipe, ranges(4, 0, 0.0, RangeItem(subject=200, kind=0, range=3.0)), 0x2004, 1.0)
-    assert sink.events[-1].ranges == (RangeReading(200, False, 3.0, None, None),)
+    assert sink.events[-1][0].items == (RangeReading(200, False, 3.0, None, None),)

@@ -76,6 +76,38 @@ class DeviceChanged:
     device: dict[str, Any]
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class NodeJoined:
+    """A node joined or rejoined the network (ZDO_TC_DEV_IND / END_DEVICE_ANNCE)."""
+
+    nwk: int
+    ieee: str
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MessageRejected:
+    """A message for ``robot`` came from a node that is not the one bound to it."""
+
+    robot: int
+    nwk: int
+    ieee: str | None
+    bound_to: str | None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ZoneCrossed:
+    """A robot ``entered`` or ``left`` a zone (``gateway.site.tracker.ZoneEvent``): ``time``
+    the crossing (fleet s), ``decided`` when the dwell passed, ``probability`` of inside."""
+
+    robot: int
+    zone: str
+    kind: str
+    time: float
+    decided: float
+    probability: float
+    robot_time: float | None = None
+
+
 Event = (
     PosesEstimated
     | RobotJoined
@@ -84,6 +116,9 @@ Event = (
     | RobotSighted
     | CoordinatorReset
     | DeviceChanged
+    | NodeJoined
+    | MessageRejected
+    | ZoneCrossed
 )
 Subscriber = Callable[[Any], None]
 

@@ -12,8 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
-from gateway.datasets.mrclam import Event
-from gateway.estimator.events import RangeReading, Ranges
+from gateway.estimator.events import EstimatorEvent, Observations, RangeReading, Ranges
 from protocol.robot import MAX_RANGES, RangeItem, SubjectKind
 
 MAX_WIRE_RANGE_M = 65.534  # range_mm 0..65534
@@ -66,19 +65,16 @@ class PathLossLike(Protocol):
     def range_from_rssi(self, rssi_dbm: np.ndarray) -> np.ndarray: ...
 
 
-def drop_bearings(events: Iterable[Event], robot_subjects: set[int]) -> list[Event | Ranges]:
+def drop_bearings(events: Iterable[EstimatorEvent]) -> list[EstimatorEvent]:
     """A range+bearing event stream as a range-only fleet would report it: every sighting's
-    bearing dropped, its range kept (robot-robot ranges too: subjects in ``robot_subjects``),
-    with no σ of its own (the sensor model's); odometry unchanged."""
-    out: list[Event | Ranges] = []
+    bearing dropped, its range kept (robot-robot ranges too), with no σ of its own (the sensor
+    model's); every other event unchanged."""
+    out: list[EstimatorEvent] = []
     for e in events:
-        if e.kind == 0:
-            out.append(e)
-        else:
-            readings = tuple(
-                RangeReading(s, s in robot_subjects, rg, None, None) for s, rg, _ in e.obs
-            )
-            out.append(Ranges(e.t, e.robot, readings))
+        if isinstance(e, Observations):
+            items = tuple(RangeReading(o.subject, o.is_robot, o.range, None, None) for o in e.items)
+            e = Ranges(e.t, e.robot, items)
+        out.append(e)
     return out
 
 

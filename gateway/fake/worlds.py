@@ -14,6 +14,8 @@ import numpy as np
 
 from gateway.datasets import mrclam
 from gateway.estimator import events as ev
+from gateway.estimator.base import Obs
+from gateway.estimator.events import Observations, Odometry, time_order
 from gateway.fake.ranges import (
     MAX_WIRE_RANGE_M,
     PathLossLike,
@@ -78,7 +80,7 @@ def mrclam_world(
     epoch = data.start_time
     evs: list = mrclam.events(data)
     if range_only:
-        evs = drop_bearings(evs, data.robot_subjects)
+        evs = drop_bearings(evs)
     pk = list(
         robot_packets(
             evs,
@@ -87,7 +89,6 @@ def mrclam_world(
             epoch,
             max_range_m=MRCLAM_RANGE_ONLY_MAX_M if range_only else 6.0,
             odom_rate_hz=67,
-            robot_subjects=data.robot_subjects,
             start_poses=start_poses,
         )
     )
@@ -189,9 +190,7 @@ def librsf_world(
     t_end = epoch + duration if duration is not None else np.inf
     robot = librsf.ROBOT
     evs: list = [
-        mrclam.Event(float(t), 0, robot, float(v), float(w))
-        for t, v, w in data.odometry
-        if t <= t_end
+        Odometry(float(t), robot, float(v), float(w)) for t, v, w in data.odometry if t <= t_end
     ]
     rows = data.ranges[data.ranges[:, 0] <= t_end]
     times, starts = np.unique(rows[:, 0], return_index=True)
@@ -199,7 +198,7 @@ def librsf_world(
         items = tuple(ev.RangeReading(int(s), False, float(r), float(sd), None)
                       for _, s, r, sd in rows[a:b])  # fmt: skip
         evs.append(ev.Ranges(float(t), robot, items))
-    evs.sort(key=lambda e: (e.t, isinstance(e, ev.Ranges)))
+    evs.sort(key=time_order)
     rate = 1.0 / float(np.median(np.diff(data.odometry[:, 0])))
     pk = list(
         robot_packets(
@@ -246,8 +245,8 @@ def rssi_world(
     truth = _unwrapped(run.truth)
     rng = np.random.default_rng(seed + 7919)  # its own stream: the motion stays the sim's
     frames = rssi_frames(truth, run.landmarks, model, rng, RSSI_PERIOD_S, RSSI_SENSITIVITY_DBM)
-    odometry = [e for e in run.events if e.kind == 0]
-    evs = sorted([*odometry, *frames], key=lambda e: (e.t, isinstance(e, ev.Ranges), e.robot))
+    odometry = [e for e in run.events if isinstance(e, Odometry)]
+    evs = sorted([*odometry, *frames], key=time_order)
     arena = scenario == "mrclam-arena"
     pk = list(
         robot_packets(
@@ -324,11 +323,9 @@ def load_world(
     at ``odom_hz`` and observations of the 3 nearest landmarks at ``obs_hz`` (benchmarks).
     Robots' clocks are independent, as on real robots: each one ticks at its own random phase
     (``synchronized=True`` makes every robot tick at the same instants, the worst case)."""
-    from gateway.datasets.mrclam import Event
-
     rng = np.random.default_rng(seed)
     lms = rng.uniform(-20, 20, (60, 2))
-    evs: list[Event] = []
+    evs: list[Odometry | Observations] = []
     truth: dict[int, list[list[float]]] = {}
     initial = {}
     dt = 1.0 / odom_hz
@@ -342,28 +339,22 @@ def load_world(
         for k in range(int(duration * odom_hz)):
             t = k * dt + phase
             tr.append([t, *x])
-            evs.append(Event(t, 0, r, v, w))
+            evs.append(Odometry(t, r, v, w))
             if k % every == r % every:
                 d = lms - x[:2]
                 rr = np.hypot(d[:, 0], d[:, 1])
                 idx = np.argsort(rr)[:3]
                 b = np.arctan2(d[idx, 1], d[idx, 0]) - x[2]
                 b = (b + np.pi) % (2 * np.pi) - np.pi
-                evs.append(
-                    Event(
-                        t,
-                        1,
-                        r,
-                        obs=tuple(
-                            (100 + int(j), float(rr[j]), float(bj))
-                            for j, bj in zip(idx, b, strict=True)
-                        ),
-                    )
+                items = tuple(
+                    Obs(100 + int(j), False, float(rr[j]), float(bj))
+                    for j, bj in zip(idx, b, strict=True)
                 )
+                evs.append(Observations(t, r, items))
             x[2] += w * dt
             x[0] += v * dt * np.cos(x[2])
             x[1] += v * dt * np.sin(x[2])
-    evs.sort(key=lambda e: (e.t, e.kind, e.robot))
+    evs.sort(key=time_order)
     pk = list(
         robot_packets(evs, initial, set(initial), 0.0, max_range_m=40.0, odom_rate_hz=int(odom_hz))
     )
