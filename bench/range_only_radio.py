@@ -90,7 +90,9 @@ def stream_poses(tmp: Path, cfg: Path, a: argparse.Namespace) -> tuple[dict, dic
         c = DaemonClient(str(sock))
         c.send({"class": "WATCH", "rate": 1000, "events": ["pose"]})
         c.sock.settimeout(1.0)
-        t_end = time.monotonic() + a.seconds / a.speed + 120
+        # The daemon may fall behind the world (a backlog it works through later): wait for
+        # it to drain, however long that takes, up to an hour.
+        t_end = time.monotonic() + 3600
         last_pose = time.monotonic()
         while time.monotonic() < t_end:
             try:
@@ -106,10 +108,13 @@ def stream_poses(tmp: Path, cfg: Path, a: argparse.Namespace) -> tuple[dict, dic
         stats = control(ctl, "stats")
         c.close()
     finally:
-        daemon.send_signal(signal.SIGTERM)
-        daemon.wait(30)
-        fake.terminate()
-        fake.wait(30)
+        for p in (daemon, fake):
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(120)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
     return poses, status, stats
 
 
