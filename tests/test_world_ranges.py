@@ -1,5 +1,5 @@
-"""The fake coordinator's range-only robots: MRCLAM with the bearings dropped, frames as
-ranges messages (SPEC.md 3.6)."""
+"""Range-only robots of the worlds the fake coordinator plays: MRCLAM with the bearings
+dropped, the RSSI world's frames, and frames as ranges messages (SPEC.md 3.6)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from gateway.estimator.events import RangeReading
-from gateway.fake.ranges import range_batches, rssi_frames
-from gateway.fake.worlds import mrclam_world, parse_world
+from gateway.worlds.ranges import range_batches, rssi_frames
+from gateway.worlds.world import mrclam_world, parse_world
 from protocol.robot import (
     MAX_RANGES,
     Observations,

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.estimator import events as ev
-from gateway.fake.ranges import range_batches
+from gateway.worlds.ranges import range_batches
 from protocol.robot import (
     MAX_OBSERVATIONS,
     Hello,
