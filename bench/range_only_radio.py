@@ -64,7 +64,8 @@ def drained(ctl: Path, sock: Path) -> bool:
             feed = c.request("STATUS")["counters"]["feed"]
     except (TimeoutError, OSError):
         return False
-    return feed["depth"] == 0 and feed["processed"] >= feed["queued"]
+    dropped = feed["dropped_observations"] + feed["dropped_odometry"]
+    return feed["depth"] == 0 and feed["processed"] + dropped >= feed["queued"]
 
 
 def stream_poses(tmp: Path, cfg: Path, a: argparse.Namespace) -> tuple[dict, dict, dict]:

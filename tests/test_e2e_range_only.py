@@ -38,7 +38,8 @@ def finished(rig: Rig) -> bool:
         feed = rig.request("STATUS")["counters"]["feed"]
     except (TimeoutError, OSError):
         return False
-    return feed["depth"] == 0 and feed["processed"] >= feed["queued"]
+    dropped = feed["dropped_observations"] + feed["dropped_odometry"]
+    return feed["depth"] == 0 and feed["processed"] + dropped >= feed["queued"]
 
 
 def watch_poses(rig: Rig, duration_s: float, speed: float) -> dict[int, list[tuple]]:
