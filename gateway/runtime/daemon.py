@@ -26,6 +26,7 @@ from gateway.api.server import Server
 from gateway.config import ConfigError, DaemonConfig, load_config
 from gateway.core.bus import PosesEstimated, StateBus
 from gateway.core.pipeline import Pipeline
+from gateway.core.ranges import RangeLimits
 from gateway.core.registry import Registry
 from gateway.estimator.fastslam import warm_up as warm_up_estimator
 from gateway.logs import setup_logging
@@ -74,7 +75,12 @@ class Daemon:
         # zigloc's network: the state directory's files, bindings, allow list, permit-join.
         self.network = NetworkManager(cfg, self.bus, self._znp_client)
         self.pipeline = Pipeline(
-            self.registry, self.feed, cfg.estimator.clock_scale, self.bus, self.network.bindings
+            self.registry,
+            self.feed,
+            cfg.estimator.clock_scale,
+            self.bus,
+            self.network.bindings,
+            range_limits(cfg),
         )
         self.notifier = Notifier()
         self.state_dir = Path(cfg.state.state_dir)
@@ -406,3 +412,9 @@ def run_daemon(cfg: DaemonConfig, config_path: str | None, overrides: dict[str, 
         return await daemon.run()
 
     return asyncio.run(main())
+
+
+def range_limits(cfg: DaemonConfig) -> RangeLimits:
+    """The pipeline's range limits (SPEC.md 5) from the configuration: the surveyed anchors."""
+    surveyed = cfg.map.surveyed()
+    return RangeLimits(anchors=frozenset(surveyed) if surveyed else None)

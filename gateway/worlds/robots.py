@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.estimator import events as ev
+from gateway.worlds.ranges import range_batches
 from protocol.robot import (
     MAX_OBSERVATIONS,
     Hello,
@@ -20,6 +21,7 @@ from protocol.robot import (
     Observations,
     Odometry,
     OdomSample,
+    Ranges,
     RobotMessage,
     Status,
     SubjectKind,
@@ -43,7 +45,7 @@ class Packet:
 
 
 def robot_packets(
-    events: Iterable[ev.Odometry | ev.Observations],
+    events: Iterable[ev.Odometry | ev.Observations | ev.Ranges],
     initial: dict[int, tuple[float, np.ndarray]],
     robots: set[int],
     epoch: float,
@@ -155,6 +157,11 @@ def robot_packets(
                             items=items[c : c + MAX_OBSERVATIONS],
                         ),
                     )
+            case ev.Ranges():  # a range-only sensor frame (UWB, RSSI)
+                yield from flush(r)
+                for batch in range_batches(e.items):
+                    msg = Ranges(robot_id=r, seq=next_seq(r), t=round(e.t - epoch, 3), items=batch)
+                    yield packet(e.t, r, msg)
     yield from pending_hellos
     for r in sorted(robots):
         yield from flush(r)

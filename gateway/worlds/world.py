@@ -12,8 +12,15 @@ from pathlib import Path
 import numpy as np
 
 from gateway.datasets import mrclam
+from gateway.estimator import events as ev
 from gateway.estimator.base import Obs
 from gateway.estimator.events import Observations, Odometry, time_order
+from gateway.worlds.ranges import (
+    MAX_WIRE_RANGE_M,
+    PathLossLike,
+    drop_bearings,
+    rssi_frames,
+)
 from gateway.worlds.robots import Packet, robot_packets
 
 COORDINATOR_XY = (0.0, 0.0)  # where the coordinator stands, for LQI (m, world frame)
@@ -50,28 +57,40 @@ class World:
         return int(np.clip(q, 1, 255))
 
 
+# MRCLAM's cameras report ranges up to 8.4 m (dataset 7); a range-only robot's hello announces
+# a max range the gateway enforces (SPEC.md 5), so it is set above every range of the set.
+MRCLAM_RANGE_ONLY_MAX_M = 10.0
+
+
 def mrclam_world(
     directory: str | Path,
     robots: list[int] | None = None,
     duration: float | None = None,
     start_poses: bool = True,
+    range_only: bool = False,
 ) -> World:
+    """MRCLAM replayed; ``range_only``: the bearings dropped, every sighting sent as a range
+    (ranges messages), robot-robot ranges kept."""
     data = mrclam.load(directory, robots, duration)
     initial = {r: data.initial_pose(r) for r in data.robots}
     epoch = data.start_time
+    evs: list = mrclam.events(data)
+    if range_only:
+        evs = drop_bearings(evs)
     pk = list(
         robot_packets(
-            mrclam.events(data),
+            evs,
             initial,
             set(data.robots),
             epoch,
-            max_range_m=6.0,
+            max_range_m=MRCLAM_RANGE_ONLY_MAX_M if range_only else 6.0,
             odom_rate_hz=67,
             start_poses=start_poses,
         )
     )
     truth = {r: d.groundtruth for r, d in data.robots.items()}
-    return World("mrclam", pk, truth, data.landmarks, epoch, lqi_scale_m=10.0)
+    name = "mrclam-range-only" if range_only else "mrclam"
+    return World(name, pk, truth, data.landmarks, epoch, lqi_scale_m=10.0)
 
 
 def sim_world(
@@ -107,27 +126,146 @@ def sim_world(
     return World(f"sim:{scenario}", pk, truth, run.landmarks, 0.0, lqi_scale_m=lqi_scale)
 
 
+UWB_MAX_RANGE_M = 30.0  # a UWB module's indoor range, announced in the libRSF robot's hello
+
+
+def librsf_world(
+    input_file: str | Path,
+    ground_truth: str | Path | None = None,
+    duration: float | None = None,
+    start_poses: bool = True,
+) -> World:
+    """A libRSF data set (``range2``/``odom2diff`` lines, ``gateway.datasets.librsf``) as one
+    UWB robot: its odometry, and its ranges to the anchors with the file's σ per range (ranges
+    messages, quality σ). ``ground_truth``: the ``point2`` file (default: the input's name
+    with ``_Input`` replaced by ``_GT``), needed for the start pose and the truth."""
+    from gateway.datasets import librsf
+
+    gt = Path(ground_truth or str(input_file).replace("_Input", "_GT"))
+    data = librsf.load(input_file, gt)
+    epoch = data.start_time
+    t_end = epoch + duration if duration is not None else np.inf
+    robot = librsf.ROBOT
+    evs: list = [
+        Odometry(float(t), robot, float(v), float(w)) for t, v, w in data.odometry if t <= t_end
+    ]
+    rows = data.ranges[data.ranges[:, 0] <= t_end]
+    times, starts = np.unique(rows[:, 0], return_index=True)
+    for t, a, b in zip(times, starts, [*starts[1:], len(rows)], strict=True):
+        items = tuple(ev.RangeReading(int(s), False, float(r), float(sd), None)
+                      for _, s, r, sd in rows[a:b])  # fmt: skip
+        evs.append(ev.Ranges(float(t), robot, items))
+    evs.sort(key=time_order)
+    rate = 1.0 / float(np.median(np.diff(data.odometry[:, 0])))
+    pk = list(
+        robot_packets(
+            evs,
+            {robot: data.initial_pose()},
+            {robot},
+            epoch,
+            max_range_m=UWB_MAX_RANGE_M,
+            odom_rate_hz=min(255, round(rate)),
+            start_poses=start_poses,
+        )
+    )
+    assert data.groundtruth is not None
+    truth = {robot: data.groundtruth}
+    return World(
+        f"librsf:{Path(input_file).name}", pk, truth, data.anchors, epoch, lqi_scale_m=10.0
+    )
+
+
+RSSI_PERIOD_S = 0.5  # each robot hears the anchors' and robots' frames twice a second
+RSSI_SENSITIVITY_DBM = -95.0  # CC2530: -97 dBm; frames below are not heard
+
+
+def rssi_world(
+    scenario: str = "mrclam-arena",
+    robots: int | None = None,
+    seed: int = 0,
+    duration: float | None = None,
+    start_poses: bool = True,
+    path_loss: PathLossLike | None = None,
+) -> World:
+    """A site with nothing but ZigBee radios: the simulated robots of ``scenario`` (their
+    odometry) range to the scenario's landmarks, here ZigBee anchor nodes, and to each other,
+    by the RSSI of their frames (``path_loss``; default: the estimator's default log-distance
+    model). Ranges messages carry the RSSI-derived range and the RSSI of every item."""
+    from gateway.worlds.sim import simulate
+
+    if path_loss is None:
+        from gateway.estimator.ranging import PathLoss
+
+        path_loss = PathLoss()
+    model = path_loss
+    run = simulate(scenario, robots, seed, duration)
+    truth = _unwrapped(run.truth)
+    rng = np.random.default_rng(seed + 7919)  # its own stream: the motion stays the sim's
+    frames = rssi_frames(truth, run.landmarks, model, rng, RSSI_PERIOD_S, RSSI_SENSITIVITY_DBM)
+    odometry = [e for e in run.events if isinstance(e, Odometry)]
+    evs = sorted([*odometry, *frames], key=time_order)
+    arena = scenario == "mrclam-arena"
+    pk = list(
+        robot_packets(
+            evs,
+            run.initial,
+            set(truth),
+            0.0,
+            max_range_m=MAX_WIRE_RANGE_M,
+            odom_rate_hz=50 if arena else 40,
+            start_poses=start_poses,
+        )
+    )
+    lqi_scale = 15.0 if arena else 150.0
+    return World(f"rssi:{scenario}", pk, truth, run.landmarks, 0.0, lqi_scale_m=lqi_scale)
+
+
+def _unwrapped(truth: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    out = {}
+    for r, tr in truth.items():
+        tr = tr.copy()
+        tr[:, 3] = np.unwrap(tr[:, 3])
+        out[r] = tr
+    return out
+
+
 def parse_world(
     spec: str,
     robots: int | None = None,
     duration: float | None = None,
     seed: int = 0,
     no_start_poses: bool = False,
+    range_only: bool = False,
 ) -> World:
-    """``sim:NAME`` or ``mrclam:DIR``; ``no_start_poses``: hellos without start poses (no
-    motion capture), MRCLAM and sim worlds."""
+    """``sim:NAME``, ``mrclam:DIR``, ``librsf:INPUT[,GT]``, ``rssi[:NAME]``, ``load:N``;
+    ``no_start_poses``: hellos without start poses (no motion capture); ``range_only``: MRCLAM
+    with the bearings dropped (ranges messages)."""
     kind, _, arg = spec.partition(":")
+    if range_only and kind != "mrclam":
+        raise ValueError(f"--range-only applies to mrclam worlds, not {kind!r}")
     if kind == "sim":
         return sim_world(
             arg or "paper-multi", robots, seed, duration, start_poses=not no_start_poses
         )
     if kind == "mrclam":
         ids = list(range(1, robots + 1)) if robots else None
-        return mrclam_world(arg, ids, duration, start_poses=not no_start_poses)
+        return mrclam_world(
+            arg, ids, duration, start_poses=not no_start_poses, range_only=range_only
+        )
+    if kind == "librsf":
+        input_file, _, gt = arg.partition(",")
+        return librsf_world(input_file, gt or None, duration, start_poses=not no_start_poses)
+    if kind == "rssi":
+        return rssi_world(
+            arg or "mrclam-arena", robots, seed, duration, start_poses=not no_start_poses
+        )
     if kind in ("load", "load-sync"):
         n = int(arg or robots or 50)
         return load_world(n, duration or 60.0, seed=seed, synchronized=kind == "load-sync")
-    raise ValueError(f"unknown world {spec!r}: use sim:NAME, mrclam:DIR, load:N or load-sync:N")
+    raise ValueError(
+        f"unknown world {spec!r}: use sim:NAME, mrclam:DIR, librsf:INPUT[,GT], rssi[:NAME], "
+        "load:N or load-sync:N"
+    )
 
 
 def load_world(
