@@ -415,6 +415,9 @@ def run_daemon(cfg: DaemonConfig, config_path: str | None, overrides: dict[str, 
 
 
 def range_limits(cfg: DaemonConfig) -> RangeLimits:
-    """The pipeline's range limits (SPEC.md 5) from the configuration: the surveyed anchors."""
+    """The pipeline's range limits (SPEC.md 5) from the configuration: the range sensor's
+    ``max_range_m``, and the surveyed anchors unless ranges to unsurveyed ones are mapped."""
     surveyed = cfg.map.surveyed()
-    return RangeLimits(anchors=frozenset(surveyed) if surveyed else None)
+    rs = cfg.estimator.filter_config().range_sensor
+    anchors = frozenset(surveyed) if surveyed and rs.unsurveyed == "error" else None
+    return RangeLimits(max_range_m=rs.max_range_m, anchors=anchors)
