@@ -193,9 +193,13 @@ def status_object(
     estimator: str,
     robots: list[dict[str, Any]],
     counters: dict[str, Any],
+    estimator_phase: str = "ready",
+    latency: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """``STATUS``: the health of the daemon; ``counters`` by component."""
-    return {
+    """``STATUS``: the health of the daemon; ``counters`` by component. ``estimator_phase``:
+    ``compiling`` while the estimator's kernels load (events are queued meanwhile), ``ready``,
+    or ``failed``. ``latency``: the pose latency's parts in ms (``runtime.feed``)."""
+    out = {
         "class": "STATUS",
         "release": RELEASE,
         "uptime_s": round(uptime_s, 1),
@@ -203,9 +207,13 @@ def status_object(
         "status": status,
         "device": device,
         "estimator": estimator,
+        "estimator_phase": estimator_phase,
         "robots": robot_states(robots),
         "counters": counters,
     }
+    if latency is not None:
+        out["latency"] = latency
+    return out
 
 
 def poll_object(poses: list[dict[str, Any]], robots: list[dict[str, Any]]) -> dict[str, Any]:

@@ -29,6 +29,13 @@ def register(sub: Any) -> None:
     r.add_argument("--log-format", choices=("auto", "json", "console"))
     r.set_defaults(run=cmd_run, own_logging=True)
 
+    w = sub.add_parser(
+        "warm-up",
+        help="compile the estimator's kernels once (make install and the systemd unit run it): "
+        "an extension module (ZIGLOC_KERNELS_DIR), else numba's cache (NUMBA_CACHE_DIR)",
+    )
+    w.set_defaults(run=cmd_warm_up)
+
     f = sub.add_parser("fake-coordinator", help="a fake CC2530 on a pty or TCP")
     f.add_argument("--world", default="sim:paper-multi", help="sim:NAME or mrclam:DIR")
     f.add_argument("--robot-count", type=int, help="how many robots (sim and load worlds)")
@@ -81,6 +88,15 @@ def register(sub: Any) -> None:
     m.add_argument("--estimator", choices=ESTIMATORS, default="pso-fastslam")
     m.add_argument("--no-view", action="store_true", help="print a summary only")
     m.set_defaults(run=cmd_demo)
+
+
+def cmd_warm_up(args: argparse.Namespace) -> int:
+    from gateway.estimator.warm import install
+
+    source, seconds = install()
+    how = "compiled ahead of time" if source == "aot" else "in numba's JIT cache"
+    print(f"estimator kernels ready ({how}) in {seconds:.1f} s")
+    return EXIT_OK
 
 
 def cmd_run(args: argparse.Namespace) -> int:

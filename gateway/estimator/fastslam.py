@@ -68,7 +68,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gateway.estimator import kernels
+from gateway.estimator import compiled as kernels
 from gateway.estimator.base import Backend, Obs, RobotEstimate, UpdateStats, obs_arrays
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.likelihood import Targets, loglik, mean_nis

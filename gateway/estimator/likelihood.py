@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gateway.estimator import kernels
+from gateway.estimator import compiled as kernels
 
 
 @dataclass(slots=True)

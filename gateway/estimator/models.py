@@ -14,7 +14,6 @@ from __future__ import annotations
 import numpy as np
 
 from gateway.estimator.config import MotionNoise, SensorNoise
-from gateway.estimator.kernels import motion_in_frames, path_moments
 
 TWO_PI = 2.0 * np.pi
 
@@ -36,6 +35,10 @@ def integrate(
     of the start heading (O(K)) and rotated into each particle's frame (O(N)): exact, and
     independent of the number of segments per particle.
     """
+    # Imported here: the compiled kernels load only where motion is integrated,
+    # not with every module that needs the models' plain-numpy helpers (the daemon's start).
+    from gateway.estimator.compiled import motion_in_frames, path_moments
+
     m = path_moments(
         np.ascontiguousarray(segs, dtype=float), noise.alpha_v, noise.q_v, noise.alpha_w, noise.q_w
     )

@@ -288,6 +288,11 @@ class StreamingEstimator:
         if heap[0][0] <= self._newest - self.window:
             self._release(self._newest - self.window)
 
+    def oldest_held_time(self) -> float:
+        """Data time (s) of the oldest event still in the reorder buffer (inf: none): every
+        event pushed with an earlier time has been applied."""
+        return self._heap[0][0] if self._heap else math.inf
+
     def flush(self) -> None:
         """Release every held event (end of a replay, or before a final estimate)."""
         self._release(math.inf)

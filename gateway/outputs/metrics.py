@@ -54,10 +54,13 @@ class GatewayCollector(Collector):
         state: GatewayState,
         loop: asyncio.AbstractEventLoop | None = None,
         latency: Any = None,
+        latency_parts: dict[str, Any] | None = None,
     ) -> None:
         self.state = state
         self.loop = loop
         self.latency = latency  # a core.counters.Histogram (runtime.feed), read at scrape time
+        # The pose latency's parts (runtime.feed.LATENCY_PARTS): name -> Histogram (seconds)
+        self.latency_parts = latency_parts or {}
 
     def _read(self) -> tuple[dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
         return self.state.status(), self.state.robots(), self.state.poses()
@@ -140,6 +143,13 @@ class GatewayCollector(Collector):
             )
             h.add_metric([], buckets, total)
             yield h
+        for name, hist in self.latency_parts.items():
+            buckets, total = hist.snapshot()
+            h = HistogramMetricFamily(
+                f"zigloc_pose_{name}_seconds", f"pose latency part: {name.replace('_', ' ')}"
+            )
+            h.add_metric([], buckets, total)
+            yield h
         server = c.get("server", {})
         yield GaugeMetricFamily(
             "zigloc_socket_clients", "socket API clients", value=server.get("clients", 0)
@@ -207,10 +217,11 @@ class MetricsServer:
         state: GatewayState,
         latency: Any = None,
         loop: asyncio.AbstractEventLoop | None = None,
+        latency_parts: dict[str, Any] | None = None,
     ) -> None:
         self.cfg = cfg
         self.registry = CollectorRegistry()
-        self.collector = GatewayCollector(state, loop, latency)
+        self.collector = GatewayCollector(state, loop, latency, latency_parts)
         self.registry.register(self.collector)
         self._server: Any = None
         self._thread: threading.Thread | None = None

@@ -26,7 +26,6 @@ from gateway.config import ConfigError, DaemonConfig, load_config
 from gateway.core.bus import PosesEstimated, StateBus
 from gateway.core.pipeline import Pipeline
 from gateway.core.registry import Registry
-from gateway.estimator.fastslam import warm_up as warm_up_estimator
 from gateway.logs import setup_logging
 from gateway.radio.znp_session import Phase
 from gateway.runtime.feed import EstimatorFeed
@@ -87,7 +86,7 @@ class Daemon:
                 "pipeline": self.pipeline.counters.to_json,
                 "registry": self.registry.totals,
                 "feed": lambda: {**self.feed.counters.to_json(), "depth": self.feed.depth()},
-                "estimator": lambda: vars(self.feed.est.counters) | {},
+                "estimator": lambda: vars(self.feed.est.counters) | {} if self.feed.ready else {},
                 "server": lambda: {**self.server.counters, "clients": len(self.server.clients)},
                 "bus": lambda: self.bus.counters.to_json(),
             },
@@ -104,7 +103,12 @@ class Daemon:
         if cfg.metrics is not None:
             from gateway.outputs.metrics import MetricsServer
 
-            self.metrics = MetricsServer(cfg.metrics, self.state, self.feed.counters.latency_hist)
+            self.metrics = MetricsServer(
+                cfg.metrics,
+                self.state,
+                self.feed.counters.latency_hist,
+                latency_parts=self.feed.counters.parts_hist,
+            )
         self.web = None
         if cfg.web is not None:
             from gateway.outputs.web import WebMap
@@ -127,17 +131,10 @@ class Daemon:
             self._loop.add_signal_handler(sig, self._stop.set)
         self._loop.add_signal_handler(signal.SIGHUP, self._reload)
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        restored = (
-            self.feed.restore(
-                self.state_dir / SNAPSHOT_NAME, time.monotonic() * self.cfg.estimator.clock_scale
-            )
-            if (self.state_dir / SNAPSHOT_NAME).exists()
-            else 0
-        )
-        # Compile/load the estimator's kernels now, not on the first robot message (a stall
-        # there would fill the queue); on a new machine this is the slow part of start-up.
-        warm_s = await asyncio.to_thread(warm_up_estimator)
-        log.info("estimator_kernels_ready", seconds=round(warm_s, 2))
+        # The estimator's worker loads the compiled kernels (numba) first, then restores the
+        # snapshot, then processes what the radio queued meanwhile: the socket answers at once
+        # (STATUS ``estimator_phase: compiling``) and no event waits on the event loop.
+        self.feed.on_ready = self._restore_snapshot
         self.feed.start()
         listen_fd = _socket_activation_fd()
         try:
@@ -156,7 +153,6 @@ class Daemon:
             socket=self.server.addresses,
             device=self.cfg.serial.device,
             estimator=self.cfg.estimator.name,
-            restored_robots=restored,
             pid=os.getpid(),
             metrics=self.metrics.address if self.metrics else None,
             mqtt=self.cfg.mqtt.url if self.cfg.mqtt else None,
@@ -196,6 +192,13 @@ class Daemon:
 
     def stop(self) -> None:
         self._stop.set()
+
+    def _restore_snapshot(self) -> None:
+        """Start the robots of the last snapshot (on the estimator's worker, once it is built)."""
+        path = self.state_dir / SNAPSHOT_NAME
+        if path.exists():
+            n = self.feed.restore(path, time.monotonic() * self.cfg.estimator.clock_scale)
+            log.info("snapshot_restored", robots=n)
 
     def _reload(self) -> None:
         self.notifier.notify(reloading=1, monotonic_usec=int(time.monotonic() * 1e6))
@@ -245,7 +248,9 @@ class Daemon:
             serial_ok = self.link.phase != Phase.RUNNING or now - self.link.last_progress < max(
                 WATCHDOG_PROGRESS_S, 2 * self.cfg.radio.ping_interval_s
             )
-            estimator_ok = now - self.feed.heartbeat < WATCHDOG_PROGRESS_S
+            estimator_ok = (
+                self.feed.phase == "compiling" or now - self.feed.heartbeat < WATCHDOG_PROGRESS_S
+            )
             if serial_ok and estimator_ok and self.notifier.watchdog_interval_s():
                 self.notifier.notify(watchdog=1)
             if self.journal:

@@ -7,11 +7,18 @@ kept longest because a lost command becomes unmodelled motion. Drops are counted
 
 The worker publishes poses (at most ``publish_hz`` per robot) through a callback, and measures
 frame-arrival -> pose-published latency.
+
+Start-up: the estimator (numpy, numba's compiled kernels, LLVM) is built on first use of
+:attr:`EstimatorFeed.est`. The daemon lets its worker thread do that (``start``): the worker
+imports and loads the kernels (``phase`` ``compiling``; seconds from numba's on-disk cache, a
+minute on a board whose cache is empty), then ``ready``; meanwhile the event loop answers
+clients and ``put`` queues events, which are processed once the kernels are loaded.
 """
 
 from __future__ import annotations
 
 import contextlib
+import heapq
 import json
 import math
 import os
@@ -20,7 +27,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 import structlog
@@ -31,7 +38,9 @@ from gateway.core.counters import Counters, Histogram
 from gateway.core.pipeline import FeedEvent
 from gateway.estimator.base import EstimatorError
 from gateway.estimator.config import FilterConfig
-from gateway.estimator.stream import StreamingEstimator
+
+if TYPE_CHECKING:
+    from gateway.estimator.stream import StreamingEstimator
 
 log = structlog.get_logger("zigloc.estimator")
 
@@ -50,13 +59,34 @@ FEED_COUNTERS = (
 )
 
 
+LATENCY_PARTS = ("reorder_hold", "frame_to_estimate", "estimate_to_published")
+
+
 class FeedCounters(Counters):
-    """The feed's counters, and the last ``LATENCY_SAMPLES`` frame->pose latencies (ms)."""
+    """The feed's counters, and the last ``LATENCY_SAMPLES`` latencies (ms) of each part.
+
+    A robot frame's way to a published pose, in gateway wall time:
+
+    * ``reorder_hold``: from the frame's arrival until a later frame released it from the
+      reorder buffer (``reorder_window_s``, by design);
+    * ``frame_to_estimate``: from that release (the releasing frame's arrival) until the
+      estimator had applied it: queueing behind other events, and the estimator's work;
+    * ``estimate_to_published``: from that estimate until the robot's pose went out (the
+      ``publish_hz`` rate limit holds a robot's next pose back).
+
+    ``latency_ms`` is the whole way (arrival -> published) of each robot's newest frame.
+    """
 
     def __init__(self) -> None:
         super().__init__(FEED_COUNTERS)
         self.latency_ms: deque[float] = deque(maxlen=LATENCY_SAMPLES)
         self.latency_hist = Histogram()  # seconds, for the metrics endpoint
+        self.parts_ms = {k: deque(maxlen=LATENCY_SAMPLES) for k in LATENCY_PARTS}
+        self.parts_hist = {k: Histogram() for k in LATENCY_PARTS}
+
+    def observe(self, part: str, seconds: float) -> None:
+        self.parts_ms[part].append(seconds * 1000.0)
+        self.parts_hist[part].observe(seconds)
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = dict(self)
@@ -64,6 +94,19 @@ class FeedCounters(Counters):
             lat = np.asarray(self.latency_ms)
             out["latency_p50_ms"] = round(float(np.percentile(lat, 50)), 3)
             out["latency_p99_ms"] = round(float(np.percentile(lat, 99)), 3)
+        return out
+
+    def latency_json(self) -> dict[str, dict[str, float | int]]:
+        """Each part's and the whole way's p50/p99 (ms) over the last samples; 0 ms while
+        there are none (``samples`` 0)."""
+        out = {}
+        for name, samples in (*self.parts_ms.items(), ("frame_to_published", self.latency_ms)):
+            lat = np.asarray(samples) if samples else np.zeros(1)
+            out[name] = {
+                "samples": len(samples),
+                "p50_ms": round(float(np.percentile(lat, 50)), 3),
+                "p99_ms": round(float(np.percentile(lat, 99)), 3),
+            }
         return out
 
 
@@ -78,9 +121,11 @@ class EstimatorFeed:
         clock: Callable[[], float] = time.monotonic,
         surveyed: dict[int, Any] | None = None,
     ) -> None:
-        self.est = StreamingEstimator(config, estimator)
-        if surveyed:  # every pose in the surveyed map's frame
-            self.est.set_surveyed_map(surveyed)
+        self._config, self._surveyed = config, surveyed
+        self._est: StreamingEstimator | None = None
+        self._build_lock = threading.Lock()
+        self.phase = "compiling"  # "ready" once the worker has loaded the estimator's kernels
+        self.on_ready: Callable[[], None] = lambda: None  # run on the worker before any event
         self.name = estimator
         self.queue: deque[FeedEvent] = deque()
         self.queue_size = queue_size
@@ -88,7 +133,11 @@ class EstimatorFeed:
         self.publish = publish
         self.min_publish_gap = 1.0 / publish_hz
         self.last_published: dict[int, float] = {}
-        self._held: dict[int, float] = {}  # robot -> arrival of its newest unpublished event
+        # robot -> (arrival, estimate time) of its newest applied, unpublished event
+        self._held: dict[int, tuple[float, float]] = {}
+        # Events in the estimator's reorder buffer: (data time as it holds them, arrival, robot)
+        self._in_buffer: list[tuple[float, float, int]] = []
+        self._command_delay_s = config.motion.command_delay_s
         self.counters = FeedCounters()
         self.heartbeat = time.monotonic()
         self.clock = clock
@@ -100,8 +149,45 @@ class EstimatorFeed:
         self.fleet_now: Callable[[], float] = lambda: 0.0
         self.robot_time: Callable[[int, float], float | None] = lambda rid, t: None
 
+    @property
+    def est(self) -> StreamingEstimator:
+        """The streaming estimator, built (numba imported) on first use."""
+        if self._est is None:
+            with self._build_lock:
+                if self._est is None:
+                    from gateway.estimator.stream import StreamingEstimator
+
+                    est = StreamingEstimator(self._config, self.name)
+                    if self._surveyed:  # every pose in the surveyed map's frame
+                        est.set_surveyed_map(self._surveyed)
+                    self._est = est
+        return self._est
+
+    @property
+    def ready(self) -> bool:
+        """The estimator is built and its kernels are loaded."""
+        return self.phase == "ready"
+
     def start(self) -> None:
+        """Start the worker: it loads the estimator (``phase`` ``compiling``), runs
+        ``on_ready``, then processes what was queued meanwhile and what follows."""
         self._thread.start()
+
+    def _load(self) -> None:
+        from gateway.estimator.warm import warm_up
+
+        t0 = time.monotonic()
+        self.est  # noqa: B018 - builds the estimator (imports numba)
+        warm_s = warm_up()
+        self.on_ready()
+        self.phase = "ready"
+        self.heartbeat = time.monotonic()
+        log.info(
+            "estimator_kernels_ready",
+            seconds=round(time.monotonic() - t0, 2),
+            warm_up_s=round(warm_s, 2),
+            queued=len(self.queue),
+        )
 
     def stop(self) -> None:
         with self.cv:
@@ -135,6 +221,12 @@ class EstimatorFeed:
 
     # --- worker --------------------------------------------------------------------------
     def _run(self) -> None:
+        try:
+            self._load()
+        except Exception:  # the daemon keeps answering; STATUS says the estimator failed
+            self.phase = "failed"
+            log.exception("estimator_load_failed")
+            return
         while True:
             with self.cv:
                 while not self.queue and not self._stop:
@@ -158,60 +250,93 @@ class EstimatorFeed:
                 self.heartbeat = time.monotonic()
 
     def _process(self, batch: list[FeedEvent]) -> None:
-        touched: dict[int, float] = {}
+        released: list[tuple[int, float, float]] = []  # (robot, arrival, releasing arrival)
         with self._lock:
             for ev in batch:
-                try:
-                    if ev.kind == "add":
-                        if ev.pose is None:  # no start pose: joins by search (or a reboot)
-                            self.est.add_robot(ev.robot, ev.t, None)
-                        elif not self.est.has_robot(ev.robot):
-                            self.est.add_robot(ev.robot, ev.t, ev.pose)
-                    elif ev.kind == "odometry":
-                        self.est.odometry(ev.robot, ev.t, ev.v, ev.w, after_loss=ev.after_loss)
-                    else:
-                        self.est.observe(ev.robot, ev.t, ev.obs)
-                except EstimatorError as exc:
-                    self.counters["rejected"] += 1
-                    log.warning("event_rejected", robot=ev.robot, kind=ev.kind, reason=str(exc))
+                if self._apply(ev):
+                    self._track_release(ev, released)
                 self.counters["processed"] += 1
-                touched[ev.robot] = max(touched.get(ev.robot, 0.0), ev.arrival)
-            for rid, arrival in touched.items():  # the newest unpublished arrival per robot
-                if self.est.has_robot(rid):
-                    self._held[rid] = max(self._held.get(rid, arrival), arrival)
-            now = self.clock()
-            due = [
-                rid
-                for rid in self._held
-                if now - self.last_published.get(rid, -math.inf) >= self.min_publish_gap
-            ]
-            out = []
-            ests = self.est.estimate(robots=due)  # one pass over the particles for all of them
-            fleet_now = self.fleet_now()
-            for rid, e in ests.items():
-                self.last_published[rid] = now
-                p = pose_object(e, fleet_now, robot_time=self.robot_time(e.robot, e.t))
-                self.poses[rid] = p
-                out.append(p)
-            held = self.est.joining_status()
-            for rid in due:
-                if rid in held:
-                    self.last_published[rid] = now
-                    p = _no_fix(rid, held[rid], fleet_now)
-                    self.poses[rid] = p
-                    out.append(p)
             done = self.clock()
-            for rid in [*ests, *(r for r in due if r in held)]:
-                lat_s = done - self._held.pop(rid)
-                self.counters.latency_ms.append(lat_s * 1000.0)
-                self.counters.latency_hist.observe(lat_s)
+            for rid, arrival, trigger in released:  # the newest applied arrival per robot
+                self.counters.observe("reorder_hold", max(trigger - arrival, 0.0))
+                self.counters.observe("frame_to_estimate", max(done - trigger, 0.0))
+                if self.est.has_robot(rid):
+                    prev = self._held.get(rid)
+                    self._held[rid] = (max(prev[0], arrival) if prev else arrival, done)
+            out = self._publish_due()
         if out:
             self.counters["published"] += len(out)
             self.publish(out)
 
+    def _apply(self, ev: FeedEvent) -> bool:
+        """Give ``ev`` to the estimator; False if it was rejected (counted, logged)."""
+        try:
+            if ev.kind == "add":
+                if ev.pose is None:  # no start pose: joins by search (or a reboot)
+                    self.est.add_robot(ev.robot, ev.t, None)
+                elif not self.est.has_robot(ev.robot):
+                    self.est.add_robot(ev.robot, ev.t, ev.pose)
+            elif ev.kind == "odometry":
+                self.est.odometry(ev.robot, ev.t, ev.v, ev.w, after_loss=ev.after_loss)
+            else:
+                self.est.observe(ev.robot, ev.t, ev.obs)
+        except EstimatorError as exc:
+            self.counters["rejected"] += 1
+            log.warning("event_rejected", robot=ev.robot, kind=ev.kind, reason=str(exc))
+            return False
+        return True
+
+    def _track_release(self, ev: FeedEvent, released: list[tuple[int, float, float]]) -> None:
+        """Note ``ev`` as in the reorder buffer, and every buffered event it released (the
+        estimator applied them while taking ``ev``) with ``ev``'s arrival as the release."""
+        t = ev.t + (self._command_delay_s if ev.kind == "odometry" else 0.0)
+        heapq.heappush(self._in_buffer, (t, ev.arrival, ev.robot))
+        oldest_held = self.est.oldest_held_time()
+        buf = self._in_buffer
+        while buf and buf[0][0] < oldest_held:
+            _, arrival, rid = heapq.heappop(buf)
+            released.append((rid, arrival, ev.arrival))
+
+    def _publish_due(self) -> list[dict[str, Any]]:
+        """The poses of robots with an applied, unpublished event whose ``publish_hz`` gap
+        has passed (one pass over the particles for all of them), latencies recorded."""
+        now = self.clock()
+        due = [
+            rid
+            for rid in self._held
+            if now - self.last_published.get(rid, -math.inf) >= self.min_publish_gap
+        ]
+        out = []
+        ests = self.est.estimate(robots=due)
+        fleet_now = self.fleet_now()
+        for rid, e in ests.items():
+            self.last_published[rid] = now
+            p = pose_object(e, fleet_now, robot_time=self.robot_time(e.robot, e.t))
+            self.poses[rid] = p
+            out.append(p)
+        held = self.est.joining_status()
+        for rid in due:
+            if rid in held:
+                self.last_published[rid] = now
+                p = _no_fix(rid, held[rid], fleet_now)
+                self.poses[rid] = p
+                out.append(p)
+        done = self.clock()
+        for rid in [*ests, *(r for r in due if r in held)]:
+            arrival, estimated = self._held.pop(rid)
+            self.counters.observe("estimate_to_published", max(done - estimated, 0.0))
+            lat_s = done - arrival
+            self.counters.latency_ms.append(lat_s * 1000.0)
+            self.counters.latency_hist.observe(lat_s)
+        for rid in [r for r in due if r in self._held]:  # neither tracked nor held any more
+            del self._held[rid]
+        return out
+
     # --- queries (any thread) ------------------------------------------------------------
     def current_poses(self) -> list[dict[str, Any]]:
         """Every robot's pose: mode 3 with the estimate, mode 1 while it is being searched."""
+        if self._est is None:
+            return []
         with self._lock:
             ests = self.est.estimate()
             now = self.fleet_now()
@@ -222,6 +347,8 @@ class EstimatorFeed:
         return sorted(out, key=lambda p: p["robot"])
 
     def landmark_map(self) -> list[dict[str, Any]]:
+        if self._est is None:
+            return []
         with self._lock:
             lms = self.est.landmarks()
             surveyed = self.est.surveyed
@@ -238,10 +365,14 @@ class EstimatorFeed:
     def flush(self) -> None:
         with self._lock:
             self.est.flush()
+            self._in_buffer.clear()
 
     # --- persistence ---------------------------------------------------------------------
     def snapshot(self, path: Path) -> None:
-        """Write poses and map atomically (tmp file + rename)."""
+        """Write poses and map atomically (tmp file + rename); nothing before the estimator is
+        built (the previous snapshot is not yet restored, and must not be overwritten)."""
+        if self._est is None:
+            return
         data = {
             "estimator": self.name,
             "time": time.time(),

@@ -63,4 +63,6 @@ class DaemonState:
             estimator=self.estimator,
             robots=self.robots(),
             counters=self.counters(),
+            estimator_phase=self.feed.phase,
+            latency=self.feed.counters.latency_json(),
         )

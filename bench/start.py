@@ -1,0 +1,109 @@
+"""Start and memory: seconds from ``zigloc run`` until ``zigloc status`` answers, and the idle
+daemon's RSS, with numba's cache empty (a machine that never ran zigloc) and filled.
+
+Each case runs the real daemon (no radio attached: the serial link keeps retrying, which is
+what a board without its coordinator does) with its own ``NUMBA_CACHE_DIR``:
+
+* ``cold``: an empty cache directory, no warm-up (the first start on a new board);
+* ``warmed``: the same directory after ``zigloc warm-up`` (what ``make install`` and the
+  systemd unit's ``ExecStartPre`` run), the case the product ships;
+* ``warm``: the second start after ``cold``.
+
+RSS is read from ``/proc/<pid>/status`` 5 s after ``status`` first answered (idle: no robots),
+and again once the estimator's kernels are loaded (``estimator_phase`` ``ready``).
+
+Run: ``.venv/bin/python bench/start.py [--repeat 2]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from _util import wait  # noqa: E402
+
+from gateway.api.client import DaemonClient  # noqa: E402
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def status(sock: Path) -> dict:
+    with DaemonClient(str(sock), timeout=2.0) as c:
+        return c.request("STATUS")
+
+
+def one_start(cache: Path, tmp: Path) -> dict[str, float]:
+    """Start the daemon with ``cache`` as numba's cache; seconds to a STATUS answer, the
+    seconds until the estimator is ready, and idle RSS (MB) then."""
+    sock = tmp / "sock"
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    t0 = time.monotonic()
+    p = subprocess.Popen(
+        [sys.executable, "-m", "gateway", "run", "--device", str(tmp / "no-such-tty"),
+         "--socket", str(sock), "--state-dir", str(tmp / "state"), "--log-format", "json"],
+        stdout=subprocess.DEVNULL, stderr=(tmp / "daemon.log").open("w"), env=env, cwd=ROOT,
+    )  # fmt: skip
+    try:
+        wait(lambda: status(sock), 120, "status")
+        answered = time.monotonic() - t0
+        wait(lambda: status(sock).get("estimator_phase", "ready") == "ready", 300, "ready")
+        ready = time.monotonic() - t0
+        time.sleep(5.0)
+        rss = rss_mb(p.pid)
+    finally:
+        p.send_signal(signal.SIGTERM)
+        p.wait(20)
+        if sock.exists():
+            sock.unlink()
+    return {"status_s": answered, "ready_s": ready, "rss_mb": rss}
+
+
+def warm_up(cache: Path) -> float:
+    t0 = time.monotonic()
+    subprocess.run(
+        [sys.executable, "-m", "gateway", "warm-up"],
+        env={**os.environ, "NUMBA_CACHE_DIR": str(cache)}, check=True, cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    return time.monotonic() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeat", type=int, default=2)
+    a = ap.parse_args()
+    print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    for k in range(a.repeat):
+        tmp = Path(tempfile.mkdtemp(prefix="zigloc-start-"))
+        cold_cache, warmed_cache = tmp / "cache-cold", tmp / "cache-warmed"
+        cold = one_start(cold_cache, tmp)
+        warm = one_start(cold_cache, tmp)
+        wu = warm_up(warmed_cache)
+        warmed = one_start(warmed_cache, tmp)
+        for name, r in (("cold", cold), ("warm", warm), ("warmed", warmed)):
+            print(
+                f"run {k + 1} {name:6s}: status answers {r['status_s']:.2f} s, estimator ready "
+                f"{r['ready_s']:.2f} s, idle RSS {r['rss_mb']:.0f} MB"
+            )
+        print(f"run {k + 1} zigloc warm-up (empty cache): {wu:.2f} s")
+        shutil.rmtree(tmp, ignore_errors=True)
+    print(f"load average after: {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
