@@ -34,9 +34,7 @@ SIGNATURES: dict[str, tuple[str, ...]] = {
     "mean_nis": ("A2", "A3", "A2", "A2", "A2", "A2", "A1", "A1"),
     "prior_sample": ("A2", "A3", "A2"),
     "log_posterior": ("A2", "A2", "A3", "A3", "A2", "A2", "A2", "A2", "A1", "A1", "f8"),
-    "laplace_sample": (
-        "A2", "A3", "A3", "A2", "A3", "A2", "A2", "A2", "A2", "A1", "A1", "f8", "i8", "A2",
-    ),  # fmt: skip
+    "laplace_sample": ("A2", "A3", "A3", "A2", "A3", *["A2"] * 4, "A1", "A1", "f8", "i8", "A2"),
     "update_landmarks": ("A2", "A3", "A4", "I1", "A2", "A1", "A1", "f8"),
     "path_moments": ("A2", "f8", "f8", "f8", "f8"),
     "motion_in_frames": ("A2", "T10", "f8"),
@@ -46,8 +44,11 @@ SIGNATURES: dict[str, tuple[str, ...]] = {
 
 
 def source_hash() -> str:
-    """The kernels' source digest: a library built from another version is not used."""
-    return hashlib.sha256(KERNELS_SOURCE.read_bytes()).hexdigest()[:16]
+    """The kernels' source and signatures digest: a library built from another version is
+    not used."""
+    digest = hashlib.sha256(KERNELS_SOURCE.read_bytes())
+    digest.update(repr(sorted(SIGNATURES.items())).encode())
+    return digest.hexdigest()[:16]
 
 
 def candidate_dirs() -> list[Path]:
