@@ -3,6 +3,8 @@ latency's parts (reorder hold, frame -> estimate, estimate -> published) separat
 
 from __future__ import annotations
 
+import numpy as np
+
 from gateway.core.pipeline import FeedEvent
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig
@@ -78,3 +80,65 @@ def test_status_latency_has_every_part_before_any_frame() -> None:
         "reorder_hold", "frame_to_estimate", "estimate_to_published", "frame_to_published"
     }  # fmt: skip
     assert all(v == {"samples": 0, "p50_ms": 0.0, "p99_ms": 0.0} for v in lat.values())
+
+
+def _kernel_inputs(rng) -> dict[str, tuple]:
+    """Arguments of every ahead-of-time kernel (N=16 particles, K=3 targets), with some arrays
+    strided (not contiguous) as callers may pass them."""
+    n, k = 16, 3
+    pose = rng.normal(0, 1, (n, 3))
+    mu = rng.normal(2, 1, (n, k, 2))
+    p11, p12, p22 = (np.full((n, k), 0.02), np.full((n, k), 0.001), np.full((n, k), 0.03))
+    z = np.column_stack([rng.uniform(1, 3, k), rng.uniform(-1, 1, k)])
+    r11, r22 = np.full(k, 0.01), np.full(k, 0.0004)
+    sigma = np.tile(np.diag([0.01, 0.02, 0.005]), (n, 1, 1))
+    prec = np.linalg.inv(sigma)
+    eps = rng.standard_normal((n, 3))
+    wide = rng.normal(0, 1, (n, 6))[:, ::2]  # a strided (n, 3) view
+    segs = np.column_stack([np.full(5, 0.1), rng.uniform(0, 0.5, 5), rng.uniform(-1, 1, 5)])
+    m = tuple(float(v) for v in rng.uniform(0.01, 0.2, 10))
+    lm_P = np.tile(np.diag([0.05, 0.05]), (n, 4, 1, 1))
+    return {
+        "loglik": (wide, mu, p11, p12, p22, z, r11, r22, 9.0),
+        "mean_nis": (pose, mu, p11, p12, p22, z, r11, r22),
+        "prior_sample": (pose, sigma, eps),
+        "log_posterior": (wide, pose, prec, mu, p11, p12, p22, z, r11, r22, 9.0),
+        "laplace_sample": (pose, sigma, prec, wide, mu, p11, p12, p22, z, r11, r22, 9.0, 2, eps),
+        "update_landmarks": (pose, rng.normal(2, 1, (n, 4, 2)), lm_P, np.array([0, 2, 3]),
+                             z, r11, r22, 9.0),
+        "path_moments": (segs, 0.1, 0.001, 0.1, 0.001),
+        "motion_in_frames": (pose, m, 0.0001),
+        "propagate": (pose.copy(), sigma.copy(), m, 0.0001),
+        "condition_on_sighting": (pose.copy(), sigma.copy(), wide, 2.0, 0.3, 0.01, 0.001,
+                                  1e-8, 9.0),
+    }  # fmt: skip
+
+
+def _flat(result: object) -> np.ndarray:
+    """A kernel's result (an array, a scalar, a tuple of them, or None) as one flat array."""
+    if result is None:
+        return np.zeros(0)
+    parts = result if isinstance(result, tuple) else (result,)
+    return np.concatenate([np.ravel(np.asarray(x, float)) for x in parts])
+
+
+def test_ahead_of_time_kernels_match_the_jit_ones() -> None:
+    """The library ``zigloc warm-up`` builds (``make install`` does) computes what numba's JIT
+    computes from the same source, in-place updates included."""
+    import copy
+
+    import pytest
+
+    from gateway.estimator import aot, kernels
+
+    lib = aot.load()
+    if lib is None:
+        pytest.skip("no ahead-of-time library built (zigloc warm-up)")
+    assert set(aot.SIGNATURES) <= set(dir(lib))
+    for name, args in _kernel_inputs(np.random.default_rng(4)).items():
+        a_args, j_args = copy.deepcopy(args), copy.deepcopy(args)
+        got, want = getattr(lib, name)(*a_args), getattr(kernels, name)(*j_args)
+        np.testing.assert_allclose(_flat(got), _flat(want), rtol=1e-12, atol=1e-12, err_msg=name)
+        for a, j in zip(a_args, j_args, strict=True):  # in-place results
+            if isinstance(a, np.ndarray):
+                np.testing.assert_allclose(a, j, rtol=1e-12, atol=1e-12, err_msg=name)

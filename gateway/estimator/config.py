@@ -182,6 +182,11 @@ class FilterConfig(BaseModel):
     )
     pso: PSOConfig = PSOConfig()
     cooperative: bool = Field(True, description="fuse robot-robot observations")
+    independent_groups: bool = Field(
+        True,
+        description="robots that never interacted kept in separate back ends, merged when they "
+        "meet (gateway.estimator.groups)",
+    )
     map_consider: bool = Field(
         True,
         description="particle filters: report pose and landmark covariances with the map's "

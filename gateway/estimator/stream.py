@@ -37,6 +37,7 @@ from gateway.estimator.base import Backend, EstimatorError, Obs, RobotEstimate, 
 from gateway.estimator.config import ESTIMATORS, FilterConfig
 from gateway.estimator.ekfslam import DeadReckoningBackend, EkfSlamBackend
 from gateway.estimator.fastslam import ParticleBackend
+from gateway.estimator.groups import GroupedBackend
 from gateway.estimator.joining import (
     SEEN,
     SEES,
@@ -54,6 +55,14 @@ DUPLICATE_MEMORY = 4096  # recent event keys remembered for duplicate detection
 
 
 def make_backend(name: str, config: FilterConfig) -> Backend:
+    """The back end ``name``; the joint filters as independent groups of robots
+    (``config.independent_groups``, ``gateway.estimator.groups``)."""
+    if config.independent_groups and name in ("pso-fastslam", "fastslam", "ekf-slam"):
+        return GroupedBackend(config, lambda c: _single_backend(name, c))
+    return _single_backend(name, config)
+
+
+def _single_backend(name: str, config: FilterConfig) -> Backend:
     if name == "pso-fastslam":
         return ParticleBackend(
             config.model_copy(update={"pso": config.pso.model_copy(update={"enabled": True})})
