@@ -7,6 +7,7 @@ and the metrics exporter walks the same objects, so a counter that is counted is
 
 from __future__ import annotations
 
+import bisect
 from collections import Counter
 from collections.abc import Iterable
 
@@ -46,7 +47,7 @@ class Histogram:
         self.sum = 0.0
 
     def observe(self, value: float) -> None:
-        i = next((k for k, b in enumerate(self.bounds) if value <= b), len(self.bounds))
+        i = bisect.bisect_left(self.bounds, value)  # the first bucket with value <= bound
         self.counts[i] += 1
         self.sum += value
 

@@ -7,6 +7,7 @@ Robot clocks count milliseconds from ``epoch`` (the world's start).
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
@@ -51,9 +52,11 @@ def robot_packets(
     odom_rate_hz: int = 67,
     robot_subjects: set[int] | None = None,
     start_poses: bool = True,
+    batch_span_s: float = ODOM_BATCH_SPAN_S,
 ) -> Iterator[Packet]:
     """Packets for ``robots``; subjects in ``robot_subjects`` (default: robots) are robots;
-    ``start_poses`` False: hellos carry none (no motion capture)."""
+    ``start_poses`` False: hellos carry none (no motion capture); ``batch_span_s``: the
+    firmware's batch timer (s), the longest a sample waits for its message."""
     robot_ids = robot_subjects if robot_subjects is not None else robots
     seq = {r: 0 for r in robots}
     pending: dict[int, list[Event]] = {r: [] for r in robots}
@@ -99,14 +102,18 @@ def robot_packets(
             )
         )
     hellos.sort(key=lambda p: p.t)
+    timers: list[tuple[float, int]] = []
     events = list(events)
     pending_hellos = list(hellos)
     for e in events:
         while pending_hellos and pending_hellos[0].t <= e.t:
             yield pending_hellos.pop(0)
-        for r in pending:  # the firmware's batch timer: never hold samples past the span
-            if pending[r] and e.t - pending[r][0].t > ODOM_BATCH_SPAN_S:
-                yield from flush(r, at=pending[r][0].t + ODOM_BATCH_SPAN_S)
+        # The firmware's batch timer: never hold samples past the span (the robots with
+        # pending samples, oldest first, in a heap of (first sample time, robot)).
+        while timers and e.t - timers[0][0] > batch_span_s:
+            t_first, r = heapq.heappop(timers)
+            if pending[r] and pending[r][0].t == t_first:
+                yield from flush(r, at=t_first + batch_span_s)
         r = e.robot
         if r not in robots:
             continue
@@ -129,10 +136,12 @@ def robot_packets(
             batch = pending[r]
             if batch and (
                 len(batch) >= ODOM_BATCH
-                or e.t - batch[0].t > ODOM_BATCH_SPAN_S
+                or e.t - batch[0].t > batch_span_s
                 or e.t - batch[0].t > 65.0
             ):
                 yield from flush(r)
+            if not pending[r]:
+                heapq.heappush(timers, (e.t, r))
             pending[r].append(e)
         else:
             yield from flush(r)

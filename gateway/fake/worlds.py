@@ -169,7 +169,79 @@ def parse_world(
     if kind in ("load", "load-sync"):
         n = int(arg or robots or 50)
         return load_world(n, duration or 60.0, seed=seed, synchronized=kind == "load-sync")
-    raise ValueError(f"unknown world {spec!r}: use sim:NAME, mrclam:DIR, load:N or load-sync:N")
+    if kind == "areas":
+        n, _, factor = arg.partition(":")
+        return areas_world(
+            int(n or robots or 50), duration or 60.0, float(factor or 1.0), seed=seed
+        )
+    raise ValueError(
+        f"unknown world {spec!r}: use sim:NAME, mrclam:DIR, load:N, load-sync:N or areas:N[:F]"
+    )
+
+
+AREA_ROBOTS = 20  # robots per area of ``areas_world``
+AREA_SPACING_M = 100.0  # between area centres: no robot sees another area's landmarks
+AREA_LANDMARKS = 19
+
+
+def areas_world(robots: int, duration: float, factor: float = 1.0, seed: int = 0) -> World:
+    """A saturated coordinator's load: ``robots`` robots in areas of :data:`AREA_ROBOTS`, each
+    area a 40 m field of :data:`AREA_LANDMARKS` landmarks of its own (ids 0-246: a subject is
+    one byte), :data:`AREA_SPACING_M` apart. Each robot
+    sends odometry sampled at ``10 * factor`` Hz in messages of 10 samples and observations of
+    its 3 nearest landmarks every ``2 / factor`` s: about 1.5 ``factor`` frames a second per
+    robot (254 robots: 381 at ``factor`` 1, the radio's capacity)."""
+    from gateway.datasets.mrclam import Event
+
+    rng = np.random.default_rng(seed)
+    odom_hz, obs_period = 10.0 * factor, 2.0 / factor
+    n_areas = -(-robots // AREA_ROBOTS)
+    lms = {}
+    for a in range(n_areas):
+        centre = np.array([AREA_SPACING_M * (a % 4), AREA_SPACING_M * (a // 4)])
+        for j in range(AREA_LANDMARKS):
+            lms[AREA_LANDMARKS * a + j] = centre + rng.uniform(-20, 20, 2)
+    ids, xy = np.array(list(lms)), np.array(list(lms.values()))
+    evs: list[Event] = []
+    truth: dict[int, list[list[float]]] = {}
+    initial = {}
+    dt = 1.0 / odom_hz
+    every = max(1, round(obs_period * odom_hz))
+    for r in range(1, robots + 1):
+        a = (r - 1) // AREA_ROBOTS
+        centre = np.array([AREA_SPACING_M * (a % 4), AREA_SPACING_M * (a // 4)])
+        x = np.array([*(centre + rng.uniform(-15, 15, 2)), rng.uniform(-np.pi, np.pi)])
+        v, w = 0.3 + 0.2 * rng.random(), rng.uniform(-0.3, 0.3)
+        initial[r] = (0.0, x.copy())
+        tr = truth[r] = []
+        phase, obs_phase = float(rng.uniform(0.0, dt)), int(rng.integers(every))
+        for k in range(int(duration * odom_hz)):
+            t = k * dt + phase
+            tr.append([t, *x])
+            evs.append(Event(t, 0, r, v, w))
+            if k % every == obs_phase:
+                d = xy - x[:2]
+                rr = np.hypot(d[:, 0], d[:, 1])
+                idx = np.argsort(rr)[:3]
+                b = (np.arctan2(d[idx, 1], d[idx, 0]) - x[2] + np.pi) % (2 * np.pi) - np.pi
+                obs = tuple(
+                    (int(ids[j]), float(rr[j]), float(bj)) for j, bj in zip(idx, b, strict=True)
+                )
+                evs.append(Event(t, 1, r, obs=obs))
+            x[2] += w * dt
+            x[0] += v * dt * np.cos(x[2])
+            x[1] += v * dt * np.sin(x[2])
+    evs.sort(key=lambda e: (e.t, e.kind, e.robot))
+    pk = list(
+        robot_packets(
+            evs, initial, set(initial), 0.0, max_range_m=40.0, odom_rate_hz=int(odom_hz),
+            robot_subjects=set(), batch_span_s=10.0 / odom_hz,
+        )
+    )  # fmt: skip
+    return World(
+        f"areas:{robots}:{factor:g}", pk, {r: np.array(v) for r, v in truth.items()}, lms, 0.0,
+        lqi_scale_m=60.0,
+    )  # fmt: skip
 
 
 def load_world(

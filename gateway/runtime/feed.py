@@ -135,7 +135,8 @@ class EstimatorFeed:
         self.last_published: dict[int, float] = {}
         # robot -> (arrival, estimate time) of its newest applied, unpublished event
         self._held: dict[int, tuple[float, float]] = {}
-        # Events in the estimator's reorder buffer: (data time as it holds them, arrival, robot)
+        # Frames in the estimator's reorder buffer: (data time of the frame's newest event as
+        # the estimator holds it, arrival, robot)
         self._in_buffer: list[tuple[float, float, int]] = []
         self._command_delay_s = config.motion.command_delay_s
         self.counters = FeedCounters()
@@ -252,9 +253,15 @@ class EstimatorFeed:
     def _process(self, batch: list[FeedEvent]) -> None:
         released: list[tuple[int, float, float]] = []  # (robot, arrival, releasing arrival)
         with self._lock:
-            for ev in batch:
+            for k, ev in enumerate(batch):
                 if self._apply(ev):
-                    self._track_release(ev, released)
+                    # A frame's events (the samples of one odometry message) are put one after
+                    # the other: the frame is estimated once its newest, last, one is applied.
+                    nxt = batch[k + 1] if k + 1 < len(batch) else None
+                    if nxt is None or nxt.robot != ev.robot or nxt.arrival != ev.arrival:
+                        t = ev.t + (self._command_delay_s if ev.kind == "odometry" else 0.0)
+                        heapq.heappush(self._in_buffer, (t, ev.arrival, ev.robot))
+                self._collect_released(ev.arrival, released)
                 self.counters["processed"] += 1
             done = self.clock()
             for rid, arrival, trigger in released:  # the newest applied arrival per robot
@@ -286,16 +293,14 @@ class EstimatorFeed:
             return False
         return True
 
-    def _track_release(self, ev: FeedEvent, released: list[tuple[int, float, float]]) -> None:
-        """Note ``ev`` as in the reorder buffer, and every buffered event it released (the
-        estimator applied them while taking ``ev``) with ``ev``'s arrival as the release."""
-        t = ev.t + (self._command_delay_s if ev.kind == "odometry" else 0.0)
-        heapq.heappush(self._in_buffer, (t, ev.arrival, ev.robot))
+    def _collect_released(self, trigger: float, released: list[tuple[int, float, float]]) -> None:
+        """Every buffered frame the estimator has now applied, with ``trigger`` (the arrival
+        of the frame whose event released it) as the end of its reorder hold."""
         oldest_held = self.est.oldest_held_time()
         buf = self._in_buffer
         while buf and buf[0][0] < oldest_held:
             _, arrival, rid = heapq.heappop(buf)
-            released.append((rid, arrival, ev.arrival))
+            released.append((rid, arrival, trigger))
 
     def _publish_due(self) -> list[dict[str, Any]]:
         """The poses of robots with an applied, unpublished event whose ``publish_hz`` gap
