@@ -142,3 +142,52 @@ def test_ahead_of_time_kernels_match_the_jit_ones() -> None:
         for a, j in zip(a_args, j_args, strict=True):  # in-place results
             if isinstance(a, np.ndarray):
                 np.testing.assert_allclose(a, j, rtol=1e-12, atol=1e-12, err_msg=name)
+
+
+def _run_feed(events: list[tuple[float, FeedEvent]], merge_backlog: int, chunk: int) -> tuple:
+    now = [0.0]
+    feed = EstimatorFeed(
+        FilterConfig(particles=30, reorder_window_s=0.3),
+        "pso-fastslam",
+        10**6,
+        lambda p: None,
+        clock=lambda: now[0],
+    )
+    feed.merge_backlog = merge_backlog
+    for k, (arrival, ev) in enumerate(events):
+        now[0] = arrival
+        feed.put(ev)
+        if k % chunk == chunk - 1:
+            feed.process_pending()
+    feed.process_pending()
+    feed.flush()
+    return feed, feed.est.estimate()
+
+
+def test_merged_odometry_gives_the_same_estimates_as_one_event_per_command() -> None:
+    """Behind (big batches), each robot's queued commands become one run: the motion is
+    applied exactly as command by command (zero-order hold), so the estimates are equal."""
+    events = _events(3, 80)
+    one_by_one, want = _run_feed(events, merge_backlog=10**9, chunk=1)
+    merged, got = _run_feed(events, merge_backlog=16, chunk=200)
+    assert merged.counters["merged_odometry"] > 100
+    assert one_by_one.counters["merged_odometry"] == 0
+    assert merged.est.counters.odometry == one_by_one.est.counters.odometry == 3 * 79
+    assert merged.est.counters.observations == one_by_one.est.counters.observations
+    for rid, e in want.items():
+        np.testing.assert_allclose(got[rid].mean, e.mean, atol=1e-9)
+        np.testing.assert_allclose(got[rid].cov, e.cov, atol=1e-12)
+
+
+def test_a_full_queue_merges_odometry_and_drops_no_observation() -> None:
+    """238 events into a queue of 96 with no worker: merged, every one fits (2 adds, 38
+    observations, and each robot's commands between two of its observations as one run)."""
+    feed = EstimatorFeed(FilterConfig(particles=20), "pso-fastslam", 96, lambda p: None)
+    events = _events(2, 100)  # 2 adds, 198 commands, 38 observations
+    assert all(feed.put(ev) for _, ev in events)
+    c = feed.counters
+    assert c["dropped_observations"] == 0 and c["dropped_odometry"] == 0
+    assert c["merged_odometry"] > 100 and feed.depth() <= 96
+    feed.process_pending()
+    assert feed.est.counters.odometry == 2 * 99
+    assert feed.est.counters.observations == 2 * 19

@@ -258,6 +258,38 @@ class StreamingEstimator:
             )
         self._push(t + self.config.motion.command_delay_s, 0, "odometry", robot, (v, w, after_loss))
 
+    def odometry_run(
+        self, robot: int, commands: list[tuple[float, float, float]], after_loss: bool = False
+    ) -> None:
+        """Consecutive commands (t gateway s, v m/s, w rad/s; in time order) of one robot, as
+        one event: the same motion as :meth:`odometry` of each in turn (each holds until the
+        next), for the cost of one. ``after_loss`` is the first command's. Used when the
+        estimator is behind (``runtime.feed``): the run is released with its first command, so
+        a sighting *of* this robot by another, timed inside the run, sees it at the run's end."""
+        for t, v, w in commands:
+            if not (math.isfinite(t) and math.isfinite(v) and math.isfinite(w)):
+                self.counters.invalid += 1
+                raise EstimatorError(
+                    f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})"
+                )
+        d = self.config.motion.command_delay_s
+        (t0, v0, w0), tail = commands[0], tuple((t + d, v, w) for t, v, w in commands[1:])
+        self._push(t0 + d, 0, "odometry_run", robot, ((v0, w0, after_loss), tail))
+
+    def _apply_run(self, robot: int, tail: tuple[tuple[float, float, float], ...]) -> None:
+        """The rest of an odometry run, each command as :meth:`_apply` would take it (a
+        tracked robot in time order: predict and hold the new command)."""
+        for t, v, w in tail:
+            clock = self.clocks.get(robot)
+            if clock is None or robot in self.joining or t < clock.t:
+                self._apply(t, "odometry", robot, (v, w, False))
+                continue
+            if t > clock.t:
+                self.backend.predict(robot, t - clock.t, clock.v, clock.w)
+                clock.t = t
+            clock.odom_t, clock.v, clock.w = t, v, w
+            self.counters.odometry += 1
+
     def observe(self, robot: int, t: float, observations: Iterable[Obs]) -> None:
         """One batch of range/bearing observations taken by ``robot`` at ``t``."""
         obs = list(observations)
@@ -313,6 +345,12 @@ class StreamingEstimator:
             self._apply(t, kind, robot, payload)
 
     def _apply(self, t: float, kind: str, robot: int, payload: object) -> None:
+        if kind == "odometry_run":
+            assert isinstance(payload, tuple)
+            head, tail = payload
+            self._apply(t, "odometry", robot, head)
+            self._apply_run(robot, tail)
+            return
         if robot in self.joining:
             self._hold(robot, t, kind, payload)
             return

@@ -135,6 +135,16 @@ class GatewayCollector(Collector):
         drops.add_metric(["observation"], feed.get("dropped_observations", 0))
         drops.add_metric(["odometry"], feed.get("dropped_odometry", 0))
         yield drops
+        yield GaugeMetricFamily(
+            "zigloc_estimator_backlog_seconds",
+            "age of the oldest event waiting for the estimator",
+            value=feed.get("backlog_s", 0.0),
+        )
+        yield _counter(
+            "zigloc_estimator_merged_odometry_total",
+            "odometry commands merged into one event while the estimator was behind",
+            feed.get("merged_odometry", 0),
+        )
         if self.latency is not None:
             buckets, total = self.latency.snapshot()
             h = HistogramMetricFamily(

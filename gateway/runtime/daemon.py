@@ -86,7 +86,11 @@ class Daemon:
                 "client": self.link.client_counters,
                 "pipeline": self.pipeline.counters.to_json,
                 "registry": self.registry.totals,
-                "feed": lambda: {**self.feed.counters.to_json(), "depth": self.feed.depth()},
+                "feed": lambda: {
+                    **self.feed.counters.to_json(),
+                    "depth": self.feed.depth(),
+                    "backlog_s": self.feed.backlog_s(),
+                },
                 "estimator": lambda: vars(self.feed.est.counters) | {} if self.feed.ready else {},
                 "server": lambda: {**self.server.counters, "clients": len(self.server.clients)},
                 "bus": lambda: self.bus.counters.to_json(),

@@ -1,9 +1,15 @@
 """The estimator feed: robot messages -> estimator events, run on a worker thread.
 
-The serial loop never waits for the estimator: events go into a bounded queue. When it is full,
-the oldest *observation* event is dropped first (losing a correction only loses information,
-the filter stays consistent); only when none is queued is the new event dropped. Odometry is
-kept longest because a lost command becomes unmodelled motion. Drops are counted by kind.
+The serial loop never waits for the estimator: events go into a bounded queue.
+
+When the estimator falls behind (a batch of more than ``MERGE_BACKLOG`` queued events, or a
+full queue), each robot's consecutive queued odometry commands are merged into one event
+(:class:`OdometryRun`): under the zero-order hold the commands are applied exactly as before,
+one prediction segment each, only the per-event work is saved (``merged_odometry`` counts the
+commands merged). Only when the queue is full of what cannot be merged is anything dropped: the
+oldest *observation* first (losing a correction only loses information, the filter stays
+consistent), then the new event. Drops are counted by kind; ``depth`` and ``backlog_s`` (the
+oldest queued event's age) say how far behind the estimator is.
 
 The worker publishes poses (at most ``publish_hz`` per robot) through a callback, and measures
 frame-arrival -> pose-published latency.
@@ -26,6 +32,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -45,6 +52,7 @@ if TYPE_CHECKING:
 log = structlog.get_logger("zigloc.estimator")
 
 LATENCY_SAMPLES = 20000
+MERGE_BACKLOG = 256  # a batch longer than this (events) has its odometry merged
 
 
 FEED_COUNTERS = (
@@ -53,10 +61,58 @@ FEED_COUNTERS = (
     "processed",
     "dropped_observations",
     "dropped_odometry",
+    "merged_odometry",
     "rejected",
     "max_queue_depth",
     "published",
 )
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryRun:
+    """A robot's consecutive queued odometry commands, merged: (t fleet s, v m/s, w rad/s) in
+    time order; ``arrival`` the newest one's (gateway monotonic s), ``after_loss`` the first's."""
+
+    robot: int
+    arrival: float
+    commands: tuple[tuple[float, float, float], ...]
+    after_loss: bool = False
+    kind: str = "odometry"
+
+    @property
+    def t(self) -> float:
+        return self.commands[-1][0]
+
+
+def merge_odometry(events: list[FeedEvent | OdometryRun]) -> tuple[list[Any], int]:
+    """Each robot's consecutive odometry (no other event of that robot between, none after a
+    radio loss) as one :class:`OdometryRun` at the place of its first; returns the events and
+    how many commands were merged into an earlier one."""
+    out: list[Any] = []
+    runs: dict[int, list[tuple[float, float, float]]] = {}  # index in out -> its commands
+    last: dict[int, int] = {}  # robot -> index in out of its newest event
+    arrival: dict[int, float] = {}
+    merged = 0
+    for ev in events:
+        cmds = _commands(ev)
+        i = last.get(ev.robot)
+        if cmds and not ev.after_loss and i is not None and out[i].kind == "odometry":
+            runs.setdefault(i, list(_commands(out[i]))).extend(cmds)
+            arrival[i] = ev.arrival
+            merged += len(cmds)
+            continue
+        last[ev.robot] = len(out)
+        out.append(ev)
+    for i, commands in runs.items():
+        first = out[i]
+        out[i] = OdometryRun(first.robot, arrival[i], tuple(commands), first.after_loss)
+    return out, merged
+
+
+def _commands(ev: FeedEvent | OdometryRun) -> tuple[tuple[float, float, float], ...]:
+    if isinstance(ev, OdometryRun):
+        return ev.commands
+    return ((ev.t, ev.v, ev.w),) if ev.kind == "odometry" else ()
 
 
 LATENCY_PARTS = ("reorder_hold", "frame_to_estimate", "estimate_to_published")
@@ -127,8 +183,9 @@ class EstimatorFeed:
         self.phase = "compiling"  # "ready" once the worker has loaded the estimator's kernels
         self.on_ready: Callable[[], None] = lambda: None  # run on the worker before any event
         self.name = estimator
-        self.queue: deque[FeedEvent] = deque()
+        self.queue: deque[FeedEvent | OdometryRun] = deque()
         self.queue_size = queue_size
+        self.merge_backlog = MERGE_BACKLOG
         self.cv = threading.Condition()
         self.publish = publish
         self.min_publish_gap = 1.0 / publish_hz
@@ -199,6 +256,10 @@ class EstimatorFeed:
     # --- producer side (event loop) ------------------------------------------------------
     def put(self, ev: FeedEvent) -> bool:
         with self.cv:
+            if len(self.queue) >= self.queue_size:  # merge odometry before dropping anything
+                merged, n = merge_odometry(list(self.queue))
+                self.queue = deque(merged)
+                self.counters["merged_odometry"] += n
             if len(self.queue) >= self.queue_size:
                 victim = next((i for i, q in enumerate(self.queue) if q.kind == "observe"), None)
                 if victim is not None:
@@ -219,6 +280,11 @@ class EstimatorFeed:
 
     def depth(self) -> int:
         return len(self.queue)
+
+    def backlog_s(self) -> float:
+        """Age (s) of the oldest event waiting for the estimator; 0 when none waits."""
+        q = self.queue
+        return round(max(0.0, self.clock() - q[0].arrival), 3) if q else 0.0
 
     # --- worker --------------------------------------------------------------------------
     def _run(self) -> None:
@@ -250,8 +316,11 @@ class EstimatorFeed:
                 self._busy = False
                 self.heartbeat = time.monotonic()
 
-    def _process(self, batch: list[FeedEvent]) -> None:
+    def _process(self, batch: list[FeedEvent | OdometryRun]) -> None:
         released: list[tuple[int, float, float]] = []  # (robot, arrival, releasing arrival)
+        if len(batch) > self.merge_backlog:  # behind: one event per robot's queued commands
+            batch, merged = merge_odometry(batch)
+            self.counters["merged_odometry"] += merged
         with self._lock:
             for k, ev in enumerate(batch):
                 if self._apply(ev):
@@ -275,10 +344,12 @@ class EstimatorFeed:
             self.counters["published"] += len(out)
             self.publish(out)
 
-    def _apply(self, ev: FeedEvent) -> bool:
+    def _apply(self, ev: FeedEvent | OdometryRun) -> bool:
         """Give ``ev`` to the estimator; False if it was rejected (counted, logged)."""
         try:
-            if ev.kind == "add":
+            if isinstance(ev, OdometryRun):
+                self.est.odometry_run(ev.robot, list(ev.commands), after_loss=ev.after_loss)
+            elif ev.kind == "add":
                 if ev.pose is None:  # no start pose: joins by search (or a reboot)
                     self.est.add_robot(ev.robot, ev.t, None)
                 elif not self.est.has_robot(ev.robot):
