@@ -13,12 +13,12 @@ observation is applied, so the observation is fused in the joint posterior of bo
 
 How a merge is done:
 
-* particle filters (``fastslam.ParticleBackend``): each set is resampled to equal weights
-  (systematic, skipped when its weights are already equal), the second set's particles are
-  randomly permuted, and particle ``i`` of the merged set is the pair (``i`` of the first,
-  ``i`` of the permuted second). Pairs of independent draws are draws from the product of the
-  two posteriors. Cost: one index copy of both groups' pose and map arrays, O(N (R + L)), and
-  the one resampling of each set (the particles lose the diversity one resampling loses);
+* particle filters (``fastslam.ParticleBackend``): the second set's particles are randomly
+  permuted, and particle ``i`` of the merged set is the pair (``i`` of the first, ``i`` of the
+  permuted second) with the product of their weights. A pair of independent weighted draws is
+  a weighted draw from the product of the two posteriors; nothing is resampled at the merge
+  (the next update resamples if the product's N_eff is low). Cost: one index copy of the
+  second group's pose and map arrays and one concatenation of the maps, O(N (R + L));
 * EKF-SLAM (``ekfslam.EkfSlamBackend``): the state vectors are stacked and the covariance is
   block-diagonal (the groups are uncorrelated). Cost: one (n+m)^2 covariance allocation.
 
@@ -36,7 +36,7 @@ import numpy as np
 from gateway.estimator.base import Backend, Obs, RobotEstimate, UpdateStats
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.ekfslam import EkfSlamBackend
-from gateway.estimator.fastslam import MapConsider, ParticleBackend, TeamMap, low_variance_indices
+from gateway.estimator.fastslam import MapConsider, ParticleBackend, TeamMap
 
 
 class GroupedBackend(Backend):
@@ -157,12 +157,11 @@ def _seed(be: Backend, lms: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
 
 
 def merge_particle_sets(a: ParticleBackend, b: ParticleBackend, rng: np.random.Generator) -> None:
-    """``b``'s robots and map join ``a``'s particles (in place in ``a``): both sets resampled
-    to equal weights, ``b``'s permuted, particle ``i`` = (``a``'s ``i``, ``b``'s ``i``)."""
-    ia, ib = _equal_weights(a.team, rng), _equal_weights(b.team, rng)
-    ib = ib[rng.permutation(ib.shape[0])]
-    for rp in a.poses.values():
-        rp.xbar, rp.sigma = rp.xbar[ia], rp.sigma[ia]
+    """``b``'s robots and map join ``a``'s particles (in place in ``a``): ``b``'s particles
+    randomly permuted, particle ``i`` = (``a``'s ``i``, ``b``'s ``i``) with the product of their
+    weights."""
+    ib = rng.permutation(a.team.n)
+    logw = a.team.logw + b.team.logw[ib]
     for rid, rp in b.poses.items():
         rp.xbar, rp.sigma = rp.xbar[ib], rp.sigma[ib]
         a.poses[rid] = rp
@@ -170,19 +169,12 @@ def merge_particle_sets(a: ParticleBackend, b: ParticleBackend, rng: np.random.G
     na = len(ta.slots)
     new = [lid for lid in tb.slots if lid not in ta.slots]  # a landmark both know: a's copy
     sb = np.array([tb.slots[lid] for lid in new], dtype=np.int64)
-    mu = np.concatenate([ta.lm_mu[ia, :na], tb.lm_mu[ib][:, sb]], axis=1)
-    P = np.concatenate([ta.lm_P[ia, :na], tb.lm_P[ib][:, sb]], axis=1)
+    mu = np.concatenate([ta.lm_mu[:, :na], tb.lm_mu[ib][:, sb]], axis=1)
+    P = np.concatenate([ta.lm_P[:, :na], tb.lm_P[ib][:, sb]], axis=1)
     slots = dict(ta.slots) | {lid: na + k for k, lid in enumerate(new)}
-    a.team = TeamMap(np.zeros(ta.n), mu, P, slots)
+    a.team = TeamMap(logw - logw.max(), mu, P, slots)
     a.consider = _merge_consider(a.consider, b.consider)
     a.resamples += b.resamples
-
-
-def _equal_weights(team: TeamMap, rng: np.random.Generator) -> np.ndarray:
-    """Indices of an equally weighted version of the set: itself if its weights are equal."""
-    if np.ptp(team.logw) == 0.0:
-        return np.arange(team.n)
-    return low_variance_indices(team.weights(), rng)
 
 
 def _merge_consider(a: MapConsider, b: MapConsider) -> MapConsider:
