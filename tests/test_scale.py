@@ -191,3 +191,47 @@ def test_a_full_queue_merges_odometry_and_drops_no_observation() -> None:
     feed.process_pending()
     assert feed.est.counters.odometry == 2 * 99
     assert feed.est.counters.observations == 2 * 19
+
+
+def test_groups_stay_apart_until_an_observation_links_them_then_merge() -> None:
+    from gateway.estimator.groups import GroupedBackend
+    from gateway.estimator.stream import _single_backend
+
+    for name in ("pso-fastslam", "ekf-slam"):
+        cfg = FilterConfig(particles=50, independent_groups=True)
+        be = GroupedBackend(cfg, lambda c, n=name: _single_backend(n, c))
+        be.add_robot(1, 0.0, np.zeros(3), np.diag([1e-4, 1e-4, 1e-4]))
+        be.add_robot(2, 0.0, np.array([50.0, 0.0, 0.0]), np.diag([1e-4, 1e-4, 1e-4]))
+        be.update(1, 0.0, [Obs(10, False, 2.0, 0.0)])  # landmark 10 near robot 1
+        be.update(2, 0.0, [Obs(20, False, 2.0, 0.0)])  # landmark 20 near robot 2
+        assert be.group_sizes() == [1, 1] and be.merges == 0, name
+        before = be.robot_estimates([1, 2])
+        # Robot 2 sees robot 1's landmark: the groups merge before the observation is fused.
+        be.update(2, 0.0, [Obs(10, False, 48.0, np.pi)])
+        assert be.group_sizes() == [2] and be.merges == 1, name
+        assert set(be.landmarks()) == {10, 20}, name
+        after = be.robot_estimates([1, 2])
+        for r in (1, 2):
+            d = np.linalg.norm(after[r].mean[:2] - before[r].mean[:2])
+            assert d < 0.1, (name, r, d)  # consistent observation: both stay put
+
+
+def test_ekf_merge_stacks_the_states_block_diagonally() -> None:
+    from gateway.estimator.ekfslam import EkfSlamBackend
+    from gateway.estimator.groups import merge_ekf_states
+
+    cfg = FilterConfig()
+    a, b = EkfSlamBackend(cfg), EkfSlamBackend(cfg)
+    a.add_robot(1, 0.0, np.zeros(3), np.eye(3) * 0.01)
+    a.update(1, 0.0, [Obs(10, False, 2.0, 0.0)])
+    b.add_robot(2, 0.0, np.array([5.0, 0.0, 0.0]), np.eye(3) * 0.02)
+    b.update(2, 0.0, [Obs(20, False, 1.0, 0.0)])
+    xa, Pa, xb, Pb = a.x.copy(), a.P.copy(), b.x.copy(), b.P.copy()
+    merge_ekf_states(a, b)
+    n = xa.size
+    np.testing.assert_array_equal(a.x, np.concatenate([xa, xb]))
+    np.testing.assert_array_equal(a.P[:n, :n], Pa)
+    np.testing.assert_array_equal(a.P[n:, n:], Pb)
+    assert not a.P[:n, n:].any()
+    assert a.robot_index == {1: 0, 2: n} and a.lm_index[20] == n + b.lm_index[20]
+    np.testing.assert_allclose(a.robot_estimate(2, 0.0).mean, b.robot_estimate(2, 0.0).mean)

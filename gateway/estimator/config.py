@@ -183,9 +183,10 @@ class FilterConfig(BaseModel):
     pso: PSOConfig = PSOConfig()
     cooperative: bool = Field(True, description="fuse robot-robot observations")
     independent_groups: bool = Field(
-        True,
+        False,
         description="robots that never interacted kept in separate back ends, merged when they "
-        "meet (gateway.estimator.groups)",
+        "meet (gateway.estimator.groups); off by default: on MRCLAM7 it costs accuracy "
+        "(README, bench/scale.py) and at 254 robots it saves no CPU",
     )
     map_consider: bool = Field(
         True,

@@ -1,0 +1,78 @@
+"""The estimator feed alone at fleet scale, in one process (no radio, no daemon): the events of
+``areas:N`` (see ``bench/scale.py``) through ``runtime.feed.EstimatorFeed`` on a fake clock,
+20 events a batch; CPU per frame with the estimator's independent groups on and off.
+
+Run: ``.venv/bin/python bench/estimator_scale.py [--robots 25,254] [--seconds 20]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from gateway.core.pipeline import FeedEvent
+from gateway.estimator.base import Obs
+from gateway.estimator.config import FilterConfig
+from gateway.fake.worlds import areas_world
+from gateway.runtime.feed import EstimatorFeed
+
+
+def feed_events(robots: int, seconds: float) -> tuple[list[FeedEvent], int]:
+    events, frames = [], 0
+    for p in areas_world(robots, seconds).packets:
+        m, kind = p.message, type(p.message).__name__
+        if kind == "Hello":
+            events.append(FeedEvent("add", p.robot, m.t, p.t, pose=m.start_pose))
+        elif kind == "Odometry":
+            frames += 1
+            events += [FeedEvent("odometry", p.robot, m.t + s.dt, p.t, v=s.v, w=s.w)
+                       for s in m.samples]  # fmt: skip
+        elif kind == "Observations":
+            frames += 1
+            obs = tuple(Obs(i.subject, False, i.range, i.bearing) for i in m.items)
+            events.append(FeedEvent("observe", p.robot, m.t, p.t, obs=obs))
+    return events, frames
+
+
+def run(events: list[FeedEvent], groups: bool) -> float:
+    cfg = FilterConfig(particles=100, reorder_window_s=0.3, independent_groups=groups)
+    cfg = cfg.model_copy(
+        update={"sensor": cfg.sensor.model_copy(update={"sigma_range_m": 0.1,
+                                                         "sigma_bearing_rad": 0.02})}
+    )  # fmt: skip
+    now = [0.0]
+    feed = EstimatorFeed(cfg, "pso-fastslam", 10**9, lambda p: None, clock=lambda: now[0])
+    t0 = time.process_time()
+    for k, ev in enumerate(events):
+        now[0] = ev.arrival
+        feed.put(ev)
+        if k % 20 == 19:
+            feed.process_pending()
+    feed.process_pending()
+    return time.process_time() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--robots", default="25,254")
+    ap.add_argument("--seconds", type=float, default=20.0)
+    a = ap.parse_args()
+    for n in (int(x) for x in a.robots.split(",")):
+        events, frames = feed_events(n, a.seconds)
+        for groups in (False, True):
+            cpu = run(events, groups)
+            print(
+                f"{n:4d} robots, groups {'on ' if groups else 'off'}: {1000 * cpu / frames:.3f} "
+                f"ms CPU per frame, {cpu / a.seconds:.3f} cores at real time | load "
+                f"{os.getloadavg()[0]:.1f}",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
