@@ -4,10 +4,11 @@ daemon's RSS, with numba's cache empty (a machine that never ran zigloc) and fil
 Each case runs the real daemon (no radio attached: the serial link keeps retrying, which is
 what a board without its coordinator does) with its own ``NUMBA_CACHE_DIR``:
 
-* ``cold``: an empty cache directory, no warm-up (the first start on a new board);
-* ``warmed``: the same directory after ``zigloc warm-up`` (what ``make install`` and the
-  systemd unit's ``ExecStartPre`` run), the case the product ships;
-* ``warm``: the second start after ``cold``.
+* ``jit cold``: numba's JIT (``ZIGLOC_KERNELS=jit``) with an empty cache directory (the first
+  start on a new board without the compiled library);
+* ``jit warm``: the second start after that (numba's cache filled);
+* ``aot``: the library ``zigloc warm-up`` compiled ahead of time (``make install`` and the
+  systemd unit's ``ExecStartPre`` run it): what the product ships; no numba, no LLVM.
 
 RSS is read from ``/proc/<pid>/status`` 5 s after ``status`` first answered (idle: no robots),
 and again once the estimator's kernels are loaded (``estimator_phase`` ``ready``).
@@ -47,11 +48,13 @@ def status(sock: Path) -> dict:
         return c.request("STATUS")
 
 
-def one_start(cache: Path, tmp: Path) -> dict[str, float]:
+def one_start(cache: Path, tmp: Path, jit: bool) -> dict[str, float]:
     """Start the daemon with ``cache`` as numba's cache; seconds to a STATUS answer, the
     seconds until the estimator is ready, and idle RSS (MB) then."""
     sock = tmp / "sock"
     env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    if jit:
+        env["ZIGLOC_KERNELS"] = "jit"
     t0 = time.monotonic()
     p = subprocess.Popen(
         [sys.executable, "-m", "gateway", "run", "--device", str(tmp / "no-such-tty"),
@@ -61,6 +64,7 @@ def one_start(cache: Path, tmp: Path) -> dict[str, float]:
     try:
         wait(lambda: status(sock), 120, "status")
         answered = time.monotonic() - t0
+        cpu_at_answer = cpu_s(p.pid)
         wait(lambda: status(sock).get("estimator_phase", "ready") == "ready", 300, "ready")
         ready = time.monotonic() - t0
         time.sleep(5.0)
@@ -70,17 +74,12 @@ def one_start(cache: Path, tmp: Path) -> dict[str, float]:
         p.wait(20)
         if sock.exists():
             sock.unlink()
-    return {"status_s": answered, "ready_s": ready, "rss_mb": rss}
+    return {"status_s": answered, "status_cpu_s": cpu_at_answer, "ready_s": ready, "rss_mb": rss}
 
 
-def warm_up(cache: Path) -> float:
-    t0 = time.monotonic()
-    subprocess.run(
-        [sys.executable, "-m", "gateway", "warm-up"],
-        env={**os.environ, "NUMBA_CACHE_DIR": str(cache)}, check=True, cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-    )  # fmt: skip
-    return time.monotonic() - t0
+def cpu_s(pid: int) -> float:
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main() -> None:
@@ -90,17 +89,19 @@ def main() -> None:
     print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     for k in range(a.repeat):
         tmp = Path(tempfile.mkdtemp(prefix="zigloc-start-"))
-        cold_cache, warmed_cache = tmp / "cache-cold", tmp / "cache-warmed"
-        cold = one_start(cold_cache, tmp)
-        warm = one_start(cold_cache, tmp)
-        wu = warm_up(warmed_cache)
-        warmed = one_start(warmed_cache, tmp)
-        for name, r in (("cold", cold), ("warm", warm), ("warmed", warmed)):
+        cache = tmp / "numba-cache"
+        runs = {
+            "jit cold": one_start(cache, tmp, jit=True),
+            "jit warm": one_start(cache, tmp, jit=True),
+            "aot": one_start(cache, tmp, jit=False),
+        }
+        for name, r in runs.items():
             print(
-                f"run {k + 1} {name:6s}: status answers {r['status_s']:.2f} s, estimator ready "
-                f"{r['ready_s']:.2f} s, idle RSS {r['rss_mb']:.0f} MB"
+                f"run {k + 1} {name:8s}: status answers {r['status_s']:.2f} s (daemon CPU "
+                f"{r['status_cpu_s']:.2f} s), estimator ready {r['ready_s']:.2f} s, idle RSS "
+                f"{r['rss_mb']:.0f} MB | load {os.getloadavg()[0]:.1f}",
+                flush=True,
             )
-        print(f"run {k + 1} zigloc warm-up (empty cache): {wu:.2f} s")
         shutil.rmtree(tmp, ignore_errors=True)
     print(f"load average after: {os.getloadavg()[0]:.1f}")
 

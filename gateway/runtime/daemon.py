@@ -34,6 +34,7 @@ from gateway.runtime.journal import Journal
 from gateway.runtime.link import RadioLink
 from gateway.runtime.notify import Notifier
 from gateway.runtime.site import SiteService
+from gateway.runtime.snapshot import restore_snapshot, write_snapshot
 from gateway.runtime.state import DaemonState
 from gateway.runtime.supervise import Supervisor
 
@@ -239,7 +240,7 @@ class Daemon:
         """Start the robots of the last snapshot (on the estimator's worker, once it is built)."""
         path = self.state_dir / SNAPSHOT_NAME
         if path.exists():
-            n = self.feed.restore(path, time.monotonic() * self.cfg.estimator.clock_scale)
+            n = restore_snapshot(self.feed, path, time.monotonic() * self.cfg.estimator.clock_scale)
             log.info("snapshot_restored", robots=n)
 
     def _reload(self) -> None:
@@ -318,7 +319,7 @@ class Daemon:
 
     def _write_snapshot(self) -> None:
         try:
-            self.feed.snapshot(self.state_dir / SNAPSHOT_NAME)
+            write_snapshot(self.feed, self.state_dir / SNAPSHOT_NAME)
         except OSError as exc:
             log.warning("snapshot_failed", error=str(exc))
 

@@ -23,22 +23,17 @@ clients and ``put`` queues events, which are processed once the kernels are load
 
 from __future__ import annotations
 
-import contextlib
 import heapq
-import json
 import math
-import os
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import structlog
-from pydantic import BaseModel, Field
 
 from gateway.api.schema import landmark_object, no_fix_pose_object, pose_object
 from gateway.core.counters import Counters, Histogram
@@ -220,6 +215,16 @@ class EstimatorFeed:
                         est.set_surveyed_map(self._surveyed)
                     self._est = est
         return self._est
+
+    @property
+    def built(self) -> bool:
+        """The estimator exists (what it holds may be read, written or restored)."""
+        return self._est is not None
+
+    @property
+    def lock(self) -> threading.Lock:
+        """Held while the estimator is changed or read (the worker holds it per batch)."""
+        return self._lock
 
     @property
     def ready(self) -> bool:
@@ -443,91 +448,8 @@ class EstimatorFeed:
             self.est.flush()
             self._in_buffer.clear()
 
-    # --- persistence ---------------------------------------------------------------------
-    def snapshot(self, path: Path) -> None:
-        """Write poses and map atomically (tmp file + rename); nothing before the estimator is
-        built (the previous snapshot is not yet restored, and must not be overwritten)."""
-        if self._est is None:
-            return
-        data = {
-            "estimator": self.name,
-            "time": time.time(),
-            "poses": [p for p in self.current_poses() if p["mode"] == 3],
-            "landmarks": self.landmark_map(),
-        }
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(data))
-        os.replace(tmp, path)
-
-    def restore(self, path: Path, fleet_t: float) -> int:
-        """Start robots at their snapshotted poses (covariance kept) and seed the map.
-
-        A snapshot that is not valid JSON, or valid JSON with the wrong content, is logged,
-        kept aside as ``<name>.bad`` for a person to look at, and the daemon starts empty: a
-        bad file must not keep the service down.
-        """
-        try:
-            snap = Snapshot.model_validate_json(path.read_bytes())
-        except (OSError, ValueError) as exc:
-            aside = path.with_name(path.name + ".bad")
-            log.warning(
-                "snapshot_invalid_starting_empty",
-                path=str(path),
-                kept_as=str(aside),
-                error=str(exc).splitlines()[0][:300],
-            )
-            with contextlib.suppress(OSError):
-                os.replace(path, aside)
-            self.counters["snapshot_rejected"] += 1
-            return 0
-        n = 0
-        with self._lock:
-            for p in snap.poses:
-                if self.est.has_robot(p.robot):
-                    continue
-                cov = np.asarray(p.cov).reshape(3, 3) + np.diag([0.01, 0.01, 0.005])
-                try:
-                    self.est.add_robot(p.robot, fleet_t, (p.x, p.y, p.yaw), cov)
-                except EstimatorError as exc:
-                    log.warning("snapshot_pose_rejected", robot=p.robot, error=str(exc))
-                    continue
-                n += 1
-            lms = {
-                lm.id: (np.array([lm.x, lm.y]), np.asarray(lm.cov).reshape(2, 2))
-                for lm in snap.landmarks
-            }
-            seed = getattr(self.est.backend, "seed_landmarks", None)
-            if seed and lms:
-                seed(lms)
-        return n
-
 
 def _no_fix(robot: int, status: dict[str, Any], fleet_now: float) -> dict[str, Any]:
     return no_fix_pose_object(
         robot, status["t"], fleet_now, status["reason"], status["anchors"], status["rejoin"]
     )
-
-
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-
-
-class _SnapPose(BaseModel):
-    robot: int = Field(ge=1, le=254)
-    x: Finite
-    y: Finite
-    yaw: Finite
-    cov: list[Finite] = Field(min_length=9, max_length=9)
-
-
-class _SnapLandmark(BaseModel):
-    id: int = Field(ge=0, le=65535)
-    x: Finite
-    y: Finite
-    cov: list[Finite] = Field(min_length=4, max_length=4)
-
-
-class Snapshot(BaseModel):
-    """The snapshot file: poses (world frame, m, rad, 3x3 covariance) and the landmark map."""
-
-    poses: list[_SnapPose] = Field(default_factory=list)
-    landmarks: list[_SnapLandmark] = Field(default_factory=list)
