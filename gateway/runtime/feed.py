@@ -181,6 +181,7 @@ class EstimatorFeed:
         self.queue: deque[FeedEvent | OdometryRun] = deque()
         self.queue_size = queue_size
         self.merge_backlog = MERGE_BACKLOG
+        self._queued_at_merge = -queue_size  # counters["queued"] at the last merge in put
         self.cv = threading.Condition()
         self.publish = publish
         self.min_publish_gap = 1.0 / publish_hz
@@ -261,10 +262,14 @@ class EstimatorFeed:
     # --- producer side (event loop) ------------------------------------------------------
     def put(self, ev: FeedEvent) -> bool:
         with self.cv:
-            if len(self.queue) >= self.queue_size:  # merge odometry before dropping anything
+            # Merge odometry before dropping anything (again only after a tenth of the queue's
+            # size came in since, so that a queue full of the unmergeable costs no O(n) a put).
+            fresh = self.counters["queued"] - self._queued_at_merge >= self.queue_size // 10
+            if len(self.queue) >= self.queue_size and fresh:
                 merged, n = merge_odometry(list(self.queue))
                 self.queue = deque(merged)
                 self.counters["merged_odometry"] += n
+                self._queued_at_merge = self.counters["queued"]
             if len(self.queue) >= self.queue_size:
                 victim = next((i for i, q in enumerate(self.queue) if q.kind == "observe"), None)
                 if victim is not None:
