@@ -13,7 +13,7 @@ what a board without its coordinator does) with its own ``NUMBA_CACHE_DIR``:
 RSS is read from ``/proc/<pid>/status`` 5 s after ``status`` first answered (idle: no robots),
 and again once the estimator's kernels are loaded (``estimator_phase`` ``ready``).
 
-Run: ``.venv/bin/python bench/start.py [--repeat 2]``.
+Run: ``.venv/bin/python bench/start.py [--repeat 2] [--jit-cold]``.
 """
 
 from __future__ import annotations
@@ -48,11 +48,11 @@ def status(sock: Path) -> dict:
         return c.request("STATUS")
 
 
-def one_start(cache: Path, tmp: Path, jit: bool) -> dict[str, float]:
+def one_start(cache: Path | None, tmp: Path, jit: bool) -> dict[str, float]:
     """Start the daemon with ``cache`` as numba's cache; seconds to a STATUS answer, the
     seconds until the estimator is ready, and idle RSS (MB) then."""
     sock = tmp / "sock"
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    env = dict(os.environ) if cache is None else {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
     if jit:
         env["ZIGLOC_KERNELS"] = "jit"
     t0 = time.monotonic()
@@ -85,16 +85,19 @@ def cpu_s(pid: int) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--jit-cold", action="store_true", help="also start with an empty cache")
     a = ap.parse_args()
     print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     for k in range(a.repeat):
         tmp = Path(tempfile.mkdtemp(prefix="zigloc-start-"))
         cache = tmp / "numba-cache"
-        runs = {
-            "jit cold": one_start(cache, tmp, jit=True),
-            "jit warm": one_start(cache, tmp, jit=True),
-            "aot": one_start(cache, tmp, jit=False),
-        }
+        runs = {}
+        if a.jit_cold:  # minutes on a loaded machine: numba compiles every kernel
+            runs["jit cold"] = one_start(cache, tmp, jit=True)
+            runs["jit warm"] = one_start(cache, tmp, jit=True)
+        else:  # numba's default cache (__pycache__ beside the sources), filled by earlier use
+            runs["jit warm"] = one_start(None, tmp, jit=True)
+        runs["aot"] = one_start(cache, tmp, jit=False)
         for name, r in runs.items():
             print(
                 f"run {k + 1} {name:8s}: status answers {r['status_s']:.2f} s (daemon CPU "
