@@ -246,8 +246,11 @@ class EstimatorFeed:
         self.on_ready()
         self.phase = "ready"
         self.heartbeat = time.monotonic()
+        from gateway.estimator import compiled
+
         log.info(
             "estimator_kernels_ready",
+            kernels=compiled.SOURCE,  # "aot": the library zigloc warm-up built; "jit": numba
             seconds=round(time.monotonic() - t0, 2),
             warm_up_s=round(warm_s, 2),
             queued=len(self.queue),
