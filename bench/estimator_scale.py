@@ -15,31 +15,32 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gateway.core.pipeline import FeedEvent
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig
+from gateway.estimator.events import AddRobot, Observations, Odometry
 from gateway.fake.worlds import areas_world
 from gateway.runtime.feed import EstimatorFeed
 
 
-def feed_events(robots: int, seconds: float) -> tuple[list[FeedEvent], int]:
-    events, frames = [], 0
+def feed_events(robots: int, seconds: float) -> tuple[list[tuple[float, object]], int]:
+    """(arrival, event) of every robot frame of ``areas:N``, and the number of frames."""
+    events: list[tuple[float, object]] = []
+    frames = 0
     for p in areas_world(robots, seconds).packets:
         m, kind = p.message, type(p.message).__name__
         if kind == "Hello":
-            events.append(FeedEvent("add", p.robot, m.t, p.t, pose=m.start_pose))
+            events.append((p.t, AddRobot(m.t, p.robot, m.start_pose)))
         elif kind == "Odometry":
             frames += 1
-            events += [FeedEvent("odometry", p.robot, m.t + s.dt, p.t, v=s.v, w=s.w)
-                       for s in m.samples]  # fmt: skip
+            events += [(p.t, Odometry(m.t + s.dt, p.robot, s.v, s.w)) for s in m.samples]
         elif kind == "Observations":
             frames += 1
             obs = tuple(Obs(i.subject, False, i.range, i.bearing) for i in m.items)
-            events.append(FeedEvent("observe", p.robot, m.t, p.t, obs=obs))
+            events.append((p.t, Observations(m.t, p.robot, obs)))
     return events, frames
 
 
-def run(events: list[FeedEvent], groups: bool) -> float:
+def run(events: list[tuple[float, object]], groups: bool) -> float:
     cfg = FilterConfig(particles=100, reorder_window_s=0.3, independent_groups=groups)
     cfg = cfg.model_copy(
         update={"sensor": cfg.sensor.model_copy(update={"sigma_range_m": 0.1,
@@ -48,9 +49,9 @@ def run(events: list[FeedEvent], groups: bool) -> float:
     now = [0.0]
     feed = EstimatorFeed(cfg, "pso-fastslam", 10**9, lambda p: None, clock=lambda: now[0])
     t0 = time.process_time()
-    for k, ev in enumerate(events):
-        now[0] = ev.arrival
-        feed.put(ev)
+    for k, (arrival, ev) in enumerate(events):
+        now[0] = arrival
+        feed.put(ev, arrival)
         if k % 20 == 19:
             feed.process_pending()
     feed.process_pending()

@@ -5,23 +5,25 @@ from __future__ import annotations
 
 import numpy as np
 
-from gateway.core.pipeline import FeedEvent
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig
+from gateway.estimator.events import AddRobot, EstimatorEvent, Observations, Odometry
 from gateway.runtime.feed import EstimatorFeed
 from tests.conftest import wait_for
 
 
-def _events(robots: int, steps: int, dt: float = 0.1) -> list[tuple[float, FeedEvent]]:
-    """(arrival offset, event): robots at x = robot, odometry every ``dt``, one landmark
-    sighting every 5th step."""
-    out = [(0.0, FeedEvent("add", r, 0.0, 0.0, pose=(float(r), 0.0, 0.0))) for r in range(robots)]
+def _events(robots: int, steps: int, dt: float = 0.1) -> list[tuple[float, EstimatorEvent]]:
+    """(arrival, event): robots at x = robot, odometry every ``dt``, one landmark sighting
+    every 5th step."""
+    out: list[tuple[float, EstimatorEvent]] = [
+        (0.0, AddRobot(0.0, r, (float(r), 0.0, 0.0))) for r in range(1, robots + 1)
+    ]
     for k in range(1, steps):
         t = k * dt
-        for r in range(robots):
-            out.append((t, FeedEvent("odometry", r, t, t, v=0.1, w=0.0)))
+        for r in range(1, robots + 1):
+            out.append((t, Odometry(t, r, 0.1, 0.0)))
             if k % 5 == 0:
-                out.append((t, FeedEvent("observe", r, t, t, obs=(Obs(7, False, 3.0, 0.2),))))
+                out.append((t, Observations(t, r, (Obs(7, False, 3.0, 0.2),))))
     return out
 
 
@@ -29,8 +31,8 @@ def test_events_queued_while_the_kernels_load_are_processed_once_ready() -> None
     published: list[dict] = []
     feed = EstimatorFeed(FilterConfig(particles=20), "pso-fastslam", 10**6, published.extend)
     assert feed.phase == "compiling" and feed.current_poses() == [] and feed.landmark_map() == []
-    for _, ev in _events(2, 20):
-        assert feed.put(ev)
+    for arrival, ev in _events(2, 20):
+        assert feed.put(ev, arrival)
     ready: list[str] = []
     feed.on_ready = lambda: ready.append(feed.phase)
     feed.start()
@@ -40,7 +42,7 @@ def test_events_queued_while_the_kernels_load_are_processed_once_ready() -> None
     finally:
         feed.stop()
     assert ready == ["compiling"]  # on_ready ran before the first event, still compiling
-    assert {p["robot"] for p in published} == {0, 1}
+    assert {p["robot"] for p in published} == {1, 2}
     assert feed.est.counters.observations == 2 * 3
 
 
@@ -60,7 +62,7 @@ def test_latency_parts_reorder_hold_estimate_and_published_are_separate() -> Non
     )
     for arrival, ev in _events(3, 60):
         now[0] = arrival
-        feed.put(ev)
+        feed.put(ev, arrival)
         feed.process_pending()
     lat = feed.counters.latency_json()
     parts = ("reorder_hold", "frame_to_estimate", "estimate_to_published")
@@ -144,7 +146,7 @@ def test_ahead_of_time_kernels_match_the_jit_ones() -> None:
                 np.testing.assert_allclose(a, j, rtol=1e-12, atol=1e-12, err_msg=name)
 
 
-def _run_feed(events: list[tuple[float, FeedEvent]], merge_backlog: int, chunk: int) -> tuple:
+def _run_feed(events: list[tuple[float, EstimatorEvent]], merge_backlog: int, chunk: int) -> tuple:
     now = [0.0]
     feed = EstimatorFeed(
         FilterConfig(particles=30, reorder_window_s=0.3),
@@ -156,7 +158,7 @@ def _run_feed(events: list[tuple[float, FeedEvent]], merge_backlog: int, chunk: 
     feed.merge_backlog = merge_backlog
     for k, (arrival, ev) in enumerate(events):
         now[0] = arrival
-        feed.put(ev)
+        feed.put(ev, arrival)
         if k % chunk == chunk - 1:
             feed.process_pending()
     feed.process_pending()
@@ -184,7 +186,7 @@ def test_a_full_queue_merges_odometry_and_drops_no_observation() -> None:
     observations, and each robot's commands between two of its observations as one run)."""
     feed = EstimatorFeed(FilterConfig(particles=20), "pso-fastslam", 96, lambda p: None)
     events = _events(2, 100)  # 2 adds, 198 commands, 38 observations
-    assert all(feed.put(ev) for _, ev in events)
+    assert all(feed.put(ev, arrival) for arrival, ev in events)
     c = feed.counters
     assert c["dropped_observations"] == 0 and c["dropped_odometry"] == 0
     assert c["merged_odometry"] > 100 and feed.depth() <= 96

@@ -27,6 +27,11 @@ def register(sub: Any) -> None:
     r.add_argument("--clock-scale", type=float, help="replay speed of the radio's world")
     r.add_argument("--log-level")
     r.add_argument("--log-format", choices=("auto", "json", "console"))
+    r.add_argument(
+        "--form-new",
+        action="store_true",
+        help="form zigloc's own network even over one the coordinator already holds",
+    )
     r.set_defaults(run=cmd_run, own_logging=True)
 
     w = sub.add_parser(
@@ -54,6 +59,12 @@ def register(sub: Any) -> None:
     f.add_argument("--control", help="control socket path")
     f.add_argument("--loop", action="store_true", help="start the world again when it ends")
     f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--nv", help="start from this NV image (JSON, the control command 'nv' writes)")
+    f.add_argument(
+        "--unpaired",
+        action="store_true",
+        help="the world's robots join only while joining is permitted (default: paired already)",
+    )
     f.add_argument(
         "--silence",
         action="append",
@@ -122,6 +133,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     put("map", "landmarks", args.map and str(Path(args.map).resolve()))
     put("log", "level", args.log_level)
     put("log", "format", args.log_format)
+    put("network", "form_new", True if args.form_new else None)
     try:
         cfg = load_config(args.config, overrides)
     except ConfigError as exc:
@@ -159,6 +171,15 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
         from gateway.fake.at_coordinator import AtFakeCoordinator as Fake
     else:
         Fake = FakeCoordinator
+    nv = None
+    if args.nv:
+        from gateway.fake.zstack import ZStackNv
+
+        try:
+            nv = ZStackNv.from_image(args.nv, args.seed)
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"zigloc fake-coordinator: --nv {args.nv}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     fake = Fake(
         world,
         args.speed,
@@ -170,6 +191,8 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
         args.link,
         tcp,
         args.loop,
+        nv=nv,
+        paired=not args.unpaired,
     )
 
     def ready(path: str) -> None:

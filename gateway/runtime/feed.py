@@ -37,9 +37,9 @@ import structlog
 
 from gateway.api.schema import landmark_object, no_fix_pose_object, pose_object
 from gateway.core.counters import Counters, Histogram
-from gateway.core.pipeline import FeedEvent
 from gateway.estimator.base import EstimatorError
 from gateway.estimator.config import FilterConfig
+from gateway.estimator.events import EstimatorEvent, Observations, Odometry, Ranges
 
 if TYPE_CHECKING:
     from gateway.estimator.stream import StreamingEstimator
@@ -66,48 +66,51 @@ FEED_COUNTERS = (
 @dataclass(frozen=True, slots=True)
 class OdometryRun:
     """A robot's consecutive queued odometry commands, merged: (t fleet s, v m/s, w rad/s) in
-    time order; ``arrival`` the newest one's (gateway monotonic s), ``after_loss`` the first's."""
+    time order; ``after_loss`` the first one's."""
 
     robot: int
-    arrival: float
     commands: tuple[tuple[float, float, float], ...]
     after_loss: bool = False
-    kind: str = "odometry"
 
     @property
     def t(self) -> float:
         return self.commands[-1][0]
 
 
-def merge_odometry(events: list[FeedEvent | OdometryRun]) -> tuple[list[Any], int]:
+Queued = tuple[EstimatorEvent | OdometryRun, float]  # (event, arrival gateway monotonic s)
+
+
+def merge_odometry(events: list[Queued]) -> tuple[list[Queued], int]:
     """Each robot's consecutive odometry (no other event of that robot between, none after a
-    radio loss) as one :class:`OdometryRun` at the place of its first; returns the events and
-    how many commands were merged into an earlier one."""
-    out: list[Any] = []
+    radio loss) as one :class:`OdometryRun` at the place of its first, with the newest
+    arrival; returns the events and how many commands were merged into an earlier one."""
+    out: list[Queued] = []
     runs: dict[int, list[tuple[float, float, float]]] = {}  # index in out -> its commands
     last: dict[int, int] = {}  # robot -> index in out of its newest event
-    arrival: dict[int, float] = {}
+    newest: dict[int, float] = {}
     merged = 0
-    for ev in events:
+    for ev, arrival in events:
         cmds = _commands(ev)
         i = last.get(ev.robot)
-        if cmds and not ev.after_loss and i is not None and out[i].kind == "odometry":
-            runs.setdefault(i, list(_commands(out[i]))).extend(cmds)
-            arrival[i] = ev.arrival
+        after_loss = isinstance(ev, Odometry | OdometryRun) and ev.after_loss
+        if cmds and not after_loss and i is not None and _commands(out[i][0]):
+            runs.setdefault(i, list(_commands(out[i][0]))).extend(cmds)
+            newest[i] = arrival
             merged += len(cmds)
             continue
         last[ev.robot] = len(out)
-        out.append(ev)
+        out.append((ev, arrival))
     for i, commands in runs.items():
-        first = out[i]
-        out[i] = OdometryRun(first.robot, arrival[i], tuple(commands), first.after_loss)
+        first = out[i][0]
+        assert isinstance(first, Odometry | OdometryRun)
+        out[i] = (OdometryRun(first.robot, tuple(commands), first.after_loss), newest[i])
     return out, merged
 
 
-def _commands(ev: FeedEvent | OdometryRun) -> tuple[tuple[float, float, float], ...]:
+def _commands(ev: EstimatorEvent | OdometryRun) -> tuple[tuple[float, float, float], ...]:
     if isinstance(ev, OdometryRun):
         return ev.commands
-    return ((ev.t, ev.v, ev.w),) if ev.kind == "odometry" else ()
+    return ((ev.t, ev.v, ev.w),) if isinstance(ev, Odometry) else ()
 
 
 LATENCY_PARTS = ("reorder_hold", "frame_to_estimate", "estimate_to_published")
@@ -178,7 +181,7 @@ class EstimatorFeed:
         self.phase = "compiling"  # "ready" once the worker has loaded the estimator's kernels
         self.on_ready: Callable[[], None] = lambda: None  # run on the worker before any event
         self.name = estimator
-        self.queue: deque[FeedEvent | OdometryRun] = deque()
+        self.queue: deque[Queued] = deque()
         self.queue_size = queue_size
         self.merge_backlog = MERGE_BACKLOG
         self._queued_at_merge = -queue_size  # counters["queued"] at the last merge in put
@@ -263,7 +266,8 @@ class EstimatorFeed:
         self._thread.join(timeout=5)
 
     # --- producer side (event loop) ------------------------------------------------------
-    def put(self, ev: FeedEvent) -> bool:
+    def put(self, event: EstimatorEvent, arrival: float) -> bool:
+        """Queue ``event`` that arrived at ``arrival`` (gateway monotonic s); False: dropped."""
         with self.cv:
             # Merge odometry before dropping anything (again only after a tenth of the queue's
             # size came in since, so that a queue full of the unmergeable costs no O(n) a put).
@@ -274,17 +278,17 @@ class EstimatorFeed:
                 self.counters["merged_odometry"] += n
                 self._queued_at_merge = self.counters["queued"]
             if len(self.queue) >= self.queue_size:
-                victim = next((i for i, q in enumerate(self.queue) if q.kind == "observe"), None)
+                victim = next((i for i, q in enumerate(self.queue) if _correction(q[0])), None)
                 if victim is not None:
                     del self.queue[victim]
                     self.counters["dropped_observations"] += 1
-                elif ev.kind == "observe":
+                elif _correction(event):
                     self.counters["dropped_observations"] += 1
                     return False
                 else:
                     self.counters["dropped_odometry"] += 1
                     return False
-            self.queue.append(ev)
+            self.queue.append((event, arrival))
             self.counters["queued"] += 1
             c = self.counters
             c["max_queue_depth"] = max(c["max_queue_depth"], len(self.queue))
@@ -297,7 +301,7 @@ class EstimatorFeed:
     def backlog_s(self) -> float:
         """Age (s) of the oldest event waiting for the estimator; 0 when none waits."""
         q = self.queue
-        return round(max(0.0, self.clock() - q[0].arrival), 3) if q else 0.0
+        return round(max(0.0, self.clock() - q[0][1]), 3) if q else 0.0
 
     # --- worker --------------------------------------------------------------------------
     def _run(self) -> None:
@@ -329,21 +333,22 @@ class EstimatorFeed:
                 self._busy = False
                 self.heartbeat = time.monotonic()
 
-    def _process(self, batch: list[FeedEvent | OdometryRun]) -> None:
+    def _process(self, batch: list[Queued]) -> None:
         released: list[tuple[int, float, float]] = []  # (robot, arrival, releasing arrival)
         if len(batch) > self.merge_backlog:  # behind: one event per robot's queued commands
             batch, merged = merge_odometry(batch)
             self.counters["merged_odometry"] += merged
         with self._lock:
-            for k, ev in enumerate(batch):
+            for k, (ev, arrival) in enumerate(batch):
                 if self._apply(ev):
                     # A frame's events (the samples of one odometry message) are put one after
                     # the other: the frame is estimated once its newest, last, one is applied.
                     nxt = batch[k + 1] if k + 1 < len(batch) else None
-                    if nxt is None or nxt.robot != ev.robot or nxt.arrival != ev.arrival:
-                        t = ev.t + (self._command_delay_s if ev.kind == "odometry" else 0.0)
-                        heapq.heappush(self._in_buffer, (t, ev.arrival, ev.robot))
-                self._collect_released(ev.arrival, released)
+                    if nxt is None or nxt[0].robot != ev.robot or nxt[1] != arrival:
+                        odometry = isinstance(ev, Odometry | OdometryRun)
+                        t = ev.t + (self._command_delay_s if odometry else 0.0)
+                        heapq.heappush(self._in_buffer, (t, arrival, ev.robot))
+                self._collect_released(arrival, released)
                 self.counters["processed"] += 1
             done = self.clock()
             for rid, arrival, trigger in released:  # the newest applied arrival per robot
@@ -357,23 +362,16 @@ class EstimatorFeed:
             self.counters["published"] += len(out)
             self.publish(out)
 
-    def _apply(self, ev: FeedEvent | OdometryRun) -> bool:
+    def _apply(self, ev: EstimatorEvent | OdometryRun) -> bool:
         """Give ``ev`` to the estimator; False if it was rejected (counted, logged)."""
         try:
             if isinstance(ev, OdometryRun):
                 self.est.odometry_run(ev.robot, list(ev.commands), after_loss=ev.after_loss)
-            elif ev.kind == "add":
-                if ev.pose is None:  # no start pose: joins by search (or a reboot)
-                    self.est.add_robot(ev.robot, ev.t, None)
-                elif not self.est.has_robot(ev.robot):
-                    self.est.add_robot(ev.robot, ev.t, ev.pose)
-            elif ev.kind == "odometry":
-                self.est.odometry(ev.robot, ev.t, ev.v, ev.w, after_loss=ev.after_loss)
             else:
-                self.est.observe(ev.robot, ev.t, ev.obs)
+                self.est.push(ev)
         except EstimatorError as exc:
             self.counters["rejected"] += 1
-            log.warning("event_rejected", robot=ev.robot, kind=ev.kind, reason=str(exc))
+            log.warning("event_rejected", robot=ev.robot, kind=type(ev).__name__, reason=str(exc))
             return False
         return True
 
@@ -455,6 +453,11 @@ class EstimatorFeed:
         with self._lock:
             self.est.flush()
             self._in_buffer.clear()
+
+
+def _correction(event: EstimatorEvent) -> bool:
+    """Observations lose only information when dropped; commands and hellos are kept longer."""
+    return isinstance(event, Observations | Ranges)
 
 
 def _no_fix(robot: int, status: dict[str, Any], fleet_now: float) -> dict[str, Any]:

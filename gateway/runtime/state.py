@@ -35,8 +35,12 @@ class DaemonState:
         self.counter_sources = counter_sources
         self.clock = clock
         self.started = clock()
+        self.network: Any = None  # gateway.runtime.network.NetworkManager (set by the daemon)
         self.site: Any = None  # gateway.runtime.site.SiteService, set by the daemon
         self.history_store: Any = None  # gateway.runtime.history.HistoryStore, or None (off)
+
+    def network_ops(self) -> Any:
+        return self.network
 
     def device(self) -> dict[str, Any]:
         return self.link.device()
