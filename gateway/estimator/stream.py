@@ -165,6 +165,7 @@ class StreamingEstimator:
         self._heap: list[tuple[float, int, int, str, int, object]] = []
         self._seq = 0
         self._newest = -math.inf
+        self._releasing_until = -math.inf  # the reorder buffer releases events up to this time
         self._recent: deque[tuple[str, int, float]] = deque(maxlen=DUPLICATE_MEMORY)
         self._recent_set: set[tuple[str, int, float]] = set()
         self.last_update_stats: dict[int, object] = {}
@@ -295,8 +296,16 @@ class StreamingEstimator:
 
     def _apply_run(self, robot: int, tail: tuple[tuple[float, float, float], ...]) -> None:
         """The rest of an odometry run, each command as :meth:`_apply` would take it (a
-        tracked robot in time order: predict and hold the new command)."""
-        for t, v, w in tail:
+        tracked robot in time order: predict and hold the new command), as far as the reorder
+        buffer releases events now; the commands after that go back into it as a run, so an
+        event of this robot timed between them is still applied in time order."""
+        for k, (t, v, w) in enumerate(tail):
+            if t > self._releasing_until:
+                (t0, v0, w0), rest = tail[k], tail[k + 1 :]
+                self._seq += 1
+                payload = ((v0, w0, False), rest)
+                heapq.heappush(self._heap, (t0, 0, self._seq, "odometry_run", robot, payload))
+                return
             clock = self.clocks.get(robot)
             if clock is None or robot in self.joining or t < clock.t:
                 self._apply(t, "odometry", robot, (v, w, False))
@@ -336,7 +345,7 @@ class StreamingEstimator:
         recent.add(key)
         heap = self._heap
         if not heap and self.window == 0 and t >= self._newest:
-            self._newest = t  # in order and nothing held: no need to queue
+            self._newest = self._releasing_until = t  # in order, nothing held: not queued
             self._apply(t, kind, robot, payload)
             return
         self._seq += 1
@@ -357,6 +366,7 @@ class StreamingEstimator:
 
     def _release(self, until: float) -> None:
         heap = self._heap
+        self._releasing_until = until
         while heap and heap[0][0] <= until:
             t, _, _, kind, robot, payload = heapq.heappop(heap)
             self._apply(t, kind, robot, payload)
