@@ -9,6 +9,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install --quiet --upgrade pip
 	$(VENV)/bin/pip install --quiet -e '.[test,foxglove]'
+	$(VENV)/bin/zigloc warm-up || echo "zigloc warm-up failed: the kernels are JIT-compiled at the first start instead"
 	touch $(STAMP)
 
 .PHONY: demo test lint bench install

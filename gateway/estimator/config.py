@@ -257,6 +257,12 @@ class FilterConfig(BaseModel):
     )
     pso: PSOConfig = PSOConfig()
     cooperative: bool = Field(True, description="fuse robot-robot observations")
+    independent_groups: bool = Field(
+        False,
+        description="robots that never interacted kept in separate back ends, merged when they "
+        "meet (gateway.estimator.groups); off by default: on MRCLAM7 it costs accuracy "
+        "(README, bench/scale.py) and at 254 robots it saves no CPU",
+    )
     map_consider: bool = Field(
         True,
         description="particle filters: report pose and landmark covariances with the map's "
@@ -296,6 +302,7 @@ class FilterConfig(BaseModel):
                 if key in data:
                     raise ValueError(f"{key} was removed: use {instead}")
         return data
+
     join: JoinConfig = JoinConfig()
     initial_sigma_xy: float = Field(0.01, ge=0)
     initial_sigma_theta: float = Field(0.01, ge=0)

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gateway.estimator import kernels_range
+from gateway.estimator import compiled_range as kernels_range
 from gateway.estimator.base import RangeObs, UpdateStats, range_arrays, robust_params
 from gateway.estimator.likelihood import RangeTargets
 

@@ -52,9 +52,16 @@ def _counter(name: str, doc: str, value: float, labels: dict[str, str] | None = 
 class GatewayCollector(Collector):
     """Metric families of the gateway's state, read once per ``collect`` (on the event loop)."""
 
-    def __init__(self, state: GatewayState, latency: Any = None) -> None:
+    def __init__(
+        self,
+        state: GatewayState,
+        latency: Any = None,
+        latency_parts: dict[str, Any] | None = None,
+    ) -> None:
         self.state = state
         self.latency = latency  # a core.counters.Histogram (runtime.feed), read at scrape time
+        # The pose latency's parts (runtime.feed.LATENCY_PARTS): name -> Histogram (seconds)
+        self.latency_parts = latency_parts or {}
 
     def collect(self) -> Iterator[Any]:
         st, robots, poses = self.state.status(), self.state.robots(), self.state.poses()
@@ -116,11 +123,28 @@ class GatewayCollector(Collector):
         drops.add_metric(["observation"], feed.get("dropped_observations", 0))
         drops.add_metric(["odometry"], feed.get("dropped_odometry", 0))
         yield drops
+        yield GaugeMetricFamily(
+            "zigloc_estimator_backlog_seconds",
+            "age of the oldest event waiting for the estimator",
+            value=feed.get("backlog_s", 0.0),
+        )
+        yield _counter(
+            "zigloc_estimator_merged_odometry_total",
+            "odometry commands merged into one event while the estimator was behind",
+            feed.get("merged_odometry", 0),
+        )
         if self.latency is not None:
             buckets, total = self.latency.snapshot()
             h = HistogramMetricFamily(
                 "zigloc_estimator_update_latency_seconds",
                 "frame arrival to pose published",
+            )
+            h.add_metric([], buckets, total)
+            yield h
+        for name, hist in self.latency_parts.items():
+            buckets, total = hist.snapshot()
+            h = HistogramMetricFamily(
+                f"zigloc_pose_{name}_seconds", f"pose latency part: {name.replace('_', ' ')}"
             )
             h.add_metric([], buckets, total)
             yield h
@@ -192,10 +216,16 @@ class GatewayCollector(Collector):
 class MetricsServer:
     """``/metrics`` over aiohttp on the daemon's event loop, behind the listener limits."""
 
-    def __init__(self, cfg: MetricsConfig, state: GatewayState, latency: Any = None) -> None:
+    def __init__(
+        self,
+        cfg: MetricsConfig,
+        state: GatewayState,
+        latency: Any = None,
+        latency_parts: dict[str, Any] | None = None,
+    ) -> None:
         self.cfg = cfg
         self.registry = CollectorRegistry()
-        self.collector = GatewayCollector(state, latency)
+        self.collector = GatewayCollector(state, latency, latency_parts)
         self.registry.register(self.collector)
         self.limits = ListenerLimits(cfg.max_connections, cfg.header_timeout_s)
         self._runner: web.AppRunner | None = None

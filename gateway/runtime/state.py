@@ -70,6 +70,8 @@ class DaemonState:
             estimator=self.estimator,
             robots=self.robots(),
             counters=self.counters(),
+            estimator_phase=self.feed.phase,
+            latency=self.feed.counters.latency_json(),
         )
 
     def zones(self) -> dict[str, Any]:
