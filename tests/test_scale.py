@@ -4,6 +4,7 @@ latency's parts (reorder hold, frame -> estimate, estimate -> published) separat
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig
@@ -237,3 +238,45 @@ def test_ekf_merge_stacks_the_states_block_diagonally() -> None:
     assert not a.P[:n, n:].any()
     assert a.robot_index == {1: 0, 2: n} and a.lm_index[20] == n + b.lm_index[20]
     np.testing.assert_allclose(a.robot_estimate(2, 0.0).mean, b.robot_estimate(2, 0.0).mean)
+
+
+def test_a_command_run_is_released_one_command_at_a_time_in_time_order() -> None:
+    """A run whose commands straddle another event is released command by command, the other
+    event between the commands it falls between (the reorder buffer splits the run)."""
+    from gateway.estimator.reorder import ReorderBuffer
+    from gateway.estimator.stream import CommandRun, Released, _priority, _split
+
+    buf: ReorderBuffer[Released] = ReorderBuffer(1.0, _priority, _split)
+    run = CommandRun(0.0, 1, ((0.0, 0.1, 0.0), (0.5, 0.2, 0.0), (1.5, 0.3, 0.0)))
+    released = []
+    for event in (run, Observations(1.0, 1, ()), Odometry(3.0, 2, 0.0, 0.0)):
+        released += buf.push(event) or []
+    released += buf.flush()
+    assert [(type(e).__name__, e.t) for e in released] == [
+        ("Odometry", 0.0), ("Odometry", 0.5), ("Observations", 1.0), ("Odometry", 1.5),
+        ("Odometry", 3.0),
+    ]  # fmt: skip
+    assert buf.oldest_held_time() == float("inf")
+
+
+def test_the_estimator_runs_without_numba_when_the_library_is_built() -> None:
+    """With the ahead-of-time library, importing the estimator (range-only parts included) and
+    running a filter step imports neither numba nor LLVM."""
+    import subprocess
+    import sys
+
+    from gateway.estimator import compiled
+
+    if compiled.SOURCE != "aot":
+        pytest.skip("no ahead-of-time library built here (zigloc warm-up)")
+    code = (
+        "import sys\n"
+        "from gateway.estimator.stream import StreamingEstimator\n"
+        "from gateway.estimator.fastslam import warm_up\n"
+        "import gateway.estimator.fastslam_range, gateway.estimator.range_map\n"
+        "warm_up()\n"
+        "StreamingEstimator().add_robot(1, 0.0, (0.0, 0.0, 0.0))\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
