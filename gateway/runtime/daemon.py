@@ -190,10 +190,8 @@ class Daemon:
             self._loop.add_signal_handler(sig, self._stop.set)
         self._loop.add_signal_handler(signal.SIGHUP, self._reload)
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        # The snapshot is restored first (numpy only: the estimator's modules load no compiled
-        # kernel until one runs), so the restored poses are served from the first request; the
-        # estimator's worker then loads the kernels and processes what the radio queued
-        # meanwhile: the socket answers at once (STATUS ``estimator_phase: compiling``).
+        # Snapshot first (numpy only), then the socket; the worker loads the kernels meanwhile
+        # and then takes what the radio queued (STATUS ``estimator_phase: compiling``).
         self._restore_snapshot()
         self.feed.start()
         if self.history is not None:
