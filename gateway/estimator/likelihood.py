@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gateway.estimator import kernels, kernels_range
+from gateway.estimator import compiled as kernels
+from gateway.estimator import compiled_range as kernels_range
 
 
 @dataclass(slots=True)

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gateway.estimator import kernels_range
+from gateway.estimator import compiled_range as kernels_range
 from gateway.estimator.base import LOG_RANGE
 from gateway.estimator.config import RangeSensor
 

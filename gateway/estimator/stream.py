@@ -53,6 +53,7 @@ from gateway.estimator.events import (
     Ranges,
 )
 from gateway.estimator.fastslam import ParticleBackend
+from gateway.estimator.groups import GroupedBackend
 from gateway.estimator.held import HeldRobot, Joined, Waiting
 from gateway.estimator.joining import SEEN, SEES, Anchor
 from gateway.estimator.reorder import ReorderBuffer
@@ -66,6 +67,14 @@ BEARINGLESS = 1e6  # rad^2: the bearing variance of a range-only anchor (no bear
 
 
 def make_backend(name: str, config: FilterConfig) -> Backend:
+    """The back end ``name``; the joint filters as independent groups of robots
+    (``config.independent_groups``, ``gateway.estimator.groups``)."""
+    if config.independent_groups and name in ("pso-fastslam", "fastslam", "ekf-slam"):
+        return GroupedBackend(config, lambda c: _single_backend(name, c))
+    return _single_backend(name, config)
+
+
+def _single_backend(name: str, config: FilterConfig) -> Backend:
     if name == "pso-fastslam":
         return ParticleBackend(
             config.model_copy(update={"pso": config.pso.model_copy(update={"enabled": True})})
@@ -89,12 +98,36 @@ class Reboot:
     robot: int
 
 
-Released = Odometry | Observations | Ranges | Reboot
+@dataclass(frozen=True, slots=True)
+class CommandRun:
+    """Consecutive commands of one robot (``(t s, v m/s, w rad/s)``, in time order, command
+    delay included) from index ``start`` on: released one command at a time (its ``t`` is the
+    next command's), so the robot's other events keep their time order with them."""
+
+    t: float
+    robot: int
+    commands: tuple[tuple[float, float, float], ...]
+    start: int = 0
+    after_loss: bool = False
+
+
+Released = Odometry | Observations | Ranges | Reboot | CommandRun
 
 
 def _priority(event: Released) -> int:
     """Equal times: commands (and reboots) before observations and ranges."""
     return 1 if isinstance(event, Observations | Ranges) else 0
+
+
+def _split(event: Released) -> tuple[Released, Released | None]:
+    """A command run: its next command now, the rest (None: none left); other events whole."""
+    if not isinstance(event, CommandRun):
+        return event, None
+    i, cmds = event.start, event.commands
+    t, v, w = cmds[i]
+    now = Odometry(t, event.robot, v, w, event.after_loss)
+    rest = CommandRun(cmds[i + 1][0], event.robot, cmds, i + 1) if i + 1 < len(cmds) else None
+    return now, rest
 
 
 @dataclass(frozen=True, slots=True)
@@ -220,7 +253,7 @@ class StreamingEstimator:
         self._rng = np.random.default_rng([self.config.seed, 7919])
         # Delayed commands land in the future: hold events at least that long to keep order.
         window = max(self.config.reorder_window_s, self.config.motion.command_delay_s)
-        self.buffer: ReorderBuffer[Released] = ReorderBuffer(window, _priority)
+        self.buffer: ReorderBuffer[Released] = ReorderBuffer(window, _priority, _split)
 
     # --- robots ------------------------------------------------------------------------
     def add_robot(
@@ -325,6 +358,30 @@ class StreamingEstimator:
             )
         delay = self.config.motion.command_delay_s
         self._take_all(self.buffer.push(Odometry(t + delay, robot, v, w, after_loss)))
+
+    def odometry_run(
+        self, robot: int, commands: list[tuple[float, float, float]], after_loss: bool = False
+    ) -> None:
+        """Consecutive commands (t gateway s, v m/s, w rad/s; in time order) of one robot, as
+        one event: the same motion as :meth:`odometry` of each in turn (each holds until the
+        next). ``after_loss`` is the first command's. Used when the estimator is behind
+        (``runtime.feed``)."""
+        for t, v, w in commands:
+            if not (math.isfinite(t) and math.isfinite(v) and math.isfinite(w)):
+                self.counters.invalid += 1
+                raise EstimatorError(
+                    f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})"
+                )
+        if not commands:
+            return
+        d = self.config.motion.command_delay_s
+        cmds = tuple((t + d, v, w) for t, v, w in commands)
+        self._take_all(self.buffer.push(CommandRun(cmds[0][0], robot, cmds, 0, after_loss)))
+
+    def oldest_held_time(self) -> float:
+        """Data time (s) of the oldest event still in the reorder buffer (inf: none): every
+        event pushed with an earlier time has been applied."""
+        return self.buffer.oldest_held_time()
 
     def observe(self, robot: int, t: float, observations: Iterable[Obs]) -> None:
         """One batch of range/bearing observations taken by ``robot`` at ``t``."""

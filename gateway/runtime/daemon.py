@@ -28,7 +28,6 @@ from gateway.core.bus import PosesEstimated, StateBus
 from gateway.core.pipeline import Pipeline
 from gateway.core.ranges import RangeLimits
 from gateway.core.registry import Registry
-from gateway.estimator.fastslam import warm_up as warm_up_estimator
 from gateway.logs import setup_logging
 from gateway.radio.znp_session import Phase
 from gateway.runtime.disk import StateHealth
@@ -39,6 +38,7 @@ from gateway.runtime.link import RadioLink
 from gateway.runtime.network import NetworkManager
 from gateway.runtime.notify import Notifier
 from gateway.runtime.site import SiteService
+from gateway.runtime.snapshot import restore_snapshot, write_snapshot
 from gateway.runtime.state import DaemonState
 from gateway.runtime.supervise import Supervisor
 
@@ -110,8 +110,12 @@ class Daemon:
                 "client": self.link.client_counters,
                 "pipeline": self.pipeline.counters.to_json,
                 "registry": self.registry.totals,
-                "feed": lambda: {**self.feed.counters.to_json(), "depth": self.feed.depth()},
-                "estimator": lambda: vars(self.feed.est.counters) | {},
+                "feed": lambda: {
+                    **self.feed.counters.to_json(),
+                    "depth": self.feed.depth(),
+                    "backlog_s": self.feed.backlog_s(),
+                },
+                "estimator": lambda: vars(self.feed.est.counters) | {} if self.feed.ready else {},
                 "server": lambda: {**self.server.counters, "clients": len(self.server.clients)},
                 "bus": lambda: self.bus.counters.to_json(),
                 "state": self.disk.report,
@@ -145,7 +149,12 @@ class Daemon:
         if cfg.metrics is not None:
             from gateway.outputs.metrics import MetricsServer
 
-            self.metrics = MetricsServer(cfg.metrics, self.state, self.feed.counters.latency_hist)
+            self.metrics = MetricsServer(
+                cfg.metrics,
+                self.state,
+                self.feed.counters.latency_hist,
+                latency_parts=self.feed.counters.parts_hist,
+            )
             self.state.counter_sources["metrics"] = self.metrics.report
         self.web = None
         if cfg.web is not None:
@@ -199,17 +208,9 @@ class Daemon:
         self._loop.add_signal_handler(signal.SIGHUP, self._reload)
         self.state_dir.mkdir(parents=True, exist_ok=True)
         self._check_snapshot_age()
-        restored = (
-            self.feed.restore(
-                self.state_dir / SNAPSHOT_NAME, time.monotonic() * self.cfg.estimator.clock_scale
-            )
-            if (self.state_dir / SNAPSHOT_NAME).exists()
-            else 0
-        )
-        # Compile/load the estimator's kernels now, not on the first robot message (a stall
-        # there would fill the queue); on a new machine this is the slow part of start-up.
-        warm_s = await asyncio.to_thread(warm_up_estimator)
-        log.info("estimator_kernels_ready", seconds=round(warm_s, 2))
+        # Snapshot first (numpy only), then the socket; the worker loads the kernels meanwhile
+        # and then takes what the radio queued (STATUS ``estimator_phase: compiling``).
+        self._restore_snapshot()
         self.feed.start()
         if self.history is not None:
             self.history.start()
@@ -232,7 +233,6 @@ class Daemon:
             socket=self.server.addresses,
             device=self.cfg.serial.device,
             estimator=self.cfg.estimator.name,
-            restored_robots=restored,
             pid=os.getpid(),
             metrics=self.metrics.address if self.metrics else None,
             mqtt=self.cfg.mqtt.url if self.cfg.mqtt else None,
@@ -284,6 +284,13 @@ class Daemon:
 
     def stop(self) -> None:
         self._stop.set()
+
+    def _restore_snapshot(self) -> None:
+        """Start the robots of the last snapshot (on the estimator's worker, once it is built)."""
+        path = self.state_dir / SNAPSHOT_NAME
+        if path.exists():
+            n = restore_snapshot(self.feed, path, time.monotonic() * self.cfg.estimator.clock_scale)
+            log.info("snapshot_restored", robots=n)
 
     def _reload(self) -> None:
         self.notifier.notify(reloading=1, monotonic_usec=int(time.monotonic() * 1e6))
@@ -346,7 +353,9 @@ class Daemon:
             serial_ok = self.link.phase != Phase.RUNNING or now - self.link.last_progress < max(
                 WATCHDOG_PROGRESS_S, 2 * self.cfg.radio.ping_interval_s
             )
-            estimator_ok = now - self.feed.heartbeat < WATCHDOG_PROGRESS_S
+            estimator_ok = (
+                self.feed.phase == "compiling" or now - self.feed.heartbeat < WATCHDOG_PROGRESS_S
+            )
             if serial_ok and estimator_ok and self.notifier.watchdog_interval_s():
                 self.notifier.notify(watchdog=1)
             if self.journal:
@@ -360,7 +369,7 @@ class Daemon:
     def _write_snapshot(self) -> None:
         path = self.state_dir / SNAPSHOT_NAME
         try:
-            self.feed.snapshot(path)
+            write_snapshot(self.feed, path)
         except OSError as exc:
             with contextlib.suppress(OSError):  # a partial temporary file only takes room
                 path.with_suffix(".tmp").unlink()

@@ -1,41 +1,53 @@
 """The estimator feed: robot messages -> estimator events, run on a worker thread.
 
-The serial loop never waits for the estimator: events go into a bounded queue. When it is full,
-the oldest *observation* event is dropped first (losing a correction only loses information,
-the filter stays consistent); only when none is queued is the new event dropped. Odometry is
-kept longest because a lost command becomes unmodelled motion. Drops are counted by kind.
+The serial loop never waits for the estimator: events go into a bounded queue.
+
+When the estimator falls behind (a batch of more than ``MERGE_BACKLOG`` queued events, or a
+full queue), each robot's consecutive queued odometry commands are merged into one event
+(:class:`OdometryRun`): under the zero-order hold the commands are applied exactly as before,
+one prediction segment each, only the per-event work is saved (``merged_odometry`` counts the
+commands merged). Only when the queue is full of what cannot be merged is anything dropped: the
+oldest *observation* first (losing a correction only loses information, the filter stays
+consistent), then the new event. Drops are counted by kind; ``depth`` and ``backlog_s`` (the
+oldest queued event's age) say how far behind the estimator is.
 
 The worker publishes poses (at most ``publish_hz`` per robot) through a callback, and measures
 frame-arrival -> pose-published latency.
+
+Start-up: the estimator (numpy, numba's compiled kernels, LLVM) is built on first use of
+:attr:`EstimatorFeed.est`. The daemon lets its worker thread do that (``start``): the worker
+imports and loads the kernels (``phase`` ``compiling``; seconds from numba's on-disk cache, a
+minute on a board whose cache is empty), then ``ready``; meanwhile the event loop answers
+clients and ``put`` queues events, which are processed once the kernels are loaded.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
+import heapq
 import math
-import os
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from pathlib import Path
-from typing import Annotated, Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import structlog
-from pydantic import BaseModel, Field
 
 from gateway.api.schema import landmark_object, no_fix_pose_object, pose_object
 from gateway.core.counters import Counters, Histogram
 from gateway.estimator.base import EstimatorError
 from gateway.estimator.config import FilterConfig
-from gateway.estimator.events import EstimatorEvent, Observations, Ranges
-from gateway.estimator.stream import StreamingEstimator
+from gateway.estimator.events import EstimatorEvent, Observations, Odometry, Ranges
+
+if TYPE_CHECKING:
+    from gateway.estimator.stream import StreamingEstimator
 
 log = structlog.get_logger("zigloc.estimator")
 
 LATENCY_SAMPLES = 20000
+MERGE_BACKLOG = 256  # a batch longer than this (events) has its odometry merged
 
 
 FEED_COUNTERS = (
@@ -44,19 +56,91 @@ FEED_COUNTERS = (
     "processed",
     "dropped_observations",
     "dropped_odometry",
+    "merged_odometry",
     "rejected",
     "max_queue_depth",
     "published",
 )
 
 
+@dataclass(frozen=True, slots=True)
+class OdometryRun:
+    """A robot's consecutive queued odometry commands, merged: (t fleet s, v m/s, w rad/s) in
+    time order; ``after_loss`` the first one's."""
+
+    robot: int
+    commands: tuple[tuple[float, float, float], ...]
+    after_loss: bool = False
+
+    @property
+    def t(self) -> float:
+        return self.commands[-1][0]
+
+
+Queued = tuple[EstimatorEvent | OdometryRun, float]  # (event, arrival gateway monotonic s)
+
+
+def merge_odometry(events: list[Queued]) -> tuple[list[Queued], int]:
+    """Each robot's consecutive odometry (no other event of that robot between, none after a
+    radio loss) as one :class:`OdometryRun` at the place of its first, with the newest
+    arrival; returns the events and how many commands were merged into an earlier one."""
+    out: list[Queued] = []
+    runs: dict[int, list[tuple[float, float, float]]] = {}  # index in out -> its commands
+    last: dict[int, int] = {}  # robot -> index in out of its newest event
+    newest: dict[int, float] = {}
+    merged = 0
+    for ev, arrival in events:
+        cmds = _commands(ev)
+        i = last.get(ev.robot)
+        after_loss = isinstance(ev, Odometry | OdometryRun) and ev.after_loss
+        if cmds and not after_loss and i is not None and _commands(out[i][0]):
+            runs.setdefault(i, list(_commands(out[i][0]))).extend(cmds)
+            newest[i] = arrival
+            merged += len(cmds)
+            continue
+        last[ev.robot] = len(out)
+        out.append((ev, arrival))
+    for i, commands in runs.items():
+        first = out[i][0]
+        assert isinstance(first, Odometry | OdometryRun)
+        out[i] = (OdometryRun(first.robot, tuple(commands), first.after_loss), newest[i])
+    return out, merged
+
+
+def _commands(ev: EstimatorEvent | OdometryRun) -> tuple[tuple[float, float, float], ...]:
+    if isinstance(ev, OdometryRun):
+        return ev.commands
+    return ((ev.t, ev.v, ev.w),) if isinstance(ev, Odometry) else ()
+
+
+LATENCY_PARTS = ("reorder_hold", "frame_to_estimate", "estimate_to_published")
+
+
 class FeedCounters(Counters):
-    """The feed's counters, and the last ``LATENCY_SAMPLES`` frame->pose latencies (ms)."""
+    """The feed's counters, and the last ``LATENCY_SAMPLES`` latencies (ms) of each part.
+
+    A robot frame's way to a published pose, in gateway wall time:
+
+    * ``reorder_hold``: from the frame's arrival until a later frame released it from the
+      reorder buffer (``reorder_window_s``, by design);
+    * ``frame_to_estimate``: from that release (the releasing frame's arrival) until the
+      estimator had applied it: queueing behind other events, and the estimator's work;
+    * ``estimate_to_published``: from that estimate until the robot's pose went out (the
+      ``publish_hz`` rate limit holds a robot's next pose back).
+
+    ``latency_ms`` is the whole way (arrival -> published) of each robot's newest frame.
+    """
 
     def __init__(self) -> None:
         super().__init__(FEED_COUNTERS)
         self.latency_ms: deque[float] = deque(maxlen=LATENCY_SAMPLES)
         self.latency_hist = Histogram()  # seconds, for the metrics endpoint
+        self.parts_ms = {k: deque(maxlen=LATENCY_SAMPLES) for k in LATENCY_PARTS}
+        self.parts_hist = {k: Histogram() for k in LATENCY_PARTS}
+
+    def observe(self, part: str, seconds: float) -> None:
+        self.parts_ms[part].append(seconds * 1000.0)
+        self.parts_hist[part].observe(seconds)
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = dict(self)
@@ -64,6 +148,19 @@ class FeedCounters(Counters):
             lat = np.asarray(self.latency_ms)
             out["latency_p50_ms"] = round(float(np.percentile(lat, 50)), 3)
             out["latency_p99_ms"] = round(float(np.percentile(lat, 99)), 3)
+        return out
+
+    def latency_json(self) -> dict[str, dict[str, float | int]]:
+        """Each part's and the whole way's p50/p99 (ms) over the last samples; 0 ms while
+        there are none (``samples`` 0)."""
+        out = {}
+        for name, samples in (*self.parts_ms.items(), ("frame_to_published", self.latency_ms)):
+            lat = np.asarray(samples) if samples else np.zeros(1)
+            out[name] = {
+                "samples": len(samples),
+                "p50_ms": round(float(np.percentile(lat, 50)), 3),
+                "p99_ms": round(float(np.percentile(lat, 99)), 3),
+            }
         return out
 
 
@@ -78,17 +175,26 @@ class EstimatorFeed:
         clock: Callable[[], float] = time.monotonic,
         surveyed: dict[int, Any] | None = None,
     ) -> None:
-        self.est = StreamingEstimator(config, estimator)
-        if surveyed:  # every pose in the surveyed map's frame
-            self.est.set_surveyed_map(surveyed)
+        self._config, self._surveyed = config, surveyed
+        self._est: StreamingEstimator | None = None
+        self._build_lock = threading.Lock()
+        self.phase = "compiling"  # "ready" once the worker has loaded the estimator's kernels
+        self.on_ready: Callable[[], None] = lambda: None  # run on the worker before any event
         self.name = estimator
-        self.queue: deque[tuple[EstimatorEvent, float]] = deque()  # (event, arrival s)
+        self.queue: deque[Queued] = deque()
         self.queue_size = queue_size
+        self.merge_backlog = MERGE_BACKLOG
+        self._queued_at_merge = -queue_size  # counters["queued"] at the last merge in put
         self.cv = threading.Condition()
         self.publish = publish
         self.min_publish_gap = 1.0 / publish_hz
         self.last_published: dict[int, float] = {}
-        self._held: dict[int, float] = {}  # robot -> arrival of its newest unpublished event
+        # robot -> (arrival, estimate time) of its newest applied, unpublished event
+        self._held: dict[int, tuple[float, float]] = {}
+        # Frames in the estimator's reorder buffer: (data time of the frame's newest event as
+        # the estimator holds it, arrival, robot)
+        self._in_buffer: list[tuple[float, float, int]] = []
+        self._command_delay_s = config.motion.command_delay_s
         self.counters = FeedCounters()
         self.heartbeat = time.monotonic()
         self.clock = clock
@@ -101,8 +207,58 @@ class EstimatorFeed:
         self.robot_time: Callable[[int, float], float | None] = lambda rid, t: None
         self.robot_restarts: Callable[[int], int] = lambda rid: 0  # reboots seen on its clock
 
+    @property
+    def est(self) -> StreamingEstimator:
+        """The streaming estimator, built (numba imported) on first use."""
+        if self._est is None:
+            with self._build_lock:
+                if self._est is None:
+                    from gateway.estimator.stream import StreamingEstimator
+
+                    est = StreamingEstimator(self._config, self.name)
+                    if self._surveyed:  # every pose in the surveyed map's frame
+                        est.set_surveyed_map(self._surveyed)
+                    self._est = est
+        return self._est
+
+    @property
+    def built(self) -> bool:
+        """The estimator exists (what it holds may be read, written or restored)."""
+        return self._est is not None
+
+    @property
+    def lock(self) -> threading.Lock:
+        """Held while the estimator is changed or read (the worker holds it per batch)."""
+        return self._lock
+
+    @property
+    def ready(self) -> bool:
+        """The estimator is built and its kernels are loaded."""
+        return self.phase == "ready"
+
     def start(self) -> None:
+        """Start the worker: it loads the estimator (``phase`` ``compiling``), runs
+        ``on_ready``, then processes what was queued meanwhile and what follows."""
         self._thread.start()
+
+    def _load(self) -> None:
+        from gateway.estimator.warm import warm_up
+
+        t0 = time.monotonic()
+        self.est  # noqa: B018 - builds the estimator (imports numba)
+        warm_s = warm_up()
+        self.on_ready()
+        self.phase = "ready"
+        self.heartbeat = time.monotonic()
+        from gateway.estimator import compiled
+
+        log.info(
+            "estimator_kernels_ready",
+            kernels=compiled.SOURCE,  # "aot": the library zigloc warm-up built; "jit": numba
+            seconds=round(time.monotonic() - t0, 2),
+            warm_up_s=round(warm_s, 2),
+            queued=len(self.queue),
+        )
 
     def stop(self) -> None:
         with self.cv:
@@ -114,6 +270,14 @@ class EstimatorFeed:
     def put(self, event: EstimatorEvent, arrival: float) -> bool:
         """Queue ``event`` that arrived at ``arrival`` (gateway monotonic s); False: dropped."""
         with self.cv:
+            # Merge odometry before dropping anything (again only after a tenth of the queue's
+            # size came in since, so that a queue full of the unmergeable costs no O(n) a put).
+            fresh = self.counters["queued"] - self._queued_at_merge >= self.queue_size // 10
+            if len(self.queue) >= self.queue_size and fresh:
+                merged, n = merge_odometry(list(self.queue))
+                self.queue = deque(merged)
+                self.counters["merged_odometry"] += n
+                self._queued_at_merge = self.counters["queued"]
             if len(self.queue) >= self.queue_size:
                 victim = next((i for i, q in enumerate(self.queue) if _correction(q[0])), None)
                 if victim is not None:
@@ -135,8 +299,19 @@ class EstimatorFeed:
     def depth(self) -> int:
         return len(self.queue)
 
+    def backlog_s(self) -> float:
+        """Age (s) of the oldest event waiting for the estimator; 0 when none waits."""
+        q = self.queue
+        return round(max(0.0, self.clock() - q[0][1]), 3) if q else 0.0
+
     # --- worker --------------------------------------------------------------------------
     def _run(self) -> None:
+        try:
+            self._load()
+        except Exception:  # the daemon keeps answering; STATUS says the estimator failed
+            self.phase = "failed"
+            log.exception("estimator_load_failed")
+            return
         while True:
             with self.cv:
                 while not self.queue and not self._stop:
@@ -159,48 +334,31 @@ class EstimatorFeed:
                 self._busy = False
                 self.heartbeat = time.monotonic()
 
-    def _process(self, batch: list[tuple[EstimatorEvent, float]]) -> None:
-        touched: dict[int, float] = {}
+    def _process(self, batch: list[Queued]) -> None:
+        released: list[tuple[int, float, float]] = []  # (robot, arrival, releasing arrival)
+        if len(batch) > self.merge_backlog:  # behind: one event per robot's queued commands
+            batch, merged = merge_odometry(batch)
+            self.counters["merged_odometry"] += merged
         with self._lock:
-            for ev, arrival in batch:
-                try:
-                    self.est.push(ev)
-                except EstimatorError as exc:
-                    self.counters["rejected"] += 1
-                    log.warning(
-                        "event_rejected", robot=ev.robot, kind=type(ev).__name__, reason=str(exc)
-                    )
+            for k, (ev, arrival) in enumerate(batch):
+                if self._apply(ev):
+                    # A frame's events (the samples of one odometry message) are put one after
+                    # the other: the frame is estimated once its newest, last, one is applied.
+                    nxt = batch[k + 1] if k + 1 < len(batch) else None
+                    if nxt is None or nxt[0].robot != ev.robot or nxt[1] != arrival:
+                        odometry = isinstance(ev, Odometry | OdometryRun)
+                        t = ev.t + (self._command_delay_s if odometry else 0.0)
+                        heapq.heappush(self._in_buffer, (t, arrival, ev.robot))
+                self._collect_released(arrival, released)
                 self.counters["processed"] += 1
-                touched[ev.robot] = max(touched.get(ev.robot, 0.0), arrival)
-            for rid, arrival in touched.items():  # the newest unpublished arrival per robot
-                if self.est.has_robot(rid):
-                    self._held[rid] = max(self._held.get(rid, arrival), arrival)
-            now = self.clock()
-            due = [
-                rid
-                for rid in self._held
-                if now - self.last_published.get(rid, -math.inf) >= self.min_publish_gap
-            ]
-            out = []
-            ests = self.est.estimate(robots=due)  # one pass over the particles for all of them
-            fleet_now = self.fleet_now()
-            for rid, e in ests.items():
-                self.last_published[rid] = now
-                p = self._pose(e, fleet_now)
-                self.poses[rid] = p
-                out.append(p)
-            held = self.est.joining_status()
-            for rid in due:
-                if rid in held:
-                    self.last_published[rid] = now
-                    p = _no_fix(rid, held[rid], fleet_now)
-                    self.poses[rid] = p
-                    out.append(p)
             done = self.clock()
-            for rid in [*ests, *(r for r in due if r in held)]:
-                lat_s = done - self._held.pop(rid)
-                self.counters.latency_ms.append(lat_s * 1000.0)
-                self.counters.latency_hist.observe(lat_s)
+            for rid, arrival, trigger in released:  # the newest applied arrival per robot
+                self.counters.observe("reorder_hold", max(trigger - arrival, 0.0))
+                self.counters.observe("frame_to_estimate", max(done - trigger, 0.0))
+                if self.est.has_robot(rid):
+                    prev = self._held.get(rid)
+                    self._held[rid] = (max(prev[0], arrival) if prev else arrival, done)
+            out = self._publish_due()
         if out:
             self.counters["published"] += len(out)
             self.publish(out)
@@ -211,9 +369,68 @@ class EstimatorFeed:
             e, fleet_now, robot_time=self.robot_time(rid, e.t), restarts=self.robot_restarts(rid)
         )
 
+    def _apply(self, ev: EstimatorEvent | OdometryRun) -> bool:
+        """Give ``ev`` to the estimator; False if it was rejected (counted, logged)."""
+        try:
+            if isinstance(ev, OdometryRun):
+                self.est.odometry_run(ev.robot, list(ev.commands), after_loss=ev.after_loss)
+            else:
+                self.est.push(ev)
+        except EstimatorError as exc:
+            self.counters["rejected"] += 1
+            log.warning("event_rejected", robot=ev.robot, kind=type(ev).__name__, reason=str(exc))
+            return False
+        return True
+
+    def _collect_released(self, trigger: float, released: list[tuple[int, float, float]]) -> None:
+        """Every buffered frame the estimator has now applied, with ``trigger`` (the arrival
+        of the frame whose event released it) as the end of its reorder hold."""
+        oldest_held = self.est.oldest_held_time()
+        buf = self._in_buffer
+        while buf and buf[0][0] < oldest_held:
+            _, arrival, rid = heapq.heappop(buf)
+            released.append((rid, arrival, trigger))
+
+    def _publish_due(self) -> list[dict[str, Any]]:
+        """The poses of robots with an applied, unpublished event whose ``publish_hz`` gap
+        has passed (one pass over the particles for all of them), latencies recorded."""
+        now = self.clock()
+        due = [
+            rid
+            for rid in self._held
+            if now - self.last_published.get(rid, -math.inf) >= self.min_publish_gap
+        ]
+        out = []
+        ests = self.est.estimate(robots=due)
+        fleet_now = self.fleet_now()
+        for rid, e in ests.items():
+            self.last_published[rid] = now
+            p = self._pose(e, fleet_now)
+            self.poses[rid] = p
+            out.append(p)
+        held = self.est.joining_status()
+        for rid in due:
+            if rid in held:
+                self.last_published[rid] = now
+                p = _no_fix(rid, held[rid], fleet_now)
+                self.poses[rid] = p
+                out.append(p)
+        done = self.clock()
+        for rid in [*ests, *(r for r in due if r in held)]:
+            arrival, estimated = self._held.pop(rid)
+            self.counters.observe("estimate_to_published", max(done - estimated, 0.0))
+            lat_s = done - arrival
+            self.counters.latency_ms.append(lat_s * 1000.0)
+            self.counters.latency_hist.observe(lat_s)
+        for rid in [r for r in due if r in self._held]:  # neither tracked nor held any more
+            del self._held[rid]
+        return out
+
     # --- queries (any thread) ------------------------------------------------------------
     def current_poses(self) -> list[dict[str, Any]]:
         """Every robot's pose: mode 3 with the estimate, mode 1 while it is being searched."""
+        if self._est is None:
+            return []
         with self._lock:
             ests = self.est.estimate()
             now = self.fleet_now()
@@ -222,6 +439,8 @@ class EstimatorFeed:
         return sorted(out, key=lambda p: p["robot"])
 
     def landmark_map(self) -> list[dict[str, Any]]:
+        if self._est is None:
+            return []
         with self._lock:
             lms = self.est.landmarks()
             surveyed = self.est.surveyed
@@ -238,61 +457,7 @@ class EstimatorFeed:
     def flush(self) -> None:
         with self._lock:
             self.est.flush()
-
-    # --- persistence ---------------------------------------------------------------------
-    def snapshot(self, path: Path) -> None:
-        """Write poses and map atomically (tmp file + rename)."""
-        data = {
-            "estimator": self.name,
-            "time": time.time(),
-            "poses": [p for p in self.current_poses() if p["mode"] == 3],
-            "landmarks": self.landmark_map(),
-        }
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(data))
-        os.replace(tmp, path)
-
-    def restore(self, path: Path, fleet_t: float) -> int:
-        """Start robots at their snapshotted poses (covariance kept) and seed the map.
-
-        A snapshot that is not valid JSON, or valid JSON with the wrong content, is logged,
-        kept aside as ``<name>.bad`` for a person to look at, and the daemon starts empty: a
-        bad file must not keep the service down.
-        """
-        try:
-            snap = Snapshot.model_validate_json(path.read_bytes())
-        except (OSError, ValueError) as exc:
-            aside = path.with_name(path.name + ".bad")
-            log.warning(
-                "snapshot_invalid_starting_empty",
-                path=str(path),
-                kept_as=str(aside),
-                error=str(exc).splitlines()[0][:300],
-            )
-            with contextlib.suppress(OSError):
-                os.replace(path, aside)
-            self.counters["snapshot_rejected"] += 1
-            return 0
-        n = 0
-        with self._lock:
-            for p in snap.poses:
-                if self.est.has_robot(p.robot):
-                    continue
-                cov = np.asarray(p.cov).reshape(3, 3) + np.diag([0.01, 0.01, 0.005])
-                try:
-                    self.est.add_robot(p.robot, fleet_t, (p.x, p.y, p.yaw), cov)
-                except EstimatorError as exc:
-                    log.warning("snapshot_pose_rejected", robot=p.robot, error=str(exc))
-                    continue
-                n += 1
-            lms = {
-                lm.id: (np.array([lm.x, lm.y]), np.asarray(lm.cov).reshape(2, 2))
-                for lm in snap.landmarks
-            }
-            seed = getattr(self.est.backend, "seed_landmarks", None)
-            if seed and lms:
-                seed(lms)
-        return n
+            self._in_buffer.clear()
 
 
 def _correction(event: EstimatorEvent) -> bool:
@@ -304,28 +469,3 @@ def _no_fix(robot: int, status: dict[str, Any], fleet_now: float) -> dict[str, A
     return no_fix_pose_object(
         robot, status["t"], fleet_now, status["reason"], status["anchors"], status["rejoin"]
     )
-
-
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-
-
-class _SnapPose(BaseModel):
-    robot: int = Field(ge=1, le=254)
-    x: Finite
-    y: Finite
-    yaw: Finite
-    cov: list[Finite] = Field(min_length=9, max_length=9)
-
-
-class _SnapLandmark(BaseModel):
-    id: int = Field(ge=0, le=65535)
-    x: Finite
-    y: Finite
-    cov: list[Finite] = Field(min_length=4, max_length=4)
-
-
-class Snapshot(BaseModel):
-    """The snapshot file: poses (world frame, m, rad, 3x3 covariance) and the landmark map."""
-
-    poses: list[_SnapPose] = Field(default_factory=list)
-    landmarks: list[_SnapLandmark] = Field(default_factory=list)

@@ -7,6 +7,7 @@ Robot clocks count milliseconds from ``epoch`` (the world's start).
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
@@ -52,8 +53,11 @@ def robot_packets(
     max_range_m: float = 30.0,
     odom_rate_hz: int = 67,
     start_poses: bool = True,
+    batch_span_s: float = ODOM_BATCH_SPAN_S,
 ) -> Iterator[Packet]:
-    """Packets for ``robots``; ``start_poses`` False: hellos carry none (no motion capture)."""
+    """Packets for ``robots``; ``start_poses`` False: hellos carry none (no motion capture);
+    ``batch_span_s``: the firmware's batch timer (s), the longest a sample waits for its
+    message."""
     seq = {r: 0 for r in robots}
     pending: dict[int, list[ev.Odometry]] = {r: [] for r in robots}
     next_status = {r: epoch for r in robots}
@@ -98,14 +102,18 @@ def robot_packets(
             )
         )
     hellos.sort(key=lambda p: p.t)
+    timers: list[tuple[float, int]] = []
     events = list(events)
     pending_hellos = list(hellos)
     for e in events:
         while pending_hellos and pending_hellos[0].t <= e.t:
             yield pending_hellos.pop(0)
-        for r in pending:  # the firmware's batch timer: never hold samples past the span
-            if pending[r] and e.t - pending[r][0].t > ODOM_BATCH_SPAN_S:
-                yield from flush(r, at=pending[r][0].t + ODOM_BATCH_SPAN_S)
+        # The firmware's batch timer: never hold samples past the span (the robots with
+        # pending samples, oldest first, in a heap of (first sample time, robot)).
+        while timers and e.t - timers[0][0] > batch_span_s:
+            t_first, r = heapq.heappop(timers)
+            if pending[r] and pending[r][0].t == t_first:
+                yield from flush(r, at=t_first + batch_span_s)
         r = e.robot
         if r not in robots:
             continue
@@ -129,10 +137,12 @@ def robot_packets(
                 batch = pending[r]
                 if batch and (
                     len(batch) >= ODOM_BATCH
-                    or e.t - batch[0].t > ODOM_BATCH_SPAN_S
+                    or e.t - batch[0].t > batch_span_s
                     or e.t - batch[0].t > 65.0
                 ):
                     yield from flush(r)
+                if not pending[r]:
+                    heapq.heappush(timers, (e.t, r))
                 pending[r].append(e)
             case ev.Observations():
                 yield from flush(r)

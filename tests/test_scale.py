@@ -1,0 +1,282 @@
+"""Issue 23: the estimator feed starts without waiting for its kernels, and reports the pose
+latency's parts (reorder hold, frame -> estimate, estimate -> published) separately."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gateway.estimator.base import Obs
+from gateway.estimator.config import FilterConfig
+from gateway.estimator.events import AddRobot, EstimatorEvent, Observations, Odometry
+from gateway.runtime.feed import EstimatorFeed
+from tests.conftest import wait_for
+
+
+def _events(robots: int, steps: int, dt: float = 0.1) -> list[tuple[float, EstimatorEvent]]:
+    """(arrival, event): robots at x = robot, odometry every ``dt``, one landmark sighting
+    every 5th step."""
+    out: list[tuple[float, EstimatorEvent]] = [
+        (0.0, AddRobot(0.0, r, (float(r), 0.0, 0.0))) for r in range(1, robots + 1)
+    ]
+    for k in range(1, steps):
+        t = k * dt
+        for r in range(1, robots + 1):
+            out.append((t, Odometry(t, r, 0.1, 0.0)))
+            if k % 5 == 0:
+                out.append((t, Observations(t, r, (Obs(7, False, 3.0, 0.2),))))
+    return out
+
+
+def test_events_queued_while_the_kernels_load_are_processed_once_ready() -> None:
+    published: list[dict] = []
+    feed = EstimatorFeed(FilterConfig(particles=20), "pso-fastslam", 10**6, published.extend)
+    assert feed.phase == "compiling" and feed.current_poses() == [] and feed.landmark_map() == []
+    for arrival, ev in _events(2, 20):
+        assert feed.put(ev, arrival)
+    ready: list[str] = []
+    feed.on_ready = lambda: ready.append(feed.phase)
+    feed.start()
+    try:
+        wait_for(lambda: feed.ready and feed.depth() == 0 and feed.counters["processed"] > 0, 60)
+        wait_for(lambda: feed.counters["processed"] == len(_events(2, 20)), 30)
+    finally:
+        feed.stop()
+    assert ready == ["compiling"]  # on_ready ran before the first event, still compiling
+    assert {p["robot"] for p in published} == {1, 2}
+    assert feed.est.counters.observations == 2 * 3
+
+
+def test_latency_parts_reorder_hold_estimate_and_published_are_separate() -> None:
+    """A fake clock: frames arrive every 0.1 s with a 0.3 s reorder window and 5 Hz
+    publishing. The hold is the window (a frame waits for the frame 0.3 s later), the
+    estimate follows its release at once (the clock does not move while processing), and
+    publishing waits at most the 0.2 s gap."""
+    now = [0.0]
+    feed = EstimatorFeed(
+        FilterConfig(particles=20, reorder_window_s=0.3),
+        "pso-fastslam",
+        10**6,
+        lambda p: None,
+        publish_hz=5.0,
+        clock=lambda: now[0],
+    )
+    for arrival, ev in _events(3, 60):
+        now[0] = arrival
+        feed.put(ev, arrival)
+        feed.process_pending()
+    lat = feed.counters.latency_json()
+    parts = ("reorder_hold", "frame_to_estimate", "estimate_to_published")
+    hold, est, pub = (lat[k] for k in parts)
+    assert hold["samples"] > 100 and est["samples"] == hold["samples"]
+    assert 290.0 <= hold["p50_ms"] <= 310.0 and hold["p99_ms"] <= 410.0
+    assert est["p99_ms"] == 0.0
+    assert pub["samples"] > 0 and pub["p99_ms"] <= 200.0 + 1e-6
+    whole = lat["frame_to_published"]
+    assert whole["p50_ms"] >= hold["p50_ms"]
+
+
+def test_status_latency_has_every_part_before_any_frame() -> None:
+    feed = EstimatorFeed(FilterConfig(particles=10), "pso-fastslam", 16, lambda p: None)
+    lat = feed.counters.latency_json()
+    assert set(lat) == {
+        "reorder_hold", "frame_to_estimate", "estimate_to_published", "frame_to_published"
+    }  # fmt: skip
+    assert all(v == {"samples": 0, "p50_ms": 0.0, "p99_ms": 0.0} for v in lat.values())
+
+
+def _kernel_inputs(rng) -> dict[str, tuple]:
+    """Arguments of every ahead-of-time kernel (N=16 particles, K=3 targets), with some arrays
+    strided (not contiguous) as callers may pass them."""
+    n, k = 16, 3
+    pose = rng.normal(0, 1, (n, 3))
+    mu = rng.normal(2, 1, (n, k, 2))
+    p11, p12, p22 = (np.full((n, k), 0.02), np.full((n, k), 0.001), np.full((n, k), 0.03))
+    z = np.column_stack([rng.uniform(1, 3, k), rng.uniform(-1, 1, k)])
+    r11, r22 = np.full(k, 0.01), np.full(k, 0.0004)
+    sigma = np.tile(np.diag([0.01, 0.02, 0.005]), (n, 1, 1))
+    prec = np.linalg.inv(sigma)
+    eps = rng.standard_normal((n, 3))
+    wide = rng.normal(0, 1, (n, 6))[:, ::2]  # a strided (n, 3) view
+    segs = np.column_stack([np.full(5, 0.1), rng.uniform(0, 0.5, 5), rng.uniform(-1, 1, 5)])
+    m = tuple(float(v) for v in rng.uniform(0.01, 0.2, 10))
+    lm_P = np.tile(np.diag([0.05, 0.05]), (n, 4, 1, 1))
+    return {
+        "loglik": (wide, mu, p11, p12, p22, z, r11, r22, 9.0),
+        "mean_nis": (pose, mu, p11, p12, p22, z, r11, r22),
+        "prior_sample": (pose, sigma, eps),
+        "log_posterior": (wide, pose, prec, mu, p11, p12, p22, z, r11, r22, 9.0),
+        "laplace_sample": (pose, sigma, prec, wide, mu, p11, p12, p22, z, r11, r22, 9.0, 2, eps),
+        "update_landmarks": (pose, rng.normal(2, 1, (n, 4, 2)), lm_P, np.array([0, 2, 3]),
+                             z, r11, r22, 9.0),
+        "path_moments": (segs, 0.1, 0.001, 0.1, 0.001),
+        "motion_in_frames": (pose, m, 0.0001),
+        "propagate": (pose.copy(), sigma.copy(), m, 0.0001),
+        "condition_on_sighting": (pose.copy(), sigma.copy(), wide, 2.0, 0.3, 0.01, 0.001,
+                                  1e-8, 9.0),
+    }  # fmt: skip
+
+
+def _flat(result: object) -> np.ndarray:
+    """A kernel's result (an array, a scalar, a tuple of them, or None) as one flat array."""
+    if result is None:
+        return np.zeros(0)
+    parts = result if isinstance(result, tuple) else (result,)
+    return np.concatenate([np.ravel(np.asarray(x, float)) for x in parts])
+
+
+def test_ahead_of_time_kernels_match_the_jit_ones() -> None:
+    """The library ``zigloc warm-up`` builds (``make install`` does) computes what numba's JIT
+    computes from the same source, in-place updates included."""
+    import copy
+
+    import pytest
+
+    from gateway.estimator import aot, kernels
+
+    lib = aot.load()
+    if lib is None:
+        pytest.skip("no ahead-of-time library built (zigloc warm-up)")
+    assert set(aot.SIGNATURES) <= set(dir(lib))
+    for name, args in _kernel_inputs(np.random.default_rng(4)).items():
+        a_args, j_args = copy.deepcopy(args), copy.deepcopy(args)
+        got, want = getattr(lib, name)(*a_args), getattr(kernels, name)(*j_args)
+        np.testing.assert_allclose(_flat(got), _flat(want), rtol=1e-12, atol=1e-12, err_msg=name)
+        for a, j in zip(a_args, j_args, strict=True):  # in-place results
+            if isinstance(a, np.ndarray):
+                np.testing.assert_allclose(a, j, rtol=1e-12, atol=1e-12, err_msg=name)
+
+
+def _run_feed(events: list[tuple[float, EstimatorEvent]], merge_backlog: int, chunk: int) -> tuple:
+    now = [0.0]
+    feed = EstimatorFeed(
+        FilterConfig(particles=30, reorder_window_s=0.3),
+        "pso-fastslam",
+        10**6,
+        lambda p: None,
+        clock=lambda: now[0],
+    )
+    feed.merge_backlog = merge_backlog
+    for k, (arrival, ev) in enumerate(events):
+        now[0] = arrival
+        feed.put(ev, arrival)
+        if k % chunk == chunk - 1:
+            feed.process_pending()
+    feed.process_pending()
+    feed.flush()
+    return feed, feed.est.estimate()
+
+
+def test_merged_odometry_gives_the_same_estimates_as_one_event_per_command() -> None:
+    """Behind (big batches), each robot's queued commands become one run: the motion is
+    applied exactly as command by command (zero-order hold), so the estimates are equal."""
+    events = _events(3, 80)
+    one_by_one, want = _run_feed(events, merge_backlog=10**9, chunk=1)
+    merged, got = _run_feed(events, merge_backlog=16, chunk=200)
+    assert merged.counters["merged_odometry"] > 100
+    assert one_by_one.counters["merged_odometry"] == 0
+    assert merged.est.counters.odometry == one_by_one.est.counters.odometry == 3 * 79
+    assert merged.est.counters.observations == one_by_one.est.counters.observations
+    for rid, e in want.items():
+        np.testing.assert_allclose(got[rid].mean, e.mean, atol=1e-9)
+        np.testing.assert_allclose(got[rid].cov, e.cov, atol=1e-12)
+
+
+def test_a_full_queue_merges_odometry_and_drops_no_observation() -> None:
+    """238 events into a queue of 96 with no worker: merged, every one fits (2 adds, 38
+    observations, and each robot's commands between two of its observations as one run)."""
+    feed = EstimatorFeed(FilterConfig(particles=20), "pso-fastslam", 96, lambda p: None)
+    events = _events(2, 100)  # 2 adds, 198 commands, 38 observations
+    assert all(feed.put(ev, arrival) for arrival, ev in events)
+    c = feed.counters
+    assert c["dropped_observations"] == 0 and c["dropped_odometry"] == 0
+    assert c["merged_odometry"] > 100 and feed.depth() <= 96
+    feed.process_pending()
+    assert feed.est.counters.odometry == 2 * 99
+    assert feed.est.counters.observations == 2 * 19
+
+
+def test_groups_stay_apart_until_an_observation_links_them_then_merge() -> None:
+    from gateway.estimator.groups import GroupedBackend
+    from gateway.estimator.stream import _single_backend
+
+    for name in ("pso-fastslam", "ekf-slam"):
+        cfg = FilterConfig(particles=50, independent_groups=True)
+        be = GroupedBackend(cfg, lambda c, n=name: _single_backend(n, c))
+        be.add_robot(1, 0.0, np.zeros(3), np.diag([1e-4, 1e-4, 1e-4]))
+        be.add_robot(2, 0.0, np.array([50.0, 0.0, 0.0]), np.diag([1e-4, 1e-4, 1e-4]))
+        be.update(1, 0.0, [Obs(10, False, 2.0, 0.0)])  # landmark 10 near robot 1
+        be.update(2, 0.0, [Obs(20, False, 2.0, 0.0)])  # landmark 20 near robot 2
+        assert be.group_sizes() == [1, 1] and be.merges == 0, name
+        before = be.robot_estimates([1, 2])
+        # Robot 2 sees robot 1's landmark: the groups merge before the observation is fused.
+        be.update(2, 0.0, [Obs(10, False, 48.0, np.pi)])
+        assert be.group_sizes() == [2] and be.merges == 1, name
+        assert set(be.landmarks()) == {10, 20}, name
+        after = be.robot_estimates([1, 2])
+        for r in (1, 2):
+            d = np.linalg.norm(after[r].mean[:2] - before[r].mean[:2])
+            assert d < 0.1, (name, r, d)  # consistent observation: both stay put
+
+
+def test_ekf_merge_stacks_the_states_block_diagonally() -> None:
+    from gateway.estimator.ekfslam import EkfSlamBackend
+    from gateway.estimator.groups import merge_ekf_states
+
+    cfg = FilterConfig()
+    a, b = EkfSlamBackend(cfg), EkfSlamBackend(cfg)
+    a.add_robot(1, 0.0, np.zeros(3), np.eye(3) * 0.01)
+    a.update(1, 0.0, [Obs(10, False, 2.0, 0.0)])
+    b.add_robot(2, 0.0, np.array([5.0, 0.0, 0.0]), np.eye(3) * 0.02)
+    b.update(2, 0.0, [Obs(20, False, 1.0, 0.0)])
+    xa, Pa, xb, Pb = a.x.copy(), a.P.copy(), b.x.copy(), b.P.copy()
+    merge_ekf_states(a, b)
+    n = xa.size
+    np.testing.assert_array_equal(a.x, np.concatenate([xa, xb]))
+    np.testing.assert_array_equal(a.P[:n, :n], Pa)
+    np.testing.assert_array_equal(a.P[n:, n:], Pb)
+    assert not a.P[:n, n:].any()
+    assert a.robot_index == {1: 0, 2: n} and a.lm_index[20] == n + b.lm_index[20]
+    np.testing.assert_allclose(a.robot_estimate(2, 0.0).mean, b.robot_estimate(2, 0.0).mean)
+
+
+def test_a_command_run_is_released_one_command_at_a_time_in_time_order() -> None:
+    """A run whose commands straddle another event is released command by command, the other
+    event between the commands it falls between (the reorder buffer splits the run)."""
+    from gateway.estimator.reorder import ReorderBuffer
+    from gateway.estimator.stream import CommandRun, Released, _priority, _split
+
+    buf: ReorderBuffer[Released] = ReorderBuffer(1.0, _priority, _split)
+    run = CommandRun(0.0, 1, ((0.0, 0.1, 0.0), (0.5, 0.2, 0.0), (1.5, 0.3, 0.0)))
+    released = []
+    for event in (run, Observations(1.0, 1, ()), Odometry(3.0, 2, 0.0, 0.0)):
+        released += buf.push(event) or []
+    released += buf.flush()
+    assert [(type(e).__name__, e.t) for e in released] == [
+        ("Odometry", 0.0), ("Odometry", 0.5), ("Observations", 1.0), ("Odometry", 1.5),
+        ("Odometry", 3.0),
+    ]  # fmt: skip
+    assert buf.oldest_held_time() == float("inf")
+
+
+def test_the_estimator_runs_without_numba_when_the_library_is_built() -> None:
+    """With the ahead-of-time library, importing the estimator (range-only parts included) and
+    running a filter step imports neither numba nor LLVM."""
+    import subprocess
+    import sys
+
+    from gateway.estimator import compiled
+
+    if compiled.SOURCE != "aot":
+        pytest.skip("no ahead-of-time library built here (zigloc warm-up)")
+    code = (
+        "import sys\n"
+        "from gateway.estimator.stream import StreamingEstimator\n"
+        "from gateway.estimator.fastslam import warm_up\n"
+        "import gateway.estimator.fastslam_range, gateway.estimator.range_map\n"
+        "warm_up()\n"
+        "StreamingEstimator().add_robot(1, 0.0, (0.0, 0.0, 0.0))\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
