@@ -182,11 +182,14 @@ class Server:
                 return
             items = c.decoder.feed(chunk) if chunk else c.decoder.finish()
             for item in items:
+                if c.closed:  # dropped (stalled) meanwhile: its remaining requests go unanswered
+                    return
                 if isinstance(item, BadRequest):
                     self.counters[item.counter] += 1
                     c.send(schema.error_object(item.message))
                     continue
                 self._request(c, item)
+                await asyncio.sleep(0)  # one request at a time: other clients are served between
             if not chunk:
                 return
 
