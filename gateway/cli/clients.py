@@ -18,6 +18,7 @@ from gateway.cli.common import (
     EXIT_NO_DAEMON,
     EXIT_OK,
     EXIT_USAGE,
+    ask_daemon,
     default_socket,
 )
 
@@ -55,26 +56,8 @@ def _connect(args: argparse.Namespace) -> Any:
     return DaemonClient(args.socket or default_socket())
 
 
-def _client_cmd(args: argparse.Namespace, cls: str) -> tuple[int, dict[str, Any] | None]:
-    from gateway.api.client import DaemonNotRunning
-
-    try:
-        with _connect(args) as c:
-            reply = c.request(cls)
-    except DaemonNotRunning as exc:
-        print(f"zigloc: daemon not running: {exc}", file=sys.stderr)
-        return EXIT_NO_DAEMON, None
-    except (OSError, ValueError) as exc:
-        print(f"zigloc: {exc}", file=sys.stderr)
-        return EXIT_DAEMON_ERROR, None
-    if reply.get("class") == "ERROR":
-        print(f"zigloc: daemon error: {reply.get('message')}", file=sys.stderr)
-        return EXIT_DAEMON_ERROR, None
-    return EXIT_OK, reply
-
-
 def cmd_status(args: argparse.Namespace) -> int:
-    code, rep = _client_cmd(args, "STATUS")
+    code, rep = ask_daemon(args, "STATUS")
     if rep is None:
         return code
     if args.json:
@@ -106,7 +89,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 def _show(args: argparse.Namespace, cls: str, key: str, header: str, row: Any) -> int:
     """Request ``cls``, print ``rep[key]`` as JSON or as a table; exit 1 when it is empty."""
-    code, rep = _client_cmd(args, cls)
+    code, rep = ask_daemon(args, cls)
     if rep is None:
         return code
     items = rep[key]
@@ -183,7 +166,7 @@ def cmd_map(args: argparse.Namespace) -> int:
 
         from gateway.datasets.survey import format_survey
 
-        code, rep = _client_cmd(args, "MAP")
+        code, rep = ask_daemon(args, "MAP")
         if rep is None:
             return code
         lms = {

@@ -15,10 +15,9 @@ from typing import Any
 
 from gateway.cli.common import (
     EXIT_DAEMON_ERROR,
-    EXIT_NO_DAEMON,
     EXIT_OK,
     EXIT_USAGE,
-    default_socket,
+    ask_daemon,
 )
 
 
@@ -49,21 +48,7 @@ def register(sub: Any) -> None:
 
 
 def _ask(args: argparse.Namespace, cls: str, **kw: Any) -> tuple[int, dict[str, Any] | None]:
-    from gateway.api.client import DaemonClient, DaemonNotRunning
-
-    try:
-        with DaemonClient(args.socket or default_socket(), timeout=60) as c:
-            reply = c.request(cls, **kw)
-    except DaemonNotRunning as exc:
-        print(f"zigloc: daemon not running: {exc}", file=sys.stderr)
-        return EXIT_NO_DAEMON, None
-    except (OSError, ValueError) as exc:
-        print(f"zigloc: {exc}", file=sys.stderr)
-        return EXIT_DAEMON_ERROR, None
-    if reply.get("class") == "ERROR":
-        print(f"zigloc: daemon error: {reply.get('message')}", file=sys.stderr)
-        return EXIT_DAEMON_ERROR, None
-    return EXIT_OK, reply
+    return ask_daemon(args, cls, timeout=60, **kw)
 
 
 def cmd_permit_join(args: argparse.Namespace) -> int:

@@ -15,7 +15,12 @@ import sys
 import time
 from typing import Any
 
-from gateway.cli.common import EXIT_DAEMON_ERROR, EXIT_EMPTY, EXIT_NO_DAEMON, EXIT_OK, EXIT_USAGE
+from gateway.cli.common import (
+    EXIT_EMPTY,
+    EXIT_OK,
+    EXIT_USAGE,
+    ask_daemon,
+)
 
 
 def register(sub: Any) -> None:
@@ -37,22 +42,7 @@ def register(sub: Any) -> None:
 
 
 def _request(args: argparse.Namespace, cls: str, **kw: Any) -> tuple[int, dict[str, Any] | None]:
-    from gateway.api.client import DaemonClient, DaemonNotRunning
-    from gateway.cli.common import default_socket
-
-    try:
-        with DaemonClient(args.socket or default_socket(), timeout=30) as c:
-            reply = c.request(cls, **kw)
-    except DaemonNotRunning as exc:
-        print(f"zigloc: daemon not running: {exc}", file=sys.stderr)
-        return EXIT_NO_DAEMON, None
-    except (OSError, ValueError) as exc:
-        print(f"zigloc: {exc}", file=sys.stderr)
-        return EXIT_DAEMON_ERROR, None
-    if reply.get("class") == "ERROR":
-        print(f"zigloc: daemon error: {reply.get('message')}", file=sys.stderr)
-        return EXIT_DAEMON_ERROR, None
-    return EXIT_OK, reply
+    return ask_daemon(args, cls, timeout=30, **kw)
 
 
 def cmd_zones(args: argparse.Namespace) -> int:
