@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from structlog.testing import capture_logs
 
 from gateway.config import HistoryConfig
 from gateway.runtime.history import HistoryStore, used_bytes
@@ -85,44 +86,46 @@ def test_rows_are_pruned_by_age_and_by_size(tmp_path: Path) -> None:
     assert s.counters["rows_pruned"] > 36_000
 
 
-def test_a_corrupt_database_is_set_aside_and_a_new_one_started(tmp_path: Path, capsys) -> None:
+def test_a_corrupt_database_is_set_aside_and_a_new_one_started(tmp_path: Path) -> None:
     f = tmp_path / "h.sqlite"
     f.write_bytes(b"this was never an SQLite file " * 200)
-    s = HistoryStore(f, HistoryConfig(min_interval_s=0))
-    s.start()
-    fill(s, 5)
-    s.close()
+    with capture_logs() as logs:
+        s = HistoryStore(f, HistoryConfig(min_interval_s=0))
+        s.start()
+        fill(s, 5)
+        s.close()
     assert (tmp_path / "h.sqlite.bad").read_bytes().startswith(b"this was never")
     assert s.counters["corrupt_set_aside"] == 1 and s.counters["rows_written"] == 15
-    assert "history_corrupt_set_aside" in capsys.readouterr().out
+    assert [e["event"] for e in logs].count("history_corrupt_set_aside") == 1
 
 
 def test_a_database_it_cannot_open_is_logged_once_counted_and_never_raises(
-    tmp_path: Path, capsys
+    tmp_path: Path,
 ) -> None:
     (tmp_path / "h.sqlite").mkdir()  # the path is taken: SQLite cannot open it
-    s = HistoryStore(tmp_path / "h.sqlite", HistoryConfig(min_interval_s=0))
-    s.start()
-    fill(s, 30)  # 3 batches of 10 s: the first fails to open, the rest wait for the retry
-    s.close()
-    out = capsys.readouterr().out
-    assert out.count("history_unavailable") == 1
+    with capture_logs() as logs:
+        s = HistoryStore(tmp_path / "h.sqlite", HistoryConfig(min_interval_s=0))
+        s.start()
+        fill(s, 30)  # 3 batches of 10 s: the first fails to open, the rest wait for the retry
+        s.close()
+    assert [e["event"] for e in logs].count("history_unavailable") == 1
     assert s.counters["open_errors"] == 1 and s.counters["rows_dropped"] == 90
     assert s.counters["rows_written"] == 0
 
 
-def test_a_full_disk_is_logged_once_and_the_store_keeps_accepting(tmp_path: Path, capsys) -> None:
+def test_a_full_disk_is_logged_once_and_the_store_keeps_accepting(tmp_path: Path) -> None:
     mnt = tmp_path / "small"
     mnt.mkdir()
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mnt)],
                       capture_output=True).returncode != 0:  # fmt: skip
         pytest.skip("cannot mount a small tmpfs here (needs root)")
     try:
-        s = HistoryStore(mnt / "h.sqlite", HistoryConfig(min_interval_s=0))
-        s.start()
-        fill(s, 3000, robots=10)  # ~1 MB of rows into 256 kB
+        with capture_logs() as logs:
+            s = HistoryStore(mnt / "h.sqlite", HistoryConfig(min_interval_s=0))
+            s.start()
+            fill(s, 3000, robots=10)  # ~1 MB of rows into 256 kB
         assert s.counters["write_errors"] >= 1 and s.counters["rows_written"] > 0
-        assert capsys.readouterr().out.count("history_unavailable") == 1
+        assert [e["event"] for e in logs].count("history_unavailable") == 1
         s.add([pose(1, 1.0)], T0 + 5000)  # still accepts, never raises
         s.close()
     finally:
