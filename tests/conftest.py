@@ -216,3 +216,32 @@ def broker(tmp_path: Path) -> Iterator[Broker]:
     b.start()
     yield b
     b.stop()
+
+
+_CPU: dict[str, float] = {}
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item):
+    """With ZIGLOC_TEST_CPU set, measure each test's CPU seconds (its own and that of the
+    processes it started and reaped) for the report at the end of the session."""
+    if not os.environ.get("ZIGLOC_TEST_CPU"):
+        return (yield)
+    import resource
+
+    def used() -> float:
+        who = (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
+        return sum(r.ru_utime + r.ru_stime for r in map(resource.getrusage, who))
+
+    t0 = used()
+    try:
+        return (yield)
+    finally:
+        _CPU[item.nodeid] = used() - t0
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    if _CPU:
+        terminalreporter.write_sep("=", f"CPU seconds per test (total {sum(_CPU.values()):.0f})")
+        for nodeid, cpu in sorted(_CPU.items(), key=lambda kv: -kv[1])[:40]:
+            terminalreporter.write_line(f"{cpu:8.1f}  {nodeid}")

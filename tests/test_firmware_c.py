@@ -3,10 +3,11 @@
 - ``make test`` there: every valid vector encodes to its hex and decodes back, every invalid
   vector is rejected with its field, and the example node loop (batching, splitting, sequence
   and clock wrap) sends only messages that decode; gcc with -Werror and ASan/UBSan.
-- The randomized cross-check: hypothesis generates messages (wire units); the C codec (through
+- The randomized cross-check: generated messages (wire units); the C codec (through
   ``zl_cli``) encodes them and the Python codec decodes and re-encodes them byte for byte, the
   Python codec encodes them and the C codec decodes them; mutated bytes are judged the same by
-  both (accepted with the same fields, or rejected with the same field). 10 000 each way.
+  both (accepted with the same fields, or rejected with the same field). One generator:
+  hypothesis searches and shrinks 1000 each way, a seeded generator sends 10 000 each way.
 - The 8051 proof: SDCC builds the codec and the example for the CC2530's core, and the codec,
   run in the s51 simulator, encodes and decodes the worst-case messages in bounded stack.
 """
@@ -15,8 +16,10 @@ from __future__ import annotations
 
 import json
 import subprocess
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -37,7 +40,8 @@ from protocol.robot import (
 from tests.conftest import ROOT
 
 C_DIR = ROOT / "firmware_spec" / "c"
-BATCH = 100  # messages per hypothesis example; 100 examples -> 10 000 each way
+SEARCH_BATCH = 40  # messages per hypothesis example (25 examples: 1000 searched, shrunk on failure)
+BULK = 10_000  # seeded messages each way, and as many mutated
 
 
 def make(*targets: str) -> str:
@@ -61,11 +65,16 @@ class CCodec:
             bufsize=1,
         )
 
-    def ask(self, lines: list[str]) -> list[str]:
+    def ask(self, lines: list[str], chunk: int = 100) -> list[str]:
+        """One answer per line; sent ``chunk`` lines at a time, so neither pipe fills up."""
         assert self.p.stdin and self.p.stdout
-        self.p.stdin.write("".join(line + "\n" for line in lines))
-        self.p.stdin.flush()
-        return [self.p.stdout.readline().strip() for _ in lines]
+        out = []
+        for k in range(0, len(lines), chunk):
+            part = lines[k : k + chunk]
+            self.p.stdin.write("".join(line + "\n" for line in part))
+            self.p.stdin.flush()
+            out += [self.p.stdout.readline().strip() for _ in part]
+        return out
 
     def close(self) -> int:
         assert self.p.stdin
@@ -84,52 +93,66 @@ def codec() -> CCodec:
 
 
 # --- messages in wire units -----------------------------------------------------------------
-u8, u16 = st.integers(0, 255), st.integers(0, 0xFFFF)
-robot_id, t_ms = st.integers(1, 254), st.integers(0, 2**32 - 1)
-i16_valid = st.integers(-32767, 32767)
-bearing = st.integers(-3142, 3142)
-rng_mm = st.integers(0, 0xFFFE)
+# One generator, two sources of integers: hypothesis (searches edge cases and shrinks a
+# failure) and a seeded numpy generator (the 10 000-message bulk, fast). ``pick(lo, hi)`` is
+# an integer in [lo, hi], both ends included.
+Pick = Callable[[int, int], int]
+I32_MIN, I16_MIN = -(2**31), -32768
+QUALITY_VALUES = {0: (0, 0), 1: (1, 32767), 2: (-15000, 3000)}  # none, sigma mm, RSSI 0.01 dBm
+
+
+def wire_fields(pick: Pick) -> list[int]:
+    """One robot message as its wire fields (kind, robot, seq, t_ms, body...)."""
+    kind = pick(1, 5)
+    head = [kind, pick(1, 254), pick(0, 0xFFFF), pick(0, 2**32 - 1)]
+    if kind == 1:
+        body = [pick(0, 0xFFFF), pick(0, 0xFFFE), pick(0, 6283), pick(0, 255), pick(0, 255)]
+        no_pose = pick(0, 1) == 0
+        pose = (
+            [I32_MIN, I32_MIN, I16_MIN]
+            if no_pose
+            else [pick(I32_MIN + 1, 2**31 - 1), pick(I32_MIN + 1, 2**31 - 1), pick(-3142, 3142)]
+        )
+        return [*head, *body, *pose]
+    if kind == 4:
+        return [*head, *(pick(0, 0xFFFF) for _ in range(4))]
+    n = pick(1, 11)
+    if kind == 2:
+        out = [*head, n]
+        for o in sorted(pick(0, 0xFFFF) for _ in range(n)):
+            out += [o, pick(-32767, 32767), pick(-32767, 32767)]
+        return out
+    if kind == 3:
+        out = [*head, n]
+        for _ in range(n):
+            out += [pick(0, 255), pick(0, 1), pick(0, 0xFFFE), pick(-3142, 3142)]
+        return out
+    quality = pick(0, 2)
+    out = [*head, n, quality]
+    for _ in range(n):
+        out += [pick(0, 255), pick(0, 1), pick(0, 0xFFFE), pick(*QUALITY_VALUES[quality])]
+    return out
+
+
+def mutation(pick: Pick) -> tuple[list[tuple[int, int]], int]:
+    """Up to three (position, new byte) changes and a length change of -3..3 bytes."""
+    return [(pick(0, 90), pick(0, 255)) for _ in range(pick(0, 3))], pick(-3, 3)
 
 
 @st.composite
 def wire_message(draw: st.DrawFn) -> list[int]:
-    kind = draw(st.sampled_from([1, 2, 3, 4, 5]))
-    head = [kind, draw(robot_id), draw(u16), draw(t_ms)]
-    if kind == 1:
-        pose = draw(
-            st.one_of(
-                st.just([-(2**31), -(2**31), -32768]),
-                st.tuples(
-                    st.integers(-(2**31) + 1, 2**31 - 1),
-                    st.integers(-(2**31) + 1, 2**31 - 1),
-                    bearing,
-                ).map(list),
-            )
-        )
-        body = [draw(u16), draw(rng_mm), draw(st.integers(0, 6283)), draw(u8), draw(u8)]
-        return [*head, *body, *pose]
-    if kind == 2:
-        n = draw(st.integers(1, 11))
-        offs = sorted(draw(st.lists(u16, min_size=n, max_size=n)))
-        out = [*head, n]
-        for o in offs:
-            out += [o, draw(i16_valid), draw(i16_valid)]
-        return out
-    if kind == 3:
-        n = draw(st.integers(1, 11))
-        out = [*head, n]
-        for _ in range(n):
-            out += [draw(u8), draw(st.sampled_from([0, 1])), draw(rng_mm), draw(bearing)]
-        return out
-    if kind == 5:
-        n = draw(st.integers(1, 11))
-        quality = draw(st.sampled_from([0, 1, 2]))
-        values = {0: st.just(0), 1: st.integers(1, 32767), 2: st.integers(-15000, 3000)}
-        out = [*head, n, quality]
-        for _ in range(n):
-            out += [draw(u8), draw(st.sampled_from([0, 1])), draw(rng_mm), draw(values[quality])]
-        return out
-    return [*head, *(draw(u16) for _ in range(4))]
+    return wire_fields(lambda lo, hi: draw(st.integers(lo, hi)))
+
+
+@st.composite
+def mutated_message(draw: st.DrawFn) -> tuple[list[int], list[tuple[int, int]], int]:
+    pick = lambda lo, hi: draw(st.integers(lo, hi))  # noqa: E731
+    return (wire_fields(pick), *mutation(pick))
+
+
+def seeded_picks(seed: int) -> Pick:
+    rng = np.random.default_rng(seed)
+    return lambda lo, hi: int(rng.integers(lo, hi, endpoint=True))
 
 
 QUALITY_FIELD = {1: ("sigma", 1000), 2: ("rssi", 100)}
@@ -205,9 +228,7 @@ def test_c_codec_passes_the_vectors_and_the_example_node_loop() -> None:
     assert "66 passed, 0 failed" in out and out.count(" 0 failed") == 2, out
 
 
-@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(wire_message(), min_size=BATCH, max_size=BATCH))
-def test_c_and_python_codecs_agree_both_ways(batch: list[list[int]]) -> None:
+def check_both_ways(batch: list[list[int]]) -> None:
     c = codec()
     # C encodes; Python decodes it to the same message and re-encodes the same bytes.
     hexes = c.ask([f"E {text(f)}" for f in batch])
@@ -223,19 +244,7 @@ def test_c_and_python_codecs_agree_both_ways(batch: list[list[int]]) -> None:
         assert r == f"OK {text(f)}", (f, r)
 
 
-@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
-    st.lists(
-        st.tuples(
-            wire_message(),
-            st.lists(st.tuples(st.integers(0, 90), u8), max_size=3),
-            st.integers(-3, 3),
-        ),
-        min_size=BATCH,
-        max_size=BATCH,
-    )
-)
-def test_c_and_python_decoders_judge_mutated_bytes_alike(batch) -> None:
+def check_mutations(batch: list[tuple[list[int], list[tuple[int, int]], int]]) -> None:
     """Valid messages with bytes changed and the length cut or extended: both decoders accept
     the same ones with the same fields, and reject the rest naming the same field."""
     data = []
@@ -252,6 +261,24 @@ def test_c_and_python_decoders_judge_mutated_bytes_alike(batch) -> None:
             assert r == f"ERR {msg.field}", (b.hex(), r, msg)
         else:
             assert r == f"OK {text(to_wire(msg))}", (b.hex(), r)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(wire_message(), min_size=SEARCH_BATCH, max_size=SEARCH_BATCH))
+def test_c_and_python_codecs_agree_both_ways(batch: list[list[int]]) -> None:
+    check_both_ways(batch)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(mutated_message(), min_size=SEARCH_BATCH, max_size=SEARCH_BATCH))
+def test_c_and_python_decoders_judge_mutated_bytes_alike(batch) -> None:
+    check_mutations(batch)
+
+
+def test_ten_thousand_seeded_messages_agree_both_ways_and_mutated_alike() -> None:
+    pick = seeded_picks(2530)
+    check_both_ways([wire_fields(pick) for _ in range(BULK)])
+    check_mutations([(wire_fields(pick), *mutation(pick)) for _ in range(BULK)])
 
 
 def test_sdcc_builds_the_codec_and_the_example_for_the_8051() -> None:
