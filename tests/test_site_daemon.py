@@ -26,9 +26,15 @@ from tests.test_mqtt import Subscriber
 WORLD = "sim:mrclam-arena"
 DURATION_S = 90.0
 SPEED = 2.0  # replay speed: the estimator keeps up on a busy 2-core machine
-TOLERANCE_S = 1.0
+TOLERANCE_S = 1.0  # the tracker's own allowance: dwell (0.5 s) plus the pose period
 BRIEF_S = 1.0  # true visits shorter than this may be skipped (the dwell is 0.5 s)
 SHALLOW_M = 0.1  # ... and visits never deeper than this (about 2.5 sigma of the estimate)
+# The tracker sees the estimate, not the truth: where the estimate sits e metres off the truth
+# across an edge the robot crosses at v m/s, its crossing is e / v seconds off the true one (the
+# arena's robots cross at 5-10 cm/s, the estimate is 4-8 cm RMS off: 0.5-1.5 s). Each crossing's
+# window is TOLERANCE_S plus that, with e measured from the poses the daemon published.
+MAX_OFFSET_M = 0.25  # the estimate across an edge at a crossing: 3x its worst RMS error
+MIN_NORMAL_SPEED = 0.02  # m/s: slower crossings get the window of this speed
 
 
 def boundary_distance(zone, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -39,6 +45,31 @@ def boundary_distance(zone, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     q = np.stack([x, y], axis=-1)[:, None, :]
     u = np.clip(((q - a) * d).sum(-1) / (d * d).sum(-1), 0, 1)
     return np.linalg.norm(q - (a + u[..., None] * d), axis=-1).min(axis=1)
+
+
+def signed_distance(zone, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Distance (m) to the zone's boundary, positive inside."""
+    return boundary_distance(zone, x, y) * np.where(zone.contains(x, y), 1.0, -1.0)
+
+
+def crossing_window(zone, track: np.ndarray, poses: list[dict], t: float) -> tuple[float, float]:
+    """The matching window (s) for a true crossing of ``zone`` at world time ``t`` by the
+    robot whose truth is ``track`` (rows t, x, y, ...) and published mode-3 ``poses``, and
+    the estimate's offset across the edge there (m): the median over the poses within 1 s
+    of ``t`` of (estimate's signed distance - truth's), divided by the truth's speed across
+    the edge over +-0.5 s."""
+    near = [p for p in poses if abs(p["robot_time"] - t) <= 1.0]
+    if t <= 0 or not near:
+        return TOLERANCE_S, 0.0
+    pt = np.array([p["robot_time"] for p in near])
+    k = np.clip(np.searchsorted(track[:, 0], pt), 0, len(track) - 1)
+    est = signed_distance(zone, np.array([p["x"] for p in near]), np.array([p["y"] for p in near]))
+    offset = float(np.median(est - signed_distance(zone, track[k, 1], track[k, 2])))
+    i0, i1 = np.searchsorted(track[:, 0], [t - 0.5, t + 0.5])
+    i1 = min(i1, len(track) - 1)
+    ends = signed_distance(zone, track[[i0, i1], 1], track[[i0, i1], 2])
+    speed = abs(ends[1] - ends[0]) / max(track[i1, 0] - track[i0, 0], 1e-9)
+    return TOLERANCE_S + abs(offset) / max(speed, MIN_NORMAL_SPEED), offset
 
 
 def true_crossings(zones, duration: float) -> list[tuple[int, str, str, float, bool]]:
@@ -122,8 +153,9 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     wait_for(lambda: rig.tty.exists() and rig.ctl.exists(), 120, "fake coordinator")
     rig.start_daemon("--clock-scale", str(SPEED), config=cfg)
     events: list[dict] = []
+    published: list[dict] = []  # the mode-3 POSE stream
     client = rig.client()
-    client.request("WATCH", events=["zone"])
+    client.request("WATCH", events=["zone", "pose"], rate=20)
     client.sock.settimeout(None)  # zone events are minutes apart at times
 
     def read() -> None:
@@ -131,6 +163,8 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
             for o in client.stream():
                 if o.get("class") == "ZONE":
                     events.append(o)
+                elif o.get("class") == "POSE" and o.get("mode") == 3:
+                    published.append(o)
 
     threading.Thread(target=read, daemon=True).start()
     rig.wait_running(60)
@@ -141,17 +175,26 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     assert sum(not c[4] for c in truth) >= 5, (
         truth
     )  # the world crosses boundaries often enough to mean something
-    unmatched, missed, lags = list(events), [], []
+    tracks = parse_world(WORLD, None, DURATION_S, 0).truth
+    by_name = {z.name: z for z in zones}
+    unmatched, missed, lags, offsets = list(events), [], [], []
     for rid, zone, kind, t, optional in truth:
+        mine = [p for p in published if p["robot"] == rid]
+        window, offset = crossing_window(by_name[zone], tracks[rid], mine, t)
         near = [e for e in unmatched if (e["robot"], e["zone"], e["event"]) == (rid, zone, kind)
-                and abs(e["robot_time"] - t) <= TOLERANCE_S]  # fmt: skip
+                and abs(e["robot_time"] - t) <= window]  # fmt: skip
+        if not optional:
+            offsets.append(offset)
         if len(near) > 1 or (not near and not optional):
-            missed.append((rid, zone, kind, t))
+            missed.append((rid, zone, kind, t, round(window, 2)))
         elif near:
             lags.append(near[0]["robot_time"] - t)
             unmatched.remove(near[0])
     got = [(e["robot"], e["zone"], e["event"], e["robot_time"]) for e in events]
-    (tmp_path / "zones.json").write_text(json.dumps({"events": got, "truth": truth}))
+    (tmp_path / "zones.json").write_text(json.dumps({"events": got, "truth": truth,
+                                                     "offsets": offsets}))  # fmt: skip
+    print("estimate offset across the edge at each crossing, m:", np.round(offsets, 3).tolist())
+    assert max(map(abs, offsets)) <= MAX_OFFSET_M, offsets  # the estimate is where the robot is
     assert missed == [], (missed, got, truth)
     assert unmatched == [], (unmatched, truth)  # no flapping: no event without a true crossing
     print("zone event lag vs truth, s:", np.round(lags, 2).tolist())
@@ -173,8 +216,11 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     assert at.returncode == 0, at.stderr
     now_rows = json.loads(at.stdout)
     assert sorted(p["robot"] for p in now_rows) == [1, 2, 3, 4, 5]
-    poses = {p["robot"]: p for p in rig.request("POSES")["poses"]}
-    for p in now_rows:  # the world has stopped: the newest stored pose is the current one
+    # The world has stopped: the newest stored pose is the last one published. (POSES may
+    # differ by millimetres: another robot's later sighting moves a robot's estimate on to
+    # that sighting's time without publishing it.)
+    poses = {p["robot"]: p for p in published}
+    for p in now_rows:
         assert (
             abs(p["x"] - poses[p["robot"]]["x"]) < 2e-3
             and abs(p["y"] - poses[p["robot"]]["y"]) < 2e-3
