@@ -269,6 +269,54 @@ def test_robots_and_zones_are_tracked_independently() -> None:
     assert [e.kind for e in tr.forget(7, 5.0)] == ["left", "left"]
 
 
+def test_a_robot_whose_position_is_unknown_leaves_its_zones_at_once() -> None:
+    a, b = make_zone("a", SQUARE), make_zone("b", [[3, 0], [8, 0], [8, 4], [3, 4]])
+    tr = ZoneTracker([a, b], dwell_s=0.5)
+    run(tr, [(k * 0.1, 3.5, 2.0, 0.01) for k in range(10)], robot=7)  # in both from t = 0
+    assert tr.zones_of(7) == ["a", "b"]
+    gone = tr.forget(7, 30.0, "offline")
+    assert [(e.kind, e.zone, e.reason, e.probability) for e in gone] == [
+        ("left", "a", "offline", 0.0), ("left", "b", "offline", 0.0)]  # fmt: skip
+    assert gone[0].time == pytest.approx(0.9) and gone[0].robot_time == pytest.approx(0.9)
+    assert gone[0].decided == 30.0  # when it was last seen inside; when it was decided
+    assert tr.robots() == [] and tr.occupancy() == {"a": [], "b": []}
+    assert tr.forget(7, 31.0) == []  # forgotten once
+    back = run(tr, [(40.0 + k * 0.1, 1.0, 1.0, 0.01) for k in range(7)], robot=7)
+    assert [(e.kind, e.zone, e.reason) for e in back] == [("entered", "a", None)]  # after a dwell
+    with pytest.raises(ValueError, match="reason must be one of"):
+        tr.forget(7, 50.0, "bored")
+
+
+def test_the_site_service_forgets_robots_offline_gone_or_without_a_fix() -> None:
+    from gateway.config import SiteConfig
+    from gateway.core.bus import PosesEstimated, RobotLeft, StateBus, ZoneCrossed
+    from gateway.runtime.site import SiteService
+
+    bus, got, links = StateBus(), [], {1: "online", 2: "online", 3: "online"}
+    bus.subscribe("test", got.append, ZoneCrossed)
+    site = SiteService(SiteConfig(zones=[{"name": "a", "points": SQUARE}], min_dwell_s=0.0),
+                       bus, links.__getitem__, lambda: 99.0)  # fmt: skip
+    cov = [1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-3]
+    bus.publish(PosesEstimated(poses=tuple(
+        {"robot": r, "mode": 3, "time": 5.0, "x": 1.0, "y": 1.0, "yaw": 0.0, "cov": cov}
+        for r in (1, 2, 3))))  # fmt: skip
+    assert [(e.robot, e.kind) for e in got] == [(1, "entered"), (2, "entered"), (3, "entered")]
+    got.clear()
+    site.check_links()
+    assert got == []  # all online
+    links[1] = "offline"
+    site.check_links()
+    bus.publish(RobotLeft(nwk=0x1234, robot=2, rejoin=True))  # a rejoin: still there
+    bus.publish(RobotLeft(nwk=0x1235, robot=2))
+    bus.publish(PosesEstimated(poses=({"robot": 3, "mode": 1, "time": 7.0, "frame": "world"},)))
+    assert [(e.robot, e.zone, e.kind, e.reason, e.decided) for e in got] == [
+        (1, "a", "left", "offline", 99.0), (2, "a", "left", "left_network", 99.0),
+        (3, "a", "left", "no_fix", 7.0)]  # fmt: skip
+    assert site.zones()["robots"] == [] and site.counters["forgotten"] == 3
+    site.check_links()
+    assert len(got) == 3  # each robot once
+
+
 def test_time_formats() -> None:
     now = 1_800_000_000.0
     assert parse_time("now", now) == now

@@ -177,7 +177,8 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     )  # the world crosses boundaries often enough to mean something
     tracks = parse_world(WORLD, None, DURATION_S, 0).truth
     by_name = {z.name: z for z in zones}
-    unmatched, missed, lags, offsets = list(events), [], [], []
+    crossed = [e for e in events if "reason" not in e]  # not the robots gone offline
+    unmatched, missed, lags, offsets = list(crossed), [], [], []
     for rid, zone, kind, t, optional in truth:
         mine = [p for p in published if p["robot"] == rid]
         window, offset = crossing_window(by_name[zone], tracks[rid], mine, t)
@@ -199,7 +200,6 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     assert unmatched == [], (unmatched, truth)  # no flapping: no event without a true crossing
     print("zone event lag vs truth, s:", np.round(lags, 2).tolist())
     check_mqtt(sub, events, rig.request("ZONES"))
-    sub.close()
     # --- ZONES and the CLI agree with the last event of each robot and zone -----------------
     zrep = rig.request("ZONES")
     last = {}
@@ -235,6 +235,23 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     err = rig.request("HISTORY", at="never")
     assert err["class"] == "ERROR" and "unknown time format" in err["message"]
     # --- kill -9: every batch the daemon reported committed is in the file ------------------
+    # --- silent for [registry] offline_after_s (15 s): each robot leaves its zones -----------
+    end = {(e["robot"], e["zone"]): e["event"] for e in crossed}
+    inside = {key for key, kind in end.items() if kind == "entered"}
+    assert inside, end  # robots end the world inside zones
+
+    def offline() -> set[tuple[int, str]]:
+        return {(e["robot"], e["zone"]) for e in events if e.get("reason") == "offline"}
+
+    wait_for(lambda: offline() == inside, 40, "robots gone offline leave their zones")
+    assert all(e["event"] == "left" for e in events if "reason" in e)
+    assert rig.request("ZONES")["robots"] == []
+    rid = min(r for r, _ in inside)
+    topic = f"zigloc/hall/robot_{rid}"
+    wait_for(lambda: sub.last(f"{topic}/zone")["zone"] == "none"
+             and sub.last(topic)["in_zones"] == [], 10, "zone none, in_zones []")  # fmt: skip
+    assert sub.last(f"{topic}/zone")["last_event"]["reason"] == "offline"
+    sub.close()
     written = rig.request("STATUS")["counters"]["history"]["rows_written"]
     assert written > 0
     rig.daemon.stop(signal.SIGKILL)

@@ -363,10 +363,13 @@ def zone_object(
     probability: float,
     robot_time: float | None = None,
     decided: float | None = None,
+    reason: str | None = None,
 ) -> dict[str, Any]:
     """``ZONE``: robot ``robot`` ``entered`` or ``left`` zone ``zone`` at fleet ``time`` (s,
     when the probability first crossed the threshold; ``decided`` when the dwell had passed),
-    ``robot_time`` the same instant on the robot's clock; ``probability`` of being inside."""
+    ``robot_time`` the same instant on the robot's clock; ``probability`` of being inside.
+    ``reason``, only on a ``left`` that is not a crossing: ``offline``, ``left_network`` or
+    ``no_fix`` (its position is no longer known; ``time`` is its last pose's)."""
     return _present(
         {
             "class": "ZONE",
@@ -377,6 +380,7 @@ def zone_object(
             "robot_time": round(robot_time, 4) if robot_time is not None else None,
             "decided": round(decided, 4) if decided is not None else None,
             "probability": round(probability, 3),
+            "reason": reason,
         }
     )
 
@@ -384,7 +388,7 @@ def zone_object(
 def zone_event_object(ev: Any) -> dict[str, Any]:
     """A ``ZONE`` from a bus ``ZoneCrossed`` event."""
     return zone_object(
-        ev.robot, ev.zone, ev.kind, ev.time, ev.probability, ev.robot_time, ev.decided
+        ev.robot, ev.zone, ev.kind, ev.time, ev.probability, ev.robot_time, ev.decided, ev.reason
     )
 
 

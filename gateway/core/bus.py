@@ -97,7 +97,8 @@ class MessageRejected:
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ZoneCrossed:
     """A robot ``entered`` or ``left`` a zone (``gateway.site.tracker.ZoneEvent``): ``time``
-    the crossing (fleet s), ``decided`` when the dwell passed, ``probability`` of inside."""
+    the crossing (fleet s), ``decided`` when the dwell passed, ``probability`` of inside;
+    ``reason`` None for a crossing, else why the robot was forgotten (offline, ...)."""
 
     robot: int
     zone: str
@@ -106,6 +107,7 @@ class ZoneCrossed:
     decided: float
     probability: float
     robot_time: float | None = None
+    reason: str | None = None
 
 
 Event = (

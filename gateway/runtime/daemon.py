@@ -47,6 +47,7 @@ log = structlog.get_logger("zigloc.daemon")
 WATCHDOG_PROGRESS_S = 60.0  # a loop silent this long stops WATCHDOG=1
 SNAPSHOT_NAME = "snapshot.json"
 JOURNAL_NAME = "raw.journal"
+ZONE_LINK_CHECK_S = 1.0  # how often robots gone offline are checked for, to leave their zones
 
 
 class Daemon:
@@ -125,7 +126,7 @@ class Daemon:
         self.state.network = self.network
         self.server = Server(cfg.server, self.state, self.bus)
         # The site (floor plan, zones) and the pose history: bus subscribers of their own.
-        self.site = SiteService(cfg.site, self.bus)
+        self.site = SiteService(cfg.site, self.bus, self._link_state, self.feed.fleet_now)
         self.state.site = self.site
         self.state.counter_sources["zones"] = self.site.counters.to_json
         self.history = None
@@ -253,6 +254,8 @@ class Daemon:
             )
         if self.history is not None:
             tasks.append(asyncio.create_task(self._history_loop(), name="history"))
+        if self.site.tracker.zones:
+            tasks.append(asyncio.create_task(self._zone_links_loop(), name="zone-links"))
         await self._stop.wait()
         log.info("daemon_stopping")
         self.notifier.notify(stopping=1)
@@ -337,6 +340,16 @@ class Daemon:
             now = time.time()
             for p in ev.poses:  # its wall time: now, less its age on the fleet clock
                 self.history.add((p,), now - p.get("age", 0.0) / scale)
+
+    def _link_state(self, robot: int) -> str:
+        link = self.registry.robots.get(robot)
+        return self.registry.state(link, time.monotonic()) if link else "offline"
+
+    async def _zone_links_loop(self) -> None:
+        """Robots gone offline leave their zones (``SiteService.check_links``)."""
+        while True:
+            await asyncio.sleep(ZONE_LINK_CHECK_S)
+            self.site.check_links()
 
     async def _history_loop(self) -> None:
         assert self.history is not None

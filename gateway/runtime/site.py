@@ -4,10 +4,16 @@ Every published mode-3 pose goes through the tracker (its mean and 2x2 position 
 map frame); each ``ZoneEvent`` it returns is logged and published on the bus as a
 ``ZoneCrossed``, which the socket server, the web map and the MQTT bridge stream. ``zones()``
 is the ``ZONES`` reply, ``site()`` the web map's ``SITE`` object.
+
+A robot whose position is no longer known leaves its zones at once (``ZoneTracker.forget``):
+a mode-1 pose (held without a fix: rebooted, silent too long, being searched) as
+``no_fix``, a ``RobotLeft`` that is not a rejoin as ``left_network``, and a robot whose link
+state (``link_state(robot)``) is ``offline`` at a ``check_links`` call as ``offline``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -15,7 +21,7 @@ import structlog
 
 from gateway.api import schema
 from gateway.config import SiteConfig
-from gateway.core.bus import PosesEstimated, StateBus, ZoneCrossed
+from gateway.core.bus import PosesEstimated, RobotLeft, StateBus, ZoneCrossed
 from gateway.core.counters import Counters
 from gateway.site.tracker import ZoneEvent, ZoneTracker
 
@@ -25,20 +31,33 @@ PLAN_URL = "site/plan"
 
 
 class SiteService:
-    def __init__(self, cfg: SiteConfig, bus: StateBus) -> None:
+    def __init__(
+        self,
+        cfg: SiteConfig,
+        bus: StateBus,
+        link_state: Callable[[int], str] | None = None,
+        fleet_now: Callable[[], float] | None = None,
+    ) -> None:
+        """``link_state(robot)``: ``online``/``stale``/``offline``; ``fleet_now()``: fleet time
+        (s), the poses' clock, for the time a robot is forgotten at."""
         self.cfg = cfg
         self.bus = bus
         self.plan = cfg.plan()
+        self.link_state = link_state
+        self.fleet_now = fleet_now
         self.tracker = ZoneTracker(
             cfg.zone_list(), cfg.enter_probability, cfg.leave_probability, cfg.min_dwell_s
         )
-        self.counters = Counters(["poses", "events", "entered", "left"])
+        self.counters = Counters(["poses", "events", "entered", "left", "forgotten"])
         if self.tracker.zones:
             bus.subscribe("zones", self._on_poses, PosesEstimated)
+            bus.subscribe("zones-left", self._on_left, RobotLeft)
 
     def _on_poses(self, ev: PosesEstimated) -> None:
         for p in ev.poses:
             if p.get("mode") != 3 or "x" not in p:
+                if p.get("mode") == 1 and p["robot"] in self._tracked():
+                    self._forget(p["robot"], p.get("time"), "no_fix")
                 continue
             self.counters["poses"] += 1
             cov = np.asarray(p["cov"], float).reshape(3, 3)[:2, :2]
@@ -47,10 +66,37 @@ class SiteService:
             ):
                 self._publish(z)
 
+    def _on_left(self, ev: RobotLeft) -> None:
+        if ev.robot is not None and not ev.rejoin and ev.robot in self._tracked():
+            self._forget(ev.robot, None, "left_network")
+
+    def check_links(self) -> None:
+        """Every tracked robot whose link is ``offline`` leaves its zones (the daemon calls
+        this about once a second)."""
+        if self.link_state is None:
+            return
+        for rid in self._tracked():
+            if self.link_state(rid) == "offline":
+                self._forget(rid, None, "offline")
+
+    def _tracked(self) -> list[int]:
+        return self.tracker.robots()
+
+    def _forget(self, robot: int, t: float | None, reason: str) -> None:
+        """``t``: fleet time (s); None: now, by ``fleet_now`` (else the robot's last pose)."""
+        if t is None:
+            t = self.fleet_now() if self.fleet_now is not None else None
+        self.counters["forgotten"] += 1
+        for z in self.tracker.forget(robot, t, reason):
+            self._publish(z)
+
     def _publish(self, z: ZoneEvent) -> None:
         self.counters["events"] += 1
         self.counters[z.kind] += 1
-        log.info("zone_" + z.kind, robot=z.robot, zone=z.zone, probability=z.probability)
+        log.info(
+            "zone_" + z.kind, robot=z.robot, zone=z.zone, probability=z.probability,
+            **({"reason": z.reason} if z.reason else {}),
+        )  # fmt: skip
         self.bus.publish(
             ZoneCrossed(
                 robot=z.robot,
@@ -60,6 +106,7 @@ class SiteService:
                 decided=z.decided,
                 probability=z.probability,
                 robot_time=z.robot_time,
+                reason=z.reason,
             )
         )
 

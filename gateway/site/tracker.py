@@ -12,6 +12,11 @@ zone less than ``dwell_s`` apart, so a robot parked on a boundary does not flap.
 ``time`` is the pose time when the probability last crossed 0.5 towards the new side (when
 the estimate crossed the boundary), ``decided`` the pose time when the dwell had passed. Times
 are the caller's (seconds, any clock); no I/O and no clock of its own.
+
+``forget(robot, t, reason)`` is for a robot whose position is no longer known (offline, gone
+from the network, or held without a fix): it leaves every zone it was in at once (no dwell),
+each event with that ``reason``, ``probability`` 0, ``time`` its last pose's time (when it was
+last known inside) and ``decided`` ``t``; the robot is then untracked until its next pose.
 """
 
 from __future__ import annotations
@@ -33,7 +38,8 @@ STANDARD_SAMPLES = np.concatenate([_Z, -_Z])  # (SAMPLES, 2), mean exactly 0
 class ZoneEvent:
     """``robot`` ``kind`` (entered/left) ``zone`` at pose time ``time`` (s); ``probability``
     of being inside when it was decided, at ``decided`` (s); ``robot_time`` (s on the robot's
-    clock) of the crossing, where the pose carried one."""
+    clock) of the crossing, where the pose carried one. ``reason`` is None for a crossing,
+    else why the robot's position was forgotten (``FORGET_REASONS``)."""
 
     robot: int
     zone: str
@@ -42,6 +48,10 @@ class ZoneEvent:
     decided: float
     probability: float
     robot_time: float | None = None
+    reason: str | None = None
+
+
+FORGET_REASONS = ("offline", "left_network", "no_fix")
 
 
 def membership(zone: Zone, mean: np.ndarray, cov: np.ndarray) -> float:
@@ -85,6 +95,7 @@ class ZoneTracker:
     leave: float = 0.3
     dwell_s: float = 0.5
     _state: dict[tuple[int, str], _Membership] = field(default_factory=dict)
+    _last_pose: dict[int, tuple[float, float | None]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.leave < self.enter <= 1.0:
@@ -104,6 +115,7 @@ class ZoneTracker:
     ) -> list[ZoneEvent]:
         """One pose of ``robot`` at time ``t`` (s): the events it completes, in zone order."""
         out = []
+        self._last_pose[robot] = (t, robot_time)
         for z in self.zones:
             m = self._state.setdefault((robot, z.name), _Membership())
             p = membership(z, mean, cov)
@@ -128,13 +140,19 @@ class ZoneTracker:
                 m.since = m.since_robot_time = m.half = None
         return out
 
-    def forget(self, robot: int, t: float) -> list[ZoneEvent]:
-        """The robot is gone (offline): it leaves every zone it was in, at ``t``."""
+    def forget(self, robot: int, t: float | None, reason: str = "offline") -> list[ZoneEvent]:
+        """``robot``'s position is unknown from ``t`` (s; None: its last pose's time) on, for
+        ``reason`` (one of ``FORGET_REASONS``): a ``left`` for every zone it was in, in zone
+        order, and it is untracked until its next pose."""
+        if reason not in FORGET_REASONS:
+            raise ValueError(f"reason must be one of {', '.join(FORGET_REASONS)}")
+        last_t, last_robot_t = self._last_pose.pop(robot, (t or 0.0, None))
+        t = last_t if t is None else t
         out = []
         for z in self.zones:
             m = self._state.pop((robot, z.name), None)
             if m is not None and m.inside:
-                out.append(ZoneEvent(robot, z.name, "left", t, t, 0.0))
+                out.append(ZoneEvent(robot, z.name, "left", last_t, t, 0.0, last_robot_t, reason))
         return out
 
     def zones_of(self, robot: int) -> list[str]:

@@ -117,6 +117,7 @@ class MqttPublisher:
         self.events: deque[dict[str, Any]] = deque()
         self.zone_states: dict[int, Publish] = {}  # robot -> its robot_<id>/zone, unsent
         self.primary_zone: dict[int, str] = {}  # robot -> the zone it entered last, still in
+        self.last_pose: dict[int, dict[str, Any]] = {}  # robot -> its newest POSE
         self.counters = Counters(MQTT_COUNTERS)
         self.published = Published()
         self.offline = Publish.of(self.topics.state, schema.online_object(False), True, 1)
@@ -129,6 +130,7 @@ class MqttPublisher:
             case PosesEstimated(poses=poses):
                 for p in poses:
                     self.poses.put(p, now)
+                    self.last_pose[p["robot"]] = p
             case RobotJoined(robot=rid):
                 self._event("robot_joined", robot=rid)
             case RobotLeft(robot=rid, nwk=nwk, rejoin=rejoin):
@@ -147,7 +149,7 @@ class MqttPublisher:
                 self.published.info_dirty = True
                 self._event("radio_up" if up else "radio_down")
             case ZoneCrossed():
-                self._zone_event(ev)
+                self._zone_event(ev, now)
             case _:
                 return False
         return True
@@ -158,14 +160,19 @@ class MqttPublisher:
             self.counters["publish_dropped"] += 1
         self.events.append(schema.bridge_event_object(kind, **data))
 
-    def _zone_event(self, ev: ZoneCrossed) -> None:
-        """``bridge/event`` ``zone_entered``/``zone_left``, and the robot's zone state."""
-        self._event(f"zone_{ev.kind}", robot=ev.robot, zone=ev.zone, probability=ev.probability)
+    def _zone_event(self, ev: ZoneCrossed, now: float) -> None:
+        """``bridge/event`` ``zone_entered``/``zone_left``, the robot's zone state, and its
+        state topic again (its last pose) so the tracker's ``in_zones`` follows at once."""
+        self._event(f"zone_{ev.kind}", robot=ev.robot, zone=ev.zone, probability=ev.probability,
+                    reason=ev.reason)  # fmt: skip
         if ev.kind == "entered":
             self.primary_zone[ev.robot] = ev.zone
         elif self.primary_zone.get(ev.robot) == ev.zone:
             del self.primary_zone[ev.robot]
         self._queue_zone_state(ev.robot, schema.zone_event_object(ev))
+        last = self.last_pose.get(ev.robot)
+        if last is not None:
+            self.poses.put(last, now)
 
     def _in_zones(self) -> dict[int, list[str]]:
         return {r["robot"]: r["zones"] for r in self.state.zones()["robots"]}
@@ -275,7 +282,7 @@ class MqttPublisher:
             out.append(Publish.of(self.topics.event, self.events.popleft()))
         out += self.zone_states.values()
         self.zone_states.clear()
-        in_zones = self._in_zones() if poses and self.state.zones()["zones"] else {}
+        in_zones = self._in_zones() if poses and self.state.zones()["zones"] else None
         if poll:
             seen.last_poll = now
             out += self._links(robots)
@@ -283,7 +290,7 @@ class MqttPublisher:
         for p in poses:
             rid = p["robot"]
             obj = schema.robot_state_object(rid, self.cfg.gateway_id, robots.get(rid), p)
-            if in_zones:
+            if in_zones is not None:  # the site has zones: [] outside (or forgotten)
                 obj["in_zones"] = in_zones.get(rid, [])
             out.append(Publish.of(self.topics.robot(rid), obj, True))
             seen.posed.add(rid)
