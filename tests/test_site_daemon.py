@@ -1,5 +1,6 @@
 """The site against the real daemon and fake coordinator on the demo world, whose truth is
-known: every true zone crossing gives one ZONE event within 1 s, with no flapping; the MQTT
+known: every true zone crossing gives one ZONE event within 1 s (plus what the estimate's own
+offset across the edge makes it), with no flapping; robots gone offline leave their zones; the MQTT
 bridge (a real Mosquitto) follows the events on ``robot_<id>/zone``, ``bridge/event``, the
 Home Assistant zone sensor and the tracker's ``in_zones``; ZONES, HISTORY and the CLI answer;
 a kill -9 keeps every committed history batch."""
@@ -72,14 +73,13 @@ def crossing_window(zone, track: np.ndarray, poses: list[dict], t: float) -> tup
     return TOLERANCE_S + abs(offset) / max(speed, MIN_NORMAL_SPEED), offset
 
 
-def true_crossings(zones, duration: float) -> list[tuple[int, str, str, float, bool]]:
+def true_crossings(zones, tracks: dict) -> list[tuple[int, str, str, float, bool]]:
     """(robot, zone, entered/left, world time, optional) from the world's own truth. A robot
     that starts inside a zone enters it at its first instant. The two crossings around a visit
     (in or out) shorter than BRIEF_S or never deeper than SHALLOW_M are optional: the
     estimate's own error (3-7 cm) cannot resolve them."""
-    world = parse_world(WORLD, None, duration, 0)
     out = []
-    for rid, tr in world.truth.items():
+    for rid, tr in tracks.items():
         for z in zones:
             inside = z.contains(tr[:, 1], tr[:, 2])
             depth = boundary_distance(z, tr[:, 1], tr[:, 2])
@@ -150,6 +150,7 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     rig.fake = Proc(  # the world takes a while to simulate on a busy machine
         ["fake-coordinator", "--link", str(rig.tty), "--control", str(rig.ctl), "--world", WORLD,
          "--duration", str(DURATION_S), "--speed", str(SPEED)], rig.tmp / "fake.log")  # fmt: skip
+    tracks = parse_world(WORLD, None, DURATION_S, 0).truth  # while the fake builds it too
     wait_for(lambda: rig.tty.exists() and rig.ctl.exists(), 120, "fake coordinator")
     rig.start_daemon("--clock-scale", str(SPEED), config=cfg)
     events: list[dict] = []
@@ -170,12 +171,12 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     rig.wait_running(60)
     wait_for(lambda: control(rig.ctl, "stats")["finished"], 180, "world finished")
     wait_for(lambda: rig.request("STATUS")["counters"]["feed"]["depth"] == 0, 30, "queue drained")
-    # --- every true crossing: one event, same robot, zone and direction, within 1 s ---------
-    truth = true_crossings(zones, DURATION_S)
+    # --- every true crossing: one event, same robot, zone and direction, within 1 s (plus --
+    # --- the estimate's own offset across the edge over the robot's speed across it) --------
+    truth = true_crossings(zones, tracks)
     assert sum(not c[4] for c in truth) >= 5, (
         truth
     )  # the world crosses boundaries often enough to mean something
-    tracks = parse_world(WORLD, None, DURATION_S, 0).truth
     by_name = {z.name: z for z in zones}
     crossed = [e for e in events if "reason" not in e]  # not the robots gone offline
     unmatched, missed, lags, offsets = list(crossed), [], [], []

@@ -335,11 +335,8 @@ class Daemon:
                 loop.call_soon_threadsafe(self.bus.publish, PosesEstimated(poses=tuple(poses)))
 
     def _record_history(self, ev: PosesEstimated) -> None:
-        if self.history is not None:
-            scale = self.cfg.estimator.clock_scale
-            now = time.time()
-            for p in ev.poses:  # its wall time: now, less its age on the fleet clock
-                self.history.add((p,), now - p.get("age", 0.0) / scale)
+        if self.history is not None:  # each at its wall time: now, less its age
+            self.history.record(ev.poses, time.time(), self.cfg.estimator.clock_scale)
 
     def _link_state(self, robot: int) -> str:
         link = self.registry.robots.get(robot)

@@ -7,7 +7,8 @@ correlation (per mille), the yaw's standard deviation (mrad). Small integers kee
 30 bytes. The table's key is ``(robot, t_ms)`` (``WITHOUT ROWID``): the one index serves "one
 robot from T0 to T1" and "each robot at T"; a ``robots`` table lists who is in it.
 
-Writes: the bus callback (event loop) only appends to a buffer; ``flush()`` (every
+Writes: the bus callback (event loop) only thins and appends to a buffer (a row is built only
+for a pose that is kept); ``flush()`` (every
 ``batch_interval_s``) hands the buffer as one batch to the writer thread, which inserts it in
 one transaction (WAL, ``synchronous=NORMAL``): a kill -9 loses at most the batch not yet
 committed. The writer thread also opens the database (a corrupt file is renamed ``.bad`` and a
@@ -70,6 +71,8 @@ HISTORY_COUNTERS = (
     "corrupt_set_aside",
     "rows_pruned",
     "queries",
+    "cpu_loop_us",  # CPU time of add/record/flush on the caller's thread (the event loop), us
+    "cpu_writer_us",  # CPU time of the writer thread, us
 )
 Row = tuple[int, int, int, int, int, int, int, int, int]
 
@@ -120,7 +123,9 @@ class _Writer(threading.Thread):
             batch = s.batches.get()
             if batch is None:
                 break
+            c0 = time.thread_time()
             self._write(batch)
+            s.counters["cpu_writer_us"] += round((time.thread_time() - c0) * 1e6)
             s.batches.task_done()
         if self.db is not None:  # a last pass of the bounds, then close
             with contextlib.suppress(sqlite3.Error):
@@ -220,7 +225,7 @@ class HistoryStore:
         self.batches: queue.Queue[list[Row] | None] = queue.Queue(QUEUE_BATCHES)
         self._buffer: list[Row] = []
         self._last_t: dict[int, float] = {}
-        self._held: dict[int, Row] = {}  # per robot, its newest thinned row
+        self._held: dict[int, tuple[dict[str, Any], float]] = {}  # newest thinned (pose, t)
         self._reader: sqlite3.Connection | None = None
         self._reader_ino = 0
         self._lock = threading.Lock()  # one query at a time on the read connection
@@ -231,32 +236,57 @@ class HistoryStore:
         self._writer.start()
 
     def add(self, poses: Iterable[dict[str, Any]], wall_now: float | None = None) -> None:
-        """Buffer the mode-3 poses of one publish (thinned to ``min_interval_s`` per robot)."""
+        """Buffer the mode-3 poses of one publish at Unix time ``wall_now`` (thinned to
+        ``min_interval_s`` per robot)."""
+        c0 = time.thread_time()
         now = self.clock() if wall_now is None else wall_now
         for p in poses:
-            row = pose_row(p, now)
-            if row is None:
-                continue
-            self.counters["rows_offered"] += 1
-            rid = row[0]
-            if now - self._last_t.get(rid, -math.inf) < self.cfg.min_interval_s:
-                self.counters["rows_thinned"] += 1
-                self._held[rid] = row  # the newest one is kept back for flush()
-                continue
-            self._last_t[rid] = now
-            self._held.pop(rid, None)
-            self._buffer.append(row)
+            self._offer(p, now)
+        self.counters["cpu_loop_us"] += round((time.thread_time() - c0) * 1e6)
+
+    def record(self, poses: Iterable[dict[str, Any]], wall_now: float, clock_scale: float) -> None:
+        """Buffer the poses of one publish, each at its own Unix time: ``wall_now`` less its
+        ``age`` (fleet s) over ``clock_scale`` (fleet s per wall s)."""
+        c0 = time.thread_time()
+        for p in poses:
+            self._offer(p, wall_now - p.get("age", 0.0) / clock_scale)
+        self.counters["cpu_loop_us"] += round((time.thread_time() - c0) * 1e6)
+
+    def _offer(self, p: dict[str, Any], now: float) -> None:
+        if p.get("mode") != 3 or "x" not in p:
+            return
+        self.counters["rows_offered"] += 1
+        rid = int(p["robot"])
+        if now - self._last_t.get(rid, -math.inf) < self.cfg.min_interval_s:
+            self.counters["rows_thinned"] += 1
+            self._held[rid] = (p, now)  # the newest one is kept back for flush()
+            return
+        row = pose_row(p, now)
+        if row is None:
+            return
+        self._last_t[rid] = now
+        self._held.pop(rid, None)
+        self._buffer.append(row)
 
     def flush(self, wall_now: float | None = None) -> int:
         """Hand the buffered rows to the writer as one batch; returns how many. A robot's
         newest thinned pose is added once its interval has passed, so the last pose before a
         robot stops is stored too."""
-        now = self.clock() if wall_now is None else wall_now
-        for rid, row in list(self._held.items()):
+        c0 = time.thread_time()
+        try:
+            return self._flush(self.clock() if wall_now is None else wall_now)
+        finally:
+            self.counters["cpu_loop_us"] += round((time.thread_time() - c0) * 1e6)
+
+    def _flush(self, now: float) -> int:
+        for rid, (p, t) in list(self._held.items()):
             if now - self._last_t.get(rid, -math.inf) >= self.cfg.min_interval_s:
                 del self._held[rid]
+                row = pose_row(p, t)
+                if row is None:
+                    continue
                 self.counters["rows_thinned"] -= 1  # stored after all
-                self._last_t[rid] = row[1] / 1000
+                self._last_t[rid] = t
                 self._buffer.append(row)
         if not self._buffer:
             return 0
