@@ -34,6 +34,7 @@ SHALLOW_M = 0.1  # ... and visits never deeper than this (about 2.5 sigma of the
 # across an edge the robot crosses at v m/s, its crossing is e / v seconds off the true one (the
 # arena's robots cross at 5-10 cm/s, the estimate is 4-8 cm RMS off: 0.5-1.5 s). Each crossing's
 # window is TOLERANCE_S plus that, with e measured from the poses the daemon published.
+OFFLINE_S = 10.0  # [registry] offline_after_s: robots silent this long leave their zones
 MAX_OFFSET_M = 0.25  # the estimate across an edge at a crossing: 3x its worst RMS error
 MIN_NORMAL_SPEED = 0.02  # m/s: slower crossings get the window of this speed
 
@@ -139,6 +140,10 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     cfg = tmp_path / "site.toml"
     filt = scenario_config("mrclam-arena").model_dump(include={"motion", "sensor", "robot_sensor"})
     write_config(cfg, filt, "pso-fastslam", "generic")
+    # offline 10 s after the world ends: after the zone checks (done within a few seconds)
+    text = cfg.read_text()
+    assert "offline_after_s = 15.0" in text
+    cfg.write_text(text.replace("offline_after_s = 15.0", f"offline_after_s = {OFFLINE_S}"))
     with cfg.open("a") as f:
         f.write("\n[history]\nbatch_interval_s = 0.5\nmin_interval_s = 0.2\n")
         f.write(f'[mqtt]\nurl = "{broker.url}"\ngateway_id = "hall"\npose_hz = 2.0\n')
@@ -236,7 +241,7 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     err = rig.request("HISTORY", at="never")
     assert err["class"] == "ERROR" and "unknown time format" in err["message"]
     # --- kill -9: every batch the daemon reported committed is in the file ------------------
-    # --- silent for [registry] offline_after_s (15 s): each robot leaves its zones -----------
+    # --- silent for OFFLINE_S: each robot leaves the zones it was in ----------------------
     end = {(e["robot"], e["zone"]): e["event"] for e in crossed}
     inside = {key for key, kind in end.items() if kind == "entered"}
     assert inside, end  # robots end the world inside zones
