@@ -1,9 +1,10 @@
 """The pose history's cost and speed.
 
 1. Daemon cost: 50 robots (``load:50``) at 10 Hz odometry through the fake coordinator into
-   the real daemon, with the history off and on, interleaved in one run (off, on, on, off):
-   p99 frame->pose latency and daemon CPU (``bench/load.py``'s run), and the history's own
-   CPU time inside the daemon (its counters).
+   the real daemon, with the history off and on, interleaved in one run (off, on, on, off;
+   ``--together``: each off/on pair at the same time): p99 frame->pose latency and daemon
+   CPU (``bench/load.py``'s run), and the history's own CPU time inside the daemon (its
+   counters).
 2. Size: bytes per robot-hour of a database written through the store's own path at the
    default one row per robot per second.
 3. Queries on that database, 24 h x 50 robots: one robot over one hour (``--robot --from
@@ -11,7 +12,7 @@
    random times.
 
 Run: ``nice -n 5 .venv/bin/python bench/history.py [--robot-count 50] [--seconds 40]
-[--pairs 2] [--hours 24] [--skip-daemon]``.
+[--pairs 2] [--together] [--hours 24] [--skip-daemon]``.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import random
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -36,43 +38,65 @@ from gateway.runtime.history import HistoryStore, pose_row  # noqa: E402
 T0 = 1_800_000_000.0
 
 
+def one_run(a: argparse.Namespace, on: bool) -> dict:
+    toml = "[history]\nenabled = true\n" if on else "[history]\nenabled = false\n"
+    r = run_once(a, None, toml)
+    feed = r["status"]["counters"]["feed"]
+    hist = r["status"]["counters"].get("history", {})
+    own = (hist.get("cpu_loop_us", 0) + hist.get("cpu_writer_us", 0)) / 1e6
+    line = (
+        f"history {'on ' if on else 'off'}: p99 frame->pose {feed.get('latency_p99_ms')} ms, "
+        f"daemon CPU {r['cpu']:.2f} s in {r['wall']:.1f} s = {100 * r['cpu'] / r['wall']:.1f} %"
+        " of a core"
+    )
+    if on:
+        line += (
+            f", the history's own {own:.3f} s (loop {hist['cpu_loop_us'] / 1e6:.3f} s, writer "
+            f"{hist['cpu_writer_us'] / 1e6:.3f} s), rows written {hist.get('rows_written', 0)}, "
+            f"write errors {hist.get('write_errors', 0)}"
+        )
+    return {"on": on, "cpu": r["cpu"], "p99": feed.get("latency_p99_ms"), "own": own,
+            "line": line}  # fmt: skip
+
+
+def together(a: argparse.Namespace) -> list[dict]:
+    """One off and one on run at the same time (two daemons, two fake coordinators)."""
+    pair: dict[bool, dict] = {}
+    ts = [threading.Thread(target=lambda on=on: pair.__setitem__(on, one_run(a, on)))
+          for on in (False, True)]  # fmt: skip
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    return [pair[False], pair[True]]
+
+
 def daemon_runs(a: argparse.Namespace) -> None:
-    """Off/on pairs, the order alternating (off on, on off, ...) so a drift in the machine's
-    load falls on both sides; each run's load average is printed with it. The history's own
-    CPU in the daemon (``cpu_loop_us`` + ``cpu_writer_us``, thread CPU time, which a busy
-    machine does not inflate) is the figure against the target; the off/on difference
-    also holds what the history costs beyond its own code, and the noise of a shared machine."""
-    rows = []
-    order = [on for k in range(a.pairs) for on in ((False, True) if k % 2 == 0 else (True, False))]
-    for on in order:
-        toml = "[history]\nenabled = true\n" if on else "[history]\nenabled = false\n"
-        r = run_once(a, None, toml)
-        feed = r["status"]["counters"]["feed"]
-        hist = r["status"]["counters"].get("history", {})
-        cpu_pct = 100 * r["cpu"] / r["wall"]
-        own_s = (hist.get("cpu_loop_us", 0) + hist.get("cpu_writer_us", 0)) / 1e6
+    """``a.pairs`` off/on pairs: one after the other, the order alternating (off on, on off,
+    ...) so a drift in the machine's load falls on both sides, or with ``a.together`` each
+    pair's two daemons at the same time (the same load for both). Each run's load average is
+    printed with it. The history's own CPU in the daemon (``cpu_loop_us`` + ``cpu_writer_us``,
+    thread CPU time) is the figure against the target; the off/on difference also holds what
+    the history costs beyond its own code, and a shared machine's noise."""
+    runs = []
+    for k in range(a.pairs):
+        if a.together:
+            done = together(a)
+        else:
+            done = [one_run(a, on) for on in ((False, True) if k % 2 == 0 else (True, False))]
         load = Path("/proc/loadavg").read_text().split()[0]
-        rows.append((on, feed.get("latency_p99_ms"), cpu_pct, own_s, r["cpu"]))
-        print(
-            f"history {'on ' if on else 'off'}: p99 frame->pose {feed.get('latency_p99_ms')} ms, "
-            f"daemon CPU {r['cpu']:.2f} s in {r['wall']:.1f} s = {cpu_pct:.1f} % of a core"
-            + (f", the history's own {own_s:.3f} s (loop {hist['cpu_loop_us'] / 1e6:.3f} s, "
-               f"writer {hist['cpu_writer_us'] / 1e6:.3f} s), rows written "
-               f"{hist.get('rows_written', 0)}, write errors {hist.get('write_errors', 0)}"
-               if on else "")
-            + f"; load average {load}",
-            flush=True,
-        )  # fmt: skip
-    off = [c for on, _, c, _, _ in rows if not on]
-    on_ = [c for on, _, c, _, _ in rows if on]
-    own = sum(o for on, _, _, o, _ in rows if on) / sum(cpu for on, _, _, _, cpu in rows if on)
-    c_off, c_on = statistics.mean(off), statistics.mean(on_)
+        for r in done:
+            print(f"{r['line']}; load average {load}", flush=True)
+        runs += done
+    off = [r for r in runs if not r["on"]]
+    on_ = [r for r in runs if r["on"]]
+    cpu_off, cpu_on = sum(r["cpu"] for r in off), sum(r["cpu"] for r in on_)
     print(
-        f"the history's own CPU: {100 * own:.1f} % of the daemon's CPU with history on; "
-        f"mean daemon CPU off {c_off:.1f} % (runs {', '.join(f'{c:.1f}' for c in off)}), "
-        f"on {c_on:.1f} % (runs {', '.join(f'{c:.1f}' for c in on_)}): difference "
-        f"{100 * (c_on - c_off) / c_on:+.1f} % of the daemon's CPU; p99 off "
-        f"{[p for on, p, *_ in rows if not on]}, on {[p for on, p, *_ in rows if on]} ms"
+        f"{'together' if a.together else 'alternating'}, {a.pairs} pairs: the history's own "
+        f"CPU {100 * sum(r['own'] for r in on_) / cpu_on:.1f} % of the daemon's CPU with it on; "
+        f"daemon CPU off {cpu_off:.2f} s, on {cpu_on:.2f} s in all: difference "
+        f"{100 * (cpu_on - cpu_off) / cpu_on:+.1f} % of the daemon's CPU; p99 off "
+        f"{[r['p99'] for r in off]}, on {[r['p99'] for r in on_]} ms"
     )
 
 
@@ -176,6 +200,7 @@ def main() -> None:
     ap.add_argument("--hours", type=float, default=24.0)
     ap.add_argument("--particles", type=int, default=100)
     ap.add_argument("--pairs", type=int, default=2, help="off/on pairs of daemon runs")
+    ap.add_argument("--together", action="store_true", help="run each pair at the same time")
     ap.add_argument("--skip-daemon", action="store_true")
     a = ap.parse_args()
     a.estimator, a.synchronized = "pso-fastslam", False
