@@ -56,7 +56,7 @@ class SiteService:
     def _on_poses(self, ev: PosesEstimated) -> None:
         for p in ev.poses:
             if p.get("mode") != 3 or "x" not in p:
-                if p.get("mode") == 1 and p["robot"] in self._tracked():
+                if p.get("mode") == 1 and self.tracker.tracks(p["robot"]):
                     self._forget(p["robot"], p.get("time"), "no_fix")
                 continue
             self.counters["poses"] += 1
@@ -67,7 +67,7 @@ class SiteService:
                 self._publish(z)
 
     def _on_left(self, ev: RobotLeft) -> None:
-        if ev.robot is not None and not ev.rejoin and ev.robot in self._tracked():
+        if ev.robot is not None and not ev.rejoin and self.tracker.tracks(ev.robot):
             self._forget(ev.robot, None, "left_network")
 
     def check_links(self) -> None:
@@ -75,12 +75,9 @@ class SiteService:
         this about once a second)."""
         if self.link_state is None:
             return
-        for rid in self._tracked():
+        for rid in self.tracker.robots():
             if self.link_state(rid) == "offline":
                 self._forget(rid, None, "offline")
-
-    def _tracked(self) -> list[int]:
-        return self.tracker.robots()
 
     def _forget(self, robot: int, t: float | None, reason: str) -> None:
         """``t``: fleet time (s); None: now, by ``fleet_now`` (else the robot's last pose)."""

@@ -162,6 +162,10 @@ class ZoneTracker:
     def probabilities(self, robot: int) -> dict[str, float]:
         return {z.name: round(self._get(robot, z.name).probability, 3) for z in self.zones}
 
+    def tracks(self, robot: int) -> bool:
+        """Whether ``robot`` has had a pose since it was last forgotten."""
+        return robot in self._last_pose
+
     def robots(self) -> list[int]:
         return sorted({r for r, _ in self._state})
 
