@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import random
+import shutil
 import statistics
 import sys
 import tempfile
@@ -102,7 +103,7 @@ def daemon_runs(a: argparse.Namespace) -> None:
 
 def store_cost(robots: int, hz: float = 10.0, seconds: int = 300) -> None:
     """The history's own CPU, measured as CPU time (so a busy machine does not skew it): the
-    poses of ``robots`` at ``hz`` for ``seconds`` of simulated time through ``add`` (the bus
+    poses of ``robots`` at ``hz`` for ``seconds`` of simulated time through ``record`` (the bus
     callback) and ``flush`` (once a second), the writer thread included."""
     tmp = Path(tempfile.mkdtemp(prefix="zigloc-history-cost-"))
     s = HistoryStore(tmp / "h.sqlite", HistoryConfig(), clock=lambda: T0)
@@ -114,12 +115,14 @@ def store_cost(robots: int, hz: float = 10.0, seconds: int = 300) -> None:
     steps = int(seconds * hz)
     for k in range(steps):
         now = T0 + k / hz
-        for p in poses:  # the daemon hands each pose over with its own wall time
-            s.add((p,), now)
+        s.record(poses, now, 1.0)  # as the daemon does: a publish's poses, ages 0 here
         if k % int(hz) == 0:
             s.flush(now)
+            while s.batches.qsize() > 4:  # real time gives the writer a second a batch
+                time.sleep(0.001)
     s.close(timeout=120)
     cpu = time.process_time() - c0
+    shutil.rmtree(tmp, ignore_errors=True)
     print(
         f"history CPU (in-process, CPU time): {robots} robots x {hz:g} Hz for {seconds} s of "
         f"poses: {cpu:.2f} s = {100 * cpu / seconds:.2f} % of a core; rows written "
@@ -191,6 +194,7 @@ def queries(a: argparse.Namespace) -> None:
     med, worst = timed(at, 30)
     print(f"query --at T over {a.robot_count} robots: median {med:.1f} ms, worst {worst:.1f} ms")
     s.close()
+    shutil.rmtree(tmp, ignore_errors=True)  # 150 MB at 24 h x 50 robots
 
 
 def main() -> None:
