@@ -91,7 +91,7 @@ class FoxgloveClient:
                 sid, log_ns = struct.unpack_from("<IQ", m, 1)
                 topic = self.subs[sid]["topic"]
                 self.messages.append((topic, log_ns, json.loads(m[13:])))
-                if topic.startswith("/robots/"):
+                if topic == "/tf":
                     self.pose_arrivals.append(time.monotonic())
 
     def last(self, prefix: str) -> dict[str, dict[str, Any]]:
@@ -121,15 +121,20 @@ def read_mcap_stream(path: Path) -> tuple[dict[int, Schema], dict[int, Channel],
     return schemas, channels, messages
 
 
+def _transforms(items: list[tuple[str, int, dict[str, Any]]]) -> list[dict[str, Any]]:
+    """Every transform of every ``/tf`` message (``foxglove.FrameTransforms``), in order."""
+    return [tf for topic, _, msg in items if topic == "/tf" for tf in msg["transforms"]]
+
+
 def _pose_rows(items: list[tuple[str, int, dict[str, Any]]]) -> dict[tuple[str, int], tuple]:
+    """(frame robot_<id>, stamp ns) -> (x, y, yaw) of each robot's transform."""
     out = {}
-    for topic, _, msg in items:
-        if topic.startswith("/robots/"):
-            ts = msg["timestamp"]
-            p = msg["pose"]
-            out[(topic, ts["sec"] * 10**9 + ts["nsec"])] = (
-                p["position"]["x"], p["position"]["y"], _yaw(p["orientation"]),
-            )  # fmt: skip
+    for tf in _transforms(items):
+        ts = tf["timestamp"]
+        p = tf["translation"]
+        out[(tf["child_frame_id"], ts["sec"] * 10**9 + ts["nsec"])] = (
+            p["x"], p["y"], _yaw(tf["rotation"]),
+        )  # fmt: skip
     return out
 
 
@@ -184,28 +189,31 @@ def test_a_foxglove_client_sees_zigloc_poses_and_map_and_the_recording_matches(r
     # What the client was offered: Foxglove's own schema names, the frames map -> robot_<id>.
     names = {c["topic"]: c["schemaName"] for c in good.channels.values()}
     assert good.subprotocol in SUBPROTOCOLS
-    assert names["/robots/1/pose"] == "foxglove.PoseInFrame"
-    assert names["/tf"] == "foxglove.FrameTransform"
+    assert names["/robots/poses"] == "foxglove.PosesInFrame"
+    assert names["/tf"] == "foxglove.FrameTransforms"
     assert names["/scene/landmarks"] == names["/scene/robots"] == "foxglove.SceneUpdate"
     assert names["/zigloc/log"] == "foxglove.Log"
     assert {"/zigloc/links", "/zigloc/status", "/zigloc/estimates"} <= set(names)
-    tfs = good.last("/tf")
-    assert tfs["/tf"]["parent_frame_id"] == "map"
+    tfs = _transforms(good.messages)
+    assert tfs and {tf["parent_frame_id"] for tf in tfs} == {"map"}
     truth = good.last("/truth/robots/")  # the simulator's true poses, on their own topics
     assert names["/truth/robots/1/pose"] == "foxglove.PoseInFrame" and len(truth) >= 3
 
-    # Poses: the last each robot's topic carried is `zigloc poses --json`, to 1e-6.
-    last = good.last("/robots/")
-    fixed = [p for p in done["poses"] if p["mode"] == 3]
+    # Poses: each robot's last transform map -> robot_<id> is `zigloc poses --json`, to 1e-6;
+    # the last /robots/poses has them all, in robot id order.
+    last = {tf["child_frame_id"]: tf for tf in tfs}
+    fixed = sorted((p for p in done["poses"] if p["mode"] == 3), key=lambda p: p["robot"])
     assert len(fixed) >= 3
     for p in fixed:
-        msg = last[f"/robots/{p['robot']}/pose"]
-        assert msg["frame_id"] == "map"
-        pos = msg["pose"]["position"]
+        tf = last[f"robot_{p['robot']}"]
+        pos = tf["translation"]
         assert abs(pos["x"] - p["x"]) <= TOL and abs(pos["y"] - p["y"]) <= TOL
-        assert abs(math.remainder(_yaw(msg["pose"]["orientation"]) - p["yaw"], math.tau)) <= TOL
-        ts = msg["timestamp"]
-        assert ts["sec"] > 1.7e9  # Unix time
+        assert abs(math.remainder(_yaw(tf["rotation"]) - p["yaw"], math.tau)) <= TOL
+        assert tf["timestamp"]["sec"] > 1.7e9  # Unix time
+    every = good.last("/robots/poses")["/robots/poses"]
+    assert every["frame_id"] == "map" and len(every["poses"]) == len(fixed)
+    for p, q in zip(fixed, every["poses"], strict=True):
+        assert abs(q["position"]["x"] - p["x"]) <= TOL and abs(q["position"]["y"] - p["y"]) <= TOL
 
     # Landmarks: the last map update is `zigloc map --json`: position and 1-sigma ellipse.
     scene = good.last("/scene/landmarks")["/scene/landmarks"]
@@ -295,13 +303,13 @@ def test_export_of_an_mrclam7_journal_is_replays_trajectory(rig: Rig, tmp_path: 
         assert {"/zigloc/raw/znp", "/zigloc/raw/robot", "/scene/landmarks"} <= topics
         rows: dict[int, list[tuple[float, float, float, float]]] = {}
         for _, ch, m in reader.iter_messages(log_time_order=False):
-            if ch.topic.startswith("/robots/"):  # in the order written (times may repeat)
-                o = json.loads(m.data)
-                ts, p = o["timestamp"], o["pose"]
-                rows.setdefault(int(ch.topic.split("/")[2]), []).append(
-                    (ts["sec"] + ts["nsec"] / 1e9, p["position"]["x"], p["position"]["y"],
-                     _yaw(p["orientation"]))
-                )  # fmt: skip
+            if ch.topic != "/tf":  # in the order written (times may repeat)
+                continue
+            for tf in json.loads(m.data)["transforms"]:
+                ts, p = tf["timestamp"], tf["translation"]
+                rows.setdefault(int(tf["child_frame_id"].removeprefix("robot_")), []).append(
+                    (ts["sec"] + ts["nsec"] / 1e9, p["x"], p["y"], _yaw(tf["rotation"]))
+                )
     for rid in range(1, 6):
         tum = read_tum(tmp_path / "tum" / f"robot{rid}.tum")
         a = np.array(rows[rid])
@@ -352,24 +360,33 @@ def test_channels_are_pure_values() -> None:
     b = ChannelBuilder(epoch_s=100.0)
     pose = {"class": "POSE", "robot": 2, "time": 1.5, "mode": 3, "x": 1.0, "y": 2.0,
             "yaw": 0.5, "cov": cov}  # fmt: skip
-    msgs = b.pose(pose)
-    assert [m.topic for m in msgs] == ["/robots/2/pose", "/tf", "/zigloc/estimates",
+    other = {**pose, "robot": 1, "time": 1.4, "x": -1.0}
+    msgs = b.pose_tick([pose, other])  # one tick, two robots: one message per topic
+    assert [m.topic for m in msgs] == ["/tf", "/robots/poses", "/zigloc/estimates",
                                        "/scene/robots"]  # fmt: skip
-    assert msgs[0].stamp_ns == 101_500_000_000
-    assert msgs[1].value()["child_frame_id"] == "robot_2"
-    pif = msgs[0].value()  # the format-string JSON is the planar pose, as json.loads reads it
-    assert pif["pose"]["position"] == {"x": 1.0, "y": 2.0, "z": 0.0}
-    assert (
-        abs(2 * math.atan2(pif["pose"]["orientation"]["z"], pif["pose"]["orientation"]["w"]) - 0.5)
-        < 1e-15
-    )
-    assert pif["timestamp"] == {"sec": 101, "nsec": 500_000_000}
-    assert [m.topic for m in b.pose({**pose, "time": 1.6})] == ["/robots/2/pose", "/tf"]
+    assert all(m.stamp_ns == 101_500_000_000 for m in msgs)  # the newest pose's time
+    tfs = msgs[0].value()["transforms"]  # format-string JSON, as json.loads reads it
+    assert [tf["child_frame_id"] for tf in tfs] == ["robot_2", "robot_1"]
+    assert tfs[0]["translation"] == {"x": 1.0, "y": 2.0, "z": 0.0}
+    assert abs(2 * math.atan2(tfs[0]["rotation"]["z"], tfs[0]["rotation"]["w"]) - 0.5) < 1e-15
+    assert tfs[0]["timestamp"] == {"sec": 101, "nsec": 500_000_000}
+    assert tfs[1]["timestamp"] == {"sec": 101, "nsec": 400_000_000}
+    every = msgs[1].value()  # every robot with a fix, in id order
+    assert [q["position"]["x"] for q in every["poses"]] == [-1.0, 1.0]
+    assert [e["robot"] for e in msgs[2].value()["robots"]] == [1, 2]
+    assert len(msgs[3].value()["entities"]) == 2
+    later = b.pose_tick([{**pose, "time": 1.6}])  # estimates and scene not due yet
+    assert [m.topic for m in later] == ["/tf", "/robots/poses"]
+    assert len(later[1].value()["poses"]) == 2  # robot 1 is still drawn
+    unread = b.pose_tick([{**pose, "time": 2.0}], want=lambda t: t == "/tf")
+    assert [m.topic for m in unread] == ["/tf"]  # a topic no sink reads is not built
     lm = {"id": 7, "x": 0.0, "y": 0.0, "cov": [0.01, 0, 0, 0.01]}
     b.landmarks({"landmarks": [lm, {**lm, "id": 8}]}, 2.0)
     upd = b.landmarks({"landmarks": [lm]}, 3.0)[0].value()
     assert [d["id"] for d in upd["deletions"]] == ["landmark_8"]
-    assert b.sighting(2, [9], 2.0) == []  # no pose of robot 9: no line
+    assert b.sightings([(2, [9])], 2.0) == []  # no pose of robot 9: no line
+    lines = b.sightings([(2, [1]), (1, [2]), (2, [1])], 2.0)[0].value()["entities"]
+    assert sorted(e["id"] for e in lines) == ["sighting_1_2", "sighting_2_1"]
 
     from gateway.core.bus import CoordinatorReset, InvalidMessage, RobotJoined
 
@@ -385,7 +402,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from gateway.logs import setup_logging
 from gateway.outputs.foxglove.recording import RotatingRecorder
-from gateway.outputs.foxglove.schemas import ESTIMATE
+from gateway.outputs.foxglove.schemas import ESTIMATES
 
 setup_logging("info", "json", stream=sys.stdout)
 # The disk is "full" at 256 KiB: writes past it fail with EFBIG (Python ignores SIGXFSZ).
@@ -395,7 +412,7 @@ cfg = SimpleNamespace(queue=100000, file_bytes=1 << 30, file_age_s=3600.0, keep_
 rec = RotatingRecorder(Path(sys.argv[1]), cfg)
 rec.start()
 for i in range(3000):  # ~3 MB of incompressible messages, in batches
-    rec.write("/zigloc/estimates", ESTIMATE, b'{"n":"%s"}' % os.urandom(500).hex().encode(), i)
+    rec.write("/zigloc/estimates", ESTIMATES, b'{"n":"%s"}' % os.urandom(500).hex().encode(), i)
     if i % 100 == 0:
         time.sleep(0.01)
 rec.stop()
@@ -432,7 +449,7 @@ def test_the_layout_and_the_demo_config_name_real_channels(tmp_path: Path) -> No
     assert panels["3D!zigloc-map"]["followTf"] == "map"
     patterns = [re.compile("^" + re.escape(t).replace("<id>", r"\d+") + "$") for t in TOPICS]
     topics = set(panels["3D!zigloc-map"]["topics"])
-    topics |= {p["value"].split("{")[0] for p in panels["Plot!zigloc-sigma"]["paths"]}
+    topics |= {re.split(r"[.{]", p["value"])[0] for p in panels["Plot!zigloc-sigma"]["paths"]}
     topics.add(panels["Table!zigloc-links"]["topicPath"].split(".")[0])
     topics.add(panels["RosOut!zigloc-log"]["topicToRender"])
     assert topics and all(any(p.match(t) for p in patterns) for t in topics), topics
@@ -446,7 +463,7 @@ def test_the_recorder_rotates_by_size_and_age_and_keeps_the_newest(tmp_path: Pat
     from types import SimpleNamespace
 
     from gateway.outputs.foxglove.recording import RotatingRecorder
-    from gateway.outputs.foxglove.schemas import ESTIMATE
+    from gateway.outputs.foxglove.schemas import ESTIMATES
 
     cfg = SimpleNamespace(queue=10000, file_bytes=20_000, file_age_s=3600.0, keep_files=3,
                           chunk_bytes=4096)  # fmt: skip
@@ -454,7 +471,7 @@ def test_the_recorder_rotates_by_size_and_age_and_keeps_the_newest(tmp_path: Pat
     rec.start()
     rng = np.random.default_rng(0)
     for i in range(400):  # ~400 KB of incompressible messages: rotations by size
-        rec.write("/zigloc/estimates", ESTIMATE, b'{"n":"%s"}' % rng.bytes(500).hex().encode(), i)
+        rec.write("/zigloc/estimates", ESTIMATES, b'{"n":"%s"}' % rng.bytes(500).hex().encode(), i)
         if i % 50 == 0:
             time.sleep(0.05)
     rec.stop()
@@ -470,7 +487,7 @@ def test_the_recorder_rotates_by_size_and_age_and_keeps_the_newest(tmp_path: Pat
     rec = RotatingRecorder(tmp_path / "age", cfg)
     rec.start()
     for i in range(6):
-        rec.write("/zigloc/estimates", ESTIMATE, b'{"n":1}', i)
+        rec.write("/zigloc/estimates", ESTIMATES, b'{"n":1}', i)
         time.sleep(0.15)
     rec.stop()
     assert rec.report()["rotations"] >= 2

@@ -98,12 +98,12 @@ class _Exporter:
             self.out.write(m.topic, m.schema, m.data(), m.stamp_ns)
 
     def poses(self, poses: list[dict[str, Any]]) -> None:
-        for p in poses:
-            self.write(self.builder.pose(p))
+        """One estimator step's poses: one tick of the pose channels (every pose kept)."""
+        self.write(self.builder.pose_tick(poses))
 
     def event(self, ev: Any) -> None:
         if isinstance(ev, RobotSighted):
-            self.write(self.builder.sighting(ev.robot, list(ev.seen), self.t()))
+            self.write(self.builder.sightings([(ev.robot, list(ev.seen))], self.t()))
         elif (fault := fault_log(ev)) is not None:
             self.write(self.builder.log(*fault, self.t()))
 

@@ -12,10 +12,16 @@ square roots of the position covariance's eigenvalues, turned along its major ax
 ellipse, arrow and label are one entity locked to its frame ``robot_<id>``: the transform
 moves it at the pose rate, the entity is re-sent when its ellipse changes (or once a second).
 
+Poses come in ticks (``ChannelBuilder.pose_tick``: the live output's ``pose_hz``, an export's
+estimator steps): each tick is one message per topic with every robot in it, not one per
+robot, so the cost per second does not grow with messages times robots.
+
 Topics (``TOPICS`` lists them with their schemas):
 
-- ``/robots/<id>/pose`` ``foxglove.PoseInFrame``, ``/tf`` ``foxglove.FrameTransform``;
-- ``/zigloc/estimates`` ``zigloc.Estimate``: every pose with its covariance and sigmas (plots);
+- ``/tf`` ``foxglove.FrameTransforms`` (map -> robot_<id> of each robot with a new pose: the
+  poses themselves), ``/robots/poses`` ``foxglove.PosesInFrame`` (every robot, id order);
+- ``/zigloc/estimates`` ``zigloc.Estimates``: the poses with their covariance and sigmas
+  (``robots[]``, for plots);
 - ``/scene/robots``, ``/scene/landmarks``, ``/scene/sightings`` ``foxglove.SceneUpdate``;
 - ``/zigloc/links`` (``ROBOTS``), ``/zigloc/status`` (``STATUS``) JSON;
 - ``/zigloc/log`` ``foxglove.Log`` (faults: invalid messages, leaves, resets, radio down);
@@ -27,6 +33,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,9 +53,9 @@ TEXT_COLOR = {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0}
 LOG_INFO, LOG_WARNING, LOG_ERROR = 2, 3, 4
 
 TOPICS: dict[str, ChannelSchema] = {
-    "/robots/<id>/pose": schemas.POSE_IN_FRAME,
-    "/tf": schemas.FRAME_TRANSFORM,
-    "/zigloc/estimates": schemas.ESTIMATE,
+    "/tf": schemas.FRAME_TRANSFORMS,
+    "/robots/poses": schemas.POSES_IN_FRAME,
+    "/zigloc/estimates": schemas.ESTIMATES,
     "/scene/robots": schemas.SCENE_UPDATE,
     "/scene/landmarks": schemas.SCENE_UPDATE,
     "/scene/sightings": schemas.SCENE_UPDATE,
@@ -64,8 +71,8 @@ TOPICS: dict[str, ChannelSchema] = {
 @dataclass(frozen=True, slots=True)
 class Message:
     """One message for one channel: ``stamp_ns`` is its log time (ns). ``message`` is the
-    JSON value; the hot ones (a pose and its transform, ten a second per robot) come
-    already encoded as ``encoded`` instead (the same JSON, made by a format string)."""
+    JSON value; the hot ones (a tick's transforms and poses) come already encoded as
+    ``encoded`` instead (the same JSON, made by format strings)."""
 
     topic: str
     schema: ChannelSchema
@@ -84,6 +91,10 @@ class Message:
         return self.message if self.message is not None else json.loads(self.data())
 
 
+def _every(topic: str) -> bool:
+    return True
+
+
 def _num(v: float) -> str:
     """A float as ``json.dumps`` writes it (repr), for the format-string messages."""
     return repr(float(v))
@@ -95,10 +106,6 @@ def _planar_json(x: float, y: float, yaw: float) -> tuple[str, str]:
     half = yaw / 2
     orientation = f'{{"x":0.0,"y":0.0,"z":{_num(math.sin(half))},"w":{_num(math.cos(half))}}}'
     return position, orientation
-
-
-def pose_topic(robot: int) -> str:
-    return f"/robots/{robot}/pose"
 
 
 def truth_topic(robot: int) -> str:
@@ -178,51 +185,105 @@ class ChannelBuilder:
         self._landmarks: set[int] = set()
         self._scene: dict[int, tuple[int, float, float]] = {}  # robot -> entity sent (ns, sigmas)
         self._estimate_sent: dict[int, int] = {}  # robot -> stamp of its last estimate (ns)
+        self._pose_json: dict[int, tuple[str, str]] = {}  # robot -> its position, orientation
 
     def ns(self, fleet_t: float) -> int:
         return round((fleet_t + self.epoch_s) * 1e9)
 
-    def pose(self, p: dict[str, Any]) -> list[Message]:
-        """A ``POSE``: with a fix (mode 3), its PoseInFrame and FrameTransform, and when due
-        its estimate (``ESTIMATE_PERIOD_S``) and scene entity; without one (mode 1) only its
-        estimate (why it is held)."""
-        rid = p["robot"]
-        t = p.get("time")
-        ns = self.ns(t if t is not None else 0.0)
-        if p.get("mode", 3) < 2:
-            est = {k: v for k, v in p.items() if k != "class"}
-            return [Message("/zigloc/estimates", schemas.ESTIMATE, est, ns)]
-        self.poses[rid] = p
-        cov = p["cov"]
+    def pose_tick(
+        self, batch: list[dict[str, Any]], want: Callable[[str], bool] = _every
+    ) -> list[Message]:
+        """One tick's ``POSE`` objects (the newest of each robot since the last tick) as at
+        most four messages, each built only when ``want(topic)`` (a sink reads it):
+
+        - ``/tf``: one ``FrameTransforms``, map -> robot_<id> for each robot with a fix here;
+        - ``/robots/poses``: one ``PosesInFrame`` of every robot with a fix (robot id order);
+        - ``/zigloc/estimates``: those due (``ESTIMATE_PERIOD_S``) and those without a fix
+          (mode 1: why it is held), in one ``zigloc.Estimates``;
+        - ``/scene/robots``: the entities due (``_scene_due``) in one ``SceneUpdate``.
+
+        Stamped with the newest pose's time; each transform has its own pose's time."""
+        fixed: list[tuple[dict[str, Any], int]] = []
+        held: list[tuple[dict[str, Any], int]] = []
+        for p in batch:
+            t = p.get("time")
+            ns = self.ns(t if t is not None else 0.0)
+            if p.get("mode", 3) < 2:
+                held.append((p, ns))
+                continue
+            rid = p["robot"]
+            self.poses[rid] = p
+            self._pose_json[rid] = _planar_json(p["x"], p["y"], p["yaw"])
+            fixed.append((p, ns))
+        if not fixed and not held:
+            return []
+        ns = max(n for _, n in fixed + held)
+        out: list[Message] = []
+        if fixed and want("/tf"):
+            out.append(self._transforms(fixed, ns))
+        if fixed and want("/robots/poses"):
+            out.append(self._poses_in_frame(ns))
+        if want("/zigloc/estimates"):
+            due = [(p, n) for p, n in fixed if self._due(self._estimate_sent, p["robot"], n)]
+            if due or held:
+                out.append(self._estimates(due, held, ns))
+        if fixed and want("/scene/robots"):
+            ents = [
+                self._robot_entity(p["robot"], p, stamp(n))
+                for p, n in fixed
+                if self._scene_due(p["robot"], n, p["cov"])
+            ]
+            if ents:
+                out.append(Message("/scene/robots", schemas.SCENE_UPDATE, scene_update(ents), ns))
+        return out
+
+    def _transforms(self, fixed: list[tuple[dict[str, Any], int]], ns: int) -> Message:
+        parts = []
+        for p, n in fixed:
+            rid = p["robot"]
+            position, orientation = self._pose_json[rid]
+            sec, nsec = divmod(n, 1_000_000_000)
+            parts.append(
+                f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"parent_frame_id":"{MAP_FRAME}",'
+                f'"child_frame_id":"{robot_frame(rid)}","translation":{position},'
+                f'"rotation":{orientation}}}'
+            )
+        data = f'{{"transforms":[{",".join(parts)}]}}'.encode()
+        return Message("/tf", schemas.FRAME_TRANSFORMS, None, ns, data)
+
+    def _poses_in_frame(self, ns: int) -> Message:
         sec, nsec = divmod(ns, 1_000_000_000)
-        ts = f'{{"sec":{sec},"nsec":{nsec}}}'
-        position, orientation = _planar_json(p["x"], p["y"], p["yaw"])
-        in_frame = (
-            f'{{"timestamp":{ts},"frame_id":"{MAP_FRAME}",'
-            f'"pose":{{"position":{position},"orientation":{orientation}}}}}'
+        poses = ",".join(
+            f'{{"position":{pos},"orientation":{ori}}}'
+            for _, (pos, ori) in sorted(self._pose_json.items())
         )
-        tf = (
-            f'{{"timestamp":{ts},"parent_frame_id":"{MAP_FRAME}",'
-            f'"child_frame_id":"{robot_frame(rid)}","translation":{position},'
-            f'"rotation":{orientation}}}'
-        )
-        out = [
-            Message(pose_topic(rid), schemas.POSE_IN_FRAME, None, ns, in_frame.encode()),
-            Message("/tf", schemas.FRAME_TRANSFORM, None, ns, tf.encode()),
-        ]
-        if self._due(self._estimate_sent, rid, ns, ESTIMATE_PERIOD_S):
+        data = (
+            f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":"{MAP_FRAME}",'
+            f'"poses":[{poses}]}}'
+        ).encode()
+        return Message("/robots/poses", schemas.POSES_IN_FRAME, None, ns, data)
+
+    @staticmethod
+    def _estimates(
+        due: list[tuple[dict[str, Any], int]], held: list[tuple[dict[str, Any], int]], ns: int
+    ) -> Message:
+        rows = []
+        for p, _ in due:
+            cov = p["cov"]
             est = {k: v for k, v in p.items() if k != "class"}
             est["sigma_xy_m"] = math.sqrt(max(0.0, (cov[0] + cov[4]) / 2))
             est["sigma_yaw_rad"] = math.sqrt(max(0.0, cov[8]))
-            out.append(Message("/zigloc/estimates", schemas.ESTIMATE, est, ns))
-        if self._scene_due(rid, ns, cov):
-            out.append(self._robot_entity(rid, p, stamp(ns), ns))
-        return out
+            rows.append(est)
+        rows += [{k: v for k, v in p.items() if k != "class"} for p, _ in held]
+        rows.sort(key=lambda e: e["robot"])
+        return Message(
+            "/zigloc/estimates", schemas.ESTIMATES, {"timestamp": stamp(ns), "robots": rows}, ns
+        )
 
     @staticmethod
-    def _due(sent: dict[int, int], rid: int, ns: int, period_s: float) -> bool:
+    def _due(sent: dict[int, int], rid: int, ns: int) -> bool:
         last = sent.get(rid)
-        if last is not None and 0 <= ns - last < period_s * 1e9:
+        if last is not None and 0 <= ns - last < ESTIMATE_PERIOD_S * 1e9:
             return False
         sent[rid] = ns
         return True
@@ -241,7 +302,7 @@ class ChannelBuilder:
         self._scene[rid] = (ns, major, minor)
         return True
 
-    def _robot_entity(self, rid: int, p: dict[str, Any], ts: dict[str, int], ns: int) -> Message:
+    def _robot_entity(self, rid: int, p: dict[str, Any], ts: dict[str, int]) -> dict[str, Any]:
         """The robot's 1-sigma ellipse, heading arrow and label, in its own frame."""
         major, minor, angle = ellipse(p["cov"], 3)
         cyl = {
@@ -262,7 +323,7 @@ class ChannelBuilder:
             "texts": [_text(0.0, 0.0, f"robot {rid}")],
             "metadata": [{"key": "robot", "value": str(rid)}],
         }  # fmt: skip
-        return Message("/scene/robots", schemas.SCENE_UPDATE, scene_update([entity]), ns)
+        return entity
 
     def landmarks(self, map_obj: dict[str, Any], fleet_t: float) -> list[Message]:
         """A ``MAP``: one SceneUpdate with every landmark's ellipse, marker and label (grey:
@@ -296,44 +357,37 @@ class ChannelBuilder:
         update = {"deletions": deletions, "entities": entities}
         return [Message("/scene/landmarks", schemas.SCENE_UPDATE, update, ns)]
 
-    def sighting(self, robot: int, seen: list[int], fleet_t: float) -> list[Message]:
-        """Robot ``robot`` saw ``seen``: a line from it to each, between their newest poses,
-        gone after ``SIGHTING_LIFETIME_S``."""
-        a = self.poses.get(robot)
-        if a is None:
-            return []
+    def sightings(self, seen_by: list[tuple[int, list[int]]], fleet_t: float) -> list[Message]:
+        """A tick's robot-robot sightings, (robot, the robots it saw): one SceneUpdate with a
+        line from each robot to each it saw, between their newest poses, gone after
+        ``SIGHTING_LIFETIME_S``; a robot with no pose yet draws no line."""
         ns = self.ns(fleet_t)
         ts = stamp(ns)
         life = stamp(round(SIGHTING_LIFETIME_S * 1e9))
-        entities = []
-        for s in seen:
-            b = self.poses.get(s)
-            if b is None:
-                continue
-            line = {
-                "type": 0,
-                "pose": planar_pose(0.0, 0.0),
-                "thickness": 0.03,
-                "scale_invariant": False,
-                "points": [
-                    {"x": a["x"], "y": a["y"], "z": 0.05},
-                    {"x": b["x"], "y": b["y"], "z": 0.05},
-                ],
-                "color": SIGHTING_COLOR,
-            }
-            entities.append(
-                {**_entity(f"sighting_{robot}_{s}", ts, lines=[line]), "lifetime": life}
-            )
+        entities: dict[str, dict[str, Any]] = {}  # one line per pair: the newest sighting
+        for robot, seen in seen_by:
+            a = self.poses.get(robot)
+            for s in seen:
+                b = self.poses.get(s)
+                if a is None or b is None:
+                    continue
+                line = {
+                    "type": 0,
+                    "pose": planar_pose(0.0, 0.0),
+                    "thickness": 0.03,
+                    "scale_invariant": False,
+                    "points": [
+                        {"x": a["x"], "y": a["y"], "z": 0.05},
+                        {"x": b["x"], "y": b["y"], "z": 0.05},
+                    ],
+                    "color": SIGHTING_COLOR,
+                }
+                eid = f"sighting_{robot}_{s}"
+                entities[eid] = {**_entity(eid, ts, lines=[line]), "lifetime": life}
         if not entities:
             return []
-        return [
-            Message(
-                "/scene/sightings",
-                schemas.SCENE_UPDATE,
-                {"deletions": [], "entities": entities},
-                ns,
-            )
-        ]
+        update = scene_update(list(entities.values()))
+        return [Message("/scene/sightings", schemas.SCENE_UPDATE, update, ns)]
 
     def links(self, robots_obj: dict[str, Any], fleet_t: float) -> list[Message]:
         """A ``ROBOTS`` object (LQI, RSSI, lost, battery per robot) on ``/zigloc/links``."""

@@ -2,15 +2,18 @@
 (``[foxglove]``) and the rotating MCAP recorder (``[record]``), either or both.
 
 On the event loop it only queues (and with no client subscribed and no recording, not even
-that: a new robot's pose topic is advertised, nothing is built): the bus handler puts poses,
-sightings and faults into one bounded ``OutboundQueue`` (the newest unsent pose of a robot
-replaces the older one, counted as a drop; poses are paced to ``pose_hz`` per robot; other
-objects drop oldest-first past the limit, counted). Once a second the loop adds the links and
-status (the registry lives on the loop), every 0.2 s the true poses where a simulator knows
-them. A worker thread, every 50 ms (one batch: no thread switch per event), turns what is
-queued into messages (``channels.ChannelBuilder``), reads the map and the current poses
-(thread-safe through the estimator feed), JSON-encodes each message once and hands it to the
-sinks; neither sink blocks it (the SDK queues per client, the recorder per disk).
+that): the bus handler keeps the newest pose of each robot (latest wins: a newer one replaces
+it until the next tick, counted as ``paced``) and queues sightings and faults (bounded: past
+``queue`` the oldest drops, counted). Once a second the loop adds the links and status (the
+registry lives on the loop), every 0.2 s the true poses where a simulator knows them.
+
+A worker thread ticks at ``pose_hz``. Each tick turns what is queued into messages
+(``channels.ChannelBuilder``): one ``/tf``, one ``/robots/poses``, one ``/zigloc/estimates``,
+one ``/scene/robots`` and one ``/scene/sightings`` with every robot in it, each built only if
+a sink reads its topic (a client subscribed to it, or the recording). Once a second it reads
+the map and the current poses (thread-safe through the estimator feed). Each message is
+JSON-encoded once for both sinks, and neither blocks it (the SDK queues per client, the
+recorder per disk).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import contextlib
 import json
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -28,7 +32,6 @@ import structlog
 
 from gateway.api import schema
 from gateway.api.handlers import GatewayState
-from gateway.api.watch import OutboundQueue
 from gateway.config import FoxgloveConfig, RecordConfig
 from gateway.core.bus import (
     CoordinatorReset,
@@ -40,7 +43,7 @@ from gateway.core.bus import (
     StateBus,
 )
 from gateway.core.counters import Counters
-from gateway.outputs.foxglove.channels import TOPICS, ChannelBuilder, Message, fault_log, pose_topic
+from gateway.outputs.foxglove.channels import TOPICS, ChannelBuilder, Message, fault_log
 from gateway.outputs.foxglove.live import WebSocketSink
 from gateway.outputs.foxglove.recording import RotatingRecorder, name_thread
 
@@ -48,8 +51,8 @@ log = structlog.get_logger("zigloc.foxglove")
 
 STATE_PERIOD_S = 1.0  # links, status, map and unsent current poses this often
 TRUTH_PERIOD_S = 0.2
-WORKER_PERIOD_S = 0.05  # the worker takes what is due this often: one batch, no wake per event
-OUTPUT_COUNTERS = ("messages", "build_errors", "snapshots", "loop_cpu_us")
+OUTPUT_COUNTERS = ("messages", "ticks", "paced", "dropped", "build_errors", "snapshots",
+                   "loop_cpu_us")  # fmt: skip
 FIXED_TOPICS = [t for t in TOPICS if "<id>" not in t and "/raw/" not in t]
 
 
@@ -84,13 +87,14 @@ class FoxgloveOutput:
         self.ws = WebSocketSink(fox.listen, fox.allow_remote, fox.client_backlog) if fox else None
         self.recorder = RotatingRecorder(Path(rec.mcap), rec) if rec else None
         self.sinks: list[Any] = [s for s in (self.ws, self.recorder) if s is not None]
-        pose_hz = fox.pose_hz if fox else 10.0
-        self.queue = OutboundQueue(fox.queue if fox else 1024, 1.0 / pose_hz)
+        self.tick_s = 1.0 / (fox.pose_hz if fox else 10.0)
+        self.limit = fox.queue if fox else 1024
+        self.latest: dict[int, dict[str, Any]] = {}  # robot -> its newest pose since the tick
+        self.other: deque[dict[str, Any]] = deque()  # sightings, faults, state: in order
         self.lock = threading.Lock()
         self.wake = threading.Event()
         self.builder = ChannelBuilder(epoch_s=time.time() - fleet_now())
         self.counters = Counters(OUTPUT_COUNTERS)
-        self._advertised: set[int] = set()
         self._stop = False
         self._ticker: asyncio.Task[None] | None = None
         self._thread = threading.Thread(target=self._run, name="zigloc-foxglove", daemon=True)
@@ -140,8 +144,7 @@ class FoxgloveOutput:
         )
 
     def report(self) -> dict[str, Any]:
-        out: dict[str, Any] = {**self.counters, "queued": len(self.queue),
-                               "dropped": self.queue.dropped}  # fmt: skip
+        out: dict[str, Any] = {**self.counters, "queued": len(self.latest) + len(self.other)}
         if self.ws is not None:
             out["websocket"] = self.ws.report()
         if self.recorder is not None:
@@ -157,24 +160,29 @@ class FoxgloveOutput:
             self.counters["loop_cpu_us"] += round((time.thread_time() - t0) * 1e6)
 
     def _queue_event(self, ev: Any) -> None:
-        if not self.active():  # nobody reads: only new robots' topics are advertised
-            if isinstance(ev, PosesEstimated):
-                for p in ev.poses:
-                    if p["robot"] not in self._advertised:
-                        self._advertise(p)
+        if not self.active():  # nobody reads: nothing is queued
             return
-        now = time.monotonic()
         with self.lock:
             if isinstance(ev, PosesEstimated):
+                latest = self.latest
                 for p in ev.poses:
-                    self.queue.put(p, now)
+                    if p["robot"] in latest:
+                        self.counters["paced"] += 1
+                    latest[p["robot"]] = p
             elif isinstance(ev, RobotSighted):
-                self.queue.put({"class": "SIGHTING", "robot": ev.robot, "seen": list(ev.seen),
-                                "t": self.fleet_now()})  # fmt: skip
+                self._put({"class": "SIGHTING", "robot": ev.robot, "seen": list(ev.seen),
+                           "t": self.fleet_now()})  # fmt: skip
             elif (fault := fault_log(ev)) is not None:
                 level, name, text = fault
-                self.queue.put({"class": "FAULT", "level": level, "name": name, "text": text,
-                                "t": self.fleet_now()})  # fmt: skip
+                self._put({"class": "FAULT", "level": level, "name": name, "text": text,
+                           "t": self.fleet_now()})  # fmt: skip
+
+    def _put(self, obj: dict[str, Any]) -> None:
+        """Queue ``obj`` (the lock held); past ``queue`` the oldest is dropped, counted."""
+        if len(self.other) >= self.limit:
+            self.other.popleft()
+            self.counters["dropped"] += 1
+        self.other.append(obj)
 
     async def _tick(self) -> None:
         n = 0
@@ -203,45 +211,65 @@ class FoxgloveOutput:
             if objs:
                 with self.lock:
                     for o in objs:
-                        self.queue.put(o)
+                        self._put(o)
 
     # --- worker thread -------------------------------------------------------------------
     def _run(self) -> None:
         name_thread("zigloc-fox")  # its CPU time is told apart in /proc (bench/foxglove.py)
+        due = time.monotonic()
         while not self._stop:
-            self.wake.wait(WORKER_PERIOD_S)  # set only to stop
+            due += self.tick_s
+            self.wake.wait(max(0.0, due - time.monotonic()))  # set only to stop
+            due = max(due, time.monotonic() - self.tick_s)  # a late tick does not make a burst
             with self.lock:
-                objs, _ = self.queue.take(time.monotonic())
+                poses, self.latest = list(self.latest.values()), {}
+                objs = list(self.other)
+                self.other.clear()
             try:
-                self._emit(objs)
+                self._emit(poses, objs)
             except Exception:  # one bad object must not stop the output
                 self.counters["build_errors"] += 1
-                log.exception("foxglove_build_failed", objects=len(objs))
+                log.exception("foxglove_build_failed", objects=len(objs), poses=len(poses))
 
-    def _emit(self, objs: list[dict[str, Any]]) -> None:
-        active = self.active()
+    def _wants(self) -> Callable[[str], bool]:
+        """Whether any sink reads a topic (asked once per topic per tick)."""
+        known: dict[str, bool] = {}
+
+        def want(topic: str) -> bool:
+            w = known.get(topic)
+            if w is None:
+                w = known[topic] = any(s.wants(topic) for s in self.sinks)
+            return w
+
+        return want
+
+    def _emit(self, poses: list[dict[str, Any]], objs: list[dict[str, Any]]) -> None:
+        """One tick: the poses first (a sighting's line joins the newest ones), then the
+        sightings as one update, then the rest in the order queued."""
+        if not self.active():  # the last client left while these were queued
+            return
+        self.counters["ticks"] += 1
+        want = self._wants()
+        rest: list[Message] = []
+        seen_by: list[tuple[int, list[int]]] = []
+        seen_t = 0.0
         for o in objs:
-            if not active:  # the last client left while these were queued
-                if o.get("class") == "POSE":
-                    self._advertise(o)
-                continue
-            for m in self._messages(o):
-                self._send(m)
-
-    def _advertise(self, pose: dict[str, Any]) -> None:
-        """A new robot's pose topic is advertised (no message) while nobody listens."""
-        rid = pose["robot"]
-        if self.ws is not None and rid not in self._advertised:
-            self._advertised.add(rid)
-            self.ws.write_schema_only(pose_topic(rid), TOPICS["/robots/<id>/pose"])
+            cls = o.get("class")
+            if cls == "SIGHTING":
+                seen_by.append((o["robot"], o["seen"]))
+                seen_t = o["t"]
+            elif cls == "SNAPSHOT":
+                rest += self._snapshot(o["t"], poses, want)
+            else:
+                rest += self._messages(o)
+        out = self.builder.pose_tick(poses, want)
+        if seen_by and want("/scene/sightings"):
+            out += self.builder.sightings(seen_by, seen_t)
+        for m in out + rest:
+            self._send(m)
 
     def _messages(self, o: dict[str, Any]) -> list[Message]:
         b, cls = self.builder, o.get("class")
-        if cls == "POSE":
-            self._advertised.add(o["robot"])
-            return b.pose(o)
-        if cls == "SIGHTING":
-            return b.sighting(o["robot"], o["seen"], o["t"])
         if cls == "FAULT":
             return b.log(o["level"], o["name"], o["text"], o["t"])
         if cls == "ROBOTS":
@@ -250,19 +278,23 @@ class FoxgloveOutput:
             return b.status(o["obj"], o["t"])
         if cls == "TRUTH":
             return b.truth(o["obj"], o["t"])
-        if cls == "SNAPSHOT":
-            return self._snapshot(o["t"])
         return []
 
-    def _snapshot(self, t: float) -> list[Message]:
-        """The map, and each robot's current pose where it differs from the last one sent
-        (a correlated update moved it, or the robot has gone quiet since its last one)."""
+    def _snapshot(
+        self, t: float, poses: list[dict[str, Any]], want: Callable[[str], bool]
+    ) -> list[Message]:
+        """The map; and each robot's current pose, where it differs from the last one sent
+        (a correlated update moved it, or the robot has gone quiet since), joins the tick's
+        ``poses`` unless a newer one of that robot is already there."""
         self.counters["snapshots"] += 1
-        out = self.builder.landmarks(schema.map_object(self.state.landmarks()), t)
+        in_tick = {p["robot"] for p in poses}
         for p in self.state.poses():
-            if p.get("mode") == 3 and p != self.builder.poses.get(p["robot"]):
-                out += self.builder.pose(p)
-        return out
+            rid = p["robot"]
+            if p.get("mode") == 3 and rid not in in_tick and p != self.builder.poses.get(rid):
+                poses.append(p)
+        if not want("/scene/landmarks"):
+            return []
+        return self.builder.landmarks(schema.map_object(self.state.landmarks()), t)
 
     def _send(self, m: Message) -> None:
         data: bytes | None = None

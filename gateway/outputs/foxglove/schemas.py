@@ -1,9 +1,9 @@
 """The JSON schemas of the channels: Foxglove's well-known types (``foxglove.PoseInFrame``,
-``foxglove.FrameTransform``, ``foxglove.SceneUpdate``, ``foxglove.Log``; the fields zigloc
-fills, named and typed as in Foxglove's own schemas, so the app's 3D, Log and Plot panels
-read them) and zigloc's JSON channels (``zigloc.Estimate``, ``zigloc.Links``, ...). Every
-message is JSON-encoded; a schema is a ``ChannelSchema`` (name, ``jsonschema``, its text).
-No I/O.
+``foxglove.PosesInFrame``, ``foxglove.FrameTransforms``, ``foxglove.SceneUpdate``,
+``foxglove.Log``; the fields zigloc fills, named and typed as in Foxglove's own schemas, so
+the app's 3D, Log and Plot panels read them) and zigloc's JSON channels
+(``zigloc.Estimates``, ``zigloc.Links``, ...). Every message is JSON-encoded; a schema is a
+``ChannelSchema`` (name, ``jsonschema``, its text). No I/O.
 """
 
 from __future__ import annotations
@@ -90,13 +90,14 @@ def _schema(name: str, body: dict[str, Any]) -> ChannelSchema:
 POSE_IN_FRAME = _schema(
     "foxglove.PoseInFrame", _obj({"timestamp": TIME, "frame_id": STR, "pose": POSE})
 )
-FRAME_TRANSFORM = _schema(
-    "foxglove.FrameTransform",
-    _obj(
-        {"timestamp": TIME, "parent_frame_id": STR, "child_frame_id": STR,
-         "translation": VEC3, "rotation": QUAT}
-    ),
+POSES_IN_FRAME = _schema(
+    "foxglove.PosesInFrame", _obj({"timestamp": TIME, "frame_id": STR, "poses": _array(POSE)})
+)
+TRANSFORM = _obj(
+    {"timestamp": TIME, "parent_frame_id": STR, "child_frame_id": STR,
+     "translation": VEC3, "rotation": QUAT}
 )  # fmt: skip
+FRAME_TRANSFORMS = _schema("foxglove.FrameTransforms", _obj({"transforms": _array(TRANSFORM)}))
 SCENE_UPDATE = _schema(
     "foxglove.SceneUpdate", _obj({"deletions": _array(DELETION), "entities": _array(ENTITY)})
 )
@@ -107,14 +108,12 @@ LOG = _schema(
          "error"}, "message": STR, "name": STR, "file": STR, "line": INT}
     ),
 )  # fmt: skip
-ESTIMATE = _schema(
-    "zigloc.Estimate",
-    _obj(
-        {"robot": INT, "time": NUM, "x": NUM, "y": NUM, "yaw": NUM,
-         "cov": _array(NUM), "sigma_xy_m": NUM, "sigma_yaw_rad": NUM, "n_eff": NUM,
-         "mode": INT, "robot_time": NUM}
-    ),
+ESTIMATE = _obj(
+    {"robot": INT, "time": NUM, "x": NUM, "y": NUM, "yaw": NUM,
+     "cov": _array(NUM), "sigma_xy_m": NUM, "sigma_yaw_rad": NUM, "n_eff": NUM,
+     "mode": INT, "robot_time": NUM}
 )  # fmt: skip
+ESTIMATES = _schema("zigloc.Estimates", _obj({"timestamp": TIME, "robots": _array(ESTIMATE)}))
 LINKS = _schema("zigloc.Links", _obj({"class": STR, "robots": _array(_obj({"robot": INT}))}))
 STATUS = _schema("zigloc.Status", _obj({"class": STR, "counters": {"type": "object"}}))
 RAW_FRAME = _schema("zigloc.ZnpFrame", _obj({"type": STR, "command": STR, "payload": STR}))
