@@ -44,17 +44,18 @@ FOXGLOVE_THREADS = ("zigloc-fox", "zigloc-record", "tokio-rt-worker")
 TICKS = os.sysconf("SC_CLK_TCK")
 
 
-def thread_cpu_s(pid: int, names: tuple[str, ...]) -> float:
-    """CPU seconds of the threads of ``pid`` whose OS name is one of ``names``."""
-    total = 0.0
+def thread_cpu_s(pid: int, names: tuple[str, ...]) -> dict[str, float]:
+    """CPU seconds of the threads of ``pid`` whose OS name is one of ``names``, per name."""
+    total = dict.fromkeys(names, 0.0)
     for task in Path(f"/proc/{pid}/task").iterdir():
         try:
-            if (task / "comm").read_text().strip() not in names:
+            name = (task / "comm").read_text().strip()
+            if name not in names:
                 continue
             f = (task / "stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        total += (int(f[11]) + int(f[12])) / TICKS
+        total[name] += (int(f[11]) + int(f[12])) / TICKS
     return total
 
 
@@ -140,7 +141,9 @@ def run_mode(a: argparse.Namespace, mode: str) -> dict:
             client.start()
 
         def finish() -> dict:
-            out = {"threads_cpu": thread_cpu_s(pid, FOXGLOVE_THREADS) - threads0}
+            now = thread_cpu_s(pid, FOXGLOVE_THREADS)
+            per = {k: now[k] - threads0[k] for k in now}
+            out = {"threads_cpu": sum(per.values()), "per_thread": per}
             if client is None:
                 return out
             client.stop.set()
@@ -165,6 +168,7 @@ def run_mode(a: argparse.Namespace, mode: str) -> dict:
         return run_mode(a, mode)
     if rec:
         r["mcap_bytes"] = sum(f.stat().st_size for f in rec[0].glob("*.mcap"))
+    r["load"] = os.getloadavg()[0]  # the machine's 1-minute load average as the run ended
     return r
 
 
@@ -184,7 +188,7 @@ def main() -> None:
     print(f"{a.robot_count} robots, {a.seconds:.0f} s world, {a.estimator} x {a.particles}")
     print(
         f"{'mode':<26} {'CPU %':>6} {'vs off':>7} {'own %':>6} {'p50 ms':>7} {'p99 ms':>8} "
-        f"{'client msg/s':>12} {'lost':>5} {'dropped':>7} {'own us/msg':>10}"
+        f"{'client msg/s':>12} {'lost':>5} {'dropped':>7} {'own us/msg':>10} {'load':>5}"
     )
     base = sum(r["cpu"] / r["wall"] for r in rows["off"]) / len(rows["off"])
     for mode in MODES:
@@ -203,8 +207,13 @@ def main() -> None:
                 f"{mode:<26} {100 * cpu:>6.1f} {100 * (cpu / base - 1):>+6.0f}% "
                 f"{100 * share:>5.1f}% {feed.get('latency_p50_ms', 0):>7.2f} "
                 f"{feed.get('latency_p99_ms', 0):>8.2f} {rate:>12.0f} {lost:>5} "
-                f"{fox.get('dropped', 0):>7} {1e6 * own / max(fox.get('messages', 0), 1):>10.0f}"
+                f"{fox.get('dropped', 0):>7} {1e6 * own / max(fox.get('messages', 0), 1):>10.0f} "
+                f"{r['load']:>5.1f}"
             )
+            if mode != "off":
+                per_thread = {k: round(v, 2) for k, v in d.get("per_thread", {}).items()}
+                print(f"{'':<26} own CPU s: {per_thread}, "
+                      f"event loop {fox.get('loop_cpu_us', 0) / 1e6:.2f}")  # fmt: skip
             if "mcap_bytes" in r:
                 per = r["mcap_bytes"] / (a.robot_count * r["wall"] / 3600.0)
                 print(

@@ -368,7 +368,7 @@ def test_channels_are_pure_values() -> None:
     tfs = msgs[0].value()["transforms"]  # format-string JSON, as json.loads reads it
     assert [tf["child_frame_id"] for tf in tfs] == ["robot_2", "robot_1"]
     assert tfs[0]["translation"] == {"x": 1.0, "y": 2.0, "z": 0.0}
-    assert abs(2 * math.atan2(tfs[0]["rotation"]["z"], tfs[0]["rotation"]["w"]) - 0.5) < 1e-15
+    assert abs(2 * math.atan2(tfs[0]["rotation"]["z"], tfs[0]["rotation"]["w"]) - 0.5) < 1e-8
     assert tfs[0]["timestamp"] == {"sec": 101, "nsec": 500_000_000}
     assert tfs[1]["timestamp"] == {"sec": 101, "nsec": 400_000_000}
     every = msgs[1].value()  # every robot with a fix, in id order

@@ -44,8 +44,10 @@ MAP_FRAME = "map"
 SIGHTING_LIFETIME_S = 0.5  # a robot-robot sighting's line stays this long
 SCENE_PERIOD_S = 1.0  # a robot's scene entity is sent again at least this often (fleet s)
 SCENE_CHANGE = 0.1  # or when an axis of its ellipse changed by this fraction
-ESTIMATE_PERIOD_S = 0.2  # /zigloc/estimates (plots) at most this often per robot (fleet s)
+SCENE_MIN_PERIOD_S = 0.5  # but not more often than this (fleet s)
+ESTIMATE_PERIOD_S = 0.5  # /zigloc/estimates (plots) at most this often per robot (fleet s)
 ROBOT_COLOR = {"r": 0.15, "g": 0.45, "b": 0.95, "a": 0.35}
+ROBOT_COLOR_JSON = json.dumps(ROBOT_COLOR, separators=(",", ":"))
 SURVEYED_COLOR = {"r": 0.45, "g": 0.45, "b": 0.45, "a": 0.45}
 MAPPED_COLOR = {"r": 0.95, "g": 0.55, "b": 0.1, "a": 0.45}
 SIGHTING_COLOR = {"r": 0.1, "g": 0.8, "b": 0.3, "a": 0.9}
@@ -96,8 +98,9 @@ def _every(topic: str) -> bool:
 
 
 def _num(v: float) -> str:
-    """A float as ``json.dumps`` writes it (repr), for the format-string messages."""
-    return repr(float(v))
+    """A float as JSON with 9 decimals (a nanometre, a nanoradian; the socket's poses have 4
+    and 5), for the format-string messages: three times cheaper than ``repr``."""
+    return f"{v:.9f}"
 
 
 def _planar_json(x: float, y: float, yaw: float) -> tuple[str, str]:
@@ -186,6 +189,7 @@ class ChannelBuilder:
         self._scene: dict[int, tuple[int, float, float]] = {}  # robot -> entity sent (ns, sigmas)
         self._estimate_sent: dict[int, int] = {}  # robot -> stamp of its last estimate (ns)
         self._pose_json: dict[int, tuple[str, str]] = {}  # robot -> its position, orientation
+        self._entity_json: dict[int, str] = {}  # robot -> its entity's constant part (JSON)
 
     def ns(self, fleet_t: float) -> int:
         return round((fleet_t + self.epoch_s) * 1e9)
@@ -229,12 +233,13 @@ class ChannelBuilder:
                 out.append(self._estimates(due, held, ns))
         if fixed and want("/scene/robots"):
             ents = [
-                self._robot_entity(p["robot"], p, stamp(n))
+                self._robot_entity(p["robot"], p, n)
                 for p, n in fixed
                 if self._scene_due(p["robot"], n, p["cov"])
             ]
             if ents:
-                out.append(Message("/scene/robots", schemas.SCENE_UPDATE, scene_update(ents), ns))
+                data = f'{{"deletions":[],"entities":[{",".join(ents)}]}}'.encode()
+                out.append(Message("/scene/robots", schemas.SCENE_UPDATE, None, ns, data))
         return out
 
     def _transforms(self, fixed: list[tuple[dict[str, Any], int]], ns: int) -> Message:
@@ -270,7 +275,8 @@ class ChannelBuilder:
         rows = []
         for p, _ in due:
             cov = p["cov"]
-            est = {k: v for k, v in p.items() if k != "class"}
+            est = dict(p)
+            est.pop("class", None)
             est["sigma_xy_m"] = math.sqrt(max(0.0, (cov[0] + cov[4]) / 2))
             est["sigma_yaw_rad"] = math.sqrt(max(0.0, cov[8]))
             rows.append(est)
@@ -291,39 +297,51 @@ class ChannelBuilder:
     def _scene_due(self, rid: int, ns: int, cov: list[float]) -> bool:
         """A robot's entity rides on its frame (``frame_locked``): the transform moves it at
         the pose rate, the entity itself is sent again only when its ellipse changed by more
-        than ``SCENE_CHANGE`` or ``SCENE_PERIOD_S`` has passed (fleet time)."""
+        than ``SCENE_CHANGE`` (at most every ``SCENE_MIN_PERIOD_S``) or ``SCENE_PERIOD_S``
+        has passed (fleet time)."""
         last = self._scene.get(rid)
         major, minor, _ = ellipse(cov, 3)
         if last is not None:
             t0, m0, n0 = last
+            age = ns - t0
+            if 0 <= age < SCENE_MIN_PERIOD_S * 1e9:
+                return False
             same = abs(major - m0) <= SCENE_CHANGE * m0 and abs(minor - n0) <= SCENE_CHANGE * n0
-            if same and ns - t0 < SCENE_PERIOD_S * 1e9:
+            if same and age < SCENE_PERIOD_S * 1e9:
                 return False
         self._scene[rid] = (ns, major, minor)
         return True
 
-    def _robot_entity(self, rid: int, p: dict[str, Any], ts: dict[str, int]) -> dict[str, Any]:
-        """The robot's 1-sigma ellipse, heading arrow and label, in its own frame."""
+    def _robot_entity(self, rid: int, p: dict[str, Any], ns: int) -> str:
+        """The robot's 1-sigma ellipse, heading arrow and label, in its own frame, as JSON:
+        the ellipse and stamp by format string, the rest made once per robot."""
+        rest = self._entity_json.get(rid)
+        if rest is None:
+            rest = self._entity_json[rid] = json.dumps(
+                {
+                    "frame_id": robot_frame(rid),
+                    "id": robot_frame(rid),
+                    "frame_locked": True,
+                    "arrows": [
+                        {"pose": planar_pose(0.0, 0.0), "shaft_length": 0.25,
+                         "shaft_diameter": 0.04, "head_length": 0.1, "head_diameter": 0.1,
+                         "color": ROBOT_COLOR}
+                    ],
+                    "texts": [_text(0.0, 0.0, f"robot {rid}")],
+                    "metadata": [{"key": "robot", "value": str(rid)}],
+                },
+                separators=(",", ":"),
+            )  # fmt: skip
         major, minor, angle = ellipse(p["cov"], 3)
-        cyl = {
-            "pose": planar_pose(0.0, 0.0, angle - p["yaw"]),
-            "size": {"x": 2 * major, "y": 2 * minor, "z": 0.01},
-            "bottom_scale": 1.0,
-            "top_scale": 1.0,
-            "color": ROBOT_COLOR,
-        }
-        entity = {
-            **_entity(robot_frame(rid), ts, cylinders=[cyl]),
-            "frame_id": robot_frame(rid),
-            "frame_locked": True,
-            "arrows": [
-                {"pose": planar_pose(0.0, 0.0), "shaft_length": 0.25, "shaft_diameter": 0.04,
-                 "head_length": 0.1, "head_diameter": 0.1, "color": ROBOT_COLOR}
-            ],
-            "texts": [_text(0.0, 0.0, f"robot {rid}")],
-            "metadata": [{"key": "robot", "value": str(rid)}],
-        }  # fmt: skip
-        return entity
+        half = (angle - p["yaw"]) / 2
+        sec, nsec = divmod(ns, 1_000_000_000)
+        cyl = (
+            f'{{"pose":{{"position":{{"x":0.0,"y":0.0,"z":0.0}},"orientation":{{"x":0.0,'
+            f'"y":0.0,"z":{_num(math.sin(half))},"w":{_num(math.cos(half))}}}}},'
+            f'"size":{{"x":{_num(2 * major)},"y":{_num(2 * minor)},"z":0.01}},'
+            f'"bottom_scale":1.0,"top_scale":1.0,"color":{ROBOT_COLOR_JSON}}}'
+        )
+        return f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"cylinders":[{cyl}],{rest[1:]}'
 
     def landmarks(self, map_obj: dict[str, Any], fleet_t: float) -> list[Message]:
         """A ``MAP``: one SceneUpdate with every landmark's ellipse, marker and label (grey:

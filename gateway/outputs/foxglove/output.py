@@ -4,13 +4,14 @@
 On the event loop it only queues (and with no client subscribed and no recording, not even
 that): the bus handler keeps the newest pose of each robot (latest wins: a newer one replaces
 it until the next tick, counted as ``paced``) and queues sightings and faults (bounded: past
-``queue`` the oldest drops, counted). Once a second the loop adds the links and status (the
-registry lives on the loop), every 0.2 s the true poses where a simulator knows them.
+``queue`` the oldest drops, counted). Every second the loop adds the links, every 5 s the
+status (the registry lives on the loop), every 0.2 s the true poses where a simulator knows
+them.
 
 A worker thread ticks at ``pose_hz``. Each tick turns what is queued into messages
 (``channels.ChannelBuilder``): one ``/tf``, one ``/robots/poses``, one ``/zigloc/estimates``,
 one ``/scene/robots`` and one ``/scene/sightings`` with every robot in it, each built only if
-a sink reads its topic (a client subscribed to it, or the recording). Once a second it reads
+a sink reads its topic (a client subscribed to it, or the recording). Every 2 s it reads
 the map and the current poses (thread-safe through the estimator feed). Each message is
 JSON-encoded once for both sinks, and neither blocks it (the SDK queues per client, the
 recorder per disk).
@@ -49,7 +50,9 @@ from gateway.outputs.foxglove.recording import RotatingRecorder, name_thread
 
 log = structlog.get_logger("zigloc.foxglove")
 
-STATE_PERIOD_S = 1.0  # links, status, map and unsent current poses this often
+LINKS_PERIOD_S = 1.0  # the links (ROBOTS) this often
+MAP_PERIOD_S = 2.0  # the map and the unsent current poses this often
+STATUS_PERIOD_S = 5.0  # the STATUS counters this often
 TRUTH_PERIOD_S = 0.2
 OUTPUT_COUNTERS = ("messages", "ticks", "paced", "dropped", "build_errors", "snapshots",
                    "loop_cpu_us")  # fmt: skip
@@ -186,7 +189,14 @@ class FoxgloveOutput:
 
     async def _tick(self) -> None:
         n = 0
-        per_state = round(STATE_PERIOD_S / TRUTH_PERIOD_S)
+        every = {
+            k: round(v / TRUTH_PERIOD_S)
+            for k, v in (
+                ("links", LINKS_PERIOD_S),
+                ("map", MAP_PERIOD_S),
+                ("status", STATUS_PERIOD_S),
+            )
+        }
         while True:
             await asyncio.sleep(TRUTH_PERIOD_S)
             n += 1
@@ -194,13 +204,15 @@ class FoxgloveOutput:
                 continue
             t0 = time.thread_time()
             objs: list[dict[str, Any]] = []
-            if n % per_state == 0:
-                t = self.fleet_now()
-                objs += [
-                    {"class": "ROBOTS", "t": t, "obj": schema.robots_object(self.state.robots())},
-                    {"class": "STATUS", "t": t, "obj": self.state.status()},
-                    {"class": "SNAPSHOT", "t": t},  # the worker reads the map and poses
-                ]
+            t = self.fleet_now()
+            if n % every["links"] == 0 and self._wanted("/zigloc/links"):
+                objs.append(
+                    {"class": "ROBOTS", "t": t, "obj": schema.robots_object(self.state.robots())}
+                )
+            if n % every["status"] == 0 and self._wanted("/zigloc/status"):
+                objs.append({"class": "STATUS", "t": t, "obj": self.state.status()})
+            if n % every["map"] == 0:
+                objs.append({"class": "SNAPSHOT", "t": t})  # the worker reads map and poses
             self.counters["loop_cpu_us"] += round((time.thread_time() - t0) * 1e6)
             truth_path = self.fox.truth_control if self.fox else None
             if truth_path:  # (its await runs other tasks: not counted as this output's CPU)
@@ -231,6 +243,10 @@ class FoxgloveOutput:
                 self.counters["build_errors"] += 1
                 log.exception("foxglove_build_failed", objects=len(objs), poses=len(poses))
 
+    def _wanted(self, topic: str) -> bool:
+        """Whether any sink reads ``topic`` (a subscribed client, or the recording)."""
+        return any(s.wants(topic) for s in self.sinks)
+
     def _wants(self) -> Callable[[str], bool]:
         """Whether any sink reads a topic (asked once per topic per tick)."""
         known: dict[str, bool] = {}
@@ -238,7 +254,7 @@ class FoxgloveOutput:
         def want(topic: str) -> bool:
             w = known.get(topic)
             if w is None:
-                w = known[topic] = any(s.wants(topic) for s in self.sinks)
+                w = known[topic] = self._wanted(topic)
             return w
 
         return want
