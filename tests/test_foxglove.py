@@ -318,6 +318,38 @@ def test_export_of_an_mrclam7_journal_is_replays_trajectory(rig: Rig, tmp_path: 
         assert np.abs(np.remainder(a[:, 3] - tum[:, 3] + np.pi, 2 * np.pi) - np.pi).max() <= TOL
 
 
+def test_the_daemons_recording_survives_a_kill_9(rig: Rig) -> None:
+    """The daemon's own recorder (``[record]``, 4 KiB chunks) killed with -9 mid-run: the file
+    has no footer, and the stream reader reads it up to its last complete chunk, every
+    channel with its schema, the transforms the robots' poses."""
+    rec = rig.tmp / "rec"
+    cfg = rig.tmp / "zigloc.toml"
+    cfg.write_text(
+        f'[estimator]\nprofile = "generic"\n[record]\nmcap = "{rec}"\nchunk_bytes = 4096\n'
+    )
+    rig.start_fake("--world", "load:5", "--duration", "30")  # bench/load.py's world: fast
+    rig.start_daemon(config=cfg)
+
+    def chunks_on_disk() -> Path | None:
+        files = list(rec.glob("zigloc-*.mcap"))
+        return files[0] if files and files[0].stat().st_size >= 8 * 1024 else None
+
+    path = wait_for(chunks_on_disk, 40, "a few chunks recorded")
+    assert rig.daemon is not None and rig.daemon.stop(signal.SIGKILL) == -signal.SIGKILL
+    data = path.read_bytes()
+    assert not data.endswith(b"\x89MCAP0\r\n")  # torn: no footer, no summary
+    schemas, channels, messages = read_mcap_stream(path)
+    assert len(messages) > 20
+    for m in messages:
+        ch = channels[m.channel_id]
+        assert ch.schema_id in schemas and schemas[ch.schema_id].name
+    topics = {channels[m.channel_id].topic for m in messages}
+    assert {"/tf", "/robots/poses", "/zigloc/estimates"} <= topics
+    tfs = _transforms([(channels[m.channel_id].topic, 0, json.loads(m.data)) for m in messages])
+    assert len({tf["child_frame_id"] for tf in tfs}) >= 3
+    assert all(tf["parent_frame_id"] == "map" for tf in tfs)
+
+
 def test_bad_input_is_one_line(tmp_path: Path) -> None:
     remote = tmp_path / "remote.toml"
     remote.write_text('[foxglove]\nlisten = "0.0.0.0:8765"\n')
