@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import os
 import signal
 import struct
 import subprocess
@@ -370,11 +371,15 @@ def test_bad_input_is_one_line(tmp_path: Path) -> None:
 def test_unwritable_record_directory_stops_the_start_with_one_line(rig: Rig) -> None:
     cfg = rig.tmp / "zigloc.toml"
     cfg.write_text('[estimator]\nprofile = "mrclam"\n[record]\nmcap = "/proc/zigloc-records"\n')
-    rig.start_fake()
-    p = _zigloc(
-        "run", "--config", str(cfg), "--device", str(rig.tty), "--socket", str(rig.sock),
-        "--state-dir", str(rig.state), "--log-format", "json", check=False,
-    )  # fmt: skip
+    controller, port = os.openpty()  # a pseudo-terminal: the start fails before it is opened
+    try:
+        p = _zigloc(
+            "run", "--config", str(cfg), "--device", os.ttyname(port), "--socket",
+            str(rig.sock), "--state-dir", str(rig.state), "--log-format", "json", check=False,
+        )  # fmt: skip
+    finally:
+        os.close(controller)
+        os.close(port)
     assert p.returncode == 1
     errors = [json.loads(line) for line in p.stdout.splitlines() + p.stderr.splitlines()
               if '"error"' in line and "server_start_failed" in line]  # fmt: skip
