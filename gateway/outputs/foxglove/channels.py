@@ -47,12 +47,16 @@ SCENE_CHANGE = 0.1  # or when an axis of its ellipse changed by this fraction
 SCENE_MIN_PERIOD_S = 0.5  # but not more often than this (fleet s)
 ESTIMATE_PERIOD_S = 0.5  # /zigloc/estimates (plots) at most this often per robot (fleet s)
 ROBOT_COLOR = {"r": 0.15, "g": 0.45, "b": 0.95, "a": 0.35}
-ROBOT_COLOR_JSON = json.dumps(ROBOT_COLOR, separators=(",", ":"))
 SURVEYED_COLOR = {"r": 0.45, "g": 0.45, "b": 0.45, "a": 0.45}
 MAPPED_COLOR = {"r": 0.95, "g": 0.55, "b": 0.1, "a": 0.45}
 SIGHTING_COLOR = {"r": 0.1, "g": 0.8, "b": 0.3, "a": 0.9}
 TEXT_COLOR = {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0}
 LOG_INFO, LOG_WARNING, LOG_ERROR = 2, 3, 4
+ROBOT_COLOR_JSON, SURVEYED_COLOR_JSON, MAPPED_COLOR_JSON, TEXT_COLOR_JSON = (
+    json.dumps(c, separators=(",", ":"))
+    for c in (ROBOT_COLOR, SURVEYED_COLOR, MAPPED_COLOR, TEXT_COLOR)
+)
+IDENTITY_JSON = '{"x":0.0,"y":0.0,"z":0.0,"w":1.0}'
 
 TOPICS: dict[str, ChannelSchema] = {
     "/tf": schemas.FRAME_TRANSFORMS,
@@ -147,17 +151,6 @@ def ellipse(cov: list[float], n: int) -> tuple[float, float, float]:
     )
 
 
-def ellipse_cylinder(x: float, y: float, cov: list[float], n: int, color: dict) -> dict[str, Any]:
-    major, minor, angle = ellipse(cov, n)
-    return {
-        "pose": planar_pose(x, y, angle),
-        "size": {"x": 2 * major, "y": 2 * minor, "z": 0.01},
-        "bottom_scale": 1.0,
-        "top_scale": 1.0,
-        "color": color,
-    }
-
-
 def _text(x: float, y: float, text: str) -> dict[str, Any]:
     return {
         "pose": planar_pose(x, y, 0.0, 0.3),
@@ -209,19 +202,20 @@ class ChannelBuilder:
         Stamped with the newest pose's time; each transform has its own pose's time."""
         fixed: list[tuple[dict[str, Any], int]] = []
         held: list[tuple[dict[str, Any], int]] = []
+        ns = -1
+        epoch, poses, pose_json = self.epoch_s, self.poses, self._pose_json
         for p in batch:
-            t = p.get("time")
-            ns = self.ns(t if t is not None else 0.0)
+            n = round(((p.get("time") or 0.0) + epoch) * 1e9)
+            ns = max(ns, n)
             if p.get("mode", 3) < 2:
-                held.append((p, ns))
+                held.append((p, n))
                 continue
             rid = p["robot"]
-            self.poses[rid] = p
-            self._pose_json[rid] = _planar_json(p["x"], p["y"], p["yaw"])
-            fixed.append((p, ns))
-        if not fixed and not held:
+            poses[rid] = p
+            pose_json[rid] = _planar_json(p["x"], p["y"], p["yaw"])
+            fixed.append((p, n))
+        if ns < 0:
             return []
-        ns = max(n for _, n in fixed + held)
         out: list[Message] = []
         if fixed and want("/tf"):
             out.append(self._transforms(fixed, ns))
@@ -233,9 +227,9 @@ class ChannelBuilder:
                 out.append(self._estimates(due, held, ns))
         if fixed and want("/scene/robots"):
             ents = [
-                self._robot_entity(p["robot"], p, n)
+                self._robot_entity(p["robot"], p, n, axes)
                 for p, n in fixed
-                if self._scene_due(p["robot"], n, p["cov"])
+                if (axes := self._scene_due(p["robot"], n, p["cov"])) is not None
             ]
             if ents:
                 data = f'{{"deletions":[],"entities":[{",".join(ents)}]}}'.encode()
@@ -294,25 +288,27 @@ class ChannelBuilder:
         sent[rid] = ns
         return True
 
-    def _scene_due(self, rid: int, ns: int, cov: list[float]) -> bool:
+    def _scene_due(self, rid: int, ns: int, cov: list[float]) -> tuple[float, float, float] | None:
         """A robot's entity rides on its frame (``frame_locked``): the transform moves it at
         the pose rate, the entity itself is sent again only when its ellipse changed by more
         than ``SCENE_CHANGE`` (at most every ``SCENE_MIN_PERIOD_S``) or ``SCENE_PERIOD_S``
-        has passed (fleet time)."""
+        has passed (fleet time). The ellipse (``ellipse``) when due, else None."""
         last = self._scene.get(rid)
-        major, minor, _ = ellipse(cov, 3)
+        if last is not None and 0 <= ns - last[0] < SCENE_MIN_PERIOD_S * 1e9:
+            return None
+        axes = ellipse(cov, 3)
+        major, minor, _ = axes
         if last is not None:
             t0, m0, n0 = last
-            age = ns - t0
-            if 0 <= age < SCENE_MIN_PERIOD_S * 1e9:
-                return False
             same = abs(major - m0) <= SCENE_CHANGE * m0 and abs(minor - n0) <= SCENE_CHANGE * n0
-            if same and age < SCENE_PERIOD_S * 1e9:
-                return False
+            if same and ns - t0 < SCENE_PERIOD_S * 1e9:
+                return None
         self._scene[rid] = (ns, major, minor)
-        return True
+        return axes
 
-    def _robot_entity(self, rid: int, p: dict[str, Any], ns: int) -> str:
+    def _robot_entity(
+        self, rid: int, p: dict[str, Any], ns: int, axes: tuple[float, float, float]
+    ) -> str:
         """The robot's 1-sigma ellipse, heading arrow and label, in its own frame, as JSON:
         the ellipse and stamp by format string, the rest made once per robot."""
         rest = self._entity_json.get(rid)
@@ -332,7 +328,7 @@ class ChannelBuilder:
                 },
                 separators=(",", ":"),
             )  # fmt: skip
-        major, minor, angle = ellipse(p["cov"], 3)
+        major, minor, angle = axes
         half = (angle - p["yaw"]) / 2
         sec, nsec = divmod(ns, 1_000_000_000)
         cyl = (
@@ -347,33 +343,48 @@ class ChannelBuilder:
         """A ``MAP``: one SceneUpdate with every landmark's ellipse, marker and label (grey:
         surveyed, orange: mapped), deleting those no longer in the map."""
         ns = self.ns(fleet_t)
-        ts = stamp(ns)
-        entities = []
-        ids = set()
-        for lm in map_obj["landmarks"]:
-            ids.add(lm["id"])
-            surveyed = bool(lm.get("surveyed"))
-            color = SURVEYED_COLOR if surveyed else MAPPED_COLOR
-            marker = ellipse_cylinder(lm["x"], lm["y"], [0.0025, 0.0, 0.0, 0.0025], 2, color)
-            entities.append(
-                _entity(
-                    f"landmark_{lm['id']}",
-                    ts,
-                    cylinders=[ellipse_cylinder(lm["x"], lm["y"], lm["cov"], 2, color), marker],
-                    texts=[_text(lm["x"], lm["y"], f"L{lm['id']}")],
-                    metadata=[
-                        {"key": "landmark", "value": str(lm["id"])},
-                        {"key": "kind", "value": "surveyed" if surveyed else "mapped"},
-                    ],
-                )
-            )
-        deletions = [
-            {"timestamp": ts, "type": 0, "id": f"landmark_{i}"}
+        sec, nsec = divmod(ns, 1_000_000_000)
+        ts = f'{{"sec":{sec},"nsec":{nsec}}}'
+        ids = {lm["id"] for lm in map_obj["landmarks"]}
+        entities = ",".join(self._landmark_entity(lm, ts) for lm in map_obj["landmarks"])
+        deletions = ",".join(
+            f'{{"timestamp":{ts},"type":0,"id":"landmark_{i}"}}'
             for i in sorted(self._landmarks - ids)
-        ]
+        )
         self._landmarks = ids
-        update = {"deletions": deletions, "entities": entities}
-        return [Message("/scene/landmarks", schemas.SCENE_UPDATE, update, ns)]
+        data = f'{{"deletions":[{deletions}],"entities":[{entities}]}}'.encode()
+        return [Message("/scene/landmarks", schemas.SCENE_UPDATE, None, ns, data)]
+
+    @staticmethod
+    def _landmark_entity(lm: dict[str, Any], ts: str) -> str:
+        """A landmark's entity as JSON (format strings): its 1-sigma ellipse, a 5 cm marker
+        and its label at its position in ``map``, metadata ``landmark`` and ``kind``."""
+        lid = lm["id"]
+        kind = "surveyed" if lm.get("surveyed") else "mapped"
+        color = SURVEYED_COLOR_JSON if kind == "surveyed" else MAPPED_COLOR_JSON
+        x, y = _num(lm["x"]), _num(lm["y"])
+        major, minor, angle = ellipse(lm["cov"], 2)
+        ori = f'{{"x":0.0,"y":0.0,"z":{_num(math.sin(angle / 2))},"w":{_num(math.cos(angle / 2))}}}'
+        cyl = (
+            f'{{"pose":{{"position":{{"x":{x},"y":{y},"z":0.0}},"orientation":{ori}}},'
+            f'"size":{{"x":{_num(2 * major)},"y":{_num(2 * minor)},"z":0.01}},'
+            f'"bottom_scale":1.0,"top_scale":1.0,"color":{color}}}'
+        )
+        marker = (
+            f'{{"pose":{{"position":{{"x":{x},"y":{y},"z":0.0}},"orientation":{IDENTITY_JSON}}},'
+            f'"size":{{"x":0.1,"y":0.1,"z":0.01}},"bottom_scale":1.0,"top_scale":1.0,'
+            f'"color":{color}}}'
+        )
+        text = (
+            f'{{"pose":{{"position":{{"x":{x},"y":{y},"z":0.3}},"orientation":{IDENTITY_JSON}}},'
+            f'"billboard":true,"font_size":14.0,"scale_invariant":true,"color":{TEXT_COLOR_JSON},'
+            f'"text":"L{lid}"}}'
+        )
+        return (
+            f'{{"timestamp":{ts},"frame_id":"{MAP_FRAME}","id":"landmark_{lid}",'
+            f'"frame_locked":false,"cylinders":[{cyl},{marker}],"texts":[{text}],'
+            f'"metadata":[{{"key":"landmark","value":"{lid}"}},{{"key":"kind","value":"{kind}"}}]}}'
+        )
 
     def sightings(self, seen_by: list[tuple[int, list[int]]], fleet_t: float) -> list[Message]:
         """A tick's robot-robot sightings, (robot, the robots it saw): one SceneUpdate with a
