@@ -108,11 +108,12 @@ def _num(v: float) -> str:
 
 
 def _planar_json(x: float, y: float, yaw: float) -> tuple[str, str]:
-    """A planar pose's position and orientation (about +z) as JSON objects."""
-    position = f'{{"x":{_num(x)},"y":{_num(y)},"z":0.0}}'
+    """A planar pose's position and orientation (about +z) as JSON objects (as ``_num``)."""
     half = yaw / 2
-    orientation = f'{{"x":0.0,"y":0.0,"z":{_num(math.sin(half))},"w":{_num(math.cos(half))}}}'
-    return position, orientation
+    return (
+        f'{{"x":{x:.9f},"y":{y:.9f},"z":0.0}}',
+        f'{{"x":0.0,"y":0.0,"z":{math.sin(half):.9f},"w":{math.cos(half):.9f}}}',
+    )
 
 
 def truth_topic(robot: int) -> str:
@@ -266,19 +267,34 @@ class ChannelBuilder:
     def _estimates(
         due: list[tuple[dict[str, Any], int]], held: list[tuple[dict[str, Any], int]], ns: int
     ) -> Message:
-        rows = []
+        """``zigloc.Estimates``: a row per robot (id order). With a fix, the schema's fields
+        by format string (time, pose, ``cov``, ``sigma_xy_m`` = sqrt of the mean position
+        variance m, ``sigma_yaw_rad``, ``n_eff``, ``robot_time``); without one, the ``POSE``
+        object as it is (its reason)."""
+        rows: list[tuple[int, str]] = []
         for p, _ in due:
             cov = p["cov"]
-            est = dict(p)
-            est.pop("class", None)
-            est["sigma_xy_m"] = math.sqrt(max(0.0, (cov[0] + cov[4]) / 2))
-            est["sigma_yaw_rad"] = math.sqrt(max(0.0, cov[8]))
-            rows.append(est)
-        rows += [{k: v for k, v in p.items() if k != "class"} for p, _ in held]
-        rows.sort(key=lambda e: e["robot"])
-        return Message(
-            "/zigloc/estimates", schemas.ESTIMATES, {"timestamp": stamp(ns), "robots": rows}, ns
-        )
+            sxy = math.sqrt(max(0.0, (cov[0] + cov[4]) / 2))
+            syaw = math.sqrt(max(0.0, cov[8]))
+            rt = p.get("robot_time")
+            rows.append((
+                p["robot"],
+                f'{{"robot":{p["robot"]},"time":{_num(p.get("time") or 0.0)},"mode":{p["mode"]},'
+                f'"x":{_num(p["x"])},"y":{_num(p["y"])},"yaw":{_num(p["yaw"])},'
+                f'"cov":[{",".join([f"{c:.9g}" for c in cov])}],"sigma_xy_m":{_num(sxy)},'
+                f'"sigma_yaw_rad":{_num(syaw)},"n_eff":{_num(p.get("n_eff", 0.0))}'
+                + (f',"robot_time":{_num(rt)}}}' if rt is not None else "}"),
+            ))  # fmt: skip
+        for p, _ in held:
+            row = {k: v for k, v in p.items() if k != "class"}
+            rows.append((p["robot"], json.dumps(row, separators=(",", ":"))))
+        rows.sort(key=lambda r: r[0])
+        sec, nsec = divmod(ns, 1_000_000_000)
+        data = (
+            f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},'
+            f'"robots":[{",".join(r for _, r in rows)}]}}'
+        ).encode()
+        return Message("/zigloc/estimates", schemas.ESTIMATES, None, ns, data)
 
     @staticmethod
     def _due(sent: dict[int, int], rid: int, ns: int) -> bool:
