@@ -43,7 +43,7 @@ from gateway.outputs.foxglove.schemas import ChannelSchema
 MAP_FRAME = "map"
 SIGHTING_LIFETIME_S = 0.5  # a robot-robot sighting's line stays this long
 SCENE_PERIOD_S = 1.0  # a robot's scene entity is sent again at least this often (fleet s)
-SCENE_CHANGE = 0.1  # or when an axis of its ellipse changed by this fraction
+SCENE_CHANGE = 0.2  # or when its covariance changed by this fraction of its trace
 SCENE_MIN_PERIOD_S = 0.5  # but not more often than this (fleet s)
 ESTIMATE_PERIOD_S = 0.5  # /zigloc/estimates (plots) at most this often per robot (fleet s)
 ROBOT_COLOR = {"r": 0.15, "g": 0.45, "b": 0.95, "a": 0.35}
@@ -180,7 +180,7 @@ class ChannelBuilder:
         self.epoch_s = epoch_s
         self.poses: dict[int, dict[str, Any]] = {}
         self._landmarks: set[int] = set()
-        self._scene: dict[int, tuple[int, float, float]] = {}  # robot -> entity sent (ns, sigmas)
+        self._scene: dict[int, tuple[int, float, float, float]] = {}  # robot -> ns, xx, xy, yy
         self._estimate_sent: dict[int, int] = {}  # robot -> stamp of its last estimate (ns)
         self._pose_json: dict[int, tuple[str, str]] = {}  # robot -> its position, orientation
         self._entity_json: dict[int, str] = {}  # robot -> its entity's constant part (JSON)
@@ -228,9 +228,9 @@ class ChannelBuilder:
                 out.append(self._estimates(due, held, ns))
         if fixed and want("/scene/robots"):
             ents = [
-                self._robot_entity(p["robot"], p, n, axes)
+                self._robot_entity(p["robot"], p, n)
                 for p, n in fixed
-                if (axes := self._scene_due(p["robot"], n, p["cov"])) is not None
+                if self._scene_due(p["robot"], n, p["cov"])
             ]
             if ents:
                 data = f'{{"deletions":[],"entities":[{",".join(ents)}]}}'.encode()
@@ -304,27 +304,26 @@ class ChannelBuilder:
         sent[rid] = ns
         return True
 
-    def _scene_due(self, rid: int, ns: int, cov: list[float]) -> tuple[float, float, float] | None:
+    def _scene_due(self, rid: int, ns: int, cov: list[float]) -> bool:
         """A robot's entity rides on its frame (``frame_locked``): the transform moves it at
-        the pose rate, the entity itself is sent again only when its ellipse changed by more
-        than ``SCENE_CHANGE`` (at most every ``SCENE_MIN_PERIOD_S``) or ``SCENE_PERIOD_S``
-        has passed (fleet time). The ellipse (``ellipse``) when due, else None."""
+        the pose rate, the entity itself is sent again only when its position covariance
+        changed (an entry of its 2x2 by more than ``SCENE_CHANGE`` of the old trace; at most
+        every ``SCENE_MIN_PERIOD_S``) or ``SCENE_PERIOD_S`` has passed (fleet time)."""
         last = self._scene.get(rid)
-        if last is not None and 0 <= ns - last[0] < SCENE_MIN_PERIOD_S * 1e9:
-            return None
-        axes = ellipse(cov, 3)
-        major, minor, _ = axes
+        a, b, d = cov[0], cov[1], cov[4]
         if last is not None:
-            t0, m0, n0 = last
-            same = abs(major - m0) <= SCENE_CHANGE * m0 and abs(minor - n0) <= SCENE_CHANGE * n0
-            if same and ns - t0 < SCENE_PERIOD_S * 1e9:
-                return None
-        self._scene[rid] = (ns, major, minor)
-        return axes
+            t0, a0, b0, d0 = last
+            age = ns - t0
+            if 0 <= age < SCENE_MIN_PERIOD_S * 1e9:
+                return False
+            bound = SCENE_CHANGE * (a0 + d0)
+            same = abs(a - a0) <= bound and abs(d - d0) <= bound and abs(b - b0) <= bound
+            if same and age < SCENE_PERIOD_S * 1e9:
+                return False
+        self._scene[rid] = (ns, a, b, d)
+        return True
 
-    def _robot_entity(
-        self, rid: int, p: dict[str, Any], ns: int, axes: tuple[float, float, float]
-    ) -> str:
+    def _robot_entity(self, rid: int, p: dict[str, Any], ns: int) -> str:
         """The robot's 1-sigma ellipse, heading arrow and label, in its own frame, as JSON:
         the ellipse and stamp by format string, the rest made once per robot."""
         rest = self._entity_json.get(rid)
@@ -344,7 +343,7 @@ class ChannelBuilder:
                 },
                 separators=(",", ":"),
             )  # fmt: skip
-        major, minor, angle = axes
+        major, minor, angle = ellipse(p["cov"], 3)
         half = (angle - p["yaw"]) / 2
         sec, nsec = divmod(ns, 1_000_000_000)
         cyl = (

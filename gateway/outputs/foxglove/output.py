@@ -4,7 +4,7 @@
 On the event loop it only queues (and with no client subscribed and no recording, not even
 that): the bus handler keeps the newest pose of each robot (latest wins: a newer one replaces
 it until the next tick, counted as ``paced``) and queues sightings and faults (bounded: past
-``queue`` the oldest drops, counted). Every second the loop adds the links, every 5 s the
+``queue`` the oldest drops, counted). Every 2 s the loop adds the links, every 5 s the
 status (the registry lives on the loop), every 0.2 s the true poses where a simulator knows
 them.
 
@@ -50,7 +50,7 @@ from gateway.outputs.foxglove.recording import RotatingRecorder, name_thread
 
 log = structlog.get_logger("zigloc.foxglove")
 
-LINKS_PERIOD_S = 1.0  # the links (ROBOTS) this often
+LINKS_PERIOD_S = 2.0  # the links (ROBOTS) this often
 MAP_PERIOD_S = 2.0  # the map and the unsent current poses this often
 STATUS_PERIOD_S = 5.0  # the STATUS counters this often
 TRUTH_PERIOD_S = 0.2
