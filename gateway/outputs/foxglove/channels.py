@@ -4,8 +4,8 @@ JSON message, stamp) out. Shared by the live server, the MCAP recorder and ``zig
 No I/O, no clock: the caller says the time.
 
 Frames and units: everything is in the frame ``map`` (zigloc's world frame: metres, yaw CCW
-from +x), z = 0; each robot also has the frame ``robot_<id>`` (``FrameTransform`` map ->
-robot_<id>). Stamps are nanoseconds of ``fleet time + epoch_s`` (fleet time is the
+from +x), z = 0; each robot also has the frame ``robot_<id>`` (its transform map -> robot_<id>
+on ``/tf``). Stamps are nanoseconds of ``fleet time + epoch_s`` (fleet time is the
 estimator's time axis; the live daemon picks ``epoch_s`` so stamps read as Unix time, an
 export keeps fleet time). Ellipses are 1 sigma: a flat cylinder whose diameters are twice the
 square roots of the position covariance's eigenvalues, turned along its major axis. A robot's

@@ -227,7 +227,7 @@ class FoxgloveOutput:
 
     # --- worker thread -------------------------------------------------------------------
     def _run(self) -> None:
-        name_thread("zigloc-fox")  # its CPU time is told apart in /proc (bench/foxglove.py)
+        name_thread("zigloc-fox")  # its CPU time is told apart in /proc (bench/foxglove_cost.py)
         due = time.monotonic()
         while not self._stop:
             due += self.tick_s
