@@ -225,7 +225,7 @@ class ChannelBuilder:
         if want("/zigloc/estimates"):
             due = [(p, n) for p, n in fixed if self._due(self._estimate_sent, p["robot"], n)]
             if due or held:
-                out.append(self._estimates(due, held, ns))
+                out.append(_estimates(due, held, ns))
         if fixed and want("/scene/robots"):
             ents = [
                 self._robot_entity(p["robot"], p, n)
@@ -262,39 +262,6 @@ class ChannelBuilder:
             f'"poses":[{poses}]}}'
         ).encode()
         return Message("/robots/poses", schemas.POSES_IN_FRAME, None, ns, data)
-
-    @staticmethod
-    def _estimates(
-        due: list[tuple[dict[str, Any], int]], held: list[tuple[dict[str, Any], int]], ns: int
-    ) -> Message:
-        """``zigloc.Estimates``: a row per robot (id order). With a fix, the schema's fields
-        by format string (time, pose, ``cov``, ``sigma_xy_m`` = sqrt of the mean position
-        variance m, ``sigma_yaw_rad``, ``n_eff``, ``robot_time``); without one, the ``POSE``
-        object as it is (its reason)."""
-        rows: list[tuple[int, str]] = []
-        for p, _ in due:
-            cov = p["cov"]
-            sxy = math.sqrt(max(0.0, (cov[0] + cov[4]) / 2))
-            syaw = math.sqrt(max(0.0, cov[8]))
-            rt = p.get("robot_time")
-            rows.append((
-                p["robot"],
-                f'{{"robot":{p["robot"]},"time":{_num(p.get("time") or 0.0)},"mode":{p["mode"]},'
-                f'"x":{_num(p["x"])},"y":{_num(p["y"])},"yaw":{_num(p["yaw"])},'
-                f'"cov":[{",".join([f"{c:.9g}" for c in cov])}],"sigma_xy_m":{_num(sxy)},'
-                f'"sigma_yaw_rad":{_num(syaw)},"n_eff":{_num(p.get("n_eff", 0.0))}'
-                + (f',"robot_time":{_num(rt)}}}' if rt is not None else "}"),
-            ))  # fmt: skip
-        for p, _ in held:
-            row = {k: v for k, v in p.items() if k != "class"}
-            rows.append((p["robot"], json.dumps(row, separators=(",", ":"))))
-        rows.sort(key=lambda r: r[0])
-        sec, nsec = divmod(ns, 1_000_000_000)
-        data = (
-            f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},'
-            f'"robots":[{",".join(r for _, r in rows)}]}}'
-        ).encode()
-        return Message("/zigloc/estimates", schemas.ESTIMATES, None, ns, data)
 
     @staticmethod
     def _due(sent: dict[int, int], rid: int, ns: int) -> bool:
@@ -361,7 +328,7 @@ class ChannelBuilder:
         sec, nsec = divmod(ns, 1_000_000_000)
         ts = f'{{"sec":{sec},"nsec":{nsec}}}'
         ids = {lm["id"] for lm in map_obj["landmarks"]}
-        entities = ",".join(self._landmark_entity(lm, ts) for lm in map_obj["landmarks"])
+        entities = ",".join(_landmark_entity(lm, ts) for lm in map_obj["landmarks"])
         deletions = ",".join(
             f'{{"timestamp":{ts},"type":0,"id":"landmark_{i}"}}'
             for i in sorted(self._landmarks - ids)
@@ -369,37 +336,6 @@ class ChannelBuilder:
         self._landmarks = ids
         data = f'{{"deletions":[{deletions}],"entities":[{entities}]}}'.encode()
         return [Message("/scene/landmarks", schemas.SCENE_UPDATE, None, ns, data)]
-
-    @staticmethod
-    def _landmark_entity(lm: dict[str, Any], ts: str) -> str:
-        """A landmark's entity as JSON (format strings): its 1-sigma ellipse, a 5 cm marker
-        and its label at its position in ``map``, metadata ``landmark`` and ``kind``."""
-        lid = lm["id"]
-        kind = "surveyed" if lm.get("surveyed") else "mapped"
-        color = SURVEYED_COLOR_JSON if kind == "surveyed" else MAPPED_COLOR_JSON
-        x, y = _num(lm["x"]), _num(lm["y"])
-        major, minor, angle = ellipse(lm["cov"], 2)
-        ori = f'{{"x":0.0,"y":0.0,"z":{_num(math.sin(angle / 2))},"w":{_num(math.cos(angle / 2))}}}'
-        cyl = (
-            f'{{"pose":{{"position":{{"x":{x},"y":{y},"z":0.0}},"orientation":{ori}}},'
-            f'"size":{{"x":{_num(2 * major)},"y":{_num(2 * minor)},"z":0.01}},'
-            f'"bottom_scale":1.0,"top_scale":1.0,"color":{color}}}'
-        )
-        marker = (
-            f'{{"pose":{{"position":{{"x":{x},"y":{y},"z":0.0}},"orientation":{IDENTITY_JSON}}},'
-            f'"size":{{"x":0.1,"y":0.1,"z":0.01}},"bottom_scale":1.0,"top_scale":1.0,'
-            f'"color":{color}}}'
-        )
-        text = (
-            f'{{"pose":{{"position":{{"x":{x},"y":{y},"z":0.3}},"orientation":{IDENTITY_JSON}}},'
-            f'"billboard":true,"font_size":14.0,"scale_invariant":true,"color":{TEXT_COLOR_JSON},'
-            f'"text":"L{lid}"}}'
-        )
-        return (
-            f'{{"timestamp":{ts},"frame_id":"{MAP_FRAME}","id":"landmark_{lid}",'
-            f'"frame_locked":false,"cylinders":[{cyl},{marker}],"texts":[{text}],'
-            f'"metadata":[{{"key":"landmark","value":"{lid}"}},{{"key":"kind","value":"{kind}"}}]}}'
-        )
 
     def sightings(self, seen_by: list[tuple[int, list[int]]], fleet_t: float) -> list[Message]:
         """A tick's robot-robot sightings, (robot, the robots it saw): one SceneUpdate with a
@@ -467,6 +403,69 @@ class ChannelBuilder:
     def raw_robot(self, obj: dict[str, Any], fleet_t: float) -> list[Message]:
         """A decoded robot message (or its validation error) on ``/zigloc/raw/robot``."""
         return [Message("/zigloc/raw/robot", schemas.RAW_ROBOT, obj, self.ns(fleet_t))]
+
+
+def _estimates(
+    due: list[tuple[dict[str, Any], int]], held: list[tuple[dict[str, Any], int]], ns: int
+) -> Message:
+    """``zigloc.Estimates``: a row per robot (id order). With a fix, the schema's fields
+    by format string (time, pose, ``cov``, ``sigma_xy_m`` = sqrt of the mean position
+    variance m, ``sigma_yaw_rad``, ``n_eff``, ``robot_time``); without one, the ``POSE``
+    object as it is (its reason)."""
+    rows: list[tuple[int, str]] = []
+    for p, _ in due:
+        cov = p["cov"]
+        sxy = math.sqrt(max(0.0, (cov[0] + cov[4]) / 2))
+        syaw = math.sqrt(max(0.0, cov[8]))
+        rt = p.get("robot_time")
+        rows.append((
+            p["robot"],
+            f'{{"robot":{p["robot"]},"time":{_num(p.get("time") or 0.0)},"mode":{p["mode"]},'
+            f'"x":{_num(p["x"])},"y":{_num(p["y"])},"yaw":{_num(p["yaw"])},'
+            f'"cov":[{",".join([f"{c:.9g}" for c in cov])}],"sigma_xy_m":{_num(sxy)},'
+            f'"sigma_yaw_rad":{_num(syaw)},"n_eff":{_num(p.get("n_eff", 0.0))}'
+            + (f',"robot_time":{_num(rt)}}}' if rt is not None else "}"),
+        ))  # fmt: skip
+    for p, _ in held:
+        row = {k: v for k, v in p.items() if k != "class"}
+        rows.append((p["robot"], json.dumps(row, separators=(",", ":"))))
+    rows.sort(key=lambda r: r[0])
+    sec, nsec = divmod(ns, 1_000_000_000)
+    data = (
+        f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"robots":[{",".join(r for _, r in rows)}]}}'
+    ).encode()
+    return Message("/zigloc/estimates", schemas.ESTIMATES, None, ns, data)
+
+
+def _landmark_entity(lm: dict[str, Any], ts: str) -> str:
+    """A landmark's entity as JSON (format strings): its 1-sigma ellipse, a 5 cm marker
+    and its label at its position in ``map``, metadata ``landmark`` and ``kind``."""
+    lid = lm["id"]
+    kind = "surveyed" if lm.get("surveyed") else "mapped"
+    color = SURVEYED_COLOR_JSON if kind == "surveyed" else MAPPED_COLOR_JSON
+    x, y = _num(lm["x"]), _num(lm["y"])
+    major, minor, angle = ellipse(lm["cov"], 2)
+    ori = f'{{"x":0.0,"y":0.0,"z":{_num(math.sin(angle / 2))},"w":{_num(math.cos(angle / 2))}}}'
+    cyl = (
+        f'{{"pose":{{"position":{{"x":{x},"y":{y},"z":0.0}},"orientation":{ori}}},'
+        f'"size":{{"x":{_num(2 * major)},"y":{_num(2 * minor)},"z":0.01}},'
+        f'"bottom_scale":1.0,"top_scale":1.0,"color":{color}}}'
+    )
+    marker = (
+        f'{{"pose":{{"position":{{"x":{x},"y":{y},"z":0.0}},"orientation":{IDENTITY_JSON}}},'
+        f'"size":{{"x":0.1,"y":0.1,"z":0.01}},"bottom_scale":1.0,"top_scale":1.0,'
+        f'"color":{color}}}'
+    )
+    text = (
+        f'{{"pose":{{"position":{{"x":{x},"y":{y},"z":0.3}},"orientation":{IDENTITY_JSON}}},'
+        f'"billboard":true,"font_size":14.0,"scale_invariant":true,"color":{TEXT_COLOR_JSON},'
+        f'"text":"L{lid}"}}'
+    )
+    return (
+        f'{{"timestamp":{ts},"frame_id":"{MAP_FRAME}","id":"landmark_{lid}",'
+        f'"frame_locked":false,"cylinders":[{cyl},{marker}],"texts":[{text}],'
+        f'"metadata":[{{"key":"landmark","value":"{lid}"}},{{"key":"kind","value":"{kind}"}}]}}'
+    )
 
 
 def fault_log(ev: Any) -> tuple[int, str, str] | None:
