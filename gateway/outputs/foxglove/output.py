@@ -54,6 +54,7 @@ LINKS_PERIOD_S = 2.0  # the links (ROBOTS) this often
 MAP_PERIOD_S = 2.0  # the map and the unsent current poses this often
 STATUS_PERIOD_S = 5.0  # the STATUS counters this often
 TRUTH_PERIOD_S = 0.2
+IDLE_WAIT_S = 0.5  # the worker looks this often whether anything reads, while nothing does
 OUTPUT_COUNTERS = ("messages", "ticks", "paced", "dropped", "build_errors", "snapshots",
                    "loop_cpu_us")  # fmt: skip
 FIXED_TOPICS = [t for t in TOPICS if "<id>" not in t and "/raw/" not in t]
@@ -230,6 +231,13 @@ class FoxgloveOutput:
         name_thread("zigloc-fox")  # its CPU time is told apart in /proc (bench/foxglove_cost.py)
         due = time.monotonic()
         while not self._stop:
+            if not self.active():  # nobody reads: what was queued goes, look again now and then
+                with self.lock:
+                    self.latest = {}
+                    self.other.clear()
+                self.wake.wait(IDLE_WAIT_S)
+                due = time.monotonic()
+                continue
             due += self.tick_s
             self.wake.wait(max(0.0, due - time.monotonic()))  # set only to stop
             due = max(due, time.monotonic() - self.tick_s)  # a late tick does not make a burst
