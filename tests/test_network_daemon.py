@@ -106,6 +106,27 @@ def test_a_foreign_network_is_not_overwritten_without_form_new(rig: Rig) -> None
     ] == fake_nv_key(rig)
 
 
+def test_a_network_whose_forming_was_cut_off_is_formed_again_not_refused(rig: Rig) -> None:
+    """A start-up cut off while writing the network (the coordinator holds a network with a key
+    no one kept) finishes the job on the next start: the state directory says which
+    coordinator zigloc was writing onto."""
+    key = _foreign_image(rig.tmp / "half.json")
+    rig.start_fake("--world", "sim:paper-small-noise", "--duration", "30",
+                   "--nv", str(rig.tmp / "half.json"))  # fmt: skip
+    rig.state.mkdir(parents=True, exist_ok=True)
+    record = {"coordinator_ieee": IEEE, "action": "form"}
+    (rig.state / "forming.json").write_text(json.dumps(record))
+    cfg = rig.tmp / "zigloc.toml"
+    cfg.write_text("[radio]\nsreq_timeout_s = 1.0\nprobe_total_s = 5.0\n")
+    rig.start_daemon(config=cfg)
+    rig.wait_running()
+    assert fake_nv_key(rig) != key.hex()
+    kept = json.loads((rig.state / "network.json").read_text())
+    assert kept["network_key"]["key"] == fake_nv_key(rig)
+    assert not (rig.state / "forming.json").exists()
+    assert rig.request("STATUS")["counters"]["network"]["formed"] == 1
+
+
 def _pose_error(rig: Rig, robot: int) -> float:
     p = next(p for p in rig.request("POSES")["poses"] if p["robot"] == robot)
     truth = control(rig.ctl, f"truth {p['robot_time']}")["robots"][str(robot)]

@@ -83,6 +83,24 @@ def test_plan_table() -> None:
     assert refused.action is Action.REFUSE and "--form-new" in refused.reason
     assert plan(other, None, None, False).action is Action.REFUSE
     assert plan(other, ours, None, True).action is Action.FORM
+    # a network zigloc began writing onto this coordinator and did not finish is not foreign
+    unfinished = plan(other, None, None, False, unfinished=True)
+    assert unfinished.action is Action.FORM and "did not finish" in unfinished.reason
+    again = plan(other, ours, ours, False, unfinished=True)
+    assert again.action is Action.RESTORE and again.settings == ours
+
+
+def test_the_forming_record_names_the_coordinator_until_the_network_runs(tmp_path) -> None:
+    store = NetworkStore(tmp_path, "zigloc@test")
+    assert store.writing_onto() is None
+    store.begin_writing(IEEE, "form")
+    assert store.writing_onto() == IEEE
+    assert (tmp_path / "forming.json").stat().st_mode & 0o777 == 0o600
+    store.end_writing()
+    assert store.writing_onto() is None
+    (tmp_path / "forming.json").write_text("[1, 2]")
+    with pytest.raises(StateFileError, match=r"forming\.json: not a forming record"):
+        store.writing_onto()
 
 
 def test_bindings_bind_first_reject_others_and_follow_a_new_nwk() -> None:

@@ -7,7 +7,12 @@ and the newest backup. Pure: ``plan(...)`` returns a ``Plan``; the radio carries
 | ours (same PAN, EPID, channel, key) | yes                     | resume  |
 | nothing, or the default key  | no                             | form    |
 | nothing, or the default key  | yes (and a backup of it)       | restore |
+| what zigloc began writing onto this coordinator and did not finish | no / yes | form / restore |
 | another network              | no / yes                       | refuse, unless --form-new: form |
+
+"Began writing and did not finish": forming writes a temporary network (random key) before the
+real one, so a start-up cut off midway leaves a network no one chose; the state directory's
+forming record (``gateway.network.store``) names the coordinator it was being written onto.
 """
 
 from __future__ import annotations
@@ -37,16 +42,24 @@ def plan(
     ours: NetworkSettings | None,
     backup: NetworkSettings | None,
     form_new: bool,
+    unfinished: bool = False,
 ) -> Plan:
+    """``unfinished``: zigloc began writing a network onto this coordinator and did not finish."""
     blank = current is None or current.uses_default_key
     if ours is not None and current is not None and current.same_network(ours):
         return Plan(Action.RESUME, "the coordinator holds zigloc's network", current)
-    if blank:
+    if blank or unfinished:
         if ours is None:
-            why = "no network" if current is None else "a network with Z-Stack's default key"
+            if current is None:
+                why = "no network"
+            elif blank:
+                why = "a network with Z-Stack's default key"
+            else:
+                why = "the network zigloc did not finish forming"
             return Plan(Action.FORM, f"the coordinator holds {why}: forming zigloc's own")
         src = backup if backup is not None and backup.same_network(ours) else ours
-        return Plan(Action.RESTORE, "the coordinator is blank: restoring zigloc's network", src)
+        why = "is blank" if blank else "holds the network zigloc did not finish writing"
+        return Plan(Action.RESTORE, f"the coordinator {why}: restoring zigloc's network", src)
     assert current is not None
     if form_new:
         return Plan(

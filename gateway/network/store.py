@@ -5,7 +5,11 @@
   format; it is what "zigloc's network" means when a coordinator is checked at start-up;
 - ``backups/backup-<UTC time>.json``: a backup written at every start and network change, the
   newest ``keep`` kept;
-- ``bindings.json``: which IEEE address speaks for which robot.
+- ``bindings.json``: which IEEE address speaks for which robot;
+- ``forming.json``: present only while zigloc writes a network onto a coordinator (form or
+  restore); it names that coordinator's IEEE address, so a start-up that was cut off midway
+  (a timeout, a reset, a kill) finishes the job on the next attempt instead of taking the
+  half-written network for a foreign one.
 
 A file that exists but cannot be read or parsed is a ``StateFileError`` (one line naming the
 file); nothing is then written over it.
@@ -25,6 +29,7 @@ from gateway.network.settings import NetworkSettings
 
 NETWORK_FILE = "network.json"
 BINDINGS_FILE = "bindings.json"
+FORMING_FILE = "forming.json"
 BACKUP_DIR = "backups"
 BACKUPS_KEPT = 10
 FILE_MODE = 0o600
@@ -86,6 +91,26 @@ class NetworkStore:
 
     def save_network(self, s: NetworkSettings, stack: dict[str, Any] | None = None) -> None:
         write_private(self.network_path, json.dumps(to_backup(s, self.source, stack), indent=2))
+
+    # --- a network being written ------------------------------------------------------------
+    def begin_writing(self, coordinator_ieee: str, action: str) -> None:
+        doc = {"coordinator_ieee": coordinator_ieee, "action": action}
+        write_private(self.dir / FORMING_FILE, json.dumps(doc))
+
+    def writing_onto(self) -> str | None:
+        """The IEEE address of the coordinator zigloc began writing a network onto and did not
+        finish, or None."""
+        p = self.dir / FORMING_FILE
+        if not p.exists():
+            return None
+        data = _read_json(p)
+        if not isinstance(data, dict) or not isinstance(data.get("coordinator_ieee"), str):
+            raise StateFileError(f"{p}: not a forming record; fix or remove it")
+        return data["coordinator_ieee"]
+
+    def end_writing(self) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            (self.dir / FORMING_FILE).unlink()
 
     # --- backups ---------------------------------------------------------------------------
     def backups(self) -> list[Path]:

@@ -46,6 +46,8 @@ class NetworkKeeper(Protocol):
 
     def ours(self) -> NetworkSettings | None: ...
     def latest_backup(self) -> NetworkSettings | None: ...
+    def writing_onto(self) -> str | None: ...
+    def begin_writing(self, coordinator_ieee: str, action: str) -> None: ...
     def adopt(self, s: NetworkSettings, action: str, stack: dict[str, Any]) -> None: ...
 
 
@@ -73,14 +75,16 @@ async def prepare_network(
     aligned = await struct_alignment(client, timeout)
     acc = NvAccess(client, z3, aligned, timeout)
     current = await read_network(acc)
-    p = plan(current, keeper.ours(), keeper.latest_backup(), keeper.form_new)
+    ieee_raw = await acc.read(OsalNv.EXTADDR) or bytes(8)
+    hw_ieee = ":".join(f"{b:02x}" for b in ieee_raw[::-1])
+    unfinished = keeper.writing_onto() == hw_ieee
+    p = plan(current, keeper.ours(), keeper.latest_backup(), keeper.form_new, unfinished)
     log.info("network_plan", action=p.action.value, reason=p.reason)
     if p.action is Action.REFUSE:
         raise SessionFatal(p.reason)
     if p.action is Action.RESUME:
         return NetworkStep(acc, p.action, p.settings)
-    ieee_raw = await acc.read(OsalNv.EXTADDR) or bytes(8)
-    hw_ieee = ":".join(f"{b:02x}" for b in ieee_raw[::-1])
+    keeper.begin_writing(hw_ieee, p.action.value)  # cleared by adopt() once the network runs
     if p.action is Action.FORM:
         chosen = keeper.channel
 

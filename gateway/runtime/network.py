@@ -57,6 +57,7 @@ class NetworkManager:
         self.allow = set(n.allow) if n.allow is not None else None
         self.store = NetworkStore(cfg.state.state_dir, f"zigloc@{RELEASE}", n.backups_kept)
         self._ours = self.store.load_network()  # StateFileError: the daemon stops, one line
+        self.store.writing_onto()  # ... and so does an unreadable forming record
         self.bindings = Bindings(self.store.load_bindings(), self._save_bindings)
         self.current: NetworkSettings | None = None
         self.stack: dict[str, Any] = {}
@@ -75,11 +76,18 @@ class NetworkManager:
     def latest_backup(self) -> NetworkSettings | None:
         return self.store.latest_backup()
 
+    def writing_onto(self) -> str | None:
+        return self.store.writing_onto()
+
+    def begin_writing(self, coordinator_ieee: str, action: str) -> None:
+        self.store.begin_writing(coordinator_ieee, action)
+
     def adopt(self, s: NetworkSettings, action: str, stack: dict[str, Any]) -> None:
         """The coordinator runs ``s`` (formed, restored or resumed): keep it, back it up."""
         self.counters[{"form": "formed", "restore": "restored"}.get(action, "resumed")] += 1
         if action in ("form", "restore") or self._ours is None:
             self.store.save_network(s, stack)
+        self.store.end_writing()
         self._ours, self.current, self.stack = s, s, stack
         for d in s.devices:
             if d.nwk is not None:
