@@ -11,6 +11,7 @@ Run: ``.venv/bin/python bench/faults.py [--faults 20] [--world sim:mrclam-arena]
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import random
 import signal
@@ -20,6 +21,9 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import NamedTuple, TextIO
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -27,6 +31,8 @@ sys.path.insert(0, str(ROOT))
 from _util import wait  # noqa: E402
 
 from gateway.api.client import DaemonClient  # noqa: E402
+from gateway.estimator.metrics import effective_samples, nees_band  # noqa: E402
+from gateway.estimator.models import wrap  # noqa: E402
 from gateway.fake.coordinator import control  # noqa: E402
 from gateway.tools.demo import write_config  # noqa: E402
 from gateway.worlds.sim import scenario_config  # noqa: E402
@@ -34,20 +40,36 @@ from gateway.worlds.sim import scenario_config  # noqa: E402
 SAMPLE_S = 0.5
 
 
-def scores(c: DaemonClient, ctl: Path) -> list[tuple[float, float]]:
-    """(position error m, NEES of x-y) per robot, against the truth at each pose's time."""
+class Score(NamedTuple):
+    """One served pose against the truth at its own time: position error (m), the x-y NEES
+    (2x2 covariance, dof 2) and the x-y-heading NEES (3x3 covariance, dof 3)."""
+
+    robot: int
+    error_m: float
+    nees2: float
+    nees3: float
+
+
+def scores(c: DaemonClient, ctl: Path, trace: TextIO | None = None) -> list[Score]:
+    """Every robot's served pose with a fix, scored against the fake's truth at its time;
+    each pose and its truth written to ``trace`` as a JSON line."""
     out = []
     for p in c.request("POSES")["poses"]:
-        if "robot_time" not in p:
+        if "robot_time" not in p or "cov" not in p:
             continue
         tr = control(ctl, f"truth {p['robot_time']}")["robots"].get(str(p["robot"]))
         if not tr:
             continue
-        ex, ey = p["x"] - tr[0], p["y"] - tr[1]
-        a, b, d = p["cov"][0], p["cov"][1], p["cov"][4]
-        det = a * d - b * b
-        nees = (d * ex * ex - 2 * b * ex * ey + a * ey * ey) / det if det > 0 else math.inf
-        out.append((math.hypot(ex, ey), nees))
+        e = np.array([p["x"] - tr[0], p["y"] - tr[1], float(wrap(p["yaw"] - tr[2]))])
+        cov = np.asarray(p["cov"], float).reshape(3, 3)
+        try:
+            n2 = float(e[:2] @ np.linalg.solve(cov[:2, :2], e[:2]))
+            n3 = float(e @ np.linalg.solve(cov, e))
+        except np.linalg.LinAlgError:
+            n2 = n3 = math.inf
+        out.append(Score(int(p["robot"]), math.hypot(e[0], e[1]), n2, n3))
+        if trace is not None:
+            trace.write(json.dumps({"wall": time.monotonic(), "pose": p, "truth": tr}) + "\n")
     return out
 
 
@@ -74,23 +96,25 @@ def run(a: argparse.Namespace, faults: int) -> dict:
         stdout=subprocess.DEVNULL, stderr=(tmp / "daemon.log").open("w"), cwd=ROOT,
     )  # fmt: skip
     rng = random.Random(a.seed)
-    phases: dict[str, list[tuple[float, float]]] = {"before": [], "during": [], "after": []}
+    trace = Path(a.trace).with_suffix(f".{faults}.jsonl").open("w") if a.trace else None
+    phases: dict[str, list[Score]] = {"before": [], "during": [], "after": []}
     recoveries: list[float] = []
     try:
-        wait(sock.exists, 60, "socket")
-        c = DaemonClient(str(sock))
+        clients: list[DaemonClient] = []
+        wait(lambda: clients.append(DaemonClient(str(sock))) or clients, 60, "socket")
+        c = clients[0]
         wait(lambda: c.request("STATUS")["phase"] == "running", 60, "running")
         wait(lambda: len(c.request("POSES")["poses"]) >= 3, 60, "poses")
 
         def sample(phase: str, seconds: float) -> None:
             t_end = time.monotonic() + seconds
             while time.monotonic() < t_end:
-                phases[phase] += scores(c, ctl)
+                phases[phase] += scores(c, ctl, trace)
                 time.sleep(SAMPLE_S)
 
         sample("before", a.seconds_before)
         for _ in range(faults):
-            kind = "reset" if rng.random() < 0.3 else "unplug"
+            kind = "reset" if rng.random() < a.reset_fraction else "unplug"
             sample("during", rng.uniform(0.5, 3.0))
             link0 = c.request("STATUS")["counters"]["link"]
             key = "port_lost" if kind == "unplug" else "resets_seen"
@@ -115,12 +139,16 @@ def run(a: argparse.Namespace, faults: int) -> dict:
                     pass
                 time.sleep(0.05)
             recoveries.append(max(0.0, time.monotonic() - t0))
+            if trace is not None:
+                trace.write(json.dumps({"wall": time.monotonic(), "fault": kind}) + "\n")
         sample("after", a.seconds_after)
         st = c.request("STATUS")
         fk = control(ctl, "stats")
         alive = daemon.poll() is None
         c.close()
     finally:
+        if trace is not None:
+            trace.close()
         for p in (daemon, fake):
             p.send_signal(signal.SIGTERM)
             p.wait(20)
@@ -132,12 +160,12 @@ def summary(label: str, r: dict) -> None:
     for ph, xs in r["phases"].items():
         if not xs:
             continue
-        err = [e for e, _ in xs]
-        nees = [n for _, n in xs if math.isfinite(n)]
+        err = [x.error_m for x in xs]
+        nees = [x.nees2 for x in xs if math.isfinite(x.nees2)]
         rmse = math.sqrt(sum(e * e for e in err) / len(err))
         print(
             f"{ph:>7}: position RMSE {rmse:.3f} m, max {max(err):.2f} m, "
-            f"median NEES {statistics.median(nees):.1f} ({len(err)} samples)"
+            f"median NEES(x,y) {statistics.median(nees):.1f} ({len(err)} samples)"
         )
     rec = r["recoveries"]
     if rec:
@@ -149,6 +177,45 @@ def summary(label: str, r: dict) -> None:
         f"messages: sent {fk['sent']}, received {reg['messages']}, sequence gaps {reg['lost']}, "
         f"dropped by the radio {fk.get('dropped_radio', 0)}; daemon alive: {r['alive']}"
     )
+    for ph in ("during", "after"):
+        if r["phases"][ph]:
+            consistency(ph, r["phases"][ph])
+
+
+def consistency(phase: str, xs: list[Score]) -> bool:
+    """Per robot, in ``phase``: the mean NEES of x-y (2x2 covariance, dof 2) and of
+    x-y-heading (3x3, dof 3) against the 95 % band of a consistent estimate's mean over as
+    many independent samples as the correlated series is worth (``effective_samples`` of the
+    NEES series; the samples of one robot 0.5 s apart are far from independent). True if
+    every robot's mean is inside its band."""
+    ok = True
+    print(f"{phase}, per robot:")
+    for robot in sorted({x.robot for x in xs}):
+        mine = [x for x in xs if x.robot == robot and math.isfinite(x.nees3)]
+        if len(mine) < 3:
+            continue
+        worst = max(mine, key=lambda x: x.nees2)
+        parts = []
+        for dof, v in (
+            (2, np.array([x.nees2 for x in mine])),
+            (3, np.array([x.nees3 for x in mine])),
+        ):
+            n_eff = effective_samples(v)
+            lo, hi = nees_band(n_eff, dof)
+            inside = lo <= v.mean() <= hi
+            ok &= inside
+            parts.append(
+                f"NEES{dof} {v.mean():.2f} in [{lo:.2f}, {hi:.2f}] (n_eff {n_eff:.0f}) "
+                + ("ok" if inside else "OUT")
+            )
+        rmse = math.sqrt(sum(x.error_m**2 for x in mine) / len(mine))
+        print(
+            f"  robot {robot}: {len(mine)} samples, "
+            f"RMSE {rmse:.3f} m, {'; '.join(parts)}; worst {worst.error_m:.3f} m at "
+            f"NEES2 {worst.nees2:.1f} ({math.sqrt(worst.nees2):.1f} sigma)"
+        )
+    print(f"{phase}: every robot consistent (95 % band): {ok}")
+    return ok
 
 
 def main() -> None:
@@ -159,6 +226,10 @@ def main() -> None:
     ap.add_argument("--seconds-before", type=float, default=20.0)
     ap.add_argument("--seconds-after", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--trace", help="write every scored pose to TRACE.<faults>.jsonl")
+    ap.add_argument(
+        "--reset-fraction", type=float, default=0.3, help="faults that are coordinator resets"
+    )
     ap.add_argument(
         "--world-seconds",
         type=float,
@@ -170,9 +241,9 @@ def main() -> None:
     clean = run(a, 0)
     faulty = run(a, a.faults)
     summary("no faults", clean)
-    summary(f"{a.faults} faults (unplug 1 s / coordinator reset)", faulty)
-    after_clean = [e for e, _ in clean["phases"]["after"]]
-    after_faulty = [e for e, _ in faulty["phases"]["after"]]
+    summary(f"{a.faults} faults (unplug 1 s / coordinator reset {a.reset_fraction:.0%})", faulty)
+    after_clean = [x.error_m for x in clean["phases"]["after"]]
+    after_faulty = [x.error_m for x in faulty["phases"]["after"]]
     if after_clean and after_faulty:
         rc = math.sqrt(sum(e * e for e in after_clean) / len(after_clean))
         rf = math.sqrt(sum(e * e for e in after_faulty) / len(after_faulty))

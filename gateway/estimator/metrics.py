@@ -108,3 +108,57 @@ def summarize(per_robot: dict[int, dict[str, float]]) -> dict[str, float]:
     out["nees_mean"] = float(np.mean([m["nees_mean"] for m in scored]))
     out["max_robot_rmse_position_m"] = float(max(m["rmse_position_m"] for m in scored))
     return out
+
+
+def chi2_quantile(p: float, dof: float) -> float:
+    """The ``p`` quantile of chi-square with ``dof`` degrees of freedom (Wilson–Hilferty: within
+    1 % of the exact value for dof >= 10 at p in [0.025, 0.975]; coarser below)."""
+    z = float(_normal_quantile(p))
+    h = 2.0 / (9.0 * dof)
+    return float(dof * max(1.0 - h + z * np.sqrt(h), 0.0) ** 3)
+
+
+def _normal_quantile(p: float) -> float:
+    """The standard normal's ``p`` quantile (Acklam's rational approximation, |error| < 1e-8)."""
+    a = (-39.69683028665376, 220.9460984245205, -275.9285104469687, 138.3577518672690,
+         -30.66479806614716, 2.506628274631000)  # fmt: skip
+    b = (-54.47609879822406, 161.5858368580409, -155.6989798598866, 66.80131188771972,
+         -13.28068155288572)  # fmt: skip
+    c = (-7.784894002430293e-03, -0.3223964580411365, -2.400758277161838, -2.549732539343734,
+         4.374664141464968, 2.938163982698783)  # fmt: skip
+    d = (7.784695709041462e-03, 0.3224671290700398, 2.445134137142996, 3.754408661907416)
+    if p < 0.02425 or p > 1 - 0.02425:
+        q = np.sqrt(-2 * np.log(min(p, 1 - p)))
+        x = (((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5]) / (
+            (((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1
+        )
+        return float(x if p < 0.5 else -x)
+    q = p - 0.5
+    r = q * q
+    num = (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5]) * q
+    return float(num / (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1))
+
+
+def effective_samples(x: np.ndarray) -> float:
+    """How many independent samples a correlated series ``x`` is worth:
+    ``n / (1 + 2 sum rho_k)``, the autocorrelations summed up to the first one <= 0."""
+    x = np.asarray(x, float)
+    n = len(x)
+    if n < 3 or float(np.var(x)) == 0.0:
+        return float(n)
+    d = x - x.mean()
+    acf = np.correlate(d, d, "full")[n - 1 :] / (np.arange(n, 0, -1) * np.var(x))
+    s = 0.0
+    for rho in acf[1 : n // 2]:
+        if rho <= 0:
+            break
+        s += float(rho)
+    return float(n / (1.0 + 2.0 * s))
+
+
+def nees_band(samples: float, dof: int, level: float = 0.95) -> tuple[float, float]:
+    """The two-sided ``level`` band of the mean of ``samples`` independent NEES values of a
+    consistent ``dof``-dimensional estimate: chi2(samples * dof) quantiles / samples."""
+    k = samples * dof
+    lo, hi = (1 - level) / 2, 1 - (1 - level) / 2
+    return chi2_quantile(lo, k) / samples, chi2_quantile(hi, k) / samples
