@@ -15,6 +15,7 @@ from gateway.datasets import mrclam
 from gateway.datasets.survey import SurveyError, format_survey, parse_survey
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig
+from gateway.estimator.events import Observations
 from gateway.estimator.metrics import rigid_fit
 from gateway.estimator.stream import StreamingEstimator
 from gateway.tools.evaluate import public, run_mrclam
@@ -92,6 +93,21 @@ def test_one_landmark_leaves_the_robot_held_and_a_second_one_joins_it() -> None:
     est.flush()
     assert 1 in est.estimate(), est.joining_status()
     assert np.hypot(*(est.estimate()[1].mean[:2] - end[:2])) < 0.15
+
+
+def test_a_late_frame_whose_anchors_the_hold_window_drops_is_not_searched_on_nothing() -> None:
+    """A held robot's newest event is 100 s in (past ``join.max_hold_s``, 90 s), then a late
+    frame of four landmarks at 5 s arrives (bench/fuzz.py's radio payloads do this): the hold
+    window lets go of those anchors, and the search is not run on none (it raised ValueError
+    from ``argmax`` and lost the feed's whole batch)."""
+    est = StreamingEstimator(FilterConfig(particles=20), "pso-fastslam")
+    est.add_robot(1, 0.0, np.zeros(3))
+    est.add_robot(2, 0.0, None)
+    est.push(Observations(100.0, 2, (Obs(9, True, 1.0, 0.0),)))  # an unknown robot: no anchor
+    est.flush()
+    est.push(Observations(5.0, 2, tuple(Obs(100 + k, False, 1.0 + k, 0.1 * k) for k in range(4))))
+    est.flush()
+    assert 2 in est.held and est.counters.observations == 2
 
 
 def test_without_a_map_the_first_robot_defines_the_frame_and_a_second_joins_it() -> None:

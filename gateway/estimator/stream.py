@@ -620,9 +620,11 @@ class StreamingEstimator:
             self._try_join(o.subject, h)
 
     def _try_join(self, robot: int, h: HeldRobot) -> None:
+        # Pruned first, so the search is due only on anchors it keeps (a late frame's anchors
+        # older than the hold window would otherwise leave it none).
+        self.counters.held_dropped += h.prune(self.config.join.max_hold_s)
         if not h.due(self.config, len(self.held)):
             return
-        self.counters.held_dropped += h.prune(self.config.join.max_hold_s)
         self.counters.join_searches += 1
         match h.locate(self.backend.landmarks(), self.config, self._rng):
             case Joined() as found:
