@@ -4,8 +4,14 @@ faults. Reports each fault's recovery time (the port back / reset -> radio runni
 messages lost against what the radio dropped, and the position error and NEES against the
 fake's truth (at each pose's own time) before, during and after the faults.
 
-Run: ``.venv/bin/python bench/faults.py [--faults 20] [--world sim:mrclam-arena]
-[--speed 3] [--seconds-after 30] [--seed 0]``. ``--faults 100`` is the long soak.
+Consistency: per robot, the mean NEES of x-y (the served 2x2 covariance, dof 2) and of
+x-y-heading (3x3, dof 3) over the samples of a phase, against the 95 % chi-square band of a
+consistent estimate's mean over as many independent samples as the correlated series is worth.
+
+Run: ``.venv/bin/python bench/faults.py [--faults 20] [--reset-fraction 0.3]
+[--estimator pso-fastslam] [--world sim:mrclam-arena] [--speed 3] [--seconds-after 30]
+[--seed 0] [--trace FILE]``. ``--faults 100`` is the long soak; ``--reset-fraction 0`` makes
+every fault an unplug.
 """
 
 from __future__ import annotations
@@ -80,7 +86,7 @@ def run(a: argparse.Namespace, faults: int) -> dict:
     # The demo's configuration for a simulated world (its noise; no MRCLAM range calibration).
     scenario = a.world.removeprefix("sim:")
     over = scenario_config(scenario).model_dump(include={"motion", "sensor", "robot_sensor"})
-    write_config(cfg, over, "pso-fastslam", "generic")
+    write_config(cfg, over, a.estimator, "generic")
     cfg.write_text(cfg.read_text() + "\n[radio]\nping_interval_s = 2.0\n")
     py = [sys.executable, "-m", "gateway"]
     fake = subprocess.Popen(
@@ -226,6 +232,7 @@ def main() -> None:
     ap.add_argument("--seconds-before", type=float, default=20.0)
     ap.add_argument("--seconds-after", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--estimator", default="pso-fastslam", help="the demo's unless given")
     ap.add_argument("--trace", help="write every scored pose to TRACE.<faults>.jsonl")
     ap.add_argument(
         "--reset-fraction", type=float, default=0.3, help="faults that are coordinator resets"
