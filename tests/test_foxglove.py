@@ -277,8 +277,6 @@ def test_a_foxglove_client_sees_zigloc_poses_and_map_and_the_recording_matches(r
 def test_export_of_an_mrclam7_journal_is_replays_trajectory(rig: Rig, tmp_path: Path) -> None:
     """A journal recorded through the radio (30 s of MRCLAM7 at 10x), exported to MCAP, has
     the trajectory `zigloc replay --trajectory-dir` writes as TUM, to 1e-6."""
-    from gateway.tools.tum import read_tum
-
     rig.start_fake("--world", f"mrclam:{MRCLAM}", "--duration", "30", "--speed", "10")
     rig.start_daemon("--clock-scale", "10")
     wait_for(lambda: control(rig.ctl, "stats")["finished"], 60, "the world's end")
@@ -296,12 +294,31 @@ def test_export_of_an_mrclam7_journal_is_replays_trajectory(rig: Rig, tmp_path: 
     _zigloc("replay", str(journal), "--config", cfg, "--clock-scale", "10",
             "--trajectory-dir", str(tmp_path / "tum"))  # fmt: skip
 
-    with out.open("rb") as f:
+    topics, rows = _transform_rows(out)
+    assert {"/zigloc/raw/znp", "/zigloc/raw/robot", "/scene/landmarks"} <= topics
+    _assert_same_as_tum(rows, tmp_path / "tum")
+
+
+def test_export_of_the_mrclam7_directory_is_evals_trajectory(tmp_path: Path) -> None:
+    """The MRCLAM7 directory exported to MCAP has the trajectory `zigloc eval mrclam
+    --trajectory-dir` writes as TUM, to 1e-6, with the ground truth beside it."""
+    out = tmp_path / "eval.mcap"
+    res = json.loads(_zigloc("export", str(MRCLAM), "--duration", "20", "--mcap", str(out)).stdout)
+    assert res["robots"] == [1, 2, 3, 4, 5] and res["rmse_position_m"] < 0.2
+    _zigloc("eval", "mrclam", str(MRCLAM), "--duration", "20",
+            "--trajectory-dir", str(tmp_path / "tum"))  # fmt: skip
+    topics, rows = _transform_rows(out)
+    assert {"/truth/robots/1/pose", "/robots/poses", "/scene/landmarks"} <= topics
+    _assert_same_as_tum(rows, tmp_path / "tum")
+
+
+def _transform_rows(path: Path) -> tuple[set[str], dict[int, np.ndarray]]:
+    """The file's topics, and each robot's (t, x, y, yaw) rows from ``/tf`` in file order."""
+    with path.open("rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary is not None
         topics = {c.topic for c in summary.channels.values()}
-        assert {"/zigloc/raw/znp", "/zigloc/raw/robot", "/scene/landmarks"} <= topics
         rows: dict[int, list[tuple[float, float, float, float]]] = {}
         for _, ch, m in reader.iter_messages(log_time_order=False):
             if ch.topic != "/tf":  # in the order written (times may repeat)
@@ -311,9 +328,14 @@ def test_export_of_an_mrclam7_journal_is_replays_trajectory(rig: Rig, tmp_path: 
                 rows.setdefault(int(tf["child_frame_id"].removeprefix("robot_")), []).append(
                     (ts["sec"] + ts["nsec"] / 1e9, p["x"], p["y"], _yaw(tf["rotation"]))
                 )
+    return topics, {rid: np.array(r) for rid, r in rows.items()}
+
+
+def _assert_same_as_tum(rows: dict[int, np.ndarray], tum_dir: Path) -> None:
+    from gateway.tools.tum import read_tum
+
     for rid in range(1, 6):
-        tum = read_tum(tmp_path / "tum" / f"robot{rid}.tum")
-        a = np.array(rows[rid])
+        tum, a = read_tum(tum_dir / f"robot{rid}.tum"), rows[rid]
         assert a.shape == tum.shape and len(a) > 20
         assert np.abs(a[:, :3] - tum[:, :3]).max() <= TOL
         assert np.abs(np.remainder(a[:, 3] - tum[:, 3] + np.pi, 2 * np.pi) - np.pi).max() <= TOL

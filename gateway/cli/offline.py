@@ -29,8 +29,15 @@ def register(sub: Any) -> None:
     rp.add_argument("--trajectory-dir", help="write every published pose as TUM, per robot")
     rp.set_defaults(run=cmd_replay)
 
-    x = sub.add_parser("export", help="replay a raw journal into an MCAP file (Foxglove)")
-    x.add_argument("journal")
+    x = sub.add_parser(
+        "export", help="replay a raw journal, or evaluate an MRCLAM directory, into MCAP (Foxglove)"
+    )
+    x.add_argument(
+        "journal",
+        help="a raw journal, or an MRCLAM directory (the poses zigloc eval mrclam scores, with "
+        "the ground truth)",
+    )
+    x.add_argument("--duration", type=float, help="MRCLAM: the first S seconds")
     x.add_argument("--mcap", required=True, help="the MCAP file to write")
     x.add_argument("--raw", action="store_true", help="also decoded ZNP frames, robot messages")
     x.add_argument("--estimator", choices=ESTIMATORS)
@@ -261,10 +268,17 @@ def cmd_export(args: argparse.Namespace) -> int:
         print(f"zigloc export: {exc.name} missing: pip install 'zigloc[foxglove]'", file=sys.stderr)
         return EXIT_USAGE
     try:
-        res = export_journal(
-            Path(args.journal), Path(args.mcap), args.estimator, args.config, args.clock_scale,
-            raw=args.raw,
-        )  # fmt: skip
+        if Path(args.journal).is_dir():
+            from gateway.tools.export import export_dataset
+
+            cfg = eval_config(args.config, None, "mrclam")
+            res = export_dataset(Path(args.journal), Path(args.mcap),
+                                 args.estimator or "pso-fastslam", cfg, args.duration)  # fmt: skip
+        else:
+            res = export_journal(
+                Path(args.journal), Path(args.mcap), args.estimator, args.config,
+                args.clock_scale, raw=args.raw,
+            )  # fmt: skip
     except (OSError, ValueError, ConfigError) as exc:
         print(f"zigloc export: {exc}", file=sys.stderr)
         return EXIT_USAGE

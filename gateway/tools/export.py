@@ -11,6 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from gateway.api import schema
 from gateway.config import load_config
 from gateway.core.bus import (
@@ -169,4 +171,58 @@ def export_journal(
         "messages": mcap.messages,
         "bytes": out.stat().st_size,
         "robots": sorted(ex.builder.poses),
+    }
+
+
+def export_dataset(
+    directory: Path,
+    out: Path,
+    estimator: str,
+    cfg: Any,
+    duration: float | None = None,
+    robots: list[int] | None = None,
+) -> dict[str, Any]:
+    """An MRCLAM directory through the evaluation (``zigloc eval mrclam``: the same events,
+    estimator and sampling) into ``out``: each sample of each robot's estimate (the poses
+    ``--trajectory-dir`` writes as TUM, unrounded), its ground truth on
+    ``/truth/robots/<id>/pose`` at the same times, and the final map. Stamps are data-set
+    seconds (Unix time, as MRCLAM's logs)."""
+    from gateway.tools.evaluate import run_mrclam
+
+    res = run_mrclam(directory, estimator, cfg, robots, duration)
+    tracks, truth, est = res["_tracks"], res["_truth"], res["_estimator"]
+    ticks: dict[float, list[tuple[int, int]]] = {}
+    for rid, tr in tracks.items():
+        for i, t in enumerate(tr.t):
+            ticks.setdefault(t, []).append((rid, i))
+    builder = ChannelBuilder(epoch_s=0.0)
+    mcap = McapFile(out)
+    try:
+        for t in sorted(ticks):
+            poses = []
+            for rid, i in sorted(ticks[t]):
+                m, c = tracks[rid].mean[i], tracks[rid].cov[i]
+                poses.append({"robot": rid, "time": t, "mode": 3, "x": float(m[0]),
+                              "y": float(m[1]), "yaw": float(m[2]),
+                              "cov": [float(v) for v in np.asarray(c).reshape(-1)]})  # fmt: skip
+            for msg in builder.pose_tick(poses):
+                mcap.write(msg.topic, msg.schema, msg.data(), msg.stamp_ns)
+            true = {str(rid): truth[rid][i].tolist() for rid, i in ticks[t]}
+            for msg in builder.truth({"robots": true}, t):
+                mcap.write(msg.topic, msg.schema, msg.data(), msg.stamp_ns)
+        lms = [schema.landmark_object(k, m, c) for k, (m, c) in sorted(est.landmarks().items())]
+        end = max(ticks, default=0.0)
+        for msg in builder.landmarks(schema.map_object(lms), end):
+            mcap.write(msg.topic, msg.schema, msg.data(), msg.stamp_ns)
+    except BaseException:
+        mcap.close()
+        out.unlink(missing_ok=True)
+        raise
+    mcap.close()
+    return {
+        "dataset": str(directory),
+        "rmse_position_m": res.get("rmse_position_m"),
+        "messages": mcap.messages,
+        "bytes": out.stat().st_size,
+        "robots": sorted(tracks),
     }
