@@ -65,6 +65,12 @@ class Subscriber:
 
 
 def mqtt_daemon(rig: Rig, broker: Broker, gw: str, extra: str = "", *args: str) -> None:
+    start_mqtt_daemon(rig, broker, gw, extra, *args)
+    rig.wait_running()
+
+
+def start_mqtt_daemon(rig: Rig, broker: Broker, gw: str, extra: str = "", *args: str) -> None:
+    """Start the fake and the daemon (bridged to ``broker`` as gateway ``gw``); no wait."""
     cfg = rig.tmp / "zigloc.toml"
     cfg.write_text(
         "[radio]\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\nprobe_total_s = 5.0\n"
@@ -74,7 +80,6 @@ def mqtt_daemon(rig: Rig, broker: Broker, gw: str, extra: str = "", *args: str) 
     )
     rig.start_fake(*WORLD)
     rig.start_daemon("--estimator", "dead-reckoning", *args, config=cfg)
-    rig.wait_running()
 
 
 def fleet(broker: Broker) -> list[dict]:
@@ -99,7 +104,9 @@ def test_three_gateways_share_one_broker_and_a_killed_one_goes_offline(
             (tmp_path / gw).mkdir()
             rig = Rig(tmp_path / gw)
             rigs.append(rig)
-            mqtt_daemon(rig, broker, gw)
+            start_mqtt_daemon(rig, broker, gw)  # the three start side by side
+        for rig in rigs:
+            rig.wait_running(60)
 
         def all_robots() -> list[dict] | None:
             rows = fleet(broker)

@@ -8,6 +8,8 @@ time (the journal's monotonic clock times the clock scale), not Unix time.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +32,24 @@ from protocol.frame import Decoded, Frame
 from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_ENDPOINT, RobotMessageError, decode_message
 
 STATE_PERIOD_S = 1.0  # journal seconds between links / map messages
+
+
+@contextlib.contextmanager
+def _mcap_or_nothing(out: Path) -> Iterator[McapFile]:
+    """``out`` as an MCAP file, closed at the end; removed if the export fails midway."""
+    mcap = McapFile(out)
+    try:
+        yield mcap
+    except BaseException:
+        mcap.close()
+        out.unlink(missing_ok=True)
+        raise
+    mcap.close()
+
+
+def _write(mcap: McapFile, msgs: list[Message]) -> None:
+    for m in msgs:
+        mcap.write(m.topic, m.schema, m.data(), m.stamp_ns)
 
 
 def _jsonable(v: Any) -> Any:
@@ -96,8 +116,7 @@ class _Exporter:
         return self.clock[0] * self.scale
 
     def write(self, msgs: list[Message]) -> None:
-        for m in msgs:
-            self.out.write(m.topic, m.schema, m.data(), m.stamp_ns)
+        _write(self.out, msgs)
 
     def poses(self, poses: list[dict[str, Any]]) -> None:
         """One estimator step's poses: one tick of the pose channels (every pose kept)."""
@@ -148,8 +167,7 @@ def export_journal(
     if not head:
         raise ValueError(f"{journal} is empty: no records to export")
     registry = Registry(cfg.registry.stale_after_s, cfg.registry.offline_after_s)
-    mcap = McapFile(out)
-    try:
+    with _mcap_or_nothing(out) as mcap:
         ex = _Exporter(mcap, registry, scale, raw)
         feed = journal_feed(cfg, name, registry, ex.poses, scale, ex.clock)
         ex.feed = feed
@@ -161,11 +179,6 @@ def export_journal(
         )  # fmt: skip
         ex.next_state = -1.0
         ex.after_record()  # the final links and map
-    except BaseException:
-        mcap.close()
-        out.unlink(missing_ok=True)
-        raise
-    mcap.close()
     return {
         "journal": {"records": r.journal.records, "skipped_bytes": r.journal.skipped},
         "messages": mcap.messages,
@@ -196,8 +209,7 @@ def export_dataset(
         for i, t in enumerate(tr.t):
             ticks.setdefault(t, []).append((rid, i))
     builder = ChannelBuilder(epoch_s=0.0)
-    mcap = McapFile(out)
-    try:
+    with _mcap_or_nothing(out) as mcap:
         for t in sorted(ticks):
             poses = []
             for rid, i in sorted(ticks[t]):
@@ -205,20 +217,11 @@ def export_dataset(
                 poses.append({"robot": rid, "time": t, "mode": 3, "x": float(m[0]),
                               "y": float(m[1]), "yaw": float(m[2]),
                               "cov": [float(v) for v in np.asarray(c).reshape(-1)]})  # fmt: skip
-            for msg in builder.pose_tick(poses):
-                mcap.write(msg.topic, msg.schema, msg.data(), msg.stamp_ns)
+            _write(mcap, builder.pose_tick(poses))
             true = {str(rid): truth[rid][i].tolist() for rid, i in ticks[t]}
-            for msg in builder.truth({"robots": true}, t):
-                mcap.write(msg.topic, msg.schema, msg.data(), msg.stamp_ns)
+            _write(mcap, builder.truth({"robots": true}, t))
         lms = [schema.landmark_object(k, m, c) for k, (m, c) in sorted(est.landmarks().items())]
-        end = max(ticks, default=0.0)
-        for msg in builder.landmarks(schema.map_object(lms), end):
-            mcap.write(msg.topic, msg.schema, msg.data(), msg.stamp_ns)
-    except BaseException:
-        mcap.close()
-        out.unlink(missing_ok=True)
-        raise
-    mcap.close()
+        _write(mcap, builder.landmarks(schema.map_object(lms), max(ticks, default=0.0)))
     return {
         "dataset": str(directory),
         "rmse_position_m": res.get("rmse_position_m"),
