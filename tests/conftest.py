@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 
-from gateway.fake.coordinator import control  # noqa: F401  (re-exported for tests)
+from gateway.fake.coordinator import control  # also re-exported for tests
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = (ROOT / ".." / "shared").resolve()
@@ -216,6 +217,44 @@ def broker(tmp_path: Path) -> Iterator[Broker]:
     b.start()
     yield b
     b.stop()
+
+
+def drained(rig: Rig) -> bool:
+    """The fake's world has ended and the daemon's estimator has worked through its queue (a
+    backlog is processed in one batch, its poses published at the end; a control reply slow
+    under load counts as not yet)."""
+    try:
+        if not control(rig.ctl, "stats", timeout=30.0)["finished"]:
+            return False
+        feed = rig.request("STATUS")["counters"]["feed"]
+    except (TimeoutError, OSError):
+        return False
+    # every queued event was applied, merged into an earlier odometry run, or dropped
+    gone = feed["merged_odometry"] + feed["dropped_observations"] + feed["dropped_odometry"]
+    return feed["depth"] == 0 and feed["processed"] + gone >= feed["queued"]
+
+
+DRAINED_CHECK_S = 0.5  # how often a watcher asks whether the daemon is done
+LAST_PUBLISH_S = 1.0  # read this long after it is, for the poses of the last batch
+
+
+def watch_until_drained(rig: Rig, max_s: float, on_object: Callable[[dict], None]) -> None:
+    """A ``WATCH`` of every pose (rate 1000 Hz), each object given to ``on_object``, until the
+    world has ended and the daemon has drained its queue (then ``LAST_PUBLISH_S`` more), or
+    ``max_s`` seconds."""
+    with rig.client() as c:
+        c.sock.settimeout(0.2)
+        c.send({"class": "WATCH", "rate": 1000, "events": ["pose"]})
+        t_end = time.monotonic() + max_s
+        next_check, stop_at = 0.0, t_end
+        while time.monotonic() < stop_at:
+            with contextlib.suppress(TimeoutError):
+                on_object(c.read())
+            now = time.monotonic()
+            if stop_at == t_end and now >= next_check:
+                next_check = now + DRAINED_CHECK_S
+                if drained(rig):
+                    stop_at = min(t_end, now + LAST_PUBLISH_S)
 
 
 _CPU: dict[str, float] = {}

@@ -5,14 +5,12 @@ same data: the pipeline must lose nothing on the way."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
 from gateway.datasets import mrclam
 from gateway.tools.evaluate import SAMPLE_PERIOD_S, run_mrclam
-from tests.conftest import MRCLAM, Rig, control
+from tests.conftest import MRCLAM, Rig, control, watch_until_drained
 
 DURATION_S = 120.0
 SPEED = 8.0
@@ -34,21 +32,12 @@ def test_mrclam_through_the_radio_matches_offline_eval(rig: Rig) -> None:
     )  # hold absorbs scheduler jitter x8
     rig.start_daemon("--clock-scale", str(SPEED), "--estimator", ESTIMATOR, config=cfg)
     poses: dict[int, list[tuple[float, float, float]]] = {}
-    with rig.client() as c:
-        c.sock.settimeout(1.0)
-        c.send({"class": "WATCH", "rate": 1000, "events": ["pose"]})
-        t_end = time.monotonic() + DURATION_S / SPEED + 60
-        last_pose = time.monotonic()
-        while time.monotonic() < t_end:
-            try:
-                obj = c.read()
-            except TimeoutError:
-                if control(rig.ctl, "stats")["finished"] and time.monotonic() - last_pose > 3:
-                    break
-                continue
-            if obj.get("class") == "POSE" and "robot_time" in obj:
-                last_pose = time.monotonic()
-                poses.setdefault(obj["robot"], []).append((obj["robot_time"], obj["x"], obj["y"]))
+
+    def take(obj: dict) -> None:
+        if obj.get("class") == "POSE" and "robot_time" in obj:
+            poses.setdefault(obj["robot"], []).append((obj["robot_time"], obj["x"], obj["y"]))
+
+    watch_until_drained(rig, DURATION_S / SPEED + 60, take)
     status = rig.request("STATUS")
     fake = control(rig.ctl, "stats")
     reg = status["counters"]["registry"]

@@ -12,14 +12,13 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 
 import numpy as np
 
 from gateway.datasets import mrclam
 from gateway.datasets.survey import format_survey
 from gateway.tools.evaluate import SAMPLE_PERIOD_S
-from tests.conftest import MRCLAM, ROOT, Rig, control, wait_for
+from tests.conftest import MRCLAM, ROOT, Rig, control, wait_for, watch_until_drained
 
 DURATION_S = 120.0
 SPEED = 4.0
@@ -28,39 +27,16 @@ SPEED = 4.0
 ESTIMATOR = "ekf-slam"
 
 
-def finished(rig: Rig) -> bool:
-    """The fake's world has ended and the daemon's estimator has worked through its queue (a
-    backlog is processed in one batch, its poses published at the end; a control reply slow
-    under load counts as not yet)."""
-    try:
-        if not control(rig.ctl, "stats", timeout=30.0)["finished"]:
-            return False
-        feed = rig.request("STATUS")["counters"]["feed"]
-    except (TimeoutError, OSError):
-        return False
-    dropped = feed["dropped_observations"] + feed["dropped_odometry"]
-    return feed["depth"] == 0 and feed["processed"] + dropped >= feed["queued"]
-
-
 def watch_poses(rig: Rig, duration_s: float, speed: float) -> dict[int, list[tuple]]:
-    """Every POSE with a fix (mode 3) until the fake's world has ended: robot -> rows of
-    (robot time s, x m, y m)."""
+    """Every POSE with a fix (mode 3) until the daemon has worked through the world: robot ->
+    rows of (robot time s, x m, y m)."""
     poses: dict[int, list[tuple[float, float, float]]] = {}
-    with rig.client() as c:
-        c.sock.settimeout(1.0)
-        c.send({"class": "WATCH", "rate": 1000, "events": ["pose"]})
-        t_end = time.monotonic() + duration_s / speed + 60
-        last_pose = time.monotonic()
-        while time.monotonic() < t_end:
-            try:
-                obj = c.read()
-            except TimeoutError:
-                if finished(rig) and time.monotonic() - last_pose > 3:
-                    break
-                continue
-            if obj.get("class") == "POSE" and obj.get("mode") == 3 and "robot_time" in obj:
-                last_pose = time.monotonic()
-                poses.setdefault(obj["robot"], []).append((obj["robot_time"], obj["x"], obj["y"]))
+
+    def take(obj: dict) -> None:
+        if obj.get("class") == "POSE" and obj.get("mode") == 3 and "robot_time" in obj:
+            poses.setdefault(obj["robot"], []).append((obj["robot_time"], obj["x"], obj["y"]))
+
+    watch_until_drained(rig, duration_s / speed + 60, take)
     return poses
 
 

@@ -20,7 +20,7 @@ from gateway.estimator.metrics import rigid_fit
 from gateway.estimator.stream import StreamingEstimator
 from gateway.tools.evaluate import public, run_mrclam
 from gateway.worlds.silence import Silence
-from tests.conftest import MRCLAM, ROOT, Rig, control, wait_for
+from tests.conftest import MRCLAM, ROOT, Rig, control, wait_for, watch_until_drained
 
 LANDMARKS = {10: (0.0, 0.0), 11: (4.0, 0.0), 12: (0.0, 3.0), 13: (4.0, 3.0)}
 
@@ -283,24 +283,17 @@ def test_no_start_poses_through_the_radio_mode_1_until_joined(rig: Rig) -> None:
     rig.start_daemon("--clock-scale", str(speed))
     no_fix: set[int] = set()
     poses: dict[int, list[tuple[float, float, float]]] = {}
-    with rig.client() as c:
-        c.sock.settimeout(1.0)
-        c.send({"class": "WATCH", "rate": 1000, "events": ["pose"]})
-        t_end = time.monotonic() + seconds / speed + 60
-        while time.monotonic() < t_end:
-            try:
-                obj = c.read()
-            except TimeoutError:
-                if control(rig.ctl, "stats")["finished"]:
-                    break
-                continue
-            if obj.get("class") != "POSE":
-                continue
-            if obj["mode"] == 1:
-                assert "x" not in obj and obj["reason"]  # never a confident pose
-                no_fix.add(obj["robot"])
-            elif "robot_time" in obj:
-                poses.setdefault(obj["robot"], []).append((obj["robot_time"], obj["x"], obj["y"]))
+
+    def take(obj: dict) -> None:
+        if obj.get("class") != "POSE":
+            return
+        if obj["mode"] == 1:
+            assert "x" not in obj and obj["reason"]  # never a confident pose
+            no_fix.add(obj["robot"])
+        elif "robot_time" in obj:
+            poses.setdefault(obj["robot"], []).append((obj["robot_time"], obj["x"], obj["y"]))
+
+    watch_until_drained(rig, seconds / speed + 60, take)
     assert no_fix >= {2, 3, 4, 5}
     final = rig.request("POSES")["poses"]
     assert sorted(p["robot"] for p in final if p["mode"] == 3) == [1, 2, 3, 4, 5]
