@@ -64,8 +64,9 @@ def drained(ctl: Path, sock: Path) -> bool:
             feed = c.request("STATUS")["counters"]["feed"]
     except (TimeoutError, OSError):
         return False
-    dropped = feed["dropped_observations"] + feed["dropped_odometry"]
-    return feed["depth"] == 0 and feed["processed"] + dropped >= feed["queued"]
+    # every queued event was applied, merged into an earlier odometry run, or dropped
+    gone = feed["merged_odometry"] + feed["dropped_observations"] + feed["dropped_odometry"]
+    return feed["depth"] == 0 and feed["processed"] + gone >= feed["queued"]
 
 
 def stream_poses(tmp: Path, cfg: Path, a: argparse.Namespace) -> tuple[dict, dict, dict]:
