@@ -41,13 +41,15 @@ def feed_events(robots: int, seconds: float) -> tuple[list[tuple[float, object]]
 
 
 def run(events: list[tuple[float, object]], groups: bool) -> float:
-    cfg = FilterConfig(particles=100, reorder_window_s=0.3, independent_groups=groups)
+    cfg = FilterConfig(particles=100, independent_groups=groups)
     cfg = cfg.model_copy(
         update={"sensor": cfg.sensor.model_copy(update={"sigma_range_m": 0.1,
                                                          "sigma_bearing_rad": 0.02})}
     )  # fmt: skip
     now = [0.0]
-    feed = EstimatorFeed(cfg, "pso-fastslam", 10**9, lambda p: None, clock=lambda: now[0])
+    feed = EstimatorFeed(
+        cfg, "pso-fastslam", 10**9, lambda p: None, clock=lambda: now[0], reorder_window_s=0.3
+    )
     t0 = time.process_time()
     for k, (arrival, ev) in enumerate(events):
         now[0] = arrival

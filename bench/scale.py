@@ -227,7 +227,7 @@ def mrclam_rows() -> None:
         "groups on, lost detection on": {},
         "groups off (one joint set)": {"independent_groups": False},
         "groups on, lost detection off": {
-            "join": base.join.model_copy(update={"lost_frames": 10**9})
+            "tracking": base.tracking.model_copy(update={"lost_frames": 10**9})
         },
     }
     for name, upd in cases.items():

@@ -86,22 +86,21 @@ def search_cost(repeats: int = 10) -> float:
     import time
 
     from gateway.estimator.config import JoinConfig, MotionNoise
-    from gateway.estimator.joining import SEES, Anchor, relative_path, search
+    from gateway.estimator.joining import Anchor, HeldPath, SeesLandmark, search
 
     rng = np.random.default_rng(0)
     lms = {i: (rng.uniform(-5, 5, 2), np.eye(2) * 1e-4) for i in range(15)}
     cfg = JoinConfig()
-    anchors = [
-        Anchor(k * 0.3, SEES, None, None, int(rng.integers(0, 15)),
-               (float(rng.uniform(1, 4)), float(rng.uniform(-0.5, 0.5))), 0.01, 0.001)
+    anchors: list[Anchor] = [
+        SeesLandmark(k * 0.3, int(rng.integers(0, 15)),
+                     (float(rng.uniform(1, 4)), float(rng.uniform(-0.5, 0.5))), 0.01, 0.001)
         for k in range(cfg.max_anchors)
     ]  # fmt: skip
-    times = np.array([a.t for a in anchors])
-    rel, pv, tv = relative_path(0.0, 0.1, 0.05, [], times, MotionNoise())
-    search(anchors, lms, rel, pv, tv, cfg, rng)
+    path = HeldPath(0.0, 0.1, 0.05).at(np.array([a.t for a in anchors]), MotionNoise())
+    search(anchors, lms, path, cfg, rng)
     t0 = time.perf_counter()
     for _ in range(repeats):
-        search(anchors, lms, rel, pv, tv, cfg, rng)
+        search(anchors, lms, path, cfg, rng)
     return (time.perf_counter() - t0) / repeats * 1000.0
 
 

@@ -22,6 +22,7 @@ from pydantic import (
 )
 
 from gateway.estimator.config import EstimatorName, FilterConfig, mrclam_config
+from protocol.znp import SREQ_TIMEOUT_S
 
 DEFAULT_CONFIG_PATH = Path("/etc/zigloc/zigloc.toml")
 DEFAULT_SOCKET = "/run/zigloc/zigloc.sock"
@@ -58,7 +59,7 @@ class SerialConfig(_Section):
 
 class RadioConfig(_Section):
     protocol: Literal["znp", "at"] = "znp"
-    sreq_timeout_s: float = Field(6.0, gt=0)
+    sreq_timeout_s: float = Field(SREQ_TIMEOUT_S, gt=0, description="an SREQ's answer, s")
     probe_ping_timeout_s: float = Field(0.5, gt=0)
     skip_bootloader_wait_s: float = Field(2.5, ge=0)
     probe_total_s: float = Field(10.0, gt=0)
@@ -132,7 +133,13 @@ class EstimatorSettings(_Section):
     filter: dict[str, Any] = Field(default_factory=dict, description="FilterConfig overrides")
     queue_size: int = Field(20000, ge=16)
     publish_hz: float = Field(20.0, gt=0)
-    reorder_window_s: float = Field(0.3, ge=0)
+    reorder_window_s: float = Field(
+        0.3,
+        ge=0,
+        le=10,
+        description="event time (s) the estimator holds events to sort them by time (radio "
+        "frames arrive out of order)",
+    )
     clock_scale: float = Field(1.0, gt=0, description="robot seconds per gateway second (replays)")
 
     @model_validator(mode="after")
@@ -153,9 +160,6 @@ class EstimatorSettings(_Section):
         base = mrclam_config() if self.profile == "mrclam" else FilterConfig()  # generic
         data = base.model_dump()
         _deep_update(data, self.filter)
-        data.setdefault("reorder_window_s", self.reorder_window_s)
-        if "reorder_window_s" not in self.filter:
-            data["reorder_window_s"] = self.reorder_window_s
         return FilterConfig.model_validate(data)
 
 
@@ -282,26 +286,11 @@ class RecordConfig(_Section):
 
 class MapConfig(_Section):
     """A surveyed map (``[map] landmarks = "FILE"``, CSV ``id,x,y[,sigma_x,sigma_y]``,
-    ``gateway.datasets.survey``): every pose is in its frame. Read when the config is."""
+    ``gateway.datasets.survey``): every pose is in its frame. The daemon reads the file when
+    it starts (``gateway.runtime.daemon.surveyed_map``); the configuration names it only."""
 
     landmarks: str | None = Field(None, description="CSV file; relative to the config file")
     default_sigma_m: float = Field(0.01, gt=0, description="sigma of rows without one, m")
-    _surveyed: dict[int, Any] = PrivateAttr(default_factory=dict)
-
-    @model_validator(mode="after")
-    def _read_the_survey(self) -> MapConfig:
-        if self.landmarks is not None:
-            from gateway.datasets.survey import SurveyError, load_survey
-
-            try:
-                self._surveyed = load_survey(self.landmarks, self.default_sigma_m)
-            except SurveyError as exc:
-                raise ValueError(str(exc)) from None
-        return self
-
-    def surveyed(self) -> dict[int, Any]:
-        """Landmark id -> (position (2,) m, covariance (2,2) m^2); empty without a map."""
-        return dict(self._surveyed)
 
 
 class NetworkConfig(_Section):

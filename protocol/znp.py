@@ -7,6 +7,11 @@ from typing import Any
 from protocol.commands import BY_NAME, RPC_ERROR, CommandDef, CommandType, encode_fields
 from protocol.frame import Frame
 
+# Z-Stack answers an SREQ within milliseconds; zigbee-herdsman waits 6 s, zigpy-znp 15 s. A
+# longer wait only delays recovery of a hung radio; a shorter one misfires on a busy CC2530.
+# The default of ``[radio] sreq_timeout_s`` and of ``ZnpClient.request``.
+SREQ_TIMEOUT_S = 6.0
+
 
 def command(name: str) -> CommandDef:
     try:

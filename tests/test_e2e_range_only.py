@@ -75,7 +75,7 @@ def test_mrclam_range_only_through_the_radio_matches_offline_eval(rig: Rig) -> N
     # would blur what this test checks, that the pipeline hands the estimator the same data.
     cfg.write_text(
         '[estimator]\nprofile = "mrclam"\nreorder_window_s = 1.0\n'
-        "[estimator.filter.join]\nlost_frames = 100000\n"
+        "[estimator.filter.tracking]\nlost_frames = 100000\n"
         f'[map]\nlandmarks = "{survey}"\n'
     )
     rig.start_fake(

@@ -7,7 +7,7 @@ import pytest
 
 from gateway.datasets import mrclam
 from gateway.estimator.base import EstimatorError, Obs
-from gateway.estimator.config import FilterConfig, MotionNoise, SensorNoise
+from gateway.estimator.config import FilterConfig, JoinConfig, MotionNoise, SensorNoise
 from gateway.estimator.events import Observations
 from gateway.estimator.fastslam import ParticleBackend, low_variance_indices
 from gateway.estimator.models import integrate, wrap
@@ -110,8 +110,8 @@ def test_bad_values_are_rejected_and_leave_state_untouched() -> None:
 
 
 def test_out_of_order_duplicates_gaps_and_new_robots() -> None:
-    cfg = FilterConfig(particles=20, reorder_window_s=0.5)
-    e = StreamingEstimator(cfg, "fastslam")
+    cfg = FilterConfig(particles=20)
+    e = StreamingEstimator(cfg, "fastslam", reorder_window_s=0.5)
     e.add_robot(1, 0.0, (0.0, 0.0, 0.0))
     e.odometry(1, 0.0, 1.0, 0.0)
     e.odometry(1, 0.2, 1.0, 0.0)
@@ -305,3 +305,31 @@ def test_a_removed_filter_key_fails_naming_its_replacement() -> None:
         FilterConfig(max_event_age_s=5.0)
     with pytest.raises(ValidationError, match="no_such_key"):
         FilterConfig(no_such_key=1.0)
+    moved = {
+        "relocalize_nis": (FilterConfig, "tracking.relocalize_nis"),
+        "reorder_window_s": (FilterConfig, r"\[estimator\] reorder_window_s"),
+        "gap_s": (MotionNoise, "tracking.gap_s"),
+        "lost_frames": (JoinConfig, "tracking.lost_frames"),
+        "rejoin_gap_s": (JoinConfig, "tracking.rejoin_gap_s"),
+    }
+    for key, (section, instead) in moved.items():
+        with pytest.raises(ValidationError, match=f"{key} was removed: use {instead}"):
+            section(**{key: 1.0})
+
+
+def test_a_moved_key_in_the_config_file_names_its_new_place(tmp_path) -> None:
+    from gateway.config import ConfigError, load_config
+
+    cfg = tmp_path / "zigloc.toml"
+    cfg.write_text("[estimator.filter]\nreorder_window_s = 0.5\n")
+    with pytest.raises(ConfigError, match=r"reorder_window_s was removed: use \[estimator\]"):
+        load_config(cfg, env={})
+    cfg.write_text("[estimator.filter.join]\nlost_frames = 4\n")
+    with pytest.raises(ConfigError, match=r"lost_frames was removed: use tracking\.lost_frames"):
+        load_config(cfg, env={})
+    cfg.write_text(
+        "[estimator]\nreorder_window_s = 0.5\n[estimator.filter.tracking]\nlost_frames = 4\n"
+    )
+    loaded = load_config(cfg, env={})
+    assert loaded.estimator.reorder_window_s == 0.5
+    assert loaded.estimator.filter_config().tracking.lost_frames == 4

@@ -356,7 +356,9 @@ def test_a_robot_clock_stepped_back_2_s_loses_no_event() -> None:
     from gateway.runtime.feed import EstimatorFeed
     from protocol.robot import Hello, Observation, Observations, Odometry, OdomSample
 
-    feed = EstimatorFeed(FilterConfig(reorder_window_s=0.3), "pso-fastslam", 10**6, lambda p: None)
+    feed = EstimatorFeed(
+        FilterConfig(), "pso-fastslam", 10**6, lambda p: None, reorder_window_s=0.3
+    )
     pipe = Pipeline(Registry(), feed)
     seq = 0
 

@@ -54,11 +54,12 @@ def test_latency_parts_reorder_hold_estimate_and_published_are_separate() -> Non
     publishing waits at most the 0.2 s gap."""
     now = [0.0]
     feed = EstimatorFeed(
-        FilterConfig(particles=20, reorder_window_s=0.3),
+        FilterConfig(particles=20),
         "pso-fastslam",
         10**6,
         lambda p: None,
         publish_hz=5.0,
+        reorder_window_s=0.3,
         clock=lambda: now[0],
     )
     for arrival, ev in _events(3, 60):
@@ -150,11 +151,12 @@ def test_ahead_of_time_kernels_match_the_jit_ones() -> None:
 def _run_feed(events: list[tuple[float, EstimatorEvent]], merge_backlog: int, chunk: int) -> tuple:
     now = [0.0]
     feed = EstimatorFeed(
-        FilterConfig(particles=30, reorder_window_s=0.3),
+        FilterConfig(particles=30),
         "pso-fastslam",
         10**6,
         lambda p: None,
         clock=lambda: now[0],
+        reorder_window_s=0.3,
     )
     feed.merge_backlog = merge_backlog
     for k, (arrival, ev) in enumerate(events):

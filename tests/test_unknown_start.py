@@ -166,16 +166,17 @@ def test_survey_csv_is_parsed_with_clear_errors() -> None:
             parse_survey(bad, source="hall.csv")
 
 
-def test_config_reads_the_survey_relative_to_the_config_file(tmp_path) -> None:
-    from gateway.config import ConfigError, load_config
+def test_the_daemon_reads_the_survey_relative_to_the_config_file(tmp_path) -> None:
+    from gateway.config import load_config
+    from gateway.runtime.daemon import surveyed_map
 
     (tmp_path / "hall.csv").write_text("id,x,y\n6,1.0,2.0\n")
     cfg = tmp_path / "zigloc.toml"
     cfg.write_text('[map]\nlandmarks = "hall.csv"\n')
-    assert set(load_config(cfg, env={}).map.surveyed()) == {6}
+    assert set(surveyed_map(load_config(cfg, env={}))) == {6}
     cfg.write_text('[map]\nlandmarks = "missing.csv"\n')
-    with pytest.raises(ConfigError, match="cannot read the surveyed map"):
-        load_config(cfg, env={})
+    with pytest.raises(SurveyError, match=r"missing\.csv: cannot read the surveyed map"):
+        surveyed_map(load_config(cfg, env={}))  # read by the daemon when it starts
     assert load_config(None, env={}).estimator.profile == "generic"
 
 

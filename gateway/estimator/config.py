@@ -8,15 +8,32 @@ distance grows as ``(alpha_v * v**2 + q_v) * dt`` and of a heading change as
 from __future__ import annotations
 
 import math
-from typing import Any, Literal, get_args
+from typing import Any, ClassVar, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from gateway.estimator.ranging import PathLoss
 
 
-class MotionNoise(BaseModel):
+class _Section(BaseModel):
+    """A config section: unknown keys fail, and a key listed in ``REMOVED`` (removed or moved)
+    fails with the setting that does its job now."""
+
     model_config = ConfigDict(extra="forbid")
+    REMOVED: ClassVar[dict[str, str]] = {}
+
+    @model_validator(mode="before")
+    @classmethod
+    def _removed_keys(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            for key, instead in cls.REMOVED.items():
+                if key in data:
+                    raise ValueError(f"{key} was removed: use {instead}")
+        return data
+
+
+class MotionNoise(_Section):
+    REMOVED: ClassVar[dict[str, str]] = {"gap_s": "tracking.gap_s"}
     alpha_v: float = Field(0.05, ge=0, description="distance variance per (m/s)^2 per s")
     q_v: float = Field(0.0004, ge=0, description="distance variance floor, m^2/s")
     alpha_w: float = Field(0.05, ge=0, description="heading variance per (rad/s)^2 per s")
@@ -25,10 +42,8 @@ class MotionNoise(BaseModel):
         0.0, ge=0, description="additive position diffusion, m^2/s (eq. 7 w_x, w_y)"
     )
     command_delay_s: float = Field(0.0, ge=0, le=2, description="odometry command lead, s")
-    # A radio outage is a gap in odometry: what the robot did meanwhile is unknown. The hold
-    # of its last command stays the mean; the pose's covariance grows by what a robot this
-    # fast could have done in the gap, so observations after it are believed, not gated away.
-    gap_s: float = Field(0.5, gt=0, description="odometry silence that counts as a gap, s")
+    # After a radio gap (``tracking.gap_s``) the pose's covariance grows by what a robot this
+    # fast could have done meanwhile, so observations after it are believed, not gated away.
     max_speed_m_s: float = Field(1.0, gt=0, description="the robots' top speed, m/s")
     max_turn_rad_s: float = Field(1.0, gt=0, description="the robots' top turn rate, rad/s")
 
@@ -174,11 +189,14 @@ class PSOConfig(BaseModel):
     early_stop_tol: float = Field(1e-3, ge=0, description="stop when gbest log-fitness gains less")
 
 
-class JoinConfig(BaseModel):
+class JoinConfig(_Section):
     """Joining without a start pose and re-finding a robot after a long silence
     (``gateway.estimator.joining``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    REMOVED: ClassVar[dict[str, str]] = {
+        "lost_frames": "tracking.lost_frames",
+        "rejoin_gap_s": "tracking.rejoin_gap_s",
+    }
     min_observations: int = Field(
         4, ge=2, description="anchors (observations of known points) the pose must explain"
     )
@@ -213,12 +231,6 @@ class JoinConfig(BaseModel):
         "joint particle set (MRCLAM7, FastSLAM: 1: a robot diverges; 2: 0.10-0.12 m; 4: "
         "PSO-FastSLAM 0.13-0.17 m)",
     )
-    rejoin_gap_s: float = Field(
-        10.0,
-        gt=0,
-        description="odometry silent this long after a radio loss: the robot is re-found (held "
-        "and searched) instead of only spread",
-    )
     kept_m: float = Field(
         0.25,
         gt=0,
@@ -226,24 +238,69 @@ class JoinConfig(BaseModel):
         "search's 3 sigma) keeps its track; farther, it is re-localized",
     )
     kept_rad: float = Field(0.2, gt=0, description="the same for heading")
+    frame_sigma_m: float = Field(
+        0.001, gt=0, description="the robot that defines the world frame starts this certain"
+    )
+
+
+class TrackingConfig(_Section):
+    """What happens to a tracked robot's track (``gateway.estimator.tracks``): a radio *gap* in
+    its odometry spreads its pose; *watched* for ``relocalize_window_s`` after one, frames that
+    disagree spread it again (*relocalize*); a long gap, or frames that disagree outside a
+    watch (*lost*), hold the robot and re-find it by search (``gateway.estimator.held``)."""
+
+    # A radio outage is a gap in odometry: what the robot did meanwhile is unknown. The hold
+    # of its last command stays the mean; the pose's covariance grows by what a robot of
+    # ``motion.max_speed_m_s`` could have done in the gap.
+    gap_s: float = Field(0.5, gt=0, description="odometry silence after a loss that is a gap, s")
+    relocalize_window_s: float = Field(
+        30.0,
+        ge=0,
+        description="after a radio gap, this long the robot is watched for disagreeing "
+        "observations (a robot moved while silent); outside it no re-localization happens",
+    )
+    relocalize_nis: float = Field(
+        25.0,
+        gt=0,
+        description="observations that disagree this much (mean NIS per observation, 2 = "
+        "consistent) for relocalize_frames frames in a row: the robot is lost or was moved",
+    )
+    relocalize_frames: int = Field(3, ge=1)
+    relocalize_sigma_m: float = Field(1.0, gt=0, description="spread of the re-localization")
+    relocalize_sigma_rad: float = Field(0.6, gt=0)
+    rejoin_gap_s: float = Field(
+        10.0,
+        gt=0,
+        description="odometry silent this long after a radio loss: the robot is re-found (held "
+        "and searched) instead of only spread",
+    )
     lost_frames: int = Field(
         8,
         ge=1,
         description="observation frames in a row disagreeing (mean NIS above relocalize_nis) "
         "outside a gap's watch window: the robot is lost, held and re-found",
     )
-    frame_sigma_m: float = Field(
-        0.001, gt=0, description="the robot that defines the world frame starts this certain"
-    )
 
 
-REMOVED_FILTER_KEYS = {
+FILTER_REMOVED = {
     "max_event_age_s": "late_tolerance_s (an observation older than it is dropped as late)",
+    "reorder_window_s": "[estimator] reorder_window_s (the daemon's reorder buffer; offline "
+    "streams take StreamingEstimator(reorder_window_s=...))",
+    **{
+        k: f"tracking.{k}"
+        for k in (
+            "relocalize_window_s",
+            "relocalize_nis",
+            "relocalize_frames",
+            "relocalize_sigma_m",
+            "relocalize_sigma_rad",
+        )
+    },
 }
 
 
-class FilterConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class FilterConfig(_Section):
+    REMOVED: ClassVar[dict[str, str]] = FILTER_REMOVED
     particles: int = Field(100, ge=1, le=100_000)
     resample_threshold: float = Field(0.5, gt=0, le=1, description="resample when N_eff < this*N")
     motion: MotionNoise = MotionNoise()
@@ -269,22 +326,6 @@ class FilterConfig(BaseModel):
         "own uncertainty added (a consider term; the particles' shared ancestry no longer "
         "carries it); the filter itself is unchanged",
     )
-    reorder_window_s: float = Field(0.0, ge=0, le=10, description="events held to sort by time")
-    relocalize_window_s: float = Field(
-        30.0,
-        ge=0,
-        description="after a radio gap, this long the robot is watched for disagreeing "
-        "observations (a robot moved while silent); outside it no re-localization happens",
-    )
-    relocalize_nis: float = Field(
-        25.0,
-        gt=0,
-        description="observations that disagree this much (mean NIS per observation, 2 = "
-        "consistent) for relocalize_frames frames in a row: the robot is lost or was moved",
-    )
-    relocalize_frames: int = Field(3, ge=1)
-    relocalize_sigma_m: float = Field(1.0, gt=0, description="spread of the re-localization")
-    relocalize_sigma_rad: float = Field(0.6, gt=0)
     late_tolerance_s: float = Field(
         5.0,
         ge=0,
@@ -293,17 +334,8 @@ class FilterConfig(BaseModel):
         "the robot's current time with the motion since as extra noise; older ones are dropped",
     )
 
-    @model_validator(mode="before")
-    @classmethod
-    def _removed_keys(cls, data: Any) -> Any:
-        """A key that was removed fails with the setting that does its job now."""
-        if isinstance(data, dict):
-            for key, instead in REMOVED_FILTER_KEYS.items():
-                if key in data:
-                    raise ValueError(f"{key} was removed: use {instead}")
-        return data
-
     join: JoinConfig = JoinConfig()
+    tracking: TrackingConfig = TrackingConfig()
     initial_sigma_xy: float = Field(0.01, ge=0)
     initial_sigma_theta: float = Field(0.01, ge=0)
     seed: int = 0

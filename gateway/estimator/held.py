@@ -1,11 +1,11 @@
 """The held-robot machine: a robot whose pose is searched, *joining* (added without a start
 pose) or *relocalizing* (a tracked robot back from a reboot, a long radio gap, or lost).
 
-Its events are held in time order; its commands give its path since ``t0`` and its
-observations (and other robots' sightings of it) are anchors (``gateway.estimator.joining``).
-:meth:`HeldRobot.locate` searches its pose and says :class:`Joined` (how: ``joined``, ``kept``
-or ``relocalized``) or :class:`Waiting` (why not yet). The stream owns the back end and the
-counters; this class owns no estimator state.
+Its events are held in time order; its commands give its path since ``t0`` (a
+``HeldPath``) and its observations (and other robots' sightings of it) are anchors
+(``gateway.estimator.joining``). :meth:`HeldRobot.locate` searches its pose
+(``joining.locate``) and says ``Found``, ``Kept`` or ``Waiting`` (why not yet). The stream
+owns the back end and the counters; this class owns no estimator state.
 """
 
 from __future__ import annotations
@@ -18,35 +18,16 @@ import numpy as np
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.events import Observations, Odometry, Ranges
 from gateway.estimator.joining import (
+    WAITING_FOR_ANCHORS,
     Anchor,
-    compose,
-    laplace_at,
-    rebase,
-    relative_path,
-    search,
-    start_from,
+    HeldPath,
+    JoinResult,
+    Waiting,
+    locate,
 )
-from gateway.estimator.models import wrap
 
-WAITING_FOR_ANCHORS = "waiting for observations of known landmarks or robots"
 HELD_PER_RETRY_STEP = 4.0  # the retry spacing grows by one step per this many held robots
 NEW_ANCHORS_TO_RETRY = 2  # anchors that must arrive since the last search to search again
-KEPT_SIGMAS = 3.0  # a relocalized pose within this many search sigmas of the prediction: kept
-
-
-@dataclass(frozen=True, slots=True)
-class Joined:
-    """The search found the robot: ``start`` = (pose at ``t0`` (x m, y m, yaw rad), its 3x3
-    covariance, the search's position sigma m at the newest anchor), or None: its track's
-    prediction was confirmed (``how == "kept"``)."""
-
-    how: str  # "joined" | "kept" | "relocalized"
-    start: tuple[np.ndarray, np.ndarray, float] | None
-
-
-@dataclass(frozen=True, slots=True)
-class Waiting:
-    reason: str
 
 
 @dataclass
@@ -125,47 +106,10 @@ class HeldRobot:
         landmarks: dict[int, tuple[np.ndarray, np.ndarray]],
         config: FilterConfig,
         rng: np.random.Generator,
-    ) -> Joined | Waiting:
+    ) -> JoinResult:
         """Search the pose against ``landmarks`` (id -> mean, covariance, world frame)."""
-        jc = config.join
-        times_all = np.array([a.t for a in self.anchors])
-        rel_all, pv_all, tv_all = relative_path(
-            self.t0, self.v0, self.w0, sorted(self.commands), times_all, config.motion
-        )
-        # The search looks at the newest anchors (its cost grows with them); the start pose's
-        # posterior below uses all of them (one Gauss-Newton solve).
-        k = max(0, len(self.anchors) - jc.max_anchors)
-        anchors = self.anchors[k:]
-        times, rel, pos_var, th_var = times_all[k:], rel_all[k:], pv_all[k:], tv_all[k:]
-        ref = int(np.argmax(times))  # solve for the pose at the newest anchor
-        rel_r, pv_r, tv_r = rebase(rel, pos_var, th_var, ref)
-        prior = None
-        if self.prior is not None:
-            prior = (
-                compose(self.prior[0], rel[ref]),
-                self.prior[1] + np.diag([pos_var[ref]] * 2 + [th_var[ref]]),
-            )
-        res = search(anchors, landmarks, rel_r, pv_r, tv_r, jc, rng, prior)
-        self.reason = res.reason
-        if not res.ok or res.best is None:
-            return Waiting(res.reason)
-        if prior is not None and self._agrees(res.best.pose, res.best.cov, prior[0], config):
-            return Joined("kept", None)
-        x0, _ = start_from(res.best.pose, res.best.cov, rel[ref], pos_var[ref], th_var[ref])
-        # The start's own posterior (drift counted from the start), for the replay's prior:
-        # tighter than the newest pose's covariance carried back through the drift.
-        x0, c0 = laplace_at(self.anchors, landmarks, rel_all, pv_all, tv_all, x0, jc.gate_nis)
-        sigma = float(np.sqrt(np.linalg.eigvalsh(res.best.cov[:2, :2])[-1]))
-        return Joined("relocalized" if self.relocalizing else "joined", (x0, c0, sigma))
-
-    @staticmethod
-    def _agrees(pose: np.ndarray, cov: np.ndarray, predicted: np.ndarray, config: FilterConfig):
-        """Where the search puts the robot agrees with its track's prediction: within the
-        search's :data:`KEPT_SIGMAS` sigma, at least ``join.kept_m`` / ``join.kept_rad``."""
-        jc = config.join
-        d = pose - predicted
-        s_xy = KEPT_SIGMAS * float(np.sqrt(np.linalg.eigvalsh(cov[:2, :2])[-1]))
-        s_th = KEPT_SIGMAS * float(np.sqrt(cov[2, 2]))
-        return math.hypot(d[0], d[1]) <= max(s_xy, jc.kept_m) and abs(float(wrap(d[2]))) <= max(
-            s_th, jc.kept_rad
-        )
+        path = HeldPath(self.t0, self.v0, self.w0, tuple(sorted(self.commands)))
+        found = locate(path, self.anchors, landmarks, config, rng, self.prior)
+        if isinstance(found, Waiting):
+            self.reason = found.reason
+        return found

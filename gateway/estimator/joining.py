@@ -1,15 +1,19 @@
 """Finding a robot's pose without a start pose: a multimodal swarm search against what is known.
 
 A robot that joins without a start pose (no motion capture), or that comes back from a long
-silence (a reboot, a kidnapping), has its events *held*. Its held odometry gives its path
-relative to the unknown pose ``x0 = (x, y, yaw)`` at the first held time ``t0`` (world frame,
-m, rad); its held observations, and other robots' sightings of it, are **anchors**:
+silence (a reboot, a kidnapping), has its events *held*. Its held odometry (a
+:class:`HeldPath`) gives its path relative to the unknown pose ``x0 = (x, y, yaw)`` at the
+first held time ``t0`` (world frame, m, rad); its held observations, and other robots'
+sightings of it, are **anchors**:
 
-* ``SEES``: it saw a known point at range/bearing ``z`` (a mapped or surveyed landmark, or a
-  localized robot whose pose at that instant was recorded);
-* ``SEEN``: a localized robot saw it, which fixes its position at that instant.
+* :class:`SeesLandmark`: it saw a mapped or surveyed landmark at range/bearing ``z``;
+* :class:`SeesPoint`: it saw a localized robot, whose pose at that instant was recorded;
+* :class:`SeenAt`: a localized robot saw it, which fixes its position at that instant.
 
-A range-only reading is a ``SEES`` anchor without a bearing (bearing variance above
+:func:`locate` is the one call: held path, anchors, the known map, the configuration, a random
+generator and (relocalizing) the track's prediction in; :data:`JoinResult` out.
+
+A range-only reading is a sighting without a bearing (bearing variance above
 :data:`BEARING_UNKNOWN_RAD2`): its ring carries no heading, so the search needs three known
 points (or one point seen from three places of the path) where a sighting needs two, and the
 heading comes from the path's shape alone: a robot that has not moved cannot join. With
@@ -37,35 +41,61 @@ robot stays held and the search runs again as anchors arrive.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from gateway.estimator.config import JoinConfig, MotionNoise
-from gateway.estimator.models import wrap
+from gateway.estimator.config import FilterConfig, JoinConfig, MotionNoise
+from gateway.estimator.models import MIN_BEARING_RANGE_M, wrap
 
-SEES, SEEN = 0, 1
+WAITING_FOR_ANCHORS = "waiting for observations of known landmarks or robots"
+KEPT_SIGMAS = 3.0  # a relocalized pose within this many search sigmas of the prediction: kept
+LAPLACE_STEPS = 2  # Gauss-Newton steps of the start pose's posterior over every anchor
+
 BEARING_UNKNOWN_RAD2 = 1e4  # a sighting with a bearing variance above this is a range only
+SEPARATION_RAD = 0.5  # poses whose headings differ by more than this are two modes
+MIN_RANGE2_M2 = MIN_BEARING_RANGE_M**2  # a sighting's bearing noise from position noise
+MIN_RANGE2_FLOOR_M2 = 1e-9  # squared range kept above this (a target on the robot)
 
 
-@dataclass(slots=True)
-class Anchor:
-    """One constraint on the held robot's pose at time ``t`` (s).
-
-    ``SEES``: calibrated range/bearing ``z`` (m, rad) with variances ``r11``, ``r22`` of a point
-    at ``target`` (world m) with covariance ``target_cov``, or of landmark ``landmark`` (looked
-    up in the map at search time, so the newest estimate is used).
-    ``SEEN``: the robot's position was ``target`` with covariance ``target_cov``.
-    """
+@dataclass(frozen=True, slots=True)
+class SeesLandmark:
+    """At ``t`` (s) the held robot saw landmark ``landmark`` at calibrated range/bearing ``z``
+    (m, rad; variances ``r11`` m^2, ``r22`` rad^2). The landmark is looked up in the map when
+    searched, so its newest estimate is used."""
 
     t: float
-    kind: int
-    target: np.ndarray | None = None
-    target_cov: np.ndarray | None = None
-    landmark: int | None = None
-    z: tuple[float, float] = (0.0, 0.0)
-    r11: float = 0.0
-    r22: float = 0.0
+    landmark: int
+    z: tuple[float, float]
+    r11: float
+    r22: float
+
+
+@dataclass(frozen=True, slots=True)
+class SeesPoint:
+    """At ``t`` (s) the held robot saw a point at ``target`` (world m, covariance
+    ``target_cov`` m^2: a localized robot at that instant) at range/bearing ``z`` as above."""
+
+    t: float
+    target: np.ndarray
+    target_cov: np.ndarray
+    z: tuple[float, float]
+    r11: float
+    r22: float
+
+
+@dataclass(frozen=True, slots=True)
+class SeenAt:
+    """At ``t`` (s) a localized robot saw the held robot: its position was ``fix`` (world m)
+    with covariance ``fix_cov`` (m^2)."""
+
+    t: float
+    fix: np.ndarray
+    fix_cov: np.ndarray
+
+
+Anchor = SeesLandmark | SeesPoint | SeenAt
 
 
 @dataclass
@@ -80,7 +110,10 @@ class Mode:
 
 
 @dataclass
-class JoinResult:
+class SearchResult:
+    """What :func:`search` found: ``ok`` (one pose explains the anchors), why not, the
+    anchors it used and the distinct modes, best first."""
+
     ok: bool
     reason: str
     anchors: int
@@ -89,6 +122,65 @@ class JoinResult:
     @property
     def best(self) -> Mode | None:
         return self.modes[0] if self.modes else None
+
+
+@dataclass(frozen=True, slots=True)
+class Found:
+    """The held robot is at ``pose0`` (x m, y m, yaw rad) at the path's ``t0``, covariance
+    ``cov0`` (3x3); ``sigma_m``: the search's position sigma at the newest anchor."""
+
+    pose0: np.ndarray
+    cov0: np.ndarray
+    sigma_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class Kept:
+    """The search confirmed the track's prediction: the robot keeps its track."""
+
+
+@dataclass(frozen=True, slots=True)
+class Waiting:
+    """Not found yet: ``reason`` says why (the socket's ``status`` shows it)."""
+
+    reason: str
+
+
+JoinResult = Found | Kept | Waiting
+
+
+@dataclass(frozen=True, slots=True)
+class PathAt:
+    """The held path at the anchors' times: poses ``rel`` (K,3) relative to a reference pose
+    (in its frame), and the odometry drift's position variance ``pos_var`` (K,) m^2 per axis
+    and heading variance ``th_var`` (K,) rad^2 since that reference."""
+
+    rel: np.ndarray
+    pos_var: np.ndarray
+    th_var: np.ndarray
+
+    def tail(self, k: int) -> PathAt:
+        """The anchors from index ``k`` on."""
+        return PathAt(self.rel[k:], self.pos_var[k:], self.th_var[k:])
+
+    def rebased(self, ref: int) -> PathAt:
+        """The same path about anchor ``ref`` instead of its reference pose."""
+        return PathAt(*rebase(self.rel, self.pos_var, self.th_var, ref))
+
+
+@dataclass(frozen=True, slots=True)
+class HeldPath:
+    """A held robot's odometry since ``t0`` (s): the command holding at ``t0`` (``v0`` m/s,
+    ``w0`` rad/s) and the later commands ``(t s, v, w)`` in time order."""
+
+    t0: float
+    v0: float
+    w0: float
+    commands: tuple[tuple[float, float, float], ...] = ()
+
+    def at(self, times: np.ndarray, motion: MotionNoise) -> PathAt:
+        """Poses and drift at ``times`` (K,) relative to the pose at ``t0``."""
+        return PathAt(*relative_path(self.t0, self.v0, self.w0, list(self.commands), times, motion))
 
 
 def relative_path(
@@ -204,10 +296,11 @@ class _Problem:
         if len(self.s_z):
             px, py, th = self.compose(x0, self.s_rel)
             dx, dy = self.s_p[None, :, 0] - px, self.s_p[None, :, 1] - py
-            q = np.maximum(dx * dx + dy * dy, 1e-9)
+            q = np.maximum(dx * dx + dy * dy, MIN_RANGE2_FLOOR_M2)
             r = np.sqrt(q)
             rng_var = self.s_r11 + self.s_posvar + self.s_pv
-            brg_var = self.s_r22 + self.s_thvar + (self.s_posvar + self.s_pv) / np.maximum(q, 0.09)
+            spread = (self.s_posvar + self.s_pv) / np.maximum(q, MIN_RANGE2_M2)
+            brg_var = self.s_r22 + self.s_thvar + spread
             parts.append((self.s_z[None, :, 0] - r) / np.sqrt(rng_var))
             parts.append(wrap(self.s_z[None, :, 1] - (np.arctan2(dy, dx) - th)) / np.sqrt(brg_var))
         if len(self.n_f):
@@ -241,43 +334,46 @@ class _Problem:
 def resolve(
     anchors: list[Anchor],
     landmarks: dict[int, tuple[np.ndarray, np.ndarray]],
-    rel: np.ndarray,
-    pos_var: np.ndarray,
-    th_var: np.ndarray,
+    path: PathAt,
     gate: float,
 ) -> _Problem:
-    """Anchors (with their relative poses) as arrays; landmark anchors take the map's newest
-    estimate, and those of landmarks the map does not hold are left out."""
+    """Anchors (with their relative poses on ``path``) as arrays; landmark anchors take the
+    map's newest estimate, and those of landmarks the map does not hold are left out."""
     si, ni = [], []
-    s_p, s_pv = [], []
+    s_p, s_pv, s_z, s_r11, s_r22 = [], [], [], [], []
+    n_f, n_var = [], []
     for k, a in enumerate(anchors):
-        if a.kind == SEES:
-            if a.landmark is not None:
-                lm = landmarks.get(a.landmark)
-                if lm is None:
-                    continue
-                p, P = lm
-            else:
+        match a:
+            case SeesLandmark(landmark=lid) if lid not in landmarks:
+                continue
+            case SeesLandmark(landmark=lid):
+                p, P = landmarks[lid]
+            case SeesPoint():
                 p, P = a.target, a.target_cov
-            si.append(k)
-            s_p.append(p)
-            s_pv.append(0.5 * float(np.trace(P)))
-        else:
-            ni.append(k)
+            case SeenAt():
+                ni.append(k)
+                n_f.append(a.fix)
+                n_var.append(0.5 * float(np.trace(a.fix_cov)))
+                continue
+        si.append(k)
+        s_p.append(p)
+        s_pv.append(0.5 * float(np.trace(P)))
+        s_z.append(a.z)
+        s_r11.append(a.r11)
+        s_r22.append(a.r22)
     si_a, ni_a = np.array(si, int), np.array(ni, int)
     return _Problem(
-        s_rel=rel[si_a],
+        s_rel=path.rel[si_a],
         s_p=np.array(s_p, float).reshape(-1, 2),
         s_pv=np.array(s_pv, float),
-        s_z=np.array([anchors[k].z for k in si], float).reshape(-1, 2),
-        s_r11=np.array([anchors[k].r11 for k in si], float),
-        s_r22=np.array([anchors[k].r22 for k in si], float),
-        s_posvar=pos_var[si_a],
-        s_thvar=th_var[si_a],
-        n_rel=rel[ni_a],
-        n_f=np.array([anchors[k].target for k in ni], float).reshape(-1, 2),
-        n_var=np.array([0.5 * float(np.trace(anchors[k].target_cov)) for k in ni], float)
-        + pos_var[ni_a],
+        s_z=np.array(s_z, float).reshape(-1, 2),
+        s_r11=np.array(s_r11, float),
+        s_r22=np.array(s_r22, float),
+        s_posvar=path.pos_var[si_a],
+        s_thvar=path.th_var[si_a],
+        n_rel=path.rel[ni_a],
+        n_f=np.array(n_f, float).reshape(-1, 2),
+        n_var=np.array(n_var, float) + path.pos_var[ni_a],
         gate=gate,
     )
 
@@ -393,52 +489,99 @@ def _polish(pb: _Problem, x0: np.ndarray, steps: int) -> tuple[np.ndarray, np.nd
 def search(
     anchors: list[Anchor],
     landmarks: dict[int, tuple[np.ndarray, np.ndarray]],
-    rel: np.ndarray,
-    pos_var: np.ndarray,
-    th_var: np.ndarray,
+    path: PathAt,
     cfg: JoinConfig,
     rng: np.random.Generator,
     prior: tuple[np.ndarray, np.ndarray] | None = None,
-) -> JoinResult:
-    """Search the start pose ``x0`` explaining ``anchors`` (see the module docstring)."""
-    pb = resolve(anchors, landmarks, rel, pos_var, th_var, cfg.gate_nis)
+) -> SearchResult:
+    """Search the pose explaining ``anchors`` at ``path``'s reference (see the module
+    docstring); ``prior``: a (mean, covariance) there that seeds a quarter of the swarm."""
+    pb = resolve(anchors, landmarks, path, cfg.gate_nis)
     if pb.size < cfg.min_observations:
-        return JoinResult(False, "waiting for observations of known landmarks or robots", pb.size)
+        return SearchResult(False, WAITING_FOR_ANCHORS, pb.size)
     x = _seed(pb, cfg.candidates, rng, prior)
     pbest, pcost = _ring_swarm(pb, x, cfg.swarm_iterations, rng)
-    keep = _distinct(pbest, pcost, cfg.max_modes * 2, cfg.mode_separation_m, 0.5)
+    keep = _distinct(pbest, pcost, cfg.max_modes * 2, cfg.mode_separation_m, SEPARATION_RAD)
     poses, covs = _polish(pb, pbest[keep], cfg.gauss_newton_steps)
     nis = pb.nis(poses)
     costs = pb.cost_of(nis)
-    order = _distinct(poses, costs, cfg.max_modes, cfg.mode_separation_m, 0.5)
+    order = _distinct(poses, costs, cfg.max_modes, cfg.mode_separation_m, SEPARATION_RAD)
     modes = [Mode(poses[i], float(costs[i]), covs[i], int((nis[i] < pb.gate).sum())) for i in order]
     best = modes[0]
     if best.inliers < cfg.min_observations or best.inliers < cfg.min_inlier_fraction * pb.size:
-        return JoinResult(False, f"no pose explains the observations ({best.inliers} of "
-                          f"{pb.size} agree)", pb.size, modes)  # fmt: skip
+        return SearchResult(False, f"no pose explains the observations ({best.inliers} of "
+                            f"{pb.size} agree)", pb.size, modes)  # fmt: skip
     sig_xy = float(np.sqrt(np.linalg.eigvalsh(best.cov[:2, :2])[-1]))
     sig_th = float(np.sqrt(best.cov[2, 2]))
     if sig_xy > cfg.max_sigma_m or sig_th > cfg.max_sigma_rad:
-        return JoinResult(False, f"uncertain (sigma {sig_xy:.2f} m, {sig_th:.2f} rad)",
-                          pb.size, modes)  # fmt: skip
+        return SearchResult(False, f"uncertain (sigma {sig_xy:.2f} m, {sig_th:.2f} rad)",
+                            pb.size, modes)  # fmt: skip
     rivals = [m for m in modes[1:] if m.cost - best.cost < cfg.margin]
     if rivals:
-        return JoinResult(False, f"ambiguous: {len(rivals) + 1} poses fit", pb.size, modes)
-    return JoinResult(True, "joined", pb.size, modes)
+        return SearchResult(False, f"ambiguous: {len(rivals) + 1} poses fit", pb.size, modes)
+    return SearchResult(True, "joined", pb.size, modes)
 
 
 def laplace_at(
     anchors: list[Anchor],
     landmarks: dict[int, tuple[np.ndarray, np.ndarray]],
-    rel: np.ndarray,
-    pos_var: np.ndarray,
-    th_var: np.ndarray,
+    path: PathAt,
     pose: np.ndarray,
     gate: float,
-    steps: int = 2,
+    steps: int = LAPLACE_STEPS,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Newton from ``pose`` (3,) and the Laplace covariance there: the posterior of the
-    start pose given every anchor (each anchor's drift counted from the start)."""
-    pb = resolve(anchors, landmarks, rel, pos_var, th_var, gate)
+    pose at ``path``'s reference given every anchor."""
+    pb = resolve(anchors, landmarks, path, gate)
     x, cov = _polish(pb, pose[None].astype(float), steps)
     return x[0], cov[0]
+
+
+def locate(
+    held_path: HeldPath,
+    anchors: list[Anchor],
+    known: dict[int, tuple[np.ndarray, np.ndarray]],
+    config: FilterConfig,
+    rng: np.random.Generator,
+    prior: tuple[np.ndarray, np.ndarray] | None = None,
+) -> JoinResult:
+    """Where the held robot was at ``held_path.t0``, from ``anchors`` (in time order) and the
+    ``known`` landmarks (id -> mean (2,) m, covariance (2,2) m^2, world frame).
+
+    ``prior``: relocalizing, the track's prediction at ``t0`` (mean (3,), covariance 3x3); a
+    search result that agrees with it is :class:`Kept`. The search looks at the newest
+    ``join.max_anchors`` anchors (its cost grows with them) and solves for the pose at the
+    newest one, which the newest observations pin down; the start pose's posterior then uses
+    all of them (one Gauss-Newton solve, drift counted from the start)."""
+    jc = config.join
+    path_all = held_path.at(np.array([a.t for a in anchors]), config.motion)
+    k = max(0, len(anchors) - jc.max_anchors)
+    path = path_all.tail(k)
+    ref = int(np.argmax([a.t for a in anchors[k:]]))
+    at_ref = None
+    if prior is not None:
+        drift = np.diag([path.pos_var[ref]] * 2 + [path.th_var[ref]])
+        at_ref = (compose(prior[0], path.rel[ref]), prior[1] + drift)
+    res = search(anchors[k:], known, path.rebased(ref), jc, rng, at_ref)
+    if not res.ok or res.best is None:
+        return Waiting(res.reason)
+    best = res.best
+    if at_ref is not None and agrees(best.pose, best.cov, at_ref[0], jc):
+        return Kept()
+    x0, _ = start_from(best.pose, best.cov, path.rel[ref], path.pos_var[ref], path.th_var[ref])
+    # The start's own posterior, for the replay's prior: tighter than the newest pose's
+    # covariance carried back through the drift.
+    x0, c0 = laplace_at(anchors, known, path_all, x0, jc.gate_nis)
+    sigma = float(np.sqrt(np.linalg.eigvalsh(best.cov[:2, :2])[-1]))
+    return Found(x0, c0, sigma)
+
+
+def agrees(pose: np.ndarray, cov: np.ndarray, predicted: np.ndarray, jc: JoinConfig) -> bool:
+    """Where the search puts the robot (``pose``, covariance ``cov``) agrees with its track's
+    ``predicted`` pose: within the search's :data:`KEPT_SIGMAS` sigma, at least
+    ``join.kept_m`` / ``join.kept_rad``."""
+    d = pose - predicted
+    s_xy = KEPT_SIGMAS * float(np.sqrt(np.linalg.eigvalsh(cov[:2, :2])[-1]))
+    s_th = KEPT_SIGMAS * float(np.sqrt(cov[2, 2]))
+    near = math.hypot(d[0], d[1]) <= max(s_xy, jc.kept_m)
+    return near and abs(float(wrap(d[2]))) <= max(s_th, jc.kept_rad)

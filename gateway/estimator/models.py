@@ -16,6 +16,9 @@ import numpy as np
 from gateway.estimator.config import MotionNoise, SensorNoise
 
 TWO_PI = 2.0 * np.pi
+# A position uncertainty of s metres turns into a bearing uncertainty of about s / range; below
+# this range (m) the bearing is taken to be this uncertain at most.
+MIN_BEARING_RANGE_M = 0.3
 
 
 def wrap(a: np.ndarray | float) -> np.ndarray:

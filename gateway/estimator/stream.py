@@ -2,13 +2,13 @@
 
 Events carry gateway time (seconds, any epoch). Robots may appear at any time; odometry is a
 zero-order hold (a command applies until the next one, across gaps). Events are held for
-``reorder_window_s`` and released in time order (ties: odometry before observations, then
-arrival order), so moderately out-of-order input is sorted; an event older than what was already
-released for its robot is *late*: a late observation within ``late_tolerance_s`` (SPEC.md 7:
-5 s) is applied at the robot's current time with the motion since as extra variance
-(``late_applied``); a late command, or an older observation, is counted and dropped. An exact
-duplicate (same robot, kind, time) is counted and dropped. Bad values raise
-:class:`EstimatorError` before anything changes.
+``reorder_window_s`` (the constructor's; the daemon's ``[estimator] reorder_window_s``) and
+released in time order (ties: odometry before observations, then arrival order), so moderately
+out-of-order input is sorted; an event older than what was already released for its robot is
+*late*: a late observation within ``late_tolerance_s`` (SPEC.md 7: 5 s) is applied at the
+robot's current time with the motion since as extra variance (``late_applied``); a late command,
+or an older observation, is counted and dropped. An exact duplicate (same robot, kind, time) is
+counted and dropped. Bad values raise :class:`EstimatorError` before anything changes.
 
 Frames and joining (``gateway.estimator.joining``): with a surveyed map
 (:meth:`StreamingEstimator.set_surveyed_map`) every pose is in the map's frame; without one, the
@@ -18,7 +18,7 @@ start pose searched against what is known until one pose explains them unambiguo
 then added with the search's covariance and its held events are replayed (its robot-robot
 sightings, used by the search with the other robot's pose *at that instant*, are not replayed:
 the other robot has moved on since). A robot that reboots, or whose odometry resumes after a
-radio loss of more than ``join.rejoin_gap_s``, is held the same way: if its prediction explains
+radio loss of more than ``tracking.rejoin_gap_s``, is held the same way: if its prediction explains
 its new observations it keeps its track (``rejoins_kept``), otherwise it is re-localized by the
 search (``rejoins_relocalized``); either way it no longer drags the map with a wrong pose.
 """
@@ -26,21 +26,18 @@ search (``rejoins_relocalized``); either way it no longer drags the map with a w
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from typing import Protocol, cast
 
 import numpy as np
 
 from gateway.estimator.base import (
-    LOG_RANGE,
     Backend,
     EstimatorError,
     Obs,
     RangeObs,
     RobotEstimate,
-    obs_arrays,
-    range_arrays,
 )
 from gateway.estimator.config import ESTIMATORS, FilterConfig, RangeSensor
 from gateway.estimator.ekfslam import DeadReckoningBackend, EkfSlamBackend
@@ -53,17 +50,14 @@ from gateway.estimator.events import (
     Ranges,
 )
 from gateway.estimator.fastslam import ParticleBackend
+from gateway.estimator.finding import Finder, JoinRecord
 from gateway.estimator.groups import GroupedBackend
-from gateway.estimator.held import HeldRobot, Joined, Waiting
-from gateway.estimator.joining import SEEN, SEES, Anchor
+from gateway.estimator.held import HeldRobot
+from gateway.estimator.models import MIN_BEARING_RANGE_M
 from gateway.estimator.reorder import ReorderBuffer
 from gateway.estimator.tracks import Track, TrackMonitor, Verdict, advance
 
 CLOCK_EPSILON_S = 1e-9  # times closer than this to a track's clock are not behind it
-MIN_AGED_RANGE_M = 0.3  # a late observation's bearing spread uses at least this range
-JOIN_FLOOR_SIGMA_M = 0.05  # added to a found start pose's position sigma
-JOIN_FLOOR_SIGMA_RAD = 0.03  # and to its heading sigma
-BEARINGLESS = 1e6  # rad^2: the bearing variance of a range-only anchor (no bearing at all)
 
 
 def make_backend(name: str, config: FilterConfig) -> Backend:
@@ -130,40 +124,25 @@ def _split(event: Released) -> tuple[Released, Released | None]:
     return now, rest
 
 
-@dataclass(frozen=True, slots=True)
-class JoinRecord:
-    """When a robot joined (or was relocalized): data times (s) of its first held observation
-    and of the join, the search's position sigma (m), and how: ``frame`` / ``joined`` /
-    ``kept`` / ``relocalized``."""
-
-    robot: int
-    first_observation: float
-    joined: float
-    sigma_m: float
-    how: str
-
-
 def _behind(track: Track, t: float) -> float:
     """How far (s) ``t`` is behind the track's clock; 0 if it is not (to within 1 ns)."""
     return track.t - t if t < track.t - CLOCK_EPSILON_S else 0.0
 
 
-def _aged(o: Obs, lag: float, v: float, w: float) -> Obs:
+def _aged(o: Obs | RangeObs, lag: float, v: float, w: float) -> Obs | RangeObs:
     """``o`` taken ``lag`` s ago, applied now: the observer moved up to ``|v| lag`` and turned
-    up to ``|w| lag`` since (the command holding), added to its range and bearing variance."""
+    up to ``|w| lag`` since (the command holding), added to its range and bearing variance (a
+    range only: to its range variance)."""
     moved, turned = abs(v) * lag, abs(w) * lag
+    if isinstance(o, RangeObs):
+        return replace(o, extra_range_var=o.extra_range_var + moved**2)
     return replace(
         o,
         extra_range_var=o.extra_range_var + moved**2,
         extra_bearing_var=o.extra_bearing_var
         + turned**2
-        + (moved / max(o.range, MIN_AGED_RANGE_M)) ** 2,
+        + (moved / max(o.range, MIN_BEARING_RANGE_M)) ** 2,
     )
-
-
-def _aged_range(o: RangeObs, lag: float, v: float, _w: float) -> RangeObs:
-    """A range taken ``lag`` s ago, applied now: the observer moved up to ``|v| lag``."""
-    return replace(o, extra_range_var=o.extra_range_var + (abs(v) * lag) ** 2)
 
 
 class RangeLike(Protocol):
@@ -182,7 +161,16 @@ def _range_obs(o: RangeLike) -> RangeObs:
     return RangeObs(int(o.subject), bool(o.is_robot), float(o.range), o.sigma, o.rssi)
 
 
-def _bad_range(items: list[RangeObs], rs: RangeSensor, surveyed: set[int]) -> str:
+def _check_ranges(
+    robot: int, t: float, items: tuple[RangeObs, ...], rs: RangeSensor, surveyed: set[int]
+) -> None:
+    if bad := _bad_range(items, rs, surveyed):
+        raise EstimatorError(f"range by robot {robot} to {bad}")
+    if not math.isfinite(t):
+        raise EstimatorError(f"range time {t} is not finite")
+
+
+def _bad_range(items: tuple[RangeObs, ...], rs: RangeSensor, surveyed: set[int]) -> str:
     """Why a batch of range readings is refused ("" if it is not): a range not finite,
     negative or beyond ``max_range_m``, a bad sigma or RSSI, or (with a surveyed map and
     ``unsurveyed = "error"``) an anchor that is not in the surveyed map."""
@@ -198,19 +186,20 @@ def _bad_range(items: list[RangeObs], rs: RangeSensor, surveyed: set[int]) -> st
     return ""
 
 
-def _range_anchor(
-    t: float, o: RangeObs, target: np.ndarray | None, cov: np.ndarray | None, lid: int | None,
-    sensor: RangeSensor,
-) -> Anchor:  # fmt: skip
-    """A range-only reading as a search anchor: a sighting whose bearing says nothing
-    (variance :data:`BEARINGLESS`), so each is a ring and the search needs three known
-    points, or one seen from several places of the path, to pin the pose down."""
-    z, var, space = range_arrays([o], sensor)
-    r, v = float(z[0]), float(var[0])
-    if int(space[0]) == LOG_RANGE:
-        r = math.exp(r)
-        v *= r * r
-    return Anchor(t, SEES, target, cov, lid, (r, 0.0), v, BEARINGLESS)
+def _check_command(robot: int, t: float, v: float, w: float) -> None:
+    if not (math.isfinite(t) and math.isfinite(v) and math.isfinite(w)):
+        raise EstimatorError(f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})")
+
+
+def _check_observations(robot: int, t: float, obs: tuple[Obs, ...]) -> None:
+    for o in obs:
+        if not (math.isfinite(o.range) and math.isfinite(o.bearing)) or o.range < 0:
+            raise EstimatorError(
+                f"observation by robot {robot} of {o.subject}: range must be finite and "
+                f">= 0, bearing finite (got {o.range}, {o.bearing})"
+            )
+    if not math.isfinite(t):
+        raise EstimatorError(f"observation time {t} is not finite")
 
 
 @dataclass
@@ -239,20 +228,27 @@ class StreamCounters:
 class StreamingEstimator:
     """Time-ordered event front end over one back end. Times s; ranges m; angles rad."""
 
-    def __init__(self, config: FilterConfig | None = None, estimator: str = "pso-fastslam"):
+    def __init__(
+        self,
+        config: FilterConfig | None = None,
+        estimator: str = "pso-fastslam",
+        reorder_window_s: float = 0.0,
+    ):
+        """``reorder_window_s``: event time (s) events are held to sort them (0: the input
+        arrives in time order, as a recorded data set does)."""
         self.config = config or FilterConfig()
         self.backend = make_backend(estimator, self.config)
         self.estimator = estimator
         self.tracks: dict[int, Track] = {}
-        self.held: dict[int, HeldRobot] = {}
         self.counters = StreamCounters()
         self.monitor = TrackMonitor(self.config)
+        self.finder = Finder(self.config, self.backend, self.tracks, self.counters, self._replay)
+        self.held = self.finder.held  # robots being searched: joining or relocalizing
+        self.joins = self.finder.joins
         self.last_update_stats: dict[int, object] = {}
-        self.joins: list[JoinRecord] = []
         self.surveyed: set[int] = set()
-        self._rng = np.random.default_rng([self.config.seed, 7919])
         # Delayed commands land in the future: hold events at least that long to keep order.
-        window = max(self.config.reorder_window_s, self.config.motion.command_delay_s)
+        window = max(reorder_window_s, self.config.motion.command_delay_s)
         self.buffer: ReorderBuffer[Released] = ReorderBuffer(window, _priority, _split)
 
     # --- robots ------------------------------------------------------------------------
@@ -314,18 +310,8 @@ class StreamingEstimator:
         self.joins.append(JoinRecord(robot, t, t, 0.0, "frame"))
 
     def joining_status(self) -> dict[int, dict[str, object]]:
-        """Robots without a pose yet: data time, held anchors, why they are not joined, and
-        whether they are relocalizing (else joining)."""
-        return {
-            r: {
-                "t": h.t,
-                "since": h.t0,
-                "anchors": len(h.anchors),
-                "reason": h.reason,
-                "rejoin": h.relocalizing,
-            }
-            for r, h in self.held.items()
-        }
+        """Robots without a pose yet (``Finder.status``)."""
+        return self.finder.status()
 
     # --- events in -----------------------------------------------------------------------
     def push(self, event: EstimatorEvent) -> None:
@@ -348,14 +334,10 @@ class StreamingEstimator:
         """Command (v m/s, w rad/s) holding from ``t`` (gateway s) until the next one.
 
         ``after_loss``: the radio lost this robot's messages just before this one. If the
-        odometry also went silent for more than ``motion.gap_s``, what the robot did meanwhile
+        odometry also went silent for more than ``tracking.gap_s``, what the robot did meanwhile
         is unknown, and its pose uncertainty grows accordingly. A quiet log with no loss
         (MRCLAM's own gaps) is a held command, not a gap."""
-        if not (math.isfinite(t) and math.isfinite(v) and math.isfinite(w)):
-            self.counters.invalid += 1
-            raise EstimatorError(
-                f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})"
-            )
+        self._checked(_check_command, robot, t, v, w)
         delay = self.config.motion.command_delay_s
         self._take_all(self.buffer.push(Odometry(t + delay, robot, v, w, after_loss)))
 
@@ -367,11 +349,7 @@ class StreamingEstimator:
         next). ``after_loss`` is the first command's. Used when the estimator is behind
         (``runtime.feed``)."""
         for t, v, w in commands:
-            if not (math.isfinite(t) and math.isfinite(v) and math.isfinite(w)):
-                self.counters.invalid += 1
-                raise EstimatorError(
-                    f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})"
-                )
+            self._checked(_check_command, robot, t, v, w)
         if not commands:
             return
         d = self.config.motion.command_delay_s
@@ -386,16 +364,7 @@ class StreamingEstimator:
     def observe(self, robot: int, t: float, observations: Iterable[Obs]) -> None:
         """One batch of range/bearing observations taken by ``robot`` at ``t``."""
         obs = tuple(observations)
-        for o in obs:
-            if not (math.isfinite(o.range) and math.isfinite(o.bearing)) or o.range < 0:
-                self.counters.invalid += 1
-                raise EstimatorError(
-                    f"observation by robot {robot} of {o.subject}: range must be finite and "
-                    f">= 0, bearing finite (got {o.range}, {o.bearing})"
-                )
-        if not math.isfinite(t):
-            self.counters.invalid += 1
-            raise EstimatorError(f"observation time {t} is not finite")
+        self._checked(_check_observations, robot, t, obs)
         if obs:
             self._take_all(self.buffer.push(Observations(t, robot, obs)))
 
@@ -404,16 +373,18 @@ class StreamingEstimator:
         ``gateway.estimator.base.RangeObs``); refused before anything changes when
         :func:`_bad_range` says why."""
         items = tuple(_range_obs(o) for o in readings)
-        bad = _bad_range(list(items), self.config.range_sensor, self.surveyed)
-        if bad:
-            self.counters.invalid += 1
-            raise EstimatorError(f"range by robot {robot} to {bad}")
-        if not math.isfinite(t):
-            self.counters.invalid += 1
-            raise EstimatorError(f"range time {t} is not finite")
+        self._checked(_check_ranges, robot, t, items, self.config.range_sensor, self.surveyed)
         if items:
             batch = Ranges(t, robot, cast(tuple[RangeReading, ...], items))
             self._take_all(self.buffer.push(batch))
+
+    def _checked(self, check: Callable[..., None], *args: object) -> None:
+        """Run ``check``; a refused event is counted as ``invalid`` and raised."""
+        try:
+            check(*args)
+        except EstimatorError:
+            self.counters.invalid += 1
+            raise
 
     def flush(self) -> None:
         """Release every held event (end of a replay, or before a final estimate)."""
@@ -439,9 +410,9 @@ class StreamingEstimator:
         if robot in self.held:
             if not isinstance(event, Reboot):
                 self._count(event)
-                self._hold(robot, event)
+                self.finder.hold(robot, event)
             return
-        track = self.tracks[robot]
+        track, tolerance = self.tracks[robot], self.config.late_tolerance_s
         match event:
             case Reboot(t=t):
                 self._reboot(robot, track, t)
@@ -450,20 +421,13 @@ class StreamingEstimator:
             case Odometry():
                 self._count(event)
                 self._command(robot, track, event)
-            case Observations() if _behind(track, event.t) > self.config.late_tolerance_s:
+            case Observations() | Ranges() if _behind(track, event.t) > tolerance:
                 self.counters.late += 1  # would say more about the delay than about the world
-            case Observations():
+            case Observations() | Ranges():
                 if _behind(track, event.t):
                     self.counters.late_applied += 1
                 self._count(event)
-                self._observations(robot, track, event)
-            case Ranges() if _behind(track, event.t) > self.config.late_tolerance_s:
-                self.counters.late += 1
-            case Ranges():
-                if _behind(track, event.t):
-                    self.counters.late_applied += 1
-                self._count(event)
-                self._ranges(robot, track, event)
+                self._batch(robot, track, event)
 
     def _count(self, event: Odometry | Observations | Ranges) -> None:
         if isinstance(event, Odometry):
@@ -474,33 +438,37 @@ class StreamingEstimator:
     # --- tracked robots ------------------------------------------------------------------
     def _reboot(self, robot: int, track: Track, t: float) -> None:
         advance(self.backend, robot, track, t)
-        self._gap(robot, track, max(track.since_command(t), self.config.motion.gap_s))
-        self._relocalize(robot, track, 0.0, 0.0)
+        self._gap(robot, track, max(track.since_command(t), self.config.tracking.gap_s))
+        self.finder.relocalize(robot, track, 0.0, 0.0)
 
     def _command(self, robot: int, track: Track, event: Odometry) -> None:
         t = event.t
         advance(self.backend, robot, track, t)
         gap = track.since_command(t)
-        if event.after_loss and gap > self.config.motion.gap_s:
+        if event.after_loss and gap > self.config.tracking.gap_s:
             self._gap(robot, track, gap)
         track.odom_t, track.v, track.w = t, event.v, event.w
-        if event.after_loss and gap > self.config.join.rejoin_gap_s:
-            self._relocalize(robot, track, event.v, event.w)
+        if event.after_loss and gap > self.config.tracking.rejoin_gap_s:
+            self.finder.relocalize(robot, track, event.v, event.w)
 
-    def _observations(self, robot: int, track: Track, event: Observations) -> None:
-        t, items = event.t, event.items
+    def _batch(self, robot: int, track: Track, event: Observations | Ranges) -> None:
+        """A batch of observations (or ranges) taken by tracked ``robot``: applied at its time
+        (a late one within the tolerance at the track's time, aged); sightings (ranges) of held
+        robots become their anchors; the monitor judges the frame's NIS."""
+        ranges = isinstance(event, Ranges)
+        t, items = event.t, cast(tuple[Obs | RangeObs, ...], event.items)
         if lag := _behind(track, t):  # late, within the tolerance: applied now, aged
             t, items = track.t, tuple(_aged(o, lag, track.v, track.w) for o in items)
         advance(self.backend, robot, track, t)
-        obs = []
-        for o in items:
-            if o.is_robot and o.subject in self.held:
-                continue  # an anchor of the held robot, below
+        used = [o for o in items if not (o.is_robot and o.subject in self.held)]
+        for o in used:
             if o.is_robot and o.subject in self.tracks and o.subject != robot:
                 advance(self.backend, o.subject, self.tracks[o.subject], t)
-            obs.append(o)
-        if obs:
-            stats = self.backend.update(robot, t, obs)
+        if used:
+            if ranges:
+                stats = self.backend.update_ranges(robot, t, cast(list[RangeObs], used))
+            else:
+                stats = self.backend.update(robot, t, cast(list[Obs], used))
             self.last_update_stats[robot] = stats
             match self.monitor.observed(track, stats.nis):
                 case Verdict.SPREAD:
@@ -508,175 +476,30 @@ class StreamingEstimator:
                     self.counters.relocalizations += 1
                 case Verdict.LOST:
                     self.counters.lost += 1
-                    self._relocalize(robot, track, track.v, track.w)
+                    self.finder.relocalize(robot, track, track.v, track.w)
         for o in items:
             if o.is_robot and o.subject in self.held and o.subject != robot:
-                self._sighted_held(robot, t, o)
-
-    def _ranges(self, robot: int, track: Track, event: Ranges) -> None:
-        t, items = event.t, cast(tuple[RangeObs, ...], event.items)
-        if lag := _behind(track, t):  # late, within the tolerance: applied now, aged
-            t, items = track.t, tuple(_aged_range(o, lag, track.v, track.w) for o in items)
-        advance(self.backend, robot, track, t)
-        readings = [o for o in items if not (o.is_robot and o.subject in self.held)]
-        for o in readings:
-            if o.is_robot and o.subject in self.tracks and o.subject != robot:
-                advance(self.backend, o.subject, self.tracks[o.subject], t)
-        if readings:
-            stats = self.backend.update_ranges(robot, t, readings)
-            self.last_update_stats[robot] = stats
-            match self.monitor.observed(track, stats.nis):
-                case Verdict.SPREAD:
-                    self.backend.diffuse(robot, self.monitor.spread())
-                    self.counters.relocalizations += 1
-                case Verdict.LOST:
-                    self.counters.lost += 1
-                    self._relocalize(robot, track, track.v, track.w)
-        for o in items:
-            if o.is_robot and o.subject in self.held and o.subject != robot:
-                if not self.config.cooperative or t < self.held[o.subject].t0:
-                    continue
-                # Ranged by a localized robot: a ring about it for the held robot's search.
-                e = self.backend.robot_estimate(robot, t)
-                h = self.held[o.subject]
-                h.anchors.append(_range_anchor(
-                    t, o, e.mean[:2].copy(), e.cov[:2, :2].copy(), None, self._range_sensor(o)
-                ))  # fmt: skip
-                self._try_join(o.subject, h)
-
-    def _range_sensor(self, o: RangeObs) -> RangeSensor:
-        return self.backend.robot_range_sensor if o.is_robot else self.config.range_sensor
+                self.finder.sighted(robot, t, o)
 
     def _gap(self, robot: int, track: Track, gap: float) -> None:
         self.backend.diffuse(robot, self.monitor.gap(track, gap))
         self.counters.gaps += 1
-
-    def _relocalize(self, robot: int, track: Track, v: float, w: float) -> None:
-        """Hold ``robot`` from its clock time and search it; its prediction (mean and
-        covariance, gap spread included) is the search's prior and the kept-track test."""
-        e = self.backend.robot_estimate(robot, track.t)
-        self.held[robot] = HeldRobot(
-            t0=track.t,
-            v0=v,
-            w0=w,
-            t=track.t,
-            prior=(e.mean.copy(), e.cov.copy()),
-            relocalizing=True,
-        )
-
-    # --- held robots ---------------------------------------------------------------------
-    def _hold(self, robot: int, event: Odometry | Observations | Ranges) -> None:
-        h = self.held[robot]
-        h.hold(event)
-        if isinstance(event, Odometry):
-            self.counters.held_dropped += h.prune(self.config.join.max_hold_s)
-            return
-        h.anchors.extend(self._anchors_seen_by(robot, event))
-        self._try_join(robot, h)
-
-    def _anchors_seen_by(self, robot: int, event: Observations | Ranges) -> list[Anchor]:
-        """The held robot's sightings (or ranges) of landmarks and of tracked robots (their
-        pose at this instant is the target)."""
-        out = []
-        for o in event.items:
-            target = cov = lid = None
-            if o.is_robot:
-                if o.subject == robot or o.subject not in self.tracks:
-                    continue
-                if o.subject in self.held or not self.config.cooperative:
-                    continue
-                advance(self.backend, o.subject, self.tracks[o.subject], event.t)
-                e = self.backend.robot_estimate(o.subject, event.t)
-                target, cov = e.mean[:2].copy(), e.cov[:2, :2].copy()
-            else:  # a landmark: looked up in the map when searched
-                lid = o.subject
-            if isinstance(event, Ranges):
-                ro = cast(RangeObs, o)
-                out.append(_range_anchor(event.t, ro, target, cov, lid, self._range_sensor(ro)))
-                continue
-            o = cast(Obs, o)
-            sensor = self.backend.robot_sensor if o.is_robot else self.config.sensor
-            z, r11, r22 = obs_arrays([o], sensor)
-            zz = (float(z[0, 0]), float(z[0, 1]))
-            out.append(Anchor(event.t, SEES, target, cov, lid, zz, float(r11[0]), float(r22[0])))
-        return out
-
-    def _sighted_held(self, observer: int, t: float, o: Obs) -> None:
-        """``observer`` (tracked, at ``t``) saw held robot ``o.subject``: a fix on its position."""
-        if not self.config.cooperative:
-            return
-        h = self.held[o.subject]
-        e = self.backend.robot_estimate(observer, t)
-        z, r11, r22 = obs_arrays([o], self.backend.robot_sensor)
-        r, b = float(z[0, 0]), float(z[0, 1])
-        phi = float(e.mean[2]) + b
-        c, s = math.cos(phi), math.sin(phi)
-        fix = e.mean[:2] + r * np.array([c, s])
-        Jx = np.array([[1.0, 0.0, -r * s], [0.0, 1.0, r * c]])
-        Jz = np.array([[c, -r * s], [s, r * c]])
-        cov = Jx @ e.cov @ Jx.T + Jz @ np.diag([r11[0], r22[0]]) @ Jz.T
-        if t >= h.t0:
-            h.anchors.append(Anchor(t, SEEN, fix, cov))
-            self._try_join(o.subject, h)
-
-    def _try_join(self, robot: int, h: HeldRobot) -> None:
-        if not h.due(self.config, len(self.held)):
-            return
-        self.counters.held_dropped += h.prune(self.config.join.max_hold_s)
-        self.counters.join_searches += 1
-        match h.locate(self.backend.landmarks(), self.config, self._rng):
-            case Joined() as found:
-                self._release_held(robot, h, found)
-            case Waiting():
-                pass
-
-    def _release_held(self, robot: int, h: HeldRobot, found: Joined) -> None:
-        """Join ``robot`` where ``found`` puts it at ``h.t0`` (or keep its prediction), then
-        replay its held events: commands, and observations of landmarks (its robot-robot
-        sightings were used by the search with the other robot's pose at that instant)."""
-        del self.held[robot]
-        sigma = 0.0
-        if found.start is not None:
-            pose0, cov, sigma = found.start
-            floor = np.diag([JOIN_FLOOR_SIGMA_M**2] * 2 + [JOIN_FLOOR_SIGMA_RAD**2])
-            cov0 = self.config.join.prior_inflation * cov + floor
-            if h.relocalizing:
-                self.backend.reset_robot(robot, h.t0, pose0, cov0)
-                self.tracks[robot].t = h.t0
-                self.counters.rejoins_relocalized += 1
-            else:
-                self.backend.add_robot(robot, h.t0, pose0, cov0)
-                self.tracks[robot] = Track(h.t0)
-                self.counters.robots_added += 1
-                self.counters.joined += 1
-        else:
-            self.counters.rejoins_kept += 1
-        track = self.tracks[robot]
-        track.v, track.w, track.odom_t = h.v0, h.w0, h.t0
-        track.disagreeing, track.lost, track.watched_until = 0, 0, -math.inf
-        first = h.first_observation if h.first_observation is not None else h.t0
-        self.joins.append(JoinRecord(robot, first, h.t, sigma, found.how))
-        for event in sorted(h.events, key=lambda e: (e.t, not isinstance(e, Odometry))):
-            self._replay(robot, event)
 
     def _replay(self, robot: int, event: Odometry | Observations | Ranges) -> None:
         """A held event applied to the robot's new track (counted when it was held)."""
         track = self.tracks.get(robot)
         if track is None or robot in self.held:  # relocalizing again during the replay
             if robot in self.held:
-                self._hold(robot, event)
+                self.finder.hold(robot, event)
             return
+        tolerance = self.config.late_tolerance_s
         match event:
             case Odometry() if not _behind(track, event.t):
                 self._command(robot, track, replace(event, after_loss=False))
-            case Observations() if _behind(track, event.t) <= self.config.late_tolerance_s:
+            case Observations() | Ranges() if _behind(track, event.t) <= tolerance:
                 landmarks = tuple(o for o in event.items if not o.is_robot)
                 if landmarks:
-                    self._observations(robot, track, replace(event, items=landmarks))
-            case Ranges() if _behind(track, event.t) <= self.config.late_tolerance_s:
-                anchors = tuple(o for o in event.items if not o.is_robot)
-                if anchors:
-                    self._ranges(robot, track, replace(event, items=anchors))
+                    self._batch(robot, track, replace(event, items=landmarks))
 
     # --- outputs -----------------------------------------------------------------------
     def estimate(

@@ -1,10 +1,10 @@
 """Per-robot track state, its one clock advance, and the monitor for gaps and lost robots.
 
 A robot's track is *tracked* (its pose predicted by its commands and corrected by its
-observations), *watched* for ``relocalize_window_s`` after a radio gap (observations that
-disagree frame after frame then *spread* its pose so they can re-localize it), or *lost* (its
-observations disagree for ``join.lost_frames`` frames outside a watch): the stream then
-holds it and relocalizes it by search (``gateway.estimator.held``).
+observations), *watched* for ``tracking.relocalize_window_s`` after a radio gap (observations
+that disagree frame after frame then *spread* its pose so they can re-localize it), or *lost*
+(its observations disagree for ``tracking.lost_frames`` frames outside a watch): the stream
+then holds it and relocalizes it by search (``gateway.estimator.held``).
 """
 
 from __future__ import annotations
@@ -51,8 +51,8 @@ class Verdict(Enum):
     """What an observation frame's NIS says about a track."""
 
     AGREES = "agrees"
-    SPREAD = "spread"  # watched, disagreeing for ``relocalize_frames``: spread the pose
-    LOST = "lost"  # disagreeing for ``join.lost_frames`` outside a watch: relocalize
+    SPREAD = "spread"  # watched, disagreeing for ``tracking.relocalize_frames``: spread the pose
+    LOST = "lost"  # disagreeing for ``tracking.lost_frames`` outside a watch: relocalize
 
 
 class TrackMonitor:
@@ -68,12 +68,13 @@ class TrackMonitor:
         mo = self.config.motion
         s_xy = GAP_SIGMA_PER_REACH * mo.max_speed_m_s * gap_s
         s_th = min(GAP_SIGMA_PER_REACH * mo.max_turn_rad_s * gap_s, MAX_HEADING_SIGMA_RAD)
-        track.watched_until = track.t + self.config.relocalize_window_s
+        track.watched_until = track.t + self.config.tracking.relocalize_window_s
         return np.diag([s_xy**2, s_xy**2, s_th**2])
 
     def spread(self) -> np.ndarray:
         """The pose spread of a watched track that disagrees (3x3, m^2 and rad^2)."""
-        s_xy, s_th = self.config.relocalize_sigma_m, self.config.relocalize_sigma_rad
+        tc = self.config.tracking
+        s_xy, s_th = tc.relocalize_sigma_m, tc.relocalize_sigma_rad
         return np.diag([s_xy**2, s_xy**2, s_th**2])
 
     def observed(self, track: Track, nis: float) -> Verdict:
@@ -84,11 +85,11 @@ class TrackMonitor:
         spread so the observations that follow re-localize it. Outside a watch, a robot whose
         observations disagree for ``lost_frames`` frames in a row is lost all the same (a
         particle filter whose every sample misses a robust likelihood cannot correct itself)."""
-        cfg = self.config
+        cfg = self.config.tracking
         disagrees = nis > cfg.relocalize_nis
         if track.t > track.watched_until:
             track.lost = track.lost + 1 if disagrees else 0
-            if track.lost >= cfg.join.lost_frames:
+            if track.lost >= cfg.lost_frames:
                 track.lost = 0
                 return Verdict.LOST
             return Verdict.AGREES

@@ -17,13 +17,10 @@ import structlog
 from gateway.radio.base import RadioClient
 from protocol.commands import RPC_ERROR, CommandType
 from protocol.frame import Decoded, Frame, FrameParser
-from protocol.znp import command, request
+from protocol.znp import SREQ_TIMEOUT_S, command, request
 
 log = structlog.get_logger("zigloc.radio")
 
-# Z-Stack answers an SREQ within milliseconds; zigbee-herdsman waits 6 s, zigpy-znp 15 s. A
-# longer wait only delays recovery of a hung radio; a shorter one misfires on a busy CC2530.
-SREQ_TIMEOUT_S = 6.0
 # A callback (STATE_CHANGE_IND, RESET_IND, BDB notification) can take tens of seconds.
 CALLBACK_TIMEOUT_S = 30.0
 PARTIAL_EXPIRE_TICK_S = 0.05

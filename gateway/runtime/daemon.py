@@ -28,6 +28,7 @@ from gateway.core.bus import PosesEstimated, StateBus
 from gateway.core.pipeline import Pipeline
 from gateway.core.ranges import RangeLimits
 from gateway.core.registry import Registry
+from gateway.datasets.survey import SurveyError, load_survey
 from gateway.logs import setup_logging
 from gateway.radio.znp_session import Phase
 from gateway.runtime.disk import StateHealth
@@ -61,13 +62,15 @@ class Daemon:
         self.overrides = overrides or {}
         self.bus = StateBus()
         self.registry = Registry(cfg.registry.stale_after_s, cfg.registry.offline_after_s)
+        self.surveyed = surveyed_map(cfg)  # the [map] file, read once at start
         self.feed = EstimatorFeed(
             cfg.estimator.filter_config(),
             cfg.estimator.name,
             cfg.estimator.queue_size,
             self._publish_poses,
             cfg.estimator.publish_hz,
-            surveyed=cfg.map.surveyed(),
+            surveyed=self.surveyed,
+            reorder_window_s=cfg.estimator.reorder_window_s,
         )
         self.feed.fleet_now = lambda: time.monotonic() * cfg.estimator.clock_scale
         self.feed.robot_time = self._robot_time
@@ -80,7 +83,7 @@ class Daemon:
             cfg.estimator.clock_scale,
             self.bus,
             self.network.bindings,
-            range_limits(cfg),
+            range_limits(cfg, self.surveyed),
         )
         self.notifier = Notifier()
         self.state_dir = Path(cfg.state.state_dir)
@@ -415,7 +418,7 @@ def run_daemon(cfg: DaemonConfig, config_path: str | None, overrides: dict[str, 
     async def main() -> int:
         try:
             daemon = Daemon(cfg, config_path, overrides)
-        except StateFileError as exc:  # one line, before anything is opened or written
+        except (StateFileError, SurveyError) as exc:  # one line, before anything is opened
             print(f"zigloc: {exc}", file=sys.stderr, flush=True)
             return 2
         return await daemon.run()
@@ -423,10 +426,17 @@ def run_daemon(cfg: DaemonConfig, config_path: str | None, overrides: dict[str, 
     return asyncio.run(main())
 
 
-def range_limits(cfg: DaemonConfig) -> RangeLimits:
+def surveyed_map(cfg: DaemonConfig) -> dict[int, Any]:
+    """The ``[map] landmarks`` file read: landmark id -> (position (2,) m, covariance (2,2)
+    m^2); empty without one. Raises ``SurveyError`` naming the file and line."""
+    if cfg.map.landmarks is None:
+        return {}
+    return load_survey(cfg.map.landmarks, cfg.map.default_sigma_m)
+
+
+def range_limits(cfg: DaemonConfig, surveyed: dict[int, Any]) -> RangeLimits:
     """The pipeline's range limits (SPEC.md 5) from the configuration: the range sensor's
     ``max_range_m``, and the surveyed anchors unless ranges to unsurveyed ones are mapped."""
-    surveyed = cfg.map.surveyed()
     rs = cfg.estimator.filter_config().range_sensor
     anchors = frozenset(surveyed) if surveyed and rs.unsurveyed == "error" else None
     return RangeLimits(max_range_m=rs.max_range_m, anchors=anchors)

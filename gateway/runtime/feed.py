@@ -174,8 +174,10 @@ class EstimatorFeed:
         publish_hz: float = 20.0,
         clock: Callable[[], float] = time.monotonic,
         surveyed: dict[int, Any] | None = None,
+        reorder_window_s: float = 0.0,
     ) -> None:
         self._config, self._surveyed = config, surveyed
+        self._reorder_window_s = reorder_window_s
         self._est: StreamingEstimator | None = None
         self._build_lock = threading.Lock()
         self.phase = "compiling"  # "ready" once the worker has loaded the estimator's kernels
@@ -215,7 +217,7 @@ class EstimatorFeed:
                 if self._est is None:
                     from gateway.estimator.stream import StreamingEstimator
 
-                    est = StreamingEstimator(self._config, self.name)
+                    est = StreamingEstimator(self._config, self.name, self._reorder_window_s)
                     if self._surveyed:  # every pose in the surveyed map's frame
                         est.set_surveyed_map(self._surveyed)
                     self._est = est

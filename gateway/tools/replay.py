@@ -18,6 +18,7 @@ from gateway.core.bus import StateBus
 from gateway.core.pipeline import Pipeline
 from gateway.core.registry import Registry
 from gateway.estimator.metrics import Track
+from gateway.runtime.daemon import surveyed_map
 from gateway.runtime.feed import EstimatorFeed
 from gateway.runtime.journal import JournalReader
 from gateway.tools.tum import write_tum
@@ -84,7 +85,8 @@ def journal_feed(
         publish,
         cfg.estimator.publish_hz,
         clock=lambda: clock[0],
-        surveyed=cfg.map.surveyed(),
+        surveyed=surveyed_map(cfg),
+        reorder_window_s=cfg.estimator.reorder_window_s,
     )
     feed.fleet_now = lambda: clock[0] * clock_scale
 
