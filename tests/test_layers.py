@@ -183,3 +183,38 @@ def test_the_readme_layout_table_names_every_module() -> None:
         problems += [f"{pkg}/{m} is not in the README layout table" for m in present - named]
         problems += [f"README names {pkg}/{m}, which does not exist" for m in named - present]
     assert sorted(problems) == []
+
+
+MAX_CLASS_LINES, MAX_FUNCTION_LINES = 300, 80
+# CLI argument tables: one add_argument call per option, nothing else
+ARGUMENT_TABLES = {("gateway/cli/daemon.py", "register"), ("gateway/cli/offline.py", "register")}
+
+
+def oversized(root: Path) -> list[str]:
+    """Every class over :data:`MAX_CLASS_LINES` and function over :data:`MAX_FUNCTION_LINES`
+    lines (decorators and docstrings included) under ``protocol/`` and ``gateway/``."""
+    out = []
+    for folder in ("protocol", "gateway"):
+        for f in sorted((root / folder).rglob("*.py")):
+            rel = str(f.relative_to(root))
+            for node in ast.walk(ast.parse(f.read_text(), rel)):
+                if not isinstance(node, ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef):
+                    continue
+                first = min([node.lineno, *(d.lineno for d in node.decorator_list)])
+                lines = (node.end_lineno or node.lineno) - first + 1
+                limit = MAX_CLASS_LINES if isinstance(node, ast.ClassDef) else MAX_FUNCTION_LINES
+                if lines > limit and (rel, node.name) not in ARGUMENT_TABLES:
+                    out.append(f"{rel}: {node.name} has {lines} lines (at most {limit})")
+    return out
+
+
+def test_no_class_over_300_lines_and_no_function_over_80() -> None:
+    assert oversized(ROOT) == []
+
+
+def test_the_size_check_sees_a_long_function(tmp_path: Path) -> None:
+    (tmp_path / "protocol").mkdir()
+    (tmp_path / "gateway").mkdir()
+    body = "".join(f"    x{i} = {i}\n" for i in range(80))
+    (tmp_path / "gateway" / "m.py").write_text(f"def long():\n{body}\n\ndef short():\n    pass\n")
+    assert oversized(tmp_path) == ["gateway/m.py: long has 81 lines (at most 80)"]

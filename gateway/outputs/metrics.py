@@ -95,44 +95,14 @@ class GatewayCollector(Collector):
         yield GaugeMetricFamily(
             "zigloc_radio_up", "1 while the coordinator is running", value=st["phase"] == "running"
         )
-        client, parser, link = c.get("client", {}), c.get("parser", {}), c.get("link", {})
-        yield _counter(
-            "zigloc_frames_in_total", "frames read from the radio", client.get("frames_in", 0)
-        )
-        yield _counter(
-            "zigloc_frames_out_total", "frames written to the radio", client.get("frames_out", 0)
-        )
-        errs = CounterMetricFamily(
-            "zigloc_frame_errors_total", "bad frames by kind", labels=["kind"]
-        )
-        for k in PARSER_ERRORS:
-            errs.add_metric([k], parser.get(k, 0))
-        errs.add_metric(["undecodable"], client.get("undecodable", 0))
-        errs.add_metric(["timeout"], client.get("timeouts", 0))
-        errs.add_metric(["rpc_error"], client.get("rpc_errors", 0))
-        yield errs
-        yield _counter(
-            "zigloc_serial_skipped_bytes_total",
-            "bytes skipped resyncing",
-            parser.get("skipped_bytes", 0),
-        )
-        for key in ("port_opens", "port_lost", "resets_seen", "recoveries", "pings_failed"):
-            yield _counter(f"zigloc_radio_{key}_total", f"radio link: {key}", link.get(key, 0))
-        pipe = c.get("pipeline", {})
-        inval = CounterMetricFamily(
-            "zigloc_invalid_messages_total", "robot messages rejected, by field", labels=["field"]
-        )
-        for field, n in sorted(pipe.get("errors_by_field", {}).items()):
-            inval.add_metric([field], n)
-        yield inval
-        by_type = CounterMetricFamily(
-            "zigloc_robot_messages_total", "robot messages accepted, by type", labels=["type"]
-        )
-        for t, n in sorted(c.get("registry", {}).get("by_type", {}).items()):
-            by_type.add_metric([t], n)
-        yield by_type
+        yield from _radio(c)
+        yield from _messages(c)
         yield from self._robots(robots, {p["robot"]: p for p in poses})
-        feed = c.get("feed", {})
+        yield from self._estimator(c.get("feed", {}))
+        yield from _outputs(c)
+
+    def _estimator(self, feed: dict[str, Any]) -> Iterator[Any]:
+        """The estimator's queue, drops, backlog and the pose latency histograms."""
         yield GaugeMetricFamily(
             "zigloc_estimator_queue_depth", "events waiting", value=feed.get("depth", 0)
         )
@@ -167,27 +137,6 @@ class GatewayCollector(Collector):
             )
             h.add_metric([], buckets, total)
             yield h
-        server = c.get("server", {})
-        yield GaugeMetricFamily(
-            "zigloc_socket_clients", "socket API clients", value=server.get("clients", 0)
-        )
-        yield _counter(
-            "zigloc_socket_dropped_messages_total", "objects dropped for slow clients",
-            server.get("dropped_messages", 0),
-        )  # fmt: skip
-        yield from _state_files(c.get("state", {}))
-        if "mqtt" in c:
-            m = c["mqtt"]
-            yield GaugeMetricFamily(
-                "zigloc_mqtt_connected", "1 while connected to the broker", value=m["connected"]
-            )
-            yield _counter("zigloc_mqtt_published_total", "MQTT messages published", m["published"])
-            yield _counter(
-                "zigloc_mqtt_publish_dropped_total", "MQTT messages dropped", m["publish_dropped"]
-            )
-            yield GaugeMetricFamily(
-                "zigloc_mqtt_queue_depth", "MQTT messages waiting", value=m["queue_depth"]
-            )
 
     def _robots(
         self, robots: list[dict[str, Any]], poses: dict[int, dict[str, Any]]
@@ -287,3 +236,70 @@ class MetricsServer:
             for t in list(self.limits.open):
                 t.abort()
             await self._server.wait_closed()
+
+
+def _radio(c: dict[str, Any]) -> Iterator[Any]:
+    """The radio link: frames in and out, bad frames, skipped bytes, link events."""
+    client, parser, link = c.get("client", {}), c.get("parser", {}), c.get("link", {})
+    yield _counter(
+        "zigloc_frames_in_total", "frames read from the radio", client.get("frames_in", 0)
+    )
+    yield _counter(
+        "zigloc_frames_out_total", "frames written to the radio", client.get("frames_out", 0)
+    )
+    errs = CounterMetricFamily("zigloc_frame_errors_total", "bad frames by kind", labels=["kind"])
+    for k in PARSER_ERRORS:
+        errs.add_metric([k], parser.get(k, 0))
+    errs.add_metric(["undecodable"], client.get("undecodable", 0))
+    errs.add_metric(["timeout"], client.get("timeouts", 0))
+    errs.add_metric(["rpc_error"], client.get("rpc_errors", 0))
+    yield errs
+    yield _counter(
+        "zigloc_serial_skipped_bytes_total",
+        "bytes skipped resyncing",
+        parser.get("skipped_bytes", 0),
+    )
+    for key in ("port_opens", "port_lost", "resets_seen", "recoveries", "pings_failed"):
+        yield _counter(f"zigloc_radio_{key}_total", f"radio link: {key}", link.get(key, 0))
+
+
+def _messages(c: dict[str, Any]) -> Iterator[Any]:
+    """Robot messages rejected (by field) and accepted (by type)."""
+    pipe = c.get("pipeline", {})
+    inval = CounterMetricFamily(
+        "zigloc_invalid_messages_total", "robot messages rejected, by field", labels=["field"]
+    )
+    for field, n in sorted(pipe.get("errors_by_field", {}).items()):
+        inval.add_metric([field], n)
+    yield inval
+    by_type = CounterMetricFamily(
+        "zigloc_robot_messages_total", "robot messages accepted, by type", labels=["type"]
+    )
+    for t, n in sorted(c.get("registry", {}).get("by_type", {}).items()):
+        by_type.add_metric([t], n)
+    yield by_type
+
+
+def _outputs(c: dict[str, Any]) -> Iterator[Any]:
+    """The socket's clients, the state files and (when on) the MQTT bridge."""
+    server = c.get("server", {})
+    yield GaugeMetricFamily(
+        "zigloc_socket_clients", "socket API clients", value=server.get("clients", 0)
+    )
+    yield _counter(
+        "zigloc_socket_dropped_messages_total", "objects dropped for slow clients",
+        server.get("dropped_messages", 0),
+    )  # fmt: skip
+    yield from _state_files(c.get("state", {}))
+    if "mqtt" in c:
+        m = c["mqtt"]
+        yield GaugeMetricFamily(
+            "zigloc_mqtt_connected", "1 while connected to the broker", value=m["connected"]
+        )
+        yield _counter("zigloc_mqtt_published_total", "MQTT messages published", m["published"])
+        yield _counter(
+            "zigloc_mqtt_publish_dropped_total", "MQTT messages dropped", m["publish_dropped"]
+        )
+        yield GaugeMetricFamily(
+            "zigloc_mqtt_queue_depth", "MQTT messages waiting", value=m["queue_depth"]
+        )

@@ -17,6 +17,8 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -107,23 +109,7 @@ class Daemon:
             self.registry,
             self.feed,
             cfg.estimator.name,
-            {
-                "link": lambda: dict(self.link.counters),
-                "parser": self.link.parser_counters,
-                "client": self.link.client_counters,
-                "pipeline": self.pipeline.counters.to_json,
-                "registry": self.registry.totals,
-                "feed": lambda: {
-                    **self.feed.counters.to_json(),
-                    "depth": self.feed.depth(),
-                    "backlog_s": self.feed.backlog_s(),
-                },
-                "estimator": lambda: vars(self.feed.est.counters) | {} if self.feed.ready else {},
-                "server": lambda: {**self.server.counters, "clients": len(self.server.clients)},
-                "bus": lambda: self.bus.counters.to_json(),
-                "state": self.disk.report,
-                "network": self.network.report,
-            },
+            counter_sources(self),
         )
         self.state.network = self.network
         self.server = Server(cfg.server, self.state, self.bus)
@@ -139,40 +125,9 @@ class Daemon:
             self.state.counter_sources["history"] = self.history.report
         # Outputs beyond the socket: each a bus subscriber in its own module, off by default.
         self.supervisor = Supervisor()
-        self.mqtt = None
-        if cfg.mqtt is not None:
-            from gateway.outputs.mqtt import MqttBridge
-
-            mqtt = self.mqtt = MqttBridge(cfg.mqtt, self.state, self.bus, cfg.estimator.name)
-            self.state.counter_sources["mqtt"] = lambda: {
-                **mqtt.report(),
-                "task_restarts": self.supervisor.restarts["mqtt"],
-            }
-        self.metrics = None
-        if cfg.metrics is not None:
-            from gateway.outputs.metrics import MetricsServer
-
-            self.metrics = MetricsServer(
-                cfg.metrics,
-                self.state,
-                self.feed.counters.latency_hist,
-                latency_parts=self.feed.counters.parts_hist,
-            )
-            self.state.counter_sources["metrics"] = self.metrics.report
-        self.web = None
-        if cfg.web is not None:
-            from gateway.outputs.web import WebMap
-
-            self.web = WebMap(cfg.web, self.state, self.bus)
-            self.state.counter_sources["web"] = self.web.report
-        self.foxglove = None
-        if cfg.foxglove is not None or cfg.record is not None:
-            from gateway.outputs.foxglove.output import FoxgloveOutput
-
-            self.foxglove = FoxgloveOutput(
-                cfg.foxglove, cfg.record, self.state, self.bus, self.feed.fleet_now
-            )
-            self.state.counter_sources["foxglove"] = self.foxglove.report
+        self.outputs = build_outputs(cfg, self.state, self.bus, self.feed, self.supervisor)
+        self.mqtt, self.metrics = self.outputs.mqtt, self.outputs.metrics
+        self.web, self.foxglove = self.outputs.web, self.outputs.foxglove
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -220,12 +175,7 @@ class Daemon:
         listen_fd = _socket_activation_fd()
         try:
             await self.server.start(listen_fd)
-            if self.metrics is not None:
-                await self.metrics.start()
-            if self.web is not None:
-                await self.web.start()
-            if self.foxglove is not None:
-                await self.foxglove.start()
+            await self.outputs.start()
         except (OSError, ValueError) as exc:
             log.error("server_start_failed", error=str(exc), unlimited=True)
             self.feed.stop()
@@ -275,12 +225,7 @@ class Daemon:
             self.journal.close()
         self._write_snapshot()  # after the journal's last write: a fresh snapshot is newer
         await self.server.close()
-        if self.web is not None:
-            await self.web.close()
-        if self.foxglove is not None:
-            await self.foxglove.close()
-        if self.metrics is not None:
-            await self.metrics.close()
+        await self.outputs.close()
         self.network.close()
         log.info("daemon_stopped")
         return self.exit_code
@@ -390,6 +335,88 @@ class Daemon:
             return  # one of them is missing: nothing to compare
         if behind > 0:
             log.warning("snapshot_stale", path=str(snap), behind_journal_s=round(behind, 1))
+
+
+def counter_sources(d: Daemon) -> dict[str, Callable[[], Any]]:
+    """STATUS ``counters``: each part's counters, read when asked."""
+    return {
+        "link": lambda: dict(d.link.counters),
+        "parser": d.link.parser_counters,
+        "client": d.link.client_counters,
+        "pipeline": d.pipeline.counters.to_json,
+        "registry": d.registry.totals,
+        "feed": lambda: {
+            **d.feed.counters.to_json(),
+            "depth": d.feed.depth(),
+            "backlog_s": d.feed.backlog_s(),
+        },
+        "estimator": lambda: vars(d.feed.est.counters) | {} if d.feed.ready else {},
+        "server": lambda: {**d.server.counters, "clients": len(d.server.clients)},
+        "bus": lambda: d.bus.counters.to_json(),
+        "state": d.disk.report,
+        "network": d.network.report,
+    }
+
+
+@dataclass
+class Outputs:
+    """The outputs beyond the socket (None: not configured), started after the socket and
+    closed after it."""
+
+    mqtt: Any = None
+    metrics: Any = None
+    web: Any = None
+    foxglove: Any = None
+
+    async def start(self) -> None:
+        for out in (self.metrics, self.web, self.foxglove):
+            if out is not None:
+                await out.start()
+
+    async def close(self) -> None:
+        for out in (self.web, self.foxglove, self.metrics):
+            if out is not None:
+                await out.close()
+
+
+def build_outputs(
+    cfg: DaemonConfig,
+    state: DaemonState,
+    bus: StateBus,
+    feed: EstimatorFeed,
+    supervisor: Supervisor,
+) -> Outputs:
+    """Each configured output, a bus subscriber in its own module, its counters in STATUS."""
+    out = Outputs()
+    if cfg.mqtt is not None:
+        from gateway.outputs.mqtt import MqttBridge
+
+        mqtt = out.mqtt = MqttBridge(cfg.mqtt, state, bus, cfg.estimator.name)
+        state.counter_sources["mqtt"] = lambda: {
+            **mqtt.report(),
+            "task_restarts": supervisor.restarts["mqtt"],
+        }
+    if cfg.metrics is not None:
+        from gateway.outputs.metrics import MetricsServer
+
+        out.metrics = MetricsServer(
+            cfg.metrics,
+            state,
+            feed.counters.latency_hist,
+            latency_parts=feed.counters.parts_hist,
+        )
+        state.counter_sources["metrics"] = out.metrics.report
+    if cfg.web is not None:
+        from gateway.outputs.web import WebMap
+
+        out.web = WebMap(cfg.web, state, bus)
+        state.counter_sources["web"] = out.web.report
+    if cfg.foxglove is not None or cfg.record is not None:
+        from gateway.outputs.foxglove.output import FoxgloveOutput
+
+        out.foxglove = FoxgloveOutput(cfg.foxglove, cfg.record, state, bus, feed.fleet_now)
+        state.counter_sources["foxglove"] = out.foxglove.report
+    return out
 
 
 def log_loop_exception(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:

@@ -115,21 +115,7 @@ def run_demo(args: argparse.Namespace) -> int:
         signal.signal(sig, _interrupt)
     tmp = Path(tempfile.mkdtemp(prefix="zigloc-demo-"))
     tty, ctl, sock = tmp / "ttyZIGLOC", tmp / "fake.ctl", tmp / "zigloc.sock"
-    if args.mrclam:
-        world = f"mrclam:{args.mrclam}"
-        speed = args.speed or 5.0
-        filter_over: dict[str, Any] = {}
-        profile = "mrclam"
-    else:
-        from gateway.worlds.sim import scenario_config
-
-        scenario = args.world
-        world = f"sim:{scenario}"
-        speed = args.speed or SIM_SPEEDS.get(scenario, 1.0)
-        filter_over = scenario_config(scenario).model_dump(
-            include={"motion", "sensor", "robot_sensor"}
-        )
-        profile = "generic"
+    world, speed, filter_over, profile = _world_of(args)
     cfg_path = tmp / "zigloc.toml"
     web_port = None if args.no_web else _web_port(args.web_port)
     survey = None
@@ -149,26 +135,7 @@ def run_demo(args: argparse.Namespace) -> int:
     with cfg_path.open("a") as f:
         f.write("\n" + site_toml(world))
     py = sys.executable
-    fake_cmd = [
-        py,
-        "-m",
-        "gateway",
-        "fake-coordinator",
-        "--world",
-        world,
-        "--speed",
-        str(speed),
-        "--link",
-        str(tty),
-        "--control",
-        str(ctl),
-    ]
-    if args.robot_count:
-        fake_cmd += ["--robot-count", str(args.robot_count)]
-    if args.no_start_poses:  # no motion capture: the robots join by search (mode 1 until then)
-        fake_cmd += ["--no-start-poses"]
-    if not args.mrclam:
-        fake_cmd += ["--loop"]
+    fake_cmd = _fake_command(args, world, speed, tty, ctl)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     flog = (tmp / "fake.log").open("w")
     dlog = (tmp / "daemon.log").open("w")
@@ -218,6 +185,33 @@ def run_demo(args: argparse.Namespace) -> int:
                 except subprocess.TimeoutExpired:
                     p.kill()
         print(f"logs: {tmp}", file=sys.stderr)
+
+
+def _world_of(args: argparse.Namespace) -> tuple[str, float, dict[str, Any], str]:
+    """The demo's world spec, replay speed, filter overrides and estimator profile."""
+    if args.mrclam:
+        return f"mrclam:{args.mrclam}", args.speed or 5.0, {}, "mrclam"
+    from gateway.worlds.sim import scenario_config
+
+    scenario = args.world
+    speed = args.speed or SIM_SPEEDS.get(scenario, 1.0)
+    over = scenario_config(scenario).model_dump(include={"motion", "sensor", "robot_sensor"})
+    return f"sim:{scenario}", speed, over, "generic"
+
+
+def _fake_command(
+    args: argparse.Namespace, world: str, speed: float, tty: Path, ctl: Path
+) -> list[str]:
+    """The fake coordinator's command line for the demo's world."""
+    cmd = [sys.executable, "-m", "gateway", "fake-coordinator", "--world", world]
+    cmd += ["--speed", str(speed), "--link", str(tty), "--control", str(ctl)]
+    if args.robot_count:
+        cmd += ["--robot-count", str(args.robot_count)]
+    if args.no_start_poses:  # no motion capture: the robots join by search (mode 1 until then)
+        cmd += ["--no-start-poses"]
+    if not args.mrclam:
+        cmd += ["--loop"]
+    return cmd
 
 
 def _wait_for(cond: Any, what: str, proc: subprocess.Popen[bytes]) -> None:

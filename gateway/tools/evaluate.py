@@ -77,77 +77,20 @@ def run_events(
     robots = list(initial)
     tracks = {rid: Track.empty() for rid in robots}
     t_start = min(t for t, _ in initial.values())
-    next_sample = t_start
-    quiet = {s.robot: (t_start + s.start_s, t_start + s.start_s + s.seconds, s) for s in silences}
-    resumed: set[int] = set()
     wall0 = time.perf_counter()
-    for e in events:
-        if e.t >= next_sample:
-            _sample(est, tracks)
-            next_sample += SAMPLE_PERIOD_S
-            if on_sample:
-                on_sample(est)
-        q = quiet.get(e.robot)
-        after_loss = False
-        if q is not None and e.t >= q[0]:
-            if e.t < q[1]:
-                continue  # silent: nothing of this robot reaches the gateway
-            if e.robot not in resumed:
-                resumed.add(e.robot)
-                after_loss = True
-                if q[2].reboot:
-                    est.add_robot(e.robot, e.t, None)
-        match e:
-            case Odometry():
-                est.push(replace(e, after_loss=True) if after_loss else e)
-            case Observations():
-                est.push(replace(e, items=tuple(known_subjects(e.items, robots, landmark_min))))
-            case Ranges():
-                est.push(replace(e, items=known_ranges(e.items, robots, landmark_min)))
-    est.flush()
-    _sample(est, tracks)
+    _play(est, events, robots, landmark_min, tracks, t_start, silences, on_sample)
     wall = time.perf_counter() - wall0
-    per_robot = {}
-    truths = {}
     settle = t_start + (UNKNOWN_START_SETTLE_S if unknown_start else -1.0)
-    scored = {rid: tr.after(settle) for rid, tr in tracks.items()}
-    scored_truth = {}
-    for rid, tr in tracks.items():
-        truths[rid] = truth_at(rid, np.asarray(tr.t))
-        scored_truth[rid] = truths[rid][np.asarray(tr.t) > settle]  # Track.after's samples
-    alignment = None
-    if unknown_start and not known_map:
-        pairs = [(np.asarray(tr.mean)[:, :2], scored_truth[rid][:, :2])
-                 for rid, tr in scored.items() if tr.t]  # fmt: skip
-        if pairs:
-            alignment = rigid_fit(
-                np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
-            )
-            scored = {rid: aligned(tr, *alignment) for rid, tr in scored.items()}
-    for rid, tr in scored.items():
-        if not tr.t:
-            per_robot[rid] = {"rmse_position_m": float("nan"), "samples": 0}
-            continue
-        per_robot[rid] = track_metrics(tr, scored_truth[rid])
-        if trajectory_dir is not None:
-            write_tum(Path(trajectory_dir) / f"robot{rid}.tum", tr)
+    per_robot, truths, alignment = _score(
+        tracks, truth_at, settle, unknown_start and not known_map, trajectory_dir
+    )
     lms = est.landmarks()
     if alignment is not None:
         R, tvec = alignment
         lms = {k: (R @ m + tvec, R @ c @ R.T) for k, (m, c) in lms.items()}
     lm_rmse, n_lm = landmark_rmse(lms, landmarks_truth)
     span = (events[-1].t - t_start) if events else 0.0
-    joins = {}
-    for j in est.joins:
-        joins.setdefault(str(j.robot), []).append(
-            {
-                "how": j.how,
-                "first_observation_s": round(j.first_observation - t_start, 2),
-                "joined_s": round(j.joined - t_start, 2),
-                "time_to_join_s": round(j.joined - j.first_observation, 2),
-                "sigma_m": round(j.sigma_m, 3),
-            }
-        )
+    joins = _joins_json(est, t_start)
     return {
         "estimator": estimator,
         "particles": cfg.particles if estimator in ("pso-fastslam", "fastslam") else None,
@@ -173,6 +116,100 @@ def run_events(
         "_truth": truths,
         "_landmarks_truth": landmarks_truth,
     }
+
+
+def _play(
+    est: StreamingEstimator,
+    events: Sequence[Odometry | Observations | Ranges],
+    robots: list[int],
+    landmark_min: int,
+    tracks: dict[int, Track],
+    t_start: float,
+    silences: Sequence[Silence],
+    on_sample: Callable[[StreamingEstimator], None] | None,
+) -> None:
+    """Push ``events`` (sightings of unknown subjects left out; a silenced robot's events
+    dropped, its first one after marked as after a loss, a reboot re-adding it), sampling
+    every robot's estimate every :data:`SAMPLE_PERIOD_S` of data time."""
+    next_sample = t_start
+    quiet = {s.robot: (t_start + s.start_s, t_start + s.start_s + s.seconds, s) for s in silences}
+    resumed: set[int] = set()
+    for e in events:
+        if e.t >= next_sample:
+            _sample(est, tracks)
+            next_sample += SAMPLE_PERIOD_S
+            if on_sample:
+                on_sample(est)
+        q = quiet.get(e.robot)
+        after_loss = False
+        if q is not None and e.t >= q[0]:
+            if e.t < q[1]:
+                continue  # silent: nothing of this robot reaches the gateway
+            if e.robot not in resumed:
+                resumed.add(e.robot)
+                after_loss = True
+                if q[2].reboot:
+                    est.add_robot(e.robot, e.t, None)
+        match e:
+            case Odometry():
+                est.push(replace(e, after_loss=True) if after_loss else e)
+            case Observations():
+                est.push(replace(e, items=tuple(known_subjects(e.items, robots, landmark_min))))
+            case Ranges():
+                est.push(replace(e, items=known_ranges(e.items, robots, landmark_min)))
+    est.flush()
+    _sample(est, tracks)
+
+
+def _score(
+    tracks: dict[int, Track],
+    truth_at: Callable[[int, np.ndarray], np.ndarray],
+    settle: float,
+    align: bool,
+    trajectory_dir: str | Path | None,
+) -> tuple[dict[int, dict[str, Any]], dict[int, np.ndarray], tuple[np.ndarray, np.ndarray] | None]:
+    """Each robot's metrics on its samples after ``settle`` (s), the truth at every sample,
+    and (``align``) the rigid transform that put the estimates onto the truth first."""
+    per_robot: dict[int, dict[str, Any]] = {}
+    truths = {}
+    scored = {rid: tr.after(settle) for rid, tr in tracks.items()}
+    scored_truth = {}
+    for rid, tr in tracks.items():
+        truths[rid] = truth_at(rid, np.asarray(tr.t))
+        scored_truth[rid] = truths[rid][np.asarray(tr.t) > settle]  # Track.after's samples
+    alignment = None
+    if align:
+        pairs = [(np.asarray(tr.mean)[:, :2], scored_truth[rid][:, :2])
+                 for rid, tr in scored.items() if tr.t]  # fmt: skip
+        if pairs:
+            alignment = rigid_fit(
+                np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
+            )
+            scored = {rid: aligned(tr, *alignment) for rid, tr in scored.items()}
+    for rid, tr in scored.items():
+        if not tr.t:
+            per_robot[rid] = {"rmse_position_m": float("nan"), "samples": 0}
+            continue
+        per_robot[rid] = track_metrics(tr, scored_truth[rid])
+        if trajectory_dir is not None:
+            write_tum(Path(trajectory_dir) / f"robot{rid}.tum", tr)
+    return per_robot, truths, alignment
+
+
+def _joins_json(est: StreamingEstimator, t_start: float) -> dict[str, list[dict[str, Any]]]:
+    """Each robot's joins (and relocalizations), data times from ``t_start``."""
+    joins: dict[str, list[dict[str, Any]]] = {}
+    for j in est.joins:
+        joins.setdefault(str(j.robot), []).append(
+            {
+                "how": j.how,
+                "first_observation_s": round(j.first_observation - t_start, 2),
+                "joined_s": round(j.joined - t_start, 2),
+                "time_to_join_s": round(j.joined - j.first_observation, 2),
+                "sigma_m": round(j.sigma_m, 3),
+            }
+        )
+    return joins
 
 
 def _alignment_json(alignment: tuple[np.ndarray, np.ndarray] | None) -> dict[str, Any]:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.estimator import events as ev
+from gateway.estimator.models import wrap
 from gateway.worlds.ranges import range_batches
 from protocol.robot import (
     MAX_OBSERVATIONS,
@@ -32,6 +33,8 @@ from protocol.robot import (
 ODOM_BATCH = 10
 ODOM_BATCH_SPAN_S = 0.15
 STATUS_PERIOD_S = 10.0
+MAX_BATCH_AGE_S = 65.0  # a sample's dt on the wire fits 65 s
+MAX_WIRE_RANGE_M = 65.0  # an observation's range on the wire
 FIRMWARE_VERSION = 0x0100
 
 
@@ -58,120 +61,148 @@ def robot_packets(
     """Packets for ``robots``; ``start_poses`` False: hellos carry none (no motion capture);
     ``batch_span_s``: the firmware's batch timer (s), the longest a sample waits for its
     message."""
-    seq = {r: 0 for r in robots}
-    pending: dict[int, list[ev.Odometry]] = {r: [] for r in robots}
-    next_status = {r: epoch for r in robots}
+    fw = _Firmware(robots, epoch, batch_span_s)
+    hellos = sorted(
+        (fw.hello(r, initial[r], max_range_m, odom_rate_hz, start_poses) for r in sorted(robots)),
+        key=lambda p: p.t,
+    )
+    for e in list(events):
+        while hellos and hellos[0].t <= e.t:
+            yield hellos.pop(0)
+        yield from fw.timers_due(e.t)
+        r = e.robot
+        if r not in robots:
+            continue
+        if e.t >= fw.next_status[r]:
+            yield fw.status(r, e.t)
+        match e:
+            case ev.Odometry():
+                yield from fw.odometry(e)
+            case ev.Observations():
+                yield from fw.flush(r)
+                yield from fw.observations(e)
+            case ev.Ranges():  # a range-only sensor frame (UWB, RSSI)
+                yield from fw.flush(r)
+                for batch in range_batches(e.items):
+                    msg = Ranges(robot_id=r, seq=fw.next_seq(r), t=fw.stamp(e.t), items=batch)
+                    yield _packet(e.t, r, msg)
+    yield from hellos
+    for r in sorted(robots):
+        yield from fw.flush(r)
 
-    def next_seq(r: int) -> int:
-        s = seq[r]
-        seq[r] = (s + 1) & 0xFFFF
+
+def _packet(t: float, r: int, msg: RobotMessage) -> Packet:
+    return Packet(t, r, encode_message(msg), msg)
+
+
+class _Firmware:
+    """Each robot's firmware message state: sequence numbers, pending odometry samples and
+    its batch timer, the status period."""
+
+    def __init__(self, robots: set[int], epoch: float, batch_span_s: float) -> None:
+        self.epoch, self.batch_span_s = epoch, batch_span_s
+        self.seq = {r: 0 for r in robots}
+        self.pending: dict[int, list[ev.Odometry]] = {r: [] for r in robots}
+        self.next_status = {r: epoch for r in robots}
+        # The robots with pending samples, oldest first: (first sample time, robot).
+        self.timers: list[tuple[float, int]] = []
+
+    def next_seq(self, r: int) -> int:
+        s = self.seq[r]
+        self.seq[r] = (s + 1) & 0xFFFF
         return s
 
-    def packet(t: float, r: int, msg: RobotMessage) -> Packet:
-        return Packet(t, r, encode_message(msg), msg)
+    def stamp(self, t: float) -> float:
+        """A message's time on the robot's clock (s since the epoch, ms resolution)."""
+        return round(t - self.epoch, 3)
 
-    def flush(r: int, at: float | None = None) -> Iterator[Packet]:
-        batch = pending[r]
+    def hello(
+        self,
+        r: int,
+        start: tuple[float, np.ndarray],
+        max_range_m: float,
+        odom_rate_hz: int,
+        start_poses: bool,
+    ) -> Packet:
+        t0, pose = start
+        t_send = max(t0, self.epoch)  # firmware stamps a message with its send time
+        yaw = float(wrap(pose[2]))
+        return _packet(
+            t_send,
+            r,
+            Hello(
+                robot_id=r,
+                seq=self.next_seq(r),
+                t=self.stamp(t_send),
+                fw_version=FIRMWARE_VERSION,
+                max_range_m=max_range_m,
+                fov_rad=6.283,
+                odom_rate_hz=odom_rate_hz,
+                start_pose=(float(pose[0]), float(pose[1]), yaw) if start_poses else None,
+            ),
+        )
+
+    def status(self, r: int, t: float) -> Packet:
+        self.next_status[r] = t + STATUS_PERIOD_S
+        msg = Status(
+            robot_id=r,
+            seq=self.next_seq(r),
+            t=self.stamp(t),
+            battery_mv=14400,
+            error_flags=0,
+            odom_dropped=0,
+            tx_retries=0,
+        )
+        return _packet(t, r, msg)
+
+    def timers_due(self, t: float) -> Iterator[Packet]:
+        """The batch timer: never hold samples past the span."""
+        while self.timers and t - self.timers[0][0] > self.batch_span_s:
+            t_first, r = heapq.heappop(self.timers)
+            if self.pending[r] and self.pending[r][0].t == t_first:
+                yield from self.flush(r, at=t_first + self.batch_span_s)
+
+    def flush(self, r: int, at: float | None = None) -> Iterator[Packet]:
+        """Robot ``r``'s pending samples as one odometry message (sent at ``at``, else at the
+        newest sample's time)."""
+        batch = self.pending[r]
         if not batch:
             return
         t0 = batch[0].t
         samples = [OdomSample(dt=round(e.t - t0, 3), v=e.v, w=e.w) for e in batch]
-        msg = Odometry(robot_id=r, seq=next_seq(r), t=round(t0 - epoch, 3), samples=samples)
-        pending[r] = []
-        yield packet(batch[-1].t if at is None else at, r, msg)
+        msg = Odometry(robot_id=r, seq=self.next_seq(r), t=self.stamp(t0), samples=samples)
+        self.pending[r] = []
+        yield _packet(batch[-1].t if at is None else at, r, msg)
 
-    hellos = []
-    for r in sorted(robots):
-        t0, pose = initial[r]
-        t_send = max(t0, epoch)  # firmware stamps a message with its send time
-        yaw = float((pose[2] + np.pi) % (2 * np.pi) - np.pi)
-        hellos.append(
-            packet(
-                t_send,
-                r,
-                Hello(
-                    robot_id=r,
-                    seq=next_seq(r),
-                    t=round(t_send - epoch, 3),
-                    fw_version=FIRMWARE_VERSION,
-                    max_range_m=max_range_m,
-                    fov_rad=6.283,
-                    odom_rate_hz=odom_rate_hz,
-                    start_pose=(float(pose[0]), float(pose[1]), yaw) if start_poses else None,
-                ),
-            )
-        )
-    hellos.sort(key=lambda p: p.t)
-    timers: list[tuple[float, int]] = []
-    events = list(events)
-    pending_hellos = list(hellos)
-    for e in events:
-        while pending_hellos and pending_hellos[0].t <= e.t:
-            yield pending_hellos.pop(0)
-        # The firmware's batch timer: never hold samples past the span (the robots with
-        # pending samples, oldest first, in a heap of (first sample time, robot)).
-        while timers and e.t - timers[0][0] > batch_span_s:
-            t_first, r = heapq.heappop(timers)
-            if pending[r] and pending[r][0].t == t_first:
-                yield from flush(r, at=t_first + batch_span_s)
+    def odometry(self, e: ev.Odometry) -> Iterator[Packet]:
+        r, batch = e.robot, self.pending[e.robot]
+        if batch and (
+            len(batch) >= ODOM_BATCH
+            or e.t - batch[0].t > self.batch_span_s
+            or e.t - batch[0].t > MAX_BATCH_AGE_S
+        ):
+            yield from self.flush(r)
+        if not self.pending[r]:
+            heapq.heappush(self.timers, (e.t, r))
+        self.pending[r].append(e)
+
+    def observations(self, e: ev.Observations) -> Iterator[Packet]:
         r = e.robot
-        if r not in robots:
-            continue
-        if e.t >= next_status[r]:
-            next_status[r] = e.t + STATUS_PERIOD_S
-            yield packet(
-                e.t,
-                r,
-                Status(
-                    robot_id=r,
-                    seq=next_seq(r),
-                    t=round(e.t - epoch, 3),
-                    battery_mv=14400,
-                    error_flags=0,
-                    odom_dropped=0,
-                    tx_retries=0,
-                ),
+        items = [
+            Observation(
+                subject=o.subject,
+                kind=SubjectKind.ROBOT if o.is_robot else SubjectKind.LANDMARK,
+                range=min(o.range, MAX_WIRE_RANGE_M),
+                bearing=float(np.clip(o.bearing, -3.142, 3.142)),
             )
-        match e:
-            case ev.Odometry():
-                batch = pending[r]
-                if batch and (
-                    len(batch) >= ODOM_BATCH
-                    or e.t - batch[0].t > batch_span_s
-                    or e.t - batch[0].t > 65.0
-                ):
-                    yield from flush(r)
-                if not pending[r]:
-                    heapq.heappush(timers, (e.t, r))
-                pending[r].append(e)
-            case ev.Observations():
-                yield from flush(r)
-                items = [
-                    Observation(
-                        subject=o.subject,
-                        kind=SubjectKind.ROBOT if o.is_robot else SubjectKind.LANDMARK,
-                        range=min(o.range, 65.0),
-                        bearing=float(np.clip(o.bearing, -3.142, 3.142)),
-                    )
-                    for o in e.items
-                    if 0 <= o.subject <= 255
-                ]
-                for c in range(0, len(items), MAX_OBSERVATIONS):
-                    yield packet(
-                        e.t,
-                        r,
-                        Observations(
-                            robot_id=r,
-                            seq=next_seq(r),
-                            t=round(e.t - epoch, 3),
-                            items=items[c : c + MAX_OBSERVATIONS],
-                        ),
-                    )
-            case ev.Ranges():  # a range-only sensor frame (UWB, RSSI)
-                yield from flush(r)
-                for batch in range_batches(e.items):
-                    msg = Ranges(robot_id=r, seq=next_seq(r), t=round(e.t - epoch, 3), items=batch)
-                    yield packet(e.t, r, msg)
-    yield from pending_hellos
-    for r in sorted(robots):
-        yield from flush(r)
+            for o in e.items
+            if 0 <= o.subject <= 255
+        ]
+        for c in range(0, len(items), MAX_OBSERVATIONS):
+            msg = Observations(
+                robot_id=r,
+                seq=self.next_seq(r),
+                t=self.stamp(e.t),
+                items=items[c : c + MAX_OBSERVATIONS],
+            )
+            yield _packet(e.t, r, msg)

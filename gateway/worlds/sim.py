@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -149,51 +150,13 @@ def simulate(
     next_obs = DT_OBSERVE
     while t < t_end and not all(s["done"] for s in states):
         for k, s in enumerate(states):
-            rid = k + 1
-            x = s["x"]
-            truth[rid].append([t, *x])
-            if s["done"]:
-                evs.append(Odometry(t, rid, 0.0, 0.0))
-                continue
-            wp = wps[s["wp"]]
-            d = wp - x[:2]
-            if np.hypot(*d) < WAYPOINT_SWITCH_M:
-                s["wp"] += 1
-                if s["wp"] >= len(wps):
-                    s["wp"] = 0
-                    s["laps"] += 1
-                    if s["laps"] >= loops:
-                        s["done"] = True
-                wp = wps[s["wp"]]
-                d = wp - x[:2]
-            want = wrap(np.arctan2(d[1], d[0]) - x[2])
-            dg = np.clip(want - s["g"], -MAX_STEER_RATE * DT_CONTROL, MAX_STEER_RATE * DT_CONTROL)
-            s["g"] = float(np.clip(s["g"] + dg, -MAX_STEER, MAX_STEER))
-            w_true = SPEED * np.sin(s["g"]) / WHEEL_BASE
-            v_meas = SPEED + rng.normal(0, SIGMA_V)
-            w_meas = v_meas * np.sin(s["g"] + rng.normal(0, SIGMA_G)) / WHEEL_BASE
-            evs.append(Odometry(t, rid, float(v_meas), float(w_meas)))
-            mid = x[2] + w_true * DT_CONTROL / 2
-            x[0] += SPEED * DT_CONTROL * np.cos(mid)
-            x[1] += SPEED * DT_CONTROL * np.sin(mid)
-            x[2] = float(wrap(x[2] + w_true * DT_CONTROL))
+            truth[k + 1].append([t, *s["x"]])
+            evs.append(_drive(s, k + 1, t, wps, loops, rng))
         t = round(t + DT_CONTROL, 6)
         if t >= next_obs - 1e-9:
             next_obs += DT_OBSERVE
-            for k, s in enumerate(states):
-                x = s["x"]
-                obs: list[Obs] = []
-                for j, lm in enumerate(lms):
-                    o = _observe(x, lm, sr, sb, rng)
-                    if o:
-                        obs.append(Obs(LANDMARK_SUBJECT_BASE + j + 1, False, *o))
-                for k2, s2 in enumerate(states):
-                    if k2 != k:
-                        o = _observe(x, s2["x"][:2], sr, sb, rng)
-                        if o:
-                            obs.append(Obs(k2 + 1, True, *o))
-                for c in range(0, len(obs), 11):
-                    evs.append(Observations(t, k + 1, tuple(obs[c : c + 11])))
+            for k in range(len(states)):
+                evs += _sightings(states, k, t, lms, sr, sb, rng)
     evs.sort(key=time_order)
     return SimRun(
         evs,
@@ -202,6 +165,63 @@ def simulate(
         {LANDMARK_SUBJECT_BASE + j + 1: lm for j, lm in enumerate(lms)},
         scenario_config(name, particles, seed),
     )
+
+
+def _drive(
+    s: dict[str, Any], rid: int, t: float, wps: np.ndarray, loops: int, rng: np.random.Generator
+) -> Odometry:
+    """One control step of robot ``rid`` (state ``s``, moved in place) towards its waypoint;
+    returns its measured command at ``t``."""
+    x = s["x"]
+    if s["done"]:
+        return Odometry(t, rid, 0.0, 0.0)
+    wp = wps[s["wp"]]
+    d = wp - x[:2]
+    if np.hypot(*d) < WAYPOINT_SWITCH_M:
+        s["wp"] += 1
+        if s["wp"] >= len(wps):
+            s["wp"] = 0
+            s["laps"] += 1
+            if s["laps"] >= loops:
+                s["done"] = True
+        wp = wps[s["wp"]]
+        d = wp - x[:2]
+    want = wrap(np.arctan2(d[1], d[0]) - x[2])
+    dg = np.clip(want - s["g"], -MAX_STEER_RATE * DT_CONTROL, MAX_STEER_RATE * DT_CONTROL)
+    s["g"] = float(np.clip(s["g"] + dg, -MAX_STEER, MAX_STEER))
+    w_true = SPEED * np.sin(s["g"]) / WHEEL_BASE
+    v_meas = SPEED + rng.normal(0, SIGMA_V)
+    w_meas = v_meas * np.sin(s["g"] + rng.normal(0, SIGMA_G)) / WHEEL_BASE
+    mid = x[2] + w_true * DT_CONTROL / 2
+    x[0] += SPEED * DT_CONTROL * np.cos(mid)
+    x[1] += SPEED * DT_CONTROL * np.sin(mid)
+    x[2] = float(wrap(x[2] + w_true * DT_CONTROL))
+    return Odometry(t, rid, float(v_meas), float(w_meas))
+
+
+def _sightings(
+    states: list[dict[str, Any]],
+    k: int,
+    t: float,
+    lms: np.ndarray,
+    sr: float,
+    sb: float,
+    rng: np.random.Generator,
+) -> list[Observations]:
+    """What robot ``k + 1`` sees at ``t``: landmarks and the other robots in range, in
+    messages of at most 11."""
+    x = states[k]["x"]
+    obs: list[Obs] = []
+    for j, lm in enumerate(lms):
+        o = _observe(x, lm, sr, sb, rng)
+        if o:
+            obs.append(Obs(LANDMARK_SUBJECT_BASE + j + 1, False, *o))
+    for k2, s2 in enumerate(states):
+        if k2 != k:
+            o = _observe(x, s2["x"][:2], sr, sb, rng)
+            if o:
+                obs.append(Obs(k2 + 1, True, *o))
+    return [Observations(t, k + 1, tuple(obs[c : c + 11])) for c in range(0, len(obs), 11)]
 
 
 def _observe(

@@ -49,26 +49,9 @@ def discovery_configs(
     the robot's zone (``robot_<id>/zone``).
     """
     rid = robot["robot"]
-    gw = cfg.gateway_id
+    base = _robot_base(cfg, topics, robot)
     state_topic = topics.robot(rid)
-    base = {
-        "availability": [
-            {"topic": topics.state, "value_template": "{{ value_json.state }}"},
-            {"topic": topics.availability(rid), "value_template": "{{ value_json.state }}"},
-        ],
-        "availability_mode": "all",
-        "device": {
-            "identifiers": [f"zigloc_{gw}_robot_{rid}"],
-            "name": f"Robot {rid}",
-            "manufacturer": "zigloc",
-            "model": "ZigBee2530 robot node",
-            "via_device": f"zigloc_{gw}_bridge",
-            **({"sw_version": robot["firmware"]} if "firmware" in robot else {}),
-        },
-        "origin": {"name": "zigloc", "sw_version": schema.RELEASE},
-        "state_topic": state_topic,
-    }
-    uid = f"zigloc_{gw}_robot_{rid}"
+    uid = f"zigloc_{cfg.gateway_id}_robot_{rid}"
     entities: dict[str, dict[str, Any]] = {
         topics.discovery("device_tracker", f"robot_{rid}"): {
             "name": None,
@@ -120,6 +103,31 @@ def discovery_configs(
     if zones:
         entities.update(zone_discovery(topics, rid, uid))
     return {t: {**base, **e} for t, e in entities.items()}
+
+
+def _robot_base(cfg: MqttConfig, topics: Topics, robot: dict[str, Any]) -> dict[str, Any]:
+    """What every entity of one robot shares: availability (the gateway's and the robot's),
+    its device (``via_device`` the gateway), origin and state topic."""
+    rid = robot["robot"]
+    gw = cfg.gateway_id
+    state_topic = topics.robot(rid)
+    return {
+        "availability": [
+            {"topic": topics.state, "value_template": "{{ value_json.state }}"},
+            {"topic": topics.availability(rid), "value_template": "{{ value_json.state }}"},
+        ],
+        "availability_mode": "all",
+        "device": {
+            "identifiers": [f"zigloc_{gw}_robot_{rid}"],
+            "name": f"Robot {rid}",
+            "manufacturer": "zigloc",
+            "model": "ZigBee2530 robot node",
+            "via_device": f"zigloc_{gw}_bridge",
+            **({"sw_version": robot["firmware"]} if "firmware" in robot else {}),
+        },
+        "origin": {"name": "zigloc", "sw_version": schema.RELEASE},
+        "state_topic": state_topic,
+    }
 
 
 def zone_discovery(topics: Topics, rid: int, uid: str) -> dict[str, dict[str, Any]]:
