@@ -124,7 +124,7 @@ PROFILES: tuple[str, ...] = ("generic", "mrclam")
 
 class EstimatorSettings(_Section):
     """``profile``: the sensor and motion model the filter starts from. ``generic`` (the
-    default; ``default`` is its old name): no range calibration, 0.1 m / 0.02 rad sensor, 1 m/s
+    default; ``default`` means the same): no range calibration, 0.1 m / 0.02 rad sensor, 1 m/s
     robots. ``mrclam``: the UTIAS MRCLAM robots and cameras, their bearing-dependent range
     correction included; pick it for MRCLAM replays only (``zigloc calibrate`` fits your own)."""
 

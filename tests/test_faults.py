@@ -49,7 +49,7 @@ def test_backoff_resets_after_every_recovered_unplug(rig: Rig) -> None:
         wait_for(lambda i=i: rig.request("STATUS")["counters"]["link"]["port_lost"] > i, 20, "lost")
         rig.wait_running(40)
         took.append(time.monotonic() - t_back)
-    # Before the fix: 0.9, 1.4, 3.5, 7.4, 15.5, 29.5 s (the backoff only grew).
+    # A backoff that only grew would take 0.9, 1.4, 3.5, 7.4, 15.5, 29.5 s here.
     assert max(took) < 3.0, took
 
 
@@ -89,7 +89,7 @@ def test_torn_journal_replays_every_complete_record_and_says_what_it_skipped(
     torn = RECORD.pack(1_000_010_000, 37)  # a header whose 37 bytes never reached the disk
     later = [(1_000_020_000 + i * 1000, bytes([0xFE, 0x10 + i]) * 3) for i in range(6)]
     body = b"".join(RECORD.pack(t, len(d)) + d for t, d in good)
-    # What a daemon before the fix left: the torn header, then the restarted daemon appended.
+    # A torn header with records appended after it by a restarted daemon.
     path.write_bytes(MAGIC + body + torn + b"".join(RECORD.pack(t, len(d)) + d for t, d in later))
     r = JournalReader(path)
     got = list(r)
@@ -306,7 +306,7 @@ def test_a_valid_odometry_sample_far_in_the_future_costs_only_its_robot() -> Non
             send(rid, Observations, t, now, items=[item])
         feed.process_pending()
     c = feed.est.counters
-    assert c.late == 0, c  # before the fix: robot 12's own stream after the sample was late
+    assert c.late == 0, c  # robot 12's own stream after the future sample is not late
     assert c.observations == 2 * 59
     assert pipe.counters["future_samples"] == 1
 
@@ -421,6 +421,6 @@ def test_after_radio_outages_the_error_is_within_twice_the_fault_free_run() -> N
     clean, _ = _arena_run([])
     outages = [(10.0 + 15 * k, 15.0 + 15 * k) for k in range(4)]  # 4 x 5 s lost, to t = 60 s
     faulty, _ = _arena_run(outages)
-    # Before the fix: the held command drifted, sigma stayed at centimetres and every later
-    # observation was gated away (robot 1 at 4.8 m after 25 s; now: re-localized).
+    # Without the gap's spread the held command drifts, sigma stays at centimetres and every
+    # later observation is gated away (robot 1 at 4.8 m after 25 s); with it robot 1 re-localizes.
     assert faulty < 2.0 * clean + 0.02, (faulty, clean)

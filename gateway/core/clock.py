@@ -18,7 +18,8 @@ from dataclasses import dataclass
 WRAP_S = 2**32 / 1000.0
 REBOOT_JUMP_S = 5.0
 # Radio reordering moves a robot's messages by well under a second; a robot clock going back
-# by more than this was stepped. (Keeping the old offset made every event late by the step.)
+# by more than this was stepped, and its offset is learnt again (kept, it would make every
+# event late by the step).
 CLOCK_STEP_S = 1.5
 # A clock going back is a wrap of the counter only if going forward across the wrap matches the
 # arrival times this closely (s); otherwise it restarted (a reboot after > 24.8 days up looks

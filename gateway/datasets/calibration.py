@@ -16,7 +16,7 @@ import numpy as np
 
 from gateway.datasets.mrclam import MrclamData, interp_pose
 from gateway.estimator.config import SensorNoise
-from gateway.estimator.models import calibrated_range
+from gateway.estimator.models import calibrated_range, wrap
 
 OUTLIER_RANGE_M = 1.0
 OUTLIER_BEARING_RAD = 0.3
@@ -44,10 +44,6 @@ class RangeModel:
     n: int
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 def sightings(data: MrclamData, of_robots: bool) -> Sightings:
     """Landmark sightings (``of_robots=False``) or robot-robot sightings, with truth."""
     rows: list[tuple[np.ndarray, ...]] = []
@@ -69,10 +65,10 @@ def sightings(data: MrclamData, of_robots: bool) -> Sightings:
                 target[sel] = data.landmarks[subject]
         d = target - pose[:, :2]
         rt = np.hypot(d[:, 0], d[:, 1])
-        bt = _wrap(np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2])
+        bt = wrap(np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2])
         rows.append((m[:, 0], np.full(len(m), rid), m[:, 2], m[:, 3], rt, bt))
     t, robot, rm, bm, rt, bt = (np.concatenate(c) for c in zip(*rows, strict=True))
-    ok = (np.abs(rm - rt) < OUTLIER_RANGE_M) & (np.abs(_wrap(bm - bt)) < OUTLIER_BEARING_RAD)
+    ok = (np.abs(rm - rt) < OUTLIER_RANGE_M) & (np.abs(wrap(bm - bt)) < OUTLIER_BEARING_RAD)
     return Sightings(t[ok], robot[ok], rm[ok], bm[ok], rt[ok], bt[ok], int(np.sum(~ok)))
 
 

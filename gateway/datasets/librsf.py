@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from gateway.estimator.events import Odometry, RangeReading, Ranges, time_order
+from gateway.estimator.models import wrap
 
 ROBOT = 1
 ANCHOR_MOVED_M = 1e-3  # an anchor's lines may disagree on its position by at most this
@@ -175,7 +176,7 @@ def heading_from_path(xy: np.ndarray) -> np.ndarray:
 def interp_truth(gt: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Ground truth (t, x, y, unwrapped heading) at times ``t`` -> (len(t), 3)."""
     cols = [np.interp(t, gt[:, 0], gt[:, k]) for k in (1, 2, 3)]
-    cols[2] = (cols[2] + np.pi) % (2 * np.pi) - np.pi
+    cols[2] = wrap(cols[2])
     return np.column_stack(cols)
 
 

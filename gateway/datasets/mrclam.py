@@ -26,6 +26,7 @@ from gateway.estimator.events import (
     Ranges,
     time_order,
 )
+from gateway.estimator.models import wrap
 
 ROBOT_FILE = re.compile(r"^Robot(\d+)_Odometry\.dat$")
 
@@ -109,7 +110,7 @@ def interp_pose(gt: np.ndarray, t: np.ndarray) -> np.ndarray:
     x = np.interp(t, gt[:, 0], gt[:, 1])
     y = np.interp(t, gt[:, 0], gt[:, 2])
     th = np.interp(t, gt[:, 0], gt[:, 3])
-    return np.column_stack([x, y, (th + np.pi) % (2 * np.pi) - np.pi])
+    return np.column_stack([x, y, wrap(th)])
 
 
 def events(data: MrclamData, range_only: bool = False) -> list[Odometry | Observations | Ranges]:

@@ -38,11 +38,10 @@ posterior exactly once (the paper's eq. 11-14 weight robot a by b's estimate and
 which counts the same measurement twice; the joint particle avoids that by construction).
 
 The joint set's price is dimension: a resampling triggered by one robot duplicates every
-robot's pose. Measured on MRCLAM7 with the map known and no robot-robot fusion (five independent
-problems): 0.173 m at 100 particles against EKF localization's 0.132 m, while one robot alone
-matches the EKF (0.125 vs 0.124 m). Resampling each robot by its own weights (a block particle
-filter) closes that case but decouples poses from the map they built and loses in SLAM
-(0.115 vs 0.103 m), so it is not used (``bench/mrclam.py`` has the diagnosis rows).
+robot's pose, so robots that never interact localize worse in one joint set than apart.
+Resampling each robot by its own weights (a block particle filter) would fix that case but
+decouples poses from the map they built and loses in SLAM, so it is not used (the README's
+MRCLAM section and ``bench/mrclam.py``'s diagnosis rows have the figures).
 
 Resampling: low-variance (systematic), when ``N_eff = 1 / sum w^2 < threshold * N`` (eq. 17), by
 index copy of every array (all robots' poses and the map together). Weights are kept in log
@@ -51,15 +50,15 @@ space.
 Reported covariances (eq. 18-19 and the map consider term, ``FilterConfig.map_consider``): the
 particle mixture (spread plus each particle's Gaussian) is the pose's uncertainty *relative to
 the particles' map*. Once lineages coalesce the particles share one map, whose per-particle EKFs
-have averaged hundreds of sightings as if the observers' pose errors were independent (on
-MRCLAM7 after 900 s: landmark sigma 5 mm against a 75 mm error), so the map's error is missing
-from every reported covariance (Bailey et al. 2006). :class:`MapConsider` puts it back, as a
-Schmidt-style consider term that changes no estimate: each landmark's world-frame variance is
-taken as ``(mean observer position sigma over its sightings)^2`` (pose errors at the sightings
-are treated as fully correlated, so they do not average out) ``+ 1 / sum(1 / measurement
-variance)`` (measurement errors do); a robot's reported position covariance adds the mean of
-that over the landmarks of its latest observation, and each landmark's reported covariance adds
-its own. No free parameter; NEES against ground truth checks it.
+have averaged hundreds of sightings as if the observers' pose errors were independent (a
+landmark sigma of millimetres against an error of centimetres; figures in the README), so the
+map's error is missing from every reported covariance (Bailey et al. 2006). :class:`MapConsider`
+puts it back, as a Schmidt-style consider term that changes no estimate: each landmark's
+world-frame variance is taken as ``(mean observer position sigma over its sightings)^2`` (pose
+errors at the sightings are treated as fully correlated, so they do not average out) ``+ 1 /
+sum(1 / measurement variance)`` (measurement errors do); a robot's reported position covariance
+adds the mean of that over the landmarks of its latest observation, and each landmark's reported
+covariance adds its own. No free parameter; NEES against ground truth checks it.
 """
 
 from __future__ import annotations

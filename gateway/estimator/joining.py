@@ -57,6 +57,15 @@ BEARING_UNKNOWN_RAD2 = 1e4  # a sighting with a bearing variance above this is a
 SEPARATION_RAD = 0.5  # poses whose headings differ by more than this are two modes
 MIN_RANGE2_M2 = MIN_BEARING_RANGE_M**2  # a sighting's bearing noise from position noise
 MIN_RANGE2_FLOOR_M2 = 1e-9  # squared range kept above this (a target on the robot)
+PRIOR_SEED_SHARE = 4  # with a prior, one seed in this many is drawn from it
+# The ring swarm: constriction coefficients (Clerc and Kennedy 2002), velocity clamp per step
+SWARM_CHI, SWARM_C = 0.7298, 2.05
+SWARM_VMAX = (0.5, 0.5, 0.4)  # m, m, rad
+# Gauss-Newton: finite-difference steps, the largest step taken, the normal matrix's ridge
+GN_DIFF_STEP = (1e-4, 1e-4, 1e-5)  # m, m, rad
+GN_MAX_STEP = (1.0, 1.0, 0.5)  # m, m, rad
+GN_RIDGE = 1e-9
+UNCONSTRAINED_VAR = 1e6  # a pose's variance before any anchor constrains it
 
 
 @dataclass(frozen=True, slots=True)
@@ -381,7 +390,7 @@ def resolve(
 def _seed(pb: _Problem, m: int, rng: np.random.Generator, prior: tuple | None) -> np.ndarray:
     """``m`` start poses on the anchors' rings (a random anchor, a random angle each)."""
     out = np.empty((m, 3))
-    n_prior = m // 4 if prior is not None else 0
+    n_prior = m // PRIOR_SEED_SHARE if prior is not None else 0
     if n_prior:
         mean, cov = prior
         out[:n_prior] = rng.multivariate_normal(mean, cov, size=n_prior)
@@ -420,8 +429,8 @@ def _ring_swarm(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Local-best PSO (ring of three) minimising the cost; returns each member's best pose
     and cost. Constriction-form coefficients (Clerc and Kennedy 2002)."""
-    chi, c = 0.7298, 2.05
-    vmax = np.array([0.5, 0.5, 0.4])
+    chi, c = SWARM_CHI, SWARM_C
+    vmax = np.array(SWARM_VMAX)
     vel = np.zeros_like(x)
     pbest, pcost = x.copy(), pb.cost(x)
     for _ in range(iterations):
@@ -459,8 +468,8 @@ def _polish(pb: _Problem, x0: np.ndarray, steps: int) -> tuple[np.ndarray, np.nd
     """Gauss-Newton on the inlier anchors from each of ``x0`` (M,3); returns the poses and
     their Laplace covariances (M,3,3)."""
     x = x0.copy()
-    h = np.array([1e-4, 1e-4, 1e-5])
-    cov = np.tile(np.eye(3) * 1e6, (len(x), 1, 1))
+    h = np.array(GN_DIFF_STEP)
+    cov = np.tile(np.eye(3) * UNCONSTRAINED_VAR, (len(x), 1, 1))
     for step in range(steps + 1):
         e = pb.whitened(x)
         nis = pb.nis_of(e)
@@ -471,7 +480,7 @@ def _polish(pb: _Problem, x0: np.ndarray, steps: int) -> tuple[np.ndarray, np.nd
         J = np.stack([(pb.whitened(x + h[d] * np.eye(3)[d]) - e) / h[d] for d in range(3)], -1)
         J = np.where(inl[..., None], J, 0.0)
         e = np.where(inl, e, 0.0)
-        A = np.einsum("mki,mkj->mij", J, J) + 1e-9 * np.eye(3)
+        A = np.einsum("mki,mkj->mij", J, J) + GN_RIDGE * np.eye(3)
         g = np.einsum("mki,mk->mi", J, e)
         try:
             cov = np.linalg.inv(A)
@@ -480,7 +489,7 @@ def _polish(pb: _Problem, x0: np.ndarray, steps: int) -> tuple[np.ndarray, np.nd
         if step == steps:
             break
         delta = -np.einsum("mij,mj->mi", cov, g)
-        delta = np.clip(delta, [-1.0, -1.0, -0.5], [1.0, 1.0, 0.5])
+        delta = np.clip(delta, -np.array(GN_MAX_STEP), GN_MAX_STEP)
         x = x + delta
         x[:, 2] = wrap(x[:, 2])
     return x, cov

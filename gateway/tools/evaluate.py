@@ -22,6 +22,7 @@ from gateway.estimator.metrics import (
     summarize,
     track_metrics,
 )
+from gateway.estimator.models import wrap
 from gateway.estimator.stream import StreamingEstimator
 from gateway.tools.tum import write_tum
 from gateway.worlds.silence import Silence
@@ -337,7 +338,7 @@ def run_sim(
                 np.interp(t, tr[:, 0], th),
             ]
         )
-        out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        out[:, 2] = wrap(out[:, 2])
         return out
 
     res = run_events(

@@ -15,6 +15,7 @@ from gateway.datasets import mrclam
 from gateway.estimator import events as ev
 from gateway.estimator.base import Obs
 from gateway.estimator.events import Observations, Odometry, time_order
+from gateway.estimator.models import wrap
 from gateway.worlds.ranges import (
     MAX_WIRE_RANGE_M,
     PathLossLike,
@@ -48,7 +49,7 @@ class World:
         x = np.interp(t, tr[:, 0], tr[:, 1])
         y = np.interp(t, tr[:, 0], tr[:, 2])
         th = np.interp(t, tr[:, 0], tr[:, 3])
-        return np.array([x, y, (th + np.pi) % (2 * np.pi) - np.pi])
+        return np.array([x, y, wrap(th)])
 
     def lqi(self, robot: int, t: float, rng: np.random.Generator) -> int:
         x, y, _ = self.pose(robot, t)
@@ -315,7 +316,7 @@ def areas_world(robots: int, duration: float, factor: float = 1.0, seed: int = 0
                 d = xy - x[:2]
                 rr = np.hypot(d[:, 0], d[:, 1])
                 idx = np.argsort(rr)[:3]
-                b = (np.arctan2(d[idx, 1], d[idx, 0]) - x[2] + np.pi) % (2 * np.pi) - np.pi
+                b = wrap(np.arctan2(d[idx, 1], d[idx, 0]) - x[2])
                 obs = tuple(
                     Obs(int(ids[j]), False, float(rr[j]), float(bj))
                     for j, bj in zip(idx, b, strict=True)
@@ -371,7 +372,7 @@ def load_world(
                 rr = np.hypot(d[:, 0], d[:, 1])
                 idx = np.argsort(rr)[:3]
                 b = np.arctan2(d[idx, 1], d[idx, 0]) - x[2]
-                b = (b + np.pi) % (2 * np.pi) - np.pi
+                b = wrap(b)
                 items = tuple(
                     Obs(100 + int(j), False, float(rr[j]), float(bj))
                     for j, bj in zip(idx, b, strict=True)
