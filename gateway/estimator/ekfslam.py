@@ -10,12 +10,18 @@ rejected.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator, Sequence
+from typing import TypeVar
+
 import numpy as np
 
-from gateway.estimator.base import Backend, Obs, RobotEstimate, UpdateStats, obs_arrays
-from gateway.estimator.config import FilterConfig
+from gateway.estimator.base import Backend, Obs, RangeObs, RobotEstimate, UpdateStats, obs_arrays
+from gateway.estimator.config import FilterConfig, RangeSensor, SensorNoise
 from gateway.estimator.ekfslam_range import RangeOnlyEkf
 from gateway.estimator.models import integrate, predict_obs, wrap
+
+T = TypeVar("T", Obs, RangeObs)  # a reading: range/bearing or range only
+S = TypeVar("S", SensorNoise, RangeSensor)  # its sensor model
 
 
 class EkfSlamBackend(RangeOnlyEkf, Backend):
@@ -119,24 +125,9 @@ class EkfSlamBackend(RangeOnlyEkf, Backend):
         stats = UpdateStats()
         if not self.use_observations:
             return stats
-        for r in self.robot_index:
-            self._flush(r)
-        i = self.robot_index[rid]
         nis_sum, nis_n = 0.0, 0
-        for o in obs:
-            if o.is_robot:
-                if not self.config.cooperative or o.subject not in self.robot_index:
-                    continue
-                if o.subject == rid:
-                    continue
-                j = self.robot_index[o.subject]
-                sensor = self.robot_sensor
-            else:
-                sensor = self.config.sensor
-                if o.subject not in self.lm_index:
-                    self._init_landmark(i, o)
-                    continue
-                j = self.lm_index[o.subject]
+        sensors = self.robot_sensor, self.config.sensor
+        for o, i, j, sensor in self._targets(rid, obs, *sensors, self._init_landmark):
             z, r11, r22 = obs_arrays([o], sensor)
             pose = self.x[i : i + 3]
             r, b, dx, dy, q = predict_obs(pose, self.x[j : j + 2])
@@ -161,6 +152,33 @@ class EkfSlamBackend(RangeOnlyEkf, Backend):
         self.updates[rid] += 1
         stats.nis = nis_sum / nis_n if nis_n else 0.0
         return stats
+
+    def _targets(
+        self,
+        rid: int,
+        items: Sequence[T],
+        robot_sensor: S,
+        sensor: S,
+        new_landmark: Callable[[int, T], None],
+    ) -> Iterator[tuple[T, int, int, S]]:
+        """Every robot predicted to now; then, one by one, each of ``rid``'s readings with
+        its observer's state index ``i``, its target's ``j`` and its sensor. A reading of a
+        landmark not in the state goes to ``new_landmark(i, reading)`` instead; one of itself,
+        of an unknown robot, or of any robot without ``cooperative``, is skipped."""
+        for r in self.robot_index:
+            self._flush(r)
+        i = self.robot_index[rid]
+        for o in items:
+            if o.is_robot:
+                if not self.config.cooperative or o.subject not in self.robot_index:
+                    continue
+                if o.subject == rid:
+                    continue
+                yield o, i, self.robot_index[o.subject], robot_sensor
+            elif o.subject not in self.lm_index:
+                new_landmark(i, o)
+            else:
+                yield o, i, self.lm_index[o.subject], sensor
 
     def _init_landmark(self, i: int, o: Obs) -> None:
         z, r11, r22 = obs_arrays([o], self.config.sensor)

@@ -48,23 +48,9 @@ class RangeOnlyEkf:
         stats = UpdateStats()
         if not self.use_observations:
             return stats
-        for r in self.robot_index:
-            self._flush(r)
-        i = self.robot_index[rid]
         nis_sum, nis_n = 0.0, 0
-        for o in readings:
-            if o.is_robot:
-                if not self.config.cooperative or o.subject not in self.robot_index:
-                    continue
-                if o.subject == rid:
-                    continue
-                j, sensor = self.robot_index[o.subject], self.robot_range_sensor
-            else:
-                sensor = self.config.range_sensor
-                if o.subject not in self.lm_index:
-                    self._pend_range(i, o)
-                    continue
-                j = self.lm_index[o.subject]
+        rs, lm_rs = self.robot_range_sensor, self.config.range_sensor
+        for o, i, j, sensor in self._targets(rid, readings, rs, lm_rs, self._pend_range):
             z, var, space = range_arrays([o], sensor)
             log_space = int(space[0]) == LOG_RANGE
             d = self.x[j : j + 2] - self.x[i : i + 2]
