@@ -1,5 +1,6 @@
 """The site against the real daemon and fake coordinator on the demo world, whose truth is
-known: every true zone crossing gives one ZONE event within 1 s, with no flapping; the MQTT
+known: every true zone crossing gives one ZONE event within 1 s (plus what the estimate's own
+offset across the edge makes it), with no flapping; robots gone offline leave their zones; the MQTT
 bridge (a real Mosquitto) follows the events on ``robot_<id>/zone``, ``bridge/event``, the
 Home Assistant zone sensor and the tracker's ``in_zones``; ZONES, HISTORY and the CLI answer;
 a kill -9 keeps every committed history batch."""
@@ -26,9 +27,16 @@ from tests.test_mqtt import Subscriber
 WORLD = "sim:mrclam-arena"
 DURATION_S = 90.0
 SPEED = 2.0  # replay speed: the estimator keeps up on a busy 2-core machine
-TOLERANCE_S = 1.0
+TOLERANCE_S = 1.0  # the tracker's own allowance: dwell (0.5 s) plus the pose period
 BRIEF_S = 1.0  # true visits shorter than this may be skipped (the dwell is 0.5 s)
 SHALLOW_M = 0.1  # ... and visits never deeper than this (about 2.5 sigma of the estimate)
+# The tracker sees the estimate, not the truth: where the estimate sits e metres off the truth
+# across an edge the robot crosses at v m/s, its crossing is e / v seconds off the true one (the
+# arena's robots cross at 5-10 cm/s, the estimate is 4-8 cm RMS off: 0.5-1.5 s). Each crossing's
+# window is TOLERANCE_S plus that, with e measured from the poses the daemon published.
+OFFLINE_S = 10.0  # [registry] offline_after_s: robots silent this long leave their zones
+MAX_OFFSET_M = 0.25  # the estimate across an edge at a crossing: 3x its worst RMS error
+MIN_NORMAL_SPEED = 0.02  # m/s: slower crossings get the window of this speed
 
 
 def boundary_distance(zone, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -41,14 +49,38 @@ def boundary_distance(zone, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.linalg.norm(q - (a + u[..., None] * d), axis=-1).min(axis=1)
 
 
-def true_crossings(zones, duration: float) -> list[tuple[int, str, str, float, bool]]:
+def signed_distance(zone, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Distance (m) to the zone's boundary, positive inside."""
+    return boundary_distance(zone, x, y) * np.where(zone.contains(x, y), 1.0, -1.0)
+
+
+def crossing_window(zone, track: np.ndarray, poses: list[dict], t: float) -> tuple[float, float]:
+    """The matching window (s) for a true crossing of ``zone`` at world time ``t`` by the
+    robot whose truth is ``track`` (rows t, x, y, ...) and published mode-3 ``poses``, and
+    the estimate's offset across the edge there (m): the median over the poses within 1 s
+    of ``t`` of (estimate's signed distance - truth's), divided by the truth's speed across
+    the edge over +-0.5 s."""
+    near = [p for p in poses if abs(p["robot_time"] - t) <= 1.0]
+    if t <= 0 or not near:
+        return TOLERANCE_S, 0.0
+    pt = np.array([p["robot_time"] for p in near])
+    k = np.clip(np.searchsorted(track[:, 0], pt), 0, len(track) - 1)
+    est = signed_distance(zone, np.array([p["x"] for p in near]), np.array([p["y"] for p in near]))
+    offset = float(np.median(est - signed_distance(zone, track[k, 1], track[k, 2])))
+    i0, i1 = np.searchsorted(track[:, 0], [t - 0.5, t + 0.5])
+    i1 = min(i1, len(track) - 1)
+    ends = signed_distance(zone, track[[i0, i1], 1], track[[i0, i1], 2])
+    speed = abs(ends[1] - ends[0]) / max(track[i1, 0] - track[i0, 0], 1e-9)
+    return TOLERANCE_S + abs(offset) / max(speed, MIN_NORMAL_SPEED), offset
+
+
+def true_crossings(zones, tracks: dict) -> list[tuple[int, str, str, float, bool]]:
     """(robot, zone, entered/left, world time, optional) from the world's own truth. A robot
     that starts inside a zone enters it at its first instant. The two crossings around a visit
     (in or out) shorter than BRIEF_S or never deeper than SHALLOW_M are optional: the
     estimate's own error (3-7 cm) cannot resolve them."""
-    world = parse_world(WORLD, None, duration, 0)
     out = []
-    for rid, tr in world.truth.items():
+    for rid, tr in tracks.items():
         for z in zones:
             inside = z.contains(tr[:, 1], tr[:, 2])
             depth = boundary_distance(z, tr[:, 1], tr[:, 2])
@@ -108,6 +140,10 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     cfg = tmp_path / "site.toml"
     filt = scenario_config("mrclam-arena").model_dump(include={"motion", "sensor", "robot_sensor"})
     write_config(cfg, filt, "pso-fastslam", "generic")
+    # offline 10 s after the world ends: after the zone checks (done within a few seconds)
+    text = cfg.read_text()
+    assert "offline_after_s = 15.0" in text
+    cfg.write_text(text.replace("offline_after_s = 15.0", f"offline_after_s = {OFFLINE_S}"))
     with cfg.open("a") as f:
         f.write("\n[history]\nbatch_interval_s = 0.5\nmin_interval_s = 0.2\n")
         f.write(f'[mqtt]\nurl = "{broker.url}"\ngateway_id = "hall"\npose_hz = 2.0\n')
@@ -119,11 +155,13 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     rig.fake = Proc(  # the world takes a while to simulate on a busy machine
         ["fake-coordinator", "--link", str(rig.tty), "--control", str(rig.ctl), "--world", WORLD,
          "--duration", str(DURATION_S), "--speed", str(SPEED)], rig.tmp / "fake.log")  # fmt: skip
+    tracks = parse_world(WORLD, None, DURATION_S, 0).truth  # while the fake builds it too
     wait_for(lambda: rig.tty.exists() and rig.ctl.exists(), 120, "fake coordinator")
     rig.start_daemon("--clock-scale", str(SPEED), config=cfg)
     events: list[dict] = []
+    published: list[dict] = []  # the mode-3 POSE stream
     client = rig.client()
-    client.request("WATCH", events=["zone"])
+    client.request("WATCH", events=["zone", "pose"], rate=20)
     client.sock.settimeout(None)  # zone events are minutes apart at times
 
     def read() -> None:
@@ -131,32 +169,43 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
             for o in client.stream():
                 if o.get("class") == "ZONE":
                     events.append(o)
+                elif o.get("class") == "POSE" and o.get("mode") == 3:
+                    published.append(o)
 
     threading.Thread(target=read, daemon=True).start()
     rig.wait_running(60)
     wait_for(lambda: control(rig.ctl, "stats")["finished"], 180, "world finished")
     wait_for(lambda: rig.request("STATUS")["counters"]["feed"]["depth"] == 0, 30, "queue drained")
-    # --- every true crossing: one event, same robot, zone and direction, within 1 s ---------
-    truth = true_crossings(zones, DURATION_S)
+    # --- every true crossing: one event, same robot, zone and direction, within 1 s (plus --
+    # --- the estimate's own offset across the edge over the robot's speed across it) --------
+    truth = true_crossings(zones, tracks)
     assert sum(not c[4] for c in truth) >= 5, (
         truth
     )  # the world crosses boundaries often enough to mean something
-    unmatched, missed, lags = list(events), [], []
+    by_name = {z.name: z for z in zones}
+    crossed = [e for e in events if "reason" not in e]  # not the robots gone offline
+    unmatched, missed, lags, offsets = list(crossed), [], [], []
     for rid, zone, kind, t, optional in truth:
+        mine = [p for p in published if p["robot"] == rid]
+        window, offset = crossing_window(by_name[zone], tracks[rid], mine, t)
         near = [e for e in unmatched if (e["robot"], e["zone"], e["event"]) == (rid, zone, kind)
-                and abs(e["robot_time"] - t) <= TOLERANCE_S]  # fmt: skip
+                and abs(e["robot_time"] - t) <= window]  # fmt: skip
+        if not optional:
+            offsets.append(offset)
         if len(near) > 1 or (not near and not optional):
-            missed.append((rid, zone, kind, t))
+            missed.append((rid, zone, kind, t, round(window, 2)))
         elif near:
             lags.append(near[0]["robot_time"] - t)
             unmatched.remove(near[0])
     got = [(e["robot"], e["zone"], e["event"], e["robot_time"]) for e in events]
-    (tmp_path / "zones.json").write_text(json.dumps({"events": got, "truth": truth}))
+    (tmp_path / "zones.json").write_text(json.dumps({"events": got, "truth": truth,
+                                                     "offsets": offsets}))  # fmt: skip
+    print("estimate offset across the edge at each crossing, m:", np.round(offsets, 3).tolist())
+    assert max(map(abs, offsets)) <= MAX_OFFSET_M, offsets  # the estimate is where the robot is
     assert missed == [], (missed, got, truth)
     assert unmatched == [], (unmatched, truth)  # no flapping: no event without a true crossing
     print("zone event lag vs truth, s:", np.round(lags, 2).tolist())
     check_mqtt(sub, events, rig.request("ZONES"))
-    sub.close()
     # --- ZONES and the CLI agree with the last event of each robot and zone -----------------
     zrep = rig.request("ZONES")
     last = {}
@@ -173,8 +222,11 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     assert at.returncode == 0, at.stderr
     now_rows = json.loads(at.stdout)
     assert sorted(p["robot"] for p in now_rows) == [1, 2, 3, 4, 5]
-    poses = {p["robot"]: p for p in rig.request("POSES")["poses"]}
-    for p in now_rows:  # the world has stopped: the newest stored pose is the current one
+    # The world has stopped: the newest stored pose is the last one published. (POSES may
+    # differ by millimetres: another robot's later sighting moves a robot's estimate on to
+    # that sighting's time without publishing it.)
+    poses = {p["robot"]: p for p in published}
+    for p in now_rows:
         assert (
             abs(p["x"] - poses[p["robot"]]["x"]) < 2e-3
             and abs(p["y"] - poses[p["robot"]]["y"]) < 2e-3
@@ -189,6 +241,23 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     err = rig.request("HISTORY", at="never")
     assert err["class"] == "ERROR" and "unknown time format" in err["message"]
     # --- kill -9: every batch the daemon reported committed is in the file ------------------
+    # --- silent for OFFLINE_S: each robot leaves the zones it was in ----------------------
+    end = {(e["robot"], e["zone"]): e["event"] for e in crossed}
+    inside = {key for key, kind in end.items() if kind == "entered"}
+    assert inside, end  # robots end the world inside zones
+
+    def offline() -> set[tuple[int, str]]:
+        return {(e["robot"], e["zone"]) for e in events if e.get("reason") == "offline"}
+
+    wait_for(lambda: offline() == inside, 40, "robots gone offline leave their zones")
+    assert all(e["event"] == "left" for e in events if "reason" in e)
+    assert rig.request("ZONES")["robots"] == []
+    rid = min(r for r, _ in inside)
+    topic = f"zigloc/hall/robot_{rid}"
+    wait_for(lambda: sub.last(f"{topic}/zone")["zone"] == "none"
+             and sub.last(topic)["in_zones"] == [], 10, "zone none, in_zones []")  # fmt: skip
+    assert sub.last(f"{topic}/zone")["last_event"]["reason"] == "offline"
+    sub.close()
     written = rig.request("STATUS")["counters"]["history"]["rows_written"]
     assert written > 0
     rig.daemon.stop(signal.SIGKILL)
