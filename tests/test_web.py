@@ -6,10 +6,12 @@ leaves a screenshot."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -45,6 +47,24 @@ def drawn(page: webdriver.Chrome, kind: str) -> dict[int, tuple[float, float, st
     return out
 
 
+def watch_published_poses(rig: Rig) -> dict[int, dict]:
+    """Robot -> its last published POSE with a fix, kept up to date by a WATCH client on a
+    thread until the daemon closes the connection."""
+    last: dict[int, dict] = {}
+    client = rig.client()
+    client.request("WATCH", events=["pose"], rate=1000)
+    client.sock.settimeout(None)
+
+    def read() -> None:
+        with contextlib.suppress(ConnectionError, OSError):
+            for o in client.stream():
+                if o.get("class") == "POSE" and o.get("mode") == 3:
+                    last[o["robot"]] = o
+
+    threading.Thread(target=read, daemon=True).start()
+    return last
+
+
 def cli_json(rig: Rig, *args: str) -> list[dict]:
     p = subprocess.run(
         [sys.executable, "-m", "gateway", *args, "--json", "--socket", str(rig.sock)],
@@ -76,6 +96,7 @@ def test_live_map_in_a_real_browser(rig: Rig, page: webdriver.Chrome, tmp_path: 
     rig.start_fake("--world", f"mrclam:{MRCLAM}", "--duration", "20", "--speed", "4")
     rig.start_daemon("--clock-scale", "4", config=cfg)
     rig.wait_running()
+    published = watch_published_poses(rig)
     # Who relays whom: robot 2 is a router relaying robot 3; the page draws the link.
     assert control(rig.ctl, "relay 3 2")["ok"]
     page.get(f"http://127.0.0.1:{port}/")
@@ -88,9 +109,12 @@ def test_live_map_in_a_real_browser(rig: Rig, page: webdriver.Chrome, tmp_path: 
     # When the world ends the estimates stop moving: the page must match the socket exactly.
     wait_for(lambda: control(rig.ctl, "stats")["finished"], 60, "world finished")
     time.sleep(2.5)  # the last poses and one STATE_PERIOD of MAP
-    poses = {p["robot"]: p for p in cli_json(rig, "poses")}
+    # The page draws what the daemon published: the last POSE of each robot on the socket's
+    # stream (POSES answers the estimator's current estimate, which another robot's later
+    # sighting may have moved a little without a new publish).
+    poses = dict(published)
     robots = drawn(page, "robot")
-    assert set(robots) == set(poses)
+    assert set(robots) == set(poses) == {p["robot"] for p in cli_json(rig, "poses")}
     for rid, (x, y, _) in robots.items():
         assert abs(x - poses[rid]["x"]) < 1e-6 and abs(y - poses[rid]["y"]) < 1e-6, rid
     landmarks = {lm["id"]: lm for lm in cli_json(rig, "map")}
