@@ -115,6 +115,8 @@ def run_once(
             str(tty),
             "--control",
             str(ctl),
+            "--max-addresses",  # a build that knows the whole fleet (stock: 24 devices)
+            str(max(a.robot_count, 24)),
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,

@@ -151,7 +151,8 @@ def run_case(robots: int, factor: float, seconds: float, pin: bool, sends: dict)
     py = [sys.executable, "-m", "gateway"]
     fake = subprocess.Popen(
         [*py, "fake-coordinator", "--world", spec, "--duration", str(seconds),
-         "--link", str(tty), "--control", str(ctl)],
+         "--link", str(tty), "--control", str(ctl),
+         "--max-addresses", str(max(robots, 24))],  # a build that knows the whole fleet
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT,
     )  # fmt: skip
     wait(lambda: tty.exists() and ctl.exists(), 300, "fake coordinator")
@@ -194,7 +195,21 @@ def run_case(robots: int, factor: float, seconds: float, pin: bool, sends: dict)
         "out_p50": float(np.percentile(lat, 50)) * 1000 if lat.size else float("nan"),
         "out_p99": float(np.percentile(lat, 99)) * 1000 if lat.size else float("nan"),
         "out_n": int(lat.size), "load": os.getloadavg()[0],
+        "loss_stages": loss_stages(st["counters"], fk),
     }  # fmt: skip
+
+
+def loss_stages(counters: dict, fake_stats: dict) -> dict[str, int]:
+    """Where frames went missing between the fake's pty and the registry: the fake's own
+    write counters, the framer's resyncs (bad FCS, bad length, skipped bytes, stale partials),
+    undecodable frames, and the pipeline's rejects; zeros are left out."""
+    parser, client, pipe = counters["parser"], counters["client"], counters["pipeline"]
+    stages = {f"fake_{k}": v for k, v in fake_stats.items() if k.startswith("write_") and v}
+    stages |= {k: parser.get(k, 0) for k in ("bad_fcs", "bad_length", "skipped_bytes",
+                                              "stale_partial")}  # fmt: skip
+    stages["undecodable"] = client.get("undecodable", 0)
+    stages |= {f"pipeline_{k}": v for k, v in pipe.items() if isinstance(v, int) and "drop" in k}
+    return {k: v for k, v in stages.items() if v}
 
 
 def print_case(r: dict) -> None:
@@ -213,7 +228,7 @@ def print_case(r: dict) -> None:
         f"{r['out_n']}) | hold {part('reorder_hold')} est {part('frame_to_estimate')} pub "
         f"{part('estimate_to_published')} ms | CPU {r['cores']:.3f} cores, "
         f"{r['cpu_ms_frame']:.3f} ms/frame | RSS {r['rss']:.0f} MB (peak {r['peak_rss']:.0f})"
-        f" | load {r['load']:.1f}",
+        f" | load {r['load']:.1f}" + (f" | losses {r['loss_stages']}" if r["lost"] else ""),
         flush=True,
     )
 

@@ -1,8 +1,15 @@
 """ZNP (TI MT over UART) framing: ``FE | LEN | CMD0 | CMD1 | DATA | FCS``, sans-I/O.
 
 :class:`FrameParser` turns byte chunks into :class:`Frame` objects. It never raises on input and
-never reads a clock: the caller passes ``now`` (monotonic seconds) so a stalled partial frame can
-be abandoned after :data:`PARTIAL_FRAME_TIMEOUT_S`.
+never reads a clock: the caller stamps each chunk with ``now`` (monotonic seconds) and calls
+:meth:`FrameParser.expire` on a timer, so a partial frame followed by silence (a stray FE and a
+plausible length) can be abandoned after :data:`PARTIAL_FRAME_TIMEOUT_S` of silence.
+
+Silence is judged only by ``expire``, never when bytes arrive: a reader that was late (a busy
+event loop) hands over the rest of a frame long after its start, and that rest completes the
+frame. ``expire`` abandons a partial only on its second call that finds no bytes for the timeout,
+with no bytes in between: the first call may run before the reader had its turn at bytes already
+waiting in the port.
 
 Resynchronisation follows zigpy-znp: on a bad start byte, a length over 250 or a bad FCS, the
 parser restarts its search for SOF at the byte *after* the failed start, never past the claimed
@@ -131,8 +138,8 @@ class FrameParser:
 
     def __init__(self, partial_timeout_s: float = PARTIAL_FRAME_TIMEOUT_S) -> None:
         self._buf = bytearray()
-        self._partial_since: float | None = None
-        self._head_moved = False
+        self._bytes_at: float | None = None  # ``now`` of the last chunk fed
+        self._overdue = False  # an expire() found the held bytes silent past the timeout
         self.partial_timeout_s = partial_timeout_s
         self.frames = 0
         self.bad_fcs = 0
@@ -156,34 +163,34 @@ class FrameParser:
         return len(self._buf)
 
     def feed(self, chunk: bytes, now: float | None = None) -> list[Frame]:
-        """Add bytes; return the complete frames. ``now`` enables the stale-partial timeout."""
-        out: list[Frame] = []
-        if now is not None:
-            out = self.expire(now)
+        """Add bytes received at ``now``; return the complete frames. Never abandons a partial
+        frame: the chunk may be its rest."""
+        if chunk:
+            self._overdue = False
+            if now is not None:
+                self._bytes_at = now
         self._buf += chunk
-        out += self._scan()
-        self._stamp(now)
-        return out
+        return self._scan()
 
     def expire(self, now: float) -> list[Frame]:
-        """Abandon a partial frame held longer than the timeout; return frames found after it."""
-        if not self._buf or self._partial_since is None:
+        """Abandon held bytes silent for the timeout, on the second such call with no bytes fed
+        in between (the first only marks them); return the frames found after them."""
+        if not self._buf or self._bytes_at is None:
             return []
-        if now - self._partial_since < self.partial_timeout_s:
+        if now - self._bytes_at < self.partial_timeout_s:
             return []
-        # The held bytes start with SOF: drop it and resync from the byte after it.
-        self.stale_partial += 1
-        del self._buf[:1]
-        self._partial_since = None
-        out = self._scan()
-        self._stamp(now)
+        if not self._overdue:
+            self._overdue = True
+            return []
+        # The held bytes start with SOF: drop it and resync from the byte after it, until what
+        # is left holds no partial frame (all of it came before the silence).
+        out: list[Frame] = []
+        while self._buf:
+            self.stale_partial += 1
+            del self._buf[:1]
+            out += self._scan()
+        self._overdue = False
         return out
-
-    def _stamp(self, now: float | None) -> None:
-        if not self._buf:
-            self._partial_since = None
-        elif self._partial_since is None or self._head_moved:
-            self._partial_since = now
 
     def _scan(self) -> list[Frame]:
         buf = self._buf
@@ -222,7 +229,6 @@ class FrameParser:
             f.payload = bytes(buf[pos + 4 : end - 1])
             out.append(f)
             pos = end
-        self._head_moved = pos > 0
         if pos:
             del buf[:pos]
         self.frames += len(out)

@@ -174,8 +174,33 @@ def test_stale_partial_frame_is_abandoned_after_timeout() -> None:
     assert p.feed(b"\xfe\xf0", now=0.0) == []  # stray FE + plausible length 240
     assert p.feed(good, now=0.01) == []  # swallowed as the partial's body, for now
     assert p.expire(0.05) == []
-    assert p.expire(0.2) == [Frame(0x45, 0xC0, b"\x09")]
+    assert p.expire(0.2) == []  # silent past the timeout: marked, the reader gets a turn first
+    assert p.expire(0.25) == [Frame(0x45, 0xC0, b"\x09")]
     assert p.stale_partial == 1
+
+
+def test_frame_cut_at_a_read_boundary_survives_a_late_reader() -> None:
+    """A busy event loop reads the rest of a frame long after its start: nothing is lost."""
+    a, b = encode_frame(0x44, 0x81, bytes(40)), encode_frame(0x45, 0xC0, b"\x09")
+    p = FrameParser(partial_timeout_s=0.1)
+    assert p.feed(a + b[:3], now=0.0) == [Frame(0x44, 0x81, bytes(40))]
+    assert p.feed(b[3:] + a[:7], now=0.5) == [Frame(0x45, 0xC0, b"\x09")]
+    # The timer runs before the late reader: it only marks; the rest then completes the frame.
+    assert p.expire(0.9) == []
+    assert p.feed(a[7:], now=0.9) == [Frame(0x44, 0x81, bytes(40))]
+    assert p.stale_partial == 0 and p.skipped_bytes == 0 and p.pending == 0
+
+
+def test_bytes_between_two_timer_calls_keep_the_partial() -> None:
+    a = encode_frame(0x44, 0x81, bytes(40))
+    p = FrameParser(partial_timeout_s=0.1)
+    p.feed(a[:5], now=0.0)
+    assert p.expire(0.3) == []
+    p.feed(a[5:9], now=0.3)
+    assert p.expire(0.35) == []  # bytes came 50 ms ago: not silent
+    assert p.expire(0.45) == []  # silent again: marked anew
+    assert p.feed(a[9:], now=0.46) == [Frame(0x44, 0x81, bytes(40))]
+    assert p.stale_partial == 0
 
 
 def test_partial_frame_completes_across_chunks_without_timeout() -> None:

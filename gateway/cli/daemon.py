@@ -56,6 +56,13 @@ def register(sub: Any) -> None:
     f.add_argument("--protocol", choices=("znp", "at"), default="znp")
     f.add_argument("--bootloader", action="store_true", help="wait for the 0xEF skip byte")
     f.add_argument("--z-stack-3", action="store_true")
+    f.add_argument(
+        "--max-addresses",
+        type=int,
+        default=0,
+        help="address manager rows of the firmware build (devices it can know; default: the "
+        "stock build's 24, or 48 with --z-stack-3); a large fleet needs a build with more",
+    )
     f.add_argument("--loss", type=float, default=0.0)
     f.add_argument("--duplicate", type=float, default=0.0)
     f.add_argument("--reorder", type=float, default=0.0)
@@ -195,6 +202,11 @@ def cmd_fake_coordinator(args: argparse.Namespace) -> int:
         except (OSError, ValueError, KeyError) as exc:
             print(f"zigloc fake-coordinator: --nv {args.nv}: {exc}", file=sys.stderr)
             return EXIT_USAGE
+    elif args.max_addresses:
+        from gateway.fake.radio import IEEE
+        from gateway.fake.zstack import ZStackNv
+
+        nv = ZStackNv.blank(args.z_stack_3, IEEE, args.seed, args.max_addresses)
     fake = Fake(
         world,
         args.speed,

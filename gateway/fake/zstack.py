@@ -64,15 +64,17 @@ class ZStackNv:
     bdb_primary: int = 0  # BDB_SET_CHANNEL (RAM on Z-Stack: lost at reset)
     frame_counter: int = 0  # outgoing NWK frame counter, RAM
     seed: int = 0
+    max_addresses: int = 0  # NWK_MAX_ADDRESSES of the build; 0: the stock build's (ADDR_MGR_ROWS)
 
     def __post_init__(self) -> None:
         self.rng = random.Random(self.seed ^ 0x5A17)
 
     # --- images ----------------------------------------------------------------------------
     @classmethod
-    def blank(cls, z3: bool, hw_ieee: str, seed: int = 0) -> ZStackNv:
-        """A factory-fresh chip: configuration defaults, no network."""
-        s = cls(z3=z3, hw_ieee=hw_ieee, seed=seed)
+    def blank(cls, z3: bool, hw_ieee: str, seed: int = 0, max_addresses: int = 0) -> ZStackNv:
+        """A factory-fresh chip: configuration defaults, no network. ``max_addresses``: the
+        address manager's rows (a build for a large network), 0 for the stock build's."""
+        s = cls(z3=z3, hw_ieee=hw_ieee, seed=seed, max_addresses=max_addresses)
         s._create_defaults()
         return s
 
@@ -97,14 +99,19 @@ class ZStackNv:
         }
 
     @property
+    def addr_rows(self) -> int:
+        """Rows of the address manager (devices the coordinator can know)."""
+        return self.max_addresses or ADDR_MGR_ROWS[self.z3]
+
+    @property
     def aligned(self) -> bool:
         return self.z3
 
     def _create_defaults(self) -> None:
         """Items the firmware always has (``osal_nv_item_init`` at boot), if missing."""
-        for k, v in factory_items(self.z3, self.hw_ieee, self.rng).items():
+        for k, v in factory_items(self.z3, self.hw_ieee, self.rng, self.addr_rows).items():
             self.osal.setdefault(int(k), v)
-        for k, v in factory_tables(self.z3).items():
+        for k, v in factory_tables(self.z3, self.addr_rows).items():
             self.ex.setdefault(k, v)
 
     def nib(self) -> dict[str, Any]:
@@ -142,16 +149,16 @@ class ZStackNv:
         frame counter is lost (the next start continues from NV plus the store interval)."""
         opt = self.osal.get(OsalNv.STARTUP_OPTION, b"\x00")[0]
         if opt & nv.STARTUP_CLEAR_STATE:
-            defaults = factory_items(self.z3, self.hw_ieee, self.rng)
+            defaults = factory_items(self.z3, self.hw_ieee, self.rng, self.addr_rows)
             for k in (OsalNv.NIB, OsalNv.ADDRMGR, OsalNv.NWK_ACTIVE_KEY_INFO,
                       OsalNv.NWK_ALTERN_KEY_INFO, OsalNv.NWKKEY, OsalNv.APS_LINK_KEY_TABLE,
                       OsalNv.BDBNODEISONANETWORK):  # fmt: skip
                 if k in defaults:
                     self.osal[int(k)] = defaults[k]
-            self.ex.update(factory_tables(self.z3))
+            self.ex.update(factory_tables(self.z3, self.addr_rows))
             self.frame_counter = 0
         if opt & nv.STARTUP_CLEAR_CONFIG:
-            defaults = factory_items(self.z3, self.hw_ieee, self.rng)
+            defaults = factory_items(self.z3, self.hw_ieee, self.rng, self.addr_rows)
             for k in (OsalNv.PANID, OsalNv.CHANLIST, OsalNv.PRECFGKEY, OsalNv.PRECFGKEYS_ENABLE,
                       OsalNv.APS_USE_EXT_PANID, OsalNv.EXTENDED_PAN_ID):  # fmt: skip
                 self.osal[int(k)] = defaults[k]
@@ -284,7 +291,7 @@ class ZStackNv:
     def _addr_key(self) -> Any:
         if self.z3:
             return tuple(
-                self.ex.get((nv.SYS_ID_ZSTACK, ExNv.ADDRMGR, i)) for i in range(ADDR_MGR_ROWS[True])
+                self.ex.get((nv.SYS_ID_ZSTACK, ExNv.ADDRMGR, i)) for i in range(self.addr_rows)
             )
         return self.osal.get(OsalNv.ADDRMGR)
 
@@ -327,8 +334,11 @@ class ZStackNv:
                 self._put_addr_row(key, nv.empty_addr_entry(self.z3))
 
 
-def factory_items(z3: bool, hw_ieee: str, rng: random.Random) -> dict[int, bytes]:
-    """The OSAL items a factory-fresh chip has, with their defaults."""
+def factory_items(
+    z3: bool, hw_ieee: str, rng: random.Random, addr_rows: int = 0
+) -> dict[int, bytes]:
+    """The OSAL items a factory-fresh chip has, with their defaults (``addr_rows`` address
+    manager rows; 0: the stock build's)."""
     a = z3
     d = {
         OsalNv.EXTADDR: _ieee(hw_ieee),
@@ -336,7 +346,7 @@ def factory_items(z3: bool, hw_ieee: str, rng: random.Random) -> dict[int, bytes
         OsalNv.NIB: blank_nib(z3),
         OsalNv.ADDRMGR: b"".join(
             nv.ADDR_MGR_ENTRY.encode(nv.empty_addr_entry(False), a)
-            for _ in range(ADDR_MGR_ROWS[z3])
+            for _ in range(addr_rows or ADDR_MGR_ROWS[z3])
         ),
         OsalNv.EXTENDED_PAN_ID: bytes(8),
         OsalNv.APS_USE_EXT_PANID: bytes(8),
@@ -363,13 +373,13 @@ def factory_items(z3: bool, hw_ieee: str, rng: random.Random) -> dict[int, bytes
     return d
 
 
-def factory_tables(z3: bool) -> dict[tuple[int, int, int], bytes]:
+def factory_tables(z3: bool, addr_rows: int = 0) -> dict[tuple[int, int, int], bytes]:
     """Z-Stack 3.x's extended tables on a fresh chip: every row unused."""
     if not z3:
         return {}
     a, one = z3, nv.SYS_ID_ZSTACK
     out: dict[tuple[int, int, int], bytes] = {}
-    for i in range(ADDR_MGR_ROWS[True]):
+    for i in range(addr_rows or ADDR_MGR_ROWS[True]):
         out[(one, ExNv.ADDRMGR, i)] = nv.ADDR_MGR_ENTRY.encode(nv.empty_addr_entry(True), a)
     for i in range(TCLK_ROWS):
         out[(one, ExNv.TCLK_TABLE, i)] = nv.TCLK_DEV_ENTRY.encode(
