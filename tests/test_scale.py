@@ -147,6 +147,59 @@ def test_ahead_of_time_kernels_match_the_jit_ones() -> None:
                 np.testing.assert_allclose(a, j, rtol=1e-12, atol=1e-12, err_msg=name)
 
 
+def _range_kernel_inputs(rng: np.random.Generator) -> dict[str, tuple]:
+    """Arguments of every range-only kernel (``aot.RANGE_SIGNATURES``): K=3 readings, one in
+    log space, of B=2-mode targets in N=12 particles; one mode unused; strided poses."""
+    n, k, b = 12, 3, 2
+    pose = rng.normal(0, 1, (n, 3))
+    wide = rng.normal(0, 1, (n, 6))[:, ::2]  # a strided (n, 3) view
+    mu = rng.normal(2, 1, (n, k, b, 2))
+    p11, p12, p22 = np.full((n, k, b), 0.05), np.full((n, k, b), 0.002), np.full((n, k, b), 0.04)
+    lw = np.full((n, k, b), np.log(0.5))
+    lw[:, 0, 1] = -np.inf
+    z, var = np.array([2.0, 1.5, np.log(2.5)]), np.array([0.01, 0.02, 0.09])
+    space = np.array([0, 0, 1], dtype=np.int64)
+    rob = np.array([1.0, 4.0, 0.0])  # Student-t, 4 dof
+    sigma = np.tile(np.diag([0.01, 0.02, 0.005]), (n, 1, 1))
+    prec = np.linalg.inv(sigma)
+    eps = rng.standard_normal((n, 3))
+    lm_mu, lm_P = rng.normal(2, 1, (n, 4, 2)), np.tile(np.diag([0.05, 0.05]), (n, 4, 1, 1))
+    ring_mu, ring_P = rng.normal(2, 1, (n, 6, 2)), np.tile(np.diag([0.3, 0.01]), (n, 6, 1, 1))
+    ring_lw = np.full((n, 6), -np.log(6))
+    targets = (mu, p11, p12, p22, lw, z, var, space)
+    return {
+        "loglik": (wide, *targets, rob),
+        "mean_nis": (pose, *targets),
+        "log_posterior": (wide, pose, prec, *targets, rob),
+        "laplace_sample": (pose, sigma, prec, wide, *targets, rob, 2, eps),
+        "update_slots": (pose, lm_mu, lm_P, np.array([0, 2, 3]), z, var, space, rob),
+        "update_ring": (pose, ring_mu, ring_P, ring_lw, 2.0, 0.01, 0, rob, 9.0),
+        "condition_on_range": (pose.copy(), sigma.copy(), wide, 2.0, 0.01, 0, rob, 1e-6),
+    }
+
+
+def test_ahead_of_time_range_kernels_match_the_jit_ones() -> None:
+    """The range-only kernels are in the library too (``range_<name>``) and compute what
+    numba's JIT computes, in-place updates included."""
+    import copy
+
+    from gateway.estimator import aot, compiled_range, kernels_range
+
+    lib = aot.load()
+    if lib is None:
+        pytest.skip("no ahead-of-time library built (zigloc warm-up)")
+    assert {aot.RANGE_PREFIX + n for n in aot.RANGE_SIGNATURES} <= set(dir(lib))
+    assert compiled_range.loglik is getattr(lib, aot.RANGE_PREFIX + "loglik")
+    for name, args in _range_kernel_inputs(np.random.default_rng(5)).items():
+        a_args, j_args = copy.deepcopy(args), copy.deepcopy(args)
+        got = getattr(lib, aot.RANGE_PREFIX + name)(*a_args)
+        want = getattr(kernels_range, name)(*j_args)
+        np.testing.assert_allclose(_flat(got), _flat(want), rtol=1e-12, atol=1e-12, err_msg=name)
+        for a, j in zip(a_args, j_args, strict=True):  # in-place results
+            if isinstance(a, np.ndarray):
+                np.testing.assert_allclose(a, j, rtol=1e-12, atol=1e-12, err_msg=name)
+
+
 def _run_feed(events: list[tuple[float, EstimatorEvent]], merge_backlog: int, chunk: int) -> tuple:
     now = [0.0]
     feed = EstimatorFeed(
@@ -260,8 +313,8 @@ def test_a_command_run_is_released_one_command_at_a_time_in_time_order() -> None
 
 
 def test_the_estimator_runs_without_numba_when_the_library_is_built() -> None:
-    """With the ahead-of-time library, importing the estimator (range-only parts included) and
-    running a filter step imports neither numba nor LLVM."""
+    """With the ahead-of-time library, importing the estimator and running a filter step,
+    range-only readings included, imports neither numba nor LLVM."""
     import subprocess
     import sys
 
@@ -274,7 +327,7 @@ def test_the_estimator_runs_without_numba_when_the_library_is_built() -> None:
         "from gateway.estimator.stream import StreamingEstimator\n"
         "from gateway.estimator.fastslam import warm_up\n"
         "import gateway.estimator.fastslam_range, gateway.estimator.range_map\n"
-        "warm_up()\n"
+        "warm_up(ranges=True)\n"
         "StreamingEstimator().add_robot(1, 0.0, (0.0, 0.0, 0.0))\n"
         "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite')))\n"
     )

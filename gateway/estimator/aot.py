@@ -4,7 +4,9 @@ the daemon runs them without importing numba or LLVM.
 Why: numba's JIT (even loading its on-disk cache) maps LLVM into the process, about 110 MB of
 the daemon's RSS, and importing it takes most of a start. ``numba.pycc`` compiles the same
 kernels (``gateway.estimator.kernels``, the one source) into a shared library that needs only
-numpy at run time. ``zigloc warm-up`` (run by ``make install`` and the systemd unit's
+numpy at run time. The range-only kernels (``gateway.estimator.kernels_range``) are in the
+same library under the prefix ``range_`` (their names repeat the main kernels'), so no process
+JIT-compiles at its first range reading either (``gateway.estimator.compiled_range``). ``zigloc warm-up`` (run by ``make install`` and the systemd unit's
 ``ExecStartPre``) builds it once per machine (a C compiler is needed; about a minute);
 :func:`load` finds it and checks it was built from the current ``kernels.py``, else the
 kernels are JIT-compiled as before (``gateway.estimator.compiled`` chooses).
@@ -25,6 +27,8 @@ from types import ModuleType
 
 MODULE = "_zigloc_kernels_aot"
 KERNELS_SOURCE = Path(__file__).with_name("kernels.py")
+KERNELS_RANGE_SOURCE = Path(__file__).with_name("kernels_range.py")
+RANGE_PREFIX = "range_"  # the library's name of kernels_range.<name> is range_<name>
 
 # name -> argument types, in numba's type notation (built in ``_signatures``).
 # "A2" = float64 array of 2 dimensions, any layout; "I1" int64 array; "f8", "i8" scalars;
@@ -41,13 +45,26 @@ SIGNATURES: dict[str, tuple[str, ...]] = {
     "propagate": ("A2", "A3", "T10", "f8"),
     "condition_on_sighting": ("A2", "A3", "A2", "f8", "f8", "f8", "f8", "f8", "f8"),
 }
+# kernels_range's: targets mu (N,K,B,2) "A4", p11/p12/p22/lw (N,K,B) "A3"; readings z, var
+# "A1", space "I1" (0 m, 1 log m), rob "A1" ([kind, a, b]).
+_TARGETS = ("A4", "A3", "A3", "A3", "A3", "A1", "A1", "I1")
+RANGE_SIGNATURES: dict[str, tuple[str, ...]] = {
+    "loglik": ("A2", *_TARGETS, "A1"),
+    "mean_nis": ("A2", *_TARGETS),
+    "log_posterior": ("A2", "A2", "A3", *_TARGETS, "A1"),
+    "laplace_sample": ("A2", "A3", "A3", "A2", *_TARGETS, "A1", "i8", "A2"),
+    "update_slots": ("A2", "A3", "A4", "I1", "A1", "A1", "I1", "A1"),
+    "update_ring": ("A2", "A3", "A4", "A2", "f8", "f8", "i8", "A1", "f8"),
+    "condition_on_range": ("A2", "A3", "A2", "f8", "f8", "i8", "A1", "f8"),
+}
 
 
 def source_hash() -> str:
     """The kernels' source and signatures digest: a library built from another version is
     not used."""
     digest = hashlib.sha256(KERNELS_SOURCE.read_bytes())
-    digest.update(repr(sorted(SIGNATURES.items())).encode())
+    digest.update(KERNELS_RANGE_SOURCE.read_bytes())
+    digest.update(repr((sorted(SIGNATURES.items()), sorted(RANGE_SIGNATURES.items()))).encode())
     return digest.hexdigest()[:16]
 
 
@@ -90,7 +107,7 @@ def load() -> ModuleType | None:
     return None
 
 
-def _signatures() -> dict[str, tuple[object, ...]]:
+def _signatures(table_of: dict[str, tuple[str, ...]]) -> dict[str, tuple[object, ...]]:
     from numba import types
 
     f8, i8 = types.float64, types.int64
@@ -101,7 +118,7 @@ def _signatures() -> dict[str, tuple[object, ...]]:
         "I1": types.Array(i8, 1, "A"),
         **{f"A{d}": types.Array(f8, d, "A") for d in (1, 2, 3, 4)},
     }
-    return {name: tuple(table[a] for a in args) for name, args in SIGNATURES.items()}
+    return {name: tuple(table[a] for a in args) for name, args in table_of.items()}
 
 
 def build(directory: Path | None = None) -> Path:
@@ -109,7 +126,7 @@ def build(directory: Path | None = None) -> Path:
     candidate directory (or ``directory``); returns its path. Needs numba and a C compiler."""
     from numba.pycc import CC
 
-    from gateway.estimator import kernels
+    from gateway.estimator import kernels, kernels_range
 
     dirs = [directory] if directory is not None else candidate_dirs()
     target = next((d for d in dirs if _writable(d)), None)
@@ -120,10 +137,14 @@ def build(directory: Path | None = None) -> Path:
     cc.output_dir = str(target)
     cc.target_cpu = "host"  # built on the board that runs it
     cc.verbose = False
-    for name, args in _signatures().items():
-        dispatcher = getattr(kernels, name)
-        dispatcher.compile(args)  # the return type, as the JIT infers it
-        cc.export(name, dispatcher.overloads[args].signature)(dispatcher.py_func)
+    for module, prefix, table in (
+        (kernels, "", SIGNATURES),
+        (kernels_range, RANGE_PREFIX, RANGE_SIGNATURES),
+    ):
+        for name, args in _signatures(table).items():
+            dispatcher = getattr(module, name)
+            dispatcher.compile(args)  # the return type, as the JIT infers it
+            cc.export(prefix + name, dispatcher.overloads[args].signature)(dispatcher.py_func)
     cc.compile()
     built = target / (cc.name + (sysconfig.get_config_var("EXT_SUFFIX") or ".so"))
     if built != lib:

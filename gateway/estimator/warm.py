@@ -18,16 +18,16 @@ import structlog
 log = structlog.get_logger("zigloc.estimator")
 
 
-def warm_up() -> float:
-    """Run every estimator's kernels once with the argument types of real use; seconds taken
-    (the ahead-of-time library or a cached JIT load: well under a second; compiling: a
-    minute)."""
+def warm_up(ranges: bool = False) -> float:
+    """Run every estimator's kernels once with the argument types of real use (``ranges``:
+    the range-only kernels too, as ``zigloc warm-up`` does); seconds taken (the ahead-of-time
+    library or a cached JIT load: well under a second; compiling: a minute)."""
     from gateway.estimator.config import MotionNoise
     from gateway.estimator.fastslam import warm_up as warm_up_particles
     from gateway.estimator.models import integrate
 
     t0 = time.perf_counter()
-    warm_up_particles()
+    warm_up_particles(ranges=ranges)
     integrate(np.zeros((2, 3)), np.array([[0.1, 0.2, 0.1], [0.1, 0.2, 0.0]]), MotionNoise())
     return time.perf_counter() - t0
 
@@ -46,5 +46,5 @@ def install() -> tuple[str, float]:
             log.warning("kernels_aot_build_failed_using_jit", error=str(exc)[:300])
     from gateway.estimator import compiled
 
-    warm_up()
+    warm_up(ranges=True)
     return compiled.SOURCE, time.perf_counter() - t0
