@@ -6,10 +6,11 @@ the daemon's RSS, and importing it takes most of a start. ``numba.pycc`` compile
 kernels (``gateway.estimator.kernels``, the one source) into a shared library that needs only
 numpy at run time. The range-only kernels (``gateway.estimator.kernels_range``) are in the
 same library under the prefix ``range_`` (their names repeat the main kernels'), so no process
-JIT-compiles at its first range reading either (``gateway.estimator.compiled_range``). ``zigloc warm-up`` (run by ``make install`` and the systemd unit's
-``ExecStartPre``) builds it once per machine (a C compiler is needed; about a minute);
-:func:`load` finds it and checks it was built from the current ``kernels.py``, else the
-kernels are JIT-compiled as before (``gateway.estimator.compiled`` chooses).
+JIT-compiles at its first range reading either (``gateway.estimator.compiled_range``).
+``zigloc warm-up`` (run by ``make install`` and the systemd unit's ``ExecStartPre``) builds it
+once per machine (a C compiler is needed; about two minutes); :func:`load` finds it and checks
+it was built from the current ``kernels.py`` and ``kernels_range.py``, else the kernels are
+JIT-compiled as before (``gateway.estimator.compiled`` chooses).
 
 Signatures: every array argument is typed with layout ``A`` (any strides), so callers need not
 make their arrays contiguous; shapes and units are as ``kernels`` documents them.
