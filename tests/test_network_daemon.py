@@ -249,8 +249,12 @@ def test_bindings_survive_rejoin_and_restart_and_unbind_releases(rig: Rig) -> No
         10,
         "robot 1 on its new address",
     )
-    saved = json.loads((rig.state / "bindings.json").read_text())["robots"]
-    assert saved["1"] == {"ieee": "00:12:4b:00:00:00:00:01", "nwk": new}
+    want = {"ieee": "00:12:4b:00:00:00:00:01", "nwk": new}
+    wait_for(
+        lambda: json.loads((rig.state / "bindings.json").read_text())["robots"]["1"] == want,
+        5,
+        "the new address saved",  # a burst of binding changes is written once, 0.2 s on
+    )
     rig.daemon.stop()
     rig.start_daemon()
     rig.wait_running()

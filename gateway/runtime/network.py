@@ -29,6 +29,9 @@ log = structlog.get_logger("zigloc.network")
 BACKUP_DEBOUNCE_S = 2.0  # joins come in bursts; one backup after the burst
 NV_TIMEOUT_S = 6.0  # an NV read of a busy CC2530 (it also forwards every robot's frames)
 BACKUP_RETRIES = 3
+# Bindings made within this long are written in one file write (a fleet's first frames bind
+# every robot within a second; one write each, with its fsync, held the event loop 9 ms a robot).
+BINDINGS_SAVE_DELAY_S = 0.2
 LEAVE_REPEAT_S = 5.0  # a join is announced twice (TC_DEV_IND, END_DEVICE_ANNCE): ask once
 NETWORK_COUNTERS = (
     "formed",
@@ -58,6 +61,8 @@ class NetworkManager:
         self.store = NetworkStore(cfg.state.state_dir, f"zigloc@{RELEASE}", n.backups_kept)
         self._ours = self.store.load_network()  # StateFileError: the daemon stops, one line
         self.store.writing_onto()  # ... and so does an unreadable forming record
+        self._bindings_due: dict[int, dict[str, Any]] | None = None  # not yet written
+        self._bindings_timer: asyncio.TimerHandle | None = None
         self.bindings = Bindings(self.store.load_bindings(), self._save_bindings)
         self.current: NetworkSettings | None = None
         self.stack: dict[str, Any] = {}
@@ -210,6 +215,23 @@ class NetworkManager:
         t.add_done_callback(self._tasks.discard)
 
     def _save_bindings(self, b: dict[int, dict[str, Any]]) -> None:
+        """Write the bindings ``BINDINGS_SAVE_DELAY_S`` after the first of a burst of changes
+        (at once without an event loop)."""
+        self._bindings_due = b
+        if self._bindings_timer is not None:
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            self._write_bindings()
+            return
+        self._bindings_timer = loop.call_later(BINDINGS_SAVE_DELAY_S, self._write_bindings)
+
+    def _write_bindings(self) -> None:
+        self._bindings_timer = None
+        b, self._bindings_due = self._bindings_due, None
+        if b is None:
+            return
         try:
             self.store.save_bindings(b)
         except OSError as exc:
@@ -219,6 +241,9 @@ class NetworkManager:
         return {**self.counters.to_json(), "bindings": self.bindings.counters.to_json()}
 
     def close(self) -> None:
+        if self._bindings_timer is not None:
+            self._bindings_timer.cancel()
+        self._write_bindings()
         for t in list(self._tasks):
             t.cancel()
         if self._backup_task is not None:
