@@ -8,8 +8,12 @@ time (the journal's monotonic clock times the clock scale), not Unix time.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from gateway.api import schema
 from gateway.config import load_config
@@ -28,6 +32,24 @@ from protocol.frame import Decoded, Frame
 from protocol.robot import ZIGLOC_CLUSTER_ID, ZIGLOC_ENDPOINT, RobotMessageError, decode_message
 
 STATE_PERIOD_S = 1.0  # journal seconds between links / map messages
+
+
+@contextlib.contextmanager
+def _mcap_or_nothing(out: Path) -> Iterator[McapFile]:
+    """``out`` as an MCAP file, closed at the end; removed if the export fails midway."""
+    mcap = McapFile(out)
+    try:
+        yield mcap
+    except BaseException:
+        mcap.close()
+        out.unlink(missing_ok=True)
+        raise
+    mcap.close()
+
+
+def _write(mcap: McapFile, msgs: list[Message]) -> None:
+    for m in msgs:
+        mcap.write(m.topic, m.schema, m.data(), m.stamp_ns)
 
 
 def _jsonable(v: Any) -> Any:
@@ -94,8 +116,7 @@ class _Exporter:
         return self.clock[0] * self.scale
 
     def write(self, msgs: list[Message]) -> None:
-        for m in msgs:
-            self.out.write(m.topic, m.schema, m.data(), m.stamp_ns)
+        _write(self.out, msgs)
 
     def poses(self, poses: list[dict[str, Any]]) -> None:
         """One estimator step's poses: one tick of the pose channels (every pose kept)."""
@@ -146,8 +167,7 @@ def export_journal(
     if not head:
         raise ValueError(f"{journal} is empty: no records to export")
     registry = Registry(cfg.registry.stale_after_s, cfg.registry.offline_after_s)
-    mcap = McapFile(out)
-    try:
+    with _mcap_or_nothing(out) as mcap:
         ex = _Exporter(mcap, registry, scale, raw)
         feed = journal_feed(cfg, name, registry, ex.poses, scale, ex.clock)
         ex.feed = feed
@@ -159,14 +179,53 @@ def export_journal(
         )  # fmt: skip
         ex.next_state = -1.0
         ex.after_record()  # the final links and map
-    except BaseException:
-        mcap.close()
-        out.unlink(missing_ok=True)
-        raise
-    mcap.close()
     return {
         "journal": {"records": r.journal.records, "skipped_bytes": r.journal.skipped},
         "messages": mcap.messages,
         "bytes": out.stat().st_size,
         "robots": sorted(ex.builder.poses),
+    }
+
+
+def export_dataset(
+    directory: Path,
+    out: Path,
+    estimator: str,
+    cfg: Any,
+    duration: float | None = None,
+    robots: list[int] | None = None,
+) -> dict[str, Any]:
+    """An MRCLAM directory through the evaluation (``zigloc eval mrclam``: the same events,
+    estimator and sampling) into ``out``: each sample of each robot's estimate (the poses
+    ``--trajectory-dir`` writes as TUM, unrounded), its ground truth on
+    ``/truth/robots/<id>/pose`` at the same times, and the final map. Stamps are data-set
+    seconds (Unix time, as MRCLAM's logs)."""
+    from gateway.tools.evaluate import run_mrclam
+
+    res = run_mrclam(directory, estimator, cfg, robots, duration)
+    tracks, truth, est = res["_tracks"], res["_truth"], res["_estimator"]
+    ticks: dict[float, list[tuple[int, int]]] = {}
+    for rid, tr in tracks.items():
+        for i, t in enumerate(tr.t):
+            ticks.setdefault(t, []).append((rid, i))
+    builder = ChannelBuilder(epoch_s=0.0)
+    with _mcap_or_nothing(out) as mcap:
+        for t in sorted(ticks):
+            poses = []
+            for rid, i in sorted(ticks[t]):
+                m, c = tracks[rid].mean[i], tracks[rid].cov[i]
+                poses.append({"robot": rid, "time": t, "mode": 3, "x": float(m[0]),
+                              "y": float(m[1]), "yaw": float(m[2]),
+                              "cov": [float(v) for v in np.asarray(c).reshape(-1)]})  # fmt: skip
+            _write(mcap, builder.pose_tick(poses))
+            true = {str(rid): truth[rid][i].tolist() for rid, i in ticks[t]}
+            _write(mcap, builder.truth({"robots": true}, t))
+        lms = [schema.landmark_object(k, m, c) for k, (m, c) in sorted(est.landmarks().items())]
+        _write(mcap, builder.landmarks(schema.map_object(lms), max(ticks, default=0.0)))
+    return {
+        "dataset": str(directory),
+        "rmse_position_m": res.get("rmse_position_m"),
+        "messages": mcap.messages,
+        "bytes": out.stat().st_size,
+        "robots": sorted(tracks),
     }
