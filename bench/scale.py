@@ -5,8 +5,9 @@ World ``areas:N[:F]`` (``gateway.worlds.world.areas_world``): areas of 20 robots
 area's landmarks, odometry at 10 F Hz sent 10 samples a message, observations every 2/F s;
 generic profile, PSO-FastSLAM at 100 particles. Each case reports:
 
-* frames sent by the fake, lost (sent - received), estimator drops and merged odometry,
-  the largest backlog;
+* frames sent by the fake, lost (sent - received; with losses, the stage that lost them from
+  the daemon's parser, client and pipeline counters), estimator drops and merged odometry, the
+  largest backlog;
 * pose latency from outside: a WATCH client (rate 1000 Hz: no client-side hold) stamps each
   POSE on arrival; the pose's ``robot_time`` names the newest sample it includes, whose frame
   the fake sent at a known world time (the bench builds the same world), and the fake's world
@@ -200,11 +201,12 @@ def run_case(robots: int, factor: float, seconds: float, pin: bool, sends: dict)
 
 
 def loss_stages(counters: dict, fake_stats: dict) -> dict[str, int]:
-    """Where frames went missing between the fake's pty and the registry: the fake's own
-    write counters, the framer's resyncs (bad FCS, bad length, skipped bytes, stale partials),
-    undecodable frames, and the pipeline's rejects; zeros are left out."""
+    """Where frames went missing between the fake's pty and the registry: frames the fake did
+    not send (not counted in ``sent``; radio drops), the framer's resyncs (bad FCS, bad length,
+    skipped bytes, stale partials), undecodable frames, and the pipeline's rejects; zeros are
+    left out."""
     parser, client, pipe = counters["parser"], counters["client"], counters["pipeline"]
-    stages = {f"fake_{k}": v for k, v in fake_stats.items() if k.startswith("write_") and v}
+    stages = {"fake_dropped_radio": fake_stats.get("dropped_radio", 0)}
     stages |= {k: parser.get(k, 0) for k in ("bad_fcs", "bad_length", "skipped_bytes",
                                               "stale_partial")}  # fmt: skip
     stages["undecodable"] = client.get("undecodable", 0)
