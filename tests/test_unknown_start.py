@@ -20,7 +20,7 @@ from gateway.estimator.metrics import rigid_fit
 from gateway.estimator.stream import StreamingEstimator
 from gateway.tools.evaluate import public, run_mrclam
 from gateway.worlds.silence import Silence
-from tests.conftest import MRCLAM, ROOT, Rig, control, wait_for
+from tests.conftest import MRCLAM, ROOT, Rig, control, wait_for, watch_until_drained
 
 LANDMARKS = {10: (0.0, 0.0), 11: (4.0, 0.0), 12: (0.0, 3.0), 13: (4.0, 3.0)}
 
@@ -182,16 +182,17 @@ def test_survey_csv_is_parsed_with_clear_errors() -> None:
             parse_survey(bad, source="hall.csv")
 
 
-def test_config_reads_the_survey_relative_to_the_config_file(tmp_path) -> None:
-    from gateway.config import ConfigError, load_config
+def test_the_daemon_reads_the_survey_relative_to_the_config_file(tmp_path) -> None:
+    from gateway.config import load_config
+    from gateway.runtime.daemon import surveyed_map
 
     (tmp_path / "hall.csv").write_text("id,x,y\n6,1.0,2.0\n")
     cfg = tmp_path / "zigloc.toml"
     cfg.write_text('[map]\nlandmarks = "hall.csv"\n')
-    assert set(load_config(cfg, env={}).map.surveyed()) == {6}
+    assert set(surveyed_map(load_config(cfg, env={}))) == {6}
     cfg.write_text('[map]\nlandmarks = "missing.csv"\n')
-    with pytest.raises(ConfigError, match="cannot read the surveyed map"):
-        load_config(cfg, env={})
+    with pytest.raises(SurveyError, match=r"missing\.csv: cannot read the surveyed map"):
+        surveyed_map(load_config(cfg, env={}))  # read by the daemon when it starts
     assert load_config(None, env={}).estimator.profile == "generic"
 
 
@@ -283,24 +284,17 @@ def test_no_start_poses_through_the_radio_mode_1_until_joined(rig: Rig) -> None:
     rig.start_daemon("--clock-scale", str(speed))
     no_fix: set[int] = set()
     poses: dict[int, list[tuple[float, float, float]]] = {}
-    with rig.client() as c:
-        c.sock.settimeout(1.0)
-        c.send({"class": "WATCH", "rate": 1000, "events": ["pose"]})
-        t_end = time.monotonic() + seconds / speed + 60
-        while time.monotonic() < t_end:
-            try:
-                obj = c.read()
-            except TimeoutError:
-                if control(rig.ctl, "stats")["finished"]:
-                    break
-                continue
-            if obj.get("class") != "POSE":
-                continue
-            if obj["mode"] == 1:
-                assert "x" not in obj and obj["reason"]  # never a confident pose
-                no_fix.add(obj["robot"])
-            elif "robot_time" in obj:
-                poses.setdefault(obj["robot"], []).append((obj["robot_time"], obj["x"], obj["y"]))
+
+    def take(obj: dict) -> None:
+        if obj.get("class") != "POSE":
+            return
+        if obj["mode"] == 1:
+            assert "x" not in obj and obj["reason"]  # never a confident pose
+            no_fix.add(obj["robot"])
+        elif "robot_time" in obj:
+            poses.setdefault(obj["robot"], []).append((obj["robot_time"], obj["x"], obj["y"]))
+
+    watch_until_drained(rig, seconds / speed + 60, take)
     assert no_fix >= {2, 3, 4, 5}
     final = rig.request("POSES")["poses"]
     assert sorted(p["robot"] for p in final if p["mode"] == 3) == [1, 2, 3, 4, 5]
