@@ -5,8 +5,9 @@ World ``areas:N[:F]`` (``gateway.worlds.world.areas_world``): areas of 20 robots
 area's landmarks, odometry at 10 F Hz sent 10 samples a message, observations every 2/F s;
 generic profile, PSO-FastSLAM at 100 particles. Each case reports:
 
-* frames sent by the fake, lost (sent - received), estimator drops and merged odometry,
-  the largest backlog;
+* frames sent by the fake, lost (sent - received; with losses, the stage that lost them from
+  the daemon's parser, client and pipeline counters), estimator drops and merged odometry, the
+  largest backlog;
 * pose latency from outside: a WATCH client (rate 1000 Hz: no client-side hold) stamps each
   POSE on arrival; the pose's ``robot_time`` names the newest sample it includes, whose frame
   the fake sent at a known world time (the bench builds the same world), and the fake's world
@@ -151,7 +152,8 @@ def run_case(robots: int, factor: float, seconds: float, pin: bool, sends: dict)
     py = [sys.executable, "-m", "gateway"]
     fake = subprocess.Popen(
         [*py, "fake-coordinator", "--world", spec, "--duration", str(seconds),
-         "--link", str(tty), "--control", str(ctl)],
+         "--link", str(tty), "--control", str(ctl),
+         "--max-addresses", str(max(robots, 24))],  # a build that knows the whole fleet
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT,
     )  # fmt: skip
     wait(lambda: tty.exists() and ctl.exists(), 300, "fake coordinator")
@@ -194,7 +196,22 @@ def run_case(robots: int, factor: float, seconds: float, pin: bool, sends: dict)
         "out_p50": float(np.percentile(lat, 50)) * 1000 if lat.size else float("nan"),
         "out_p99": float(np.percentile(lat, 99)) * 1000 if lat.size else float("nan"),
         "out_n": int(lat.size), "load": os.getloadavg()[0],
+        "loss_stages": loss_stages(st["counters"], fk),
     }  # fmt: skip
+
+
+def loss_stages(counters: dict, fake_stats: dict) -> dict[str, int]:
+    """Where frames went missing between the fake's pty and the registry: frames the fake did
+    not send (not counted in ``sent``; radio drops), the framer's resyncs (bad FCS, bad length,
+    skipped bytes, stale partials), undecodable frames, and the pipeline's rejects; zeros are
+    left out."""
+    parser, client, pipe = counters["parser"], counters["client"], counters["pipeline"]
+    stages = {"fake_dropped_radio": fake_stats.get("dropped_radio", 0)}
+    stages |= {k: parser.get(k, 0) for k in ("bad_fcs", "bad_length", "skipped_bytes",
+                                              "stale_partial")}  # fmt: skip
+    stages["undecodable"] = client.get("undecodable", 0)
+    stages |= {f"pipeline_{k}": v for k, v in pipe.items() if isinstance(v, int) and "drop" in k}
+    return {k: v for k, v in stages.items() if v}
 
 
 def print_case(r: dict) -> None:
@@ -213,7 +230,7 @@ def print_case(r: dict) -> None:
         f"{r['out_n']}) | hold {part('reorder_hold')} est {part('frame_to_estimate')} pub "
         f"{part('estimate_to_published')} ms | CPU {r['cores']:.3f} cores, "
         f"{r['cpu_ms_frame']:.3f} ms/frame | RSS {r['rss']:.0f} MB (peak {r['peak_rss']:.0f})"
-        f" | load {r['load']:.1f}",
+        f" | load {r['load']:.1f}" + (f" | losses {r['loss_stages']}" if r["lost"] else ""),
         flush=True,
     )
 
