@@ -246,6 +246,22 @@ class FilterConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     particles: int = Field(100, ge=1, le=100_000)
     resample_threshold: float = Field(0.5, gt=0, le=1, description="resample when N_eff < this*N")
+    roughen_distinct_fraction: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="particle filters, regularized resampling (Musso, Oudjane & Le Gland): "
+        "when a resampling keeps fewer distinct particles than this fraction of N, every "
+        "robot's resampled poses are jittered with a Gaussian kernel of covariance "
+        "h^2 * (that robot's weighted pose covariance before resampling, m^2 and rad^2), "
+        "h = (4 / (N (d + 2)))^(1 / (d + 4)), d = 3; 0 turns it off (dimensionless)",
+    )
+    roughen_bandwidth_scale: float = Field(
+        1.0,
+        ge=0,
+        description="multiplies the optimal Gaussian-kernel bandwidth h of the regularized "
+        "resampling (dimensionless; 1 = Silverman's optimum for a Gaussian posterior)",
+    )
     motion: MotionNoise = MotionNoise()
     sensor: SensorNoise = SensorNoise()
     robot_sensor: SensorNoise | None = Field(

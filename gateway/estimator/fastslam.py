@@ -190,6 +190,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         self.poses: dict[int, RobotPoses] = {}
         self.last_swarm_history: list[float] = []
         self.resamples = 0
+        self.roughenings = 0  # resamplings that were regularized (jittered)
         self.consider = MapConsider()
         self.rings = RingMap()
 
@@ -461,13 +462,33 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         if n_eff >= self.config.resample_threshold * tm.n:
             return False, n_eff
         idx = low_variance_indices(w, rng)
+        roughen = np.unique(idx).size < self.config.roughen_distinct_fraction * tm.n
         for rp in self.poses.values():
+            kernel = self._roughening_kernel(rp, w) if roughen else None
             rp.xbar, rp.sigma = rp.xbar[idx], rp.sigma[idx]
+            if kernel is not None:
+                rp.xbar = rp.xbar + rp.rng.multivariate_normal(np.zeros(3), kernel, size=tm.n)
+                rp.xbar[:, 2] = wrap(rp.xbar[:, 2])
+        if roughen:
+            self.roughenings += 1
         tm.lm_mu, tm.lm_P = tm.lm_mu[idx], tm.lm_P[idx]
         self.rings.resample(idx)
         tm.logw = np.zeros(tm.n)
         self.resamples += 1
         return True, n_eff
+
+
+    def _roughening_kernel(self, rp: RobotPoses, w: np.ndarray) -> np.ndarray:
+        """The regularized resampling's jitter covariance for one robot (3x3, m^2 and rad^2):
+        ``h^2`` times the weighted covariance of its particles' poses (heading about the
+        circular mean), ``h`` the optimal Gaussian-kernel bandwidth for ``N`` samples in 3-D."""
+        n, d = rp.xbar.shape[0], 3
+        h = self.config.roughen_bandwidth_scale * (4.0 / (n * (d + 2))) ** (1.0 / (d + 4))
+        mean_th = np.arctan2(w @ np.sin(rp.xbar[:, 2]), w @ np.cos(rp.xbar[:, 2]))
+        e = rp.xbar - np.array([w @ rp.xbar[:, 0], w @ rp.xbar[:, 1], mean_th])
+        e[:, 2] = wrap(e[:, 2])
+        cov = np.einsum("n,na,nb->ab", w, e, e)
+        return h * h * 0.5 * (cov + cov.T)
 
 
 def low_variance_indices(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
