@@ -12,7 +12,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from gateway.estimator.events import Odometry
+from gateway.estimator.base import Obs
 from gateway.estimator.metrics import effective_samples, nees_band
 from gateway.estimator.stream import StreamingEstimator
 from gateway.worlds.arena import simulate_arena
@@ -52,7 +52,7 @@ def mean_nees_after_outages(estimator: str, seed: int = 0) -> dict[int, tuple[fl
         if any(a <= e.t < b for a, b in quiet):
             silenced.add(e.robot)  # the radio drops it
             continue
-        if isinstance(e, Odometry) and e.robot in silenced:  # the first command after the loss
+        if e.robot in silenced:  # the first message after the loss, command or frame
             silenced.discard(e.robot)
             e = replace(e, after_loss=True)
         est.push(e)
@@ -76,3 +76,27 @@ def test_ekf_slam_sigma_covers_the_error_after_radio_outages() -> None:
 def test_pso_fastslam_sigma_covers_the_error_after_radio_outages() -> None:
     per_robot = mean_nees_after_outages("pso-fastslam")
     assert all(m <= hi for m, hi in per_robot.values()), per_robot
+
+
+@pytest.mark.parametrize("estimator", ["pso-fastslam", "ekf-slam"])
+def test_a_frame_first_after_an_outage_sees_the_gap_spread(estimator: str) -> None:
+    """After an outage the first message can be an observation frame: it is applied with the
+    gap's spread already on the pose (not the held command's motion noise alone), and the
+    command that follows does not spread the pose a second time."""
+    cfg = scenario_config("mrclam-arena", particles=40, seed=0)
+    est = StreamingEstimator(cfg, estimator)
+    est.add_robot(1, 0.0, (0.0, 0.0, 0.0))
+    est.odometry(1, 0.0, 0.0, 0.0)
+    est.odometry(1, 1.0, 0.0, 0.0)
+    # 6 s of silence, then a frame of a landmark never seen (it cannot narrow the pose).
+    est.observe(1, 7.0, [Obs(50, False, 1.0, 0.0)], after_loss=True)
+    est.flush()
+    spread = cfg.motion.max_speed_m_s * 6.0 / 2  # the gap's position sigma, m
+    sd = np.sqrt(np.diag(est.estimate()[1].cov)[:2])
+    assert est.counters.gaps == 1
+    assert (sd > 0.9 * spread).all(), (sd, spread)
+    est.odometry(1, 7.1, 0.0, 0.0, after_loss=True)
+    est.flush()
+    assert est.counters.gaps == 1
+    sd_after = np.sqrt(np.diag(est.estimate()[1].cov)[:2])
+    assert (sd_after < 1.1 * sd).all(), (sd_after, sd)

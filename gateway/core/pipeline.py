@@ -82,7 +82,7 @@ class Pipeline:
         self.bus = bus or StateBus()
         self.counters = Counters(PIPELINE_COUNTERS)
         self.counters.group("errors_by_field")
-        self._after_loss: set[int] = set()  # robots whose next command follows a radio loss
+        self._after_loss: set[int] = set()  # robots whose next event follows a radio loss
 
     def handle(self, frame: Frame, dec: Decoded, now: float) -> None:
         name = dec.command.full_name if dec.command else None
@@ -221,15 +221,13 @@ class Pipeline:
                         ahead_s=round(t + s.dt - now * self.scale, 3),
                     )
                     continue
-                # The first command after a radio loss marks the gap (the next ones do not).
-                after_loss = rid in self._after_loss
-                self._after_loss.discard(rid)
-                self.feed.put(ev.Odometry(t + s.dt, rid, s.v, s.w, after_loss), now)
+                # The first message after a radio loss marks the gap (the next ones do not).
+                self.feed.put(ev.Odometry(t + s.dt, rid, s.v, s.w, self._take_loss(rid)), now)
         elif isinstance(msg, Observations):
             obs = tuple(
                 Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing) for o in msg.items
             )
-            self.feed.put(ev.Observations(t, rid, obs), now)
+            self.feed.put(ev.Observations(t, rid, obs, self._take_loss(rid)), now)
             seen = tuple(o.subject for o in msg.items if o.kind == SubjectKind.ROBOT)
             if seen:
                 self.bus.publish(RobotSighted(robot=rid, seen=seen))
@@ -240,10 +238,17 @@ class Pipeline:
             if err is not None:
                 self._invalid(f, err)
                 return
-            self.feed.put(ev.Ranges(t, rid, readings(msg)), now)
+            self.feed.put(ev.Ranges(t, rid, readings(msg), self._take_loss(rid)), now)
             seen = tuple(o.subject for o in msg.items if o.kind == SubjectKind.ROBOT)
             if seen:
                 self.bus.publish(RobotSighted(robot=rid, seen=seen))
+
+    def _take_loss(self, robot: int) -> bool:
+        """Whether messages of ``robot`` were lost just before this one (then cleared: only the
+        first estimator event after a loss, command or frame, carries the gap)."""
+        lost = robot in self._after_loss
+        self._after_loss.discard(robot)
+        return lost
 
     def _rejected(self, robot: int, nwk: int) -> bool:
         """A message for ``robot`` from a node not bound to it: count, log, drop (no registry,

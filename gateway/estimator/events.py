@@ -43,11 +43,15 @@ class Odometry:
 @dataclass(frozen=True, slots=True)
 class Observations:
     """One batch of range/bearing observations taken by ``robot`` at ``t`` s (ranges m,
-    bearings rad in the observer's body frame; see :class:`~gateway.estimator.base.Obs`)."""
+    bearings rad in the observer's body frame; see :class:`~gateway.estimator.base.Obs`).
+
+    ``after_loss``: the radio lost this robot's messages just before this one (the first
+    message after an outage may be a frame, not a command)."""
 
     t: float
     robot: int
     items: tuple[Obs, ...]
+    after_loss: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,11 +67,13 @@ class RangeReading:
 
 @dataclass(frozen=True, slots=True)
 class Ranges:
-    """One batch of range-only readings taken by ``robot`` at ``t`` s."""
+    """One batch of range-only readings taken by ``robot`` at ``t`` s; ``after_loss`` as for
+    :class:`Observations`."""
 
     t: float
     robot: int
     items: tuple[RangeReading, ...]
+    after_loss: bool = False
 
 
 EstimatorEvent = AddRobot | Odometry | Observations | Ranges

@@ -334,15 +334,15 @@ class StreamingEstimator:
         match event:
             case Odometry(t=t, robot=robot, v=v, w=w, after_loss=after_loss):
                 self.odometry(robot, t, v, w, after_loss)
-            case Observations(t=t, robot=robot, items=items):
-                self.observe(robot, t, items)
+            case Observations(t=t, robot=robot, items=items, after_loss=after_loss):
+                self.observe(robot, t, items, after_loss)
             case AddRobot(t=t, robot=robot, pose=None):
                 self.add_robot(robot, t, None)
             case AddRobot(t=t, robot=robot, pose=pose):
                 if not self.has_robot(robot):
                     self.add_robot(robot, t, pose)
-            case Ranges(t=t, robot=robot, items=items):
-                self.ranges(robot, t, items)
+            case Ranges(t=t, robot=robot, items=items, after_loss=after_loss):
+                self.ranges(robot, t, items, after_loss)
 
     def odometry(self, robot: int, t: float, v: float, w: float, after_loss: bool = False) -> None:
         """Command (v m/s, w rad/s) holding from ``t`` (gateway s) until the next one.
@@ -383,8 +383,11 @@ class StreamingEstimator:
         event pushed with an earlier time has been applied."""
         return self.buffer.oldest_held_time()
 
-    def observe(self, robot: int, t: float, observations: Iterable[Obs]) -> None:
-        """One batch of range/bearing observations taken by ``robot`` at ``t``."""
+    def observe(
+        self, robot: int, t: float, observations: Iterable[Obs], after_loss: bool = False
+    ) -> None:
+        """One batch of range/bearing observations taken by ``robot`` at ``t``; ``after_loss``
+        as for :meth:`odometry` (a frame can be the first message after an outage)."""
         obs = tuple(observations)
         for o in obs:
             if not (math.isfinite(o.range) and math.isfinite(o.bearing)) or o.range < 0:
@@ -397,9 +400,11 @@ class StreamingEstimator:
             self.counters.invalid += 1
             raise EstimatorError(f"observation time {t} is not finite")
         if obs:
-            self._take_all(self.buffer.push(Observations(t, robot, obs)))
+            self._take_all(self.buffer.push(Observations(t, robot, obs, after_loss)))
 
-    def ranges(self, robot: int, t: float, readings: Iterable[RangeLike]) -> None:
+    def ranges(
+        self, robot: int, t: float, readings: Iterable[RangeLike], after_loss: bool = False
+    ) -> None:
         """One batch of range-only readings taken by ``robot`` at ``t`` (metres as measured;
         ``gateway.estimator.base.RangeObs``); refused before anything changes when
         :func:`_bad_range` says why."""
@@ -412,7 +417,7 @@ class StreamingEstimator:
             self.counters.invalid += 1
             raise EstimatorError(f"range time {t} is not finite")
         if items:
-            batch = Ranges(t, robot, cast(tuple[RangeReading, ...], items))
+            batch = Ranges(t, robot, cast(tuple[RangeReading, ...], items), after_loss)
             self._take_all(self.buffer.push(batch))
 
     def flush(self) -> None:
@@ -456,6 +461,9 @@ class StreamingEstimator:
                 if _behind(track, event.t):
                     self.counters.late_applied += 1
                 self._count(event)
+                if event.after_loss and self._frame_after_loss(robot, track, event.t):
+                    self._hold(robot, event)
+                    return
                 self._observations(robot, track, event)
             case Ranges() if _behind(track, event.t) > self.config.late_tolerance_s:
                 self.counters.late += 1
@@ -463,6 +471,9 @@ class StreamingEstimator:
                 if _behind(track, event.t):
                     self.counters.late_applied += 1
                 self._count(event)
+                if event.after_loss and self._frame_after_loss(robot, track, event.t):
+                    self._hold(robot, event)
+                    return
                 self._ranges(robot, track, event)
 
     def _count(self, event: Odometry | Observations | Ranges) -> None:
@@ -486,6 +497,22 @@ class StreamingEstimator:
         track.odom_t, track.v, track.w = t, event.v, event.w
         if event.after_loss and gap > self.config.join.rejoin_gap_s:
             self._relocalize(robot, track, event.v, event.w)
+
+    def _frame_after_loss(self, robot: int, track: Track, t: float) -> bool:
+        """A frame is the first message after a radio loss: the gap it ends is applied before
+        the frame (as a command after a loss would), and the command holding counts from ``t``
+        so the command that follows does not apply it again. True: the gap was long enough to
+        re-find the robot, which is now held."""
+        advance(self.backend, robot, track, t)
+        gap = track.since_command(t)
+        if gap > self.config.motion.gap_s:
+            self._gap(robot, track, gap)
+        if track.odom_t is not None:
+            track.odom_t = max(track.odom_t, t)
+        if gap > self.config.join.rejoin_gap_s:
+            self._relocalize(robot, track, track.v, track.w)
+            return True
+        return False
 
     def _observations(self, robot: int, track: Track, event: Observations) -> None:
         t, items = event.t, event.items
@@ -674,11 +701,13 @@ class StreamingEstimator:
             case Observations() if _behind(track, event.t) <= self.config.late_tolerance_s:
                 landmarks = tuple(o for o in event.items if not o.is_robot)
                 if landmarks:
-                    self._observations(robot, track, replace(event, items=landmarks))
+                    self._observations(
+                        robot, track, replace(event, items=landmarks, after_loss=False)
+                    )
             case Ranges() if _behind(track, event.t) <= self.config.late_tolerance_s:
                 anchors = tuple(o for o in event.items if not o.is_robot)
                 if anchors:
-                    self._ranges(robot, track, replace(event, items=anchors))
+                    self._ranges(robot, track, replace(event, items=anchors, after_loss=False))
 
     # --- outputs -----------------------------------------------------------------------
     def estimate(

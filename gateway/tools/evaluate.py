@@ -101,9 +101,11 @@ def run_events(
             case Odometry():
                 est.push(replace(e, after_loss=True) if after_loss else e)
             case Observations():
-                est.push(replace(e, items=tuple(known_subjects(e.items, robots, landmark_min))))
+                items = tuple(known_subjects(e.items, robots, landmark_min))
+                est.push(replace(e, items=items, after_loss=after_loss))
             case Ranges():
-                est.push(replace(e, items=known_ranges(e.items, robots, landmark_min)))
+                items = known_ranges(e.items, robots, landmark_min)
+                est.push(replace(e, items=items, after_loss=after_loss))
     est.flush()
     _sample(est, tracks)
     wall = time.perf_counter() - wall0
