@@ -477,7 +477,6 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         self.resamples += 1
         return True, n_eff
 
-
     def _roughening_kernel(self, rp: RobotPoses, w: np.ndarray) -> np.ndarray:
         """The regularized resampling's jitter covariance for one robot (3x3, m^2 and rad^2):
         ``h^2`` times the weighted covariance of its particles' poses (heading about the
