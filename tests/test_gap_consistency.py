@@ -68,11 +68,6 @@ def test_ekf_slam_sigma_covers_the_error_after_radio_outages() -> None:
     assert all(m <= hi for m, hi in per_robot.values()), per_robot
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="PSO-FastSLAM is over-confident after all robots' outages at once: the joint "
-    "particles degenerate (README: 'Served sigma after radio outages')",
-)
 def test_pso_fastslam_sigma_covers_the_error_after_radio_outages() -> None:
     per_robot = mean_nees_after_outages("pso-fastslam")
     assert all(m <= hi for m, hi in per_robot.values()), per_robot

@@ -90,6 +90,7 @@ class RobotPoses:
     pending: list[tuple[float, float, float]] = field(default_factory=list)
     t: float = 0.0
     updates: int = 0
+    roughen_until: float = -np.inf  # robot clock (s) until which resampling regularizes it
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
 
 
@@ -190,7 +191,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         self.poses: dict[int, RobotPoses] = {}
         self.last_swarm_history: list[float] = []
         self.resamples = 0
-        self.roughenings = 0  # resamplings that were regularized (jittered)
+        self.roughenings = 0  # robots' pose sets regularized (jittered) at a resampling
         self.consider = MapConsider()
         self.rings = RingMap()
 
@@ -241,6 +242,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         rp.xbar += rp.rng.multivariate_normal(np.zeros(3), half, size=len(rp.xbar))
         rp.xbar[:, 2] = wrap(rp.xbar[:, 2])
         rp.sigma += half
+        rp.roughen_until = rp.t + self.config.roughen_window_s
 
     # --- estimates ---------------------------------------------------------------------
     def robot_estimate(self, rid: int, t: float) -> RobotEstimate:
@@ -462,27 +464,31 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         if n_eff >= self.config.resample_threshold * tm.n:
             return False, n_eff
         idx = low_variance_indices(w, rng)
-        roughen = np.unique(idx).size < self.config.roughen_distinct_fraction * tm.n
+        # Regularized resampling where the set degenerated on a robot's post-gap posterior.
+        few = np.unique(idx).size < self.config.roughen_distinct_fraction * tm.n
         for rp in self.poses.values():
-            kernel = self._roughening_kernel(rp, w) if roughen else None
+            kernel = (
+                self._roughening_kernel(rp, w, n_eff) if few and rp.t <= rp.roughen_until else None
+            )
             rp.xbar, rp.sigma = rp.xbar[idx], rp.sigma[idx]
             if kernel is not None:
                 rp.xbar = rp.xbar + rp.rng.multivariate_normal(np.zeros(3), kernel, size=tm.n)
                 rp.xbar[:, 2] = wrap(rp.xbar[:, 2])
-        if roughen:
-            self.roughenings += 1
+                self.roughenings += 1
         tm.lm_mu, tm.lm_P = tm.lm_mu[idx], tm.lm_P[idx]
         self.rings.resample(idx)
         tm.logw = np.zeros(tm.n)
         self.resamples += 1
         return True, n_eff
 
-    def _roughening_kernel(self, rp: RobotPoses, w: np.ndarray) -> np.ndarray:
+    def _roughening_kernel(self, rp: RobotPoses, w: np.ndarray, n_eff: float) -> np.ndarray:
         """The regularized resampling's jitter covariance for one robot (3x3, m^2 and rad^2):
         ``h^2`` times the weighted covariance of its particles' poses (heading about the
-        circular mean), ``h`` the optimal Gaussian-kernel bandwidth for ``N`` samples in 3-D."""
-        n, d = rp.xbar.shape[0], 3
-        h = self.config.roughen_bandwidth_scale * (4.0 / (n * (d + 2))) ** (1.0 / (d + 4))
+        circular mean), ``h`` the optimal Gaussian-kernel bandwidth in 3-D for as many samples
+        as the weights are worth (``n_eff`` before resampling, not ``N``: the density is
+        estimated from that many)."""
+        d = 3
+        h = self.config.roughen_bandwidth_scale * (4.0 / (n_eff * (d + 2))) ** (1.0 / (d + 4))
         mean_th = np.arctan2(w @ np.sin(rp.xbar[:, 2]), w @ np.cos(rp.xbar[:, 2]))
         e = rp.xbar - np.array([w @ rp.xbar[:, 0], w @ rp.xbar[:, 1], mean_th])
         e[:, 2] = wrap(e[:, 2])
