@@ -258,7 +258,7 @@ class FilterConfig(BaseModel):
         "size before resampling; 0 turns it off (dimensionless)",
     )
     roughen_window_s: float = Field(
-        30.0,
+        5.0,
         ge=0,
         description="particle filters: a robot's poses are regularized at resampling only "
         "this long (s, robot clock) after its pose was spread by a radio gap or a "
