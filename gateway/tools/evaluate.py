@@ -22,6 +22,7 @@ from gateway.estimator.metrics import (
     summarize,
     track_metrics,
 )
+from gateway.estimator.models import wrap
 from gateway.estimator.stream import StreamingEstimator
 from gateway.tools.tum import write_tum
 from gateway.worlds.silence import Silence
@@ -77,10 +78,63 @@ def run_events(
     robots = list(initial)
     tracks = {rid: Track.empty() for rid in robots}
     t_start = min(t for t, _ in initial.values())
+    wall0 = time.perf_counter()
+    _play(est, events, robots, landmark_min, tracks, t_start, silences, on_sample)
+    wall = time.perf_counter() - wall0
+    settle = t_start + (UNKNOWN_START_SETTLE_S if unknown_start else -1.0)
+    per_robot, truths, alignment = _score(
+        tracks, truth_at, settle, unknown_start and not known_map, trajectory_dir
+    )
+    lms = est.landmarks()
+    if alignment is not None:
+        R, tvec = alignment
+        lms = {k: (R @ m + tvec, R @ c @ R.T) for k, (m, c) in lms.items()}
+    lm_rmse, n_lm = landmark_rmse(lms, landmarks_truth)
+    span = (events[-1].t - t_start) if events else 0.0
+    joins = _joins_json(est, t_start)
+    return {
+        "estimator": estimator,
+        "particles": cfg.particles if estimator in ("pso-fastslam", "fastslam") else None,
+        **summarize(per_robot),
+        "rmse_landmark_m": lm_rmse,
+        "landmarks_estimated": n_lm,
+        "steps": est.counters.odometry + est.counters.observations,
+        "observation_events": est.counters.observations,
+        "wall_s": wall,
+        "data_s": span,
+        "realtime_factor": span / wall if wall > 0 else float("inf"),
+        "robots": {str(k): v for k, v in per_robot.items()},
+        "unknown_start": unknown_start,
+        "surveyed_map": bool(known_map),
+        "scored_after_s": max(0.0, settle - t_start),
+        "aligned": alignment is not None,
+        **_alignment_json(alignment),
+        "joins": joins,
+        "never_joined": sorted(r for r in robots if str(r) not in joins and not tracks[r].t),
+        "counters": {k: v for k, v in vars(est.counters).items()},
+        "_estimator": est,
+        "_tracks": tracks,
+        "_truth": truths,
+        "_landmarks_truth": landmarks_truth,
+    }
+
+
+def _play(
+    est: StreamingEstimator,
+    events: Sequence[Odometry | Observations | Ranges],
+    robots: list[int],
+    landmark_min: int,
+    tracks: dict[int, Track],
+    t_start: float,
+    silences: Sequence[Silence],
+    on_sample: Callable[[StreamingEstimator], None] | None,
+) -> None:
+    """Push ``events`` (sightings of unknown subjects left out; a silenced robot's events
+    dropped, its first one after marked as after a loss, a reboot re-adding it), sampling
+    every robot's estimate every :data:`SAMPLE_PERIOD_S` of data time."""
     next_sample = t_start
     quiet = {s.robot: (t_start + s.start_s, t_start + s.start_s + s.seconds, s) for s in silences}
     resumed: set[int] = set()
-    wall0 = time.perf_counter()
     for e in events:
         if e.t >= next_sample:
             _sample(est, tracks)
@@ -108,17 +162,26 @@ def run_events(
                 est.push(replace(e, items=items, after_loss=after_loss))
     est.flush()
     _sample(est, tracks)
-    wall = time.perf_counter() - wall0
-    per_robot = {}
+
+
+def _score(
+    tracks: dict[int, Track],
+    truth_at: Callable[[int, np.ndarray], np.ndarray],
+    settle: float,
+    align: bool,
+    trajectory_dir: str | Path | None,
+) -> tuple[dict[int, dict[str, Any]], dict[int, np.ndarray], tuple[np.ndarray, np.ndarray] | None]:
+    """Each robot's metrics on its samples after ``settle`` (s), the truth at every sample,
+    and (``align``) the rigid transform that put the estimates onto the truth first."""
+    per_robot: dict[int, dict[str, Any]] = {}
     truths = {}
-    settle = t_start + (UNKNOWN_START_SETTLE_S if unknown_start else -1.0)
     scored = {rid: tr.after(settle) for rid, tr in tracks.items()}
     scored_truth = {}
     for rid, tr in tracks.items():
         truths[rid] = truth_at(rid, np.asarray(tr.t))
         scored_truth[rid] = truths[rid][np.asarray(tr.t) > settle]  # Track.after's samples
     alignment = None
-    if unknown_start and not known_map:
+    if align:
         pairs = [(np.asarray(tr.mean)[:, :2], scored_truth[rid][:, :2])
                  for rid, tr in scored.items() if tr.t]  # fmt: skip
         if pairs:
@@ -133,13 +196,12 @@ def run_events(
         per_robot[rid] = track_metrics(tr, scored_truth[rid])
         if trajectory_dir is not None:
             write_tum(Path(trajectory_dir) / f"robot{rid}.tum", tr)
-    lms = est.landmarks()
-    if alignment is not None:
-        R, tvec = alignment
-        lms = {k: (R @ m + tvec, R @ c @ R.T) for k, (m, c) in lms.items()}
-    lm_rmse, n_lm = landmark_rmse(lms, landmarks_truth)
-    span = (events[-1].t - t_start) if events else 0.0
-    joins = {}
+    return per_robot, truths, alignment
+
+
+def _joins_json(est: StreamingEstimator, t_start: float) -> dict[str, list[dict[str, Any]]]:
+    """Each robot's joins (and relocalizations), data times from ``t_start``."""
+    joins: dict[str, list[dict[str, Any]]] = {}
     for j in est.joins:
         joins.setdefault(str(j.robot), []).append(
             {
@@ -150,31 +212,7 @@ def run_events(
                 "sigma_m": round(j.sigma_m, 3),
             }
         )
-    return {
-        "estimator": estimator,
-        "particles": cfg.particles if estimator in ("pso-fastslam", "fastslam") else None,
-        **summarize(per_robot),
-        "rmse_landmark_m": lm_rmse,
-        "landmarks_estimated": n_lm,
-        "steps": est.counters.odometry + est.counters.observations,
-        "observation_events": est.counters.observations,
-        "wall_s": wall,
-        "data_s": span,
-        "realtime_factor": span / wall if wall > 0 else float("inf"),
-        "robots": {str(k): v for k, v in per_robot.items()},
-        "unknown_start": unknown_start,
-        "surveyed_map": bool(known_map),
-        "scored_after_s": max(0.0, settle - t_start),
-        "aligned": alignment is not None,
-        **_alignment_json(alignment),
-        "joins": joins,
-        "never_joined": sorted(r for r in robots if str(r) not in joins and not tracks[r].t),
-        "counters": {k: v for k, v in vars(est.counters).items()},
-        "_estimator": est,
-        "_tracks": tracks,
-        "_truth": truths,
-        "_landmarks_truth": landmarks_truth,
-    }
+    return joins
 
 
 def _alignment_json(alignment: tuple[np.ndarray, np.ndarray] | None) -> dict[str, Any]:
@@ -302,7 +340,7 @@ def run_sim(
                 np.interp(t, tr[:, 0], th),
             ]
         )
-        out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        out[:, 2] = wrap(out[:, 2])
         return out
 
     res = run_events(
