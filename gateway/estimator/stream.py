@@ -432,24 +432,10 @@ class StreamingEstimator:
                 if _behind(track, event.t):
                     self.counters.late_applied += 1
                 self._count(event)
-<<<<<<< HEAD
                 if event.after_loss and self._frame_after_loss(robot, track, event.t):
-                    self._hold(robot, event)
+                    self.finder.hold(robot, event)
                     return
-                self._observations(robot, track, event)
-            case Ranges() if _behind(track, event.t) > self.config.late_tolerance_s:
-                self.counters.late += 1
-            case Ranges():
-                if _behind(track, event.t):
-                    self.counters.late_applied += 1
-                self._count(event)
-                if event.after_loss and self._frame_after_loss(robot, track, event.t):
-                    self._hold(robot, event)
-                    return
-                self._ranges(robot, track, event)
-=======
                 self._batch(robot, track, event)
->>>>>>> main
 
     def _count(self, event: Odometry | Observations | Ranges) -> None:
         if isinstance(event, Odometry):
@@ -473,7 +459,6 @@ class StreamingEstimator:
         if event.after_loss and gap > self.config.tracking.rejoin_gap_s:
             self.finder.relocalize(robot, track, event.v, event.w)
 
-<<<<<<< HEAD
     def _frame_after_loss(self, robot: int, track: Track, t: float) -> bool:
         """A frame is the first message after a radio loss: the gap it ends is applied before
         the frame (as a command after a loss would), and the command holding counts from ``t``
@@ -481,25 +466,21 @@ class StreamingEstimator:
         re-find the robot, which is now held."""
         advance(self.backend, robot, track, t)
         gap = track.since_command(t)
-        if gap > self.config.motion.gap_s:
+        if gap > self.config.tracking.gap_s:
             self._gap(robot, track, gap)
         if track.odom_t is not None:
             track.odom_t = max(track.odom_t, t)
-        if gap > self.config.join.rejoin_gap_s:
-            self._relocalize(robot, track, track.v, track.w)
+        if gap > self.config.tracking.rejoin_gap_s:
+            self.finder.relocalize(robot, track, track.v, track.w)
             return True
         return False
 
-    def _observations(self, robot: int, track: Track, event: Observations) -> None:
-        t, items = event.t, event.items
-=======
     def _batch(self, robot: int, track: Track, event: Observations | Ranges) -> None:
         """A batch of observations (or ranges) taken by tracked ``robot``: applied at its time
         (a late one within the tolerance at the track's time, aged); sightings (ranges) of held
         robots become their anchors; the monitor judges the frame's NIS."""
         ranges = isinstance(event, Ranges)
         t, items = event.t, cast(tuple[Obs | RangeObs, ...], event.items)
->>>>>>> main
         if lag := _behind(track, t):  # late, within the tolerance: applied now, aged
             t, items = track.t, tuple(_aged(o, lag, track.v, track.w) for o in items)
         advance(self.backend, robot, track, t)
@@ -542,17 +523,7 @@ class StreamingEstimator:
             case Observations() | Ranges() if _behind(track, event.t) <= tolerance:
                 landmarks = tuple(o for o in event.items if not o.is_robot)
                 if landmarks:
-<<<<<<< HEAD
-                    self._observations(
-                        robot, track, replace(event, items=landmarks, after_loss=False)
-                    )
-            case Ranges() if _behind(track, event.t) <= self.config.late_tolerance_s:
-                anchors = tuple(o for o in event.items if not o.is_robot)
-                if anchors:
-                    self._ranges(robot, track, replace(event, items=anchors, after_loss=False))
-=======
-                    self._batch(robot, track, replace(event, items=landmarks))
->>>>>>> main
+                    self._batch(robot, track, replace(event, items=landmarks, after_loss=False))
 
     # --- outputs -----------------------------------------------------------------------
     def estimate(
