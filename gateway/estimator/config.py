@@ -311,8 +311,7 @@ class FilterConfig(_Section):
         "when a resampling keeps fewer distinct particles than this fraction of N, every "
         "robot's resampled poses are jittered with a Gaussian kernel of covariance "
         "h^2 * (that robot's weighted pose covariance before resampling, m^2 and rad^2), "
-        "h = (4 / (N_eff (d + 2)))^(1 / (d + 4)), d = 3, N_eff the weights' effective sample "
-        "size before resampling; 0 turns it off (dimensionless)",
+        "h = (4 / (N (d + 2)))^(1 / (d + 4)), d = 3; 0 turns it off (dimensionless)",
     )
     roughen_window_s: float = Field(
         5.0,
@@ -327,8 +326,8 @@ class FilterConfig(_Section):
         ge=0,
         description="multiplies the optimal Gaussian-kernel bandwidth h of the regularized "
         "resampling (dimensionless; 1 = the optimum for a Gaussian posterior; 1.25 measured: "
-        "with 1 the served sigma after outages was over-confident in 4 of 12 seeds of "
-        "tests/test_gap_consistency.py's world, with 1.25 in none of 14)",
+        "the served sigma after outages not over-confident in tests/test_gap_consistency.py's "
+        "world, seeds 0-3, README 'Served σ after radio outages')",
     )
     motion: MotionNoise = MotionNoise()
     sensor: SensorNoise = SensorNoise()

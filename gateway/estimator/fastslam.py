@@ -467,7 +467,9 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         few = np.unique(idx).size < self.config.roughen_distinct_fraction * tm.n
         for rp in self.poses.values():
             kernel = (
-                self._roughening_kernel(rp, w, n_eff) if few and rp.t <= rp.roughen_until else None
+                self._roughening_kernel(rp, w, float(tm.n))
+                if few and rp.t <= rp.roughen_until
+                else None
             )
             rp.xbar, rp.sigma = rp.xbar[idx], rp.sigma[idx]
             if kernel is not None:
@@ -480,14 +482,14 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         self.resamples += 1
         return True, n_eff
 
-    def _roughening_kernel(self, rp: RobotPoses, w: np.ndarray, n_eff: float) -> np.ndarray:
+    def _roughening_kernel(self, rp: RobotPoses, w: np.ndarray, n: float) -> np.ndarray:
         """The regularized resampling's jitter covariance for one robot (3x3, m^2 and rad^2):
         ``h^2`` times the weighted covariance of its particles' poses (heading about the
-        circular mean), ``h`` the optimal Gaussian-kernel bandwidth in 3-D for as many samples
-        as the weights are worth (``n_eff`` before resampling, not ``N``: the density is
-        estimated from that many)."""
+        circular mean), ``h`` the optimal Gaussian-kernel bandwidth in 3-D for ``n`` samples
+        (``N``: a bandwidth from the weights' N_eff, larger, compounds over the resamplings
+        of a window into runaway spread where observations are gated away)."""
         d = 3
-        h = self.config.roughen_bandwidth_scale * (4.0 / (n_eff * (d + 2))) ** (1.0 / (d + 4))
+        h = self.config.roughen_bandwidth_scale * (4.0 / (n * (d + 2))) ** (1.0 / (d + 4))
         mean_th = np.arctan2(w @ np.sin(rp.xbar[:, 2]), w @ np.cos(rp.xbar[:, 2]))
         e = rp.xbar - np.array([w @ rp.xbar[:, 0], w @ rp.xbar[:, 1], mean_th])
         e[:, 2] = wrap(e[:, 2])
