@@ -303,6 +303,32 @@ class FilterConfig(_Section):
     REMOVED: ClassVar[dict[str, str]] = FILTER_REMOVED
     particles: int = Field(100, ge=1, le=100_000)
     resample_threshold: float = Field(0.5, gt=0, le=1, description="resample when N_eff < this*N")
+    roughen_distinct_fraction: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="particle filters, regularized resampling (Musso, Oudjane & Le Gland): "
+        "when a resampling keeps fewer distinct particles than this fraction of N, every "
+        "robot's resampled poses are jittered with a Gaussian kernel of covariance "
+        "h^2 * (that robot's weighted pose covariance before resampling, m^2 and rad^2), "
+        "h = (4 / (N (d + 2)))^(1 / (d + 4)), d = 3; 0 turns it off (dimensionless)",
+    )
+    roughen_window_s: float = Field(
+        5.0,
+        ge=0,
+        description="particle filters: a robot's poses are regularized at resampling only "
+        "this long (s, robot clock) after its pose was spread by a radio gap or a "
+        "re-localization, when the joint set degenerates on its wide posterior; elsewhere "
+        "the jitter would detach the poses from the map they built (0: never)",
+    )
+    roughen_bandwidth_scale: float = Field(
+        1.25,
+        ge=0,
+        description="multiplies the optimal Gaussian-kernel bandwidth h of the regularized "
+        "resampling (dimensionless; 1 = the optimum for a Gaussian posterior; 1.25 measured: "
+        "the served sigma after outages not over-confident in tests/test_gap_consistency.py's "
+        "world, seeds 0-3, README 'Served σ after radio outages')",
+    )
     motion: MotionNoise = MotionNoise()
     sensor: SensorNoise = SensorNoise()
     robot_sensor: SensorNoise | None = Field(
