@@ -466,15 +466,11 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         # Regularized resampling where the set degenerated on a robot's post-gap posterior.
         few = np.unique(idx).size < self.config.roughen_distinct_fraction * tm.n
         for rp in self.poses.values():
-            kernel = (
-                self._roughening_kernel(rp, w, float(tm.n))
-                if few and rp.t <= rp.roughen_until
-                else None
-            )
+            before = rp.xbar
             rp.xbar, rp.sigma = rp.xbar[idx], rp.sigma[idx]
-            if kernel is not None:
-                rp.xbar = rp.xbar + rp.rng.multivariate_normal(np.zeros(3), kernel, size=tm.n)
-                rp.xbar[:, 2] = wrap(rp.xbar[:, 2])
+            if few and rp.t <= rp.roughen_until:
+                scale = self.config.roughen_bandwidth_scale
+                rp.xbar = roughened(before, rp.xbar, w, scale, rp.rng)
                 self.roughenings += 1
         tm.lm_mu, tm.lm_P = tm.lm_mu[idx], tm.lm_P[idx]
         self.rings.resample(idx)
@@ -482,19 +478,27 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         self.resamples += 1
         return True, n_eff
 
-    def _roughening_kernel(self, rp: RobotPoses, w: np.ndarray, n: float) -> np.ndarray:
-        """The regularized resampling's jitter covariance for one robot (3x3, m^2 and rad^2):
-        ``h^2`` times the weighted covariance of its particles' poses (heading about the
-        circular mean), ``h`` the optimal Gaussian-kernel bandwidth in 3-D for ``n`` samples
-        (``N``: a bandwidth from the weights' N_eff, larger, compounds over the resamplings
-        of a window into runaway spread where observations are gated away)."""
-        d = 3
-        h = self.config.roughen_bandwidth_scale * (4.0 / (n * (d + 2))) ** (1.0 / (d + 4))
-        mean_th = np.arctan2(w @ np.sin(rp.xbar[:, 2]), w @ np.cos(rp.xbar[:, 2]))
-        e = rp.xbar - np.array([w @ rp.xbar[:, 0], w @ rp.xbar[:, 1], mean_th])
-        e[:, 2] = wrap(e[:, 2])
-        cov = np.einsum("n,na,nb->ab", w, e, e)
-        return h * h * 0.5 * (cov + cov.T)
+
+
+def roughened(
+    before: np.ndarray, after: np.ndarray, w: np.ndarray, scale: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Regularized resampling's jitter for one robot: the resampled poses ``after`` (N, 3)
+    plus N(0, h^2 C), C the weighted covariance (m^2, rad^2) of the poses ``before``
+    resampling with weights ``w`` (heading about the circular mean), ``h`` ``scale`` times
+    the optimal Gaussian-kernel bandwidth in 3-D for N samples (a bandwidth from the
+    weights' N_eff, larger, compounds over the resamplings of a window into runaway spread
+    where observations are gated away)."""
+    n, d = len(after), 3
+    h = scale * (4.0 / (n * (d + 2))) ** (1.0 / (d + 4))
+    mean_th = np.arctan2(w @ np.sin(before[:, 2]), w @ np.cos(before[:, 2]))
+    e = before - np.array([w @ before[:, 0], w @ before[:, 1], mean_th])
+    e[:, 2] = wrap(e[:, 2])
+    cov = np.einsum("n,na,nb->ab", w, e, e)
+    kernel = h * h * 0.5 * (cov + cov.T)
+    out = after + rng.multivariate_normal(np.zeros(3), kernel, size=n)
+    out[:, 2] = wrap(out[:, 2])
+    return out
 
 
 def low_variance_indices(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:

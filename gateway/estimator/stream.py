@@ -124,6 +124,22 @@ def _split(event: Released) -> tuple[Released, Released | None]:
     return now, rest
 
 
+Command = tuple[float, float]  # (v m/s, w rad/s)
+
+
+def _count(counters: StreamCounters, event: Odometry | Observations | Ranges) -> None:
+    if isinstance(event, Odometry):
+        counters.odometry += 1
+    else:
+        counters.observations += 1
+
+
+def _initial_cov(config: FilterConfig) -> np.ndarray:
+    """A start pose's covariance (m^2, rad^2) when the caller gives none."""
+    sxy, sth = config.initial_sigma_xy, config.initial_sigma_theta
+    return np.diag([sxy**2, sxy**2, sth**2])
+
+
 def _behind(track: Track, t: float) -> float:
     """How far (s) ``t`` is behind the track's clock; 0 if it is not (to within 1 ns)."""
     return track.t - t if t < track.t - CLOCK_EPSILON_S else 0.0
@@ -253,11 +269,7 @@ class StreamingEstimator:
 
     # --- robots ------------------------------------------------------------------------
     def add_robot(
-        self,
-        robot: int,
-        t: float,
-        pose: Iterable[float] | None,
-        cov: np.ndarray | None = None,
+        self, robot: int, t: float, pose: Iterable[float] | None, cov: np.ndarray | None = None
     ) -> None:
         """Start tracking ``robot`` at ``pose`` (x m, y m, yaw rad) at time ``t``.
 
@@ -281,10 +293,8 @@ class StreamingEstimator:
             raise EstimatorError(f"bad initial pose {p!r} at t={t}")
         if robot in self.tracks:
             raise EstimatorError(f"robot {robot} already tracked")
-        if cov is None:
-            sxy, sth = self.config.initial_sigma_xy, self.config.initial_sigma_theta
-            cov = np.diag([sxy**2, sxy**2, sth**2])
-        self.backend.add_robot(robot, t, p, np.asarray(cov, float))
+        cov = _initial_cov(self.config) if cov is None else np.asarray(cov, float)
+        self.backend.add_robot(robot, t, p, cov)
         self.tracks[robot] = Track(t)
         self.counters.robots_added += 1
 
@@ -374,9 +384,8 @@ class StreamingEstimator:
     def ranges(
         self, robot: int, t: float, readings: Iterable[RangeLike], after_loss: bool = False
     ) -> None:
-        """One batch of range-only readings taken by ``robot`` at ``t`` (metres as measured;
-        ``gateway.estimator.base.RangeObs``); refused before anything changes when
-        :func:`_bad_range` says why."""
+        """Range-only readings taken by ``robot`` at ``t`` (metres as measured; ``base.RangeObs``);
+        refused before anything changes when :func:`_bad_range` says why."""
         items = tuple(_range_obs(o) for o in readings)
         self._checked(_check_ranges, robot, t, items, self.config.range_sensor, self.surveyed)
         if items:
@@ -414,7 +423,7 @@ class StreamingEstimator:
                 self._define_frame(robot, event.t)
         if robot in self.held:
             if not isinstance(event, Reboot):
-                self._count(event)
+                _count(self.counters, event)
                 self.finder.hold(robot, event)
             return
         track, tolerance = self.tracks[robot], self.config.late_tolerance_s
@@ -424,24 +433,18 @@ class StreamingEstimator:
             case Odometry() if _behind(track, event.t):
                 self.counters.late += 1  # superseded by the newer command already holding
             case Odometry():
-                self._count(event)
+                _count(self.counters, event)
                 self._command(robot, track, event)
             case Observations() | Ranges() if _behind(track, event.t) > tolerance:
                 self.counters.late += 1  # would say more about the delay than about the world
             case Observations() | Ranges():
                 if _behind(track, event.t):
                     self.counters.late_applied += 1
-                self._count(event)
-                if event.after_loss and self._frame_after_loss(robot, track, event.t):
+                _count(self.counters, event)
+                if event.after_loss and self._resume(robot, track, event.t, None, True):
                     self.finder.hold(robot, event)
                     return
                 self._batch(robot, track, event)
-
-    def _count(self, event: Odometry | Observations | Ranges) -> None:
-        if isinstance(event, Odometry):
-            self.counters.odometry += 1
-        else:
-            self.counters.observations += 1
 
     # --- tracked robots ------------------------------------------------------------------
     def _reboot(self, robot: int, track: Track, t: float) -> None:
@@ -450,27 +453,22 @@ class StreamingEstimator:
         self.finder.relocalize(robot, track, 0.0, 0.0)
 
     def _command(self, robot: int, track: Track, event: Odometry) -> None:
-        t = event.t
-        advance(self.backend, robot, track, t)
-        gap = track.since_command(t)
-        if event.after_loss and gap > self.config.tracking.gap_s:
-            self._gap(robot, track, gap)
-        track.odom_t, track.v, track.w = t, event.v, event.w
-        if event.after_loss and gap > self.config.tracking.rejoin_gap_s:
-            self.finder.relocalize(robot, track, event.v, event.w)
+        self._resume(robot, track, event.t, (event.v, event.w), event.after_loss)
 
-    def _frame_after_loss(self, robot: int, track: Track, t: float) -> bool:
-        """A frame is the first message after a radio loss: the gap it ends is applied before
-        the frame (as a command after a loss would), and the command holding counts from ``t``
-        so the command that follows does not apply it again. True: the gap was long enough to
-        re-find the robot, which is now held."""
+    def _resume(self, robot: int, track: Track, t: float, cmd: Command | None, loss: bool) -> bool:
+        """Advance ``robot`` to ``t`` for a new command ``cmd`` (v, w), or for a frame (None: the
+        holding command counts from ``t`` on, so the next command does not apply the gap
+        again). After a radio ``loss`` the gap it ends spreads the pose first; True: the gap
+        was long enough to re-find the robot, which is now held."""
         advance(self.backend, robot, track, t)
         gap = track.since_command(t)
-        if gap > self.config.tracking.gap_s:
+        if loss and gap > self.config.tracking.gap_s:
             self._gap(robot, track, gap)
-        if track.odom_t is not None:
+        if cmd is not None:
+            track.odom_t, (track.v, track.w) = t, cmd
+        elif track.odom_t is not None:
             track.odom_t = max(track.odom_t, t)
-        if gap > self.config.tracking.rejoin_gap_s:
+        if loss and gap > self.config.tracking.rejoin_gap_s:
             self.finder.relocalize(robot, track, track.v, track.w)
             return True
         return False
