@@ -171,3 +171,22 @@ def test_kill_9_loses_at_most_the_unwritten_batch(tmp_path: Path) -> None:
     assert rows >= committed  # every committed batch survived
     assert rows >= handed - batch  # the batch in flight is all that can be lost
     assert json.dumps(rows)  # (an int)
+
+
+def test_a_republished_pose_is_not_stored_twice_so_every_counted_row_is_in_the_file(
+    tmp_path: Path,
+) -> None:
+    """The same estimate published again (same pose time) is thinned, and not stored by the
+    flush either: its row would replace the stored one, and ``rows_written`` would count a row
+    the file does not hold."""
+    s = HistoryStore(tmp_path / "h.sqlite", HistoryConfig(min_interval_s=0.2))
+    s.start()
+    p = {**pose(1, 1.0), "age": 0.0}
+    s.record([p], T0, 1.0)
+    s.record([{**p, "age": 0.1}], T0 + 0.1, 1.0)  # the same pose time, T0
+    s.flush(T0 + 1.0)
+    s.batches.join()
+    s.close()
+    with sqlite3.connect(tmp_path / "h.sqlite") as db:
+        assert db.execute("SELECT count(*) FROM poses").fetchone()[0] == 1
+    assert s.counters["rows_written"] == 1 and s.counters["rows_thinned"] == 1

@@ -280,8 +280,11 @@ class HistoryStore:
 
     def _flush(self, now: float) -> int:
         for rid, (p, t) in list(self._held.items()):
-            if now - self._last_t.get(rid, -math.inf) >= self.cfg.min_interval_s:
+            last = self._last_t.get(rid, -math.inf)
+            if now - last >= self.cfg.min_interval_s:
                 del self._held[rid]
+                if math.isfinite(last) and round(t * 1000) <= round(last * 1000):
+                    continue  # not newer than the stored row (the same ms would replace it)
                 row = pose_row(p, t)
                 if row is None:
                     continue
