@@ -35,6 +35,7 @@ from gateway.api.client import DaemonClient  # noqa: E402
 from gateway.datasets import mrclam  # noqa: E402
 from gateway.datasets.survey import format_survey  # noqa: E402
 from gateway.fake.coordinator import control  # noqa: E402
+from gateway.runtime.feed import drained as feed_drained  # noqa: E402
 
 MRCLAM = (ROOT / ".." / "shared" / "datasets" / "mrclam7").resolve()
 SAMPLE_PERIOD_S = 0.5  # zigloc eval's scoring grid
@@ -64,9 +65,7 @@ def drained(ctl: Path, sock: Path) -> bool:
             feed = c.request("STATUS")["counters"]["feed"]
     except (TimeoutError, OSError):
         return False
-    # every queued event was applied, merged into an earlier odometry run, or dropped
-    gone = feed["merged_odometry"] + feed["dropped_observations"] + feed["dropped_odometry"]
-    return feed["depth"] == 0 and feed["processed"] + gone >= feed["queued"]
+    return feed_drained(feed)
 
 
 def stream_poses(tmp: Path, cfg: Path, a: argparse.Namespace) -> tuple[dict, dict, dict]:

@@ -229,9 +229,9 @@ def drained(rig: Rig) -> bool:
         feed = rig.request("STATUS")["counters"]["feed"]
     except (TimeoutError, OSError):
         return False
-    # every queued event was applied, merged into an earlier odometry run, or dropped
-    gone = feed["merged_odometry"] + feed["dropped_observations"] + feed["dropped_odometry"]
-    return feed["depth"] == 0 and feed["processed"] + gone >= feed["queued"]
+    from gateway.runtime.feed import drained as feed_drained
+
+    return feed_drained(feed)
 
 
 DRAINED_CHECK_S = 0.5  # how often a watcher asks whether the daemon is done

@@ -113,6 +113,13 @@ def _commands(ev: EstimatorEvent | OdometryRun) -> tuple[tuple[float, float, flo
     return ((ev.t, ev.v, ev.w),) if isinstance(ev, Odometry) else ()
 
 
+def drained(feed: dict[str, Any]) -> bool:
+    """From the feed's counters (STATUS ``counters.feed``): the queue is empty and every event
+    queued was applied, merged into an earlier odometry run, or dropped."""
+    gone = feed["merged_odometry"] + feed["dropped_observations"] + feed["dropped_odometry"]
+    return feed["depth"] == 0 and feed["processed"] + gone >= feed["queued"]
+
+
 LATENCY_PARTS = ("reorder_hold", "frame_to_estimate", "estimate_to_published")
 
 
