@@ -329,6 +329,15 @@ class FilterConfig(_Section):
         "the served sigma after outages not over-confident in tests/test_gap_consistency.py's "
         "world, seeds 0-3, README 'Served σ after radio outages')",
     )
+    gap_posterior_window_s: float = Field(
+        10.0,
+        ge=0,
+        description="particle filters: after a radio gap or a re-localization, a robot's "
+        "posterior is also kept as one Gaussian (the spread, odometry noise and each frame's "
+        "information, gateway/estimator/gap_floor.py) for at most this long (s, robot clock), "
+        "and the served covariance is at least that Gaussian until the particle mixture "
+        "covers it (0: off)",
+    )
     motion: MotionNoise = MotionNoise()
     sensor: SensorNoise = SensorNoise()
     robot_sensor: SensorNoise | None = Field(

@@ -71,6 +71,7 @@ from gateway.estimator import compiled as kernels
 from gateway.estimator.base import Backend, Obs, RangeObs, RobotEstimate, UpdateStats, obs_arrays
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.fastslam_range import RangeOnlyParticles
+from gateway.estimator.gap_floor import GapPosterior
 from gateway.estimator.likelihood import RangeTargets, Targets
 from gateway.estimator.models import wrap
 from gateway.estimator.pso import run_swarm
@@ -90,6 +91,7 @@ class RobotPoses:
     t: float = 0.0
     updates: int = 0
     roughen_until: float = -np.inf  # robot clock (s) until which resampling regularizes it
+    gap_posterior: GapPosterior | None = None  # the served covariance's floor after a gap
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
 
 
@@ -215,6 +217,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         rp.xbar = np.tile(np.asarray(pose, float), (self.config.particles, 1))
         rp.sigma = np.tile(np.asarray(cov, float), (self.config.particles, 1, 1))
         rp.t = t
+        rp.gap_posterior = None
 
     def predict(self, rid: int, dt: float, v: float, w: float) -> None:
         rp = self.poses[rid]
@@ -231,12 +234,17 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         mo = self.config.motion
         m = kernels.path_moments(segs, mo.alpha_v, mo.q_v, mo.alpha_w, mo.q_w)
         kernels.propagate(rp.xbar, rp.sigma, m, mo.q_xy)
+        if rp.gap_posterior is not None:
+            rp.gap_posterior.propagate(m, mo.q_xy)
 
     def diffuse(self, rid: int, cov: np.ndarray) -> None:
         """Unseen motion: half of ``cov`` scatters the particles (diversity for the swarm to
         search), half widens each particle's own Gaussian (the prior the proposal uses)."""
         rp = self.poses[rid]
         self._flush(rp)
+        if self.config.gap_posterior_window_s > 0:
+            served = self.robot_estimates([rid])[rid]
+            rp.gap_posterior = GapPosterior(served.mean, served.cov + cov, rp.t)
         half = 0.5 * np.asarray(cov, float)
         rp.xbar += rp.rng.multivariate_normal(np.zeros(3), half, size=len(rp.xbar))
         rp.xbar[:, 2] = wrap(rp.xbar[:, 2])
@@ -267,19 +275,23 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             extra = np.array([self.consider.robot_var.get(r, 0.0) for r in rids])
             cov[:, 0, 0] += extra
             cov[:, 1, 1] += extra
+        for k, r in enumerate(rids):
+            if (g := self._gap_posterior(self.poses[r])) is not None:
+                cov[k] += g.uncovered(cov[k])
         n_eff = float(1.0 / np.sum(w * w))
         return {
             r: RobotEstimate(r, self.poses[r].t, mean[k], cov[k], n_eff, self.poses[r].updates)
             for k, r in enumerate(rids)
         }
 
-    def landmarks(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """Each landmark's particle-mixture mean and covariance (world frame, m)."""
+    def landmarks(self, ids: list[int] | None = None) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Each landmark's (or ``ids``') particle-mixture mean and covariance (world frame,
+        m)."""
         tm = self.team
         if not tm.slots:
             return {}
         w = tm.weights()
-        ids = list(tm.slots)
+        ids = list(tm.slots) if ids is None else ids
         idx = np.array([tm.slots[i] for i in ids])
         mu = tm.lm_mu[:, idx]
         m = np.einsum("n,nla->la", w, mu)
@@ -324,6 +336,8 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             self._record_sightings(rid, rp, lm_obs)
         seen_z = obs_arrays(seen, self.config.sensor) if seen else None  # (z, r11, r22)
         targets = self._targets(seen, seen_z, rb_obs)
+        if self._gap_posterior(rp) is not None:
+            self._observe_gap_posterior(rp, seen, seen_z, rb_obs)
         x, dlogw = self._sample_pose(rp, targets, stats)
         bad = ~np.isfinite(dlogw)
         if bad.any():  # a degenerate geometry: such particles lose their weight, not the filter
@@ -342,7 +356,56 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             self._condition_observed_robot(self.poses[o.subject], x, o)
         rp.updates += 1
         stats.resampled, stats.n_eff = self._maybe_resample(rp.rng)
+        if rp.gap_posterior is not None:
+            self._end_gap_posterior_if_covered(rid, rp)
         return stats
+
+    # --- the served covariance's floor after a gap (gap_floor.py) -------------------------
+    def _gap_posterior(self, rp: RobotPoses) -> GapPosterior | None:
+        """The robot's post-gap Gaussian, if it has one still within its window."""
+        g = rp.gap_posterior
+        if g is not None and rp.t > g.t0 + self.config.gap_posterior_window_s:
+            rp.gap_posterior = g = None
+        return g
+
+    def _observe_gap_posterior(
+        self, rp: RobotPoses, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None,
+        rb_obs: list[Obs],
+    ) -> None:  # fmt: skip
+        """The frame's mapped landmarks and seen robots as information on the post-gap
+        Gaussian, at the particles' weighted mean pose before the frame; each target's
+        mixture covariance (and the map's consider variance) in the measurement noise."""
+        assert rp.gap_posterior is not None
+        w = self.team.weights()
+        mean = np.array([w @ rp.xbar[:, 0], w @ rp.xbar[:, 1],
+                         np.arctan2(w @ np.sin(rp.xbar[:, 2]), w @ np.cos(rp.xbar[:, 2]))])  # fmt: skip
+        pos, cov, zs, r11s, r22s = [], [], [], [], []
+        if seen:
+            assert seen_z is not None
+            for lid, (m, P) in self.landmarks([o.subject for o in seen]).items():
+                pos.append(m), cov.append(P)
+            zs.append(seen_z[0]), r11s.append(seen_z[1]), r22s.append(seen_z[2])
+        if rb_obs:
+            others = self.robot_estimates([o.subject for o in rb_obs])
+            for o in rb_obs:
+                pos.append(others[o.subject].mean[:2]), cov.append(others[o.subject].cov[:2, :2])
+            z, r11, r22 = obs_arrays(rb_obs, self.robot_sensor)
+            zs.append(z), r11s.append(r11), r22s.append(r22)
+        if not pos:
+            return
+        cat = np.concatenate
+        rp.gap_posterior.observe(
+            mean, np.array(pos), np.array(cov), cat(zs), cat(r11s), cat(r22s),
+            self.config.sensor.gate_nis,
+        )  # fmt: skip
+
+    def _end_gap_posterior_if_covered(self, rid: int, rp: RobotPoses) -> None:
+        """Drop the post-gap Gaussian once the particle mixture covers it."""
+        g = rp.gap_posterior
+        rp.gap_posterior = None
+        mixture = self.robot_estimates([rid])[rid].cov
+        if g is not None and np.any(g.uncovered(mixture)):
+            rp.gap_posterior = g
 
     def _record_sightings(self, rid: int, rp: RobotPoses, lm_obs: list[Obs]) -> None:
         """Feed :class:`MapConsider` with the observer's particle position variance (per axis,
