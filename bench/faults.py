@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 from _util import wait  # noqa: E402
 
 from gateway.api.client import DaemonClient  # noqa: E402
-from gateway.estimator.metrics import effective_samples, nees_band  # noqa: E402
+from gateway.estimator.metrics import nees_band, nees_effective_samples  # noqa: E402
 from gateway.estimator.models import wrap  # noqa: E402
 from gateway.fake.coordinator import control  # noqa: E402
 from gateway.tools.demo import write_config  # noqa: E402
@@ -48,12 +48,16 @@ SAMPLE_S = 0.5
 
 class Score(NamedTuple):
     """One served pose against the truth at its own time: position error (m), the x-y NEES
-    (2x2 covariance, dof 2) and the x-y-heading NEES (3x3 covariance, dof 3)."""
+    (2x2 covariance, dof 2) and the x-y-heading NEES (3x3 covariance, dof 3), and the
+    whitened errors ``L^-1 e`` behind them (``L`` the covariance's Cholesky factor; NaN if
+    the covariance is not positive definite)."""
 
     robot: int
     error_m: float
     nees2: float
     nees3: float
+    z2: tuple[float, float] = (math.nan, math.nan)
+    z3: tuple[float, float, float] = (math.nan, math.nan, math.nan)
 
 
 def scores(c: DaemonClient, ctl: Path, trace: TextIO | None = None) -> list[Score]:
@@ -69,11 +73,13 @@ def scores(c: DaemonClient, ctl: Path, trace: TextIO | None = None) -> list[Scor
         e = np.array([p["x"] - tr[0], p["y"] - tr[1], float(wrap(p["yaw"] - tr[2]))])
         cov = np.asarray(p["cov"], float).reshape(3, 3)
         try:
-            n2 = float(e[:2] @ np.linalg.solve(cov[:2, :2], e[:2]))
-            n3 = float(e @ np.linalg.solve(cov, e))
+            z2 = np.linalg.solve(np.linalg.cholesky(cov[:2, :2]), e[:2])
+            z3 = np.linalg.solve(np.linalg.cholesky(cov), e)
+            n2, n3 = float(z2 @ z2), float(z3 @ z3)
+            w2, w3 = (float(z2[0]), float(z2[1])), (float(z3[0]), float(z3[1]), float(z3[2]))
+            out.append(Score(int(p["robot"]), math.hypot(e[0], e[1]), n2, n3, w2, w3))
         except np.linalg.LinAlgError:
-            n2 = n3 = math.inf
-        out.append(Score(int(p["robot"]), math.hypot(e[0], e[1]), n2, n3))
+            out.append(Score(int(p["robot"]), math.hypot(e[0], e[1]), math.inf, math.inf))
         if trace is not None:
             trace.write(json.dumps({"wall": time.monotonic(), "pose": p, "truth": tr}) + "\n")
     return out
@@ -190,10 +196,11 @@ def summary(label: str, r: dict) -> None:
 
 def consistency(phase: str, xs: list[Score]) -> bool:
     """Per robot, in ``phase``: the mean NEES of x-y (2x2 covariance, dof 2) and of
-    x-y-heading (3x3, dof 3) against the 95 % band of a consistent estimate's mean over as
-    many independent samples as the correlated series is worth (``effective_samples`` of the
-    NEES series; the samples of one robot 0.5 s apart are far from independent). True if
-    every robot's mean is inside its band."""
+    x-y-heading (3x3, dof 3) against the two-sided 95 % band of a consistent estimate's mean
+    over as many independent samples as the correlated series is worth
+    (``nees_effective_samples`` of the whitened errors: the samples of one robot 0.5 s apart
+    are far from independent). Each robot's verdict: ok, OVER (over-confident) or UNDER
+    (under-confident). True if every robot's mean is inside its band."""
     ok = True
     print(f"{phase}, per robot:")
     for robot in sorted({x.robot for x in xs}):
@@ -202,17 +209,17 @@ def consistency(phase: str, xs: list[Score]) -> bool:
             continue
         worst = max(mine, key=lambda x: x.nees2)
         parts = []
-        for dof, v in (
-            (2, np.array([x.nees2 for x in mine])),
-            (3, np.array([x.nees3 for x in mine])),
+        for dof, v, z in (
+            (2, np.array([x.nees2 for x in mine]), np.array([x.z2 for x in mine])),
+            (3, np.array([x.nees3 for x in mine]), np.array([x.z3 for x in mine])),
         ):
-            n_eff = effective_samples(v)
+            n_eff = nees_effective_samples(z)
             lo, hi = nees_band(n_eff, dof)
             inside = lo <= v.mean() <= hi
             ok &= inside
+            verdict = "ok" if inside else ("OVER" if v.mean() > hi else "UNDER")
             parts.append(
-                f"NEES{dof} {v.mean():.2f} in [{lo:.2f}, {hi:.2f}] (n_eff {n_eff:.0f}) "
-                + ("ok" if inside else "OUT")
+                f"NEES{dof} {v.mean():.2f} in [{lo:.2f}, {hi:.2f}] (n_eff {n_eff:.1f}) {verdict}"
             )
         rmse = math.sqrt(sum(x.error_m**2 for x in mine) / len(mine))
         print(

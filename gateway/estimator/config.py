@@ -335,8 +335,7 @@ class FilterConfig(_Section):
         description="particle filters: after a radio gap or a re-localization, a robot's "
         "posterior is also kept as one Gaussian (the spread, odometry noise and each frame's "
         "information, gateway/estimator/gap_floor.py) for at most this long (s, robot clock), "
-        "and the served covariance is at least that Gaussian until the particle mixture "
-        "covers it (0: off)",
+        "and the served covariance is at least that Gaussian meanwhile (0: off)",
     )
     motion: MotionNoise = MotionNoise()
     sensor: SensorNoise = SensorNoise()

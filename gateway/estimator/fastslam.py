@@ -242,9 +242,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         search), half widens each particle's own Gaussian (the prior the proposal uses)."""
         rp = self.poses[rid]
         self._flush(rp)
-        if self.config.gap_posterior_window_s > 0:
-            served = self.robot_estimates([rid])[rid]
-            rp.gap_posterior = GapPosterior(served.mean, served.cov + cov, rp.t)
+        start_gap_posterior(self, rid, rp, cov)
         half = 0.5 * np.asarray(cov, float)
         rp.xbar += rp.rng.multivariate_normal(np.zeros(3), half, size=len(rp.xbar))
         rp.xbar[:, 2] = wrap(rp.xbar[:, 2])
@@ -275,9 +273,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             extra = np.array([self.consider.robot_var.get(r, 0.0) for r in rids])
             cov[:, 0, 0] += extra
             cov[:, 1, 1] += extra
-        for k, r in enumerate(rids):
-            if (g := self._gap_posterior(self.poses[r])) is not None:
-                cov[k] += g.uncovered(cov[k])
+        cov += gap_floors([self.poses[r] for r in rids], cov, self.config.gap_posterior_window_s)
         n_eff = float(1.0 / np.sum(w * w))
         return {
             r: RobotEstimate(r, self.poses[r].t, mean[k], cov[k], n_eff, self.poses[r].updates)
@@ -285,8 +281,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         }
 
     def landmarks(self, ids: list[int] | None = None) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """Each landmark's (or ``ids``') particle-mixture mean and covariance (world frame,
-        m)."""
+        """Each landmark's (or ``ids``') particle-mixture mean and covariance (world, m)."""
         tm = self.team
         if not tm.slots:
             return {}
@@ -333,11 +328,10 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         seen, later = _unique_subjects(seen)
         new, later_new = _unique_subjects(new)
         if lm_obs:
-            self._record_sightings(rid, rp, lm_obs)
+            record_sightings(self, rid, rp, lm_obs)
         seen_z = obs_arrays(seen, self.config.sensor) if seen else None  # (z, r11, r22)
         targets = self._targets(seen, seen_z, rb_obs)
-        if self._gap_posterior(rp) is not None:
-            self._observe_gap_posterior(rp, seen, seen_z, rb_obs)
+        observe_gap_posterior(self, rp, seen, seen_z, rb_obs)
         x, dlogw = self._sample_pose(rp, targets, stats)
         bad = ~np.isfinite(dlogw)
         if bad.any():  # a degenerate geometry: such particles lose their weight, not the filter
@@ -356,67 +350,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             self._condition_observed_robot(self.poses[o.subject], x, o)
         rp.updates += 1
         stats.resampled, stats.n_eff = self._maybe_resample(rp.rng)
-        if rp.gap_posterior is not None:
-            self._end_gap_posterior_if_covered(rid, rp)
         return stats
-
-    # --- the served covariance's floor after a gap (gap_floor.py) -------------------------
-    def _gap_posterior(self, rp: RobotPoses) -> GapPosterior | None:
-        """The robot's post-gap Gaussian, if it has one still within its window."""
-        g = rp.gap_posterior
-        if g is not None and rp.t > g.t0 + self.config.gap_posterior_window_s:
-            rp.gap_posterior = g = None
-        return g
-
-    def _observe_gap_posterior(
-        self, rp: RobotPoses, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None,
-        rb_obs: list[Obs],
-    ) -> None:  # fmt: skip
-        """The frame's mapped landmarks and seen robots as information on the post-gap
-        Gaussian, at the particles' weighted mean pose before the frame; each target's
-        mixture covariance (and the map's consider variance) in the measurement noise."""
-        assert rp.gap_posterior is not None
-        w = self.team.weights()
-        mean = np.array([w @ rp.xbar[:, 0], w @ rp.xbar[:, 1],
-                         np.arctan2(w @ np.sin(rp.xbar[:, 2]), w @ np.cos(rp.xbar[:, 2]))])  # fmt: skip
-        pos, cov, zs, r11s, r22s = [], [], [], [], []
-        if seen:
-            assert seen_z is not None
-            for lid, (m, P) in self.landmarks([o.subject for o in seen]).items():
-                pos.append(m), cov.append(P)
-            zs.append(seen_z[0]), r11s.append(seen_z[1]), r22s.append(seen_z[2])
-        if rb_obs:
-            others = self.robot_estimates([o.subject for o in rb_obs])
-            for o in rb_obs:
-                pos.append(others[o.subject].mean[:2]), cov.append(others[o.subject].cov[:2, :2])
-            z, r11, r22 = obs_arrays(rb_obs, self.robot_sensor)
-            zs.append(z), r11s.append(r11), r22s.append(r22)
-        if not pos:
-            return
-        cat = np.concatenate
-        rp.gap_posterior.observe(
-            mean, np.array(pos), np.array(cov), cat(zs), cat(r11s), cat(r22s),
-            self.config.sensor.gate_nis,
-        )  # fmt: skip
-
-    def _end_gap_posterior_if_covered(self, rid: int, rp: RobotPoses) -> None:
-        """Drop the post-gap Gaussian once the particle mixture covers it."""
-        g = rp.gap_posterior
-        rp.gap_posterior = None
-        mixture = self.robot_estimates([rid])[rid].cov
-        if g is not None and np.any(g.uncovered(mixture)):
-            rp.gap_posterior = g
-
-    def _record_sightings(self, rid: int, rp: RobotPoses, lm_obs: list[Obs]) -> None:
-        """Feed :class:`MapConsider` with the observer's particle position variance (per axis,
-        m^2, before this update) and the sightings' measurement variances."""
-        w = self.team.weights()
-        xy = rp.xbar[:, :2]
-        m = w @ xy
-        spread = w @ (xy * xy).sum(1) - m @ m  # E|x|^2 - |E x|^2
-        var = 0.5 * float(spread + w @ (rp.sigma[:, 0, 0] + rp.sigma[:, 1, 1]))
-        z, r11, r22 = obs_arrays(lm_obs, self.config.sensor)
-        self.consider.sighted(rid, var, [o.subject for o in lm_obs], z[:, 0], r11, r22)
 
     def _targets(
         self, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None, rb_obs: list[Obs]
@@ -541,6 +475,76 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         self.resamples += 1
         return True, n_eff
 
+
+def record_sightings(be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs]) -> None:
+    """Feed :class:`MapConsider` with the observer's particle position variance (per axis,
+    m^2, before this update) and the sightings' measurement variances."""
+    w = be.team.weights()
+    xy = rp.xbar[:, :2]
+    m = w @ xy
+    spread = w @ (xy * xy).sum(1) - m @ m  # E|x|^2 - |E x|^2
+    var = 0.5 * float(spread + w @ (rp.sigma[:, 0, 0] + rp.sigma[:, 1, 1]))
+    z, r11, r22 = obs_arrays(lm_obs, be.config.sensor)
+    be.consider.sighted(rid, var, [o.subject for o in lm_obs], z[:, 0], r11, r22)
+
+
+# --- the served covariance's floor after a gap (gap_floor.py) -----------------------------
+def start_gap_posterior(be: ParticleBackend, rid: int, rp: RobotPoses, cov: np.ndarray) -> None:
+    """Robot ``rid``'s post-gap Gaussian: its served estimate widened by the spread ``cov``."""
+    if be.config.gap_posterior_window_s > 0:
+        served = be.robot_estimates([rid])[rid]
+        rp.gap_posterior = GapPosterior(served.mean, served.cov + cov, rp.t)
+
+
+def gap_floors(rps: list[RobotPoses], cov: np.ndarray, window_s: float) -> np.ndarray:
+    """For robots ``rps`` with served covariances ``cov`` (R,3,3): what each one's post-gap
+    Gaussian adds to it (zero for a robot without one)."""
+    out = np.zeros_like(cov)
+    for k, rp in enumerate(rps):
+        if (g := live_gap_posterior(rp, window_s)) is not None:
+            out[k] = g.uncovered(cov[k])
+    return out
+
+
+def live_gap_posterior(rp: RobotPoses, window_s: float) -> GapPosterior | None:
+    """The robot's post-gap Gaussian, if it has one still within ``window_s`` (s, robot clock)
+    of its gap; an older one is dropped."""
+    g = rp.gap_posterior
+    if g is not None and rp.t > g.t0 + window_s:
+        rp.gap_posterior = g = None
+    return g
+
+
+def observe_gap_posterior(
+    be: ParticleBackend, rp: RobotPoses, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None,
+    rb_obs: list[Obs],
+) -> None:  # fmt: skip
+    """A frame's mapped landmarks ``seen`` (measurements ``seen_z``) and seen robots ``rb_obs``
+    as information on the robot's post-gap Gaussian, at the particles' weighted mean pose
+    before the frame; each target's mixture covariance (with the map's consider variance) in
+    the measurement noise."""
+    g = live_gap_posterior(rp, be.config.gap_posterior_window_s)
+    if g is None:
+        return
+    w = be.team.weights()
+    heading = np.arctan2(w @ np.sin(rp.xbar[:, 2]), w @ np.cos(rp.xbar[:, 2]))
+    mean = np.array([w @ rp.xbar[:, 0], w @ rp.xbar[:, 1], heading])
+    pos, cov, zs, r11s, r22s = [], [], [], [], []
+    if seen:
+        assert seen_z is not None
+        for m, P in be.landmarks([o.subject for o in seen]).values():
+            pos.append(m), cov.append(P)
+        zs.append(seen_z[0]), r11s.append(seen_z[1]), r22s.append(seen_z[2])
+    if rb_obs:
+        others = be.robot_estimates([o.subject for o in rb_obs])
+        for o in rb_obs:
+            pos.append(others[o.subject].mean[:2]), cov.append(others[o.subject].cov[:2, :2])
+        z, r11, r22 = obs_arrays(rb_obs, be.robot_sensor)
+        zs.append(z), r11s.append(r11), r22s.append(r22)
+    if pos:
+        cat = np.concatenate
+        g.observe(mean, np.array(pos), np.array(cov), cat(zs), cat(r11s), cat(r22s),
+                  be.config.sensor.gate_nis)  # fmt: skip
 
 
 def roughened(

@@ -16,8 +16,8 @@ particles' weighted mean pose. The served covariance is the particle mixture's w
 this Gaussian it does not cover added: ``C + max(P - C, 0)`` (the positive eigen-part).
 
 It changes no particle, weight or draw: estimates are exactly those without it, and it exists
-only between a gap and the first frame after which the mixture covers it (or
-``gap_posterior_window_s``).
+only for ``gap_posterior_window_s`` after a gap (where the frames have narrowed it below the
+mixture it adds nothing).
 """
 
 from __future__ import annotations

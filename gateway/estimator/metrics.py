@@ -6,6 +6,7 @@ run's steps above chi2_3(0.95) = 7.81 are counted as a fraction).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,11 +112,60 @@ def summarize(per_robot: dict[int, dict[str, float]]) -> dict[str, float]:
 
 
 def chi2_quantile(p: float, dof: float) -> float:
-    """The ``p`` quantile of chi-square with ``dof`` degrees of freedom (Wilson–Hilferty: within
-    1 % of the exact value for dof >= 10 at p in [0.025, 0.975]; coarser below)."""
+    """The ``p`` quantile of chi-square with ``dof`` (> 0, not necessarily whole) degrees of
+    freedom: the root of the regularized lower incomplete gamma ``P(dof/2, x/2) = p`` by
+    bisection (to 1e-10 relative), started from Wilson–Hilferty."""
+    a = 0.5 * dof
     z = float(_normal_quantile(p))
     h = 2.0 / (9.0 * dof)
-    return float(dof * max(1.0 - h + z * np.sqrt(h), 0.0) ** 3)
+    guess = dof * max(1.0 - h + z * np.sqrt(h), 0.05) ** 3
+    lo, hi = 0.0, max(2.0 * guess, 1.0)
+    while _gamma_p(a, 0.5 * hi) < p:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if _gamma_p(a, 0.5 * mid) < p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-10 * hi:
+            break
+    return float(0.5 * (lo + hi))
+
+
+def _gamma_p(a: float, x: float) -> float:
+    """The regularized lower incomplete gamma function P(a, x) (series below a + 1, Lentz's
+    continued fraction for the upper part above; Numerical Recipes 6.2)."""
+    if x <= 0.0:
+        return 0.0
+    log_front = a * math.log(x) - x - math.lgamma(a)
+    if x < a + 1.0:
+        term = total = 1.0 / a
+        n = a
+        for _ in range(1000):
+            n += 1.0
+            term *= x / n
+            total += term
+            if abs(term) < abs(total) * 1e-15:
+                break
+        return total * math.exp(log_front)
+    tiny = 1e-300
+    b = x + 1.0 - a
+    c, d = 1.0 / tiny, 1.0 / b
+    f = d
+    for i in range(1, 1000):
+        an = -i * (i - a)
+        b += 2.0
+        d = an * d + b
+        d = tiny if abs(d) < tiny else d
+        c = b + an / c
+        c = tiny if abs(c) < tiny else c
+        d = 1.0 / d
+        step = d * c
+        f *= step
+        if abs(step - 1.0) < 1e-15:
+            break
+    return 1.0 - math.exp(log_front) * f
 
 
 def _normal_quantile(p: float) -> float:
@@ -141,7 +191,10 @@ def _normal_quantile(p: float) -> float:
 
 def effective_samples(x: np.ndarray) -> float:
     """How many independent samples a correlated series ``x`` is worth:
-    ``n / (1 + 2 sum rho_k)``, the autocorrelations summed up to the first one <= 0."""
+    ``n / (1 + 2 sum rho_k)``, the autocorrelations (about the series' own mean) summed up to
+    the first one <= 0. About its own mean, a short window's autocorrelations are biased low
+    (by about ``tau / n``) and the sum stops early: for a NEES series use
+    :func:`nees_effective_samples`, which needs no mean."""
     x = np.asarray(x, float)
     n = len(x)
     if n < 3 or float(np.var(x)) == 0.0:
@@ -154,6 +207,43 @@ def effective_samples(x: np.ndarray) -> float:
             break
         s += float(rho)
     return float(n / (1.0 + 2.0 * s))
+
+
+def nees_effective_samples(z: np.ndarray) -> float:
+    """How many independent NEES samples the whitened errors ``z`` (n, d) — each error
+    ``L^-1 e`` for the served covariance ``L L^T`` — are worth, for the mean NEES ``|z|^2``.
+
+    Under the hypothesis the band tests (a consistent estimate) each ``z_t`` has mean 0, so its
+    lag-k moments ``C_k = sum_t z_t z_{t+k}^T / n`` need no estimated mean (a window's own mean
+    biases every lag low by about ``tau / n``, and the band comes out too narrow: a 95 % band
+    then holds a consistent estimate's mean NEES only 80-90 % of the time at the correlations
+    of a robot sampled at 2 Hz). For Gaussian errors the NEES's autocorrelation is
+    ``sum_ij C_k,ij^2 / sum_ij C_0,ij^2`` (Isserlis), summed over the lags where the errors'
+    own autocorrelation ``tr C_k / tr C_0`` is still positive in pairs (Geyer's initial
+    positive sequence). Returns ``n / (1 + 2 sum rho_k)``, at most ``n``.
+
+    A persistent offset in one window (a map error common to the window, say) looks like a
+    slow consistent error and widens the band: one window cannot tell them apart."""
+    z = np.asarray(z, float)
+    if z.ndim == 1:
+        z = z[:, None]
+    n = len(z)
+    if n < 3:
+        return float(n)
+    c0 = z.T @ z / n
+    if not np.trace(c0) > 0:
+        return float(n)
+    rho_nees, last = 0.0, 0
+    for m in range(n // 2):
+        lags = [2 * m, 2 * m + 1]
+        cs = [z[: n - k].T @ z[k:] / n for k in lags]
+        if float(np.trace(cs[0]) + np.trace(cs[1])) <= 0:
+            break
+        last = lags[1]
+    for k in range(1, last + 1):
+        ck = z[: n - k].T @ z[k:] / n
+        rho_nees += float((ck * ck).sum() / (c0 * c0).sum())
+    return float(min(n, n / (1.0 + 2.0 * rho_nees)))
 
 
 def nees_band(samples: float, dof: int, level: float = 0.95) -> tuple[float, float]:
