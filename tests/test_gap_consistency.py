@@ -2,18 +2,19 @@
 once (the fake coordinator unplugged), three times; after each outage the estimate must not
 be over-confident: each robot's mean NEES of x-y (2x2 covariance, dof 2) over the samples after
 the outages at most the 95 % chi-square bound of a consistent estimate's mean over as many
-independent samples as the series is worth (``bench/faults.py`` measures the same through
-the daemon, 20 unplugs)."""
+independent samples as the series is worth (``nees_effective_samples`` of the whitened
+errors; ``bench/faults.py`` measures the same through the daemon, 20 unplugs)."""
 
 from __future__ import annotations
 
+import random
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from gateway.estimator.base import Obs
-from gateway.estimator.metrics import effective_samples, nees_band
+from gateway.estimator.metrics import nees_band, nees_effective_samples
 from gateway.estimator.stream import StreamingEstimator
 from gateway.worlds.arena import simulate_arena
 from gateway.worlds.sim import scenario_config
@@ -37,7 +38,7 @@ def mean_nees_after_outages(estimator: str, seed: int = 0) -> dict[int, tuple[fl
     t_start = min(t for t, _ in initial.values())
     quiet = [(t_start + a, t_start + a + OUTAGE_S) for a in OUTAGES]
     silenced: set[int] = set()
-    nees: dict[int, list[float]] = {rid: [] for rid in initial}
+    whitened: dict[int, list[np.ndarray]] = {rid: [] for rid in initial}
     next_sample = t_start
     for e in evs:
         if e.t >= next_sample:
@@ -48,7 +49,7 @@ def mean_nees_after_outages(estimator: str, seed: int = 0) -> dict[int, tuple[fl
                 tr = truth[rid]
                 err = np.array([r.mean[0] - np.interp(r.t, tr[:, 0], tr[:, 1]),
                                 r.mean[1] - np.interp(r.t, tr[:, 0], tr[:, 2])])  # fmt: skip
-                nees[rid].append(float(err @ np.linalg.solve(r.cov[:2, :2], err)))
+                whitened[rid].append(np.linalg.solve(np.linalg.cholesky(r.cov[:2, :2]), err))
         if any(a <= e.t < b for a, b in quiet):
             silenced.add(e.robot)  # the radio drops it
             continue
@@ -57,9 +58,9 @@ def mean_nees_after_outages(estimator: str, seed: int = 0) -> dict[int, tuple[fl
             e = replace(e, after_loss=True)
         est.push(e)
     out = {}
-    for rid, v in nees.items():
-        x = np.array(v)
-        out[rid] = (float(x.mean()), nees_band(effective_samples(x), 2)[1])
+    for rid, v in whitened.items():
+        z = np.array(v)
+        out[rid] = (float((z * z).sum(1).mean()), nees_band(nees_effective_samples(z), 2)[1])
     return out
 
 
@@ -95,3 +96,84 @@ def test_a_frame_first_after_an_outage_sees_the_gap_spread(estimator: str) -> No
     assert est.counters.gaps == 1
     sd_after = np.sqrt(np.diag(est.estimate()[1].cov)[:2])
     assert (sd_after < 1.1 * sd).all(), (sd_after, sd)
+
+
+def mean_nees_during_outages(seed: int, window_s: float | None = None) -> dict[int, float]:
+    """Five robots mapping the arena (no surveyed map), all silent 5.5 s at once ten times,
+    1.5-9 s apart (as ``bench/faults.py``'s unplugs, on the robots' clock): per robot, the
+    mean NEES of x-y over the poses served between the outages, every 1.5 s."""
+    rng = random.Random(seed)
+    t, quiet = 40.0, []
+    for _ in range(10):
+        t += rng.uniform(1.5, 9.0)
+        quiet.append((t, t + 5.5))
+        t += 5.5
+    cfg = scenario_config("mrclam-arena", particles=100, seed=seed)
+    if window_s is not None:
+        cfg = cfg.model_copy(update={"gap_posterior_window_s": window_s})
+    evs, truth, initial, _ = simulate_arena(5, seed, t)
+    est = StreamingEstimator(cfg, "pso-fastslam")
+    for rid, (t0, pose) in initial.items():
+        est.add_robot(rid, t0, pose)
+    silenced: set[int] = set()
+    nees: dict[int, list[float]] = {rid: [] for rid in initial}
+    next_sample = quiet[0][0]
+    for e in evs:
+        if e.t >= next_sample:
+            next_sample += 1.5
+            for rid, r in est.estimate().items():
+                if any(a <= r.t < b for a, b in quiet):
+                    continue
+                tr = truth[rid]
+                err = np.array([r.mean[0] - np.interp(r.t, tr[:, 0], tr[:, 1]),
+                                r.mean[1] - np.interp(r.t, tr[:, 0], tr[:, 2])])  # fmt: skip
+                nees[rid].append(float(err @ np.linalg.solve(r.cov[:2, :2], err)))
+        if any(a <= e.t < b for a, b in quiet):
+            silenced.add(e.robot)
+            continue
+        if e.robot in silenced:
+            silenced.discard(e.robot)
+            e = replace(e, after_loss=True)
+        est.push(e)
+    return {rid: float(np.mean(v)) for rid, v in nees.items()}
+
+
+def test_pso_fastslam_sigma_between_repeated_outages_follows_the_gap_posterior() -> None:
+    """Between outages the joint particle set has degenerated on the robots' wide post-gap
+    posteriors; the served covariance includes each robot's post-gap Gaussian
+    (``gap_floor.GapPosterior``). Mean NEES2 over the five robots, seed 0: 6.2 without it,
+    3.9 with it (a consistent estimate: 2). Still above 2: what is left is the map's own
+    world-frame error, which a robot re-found against the map takes on."""
+    per_robot = mean_nees_during_outages(0)
+    assert np.mean(list(per_robot.values())) < 5.0, per_robot
+
+
+def test_the_gap_posterior_changes_served_covariances_only() -> None:
+    """The same events with and without the post-gap Gaussian: the same means (no particle,
+    weight or draw depends on it), and served covariances that are never smaller."""
+    runs = {}
+    for window in (10.0, 0.0):
+        cfg = scenario_config("mrclam-arena", particles=40, seed=1).model_copy(
+            update={"gap_posterior_window_s": window}
+        )
+        evs, _, initial, _ = simulate_arena(2, 1, 30.0)
+        est = StreamingEstimator(cfg, "pso-fastslam")
+        for rid, (t0, pose) in initial.items():
+            est.add_robot(rid, t0, pose)
+        served = []
+        for e in evs:
+            if 10.0 <= e.t < 16.0:
+                continue  # both robots silent 6 s
+            est.push(replace(e, after_loss=True) if 16.0 <= e.t < 16.1 else e)
+            if 16.0 <= e.t < 26.0:
+                est.flush()
+                served.append(est.estimate())
+        runs[window] = served
+    assert est.counters.gaps == 2
+    for on, off in zip(runs[10.0], runs[0.0], strict=True):
+        for rid in on:
+            np.testing.assert_array_equal(on[rid].mean, off[rid].mean)
+            assert np.linalg.eigvalsh(on[rid].cov - off[rid].cov).min() > -1e-12
+    grew = [np.trace(on[r].cov) > np.trace(off[r].cov) + 1e-9
+            for on, off in zip(runs[10.0], runs[0.0], strict=True) for r in on]  # fmt: skip
+    assert any(grew)
