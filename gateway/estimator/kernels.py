@@ -147,6 +147,39 @@ def _quad(p, e0, e1, e2):
     )  # fmt: skip
 
 
+@njit(inline="always", **KERNEL_OPTIONS)
+def _newton_step(pr, xb, m0, m1, m2, c00, c01, c02, c11, c12, c22, g0, g1, g2):
+    """One Gauss-Newton step of the Laplace proposal from ``m``: ``m + C (g - prec (m - xb))``,
+    ``C`` the posterior covariance's six entries, ``g`` the likelihood's gradient (3,) and
+    ``prec`` the prior precision (3,3) about the predicted pose ``xb`` (3,)."""
+    e0, e1, e2 = m0 - xb[0], m1 - xb[1], _wrap(m2 - xb[2])
+    h0 = g0 - (pr[0, 0] * e0 + pr[0, 1] * e1 + pr[0, 2] * e2)
+    h1 = g1 - (pr[1, 0] * e0 + pr[1, 1] * e1 + pr[1, 2] * e2)
+    h2 = g2 - (pr[2, 0] * e0 + pr[2, 1] * e1 + pr[2, 2] * e2)
+    return (
+        m0 + (c00 * h0 + c01 * h1 + c02 * h2),
+        m1 + (c01 * h0 + c11 * h1 + c12 * h2),
+        _wrap(m2 + c02 * h0 + c12 * h1 + c22 * h2),
+    )
+
+
+@njit(inline="always", **KERNEL_OPTIONS)
+def _laplace_draw(pr, xb, s, eps, m0, m1, m2, c00, c01, c02, c11, c12, c22):
+    """A draw ``x = m + chol(C) eps`` from the Laplace proposal N(m, C), with the two terms
+    of its importance weight, ``log p(x|xb)`` (the prior N(xb, s), precision ``pr``) and
+    ``log q(x)``, up to the same constant: returns ``(x0, x1, x2, log_p, log_q)``."""
+    l00, l10, l11, l20, l21, l22 = _chol3(c00, c01, c02, c11, c12, c22)
+    e0, e1, e2 = eps[0], eps[1], eps[2]
+    x0 = m0 + l00 * e0
+    x1 = m1 + l10 * e0 + l11 * e1
+    x2 = _wrap(m2 + l20 * e0 + l21 * e1 + l22 * e2)
+    log_q = -0.5 * (e0 * e0 + e1 * e1 + e2 * e2) - math.log(l00 * l11 * l22)
+    p00, _, p11, _, _, p22 = _chol3(s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2])
+    d0, d1, d2 = x0 - xb[0], x1 - xb[1], _wrap(x2 - xb[2])
+    log_p = -0.5 * _quad(pr, d0, d1, d2) - math.log(p00 * p11 * p22)
+    return x0, x1, x2, log_p, log_q
+
+
 @njit(**KERNEL_OPTIONS)
 def log_posterior(pose, xbar, prec, mu, p11, p12, p22, z, r11, r22, gate):
     """PSO fitness: ``log p(z|x) + log p(x|xbar)`` up to a constant, per pose (N,)."""
@@ -205,24 +238,12 @@ def laplace_sample(xbar, sigma, prec, lin, mu, p11, p12, p22, z, r11, r22, gate,
                 pr[0, 0] + f00, pr[0, 1] + f01, pr[0, 2] + f02,
                 pr[1, 1] + f11, pr[1, 2] + f12, pr[2, 2] + f22,
             )  # fmt: skip
-            e0, e1, e2 = m0 - xbar[i, 0], m1 - xbar[i, 1], _wrap(m2 - xbar[i, 2])
-            h0 = g0 - (pr[0, 0] * e0 + pr[0, 1] * e1 + pr[0, 2] * e2)
-            h1 = g1 - (pr[1, 0] * e0 + pr[1, 1] * e1 + pr[1, 2] * e2)
-            h2 = g2 - (pr[2, 0] * e0 + pr[2, 1] * e1 + pr[2, 2] * e2)
-            m0 += c00 * h0 + c01 * h1 + c02 * h2
-            m1 += c01 * h0 + c11 * h1 + c12 * h2
-            m2 = _wrap(m2 + c02 * h0 + c12 * h1 + c22 * h2)
-        l00, l10, l11, l20, l21, l22 = _chol3(c00, c01, c02, c11, c12, c22)
-        e0, e1, e2 = eps[i, 0], eps[i, 1], eps[i, 2]
-        x0 = m0 + l00 * e0
-        x1 = m1 + l10 * e0 + l11 * e1
-        x2 = _wrap(m2 + l20 * e0 + l21 * e1 + l22 * e2)
+            m0, m1, m2 = _newton_step(pr, xbar[i], m0, m1, m2, c00, c01, c02, c11, c12, c22,
+                                      g0, g1, g2)  # fmt: skip
+        x0, x1, x2, log_p, log_q = _laplace_draw(
+            pr, xbar[i], sigma[i], eps[i], m0, m1, m2, c00, c01, c02, c11, c12, c22
+        )
         x_out[i, 0], x_out[i, 1], x_out[i, 2] = x0, x1, x2
-        log_q = -0.5 * (e0 * e0 + e1 * e1 + e2 * e2) - math.log(l00 * l11 * l22)
-        s = sigma[i]
-        p00, _, p11_, _, _, p22_ = _chol3(s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2])
-        d0, d1, d2 = x0 - xbar[i, 0], x1 - xbar[i, 1], _wrap(x2 - xbar[i, 2])
-        log_p = -0.5 * _quad(pr, d0, d1, d2) - math.log(p00 * p11_ * p22_)
         ll = _particle_loglik(x0, x1, x2, i, mu, p11, p12, p22, z, r11, r22, gate)
         dlogw[i] = ll + log_p - log_q
     return x_out, dlogw

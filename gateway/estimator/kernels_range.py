@@ -26,7 +26,15 @@ import math
 import numpy as np
 from numba import njit
 
-from gateway.estimator.kernels import KERNEL_OPTIONS, LOG_2PI, _chol3, _inv3, _quad, _wrap
+from gateway.estimator.kernels import (
+    KERNEL_OPTIONS,
+    LOG_2PI,
+    _inv3,
+    _laplace_draw,
+    _newton_step,
+    _quad,
+    _wrap,
+)
 
 NEG_INF = -np.inf
 
@@ -197,24 +205,12 @@ def laplace_sample(xbar, sigma, prec, lin, mu, p11, p12, p22, lw, z, var, space,
             c00, c01, c02, c11, c12, c22 = _inv3(
                 pr[0, 0] + f00, pr[0, 1] + f01, pr[0, 2], pr[1, 1] + f11, pr[1, 2], pr[2, 2]
             )
-            e0, e1, e2 = m0 - xbar[i, 0], m1 - xbar[i, 1], _wrap(m2 - xbar[i, 2])
-            h0 = g0 - (pr[0, 0] * e0 + pr[0, 1] * e1 + pr[0, 2] * e2)
-            h1 = g1 - (pr[1, 0] * e0 + pr[1, 1] * e1 + pr[1, 2] * e2)
-            h2 = -(pr[2, 0] * e0 + pr[2, 1] * e1 + pr[2, 2] * e2)
-            m0 += c00 * h0 + c01 * h1 + c02 * h2
-            m1 += c01 * h0 + c11 * h1 + c12 * h2
-            m2 = _wrap(m2 + c02 * h0 + c12 * h1 + c22 * h2)
-        l00, l10, l11, l20, l21, l22 = _chol3(c00, c01, c02, c11, c12, c22)
-        e0, e1, e2 = eps[i, 0], eps[i, 1], eps[i, 2]
-        x0 = m0 + l00 * e0
-        x1 = m1 + l10 * e0 + l11 * e1
-        x2 = _wrap(m2 + l20 * e0 + l21 * e1 + l22 * e2)
+            m0, m1, m2 = _newton_step(pr, xbar[i], m0, m1, m2, c00, c01, c02, c11, c12, c22,
+                                      g0, g1, 0.0)  # fmt: skip
+        x0, x1, x2, log_p, log_q = _laplace_draw(
+            pr, xbar[i], sigma[i], eps[i], m0, m1, m2, c00, c01, c02, c11, c12, c22
+        )
         x_out[i, 0], x_out[i, 1], x_out[i, 2] = x0, x1, x2
-        log_q = -0.5 * (e0 * e0 + e1 * e1 + e2 * e2) - math.log(l00 * l11 * l22)
-        s = sigma[i]
-        p00, _, pp11, _, _, pp22 = _chol3(s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2])
-        d0, d1, d2 = x0 - xbar[i, 0], x1 - xbar[i, 1], _wrap(x2 - xbar[i, 2])
-        log_p = -0.5 * _quad(pr, d0, d1, d2) - math.log(p00 * pp11 * pp22)
         ll = 0.0
         for j in range(mu.shape[1]):
             ll += _reading_loglik(x0, x1, i, j, mu, p11, p12, p22, lw, z, var, space, rob)
