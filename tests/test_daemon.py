@@ -85,7 +85,21 @@ def test_cli_exit_code_when_daemon_not_running(tmp_path: Path) -> None:
 
 
 def test_port_unplug_and_return_keeps_state(rig: Rig) -> None:
-    start(rig)
+    # Robots whose odometry resumes after more than rejoin_gap_s of robot time are re-found
+    # (held); how long the reconnect takes in robot time depends on the machine's load (at
+    # clock scale 4, 2.5 s of wall time is 10 s), so this test, about state kept across an
+    # unplug, keeps them tracked: re-finding is tested in test_unknown_start.
+    cfg = rig.tmp / "zigloc.toml"
+    cfg.write_text(
+        '[estimator]\nprofile = "mrclam"\n'
+        "[estimator.filter.tracking]\nrejoin_gap_s = 120.0\n"
+        "[radio]\nping_interval_s = 1.0\nsreq_timeout_s = 1.0\n"
+        "probe_total_s = 5.0\n[serial]\nreconnect_max_s = 1.0\n"
+        "[state]\nsnapshot_interval_s = 1.0\n"
+    )
+    rig.start_fake(*MRCLAM_WORLD)
+    rig.start_daemon("--clock-scale", "4", config=cfg)
+    rig.wait_running()
     robots_online(rig, 5)
     before = {p["robot"]: p for p in rig.request("POSES")["poses"]}
     with rig.client() as watcher:  # a connected client survives the unplug
