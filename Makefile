@@ -21,7 +21,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	bash scripts/system-packages.sh
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/pytest
+	$(VENV)/bin/pytest -n 2 --dist loadfile
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/run_all.py
