@@ -239,6 +239,21 @@ def test_a_crossing_gives_one_event_dated_when_it_happened() -> None:
     assert tr.zones_of(1) == [] and tr.occupancy() == {"sq": []}
 
 
+def test_a_crossing_between_sparse_poses_is_dated_between_them() -> None:
+    # A busy daemon publishes a robot's pose only every 0.8 s: at 0.1 m/s across x = 0 the
+    # first pose inside comes up to 0.8 s after the crossing at t = 20 s; the event is dated
+    # where the probability crossed 0.5 between the last pose outside and the first inside.
+    tr = ZoneTracker([make_zone("sq", SQUARE)], dwell_s=0.5)
+    track = [(0.3 + k * 0.8, -2 + 0.1 * (0.3 + k * 0.8), 2.0, 0.02) for k in range(40)]
+    ev = run(tr, track)
+    assert [e.kind for e in ev] == ["entered"]
+    assert ev[0].time == pytest.approx(20.0, abs=0.15) and ev[0].robot_time == ev[0].time
+    # poses further apart than INTERPOLATE_MAX_S: the crossing is dated at the later pose
+    tr = ZoneTracker([make_zone("sq", SQUARE)], dwell_s=0.0)
+    ev = run(tr, [(0.0, -1.0, 2.0, 0.02), (10.0, 1.0, 2.0, 0.02)])
+    assert [(e.kind, e.time) for e in ev] == [("entered", 10.0)]
+
+
 def test_a_robot_parked_on_the_boundary_does_not_flap() -> None:
     rng = np.random.default_rng(1)
     tr = ZoneTracker([make_zone("sq", SQUARE)], dwell_s=2.0)

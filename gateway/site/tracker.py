@@ -9,9 +9,13 @@ values. A robot outside a zone *enters* when its probability has stayed >= ``ent
 ``dwell_s`` seconds; one inside *leaves* when it has stayed <= ``leave`` for ``dwell_s``. Between
 the two thresholds nothing changes (hysteresis), and a robot never gets two events for one
 zone less than ``dwell_s`` apart, so a robot parked on a boundary does not flap. An event's
-``time`` is the pose time when the probability last crossed 0.5 towards the new side (when
-the estimate crossed the boundary), ``decided`` the pose time when the dwell had passed. Times
-are the caller's (seconds, any clock); no I/O and no clock of its own.
+``time`` is when the probability last crossed 0.5 towards the new side (when the estimate
+crossed the boundary): interpolated linearly in the probability between the last pose below
+0.5 and the first at or above it, when they are at most ``INTERPOLATE_MAX_S`` apart (poses come
+sparser than the estimator's events when the daemon is busy, so the first pose past the edge
+can be well after the crossing), else that first pose's time. ``decided`` is the pose time when
+the dwell had passed. Times are the caller's (seconds, any clock); no I/O and no clock of its
+own.
 
 ``forget(robot, t, reason)`` is for a robot whose position is no longer known (offline, gone
 from the network, or held without a fix): it leaves every zone it was in at once (no dwell),
@@ -30,6 +34,7 @@ from gateway.site.zones import Zone
 
 SAMPLES = 256
 SIGMA_SPAN = 4.0  # samples beyond this many sigma are ignored by the bounding-box test
+INTERPOLATE_MAX_S = 2.0  # a crossing between poses further apart is dated at the later one
 _Z = np.random.default_rng(20250611).standard_normal((SAMPLES // 2, 2))
 STANDARD_SAMPLES = np.concatenate([_Z, -_Z])  # (SAMPLES, 2), mean exactly 0
 
@@ -84,6 +89,23 @@ class _Membership:
     since_robot_time: float | None = None
     half: tuple[float, float | None] | None = None  # (t, robot_time) P last crossed 0.5
     last_event: float = -np.inf
+    previous: tuple[float, float | None, float] | None = None  # the last pose's t, robot_time, P
+
+
+def _half_time(
+    before: tuple[float, float | None, float] | None, t: float, robot_time: float | None, p: float
+) -> tuple[float, float | None]:
+    """When P crossed 0.5 between the pose ``before`` (t, robot_time, P) and this one (``t``,
+    ``robot_time``, ``p``), by linear interpolation in P; this pose's times when there is no
+    pose before, or it is more than ``INTERPOLATE_MAX_S`` older."""
+    if before is None or not 0.0 < t - before[0] <= INTERPOLATE_MAX_S or p == before[2]:
+        return t, robot_time
+    f = min(max((0.5 - before[2]) / (p - before[2]), 0.0), 1.0)  # 0: at before, 1: now
+    at = before[0] + f * (t - before[0])
+    at_robot = robot_time
+    if robot_time is not None and before[1] is not None:
+        at_robot = before[1] + f * (robot_time - before[1])
+    return at, at_robot
 
 
 @dataclass
@@ -120,11 +142,12 @@ class ZoneTracker:
             m = self._state.setdefault((robot, z.name), _Membership())
             p = membership(z, mean, cov)
             m.probability = p
+            before, m.previous = m.previous, (t, robot_time, p)
             over_half = p < 0.5 if m.inside else p >= 0.5
             if not over_half:
                 m.half = None
             elif m.half is None:
-                m.half = (t, robot_time)
+                m.half = _half_time(before, t, robot_time, p)
             crossing = p <= self.leave if m.inside else p >= self.enter
             if not crossing:
                 m.since = m.since_robot_time = None
