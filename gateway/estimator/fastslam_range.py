@@ -47,6 +47,7 @@ class RangeOnlyParticles:
         """Fuse one batch of range-only readings taken by ``rid`` at ``t`` (see the module)."""
         rp, tm = self.poses[rid], self.team
         self._flush(rp)
+        rp.gap_posterior = None  # its information is range/bearing only: ranges end it
         stats = UpdateStats()
         lm = [o for o in readings if not o.is_robot]
         rb: list[RangeObs] = []

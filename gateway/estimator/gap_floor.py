@@ -17,7 +17,7 @@ this Gaussian it does not cover added: ``C + max(P - C, 0)`` (the positive eigen
 
 It changes no particle, weight or draw: estimates are exactly those without it, and it exists
 only for ``gap_posterior_window_s`` after a gap (where the frames have narrowed it below the
-mixture it adds nothing).
+mixture it adds nothing). Range-only frames end it (it takes range/bearing information only).
 """
 
 from __future__ import annotations
