@@ -189,26 +189,6 @@ def _normal_quantile(p: float) -> float:
     return float(num / (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1))
 
 
-def effective_samples(x: np.ndarray) -> float:
-    """How many independent samples a correlated series ``x`` is worth:
-    ``n / (1 + 2 sum rho_k)``, the autocorrelations (about the series' own mean) summed up to
-    the first one <= 0. About its own mean, a short window's autocorrelations are biased low
-    (by about ``tau / n``) and the sum stops early: for a NEES series use
-    :func:`nees_effective_samples`, which needs no mean."""
-    x = np.asarray(x, float)
-    n = len(x)
-    if n < 3 or float(np.var(x)) == 0.0:
-        return float(n)
-    d = x - x.mean()
-    acf = np.correlate(d, d, "full")[n - 1 :] / (np.arange(n, 0, -1) * np.var(x))
-    s = 0.0
-    for rho in acf[1 : n // 2]:
-        if rho <= 0:
-            break
-        s += float(rho)
-    return float(n / (1.0 + 2.0 * s))
-
-
 def nees_effective_samples(z: np.ndarray) -> float:
     """How many independent NEES samples the whitened errors ``z`` (n, d) — each error
     ``L^-1 e`` for the served covariance ``L L^T`` — are worth, for the mean NEES ``|z|^2``.
