@@ -160,22 +160,23 @@ def _range_kernel_inputs(rng: np.random.Generator) -> dict[str, tuple]:
     lw[:, 0, 1] = -np.inf
     z, var = np.array([2.0, 1.5, np.log(2.5)]), np.array([0.01, 0.02, 0.09])
     space = np.array([0, 0, 1], dtype=np.int64)
-    rob = np.array([1.0, 4.0, 0.0])  # Student-t, 4 dof
+    rob = np.array([1.0, 4.0, 0.0, 0.6])  # Student-t, 4 dof; bearing scale held at 0.6 rad
+    kb = np.array([-0.4, 0.0, 0.0])  # a bearing-dependent scale on the first reading
     sigma = np.tile(np.diag([0.01, 0.02, 0.005]), (n, 1, 1))
     prec = np.linalg.inv(sigma)
     eps = rng.standard_normal((n, 3))
     lm_mu, lm_P = rng.normal(2, 1, (n, 4, 2)), np.tile(np.diag([0.05, 0.05]), (n, 4, 1, 1))
     ring_mu, ring_P = rng.normal(2, 1, (n, 6, 2)), np.tile(np.diag([0.3, 0.01]), (n, 6, 1, 1))
     ring_lw = np.full((n, 6), -np.log(6))
-    targets = (mu, p11, p12, p22, lw, z, var, space)
+    targets = (mu, p11, p12, p22, lw, z, var, space, kb)
     return {
         "loglik": (wide, *targets, rob),
-        "mean_nis": (pose, *targets),
+        "mean_nis": (pose, *targets, 0.6),
         "log_posterior": (wide, pose, prec, *targets, rob),
         "laplace_sample": (pose, sigma, prec, wide, *targets, rob, 2, eps),
-        "update_slots": (pose, lm_mu, lm_P, np.array([0, 2, 3]), z, var, space, rob),
-        "update_ring": (pose, ring_mu, ring_P, ring_lw, 2.0, 0.01, 0, rob, 9.0),
-        "condition_on_range": (pose.copy(), sigma.copy(), wide, 2.0, 0.01, 0, rob, 1e-6),
+        "update_slots": (pose, lm_mu, lm_P, np.array([0, 2, 3]), z, var, space, kb, rob),
+        "update_ring": (pose, ring_mu, ring_P, ring_lw, 2.0, 0.01, 0, -0.4, rob, 9.0),
+        "condition_on_range": (pose.copy(), sigma.copy(), wide, 2.0, 0.01, 0, -0.4, rob, 1e-6),
     }
 
 

@@ -47,16 +47,16 @@ SIGNATURES: dict[str, tuple[str, ...]] = {
     "condition_on_sighting": ("A2", "A3", "A2", "f8", "f8", "f8", "f8", "f8", "f8"),
 }
 # kernels_range's: targets mu (N,K,B,2) "A4", p11/p12/p22/lw (N,K,B) "A3"; readings z, var
-# "A1", space "I1" (0 m, 1 log m), rob "A1" ([kind, a, b]).
-_TARGETS = ("A4", "A3", "A3", "A3", "A3", "A1", "A1", "I1")
+# "A1", space "I1" (0 m, 1 log m), kb "A1" (bearing scale), rob "A1" ([kind, a, b, c_max]).
+_TARGETS = ("A4", "A3", "A3", "A3", "A3", "A1", "A1", "I1", "A1")  # ... space, kb
 RANGE_SIGNATURES: dict[str, tuple[str, ...]] = {
     "loglik": ("A2", *_TARGETS, "A1"),
-    "mean_nis": ("A2", *_TARGETS),
+    "mean_nis": ("A2", *_TARGETS, "f8"),
     "log_posterior": ("A2", "A2", "A3", *_TARGETS, "A1"),
     "laplace_sample": ("A2", "A3", "A3", "A2", *_TARGETS, "A1", "i8", "A2"),
-    "update_slots": ("A2", "A3", "A4", "I1", "A1", "A1", "I1", "A1"),
-    "update_ring": ("A2", "A3", "A4", "A2", "f8", "f8", "i8", "A1", "f8"),
-    "condition_on_range": ("A2", "A3", "A2", "f8", "f8", "i8", "A1", "f8"),
+    "update_slots": ("A2", "A3", "A4", "I1", "A1", "A1", "I1", "A1", "A1"),
+    "update_ring": ("A2", "A3", "A4", "A2", "f8", "f8", "i8", "f8", "A1", "f8"),
+    "condition_on_range": ("A2", "A3", "A2", "f8", "f8", "i8", "f8", "A1", "f8"),
 }
 
 

@@ -79,14 +79,36 @@ def range_arrays(
     return z, var, space
 
 
+def range_bearing_scale(readings: list[RangeObs], sensor: RangeSensor) -> np.ndarray:
+    """``kb (K,)``: each calibrated reading's scale per rad^2 of the target's bearing, so that
+    ``z = r (1 + kb c^2)`` (:func:`range_arrays` divides by ``1 + range_scale_error``, hence
+    ``kb = range_scale_per_rad2 / (1 + range_scale_error)``); 0 for RSSI readings."""
+    kb = sensor.range_scale_per_rad2 / (1.0 + sensor.range_scale_error)
+    return np.array([0.0 if o.rssi is not None else kb for o in readings])
+
+
+def range_without_bearing(r: float, var: float, kb: float, cmax: float) -> tuple[float, float]:
+    """A calibrated range ``r`` (m, variance ``var``) whose bearing-dependent scale ``kb`` cannot
+    be evaluated (the target's place is not known yet: a search anchor, a landmark still being
+    triangulated): the scale at a bearing uniform over ``+-cmax`` (held at pi), its mean taken
+    out and its spread added to the variance."""
+    if not kb:
+        return r, var
+    c2 = min(cmax, math.pi) ** 2
+    r = r / (1.0 + kb * c2 / 3.0)  # mean of c^2: c2 / 3
+    return r, var + (r * kb * c2 * math.sqrt(4.0 / 45.0)) ** 2  # sd of c^2: c2 sqrt(4/45)
+
+
 def robust_params(sensor: RangeSensor) -> np.ndarray:
-    """The robust range likelihood as the kernels take it: ``[kind, a, b]`` (gauss: gate;
-    student-t: dof; mixture: outlier weight, span m)."""
+    """The robust range likelihood as the kernels take it: ``[kind, a, b, c_max]`` (gauss:
+    gate; student-t: dof; mixture: outlier weight, span m; ``c_max`` the bearing (rad) at
+    which the bearing-dependent scale is held)."""
+    cmax = sensor.range_scale_max_bearing_rad
     if sensor.robust == "student-t":
-        return np.array([1.0, sensor.student_dof, 0.0])
+        return np.array([1.0, sensor.student_dof, 0.0, cmax])
     if sensor.robust == "mixture":
-        return np.array([2.0, sensor.outlier_weight, sensor.outlier_span_m])
-    return np.array([0.0, sensor.gate_nis, 0.0])
+        return np.array([2.0, sensor.outlier_weight, sensor.outlier_span_m, cmax])
+    return np.array([0.0, sensor.gate_nis, 0.0, cmax])
 
 
 def robust_scalar(

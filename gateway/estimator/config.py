@@ -97,9 +97,16 @@ class RangeSensor(BaseModel):
     """A range-only sensor (UWB two-way ranging, RSSI): its calibration, noise and robust
     likelihood, and how a landmark seen by range alone is initialised.
 
-    Calibration: ``r_measured = r_true * (1 + range_scale_error) + range_bias_m`` (UWB antenna
-    delay: a few percent long); the estimators invert it. Noise: the reading's own sigma when
-    it carries one (``use_reported_sigma``), else ``sigma_range_m + sigma_range_per_m * r``.
+    Calibration: ``r_measured = r_true * (1 + range_scale_error + range_scale_per_rad2 * c**2)
+    + range_bias_m`` (UWB antenna delay: a few percent long), ``c`` the target's bearing in the
+    observer's body frame, held at ``range_scale_max_bearing_rad``. The bearing term is the
+    sensor's direction-dependent scale (an antenna's delay over its pattern; a camera that
+    measures depth along its axis, ``k2`` near -1/2): the reading does not carry ``c``, so
+    the estimators evaluate the term at the bearing their pose hypothesis predicts (each
+    particle its own; EKF-SLAM linearised, heading Jacobian included), which also makes the
+    range depend on the observer's heading. 0 (the default): no such term. Noise: the
+    reading's own sigma when it carries one (``use_reported_sigma``), else
+    ``sigma_range_m + sigma_range_per_m * r``.
     RSSI-derived readings are weighed in log range with ``rssi``'s ``sigma_ln``.
     """
 
@@ -109,6 +116,13 @@ class RangeSensor(BaseModel):
     use_reported_sigma: bool = Field(True, description="a reading's own sigma, when it has one")
     range_bias_m: float = Field(0.0, ge=-5, le=5, description="see the class docstring")
     range_scale_error: float = Field(0.0, gt=-0.5, lt=0.5, description="see the class docstring")
+    range_scale_per_rad2: float = Field(
+        0.0, ge=-1.0, le=1.0, description="the range scale's change per rad^2 of the target's "
+        "bearing (see the class docstring)",
+    )  # fmt: skip
+    range_scale_max_bearing_rad: float = Field(
+        math.pi, gt=0, le=math.pi, description="the bearing term is held at this |bearing| (rad)"
+    )
     robust: RobustModel = Field(
         "student-t",
         description="range likelihood: gauss (NIS capped at gate_nis), student-t (dof "
@@ -417,19 +431,21 @@ def mrclam_config(**overrides: object) -> FilterConfig:
             **camera, sigma_range_per_m=0.02, range_scale_error=0.046, range_scale_per_rad2=-0.47
         ),
         range_sensor=RangeSensor(
-            sigma_range_m=0.02,
-            sigma_range_per_m=0.04,
-            range_scale_error=-0.022,
-            range_bias_m=0.039,
+            sigma_range_m=0.01,
+            sigma_range_per_m=0.02,
+            range_scale_error=0.028,
+            range_scale_per_rad2=-0.45,
+            range_scale_max_bearing_rad=MRCLAM_HALF_FOV_RAD,
             max_range_m=20.0,
             robust="gauss",
             gate_nis=9.0,
         ),
         robot_range_sensor=RangeSensor(
-            sigma_range_m=0.02,
-            sigma_range_per_m=0.035,
-            range_scale_error=-0.033,
-            range_bias_m=0.082,
+            sigma_range_m=0.01,
+            sigma_range_per_m=0.02,
+            range_scale_error=0.046,
+            range_scale_per_rad2=-0.47,
+            range_scale_max_bearing_rad=MRCLAM_HALF_FOV_RAD,
             max_range_m=20.0,
             robust="gauss",
             gate_nis=9.0,

@@ -28,9 +28,12 @@ from gateway.estimator.base import (
     RangeObs,
     UpdateStats,
     range_arrays,
+    range_bearing_scale,
+    range_without_bearing,
     robust_params,
     robust_scalar,
 )
+from gateway.estimator.models import wrap
 from gateway.estimator.triangulation import triangulate
 
 if TYPE_CHECKING:
@@ -53,12 +56,10 @@ class RangeOnlyEkf:
         for o, i, j, sensor in self._targets(rid, readings, rs, lm_rs, self._pend_range):
             z, var, space = range_arrays([o], sensor)
             log_space = int(space[0]) == LOG_RANGE
-            d = self.x[j : j + 2] - self.x[i : i + 2]
-            r = max(float(np.hypot(*d)), 1e-6)
-            u = d / r / (r if log_space else 1.0)
+            kb = float(range_bearing_scale([o], sensor)[0])
             H = np.zeros(self.x.size)
-            H[i : i + 2], H[j : j + 2] = -u, u
-            y = float(z[0]) - (np.log(r) if log_space else r)
+            h = self._range_model(H, i, j, log_space, kb, sensor.range_scale_max_bearing_rad)
+            y = float(z[0]) - h
             PH = self.P @ H
             s = float(H @ PH) + float(var[0])
             _, w = robust_scalar(y, s, robust_params(sensor), log_space, float(z[0]))
@@ -76,6 +77,33 @@ class RangeOnlyEkf:
         stats.nis = 2.0 * nis_sum / nis_n if nis_n else 0.0  # per two dimensions
         return stats
 
+    def _range_model(
+        self: EkfSlamBackend, H: np.ndarray, i: int, j: int, log_space: bool, kb: float,
+        cmax: float,
+    ) -> float:  # fmt: skip
+        """The predicted range from the robot at state index ``i`` to the target at ``j``
+        (``kernels_range`` module docstring: ``|d| (1 + kb c^2)``, or ``ln |d|``), its Jacobian
+        written into ``H`` (the robot's heading at ``i + 2`` when the bearing term applies)."""
+        d = self.x[j : j + 2] - self.x[i : i + 2]
+        r = max(float(np.hypot(*d)), 1e-6)
+        u = d / r
+        if log_space:
+            H[i : i + 2], H[j : j + 2] = -u / r, u / r
+            return float(np.log(r))
+        if not kb:
+            H[i : i + 2], H[j : j + 2] = -u, u
+            return r
+        c = float(wrap(np.arctan2(d[1], d[0]) - self.x[i + 2]))
+        held = abs(c) >= cmax
+        c = float(np.clip(c, -cmax, cmax))
+        g = 1.0 + kb * c * c
+        hm = g * u
+        if not held:
+            hm = hm + 2.0 * kb * c * np.array([-d[1], d[0]]) / r
+            H[i + 2] = -2.0 * kb * c * r
+        H[i : i + 2], H[j : j + 2] = -hm, hm
+        return r * g
+
     def _pend_range(self: EkfSlamBackend, i: int, o: RangeObs) -> None:
         """Keep a range to an unseen landmark; initialise it once triangulated."""
         sensor = self.config.range_sensor
@@ -84,6 +112,9 @@ class RangeOnlyEkf:
         if int(space[0]) == LOG_RANGE:
             r = float(np.exp(r))
             v = v * r * r
+        else:
+            kb = float(range_bearing_scale([o], sensor)[0])
+            r, v = range_without_bearing(r, v, kb, sensor.range_scale_max_bearing_rad)
         kept = self.range_pending.setdefault(o.subject, [])
         kept.append((self.x[i : i + 2].copy(), self.P[i : i + 2, i : i + 2].copy(), r, v))
         del kept[: -sensor.triangulation_max_pending]

@@ -29,7 +29,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from gateway.estimator import compiled_range as kernels_range
-from gateway.estimator.base import RangeObs, UpdateStats, range_arrays, robust_params
+from gateway.estimator.base import (
+    RangeObs,
+    UpdateStats,
+    range_arrays,
+    range_bearing_scale,
+    robust_params,
+)
 from gateway.estimator.likelihood import RangeTargets
 
 if TYPE_CHECKING:
@@ -90,8 +96,9 @@ class RangeOnlyParticles:
         for o in rb:
             z, var, space = range_arrays([o], rsens)
             b = self.poses[o.subject]
+            kb = float(range_bearing_scale([o], rsens)[0])
             kernels_range.condition_on_range(
-                b.xbar, b.sigma, x, z[0], var[0], space[0], robust_params(rsens), TARGET_FLOOR
+                b.xbar, b.sigma, x, z[0], var[0], space[0], kb, robust_params(rsens), TARGET_FLOOR
             )
         rp.xbar = x
         rp.sigma = np.zeros_like(rp.sigma)
@@ -130,13 +137,16 @@ class RangeOnlyParticles:
             c += kk
         sensor = self.config.range_sensor
         z, var, space = range_arrays(mapped + ringed, sensor)
+        kb = range_bearing_scale(mapped + ringed, sensor)
         if rb:
-            zr, vr, sr = range_arrays(rb, self.robot_range_sensor)
+            rs = self.robot_range_sensor
+            zr, vr, sr = range_arrays(rb, rs)
             z, var, space = (np.concatenate(p) for p in ((z, zr), (var, vr), (space, sr)))
+            kb = np.concatenate((kb, range_bearing_scale(rb, rs)))
         cc = np.ascontiguousarray
         return RangeTargets(
             cc(mu), cc(P[..., 0, 0]), cc(P[..., 0, 1]), cc(P[..., 1, 1]), cc(lw), z, var, space,
-            robust_params(sensor),
+            kb, robust_params(sensor),
         )  # fmt: skip
 
     def _range_update_mapped(self: ParticleBackend, x: np.ndarray, mapped: list[RangeObs]) -> None:
@@ -144,7 +154,10 @@ class RangeOnlyParticles:
         idx = np.array([tm.slots[o.subject] for o in mapped], dtype=np.int64)
         sensor = self.config.range_sensor
         z, var, space = range_arrays(mapped, sensor)
-        kernels_range.update_slots(x, tm.lm_mu, tm.lm_P, idx, z, var, space, robust_params(sensor))
+        kb = range_bearing_scale(mapped, sensor)
+        kernels_range.update_slots(
+            x, tm.lm_mu, tm.lm_P, idx, z, var, space, kb, robust_params(sensor)
+        )
 
     def _range_update_ring_or_slot(
         self: ParticleBackend, x: np.ndarray, o: RangeObs, w: np.ndarray
@@ -157,7 +170,8 @@ class RangeOnlyParticles:
         if o.subject not in self.rings:
             return
         z, var, space = range_arrays([o], sensor)
-        self.rings.update(o.subject, x, float(z[0]), float(var[0]), int(space[0]),
+        kb = float(range_bearing_scale([o], sensor)[0])
+        self.rings.update(o.subject, x, float(z[0]), float(var[0]), int(space[0]), kb,
                           robust_params(sensor), sensor)  # fmt: skip
         done = self.rings.collapse_if_narrow(o.subject, w, sensor)
         if done is not None:

@@ -26,6 +26,8 @@ from gateway.estimator.base import (
     RobotEstimate,
     obs_arrays,
     range_arrays,
+    range_bearing_scale,
+    range_without_bearing,
 )
 from gateway.estimator.config import FilterConfig, RangeSensor, SensorNoise
 from gateway.estimator.events import Observations, Odometry, Ranges
@@ -65,6 +67,8 @@ def _range_anchor(t: float, o: RangeObs, sensor: RangeSensor, target: Target) ->
     if int(space[0]) == LOG_RANGE:
         r = math.exp(r)
         v *= r * r
+    kb = float(range_bearing_scale([o], sensor)[0])
+    r, v = range_without_bearing(r, v, kb, sensor.range_scale_max_bearing_rad)
     return _sees(t, target, (r, 0.0), v, BEARINGLESS)
 
 

@@ -6,11 +6,16 @@ for an unused mode). A mapped landmark or an observed robot is the one-mode case
 seen so far by range alone is a ring of modes (``gateway.estimator.range_map``). Reading ``j``
 is ``z[j]`` with variance ``var[j]`` in metres, or in log metres when ``space[j]`` is 1 (an
 RSSI range: the path-loss model is Gaussian in ``ln d``). Per mode the prediction is
-``h = |m - p|`` (or ``ln |m - p|``) with target Jacobian ``u^T`` (``u`` the unit line of sight,
-divided by ``|m - p|`` in log space), ``S = u^T P u + var``.
+``h = |m - p| (1 + kb[j] c^2)`` (or ``ln |m - p|``), ``c`` the target's bearing in the observer's
+body frame (``atan2`` of the line of sight minus the observer's heading, held at ``rob[3]``
+rad): the sensor's direction-dependent range scale (``RangeSensor.range_scale_per_rad2``; 0 for
+a sensor without one, and always 0 in log space). Its target Jacobian ``(h0, h1)`` is
+``(1 + kb c^2) u^T + 2 kb c r dc/dm`` (``u`` the unit line of sight, ``dc/dm = (-dy, dx)/r^2``;
+divided by ``|m - p|`` in log space), the observer's position Jacobian is ``-(h0, h1)`` and its
+heading Jacobian ``ht = -2 kb c r`` (zero where ``c`` is held); ``S = h P h^T + var``.
 
-The robust likelihood ``rob = [kind, a, b]`` of a scalar innovation ``y`` with variance ``S``:
-``kind`` 0 Gaussian with the NIS capped at ``a``; 1 Student-t with ``a`` degrees of freedom
+The robust likelihood ``rob = [kind, a, b, c_max]`` of a scalar innovation ``y`` with variance
+``S``: ``kind`` 0 Gaussian with the NIS capped at ``a``; 1 Student-t with ``a`` degrees of freedom
 and scale^2 ``S``; 2 ``(1 - a) N(y; 0, S) + a / b``, ``b`` the outliers' span (m; in log
 space the density is carried over by the Jacobian ``z``). Each also gives the weight ``w``
 (the iteratively reweighted least-squares weight: ``(nu + 1) / (nu + y^2/S)`` for Student-t,
@@ -53,32 +58,46 @@ def _robust(y, s, kind, a, b, logsp, z):
 
 
 @njit(inline="always", **KERNEL_OPTIONS)
-def _mode(x, y, mx, my, p11, p12, p22, z, var, logsp):
-    """Innovation, its variance and the target Jacobian row (h0, h1) of one mode."""
+def _mode(x, y, th, mx, my, p11, p12, p22, z, var, logsp, kb, cmax):
+    """Innovation, its variance, the target Jacobian row (h0, h1) and the observer heading
+    Jacobian ``ht`` of one mode seen from pose (x, y, th)."""
     dx = mx - x
     dy = my - y
     r = math.sqrt(max(dx * dx + dy * dy, 1e-12))
     h0, h1 = dx / r, dy / r
+    ht = 0.0
     if logsp == 1:
         h0, h1 = h0 / r, h1 / r
         inn = z - math.log(r)
+    elif kb != 0.0:
+        c = _wrap(math.atan2(dy, dx) - th)
+        held = abs(c) >= cmax
+        if held:
+            c = math.copysign(cmax, c)
+        g = 1.0 + kb * c * c
+        inn = z - r * g
+        h0, h1 = g * h0, g * h1
+        if not held:
+            q = 2.0 * kb * c / r  # r d(kb c^2)/dm = 2 kb c (-dy, dx) / r
+            h0, h1 = h0 - q * dy, h1 + q * dx
+            ht = -2.0 * kb * c * r
     else:
         inn = z - r
     s = h0 * h0 * p11 + 2.0 * h0 * h1 * p12 + h1 * h1 * p22 + var
-    return inn, s, h0, h1
+    return inn, s, h0, h1, ht
 
 
 @njit(inline="always", **KERNEL_OPTIONS)
-def _reading_loglik(x, y, i, j, mu, p11, p12, p22, lw, z, var, space, rob):
-    """Log-likelihood of reading ``j`` for particle ``i`` at position (x, y): the mixture."""
+def _reading_loglik(x, y, th, i, j, mu, p11, p12, p22, lw, z, var, space, kb, rob):
+    """Log-likelihood of reading ``j`` for particle ``i`` at pose (x, y, th): the mixture."""
     top = NEG_INF
     acc = 0.0
     for k in range(mu.shape[2]):
         if lw[i, j, k] == NEG_INF:
             continue
-        inn, s, _, _ = _mode(
-            x, y, mu[i, j, k, 0], mu[i, j, k, 1], p11[i, j, k], p12[i, j, k], p22[i, j, k],
-            z[j], var[j], space[j],
+        inn, s, _, _, _ = _mode(
+            x, y, th, mu[i, j, k, 0], mu[i, j, k, 1], p11[i, j, k], p12[i, j, k], p22[i, j, k],
+            z[j], var[j], space[j], kb[j], rob[3],
         )  # fmt: skip
         ll = lw[i, j, k] + _robust(inn, s, rob[0], rob[1], rob[2], space[j], z[j])[0]
         if ll > top:
@@ -90,19 +109,20 @@ def _reading_loglik(x, y, i, j, mu, p11, p12, p22, lw, z, var, space, rob):
 
 
 @njit(**KERNEL_OPTIONS)
-def loglik(pose, mu, p11, p12, p22, lw, z, var, space, rob):
+def loglik(pose, mu, p11, p12, p22, lw, z, var, space, kb, rob):
     """Total robust log-likelihood of the K readings per pose: ``(N,)``."""
     out = np.zeros(mu.shape[0])
     for i in range(mu.shape[0]):
         for j in range(mu.shape[1]):
             out[i] += _reading_loglik(
-                pose[i, 0], pose[i, 1], i, j, mu, p11, p12, p22, lw, z, var, space, rob
-            )
+                pose[i, 0], pose[i, 1], pose[i, 2], i, j, mu, p11, p12, p22, lw, z, var, space,
+                kb, rob,
+            )  # fmt: skip
     return out
 
 
 @njit(**KERNEL_OPTIONS)
-def mean_nis(pose, mu, p11, p12, p22, lw, z, var, space):
+def mean_nis(pose, mu, p11, p12, p22, lw, z, var, space, kb, cmax):
     """Mean over (particle, reading) of the mode-weight-averaged NIS at ``pose`` (1 = fit)."""
     n, kk, b = mu.shape[0], mu.shape[1], mu.shape[2]
     acc = 0.0
@@ -113,9 +133,9 @@ def mean_nis(pose, mu, p11, p12, p22, lw, z, var, space):
             for k in range(b):
                 if lw[i, j, k] == NEG_INF:
                     continue
-                inn, s, _, _ = _mode(
-                    pose[i, 0], pose[i, 1], mu[i, j, k, 0], mu[i, j, k, 1], p11[i, j, k],
-                    p12[i, j, k], p22[i, j, k], z[j], var[j], space[j],
+                inn, s, _, _, _ = _mode(
+                    pose[i, 0], pose[i, 1], pose[i, 2], mu[i, j, k, 0], mu[i, j, k, 1],
+                    p11[i, j, k], p12[i, j, k], p22[i, j, k], z[j], var[j], space[j], kb[j], cmax,
                 )  # fmt: skip
                 w = math.exp(lw[i, j, k])
                 tot += w * inn * inn / s
@@ -125,9 +145,9 @@ def mean_nis(pose, mu, p11, p12, p22, lw, z, var, space):
 
 
 @njit(**KERNEL_OPTIONS)
-def log_posterior(pose, xbar, prec, mu, p11, p12, p22, lw, z, var, space, rob):
+def log_posterior(pose, xbar, prec, mu, p11, p12, p22, lw, z, var, space, kb, rob):
     """PSO fitness: ``log p(z|x) + log p(x|xbar)`` up to a constant, per pose (N,)."""
-    out = loglik(pose, mu, p11, p12, p22, lw, z, var, space, rob)
+    out = loglik(pose, mu, p11, p12, p22, lw, z, var, space, kb, rob)
     for i in range(pose.shape[0]):
         e0 = pose[i, 0] - xbar[i, 0]
         e1 = pose[i, 1] - xbar[i, 1]
@@ -137,54 +157,61 @@ def log_posterior(pose, xbar, prec, mu, p11, p12, p22, lw, z, var, space, rob):
 
 
 @njit(inline="always", **KERNEL_OPTIONS)
-def _info(m0, m1, i, mu, p11, p12, p22, lw, z, var, space, rob):
-    """Gauss-Newton terms of all readings at position (m0, m1): the position information
-    ``F`` (f00, f01, f11) and gradient ``g`` (g0, g1) of the log-likelihood, each mode
-    weighted by its responsibility and its IRLS weight."""
-    f00 = f01 = f11 = g0 = g1 = 0.0
+def _info(m0, m1, m2, i, mu, p11, p12, p22, lw, z, var, space, kb, rob):
+    """Gauss-Newton terms of all readings at pose (m0, m1, m2): the pose information ``F``
+    (upper triangle f00 f01 f02 f11 f12 f22) and gradient ``g`` (g0, g1, g2) of the
+    log-likelihood, each mode weighted by its responsibility and its IRLS weight. The heading
+    terms are zero unless the sensor's range depends on the target's bearing (``kb``)."""
+    f00 = f01 = f02 = f11 = f12 = f22 = g0 = g1 = g2 = 0.0
     for j in range(mu.shape[1]):
         top = NEG_INF
         for k in range(mu.shape[2]):  # the responsibilities' normaliser
             if lw[i, j, k] == NEG_INF:
                 continue
-            inn, s, _, _ = _mode(
-                m0, m1, mu[i, j, k, 0], mu[i, j, k, 1], p11[i, j, k], p12[i, j, k],
-                p22[i, j, k], z[j], var[j], space[j],
+            inn, s, _, _, _ = _mode(
+                m0, m1, m2, mu[i, j, k, 0], mu[i, j, k, 1], p11[i, j, k], p12[i, j, k],
+                p22[i, j, k], z[j], var[j], space[j], kb[j], rob[3],
             )  # fmt: skip
             top = max(top, lw[i, j, k] + _robust(inn, s, rob[0], rob[1], rob[2], space[j], z[j])[0])
-        tot = a00 = a01 = a11 = b0 = b1 = 0.0
+        tot = a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
         for k in range(mu.shape[2]):
             if lw[i, j, k] == NEG_INF:
                 continue
-            inn, s, h0, h1 = _mode(
-                m0, m1, mu[i, j, k, 0], mu[i, j, k, 1], p11[i, j, k], p12[i, j, k],
-                p22[i, j, k], z[j], var[j], space[j],
+            inn, s, h0, h1, ht = _mode(
+                m0, m1, m2, mu[i, j, k, 0], mu[i, j, k, 1], p11[i, j, k], p12[i, j, k],
+                p22[i, j, k], z[j], var[j], space[j], kb[j], rob[3],
             )  # fmt: skip
             ll, w, _ = _robust(inn, s, rob[0], rob[1], rob[2], space[j], z[j])
             gam = math.exp(lw[i, j, k] + ll - top)
             tot += gam
             c = gam * w / s
-            # Pose Jacobian of h: -(h0, h1); the information is c h h^T, the gradient c h y.
-            a00 += c * h0 * h0
-            a01 += c * h0 * h1
-            a11 += c * h1 * h1
-            b0 -= c * h0 * inn
-            b1 -= c * h1 * inn
+            # Pose Jacobian of h: J = (-h0, -h1, ht); the information is c J J^T, the gradient
+            # c J y.
+            j0, j1, j2 = -h0, -h1, ht
+            a00 += c * j0 * j0
+            a01 += c * j0 * j1
+            a02 += c * j0 * j2
+            a11 += c * j1 * j1
+            a12 += c * j1 * j2
+            a22 += c * j2 * j2
+            b0 += c * j0 * inn
+            b1 += c * j1 * inn
+            b2 += c * j2 * inn
         if tot > 0.0:
-            f00 += a00 / tot
-            f01 += a01 / tot
-            f11 += a11 / tot
-            g0 += b0 / tot
-            g1 += b1 / tot
-    return f00, f01, f11, g0, g1
+            f00, f01, f02 = f00 + a00 / tot, f01 + a01 / tot, f02 + a02 / tot
+            f11, f12, f22 = f11 + a11 / tot, f12 + a12 / tot, f22 + a22 / tot
+            g0, g1, g2 = g0 + b0 / tot, g1 + b1 / tot, g2 + b2 / tot
+    return f00, f01, f02, f11, f12, f22, g0, g1, g2
 
 
 @njit(**KERNEL_OPTIONS)
-def laplace_sample(xbar, sigma, prec, lin, mu, p11, p12, p22, lw, z, var, space, rob, steps, eps):
+def laplace_sample(xbar, sigma, prec, lin, mu, p11, p12, p22, lw, z, var, space, kb, rob, steps,
+                   eps):  # fmt: skip
     """Laplace proposal per particle from ``lin`` (N,3): Gauss-Newton steps on
     ``log p(z|x) + log N(x; xbar, sigma)``, a draw ``x`` from ``N(m, C)``, and the weight
-    increment ``log p(z|x) + log p(x|xbar) - log q(x)``. Ranges inform the position only;
-    the heading keeps its prior (through its correlation with the position)."""
+    increment ``log p(z|x) + log p(x|xbar) - log q(x)``. Ranges inform the position, and the
+    heading only through a bearing-dependent range scale (``kb``); otherwise the heading keeps
+    its prior (through its correlation with the position)."""
     n = mu.shape[0]
     x_out = np.empty((n, 3))
     dlogw = np.empty(n)
@@ -193,14 +220,17 @@ def laplace_sample(xbar, sigma, prec, lin, mu, p11, p12, p22, lw, z, var, space,
         m0, m1, m2 = lin[i, 0], lin[i, 1], lin[i, 2]
         c00 = c01 = c02 = c11 = c12 = c22 = 0.0
         for _ in range(steps):
-            f00, f01, f11, g0, g1 = _info(m0, m1, i, mu, p11, p12, p22, lw, z, var, space, rob)
-            c00, c01, c02, c11, c12, c22 = _inv3(
-                pr[0, 0] + f00, pr[0, 1] + f01, pr[0, 2], pr[1, 1] + f11, pr[1, 2], pr[2, 2]
+            f00, f01, f02, f11, f12, f22, g0, g1, g2 = _info(
+                m0, m1, m2, i, mu, p11, p12, p22, lw, z, var, space, kb, rob
             )
+            c00, c01, c02, c11, c12, c22 = _inv3(
+                pr[0, 0] + f00, pr[0, 1] + f01, pr[0, 2] + f02, pr[1, 1] + f11, pr[1, 2] + f12,
+                pr[2, 2] + f22,
+            )  # fmt: skip
             e0, e1, e2 = m0 - xbar[i, 0], m1 - xbar[i, 1], _wrap(m2 - xbar[i, 2])
             h0 = g0 - (pr[0, 0] * e0 + pr[0, 1] * e1 + pr[0, 2] * e2)
             h1 = g1 - (pr[1, 0] * e0 + pr[1, 1] * e1 + pr[1, 2] * e2)
-            h2 = -(pr[2, 0] * e0 + pr[2, 1] * e1 + pr[2, 2] * e2)
+            h2 = g2 - (pr[2, 0] * e0 + pr[2, 1] * e1 + pr[2, 2] * e2)
             m0 += c00 * h0 + c01 * h1 + c02 * h2
             m1 += c01 * h0 + c11 * h1 + c12 * h2
             m2 = _wrap(m2 + c02 * h0 + c12 * h1 + c22 * h2)
@@ -217,16 +247,17 @@ def laplace_sample(xbar, sigma, prec, lin, mu, p11, p12, p22, lw, z, var, space,
         log_p = -0.5 * _quad(pr, d0, d1, d2) - math.log(p00 * pp11 * pp22)
         ll = 0.0
         for j in range(mu.shape[1]):
-            ll += _reading_loglik(x0, x1, i, j, mu, p11, p12, p22, lw, z, var, space, rob)
+            ll += _reading_loglik(x0, x1, x2, i, j, mu, p11, p12, p22, lw, z, var, space, kb, rob)
         dlogw[i] = ll + log_p - log_q
     return x_out, dlogw
 
 
 @njit(inline="always", **KERNEL_OPTIONS)
-def _gaussian_update(x, y, m, P, z, var, logsp, rob):
-    """One Gaussian target ``m`` (2,), ``P`` (2,2) updated in place by a range from (x, y);
-    returns the reading's robust log-likelihood under it (before the update)."""
-    inn, s, h0, h1 = _mode(x, y, m[0], m[1], P[0, 0], P[0, 1], P[1, 1], z, var, logsp)
+def _gaussian_update(x, y, th, m, P, z, var, logsp, kb, rob):
+    """One Gaussian target ``m`` (2,), ``P`` (2,2) updated in place by a range from pose
+    (x, y, th); returns the reading's robust log-likelihood under it (before the update)."""
+    inn, s, h0, h1, _ = _mode(x, y, th, m[0], m[1], P[0, 0], P[0, 1], P[1, 1], z, var, logsp, kb,
+                              rob[3])  # fmt: skip
     ll, w, _ = _robust(inn, s, rob[0], rob[1], rob[2], logsp, z)
     if w <= 1e-9:
         return ll
@@ -244,17 +275,17 @@ def _gaussian_update(x, y, m, P, z, var, logsp, rob):
 
 
 @njit(**KERNEL_OPTIONS)
-def update_slots(x, lm_mu, lm_P, idx, z, var, space, rob):
+def update_slots(x, lm_mu, lm_P, idx, z, var, space, kb, rob):
     """Mapped landmarks (one Gaussian per particle, slot ``idx[j]``) updated by reading ``j``
     at poses ``x`` (N,3), in place."""
     for i in range(x.shape[0]):
         for j in range(idx.shape[0]):
-            _gaussian_update(x[i, 0], x[i, 1], lm_mu[i, idx[j]], lm_P[i, idx[j]], z[j], var[j],
-                             space[j], rob)  # fmt: skip
+            _gaussian_update(x[i, 0], x[i, 1], x[i, 2], lm_mu[i, idx[j]], lm_P[i, idx[j]], z[j],
+                             var[j], space[j], kb[j], rob)  # fmt: skip
 
 
 @njit(**KERNEL_OPTIONS)
-def update_ring(x, mu, P, lw, z, var, logsp, rob, prune):
+def update_ring(x, mu, P, lw, z, var, logsp, kb, rob, prune):
     """A ring landmark (``mu (N,B,2)``, ``P (N,B,2,2)``, ``lw (N,B)``) updated by one reading
     at poses ``x``, in place: each mode's Kalman update, its weight times its likelihood,
     the weights renormalised, and modes ``prune`` (log) below the particle's best dropped."""
@@ -264,7 +295,9 @@ def update_ring(x, mu, P, lw, z, var, logsp, rob, prune):
         for k in range(b):
             if lw[i, k] == NEG_INF:
                 continue
-            lw[i, k] += _gaussian_update(x[i, 0], x[i, 1], mu[i, k], P[i, k], z, var, logsp, rob)
+            lw[i, k] += _gaussian_update(
+                x[i, 0], x[i, 1], x[i, 2], mu[i, k], P[i, k], z, var, logsp, kb, rob
+            )
             top = max(top, lw[i, k])
         tot = 0.0
         for k in range(b):
@@ -281,14 +314,14 @@ def update_ring(x, mu, P, lw, z, var, logsp, rob, prune):
 
 
 @njit(**KERNEL_OPTIONS)
-def condition_on_range(xbar, sigma, x, z, var, logsp, rob, floor):
+def condition_on_range(xbar, sigma, x, z, var, logsp, kb, rob, floor):
     """Robot b's pose Gaussians ``(xbar, sigma)`` (N,3), (N,3,3) conditioned, in place, on
     "a at ``x`` (N,3) measured range ``z`` to b": a Kalman update with ``H = [u^T, 0]``."""
     for i in range(xbar.shape[0]):
         S = sigma[i]
-        inn, s, h0, h1 = _mode(
-            x[i, 0], x[i, 1], xbar[i, 0], xbar[i, 1], S[0, 0] + floor, S[0, 1], S[1, 1] + floor,
-            z, var, logsp,
+        inn, s, h0, h1, _ = _mode(
+            x[i, 0], x[i, 1], x[i, 2], xbar[i, 0], xbar[i, 1], S[0, 0] + floor, S[0, 1],
+            S[1, 1] + floor, z, var, logsp, kb, rob[3],
         )  # fmt: skip
         _, w, _ = _robust(inn, s, rob[0], rob[1], rob[2], logsp, z)
         if w <= 1e-9:

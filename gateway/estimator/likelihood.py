@@ -82,7 +82,8 @@ class Targets:
 class RangeTargets:
     """K range-only readings as seen by N particles: target mixtures ``mu (N,K,B,2)``,
     ``p11, p12, p22, lw (N,K,B)``; readings ``z, var (K,)`` and ``space (K,)`` (0 metres, 1
-    log metres); ``rob`` the robust likelihood (``base.robust_params``)."""
+    log metres), ``kb (K,)`` the bearing-dependent scale (``base.range_bearing_scale``); ``rob``
+    the robust likelihood (``base.robust_params``)."""
 
     mu: np.ndarray
     p11: np.ndarray
@@ -92,18 +93,20 @@ class RangeTargets:
     z: np.ndarray
     var: np.ndarray
     space: np.ndarray
+    kb: np.ndarray
     rob: np.ndarray
     dof = 1
 
     def args(self) -> tuple:
-        return self.mu, self.p11, self.p12, self.p22, self.lw, self.z, self.var, self.space
+        return self.mu, self.p11, self.p12, self.p22, self.lw, self.z, self.var, self.space, self.kb
 
     def loglik(self, pose: np.ndarray) -> np.ndarray:
         return kernels_range.loglik(np.ascontiguousarray(pose), *self.args(), self.rob)
 
     def mean_nis(self, pose: np.ndarray) -> float:
         """Mean NIS per reading (1 = consistent)."""
-        return float(kernels_range.mean_nis(np.ascontiguousarray(pose), *self.args()))
+        pose = np.ascontiguousarray(pose)
+        return float(kernels_range.mean_nis(pose, *self.args(), float(self.rob[3])))
 
     def log_posterior(self, pose: np.ndarray, xbar: np.ndarray, prec: np.ndarray) -> np.ndarray:
         return kernels_range.log_posterior(pose, xbar, prec, *self.args(), self.rob)

@@ -6,7 +6,9 @@ Gaussian. Following the RBPF range-only SLAM of Blanco et al. (MRPT ``CBeacon``,
 particle ``i`` then holds the landmark as a mixture of ``B`` Gaussians spaced evenly on its
 ring (``B = clip(2 pi r / ring_spacing_m, ring_min_modes, ring_max_modes)``, rounded up to
 even), each with radial sigma the range's and tangential sigma ``spacing / ring_tangent_ratio``,
-starting at a random angle per particle. Every later range updates each mode by its own
+starting at a random angle per particle (with a bearing-dependent range scale,
+``RangeSensor.range_scale_per_rad2``, each mode's radius is the range undone at that mode's
+bearing from the particle's pose). Every later range updates each mode by its own
 Kalman step and multiplies the mode's weight by its likelihood; ranges taken from elsewhere
 favour the modes near the true position (two places leave two mirror modes, a third place one).
 Modes more than ``mode_prune_log`` below a particle's best are dropped, and the columns no
@@ -31,6 +33,7 @@ import numpy as np
 from gateway.estimator import compiled_range as kernels_range
 from gateway.estimator.base import LOG_RANGE
 from gateway.estimator.config import RangeSensor
+from gateway.estimator.models import wrap
 
 COLLAPSE_MASS = 0.95
 
@@ -69,9 +72,16 @@ class RingMap:
         tangent_var = (spacing / sensor.ring_tangent_ratio) ** 2
         theta = rng.uniform(0.0, 2.0 * np.pi, (n, 1)) + 2.0 * np.pi * np.arange(b) / b
         c, s = np.cos(theta), np.sin(theta)
+        rk = np.full((n, b), r)
+        if space != LOG_RANGE and sensor.range_scale_per_rad2:
+            # A bearing-dependent scale: each mode's radius at its own bearing from the pose.
+            kb = sensor.range_scale_per_rad2 / (1.0 + sensor.range_scale_error)
+            cmax = sensor.range_scale_max_bearing_rad
+            bearing = np.minimum(np.abs(wrap(theta - x[:, None, 2])), cmax)
+            rk = r / (1.0 + kb * bearing**2)
         mu = np.empty((n, b, 2))
-        mu[..., 0] = x[:, None, 0] + r * c
-        mu[..., 1] = x[:, None, 1] + r * s
+        mu[..., 0] = x[:, None, 0] + rk * c
+        mu[..., 1] = x[:, None, 1] + rk * s
         P = np.empty((n, b, 2, 2))
         P[..., 0, 0] = radial_var * c * c + tangent_var * s * s
         P[..., 1, 1] = radial_var * s * s + tangent_var * c * c
@@ -79,12 +89,13 @@ class RingMap:
         self.rings[lid] = Ring(mu, P, np.full((n, b), -np.log(b)))
 
     def update(
-        self, lid: int, x: np.ndarray, z: float, var: float, space: int, rob: np.ndarray,
-        sensor: RangeSensor,
+        self, lid: int, x: np.ndarray, z: float, var: float, space: int, kb: float,
+        rob: np.ndarray, sensor: RangeSensor,
     ) -> None:  # fmt: skip
-        """Update ring ``lid`` by one reading at poses ``x`` (N,3)."""
+        """Update ring ``lid`` by one reading at poses ``x`` (N,3); ``kb`` the reading's
+        bearing-dependent scale (``base.range_bearing_scale``)."""
         g = self.rings[lid]
-        kernels_range.update_ring(x, g.mu, g.P, g.lw, z, var, space, rob, sensor.mode_prune_log)
+        kernels_range.update_ring(x, g.mu, g.P, g.lw, z, var, space, kb, rob, sensor.mode_prune_log)
         self._compact(g)
 
     def collapse_if_narrow(
