@@ -124,6 +124,12 @@ def summary(rs: list[dict]) -> dict:
             if first:
                 joins.append(first["time_to_join_s"])
     steps = statistics.median(x["steps"] for x in rs)
+    # A held (lost, being re-found) robot has no estimate: its samples are missing, not scored.
+    tracked = min(
+        min(v["samples"] for v in x["robots"].values())
+        / max(max(v["samples"] for v in x["robots"].values()), 1)
+        for x in rs
+    )
     wall = statistics.median(x["wall_s"] for x in rs)
     return {
         "rmse_position_m": statistics.median(x["rmse_position_m"] for x in rs),
@@ -136,6 +142,7 @@ def summary(rs: list[dict]) -> dict:
         "us_per_event": 1e6 * wall / max(steps, 1),
         "realtime_factor": statistics.median(x["realtime_factor"] for x in rs),
         "runs": len(rs),
+        "min_tracked_fraction": round(tracked, 3),
         "per_run_rmse_position_m": [round(x["rmse_position_m"], 3) for x in rs],
     }
 
@@ -146,9 +153,11 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--particles", type=int, default=100)
     ap.add_argument("--cases", help="comma-separated case names (default: all)")
+    ap.add_argument("--case", action="append", help="one case name (repeatable; for names "
+                    "with a comma, e.g. 'mrclam surveyed, unknown starts')")  # fmt: skip
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
-    cases = a.cases.split(",") if a.cases else list(CASES)
+    cases = a.case or (a.cases.split(",") if a.cases else list(CASES))
     jobs = [
         (case, est, seed, a.duration, a.particles)
         for case in cases for est in ESTIMATORS
@@ -162,8 +171,10 @@ def main() -> None:
             results.setdefault((case, est), []).append(res)
             if not a.json:  # each run as it ends: a long bench leaves its partial results
                 per = {k: round(v["rmse_position_m"], 3) for k, v in res["robots"].items()}
-                print(f"# {case} | {est}: {res['rmse_position_m']:.3f} m {per} "
-                      f"wall {res['wall_s']:.0f} s", flush=True)  # fmt: skip
+                n = {k: v["samples"] for k, v in res["robots"].items()}
+                print(f"# {case} | {est}: {res['rmse_position_m']:.3f} m {per} samples {n} "
+                      f"lost {res['counters'].get('lost', 0)} wall {res['wall_s']:.0f} s",
+                      flush=True)  # fmt: skip
     rows = {f"{c} | {e}": summary(rs) for (c, e), rs in results.items()}
     if a.json:
         print(json.dumps(rows))
@@ -179,6 +190,7 @@ def main() -> None:
             f"{label:<48} {m['rmse_position_m']:>6.3f} {m['worst_robot_m']:>6.3f} "
             f"{m['nees_mean']:>6.1f} {m['rmse_landmark_m']:>6.3f} {m['us_per_event']:>6.0f} "
             f"{m['realtime_factor']:>5.0f}  {m['per_robot_m']}{join}"
+            f"  tracked >= {m['min_tracked_fraction']:.0%} runs {m['per_run_rmse_position_m']}"
         )
 
 

@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 
 from gateway.estimator.base import EstimatorError, RangeObs
-from gateway.estimator.config import FilterConfig, RangeSensor
+from gateway.estimator.config import FilterConfig, RangeSensor, TrackingConfig
 from gateway.estimator.ranging import PathLoss
 from gateway.estimator.stream import StreamingEstimator
 from gateway.estimator.triangulation import triangulate
 
 ANCHORS = {10: (0.0, 0.0), 11: (6.0, 0.0), 12: (6.0, 5.0), 13: (0.0, 5.0)}
 BACKENDS = ("pso-fastslam", "fastslam", "ekf-slam")
+K2_HELD_RAD = 1.0
 
 
 def circle(t: float) -> np.ndarray:
@@ -24,11 +25,20 @@ def circle(t: float) -> np.ndarray:
 
 def run(
     estimator: str, seconds: float = 40.0, surveyed: bool = True, rssi: PathLoss | None = None,
-    outlier_every: int = 0, robust: str = "student-t", seed: int = 0,
+    outlier_every: int = 0, robust: str = "student-t", seed: int = 0, k2: float = 0.0,
+    model_k2: float | None = None, lost_frames: int = 8,
 ) -> tuple[StreamingEstimator, float]:  # fmt: skip
-    """Drive the circle, ranging to every anchor at 5 Hz (sigma 0.05 m); final position error."""
-    rs = RangeSensor(sigma_range_m=0.05, robust=robust, rssi=rssi or PathLoss())
-    cfg = FilterConfig(particles=60, seed=seed, range_sensor=rs)
+    """Drive the circle, ranging to every anchor at 5 Hz (sigma 0.05 m); final position error.
+
+    ``k2``: the sensor's range scale changes by ``k2`` per rad^2 of the anchor's bearing (held
+    at :data:`K2_HELD_RAD`); the estimator models ``model_k2`` (default: the same)."""
+    rs = RangeSensor(
+        sigma_range_m=0.05, robust=robust, rssi=rssi or PathLoss(),
+        range_scale_per_rad2=k2 if model_k2 is None else model_k2,
+        range_scale_max_bearing_rad=K2_HELD_RAD,
+    )  # fmt: skip
+    track = TrackingConfig(lost_frames=lost_frames)
+    cfg = FilterConfig(particles=60, seed=seed, range_sensor=rs, tracking=track)
     est = StreamingEstimator(cfg, estimator)
     if surveyed:
         est.set_surveyed_map({k: (np.array(v), np.eye(2) * 1e-4) for k, v in ANCHORS.items()})
@@ -50,10 +60,15 @@ def run(
                 items.append(RangeObs(aid, False, float(rssi.range_from_rssi(r)), rssi=r))
             else:
                 bad = outlier_every and n % outlier_every == 0
+                c = math.atan2(xy[1] - p[1], xy[0] - p[0]) - p[2]
+                c = min(abs(math.atan2(math.sin(c), math.cos(c))), K2_HELD_RAD)
+                d *= 1.0 + k2 * c * c
                 items.append(RangeObs(aid, False, d + rng.normal(0, 0.05) + (3.0 if bad else 0)))
         est.ranges(1, t, items)
     est.flush()
-    e = est.estimate(1)[1]
+    e = est.estimate().get(1)
+    if e is None:  # held: the robot was judged lost
+        return est, math.inf
     return est, float(np.hypot(*(e.mean[:2] - circle(e.t)[:2])))
 
 
@@ -71,6 +86,47 @@ def test_maps_anchors_seen_by_range_alone(estimator: str) -> None:
     for aid, (m, _) in lms.items():
         assert np.hypot(*(m - ANCHORS[aid])) < 0.5, (aid, m)
     assert err < 0.5
+
+
+@pytest.mark.parametrize("estimator", BACKENDS)
+def test_a_bearing_dependent_range_scale_is_taken_at_the_predicted_bearing(estimator: str) -> None:
+    """A sensor whose range shrinks off its axis (a camera's depth: -0.3 per rad^2, up to 30 %
+    short): modelled at each hypothesis' bearing the fix stays good; ignored, it does not
+    (lost detection off, so the unmodelled run is scored rather than held and searched)."""
+    _, modelled = run(estimator, seconds=20.0, k2=-0.3, lost_frames=10**6)
+    _, ignored = run(estimator, seconds=20.0, k2=-0.3, model_k2=0.0, lost_frames=10**6)
+    assert modelled < 0.15
+    assert ignored > 2.0 * modelled
+
+
+def test_the_bearing_term_makes_ranges_tell_the_heading() -> None:
+    """With a bearing-dependent scale a range depends on the observer's heading: the
+    likelihood of a reading peaks at the headings whose predicted bearing explains it (and
+    its mirror), and its heading Jacobian matches finite differences."""
+    from gateway.estimator import kernels_range
+
+    n = 181
+    heading = np.linspace(-1.5, 1.5, n)
+    pose = np.column_stack([np.zeros(n), np.zeros(n), heading])
+    mu = np.tile([4.0, 0.0], (n, 1, 1, 1))  # the anchor 4 m ahead along x
+    p = np.full((n, 1, 1), 1e-8)
+    lw = np.zeros((n, 1, 1))
+    kb, bearing = -0.4, 0.5  # true heading -0.5 rad: the anchor at bearing +0.5
+    z = np.array([4.0 * (1.0 + kb * bearing**2)])
+    args = (mu, p, 0 * p, p, lw, z, np.array([0.01**2]), np.zeros(1, dtype=np.int64))
+    rob = np.array([0.0, 1e9, 0.0, 1.2])
+    ll = kernels_range.loglik(pose, *args, np.array([kb]), rob)
+    best = np.sort(np.abs(heading[np.argsort(ll)[-2:]]))
+    assert best == pytest.approx([bearing, bearing], abs=0.02)
+    flat = kernels_range.loglik(pose, *args, np.zeros(1), rob)
+    assert np.ptp(flat) == 0.0  # without the term the heading does not matter
+    m = kernels_range._mode
+    for th in (-0.7, -0.2, 0.3):
+        _, _, _, _, ht = m(0.0, 0.0, th, 4.0, 0.0, 0.0, 0.0, 0.0, z[0], 0.01, 0, kb, 1.2)
+        e = 1e-6
+        lo = m(0.0, 0.0, th - e, 4.0, 0.0, 0.0, 0.0, 0.0, z[0], 0.01, 0, kb, 1.2)[0]
+        hi = m(0.0, 0.0, th + e, 4.0, 0.0, 0.0, 0.0, 0.0, z[0], 0.01, 0, kb, 1.2)[0]
+        assert ht == pytest.approx(-(hi - lo) / (2 * e), rel=1e-5)  # innovation = z - h
 
 
 def test_ring_is_multimodal_until_seen_from_elsewhere() -> None:

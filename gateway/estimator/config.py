@@ -398,13 +398,16 @@ def mrclam_config(**overrides: object) -> FilterConfig:
     in ``sigma_range_*`` rather than fitted per robot. ``bench/calibration.py`` recomputes
     all of it.
 
-    Range-only (``range_sensor``, the bearings dropped): without the bearing the off-axis term
-    cannot be undone, so the range model is a plain line fitted to the first 300 s
-    (landmarks: measured = 0.978 true + 0.039 m, robots 0.967 true + 0.082 m) and its noise
-    grows with the range (residual sd 0.06 m below 1.5 m, 0.13 m at 3 m, 0.25 m beyond 5 m).
-    Its likelihood is a Gaussian gated at NIS 9, not the default Student-t: on the 900 s run
-    with the surveyed map the Student-t's heavy tails keep the skewed, time-correlated errors
-    of this camera in play (PSO-FastSLAM 0.98 m, EKF-SLAM 0.57 m against 0.34 / 0.46 m gated).
+    Range-only (``range_sensor``, the bearings dropped): the same camera, so the same range
+    model, ``r (1 + k0 + k2 c**2)``, but ``c`` is now the bearing each pose hypothesis
+    predicts (``RangeSensor.range_scale_per_rad2``; the reading carries no bearing). Against
+    Vicon with the true bearing its residual is 0.02 m (robust sd) below 1.5 m, 0.04 m at
+    3 m, 0.06 m at 4 m and 0.11 m beyond 6 m, nearly without outliers (12 of 20 271 beyond
+    0.3 m); a plain line instead (``c`` ignored) leaves 0.17 m sd, skewed and correlated in
+    time, which is what kept every estimator at 0.3-1 m before. The noise is taken at about
+    1.4 times that spread (``0.01 + 0.02 r``; the residuals are correlated in time) with a
+    Student-t likelihood. The term also makes a range depend on the observer's heading,
+    information a UWB range would not carry.
     """
     camera = {
         "sigma_range_m": 0.04,
@@ -437,8 +440,7 @@ def mrclam_config(**overrides: object) -> FilterConfig:
             range_scale_per_rad2=-0.45,
             range_scale_max_bearing_rad=MRCLAM_HALF_FOV_RAD,
             max_range_m=20.0,
-            robust="gauss",
-            gate_nis=9.0,
+            robust="student-t",
         ),
         robot_range_sensor=RangeSensor(
             sigma_range_m=0.01,
@@ -447,8 +449,7 @@ def mrclam_config(**overrides: object) -> FilterConfig:
             range_scale_per_rad2=-0.47,
             range_scale_max_bearing_rad=MRCLAM_HALF_FOV_RAD,
             max_range_m=20.0,
-            robust="gauss",
-            gate_nis=9.0,
+            robust="student-t",
         ),
     )
     return base.model_copy(update=overrides, deep=True) if overrides else base
