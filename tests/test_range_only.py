@@ -26,7 +26,7 @@ def circle(t: float) -> np.ndarray:
 def run(
     estimator: str, seconds: float = 40.0, surveyed: bool = True, rssi: PathLoss | None = None,
     outlier_every: int = 0, robust: str = "student-t", seed: int = 0, k2: float = 0.0,
-    model_k2: float | None = None, lost_frames: int = 8,
+    model_k2: float | None = None, lost_frames: int = 8, start_off_m: float = 0.0,
 ) -> tuple[StreamingEstimator, float]:  # fmt: skip
     """Drive the circle, ranging to every anchor at 5 Hz (sigma 0.05 m); final position error.
 
@@ -42,7 +42,7 @@ def run(
     est = StreamingEstimator(cfg, estimator)
     if surveyed:
         est.set_surveyed_map({k: (np.array(v), np.eye(2) * 1e-4) for k, v in ANCHORS.items()})
-    est.add_robot(1, 0.0, circle(0.0))
+    est.add_robot(1, 0.0, circle(0.0) + np.array([start_off_m, 0.0, 0.0]))
     rng = np.random.default_rng(seed)
     n = 0
     for k in range(1, int(seconds * 10) + 1):
@@ -127,6 +127,16 @@ def test_the_bearing_term_makes_ranges_tell_the_heading() -> None:
         lo = m(0.0, 0.0, th - e, 4.0, 0.0, 0.0, 0.0, 0.0, z[0], 0.01, 0, kb, 1.2)[0]
         hi = m(0.0, 0.0, th + e, 4.0, 0.0, 0.0, 0.0, 0.0, z[0], 0.01, 0, kb, 1.2)[0]
         assert ht == pytest.approx(-(hi - lo) / (2 * e), rel=1e-5)  # innovation = z - h
+
+
+@pytest.mark.parametrize("estimator", ("pso-fastslam", "ekf-slam"))
+def test_a_robot_lost_on_ranges_is_spread_in_place_not_held(estimator: str) -> None:
+    """Started 1.2 m off (a drifted estimate), its ranges disagree for the lost frames: the
+    robot is spread and watched, not held for a search, and the ranges pull it back."""
+    est, err = run(estimator, seconds=20.0, start_off_m=1.2)
+    assert est.counters.relocalizations >= 1 and est.counters.lost == 0
+    assert est.counters.held_dropped == 0
+    assert err < 0.15
 
 
 def test_ring_is_multimodal_until_seen_from_elsewhere() -> None:

@@ -4,7 +4,8 @@ A robot's track is *tracked* (its pose predicted by its commands and corrected b
 observations), *watched* for ``tracking.relocalize_window_s`` after a radio gap (observations
 that disagree frame after frame then *spread* its pose so they can re-localize it), or *lost*
 (its observations disagree for ``tracking.lost_frames`` frames outside a watch): the stream
-then holds it and relocalizes it by search (``gateway.estimator.held``).
+then holds it and relocalizes it by search (``gateway.estimator.held``). A robot lost on
+range-only frames is first spread in place and watched (:meth:`TrackMonitor.lost_on_ranges`).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ class Track:
     disagreeing: int = 0  # observation frames in a row that disagree while watched
     lost: int = 0  # the same, outside a watch
     watched_until: float = -math.inf  # watched after a gap until then (s)
+    spread_on_ranges: float = -math.inf  # when a lost verdict on ranges last spread it (s)
 
     def since_command(self, t: float) -> float:
         """Seconds from the newest applied command to ``t`` (0 before the first one)."""
@@ -76,6 +78,25 @@ class TrackMonitor:
         tc = self.config.tracking
         s_xy, s_th = tc.relocalize_sigma_m, tc.relocalize_sigma_rad
         return np.diag([s_xy**2, s_xy**2, s_th**2])
+
+    def lost_on_ranges(self, track: Track) -> Verdict:
+        """``track`` was judged lost on range-only frames: SPREAD (its pose spread in place,
+        :meth:`spread`, and watched for ``relocalize_window_s``) unless that was already done
+        within the last two windows, then LOST (held and searched).
+
+        A range-only frame is a ring per anchor, bearingless, so the search that re-finds a
+        held robot needs three known points and a path to fix the heading: on MRCLAM7 with
+        ranges alone it took 15-225 s, every event of the robot dropped meanwhile, while a
+        range-only robot judged lost has almost always drifted (its heading is observable
+        only through the path) and is within a metre of its estimate. The spread lets the
+        next frames pull it back; a robot that really was moved keeps disagreeing through
+        the watch and is held at its next lost verdict."""
+        window = self.config.tracking.relocalize_window_s
+        if track.t - track.spread_on_ranges <= 2.0 * window:
+            return Verdict.LOST
+        track.spread_on_ranges = track.t
+        track.watched_until = track.t + window
+        return Verdict.SPREAD
 
     def observed(self, track: Track, nis: float) -> Verdict:
         """An observation frame with mean NIS ``nis`` was applied to ``track``.
