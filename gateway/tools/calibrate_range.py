@@ -48,8 +48,11 @@ class RangeFit:
     residual_sd_after_m: float
 
     def overrides(self) -> dict[str, float]:
+        """The fitted ``[estimator.filter.range_sensor]`` settings: a line, so the profile's
+        bearing-dependent term (``range_scale_per_rad2``) is set to 0 with it."""
         return {
             "range_scale_error": round(self.scale_error, 4),
+            "range_scale_per_rad2": 0.0,
             "range_bias_m": round(self.bias_m, 4),
             "sigma_range_m": round(self.sigma_range_m, 4),
             "sigma_range_per_m": round(self.sigma_range_per_m, 4),
@@ -186,7 +189,11 @@ def calibrate_dataset(
         fits.append(fit)
         # The next replay corrects the ranges by this fit (its noise stays the profile's).
         rs: RangeSensor = cfg.range_sensor.model_copy(
-            update={"range_scale_error": fit.scale_error, "range_bias_m": fit.bias_m}
+            update={
+                "range_scale_error": fit.scale_error,
+                "range_bias_m": fit.bias_m,
+                "range_scale_per_rad2": 0.0,  # the fit is a line
+            }
         )
         RangeSensor.model_validate(rs.model_dump())  # one the estimator refuses: an error here
         cfg = cfg.model_copy(update={"range_sensor": rs})
