@@ -492,10 +492,7 @@ class StreamingEstimator:
             else:
                 stats = self.backend.update(robot, t, cast(list[Obs], used))
             self.last_update_stats[robot] = stats
-            verdict = self.monitor.observed(track, stats.nis)
-            if verdict is Verdict.LOST and ranges:
-                verdict = self.monitor.lost_on_ranges(track)
-            match verdict:
+            match self.monitor.observed(track, stats.nis, ranges):
                 case Verdict.SPREAD:
                     self.backend.diffuse(robot, self.monitor.spread())
                     self.counters.relocalizations += 1

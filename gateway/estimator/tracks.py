@@ -98,8 +98,9 @@ class TrackMonitor:
         track.watched_until = track.t + window
         return Verdict.SPREAD
 
-    def observed(self, track: Track, nis: float) -> Verdict:
-        """An observation frame with mean NIS ``nis`` was applied to ``track``.
+    def observed(self, track: Track, nis: float, ranges: bool = False) -> Verdict:
+        """An observation frame (``ranges``: range-only) with mean NIS ``nis`` was applied to
+        ``track``.
 
         Watched (after a gap), frames that disagree with the prediction frame after frame (a
         clear NIS test, not one outlier) mean the robot was moved while silent: its pose is
@@ -112,7 +113,7 @@ class TrackMonitor:
             track.lost = track.lost + 1 if disagrees else 0
             if track.lost >= cfg.lost_frames:
                 track.lost = 0
-                return Verdict.LOST
+                return self.lost_on_ranges(track) if ranges else Verdict.LOST
             return Verdict.AGREES
         track.disagreeing = track.disagreeing + 1 if disagrees else 0
         if track.disagreeing >= cfg.relocalize_frames:
