@@ -97,9 +97,16 @@ class RangeSensor(BaseModel):
     """A range-only sensor (UWB two-way ranging, RSSI): its calibration, noise and robust
     likelihood, and how a landmark seen by range alone is initialised.
 
-    Calibration: ``r_measured = r_true * (1 + range_scale_error) + range_bias_m`` (UWB antenna
-    delay: a few percent long); the estimators invert it. Noise: the reading's own sigma when
-    it carries one (``use_reported_sigma``), else ``sigma_range_m + sigma_range_per_m * r``.
+    Calibration: ``r_measured = r_true * (1 + range_scale_error + range_scale_per_rad2 * c**2)
+    + range_bias_m`` (UWB antenna delay: a few percent long), ``c`` the target's bearing in the
+    observer's body frame, held at ``range_scale_max_bearing_rad``. The bearing term is the
+    sensor's direction-dependent scale (an antenna's delay over its pattern; a camera that
+    measures depth along its axis, ``k2`` near -1/2): the reading does not carry ``c``, so
+    the estimators evaluate the term at the bearing their pose hypothesis predicts (each
+    particle its own; EKF-SLAM linearised, heading Jacobian included), which also makes the
+    range depend on the observer's heading. 0 (the default): no such term. Noise: the
+    reading's own sigma when it carries one (``use_reported_sigma``), else
+    ``sigma_range_m + sigma_range_per_m * r``.
     RSSI-derived readings are weighed in log range with ``rssi``'s ``sigma_ln``.
     """
 
@@ -109,6 +116,13 @@ class RangeSensor(BaseModel):
     use_reported_sigma: bool = Field(True, description="a reading's own sigma, when it has one")
     range_bias_m: float = Field(0.0, ge=-5, le=5, description="see the class docstring")
     range_scale_error: float = Field(0.0, gt=-0.5, lt=0.5, description="see the class docstring")
+    range_scale_per_rad2: float = Field(
+        0.0, ge=-1.0, le=1.0, description="the range scale's change per rad^2 of the target's "
+        "bearing (see the class docstring)",
+    )  # fmt: skip
+    range_scale_max_bearing_rad: float = Field(
+        math.pi, gt=0, le=math.pi, description="the bearing term is held at this |bearing| (rad)"
+    )
     robust: RobustModel = Field(
         "student-t",
         description="range likelihood: gauss (NIS capped at gate_nis), student-t (dof "
@@ -392,13 +406,16 @@ def mrclam_config(**overrides: object) -> FilterConfig:
     in ``sigma_range_*`` rather than fitted per robot. ``bench/calibration.py`` recomputes
     all of it.
 
-    Range-only (``range_sensor``, the bearings dropped): without the bearing the off-axis term
-    cannot be undone, so the range model is a plain line fitted to the first 300 s
-    (landmarks: measured = 0.978 true + 0.039 m, robots 0.967 true + 0.082 m) and its noise
-    grows with the range (residual sd 0.06 m below 1.5 m, 0.13 m at 3 m, 0.25 m beyond 5 m).
-    Its likelihood is a Gaussian gated at NIS 9, not the default Student-t: on the 900 s run
-    with the surveyed map the Student-t's heavy tails keep the skewed, time-correlated errors
-    of this camera in play (PSO-FastSLAM 0.98 m, EKF-SLAM 0.57 m against 0.34 / 0.46 m gated).
+    Range-only (``range_sensor``, the bearings dropped): the same camera, so the same range
+    model, ``r (1 + k0 + k2 c**2)``, but ``c`` is now the bearing each pose hypothesis
+    predicts (``RangeSensor.range_scale_per_rad2``; the reading carries no bearing). Against
+    Vicon with the true bearing its residual is 0.02 m (robust sd) below 1.5 m, 0.04 m at
+    3 m, 0.06 m at 4 m and 0.11 m beyond 6 m, nearly without outliers (12 of 20 271 beyond
+    0.3 m); a plain line instead (``c`` ignored) leaves 0.17 m sd, skewed and correlated in
+    time, which is what kept every estimator at 0.3-1 m before. The noise is taken at about
+    1.4 times that spread (``0.01 + 0.02 r``; the residuals are correlated in time) with a
+    Student-t likelihood. The term also makes a range depend on the observer's heading,
+    information a UWB range would not carry.
     """
     camera = {
         "sigma_range_m": 0.04,
@@ -425,22 +442,22 @@ def mrclam_config(**overrides: object) -> FilterConfig:
             **camera, sigma_range_per_m=0.02, range_scale_error=0.046, range_scale_per_rad2=-0.47
         ),
         range_sensor=RangeSensor(
-            sigma_range_m=0.02,
-            sigma_range_per_m=0.04,
-            range_scale_error=-0.022,
-            range_bias_m=0.039,
+            sigma_range_m=0.01,
+            sigma_range_per_m=0.02,
+            range_scale_error=0.028,
+            range_scale_per_rad2=-0.45,
+            range_scale_max_bearing_rad=MRCLAM_HALF_FOV_RAD,
             max_range_m=20.0,
-            robust="gauss",
-            gate_nis=9.0,
+            robust="student-t",
         ),
         robot_range_sensor=RangeSensor(
-            sigma_range_m=0.02,
-            sigma_range_per_m=0.035,
-            range_scale_error=-0.033,
-            range_bias_m=0.082,
+            sigma_range_m=0.01,
+            sigma_range_per_m=0.02,
+            range_scale_error=0.046,
+            range_scale_per_rad2=-0.47,
+            range_scale_max_bearing_rad=MRCLAM_HALF_FOV_RAD,
             max_range_m=20.0,
-            robust="gauss",
-            gate_nis=9.0,
+            robust="student-t",
         ),
     )
     return base.model_copy(update=overrides, deep=True) if overrides else base

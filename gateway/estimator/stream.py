@@ -492,7 +492,7 @@ class StreamingEstimator:
             else:
                 stats = self.backend.update(robot, t, cast(list[Obs], used))
             self.last_update_stats[robot] = stats
-            match self.monitor.observed(track, stats.nis):
+            match self.monitor.observed(track, stats.nis, ranges):
                 case Verdict.SPREAD:
                     self.backend.diffuse(robot, self.monitor.spread())
                     self.counters.relocalizations += 1
