@@ -295,21 +295,26 @@ def test_ekf_merge_stacks_the_states_block_diagonally() -> None:
     np.testing.assert_allclose(a.robot_estimate(2, 0.0).mean, b.robot_estimate(2, 0.0).mean)
 
 
-def test_a_command_run_is_released_one_command_at_a_time_in_time_order() -> None:
-    """A run whose commands straddle another event is released command by command, the other
-    event between the commands it falls between (the reorder buffer splits the run)."""
+def test_a_command_run_is_released_in_time_order_with_the_events_between_its_commands() -> None:
+    """A run whose commands straddle another event is split there: its commands before the
+    event in one piece, the event, then the rest (the reorder buffer splits the run)."""
     from gateway.estimator.reorder import ReorderBuffer
-    from gateway.estimator.stream import CommandRun, Released, _priority, _split
+    from gateway.estimator.stream import CommandRun, Released, _parts, _priority, _split
 
-    buf: ReorderBuffer[Released] = ReorderBuffer(1.0, _priority, _split)
+    buf: ReorderBuffer[Released] = ReorderBuffer(2.0, _priority, _split, _parts)
     run = CommandRun(0.0, 1, ((0.0, 0.1, 0.0), (0.5, 0.2, 0.0), (1.5, 0.3, 0.0)))
     released = []
     for event in (run, Observations(1.0, 1, ()), Odometry(3.0, 2, 0.0, 0.0)):
         released += buf.push(event) or []
     released += buf.flush()
-    assert [(type(e).__name__, e.t) for e in released] == [
-        ("Odometry", 0.0), ("Odometry", 0.5), ("Observations", 1.0), ("Odometry", 1.5),
-        ("Odometry", 3.0),
+
+    def pieces(e: Released) -> tuple[str, tuple[float, ...]]:
+        if isinstance(e, CommandRun):
+            return "run", tuple(c[0] for c in e.commands[e.start : e.end()])
+        return type(e).__name__, (e.t,)
+
+    assert [pieces(e) for e in released] == [
+        ("run", (0.0, 0.5)), ("Observations", (1.0,)), ("run", (1.5,)), ("Odometry", (3.0,)),
     ]  # fmt: skip
     assert buf.oldest_held_time() == float("inf")
 

@@ -46,7 +46,7 @@ log = structlog.get_logger("zigloc.pipeline")
 
 
 class EventSink(Protocol):
-    def put(self, event: ev.EstimatorEvent, arrival: float) -> bool: ...
+    def put(self, event: ev.EstimatorEvent | ev.OdometryRun, arrival: float) -> bool: ...
 
 
 FUTURE_TOLERANCE_S = 1.0  # a sample may be this far past its arrival (clock offset learning)
@@ -208,7 +208,10 @@ class Pipeline:
             # without one is a reboot, and the estimator checks its track.
             self.feed.put(ev.AddRobot(t, rid, msg.start_pose), now)
         elif isinstance(msg, Odometry):
+            # The message's samples as one run (each holds until the next): one event, not
+            # one per sample, for the same motion.
             horizon = now * self.scale + FUTURE_TOLERANCE_S
+            run = []
             for s in msg.samples:
                 if t + s.dt > horizon:
                     # A sample "after" it arrived (SPEC allows offsets to 65.535 s; a robot
@@ -221,8 +224,9 @@ class Pipeline:
                         ahead_s=round(t + s.dt - now * self.scale, 3),
                     )
                     continue
-                # The first message after a radio loss marks the gap (the next ones do not).
-                self.feed.put(ev.Odometry(t + s.dt, rid, s.v, s.w, self._take_loss(rid)), now)
+                run.append((t + s.dt, s.v, s.w))
+            if run:  # the first message after a radio loss marks the gap (the next ones do not)
+                self.feed.put(ev.OdometryRun(rid, tuple(run), self._take_loss(rid)), now)
         elif isinstance(msg, Observations):
             obs = tuple(
                 Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing) for o in msg.items

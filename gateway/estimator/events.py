@@ -76,6 +76,22 @@ class Ranges:
     after_loss: bool = False
 
 
+@dataclass(frozen=True, slots=True)
+class OdometryRun:
+    """Consecutive commands of one robot, ``(t s, v m/s, w rad/s)`` in time order, each holding
+    until the next: the samples of one odometry message, or a robot's queued commands merged
+    when the estimator is behind. The same motion as one :class:`Odometry` per command, for
+    the per-event work of one. ``t`` is the newest command's; ``after_loss`` the first one's."""
+
+    robot: int
+    commands: tuple[tuple[float, float, float], ...]
+    after_loss: bool = False
+
+    @property
+    def t(self) -> float:
+        return self.commands[-1][0]
+
+
 EstimatorEvent = AddRobot | Odometry | Observations | Ranges
 
 

@@ -1,10 +1,19 @@
 """The reorder and duplicate buffer in front of the estimator (pure: events in, events out).
 
-Events are held for ``window_s`` seconds of event time and released in time order (ties: the
-lower ``priority``, then arrival order). An exact duplicate (same event class, robot and
-bit-identical time ``t``) among the last :data:`DUPLICATE_MEMORY` events is dropped. An event
-that ``split`` cuts in two (a run of commands) is released one part at a time, its rest held
-again at the rest's time, so events timed between its parts are released between them.
+Events are held for ``window_s`` seconds and released in time order (ties: the lower
+``priority``, then arrival order). An exact duplicate (same event class, robot and
+bit-identical time ``t``) among the last :data:`DUPLICATE_MEMORY` events is dropped.
+
+An event's *due* time is its time ``t``, or its arrival (the gateway's clock, the same time
+axis, when the caller gives it) if that is earlier: an event stamped after it arrived (a
+robot's clock offset learned from a delayed first message puts its events in the future) is
+held the window from its arrival, not from the time it claims, and does not move the horizon
+past what has arrived. Events are ordered by due time, then time; the horizon is the newest
+due time pushed minus the window.
+
+An event that ``parts`` splits (a run of commands) is released in as few pieces as order
+allows: the leading parts that are due and come before every other held event in one piece
+(``split``), the rest held again, so events timed between its parts are released between them.
 """
 
 from __future__ import annotations
@@ -12,7 +21,7 @@ from __future__ import annotations
 import heapq
 import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Generic, Protocol, TypeVar
 
 DUPLICATE_MEMORY = 4096  # recent event keys remembered for duplicate detection
@@ -26,30 +35,37 @@ class Timed(Protocol):
 
 
 E = TypeVar("E", bound=Timed)
+# (due s, t s, priority, arrival order, arrival s (inf: none given), event)
+Entry = tuple[float, float, int, int, float, E]
 
 
 class ReorderBuffer(Generic[E]):
-    """``push(event) -> released events`` (None: a duplicate, dropped); ``flush()`` releases
-    everything held. ``priority(event)`` orders events of equal time; ``split(event)`` returns
-    the part to release now and the rest (None: nothing left)."""
+    """``push(event, arrival) -> released events`` (None: a duplicate, dropped); ``flush()``
+    releases everything held. ``priority(event)`` orders events of equal time; ``parts(event)``
+    gives the times of a splittable event's parts still to release (None: not splittable) and
+    ``split(event, n)`` its first ``n`` of them and the rest (None: nothing left)."""
 
     def __init__(
         self,
         window_s: float,
         priority: Callable[[E], int],
-        split: Callable[[E], tuple[E, E | None]] | None = None,
+        split: Callable[[E, int], tuple[E, E | None]] | None = None,
+        parts: Callable[[E], Sequence[float] | None] | None = None,
     ) -> None:
         self.window = window_s
         self.priority = priority
         self.split = split
-        self.releasing_until = -math.inf  # s: events up to this time have been released
-        self._heap: list[tuple[float, int, int, E]] = []
+        self.parts = parts if split is not None else None
+        self.releasing_until = -math.inf  # s: events due up to this time have been released
+        self._heap: list[Entry[E]] = []
         self._seq = 0
         self._newest = -math.inf
         self._recent: deque[tuple[type, int, float]] = deque(maxlen=DUPLICATE_MEMORY)
         self._recent_set: set[tuple[type, int, float]] = set()
 
-    def push(self, event: E) -> list[E] | None:
+    def push(self, event: E, arrival: float | None = None) -> list[E] | None:
+        """Take ``event``, which arrived at ``arrival`` (s, the events' time axis; None: at its
+        own time, as a recorded data set's events do); return what is released now."""
         t = event.t
         key = (type(event), event.robot, t)
         if key in self._recent_set:
@@ -58,13 +74,15 @@ class ReorderBuffer(Generic[E]):
             self._recent_set.discard(self._recent[0])
         self._recent.append(key)
         self._recent_set.add(key)
+        arr = math.inf if arrival is None else arrival
+        due = t if t <= arr else arr
         heap = self._heap
-        if not heap and self.window == 0 and t >= self._newest:
-            self._newest = self.releasing_until = t  # in order and nothing held: released now
-            return [self._split(event)]
-        self._queue(event)
-        if t > self._newest:
-            self._newest = t
+        if not heap and self.window == 0 and due >= self._newest and self._whole(event):
+            self._newest = self.releasing_until = due  # in order and nothing held: released now
+            return [event]
+        self._queue(event, arr)
+        if due > self._newest:
+            self._newest = due
         if heap[0][0] <= self._newest - self.window:
             return self._release(self._newest - self.window)
         return []
@@ -73,26 +91,48 @@ class ReorderBuffer(Generic[E]):
         return self._release(math.inf)
 
     def oldest_held_time(self) -> float:
-        """Time (s) of the oldest event still held (inf: none): every event pushed with an
-        earlier time has been released."""
+        """Due time (s) of the oldest event still held (inf: none): every event pushed with an
+        earlier due time has been released."""
         return self._heap[0][0] if self._heap else math.inf
 
-    def _queue(self, event: E) -> None:
-        self._seq += 1
-        heapq.heappush(self._heap, (event.t, self.priority(event), self._seq, event))
+    def _whole(self, event: E) -> bool:
+        """Whether ``event`` is released in one piece (not splittable, or one part left)."""
+        times = self.parts(event) if self.parts is not None else None
+        return times is None or len(times) <= 1
 
-    def _split(self, event: E) -> E:
-        """The part of ``event`` to release now; its rest, if any, is held again."""
-        if self.split is None:
-            return event
-        now, rest = self.split(event)
-        if rest is not None:
-            self._queue(rest)
-        return now
+    def _queue(self, event: E, arrival: float) -> None:
+        self._seq += 1
+        t = event.t
+        entry = (t if t <= arrival else arrival, t, self.priority(event), self._seq, arrival, event)
+        heapq.heappush(self._heap, entry)
 
     def _release(self, until: float) -> list[E]:
         heap, out = self._heap, []
         self.releasing_until = until
         while heap and heap[0][0] <= until:
-            out.append(self._split(heapq.heappop(heap)[3]))
+            entry = heapq.heappop(heap)
+            event = entry[5]
+            times = self.parts(event) if self.parts is not None else None
+            if times is None or len(times) <= 1:
+                out.append(event)
+                continue
+            n = self._releasable(times, entry, until)
+            assert self.split is not None
+            now, rest = self.split(event, n)
+            out.append(now)
+            if rest is not None:
+                self._queue(rest, entry[4])
         return out
+
+    def _releasable(self, times: Sequence[float], entry: Entry[E], until: float) -> int:
+        """How many leading parts (at ``times``) of the popped ``entry`` go now: those due by
+        ``until`` that come before the next held event (at least the first, which is due)."""
+        arrival, prio = entry[4], entry[2]
+        nxt = self._heap[0][:3] if self._heap else None
+        n = 1
+        for t in times[1:]:
+            due = t if t <= arrival else arrival
+            if due > until or (nxt is not None and (due, t, prio) >= nxt):
+                break
+            n += 1
+        return n

@@ -46,6 +46,7 @@ from gateway.estimator.events import (
     EstimatorEvent,
     Observations,
     Odometry,
+    OdometryRun,
     RangeReading,
     Ranges,
 )
@@ -95,14 +96,20 @@ class Reboot:
 @dataclass(frozen=True, slots=True)
 class CommandRun:
     """Consecutive commands of one robot (``(t s, v m/s, w rad/s)``, in time order, command
-    delay included) from index ``start`` on: released one command at a time (its ``t`` is the
-    next command's), so the robot's other events keep their time order with them."""
+    delay included) ``commands[start:stop]`` (``stop`` None: to the end); ``t`` is the first
+    one's. The reorder buffer releases as many leading commands at once as time order with the
+    other held events allows (``_split``), so the robot's other events keep their order with
+    them; ``after_loss`` belongs to the run's first command only."""
 
     t: float
     robot: int
     commands: tuple[tuple[float, float, float], ...]
     start: int = 0
     after_loss: bool = False
+    stop: int | None = None
+
+    def end(self) -> int:
+        return len(self.commands) if self.stop is None else self.stop
 
 
 Released = Odometry | Observations | Ranges | Reboot | CommandRun
@@ -113,15 +120,21 @@ def _priority(event: Released) -> int:
     return 1 if isinstance(event, Observations | Ranges) else 0
 
 
-def _split(event: Released) -> tuple[Released, Released | None]:
-    """A command run: its next command now, the rest (None: none left); other events whole."""
+def _parts(event: Released) -> list[float] | None:
+    """The times (s) of a command run's commands still to release; None for other events."""
     if not isinstance(event, CommandRun):
-        return event, None
-    i, cmds = event.start, event.commands
-    t, v, w = cmds[i]
-    now = Odometry(t, event.robot, v, w, event.after_loss)
-    rest = CommandRun(cmds[i + 1][0], event.robot, cmds, i + 1) if i + 1 < len(cmds) else None
-    return now, rest
+        return None
+    return [c[0] for c in event.commands[event.start : event.end()]]
+
+
+def _split(event: Released, n: int) -> tuple[Released, Released | None]:
+    """A command run's next ``n`` commands now, the rest (None: none left)."""
+    assert isinstance(event, CommandRun)
+    i, end, cmds = event.start, event.end(), event.commands
+    stop = min(i + n, end)
+    now = CommandRun(event.t, event.robot, cmds, i, event.after_loss, stop)
+    rest = CommandRun(cmds[stop][0], event.robot, cmds, stop, False, event.stop)
+    return now, (rest if stop < end else None)
 
 
 Command = tuple[float, float]  # (v m/s, w rad/s)
@@ -265,13 +278,19 @@ class StreamingEstimator:
         self.surveyed: set[int] = set()
         # Delayed commands land in the future: hold events at least that long to keep order.
         window = max(reorder_window_s, self.config.motion.command_delay_s)
-        self.buffer: ReorderBuffer[Released] = ReorderBuffer(window, _priority, _split)
+        self.buffer: ReorderBuffer[Released] = ReorderBuffer(window, _priority, _split, _parts)
 
     # --- robots ------------------------------------------------------------------------
     def add_robot(
-        self, robot: int, t: float, pose: Iterable[float] | None, cov: np.ndarray | None = None
+        self,
+        robot: int,
+        t: float,
+        pose: Iterable[float] | None,
+        cov: np.ndarray | None = None,
+        arrival: float | None = None,
     ) -> None:
-        """Start tracking ``robot`` at ``pose`` (x m, y m, yaw rad) at time ``t``.
+        """Start tracking ``robot`` at ``pose`` (x m, y m, yaw rad) at time ``t``; ``arrival``
+        as for :meth:`odometry`.
 
         ``pose`` None: no start pose. The robot is held and searched (it joins when found), or
         defines the world frame if nothing else does yet. For a robot already tracked it is a
@@ -281,7 +300,7 @@ class StreamingEstimator:
             raise EstimatorError(f"bad time t={t}")
         if pose is None:
             if robot in self.tracks:
-                self._take_all(self.buffer.push(Reboot(t, robot)))
+                self._take_all(self.buffer.push(Reboot(t, robot), arrival))
             elif robot not in self.held and not self._frame_defined():
                 self._define_frame(robot, t)
             elif robot not in self.held:
@@ -324,47 +343,72 @@ class StreamingEstimator:
         return self.finder.status()
 
     # --- events in -----------------------------------------------------------------------
-    def push(self, event: EstimatorEvent) -> None:
-        """Take one event. An :class:`AddRobot` with a start pose for a robot already tracked or
-        searched is a repeated hello and changes nothing."""
+    def push(self, event: EstimatorEvent | OdometryRun, arrival: float | None = None) -> None:
+        """Take one event, which arrived at ``arrival`` (gateway s; see :meth:`odometry`). An
+        :class:`AddRobot` with a start pose for a robot already tracked or searched is a
+        repeated hello and changes nothing."""
         match event:
+            case OdometryRun(robot=robot, commands=commands, after_loss=after_loss):
+                self.odometry_run(robot, commands, after_loss, arrival)
             case Odometry(t=t, robot=robot, v=v, w=w, after_loss=after_loss):
-                self.odometry(robot, t, v, w, after_loss)
+                self.odometry(robot, t, v, w, after_loss, arrival)
             case Observations(t=t, robot=robot, items=items, after_loss=after_loss):
-                self.observe(robot, t, items, after_loss)
+                self.observe(robot, t, items, after_loss, arrival)
             case AddRobot(t=t, robot=robot, pose=None):
-                self.add_robot(robot, t, None)
+                self.add_robot(robot, t, None, arrival=arrival)
             case AddRobot(t=t, robot=robot, pose=pose):
                 if not self.has_robot(robot):
                     self.add_robot(robot, t, pose)
             case Ranges(t=t, robot=robot, items=items, after_loss=after_loss):
-                self.ranges(robot, t, items, after_loss)
+                self.ranges(robot, t, items, after_loss, arrival)
 
-    def odometry(self, robot: int, t: float, v: float, w: float, after_loss: bool = False) -> None:
+    def odometry(
+        self,
+        robot: int,
+        t: float,
+        v: float,
+        w: float,
+        after_loss: bool = False,
+        arrival: float | None = None,
+    ) -> None:
         """Command (v m/s, w rad/s) holding from ``t`` (gateway s) until the next one.
 
         ``after_loss``: the radio lost this robot's messages just before this one. If the
         odometry also went silent for more than ``tracking.gap_s``, what the robot did meanwhile
         is unknown, and its pose uncertainty grows accordingly. A quiet log with no loss
-        (MRCLAM's own gaps) is a held command, not a gap."""
+        (MRCLAM's own gaps) is a held command, not a gap.
+
+        ``arrival``: when the event arrived (gateway s; None: at ``t``, a recorded data set).
+        An event stamped after its arrival (a clock offset learned from a delayed message) is
+        held the reorder window from its arrival (``reorder.ReorderBuffer``)."""
         self._checked(_check_command, robot, t, v, w)
         delay = self.config.motion.command_delay_s
-        self._take_all(self.buffer.push(Odometry(t + delay, robot, v, w, after_loss)))
+        ev = Odometry(t + delay, robot, v, w, after_loss)
+        self._take_all(self.buffer.push(ev, None if arrival is None else arrival + delay))
 
     def odometry_run(
-        self, robot: int, commands: list[tuple[float, float, float]], after_loss: bool = False
+        self,
+        robot: int,
+        commands: Iterable[tuple[float, float, float]],
+        after_loss: bool = False,
+        arrival: float | None = None,
     ) -> None:
         """Consecutive commands (t gateway s, v m/s, w rad/s; in time order) of one robot, as
-        one event: the same motion as :meth:`odometry` of each in turn (each holds until the
-        next). ``after_loss`` is the first command's. Used when the estimator is behind
-        (``runtime.feed``)."""
-        for t, v, w in commands:
-            self._checked(_check_command, robot, t, v, w)
-        if not commands:
+        one event: the same motion, and the same estimates, as :meth:`odometry` of each in turn
+        (each holds until the next). ``after_loss`` is the first command's; ``arrival`` as for
+        :meth:`odometry`. The radio's odometry messages come as one run each (``core.pipeline``),
+        and the feed merges a robot's queued runs when the estimator is behind."""
+        cmds = tuple(commands)
+        for t, v, w in cmds:
+            if not (math.isfinite(t) and math.isfinite(v) and math.isfinite(w)):
+                self._checked(_check_command, robot, t, v, w)
+        if not cmds:
             return
         d = self.config.motion.command_delay_s
-        cmds = tuple((t + d, v, w) for t, v, w in commands)
-        self._take_all(self.buffer.push(CommandRun(cmds[0][0], robot, cmds, 0, after_loss)))
+        if d:
+            cmds = tuple((t + d, v, w) for t, v, w in cmds)
+        run = CommandRun(cmds[0][0], robot, cmds, 0, after_loss)
+        self._take_all(self.buffer.push(run, None if arrival is None else arrival + d))
 
     def oldest_held_time(self) -> float:
         """Data time (s) of the oldest event still in the reorder buffer (inf: none): every
@@ -372,17 +416,28 @@ class StreamingEstimator:
         return self.buffer.oldest_held_time()
 
     def observe(
-        self, robot: int, t: float, observations: Iterable[Obs], after_loss: bool = False
+        self,
+        robot: int,
+        t: float,
+        observations: Iterable[Obs],
+        after_loss: bool = False,
+        arrival: float | None = None,
     ) -> None:
         """One batch of range/bearing observations taken by ``robot`` at ``t``; ``after_loss``
-        as for :meth:`odometry` (a frame can be the first message after an outage)."""
+        and ``arrival`` as for :meth:`odometry` (a frame can be the first message after an
+        outage)."""
         obs = tuple(observations)
         self._checked(_check_observations, robot, t, obs)
         if obs:
-            self._take_all(self.buffer.push(Observations(t, robot, obs, after_loss)))
+            self._take_all(self.buffer.push(Observations(t, robot, obs, after_loss), arrival))
 
     def ranges(
-        self, robot: int, t: float, readings: Iterable[RangeLike], after_loss: bool = False
+        self,
+        robot: int,
+        t: float,
+        readings: Iterable[RangeLike],
+        after_loss: bool = False,
+        arrival: float | None = None,
     ) -> None:
         """Range-only readings taken by ``robot`` at ``t`` (metres as measured; ``base.RangeObs``);
         refused before anything changes when :func:`_bad_range` says why."""
@@ -390,7 +445,7 @@ class StreamingEstimator:
         self._checked(_check_ranges, robot, t, items, self.config.range_sensor, self.surveyed)
         if items:
             batch = Ranges(t, robot, cast(tuple[RangeReading, ...], items), after_loss)
-            self._take_all(self.buffer.push(batch))
+            self._take_all(self.buffer.push(batch, arrival))
 
     def _checked(self, check: Callable[..., None], *args: object) -> None:
         """Run ``check``; a refused event is counted as ``invalid`` and raised."""
@@ -421,6 +476,9 @@ class StreamingEstimator:
                 self.held[robot] = HeldRobot(t0=event.t, t=event.t)
             else:
                 self._define_frame(robot, event.t)
+        if isinstance(event, CommandRun):
+            self._run(robot, event)
+            return
         if robot in self.held:
             if not isinstance(event, Reboot):
                 _count(self.counters, event)
@@ -445,6 +503,31 @@ class StreamingEstimator:
                     self.finder.hold(robot, event)
                     return
                 self._batch(robot, track, event)
+
+    def _run(self, robot: int, run: CommandRun) -> None:
+        """Released commands of one robot, applied as :meth:`_take` applies one
+        :class:`Odometry` each (the first, after a loss, exactly so; the rest, of a tracked
+        robot, by the same steps without the per-event dispatch)."""
+        cmds, i, end = run.commands, run.start, run.end()
+        if run.after_loss:
+            t, v, w = cmds[i]
+            self._take(Odometry(t, robot, v, w, True))
+            i += 1
+        track = self.tracks.get(robot)
+        if track is None or robot in self.held:
+            for t, v, w in cmds[i:end]:
+                self._take(Odometry(t, robot, v, w))
+            return
+        predict, counters = self.backend.predict, self.counters
+        for t, v, w in cmds[i:end]:
+            if t < track.t - CLOCK_EPSILON_S:
+                counters.late += 1  # superseded by the newer command already holding
+                continue
+            counters.odometry += 1
+            if t > track.t:  # tracks.advance, then the new command holds from t
+                predict(robot, t - track.t, track.v, track.w)
+                track.t = t
+            track.odom_t, track.v, track.w = t, v, w
 
     # --- tracked robots ------------------------------------------------------------------
     def _reboot(self, robot: int, track: Track, t: float) -> None:

@@ -76,6 +76,7 @@ class Daemon:
             reorder_window_s=cfg.estimator.reorder_window_s,
         )
         self.feed.fleet_now = lambda: time.monotonic() * cfg.estimator.clock_scale
+        self.feed.clock_scale = cfg.estimator.clock_scale
         self.feed.robot_time = self._robot_time
         self.feed.robot_restarts = self._robot_restarts
         # zigloc's network: the state directory's files, bindings, allow list, permit-join.

@@ -6,8 +6,9 @@ When the estimator falls behind (a batch of more than ``MERGE_BACKLOG`` queued e
 full queue), each robot's consecutive queued odometry commands are merged into one event
 (:class:`OdometryRun`): under the zero-order hold the commands are applied exactly as before,
 one prediction segment each, only the per-event work is saved (``merged_odometry`` counts the
-commands merged). Only when the queue is full of what cannot be merged is anything dropped: the
-oldest *observation* first (losing a correction only loses information, the filter stays
+odometry events merged into an earlier one; an odometry message's samples arrive as one run).
+Only when the queue is full of what cannot be merged is anything dropped: the oldest
+*observation* first (losing a correction only loses information, the filter stays
 consistent), then the new event. Drops are counted by kind; ``depth`` and ``backlog_s`` (the
 oldest queued event's age) say how far behind the estimator is.
 
@@ -29,7 +30,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -39,7 +39,7 @@ from gateway.api.schema import landmark_object, no_fix_pose_object, pose_object
 from gateway.core.counters import Counters, Histogram
 from gateway.estimator.base import EstimatorError
 from gateway.estimator.config import FilterConfig
-from gateway.estimator.events import EstimatorEvent, Observations, Odometry, Ranges
+from gateway.estimator.events import EstimatorEvent, Observations, Odometry, OdometryRun, Ranges
 
 if TYPE_CHECKING:
     from gateway.estimator.stream import StreamingEstimator
@@ -63,27 +63,14 @@ FEED_COUNTERS = (
 )
 
 
-@dataclass(frozen=True, slots=True)
-class OdometryRun:
-    """A robot's consecutive queued odometry commands, merged: (t fleet s, v m/s, w rad/s) in
-    time order; ``after_loss`` the first one's."""
-
-    robot: int
-    commands: tuple[tuple[float, float, float], ...]
-    after_loss: bool = False
-
-    @property
-    def t(self) -> float:
-        return self.commands[-1][0]
-
-
 Queued = tuple[EstimatorEvent | OdometryRun, float]  # (event, arrival gateway monotonic s)
 
 
 def merge_odometry(events: list[Queued]) -> tuple[list[Queued], int]:
     """Each robot's consecutive odometry (no other event of that robot between, none after a
     radio loss) as one :class:`OdometryRun` at the place of its first, with the newest
-    arrival; returns the events and how many commands were merged into an earlier one."""
+    arrival; returns the events and how many odometry events were merged into an earlier
+    one."""
     out: list[Queued] = []
     runs: dict[int, list[tuple[float, float, float]]] = {}  # index in out -> its commands
     last: dict[int, int] = {}  # robot -> index in out of its newest event
@@ -96,7 +83,7 @@ def merge_odometry(events: list[Queued]) -> tuple[list[Queued], int]:
         if cmds and not after_loss and i is not None and _commands(out[i][0]):
             runs.setdefault(i, list(_commands(out[i][0]))).extend(cmds)
             newest[i] = arrival
-            merged += len(cmds)
+            merged += 1
             continue
         last[ev.robot] = len(out)
         out.append((ev, arrival))
@@ -213,6 +200,9 @@ class EstimatorFeed:
         self._busy = False
         self._thread = threading.Thread(target=self._run, name="zigloc-estimator", daemon=True)
         self.fleet_now: Callable[[], float] = lambda: 0.0
+        # Fleet seconds per gateway second: an arrival (gateway monotonic s) on the events'
+        # time axis, for the reorder buffer (the pipeline's clock_scale).
+        self.clock_scale = 1.0
         self.robot_time: Callable[[int, float], float | None] = lambda rid, t: None
         self.robot_restarts: Callable[[int], int] = lambda rid: 0  # reboots seen on its clock
 
@@ -276,7 +266,7 @@ class EstimatorFeed:
         self._thread.join(timeout=5)
 
     # --- producer side (event loop) ------------------------------------------------------
-    def put(self, event: EstimatorEvent, arrival: float) -> bool:
+    def put(self, event: EstimatorEvent | OdometryRun, arrival: float) -> bool:
         """Queue ``event`` that arrived at ``arrival`` (gateway monotonic s); False: dropped."""
         with self.cv:
             # Merge odometry before dropping anything (again only after a tenth of the queue's
@@ -349,14 +339,17 @@ class EstimatorFeed:
             batch, merged = merge_odometry(batch)
             self.counters["merged_odometry"] += merged
         with self._lock:
+            scale = self.clock_scale
             for k, (ev, arrival) in enumerate(batch):
-                if self._apply(ev):
-                    # A frame's events (the samples of one odometry message) are put one after
-                    # the other: the frame is estimated once its newest, last, one is applied.
+                arrived = arrival * scale  # on the events' time axis
+                if self._apply(ev, arrived):
+                    # A frame's events are put one after the other: the frame is estimated
+                    # once its newest, last, one is applied, i.e. released from the reorder
+                    # buffer at its due time (its time, or its arrival if that is earlier).
                     nxt = batch[k + 1] if k + 1 < len(batch) else None
                     if nxt is None or nxt[0].robot != ev.robot or nxt[1] != arrival:
                         odometry = isinstance(ev, Odometry | OdometryRun)
-                        t = ev.t + (self._command_delay_s if odometry else 0.0)
+                        t = min(ev.t, arrived) + (self._command_delay_s if odometry else 0.0)
                         heapq.heappush(self._in_buffer, (t, arrival, ev.robot))
                 self._collect_released(arrival, released)
                 self.counters["processed"] += 1
@@ -378,13 +371,11 @@ class EstimatorFeed:
             e, fleet_now, robot_time=self.robot_time(rid, e.t), restarts=self.robot_restarts(rid)
         )
 
-    def _apply(self, ev: EstimatorEvent | OdometryRun) -> bool:
-        """Give ``ev`` to the estimator; False if it was rejected (counted, logged)."""
+    def _apply(self, ev: EstimatorEvent | OdometryRun, arrived: float) -> bool:
+        """Give ``ev``, which arrived at ``arrived`` (fleet s), to the estimator; False if it
+        was rejected (counted, logged)."""
         try:
-            if isinstance(ev, OdometryRun):
-                self.est.odometry_run(ev.robot, list(ev.commands), after_loss=ev.after_loss)
-            else:
-                self.est.push(ev)
+            self.est.push(ev, arrived)
         except EstimatorError as exc:
             self.counters["rejected"] += 1
             log.warning("event_rejected", robot=ev.robot, kind=type(ev).__name__, reason=str(exc))

@@ -49,6 +49,7 @@ def feed_journal(
     ``after_record`` runs after each. The feed is flushed at the end. ``bus`` gets what the
     pipeline publishes, ``on_frame`` every decoded frame, ``clock[0]`` the record's time (s)."""
     pipeline = Pipeline(registry, feed, clock_scale, bus)
+    feed.clock_scale = clock_scale
     parser = FrameParser()
     journal = JournalReader(path)
     for t_ns, data in journal:
