@@ -1,0 +1,123 @@
+"""Issue 23: an odometry message's samples are one event (a run) from the pipeline through the
+reorder buffer into the estimator, with the estimates of one event per sample; and an event
+stamped after it arrived is held the reorder window from its arrival."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gateway.estimator.base import Obs
+from gateway.estimator.config import FilterConfig
+from gateway.estimator.events import AddRobot, Observations, Odometry, OdometryRun
+from gateway.estimator.reorder import ReorderBuffer
+from gateway.estimator.stream import StreamingEstimator
+from gateway.runtime.feed import EstimatorFeed
+
+Message = tuple[float, int, object]  # (arrival s, robot, run of commands or observations)
+
+
+def _messages(robots: int, seconds: float, seed: int = 1) -> list[Message]:
+    """Robots at their own clock phases: odometry at 10 Hz sent 10 samples a message (the
+    command changing every sample), landmark sightings every second (the pending samples sent
+    first), each message arriving 0-60 ms after it was sent (so arrivals interleave robots)."""
+    rng = np.random.default_rng(seed)
+    out: list[Message] = []
+    for r in range(1, robots + 1):
+        phase, pending = float(rng.uniform(0, 0.1)), []
+        for k in range(int(seconds * 10)):
+            t = phase + 0.1 * k
+            pending.append((t, 0.2 + 0.1 * rng.random(), float(rng.uniform(-0.3, 0.3))))
+            if len(pending) == 10 or k % 10 == 5:
+                out.append((t + rng.uniform(0, 0.06), r, tuple(pending)))
+                pending = []
+            if k % 10 == 5:
+                obs = (Obs(7, False, 3.0 + 0.1 * r, 0.3), Obs(8, False, 4.0, -0.5))
+                out.append((t + rng.uniform(0, 0.06), r, Observations(t, r, obs)))
+    return sorted(out, key=lambda m: m[0])
+
+
+def _estimates(est: StreamingEstimator) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    est.flush()
+    return {r: (e.mean, e.cov) for r, e in est.estimate().items()}
+
+
+@pytest.mark.parametrize(
+    ("name", "delay"), [("pso-fastslam", 0.0), ("pso-fastslam", 0.2), ("ekf-slam", 0.0)]
+)
+def test_a_run_gives_the_estimates_of_its_commands_one_by_one(name: str, delay: float) -> None:
+    """The same messages, each message's samples as one run or as one command each, with a
+    0.3 s reorder window and interleaved arrivals: bit-identical estimates and counters."""
+    cfg = FilterConfig(particles=40, seed=3)
+    motion = cfg.motion.model_copy(update={"command_delay_s": delay})
+    cfg = cfg.model_copy(update={"motion": motion})
+    runs, singles = (StreamingEstimator(cfg, name, reorder_window_s=0.3) for _ in range(2))
+    for est in (runs, singles):
+        for r in (1, 2, 3):
+            est.add_robot(r, 0.0, (float(r), 0.0, 0.0))
+    messages = _messages(3, 12.0)
+    for arrival, r, m in messages:
+        if isinstance(m, Observations):
+            runs.push(m, arrival)
+            singles.push(m, arrival)
+            continue
+        runs.push(OdometryRun(r, m), arrival)
+        for t, v, w in m:
+            singles.push(Odometry(t, r, v, w), arrival)
+    got, want = _estimates(runs), _estimates(singles)
+    assert set(got) == set(want) == {1, 2, 3}
+    for r in want:
+        np.testing.assert_array_equal(got[r][0], want[r][0])
+        np.testing.assert_array_equal(got[r][1], want[r][1])
+    assert runs.counters == singles.counters
+    commands = sum(len(m) for _, _, m in messages if isinstance(m, tuple))
+    assert runs.counters.odometry == commands > 300 and runs.counters.late == 0
+
+
+def _in_order(t: float, robot: int) -> Odometry:
+    return Odometry(t, robot, 0.0, 0.0)
+
+
+def test_an_event_stamped_after_its_arrival_is_held_the_window_from_its_arrival() -> None:
+    """Robot 2's clock offset puts its event 0.5 s after its arrival: it is released 0.3 s
+    after it arrived (not 0.8 s), and it does not release robot 1's events early."""
+    buf: ReorderBuffer[Odometry] = ReorderBuffer(0.3, lambda e: 0)
+    assert buf.push(_in_order(10.0, 1), 10.0) == []
+    assert buf.push(_in_order(10.5, 2), 10.05) == []  # stamped 0.45 s after its arrival
+    assert buf.push(_in_order(10.1, 1), 10.1) == []  # the future stamp moved no horizon
+    released = buf.push(_in_order(10.36, 1), 10.36)
+    assert [(e.robot, e.t) for e in released] == [(1, 10.0), (2, 10.5)]  # due 10.0, 10.05
+    assert buf.oldest_held_time() == 10.1
+    assert buf.push(_in_order(10.3, 3), None) == []  # no arrival given: due at its own time
+    released = buf.push(_in_order(10.65, 1), 10.65)
+    assert [(e.robot, e.t) for e in released] == [(1, 10.1), (3, 10.3)]
+
+
+def test_a_robot_whose_clock_offset_is_too_large_is_held_the_window_not_longer() -> None:
+    """Through the feed on a fake clock: robots 1 and 2 send a frame every 0.1 s, robot 3 one
+    a second, stamped 0.5 s after it arrives (its offset learned from a delayed first message,
+    as when a fleet's hellos queue on a saturated UART). Every frame waits the 0.3 s window in
+    the reorder buffer, give or take a frame: robot 3's are not held until the others' stamps
+    pass theirs (0.8 s), and robot 1's and 2's are not released early by robot 3's stamps."""
+    now = [0.0]
+    feed = EstimatorFeed(
+        FilterConfig(particles=20),
+        "pso-fastslam",
+        10**6,
+        lambda p: None,
+        clock=lambda: now[0],
+        reorder_window_s=0.3,
+    )
+    for r in (1, 2, 3):
+        feed.put(AddRobot(0.0, r, (float(r), 0.0, 0.0)), 0.0)
+    for k in range(1, 80):
+        for r in (1, 2, 3):
+            if r == 3 and k % 10:
+                continue
+            arrival = 0.1 * k + 0.01 * r
+            now[0] = arrival
+            feed.put(Odometry(arrival + (0.5 if r == 3 else 0.0), r, 0.1, 0.0), arrival)
+            feed.process_pending()
+    held = np.asarray(feed.counters.parts_ms["reorder_hold"])[3:]  # after the 3 hellos
+    assert held.size > 150
+    assert held.min() >= 290.0 and held.max() <= 410.0, (held.min(), held.max())
