@@ -133,11 +133,38 @@ def _split(event: Released, n: int) -> tuple[Released, Released | None]:
     i, end, cmds = event.start, event.end(), event.commands
     stop = min(i + n, end)
     now = CommandRun(event.t, event.robot, cmds, i, event.after_loss, stop)
-    rest = CommandRun(cmds[stop][0], event.robot, cmds, stop, False, event.stop)
-    return now, (rest if stop < end else None)
+    if stop == end:
+        return now, None
+    return now, CommandRun(cmds[stop][0], event.robot, cmds, stop, False, event.stop)
 
 
 Command = tuple[float, float]  # (v m/s, w rad/s)
+# When an event arrived (gateway s, the events' time axis; None: at its own time, as the events
+# of a recorded data set do). An event stamped after its arrival (a clock offset learned from a
+# delayed message) is held the reorder window from its arrival (``reorder.ReorderBuffer``).
+Arrival = float | None
+Commands = Iterable[tuple[float, float, float]]  # (t s, v m/s, w rad/s)
+
+
+def _later(arrival: Arrival, delay: float) -> Arrival:
+    return None if arrival is None else arrival + delay
+
+
+def _apply_commands(
+    backend: Backend, counters: StreamCounters, robot: int, track: Track, cmds: Commands
+) -> None:
+    """Commands ``(t, v, w)`` of tracked ``robot``, none after a loss, in time order: what
+    ``StreamingEstimator._take`` does with one :class:`Odometry` each (a command behind the
+    track's clock is late; otherwise the track advances to it and it holds from then on)."""
+    for t, v, w in cmds:
+        if t < track.t - CLOCK_EPSILON_S:
+            counters.late += 1  # superseded by the newer command already holding
+            continue
+        counters.odometry += 1
+        if t > track.t:  # tracks.advance
+            backend.predict(robot, t - track.t, track.v, track.w)
+            track.t = t
+        track.odom_t, track.v, track.w = t, v, w
 
 
 def _count(counters: StreamCounters, event: Odometry | Observations | Ranges) -> None:
@@ -184,6 +211,11 @@ class RangeLike(Protocol):
     rssi: float | None
 
 
+Readings = Iterable[RangeLike]
+StartPose = Iterable[float] | None  # (x m, y m, yaw rad); None: none, the robot joins by search
+Cov = np.ndarray | None  # a start pose's covariance (3x3, m^2, rad^2); None: the config's
+
+
 def _range_obs(o: RangeLike) -> RangeObs:
     if isinstance(o, RangeObs):
         return o
@@ -218,6 +250,12 @@ def _bad_range(items: tuple[RangeObs, ...], rs: RangeSensor, surveyed: set[int])
 def _check_command(robot: int, t: float, v: float, w: float) -> None:
     if not (math.isfinite(t) and math.isfinite(v) and math.isfinite(w)):
         raise EstimatorError(f"odometry for robot {robot}: non-finite value (t={t}, v={v}, w={w})")
+
+
+def _check_commands(robot: int, cmds: tuple[tuple[float, float, float], ...]) -> None:
+    for t, v, w in cmds:
+        if not (math.isfinite(t) and math.isfinite(v) and math.isfinite(w)):
+            _check_command(robot, t, v, w)
 
 
 def _check_observations(robot: int, t: float, obs: tuple[Obs, ...]) -> None:
@@ -282,15 +320,9 @@ class StreamingEstimator:
 
     # --- robots ------------------------------------------------------------------------
     def add_robot(
-        self,
-        robot: int,
-        t: float,
-        pose: Iterable[float] | None,
-        cov: np.ndarray | None = None,
-        arrival: float | None = None,
+        self, robot: int, t: float, pose: StartPose, cov: Cov = None, at: Arrival = None
     ) -> None:
-        """Start tracking ``robot`` at ``pose`` (x m, y m, yaw rad) at time ``t``; ``arrival``
-        as for :meth:`odometry`.
+        """Start tracking ``robot`` at ``pose`` (x m, y m, yaw rad) at time ``t`` (arrived ``at``).
 
         ``pose`` None: no start pose. The robot is held and searched (it joins when found), or
         defines the world frame if nothing else does yet. For a robot already tracked it is a
@@ -300,7 +332,7 @@ class StreamingEstimator:
             raise EstimatorError(f"bad time t={t}")
         if pose is None:
             if robot in self.tracks:
-                self._take_all(self.buffer.push(Reboot(t, robot), arrival))
+                self._take_all(self.buffer.push(Reboot(t, robot), at))
             elif robot not in self.held and not self._frame_defined():
                 self._define_frame(robot, t)
             elif robot not in self.held:
@@ -343,101 +375,67 @@ class StreamingEstimator:
         return self.finder.status()
 
     # --- events in -----------------------------------------------------------------------
-    def push(self, event: EstimatorEvent | OdometryRun, arrival: float | None = None) -> None:
-        """Take one event, which arrived at ``arrival`` (gateway s; see :meth:`odometry`). An
-        :class:`AddRobot` with a start pose for a robot already tracked or searched is a
-        repeated hello and changes nothing."""
+    def push(self, event: EstimatorEvent | OdometryRun, at: Arrival = None) -> None:
+        """Take one event, arrived ``at`` (:data:`Arrival`); a hello (:class:`AddRobot`) with a
+        start pose for a robot already tracked or searched changes nothing."""
         match event:
             case OdometryRun(robot=robot, commands=commands, after_loss=after_loss):
-                self.odometry_run(robot, commands, after_loss, arrival)
+                self.odometry_run(robot, commands, after_loss, at)
             case Odometry(t=t, robot=robot, v=v, w=w, after_loss=after_loss):
-                self.odometry(robot, t, v, w, after_loss, arrival)
+                self.odometry(robot, t, v, w, after_loss, at)
             case Observations(t=t, robot=robot, items=items, after_loss=after_loss):
-                self.observe(robot, t, items, after_loss, arrival)
+                self.observe(robot, t, items, after_loss, at)
             case AddRobot(t=t, robot=robot, pose=None):
-                self.add_robot(robot, t, None, arrival=arrival)
-            case AddRobot(t=t, robot=robot, pose=pose):
-                if not self.has_robot(robot):
-                    self.add_robot(robot, t, pose)
+                self.add_robot(robot, t, None, at=at)
+            case AddRobot(t=t, robot=robot, pose=pose) if not self.has_robot(robot):
+                self.add_robot(robot, t, pose)
             case Ranges(t=t, robot=robot, items=items, after_loss=after_loss):
-                self.ranges(robot, t, items, after_loss, arrival)
+                self.ranges(robot, t, items, after_loss, at)
 
     def odometry(
-        self,
-        robot: int,
-        t: float,
-        v: float,
-        w: float,
-        after_loss: bool = False,
-        arrival: float | None = None,
+        self, robot: int, t: float, v: float, w: float, after_loss: bool = False, at: Arrival = None
     ) -> None:
-        """Command (v m/s, w rad/s) holding from ``t`` (gateway s) until the next one.
-
-        ``after_loss``: the radio lost this robot's messages just before this one. If the
+        """Command (v m/s, w rad/s) holding from ``t`` (gateway s, arrived ``at``) until the next
+        one. ``after_loss``: the radio lost this robot's messages just before this one. If the
         odometry also went silent for more than ``tracking.gap_s``, what the robot did meanwhile
         is unknown, and its pose uncertainty grows accordingly. A quiet log with no loss
-        (MRCLAM's own gaps) is a held command, not a gap.
-
-        ``arrival``: when the event arrived (gateway s; None: at ``t``, a recorded data set).
-        An event stamped after its arrival (a clock offset learned from a delayed message) is
-        held the reorder window from its arrival (``reorder.ReorderBuffer``)."""
+        (MRCLAM's own gaps) is a held command, not a gap."""
         self._checked(_check_command, robot, t, v, w)
         delay = self.config.motion.command_delay_s
         ev = Odometry(t + delay, robot, v, w, after_loss)
-        self._take_all(self.buffer.push(ev, None if arrival is None else arrival + delay))
+        self._take_all(self.buffer.push(ev, _later(at, delay)))
 
     def odometry_run(
-        self,
-        robot: int,
-        commands: Iterable[tuple[float, float, float]],
-        after_loss: bool = False,
-        arrival: float | None = None,
+        self, robot: int, commands: Commands, after_loss: bool = False, at: Arrival = None
     ) -> None:
-        """Consecutive commands (t gateway s, v m/s, w rad/s; in time order) of one robot, as
-        one event: the same motion, and the same estimates, as :meth:`odometry` of each in turn
-        (each holds until the next). ``after_loss`` is the first command's; ``arrival`` as for
-        :meth:`odometry`. The radio's odometry messages come as one run each (``core.pipeline``),
-        and the feed merges a robot's queued runs when the estimator is behind."""
+        """Consecutive commands (t gateway s, v m/s, w rad/s; in time order) of one robot as one
+        event (an odometry message's samples; a robot's queued runs, merged): the estimates of
+        :meth:`odometry` of each in turn. ``after_loss`` is the first command's."""
         cmds = tuple(commands)
-        for t, v, w in cmds:
-            if not (math.isfinite(t) and math.isfinite(v) and math.isfinite(w)):
-                self._checked(_check_command, robot, t, v, w)
+        self._checked(_check_commands, robot, cmds)
         if not cmds:
             return
         d = self.config.motion.command_delay_s
-        if d:
-            cmds = tuple((t + d, v, w) for t, v, w in cmds)
+        cmds = tuple((t + d, v, w) for t, v, w in cmds) if d else cmds
         run = CommandRun(cmds[0][0], robot, cmds, 0, after_loss)
-        self._take_all(self.buffer.push(run, None if arrival is None else arrival + d))
+        self._take_all(self.buffer.push(run, _later(at, d)))
 
     def oldest_held_time(self) -> float:
-        """Data time (s) of the oldest event still in the reorder buffer (inf: none): every
-        event pushed with an earlier time has been applied."""
+        """Due time (s) of the oldest event held in the reorder buffer (inf: none; ``reorder``)."""
         return self.buffer.oldest_held_time()
 
     def observe(
-        self,
-        robot: int,
-        t: float,
-        observations: Iterable[Obs],
-        after_loss: bool = False,
-        arrival: float | None = None,
+        self, robot: int, t: float, obs: Iterable[Obs], after_loss: bool = False, at: Arrival = None
     ) -> None:
         """One batch of range/bearing observations taken by ``robot`` at ``t``; ``after_loss``
-        and ``arrival`` as for :meth:`odometry` (a frame can be the first message after an
-        outage)."""
-        obs = tuple(observations)
-        self._checked(_check_observations, robot, t, obs)
-        if obs:
-            self._take_all(self.buffer.push(Observations(t, robot, obs, after_loss), arrival))
+        and ``at`` as for :meth:`odometry` (a frame can be the first message after an outage)."""
+        items = tuple(obs)
+        self._checked(_check_observations, robot, t, items)
+        if items:
+            self._take_all(self.buffer.push(Observations(t, robot, items, after_loss), at))
 
     def ranges(
-        self,
-        robot: int,
-        t: float,
-        readings: Iterable[RangeLike],
-        after_loss: bool = False,
-        arrival: float | None = None,
+        self, robot: int, t: float, readings: Readings, after_loss: bool = False, at: Arrival = None
     ) -> None:
         """Range-only readings taken by ``robot`` at ``t`` (metres as measured; ``base.RangeObs``);
         refused before anything changes when :func:`_bad_range` says why."""
@@ -445,7 +443,7 @@ class StreamingEstimator:
         self._checked(_check_ranges, robot, t, items, self.config.range_sensor, self.surveyed)
         if items:
             batch = Ranges(t, robot, cast(tuple[RangeReading, ...], items), after_loss)
-            self._take_all(self.buffer.push(batch, arrival))
+            self._take_all(self.buffer.push(batch, at))
 
     def _checked(self, check: Callable[..., None], *args: object) -> None:
         """Run ``check``; a refused event is counted as ``invalid`` and raised."""
@@ -477,7 +475,7 @@ class StreamingEstimator:
             else:
                 self._define_frame(robot, event.t)
         if isinstance(event, CommandRun):
-            self._run(robot, event)
+            _take_run(self, event)
             return
         if robot in self.held:
             if not isinstance(event, Reboot):
@@ -492,7 +490,7 @@ class StreamingEstimator:
                 self.counters.late += 1  # superseded by the newer command already holding
             case Odometry():
                 _count(self.counters, event)
-                self._command(robot, track, event)
+                self._resume(robot, track, event.t, (event.v, event.w), event.after_loss)
             case Observations() | Ranges() if _behind(track, event.t) > tolerance:
                 self.counters.late += 1  # would say more about the delay than about the world
             case Observations() | Ranges():
@@ -504,39 +502,11 @@ class StreamingEstimator:
                     return
                 self._batch(robot, track, event)
 
-    def _run(self, robot: int, run: CommandRun) -> None:
-        """Released commands of one robot, applied as :meth:`_take` applies one
-        :class:`Odometry` each (the first, after a loss, exactly so; the rest, of a tracked
-        robot, by the same steps without the per-event dispatch)."""
-        cmds, i, end = run.commands, run.start, run.end()
-        if run.after_loss:
-            t, v, w = cmds[i]
-            self._take(Odometry(t, robot, v, w, True))
-            i += 1
-        track = self.tracks.get(robot)
-        if track is None or robot in self.held:
-            for t, v, w in cmds[i:end]:
-                self._take(Odometry(t, robot, v, w))
-            return
-        predict, counters = self.backend.predict, self.counters
-        for t, v, w in cmds[i:end]:
-            if t < track.t - CLOCK_EPSILON_S:
-                counters.late += 1  # superseded by the newer command already holding
-                continue
-            counters.odometry += 1
-            if t > track.t:  # tracks.advance, then the new command holds from t
-                predict(robot, t - track.t, track.v, track.w)
-                track.t = t
-            track.odom_t, track.v, track.w = t, v, w
-
     # --- tracked robots ------------------------------------------------------------------
     def _reboot(self, robot: int, track: Track, t: float) -> None:
         advance(self.backend, robot, track, t)
         self._gap(robot, track, max(track.since_command(t), self.config.tracking.gap_s))
         self.finder.relocalize(robot, track, 0.0, 0.0)
-
-    def _command(self, robot: int, track: Track, event: Odometry) -> None:
-        self._resume(robot, track, event.t, (event.v, event.w), event.after_loss)
 
     def _resume(self, robot: int, track: Track, t: float, cmd: Command | None, loss: bool) -> bool:
         """Advance ``robot`` to ``t`` for a new command ``cmd`` (v, w), or for a frame (None: the
@@ -600,7 +570,7 @@ class StreamingEstimator:
         tolerance = self.config.late_tolerance_s
         match event:
             case Odometry() if not _behind(track, event.t):
-                self._command(robot, track, replace(event, after_loss=False))
+                self._resume(robot, track, event.t, (event.v, event.w), False)
             case Observations() | Ranges() if _behind(track, event.t) <= tolerance:
                 landmarks = tuple(o for o in event.items if not o.is_robot)
                 if landmarks:
@@ -622,3 +592,20 @@ class StreamingEstimator:
 
     def landmarks(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         return self.backend.landmarks()
+
+
+def _take_run(est: StreamingEstimator, run: CommandRun) -> None:
+    """Released commands of one robot, applied as ``est._take`` applies one :class:`Odometry`
+    each (the first, after a loss, exactly so; the rest, of a tracked robot, by the same steps
+    without the per-event dispatch: :func:`_apply_commands`)."""
+    robot, cmds, i, end = run.robot, run.commands, run.start, run.end()
+    if run.after_loss:
+        t, v, w = cmds[i]
+        est._take(Odometry(t, robot, v, w, True))
+        i += 1
+    track = est.tracks.get(robot)
+    if track is None or robot in est.held:
+        for t, v, w in cmds[i:end]:
+            est._take(Odometry(t, robot, v, w))
+    else:
+        _apply_commands(est.backend, est.counters, robot, track, cmds[i:end])
