@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig
-from gateway.estimator.events import AddRobot, Observations, Odometry
+from gateway.estimator.events import AddRobot, Observations, OdometryRun
 from gateway.runtime.feed import EstimatorFeed
 from gateway.worlds.world import areas_world
 
@@ -32,7 +32,8 @@ def feed_events(robots: int, seconds: float) -> tuple[list[tuple[float, object]]
             events.append((p.t, AddRobot(m.t, p.robot, m.start_pose)))
         elif kind == "Odometry":
             frames += 1
-            events += [(p.t, Odometry(m.t + s.dt, p.robot, s.v, s.w)) for s in m.samples]
+            cmds = tuple((m.t + s.dt, s.v, s.w) for s in m.samples)
+            events.append((p.t, OdometryRun(p.robot, cmds)))  # one run a message, as the pipeline
         elif kind == "Observations":
             frames += 1
             obs = tuple(Obs(i.subject, False, i.range, i.bearing) for i in m.items)
