@@ -64,6 +64,9 @@ def test_a_run_gives_the_estimates_of_its_commands_one_by_one(name: str, delay: 
         runs.push(OdometryRun(r, m), arrival)
         for t, v, w in m:
             singles.push(Odometry(t, r, v, w), arrival)
+        # released at the same moments: a run moves the horizon as its commands one by one do
+        assert runs.oldest_held_time() == singles.oldest_held_time()
+        assert runs.counters == singles.counters
     got, want = _estimates(runs), _estimates(singles)
     assert set(got) == set(want) == {1, 2, 3}
     for r in want:

@@ -14,6 +14,7 @@ due time pushed minus the window.
 An event that ``parts`` splits (a run of commands) is released in as few pieces as order
 allows: the leading parts that are due and come before every other held event in one piece
 (``split``), the rest held again, so events timed between its parts are released between them.
+Its newest part moves the horizon, as if its parts were pushed one by one.
 """
 
 from __future__ import annotations
@@ -77,10 +78,14 @@ class ReorderBuffer(Generic[E]):
         arr = math.inf if arrival is None else arrival
         due = t if t <= arr else arr
         heap = self._heap
-        if not heap and self.window == 0 and due >= self._newest and self._whole(event):
+        times = self.parts(event) if self.parts is not None else None
+        if not heap and self.window == 0 and due >= self._newest and self._whole(times):
             self._newest = self.releasing_until = due  # in order and nothing held: released now
             return [event]
         self._queue(event, arr)
+        if times:  # the horizon counts a splittable event's newest part, as if pushed one by one
+            last = times[-1]
+            due = last if last <= arr else arr
         if due > self._newest:
             self._newest = due
         if heap[0][0] <= self._newest - self.window:
@@ -95,9 +100,9 @@ class ReorderBuffer(Generic[E]):
         earlier due time has been released."""
         return self._heap[0][0] if self._heap else math.inf
 
-    def _whole(self, event: E) -> bool:
-        """Whether ``event`` is released in one piece (not splittable, or one part left)."""
-        times = self.parts(event) if self.parts is not None else None
+    @staticmethod
+    def _whole(times: Sequence[float] | None) -> bool:
+        """Whether an event whose parts are at ``times`` (None: not splittable) goes whole."""
         return times is None or len(times) <= 1
 
     def _queue(self, event: E, arrival: float) -> None:
