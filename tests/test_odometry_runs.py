@@ -83,8 +83,7 @@ def _in_order(t: float, robot: int) -> Odometry:
 
 def test_an_event_stamped_after_its_arrival_is_held_the_window_from_its_arrival() -> None:
     """Robot 2's clock offset puts its event 0.5 s after its arrival: it is released 0.3 s
-    after it arrived (not 0.8 s), and it does not release robot 1's events early; a frame that
-    arrives late moves the horizon by its arrival."""
+    after it arrived (not 0.8 s), and it does not release robot 1's events early."""
     buf: ReorderBuffer[Odometry] = ReorderBuffer(0.3, lambda e: 0)
     assert buf.push(_in_order(10.0, 1), 10.0) == []
     assert buf.push(_in_order(10.5, 2), 10.05) == []  # stamped 0.45 s after its arrival
@@ -95,10 +94,6 @@ def test_an_event_stamped_after_its_arrival_is_held_the_window_from_its_arrival(
     assert buf.push(_in_order(10.3, 3), None) == []  # no arrival given: due at its own time
     released = buf.push(_in_order(10.65, 1), 10.65)
     assert [(e.robot, e.t) for e in released] == [(1, 10.1), (3, 10.3)]
-    # A frame that travelled 0.35 s: the clock (its arrival), not its time, is the horizon, so
-    # the frames before it wait no longer, and it is released at once (0.3 s past its time).
-    released = buf.push(_in_order(10.4, 2), 10.75)
-    assert [(e.robot, e.t) for e in released] == [(1, 10.36), (2, 10.4)]
 
 
 def test_a_robot_whose_clock_offset_is_too_large_is_held_the_window_not_longer() -> None:

@@ -7,11 +7,9 @@ bit-identical time ``t``) among the last :data:`DUPLICATE_MEMORY` events is drop
 An event's *due* time is its time ``t``, or its arrival (the gateway's clock, the same time
 axis, when the caller gives it) if that is earlier: an event stamped after it arrived (a
 robot's clock offset learned from a delayed first message puts its events in the future) is
-held the window from its arrival, not from the time it claims. Events are ordered by due time,
-then time. The horizon is the newest arrival pushed (the clock; without arrivals, the newest
-due time) minus the window: an event is held until the clock is the window past its due time,
-however late the frames after it arrive (a frame that travelled slowly does not hold the ones
-before it longer).
+held the window from its arrival, not from the time it claims, and does not move the horizon
+past what has arrived. Events are ordered by due time, then time; the horizon is the newest
+due time pushed minus the window.
 
 An event that ``parts`` splits (a run of commands) is released in as few pieces as order
 allows: the leading parts that are due and come before every other held event in one piece
@@ -88,8 +86,6 @@ class ReorderBuffer(Generic[E]):
         if times:  # the horizon counts a splittable event's newest part, as if pushed one by one
             last = times[-1]
             due = last if last <= arr else arr
-        if arrival is not None:  # the clock has passed the arrival: so has the horizon
-            due = arrival
         if due > self._newest:
             self._newest = due
         if heap[0][0] <= self._newest - self.window:
