@@ -124,3 +124,20 @@ def test_a_robot_whose_clock_offset_is_too_large_is_held_the_window_not_longer()
     held = np.asarray(feed.counters.parts_ms["reorder_hold"])[3:]  # after the 3 hellos
     assert held.size > 150
     assert held.min() >= 290.0 and held.max() <= 410.0, (held.min(), held.max())
+
+
+def test_a_robot_stamped_ahead_keeps_its_order_with_a_command_delay() -> None:
+    """Robot 1's stamps are 0.5 s ahead of its arrivals and its commands apply 0.2 s late (the
+    MRCLAM profile's delay): its sightings, sent just after its commands, are still released
+    after them (one lead for every kind of event), so no command is late."""
+    cfg = FilterConfig()
+    cfg = cfg.model_copy(update={"motion": cfg.motion.model_copy(update={"command_delay_s": 0.2})})
+    est = StreamingEstimator(cfg, "ekf-slam", reorder_window_s=0.3)
+    est.add_robot(1, 0.0, (0.0, 0.0, 0.0))
+    for s in range(8):
+        cmds = tuple((s + 0.1 * k, 0.2, 0.1) for k in range(10))
+        est.push(OdometryRun(1, cmds), s + 0.9 - 0.5)
+        est.push(Observations(s + 0.95, 1, (Obs(7, False, 3.0, 0.2),)), s + 0.95 - 0.5)
+    est.flush()
+    assert est.counters.late == 0 and est.counters.odometry == 80
+    assert est.counters.observations == 8

@@ -5,11 +5,13 @@ Events are held for ``window_s`` seconds and released in time order (ties: the l
 bit-identical time ``t``) among the last :data:`DUPLICATE_MEMORY` events is dropped.
 
 An event's *due* time is its time ``t``, or its arrival (the gateway's clock, the same time
-axis, when the caller gives it) if that is earlier: an event stamped after it arrived (a
+axis, when the caller gives it) plus ``lead_s`` if that is earlier: an event stamped later (a
 robot's clock offset learned from a delayed first message puts its events in the future) is
-held the window from its arrival, not from the time it claims, and does not move the horizon
-past what has arrived. Events are ordered by due time, then time; the horizon is the newest
-due time pushed minus the window.
+held the window from then, not from the time it claims, and does not move the horizon past
+what has arrived. ``lead_s`` is how far ahead of its arrival an event is rightly timed (a
+command delay); one lead for every kind of event keeps each robot's events in time order.
+Events are ordered by due time, then time; the horizon is the newest due time pushed minus the
+window.
 
 An event that ``parts`` splits (a run of commands) is released in as few pieces as order
 allows: the leading parts that are due and come before every other held event in one piece
@@ -52,11 +54,13 @@ class ReorderBuffer(Generic[E]):
         priority: Callable[[E], int],
         split: Callable[[E, int], tuple[E, E | None]] | None = None,
         parts: Callable[[E], Sequence[float] | None] | None = None,
+        lead_s: float = 0.0,
     ) -> None:
         self.window = window_s
         self.priority = priority
         self.split = split
         self.parts = parts if split is not None else None
+        self.lead = lead_s
         self.releasing_until = -math.inf  # s: events due up to this time have been released
         self._heap: list[Entry[E]] = []
         self._seq = 0
@@ -75,7 +79,7 @@ class ReorderBuffer(Generic[E]):
             self._recent_set.discard(self._recent[0])
         self._recent.append(key)
         self._recent_set.add(key)
-        arr = math.inf if arrival is None else arrival
+        arr = math.inf if arrival is None else arrival + self.lead
         due = t if t <= arr else arr
         heap = self._heap
         times = self.parts(event) if self.parts is not None else None
@@ -106,6 +110,7 @@ class ReorderBuffer(Generic[E]):
         return times is None or len(times) <= 1
 
     def _queue(self, event: E, arrival: float) -> None:
+        """Hold ``event``; ``arrival`` (s) the latest it may be due (inf: its own time)."""
         self._seq += 1
         t = event.t
         entry = (t if t <= arrival else arrival, t, self.priority(event), self._seq, arrival, event)

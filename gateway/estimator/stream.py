@@ -140,14 +140,13 @@ def _split(event: Released, n: int) -> tuple[Released, Released | None]:
 
 Command = tuple[float, float]  # (v m/s, w rad/s)
 # When an event arrived (gateway s, the events' time axis; None: at its own time, as the events
-# of a recorded data set do). An event stamped after its arrival (a clock offset learned from a
-# delayed message) is held the reorder window from its arrival (``reorder.ReorderBuffer``).
+# of a recorded data set do). An event stamped after its arrival plus the command delay (a clock
+# offset learned from a delayed message) is held the reorder window from then
+# (``reorder.ReorderBuffer``'s ``lead_s``: one lead for every kind keeps a robot's events in order).
 Arrival = float | None
+
+
 Commands = Iterable[tuple[float, float, float]]  # (t s, v m/s, w rad/s)
-
-
-def _later(arrival: Arrival, delay: float) -> Arrival:
-    return None if arrival is None else arrival + delay
 
 
 def _apply_commands(
@@ -314,9 +313,9 @@ class StreamingEstimator:
         self.joins = self.finder.joins
         self.last_update_stats: dict[int, object] = {}
         self.surveyed: set[int] = set()
-        # Delayed commands land in the future: hold events at least that long to keep order.
-        window = max(reorder_window_s, self.config.motion.command_delay_s)
-        self.buffer: ReorderBuffer[Released] = ReorderBuffer(window, _priority, _split, _parts)
+        d = self.config.motion.command_delay_s  # an event may be due up to d after its arrival
+        window = max(reorder_window_s, d)  # delayed commands land in the future: hold them
+        self.buffer: ReorderBuffer[Released] = ReorderBuffer(window, _priority, _split, _parts, d)
 
     # --- robots ------------------------------------------------------------------------
     def add_robot(
@@ -403,7 +402,7 @@ class StreamingEstimator:
         self._checked(_check_command, robot, t, v, w)
         delay = self.config.motion.command_delay_s
         ev = Odometry(t + delay, robot, v, w, after_loss)
-        self._take_all(self.buffer.push(ev, _later(at, delay)))
+        self._take_all(self.buffer.push(ev, at))
 
     def odometry_run(
         self, robot: int, commands: Commands, after_loss: bool = False, at: Arrival = None
@@ -418,7 +417,7 @@ class StreamingEstimator:
         d = self.config.motion.command_delay_s
         cmds = tuple((t + d, v, w) for t, v, w in cmds) if d else cmds
         run = CommandRun(cmds[0][0], robot, cmds, 0, after_loss)
-        self._take_all(self.buffer.push(run, _later(at, d)))
+        self._take_all(self.buffer.push(run, at))
 
     def oldest_held_time(self) -> float:
         """Due time (s) of the oldest event held in the reorder buffer (inf: none; ``reorder``)."""

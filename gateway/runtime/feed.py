@@ -339,17 +339,17 @@ class EstimatorFeed:
             batch, merged = merge_odometry(batch)
             self.counters["merged_odometry"] += merged
         with self._lock:
-            scale = self.clock_scale
+            scale, d = self.clock_scale, self._command_delay_s
             for k, (ev, arrival) in enumerate(batch):
                 arrived = arrival * scale  # on the events' time axis
                 if self._apply(ev, arrived):
-                    # A frame's events are put one after the other: the frame is estimated
-                    # once its newest, last, one is applied, i.e. released from the reorder
-                    # buffer at its due time (its time, or its arrival if that is earlier).
+                    # A frame's events are put one after the other: the frame is estimated once
+                    # its newest, last, one is released from the reorder buffer at its due time
+                    # (its time, delay included, or its arrival plus the delay if earlier).
                     nxt = batch[k + 1] if k + 1 < len(batch) else None
                     if nxt is None or nxt[0].robot != ev.robot or nxt[1] != arrival:
                         odometry = isinstance(ev, Odometry | OdometryRun)
-                        t = min(ev.t, arrived) + (self._command_delay_s if odometry else 0.0)
+                        t = min(ev.t + (d if odometry else 0.0), arrived + d)
                         heapq.heappush(self._in_buffer, (t, arrival, ev.robot))
                 self._collect_released(arrival, released)
                 self.counters["processed"] += 1
