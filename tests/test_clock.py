@@ -44,3 +44,21 @@ def test_a_reboot_after_a_short_uptime_and_a_clock_step() -> None:
     feed(c, 0.3, 1010.1)
     c.to_fleet(2.0, 1015.1)  # stepped back by ~3 s: re-learned, not a reboot
     assert c.steps == 1 and c.reboots == 1
+
+
+def test_an_odometry_message_bounds_the_offset_by_its_newest_sample() -> None:
+    """A hello that queued 0.8 s on the UART sets the offset 0.8 s too large; the next odometry
+    message (10 samples, sent 0.05 s after its last, 0.9 s after its header time) corrects it,
+    so its samples are not stamped after they arrived. A claimed sample offset beyond
+    MAX_SPAN_S moves the offset by at most that."""
+    from gateway.core.clock import MAX_SPAN_S
+
+    c = ClockMap()
+    c.to_fleet(0.0, 1000.8)  # the hello, sent at robot time 0 s, queued 0.8 s
+    t = c.to_fleet(1.0, 1001.95, span_s=0.9)  # header 1.0 s, last sample 1.9 s
+    assert t + 0.9 <= 1001.95
+    assert c.offset == pytest.approx(1000.05)
+    d = ClockMap()
+    d.to_fleet(0.0, 1000.0)
+    d.to_fleet(1.0, 1001.0, span_s=60.0)
+    assert d.offset == pytest.approx(1000.0 - MAX_SPAN_S)

@@ -181,7 +181,8 @@ class Pipeline:
         link = self.registry.robots[msg.robot_id]
         if link.lost > lost_before:  # messages of this robot were lost just before this one
             self._after_loss.add(msg.robot_id)
-        t = link.clock.to_fleet(msg.t, now * self.scale)
+        span = msg.samples[-1].dt if isinstance(msg, Odometry) else 0.0  # sent after the last
+        t = link.clock.to_fleet(msg.t, now * self.scale, span)
         self._events(msg, f, t, now)
 
     def _invalid(self, f: dict[str, Any], err: RobotMessageError) -> None:
