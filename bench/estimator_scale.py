@@ -1,8 +1,9 @@
 """The estimator feed alone at fleet scale, in one process (no radio, no daemon): the events of
 ``areas:N`` (see ``bench/scale.py``) through ``runtime.feed.EstimatorFeed`` on a fake clock,
-20 events a batch; CPU per frame with the estimator's independent groups on and off.
+20 events (messages) a batch (``--batch 1``: processed after every frame, as the daemon's
+worker does when it keeps up); CPU per frame with the estimator's independent groups on and off.
 
-Run: ``.venv/bin/python bench/estimator_scale.py [--robots 25,254] [--seconds 20]``.
+Run: ``.venv/bin/python bench/estimator_scale.py [--robots 25,254] [--seconds 20] [--batch 20]``.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def feed_events(robots: int, seconds: float) -> tuple[list[tuple[float, object]]
     return events, frames
 
 
-def run(events: list[tuple[float, object]], groups: bool) -> float:
+def run(events: list[tuple[float, object]], groups: bool, batch: int = 20) -> float:
     cfg = FilterConfig(particles=100, independent_groups=groups)
     cfg = cfg.model_copy(
         update={"sensor": cfg.sensor.model_copy(update={"sigma_range_m": 0.1,
@@ -55,7 +56,7 @@ def run(events: list[tuple[float, object]], groups: bool) -> float:
     for k, (arrival, ev) in enumerate(events):
         now[0] = arrival
         feed.put(ev, arrival)
-        if k % 20 == 19:
+        if k % batch == batch - 1:
             feed.process_pending()
     feed.process_pending()
     return time.process_time() - t0
@@ -65,11 +66,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--robots", default="25,254")
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--batch", type=int, default=20, help="events a batch (1: every frame)")
     a = ap.parse_args()
     for n in (int(x) for x in a.robots.split(",")):
         events, frames = feed_events(n, a.seconds)
         for groups in (False, True):
-            cpu = run(events, groups)
+            cpu = run(events, groups, a.batch)
             print(
                 f"{n:4d} robots, groups {'on ' if groups else 'off'}: {1000 * cpu / frames:.3f} "
                 f"ms CPU per frame, {cpu / a.seconds:.3f} cores at real time | load "
