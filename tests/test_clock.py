@@ -49,8 +49,8 @@ def test_a_reboot_after_a_short_uptime_and_a_clock_step() -> None:
 def test_an_odometry_message_bounds_the_offset_by_its_newest_sample() -> None:
     """A hello that queued 0.8 s on the UART sets the offset 0.8 s too large; the next odometry
     message (10 samples, sent 0.05 s after its last, 0.9 s after its header time) corrects it,
-    so its samples are not stamped after they arrived. A claimed sample offset beyond
-    MAX_SPAN_S moves the offset by at most that."""
+    so its samples are not stamped after they arrived. A span beyond MAX_SPAN_S (a claimed
+    sample offset of 60 s) does not move the offset."""
     from gateway.core.clock import MAX_SPAN_S
 
     c = ClockMap()
@@ -61,4 +61,6 @@ def test_an_odometry_message_bounds_the_offset_by_its_newest_sample() -> None:
     d = ClockMap()
     d.to_fleet(0.0, 1000.0)
     d.to_fleet(1.0, 1001.0, span_s=60.0)
+    assert d.offset == pytest.approx(1000.0)
+    d.to_fleet(2.0, 1002.0, span_s=MAX_SPAN_S)
     assert d.offset == pytest.approx(1000.0 - MAX_SPAN_S)

@@ -6,7 +6,7 @@ is replayed faster than real time). For each robot, ``offset = min(arrival - t_r
 its messages: the message that travelled fastest bounds the offset best (radio latency is
 positive and mostly small). A message's newest content counts, not only its header time: an
 odometry message is sent after its last sample was taken, so ``arrival - (t_robot + span)``
-bounds the offset too (``span_s``, capped at :data:`MAX_SPAN_S`). Without that, the fleet's
+bounds the offset too (``span_s``, taken only up to :data:`MAX_SPAN_S`). Without that, the fleet's
 first messages queued on a saturated UART leave offsets too large for seconds, and the
 robots' samples are stamped after they arrived. The AF TimeStamp (320 us ticks) is the
 radio's clock, not the robot's, and is not used for this. A robot clock that jumps back by more than
@@ -29,8 +29,9 @@ CLOCK_STEP_S = 1.5
 # arrival times this closely (s); otherwise it restarted (a reboot after > 24.8 days up looks
 # like a wrap by its values alone).
 WRAP_MATCH_S = 30.0
-# The most a message's content (its newest sample) may bound the offset beyond its header time;
-# a robot claiming a sample offset beyond it (SPEC allows 65.535 s) does not shift its clock.
+# The most a message's content (its newest sample) may bound the offset beyond its header time
+# (the firmware's batch span); a sample offset beyond it (SPEC allows 65.535 s) is not counted,
+# so a robot claiming one does not shift its clock.
 MAX_SPAN_S = 1.0
 
 
@@ -67,7 +68,7 @@ class ClockMap:
                 self.offset = None
         self.last_raw, self.last_arrival = t_robot, arrival
         t = t_robot + self.wraps * WRAP_S
-        candidate = arrival - t - min(max(span_s, 0.0), MAX_SPAN_S)
+        candidate = arrival - t - (span_s if 0.0 < span_s <= MAX_SPAN_S else 0.0)
         if self.offset is None or candidate < self.offset:
             self.offset = candidate
         return t + self.offset

@@ -24,6 +24,7 @@ from gateway.core.bus import (
     RobotSighted,
     StateBus,
 )
+from gateway.core.clock import MAX_SPAN_S
 from gateway.core.counters import Counters
 from gateway.core.ranges import RangeLimits, readings
 from gateway.core.registry import Registry
@@ -181,8 +182,7 @@ class Pipeline:
         link = self.registry.robots[msg.robot_id]
         if link.lost > lost_before:  # messages of this robot were lost just before this one
             self._after_loss.add(msg.robot_id)
-        span = msg.samples[-1].dt if isinstance(msg, Odometry) else 0.0  # sent after the last
-        t = link.clock.to_fleet(msg.t, now * self.scale, span)
+        t = link.clock.to_fleet(msg.t, now * self.scale, _span(msg))
         self._events(msg, f, t, now)
 
     def _invalid(self, f: dict[str, Any], err: RobotMessageError) -> None:
@@ -275,3 +275,11 @@ class Pipeline:
 
     def fleet_now(self, now: float) -> float:
         return now * self.scale
+
+
+def _span(msg: Any) -> float:
+    """How long after its header time an odometry message's newest plausible sample was taken
+    (s; it was sent after that): what bounds its robot's clock offset beyond the header."""
+    if not isinstance(msg, Odometry):
+        return 0.0
+    return max((s.dt for s in msg.samples if s.dt <= MAX_SPAN_S), default=0.0)
