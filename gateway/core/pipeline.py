@@ -24,6 +24,7 @@ from gateway.core.bus import (
     RobotSighted,
     StateBus,
 )
+from gateway.core.clock import MAX_SPAN_S
 from gateway.core.counters import Counters
 from gateway.core.ranges import RangeLimits, readings
 from gateway.core.registry import Registry
@@ -46,7 +47,7 @@ log = structlog.get_logger("zigloc.pipeline")
 
 
 class EventSink(Protocol):
-    def put(self, event: ev.EstimatorEvent, arrival: float) -> bool: ...
+    def put(self, event: ev.EstimatorEvent | ev.OdometryRun, arrival: float) -> bool: ...
 
 
 FUTURE_TOLERANCE_S = 1.0  # a sample may be this far past its arrival (clock offset learning)
@@ -181,7 +182,7 @@ class Pipeline:
         link = self.registry.robots[msg.robot_id]
         if link.lost > lost_before:  # messages of this robot were lost just before this one
             self._after_loss.add(msg.robot_id)
-        t = link.clock.to_fleet(msg.t, now * self.scale)
+        t = link.clock.to_fleet(msg.t, now * self.scale, _span(msg))
         self._events(msg, f, t, now)
 
     def _invalid(self, f: dict[str, Any], err: RobotMessageError) -> None:
@@ -208,7 +209,10 @@ class Pipeline:
             # without one is a reboot, and the estimator checks its track.
             self.feed.put(ev.AddRobot(t, rid, msg.start_pose), now)
         elif isinstance(msg, Odometry):
+            # The message's samples as one run (each holds until the next): one event, not
+            # one per sample, for the same motion.
             horizon = now * self.scale + FUTURE_TOLERANCE_S
+            run = []
             for s in msg.samples:
                 if t + s.dt > horizon:
                     # A sample "after" it arrived (SPEC allows offsets to 65.535 s; a robot
@@ -221,8 +225,9 @@ class Pipeline:
                         ahead_s=round(t + s.dt - now * self.scale, 3),
                     )
                     continue
-                # The first message after a radio loss marks the gap (the next ones do not).
-                self.feed.put(ev.Odometry(t + s.dt, rid, s.v, s.w, self._take_loss(rid)), now)
+                run.append((t + s.dt, s.v, s.w))
+            if run:  # the first message after a radio loss marks the gap (the next ones do not)
+                self.feed.put(ev.OdometryRun(rid, tuple(run), self._take_loss(rid)), now)
         elif isinstance(msg, Observations):
             obs = tuple(
                 Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing) for o in msg.items
@@ -270,3 +275,11 @@ class Pipeline:
 
     def fleet_now(self, now: float) -> float:
         return now * self.scale
+
+
+def _span(msg: Any) -> float:
+    """How long after its header time an odometry message's newest plausible sample was taken
+    (s; it was sent after that): what bounds its robot's clock offset beyond the header."""
+    if not isinstance(msg, Odometry):
+        return 0.0
+    return max((s.dt for s in msg.samples if s.dt <= MAX_SPAN_S), default=0.0)
