@@ -10,10 +10,14 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 
 from gateway.fake.coordinator import control  # also re-exported for tests
+
+if TYPE_CHECKING:
+    from gateway.runtime.feed import EstimatorFeed
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = (ROOT / ".." / "shared").resolve()
@@ -284,3 +288,15 @@ def pytest_terminal_summary(terminalreporter) -> None:
         terminalreporter.write_sep("=", f"CPU seconds per test (total {sum(_CPU.values()):.0f})")
         for nodeid, cpu in sorted(_CPU.items(), key=lambda kv: -kv[1])[:40]:
             terminalreporter.write_line(f"{cpu:8.1f}  {nodeid}")
+
+
+def feed_on_a_fake_clock(particles: int) -> tuple[EstimatorFeed, list[float]]:
+    """A PSO-FastSLAM ``EstimatorFeed`` (0.3 s reorder window, nothing published) whose clock
+    is ``now[0]``: the returned list's one element, set by the test before each step."""
+    from gateway.estimator.config import FilterConfig
+    from gateway.runtime.feed import EstimatorFeed
+
+    now = [0.0]
+    feed = EstimatorFeed(FilterConfig(particles=particles), "pso-fastslam", 10**6,
+                         lambda p: None, clock=lambda: now[0], reorder_window_s=0.3)  # fmt: skip
+    return feed, now

@@ -12,7 +12,7 @@ from gateway.estimator.config import FilterConfig
 from gateway.estimator.events import AddRobot, Observations, Odometry, OdometryRun
 from gateway.estimator.reorder import ReorderBuffer
 from gateway.estimator.stream import StreamingEstimator
-from gateway.runtime.feed import EstimatorFeed
+from tests.conftest import feed_on_a_fake_clock
 
 Message = tuple[float, int, object]  # (arrival s, robot, run of commands or observations)
 
@@ -102,15 +102,7 @@ def test_a_robot_whose_clock_offset_is_too_large_is_held_the_window_not_longer()
     as when a fleet's hellos queue on a saturated UART). Every frame waits the 0.3 s window in
     the reorder buffer, give or take a frame: robot 3's are not held until the others' stamps
     pass theirs (0.8 s), and robot 1's and 2's are not released early by robot 3's stamps."""
-    now = [0.0]
-    feed = EstimatorFeed(
-        FilterConfig(particles=20),
-        "pso-fastslam",
-        10**6,
-        lambda p: None,
-        clock=lambda: now[0],
-        reorder_window_s=0.3,
-    )
+    feed, now = feed_on_a_fake_clock(20)
     for r in (1, 2, 3):
         feed.put(AddRobot(0.0, r, (float(r), 0.0, 0.0)), 0.0)
     for k in range(1, 80):

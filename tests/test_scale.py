@@ -10,7 +10,7 @@ from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.events import AddRobot, EstimatorEvent, Observations, Odometry
 from gateway.runtime.feed import EstimatorFeed
-from tests.conftest import wait_for
+from tests.conftest import feed_on_a_fake_clock, wait_for
 
 
 def _events(robots: int, steps: int, dt: float = 0.1) -> list[tuple[float, EstimatorEvent]]:
@@ -203,15 +203,7 @@ def test_ahead_of_time_range_kernels_match_the_jit_ones() -> None:
 
 
 def _run_feed(events: list[tuple[float, EstimatorEvent]], merge_backlog: int, chunk: int) -> tuple:
-    now = [0.0]
-    feed = EstimatorFeed(
-        FilterConfig(particles=30),
-        "pso-fastslam",
-        10**6,
-        lambda p: None,
-        clock=lambda: now[0],
-        reorder_window_s=0.3,
-    )
+    feed, now = feed_on_a_fake_clock(30)
     feed.merge_backlog = merge_backlog
     for k, (arrival, ev) in enumerate(events):
         now[0] = arrival
