@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.estimator import compiled as kernels
+from gateway.estimator.models import wrap
 
 POSITIVE_EPS = 1e-12  # m^2 / rad^2: an uncovered part smaller than this is no part
 
@@ -64,17 +65,17 @@ class GapPosterior:
         H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
         H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
         Hm = -H[:, :, :2]  # d(range, bearing) / d(target x, y)
-        S = np.einsum("kab,kbc,kdc->kad", Hm, target_cov, Hm)
-        S[:, 0, 0] += r11
-        S[:, 1, 1] += r22
-        S += np.einsum("kab,bc,kdc->kad", H, self.cov, H)
-        nu = np.stack([z[:, 0] - r, _wrap(z[:, 1] - (np.arctan2(dy, dx) - mean[2]))], axis=1)
+        # The measurement noise with the target's covariance in it, and the innovation's.
+        Rm = np.einsum("kab,kbc,kdc->kad", Hm, target_cov, Hm)
+        Rm[:, 0, 0] += r11
+        Rm[:, 1, 1] += r22
+        S = Rm + np.einsum("kab,bc,kdc->kad", H, self.cov, H)
+        nu = np.stack([z[:, 0] - r, wrap(z[:, 1] - (np.arctan2(dy, dx) - mean[2]))], axis=1)
         S_inv = np.linalg.inv(S)
         keep = np.einsum("ka,kab,kb->k", nu, S_inv, nu) <= gate
         if not keep.any():
             return
-        # Information of the kept terms, each with the target's covariance in its noise.
-        Rm = S - np.einsum("kab,bc,kdc->kad", H, self.cov, H)
+        # Information of the kept terms.
         info = np.einsum("kba,kbc,kcd->ad", H[keep], np.linalg.inv(Rm[keep]), H[keep])
         cov = np.linalg.inv(np.linalg.inv(self.cov) + info)
         self.cov = 0.5 * (cov + cov.T)
@@ -86,7 +87,3 @@ class GapPosterior:
         vals, vecs = np.linalg.eigh(0.5 * (d + d.T))
         vals = np.where(vals > POSITIVE_EPS, vals, 0.0)
         return (vecs * vals) @ vecs.T
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
