@@ -42,6 +42,12 @@ E = TypeVar("E", bound=Timed)
 Entry = tuple[float, float, int, int, float, E]
 
 
+def _due(t: float, latest: float) -> float:
+    """An event's due time: its time ``t``, or ``latest`` (its arrival plus the lead) if
+    earlier."""
+    return t if t <= latest else latest
+
+
 class ReorderBuffer(Generic[E]):
     """``push(event, arrival) -> released events`` (None: a duplicate, dropped); ``flush()``
     releases everything held. ``priority(event)`` orders events of equal time; ``parts(event)``
@@ -80,7 +86,7 @@ class ReorderBuffer(Generic[E]):
         self._recent.append(key)
         self._recent_set.add(key)
         arr = math.inf if arrival is None else arrival + self.lead
-        due = t if t <= arr else arr
+        due = _due(t, arr)
         heap = self._heap
         times = self.parts(event) if self.parts is not None else None
         if not heap and self.window == 0 and due >= self._newest and self._whole(times):
@@ -88,8 +94,7 @@ class ReorderBuffer(Generic[E]):
             return [event]
         self._queue(event, arr)
         if times:  # the horizon counts a splittable event's newest part, as if pushed one by one
-            last = times[-1]
-            due = last if last <= arr else arr
+            due = _due(times[-1], arr)
         if due > self._newest:
             self._newest = due
         if heap[0][0] <= self._newest - self.window:
@@ -113,7 +118,7 @@ class ReorderBuffer(Generic[E]):
         """Hold ``event``; ``arrival`` (s) the latest it may be due (inf: its own time)."""
         self._seq += 1
         t = event.t
-        entry = (t if t <= arrival else arrival, t, self.priority(event), self._seq, arrival, event)
+        entry = (_due(t, arrival), t, self.priority(event), self._seq, arrival, event)
         heapq.heappush(self._heap, entry)
 
     def _release(self, until: float) -> list[E]:
@@ -123,7 +128,7 @@ class ReorderBuffer(Generic[E]):
             entry = heapq.heappop(heap)
             event = entry[5]
             times = self.parts(event) if self.parts is not None else None
-            if times is None or len(times) <= 1:
+            if self._whole(times):
                 out.append(event)
                 continue
             n = self._releasable(times, entry, until)
@@ -141,7 +146,7 @@ class ReorderBuffer(Generic[E]):
         nxt = self._heap[0][:3] if self._heap else None
         n = 1
         for t in times[1:]:
-            due = t if t <= arrival else arrival
+            due = _due(t, arrival)
             if due > until or (nxt is not None and (due, t, prio) >= nxt):
                 break
             n += 1
