@@ -527,8 +527,7 @@ def observe_gap_posterior(
     if g is None:
         return
     w = be.team.weights()
-    heading = np.arctan2(w @ np.sin(rp.xbar[:, 2]), w @ np.cos(rp.xbar[:, 2]))
-    mean = np.array([w @ rp.xbar[:, 0], w @ rp.xbar[:, 1], heading])
+    mean = weighted_mean_pose(rp.xbar, w)
     pos, cov, zs, r11s, r22s = [], [], [], [], []
     if seen:
         assert seen_z is not None
@@ -547,6 +546,13 @@ def observe_gap_posterior(
                   be.config.sensor.gate_nis)  # fmt: skip
 
 
+def weighted_mean_pose(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The weighted mean (3,) of poses ``x`` (N, 3: m, m, rad) with weights ``w`` (N,), the
+    heading as the circular mean."""
+    heading = np.arctan2(w @ np.sin(x[:, 2]), w @ np.cos(x[:, 2]))
+    return np.array([w @ x[:, 0], w @ x[:, 1], heading])
+
+
 def roughened(
     before: np.ndarray, after: np.ndarray, w: np.ndarray, scale: float, rng: np.random.Generator
 ) -> np.ndarray:
@@ -558,8 +564,7 @@ def roughened(
     where observations are gated away)."""
     n, d = len(after), 3
     h = scale * (4.0 / (n * (d + 2))) ** (1.0 / (d + 4))
-    mean_th = np.arctan2(w @ np.sin(before[:, 2]), w @ np.cos(before[:, 2]))
-    e = before - np.array([w @ before[:, 0], w @ before[:, 1], mean_th])
+    e = before - weighted_mean_pose(before, w)
     e[:, 2] = wrap(e[:, 2])
     cov = np.einsum("n,na,nb->ab", w, e, e)
     kernel = h * h * 0.5 * (cov + cov.T)
