@@ -160,9 +160,7 @@ def _apply_commands(
             counters.late += 1  # superseded by the newer command already holding
             continue
         counters.odometry += 1
-        if t > track.t:  # tracks.advance
-            backend.predict(robot, t - track.t, track.v, track.w)
-            track.t = t
+        advance(backend, robot, track, t)
         track.odom_t, track.v, track.w = t, v, w
 
 
