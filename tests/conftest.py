@@ -64,8 +64,14 @@ class Proc:
             try:
                 self.p.wait(timeout)
             except subprocess.TimeoutExpired:
+                self.p.send_signal(signal.SIGUSR2)  # the daemon writes every thread's stack
+                time.sleep(1.0)
                 self.p.kill()
                 self.p.wait()
+                self.fh.close()
+                tail = "\n".join(self.text().splitlines()[-60:])
+                print(f"--- {self.log.name}: no exit {timeout} s after signal {sig}:\n{tail}")
+                return self.p.returncode
         self.fh.close()
         return self.p.returncode
 

@@ -25,7 +25,8 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 
-from gateway.outputs.foxglove.channels import ChannelBuilder, ellipse, fault_log
+from gateway.outputs.foxglove.channels import TOPICS, ChannelBuilder, ellipse, fault_log
+from gateway.outputs.foxglove.live import WebSocketSink
 from tests.conftest import MRCLAM, ROOT, Rig, control, free_port, wait_for
 
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]  # the SDK answers the second
@@ -550,3 +551,43 @@ def test_the_recorder_rotates_by_size_and_age_and_keeps_the_newest(tmp_path: Pat
         time.sleep(0.15)
     rec.stop()
     assert rec.report()["rotations"] >= 2
+
+
+STALLED_CLIENT = """
+import asyncio, json, sys, websockets
+async def main():
+    async with websockets.connect(sys.argv[1], subprotocols=sys.argv[2:], max_queue=1) as ws:
+        while (op := json.loads(await ws.recv()))["op"] != "advertise":
+            pass
+        subs = [{"id": i, "channelId": c["id"]} for i, c in enumerate(op["channels"], 1)]
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        await asyncio.sleep(120)  # subscribed; reads nothing more
+asyncio.run(main())
+"""
+
+
+def test_a_client_that_stopped_reading_does_not_hold_the_servers_stop() -> None:
+    """The SDK's server and a client process that subscribed and then stopped reading, its
+    socket filled by 2 s of 20 KiB messages. The SDK's own ``stop`` then waits for that client
+    (its close frame cannot be written); ``WebSocketSink.stop`` waits ``wait_s`` and returns."""
+    sink = WebSocketSink("127.0.0.1:0", allow_remote=False, client_backlog=16)
+    sink.start()
+    topic = "/zigloc/log"
+    sink.write_schema_only(topic, TOPICS[topic])
+    client = subprocess.Popen(
+        [sys.executable, "-c", STALLED_CLIENT, f"ws://{sink.address}", *SUBPROTOCOLS], cwd=ROOT
+    )
+    try:
+        wait_for(lambda: sink.active() or None, 20, "subscribed")
+        payload = json.dumps({"message": "x" * 20480}).encode()
+        t_end = time.monotonic() + 2
+        while time.monotonic() < t_end:
+            sink.write(topic, TOPICS[topic], payload, time.time_ns())
+            time.sleep(0.001)
+        t0 = time.monotonic()
+        closed = sink.stop(wait_s=1.0)
+        took = time.monotonic() - t0
+    finally:
+        client.kill()
+        client.wait()
+    assert not closed and 0.9 <= took < 3, took

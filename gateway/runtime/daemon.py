@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import faulthandler
 import os
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,7 @@ log = structlog.get_logger("zigloc.daemon")
 WATCHDOG_PROGRESS_S = 60.0  # a loop silent this long stops WATCHDOG=1
 SNAPSHOT_NAME = "snapshot.json"
 JOURNAL_NAME = "raw.journal"
+SLOW_STOP_STEP_S = 1.0  # a shutdown step slower than this is logged by name
 ZONE_LINK_CHECK_S = 1.0  # how often robots gone offline are checked for, to leave their zones
 
 
@@ -213,25 +215,29 @@ class Daemon:
         await self._stop.wait()
         log.info("daemon_stopping")
         self.notifier.notify(stopping=1)
+        steps = StopSteps()
         if self.mqtt is not None:
-            await self.mqtt.stop()
+            await steps.run("mqtt", self.mqtt.stop())
         for t in tasks:
             t.cancel()
         for t in tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
+        steps.done("tasks")
         if self.link.client:
             self.link.client.close()
         self.feed.stop()
+        steps.done("estimator")
         if self.history is not None:
-            await asyncio.to_thread(self.history.close)
+            await steps.run("history", asyncio.to_thread(self.history.close))
         if self.journal:
             self.journal.close()
         self._write_snapshot()  # after the journal's last write: a fresh snapshot is newer
-        await self.server.close()
-        await self.outputs.close()
+        steps.done("journal_and_snapshot")
+        await steps.run("server", self.server.close())
+        await self.outputs.close(steps)
         self.network.close()
-        log.info("daemon_stopped")
+        log.info("daemon_stopped", seconds=round(steps.total(), 3))
         return self.exit_code
 
     def stop(self) -> None:
@@ -384,10 +390,42 @@ class Outputs:
             if out is not None:
                 await out.start()
 
-    async def close(self) -> None:
-        for out in (self.web, self.foxglove, self.metrics):
+    async def close(self, steps: StopSteps | None = None) -> None:
+        """Close each output; one that fails to close is logged and the others still close."""
+        steps = steps or StopSteps()
+        for name in ("web", "foxglove", "metrics"):
+            out = getattr(self, name)
             if out is not None:
-                await out.close()
+                try:
+                    await steps.run(name, out.close())
+                except Exception as exc:
+                    log.warning("output_close_failed", output=name, error=repr(exc))
+
+
+class StopSteps:
+    """The daemon's shutdown, step by step: a step slower than ``SLOW_STOP_STEP_S`` is logged
+    with its name (systemd kills the daemon after ``TimeoutStopSec``: the log says where the
+    time went)."""
+
+    def __init__(self) -> None:
+        self.t0 = self.mark = time.monotonic()
+
+    def done(self, name: str) -> None:
+        """The step ``name`` ended now (it began where the last one ended)."""
+        now = time.monotonic()
+        if now - self.mark > SLOW_STOP_STEP_S:
+            log.warning("stop_step_slow", step=name, seconds=round(now - self.mark, 3))
+        self.mark = now
+
+    async def run(self, name: str, step: Awaitable[Any]) -> None:
+        self.mark = time.monotonic()
+        try:
+            await step
+        finally:
+            self.done(name)
+
+    def total(self) -> float:
+        return time.monotonic() - self.t0
 
 
 def build_outputs(
@@ -452,6 +490,9 @@ def run_daemon(cfg: DaemonConfig, config_path: str | None, overrides: dict[str, 
     from gateway.network.store import StateFileError
 
     setup_logging(cfg.log.level, cfg.log.format, cfg.log.levels)
+    # `kill -USR2 <pid>` (`systemctl kill -s USR2 zigloc`): every thread's stack to stderr
+    # (the journal), for a daemon that hangs; it goes on running.
+    faulthandler.register(signal.SIGUSR2, all_threads=True)
 
     async def main() -> int:
         try:

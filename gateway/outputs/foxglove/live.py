@@ -6,10 +6,16 @@ The SDK serves each client from its own bounded backlog (``client_backlog`` mess
 oldest data message is dropped when a client does not read, a client whose control queue
 fills is disconnected): ``log`` never waits for a client. ``active`` says whether any client
 is subscribed to anything, so the output can skip building messages nobody reads.
+
+The SDK's ``stop`` closes every client and waits until each close frame is written; to a
+client that stopped reading (its socket full) that is never, so ``stop`` runs on its own
+thread and is waited for ``STOP_WAIT_S`` only: past that the daemon says so and goes on with
+its own shutdown (process exit ends the SDK's threads).
 """
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import foxglove
@@ -20,6 +26,8 @@ from gateway.core.addresses import is_loopback, parse_host_port
 from gateway.outputs.foxglove.schemas import ChannelSchema
 
 log = structlog.get_logger("zigloc.foxglove")
+
+STOP_WAIT_S = 2.0  # how long a stop waits for the SDK to close its clients
 
 
 class _Listener:
@@ -84,10 +92,23 @@ class WebSocketSink:
     def write(self, topic: str, schema: ChannelSchema, data: bytes, log_ns: int) -> None:
         self.write_schema_only(topic, schema).log(data, log_time=log_ns)
 
-    def stop(self) -> None:
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
+    def stop(self, wait_s: float = STOP_WAIT_S) -> bool:
+        """Stop serving; whether the SDK closed every client within ``wait_s`` seconds."""
+        if self.server is None:
+            return True
+        server, self.server = self.server, None
+        closing = threading.Thread(target=server.stop, name="zigloc-foxglove-stop", daemon=True)
+        closing.start()
+        closing.join(wait_s)
+        if closing.is_alive():
+            log.warning(
+                "foxglove_stop_abandoned",
+                waited_s=wait_s,
+                subscriptions=self.listener.subscriptions,
+                reason="a client does not read: its close frame cannot be written",
+            )
+            return False
+        return True
 
     def report(self) -> dict[str, Any]:
         return {

@@ -135,7 +135,7 @@ class FoxgloveOutput:
         if self.recorder is not None:
             await asyncio.to_thread(self.recorder.stop)
         if self.ws is not None:
-            self.ws.stop()
+            await asyncio.to_thread(self.ws.stop)
 
     @property
     def url(self) -> str | None:
