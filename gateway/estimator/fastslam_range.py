@@ -103,6 +103,8 @@ class RangeOnlyParticles:
             )
         rp.xbar = x
         rp.sigma = np.zeros_like(rp.sigma)
+        if tg is not None and tg.heading_var is not None:
+            rp.sigma[:, 2, 2] = tg.heading_var  # the heading given the drawn position
         rp.updates += 1
         stats.resampled, stats.n_eff = self._maybe_resample(rp.rng)
         return stats

@@ -216,13 +216,21 @@ def _info(m0, m1, m2, i, mu, p11, p12, p22, lw, z, var, space, kb, rob):
 def laplace_sample(xbar, sigma, prec, lin, mu, p11, p12, p22, lw, z, var, space, kb, rob, steps,
                    eps):  # fmt: skip
     """Laplace proposal per particle from ``lin`` (N,3): Gauss-Newton steps on
-    ``log p(z|x) + log N(x; xbar, sigma)``, a draw ``x`` from ``N(m, C)``, and the weight
-    increment ``log p(z|x) + log p(x|xbar) - log q(x)``. Ranges inform the position, and the
-    heading only through a bearing-dependent range scale (``kb``); otherwise the heading keeps
-    its prior (through its correlation with the position)."""
+    ``log p(z|x) + log N(x; xbar, sigma)``, a draw from ``N(m, C)``, and the weight increment
+    ``log p(z|x) + log p(x|xbar) - log q(x)``. Ranges inform the position, and the heading
+    only through a bearing-dependent range scale (``kb``); otherwise the heading keeps its
+    prior (through its correlation with the position).
+
+    The position ``(x0, x1)`` is drawn from ``q``'s marginal; the heading is not drawn but
+    kept as ``q``'s Gaussian given that position (Rao-Blackwellised): ``x2`` is its mean and
+    ``hvar`` (N,) its variance (rad^2), and the weight is taken at that mean, which for a
+    Gaussian posterior in the heading is the weight of the position marginal. Returns
+    ``(x, dlogw, hvar)``."""
     n = mu.shape[0]
     x_out = np.empty((n, 3))
     dlogw = np.empty(n)
+    hvar = np.empty(n)
+    e = np.zeros(3)
     for i in range(n):
         pr = prec[i]
         m0, m1, m2 = lin[i, 0], lin[i, 1], lin[i, 2]
@@ -237,15 +245,28 @@ def laplace_sample(xbar, sigma, prec, lin, mu, p11, p12, p22, lw, z, var, space,
             )  # fmt: skip
             m0, m1, m2 = _newton_step(pr, xbar[i], m0, m1, m2, c00, c01, c02, c11, c12, c22,
                                       g0, g1, g2)  # fmt: skip
+        e[0], e[1] = eps[i, 0], eps[i, 1]  # e[2] = 0: the heading's conditional mean
         x0, x1, x2, log_p, log_q = _laplace_draw(
-            pr, xbar[i], sigma[i], eps[i], m0, m1, m2, c00, c01, c02, c11, c12, c22
+            pr, xbar[i], sigma[i], e, m0, m1, m2, c00, c01, c02, c11, c12, c22
         )
         x_out[i, 0], x_out[i, 1], x_out[i, 2] = x0, x1, x2
+        hvar[i] = _heading_given_position(c00, c01, c02, c11, c12, c22)
         ll = 0.0
         for j in range(mu.shape[1]):
             ll += _reading_loglik(x0, x1, x2, i, j, mu, p11, p12, p22, lw, z, var, space, kb, rob)
         dlogw[i] = ll + log_p - log_q
-    return x_out, dlogw
+    return x_out, dlogw, hvar
+
+
+@njit(inline="always", **KERNEL_OPTIONS)
+def _heading_given_position(c00, c01, c02, c11, c12, c22):
+    """Variance of the heading given the position under the pose covariance ``C`` (upper
+    triangle): ``c22 - c2p Cpp^-1 cp2`` (rad^2)."""
+    det = c00 * c11 - c01 * c01
+    if det <= 0.0:
+        return c22
+    q = (c11 * c02 * c02 - 2.0 * c01 * c02 * c12 + c00 * c12 * c12) / det
+    return max(c22 - q, 0.0)
 
 
 @njit(inline="always", **KERNEL_OPTIONS)

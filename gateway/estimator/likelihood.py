@@ -95,6 +95,7 @@ class RangeTargets:
     space: np.ndarray
     kb: np.ndarray
     rob: np.ndarray
+    heading_var: np.ndarray | None = None  # (N,) rad^2, set by laplace_sample
     dof = 1
 
     def args(self) -> tuple:
@@ -115,9 +116,13 @@ class RangeTargets:
         self, xbar: np.ndarray, sigma: np.ndarray, prec: np.ndarray, lin: np.ndarray,
         steps: int, eps: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-        return kernels_range.laplace_sample(
+        """The draws (N,3) and weight increments (N,); the heading is Rao-Blackwellised:
+        ``x[:, 2]`` is its mean given the drawn position and :attr:`heading_var` its
+        variance (``kernels_range.laplace_sample``)."""
+        x, dlogw, self.heading_var = kernels_range.laplace_sample(
             xbar, sigma, prec, np.ascontiguousarray(lin), *self.args(), self.rob, steps, eps
         )
+        return x, dlogw
 
 
 def loglik(pose: np.ndarray, t: Targets) -> np.ndarray:
