@@ -544,7 +544,7 @@ class StreamingEstimator:
             self.last_update_stats[robot] = stats
             match self.monitor.observed(track, stats.nis, ranges):
                 case Verdict.SPREAD:
-                    self.backend.diffuse(robot, self.monitor.spread())
+                    self.backend.diffuse(robot, self.monitor.spread(ranges))
                     self.counters.relocalizations += 1
                 case Verdict.LOST:
                     self.counters.lost += 1

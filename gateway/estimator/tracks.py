@@ -73,10 +73,14 @@ class TrackMonitor:
         track.watched_until = track.t + self.config.tracking.relocalize_window_s
         return np.diag([s_xy**2, s_xy**2, s_th**2])
 
-    def spread(self) -> np.ndarray:
-        """The pose spread of a watched track that disagrees (3x3, m^2 and rad^2)."""
+    def spread(self, ranges: bool = False) -> np.ndarray:
+        """The pose spread of a watched track that disagrees (3x3, m^2 and rad^2); of one
+        whose disagreeing frames are range-only (``ranges``), the smaller
+        ``range_spread_sigma_*`` (see :meth:`lost_on_ranges`)."""
         tc = self.config.tracking
         s_xy, s_th = tc.relocalize_sigma_m, tc.relocalize_sigma_rad
+        if ranges:
+            s_xy, s_th = tc.range_spread_sigma_m, tc.range_spread_sigma_rad
         return np.diag([s_xy**2, s_xy**2, s_th**2])
 
     def lost_on_ranges(self, track: Track) -> Verdict:
@@ -88,9 +92,12 @@ class TrackMonitor:
         held robot needs three known points and a path to fix the heading: on MRCLAM7 with
         ranges alone it took 15-225 s, every event of the robot dropped meanwhile, while a
         range-only robot judged lost has almost always drifted (its heading is observable
-        only through the path) and is within a metre of its estimate. The spread lets the
-        next frames pull it back; a robot that really was moved keeps disagreeing through
-        the watch and is held at its next lost verdict."""
+        only through the path) and is within a metre of its estimate. The spread
+        (``range_spread_sigma_*``, smaller than a gap's re-localization: 100 particles over
+        a 1 m, 34 degree spread of one robot in a joint set re-found it worse than the
+        drift it corrected) lets the next frames pull it back, and a watched range frame
+        that still disagrees spreads it again by as much; a robot that really was moved
+        keeps disagreeing through the watch and is held at its next lost verdict."""
         window = self.config.tracking.relocalize_window_s
         if track.t - track.spread_on_ranges <= 2.0 * window:
             return Verdict.LOST
