@@ -243,3 +243,23 @@ def test_joins_from_ranges_without_a_start_pose() -> None:
     assert est.counters.joined == 1 and est.joins[-1].joined < 15.0
     e = est.estimate(1)[1]
     assert np.hypot(*(e.mean[:2] - circle(e.t)[:2])) < 0.2
+
+
+def test_a_range_only_update_keeps_the_heading_as_a_gaussian_given_the_position() -> None:
+    """PSO-FastSLAM draws the observer's position and keeps its heading as the proposal's
+    Gaussian given that position (Rao-Blackwellised): with a range that does not depend on
+    the heading, that is the prior's conditional, mean and variance, in every particle."""
+    from gateway.estimator.fastslam import SIGMA_FLOOR, ParticleBackend
+
+    be = ParticleBackend(FilterConfig(particles=20))
+    S = np.array([[0.04, 0.0, 0.01], [0.0, 0.04, 0.02], [0.01, 0.02, 0.09]])
+    be.add_robot(1, 0.0, np.zeros(3), S)
+    be.seed_landmarks({10: (np.array([3.0, 0.0]), np.eye(2) * 1e-6)})
+    be.update_ranges(1, 0.0, [RangeObs(10, False, 2.8)])
+    rp = be.poses[1]
+    Sf = S + SIGMA_FLOOR
+    gain = Sf[2, :2] @ np.linalg.inv(Sf[:2, :2])
+    assert rp.xbar[:, 2] == pytest.approx(rp.xbar[:, :2] @ gain, abs=1e-9)
+    cond = 1.0 / np.linalg.inv(Sf)[2, 2]
+    assert rp.sigma[:, 2, 2] == pytest.approx(np.full(20, cond), rel=1e-9)
+    assert np.all(rp.sigma[:, :2, :] == 0.0) and np.all(rp.sigma[:, :, :2] == 0.0)
