@@ -263,3 +263,17 @@ def test_a_range_only_update_keeps_the_heading_as_a_gaussian_given_the_position(
     cond = 1.0 / np.linalg.inv(Sf)[2, 2]
     assert rp.sigma[:, 2, 2] == pytest.approx(np.full(20, cond), rel=1e-9)
     assert np.all(rp.sigma[:, :2, :] == 0.0) and np.all(rp.sigma[:, :, :2] == 0.0)
+
+
+def test_a_range_only_robot_that_drifted_is_spread_less_than_a_moved_one() -> None:
+    """Disagreeing range frames spread the pose by ``tracking.range_spread_sigma_*``; other
+    frames (a robot maybe moved while silent) by ``relocalize_sigma_*``."""
+    from gateway.estimator.tracks import TrackMonitor
+
+    tc = TrackingConfig()
+    mon = TrackMonitor(FilterConfig(tracking=tc))
+    drifted = [tc.range_spread_sigma_m**2] * 2 + [tc.range_spread_sigma_rad**2]
+    assert mon.spread(ranges=True) == pytest.approx(np.diag(drifted))
+    moved = [tc.relocalize_sigma_m**2] * 2 + [tc.relocalize_sigma_rad**2]
+    assert mon.spread() == pytest.approx(np.diag(moved))
+    assert tc.range_spread_sigma_m < tc.relocalize_sigma_m

@@ -178,6 +178,7 @@ class Backend(ABC):
     """An estimator over all robots and landmarks, fed in time order by the stream front end."""
 
     name: str = "backend"
+    samples_poses: bool = False  # a particle set: a pose spread dilutes it (TrackMonitor.spread)
 
     def __init__(self, config: FilterConfig) -> None:
         self.config = config

@@ -283,9 +283,10 @@ class TrackingConfig(_Section):
     relocalize_sigma_m: float = Field(1.0, gt=0, description="spread of the re-localization")
     relocalize_sigma_rad: float = Field(0.6, gt=0)
     range_spread_sigma_m: float = Field(
-        0.2, gt=0, description="the spread (m) of a range-only robot whose range frames "
-        "disagree (lost on ranges, or a watch's disagreeing range frames): it has drifted, "
-        "not been moved (gateway.estimator.tracks.TrackMonitor.lost_on_ranges)",
+        0.2, gt=0, description="particle filters: the spread (m) of a range-only robot whose "
+        "range frames disagree (lost on ranges, or a watch's disagreeing range frames): it has "
+        "drifted, not been moved (gateway.estimator.tracks.TrackMonitor.lost_on_ranges); "
+        "EKF-SLAM takes relocalize_sigma_*",
     )  # fmt: skip
     range_spread_sigma_rad: float = Field(0.1, gt=0, description="its heading spread (rad)")
     rejoin_gap_s: float = Field(

@@ -184,6 +184,8 @@ class MapConsider:
 class ParticleBackend(RangeOnlyParticles, Backend):
     """PSO-FastSLAM (``config.pso.enabled``) or plain FastSLAM 1.0 over all robots."""
 
+    samples_poses = True
+
     def __init__(self, config: FilterConfig) -> None:
         super().__init__(config)
         self.name = "pso-fastslam" if config.pso.enabled else "fastslam"

@@ -46,7 +46,8 @@ class GroupedBackend(Backend):
     def __init__(self, config: FilterConfig, make: Callable[[FilterConfig], Backend]) -> None:
         super().__init__(config)
         self.make = make
-        self.name = make(config).name
+        one = make(config)
+        self.name, self.samples_poses = one.name, one.samples_poses
         self.groups: dict[int, Backend] = {}  # group id -> its back end
         self.group_of: dict[int, int] = {}  # robot -> group id
         self.landmark_group: dict[int, int] = {}  # landmark first mapped by a group -> its id

@@ -544,7 +544,8 @@ class StreamingEstimator:
             self.last_update_stats[robot] = stats
             match self.monitor.observed(track, stats.nis, ranges):
                 case Verdict.SPREAD:
-                    self.backend.diffuse(robot, self.monitor.spread(ranges))
+                    spread = self.monitor.spread(ranges and self.backend.samples_poses)
+                    self.backend.diffuse(robot, spread)
                     self.counters.relocalizations += 1
                 case Verdict.LOST:
                     self.counters.lost += 1
