@@ -8,9 +8,17 @@ streamed estimate at each grid time, per-robot position RMSE (m). The issue's ta
 figure stays within 20 % of eval's (``ratio`` = radio / eval; ``ok`` when every robot's ratio
 is within [0.8, 1.2], and the median's).
 
+A particle filter's realisation moves with timing alone (the daemon's batches and clock
+offsets change which draws meet which observations), and on range-only data one realisation
+differs from the next by as much as one seed from another: a single radio run against a single
+eval run measures that spread, not the pipeline. ``--seeds N`` runs both paths on N seeds
+(``seed`` .. ``seed + N - 1``) and compares per-robot medians (``ratio`` = median radio /
+median eval), printing eval's own seed range beside them. EKF-SLAM is deterministic: one seed
+says it all (``tests/test_e2e_range_only.py`` holds it to 10 %).
+
 Run: ``.venv/bin/python bench/range_only_radio.py [--seconds 900] [--speed 8]
-[--estimator pso-fastslam] [--known-map] [--seed 0]``. Needs both halves of issue 21:
-``fake-coordinator --range-only`` and ``eval mrclam --range-only``.
+[--estimator pso-fastslam] [--known-map] [--seed 0] [--seeds 1]``. Needs both halves of
+issue 21: ``fake-coordinator --range-only`` and ``eval mrclam --range-only``.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -147,6 +156,21 @@ def offline(a: argparse.Namespace, cfg: Path) -> dict[int, float]:
     return {int(k): float(v["rmse_position_m"]) for k, v in rep["robots"].items()}
 
 
+def one_seed(a: argparse.Namespace, data: mrclam.MrclamData) -> dict[str, Any]:
+    """Both paths on seed ``a.seed``: per-robot RMSE through the radio and from eval, and the
+    message counts."""
+    tmp = Path(tempfile.mkdtemp(prefix="zigloc-range-radio-"))
+    cfg = write_config(tmp, data, a)
+    poses, status, stats = stream_poses(tmp, cfg, a)
+    reg = status["counters"]["registry"]
+    return {
+        "radio": score(poses, data, a.seconds),
+        "eval": offline(a, cfg),
+        "messages": {"sent": stats["sent"], "received": reg["messages"], "lost": reg["lost"]},
+        "by_type": reg.get("by_type", {}),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=900.0)
@@ -154,38 +178,51 @@ def main() -> None:
     ap.add_argument("--estimator", default="pso-fastslam")
     ap.add_argument("--particles", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, default=1, help="seeds seed .. seed+N-1, medians")
     ap.add_argument("--known-map", action="store_true", help="surveyed anchors (localization)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     data = mrclam.load(MRCLAM, duration=a.seconds)
-    tmp = Path(tempfile.mkdtemp(prefix="zigloc-range-radio-"))
-    cfg = write_config(tmp, data, a)
-    poses, status, stats = stream_poses(tmp, cfg, a)
-    radio = score(poses, data, a.seconds)
-    ref = offline(a, cfg)
-    ratio = {r: radio[r] / ref[r] for r in radio if r in ref and ref[r] > 0}
+    first = a.seed
+    runs = []
+    for seed in range(first, first + a.seeds):
+        a.seed = seed
+        runs.append(one_seed(a, data))
+        if not a.json:
+            r = runs[-1]
+            print(f"  seed {seed}: " + ", ".join(
+                f"r{rid} {r['radio'][rid]:.3f}/{r['eval'].get(rid, float('nan')):.3f}"
+                for rid in sorted(r["radio"])) + "  (radio/eval m)", flush=True)  # fmt: skip
+    robots = sorted(set.intersection(*(set(r["radio"]) & set(r["eval"]) for r in runs)))
+    radio = {rid: float(np.median([r["radio"][rid] for r in runs])) for rid in robots}
+    ref = {rid: float(np.median([r["eval"][rid] for r in runs])) for rid in robots}
+    spread = {rid: (min(r["eval"][rid] for r in runs), max(r["eval"][rid] for r in runs))
+              for rid in robots}  # fmt: skip
+    ratio = {r: radio[r] / ref[r] for r in robots if ref[r] > 0}
     med = float(np.median(list(radio.values()))) / float(np.median(list(ref.values())))
     ok = bool(ratio) and all(0.8 <= q <= 1.2 for q in [*ratio.values(), med])
-    reg = status["counters"]["registry"]
     rep = {
         "case": f"MRCLAM7 range-only, {a.seconds:.0f} s at x{a.speed:g}, {a.estimator}, "
-        f"{'surveyed anchors' if a.known_map else 'SLAM'}, known starts",
+        f"{'surveyed anchors' if a.known_map else 'SLAM'}, known starts, "
+        f"seeds {first}..{first + a.seeds - 1}",
         "radio_rmse_m": radio,
         "eval_rmse_m": ref,
+        "eval_seed_range_m": spread,
         "ratio": ratio,
         "median_ratio": med,
         "ok": ok,
-        "messages": {"sent": stats["sent"], "received": reg["messages"], "lost": reg["lost"]},
-        "by_type": reg.get("by_type", {}),
+        "runs": runs,
     }
     if a.json:
         print(json.dumps(rep))
         return
-    print(rep["case"])
-    for rid in sorted(radio):
-        print(f"  robot {rid}: radio {radio[rid]:.3f} m  eval {ref.get(rid, float('nan')):.3f} m"
-              f"  ratio {ratio.get(rid, float('nan')):.2f}")  # fmt: skip
-    print(f"  median ratio {med:.2f}; within 20 %: {ok}; messages {rep['messages']}")
+    print(rep["case"] + (" (medians over seeds)" if a.seeds > 1 else ""))
+    for rid in robots:
+        lo, hi = spread[rid]
+        print(f"  robot {rid}: radio {radio[rid]:.3f} m  eval {ref[rid]:.3f} m"
+              f" (seeds {lo:.3f}-{hi:.3f})  ratio {ratio.get(rid, float('nan')):.2f}")  # fmt: skip
+    msgs = [r["messages"] for r in runs]
+    print(f"  median ratio {med:.2f}; within 20 %: {ok}; messages {msgs}")
 
 
 if __name__ == "__main__":
