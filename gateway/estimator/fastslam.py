@@ -52,12 +52,13 @@ particle mixture (spread plus each particle's Gaussian) is the pose's uncertaint
 the particles' map*. Once lineages coalesce the particles share one map, whose per-particle EKFs
 have averaged hundreds of sightings as if the observers' pose errors were independent (a
 landmark sigma of millimetres against an error of centimetres; figures in the README), so the
-map's error is missing from every reported covariance (Bailey et al. 2006). :class:`MapConsider`
-puts it back, as a Schmidt-style consider term that changes no estimate: each landmark's
-world-frame variance is taken as ``(mean observer position sigma over its sightings)^2`` (pose
-errors at the sightings are treated as fully correlated, so they do not average out) ``+ 1 /
-sum(1 / measurement variance)`` (measurement errors do); a robot's reported position covariance
-adds the mean of that over the landmarks of its latest observation, and each landmark's reported
+map's error is missing from every reported covariance (Bailey et al. 2006).
+:class:`map_consider.MapConsider` puts it back, as a Schmidt-style consider term that changes no
+estimate: each landmark's world-frame variance is taken as ``(mean sigma its placements inherit
+from the observers' poses)^2`` (position error plus heading error times range; pose errors at
+the sightings are treated as fully correlated, so they do not average out) ``+ 1 / sum(1 /
+measurement variance)`` (measurement errors do); a robot's reported position covariance adds
+the mean of that over the landmarks of its latest observation, and each landmark's reported
 covariance adds its own. No free parameter; NEES against ground truth checks it.
 """
 
@@ -73,6 +74,7 @@ from gateway.estimator.config import FilterConfig
 from gateway.estimator.fastslam_range import RangeOnlyParticles
 from gateway.estimator.gap_floor import GapPosterior
 from gateway.estimator.likelihood import RangeTargets, Targets
+from gateway.estimator.map_consider import MapConsider, observer_cov, placement_var
 from gateway.estimator.models import wrap
 from gateway.estimator.pso import run_swarm
 from gateway.estimator.range_map import RingMap
@@ -123,62 +125,6 @@ class TeamMap:
                 self.lm_P = np.concatenate([self.lm_P, np.zeros((self.n, grow, 2, 2))], axis=1)
             self.slots[lm] = s
         return s
-
-
-class MapConsider:
-    """The map's world-frame uncertainty that coalesced particles no longer carry (see the
-    module docstring): per landmark, the observers' summed position sigma (m), its sighting
-    count and the summed measurement information (1/m^2); per robot, the variance (m^2, per
-    axis) added to its reported position covariance."""
-
-    def __init__(self) -> None:
-        self.index: dict[int, int] = {}
-        self.pose_sd_sum = np.zeros(16)
-        self.sightings = np.zeros(16)
-        self.info = np.zeros(16)
-        self.robot_var: dict[int, float] = {}
-
-    def _slots(self, lids: list[int]) -> np.ndarray:
-        for lid in lids:
-            if lid not in self.index:
-                self.index[lid] = len(self.index)
-        if len(self.index) > self.info.shape[0]:
-            grow = len(self.index)
-            self.pose_sd_sum, self.sightings, self.info = (
-                np.concatenate([a, np.zeros(grow)])
-                for a in (self.pose_sd_sum, self.sightings, self.info)
-            )
-        return np.array([self.index[lid] for lid in lids])
-
-    def _var(self, idx: np.ndarray) -> np.ndarray:
-        n = self.sightings[idx]
-        return (self.pose_sd_sum[idx] / n) ** 2 + 1.0 / self.info[idx]
-
-    def landmark_var(self, lid: int) -> float:
-        i = self.index.get(lid)
-        if i is None or not self.sightings[i]:
-            return 0.0
-        return float(self._var(np.array([i]))[0])
-
-    def sighted(
-        self, rid: int, position_var: float, lids: list[int], r: np.ndarray, r11: np.ndarray,
-        r22: np.ndarray,
-    ) -> None:  # fmt: skip
-        """Robot ``rid`` (particle position variance per axis, m^2) saw landmarks ``lids`` at
-        ranges ``r`` (m) with range/bearing variances ``r11``, ``r22``."""
-        idx = self._slots(lids)
-        sd = np.sqrt(max(position_var, 0.0))
-        # Per-axis information of a sighting's position fix: range along, r*bearing across.
-        info = 2.0 / (r11 + r * r * r22)
-        if len(set(lids)) == len(lids):
-            self.pose_sd_sum[idx] += sd
-            self.sightings[idx] += 1.0
-            self.info[idx] += info
-        else:  # a landmark twice in one batch: unbuffered adds
-            np.add.at(self.pose_sd_sum, idx, sd)
-            np.add.at(self.sightings, idx, 1.0)
-            np.add.at(self.info, idx, info)
-        self.robot_var[rid] = float(self._var(idx).mean())
 
 
 class ParticleBackend(RangeOnlyParticles, Backend):
@@ -327,8 +273,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         # A landmark seen twice in one batch: the second sighting waits for the next pass.
         seen, later = _unique_subjects(seen)
         new, later_new = _unique_subjects(new)
-        if lm_obs:
-            record_sightings(self, rid, rp, lm_obs)
+        prior_cov = pose_mixture(rp, tm.weights())[1] if lm_obs else None
         seen_z = obs_arrays(seen, self.config.sensor) if seen else None  # (z, r11, r22)
         targets = self._targets(seen, seen_z, rb_obs)
         observe_gap_posterior(self, rp, seen, seen_z, rb_obs)
@@ -342,6 +287,8 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             self._update_landmarks(x, seen, seen_z)
         rp.xbar = x
         rp.sigma = np.zeros_like(rp.sigma)
+        if prior_cov is not None:
+            record_sightings(self, rid, rp, lm_obs, prior_cov)
         for o in new:
             self._init_landmark(x, o)
         if later or later_new:
@@ -476,15 +423,25 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         return True, n_eff
 
 
-def record_sightings(be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs]) -> None:
-    """Feed :class:`MapConsider` with the observer's particle position variance (per axis,
-    m^2, before this update) and the sightings' measurement variances."""
-    w = be.team.weights()
-    xy = rp.xbar[:, :2]
-    m = w @ xy
-    spread = w @ (xy * xy).sum(1) - m @ m  # E|x|^2 - |E x|^2
-    var = 0.5 * float(spread + w @ (rp.sigma[:, 0, 0] + rp.sigma[:, 1, 1]))
+def pose_mixture(rp: RobotPoses, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The robot's weighted mean pose (3,) and mixture covariance (3,3): the particles' spread
+    about the mean (heading about the circular mean) plus their own Gaussians."""
+    m = weighted_mean_pose(rp.xbar, w)
+    e = rp.xbar - m
+    e[:, 2] = wrap(e[:, 2])
+    return m, np.einsum("n,na,nb->ab", w, e, e) + np.einsum("n,nab->ab", w, rp.sigma)
+
+
+def record_sightings(
+    be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs], prior_cov: np.ndarray
+) -> None:
+    """Feed :class:`MapConsider` with a frame's landmark sightings by robot ``rid``, just
+    updated: what each placement inherits from the observer's persistent pose error
+    (:func:`map_consider.observer_cov` of the mixture covariance ``prior_cov`` before the
+    update and the one after it) and the measurement variances."""
     z, r11, r22 = obs_arrays(lm_obs, be.config.sensor)
+    mean, posterior_cov = pose_mixture(rp, be.team.weights())
+    var = placement_var(observer_cov(prior_cov, posterior_cov), float(mean[2]), z[:, 0], z[:, 1])
     be.consider.sighted(rid, var, [o.subject for o in lm_obs], z[:, 0], r11, r22)
 
 

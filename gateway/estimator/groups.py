@@ -36,7 +36,7 @@ import numpy as np
 from gateway.estimator.base import Backend, Obs, RangeObs, RobotEstimate, UpdateStats
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.ekfslam import EkfSlamBackend
-from gateway.estimator.fastslam import MapConsider, ParticleBackend, TeamMap
+from gateway.estimator.fastslam import ParticleBackend, TeamMap
 
 
 class GroupedBackend(Backend):
@@ -180,25 +180,8 @@ def merge_particle_sets(a: ParticleBackend, b: ParticleBackend, rng: np.random.G
     P = np.concatenate([ta.lm_P[:, :na], tb.lm_P[ib][:, sb]], axis=1)
     slots = dict(ta.slots) | {lid: na + k for k, lid in enumerate(new)}
     a.team = TeamMap(logw - logw.max(), mu, P, slots)
-    a.consider = _merge_consider(a.consider, b.consider)
+    a.consider = a.consider.merged(b.consider)
     a.resamples += b.resamples
-
-
-def _merge_consider(a: MapConsider, b: MapConsider) -> MapConsider:
-    """One consider term over both groups' landmarks and robots (a landmark both know: a's)."""
-    out = MapConsider()
-    lids = list(a.index) + [lid for lid in b.index if lid not in a.index]
-    out.index = {lid: k for k, lid in enumerate(lids)}
-    size = max(len(lids), out.info.shape[0])
-    out.pose_sd_sum, out.sightings, out.info = np.zeros(size), np.zeros(size), np.zeros(size)
-    for src in (b, a):  # a's entries last: a's copy of a landmark both know wins
-        for lid, i in src.index.items():
-            j = out.index[lid]
-            out.pose_sd_sum[j] = src.pose_sd_sum[i]
-            out.sightings[j] = src.sightings[i]
-            out.info[j] = src.info[i]
-    out.robot_var = a.robot_var | b.robot_var
-    return out
 
 
 def merge_ekf_states(a: EkfSlamBackend, b: EkfSlamBackend) -> None:
