@@ -1,0 +1,77 @@
+"""The map consider term (``gateway.estimator.map_consider``): the world-frame error a
+landmark inherits from its observers' poses, heading included, against the truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gateway.estimator.map_consider import MapConsider, observer_cov, placement_var
+from gateway.estimator.stream import StreamingEstimator
+from gateway.worlds.arena import simulate_arena
+from gateway.worlds.sim import scenario_config
+
+
+def test_a_placement_inherits_the_observers_heading_error_times_the_range() -> None:
+    """An observer known to the millimetre but 0.02 rad unsure of its heading places a
+    landmark 3 m ahead with 6 cm of error across the line of sight (per axis: half its
+    square), and one 3 m to its left with the same error along x."""
+    P = np.diag([1e-6, 1e-6, 0.02**2])
+    ahead, left = placement_var(P, 0.0, np.array([3.0, 3.0]), np.array([0.0, np.pi / 2]))
+    assert ahead == pytest.approx(0.5 * (2e-6 + (3.0 * 0.02) ** 2))
+    assert left == pytest.approx(ahead)
+    mc = MapConsider()
+    r, r11, r22 = np.array([3.0]), np.array([0.01]), np.array([1e-4])
+    for _ in range(50):  # the same observer every time: its heading error does not average
+        mc.sighted(1, placement_var(P, 0.0, r, np.zeros(1)), [10], r, r11, r22)
+    meas = 0.5 * (0.01 + 9.0 * 1e-4) / 50
+    assert mc.landmark_var(10) == pytest.approx(float(ahead) + meas)
+
+
+def test_the_observers_persistent_error_is_its_position_before_and_heading_after() -> None:
+    prior = np.array([[4e-4, 1e-5, 2e-4], [1e-5, 5e-4, 1e-4], [2e-4, 1e-4, 0.04**2]])
+    posterior = np.diag([1e-4, 1e-4, 0.015**2])
+    P = observer_cov(prior, posterior)
+    np.testing.assert_array_equal(P[:2, :2], prior[:2, :2])
+    assert P[2, 2] == posterior[2, 2]
+    assert not P[:2, 2].any() and not P[2, :2].any()
+
+
+def test_sightings_weigh_in_by_their_measurement_information() -> None:
+    """A landmark seen once from 1 m by a sure observer and once from 4 m by an unsure one: the
+    near sighting has the larger share in the EKF's mean, and in the inherited sigma."""
+    mc = MapConsider()
+    r11, r22 = np.array([0.01]), np.array([1e-4])
+    mc.sighted(1, 0.01**2, [10], np.array([1.0]), r11, r22)
+    mc.sighted(2, 0.10**2, [10], np.array([4.0]), r11, r22)
+    w_near, w_far = 2.0 / (0.01 + 1e-4), 2.0 / (0.01 + 16e-4)
+    sd = (w_near * 0.01 + w_far * 0.10) / (w_near + w_far)
+    assert mc.landmark_var(10) == pytest.approx(sd**2 + 1.0 / (w_near + w_far))
+    assert sd < 0.5 * (0.01 + 0.10)
+
+
+def arena_landmark_nees(seed: int) -> float:
+    """Five robots mapping the arena for 70 s: the mean over its landmarks of the NEES of
+    x-y (served covariance, the consider term in it) against the true positions."""
+    cfg = scenario_config("mrclam-arena", particles=100, seed=seed)
+    evs, _, initial, landmarks = simulate_arena(5, seed, 70.0)
+    est = StreamingEstimator(cfg, "pso-fastslam")
+    for rid, (t0, pose) in initial.items():
+        est.add_robot(rid, t0, pose)
+    for e in evs:
+        est.push(e)
+    est.flush()
+    nees = []
+    for lid, (m, P) in est.landmarks().items():
+        e = m - np.asarray(landmarks[lid], float)
+        nees.append(float(e @ np.linalg.solve(P, e)))
+    return float(np.mean(nees))
+
+
+def test_the_arena_map_is_not_over_confident_in_world_coordinates() -> None:
+    """Seeds 0 and 1, whose maps the term without the heading made over-confident (mean NEES2
+    3.0 and 15.5; a consistent map: 2). With the heading: 1.2 and 5.2 (seeds 0-5 1.2-5.2, mean
+    2.3). The landmarks' errors share the map's offset, so one map's mean is far from a
+    chi-square over 30 independent terms: the bound is a loose one."""
+    per_seed = [arena_landmark_nees(seed) for seed in (0, 1)]
+    assert np.mean(per_seed) < 4.5, per_seed
