@@ -29,11 +29,10 @@ def test_a_placement_inherits_the_observers_heading_error_times_the_range() -> N
 
 
 def test_the_observers_persistent_error_is_its_position_before_and_heading_after() -> None:
-    prior = np.array([[4e-4, 1e-5, 2e-4], [1e-5, 5e-4, 1e-4], [2e-4, 1e-4, 0.04**2]])
-    posterior = np.diag([1e-4, 1e-4, 0.015**2])
-    P = observer_cov(prior, posterior)
-    np.testing.assert_array_equal(P[:2, :2], prior[:2, :2])
-    assert P[2, 2] == posterior[2, 2]
+    prior_xy = np.array([[4e-4, 1e-5], [1e-5, 5e-4]])
+    P = observer_cov(prior_xy, 0.015**2)
+    np.testing.assert_array_equal(P[:2, :2], prior_xy)
+    assert P[2, 2] == 0.015**2
     assert not P[:2, 2].any() and not P[2, :2].any()
 
 

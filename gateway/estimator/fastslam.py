@@ -273,7 +273,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         # A landmark seen twice in one batch: the second sighting waits for the next pass.
         seen, later = _unique_subjects(seen)
         new, later_new = _unique_subjects(new)
-        prior_cov = pose_mixture(rp, tm.weights())[1] if lm_obs else None
+        prior_xy_cov = position_mixture_cov(rp, tm.weights()) if lm_obs else None
         seen_z = obs_arrays(seen, self.config.sensor) if seen else None  # (z, r11, r22)
         targets = self._targets(seen, seen_z, rb_obs)
         observe_gap_posterior(self, rp, seen, seen_z, rb_obs)
@@ -287,8 +287,8 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             self._update_landmarks(x, seen, seen_z)
         rp.xbar = x
         rp.sigma = np.zeros_like(rp.sigma)
-        if prior_cov is not None:
-            record_sightings(self, rid, rp, lm_obs, prior_cov)
+        if prior_xy_cov is not None:
+            record_sightings(self, rid, rp, lm_obs, prior_xy_cov)
         for o in new:
             self._init_landmark(x, o)
         if later or later_new:
@@ -423,25 +423,32 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         return True, n_eff
 
 
-def pose_mixture(rp: RobotPoses, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The robot's weighted mean pose (3,) and mixture covariance (3,3): the particles' spread
-    about the mean (heading about the circular mean) plus their own Gaussians."""
-    m = weighted_mean_pose(rp.xbar, w)
-    e = rp.xbar - m
-    e[:, 2] = wrap(e[:, 2])
-    return m, np.einsum("n,na,nb->ab", w, e, e) + np.einsum("n,nab->ab", w, rp.sigma)
+def position_mixture_cov(rp: RobotPoses, w: np.ndarray) -> np.ndarray:
+    """The robot's x-y mixture covariance (2,2; m^2): the particles' spread about the
+    weighted mean plus their own Gaussians."""
+    xy = rp.xbar[:, :2]
+    e = xy - w @ xy
+    return (e.T * w) @ e + np.tensordot(w, rp.sigma[:, :2, :2], 1)
+
+
+def heading_mixture(rp: RobotPoses, w: np.ndarray) -> tuple[float, float]:
+    """The robot's circular-mean heading (rad) and mixture variance about it (rad^2)."""
+    th = rp.xbar[:, 2]
+    mean = float(np.arctan2(w @ np.sin(th), w @ np.cos(th)))
+    d = wrap(th - mean)
+    return mean, float(w @ (d * d) + w @ rp.sigma[:, 2, 2])
 
 
 def record_sightings(
-    be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs], prior_cov: np.ndarray
+    be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs], prior_xy_cov: np.ndarray
 ) -> None:
     """Feed :class:`MapConsider` with a frame's landmark sightings by robot ``rid``, just
     updated: what each placement inherits from the observer's persistent pose error
-    (:func:`map_consider.observer_cov` of the mixture covariance ``prior_cov`` before the
-    update and the one after it) and the measurement variances."""
+    (:func:`map_consider.observer_cov`: the x-y mixture covariance ``prior_xy_cov`` before the
+    update, the heading variance after it) and the measurement variances."""
     z, r11, r22 = obs_arrays(lm_obs, be.config.sensor)
-    mean, posterior_cov = pose_mixture(rp, be.team.weights())
-    var = placement_var(observer_cov(prior_cov, posterior_cov), float(mean[2]), z[:, 0], z[:, 1])
+    heading, heading_var = heading_mixture(rp, be.team.weights())
+    var = placement_var(observer_cov(prior_xy_cov, heading_var), heading, z[:, 0], z[:, 1])
     be.consider.sighted(rid, var, [o.subject for o in lm_obs], z[:, 0], r11, r22)
 
 

@@ -84,9 +84,14 @@ class MapConsider:
         sd = np.sqrt(np.maximum(np.broadcast_to(observer_var, r.shape), 0.0))
         # Per-axis information of a sighting's position fix: range along, r*bearing across.
         info = 2.0 / (r11 + r * r * r22)
-        np.add.at(self.sd_sum, idx, info * sd)  # unbuffered: a landmark twice in one batch
-        np.add.at(self.weight, idx, info)
-        np.add.at(self.info, idx, info)
+        if len(set(lids)) == len(lids):
+            self.sd_sum[idx] += info * sd
+            self.weight[idx] += info
+            self.info[idx] += info
+        else:  # a landmark twice in one batch: unbuffered adds
+            np.add.at(self.sd_sum, idx, info * sd)
+            np.add.at(self.weight, idx, info)
+            np.add.at(self.info, idx, info)
         self.robot_var[rid] = float(self._var(idx).mean())
 
     def merged(self, other: MapConsider) -> MapConsider:
@@ -119,14 +124,14 @@ def placement_var(pose_cov: np.ndarray, heading: float, r: np.ndarray, b: np.nda
     return 0.5 * (xx + yy)
 
 
-def observer_cov(prior_cov: np.ndarray, posterior_cov: np.ndarray) -> np.ndarray:
-    """The observer's persistent pose error at a frame (3,3; m^2, rad^2) from its mixture
-    covariance before (``prior_cov``) and after (``posterior_cov``) the frame's update: the
-    position block before it, the heading variance after it, no cross terms.
+def observer_cov(prior_xy_cov: np.ndarray, posterior_heading_var: float) -> np.ndarray:
+    """The observer's persistent pose error at a frame (3,3; m^2, rad^2): its x-y mixture
+    covariance before the frame's update (``prior_xy_cov``, 2,2), its heading variance after
+    it, no cross terms.
 
-    Position: the frame's odometry since the previous frame (0.38 s in the arena) adds little
-    to it, and the frame's own landmarks would narrow it relative to themselves (circular), so
-    the prior is the position error the robot brings (arena, 5 robots mapping, median sigma
+    Position: the odometry since the previous frame (0.38 s in the arena) adds little to it,
+    and the frame's own landmarks would narrow it relative to themselves (circular), so the
+    prior is the position error the robot brings (arena, 5 robots mapping, median sigma
     0.027 m before and 0.025 m after). Heading: the prior is mostly the turn-rate noise since
     the previous frame, independent from frame to frame, which the frame's bearings remove
     (median sigma 0.043 rad before, 0.017 rad after); taken as persistent, the prior made the
@@ -134,6 +139,6 @@ def observer_cov(prior_cov: np.ndarray, posterior_cov: np.ndarray) -> np.ndarray
     README, "The map's own error").
     """
     out = np.zeros((3, 3))
-    out[:2, :2] = prior_cov[:2, :2]
-    out[2, 2] = posterior_cov[2, 2]
+    out[:2, :2] = prior_xy_cov
+    out[2, 2] = posterior_heading_var
     return out
