@@ -141,11 +141,12 @@ def mean_nees_during_outages(seed: int, window_s: float | None = None) -> dict[i
 def test_pso_fastslam_sigma_between_repeated_outages_follows_the_gap_posterior() -> None:
     """Between outages the joint particle set has degenerated on the robots' wide post-gap
     posteriors; the served covariance includes each robot's post-gap Gaussian
-    (``gap_floor.GapPosterior``). Mean NEES2 over the five robots, seed 0: 6.2 without it,
-    3.9 with it (a consistent estimate: 2). Still above 2: what is left is the map's own
-    world-frame error, which a robot re-found against the map takes on."""
+    (``gap_floor.GapPosterior``), and a robot re-found against the map carries the map's own
+    world-frame error, which the map consider term covers (``map_consider``: the heading
+    error times the range in it). Mean NEES2 over the five robots, seed 0: 6.2 with neither,
+    3.9 with the Gaussian, 2.7 with both (a consistent estimate: 2)."""
     per_robot = mean_nees_during_outages(0)
-    assert np.mean(list(per_robot.values())) < 5.0, per_robot
+    assert np.mean(list(per_robot.values())) < 3.3, per_robot
 
 
 def test_the_gap_posterior_changes_served_covariances_only() -> None:
