@@ -74,3 +74,15 @@ def test_the_arena_map_is_not_over_confident_in_world_coordinates() -> None:
     chi-square over 30 independent terms: the bound is a loose one."""
     per_seed = [arena_landmark_nees(seed) for seed in (0, 1)]
     assert np.mean(per_seed) < 4.5, per_seed
+
+
+def test_merged_terms_keep_every_landmark_and_robot_the_first_term_winning_a_shared_one() -> None:
+    a, b = MapConsider(), MapConsider()
+    r, r11, r22 = np.array([2.0]), np.array([0.01]), np.array([1e-4])
+    a.sighted(1, 0.02**2, [10], r, r11, r22)
+    b.sighted(2, 0.05**2, [10], r, r11, r22)
+    b.sighted(2, 0.05**2, [11], r, r11, r22)
+    m = a.merged(b)
+    assert m.landmark_var(10) == a.landmark_var(10)
+    assert m.landmark_var(11) == b.landmark_var(11)
+    assert m.robot_var == {1: a.robot_var[1], 2: b.robot_var[2]}
