@@ -22,7 +22,10 @@ class Counters(Counter[str]):
 
     def by(self, group: str, key: str, n: int = 1) -> None:
         """Count ``n`` under the labelled group ``group`` (e.g. errors by field)."""
-        self.groups.setdefault(group, Counters())[key] += n
+        g = self.groups.get(group)
+        if g is None:  # built once, not on every count (this runs once per radio frame)
+            g = self.groups[group] = Counters()
+        g[key] += n
 
     def group(self, group: str) -> Counters:
         return self.groups.setdefault(group, Counters())

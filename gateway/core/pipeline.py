@@ -282,4 +282,7 @@ def _span(msg: Any) -> float:
     (s; it was sent after that): what bounds its robot's clock offset beyond the header."""
     if not isinstance(msg, Odometry):
         return 0.0
+    newest = msg.samples[-1].dt  # offsets do not decrease (the decoder checks)
+    if newest <= MAX_SPAN_S:
+        return newest
     return max((s.dt for s in msg.samples if s.dt <= MAX_SPAN_S), default=0.0)

@@ -431,3 +431,52 @@ def condition_on_sighting(xbar, sigma, x, r, b, r11, r22, floor, gate):
         for a in range(3):
             for c2 in range(3):
                 S[a, c2] = 0.5 * (new[a, c2] + new[c2, a])
+
+
+@njit(**KERNEL_OPTIONS)
+def swarm_move(x, vel, pbest, gbest, r1, r2, w, c1, c2, v_max):
+    """One move of the particle swarm (eq. 4-5), in place, per member i and dimension d:
+    ``vel <- w vel + c1 r1 (pbest - x) + c2 r2 (gbest - x)`` (heading differences wrapped),
+    clamped to ``[-v_max, v_max]`` as ``numpy.clip`` does, then ``x <- x + vel`` with the heading
+    wrapped. ``x, vel, pbest, r1, r2, v_max (N,3)`` (poses m, m, rad and their steps; ``r1, r2``
+    uniform draws in [0, 1)), ``gbest (3,)`` the swarm's best pose."""
+    for i in range(x.shape[0]):
+        for d in range(3):
+            dp = pbest[i, d] - x[i, d]
+            dg = gbest[d] - x[i, d]
+            if d == 2:
+                dp = _wrap(dp)
+                dg = _wrap(dg)
+            v = w * vel[i, d] + c1 * r1[i, d] * dp + c2 * r2[i, d] * dg
+            hi = v_max[i, d]
+            if not math.isnan(v):  # numpy.clip: max(v, -hi), then min(., hi); NaN stays
+                v = v if v > -hi else -hi
+                v = v if v < hi else hi
+            vel[i, d] = v
+            x[i, d] = x[i, d] + v
+        x[i, 2] = _wrap(x[i, 2])
+
+
+@njit(**KERNEL_OPTIONS)
+def swarm_best(x, f, pbest, pfit):
+    """Members whose fitness ``f (N,)`` at ``x (N,3)`` beats their best ``pfit (N,)`` take ``x``
+    as their best ``pbest (N,3)`` (in place); returns the index of the best member as
+    ``numpy.argmax(pfit)`` does (the first of equals; a NaN counts as the largest)."""
+    n = x.shape[0]
+    for i in range(n):
+        if f[i] > pfit[i]:
+            pfit[i] = f[i]
+            for d in range(3):
+                pbest[i, d] = x[i, d]
+    g = 0
+    best = pfit[0]
+    if math.isnan(best):
+        return 0
+    for i in range(1, n):
+        v = pfit[i]
+        if math.isnan(v):
+            return i
+        if v > best:
+            best = v
+            g = i
+    return g

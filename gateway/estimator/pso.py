@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gateway.estimator import compiled as kernels
 from gateway.estimator.config import PSOConfig
-from gateway.estimator.models import wrap
 
 
 @dataclass(slots=True)
@@ -39,6 +39,7 @@ def run_swarm(
     iters = cfg.iterations if iterations is None else iterations
     x = x0.copy()
     vel = np.zeros_like(x)
+    vmax = np.broadcast_to(np.asarray(v_max, float), x.shape)
     f = fitness(x)
     pbest, pfit = x.copy(), f.copy()
     g = int(np.argmax(pfit))
@@ -50,19 +51,10 @@ def run_swarm(
         w = cfg.inertia_start + (cfg.inertia_end - cfg.inertia_start) * k / max(iters - 1, 1)
         r1 = rng.random(x.shape)
         r2 = rng.random(x.shape)
-        d_p = pbest - x
-        d_g = gbest - x
-        d_p[:, 2] = wrap(d_p[:, 2])
-        d_g[:, 2] = wrap(d_g[:, 2])
-        vel = w * vel + cfg.c1 * r1 * d_p + cfg.c2 * r2 * d_g
-        np.clip(vel, -v_max, v_max, out=vel)
-        x = x + vel
-        x[:, 2] = wrap(x[:, 2])
+        # velocity (eq. 4, clamped) and position (eq. 5) of every member, in one pass
+        kernels.swarm_move(x, vel, pbest, gbest, r1, r2, w, cfg.c1, cfg.c2, vmax)
         f = fitness(x)
-        better = f > pfit
-        pbest[better] = x[better]
-        pfit[better] = f[better]
-        g = int(np.argmax(pfit))
+        g = int(kernels.swarm_best(x, f, pbest, pfit))
         gain = float(pfit[g]) - gfit
         gbest, gfit = pbest[g].copy(), float(pfit[g])
         history.append(gfit)

@@ -48,6 +48,7 @@ log = structlog.get_logger("zigloc.estimator")
 
 LATENCY_SAMPLES = 20000
 MERGE_BACKLOG = 256  # a batch longer than this (events) has its odometry merged
+PUBLISH_EVERY_S = 0.005  # a batch's poses go out after at most this much work (s) each
 
 
 FEED_COUNTERS = (
@@ -334,36 +335,54 @@ class EstimatorFeed:
                 self.heartbeat = time.monotonic()
 
     def _process(self, batch: list[Queued]) -> None:
-        released: list[tuple[int, float, float]] = []  # (robot, arrival, releasing arrival)
+        """Apply ``batch`` and publish what it estimated: in pieces of at most
+        ``PUBLISH_EVERY_S`` of work each, so that a long batch (the estimator behind) does not
+        hold its first frames' poses until its last event is applied."""
         if len(batch) > self.merge_backlog:  # behind: one event per robot's queued commands
             batch, merged = merge_odometry(batch)
             self.counters["merged_odometry"] += merged
-        with self._lock:
-            scale, d = self.clock_scale, self._command_delay_s
-            for k, (ev, arrival) in enumerate(batch):
-                arrived = arrival * scale  # on the events' time axis
-                if self._apply(ev, arrived):
-                    # A frame's events are put one after the other: the frame is estimated once
-                    # its newest, last, one is released from the reorder buffer at its due time
-                    # (its time, delay included, or its arrival plus the delay if earlier).
-                    nxt = batch[k + 1] if k + 1 < len(batch) else None
-                    if nxt is None or nxt[0].robot != ev.robot or nxt[1] != arrival:
-                        odometry = isinstance(ev, Odometry | OdometryRun)
-                        t = min(ev.t + (d if odometry else 0.0), arrived + d)
-                        heapq.heappush(self._in_buffer, (t, arrival, ev.robot))
-                self._collect_released(arrival, released)
-                self.counters["processed"] += 1
-            done = self.clock()
-            for rid, arrival, trigger in released:  # the newest applied arrival per robot
-                self.counters.observe("reorder_hold", max(trigger - arrival, 0.0))
-                self.counters.observe("frame_to_estimate", max(done - trigger, 0.0))
-                if self.est.has_robot(rid):
-                    prev = self._held.get(rid)
-                    self._held[rid] = (max(prev[0], arrival) if prev else arrival, done)
-            out = self._publish_due()
-        if out:
-            self.counters["published"] += len(out)
-            self.publish(out)
+        start = 0
+        while start < len(batch):
+            with self._lock:
+                start = self._apply_some(batch, start)
+                out = self._publish_due()
+            if out:
+                self.counters["published"] += len(out)
+                self.publish(out)
+
+    def _apply_some(self, batch: list[Queued], start: int) -> int:
+        """Apply ``batch[start:]`` until ``PUBLISH_EVERY_S`` of work has passed (at least one
+        event), record the latencies of the frames released, mark their robots to publish;
+        returns the index of the first event not applied."""
+        released: list[tuple[int, float, float]] = []  # (robot, arrival, releasing arrival)
+        scale, d = self.clock_scale, self._command_delay_s
+        until = self.clock() + PUBLISH_EVERY_S
+        k = start
+        while k < len(batch):
+            ev, arrival = batch[k]
+            arrived = arrival * scale  # on the events' time axis
+            k += 1
+            nxt = batch[k] if k < len(batch) else None
+            # A frame's events are put one after the other: it is estimated once its newest,
+            # last, one is released from the reorder buffer at its due time (its time, delay
+            # included, or its arrival plus the delay if earlier).
+            last_of_frame = nxt is None or nxt[0].robot != ev.robot or nxt[1] != arrival
+            if self._apply(ev, arrived) and last_of_frame:
+                odometry = isinstance(ev, Odometry | OdometryRun)
+                t = min(ev.t + (d if odometry else 0.0), arrived + d)
+                heapq.heappush(self._in_buffer, (t, arrival, ev.robot))
+            self._collect_released(arrival, released)
+            self.counters["processed"] += 1
+            if last_of_frame and self.clock() >= until:
+                break
+        done = self.clock()
+        for rid, arrival, trigger in released:  # the newest applied arrival per robot
+            self.counters.observe("reorder_hold", max(trigger - arrival, 0.0))
+            self.counters.observe("frame_to_estimate", max(done - trigger, 0.0))
+            if self.est.has_robot(rid):
+                prev = self._held.get(rid)
+                self._held[rid] = (max(prev[0], arrival) if prev else arrival, done)
+        return k
 
     def _pose(self, e: Any, fleet_now: float) -> dict[str, Any]:
         rid = e.robot
