@@ -159,6 +159,26 @@ class FeedCounters(Counters):
         return out
 
 
+class BufferedFrames:
+    """Frames in the estimator's reorder buffer, until the estimator has applied them: a heap
+    of (due time of the frame's newest event as the estimator holds it, arrival, robot)."""
+
+    def __init__(self) -> None:
+        self.heap: list[tuple[float, float, int]] = []
+
+    def add(self, due: float, arrival: float, robot: int) -> None:
+        heapq.heappush(self.heap, (due, arrival, robot))
+
+    def release(self, oldest_held: float, trigger: float, out: list[tuple[int, float, float]]):
+        """Append (robot, arrival, ``trigger``) for every frame due before ``oldest_held`` (the
+        estimator has applied it); ``trigger``, the arrival of the frame whose event released
+        it, ends its reorder hold."""
+        heap = self.heap
+        while heap and heap[0][0] < oldest_held:
+            _, arrival, rid = heapq.heappop(heap)
+            out.append((rid, arrival, trigger))
+
+
 class EstimatorFeed:
     def __init__(
         self,
@@ -188,9 +208,7 @@ class EstimatorFeed:
         self.last_published: dict[int, float] = {}
         # robot -> (arrival, estimate time) of its newest applied, unpublished event
         self._held: dict[int, tuple[float, float]] = {}
-        # Frames in the estimator's reorder buffer: (data time of the frame's newest event as
-        # the estimator holds it, arrival, robot)
-        self._in_buffer: list[tuple[float, float, int]] = []
+        self._in_buffer = BufferedFrames()
         self._command_delay_s = config.motion.command_delay_s
         self.counters = FeedCounters()
         self.heartbeat = time.monotonic()
@@ -278,17 +296,9 @@ class EstimatorFeed:
                 self.queue = deque(merged)
                 self.counters["merged_odometry"] += n
                 self._queued_at_merge = self.counters["queued"]
-            if len(self.queue) >= self.queue_size:
-                victim = next((i for i, q in enumerate(self.queue) if _correction(q[0])), None)
-                if victim is not None:
-                    del self.queue[victim]
-                    self.counters["dropped_observations"] += 1
-                elif _correction(event):
-                    self.counters["dropped_observations"] += 1
-                    return False
-                else:
-                    self.counters["dropped_odometry"] += 1
-                    return False
+            full = len(self.queue) >= self.queue_size
+            if full and not _make_room(self.queue, event, self.counters):
+                return False
             self.queue.append((event, arrival))
             self.counters["queued"] += 1
             c = self.counters
@@ -335,9 +345,8 @@ class EstimatorFeed:
                 self.heartbeat = time.monotonic()
 
     def _process(self, batch: list[Queued]) -> None:
-        """Apply ``batch`` and publish what it estimated: in pieces of at most
-        ``PUBLISH_EVERY_S`` of work each, so that a long batch (the estimator behind) does not
-        hold its first frames' poses until its last event is applied."""
+        """Apply ``batch`` and publish what it estimated, after every ``PUBLISH_EVERY_S`` of
+        work: a long batch (the estimator behind) does not hold its first frames' poses."""
         if len(batch) > self.merge_backlog:  # behind: one event per robot's queued commands
             batch, merged = merge_odometry(batch)
             self.counters["merged_odometry"] += merged
@@ -370,8 +379,8 @@ class EstimatorFeed:
             if self._apply(ev, arrived) and last_of_frame:
                 odometry = isinstance(ev, Odometry | OdometryRun)
                 t = min(ev.t + (d if odometry else 0.0), arrived + d)
-                heapq.heappush(self._in_buffer, (t, arrival, ev.robot))
-            self._collect_released(arrival, released)
+                self._in_buffer.add(t, arrival, ev.robot)
+            self._in_buffer.release(self.est.oldest_held_time(), arrival, released)
             self.counters["processed"] += 1
             if last_of_frame and self.clock() >= until:
                 break
@@ -400,15 +409,6 @@ class EstimatorFeed:
             log.warning("event_rejected", robot=ev.robot, kind=type(ev).__name__, reason=str(exc))
             return False
         return True
-
-    def _collect_released(self, trigger: float, released: list[tuple[int, float, float]]) -> None:
-        """Every buffered frame the estimator has now applied, with ``trigger`` (the arrival
-        of the frame whose event released it) as the end of its reorder hold."""
-        oldest_held = self.est.oldest_held_time()
-        buf = self._in_buffer
-        while buf and buf[0][0] < oldest_held:
-            _, arrival, rid = heapq.heappop(buf)
-            released.append((rid, arrival, trigger))
 
     def _publish_due(self) -> list[dict[str, Any]]:
         """The poses of robots with an applied, unpublished event whose ``publish_hz`` gap
@@ -476,10 +476,22 @@ class EstimatorFeed:
     def flush(self) -> None:
         with self._lock:
             self.est.flush()
-            self._in_buffer.clear()
+            self._in_buffer.heap.clear()
 
 
-def _correction(event: EstimatorEvent) -> bool:
+def _make_room(queue: deque[Queued], event: EstimatorEvent | OdometryRun, c: Counters) -> bool:
+    """A full ``queue``: drop its oldest observation (True: room for ``event``), else drop
+    ``event`` (False); counted by kind."""
+    victim = next((i for i, q in enumerate(queue) if _correction(q[0])), None)
+    if victim is not None:
+        del queue[victim]
+        c["dropped_observations"] += 1
+        return True
+    c["dropped_observations" if _correction(event) else "dropped_odometry"] += 1
+    return False
+
+
+def _correction(event: EstimatorEvent | OdometryRun) -> bool:
     """Observations lose only information when dropped; commands and hellos are kept longer."""
     return isinstance(event, Observations | Ranges)
 
