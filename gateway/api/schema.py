@@ -65,16 +65,17 @@ def pose_object(
     ``time`` is fleet time (s); ``robot_time`` the same instant on the robot's own clock (s
     since its last boot); ``robot_restarts``, present once the robot rebooted, how often.
     """
+    x, y, yaw = e.mean.tolist()  # Python floats, converted in one call
     out = {
         "class": "POSE",
         "robot": e.robot,
         "time": round(e.t, 4),
         "frame": "world",
         "mode": mode,
-        "x": round(float(e.mean[0]), 4),
-        "y": round(float(e.mean[1]), 4),
-        "yaw": round(float(e.mean[2]), 5),
-        "cov": [round(float(v), 8) for v in e.cov.reshape(-1)],
+        "x": round(x, 4),
+        "y": round(y, 4),
+        "yaw": round(yaw, 5),
+        "cov": [round(v, 8) for v in e.cov.reshape(-1).tolist()],
         "n_eff": round(e.n_eff, 1),
         "updates": e.updates,
         "age": round(max(0.0, fleet_now - e.t), 3),

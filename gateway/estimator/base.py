@@ -9,7 +9,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.estimator.config import FilterConfig, RangeSensor, SensorNoise
-from gateway.estimator.models import calibrated_range, range_sigma
 
 
 class EstimatorError(ValueError):
@@ -163,15 +162,19 @@ def obs_arrays(obs: list[Obs], sensor: SensorNoise, factor: float = 1.0) -> tupl
     (b the bearing, measured far more precisely than the range, so dividing by the factor
     adds no noise worth modelling); ``range_sigma`` is then taken at the calibrated range.
     """
-    z = np.array([[o.range, o.bearing] for o in obs], dtype=float)
-    z[:, 0] = calibrated_range(z[:, 0], z[:, 1], sensor)
-    sr = range_sigma(z[:, 0], sensor)
-    r11 = factor * sr * sr
-    r22 = np.full(len(obs), factor * sensor.sigma_bearing_rad**2)
-    if any(o.extra_range_var or o.extra_bearing_var for o in obs):
-        r11 = r11 + np.array([o.extra_range_var for o in obs])
-        r22 = r22 + np.array([o.extra_bearing_var for o in obs])
-    return z, r11, r22
+    # Per item in plain floats (a frame holds a few items: numpy's per-call cost would be
+    # most of the work); the same operations as ``calibrated_range`` and ``range_sigma``.
+    bias, cap = sensor.range_bias_m, sensor.range_calibration_max_bearing_rad
+    s0, s1 = sensor.sigma_range_m, sensor.sigma_range_per_m
+    var_b = factor * sensor.sigma_bearing_rad**2
+    z, r11, r22 = [], [], []
+    for o in obs:
+        r = max(o.range - bias, 0.0) / sensor.range_scale(min(abs(o.bearing), cap))
+        sr = s0 + s1 * abs(r)
+        z.append((r, o.bearing))
+        r11.append(factor * sr * sr + o.extra_range_var)  # + 0.0 leaves a variance as it is
+        r22.append(var_b + o.extra_bearing_var)
+    return np.array(z, dtype=float).reshape(-1, 2), np.array(r11), np.array(r22)
 
 
 class Backend(ABC):
