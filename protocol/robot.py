@@ -335,8 +335,8 @@ def _odometry(body: bytes, head: dict) -> Odometry:
         if off < last:
             raise _Invalid(f"samples[{i}].offset_ms", "offsets must not decrease")
         last = off
-        samples.append(OdomSample(dt=off / 1000, v=v / 1000, w=w / 1000))
-    return Odometry(**head, samples=samples)
+        samples.append({"dt": off / 1000, "v": v / 1000, "w": w / 1000})
+    return Odometry(**head, samples=samples)  # the samples validated with it, in one call
 
 
 def _subject(i: int, kind: int, rng: int) -> None:
@@ -356,11 +356,9 @@ def _observations(body: bytes, head: dict) -> Observations:
         if abs(bearing) > MAX_BEARING_MRAD:
             raise _Invalid(f"items[{i}].bearing_mrad", f"{bearing} outside [-3142, 3142]")
         items.append(
-            Observation(
-                subject=subject, kind=SubjectKind(kind), range=rng / 1000, bearing=bearing / 1000
-            )
+            {"subject": subject, "kind": kind, "range": rng / 1000, "bearing": bearing / 1000}
         )
-    return Observations(**head, items=items)
+    return Observations(**head, items=items)  # the items validated with it, in one call
 
 
 def _ranges(body: bytes, head: dict) -> Ranges:
