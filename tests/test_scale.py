@@ -230,6 +230,33 @@ def test_merged_odometry_gives_the_same_estimates_as_one_event_per_command() -> 
         np.testing.assert_allclose(got[rid].cov, e.cov, atol=1e-12)
 
 
+def test_a_long_batch_publishes_its_first_poses_before_its_last_event_is_applied() -> None:
+    """A batch of 200 events taken at once (the estimator behind), on a clock that moves 1 ms
+    each time it is read: poses go out every ``PUBLISH_EVERY_S`` of work, not once at the end,
+    and each frame is estimated once, as in one piece."""
+    from gateway.runtime.feed import PUBLISH_EVERY_S
+
+    ticks = [0.0]
+
+    def clock() -> float:
+        ticks[0] += 0.001
+        return ticks[0]
+
+    at_publish: list[int] = []
+    feed = EstimatorFeed(FilterConfig(particles=20), "pso-fastslam", 10**6,
+                         lambda p: at_publish.append(feed.counters["processed"]), clock=clock,
+                         reorder_window_s=0.3)  # fmt: skip
+    feed.merge_backlog = 10**9  # one event per command: a long batch
+    events = _events(2, 80)
+    for arrival, ev in events:
+        feed.put(ev, arrival)
+    feed.process_pending()
+    assert feed.counters["processed"] == len(events) > 150
+    assert len(at_publish) > 3 and at_publish[0] < len(events) / 2, at_publish
+    assert PUBLISH_EVERY_S <= 0.01
+    assert feed.counters["published"] >= len(at_publish)
+
+
 def test_a_full_queue_merges_odometry_and_drops_no_observation() -> None:
     """238 events into a queue of 96 with no worker: merged, every one fits (2 adds, 38
     observations, and each robot's commands between two of its observations as one run)."""
