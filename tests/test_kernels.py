@@ -158,3 +158,53 @@ def test_propagate_equals_linearised_motion_of_each_particle() -> None:
         p[:, 2] += w * dt
     np.testing.assert_allclose(end[:, :2], p[:, :2], atol=1e-12)
     np.testing.assert_allclose(wrap(end[:, 2] - p[:, 2]), 0, atol=1e-12)
+
+
+def test_a_swarm_move_is_eq_4_and_5_as_numpy_writes_them_bit_for_bit() -> None:
+    """``swarm_move`` and ``swarm_best`` against the whole-array numpy form of one PSO step
+    (velocity, clamp, position, heading wrap, personal and global bests): equal bit for bit,
+    so the swarm's results (and the filter's) do not move with the kernels."""
+    n = 50
+    x = np.column_stack([RNG.normal(0, 2, (n, 2)), RNG.uniform(-3.1, 3.1, n)])
+    vel, pbest = RNG.normal(0, 0.3, (n, 3)), x + RNG.normal(0, 0.5, (n, 3))
+    pbest[:, 2] = wrap(pbest[:, 2])
+    gbest, r1, r2 = pbest[3].copy(), RNG.random((n, 3)), RNG.random((n, 3))
+    vmax = np.abs(RNG.normal(0, 0.4, (n, 3)))
+    w, c1, c2 = 0.7, 1.49445, 1.49445
+    d_p, d_g = pbest - x, gbest - x
+    d_p[:, 2], d_g[:, 2] = wrap(d_p[:, 2]), wrap(d_g[:, 2])
+    want_v = np.clip(w * vel + c1 * r1 * d_p + c2 * r2 * d_g, -vmax, vmax)
+    want_x = x + want_v
+    want_x[:, 2] = wrap(want_x[:, 2])
+    kernels.swarm_move(x, vel, pbest, gbest, r1, r2, w, c1, c2, vmax)
+    np.testing.assert_array_equal(vel, want_v)
+    np.testing.assert_array_equal(x, want_x)
+    f, pfit = RNG.normal(0, 1, n), RNG.normal(0, 1, n)
+    better = f > pfit
+    want_best, want_fit = pbest.copy(), pfit.copy()
+    want_best[better], want_fit[better] = x[better], f[better]
+    g = kernels.swarm_best(x, f, pbest, pfit)
+    assert g == int(np.argmax(want_fit)) and better.any() and not better.all()
+    np.testing.assert_array_equal(pbest, want_best)
+    np.testing.assert_array_equal(pfit, want_fit)
+
+
+def test_pose_mixture_is_the_weighted_mean_and_mixture_covariance() -> None:
+    """The served estimate (eq. 18-19) against numpy: weighted mean position, circular mean
+    heading across the wrap, spread (heading differences wrapped) plus the particles' own."""
+    n = 60
+    w = RNG.random(n)
+    w /= w.sum()
+    xbar = np.column_stack([RNG.normal(1, 0.3, (n, 2)), wrap(np.pi + RNG.normal(0, 0.2, n))])
+    A = RNG.normal(0, 0.1, (n, 3, 3))
+    sigma = A @ A.transpose(0, 2, 1)
+    heading = np.arctan2(w @ np.sin(xbar[:, 2]), w @ np.cos(xbar[:, 2]))
+    want_mean = np.array([w @ xbar[:, 0], w @ xbar[:, 1], heading])
+    e = xbar - want_mean
+    e[:, 2] = wrap(e[:, 2])
+    want_cov = (w[:, None, None] * (e[:, :, None] * e[:, None, :] + sigma)).sum(0)
+    mean, cov = np.empty(3), np.empty((3, 3))
+    kernels.pose_mixture(w, xbar, sigma, mean, cov)
+    np.testing.assert_allclose(mean, want_mean, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(cov, want_cov, rtol=1e-12, atol=1e-14)
+    assert np.abs(e[:, 2]).max() < 1.0  # the headings straddle +-pi: wrapped, not ~2 pi apart

@@ -115,6 +115,10 @@ def _kernel_inputs(rng) -> dict[str, tuple]:
         "propagate": (pose.copy(), sigma.copy(), m, 0.0001),
         "condition_on_sighting": (pose.copy(), sigma.copy(), wide, 2.0, 0.3, 0.01, 0.001,
                                   1e-8, 9.0),
+        "swarm_move": (pose.copy(), eps.copy(), wide, pose[0].copy(), rng.random((n, 3)),
+                       rng.random((n, 3)), 0.7, 1.5, 1.5, np.full((n, 3), 0.3)),
+        "swarm_best": (wide, rng.normal(0, 1, n), pose.copy(), rng.normal(0, 1, n)),
+        "pose_mixture": (np.full(n, 1.0 / n), wide, sigma, np.empty(3), np.empty((3, 3))),
     }  # fmt: skip
 
 

@@ -47,6 +47,7 @@ SIGNATURES: dict[str, tuple[str, ...]] = {
     "condition_on_sighting": ("A2", "A3", "A2", "f8", "f8", "f8", "f8", "f8", "f8"),
     "swarm_move": ("A2", "A2", "A2", "A1", "A2", "A2", "f8", "f8", "f8", "A2"),
     "swarm_best": ("A2", "A1", "A2", "A1"),
+    "pose_mixture": ("A1", "A2", "A3", "A1", "A2"),
 }
 # kernels_range's: targets mu (N,K,B,2) "A4", p11/p12/p22/lw (N,K,B) "A3"; readings z, var
 # "A1", space "I1" (0 m, 1 log m), kb "A1" (bearing scale), rob "A1" ([kind, a, b, c_max]).

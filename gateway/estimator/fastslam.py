@@ -261,14 +261,9 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         for r in rids:
             self._flush(self.poses[r])
         w = self.team.weights()
-        X = np.stack([self.poses[r].xbar for r in rids], axis=1)  # (N,R,3)
-        S = np.stack([self.poses[r].sigma for r in rids], axis=1)  # (N,R,3,3)
-        mean = np.empty((len(rids), 3))
-        mean[:, :2] = np.einsum("n,nra->ra", w, X[..., :2])
-        mean[:, 2] = np.arctan2(w @ np.sin(X[..., 2]), w @ np.cos(X[..., 2]))
-        e = X - mean
-        e[..., 2] = wrap(e[..., 2])
-        cov = np.einsum("n,nra,nrb->rab", w, e, e) + np.einsum("n,nrab->rab", w, S)
+        mean, cov = np.empty((len(rids), 3)), np.empty((len(rids), 3, 3))
+        for k, r in enumerate(rids):  # one compiled pass over the particles per robot
+            kernels.pose_mixture(w, self.poses[r].xbar, self.poses[r].sigma, mean[k], cov[k])
         if self.config.map_consider:
             extra = np.array([self.consider.robot_var.get(r, 0.0) for r in rids])
             cov[:, 0, 0] += extra

@@ -480,3 +480,33 @@ def swarm_best(x, f, pbest, pfit):
             best = v
             g = i
     return g
+
+
+@njit(**KERNEL_OPTIONS)
+def pose_mixture(w, xbar, sigma, mean, cov):
+    """One robot's served estimate from its particles (eq. 18-19), into ``mean (3,)`` and
+    ``cov (3,3)``: the weighted mean position and circular mean heading, and the weighted
+    spread about it (heading differences wrapped) plus the weighted particles' own Gaussians.
+    ``w (N,)`` normalised weights, ``xbar (N,3)`` particle poses (m, m, rad), ``sigma
+    (N,3,3)`` their covariances."""
+    mx, my, s, c = 0.0, 0.0, 0.0, 0.0
+    for i in range(xbar.shape[0]):
+        mx += w[i] * xbar[i, 0]
+        my += w[i] * xbar[i, 1]
+        s += w[i] * math.sin(xbar[i, 2])
+        c += w[i] * math.cos(xbar[i, 2])
+    mean[0], mean[1], mean[2] = mx, my, math.atan2(s, c)
+    spread = np.zeros((3, 3))
+    own = np.zeros((3, 3))
+    e = np.empty(3)
+    for i in range(xbar.shape[0]):
+        e[0] = xbar[i, 0] - mx
+        e[1] = xbar[i, 1] - my
+        e[2] = _wrap(xbar[i, 2] - mean[2])
+        for a in range(3):
+            for b in range(3):
+                spread[a, b] += w[i] * e[a] * e[b]
+                own[a, b] += w[i] * sigma[i, a, b]
+    for a in range(3):
+        for b in range(3):
+            cov[a, b] = spread[a, b] + own[a, b]
