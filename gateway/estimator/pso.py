@@ -39,7 +39,7 @@ def run_swarm(
     iters = cfg.iterations if iterations is None else iterations
     x = x0.copy()
     vel = np.zeros_like(x)
-    vmax = np.broadcast_to(np.asarray(v_max, float), x.shape)
+    vmax = np.ascontiguousarray(np.broadcast_to(np.asarray(v_max, float), x.shape))  # (N,3)
     f = fitness(x)
     pbest, pfit = x.copy(), f.copy()
     g = int(np.argmax(pfit))
