@@ -115,6 +115,10 @@ def _kernel_inputs(rng) -> dict[str, tuple]:
         "propagate": (pose.copy(), sigma.copy(), m, 0.0001),
         "condition_on_sighting": (pose.copy(), sigma.copy(), wide, 2.0, 0.3, 0.01, 0.001,
                                   1e-8, 9.0),
+        "swarm_move": (pose.copy(), eps.copy(), wide, pose[0].copy(), rng.random((n, 3)),
+                       rng.random((n, 3)), 0.7, 1.5, 1.5, np.full((n, 3), 0.3)),
+        "swarm_best": (wide, rng.normal(0, 1, n), pose.copy(), rng.normal(0, 1, n)),
+        "pose_mixture": (np.full(n, 1.0 / n), wide, sigma, np.empty(3), np.empty((3, 3))),
     }  # fmt: skip
 
 
@@ -228,6 +232,33 @@ def test_merged_odometry_gives_the_same_estimates_as_one_event_per_command() -> 
     for rid, e in want.items():
         np.testing.assert_allclose(got[rid].mean, e.mean, atol=1e-9)
         np.testing.assert_allclose(got[rid].cov, e.cov, atol=1e-12)
+
+
+def test_a_long_batch_publishes_its_first_poses_before_its_last_event_is_applied() -> None:
+    """A batch of 200 events taken at once (the estimator behind), on a clock that moves 1 ms
+    each time it is read: poses go out every ``PUBLISH_EVERY_S`` of work, not once at the end,
+    and each frame is estimated once, as in one piece."""
+    from gateway.runtime.feed import PUBLISH_EVERY_S
+
+    ticks = [0.0]
+
+    def clock() -> float:
+        ticks[0] += 0.001
+        return ticks[0]
+
+    at_publish: list[int] = []
+    feed = EstimatorFeed(FilterConfig(particles=20), "pso-fastslam", 10**6,
+                         lambda p: at_publish.append(feed.counters["processed"]), clock=clock,
+                         reorder_window_s=0.3)  # fmt: skip
+    feed.merge_backlog = 10**9  # one event per command: a long batch
+    events = _events(2, 80)
+    for arrival, ev in events:
+        feed.put(ev, arrival)
+    feed.process_pending()
+    assert feed.counters["processed"] == len(events) > 150
+    assert len(at_publish) > 3 and at_publish[0] < len(events) / 2, at_publish
+    assert PUBLISH_EVERY_S <= 0.01
+    assert feed.counters["published"] >= len(at_publish)
 
 
 def test_a_full_queue_merges_odometry_and_drops_no_observation() -> None:
