@@ -277,3 +277,5 @@ def test_a_range_only_robot_that_drifted_is_spread_less_than_a_moved_one() -> No
     moved = [tc.relocalize_sigma_m**2] * 2 + [tc.relocalize_sigma_rad**2]
     assert mon.spread() == pytest.approx(np.diag(moved))
     assert tc.range_spread_sigma_m < tc.relocalize_sigma_m
+    single_gaussian = TrackMonitor(FilterConfig(tracking=tc), narrow_range_spread=False)
+    assert single_gaussian.spread(ranges=True) == pytest.approx(np.diag(moved))

@@ -305,7 +305,7 @@ class StreamingEstimator:
         self.estimator = estimator
         self.tracks: dict[int, Track] = {}
         self.counters = StreamCounters()
-        self.monitor = TrackMonitor(self.config)
+        self.monitor = TrackMonitor(self.config, self.backend.samples_poses)
         self.finder = Finder(self.config, self.backend, self.tracks, self.counters, self._replay)
         self.held = self.finder.held  # robots being searched: joining or relocalizing
         self.joins = self.finder.joins
@@ -544,8 +544,7 @@ class StreamingEstimator:
             self.last_update_stats[robot] = stats
             match self.monitor.observed(track, stats.nis, ranges):
                 case Verdict.SPREAD:
-                    spread = self.monitor.spread(ranges and self.backend.samples_poses)
-                    self.backend.diffuse(robot, spread)
+                    self.backend.diffuse(robot, self.monitor.spread(ranges))
                     self.counters.relocalizations += 1
                 case Verdict.LOST:
                     self.counters.lost += 1

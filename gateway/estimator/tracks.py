@@ -60,8 +60,11 @@ class Verdict(Enum):
 class TrackMonitor:
     """Gap and lost detection over a track: decisions only, the stream acts on them."""
 
-    def __init__(self, config: FilterConfig) -> None:
+    def __init__(self, config: FilterConfig, narrow_range_spread: bool = True) -> None:
+        """``narrow_range_spread``: range-only disagreements get the smaller spread (particle
+        back ends; EKF-SLAM's single Gaussian re-converged worse with it, 0.240 -> 0.294 m)."""
         self.config = config
+        self.narrow_range_spread = narrow_range_spread
 
     def gap(self, track: Track, gap_s: float) -> np.ndarray:
         """Odometry resumed after ``gap_s`` s of silence: the robot could be anywhere a robot of
@@ -79,7 +82,7 @@ class TrackMonitor:
         ``range_spread_sigma_*`` (see :meth:`lost_on_ranges`)."""
         tc = self.config.tracking
         s_xy, s_th = tc.relocalize_sigma_m, tc.relocalize_sigma_rad
-        if ranges:
+        if ranges and self.narrow_range_spread:
             s_xy, s_th = tc.range_spread_sigma_m, tc.range_spread_sigma_rad
         return np.diag([s_xy**2, s_xy**2, s_th**2])
 
