@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import random
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 from gateway.estimator.fastslam import position_mixture_cov  # noqa: E402
 from gateway.estimator.stream import StreamingEstimator  # noqa: E402
 from gateway.worlds.arena import simulate_arena  # noqa: E402
+from gateway.worlds.silence import FleetOutages  # noqa: E402
 from gateway.worlds.sim import scenario_config  # noqa: E402
 from tests.test_gap_consistency import mean_nees_during_outages  # noqa: E402
 
@@ -74,7 +74,7 @@ def parts_after_outages(seed: int, outages: int) -> tuple[float, float, float, f
     est = StreamingEstimator(cfg, "pso-fastslam")
     for rid, (t0, pose) in initial.items():
         est.add_robot(rid, t0, pose)
-    silenced: set[int] = set()
+    radio = FleetOutages(quiet)
     rows, next_sample = [], t_last + 10.0
     for e in evs:
         if e.t >= next_sample:
@@ -86,13 +86,8 @@ def parts_after_outages(seed: int, outages: int) -> tuple[float, float, float, f
                 particle = np.trace(position_mixture_cov(be.poses[rid], w)) / 2
                 consider = be.consider.robot_var.get(rid, 0.0)
                 rows.append((err @ err / 2, particle, consider, np.trace(r.cov[:2, :2]) / 2))
-        if any(a <= e.t < b for a, b in quiet):
-            silenced.add(e.robot)
-            continue
-        if e.robot in silenced:
-            silenced.discard(e.robot)
-            e = replace(e, after_loss=True)
-        est.push(e)
+        if (seen := radio.passes(e)) is not None:
+            est.push(seen)
     return tuple(float(x) for x in np.sqrt(np.mean(rows, axis=0)))
 
 

@@ -17,6 +17,7 @@ from gateway.estimator.base import Obs
 from gateway.estimator.metrics import nees_band, nees_effective_samples
 from gateway.estimator.stream import StreamingEstimator
 from gateway.worlds.arena import simulate_arena
+from gateway.worlds.silence import FleetOutages
 from gateway.worlds.sim import scenario_config
 
 OUTAGES = (15.0, 27.0, 39.0)  # s after the start, all robots at once
@@ -37,7 +38,7 @@ def mean_nees_after_outages(estimator: str, seed: int = 0) -> dict[int, tuple[fl
         est.add_robot(rid, t0, pose)
     t_start = min(t for t, _ in initial.values())
     quiet = [(t_start + a, t_start + a + OUTAGE_S) for a in OUTAGES]
-    silenced: set[int] = set()
+    radio = FleetOutages(quiet)
     whitened: dict[int, list[np.ndarray]] = {rid: [] for rid in initial}
     next_sample = t_start
     for e in evs:
@@ -50,13 +51,8 @@ def mean_nees_after_outages(estimator: str, seed: int = 0) -> dict[int, tuple[fl
                 err = np.array([r.mean[0] - np.interp(r.t, tr[:, 0], tr[:, 1]),
                                 r.mean[1] - np.interp(r.t, tr[:, 0], tr[:, 2])])  # fmt: skip
                 whitened[rid].append(np.linalg.solve(np.linalg.cholesky(r.cov[:2, :2]), err))
-        if any(a <= e.t < b for a, b in quiet):
-            silenced.add(e.robot)  # the radio drops it
-            continue
-        if e.robot in silenced:  # the first message after the loss, command or frame
-            silenced.discard(e.robot)
-            e = replace(e, after_loss=True)
-        est.push(e)
+        if (seen := radio.passes(e)) is not None:
+            est.push(seen)
     out = {}
     for rid, v in whitened.items():
         z = np.array(v)
@@ -115,7 +111,7 @@ def mean_nees_during_outages(seed: int, window_s: float | None = None) -> dict[i
     est = StreamingEstimator(cfg, "pso-fastslam")
     for rid, (t0, pose) in initial.items():
         est.add_robot(rid, t0, pose)
-    silenced: set[int] = set()
+    radio = FleetOutages(quiet)
     nees: dict[int, list[float]] = {rid: [] for rid in initial}
     next_sample = quiet[0][0]
     for e in evs:
@@ -128,13 +124,8 @@ def mean_nees_during_outages(seed: int, window_s: float | None = None) -> dict[i
                 err = np.array([r.mean[0] - np.interp(r.t, tr[:, 0], tr[:, 1]),
                                 r.mean[1] - np.interp(r.t, tr[:, 0], tr[:, 2])])  # fmt: skip
                 nees[rid].append(float(err @ np.linalg.solve(r.cov[:2, :2], err)))
-        if any(a <= e.t < b for a, b in quiet):
-            silenced.add(e.robot)
-            continue
-        if e.robot in silenced:
-            silenced.discard(e.robot)
-            e = replace(e, after_loss=True)
-        est.push(e)
+        if (seen := radio.passes(e)) is not None:
+            est.push(seen)
     return {rid: float(np.mean(v)) for rid, v in nees.items()}
 
 

@@ -1,9 +1,11 @@
 """Radio silences: a robot that sends nothing for a while (and maybe reboots), in a replayed
-event stream (``zigloc eval --silence``) or in a fake coordinator's world of packets."""
+event stream (``zigloc eval --silence``) or in a fake coordinator's world of packets; and
+whole-fleet radio outages over a stream of estimator events (``FleetOutages``)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any, TypeVar
 
 from gateway.worlds.robots import Packet
 from gateway.worlds.world import World
@@ -28,6 +30,29 @@ class Silence:
         if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] != "reboot"):
             raise ValueError(f"{spec!r}: use ROBOT:START:SECONDS or ROBOT:START:SECONDS:reboot")
         return cls(int(parts[0]), float(parts[1]), float(parts[2]), len(parts) == 4)
+
+
+E = TypeVar("E", bound=Any)
+
+
+class FleetOutages:
+    """Radio outages of the whole fleet over a time-ordered stream of estimator events: an
+    event inside a window ``(start, end)`` (event time s) is lost; each robot's first event
+    after it lost one is marked ``after_loss``, as the gateway's pipeline marks it."""
+
+    def __init__(self, windows: list[tuple[float, float]]) -> None:
+        self.windows = windows
+        self.silenced: set[int] = set()
+
+    def passes(self, event: E) -> E | None:
+        """``event`` as the gateway sees it, or None: lost on the radio."""
+        if any(a <= event.t < b for a, b in self.windows):
+            self.silenced.add(event.robot)
+            return None
+        if event.robot in self.silenced:  # the first message after the loss, command or frame
+            self.silenced.discard(event.robot)
+            return replace(event, after_loss=True)
+        return event
 
 
 def silence(world: World, s: Silence) -> World:
