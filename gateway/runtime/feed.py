@@ -169,7 +169,9 @@ class BufferedFrames:
     def add(self, due: float, arrival: float, robot: int) -> None:
         heapq.heappush(self.heap, (due, arrival, robot))
 
-    def release(self, oldest_held: float, trigger: float, out: list[tuple[int, float, float]]):
+    def release(
+        self, oldest_held: float, trigger: float, out: list[tuple[int, float, float]]
+    ) -> None:
         """Append (robot, arrival, ``trigger``) for every frame due before ``oldest_held`` (the
         estimator has applied it); ``trigger``, the arrival of the frame whose event released
         it, ends its reorder hold."""
