@@ -78,6 +78,7 @@ def test_a_full_state_directory_is_reported_once_survived_and_resumed(
     for f in small_disk.glob("raw.journal*"):
         f.unlink()
     wait_for(lambda: events(rig, "state_write_resumed", file="journal"), 30, "journal resumes")
+
     def snapshot_resumed() -> list:
         # the resumed journal can fill the 64 kB again before a snapshot is due: keep room
         for f in small_disk.glob("raw.journal*"):

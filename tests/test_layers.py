@@ -49,7 +49,7 @@ G = "gateway."
 PACKAGES = (
     "api", "cli", "core", "datasets", "estimator", "fake", "network", "outputs", "radio",
     "runtime", "site",
-)
+)  # fmt: skip
 EVERY = {G + m for m in (*PACKAGES, "tools", "worlds")}
 
 
