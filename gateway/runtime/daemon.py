@@ -52,6 +52,7 @@ WATCHDOG_PROGRESS_S = 60.0  # a loop silent this long stops WATCHDOG=1
 SNAPSHOT_NAME = "snapshot.json"
 JOURNAL_NAME = "raw.journal"
 SLOW_STOP_STEP_S = 1.0  # a shutdown step slower than this is logged by name
+STOP_CANCEL_TRIES = 3  # a task still running after a cancel is cancelled again, this often
 ZONE_LINK_CHECK_S = 1.0  # how often robots gone offline are checked for, to leave their zones
 
 
@@ -218,11 +219,7 @@ class Daemon:
         steps = StopSteps()
         if self.mqtt is not None:
             await steps.run("mqtt", self.mqtt.stop())
-        for t in tasks:
-            t.cancel()
-        for t in tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await t
+        await cancel_and_wait(tasks)
         steps.done("tasks")
         if self.link.client:
             self.link.client.close()
@@ -400,6 +397,31 @@ class Outputs:
                     await steps.run(name, out.close())
                 except Exception as exc:
                     log.warning("output_close_failed", output=name, error=repr(exc))
+
+
+async def cancel_and_wait(
+    tasks: list[asyncio.Task[Any]], tries: int = STOP_CANCEL_TRIES, wait_s: float = 1.0
+) -> list[str]:
+    """Cancel ``tasks`` and wait for them, cancelling again those still running after
+    ``wait_s`` (at most ``tries`` times); the names of any that never ended, logged.
+
+    Python 3.11's ``asyncio.wait_for`` returns its result instead of raising when the
+    cancellation and the awaited reply come together (fixed in 3.12): a task in a loop of
+    requests, the radio link's health check, then goes on as if never cancelled."""
+    for _ in range(tries):
+        pending = [t for t in tasks if not t.done()]
+        if not pending:
+            break
+        for t in pending:
+            t.cancel()
+        await asyncio.wait(pending, timeout=wait_s)
+    for t in tasks:
+        if t.done() and not t.cancelled():
+            t.exception()  # retrieved: ended with an error or a swallowed cancel, not logged twice
+    stuck = [t.get_name() for t in tasks if not t.done()]
+    if stuck:
+        log.warning("stop_tasks_stuck", tasks=stuck, tries=tries)
+    return stuck
 
 
 class StopSteps:
