@@ -142,7 +142,9 @@ def _mrclam_run(rig: Rig, rogue: bool) -> dict:
 
 def _mrclam(rig: Rig, rogue: bool) -> dict:
     rig.start_fake(*MRCLAM_WORLD, "--duration", "48")
-    rig.start_daemon("--clock-scale", "4")
+    # Deterministic, as in test_e2e_mrclam.py: a forged message that got through shows in
+    # EKF-SLAM's estimate, while a particle filter's realisation moves with timing alone.
+    rig.start_daemon("--clock-scale", "4", "--estimator", "ekf-slam")
     rig.wait_running()
     out: dict = {}
     if rogue:  # joining is closed: the rogue's attempts are refused
