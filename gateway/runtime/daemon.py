@@ -440,7 +440,7 @@ class StopSteps:
         self.mark = now
 
     async def run(self, name: str, step: Awaitable[Any]) -> None:
-        self.mark = time.monotonic()
+        """Await ``step`` and end the step ``name`` (see :meth:`done`)."""
         try:
             await step
         finally:
