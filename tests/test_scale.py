@@ -3,13 +3,22 @@ latency's parts (reorder hold, frame -> estimate, estimate -> published) separat
 
 from __future__ import annotations
 
+import contextlib
+import json
+import math
+import socket
+import time
+
 import numpy as np
 import pytest
 
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.events import AddRobot, EstimatorEvent, Observations, Odometry
-from gateway.runtime.feed import EstimatorFeed
+from gateway.estimator.reorder import ReorderBuffer
+from gateway.fake.coordinator import control
+from gateway.runtime.feed import EstimatorFeed, ReleaseClock
+from gateway.worlds.world import parse_world
 from tests.conftest import feed_on_a_fake_clock, wait_for
 
 
@@ -364,3 +373,73 @@ def test_the_estimator_runs_without_numba_when_the_library_is_built() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_clock_releases_a_held_event_its_window_after_its_due_time() -> None:
+    """``ReorderBuffer.advance``: with no later event, the clock releases an event once it is
+    the window past the event's due time, not before; it never moves the horizon back, and an
+    event due before the clock's horizon is released at once (the stream counts it late)."""
+    buf: ReorderBuffer[Odometry] = ReorderBuffer(0.3, lambda e: 0)
+    first = Odometry(1.0, 1, 0.1, 0.0)
+    assert buf.push(first, 1.0) == [] and buf.next_release() == pytest.approx(1.3)
+    assert buf.advance(1.25) == []
+    assert buf.advance(1.3) == [first] and buf.next_release() == math.inf
+    assert buf.push(Odometry(1.2, 2, 0.1, 0.0), 1.31) == []  # due 1.2: after what was released
+    assert buf.advance(1.0) == []  # a clock behind the horizon changes nothing
+    late = Odometry(0.9, 3, 0.1, 0.0)
+    assert buf.push(late, 1.32) == [late]
+    # The window in gateway seconds as well as in event seconds (replays at clock_scale):
+    for scale in (0.5, 1.0, 8.0):
+        at = ReleaseClock.wall(5.0, scale, 0.3)
+        assert ReleaseClock.horizon(at, scale, 0.3) == pytest.approx(5.0)
+        assert at >= 0.3 + (5.0 - 0.3) / scale - 1e-12  # never under the window in wall s
+
+
+def test_the_last_frames_of_a_world_are_published_a_window_after_they_were_sent(rig) -> None:
+    """Through the fake coordinator and the daemon: when every robot falls silent (the world
+    ends), its last frame still leaves the reorder buffer its window after it was sent, and
+    a WATCH client gets the pose of its newest sample; no later frame pushes it out. Before
+    the buffer had a clock, those frames stayed held until a later frame arrived: never."""
+    seconds, robots = 4.0, 6
+    world = parse_world(f"areas:{robots}", duration=seconds)
+    last: dict[int, tuple[float, float]] = {}  # robot -> (newest data time, its frame's send)
+    for p in world.packets:
+        m = p.message
+        times = [m.t + s.dt for s in m.samples] if hasattr(m, "samples") else [m.t]
+        if (
+            type(m).__name__ in ("Odometry", "Observations")
+            and max(times) >= last.get(p.robot, (-1.0, 0.0))[0]
+        ):
+            last[p.robot] = (max(times), p.t)
+    cfg = rig.tmp / "z.toml"
+    cfg.write_text(
+        '[estimator]\nprofile = "generic"\nreorder_window_s = 0.3\n'
+        "[estimator.filter]\nparticles = 20\n[state]\njournal = false\n"
+    )
+    rig.start_fake("--world", f"areas:{robots}", "--duration", str(seconds))
+    rig.start_daemon(config=cfg)
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.connect(str(rig.sock))
+    s.sendall(b'{"class": "WATCH", "rate": 1000}\n')
+    s.settimeout(0.2)
+    poses: list[tuple[float, int, float]] = []  # (arrival monotonic s, robot, robot_time)
+    buf = b""
+    wait_for(lambda: control(rig.ctl, "truth")["t"] is not None, 60, "world start")
+    offset = time.monotonic() - control(rig.ctl, "truth")["t"]  # monotonic - world time
+    end = time.monotonic() + seconds + 3.0
+    while time.monotonic() < end:
+        with contextlib.suppress(TimeoutError):
+            buf += s.recv(1 << 16)
+        *lines, buf = buf.split(b"\n")
+        now = time.monotonic()
+        for line in lines:
+            o = json.loads(line)
+            if o.get("class") == "POSE" and o.get("robot_time") is not None:
+                poses.append((now, o["robot"], o["robot_time"]))
+    s.close()
+    assert control(rig.ctl, "stats")["finished"]
+    for r, (t_last, sent) in last.items():
+        got = [a for a, rid, rt in poses if rid == r and abs(rt - t_last) < 0.002]
+        assert got, f"robot {r}: no pose of its last sample ({t_last:.3f} s) came out"
+        # sent at world time ``sent``: the window (0.3 s) and the slack of a loaded machine
+        assert got[0] - offset - sent <= 0.3 + 0.5, (r, got[0] - offset - sent)

@@ -17,6 +17,11 @@ An event that ``parts`` splits (a run of commands) is released in as few pieces 
 allows: the leading parts that are due and come before every other held event in one piece
 (``split``), the rest held again, so events timed between its parts are released between them.
 Its newest part moves the horizon, as if its parts were pushed one by one.
+
+The horizon also moves with a clock (``advance``): a caller that knows every event due before
+some time has been pushed (the gateway's clock, once the radio's input is read up to it)
+releases what is due a window before then, so the newest event is released at its due time
+plus the window even when no later event arrives to push the horizon past it.
 """
 
 from __future__ import annotations
@@ -100,6 +105,21 @@ class ReorderBuffer(Generic[E]):
         if heap[0][0] <= self._newest - self.window:
             return self._release(self._newest - self.window)
         return []
+
+    def advance(self, now: float) -> list[E]:
+        """The clock says every event due before ``now`` (s, the events' time axis) has been
+        pushed: move the horizon to ``now`` (never back) and return what is due by
+        ``now - window``."""
+        if now > self._newest:
+            self._newest = now
+        if self._heap and self._heap[0][0] <= self._newest - self.window:
+            return self._release(self._newest - self.window)
+        return []
+
+    def next_release(self) -> float:
+        """The clock time (s, the events' time axis) at which ``advance`` releases the oldest
+        held event (inf: none held)."""
+        return self._heap[0][0] + self.window if self._heap else math.inf
 
     def flush(self) -> list[E]:
         return self._release(math.inf)

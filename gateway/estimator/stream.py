@@ -266,6 +266,15 @@ def _check_observations(robot: int, t: float, obs: tuple[Obs, ...]) -> None:
         raise EstimatorError(f"observation time {t} is not finite")
 
 
+def _checked(counters: StreamCounters, check: Callable[..., None], *args: object) -> None:
+    """Run ``check``; a refused event is counted as ``invalid`` and raised."""
+    try:
+        check(*args)
+    except EstimatorError:
+        counters.invalid += 1
+        raise
+
+
 @dataclass
 class StreamCounters:
     """Events taken (``odometry``, ``observations``: released in order, for a tracked or held
@@ -359,13 +368,13 @@ class StreamingEstimator:
         seed({k: (np.asarray(m, float), np.asarray(c, float)) for k, (m, c) in landmarks.items()})
         self.surveyed |= set(landmarks)
 
-    def _frame_defined(self) -> bool:
-        return bool(self.tracks) or bool(self.surveyed)
-
     def _define_frame(self, robot: int, t: float) -> None:
         s = self.config.join.frame_sigma_m
         self.add_robot(robot, t, (0.0, 0.0, 0.0), np.diag([s * s, s * s, s * s]))
         self.joins.append(JoinRecord(robot, t, t, 0.0, "frame"))
+
+    def _frame_defined(self) -> bool:
+        return bool(self.tracks) or bool(self.surveyed)
 
     def joining_status(self) -> dict[int, dict[str, object]]:
         """Robots without a pose yet (``Finder.status``)."""
@@ -397,7 +406,7 @@ class StreamingEstimator:
         odometry also went silent for more than ``tracking.gap_s``, what the robot did meanwhile
         is unknown, and its pose uncertainty grows accordingly. A quiet log with no loss
         (MRCLAM's own gaps) is a held command, not a gap."""
-        self._checked(_check_command, robot, t, v, w)
+        _checked(self.counters, _check_command, robot, t, v, w)
         delay = self.config.motion.command_delay_s
         ev = Odometry(t + delay, robot, v, w, after_loss)
         self._take_all(self.buffer.push(ev, at))
@@ -409,7 +418,7 @@ class StreamingEstimator:
         event (an odometry message's samples; a robot's queued runs, merged): the estimates of
         :meth:`odometry` of each in turn. ``after_loss`` is the first command's."""
         cmds = tuple(commands)
-        self._checked(_check_commands, robot, cmds)
+        _checked(self.counters, _check_commands, robot, cmds)
         if not cmds:
             return
         d = self.config.motion.command_delay_s
@@ -427,7 +436,7 @@ class StreamingEstimator:
         """One batch of range/bearing observations taken by ``robot`` at ``t``; ``after_loss``
         and ``at`` as for :meth:`odometry` (a frame can be the first message after an outage)."""
         items = tuple(obs)
-        self._checked(_check_observations, robot, t, items)
+        _checked(self.counters, _check_observations, robot, t, items)
         if items:
             self._take_all(self.buffer.push(Observations(t, robot, items, after_loss), at))
 
@@ -437,22 +446,17 @@ class StreamingEstimator:
         """Range-only readings taken by ``robot`` at ``t`` (metres as measured; ``base.RangeObs``);
         refused before anything changes when :func:`_bad_range` says why."""
         items = tuple(_range_obs(o) for o in readings)
-        self._checked(_check_ranges, robot, t, items, self.config.range_sensor, self.surveyed)
+        rs = self.config.range_sensor
+        _checked(self.counters, _check_ranges, robot, t, items, rs, self.surveyed)
         if items:
             batch = Ranges(t, robot, cast(tuple[RangeReading, ...], items), after_loss)
             self._take_all(self.buffer.push(batch, at))
 
-    def _checked(self, check: Callable[..., None], *args: object) -> None:
-        """Run ``check``; a refused event is counted as ``invalid`` and raised."""
-        try:
-            check(*args)
-        except EstimatorError:
-            self.counters.invalid += 1
-            raise
-
-    def flush(self) -> None:
-        """Release every held event (end of a replay, or before a final estimate)."""
-        self._take_all(self.buffer.flush())
+    def flush(self, now: float | None = None) -> None:
+        """Release every held event (end of a replay, or before a final estimate); given
+        ``now`` (gateway s: every event due before it was pushed), only what the window held
+        until then, with no later event needed (``ReorderBuffer.advance``)."""
+        self._take_all(self.buffer.flush() if now is None else self.buffer.advance(now))
 
     def _take_all(self, released: list[Released] | None) -> None:
         if released is None:

@@ -7,7 +7,10 @@ complete frame or line. Subclasses parse in ``_received`` and fail their waiters
 from __future__ import annotations
 
 import abc
+import array
 import asyncio
+import fcntl
+import termios
 import time
 from collections.abc import Callable
 from typing import Any
@@ -63,6 +66,25 @@ class RadioClient(asyncio.Protocol, abc.ABC):
 
     def _heard(self) -> None:
         self.last_frame_at = time.monotonic()
+
+    def unread(self) -> int | None:
+        """Bytes the port has received that were not read yet (FIONREAD on the serial device
+        or the socket); 0 with no port (nothing can arrive), None when it cannot be told."""
+        t = self.transport
+        if t is None or t.is_closing():
+            return 0
+        serial = getattr(t, "serial", None)  # serial_asyncio_fast's transport
+        fd = serial.fileno() if serial is not None else None
+        sock = t.get_extra_info("socket") if fd is None else None
+        fd = sock.fileno() if sock is not None else fd
+        if fd is None or fd < 0:
+            return None
+        n = array.array("i", [0])
+        try:
+            fcntl.ioctl(fd, termios.FIONREAD, n)
+        except OSError:
+            return None
+        return n[0]
 
     def write_raw(self, data: bytes) -> None:
         if self.transport is None:

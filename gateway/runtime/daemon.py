@@ -38,7 +38,7 @@ from gateway.runtime.disk import StateHealth
 from gateway.runtime.feed import EstimatorFeed
 from gateway.runtime.history import HistoryStore
 from gateway.runtime.journal import Journal
-from gateway.runtime.link import RadioLink
+from gateway.runtime.link import RadioLink, read_through_loop
 from gateway.runtime.network import NetworkManager
 from gateway.runtime.notify import Notifier
 from gateway.runtime.site import SiteService
@@ -204,6 +204,7 @@ class Daemon:
             link_task,
             asyncio.create_task(self._notify_loop(), name="notify"),
             asyncio.create_task(self._snapshot_loop(), name="snapshot"),
+            asyncio.create_task(read_through_loop(self.link, self.feed.read_through), name="read"),
         ]
         if self.mqtt is not None:
             tasks.append(

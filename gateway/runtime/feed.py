@@ -15,6 +15,11 @@ oldest queued event's age) say how far behind the estimator is.
 The worker publishes poses (at most ``publish_hz`` per robot) through a callback, and measures
 frame-arrival -> pose-published latency.
 
+The reorder buffer's clock: the event loop tells the feed up to when the radio's input is read
+(``read_through``); the worker releases by that clock what the reorder window held, so a frame
+leaves the buffer its window after its due time even when no later frame arrives to push the
+buffer's horizon past it (``ReleaseClock``; with none given, only later frames release it).
+
 Start-up: the estimator (numpy, numba's compiled kernels, LLVM) is built on first use of
 :attr:`EstimatorFeed.est`. The daemon lets its worker thread do that (``start``): the worker
 imports and loads the kernels (``phase`` ``compiling``; seconds from numba's on-disk cache, a
@@ -181,6 +186,57 @@ class BufferedFrames:
             out.append((rid, arrival, trigger))
 
 
+class ReleaseClock:
+    """The reorder buffer's clock on the worker: ``through`` (gateway monotonic s, set by the
+    event loop) is a time before which every frame that reached the gateway was put; the
+    worker releases what the window held until then (``StreamingEstimator.flush(now)``).
+
+    The window (s) is kept in event seconds and in gateway seconds both: a replay at
+    ``clock_scale`` > 1 (fleet s per gateway s) shrinks the window's wall time, while the
+    gateway's own jitter is in wall seconds."""
+
+    def __init__(self, cv: threading.Condition) -> None:
+        self.cv = cv  # the worker waits on it
+        self.through = -math.inf  # gateway s (event loop); -inf: no clock, frames release
+        self.used = -math.inf  # gateway s: the newest ``through`` the worker released by
+        self.due_at = math.inf  # gateway s: when the clock releases the oldest held event
+
+    def read_through(self, now: float) -> None:
+        """Every frame that reached the gateway before ``now`` (monotonic s) was put (the
+        event loop's word, ``runtime.link.read_through_loop``). Wakes the worker when that
+        releases its oldest held event."""
+        self.through = now
+        if now >= self.due_at:
+            with self.cv:
+                self.cv.notify()
+
+    def advance(self, est: StreamingEstimator, scale: float, through: float) -> bool:
+        """Release from ``est`` what its window held until ``through`` (gateway s) if that
+        is newer than the last used (True); note when the clock releases next."""
+        window = est.buffer.window
+        moved = through > self.used
+        if moved:
+            self.used = through
+            est.flush(self.horizon(through, scale, window))
+        self.due_at = self.wall(est.buffer.next_release(), scale, window)
+        return moved
+
+    @staticmethod
+    def horizon(through: float, scale: float, window: float) -> float:
+        """``through`` (gateway s) on the events' time axis, less the window's excess in
+        gateway seconds over event seconds."""
+        return min(scale * through, scale * (through - window) + window)
+
+    @staticmethod
+    def wall(next_release: float, scale: float, window: float) -> float:
+        """The gateway time (s) whose :meth:`horizon` reaches ``next_release`` (events' axis)."""
+        return max((next_release - window) / scale + window, next_release / scale)
+
+    def due(self) -> bool:
+        """The worker has something to release by a ``through`` it has not used yet."""
+        return self.through >= self.due_at and self.through > self.used
+
+
 class EstimatorFeed:
     def __init__(
         self,
@@ -211,6 +267,8 @@ class EstimatorFeed:
         # robot -> (arrival, estimate time) of its newest applied, unpublished event
         self._held: dict[int, tuple[float, float]] = {}
         self._in_buffer = BufferedFrames()
+        self.release = ReleaseClock(self.cv)
+        self.read_through = self.release.read_through  # the event loop's clock (above)
         self._command_delay_s = config.motion.command_delay_s
         self.counters = FeedCounters()
         self.heartbeat = time.monotonic()
@@ -261,25 +319,6 @@ class EstimatorFeed:
         ``on_ready``, then processes what was queued meanwhile and what follows."""
         self._thread.start()
 
-    def _load(self) -> None:
-        from gateway.estimator.warm import warm_up
-
-        t0 = time.monotonic()
-        self.est  # noqa: B018 - builds the estimator (imports numba)
-        warm_s = warm_up()
-        self.on_ready()
-        self.phase = "ready"
-        self.heartbeat = time.monotonic()
-        from gateway.estimator import compiled
-
-        log.info(
-            "estimator_kernels_ready",
-            kernels=compiled.SOURCE,  # "aot": the library zigloc warm-up built; "jit": numba
-            seconds=round(time.monotonic() - t0, 2),
-            warm_up_s=round(warm_s, 2),
-            queued=len(self.queue),
-        )
-
     def stop(self) -> None:
         with self.cv:
             self._stop = True
@@ -319,14 +358,14 @@ class EstimatorFeed:
     # --- worker --------------------------------------------------------------------------
     def _run(self) -> None:
         try:
-            self._load()
+            _load(self)
         except Exception:  # the daemon keeps answering; STATUS says the estimator failed
             self.phase = "failed"
             log.exception("estimator_load_failed")
             return
         while True:
             with self.cv:
-                while not self.queue and not self._stop:
+                while not self.queue and not self._stop and not self.release.due():
                     # Held poses (rate-limited) go out when their gap has passed, even if no
                     # further event arrives: the last estimate of a robot is always published.
                     self.cv.wait(timeout=self.min_publish_gap if self._held else 1.0)
@@ -337,29 +376,35 @@ class EstimatorFeed:
                     return
                 batch = list(self.queue)
                 self.queue.clear()
+                through = self.release.through  # every frame put before it is in the batch
                 self._busy = True
             try:
-                self._process(batch)
+                self._process(batch, through)
             except Exception:  # the worker must survive any single bad batch
                 log.exception("estimator_batch_failed", events=len(batch))
             finally:
                 self._busy = False
                 self.heartbeat = time.monotonic()
 
-    def _process(self, batch: list[Queued]) -> None:
-        """Apply ``batch`` and publish what it estimated, after every ``PUBLISH_EVERY_S`` of
-        work: a long batch (the estimator behind) does not hold its first frames' poses."""
+    def _process(self, batch: list[Queued], through: float = -math.inf) -> None:
+        """Apply ``batch``, then release what the window held until ``through`` (gateway s,
+        ``read_through``); publish what was estimated after every ``PUBLISH_EVERY_S`` of work:
+        a long batch (the estimator behind) does not hold its first frames' poses."""
         if len(batch) > self.merge_backlog:  # behind: one event per robot's queued commands
             batch, merged = merge_odometry(batch)
             self.counters["merged_odometry"] += merged
         start = 0
-        while start < len(batch):
+        while True:
             with self._lock:
                 start = self._apply_some(batch, start)
+                if start == len(batch):  # the clock last: every event put before it is in
+                    self._advance(through)
                 out = self._publish_due()
             if out:
                 self.counters["published"] += len(out)
                 self.publish(out)
+            if start == len(batch):
+                return
 
     def _apply_some(self, batch: list[Queued], start: int) -> int:
         """Apply ``batch[start:]`` until ``PUBLISH_EVERY_S`` of work has passed (at least one
@@ -386,6 +431,20 @@ class EstimatorFeed:
             self.counters["processed"] += 1
             if last_of_frame and self.clock() >= until:
                 break
+        self._released(released)
+        return k
+
+    def _advance(self, through: float) -> None:
+        """Release what the reorder window held until ``through`` (gateway s; its frames'
+        hold ends then) and record their latencies."""
+        if self.release.advance(self.est, self.clock_scale, through):
+            released: list[tuple[int, float, float]] = []
+            self._in_buffer.release(self.est.oldest_held_time(), through, released)
+            self._released(released)
+
+    def _released(self, released: list[tuple[int, float, float]]) -> None:
+        """Record the latencies of the frames ``released`` (robot, arrival, the time their
+        hold ended; gateway s), now applied; mark their robots to publish."""
         done = self.clock()
         for rid, arrival, trigger in released:  # the newest applied arrival per robot
             self.counters.observe("reorder_hold", max(trigger - arrival, 0.0))
@@ -393,7 +452,6 @@ class EstimatorFeed:
             if self.est.has_robot(rid):
                 prev = self._held.get(rid)
                 self._held[rid] = (max(prev[0], arrival) if prev else arrival, done)
-        return k
 
     def _pose(self, e: Any, fleet_now: float) -> dict[str, Any]:
         rid = e.robot
@@ -501,4 +559,25 @@ def _correction(event: EstimatorEvent | OdometryRun) -> bool:
 def _no_fix(robot: int, status: dict[str, Any], fleet_now: float) -> dict[str, Any]:
     return no_fix_pose_object(
         robot, status["t"], fleet_now, status["reason"], status["anchors"], status["rejoin"]
+    )
+
+
+def _load(feed: EstimatorFeed) -> None:
+    """Build the estimator and load its kernels on the worker (``phase`` then ``ready``)."""
+    from gateway.estimator.warm import warm_up
+
+    t0 = time.monotonic()
+    feed.est  # noqa: B018 - builds the estimator (imports numba)
+    warm_s = warm_up()
+    feed.on_ready()
+    feed.phase = "ready"
+    feed.heartbeat = time.monotonic()
+    from gateway.estimator import compiled
+
+    log.info(
+        "estimator_kernels_ready",
+        kernels=compiled.SOURCE,  # "aot": the library zigloc warm-up built; "jit": numba
+        seconds=round(time.monotonic() - t0, 2),
+        warm_up_s=round(warm_s, 2),
+        queued=len(feed.queue),
     )

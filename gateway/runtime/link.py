@@ -30,6 +30,7 @@ log = structlog.get_logger("zigloc.daemon")
 
 BOOT_TOGGLE_STEP_S = 0.15  # DTR/RTS sequence step (zigpy-znp's timing)
 REOPEN_PAUSE_S = 0.2  # after a session ends, before the port is opened again
+READ_TICK_S = 0.002  # how often the loop tells the estimator up to when the radio is read
 LINK_COUNTERS = (
     "port_opens",
     "port_open_failures",
@@ -251,3 +252,16 @@ class RadioLink:
             self._set_phase(Phase.RECOVERING, "radio: not answering, recovering")
             self._device_changed(False)
             return await self.driver.recover(client)
+
+
+async def read_through_loop(link: RadioLink, read_through: Callable[[float], None]) -> None:
+    """Every ``READ_TICK_S``: when the radio's port holds no unread byte, every frame that
+    reached it before now was read and put (a loop turn runs its reader callbacks before its
+    timers; a frame is parsed and put within the callback that read it), so
+    ``read_through(now)`` (gateway monotonic s): the reorder buffer's clock. A port that cannot
+    say (``RadioClient.unread`` None) never moves it; a loop that stalls moves it late."""
+    while True:
+        await asyncio.sleep(READ_TICK_S)
+        client = link.client
+        if (client.unread() if client is not None else 0) == 0:
+            read_through(time.monotonic())
