@@ -29,6 +29,7 @@ class RadioClient(asyncio.Protocol, abc.ABC):
     ) -> None:
         self.on_lost = on_lost
         self.on_bytes = on_bytes
+        self.on_read: Callable[[], None] | None = None  # after a read's frames are dispatched
         self.transport: asyncio.BaseTransport | None = None
         self.connected = asyncio.Event()
         self.closed = asyncio.Event()
@@ -52,6 +53,8 @@ class RadioClient(asyncio.Protocol, abc.ABC):
         if self.on_bytes:
             self.on_bytes(data)
         self._received(data)
+        if self.on_read:
+            self.on_read()
 
     # --- for subclasses ------------------------------------------------------------------
     def _made(self) -> None:

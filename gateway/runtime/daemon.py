@@ -106,6 +106,7 @@ class Daemon:
             else None
         )
         self.link = RadioLink(cfg, self.pipeline, self.bus, self._on_bytes, self._on_phase)
+        self.link.read_through = self.feed.read_through  # the reorder buffer's clock
         if cfg.radio.protocol == "znp" and cfg.network.manage:
             self.link.driver.keeper = self.network  # type: ignore[attr-defined]
         self.exit_code = 0
@@ -204,7 +205,7 @@ class Daemon:
             link_task,
             asyncio.create_task(self._notify_loop(), name="notify"),
             asyncio.create_task(self._snapshot_loop(), name="snapshot"),
-            asyncio.create_task(read_through_loop(self.link, self.feed.read_through), name="read"),
+            asyncio.create_task(read_through_loop(self.link), name="read-through"),
         ]
         if self.mqtt is not None:
             tasks.append(

@@ -208,7 +208,7 @@ class ReleaseClock:
         self.through = now
         if now >= self.due_at:
             with self.cv:
-                self.cv.notify()
+                self.cv.notify()  # a no-op when the worker is busy: it checks ``due`` next
 
     def advance(self, est: StreamingEstimator, scale: float, through: float) -> bool:
         """Release from ``est`` what its window held until ``through`` (gateway s) if that
@@ -435,16 +435,14 @@ class EstimatorFeed:
         return k
 
     def _advance(self, through: float) -> None:
-        """Release what the reorder window held until ``through`` (gateway s; its frames'
-        hold ends then) and record their latencies."""
+        """Release what the window held until ``through`` (gateway s), latencies recorded."""
         if self.release.advance(self.est, self.clock_scale, through):
             released: list[tuple[int, float, float]] = []
             self._in_buffer.release(self.est.oldest_held_time(), through, released)
             self._released(released)
 
     def _released(self, released: list[tuple[int, float, float]]) -> None:
-        """Record the latencies of the frames ``released`` (robot, arrival, the time their
-        hold ended; gateway s), now applied; mark their robots to publish."""
+        """Latencies of the frames ``released`` (robot, arrival, hold end; s); mark to publish."""
         done = self.clock()
         for rid, arrival, trigger in released:  # the newest applied arrival per robot
             self.counters.observe("reorder_hold", max(trigger - arrival, 0.0))
@@ -479,7 +477,9 @@ class EstimatorFeed:
             for rid in self._held
             if now - self.last_published.get(rid, -math.inf) >= self.min_publish_gap
         ]
-        out = []
+        out: list[dict[str, Any]] = []
+        if not due:
+            return out
         ests = self.est.estimate(robots=due)
         fleet_now = self.fleet_now()
         for rid, e in ests.items():

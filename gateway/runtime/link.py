@@ -9,6 +9,7 @@ recovering when pings go unanswered. The radio going up or down is published on 
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -30,7 +31,7 @@ log = structlog.get_logger("zigloc.daemon")
 
 BOOT_TOGGLE_STEP_S = 0.15  # DTR/RTS sequence step (zigpy-znp's timing)
 REOPEN_PAUSE_S = 0.2  # after a session ends, before the port is opened again
-READ_TICK_S = 0.002  # how often the loop tells the estimator up to when the radio is read
+READ_TICK_S = 0.01  # with no read for this long, the loop still says up to when it has read
 LINK_COUNTERS = (
     "port_opens",
     "port_open_failures",
@@ -57,6 +58,10 @@ class RadioLink:
         self.bus = bus
         self.on_bytes = on_bytes
         self.on_phase = on_phase
+        # gateway monotonic s -> None: every frame that reached the port before was put (the
+        # daemon: the estimator feed's reorder clock); and when that was last said
+        self.read_through: Callable[[float], None] = lambda now: None
+        self.read_through_at = -math.inf
         self.driver = DRIVERS[cfg.radio.protocol](cfg.radio)
         self.phase = Phase.DISCONNECTED
         self.status_text = "starting"
@@ -130,9 +135,19 @@ class RadioLink:
             rtscts=s.rtscts,
             exclusive=s.exclusive,
         )
+        client.on_read = self.check_read_through
         if spec.is_serial and s.boot_toggle:
             await self._boot_toggle(client)
         return client
+
+    def check_read_through(self) -> None:
+        """After a read's frames were put, or on the loop's tick: when the port holds no unread
+        byte, every frame that reached it before now was read and put (``read_through``).
+        A port that cannot say (``RadioClient.unread`` None) never says so."""
+        client = self.client
+        if (client.unread() if client is not None else 0) == 0:
+            self.read_through_at = now = time.monotonic()
+            self.read_through(now)
 
     async def _boot_toggle(self, client: RadioClient) -> None:
         """(DTR, RTS) = (F,F), (F,T), (F,F): bootloader-entry-avoiding toggle; a pty refuses."""
@@ -254,14 +269,12 @@ class RadioLink:
             return await self.driver.recover(client)
 
 
-async def read_through_loop(link: RadioLink, read_through: Callable[[float], None]) -> None:
-    """Every ``READ_TICK_S``: when the radio's port holds no unread byte, every frame that
-    reached it before now was read and put (a loop turn runs its reader callbacks before its
-    timers; a frame is parsed and put within the callback that read it), so
-    ``read_through(now)`` (gateway monotonic s): the reorder buffer's clock. A port that cannot
-    say (``RadioClient.unread`` None) never moves it; a loop that stalls moves it late."""
+async def read_through_loop(link: RadioLink) -> None:
+    """With no read for ``READ_TICK_S``, the loop still says up to when the radio is read
+    (``RadioLink.check_read_through``), so a frame leaves the reorder buffer on time when no
+    later one arrives. A loop turn runs its reader callbacks to the end (frames parsed and put)
+    before this task's next step; a loop that stalls says it late."""
     while True:
         await asyncio.sleep(READ_TICK_S)
-        client = link.client
-        if (client.unread() if client is not None else 0) == 0:
-            read_through(time.monotonic())
+        if time.monotonic() - link.read_through_at >= READ_TICK_S:
+            link.check_read_through()
