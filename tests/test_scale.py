@@ -443,3 +443,21 @@ def test_the_last_frames_of_a_world_are_published_a_window_after_they_were_sent(
         assert got, f"robot {r}: no pose of its last sample ({t_last:.3f} s) came out"
         # sent at world time ``sent``: the window (0.3 s) and the slack of a loaded machine
         assert got[0] - offset - sent <= 0.3 + 0.5, (r, got[0] - offset - sent)
+
+
+def test_a_full_odometry_batch_is_sent_with_the_sample_that_filled_it() -> None:
+    """The fake's worlds: a message of ``ODOM_BATCH`` samples goes out at its newest sample's
+    time, in time order with every other packet (the fake sends packets in list order, the
+    bench measures from their times). It went out with the next sample instead, a sample
+    period after the time it carried: at 10 Hz, 100 ms late, and the robot's clock offset
+    learned from it 100 ms too large until its first observation."""
+    from gateway.worlds.robots import ODOM_BATCH
+
+    packets = parse_world("areas:40", duration=6.0).packets
+    times = [p.t for p in packets if p.t < 5.0]  # the world's end flushes what is pending
+    assert times == sorted(times), "packets out of time order"
+    full = [p for p in packets if len(getattr(p.message, "samples", ())) == ODOM_BATCH]
+    assert len(full) > 100
+    for p in full:
+        newest = p.message.t + p.message.samples[-1].dt
+        assert abs(p.t - newest) < 0.002, (p.robot, p.t, newest)

@@ -1,6 +1,7 @@
 """Turn a world's event stream into the radio messages robot firmware would send (SPEC.md).
 
-Odometry is batched (up to :data:`ODOM_BATCH` samples or :data:`ODOM_BATCH_SPAN_S` of time) and a
+Odometry is batched (up to :data:`ODOM_BATCH` samples or :data:`ODOM_BATCH_SPAN_S` of time; a full
+batch goes with the sample that filled it, as ``firmware_spec/c/example_node.c`` sends it) and a
 robot's pending odometry is always sent before its next observation message, as firmware does.
 Robot clocks count milliseconds from ``epoch`` (the world's start).
 """
@@ -176,15 +177,13 @@ class _Firmware:
 
     def odometry(self, e: ev.Odometry) -> Iterator[Packet]:
         r, batch = e.robot, self.pending[e.robot]
-        if batch and (
-            len(batch) >= ODOM_BATCH
-            or e.t - batch[0].t > self.batch_span_s
-            or e.t - batch[0].t > MAX_BATCH_AGE_S
-        ):
-            yield from self.flush(r)
+        if batch and (e.t - batch[0].t > self.batch_span_s or e.t - batch[0].t > MAX_BATCH_AGE_S):
+            yield from self.flush(r)  # this sample would stretch the batch past its span
         if not self.pending[r]:
             heapq.heappush(self.timers, (e.t, r))
         self.pending[r].append(e)
+        if len(self.pending[r]) >= ODOM_BATCH:  # full: sent with the sample that filled it
+            yield from self.flush(r)
 
     def observations(self, e: ev.Observations) -> Iterator[Packet]:
         r = e.robot
