@@ -1,6 +1,6 @@
 """The site against the real daemon and fake coordinator on the demo world, whose truth is
-known: every true zone crossing gives one ZONE event within 1 s (plus what the estimate's own
-offset across the edge makes it), with no flapping; robots gone offline leave their zones; the MQTT
+known, as a surveyed site (its landmarks on the plan): every true zone crossing gives one ZONE
+event within 1 s of the truth, with no flapping; robots gone offline leave their zones; the MQTT
 bridge (a real Mosquitto) follows the events on ``robot_<id>/zone``, ``bridge/event``, the
 Home Assistant zone sensor and the tracker's ``in_zones``; ZONES, HISTORY and the CLI answer;
 a kill -9 keeps every committed history batch."""
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gateway.tools.demo import site_toml, write_config
+from gateway.tools.demo import site_toml, write_config, write_survey
 from gateway.worlds.sim import scenario_config
 from gateway.worlds.world import parse_world
 from tests.conftest import ROOT, Broker, Proc, Rig, control, wait_for
@@ -27,16 +27,15 @@ from tests.test_mqtt import Subscriber
 WORLD = "sim:mrclam-arena"
 DURATION_S = 90.0
 SPEED = 2.0  # replay speed: the estimator keeps up on a busy 2-core machine
-TOLERANCE_S = 1.0  # the tracker's own allowance: dwell (0.5 s) plus the pose period
+TOLERANCE_S = 1.0  # every true crossing's event within this of the truth (the issue's bound)
 BRIEF_S = 1.0  # true visits shorter than this may be skipped (the dwell is 0.5 s)
 SHALLOW_M = 0.1  # ... and visits never deeper than this (about 2.5 sigma of the estimate)
-# The tracker sees the estimate, not the truth: where the estimate sits e metres off the truth
-# across an edge the robot crosses at v m/s, its crossing is e / v seconds off the true one (the
-# arena's robots cross at 5-10 cm/s, the estimate is 4-8 cm RMS off: 0.5-1.5 s). Each crossing's
-# window is TOLERANCE_S plus that, with e measured from the poses the daemon published.
 OFFLINE_S = 10.0  # [registry] offline_after_s: robots silent this long leave their zones
-MAX_OFFSET_M = 0.25  # the estimate across an edge at a crossing: 3x its worst RMS error
-MIN_NORMAL_SPEED = 0.02  # m/s: slower crossings get the window of this speed
+# The tracker sees the estimate, not the truth: an estimate e metres off across an edge the
+# robot crosses at v m/s crosses it e / v seconds off the true crossing. The arena's robots cross
+# at 5-10 cm/s; on the surveyed site the estimate is within 3 cm across the edges (0.3-0.6 s),
+# so the flat 1 s holds. (Mapping the landmarks too, it is 4-8 cm RMS off: 0.5-1.5 s.)
+MAX_OFFSET_M = 0.08  # the estimate across an edge at a crossing: ~3x its RMS error there
 
 
 def boundary_distance(zone, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -54,24 +53,17 @@ def signed_distance(zone, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return boundary_distance(zone, x, y) * np.where(zone.contains(x, y), 1.0, -1.0)
 
 
-def crossing_window(zone, track: np.ndarray, poses: list[dict], t: float) -> tuple[float, float]:
-    """The matching window (s) for a true crossing of ``zone`` at world time ``t`` by the
-    robot whose truth is ``track`` (rows t, x, y, ...) and published mode-3 ``poses``, and
-    the estimate's offset across the edge there (m): the median over the poses within 1 s
-    of ``t`` of (estimate's signed distance - truth's), divided by the truth's speed across
-    the edge over +-0.5 s."""
+def edge_offset(zone, track: np.ndarray, poses: list[dict], t: float) -> float:
+    """The estimate's offset (m) across the edge of ``zone`` at a true crossing at world time
+    ``t`` by the robot whose truth is ``track`` (rows t, x, y, ...): the median, over its
+    published mode-3 ``poses`` within 1 s of ``t``, of (estimate's signed distance - truth's)."""
     near = [p for p in poses if abs(p["robot_time"] - t) <= 1.0]
     if t <= 0 or not near:
-        return TOLERANCE_S, 0.0
+        return 0.0
     pt = np.array([p["robot_time"] for p in near])
     k = np.clip(np.searchsorted(track[:, 0], pt), 0, len(track) - 1)
     est = signed_distance(zone, np.array([p["x"] for p in near]), np.array([p["y"] for p in near]))
-    offset = float(np.median(est - signed_distance(zone, track[k, 1], track[k, 2])))
-    i0, i1 = np.searchsorted(track[:, 0], [t - 0.5, t + 0.5])
-    i1 = min(i1, len(track) - 1)
-    ends = signed_distance(zone, track[[i0, i1], 1], track[[i0, i1], 2])
-    speed = abs(ends[1] - ends[0]) / max(track[i1, 0] - track[i0, 0], 1e-9)
-    return TOLERANCE_S + abs(offset) / max(speed, MIN_NORMAL_SPEED), offset
+    return float(np.median(est - signed_distance(zone, track[k, 1], track[k, 2])))
 
 
 def true_crossings(zones, tracks: dict) -> list[tuple[int, str, str, float, bool]]:
@@ -139,7 +131,9 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
 ) -> None:
     cfg = tmp_path / "site.toml"
     filt = scenario_config("mrclam-arena").model_dump(include={"motion", "sensor", "robot_sensor"})
-    write_config(cfg, filt, "pso-fastslam", "generic")
+    # A site with zones is a surveyed site: its landmarks are on the plan (``[map] landmarks``).
+    survey = write_survey(tmp_path / "hall.csv", WORLD)
+    write_config(cfg, filt, "pso-fastslam", "generic", survey=survey)
     # offline 10 s after the world ends: after the zone checks (done within a few seconds)
     text = cfg.read_text()
     assert "offline_after_s = 15.0" in text
@@ -176,8 +170,7 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     rig.wait_running(60)
     wait_for(lambda: control(rig.ctl, "stats")["finished"], 180, "world finished")
     wait_for(lambda: rig.request("STATUS")["counters"]["feed"]["depth"] == 0, 30, "queue drained")
-    # --- every true crossing: one event, same robot, zone and direction, within 1 s (plus --
-    # --- the estimate's own offset across the edge over the robot's speed across it) --------
+    # --- every true crossing: one event, same robot, zone and direction, within 1 s ----------
     truth = true_crossings(zones, tracks)
     assert sum(not c[4] for c in truth) >= 5, (
         truth
@@ -187,13 +180,12 @@ def test_zone_events_match_the_truth_and_history_survives_kill_9(
     unmatched, missed, lags, offsets = list(crossed), [], [], []
     for rid, zone, kind, t, optional in truth:
         mine = [p for p in published if p["robot"] == rid]
-        window, offset = crossing_window(by_name[zone], tracks[rid], mine, t)
         near = [e for e in unmatched if (e["robot"], e["zone"], e["event"]) == (rid, zone, kind)
-                and abs(e["robot_time"] - t) <= window]  # fmt: skip
+                and abs(e["robot_time"] - t) <= TOLERANCE_S]  # fmt: skip
         if not optional:
-            offsets.append(offset)
+            offsets.append(edge_offset(by_name[zone], tracks[rid], mine, t))
         if len(near) > 1 or (not near and not optional):
-            missed.append((rid, zone, kind, t, round(window, 2)))
+            missed.append((rid, zone, kind, t))
         elif near:
             lags.append(near[0]["robot_time"] - t)
             unmatched.remove(near[0])

@@ -43,6 +43,17 @@ def site_toml(world: str) -> str:
     )
 
 
+def write_survey(path: Path, world: str) -> Path:
+    """A surveyed site's landmark file (``[map] landmarks``) for ``world``: its landmarks where
+    the world put them (map frame, m), each to 1 mm. Returns ``path``."""
+    from gateway.datasets.survey import format_survey
+    from gateway.worlds.world import parse_world
+
+    lms = parse_world(world).landmarks
+    path.write_text(format_survey({k: (v, 1e-6 * np.eye(2)) for k, v in lms.items()}))
+    return path
+
+
 def _web_port(wanted: int) -> int:
     """``wanted`` if it is free on loopback (0: any), else a free one."""
     for port in (wanted, 0):
@@ -122,12 +133,7 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.no_start_poses:
         # No start poses: the site's surveyed landmarks frame the poses (the world's own), so
         # the robots join by search and the errors stay comparable with the truth.
-        from gateway.datasets.survey import format_survey
-        from gateway.worlds.world import parse_world
-
-        lms = parse_world(world).landmarks
-        survey = tmp / "hall.csv"
-        survey.write_text(format_survey({k: (v, 1e-6 * np.eye(2)) for k, v in lms.items()}))
+        survey = write_survey(tmp / "hall.csv", world)
     fox_port = None
     if getattr(args, "foxglove_port", None) is not None:
         fox_port = _web_port(args.foxglove_port)
