@@ -24,6 +24,7 @@ issue 21: ``fake-coordinator --range-only`` and ``eval mrclam --range-only``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import subprocess
@@ -40,7 +41,7 @@ sys.path.insert(0, str(ROOT))
 
 from _util import wait  # noqa: E402
 
-from gateway.api.client import DaemonClient  # noqa: E402
+from gateway.api.client import DaemonClient, DaemonNotRunning  # noqa: E402
 from gateway.datasets import mrclam  # noqa: E402
 from gateway.datasets.survey import format_survey  # noqa: E402
 from gateway.fake.coordinator import control  # noqa: E402
@@ -96,8 +97,15 @@ def stream_poses(tmp: Path, cfg: Path, a: argparse.Namespace) -> tuple[dict, dic
     )  # fmt: skip
     poses: dict[int, list[tuple[float, float, float]]] = {}
     try:
-        wait(lambda: sock.exists(), 60, "daemon socket")
-        c = DaemonClient(str(sock))
+        clients: list[DaemonClient] = []
+
+        def connected() -> bool:  # the socket's file exists a moment before it listens
+            with contextlib.suppress(DaemonNotRunning):
+                clients.append(DaemonClient(str(sock)))
+            return bool(clients)
+
+        wait(connected, 60, "daemon socket")
+        c = clients[0]
         c.send({"class": "WATCH", "rate": 1000, "events": ["pose"]})
         c.sock.settimeout(1.0)
         # The daemon may fall behind the world (a backlog it works through later): wait for
