@@ -200,13 +200,14 @@ class ReleaseClock:
         self.through = -math.inf  # gateway s (event loop); -inf: no clock, frames release
         self.used = -math.inf  # gateway s: the newest ``through`` the worker released by
         self.due_at = math.inf  # gateway s: when the clock releases the oldest held event
+        self.idle = False  # the worker waits on ``cv`` (else it checks ``due`` before waiting)
 
     def read_through(self, now: float) -> None:
         """Every frame that reached the gateway before ``now`` (monotonic s) was put (the
         event loop's word, ``runtime.link.read_through_loop``). Wakes the worker when that
         releases its oldest held event."""
         self.through = now
-        if now >= self.due_at:
+        if now >= self.due_at and self.idle:
             with self.cv:
                 self.cv.notify()  # a no-op when the worker is busy: it checks ``due`` next
 
@@ -365,13 +366,14 @@ class EstimatorFeed:
             return
         while True:
             with self.cv:
+                self.release.idle = True  # before ``due`` is checked: no word is missed
                 while not self.queue and not self._stop and not self.release.due():
-                    # Held poses (rate-limited) go out when their gap has passed, even if no
-                    # further event arrives: the last estimate of a robot is always published.
+                    # Held (rate-limited) poses go out when their gap has passed, no event needed
                     self.cv.wait(timeout=self.min_publish_gap if self._held else 1.0)
                     self.heartbeat = time.monotonic()
                     if self._held and not self.queue:
                         break
+                self.release.idle = False
                 if self._stop:
                     return
                 batch = list(self.queue)
@@ -387,9 +389,8 @@ class EstimatorFeed:
                 self.heartbeat = time.monotonic()
 
     def _process(self, batch: list[Queued], through: float = -math.inf) -> None:
-        """Apply ``batch``, then release what the window held until ``through`` (gateway s,
-        ``read_through``); publish what was estimated after every ``PUBLISH_EVERY_S`` of work:
-        a long batch (the estimator behind) does not hold its first frames' poses."""
+        """Apply ``batch``, release what the window held until ``through`` (gateway s); publish
+        after every ``PUBLISH_EVERY_S`` of work: a long batch does not hold its first poses."""
         if len(batch) > self.merge_backlog:  # behind: one event per robot's queued commands
             batch, merged = merge_odometry(batch)
             self.counters["merged_odometry"] += merged
