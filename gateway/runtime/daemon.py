@@ -106,7 +106,7 @@ class Daemon:
             else None
         )
         self.link = RadioLink(cfg, self.pipeline, self.bus, self._on_bytes, self._on_phase)
-        self.link.read_through = self.feed.read_through  # the reorder buffer's clock
+        self.link.read_through = self.feed.release.read_through  # the reorder buffer's clock
         if cfg.radio.protocol == "znp" and cfg.network.manage:
             self.link.driver.keeper = self.network  # type: ignore[attr-defined]
         self.exit_code = 0

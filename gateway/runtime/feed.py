@@ -16,9 +16,9 @@ The worker publishes poses (at most ``publish_hz`` per robot) through a callback
 frame-arrival -> pose-published latency.
 
 The reorder buffer's clock: the event loop tells the feed up to when the radio's input is read
-(``read_through``); the worker releases by that clock what the reorder window held, so a frame
-leaves the buffer its window after its due time even when no later frame arrives to push the
-buffer's horizon past it (``ReleaseClock``; with none given, only later frames release it).
+(``ReleaseClock.read_through``); the worker releases by that clock what the reorder window
+held, so a frame leaves the buffer its window after its due time even when no later frame
+arrives to push the buffer's horizon past it (with no clock, only later frames release it).
 
 Start-up: the estimator (numpy, numba's compiled kernels, LLVM) is built on first use of
 :attr:`EstimatorFeed.est`. The daemon lets its worker thread do that (``start``): the worker
@@ -175,15 +175,26 @@ class BufferedFrames:
         heapq.heappush(self.heap, (due, arrival, robot))
 
     def release(
-        self, oldest_held: float, trigger: float, out: list[tuple[int, float, float]]
+        self,
+        oldest_held: float,
+        trigger: float,
+        out: list[tuple[int, float, float]],
+        clock: tuple[float, float] | None = None,
     ) -> None:
-        """Append (robot, arrival, ``trigger``) for every frame due before ``oldest_held`` (the
-        estimator has applied it); ``trigger``, the arrival of the frame whose event released
-        it, ends its reorder hold."""
+        """Append (robot, arrival, end of its hold) for every frame due before ``oldest_held``
+        (the estimator has applied it). ``trigger``, the arrival of the frame whose event
+        released it, ends its reorder hold; released by the clock (``clock``: the window s, the
+        clock scale), the hold ends at the frame's deadline if ``trigger`` (the clock's word)
+        is later: the worker was behind, and that wait is frame -> estimate."""
         heap = self.heap
         while heap and heap[0][0] < oldest_held:
-            _, arrival, rid = heapq.heappop(heap)
-            out.append((rid, arrival, trigger))
+            due, arrival, rid = heapq.heappop(heap)
+            end = (
+                trigger
+                if clock is None
+                else min(trigger, ReleaseClock.wall(due + clock[0], clock[1], clock[0]))
+            )
+            out.append((rid, arrival, end))
 
 
 class ReleaseClock:
@@ -269,7 +280,6 @@ class EstimatorFeed:
         self._held: dict[int, tuple[float, float]] = {}
         self._in_buffer = BufferedFrames()
         self.release = ReleaseClock(self.cv)
-        self.read_through = self.release.read_through  # the event loop's clock (above)
         self._command_delay_s = config.motion.command_delay_s
         self.counters = FeedCounters()
         self.heartbeat = time.monotonic()
@@ -439,7 +449,8 @@ class EstimatorFeed:
         """Release what the window held until ``through`` (gateway s), latencies recorded."""
         if self.release.advance(self.est, self.clock_scale, through):
             released: list[tuple[int, float, float]] = []
-            self._in_buffer.release(self.est.oldest_held_time(), through, released)
+            clock = (self.est.buffer.window, self.clock_scale)
+            self._in_buffer.release(self.est.oldest_held_time(), through, released, clock)
             self._released(released)
 
     def _released(self, released: list[tuple[int, float, float]]) -> None:
