@@ -469,10 +469,10 @@ def frame_fix(
     mean, cov = np.empty(3), np.empty((3, 3))
     kernels.pose_mixture(w, rp.xbar, rp.sigma, mean, cov)
     idx = np.array([tm.slots[o.subject] for o in seen])
-    mu = tm.lm_mu[:, idx]
-    m = np.einsum("n,nla->la", w, mu)
-    e = mu - m
-    P = np.einsum("n,nlab->lab", w, tm.lm_P[:, idx]) + np.einsum("n,nla,nlb->lab", w, e, e)
+    mu = tm.lm_mu[:, idx]  # (N,K,2)
+    m = np.tensordot(w, mu, 1)
+    e = (mu - m).transpose(1, 0, 2)  # (K,N,2)
+    P = np.tensordot(w, tm.lm_P[:, idx], 1) + (e.transpose(0, 2, 1) * w) @ e
     z, r11, r22 = seen_z
     return frame_gains(mean, cov, m, P, z, r11, r22, be.config.sensor.gate_nis)
 

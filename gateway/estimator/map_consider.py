@@ -56,7 +56,7 @@ class MapConsider:
     """Per landmark (``index``: landmark id -> slot): the information-weighted sum of the
     observers' sigmas (m, ``sd_sum``), the weights' sum (1/m^2, ``weight``) and the summed
     per-axis measurement information (1/m^2, ``info``); per robot, its pose error's gains on
-    the landmarks' errors (``gains``: (slots, 3, 2), rad/m in the heading row) and the
+    the landmarks' errors (``gains``: (3, slots, 2), rad/m in the heading row) and the
     covariance (3,3; m^2, m rad, rad^2) added to its reported pose covariance
     (``robot_cov``)."""
 
@@ -110,25 +110,28 @@ class MapConsider:
             np.add.at(self.info, idx, info)
 
     def fixed(self, rid: int, lids: list[int], keep: np.ndarray, gains: np.ndarray) -> None:
-        """Robot ``rid``'s frame placed it by landmarks ``lids``: of its earlier gains it keeps
-        ``keep @ B`` (``keep`` (3,3): ``I - K H``), and takes ``gains`` (K,3,2: ``-K_l H_m,l``)
-        on theirs; its added covariance follows (the class docstring's ``c c^T + sum_l B_l
-        B_l^T / info_l``, over the landmarks sighted so far)."""
+        """Robot ``rid``'s frame placed it by landmarks ``lids`` (each once): of its earlier
+        gains it keeps ``keep @ B`` (``keep`` (3,3): ``I - K H``), and takes ``gains``
+        (K,3,2: ``-K_l H_m,l``) on theirs; its added covariance follows (the class docstring's
+        ``c c^T + sum_l B_l B_l^T / info_l``, over the landmarks sighted so far)."""
         idx = self._slots(lids)
         size = self.info.shape[0]
-        B = self.gains.get(rid, np.zeros((0, 3, 2)))
-        if B.shape[0] < size:
-            B = np.concatenate([B, np.zeros((size - B.shape[0], 3, 2))])
-        B = np.einsum("ab,lbc->lac", keep, B)
-        np.add.at(B, idx, gains)
-        self.gains[rid] = B
-        self.robot_cov[rid] = self._inherited(B)
+        G = self.gains.get(rid, np.zeros((3, 0, 2)))  # B_l as G[:, l, :]
+        if G.shape[1] < size:
+            G = np.concatenate([G, np.zeros((3, size - G.shape[1], 2))], axis=1)
+        G = (keep @ G.reshape(3, -1)).reshape(3, size, 2)
+        G[:, idx] += gains.transpose(1, 0, 2)
+        self.gains[rid] = G
+        self.robot_cov[rid] = self._inherited(G)
 
-    def _inherited(self, B: np.ndarray) -> np.ndarray:
-        on = np.flatnonzero(self.weight[: B.shape[0]] > 0)
-        Bl = B[on]
-        c = np.einsum("lab,l->ab", Bl, self.sd_sum[on] / self.weight[on])
-        return c @ c.T + np.einsum("lab,l,lcb->ac", Bl, 1.0 / self.info[on], Bl)
+    def _inherited(self, G: np.ndarray) -> np.ndarray:
+        """``c c^T + sum_l B_l B_l^T / info_l`` for gains ``G`` (3, slots, 2)."""
+        on = self.weight > 0
+        sd = np.divide(self.sd_sum, self.weight, out=np.zeros_like(self.sd_sum), where=on)
+        meas = np.divide(1.0, self.info, out=np.zeros_like(self.info), where=on)
+        c = G.transpose(0, 2, 1) @ sd  # (3,2)
+        flat = G.reshape(3, -1)
+        return c @ c.T + (flat * np.repeat(meas, 2)) @ flat.T
 
     def forget(self, rid: int) -> None:
         """Robot ``rid`` was placed anew (a reset pose): it owes the map nothing yet."""
@@ -149,11 +152,11 @@ class MapConsider:
                 out.sd_sum[j], out.weight[j] = src.sd_sum[i], src.weight[i]
                 out.info[j] = src.info[i]
         for src in (other, self):  # each robot's gains moved to the merged slots
-            for rid, B in src.gains.items():
-                moved = np.zeros((size, 3, 2))
+            for rid, G in src.gains.items():
+                moved = np.zeros((3, size, 2))
                 for lid, i in src.index.items():
-                    if i < B.shape[0]:
-                        moved[out.index[lid]] = B[i]
+                    if i < G.shape[1]:
+                        moved[:, out.index[lid]] = G[:, i]
                 out.gains[rid] = moved
         out.robot_cov = other.robot_cov | self.robot_cov
         return out
@@ -210,15 +213,21 @@ def frame_gains(
     H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
     H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
     Hm = -H[:, :, :2]  # d(range, bearing) / d(landmark x, y)
-    Rm = np.einsum("kab,kbc,kdc->kad", Hm, lm_cov, Hm)
+    Rm = Hm @ lm_cov @ Hm.transpose(0, 2, 1)
     Rm[:, 0, 0] += r11
     Rm[:, 1, 1] += r22
-    S = Rm + np.einsum("kab,bc,kdc->kad", H, cov, H)
+    S = Rm + H @ cov @ H.transpose(0, 2, 1)
     db = z[:, 1] - (np.arctan2(dy, dx) - mean[2])
     nu = np.stack([z[:, 0] - r, np.arctan2(np.sin(db), np.cos(db))], axis=1)
-    kept = np.einsum("ka,kab,kb->k", nu, np.linalg.inv(S), nu) <= gate
-    HtRi = np.einsum("kba,kbc->kac", H, np.linalg.inv(Rm)) * kept[:, None, None]
+    kept = (nu[:, None, :] @ inv2(S) @ nu[:, :, None])[:, 0, 0] <= gate
+    HtRi = H.transpose(0, 2, 1) @ inv2(Rm) * kept[:, None, None]  # (K,3,2)
     prior_info = np.linalg.inv(cov + POSE_FLOOR)
-    post = np.linalg.inv(prior_info + np.einsum("kab,kbc->ac", HtRi, H))
-    K = np.einsum("ab,kbc->kac", post, HtRi)  # (K,3,2)
-    return post @ prior_info, -np.einsum("kab,kbc->kac", K, Hm)
+    post = np.linalg.inv(prior_info + (HtRi @ H).sum(0))
+    return post @ prior_info, -(post @ HtRi) @ Hm
+
+
+def inv2(A: np.ndarray) -> np.ndarray:
+    """The inverses of 2x2 matrices ``A`` (K,2,2), in closed form."""
+    a, b, c, d = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
+    out = np.stack([d, -b, -c, a], axis=1).reshape(-1, 2, 2)
+    return out / (a * d - b * c)[:, None, None]
