@@ -166,27 +166,3 @@ def test_fault_free_robots_carry_the_map_error_their_fixes_inherit() -> None:
     own NEES2 0.60-5.18, mean 2.27: a robot is as consistent as the map it is placed by)."""
     per_seed = [arena_robot_nees(seed) for seed in (0, 2)]
     assert 1.3 < np.mean(per_seed) < 3.0, per_seed
-
-
-def test_the_first_frame_after_a_gap_does_not_leave_the_gaps_spread_in_the_map() -> None:
-    """A robot that mapped three landmarks loses the radio for 6 s: its pose is spread by the
-    gap (about 0.3 m), and the first frame after it places the robot against them again. That
-    spread is not an error the robot keeps, so the landmarks' world-frame sigmas stay. (With
-    the frame's prior as the observer's error they grew 22-34 % from one sighting of 41.)"""
-    cfg = scenario_config("mrclam-arena", particles=50, seed=0)
-    est = StreamingEstimator(cfg, "pso-fastslam")
-    est.add_robot(1, 0.0, (0.0, 0.0, 0.0))
-    frame = [Obs(101, False, 2.0, 0.0), Obs(102, False, 2.5, 0.4), Obs(103, False, 3.0, -0.4)]
-    t = 0.0
-    for _ in range(40):
-        t += 0.38
-        est.odometry(1, t - 0.01, 0.0, 0.0)
-        est.observe(1, t, frame)
-    est.flush()
-    mc = est.backend.consider
-    before = np.array([mc.landmark_var(lid) for lid in (101, 102, 103)])
-    est.observe(1, t + 6.0, frame, after_loss=True)
-    est.flush()
-    assert est.counters.gaps == 1
-    after = np.array([mc.landmark_var(lid) for lid in (101, 102, 103)])
-    assert (after < 1.05 * before).all(), after / before

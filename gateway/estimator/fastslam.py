@@ -95,7 +95,6 @@ class RobotPoses:
     updates: int = 0
     roughen_until: float = -np.inf  # robot clock (s) until which resampling regularizes it
     gap_posterior: GapPosterior | None = None  # the served covariance's floor after a gap
-    spread_unplaced: bool = False  # spread (a gap) and no landmark frame has placed it since
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
 
 
@@ -199,7 +198,6 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         rp.xbar[:, 2] = wrap(rp.xbar[:, 2])
         rp.sigma += half
         rp.roughen_until = rp.t + self.config.roughen_window_s
-        rp.spread_unplaced = True
 
     # --- estimates ---------------------------------------------------------------------
     def robot_estimate(self, rid: int, t: float) -> RobotEstimate:
@@ -289,9 +287,6 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         rp.xbar = x
         rp.sigma = np.zeros_like(rp.sigma)
         if prior_xy_cov is not None:
-            if rp.spread_unplaced:  # the prior is the gap's spread, which this frame removed
-                prior_xy_cov = position_mixture_cov(rp, tm.weights())
-                rp.spread_unplaced = False
             record_sightings(self, rid, rp, lm_obs, prior_xy_cov)
         if fix is not None:
             self.consider.fixed(rid, [o.subject for o in seen], *fix)

@@ -188,11 +188,6 @@ def observer_cov(prior_xy_cov: np.ndarray, posterior_heading_var: float) -> np.n
     (median sigma 0.043 rad before, 0.017 rad after); taken as persistent, the prior made the
     arena's landmarks under-confident (mean NEES2 0.6 over seeds 0-5, a consistent map: 2;
     README, "The map's own error").
-
-    The first landmark frame after a gap (``Backend.diffuse``) is the exception: its prior is
-    the gap's spread (0.3 m after 5.5 s), which the frame's update removes, not an error the
-    robot keeps, so the caller passes the position block after the update there (20 outages:
-    the landmarks' mean NEES2 1.14 with the spread, 1.45 without; a consistent map: 2).
     """
     out = np.zeros((3, 3))
     out[:2, :2] = prior_xy_cov
