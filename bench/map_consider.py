@@ -84,7 +84,7 @@ def parts_after_outages(seed: int, outages: int) -> tuple[float, float, float, f
             for rid, r in est.estimate().items():
                 err = xy_error(r, truth[rid])
                 particle = np.trace(position_mixture_cov(be.poses[rid], w)) / 2
-                consider = np.trace(be.consider.robot_cov.get(rid, np.zeros((3, 3)))[:2, :2]) / 2
+                consider = be.consider.robot_var.get(rid, 0.0)
                 rows.append((err @ err / 2, particle, consider, np.trace(r.cov[:2, :2]) / 2))
         if (seen := radio.passes(e)) is not None:
             est.push(seen)

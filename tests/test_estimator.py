@@ -276,10 +276,7 @@ def test_map_consider_term_adds_correlated_pose_and_averaged_measurement_varianc
     for _ in range(100):  # the same observer accuracy every time: pose errors do not average
         mc.sighted(1, 0.03**2, [10], r, r11, r22)
     assert mc.landmark_var(10) == pytest.approx(0.03**2 + meas / 100)
-    # A robot placed by landmark 10 alone (it keeps nothing of its prior, and moves with the
-    # landmark) inherits the landmark's variance in position.
-    mc.fixed(1, [10], np.zeros((3, 3)), np.array([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]]))
-    np.testing.assert_allclose(mc.robot_cov[1][:2, :2], np.eye(2) * mc.landmark_var(10))
+    assert mc.robot_var[1] == pytest.approx(mc.landmark_var(10))
     assert mc.landmark_var(99) == 0.0
 
 
@@ -295,9 +292,9 @@ def test_map_consider_changes_reported_covariances_only() -> None:
     est_on, est_off = outs[True]["_estimator"], outs[False]["_estimator"]
     a, b = est_on.estimate()[1], est_off.estimate()[1]
     np.testing.assert_allclose(a.mean, b.mean)
-    extra = est_on.backend.consider.robot_cov[1]
-    assert np.trace(extra) > 0
-    np.testing.assert_allclose(a.cov - b.cov, extra, atol=1e-12)
+    extra = est_on.backend.consider.robot_var[1]
+    assert extra > 0
+    np.testing.assert_allclose(a.cov - b.cov, np.diag([extra, extra, 0.0]), atol=1e-12)
     assert outs[True]["nees_mean"] < outs[False]["nees_mean"]
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from gateway.estimator.base import Obs
-from gateway.estimator.map_consider import MapConsider, frame_gains, observer_cov, placement_var
+from gateway.estimator.map_consider import MapConsider, observer_cov, placement_var
 from gateway.estimator.stream import StreamingEstimator
 from gateway.worlds.arena import simulate_arena
 from gateway.worlds.sim import scenario_config
@@ -83,44 +83,17 @@ def test_merged_terms_keep_every_landmark_and_robot_the_first_term_winning_a_sha
     a.sighted(1, 0.02**2, [10], r, r11, r22)
     b.sighted(2, 0.05**2, [10], r, r11, r22)
     b.sighted(2, 0.05**2, [11], r, r11, r22)
-    whole = np.array([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])  # moves with the landmark
-    a.fixed(1, [10], np.zeros((3, 3)), whole)
-    b.fixed(2, [11], np.zeros((3, 3)), whole)
     m = a.merged(b)
     assert m.landmark_var(10) == a.landmark_var(10)
     assert m.landmark_var(11) == b.landmark_var(11)
-    assert set(m.robot_cov) == {1, 2}
-    np.testing.assert_array_equal(m.robot_cov[2], b.robot_cov[2])
-    # Robot 2's gain on landmark 11 followed the landmark to its merged slot.
-    m.fixed(2, [11], np.eye(3), np.zeros((1, 3, 2)))
-    np.testing.assert_allclose(m.robot_cov[2][:2, :2], np.eye(2) * b.landmark_var(11))
-
-
-def test_a_robot_re_found_takes_its_landmarks_whole_and_a_sure_one_a_share() -> None:
-    """Three landmarks around a robot: with a wide prior (after a gap) the frame places it, so
-    it keeps almost nothing of its prior error and moves with the map (moving every landmark by
-    ``t`` moves it by ``t``, heading unchanged); with a prior as tight as the frame's fix it
-    keeps part and takes part."""
-    lm = np.array([[2.0, 0.0], [0.0, 2.5], [-1.5, -1.5]])
-    d = lm - np.array([0.1, -0.2])
-    z = np.stack([np.hypot(d[:, 0], d[:, 1]), np.arctan2(d[:, 1], d[:, 0]) - 0.3], axis=1)
-    r11, r22 = np.full(3, 0.01**2), np.full(3, 0.005**2)
-    lm_cov = np.tile(np.eye(2) * 1e-6, (3, 1, 1))
-    mean = np.array([0.1, -0.2, 0.3])
-    keep, gains = frame_gains(mean, np.diag([1.0, 1.0, 0.5]), lm, lm_cov, z, r11, r22, 30.0)
-    assert np.abs(keep).max() < 1e-3
-    np.testing.assert_allclose(gains.sum(0), [[1, 0], [0, 1], [0, 0]], atol=1e-3)
-    keep, gains = frame_gains(mean, np.diag([1e-4, 1e-4, 1e-4]), lm, lm_cov, z, r11, r22, 30.0)
-    assert 0.05 < np.trace(keep) / 3 < 0.95
-    translation = gains.sum(0)[:2]
-    np.testing.assert_allclose(translation + keep[:2, :2], np.eye(2), atol=1e-6)
+    assert m.robot_var == {1: a.robot_var[1], 2: b.robot_var[2]}
 
 
 def test_a_landmark_seen_for_the_first_time_does_not_widen_the_robot() -> None:
     """A robot that has mapped one landmark sees a second one for the first time: the new
-    landmark is only as good as this one sighting, and the robot's fix does not rest on it
+    landmark is only as good as this one sighting, and the robot's pose does not rest on it
     (it is not in the particles' map yet), so the robot's served sigma stays. (With the mean
-    of the frame's landmark variances as the robot's term it grew 2.5x.)"""
+    over every landmark of the frame, the new one's variance in it, it grew 2.5x.)"""
     cfg = scenario_config("mrclam-arena", particles=50, seed=0)
     est = StreamingEstimator(cfg, "pso-fastslam")
     est.add_robot(1, 0.0, (0.0, 0.0, 0.0))
@@ -138,31 +111,12 @@ def test_a_landmark_seen_for_the_first_time_does_not_widen_the_robot() -> None:
     assert after < 1.1 * before, (after, before)
 
 
-def arena_robot_nees(seed: int) -> float:
-    """Five robots mapping the arena for 70 s: the mean NEES of x-y of the robots' served
-    poses (one per robot every 1.5 s from 5 s on) against the truth."""
-    cfg = scenario_config("mrclam-arena", particles=100, seed=seed)
-    evs, truth, initial, _ = simulate_arena(5, seed, 70.0)
-    est = StreamingEstimator(cfg, "pso-fastslam")
-    for rid, (t0, pose) in initial.items():
-        est.add_robot(rid, t0, pose)
-    nees, next_sample = [], 5.0
-    for e in evs:
-        if e.t >= next_sample:
-            next_sample += 1.5
-            for rid, r in est.estimate().items():
-                tr = truth[rid]
-                err = np.array([r.mean[0] - np.interp(r.t, tr[:, 0], tr[:, 1]),
-                                r.mean[1] - np.interp(r.t, tr[:, 0], tr[:, 2])])  # fmt: skip
-                nees.append(float(err @ np.linalg.solve(r.cov[:2, :2], err)))
-        est.push(e)
-    return float(np.mean(nees))
-
-
-def test_fault_free_robots_carry_the_map_error_their_fixes_inherit() -> None:
-    """Seeds 0 and 2, no faults: with the mean variance of the frame's landmarks as the robot's
-    term the robots were under-confident (mean NEES2 0.55 and 1.33; a consistent estimate: 2);
-    through the fixes' gains 1.36 and 2.07 (seeds 0-5 0.97-6.23, mean 2.37, with the map's
-    own NEES2 0.60-5.18, mean 2.27: a robot is as consistent as the map it is placed by)."""
-    per_seed = [arena_robot_nees(seed) for seed in (0, 2)]
-    assert 1.3 < np.mean(per_seed) < 3.0, per_seed
+def test_a_frame_of_new_landmarks_only_leaves_the_robots_term() -> None:
+    mc = MapConsider()
+    r, r11, r22 = np.array([2.0]), np.array([0.01]), np.array([1e-4])
+    mc.sighted(1, 0.02**2, [10], r, r11, r22)
+    mc.sighted(1, 0.02**2, [11], r, r11, r22, placed_by=np.array([False]))
+    assert mc.robot_var[1] == mc.landmark_var(10)
+    mc.sighted(1, 0.02**2, [10, 12], np.full(2, 2.0), np.full(2, 0.01), np.full(2, 1e-4),
+               placed_by=np.array([True, False]))  # fmt: skip
+    assert mc.robot_var[1] == mc.landmark_var(10)

@@ -57,10 +57,9 @@ map's error is missing from every reported covariance (Bailey et al. 2006).
 estimate: each landmark's world-frame variance is taken as ``(mean sigma its placements inherit
 from the observers' poses)^2`` (position error plus heading error times range; pose errors at
 the sightings are treated as fully correlated, so they do not average out) ``+ 1 / sum(1 /
-measurement variance)`` (measurement errors do); each landmark's reported covariance adds its
-own, and a robot's reported pose covariance adds what its fixes inherit from those landmarks
-through each frame's Kalman gain (``MapConsider.fixed``). No free parameter; NEES against
-ground truth checks it.
+measurement variance)`` (measurement errors do); a robot's reported position covariance adds
+the mean of that over the mapped landmarks of its latest observation, and each landmark's reported
+covariance adds its own. No free parameter; NEES against ground truth checks it.
 """
 
 from __future__ import annotations
@@ -75,7 +74,7 @@ from gateway.estimator.config import FilterConfig
 from gateway.estimator.fastslam_range import RangeOnlyParticles
 from gateway.estimator.gap_floor import GapPosterior
 from gateway.estimator.likelihood import RangeTargets, Targets
-from gateway.estimator.map_consider import MapConsider, frame_gains, observer_cov, placement_var
+from gateway.estimator.map_consider import MapConsider, observer_cov, placement_var
 from gateway.estimator.models import wrap
 from gateway.estimator.pso import run_swarm
 from gateway.estimator.range_map import RingMap
@@ -167,7 +166,6 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         rp.sigma = np.tile(np.asarray(cov, float), (self.config.particles, 1, 1))
         rp.t = t
         rp.gap_posterior = None
-        self.consider.forget(rid)
 
     def predict(self, rid: int, dt: float, v: float, w: float) -> None:
         rp = self.poses[rid]
@@ -215,8 +213,9 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         for k, r in enumerate(rids):  # one compiled pass over the particles per robot
             kernels.pose_mixture(w, self.poses[r].xbar, self.poses[r].sigma, mean[k], cov[k])
         if self.config.map_consider:
-            none = np.zeros((3, 3))
-            cov += np.array([self.consider.robot_cov.get(r, none) for r in rids])
+            extra = np.array([self.consider.robot_var.get(r, 0.0) for r in rids])
+            cov[:, 0, 0] += extra
+            cov[:, 1, 1] += extra
         cov += gap_floors([self.poses[r] for r in rids], cov, self.config.gap_posterior_window_s)
         n_eff = float(1.0 / np.sum(w * w))
         return {
@@ -273,7 +272,6 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         new, later_new = _unique_subjects(new)
         prior_xy_cov = position_mixture_cov(rp, tm.weights()) if lm_obs else None
         seen_z = obs_arrays(seen, self.config.sensor) if seen else None  # (z, r11, r22)
-        fix = frame_fix(self, rp, seen, seen_z)
         targets = self._targets(seen, seen_z, rb_obs)
         observe_gap_posterior(self, rp, seen, seen_z, rb_obs)
         x, dlogw = self._sample_pose(rp, targets, stats)
@@ -287,9 +285,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         rp.xbar = x
         rp.sigma = np.zeros_like(rp.sigma)
         if prior_xy_cov is not None:
-            record_sightings(self, rid, rp, lm_obs, prior_xy_cov)
-        if fix is not None:
-            self.consider.fixed(rid, [o.subject for o in seen], *fix)
+            record_sightings(self, rid, rp, lm_obs, prior_xy_cov, {o.subject for o in seen})
         for o in new:
             self._init_landmark(x, o)
         if later or later_new:
@@ -441,40 +437,21 @@ def heading_mixture(rp: RobotPoses, w: np.ndarray) -> tuple[float, float]:
 
 
 def record_sightings(
-    be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs], prior_xy_cov: np.ndarray
-) -> None:
+    be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs], prior_xy_cov: np.ndarray,
+    mapped: set[int],
+) -> None:  # fmt: skip
     """Feed :class:`MapConsider` with a frame's landmark sightings by robot ``rid``, just
     updated: what each placement inherits from the observer's persistent pose error
     (:func:`map_consider.observer_cov`: the x-y mixture covariance ``prior_xy_cov`` before the
-    update, the heading variance after it) and the measurement variances."""
+    update, the heading variance after it), the measurement variances, and which landmarks
+    were ``mapped`` before the frame (the robot's pose rests on those)."""
     z, r11, r22 = obs_arrays(lm_obs, be.config.sensor)
     heading, heading_var = heading_mixture(rp, be.team.weights())
     var = placement_var(observer_cov(prior_xy_cov, heading_var), heading, z[:, 0], z[:, 1])
-    be.consider.sighted(rid, var, [o.subject for o in lm_obs], z[:, 0], r11, r22)
-
-
-def frame_fix(
-    be: ParticleBackend, rp: RobotPoses, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """What robot ``rp``'s frame of mapped landmarks ``seen`` (measurements ``seen_z``) will
-    keep of its pose's earlier map gains and take on these landmarks
-    (:func:`map_consider.frame_gains`), from the particles before the frame: the robot's
-    mixture mean and covariance, the landmarks' mixture means and covariances (relative to
-    the particles' map, no consider term). None without a consider term or mapped landmark."""
-    if not seen or not be.config.map_consider:
-        return None
-    assert seen_z is not None
-    tm = be.team
-    w = tm.weights()
-    mean, cov = np.empty(3), np.empty((3, 3))
-    kernels.pose_mixture(w, rp.xbar, rp.sigma, mean, cov)
-    idx = np.array([tm.slots[o.subject] for o in seen])
-    mu = tm.lm_mu[:, idx]  # (N,K,2)
-    m = np.tensordot(w, mu, 1)
-    e = (mu - m).transpose(1, 0, 2)  # (K,N,2)
-    P = np.tensordot(w, tm.lm_P[:, idx], 1) + (e.transpose(0, 2, 1) * w) @ e
-    z, r11, r22 = seen_z
-    return frame_gains(mean, cov, m, P, z, r11, r22, be.config.sensor.gate_nis)
+    lids = [o.subject for o in lm_obs]
+    be.consider.sighted(
+        rid, var, lids, z[:, 0], r11, r22, np.array([lid in mapped for lid in lids])
+    )
 
 
 # --- the served covariance's floor after a gap (gap_floor.py) -----------------------------

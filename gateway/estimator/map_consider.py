@@ -29,44 +29,30 @@ A landmark's world-frame variance is then ``(weighted mean of those sigmas)^2 + 
 * the measurement errors are independent and do average: ``info`` is the summed per-axis
   information ``2 / (r11 + r^2 r22)`` of the sightings.
 
-Each landmark's reported covariance adds its own variance. A robot's reported pose covariance
-adds what its fixes inherit from the map (:meth:`MapConsider.fixed`): a frame moves the robot's
-pose by the Kalman gain of its mapped landmarks (linearised at the particles' mean pose, the
-mixture covariance before the frame as the prior, the landmark's particle covariance in the
-measurement noise), so the robot's world-frame error is ``sum_l B_l e_l`` over the landmarks'
-errors ``e_l``, with ``B <- (I - K H) B`` (what the frame keeps of the earlier fixes) and
-``B_l += -K_l H_m,l`` (what it takes from landmark ``l``; ``H_m`` the measurement's Jacobian in
-the landmark). The landmarks' errors are taken as the landmark variance takes its observers':
-the inherited parts as one error (``sd_l`` times a common 2-vector), the measurement parts
-independent, so the robot adds ``c c^T + sum_l B_l B_l^T / info_l``, ``c = sum_l sd_l B_l``
-(3,2). A landmark the frame cannot place the robot by (first seen, or wide in the particles'
-map) has little gain and adds little; a robot re-found after a gap (a wide prior) takes the
-frame's landmarks whole; heading and position get what the geometry gives them. No free
-parameter; NEES against ground truth checks it (README, "The map's own error").
+A robot's reported position covariance adds the mean of that variance over the landmarks its
+latest frame placed it by (those already mapped: a landmark first seen in the frame is only as
+good as that one sighting, and the robot's pose does not rest on it); each landmark's reported
+covariance adds its own. No free parameter; NEES
+against ground truth checks it (README, "The map's own error").
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-POSE_FLOOR = np.eye(3) * 1e-9  # m^2 / rad^2: keeps a collapsed prior invertible
-
 
 class MapConsider:
     """Per landmark (``index``: landmark id -> slot): the information-weighted sum of the
     observers' sigmas (m, ``sd_sum``), the weights' sum (1/m^2, ``weight``) and the summed
-    per-axis measurement information (1/m^2, ``info``); per robot, its pose error's gains on
-    the landmarks' errors (``gains``: (3, slots, 2), rad/m in the heading row) and the
-    covariance (3,3; m^2, m rad, rad^2) added to its reported pose covariance
-    (``robot_cov``)."""
+    per-axis measurement information (1/m^2, ``info``); per robot, the variance (m^2, per axis)
+    added to its reported position covariance (``robot_var``)."""
 
     def __init__(self) -> None:
         self.index: dict[int, int] = {}
         self.sd_sum = np.zeros(16)
         self.weight = np.zeros(16)
         self.info = np.zeros(16)
-        self.gains: dict[int, np.ndarray] = {}
-        self.robot_cov: dict[int, np.ndarray] = {}
+        self.robot_var: dict[int, float] = {}
 
     def _slots(self, lids: list[int]) -> np.ndarray:
         for lid in lids:
@@ -91,11 +77,15 @@ class MapConsider:
 
     def sighted(
         self, rid: int, observer_var: float | np.ndarray, lids: list[int], r: np.ndarray,
-        r11: np.ndarray, r22: np.ndarray,
+        r11: np.ndarray, r22: np.ndarray, placed_by: np.ndarray | None = None,
     ) -> None:  # fmt: skip
         """Robot ``rid`` saw landmarks ``lids`` at ranges ``r`` (m) with range/bearing
         variances ``r11`` (m^2), ``r22`` (rad^2); ``observer_var`` (m^2 per axis, one or one
-        per sighting) is the variance each placement inherits from the observer's pose."""
+        per sighting) is the variance each placement inherits from the observer's pose.
+        ``placed_by`` (bool per sighting; default all): the landmarks the frame placed the robot
+        by, those mapped before it. The robot's term is their mean variance; a frame of landmarks
+        first seen leaves it as it was (they are only as good as this sighting, and the robot's
+        pose does not rest on them)."""
         idx = self._slots(lids)
         sd = np.sqrt(np.maximum(np.broadcast_to(observer_var, r.shape), 0.0))
         # Per-axis information of a sighting's position fix: range along, r*bearing across.
@@ -108,39 +98,13 @@ class MapConsider:
             np.add.at(self.sd_sum, idx, info * sd)
             np.add.at(self.weight, idx, info)
             np.add.at(self.info, idx, info)
-
-    def fixed(self, rid: int, lids: list[int], keep: np.ndarray, gains: np.ndarray) -> None:
-        """Robot ``rid``'s frame placed it by landmarks ``lids`` (each once): of its earlier
-        gains it keeps ``keep @ B`` (``keep`` (3,3): ``I - K H``), and takes ``gains``
-        (K,3,2: ``-K_l H_m,l``) on theirs; its added covariance follows (the class docstring's
-        ``c c^T + sum_l B_l B_l^T / info_l``, over the landmarks sighted so far)."""
-        idx = self._slots(lids)
-        size = self.info.shape[0]
-        G = self.gains.get(rid, np.zeros((3, 0, 2)))  # B_l as G[:, l, :]
-        if G.shape[1] < size:
-            G = np.concatenate([G, np.zeros((3, size - G.shape[1], 2))], axis=1)
-        G = (keep @ G.reshape(3, -1)).reshape(3, size, 2)
-        G[:, idx] += gains.transpose(1, 0, 2)
-        self.gains[rid] = G
-        self.robot_cov[rid] = self._inherited(G)
-
-    def _inherited(self, G: np.ndarray) -> np.ndarray:
-        """``c c^T + sum_l B_l B_l^T / info_l`` for gains ``G`` (3, slots, 2)."""
-        on = self.weight > 0
-        sd = np.divide(self.sd_sum, self.weight, out=np.zeros_like(self.sd_sum), where=on)
-        meas = np.divide(1.0, self.info, out=np.zeros_like(self.info), where=on)
-        c = G.transpose(0, 2, 1) @ sd  # (3,2)
-        flat = G.reshape(3, -1)
-        return c @ c.T + (flat * np.repeat(meas, 2)) @ flat.T
-
-    def forget(self, rid: int) -> None:
-        """Robot ``rid`` was placed anew (a reset pose): it owes the map nothing yet."""
-        self.gains.pop(rid, None)
-        self.robot_cov.pop(rid, None)
+        placed = idx if placed_by is None else idx[np.asarray(placed_by, bool)]
+        if placed.size:
+            self.robot_var[rid] = float(self._var(placed).mean())
 
     def merged(self, other: MapConsider) -> MapConsider:
-        """One consider term over both terms' landmarks and robots (a landmark or robot both
-        know: this term's)."""
+        """One consider term over both terms' landmarks and robots (a landmark both know: this
+        term's)."""
         out = MapConsider()
         lids = list(self.index) + [lid for lid in other.index if lid not in self.index]
         out.index = {lid: k for k, lid in enumerate(lids)}
@@ -151,14 +115,7 @@ class MapConsider:
                 j = out.index[lid]
                 out.sd_sum[j], out.weight[j] = src.sd_sum[i], src.weight[i]
                 out.info[j] = src.info[i]
-        for src in (other, self):  # each robot's gains moved to the merged slots
-            for rid, G in src.gains.items():
-                moved = np.zeros((3, size, 2))
-                for lid, i in src.index.items():
-                    if i < G.shape[1]:
-                        moved[:, out.index[lid]] = G[:, i]
-                out.gains[rid] = moved
-        out.robot_cov = other.robot_cov | self.robot_cov
+        out.robot_var = self.robot_var | other.robot_var
         return out
 
 
@@ -193,41 +150,3 @@ def observer_cov(prior_xy_cov: np.ndarray, posterior_heading_var: float) -> np.n
     out[:2, :2] = prior_xy_cov
     out[2, 2] = posterior_heading_var
     return out
-
-
-def frame_gains(
-    mean: np.ndarray, cov: np.ndarray, lm: np.ndarray, lm_cov: np.ndarray, z: np.ndarray,
-    r11: np.ndarray, r22: np.ndarray, gate: float,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """A frame's range/bearing ``z`` (K,2: m, rad) of landmarks at ``lm`` (K,2, world m) with
-    particle covariances ``lm_cov`` (K,2,2) and measurement variances ``r11``, ``r22``, taken by
-    a robot with prior pose ``mean`` (3,) and covariance ``cov`` (3,3): what the robot's pose
-    keeps of its prior error, ``I - K H`` (3,3), and its gain on each landmark's position
-    error, ``-K_l H_m,l`` (K,3,2). ``K`` is the Kalman gain of the frame linearised at
-    ``mean``, the landmark covariance in the measurement noise; a sighting whose innovation's
-    NIS is above ``gate`` has no gain (the particles' likelihood gates it too)."""
-    dx, dy = lm[:, 0] - mean[0], lm[:, 1] - mean[1]
-    q = np.maximum(dx * dx + dy * dy, 1e-12)
-    r = np.sqrt(q)
-    H = np.zeros((len(z), 2, 3))  # d(range, bearing) / d(x, y, theta)
-    H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
-    H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
-    Hm = -H[:, :, :2]  # d(range, bearing) / d(landmark x, y)
-    Rm = Hm @ lm_cov @ Hm.transpose(0, 2, 1)
-    Rm[:, 0, 0] += r11
-    Rm[:, 1, 1] += r22
-    S = Rm + H @ cov @ H.transpose(0, 2, 1)
-    db = z[:, 1] - (np.arctan2(dy, dx) - mean[2])
-    nu = np.stack([z[:, 0] - r, np.arctan2(np.sin(db), np.cos(db))], axis=1)
-    kept = (nu[:, None, :] @ inv2(S) @ nu[:, :, None])[:, 0, 0] <= gate
-    HtRi = H.transpose(0, 2, 1) @ inv2(Rm) * kept[:, None, None]  # (K,3,2)
-    prior_info = np.linalg.inv(cov + POSE_FLOOR)
-    post = np.linalg.inv(prior_info + (HtRi @ H).sum(0))
-    return post @ prior_info, -(post @ HtRi) @ Hm
-
-
-def inv2(A: np.ndarray) -> np.ndarray:
-    """The inverses of 2x2 matrices ``A`` (K,2,2), in closed form."""
-    a, b, c, d = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
-    out = np.stack([d, -b, -c, a], axis=1).reshape(-1, 2, 2)
-    return out / (a * d - b * c)[:, None, None]
