@@ -58,7 +58,7 @@ estimate: each landmark's world-frame variance is taken as ``(mean sigma its pla
 from the observers' poses)^2`` (position error plus heading error times range; pose errors at
 the sightings are treated as fully correlated, so they do not average out) ``+ 1 / sum(1 /
 measurement variance)`` (measurement errors do); a robot's reported position covariance adds
-the mean of that over the landmarks of its latest observation, and each landmark's reported
+the mean of that over the mapped landmarks of its latest observation, and each landmark's reported
 covariance adds its own. No free parameter; NEES against ground truth checks it.
 """
 
@@ -285,7 +285,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         rp.xbar = x
         rp.sigma = np.zeros_like(rp.sigma)
         if prior_xy_cov is not None:
-            record_sightings(self, rid, rp, lm_obs, prior_xy_cov)
+            record_sightings(self, rid, rp, lm_obs, prior_xy_cov, {o.subject for o in seen})
         for o in new:
             self._init_landmark(x, o)
         if later or later_new:
@@ -437,16 +437,21 @@ def heading_mixture(rp: RobotPoses, w: np.ndarray) -> tuple[float, float]:
 
 
 def record_sightings(
-    be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs], prior_xy_cov: np.ndarray
-) -> None:
+    be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs], prior_xy_cov: np.ndarray,
+    mapped: set[int],
+) -> None:  # fmt: skip
     """Feed :class:`MapConsider` with a frame's landmark sightings by robot ``rid``, just
     updated: what each placement inherits from the observer's persistent pose error
     (:func:`map_consider.observer_cov`: the x-y mixture covariance ``prior_xy_cov`` before the
-    update, the heading variance after it) and the measurement variances."""
+    update, the heading variance after it), the measurement variances, and which landmarks
+    were ``mapped`` before the frame (the robot's pose rests on those)."""
     z, r11, r22 = obs_arrays(lm_obs, be.config.sensor)
     heading, heading_var = heading_mixture(rp, be.team.weights())
     var = placement_var(observer_cov(prior_xy_cov, heading_var), heading, z[:, 0], z[:, 1])
-    be.consider.sighted(rid, var, [o.subject for o in lm_obs], z[:, 0], r11, r22)
+    lids = [o.subject for o in lm_obs]
+    be.consider.sighted(
+        rid, var, lids, z[:, 0], r11, r22, np.array([lid in mapped for lid in lids])
+    )
 
 
 # --- the served covariance's floor after a gap (gap_floor.py) -----------------------------
