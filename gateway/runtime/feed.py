@@ -54,6 +54,9 @@ log = structlog.get_logger("zigloc.estimator")
 LATENCY_SAMPLES = 20000
 MERGE_BACKLOG = 256  # a batch longer than this (events) has its odometry merged
 PUBLISH_EVERY_S = 0.005  # a batch's poses go out after at most this much work (s) each
+# The clock wakes the worker this long (s) after a release is due: a frame put meanwhile wakes
+# it anyway and the release goes with it (one wake-up, not two).
+CLOCK_WAKE_GRAIN_S = 0.004
 
 
 FEED_COUNTERS = (
@@ -218,7 +221,7 @@ class ReleaseClock:
         event loop's word, ``runtime.link.read_through_loop``). Wakes the worker when that
         releases its oldest held event."""
         self.through = now
-        if now >= self.due_at and self.idle:
+        if now >= self.due_at + CLOCK_WAKE_GRAIN_S and self.idle:
             with self.cv:
                 self.cv.notify()  # a no-op when the worker is busy: it checks ``due`` next
 
@@ -246,7 +249,7 @@ class ReleaseClock:
 
     def due(self) -> bool:
         """The worker has something to release by a ``through`` it has not used yet."""
-        return self.through >= self.due_at and self.through > self.used
+        return self.through >= self.due_at + CLOCK_WAKE_GRAIN_S and self.through > self.used
 
 
 class EstimatorFeed:
