@@ -27,6 +27,7 @@ import argparse
 import json
 import statistics
 import sys
+import tempfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 MRCLAM = (ROOT / ".." / "shared" / "datasets" / "mrclam7").resolve()
 LAB = (ROOT / ".." / "shared" / "datasets" / "labyrinth-uwb").resolve()
 ESTIMATORS = ("pso-fastslam", "fastslam", "ekf-slam")
+JOIN_CHECK_S = 10.0  # s of a joined robot's track checked against Vicon (a wrong join: metres)
 CASES = {
     "mrclam surveyed": {"known_map": True},
     "mrclam slam": {},
@@ -102,13 +104,52 @@ def one(args: tuple[str, str, int, float | None, int]) -> tuple[str, str, dict]:
                          known_map=bool(opts.get("known_map")))  # fmt: skip
     elif opts.get("rssi"):
         res = rssi_run(est, mrclam_config(seed=seed, particles=particles), duration)
+    elif opts.get("unknown_start"):
+        with tempfile.TemporaryDirectory() as tmp:
+            res = run_mrclam(
+                MRCLAM, est, mrclam_config(seed=seed, particles=particles), duration=duration,
+                known_map=bool(opts.get("known_map")), unknown_start=True, range_only=True,
+                trajectory_dir=tmp,
+            )  # fmt: skip
+            if opts.get("known_map"):
+                res["join_error_m"] = join_errors(Path(tmp), res, duration)
     else:
         res = run_mrclam(
             MRCLAM, est, mrclam_config(seed=seed, particles=particles), duration=duration,
-            known_map=bool(opts.get("known_map")), unknown_start=bool(opts.get("unknown_start")),
-            range_only=True,
+            known_map=bool(opts.get("known_map")), range_only=True,
         )  # fmt: skip
-    return case, est, public(res)
+    out = public(res)
+    if "join_error_m" in res:
+        out["join_error_m"] = res["join_error_m"]
+    return case, est, out
+
+
+def join_errors(tmp: Path, res: dict, duration: float | None) -> dict[str, float]:
+    """Each joined robot's largest position error (m, against Vicon) over the first
+    :data:`JOIN_CHECK_S` of its scored track after it joined (scoring starts 60 s into the
+    data): a wrong join (a mirror pose, a wrong ring mode) shows as metres, a sound one as the
+    filter's own error."""
+    import numpy as np
+
+    from gateway.datasets import mrclam
+    from gateway.tools.tum import read_tum
+
+    data = mrclam.load(MRCLAM, None, duration)
+    t_start = data.start_time
+    out = {}
+    for r, js in res["joins"].items():
+        first = next((j for j in js if j["how"] == "joined"), None)
+        f = tmp / f"robot{r}.tum"
+        if first is None or not f.exists():
+            continue
+        tr = read_tum(f)
+        t_join = t_start + first["joined_s"]
+        after = tr[tr[:, 0] >= t_join]
+        sel = after[after[:, 0] <= after[0, 0] + JOIN_CHECK_S] if len(after) else after
+        if len(sel):
+            truth = mrclam.interp_pose(data.robots[int(r)].groundtruth, sel[:, 0])
+            out[r] = round(float(np.hypot(*(sel[:, 1:3] - truth[:, :2]).T).max()), 3)
+    return out
 
 
 def summary(rs: list[dict]) -> dict:
@@ -118,11 +159,13 @@ def summary(rs: list[dict]) -> dict:
         vals = [x["robots"][r]["rmse_position_m"] for x in rs if x["robots"][r]["samples"]]
         per_robot[r] = round(statistics.median(vals), 3) if vals else None
     joins = []
+    join_s: dict[str, list[float]] = {}  # robot -> each run's time to join (s)
     for x in rs:
-        for js in x.get("joins", {}).values():
+        for r, js in x.get("joins", {}).items():
             first = next((j for j in js if j["how"] == "joined"), None)
             if first:
                 joins.append(first["time_to_join_s"])
+                join_s.setdefault(str(r), []).append(round(first["time_to_join_s"], 1))
     steps = statistics.median(x["steps"] for x in rs)
     # A held (lost, being re-found) robot has no estimate: its samples are missing, not scored.
     tracked = min(
@@ -139,6 +182,10 @@ def summary(rs: list[dict]) -> dict:
         "rmse_landmark_m": statistics.median(x["rmse_landmark_m"] for x in rs),
         "never_joined": statistics.median(len(x["never_joined"]) for x in rs),
         "max_time_to_join_s": max(joins) if joins else None,
+        "join_s_per_robot": dict(sorted(join_s.items())),
+        "worst_join_error_m": max(
+            (e for x in rs for e in x.get("join_error_m", {}).values()), default=None
+        ),
         "us_per_event": 1e6 * wall / max(steps, 1),
         "realtime_factor": statistics.median(x["realtime_factor"] for x in rs),
         "runs": len(rs),
@@ -172,8 +219,13 @@ def main() -> None:
             if not a.json:  # each run as it ends: a long bench leaves its partial results
                 per = {k: round(v["rmse_position_m"], 3) for k, v in res["robots"].items()}
                 n = {k: v["samples"] for k, v in res["robots"].items()}
+                joined = {k: round(js[0]["time_to_join_s"], 1) for k, js in res["joins"].items()
+                          if js and js[0]["how"] == "joined"}  # fmt: skip
                 print(f"# {case} | {est}: {res['rmse_position_m']:.3f} m {per} samples {n} "
-                      f"lost {res['counters'].get('lost', 0)} wall {res['wall_s']:.0f} s",
+                      f"lost {res['counters'].get('lost', 0)} wall {res['wall_s']:.0f} s"
+                      + (f" joined after (s) {dict(sorted(joined.items()))}" if joined else "")
+                      + (f" error after join (m) {res['join_error_m']}" if "join_error_m" in res
+                         else ""),
                       flush=True)  # fmt: skip
     rows = {f"{c} | {e}": summary(rs) for (c, e), rs in results.items()}
     if a.json:
@@ -185,7 +237,9 @@ def main() -> None:
     for label, m in rows.items():
         join = "" if m["never_joined"] == 0 else f"  never joined {m['never_joined']:g}"
         if m["max_time_to_join_s"] is not None:
-            join += f"  join <= {m['max_time_to_join_s']:.0f} s"
+            join += f"  join <= {m['max_time_to_join_s']:.0f} s (per robot {m['join_s_per_robot']})"
+        if m["worst_join_error_m"] is not None:
+            join += f"  error in {JOIN_CHECK_S:.0f} s after a join <= {m['worst_join_error_m']} m"
         print(
             f"{label:<48} {m['rmse_position_m']:>6.3f} {m['worst_robot_m']:>6.3f} "
             f"{m['nees_mean']:>6.1f} {m['rmse_landmark_m']:>6.3f} {m['us_per_event']:>6.0f} "

@@ -3,6 +3,7 @@ search on constructed cases whose answer is known (one pose, two mirror poses, a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -102,19 +103,24 @@ def _known(points: dict[int, np.ndarray]) -> dict[int, tuple[np.ndarray, np.ndar
 
 
 def _sightings(
-    points: dict[int, np.ndarray], path: HeldPath, times: np.ndarray, bearing: bool
-) -> list[Anchor]:
+    points: dict[int, np.ndarray], path: HeldPath, times: np.ndarray, bearing: bool,
+    kb: float = 0.0, cmax: float = math.pi,
+) -> list[Anchor]:  # fmt: skip
     """Exact sightings of every point at every time from the true path (ranges only when not
-    ``bearing``)."""
+    ``bearing``; a range-only sensor with a bearing-dependent scale measures
+    ``r (1 + kb min(|c|, cmax)^2)`` at the point's bearing ``c``)."""
     rel = path.at(times, MotionNoise()).rel
     out: list[Anchor] = []
     for t, r in zip(times, rel, strict=True):
         p = compose(X0, r)
         for lid, lm in points.items():
             d = lm - p[:2]
-            b = float(wrap(math.atan2(d[1], d[0]) - p[2])) if bearing else 0.0
-            out.append(SeesLandmark(float(t), lid, (float(np.hypot(*d)), b), R11,
-                                    R22 if bearing else BEARINGLESS))  # fmt: skip
+            c = float(wrap(math.atan2(d[1], d[0]) - p[2]))
+            b = c if bearing else 0.0
+            rng = float(np.hypot(*d)) * (1.0 + kb * min(abs(c), cmax) ** 2)
+            extra = {"kb": kb, "cmax": cmax} if kb else {}
+            out.append(SeesLandmark(float(t), lid, (rng, b), R11,
+                                    R22 if bearing else BEARINGLESS, **extra))  # fmt: skip
     return out
 
 
@@ -145,6 +151,37 @@ def test_a_point_off_the_line_tells_the_mirror_poses_apart() -> None:
     assert res.ok and res.reason == "joined"
     assert res.best is not None and _near(res.best.pose, X0, 0.05, 0.05)
     assert all(m.cost - res.best.cost >= JoinConfig().margin for m in res.modes[1:])
+
+
+KB, CMAX = -0.45, 0.6  # a camera's depth: ranges short off its axis, held beyond 0.6 rad
+TURNING = HeldPath(0.0, 0.2, 0.15)
+
+
+def test_a_bearing_dependent_range_is_taken_at_each_candidates_own_bearing() -> None:
+    """Ranges whose scale depends on the target's bearing (a camera's depth, 5-15 % short
+    off axis): the search predicts each at the bearing its candidate pose gives, so exact
+    readings put the start pose where it is; the same readings taken as plain ranges (the
+    term ignored) leave it off."""
+    anchors = _sightings(OFF_LINE, TURNING, TIMES, bearing=False, kb=KB, cmax=CMAX)
+    times = np.array([a.t for a in anchors])
+    known, path = _known(OFF_LINE), TURNING.at(times, MotionNoise())
+    res = search(anchors, known, path, JoinConfig(), np.random.default_rng(1))
+    assert res.ok and res.best is not None and _near(res.best.pose, X0, 0.02, 0.02)
+    assert res.best.cost < 1e-3  # the true pose explains every reading exactly
+    plain = [dataclasses.replace(a, kb=0.0) for a in anchors if isinstance(a, SeesLandmark)]
+    off = search(list(plain), known, path, JoinConfig(), np.random.default_rng(1))
+    assert off.best is not None and not _near(off.best.pose, X0, 0.1, 0.1)
+
+
+def test_a_bearing_dependent_range_keeps_the_mirror_of_a_straight_path() -> None:
+    """The term sees the bearing squared, the same on both sides of the anchors' line: a
+    straight path ranging collinear points still leaves the pose and its mirror image, and
+    the search does not join."""
+    res = _search(LINE, _sightings(LINE, PATH, TIMES, bearing=False, kb=KB, cmax=CMAX))
+    mirror = np.array([X0[0], -X0[1], -X0[2]])
+    assert not res.ok and res.reason.startswith("ambiguous")
+    best_two = [m.pose for m in res.modes[:2]]
+    assert any(_near(p, X0) for p in best_two) and any(_near(p, mirror) for p in best_two)
 
 
 def test_one_landmark_seen_from_one_place_is_a_ring_of_poses() -> None:

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from gateway.estimator.base import EstimatorError, RangeObs
-from gateway.estimator.config import FilterConfig, RangeSensor, TrackingConfig
+from gateway.estimator.config import (
+    FilterConfig,
+    MotionNoise,
+    RangeSensor,
+    TrackingConfig,
+    mrclam_config,
+)
 from gateway.estimator.ranging import PathLoss
 from gateway.estimator.stream import StreamingEstimator
 from gateway.estimator.triangulation import triangulate
@@ -243,6 +249,81 @@ def test_joins_from_ranges_without_a_start_pose() -> None:
     assert est.counters.joined == 1 and est.joins[-1].joined < 15.0
     e = est.estimate(1)[1]
     assert np.hypot(*(e.mean[:2] - circle(e.t)[:2])) < 0.2
+
+
+CAMERA_K2, CAMERA_FOV_RAD = -0.45, 0.6  # MRCLAM's camera: depth, not range, within +-0.6 rad
+WIDE = {10: (0.0, 0.0), 11: (9.6, 0.0), 12: (9.6, 8.0), 13: (0.0, 8.0)}
+
+
+def slow_circle(t: float) -> np.ndarray:
+    """The true pose on a 1.5 m circle about (4.8, 4.0) at 0.15 m/s (MRCLAM's pace)."""
+    a = 0.1 * t
+    return np.array([4.8 + 1.5 * math.sin(a), 4.0 - 1.5 * math.cos(a), a])
+
+
+def camera_join(
+    seed: int, anchors: dict[int, tuple[float, float]], pose_at, w: float, seconds: float = 60.0,
+    fov: float = CAMERA_FOV_RAD, motion: MotionNoise | None = None,
+) -> tuple[StreamingEstimator, float | None, float]:  # fmt: skip
+    """A robot without a start pose ranging ``anchors`` with a camera-like sensor (range
+    shortened off its axis, ``r (1 + k2 c^2)`` with ``c`` held at the camera's half field of
+    view; sigma 0.01 + 0.02 r; it sees anchors within ``fov``) and MRCLAM's odometry noise
+    (or ``motion``), PSO-FastSLAM: the stream, the data time it joined (None: never) and its
+    position error just after the join (m)."""
+    rs = RangeSensor(sigma_range_m=0.01, sigma_range_per_m=0.02, range_scale_per_rad2=CAMERA_K2,
+                     range_scale_max_bearing_rad=CAMERA_FOV_RAD)  # fmt: skip
+    cfg = FilterConfig(seed=seed, range_sensor=rs, motion=motion or mrclam_config().motion)
+    est = StreamingEstimator(cfg, "pso-fastslam")
+    est.set_surveyed_map({k: (np.array(v), np.eye(2) * 1e-4) for k, v in anchors.items()})
+    est.add_robot(1, 0.0, None)
+    rng = np.random.default_rng(seed)
+    err = math.inf
+    for k in range(1, int(seconds * 10) + 1):
+        t = k * 0.1
+        est.odometry(1, t - 0.1, 0.15 + rng.normal(0, 0.005), w + rng.normal(0, 0.01))
+        if k % 3:
+            continue
+        p = pose_at(t)
+        items = []
+        for aid, xy in anchors.items():
+            d = math.hypot(xy[0] - p[0], xy[1] - p[1])
+            c = math.remainder(math.atan2(xy[1] - p[1], xy[0] - p[0]) - p[2], math.tau)
+            if abs(c) <= fov:
+                c = min(abs(c), CAMERA_FOV_RAD)
+                r = d * (1 + CAMERA_K2 * c * c) + rng.normal(0, 0.01 + 0.02 * d)
+                items.append(RangeObs(aid, False, r))
+        if items:
+            est.ranges(1, t, items)
+        if est.joins and err == math.inf:
+            e = est.estimate(1)[1]
+            err = float(np.hypot(*(e.mean[:2] - pose_at(e.t)[:2])))
+    return est, (est.joins[0].joined if est.joins else None), err
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_camera_like_range_joins_where_its_bearing_term_puts_the_robot(seed: int) -> None:
+    """The join search takes a bearing-dependent range at the bearing each candidate start
+    pose predicts (as the filters do), not at its mean over the field of view with the spread
+    as noise: a robot that sees one or two anchors at a time while it turns joins within 40 s
+    and where it is (before: 0.30-0.34 m off on these seeds, the term's mean biasing the fit)."""
+    _, joined, err = camera_join(seed, WIDE, slow_circle, 0.1)
+    assert joined is not None and joined < 40.0
+    assert err < 0.2
+
+
+def test_a_straight_path_past_two_anchors_is_never_joined_on_a_mirror() -> None:
+    """A straight path along the line of two anchors: the pose and its mirror image across
+    that line predict the same ranges (the bearing term sees c^2, the same on both sides),
+    so the robot stays held however long it drives (the search finds both, "ambiguous"; a
+    sensor that sees all round, its scale held beyond the half field of view)."""
+    line = {10: (0.0, 0.0), 11: (8.0, 0.0)}
+
+    def straight(t: float) -> np.ndarray:
+        return np.array([1.0 + 0.15 * t, 1.5, 0.0])
+
+    est, joined, _ = camera_join(0, line, straight, 0.0, fov=math.pi, motion=MotionNoise())
+    assert joined is None and est.counters.joined == 0
+    assert not str(est.joining_status()[1]["reason"]).startswith("joined")
 
 
 def test_a_range_only_update_keeps_the_heading_as_a_gaussian_given_the_position() -> None:

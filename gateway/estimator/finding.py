@@ -27,7 +27,6 @@ from gateway.estimator.base import (
     obs_arrays,
     range_arrays,
     range_bearing_scale,
-    range_without_bearing,
 )
 from gateway.estimator.config import FilterConfig, RangeSensor, SensorNoise
 from gateway.estimator.events import Observations, Odometry, Ranges
@@ -46,10 +45,18 @@ JOIN_SEED_SALT = 7919  # the search's random stream: [config.seed, this]
 Target = int | tuple[np.ndarray, np.ndarray]  # a landmark id, or a point's (mean, covariance)
 
 
-def _sees(t: float, target: Target, z: tuple[float, float], r11: float, r22: float) -> Anchor:
+def _sees(
+    t: float,
+    target: Target,
+    z: tuple[float, float],
+    r11: float,
+    r22: float,
+    kb: float = 0.0,
+    cmax: float = math.pi,
+) -> Anchor:
     if isinstance(target, tuple):
-        return SeesPoint(t, target[0], target[1], z, r11, r22)
-    return SeesLandmark(t, target, z, r11, r22)
+        return SeesPoint(t, target[0], target[1], z, r11, r22, kb, cmax)
+    return SeesLandmark(t, target, z, r11, r22, kb, cmax)
 
 
 def _sighting_anchor(t: float, o: Obs, sensor: SensorNoise, target: Target) -> Anchor:
@@ -61,15 +68,16 @@ def _sighting_anchor(t: float, o: Obs, sensor: SensorNoise, target: Target) -> A
 def _range_anchor(t: float, o: RangeObs, sensor: RangeSensor, target: Target) -> Anchor:
     """A range-only reading as a search anchor: a sighting whose bearing says nothing
     (variance :data:`BEARINGLESS`), so each is a ring and the search needs three known
-    points, or one seen from several places of the path, to pin the pose down."""
+    points, or one seen from several places of the path, to pin the pose down. A sensor
+    whose scale depends on the target's bearing keeps that term (``kb``) for the search to
+    take at each candidate's predicted bearing."""
     z, var, space = range_arrays([o], sensor)
     r, v = float(z[0]), float(var[0])
     if int(space[0]) == LOG_RANGE:
         r = math.exp(r)
         v *= r * r
     kb = float(range_bearing_scale([o], sensor)[0])
-    r, v = range_without_bearing(r, v, kb, sensor.range_scale_max_bearing_rad)
-    return _sees(t, target, (r, 0.0), v, BEARINGLESS)
+    return _sees(t, target, (r, 0.0), v, BEARINGLESS, kb, sensor.range_scale_max_bearing_rad)
 
 
 def _fix_anchor(t: float, observer: RobotEstimate, o: Obs, sensor: SensorNoise) -> SeenAt:

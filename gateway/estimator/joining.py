@@ -72,19 +72,25 @@ UNCONSTRAINED_VAR = 1e6  # a pose's variance before any anchor constrains it
 class SeesLandmark:
     """At ``t`` (s) the held robot saw landmark ``landmark`` at calibrated range/bearing ``z``
     (m, rad; variances ``r11`` m^2, ``r22`` rad^2). The landmark is looked up in the map when
-    searched, so its newest estimate is used."""
+    searched, so its newest estimate is used. A range-only reading whose sensor's scale
+    depends on the target's bearing ``c`` measures ``r (1 + kb min(|c|, cmax)^2)``
+    (``RangeSensor.range_scale_per_rad2``): the search takes the term at the bearing each
+    candidate pose predicts, as the filters do."""
 
     t: float
     landmark: int
     z: tuple[float, float]
     r11: float
     r22: float
+    kb: float = 0.0
+    cmax: float = math.pi
 
 
 @dataclass(frozen=True, slots=True)
 class SeesPoint:
     """At ``t`` (s) the held robot saw a point at ``target`` (world m, covariance
-    ``target_cov`` m^2: a localized robot at that instant) at range/bearing ``z`` as above."""
+    ``target_cov`` m^2: a localized robot at that instant) at range/bearing ``z``, ``kb`` and
+    ``cmax`` as above."""
 
     t: float
     target: np.ndarray
@@ -92,6 +98,8 @@ class SeesPoint:
     z: tuple[float, float]
     r11: float
     r22: float
+    kb: float = 0.0
+    cmax: float = math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -283,6 +291,8 @@ class _Problem:
     s_r22: np.ndarray
     s_posvar: np.ndarray
     s_thvar: np.ndarray
+    s_kb: np.ndarray  # (Ks,) range scale per rad^2 of bearing (0: none)
+    s_cmax: np.ndarray  # (Ks,) rad, the bearing at which that scale is held
     n_rel: np.ndarray
     n_f: np.ndarray  # (Kn,2) fix
     n_var: np.ndarray  # (Kn,) fix variance + drift (isotropic, m^2)
@@ -310,8 +320,15 @@ class _Problem:
             rng_var = self.s_r11 + self.s_posvar + self.s_pv
             spread = (self.s_posvar + self.s_pv) / np.maximum(q, MIN_RANGE2_M2)
             brg_var = self.s_r22 + self.s_thvar + spread
+            b = np.arctan2(dy, dx) - th
+            if self.s_kb.any():
+                # The range's bearing-dependent scale at the predicted bearing; the heading's
+                # drift since the reference moves that bearing, so it adds range variance.
+                c = np.minimum(np.abs(wrap(b)), self.s_cmax)
+                rng_var = rng_var + (2.0 * self.s_kb * c * r) ** 2 * (self.s_thvar + spread)
+                r = r * (1.0 + self.s_kb * c * c)
             parts.append((self.s_z[None, :, 0] - r) / np.sqrt(rng_var))
-            parts.append(wrap(self.s_z[None, :, 1] - (np.arctan2(dy, dx) - th)) / np.sqrt(brg_var))
+            parts.append(wrap(self.s_z[None, :, 1] - b) / np.sqrt(brg_var))
         if len(self.n_f):
             px, py, _ = self.compose(x0, self.n_rel)
             sd = np.sqrt(self.n_var)
@@ -349,7 +366,7 @@ def resolve(
     """Anchors (with their relative poses on ``path``) as arrays; landmark anchors take the
     map's newest estimate, and those of landmarks the map does not hold are left out."""
     si, ni = [], []
-    s_p, s_pv, s_z, s_r11, s_r22 = [], [], [], [], []
+    s_p, s_pv, s_z, s_r11, s_r22, s_kb, s_cmax = [], [], [], [], [], [], []
     n_f, n_var = [], []
     for k, a in enumerate(anchors):
         match a:
@@ -370,6 +387,8 @@ def resolve(
         s_z.append(a.z)
         s_r11.append(a.r11)
         s_r22.append(a.r22)
+        s_kb.append(a.kb)
+        s_cmax.append(a.cmax)
     si_a, ni_a = np.array(si, int), np.array(ni, int)
     return _Problem(
         s_rel=path.rel[si_a],
@@ -380,6 +399,8 @@ def resolve(
         s_r22=np.array(s_r22, float),
         s_posvar=path.pos_var[si_a],
         s_thvar=path.th_var[si_a],
+        s_kb=np.array(s_kb, float),
+        s_cmax=np.array(s_cmax, float),
         n_rel=path.rel[ni_a],
         n_f=np.array(n_f, float).reshape(-1, 2),
         n_var=np.array(n_var, float) + path.pos_var[ni_a],
