@@ -19,7 +19,10 @@ points (or one point seen from three places of the path) where a sighting needs 
 heading comes from the path's shape alone: a robot that has not moved cannot join. With
 anchors on one line (or a straight path past fewer points), the pose and its mirror image
 across that line explain the ranges equally well; the margin test then keeps the robot held
-until a turn or an anchor off the line tells them apart.
+until a turn or an anchor off the line tells them apart. A range whose sensor scale depends
+on the target's bearing (a camera's depth: ``kb`` on :class:`SeesLandmark`) is predicted at
+the bearing each candidate pose gives, as the filters predict it, so the search fits the
+readings the sensor really makes (the bearing squared: the same on both sides of a line).
 
 Each anchor is a likelihood of ``x0`` through the relative path; the odometry's drift since
 ``t0`` is added to the anchor's noise. One observation of a point leaves a circle of poses (the
