@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gateway.estimator.config import FilterConfig, JoinConfig, MotionNoise
+from gateway.estimator.held import HeldRobot
 from gateway.estimator.joining import (
     Anchor,
     Found,
@@ -21,6 +22,7 @@ from gateway.estimator.joining import (
     SeesLandmark,
     Waiting,
     compose,
+    confirms,
     inverse,
     locate,
     relative_path,
@@ -182,6 +184,44 @@ def test_a_bearing_dependent_range_keeps_the_mirror_of_a_straight_path() -> None
     assert not res.ok and res.reason.startswith("ambiguous")
     best_two = [m.pose for m in res.modes[:2]]
     assert any(_near(p, X0) for p in best_two) and any(_near(p, mirror) for p in best_two)
+
+
+def test_a_pose_found_from_ranges_joins_only_when_a_later_search_finds_it_again() -> None:
+    """One search's answer from ranges is held back (a wrong mode can explain one window of
+    ranges: a misread landmark id, a ring the swarm missed the true pose on); the next search,
+    with newer ranges, that lands on the same pose carried along the path joins it. Sightings
+    with a bearing join at once, as before; ``confirm_ranges = false`` does too."""
+    ranges = _sightings(OFF_LINE, TURNING, TIMES, bearing=False)
+    known, cfg = _known(OFF_LINE), FilterConfig()
+    held = HeldRobot(t0=0.0, v0=TURNING.v0, w0=TURNING.w0, anchors=ranges[:40])
+    first = held.locate(known, cfg, np.random.default_rng(4))
+    assert isinstance(first, Waiting) and first.reason.startswith("found once from ranges")
+    held.anchors = ranges
+    second = held.locate(known, cfg, np.random.default_rng(5))
+    assert isinstance(second, Found) and _near(second.pose0, X0, 0.05, 0.05)
+    sightings = HeldRobot(t0=0.0, v0=TURNING.v0, w0=TURNING.w0,
+                          anchors=_sightings(OFF_LINE, TURNING, TIMES, bearing=True))  # fmt: skip
+    assert isinstance(sightings.locate(known, cfg, np.random.default_rng(4)), Found)
+    off = cfg.model_copy(update={"join": JoinConfig(confirm_ranges=False)})
+    once = HeldRobot(t0=0.0, v0=TURNING.v0, w0=TURNING.w0, anchors=ranges[:40])
+    assert isinstance(once.locate(known, off, np.random.default_rng(4)), Found)
+
+
+def test_a_later_search_elsewhere_does_not_confirm_the_earlier_pose() -> None:
+    """:func:`confirms` carries the earlier pose along the held path to the later search's
+    newest anchor: the same pose agrees, one a metre or 0.5 rad away does not."""
+    path = TURNING.at(np.array([4.0, 9.0]), MotionNoise()).rel
+    at4, at9 = compose(X0, path[0]), compose(X0, path[1])
+    cov = np.diag([0.01, 0.01, 0.001])
+
+    def found(t: float, pose: np.ndarray) -> Found:
+        return Found(X0, cov, 0.1, t, pose, cov, True)
+
+    jc = JoinConfig()
+    assert confirms(found(4.0, at4), found(9.0, at9), TURNING, MotionNoise(), jc)
+    for shift in ([1.0, 0.0, 0.0], [0.0, 0.0, 0.5]):
+        moved = found(4.0, at4 + np.array(shift))
+        assert not confirms(moved, found(9.0, at9), TURNING, MotionNoise(), jc)
 
 
 def test_one_landmark_seen_from_one_place_is_a_ring_of_poses() -> None:

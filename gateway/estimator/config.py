@@ -233,6 +233,12 @@ class JoinConfig(_Section):
         "at once, times (held robots / 4), so the search costs at most ~4 per data second",
     )
     max_anchors: int = Field(100, ge=8, description="the newest this many anchors are used")
+    confirm_ranges: bool = Field(
+        True,
+        description="a pose found with ranges among the anchors joins only when a later "
+        "search, with newer anchors, finds it again (carried along the held path): a wrong "
+        "mode that explains one window (a misread landmark id) seldom wins twice",
+    )
     max_hold_s: float = Field(
         90.0, gt=0, description="events older than this are let go while a robot is held"
     )

@@ -20,9 +20,11 @@ from gateway.estimator.events import Observations, Odometry, Ranges
 from gateway.estimator.joining import (
     WAITING_FOR_ANCHORS,
     Anchor,
+    Found,
     HeldPath,
     JoinResult,
     Waiting,
+    confirms,
     locate,
 )
 
@@ -49,6 +51,7 @@ class HeldRobot:
     prior: tuple[np.ndarray, np.ndarray] | None = None
     relocalizing: bool = False
     reason: str = WAITING_FOR_ANCHORS
+    unconfirmed: Found | None = None  # the last pose found from ranges, for a later search
 
     @property
     def state(self) -> str:
@@ -86,7 +89,7 @@ class HeldRobot:
         self.events = kept
         self.anchors = [a for a in self.anchors if a.t >= cut]
         self.tried_with = 0
-        self.t0, self.prior = cut, None
+        self.t0, self.prior, self.unconfirmed = cut, None, None
         return dropped
 
     def due(self, config: FilterConfig, held_robots: int) -> bool:
@@ -107,9 +110,15 @@ class HeldRobot:
         config: FilterConfig,
         rng: np.random.Generator,
     ) -> JoinResult:
-        """Search the pose against ``landmarks`` (id -> mean, covariance, world frame)."""
+        """Search the pose against ``landmarks`` (id -> mean, covariance, world frame). A pose
+        found from ranges is taken once a later search finds it again (searches that find
+        nothing in between do not matter; ``join.confirm_ranges``, ``joining.confirms``)."""
         path = HeldPath(self.t0, self.v0, self.w0, tuple(sorted(self.commands)))
         found = locate(path, self.anchors, landmarks, config, rng, self.prior)
+        if isinstance(found, Found) and found.from_ranges and config.join.confirm_ranges:
+            earlier, self.unconfirmed = self.unconfirmed, found
+            if earlier is None or not confirms(earlier, found, path, config.motion, config.join):
+                found = Waiting("found once from ranges: waiting for a later search to agree")
         if isinstance(found, Waiting):
             self.reason = found.reason
         return found

@@ -147,11 +147,17 @@ class SearchResult:
 @dataclass(frozen=True, slots=True)
 class Found:
     """The held robot is at ``pose0`` (x m, y m, yaw rad) at the path's ``t0``, covariance
-    ``cov0`` (3x3); ``sigma_m``: the search's position sigma at the newest anchor."""
+    ``cov0`` (3x3); ``sigma_m``: the search's position sigma at the newest anchor, at time
+    ``t_ref`` (s), where the search put it at ``pose_ref`` (covariance ``cov_ref``);
+    ``from_ranges``: some of the anchors are ranges without a bearing."""
 
     pose0: np.ndarray
     cov0: np.ndarray
     sigma_m: float
+    t_ref: float = math.nan
+    pose_ref: np.ndarray | None = None
+    cov_ref: np.ndarray | None = None
+    from_ranges: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -606,7 +612,27 @@ def locate(
     # covariance carried back through the drift.
     x0, c0 = laplace_at(anchors, known, path_all, x0, jc.gate_nis)
     sigma = float(np.sqrt(np.linalg.eigvalsh(best.cov[:2, :2])[-1]))
-    return Found(x0, c0, sigma)
+    blind = any(
+        isinstance(a, SeesLandmark | SeesPoint) and a.r22 > BEARING_UNKNOWN_RAD2
+        for a in anchors[k:]
+    )
+    t_ref = float(anchors[k:][ref].t)
+    return Found(x0, c0, sigma, t_ref, best.pose.copy(), best.cov.copy(), blind)
+
+
+def confirms(
+    earlier: Found, found: Found, held_path: HeldPath, motion: MotionNoise, jc: JoinConfig
+) -> bool:
+    """Whether ``found`` is the pose an ``earlier`` search found, carried along the held
+    path from that search's newest anchor to this one's (:func:`agrees`): a join from ranges
+    waits for a later search, with newer anchors, to land on the same pose. A wrong mode
+    that happens to explain one window (a misread landmark id, a ring the swarm missed the
+    true pose on) seldom wins again from where the robot has since driven to."""
+    if earlier.pose_ref is None or found.pose_ref is None or found.cov_ref is None:
+        return False
+    rel = held_path.at(np.array([earlier.t_ref, found.t_ref]), motion).rel
+    predicted = compose(earlier.pose_ref, compose(inverse(rel[0]), rel[1]))
+    return agrees(found.pose_ref, found.cov_ref, predicted, jc)
 
 
 def agrees(pose: np.ndarray, cov: np.ndarray, predicted: np.ndarray, jc: JoinConfig) -> bool:
