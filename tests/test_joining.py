@@ -218,10 +218,10 @@ def test_a_later_search_elsewhere_does_not_confirm_the_earlier_pose() -> None:
         return Found(X0, cov, 0.1, t, pose, cov, True)
 
     jc = JoinConfig()
-    assert confirms(found(4.0, at4), found(9.0, at9), TURNING, MotionNoise(), jc)
+    assert confirms(found(4.0, at4), (9.0, at9, cov), TURNING, MotionNoise(), jc)
     for shift in ([1.0, 0.0, 0.0], [0.0, 0.0, 0.5]):
         moved = found(4.0, at4 + np.array(shift))
-        assert not confirms(moved, found(9.0, at9), TURNING, MotionNoise(), jc)
+        assert not confirms(moved, (9.0, at9, cov), TURNING, MotionNoise(), jc)
 
 
 def test_one_landmark_seen_from_one_place_is_a_ring_of_poses() -> None:

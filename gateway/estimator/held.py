@@ -111,14 +111,24 @@ class HeldRobot:
         rng: np.random.Generator,
     ) -> JoinResult:
         """Search the pose against ``landmarks`` (id -> mean, covariance, world frame). A pose
-        found from ranges is taken once a later search finds it again (searches that find
-        nothing in between do not matter; ``join.confirm_ranges``, ``joining.confirms``)."""
+        found from ranges is taken once a later search's best pose is that pose again (that
+        search need not be sure on its own: a rival may fit too, or it is still uncertain;
+        ``join.confirm_ranges``, ``joining.confirms``)."""
         path = HeldPath(self.t0, self.v0, self.w0, tuple(sorted(self.commands)))
         found = locate(path, self.anchors, landmarks, config, rng, self.prior)
-        if isinstance(found, Found) and found.from_ranges and config.join.confirm_ranges:
+        jc, motion = config.join, config.motion
+        if isinstance(found, Found) and found.from_ranges and jc.confirm_ranges:
             earlier, self.unconfirmed = self.unconfirmed, found
-            if earlier is None or not confirms(earlier, found, path, config.motion, config.join):
+            later = (found.t_ref, found.pose_ref, found.cov_ref)
+            if earlier is None or not confirms(earlier, later, path, motion, jc):
                 found = Waiting("found once from ranges: waiting for a later search to agree")
+        elif (
+            isinstance(found, Waiting)
+            and self.unconfirmed is not None
+            and found.best is not None
+            and confirms(self.unconfirmed, found.best, path, motion, jc)
+        ):  # not sure on its own, but its best pose is the one found before: that one joins
+            found, self.unconfirmed = self.unconfirmed, None
         if isinstance(found, Waiting):
             self.reason = found.reason
         return found

@@ -167,9 +167,12 @@ class Kept:
 
 @dataclass(frozen=True, slots=True)
 class Waiting:
-    """Not found yet: ``reason`` says why (the socket's ``status`` shows it)."""
+    """Not found yet: ``reason`` says why (the socket's ``status`` shows it); ``best``: the
+    search's best pose all the same when enough anchors agree with it (its newest anchor's
+    time s, pose, covariance), for :func:`confirms`."""
 
     reason: str
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
 
 
 JoinResult = Found | Kept | Waiting
@@ -603,7 +606,10 @@ def locate(
         at_ref = (compose(prior[0], path.rel[ref]), prior[1] + drift)
     res = search(anchors[k:], known, path.rebased(ref), jc, rng, at_ref)
     if not res.ok or res.best is None:
-        return Waiting(res.reason)
+        supported = res.best is not None and res.best.inliers >= jc.min_observations
+        t_ref = float(anchors[k:][ref].t)
+        near = (t_ref, res.best.pose, res.best.cov) if supported and res.best else None
+        return Waiting(res.reason, near)
     best = res.best
     if at_ref is not None and agrees(best.pose, best.cov, at_ref[0], jc):
         return Kept()
@@ -621,18 +627,24 @@ def locate(
 
 
 def confirms(
-    earlier: Found, found: Found, held_path: HeldPath, motion: MotionNoise, jc: JoinConfig
+    earlier: Found,
+    later: tuple[float, np.ndarray | None, np.ndarray | None],
+    held_path: HeldPath,
+    motion: MotionNoise,
+    jc: JoinConfig,
 ) -> bool:
-    """Whether ``found`` is the pose an ``earlier`` search found, carried along the held
-    path from that search's newest anchor to this one's (:func:`agrees`): a join from ranges
-    waits for a later search, with newer anchors, to land on the same pose. A wrong mode
-    that happens to explain one window (a misread landmark id, a ring the swarm missed the
-    true pose on) seldom wins again from where the robot has since driven to."""
-    if earlier.pose_ref is None or found.pose_ref is None or found.cov_ref is None:
+    """Whether a later search's best pose (``later``: its newest anchor's time s, the pose
+    there and its covariance) is the pose an ``earlier`` search found, carried along the held
+    path from that search's newest anchor (:func:`agrees`): a join from ranges waits for a
+    later search, with newer anchors, to land on the same pose. A wrong mode that happens to
+    explain one window (a misread landmark id, a ring the swarm missed the true pose on)
+    seldom wins again from where the robot has since driven to."""
+    t, pose, cov = later
+    if earlier.pose_ref is None or pose is None or cov is None:
         return False
-    rel = held_path.at(np.array([earlier.t_ref, found.t_ref]), motion).rel
+    rel = held_path.at(np.array([earlier.t_ref, t]), motion).rel
     predicted = compose(earlier.pose_ref, compose(inverse(rel[0]), rel[1]))
-    return agrees(found.pose_ref, found.cov_ref, predicted, jc)
+    return agrees(pose, cov, predicted, jc)
 
 
 def agrees(pose: np.ndarray, cov: np.ndarray, predicted: np.ndarray, jc: JoinConfig) -> bool:
