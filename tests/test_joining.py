@@ -26,6 +26,7 @@ from gateway.estimator.joining import (
     inverse,
     locate,
     relative_path,
+    resolve,
     search,
 )
 from gateway.estimator.models import wrap
@@ -184,6 +185,21 @@ def test_a_bearing_dependent_range_keeps_the_mirror_of_a_straight_path() -> None
     assert not res.ok and res.reason.startswith("ambiguous")
     best_two = [m.pose for m in res.modes[:2]]
     assert any(_near(p, X0) for p in best_two) and any(_near(p, mirror) for p in best_two)
+
+
+def test_a_range_taken_within_a_field_of_view_rules_out_poses_facing_away() -> None:
+    """A sensor that ranges only within its field of view (a camera, +-0.6 rad): a candidate
+    pose that puts the ranged target behind it explains the reading badly (NIS above the
+    gate); facing it, or with a sensor that ranges all round, the heading is free."""
+    lm = {0: np.array([3.0, 0.0])}
+    facing, away = np.array([[0.0, 0.0, 0.1]]), np.array([[0.0, 0.0, 0.1 + math.pi]])
+    path = HeldPath(0.0, 0.0, 0.0).at(np.array([0.0]), MotionNoise()).rebased(0)
+    gate = JoinConfig().gate_nis
+    for fov, far in ((0.6, True), (math.pi, False)):
+        a = [SeesLandmark(0.0, 0, (3.0, 0.0), R11, BEARINGLESS, fov=fov)]
+        pb = resolve(a, _known(lm), path, gate)
+        assert float(pb.nis(facing)[0, 0]) < 1e-6
+        assert (float(pb.nis(away)[0, 0]) > gate) is far
 
 
 def test_a_pose_found_from_ranges_joins_only_when_a_later_search_finds_it_again() -> None:

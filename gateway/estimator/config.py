@@ -123,6 +123,14 @@ class RangeSensor(BaseModel):
     range_scale_max_bearing_rad: float = Field(
         math.pi, gt=0, le=math.pi, description="the bearing term is held at this |bearing| (rad)"
     )
+    field_of_view_rad: float = Field(
+        math.pi,
+        gt=0,
+        le=math.pi,
+        description="the sensor ranges only targets within this |bearing| (rad; a camera's half "
+        "field of view; pi: all round, UWB, RSSI): the join search finds a pose that puts a "
+        "ranged target outside it unlikely",
+    )
     robust: RobustModel = Field(
         "student-t",
         description="range likelihood: gauss (NIS capped at gate_nis), student-t (dof "
@@ -460,6 +468,7 @@ def mrclam_config(**overrides: object) -> FilterConfig:
             range_scale_error=0.028,
             range_scale_per_rad2=-0.45,
             range_scale_max_bearing_rad=MRCLAM_HALF_FOV_RAD,
+            field_of_view_rad=MRCLAM_HALF_FOV_RAD,
             max_range_m=20.0,
             robust="student-t",
         ),
@@ -469,6 +478,7 @@ def mrclam_config(**overrides: object) -> FilterConfig:
             range_scale_error=0.046,
             range_scale_per_rad2=-0.47,
             range_scale_max_bearing_rad=MRCLAM_HALF_FOV_RAD,
+            field_of_view_rad=MRCLAM_HALF_FOV_RAD,
             max_range_m=20.0,
             robust="student-t",
         ),

@@ -53,10 +53,11 @@ def _sees(
     r22: float,
     kb: float = 0.0,
     cmax: float = math.pi,
+    fov: float = math.pi,
 ) -> Anchor:
     if isinstance(target, tuple):
-        return SeesPoint(t, target[0], target[1], z, r11, r22, kb, cmax)
-    return SeesLandmark(t, target, z, r11, r22, kb, cmax)
+        return SeesPoint(t, target[0], target[1], z, r11, r22, kb, cmax, fov)
+    return SeesLandmark(t, target, z, r11, r22, kb, cmax, fov)
 
 
 def _sighting_anchor(t: float, o: Obs, sensor: SensorNoise, target: Target) -> Anchor:
@@ -70,14 +71,15 @@ def _range_anchor(t: float, o: RangeObs, sensor: RangeSensor, target: Target) ->
     (variance :data:`BEARINGLESS`), so each is a ring and the search needs three known
     points, or one seen from several places of the path, to pin the pose down. A sensor
     whose scale depends on the target's bearing keeps that term (``kb``) for the search to
-    take at each candidate's predicted bearing."""
+    take at each candidate's predicted bearing, and its field of view."""
     z, var, space = range_arrays([o], sensor)
     r, v = float(z[0]), float(var[0])
     if int(space[0]) == LOG_RANGE:
         r = math.exp(r)
         v *= r * r
     kb = float(range_bearing_scale([o], sensor)[0])
-    return _sees(t, target, (r, 0.0), v, BEARINGLESS, kb, sensor.range_scale_max_bearing_rad)
+    cmax, fov = sensor.range_scale_max_bearing_rad, sensor.field_of_view_rad
+    return _sees(t, target, (r, 0.0), v, BEARINGLESS, kb, cmax, fov)
 
 
 def _fix_anchor(t: float, observer: RobotEstimate, o: Obs, sensor: SensorNoise) -> SeenAt:

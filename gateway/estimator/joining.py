@@ -69,6 +69,7 @@ GN_DIFF_STEP = (1e-4, 1e-4, 1e-5)  # m, m, rad
 GN_MAX_STEP = (1.0, 1.0, 0.5)  # m, m, rad
 GN_RIDGE = 1e-9
 UNCONSTRAINED_VAR = 1e6  # a pose's variance before any anchor constrains it
+FOV_SIGMA_RAD = 0.05  # rad: how sharply a target predicted outside the field of view costs
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,6 +88,7 @@ class SeesLandmark:
     r22: float
     kb: float = 0.0
     cmax: float = math.pi
+    fov: float = math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,6 +105,7 @@ class SeesPoint:
     r22: float
     kb: float = 0.0
     cmax: float = math.pi
+    fov: float = math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -305,6 +308,7 @@ class _Problem:
     s_thvar: np.ndarray
     s_kb: np.ndarray  # (Ks,) range scale per rad^2 of bearing (0: none)
     s_cmax: np.ndarray  # (Ks,) rad, the bearing at which that scale is held
+    s_fov: np.ndarray  # (Ks,) rad, the sensor's half field of view (pi: all round)
     n_rel: np.ndarray
     n_f: np.ndarray  # (Kn,2) fix
     n_var: np.ndarray  # (Kn,) fix variance + drift (isotropic, m^2)
@@ -340,7 +344,14 @@ class _Problem:
                 rng_var = rng_var + (2.0 * self.s_kb * c * r) ** 2 * (self.s_thvar + spread)
                 r = r * (1.0 + self.s_kb * c * c)
             parts.append((self.s_z[None, :, 0] - r) / np.sqrt(rng_var))
-            parts.append(wrap(self.s_z[None, :, 1] - b) / np.sqrt(brg_var))
+            e_b = wrap(self.s_z[None, :, 1] - b) / np.sqrt(brg_var)
+            if (self.s_fov < math.pi).any():
+                # A range the sensor took only within its field of view: a candidate that puts
+                # the target outside it is off by the excess bearing (its drift as noise).
+                out = np.abs(wrap(b)) - self.s_fov
+                sd = np.sqrt(FOV_SIGMA_RAD**2 + self.s_thvar + spread)
+                e_b = np.where(self.s_fov < math.pi, np.maximum(out, 0.0) / sd, e_b)
+            parts.append(e_b)
         if len(self.n_f):
             px, py, _ = self.compose(x0, self.n_rel)
             sd = np.sqrt(self.n_var)
@@ -378,7 +389,8 @@ def resolve(
     """Anchors (with their relative poses on ``path``) as arrays; landmark anchors take the
     map's newest estimate, and those of landmarks the map does not hold are left out."""
     si, ni = [], []
-    s_p, s_pv, s_z, s_r11, s_r22, s_kb, s_cmax = [], [], [], [], [], [], []
+    s_p, s_pv, s_z, s_r11, s_r22 = [], [], [], [], []
+    s_kb, s_cmax, s_fov = [], [], []
     n_f, n_var = [], []
     for k, a in enumerate(anchors):
         match a:
@@ -401,6 +413,7 @@ def resolve(
         s_r22.append(a.r22)
         s_kb.append(a.kb)
         s_cmax.append(a.cmax)
+        s_fov.append(a.fov if a.r22 > BEARING_UNKNOWN_RAD2 else math.pi)
     si_a, ni_a = np.array(si, int), np.array(ni, int)
     return _Problem(
         s_rel=path.rel[si_a],
@@ -413,6 +426,7 @@ def resolve(
         s_thvar=path.th_var[si_a],
         s_kb=np.array(s_kb, float),
         s_cmax=np.array(s_cmax, float),
+        s_fov=np.array(s_fov, float),
         n_rel=path.rel[ni_a],
         n_f=np.array(n_f, float).reshape(-1, 2),
         n_var=np.array(n_var, float) + path.pos_var[ni_a],
