@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gateway.estimator.base import Obs
 from gateway.estimator.map_consider import MapConsider, observer_cov, placement_var
 from gateway.estimator.stream import StreamingEstimator
 from gateway.worlds.arena import simulate_arena
@@ -86,3 +87,36 @@ def test_merged_terms_keep_every_landmark_and_robot_the_first_term_winning_a_sha
     assert m.landmark_var(10) == a.landmark_var(10)
     assert m.landmark_var(11) == b.landmark_var(11)
     assert m.robot_var == {1: a.robot_var[1], 2: b.robot_var[2]}
+
+
+def test_a_landmark_seen_for_the_first_time_does_not_widen_the_robot() -> None:
+    """A robot that has mapped one landmark sees a second one for the first time: the new
+    landmark is only as good as this one sighting, and the robot's pose does not rest on it
+    (it is not in the particles' map yet), so the robot's served sigma stays. (With the mean
+    over every landmark of the frame, the new one's variance in it, it grew 2.5x.)"""
+    cfg = scenario_config("mrclam-arena", particles=50, seed=0)
+    est = StreamingEstimator(cfg, "pso-fastslam")
+    est.add_robot(1, 0.0, (0.0, 0.0, 0.0))
+    t = 0.0
+    for _ in range(40):
+        t += 0.38
+        est.odometry(1, t - 0.01, 0.0, 0.0)
+        est.observe(1, t, [Obs(101, False, 2.0, 0.0)])
+    est.flush()
+    before = np.trace(est.estimate()[1].cov[:2, :2])
+    est.observe(1, t + 0.38, [Obs(101, False, 2.0, 0.0), Obs(102, False, 3.0, 0.4)])
+    est.flush()
+    after = np.trace(est.estimate()[1].cov[:2, :2])
+    assert 102 in est.landmarks()
+    assert after < 1.1 * before, (after, before)
+
+
+def test_a_frame_of_new_landmarks_only_leaves_the_robots_term() -> None:
+    mc = MapConsider()
+    r, r11, r22 = np.array([2.0]), np.array([0.01]), np.array([1e-4])
+    mc.sighted(1, 0.02**2, [10], r, r11, r22)
+    mc.sighted(1, 0.02**2, [11], r, r11, r22, placed_by=np.array([False]))
+    assert mc.robot_var[1] == mc.landmark_var(10)
+    mc.sighted(1, 0.02**2, [10, 12], np.full(2, 2.0), np.full(2, 0.01), np.full(2, 1e-4),
+               placed_by=np.array([True, False]))  # fmt: skip
+    assert mc.robot_var[1] == mc.landmark_var(10)

@@ -29,8 +29,10 @@ A landmark's world-frame variance is then ``(weighted mean of those sigmas)^2 + 
 * the measurement errors are independent and do average: ``info`` is the summed per-axis
   information ``2 / (r11 + r^2 r22)`` of the sightings.
 
-A robot's reported position covariance adds the mean of that variance over the landmarks of
-its latest frame; each landmark's reported covariance adds its own. No free parameter; NEES
+A robot's reported position covariance adds the mean of that variance over the landmarks its
+latest frame placed it by (those already mapped: a landmark first seen in the frame is only as
+good as that one sighting, and the robot's pose does not rest on it); each landmark's reported
+covariance adds its own. No free parameter; NEES
 against ground truth checks it (README, "The map's own error").
 """
 
@@ -75,11 +77,15 @@ class MapConsider:
 
     def sighted(
         self, rid: int, observer_var: float | np.ndarray, lids: list[int], r: np.ndarray,
-        r11: np.ndarray, r22: np.ndarray,
+        r11: np.ndarray, r22: np.ndarray, placed_by: np.ndarray | None = None,
     ) -> None:  # fmt: skip
         """Robot ``rid`` saw landmarks ``lids`` at ranges ``r`` (m) with range/bearing
         variances ``r11`` (m^2), ``r22`` (rad^2); ``observer_var`` (m^2 per axis, one or one
-        per sighting) is the variance each placement inherits from the observer's pose."""
+        per sighting) is the variance each placement inherits from the observer's pose.
+        ``placed_by`` (bool per sighting; default all): the landmarks the frame placed the robot
+        by, those mapped before it. The robot's term is their mean variance; a frame of landmarks
+        first seen leaves it as it was (they are only as good as this sighting, and the robot's
+        pose does not rest on them)."""
         idx = self._slots(lids)
         sd = np.sqrt(np.maximum(np.broadcast_to(observer_var, r.shape), 0.0))
         # Per-axis information of a sighting's position fix: range along, r*bearing across.
@@ -92,7 +98,9 @@ class MapConsider:
             np.add.at(self.sd_sum, idx, info * sd)
             np.add.at(self.weight, idx, info)
             np.add.at(self.info, idx, info)
-        self.robot_var[rid] = float(self._var(idx).mean())
+        placed = idx if placed_by is None else idx[np.asarray(placed_by, bool)]
+        if placed.size:
+            self.robot_var[rid] = float(self._var(placed).mean())
 
     def merged(self, other: MapConsider) -> MapConsider:
         """One consider term over both terms' landmarks and robots (a landmark both know: this
