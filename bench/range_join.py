@@ -9,7 +9,8 @@ the back end's estimate after the held events were replayed ("after replay"). A 
 0.5 m or 0.35 rad off is counted as wrong. This is harder than the fleet case
 (``bench/range_only.py``): there a robot also ranges the robots that have joined.
 
-Run: ``.venv/bin/python bench/range_join.py [--step 120] [--window 120] [--no-confirm]``.
+Run: ``.venv/bin/python bench/range_join.py [--step 120] [--window 120] [--field-of-view 0.6]
+[--no-confirm]``.
 """
 
 from __future__ import annotations
@@ -54,6 +55,9 @@ def main() -> None:
     }
     t_start = data.start_time
     cfg = mrclam_config()
+    if a.field_of_view is not None:
+        fov = {"field_of_view_rad": a.field_of_view}
+        cfg = cfg.model_copy(update={"range_sensor": cfg.range_sensor.model_copy(update=fov)})
     if a.no_confirm:
         cfg = cfg.model_copy(update={"join": cfg.join.model_copy(update={"confirm_ranges": False})})
     found: dict[int, tuple[float, float, float, float]] = {}
