@@ -129,7 +129,8 @@ class RangeSensor(BaseModel):
         le=math.pi,
         description="the sensor ranges only targets within this |bearing| (rad; a camera's half "
         "field of view; pi: all round, UWB, RSSI): the join search finds a pose that puts a "
-        "ranged target outside it unlikely",
+        "ranged target outside it unlikely. The mrclam profile leaves it at pi: at 0.6 its "
+        "fleet joins come sooner but start worse (README, joining from ranges)",
     )
     robust: RobustModel = Field(
         "student-t",
