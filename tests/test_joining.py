@@ -3,6 +3,7 @@ search on constructed cases whose answer is known (one pose, two mirror poses, a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -11,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gateway.estimator.config import FilterConfig, JoinConfig, MotionNoise
+from gateway.estimator.held import HeldRobot
 from gateway.estimator.joining import (
     Anchor,
     Found,
@@ -20,9 +22,11 @@ from gateway.estimator.joining import (
     SeesLandmark,
     Waiting,
     compose,
+    confirms,
     inverse,
     locate,
     relative_path,
+    resolve,
     search,
 )
 from gateway.estimator.models import wrap
@@ -102,19 +106,24 @@ def _known(points: dict[int, np.ndarray]) -> dict[int, tuple[np.ndarray, np.ndar
 
 
 def _sightings(
-    points: dict[int, np.ndarray], path: HeldPath, times: np.ndarray, bearing: bool
-) -> list[Anchor]:
+    points: dict[int, np.ndarray], path: HeldPath, times: np.ndarray, bearing: bool,
+    kb: float = 0.0, cmax: float = math.pi,
+) -> list[Anchor]:  # fmt: skip
     """Exact sightings of every point at every time from the true path (ranges only when not
-    ``bearing``)."""
+    ``bearing``; a range-only sensor with a bearing-dependent scale measures
+    ``r (1 + kb min(|c|, cmax)^2)`` at the point's bearing ``c``)."""
     rel = path.at(times, MotionNoise()).rel
     out: list[Anchor] = []
     for t, r in zip(times, rel, strict=True):
         p = compose(X0, r)
         for lid, lm in points.items():
             d = lm - p[:2]
-            b = float(wrap(math.atan2(d[1], d[0]) - p[2])) if bearing else 0.0
-            out.append(SeesLandmark(float(t), lid, (float(np.hypot(*d)), b), R11,
-                                    R22 if bearing else BEARINGLESS))  # fmt: skip
+            c = float(wrap(math.atan2(d[1], d[0]) - p[2]))
+            b = c if bearing else 0.0
+            rng = float(np.hypot(*d)) * (1.0 + kb * min(abs(c), cmax) ** 2)
+            extra = {"kb": kb, "cmax": cmax} if kb else {}
+            out.append(SeesLandmark(float(t), lid, (rng, b), R11,
+                                    R22 if bearing else BEARINGLESS, **extra))  # fmt: skip
     return out
 
 
@@ -145,6 +154,90 @@ def test_a_point_off_the_line_tells_the_mirror_poses_apart() -> None:
     assert res.ok and res.reason == "joined"
     assert res.best is not None and _near(res.best.pose, X0, 0.05, 0.05)
     assert all(m.cost - res.best.cost >= JoinConfig().margin for m in res.modes[1:])
+
+
+KB, CMAX = -0.45, 0.6  # a camera's depth: ranges short off its axis, held beyond 0.6 rad
+TURNING = HeldPath(0.0, 0.2, 0.15)
+
+
+def test_a_bearing_dependent_range_is_taken_at_each_candidates_own_bearing() -> None:
+    """Ranges whose scale depends on the target's bearing (a camera's depth, 5-15 % short
+    off axis): the search predicts each at the bearing its candidate pose gives, so exact
+    readings put the start pose where it is; the same readings taken as plain ranges (the
+    term ignored) leave it off."""
+    anchors = _sightings(OFF_LINE, TURNING, TIMES, bearing=False, kb=KB, cmax=CMAX)
+    times = np.array([a.t for a in anchors])
+    known, path = _known(OFF_LINE), TURNING.at(times, MotionNoise())
+    res = search(anchors, known, path, JoinConfig(), np.random.default_rng(1))
+    assert res.ok and res.best is not None and _near(res.best.pose, X0, 0.02, 0.02)
+    assert res.best.cost < 1e-3  # the true pose explains every reading exactly
+    plain = [dataclasses.replace(a, kb=0.0) for a in anchors if isinstance(a, SeesLandmark)]
+    off = search(list(plain), known, path, JoinConfig(), np.random.default_rng(1))
+    assert off.best is not None and not _near(off.best.pose, X0, 0.1, 0.1)
+
+
+def test_a_bearing_dependent_range_keeps_the_mirror_of_a_straight_path() -> None:
+    """The term sees the bearing squared, the same on both sides of the anchors' line: a
+    straight path ranging collinear points still leaves the pose and its mirror image, and
+    the search does not join."""
+    res = _search(LINE, _sightings(LINE, PATH, TIMES, bearing=False, kb=KB, cmax=CMAX))
+    mirror = np.array([X0[0], -X0[1], -X0[2]])
+    assert not res.ok and res.reason.startswith("ambiguous")
+    best_two = [m.pose for m in res.modes[:2]]
+    assert any(_near(p, X0) for p in best_two) and any(_near(p, mirror) for p in best_two)
+
+
+def test_a_range_taken_within_a_field_of_view_rules_out_poses_facing_away() -> None:
+    """A sensor that ranges only within its field of view (a camera, +-0.6 rad): a candidate
+    pose that puts the ranged target behind it explains the reading badly (NIS above the
+    gate); facing it, or with a sensor that ranges all round, the heading is free."""
+    lm = {0: np.array([3.0, 0.0])}
+    facing, away = np.array([[0.0, 0.0, 0.1]]), np.array([[0.0, 0.0, 0.1 + math.pi]])
+    path = HeldPath(0.0, 0.0, 0.0).at(np.array([0.0]), MotionNoise()).rebased(0)
+    gate = JoinConfig().gate_nis
+    for fov, far in ((0.6, True), (math.pi, False)):
+        a = [SeesLandmark(0.0, 0, (3.0, 0.0), R11, BEARINGLESS, fov=fov)]
+        pb = resolve(a, _known(lm), path, gate)
+        assert float(pb.nis(facing)[0, 0]) < 1e-6
+        assert (float(pb.nis(away)[0, 0]) > gate) is far
+
+
+def test_a_pose_found_from_ranges_joins_only_when_a_later_search_finds_it_again() -> None:
+    """One search's answer from ranges is held back (a wrong mode can explain one window of
+    ranges: a misread landmark id, a ring the swarm missed the true pose on); the next search,
+    with newer ranges, that lands on the same pose carried along the path joins it. Sightings
+    with a bearing join at once, as before; ``confirm_ranges = false`` does too."""
+    ranges = _sightings(OFF_LINE, TURNING, TIMES, bearing=False)
+    known, cfg = _known(OFF_LINE), FilterConfig()
+    held = HeldRobot(t0=0.0, v0=TURNING.v0, w0=TURNING.w0, anchors=ranges[:40])
+    first = held.locate(known, cfg, np.random.default_rng(4))
+    assert isinstance(first, Waiting) and first.reason.startswith("found once from ranges")
+    held.anchors = ranges
+    second = held.locate(known, cfg, np.random.default_rng(5))
+    assert isinstance(second, Found) and _near(second.pose0, X0, 0.05, 0.05)
+    sightings = HeldRobot(t0=0.0, v0=TURNING.v0, w0=TURNING.w0,
+                          anchors=_sightings(OFF_LINE, TURNING, TIMES, bearing=True))  # fmt: skip
+    assert isinstance(sightings.locate(known, cfg, np.random.default_rng(4)), Found)
+    off = cfg.model_copy(update={"join": JoinConfig(confirm_ranges=False)})
+    once = HeldRobot(t0=0.0, v0=TURNING.v0, w0=TURNING.w0, anchors=ranges[:40])
+    assert isinstance(once.locate(known, off, np.random.default_rng(4)), Found)
+
+
+def test_a_later_search_elsewhere_does_not_confirm_the_earlier_pose() -> None:
+    """:func:`confirms` carries the earlier pose along the held path to the later search's
+    newest anchor: the same pose agrees, one a metre or 0.5 rad away does not."""
+    path = TURNING.at(np.array([4.0, 9.0]), MotionNoise()).rel
+    at4, at9 = compose(X0, path[0]), compose(X0, path[1])
+    cov = np.diag([0.01, 0.01, 0.001])
+
+    def found(t: float, pose: np.ndarray) -> Found:
+        return Found(X0, cov, 0.1, t, pose, cov, True)
+
+    jc = JoinConfig()
+    assert confirms(found(4.0, at4), (9.0, at9, cov), TURNING, MotionNoise(), jc)
+    for shift in ([1.0, 0.0, 0.0], [0.0, 0.0, 0.5]):
+        moved = found(4.0, at4 + np.array(shift))
+        assert not confirms(moved, (9.0, at9, cov), TURNING, MotionNoise(), jc)
 
 
 def test_one_landmark_seen_from_one_place_is_a_ring_of_poses() -> None:

@@ -123,6 +123,15 @@ class RangeSensor(BaseModel):
     range_scale_max_bearing_rad: float = Field(
         math.pi, gt=0, le=math.pi, description="the bearing term is held at this |bearing| (rad)"
     )
+    field_of_view_rad: float = Field(
+        math.pi,
+        gt=0,
+        le=math.pi,
+        description="the sensor ranges only targets within this |bearing| (rad; a camera's half "
+        "field of view; pi: all round, UWB, RSSI): the join search finds a pose that puts a "
+        "ranged target outside it unlikely. The mrclam profile leaves it at pi: at 0.6 its "
+        "fleet joins come sooner but start worse (README, joining from ranges)",
+    )
     robust: RobustModel = Field(
         "student-t",
         description="range likelihood: gauss (NIS capped at gate_nis), student-t (dof "
@@ -233,6 +242,12 @@ class JoinConfig(_Section):
         "at once, times (held robots / 4), so the search costs at most ~4 per data second",
     )
     max_anchors: int = Field(100, ge=8, description="the newest this many anchors are used")
+    confirm_ranges: bool = Field(
+        True,
+        description="a pose found with ranges among the anchors joins only when a later "
+        "search, with newer anchors, finds it again (carried along the held path): a wrong "
+        "mode that explains one window (a misread landmark id) seldom wins twice",
+    )
     max_hold_s: float = Field(
         90.0, gt=0, description="events older than this are let go while a robot is held"
     )

@@ -20,9 +20,11 @@ from gateway.estimator.events import Observations, Odometry, Ranges
 from gateway.estimator.joining import (
     WAITING_FOR_ANCHORS,
     Anchor,
+    Found,
     HeldPath,
     JoinResult,
     Waiting,
+    confirms,
     locate,
 )
 
@@ -49,6 +51,7 @@ class HeldRobot:
     prior: tuple[np.ndarray, np.ndarray] | None = None
     relocalizing: bool = False
     reason: str = WAITING_FOR_ANCHORS
+    unconfirmed: Found | None = None  # the last pose found from ranges, for a later search
 
     @property
     def state(self) -> str:
@@ -86,7 +89,7 @@ class HeldRobot:
         self.events = kept
         self.anchors = [a for a in self.anchors if a.t >= cut]
         self.tried_with = 0
-        self.t0, self.prior = cut, None
+        self.t0, self.prior, self.unconfirmed = cut, None, None
         return dropped
 
     def due(self, config: FilterConfig, held_robots: int) -> bool:
@@ -107,9 +110,25 @@ class HeldRobot:
         config: FilterConfig,
         rng: np.random.Generator,
     ) -> JoinResult:
-        """Search the pose against ``landmarks`` (id -> mean, covariance, world frame)."""
+        """Search the pose against ``landmarks`` (id -> mean, covariance, world frame). A pose
+        found from ranges is taken once a later search's best pose is that pose again (that
+        search need not be sure on its own: a rival may fit too, or it is still uncertain;
+        ``join.confirm_ranges``, ``joining.confirms``)."""
         path = HeldPath(self.t0, self.v0, self.w0, tuple(sorted(self.commands)))
         found = locate(path, self.anchors, landmarks, config, rng, self.prior)
+        jc, motion = config.join, config.motion
+        if isinstance(found, Found) and found.from_ranges and jc.confirm_ranges:
+            earlier, self.unconfirmed = self.unconfirmed, found
+            later = (found.t_ref, found.pose_ref, found.cov_ref)
+            if earlier is None or not confirms(earlier, later, path, motion, jc):
+                found = Waiting("found once from ranges: waiting for a later search to agree")
+        elif (
+            isinstance(found, Waiting)
+            and self.unconfirmed is not None
+            and found.best is not None
+            and confirms(self.unconfirmed, found.best, path, motion, jc)
+        ):  # not sure on its own, but its best pose is the one found before: that one joins
+            found, self.unconfirmed = self.unconfirmed, None
         if isinstance(found, Waiting):
             self.reason = found.reason
         return found

@@ -19,7 +19,10 @@ points (or one point seen from three places of the path) where a sighting needs 
 heading comes from the path's shape alone: a robot that has not moved cannot join. With
 anchors on one line (or a straight path past fewer points), the pose and its mirror image
 across that line explain the ranges equally well; the margin test then keeps the robot held
-until a turn or an anchor off the line tells them apart.
+until a turn or an anchor off the line tells them apart. A range whose sensor scale depends
+on the target's bearing (a camera's depth: ``kb`` on :class:`SeesLandmark`) is predicted at
+the bearing each candidate pose gives, as the filters predict it, so the search fits the
+readings the sensor really makes (the bearing squared: the same on both sides of a line).
 
 Each anchor is a likelihood of ``x0`` through the relative path; the odometry's drift since
 ``t0`` is added to the anchor's noise. One observation of a point leaves a circle of poses (the
@@ -66,25 +69,33 @@ GN_DIFF_STEP = (1e-4, 1e-4, 1e-5)  # m, m, rad
 GN_MAX_STEP = (1.0, 1.0, 0.5)  # m, m, rad
 GN_RIDGE = 1e-9
 UNCONSTRAINED_VAR = 1e6  # a pose's variance before any anchor constrains it
+FOV_SIGMA_RAD = 0.05  # rad: how sharply a target predicted outside the field of view costs
 
 
 @dataclass(frozen=True, slots=True)
 class SeesLandmark:
     """At ``t`` (s) the held robot saw landmark ``landmark`` at calibrated range/bearing ``z``
     (m, rad; variances ``r11`` m^2, ``r22`` rad^2). The landmark is looked up in the map when
-    searched, so its newest estimate is used."""
+    searched, so its newest estimate is used. A range-only reading whose sensor's scale
+    depends on the target's bearing ``c`` measures ``r (1 + kb min(|c|, cmax)^2)``
+    (``RangeSensor.range_scale_per_rad2``): the search takes the term at the bearing each
+    candidate pose predicts, as the filters do."""
 
     t: float
     landmark: int
     z: tuple[float, float]
     r11: float
     r22: float
+    kb: float = 0.0
+    cmax: float = math.pi
+    fov: float = math.pi
 
 
 @dataclass(frozen=True, slots=True)
 class SeesPoint:
     """At ``t`` (s) the held robot saw a point at ``target`` (world m, covariance
-    ``target_cov`` m^2: a localized robot at that instant) at range/bearing ``z`` as above."""
+    ``target_cov`` m^2: a localized robot at that instant) at range/bearing ``z``, ``kb`` and
+    ``cmax`` as above."""
 
     t: float
     target: np.ndarray
@@ -92,6 +103,9 @@ class SeesPoint:
     z: tuple[float, float]
     r11: float
     r22: float
+    kb: float = 0.0
+    cmax: float = math.pi
+    fov: float = math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -136,11 +150,17 @@ class SearchResult:
 @dataclass(frozen=True, slots=True)
 class Found:
     """The held robot is at ``pose0`` (x m, y m, yaw rad) at the path's ``t0``, covariance
-    ``cov0`` (3x3); ``sigma_m``: the search's position sigma at the newest anchor."""
+    ``cov0`` (3x3); ``sigma_m``: the search's position sigma at the newest anchor, at time
+    ``t_ref`` (s), where the search put it at ``pose_ref`` (covariance ``cov_ref``);
+    ``from_ranges``: some of the anchors are ranges without a bearing."""
 
     pose0: np.ndarray
     cov0: np.ndarray
     sigma_m: float
+    t_ref: float = math.nan
+    pose_ref: np.ndarray | None = None
+    cov_ref: np.ndarray | None = None
+    from_ranges: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -150,9 +170,12 @@ class Kept:
 
 @dataclass(frozen=True, slots=True)
 class Waiting:
-    """Not found yet: ``reason`` says why (the socket's ``status`` shows it)."""
+    """Not found yet: ``reason`` says why (the socket's ``status`` shows it); ``best``: the
+    search's best pose all the same when enough anchors agree with it (its newest anchor's
+    time s, pose, covariance), for :func:`confirms`."""
 
     reason: str
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
 
 
 JoinResult = Found | Kept | Waiting
@@ -283,6 +306,9 @@ class _Problem:
     s_r22: np.ndarray
     s_posvar: np.ndarray
     s_thvar: np.ndarray
+    s_kb: np.ndarray  # (Ks,) range scale per rad^2 of bearing (0: none)
+    s_cmax: np.ndarray  # (Ks,) rad, the bearing at which that scale is held
+    s_fov: np.ndarray  # (Ks,) rad, the sensor's half field of view (pi: all round)
     n_rel: np.ndarray
     n_f: np.ndarray  # (Kn,2) fix
     n_var: np.ndarray  # (Kn,) fix variance + drift (isotropic, m^2)
@@ -310,8 +336,22 @@ class _Problem:
             rng_var = self.s_r11 + self.s_posvar + self.s_pv
             spread = (self.s_posvar + self.s_pv) / np.maximum(q, MIN_RANGE2_M2)
             brg_var = self.s_r22 + self.s_thvar + spread
+            b = np.arctan2(dy, dx) - th
+            if self.s_kb.any():
+                # The range's bearing-dependent scale at the predicted bearing; the heading's
+                # drift since the reference moves that bearing, so it adds range variance.
+                c = np.minimum(np.abs(wrap(b)), self.s_cmax)
+                rng_var = rng_var + (2.0 * self.s_kb * c * r) ** 2 * (self.s_thvar + spread)
+                r = r * (1.0 + self.s_kb * c * c)
             parts.append((self.s_z[None, :, 0] - r) / np.sqrt(rng_var))
-            parts.append(wrap(self.s_z[None, :, 1] - (np.arctan2(dy, dx) - th)) / np.sqrt(brg_var))
+            e_b = wrap(self.s_z[None, :, 1] - b) / np.sqrt(brg_var)
+            if (self.s_fov < math.pi).any():
+                # A range the sensor took only within its field of view: a candidate that puts
+                # the target outside it is off by the excess bearing (its drift as noise).
+                out = np.abs(wrap(b)) - self.s_fov
+                sd = np.sqrt(FOV_SIGMA_RAD**2 + self.s_thvar + spread)
+                e_b = np.where(self.s_fov < math.pi, np.maximum(out, 0.0) / sd, e_b)
+            parts.append(e_b)
         if len(self.n_f):
             px, py, _ = self.compose(x0, self.n_rel)
             sd = np.sqrt(self.n_var)
@@ -350,6 +390,7 @@ def resolve(
     map's newest estimate, and those of landmarks the map does not hold are left out."""
     si, ni = [], []
     s_p, s_pv, s_z, s_r11, s_r22 = [], [], [], [], []
+    s_kb, s_cmax, s_fov = [], [], []
     n_f, n_var = [], []
     for k, a in enumerate(anchors):
         match a:
@@ -370,6 +411,9 @@ def resolve(
         s_z.append(a.z)
         s_r11.append(a.r11)
         s_r22.append(a.r22)
+        s_kb.append(a.kb)
+        s_cmax.append(a.cmax)
+        s_fov.append(a.fov if a.r22 > BEARING_UNKNOWN_RAD2 else math.pi)
     si_a, ni_a = np.array(si, int), np.array(ni, int)
     return _Problem(
         s_rel=path.rel[si_a],
@@ -380,6 +424,9 @@ def resolve(
         s_r22=np.array(s_r22, float),
         s_posvar=path.pos_var[si_a],
         s_thvar=path.th_var[si_a],
+        s_kb=np.array(s_kb, float),
+        s_cmax=np.array(s_cmax, float),
+        s_fov=np.array(s_fov, float),
         n_rel=path.rel[ni_a],
         n_f=np.array(n_f, float).reshape(-1, 2),
         n_var=np.array(n_var, float) + path.pos_var[ni_a],
@@ -573,7 +620,10 @@ def locate(
         at_ref = (compose(prior[0], path.rel[ref]), prior[1] + drift)
     res = search(anchors[k:], known, path.rebased(ref), jc, rng, at_ref)
     if not res.ok or res.best is None:
-        return Waiting(res.reason)
+        supported = res.best is not None and res.best.inliers >= jc.min_observations
+        t_ref = float(anchors[k:][ref].t)
+        near = (t_ref, res.best.pose, res.best.cov) if supported and res.best else None
+        return Waiting(res.reason, near)
     best = res.best
     if at_ref is not None and agrees(best.pose, best.cov, at_ref[0], jc):
         return Kept()
@@ -582,7 +632,33 @@ def locate(
     # covariance carried back through the drift.
     x0, c0 = laplace_at(anchors, known, path_all, x0, jc.gate_nis)
     sigma = float(np.sqrt(np.linalg.eigvalsh(best.cov[:2, :2])[-1]))
-    return Found(x0, c0, sigma)
+    blind = any(
+        isinstance(a, SeesLandmark | SeesPoint) and a.r22 > BEARING_UNKNOWN_RAD2
+        for a in anchors[k:]
+    )
+    t_ref = float(anchors[k:][ref].t)
+    return Found(x0, c0, sigma, t_ref, best.pose.copy(), best.cov.copy(), blind)
+
+
+def confirms(
+    earlier: Found,
+    later: tuple[float, np.ndarray | None, np.ndarray | None],
+    held_path: HeldPath,
+    motion: MotionNoise,
+    jc: JoinConfig,
+) -> bool:
+    """Whether a later search's best pose (``later``: its newest anchor's time s, the pose
+    there and its covariance) is the pose an ``earlier`` search found, carried along the held
+    path from that search's newest anchor (:func:`agrees`): a join from ranges waits for a
+    later search, with newer anchors, to land on the same pose. A wrong mode that happens to
+    explain one window (a misread landmark id, a ring the swarm missed the true pose on)
+    seldom wins again from where the robot has since driven to."""
+    t, pose, cov = later
+    if earlier.pose_ref is None or pose is None or cov is None:
+        return False
+    rel = held_path.at(np.array([earlier.t_ref, t]), motion).rel
+    predicted = compose(earlier.pose_ref, compose(inverse(rel[0]), rel[1]))
+    return agrees(pose, cov, predicted, jc)
 
 
 def agrees(pose: np.ndarray, cov: np.ndarray, predicted: np.ndarray, jc: JoinConfig) -> bool:
