@@ -55,8 +55,9 @@ LATENCY_SAMPLES = 20000
 MERGE_BACKLOG = 256  # a batch longer than this (events) has its odometry merged
 PUBLISH_EVERY_S = 0.005  # a batch's poses go out after at most this much work (s) each
 # The clock wakes the worker this long (s) after a release is due: a frame put meanwhile wakes
-# it anyway and the release goes with it (one wake-up, not two).
-CLOCK_WAKE_GRAIN_S = 0.004
+# it anyway and the release goes with it (one wake-up, not two). Longer gathers more releases
+# per wake-up (less CPU), up to this much later (4 ms: +20 % CPU over no clock; 15 ms: +10 %).
+CLOCK_WAKE_GRAIN_S = 0.015
 
 
 FEED_COUNTERS = (
