@@ -461,3 +461,33 @@ def test_a_full_odometry_batch_is_sent_with_the_sample_that_filled_it() -> None:
     for p in full:
         newest = p.message.t + p.message.samples[-1].dt
         assert abs(p.t - newest) < 0.002, (p.robot, p.t, newest)
+
+
+def test_unread_counts_the_bytes_waiting_on_the_port_and_none_once_it_closed() -> None:
+    """``RadioClient.unread`` (the reorder clock's word comes only when it is 0) on a real
+    socket: bytes sent while the transport does not read are counted; none once closed."""
+    import asyncio
+
+    from gateway.radio.base import RadioClient
+
+    class Sink(RadioClient):
+        def _received(self, data: bytes) -> None:
+            pass
+
+    async def go() -> tuple[int | None, int | None, int | None]:
+        a, b = socket.socketpair()
+        client = Sink()
+        transport, _ = await asyncio.get_running_loop().create_unix_connection(
+            lambda: client, sock=a
+        )
+        idle = client.unread()
+        transport.pause_reading()
+        b.sendall(b"\xfe\x03\x45\xc0\x00\x00\x86")
+        await asyncio.sleep(0.05)
+        waiting = client.unread()
+        transport.close()
+        await asyncio.sleep(0.01)
+        b.close()
+        return idle, waiting, client.unread()
+
+    assert asyncio.run(go()) == (0, 7, 0)

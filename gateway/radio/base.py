@@ -35,10 +35,13 @@ class RadioClient(asyncio.Protocol, abc.ABC):
         self.closed = asyncio.Event()
         self.last_frame_at = 0.0  # gateway monotonic s of the last complete frame/line
         self.counters = Counters(counter_names)
+        self._fd: int | None = None  # the port's file descriptor, for ``unread``
+        self._unread = array.array("i", [0])  # FIONREAD's answer, reused at every read
 
     # --- asyncio.Protocol ----------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport
+        self._fd = _port_fd(transport)
         self.connected.set()
         self._made()
 
@@ -72,22 +75,18 @@ class RadioClient(asyncio.Protocol, abc.ABC):
 
     def unread(self) -> int | None:
         """Bytes the port has received that were not read yet (FIONREAD on the serial device
-        or the socket); 0 with no port (nothing can arrive), None when it cannot be told."""
+        or the socket); 0 with no port (nothing can arrive), None when it cannot be told.
+        Called after every read: the descriptor is found once, when the port opens."""
         t = self.transport
         if t is None or t.is_closing():
             return 0
-        serial = getattr(t, "serial", None)  # serial_asyncio_fast's transport
-        fd = serial.fileno() if serial is not None else None
-        sock = t.get_extra_info("socket") if fd is None else None
-        fd = sock.fileno() if sock is not None else fd
-        if fd is None or fd < 0:
+        if self._fd is None:
             return None
-        n = array.array("i", [0])
         try:
-            fcntl.ioctl(fd, termios.FIONREAD, n)
+            fcntl.ioctl(self._fd, termios.FIONREAD, self._unread)
         except OSError:
             return None
-        return n[0]
+        return self._unread[0]
 
     def write_raw(self, data: bytes) -> None:
         if self.transport is None:
@@ -97,3 +96,13 @@ class RadioClient(asyncio.Protocol, abc.ABC):
     def close(self) -> None:
         if self.transport is not None:
             self.transport.close()
+
+
+def _port_fd(transport: asyncio.BaseTransport) -> int | None:
+    """The file descriptor under ``transport`` (a serial port's or a socket's), None if it
+    has none."""
+    serial = getattr(transport, "serial", None)  # serial_asyncio_fast's transport
+    fd = serial.fileno() if serial is not None else None
+    sock = transport.get_extra_info("socket") if fd is None else None
+    fd = sock.fileno() if sock is not None else fd
+    return fd if fd is not None and fd >= 0 else None
