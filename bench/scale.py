@@ -92,15 +92,8 @@ class Watcher(threading.Thread):
 
     def run(self) -> None:
         s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        t_end = time.monotonic() + 30.0
-        while True:  # the socket's file exists a moment before the daemon listens on it
-            try:
-                s.connect(str(self.sock))
-                break
-            except ConnectionRefusedError:
-                if time.monotonic() > t_end:
-                    raise
-                time.sleep(0.02)
+        # the socket's file exists a moment before the daemon listens on it
+        wait(lambda: s.connect(str(self.sock)) is None, 30, "daemon socket listening")
         s.sendall(b'{"class": "WATCH", "rate": 1000}\n')
         s.settimeout(0.5)
         buf = b""

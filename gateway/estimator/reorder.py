@@ -100,16 +100,12 @@ class ReorderBuffer(Generic[E]):
         self._queue(event, arr)
         if times:  # the horizon counts a splittable event's newest part, as if pushed one by one
             due = _due(times[-1], arr)
-        if due > self._newest:
-            self._newest = due
-        if heap[0][0] <= self._newest - self.window:
-            return self._release(self._newest - self.window)
-        return []
+        return self.advance(due)
 
     def advance(self, now: float) -> list[E]:
-        """The clock says every event due before ``now`` (s, the events' time axis) has been
-        pushed: move the horizon to ``now`` (never back) and return what is due by
-        ``now - window``."""
+        """Move the horizon to ``now`` (s, the events' time axis; never back) and return what
+        is due by ``now - window``: ``push`` does so with each event's due time, a clock with
+        a time before which every event due has been pushed."""
         if now > self._newest:
             self._newest = now
         if self._heap and self._heap[0][0] <= self._newest - self.window:
