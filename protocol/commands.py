@@ -12,6 +12,7 @@ trailer (LEN = 20 + N); ZDO_STARTUP_FROM_APP's ``start_delay`` is 2 bytes.
 from __future__ import annotations
 
 import enum
+import struct
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,6 +27,7 @@ from protocol.wire import (
     PayloadError,
     RestBytes,
     Struct,
+    UInt,
 )
 
 
@@ -417,14 +419,60 @@ RPC_ERROR = CommandDef(
 )
 
 
+# A compiled field list: runs of fixed-width integers as one ``struct.Struct`` and their names,
+# any other wire type as (None, its name, the type).
+Plan = tuple[tuple[struct.Struct | None, tuple[str, ...] | str, Any], ...]
+_INT_CODES = {1: "B", 2: "H", 4: "I", 8: "Q"}  # little-endian unsigned, by width (bytes)
+
+
+def compile_fields(fields: Fields) -> Plan:
+    """``fields`` as a :data:`Plan`: consecutive unsigned integers (``UInt``, ``Choice``)
+    decoded by one ``struct.unpack_from`` each, the rest by their type's ``decode``."""
+    plan: list[tuple[struct.Struct | None, tuple[str, ...] | str, Any]] = []
+    codes, names = "", []
+    for name, t in fields:
+        size = 1 if isinstance(t, Choice) else getattr(t, "size", None)
+        if isinstance(t, UInt | Choice) and size in _INT_CODES:
+            codes, names = codes + _INT_CODES[size], [*names, name]
+            continue
+        if codes:
+            plan.append((struct.Struct("<" + codes), tuple(names), None))
+            codes, names = "", []
+        plan.append((None, name, t))
+    if codes:
+        plan.append((struct.Struct("<" + codes), tuple(names), None))
+    return tuple(plan)
+
+
 @dataclass(frozen=True, slots=True)
 class Layout:
-    """What a (cmd0, cmd1) header means: the command and which of its field lists applies."""
+    """What a (cmd0, cmd1) header means: the command and which of its field lists applies;
+    ``plan`` is that list compiled (:func:`compile_fields`)."""
 
     command: CommandDef
     fields: Fields
     optional_tail: int
     is_response: bool
+    plan: Plan = ()
+
+    def decode(self, payload: bytes) -> dict[str, Any]:
+        """The payload's fields, as :func:`decode_fields` gives them (same values, same
+        errors): a payload holding every field decodes by the plan, one that does not (an
+        optional tail left out, too short, trailing bytes) by the field list."""
+        out: dict[str, Any] = {}
+        offset = 0
+        try:
+            for st, names, t in self.plan:
+                if st is not None:
+                    out.update(zip(names, st.unpack_from(payload, offset), strict=True))
+                    offset += st.size
+                else:
+                    out[names], offset = t.decode(payload, offset)  # type: ignore[index]
+        except (struct.error, PayloadError):
+            offset = -1
+        if offset != len(payload):
+            return decode_fields(self.fields, payload, self.optional_tail)
+        return out
 
 
 def _build_layouts() -> dict[tuple[int, int], Layout]:
@@ -434,10 +482,13 @@ def _build_layouts() -> dict[tuple[int, int], Layout]:
         if key in out:
             raise RuntimeError(f"duplicate command header {key}")
         req_tail = c.optional_tail if c.type == CommandType.AREQ else 0
-        out[key] = Layout(c, c.request, req_tail, False)
+        out[key] = Layout(c, c.request, req_tail, False, compile_fields(c.request))
         if c.type == CommandType.SREQ:
-            out[(c.srsp_cmd0, c.cmd_id)] = Layout(c, c.response, c.optional_tail, True)
-    out[(RPC_ERROR.cmd0, RPC_ERROR.cmd_id)] = Layout(RPC_ERROR, RPC_ERROR.response, 0, True)
+            out[(c.srsp_cmd0, c.cmd_id)] = Layout(
+                c, c.response, c.optional_tail, True, compile_fields(c.response)
+            )
+    rpc = RPC_ERROR.response
+    out[(RPC_ERROR.cmd0, RPC_ERROR.cmd_id)] = Layout(RPC_ERROR, rpc, 0, True, compile_fields(rpc))
     return out
 
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from protocol.commands import LAYOUTS, CommandDef, CommandType, Subsystem, decode_fields
+from protocol.commands import LAYOUTS, CommandDef, CommandType, Subsystem
 from protocol.wire import PayloadError
 
 SOF = 0xFE
@@ -104,6 +104,9 @@ class Frame:
 
     @property
     def name(self) -> str:
+        layout = LAYOUTS.get((self.cmd0, self.cmd1))
+        if layout is not None:
+            return layout.command.full_name
         c = self.command
         sub = self.subsystem
         sub_name = sub.name if isinstance(sub, Subsystem) else f"0x{sub:02x}"
@@ -115,7 +118,7 @@ class Frame:
         if layout is None:
             return Decoded(None, None, error="unknown command")
         try:
-            values = decode_fields(layout.fields, self.payload, layout.optional_tail)
+            values = layout.decode(self.payload)
         except PayloadError as exc:
             return Decoded(layout.command, None, layout.is_response, f"bad payload: {exc}")
         return Decoded(layout.command, values, layout.is_response)

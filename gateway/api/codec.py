@@ -42,10 +42,14 @@ class BadRequest:
 Input = Request | BadRequest
 
 
+# ``json.dumps(obj, separators=(",", ":"))`` builds an encoder at every call; one is kept.
+_JSON = json.JSONEncoder(separators=(",", ":"))
+
+
 def encode(obj: dict[str, Any], use_msgpack: bool) -> bytes:
     if use_msgpack:
         return msgpack.packb(obj, use_bin_type=True)
-    return (json.dumps(obj, separators=(",", ":")) + "\n").encode()
+    return (_JSON.encode(obj) + "\n").encode()
 
 
 def classify(obj: Any) -> Request | BadRequest:

@@ -239,6 +239,8 @@ class Server:
                     continue
                 use_msgpack = bool(c.decoder.msgpack)
                 w.write(b"".join(encode(o, use_msgpack) for o in objs))
+                if not w.transport.get_write_buffer_size():
+                    continue  # all sent at once: nothing to drain (no task, no timer)
                 try:
                     await asyncio.wait_for(w.drain(), self.cfg.stall_timeout_s)
                 except TimeoutError:

@@ -38,7 +38,7 @@ from gateway.runtime.disk import StateHealth
 from gateway.runtime.feed import EstimatorFeed
 from gateway.runtime.history import HistoryStore
 from gateway.runtime.journal import Journal
-from gateway.runtime.link import RadioLink, read_through_loop
+from gateway.runtime.link import READ_TICK_S, RadioLink, read_through_loop
 from gateway.runtime.network import NetworkManager
 from gateway.runtime.notify import Notifier
 from gateway.runtime.site import SiteService
@@ -107,6 +107,8 @@ class Daemon:
         )
         self.link = RadioLink(cfg, self.pipeline, self.bus, self._on_bytes, self._on_phase)
         self.link.read_through = self.feed.release.read_through  # the reorder buffer's clock
+        self.link.next_word = lambda now: self.feed.release.next_word(now, READ_TICK_S)
+        self.feed.release.on_queued = self.link.word_wanted
         if cfg.radio.protocol == "znp" and cfg.network.manage:
             self.link.driver.keeper = self.network  # type: ignore[attr-defined]
         self.exit_code = 0

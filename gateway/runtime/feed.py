@@ -19,6 +19,10 @@ The reorder buffer's clock: the event loop tells the feed up to when the radio's
 (``ReleaseClock.read_through``); the worker releases by that clock what the reorder window
 held, so a frame leaves the buffer its window after its due time even when no later frame
 arrives to push the buffer's horizon past it (with no clock, only later frames release it).
+With a clock and a window, the event loop also decides when the worker wakes: a put does not
+wake it (a frame is held the window anyway); the loop's word does, once the clock releases
+something or the oldest queued event has waited ``CLOCK_WAKE_GRAIN_S`` (one wake-up for the
+frames of that time, not one per frame: fewer GIL hand-offs between the loop and the worker).
 
 Start-up: the estimator (numpy, numba's compiled kernels, LLVM) is built on first use of
 :attr:`EstimatorFeed.est`. The daemon lets its worker thread do that (``start``): the worker
@@ -58,6 +62,9 @@ PUBLISH_EVERY_S = 0.005  # a batch's poses go out after at most this much work (
 # it anyway and the release goes with it (one wake-up, not two). Longer gathers more releases
 # per wake-up (less CPU), up to this much later (4 ms: +20 % CPU over no clock; 15 ms: +10 %).
 CLOCK_WAKE_GRAIN_S = 0.015
+# With the clock, a queued event waits at most this long (s, wall) for the worker to take it:
+# well inside the window, so only a frame that is late already (released when pushed) waits.
+GATHER_S = CLOCK_WAKE_GRAIN_S
 
 
 FEED_COUNTERS = (
@@ -210,21 +217,45 @@ class ReleaseClock:
     ``clock_scale`` > 1 (fleet s per gateway s) shrinks the window's wall time, while the
     gateway's own jitter is in wall seconds."""
 
-    def __init__(self, cv: threading.Condition) -> None:
+    def __init__(self, cv: threading.Condition, gather_s: float = GATHER_S) -> None:
         self.cv = cv  # the worker waits on it
         self.through = -math.inf  # gateway s (event loop); -inf: no clock, frames release
         self.used = -math.inf  # gateway s: the newest ``through`` the worker released by
         self.due_at = math.inf  # gateway s: when the clock releases the oldest held event
         self.idle = False  # the worker waits on ``cv`` (else it checks ``due`` before waiting)
+        self.gather_s = gather_s  # 0: every put wakes the worker
+        self.queued_at = math.inf  # monotonic s: the oldest event queued, not taken (inf: none)
+        self.on_queued: Callable[[], None] = lambda: None  # the loop's tick: a new deadline
+
+    @property
+    def drives(self) -> bool:
+        """The loop's word wakes the worker (a clock is running and events are gathered)."""
+        return self.gather_s > 0 and self.through > -math.inf
+
+    def queued(self, now: float) -> None:
+        """An event was put at ``now`` (monotonic s, the event loop); the first one queued
+        starts the gathering deadline, and the loop's tick is told."""
+        if self.queued_at == math.inf:
+            self.queued_at = now
+            self.on_queued()
 
     def read_through(self, now: float) -> None:
         """Every frame that reached the gateway before ``now`` (monotonic s) was put (the
         event loop's word, ``runtime.link.read_through_loop``). Wakes the worker when that
-        releases its oldest held event."""
+        releases its oldest held event, or when the oldest queued event has waited its
+        ``gather_s``."""
         self.through = now
-        if now >= self.due_at + CLOCK_WAKE_GRAIN_S and self.idle:
+        if self.idle and (self.due() or now >= self.queued_at + self.gather_s):
             with self.cv:
                 self.cv.notify()  # a no-op when the worker is busy: it checks ``due`` next
+
+    def next_word(self, now: float, busy_tick: float) -> float:
+        """When (monotonic s) the loop must next say ``read_through`` for the worker: at the
+        clock's next release or the queued events' deadline; in ``busy_tick`` s while the
+        worker works (it sets its next release when done); inf: nothing is held or queued."""
+        if not self.idle:
+            return now + busy_tick
+        return min(self.due_at + CLOCK_WAKE_GRAIN_S, self.queued_at + self.gather_s)
 
     def advance(self, est: StreamingEstimator, scale: float, through: float) -> bool:
         """Release from ``est`` what its window held until ``through`` (gateway s) if that
@@ -283,7 +314,8 @@ class EstimatorFeed:
         # robot -> (arrival, estimate time) of its newest applied, unpublished event
         self._held: dict[int, tuple[float, float]] = {}
         self._in_buffer = BufferedFrames()
-        self.release = ReleaseClock(self.cv)
+        # with no window nothing is held: every event goes to the worker when put
+        self.release = ReleaseClock(self.cv, GATHER_S if reorder_window_s > 0 else 0.0)
         self._command_delay_s = config.motion.command_delay_s
         self.counters = FeedCounters()
         self.heartbeat = time.monotonic()
@@ -359,7 +391,10 @@ class EstimatorFeed:
             self.counters["queued"] += 1
             c = self.counters
             c["max_queue_depth"] = max(c["max_queue_depth"], len(self.queue))
-            self.cv.notify()
+            if self.release.drives:  # the loop's word wakes the worker (``ReleaseClock``)
+                self.release.queued(time.monotonic())
+            else:
+                self.cv.notify()
         return True
 
     def depth(self) -> int:
@@ -381,9 +416,9 @@ class EstimatorFeed:
         while True:
             with self.cv:
                 self.release.idle = True  # before ``due`` is checked: no word is missed
-                while not self.queue and not self._stop and not self.release.due():
+                while not self._stop and not self._work_due():
                     # Held (rate-limited) poses go out when their gap has passed, no event needed
-                    self.cv.wait(timeout=self.min_publish_gap if self._held else 1.0)
+                    self.cv.wait(timeout=self._wait_s())
                     self.heartbeat = time.monotonic()
                     if self._held and not self.queue:
                         break
@@ -392,6 +427,7 @@ class EstimatorFeed:
                     return
                 batch = list(self.queue)
                 self.queue.clear()
+                self.release.queued_at = math.inf
                 through = self.release.through  # every frame put before it is in the batch
                 self._busy = True
             try:
@@ -401,6 +437,27 @@ class EstimatorFeed:
             finally:
                 self._busy = False
                 self.heartbeat = time.monotonic()
+
+    def _work_due(self) -> bool:
+        """Whether the worker takes the queue now (``cv`` held): the clock releases something,
+        or events are queued and either every put wakes it, or the oldest has waited its
+        gathering time, or a merge's worth is queued."""
+        rel, q = self.release, self.queue
+        if rel.due():
+            return True
+        if not q:
+            return False
+        gathered = time.monotonic() >= rel.queued_at + rel.gather_s
+        return not rel.drives or gathered or len(q) > self.merge_backlog
+
+    def _wait_s(self) -> float:
+        """How long (s) the worker waits for a word: the publishing gap of held poses, the
+        queued events' deadline (the loop's word is due then too; this is the fallback)."""
+        wait = self.min_publish_gap if self._held else 1.0
+        if self.queue:
+            left = self.release.queued_at + self.release.gather_s - time.monotonic()
+            wait = min(wait, max(left, 0.0))
+        return wait
 
     def _process(self, batch: list[Queued], through: float = -math.inf) -> None:
         """Apply ``batch``, release what the window held until ``through`` (gateway s); publish

@@ -62,6 +62,11 @@ class RadioLink:
         # daemon: the estimator feed's reorder clock); and when that was last said
         self.read_through: Callable[[float], None] = lambda now: None
         self.read_through_at = -math.inf
+        # monotonic s -> when the clock needs the loop's word next (inf: not until a frame is
+        # queued, ``word_wanted``); the default says it every ``READ_TICK_S``
+        self.next_word: Callable[[float], float] = lambda now: now + READ_TICK_S
+        self._tick_loop: asyncio.AbstractEventLoop | None = None  # read_through_loop's
+        self._tick: asyncio.TimerHandle | None = None  # its next word
         self.driver = DRIVERS[cfg.radio.protocol](cfg.radio)
         self.phase = Phase.DISCONNECTED
         self.status_text = "starting"
@@ -139,6 +144,30 @@ class RadioLink:
         if spec.is_serial and s.boot_toggle:
             await self._boot_toggle(client)
         return client
+
+    def word_wanted(self) -> None:
+        """A new deadline for the loop's word (a frame queued for the worker): the tick
+        (``read_through_loop``) looks at ``next_word`` again. Event loop thread only."""
+        if self._tick_loop is not None:
+            self._arm_tick(time.monotonic())
+
+    def _arm_tick(self, now: float) -> None:
+        """Schedule the tick at ``next_word`` (at least ``READ_TICK_S`` from ``now``), unless
+        it comes sooner already; none while nothing is held or queued."""
+        at = max(self.next_word(now), now + READ_TICK_S)
+        tick = self._tick
+        if at == math.inf or (tick is not None and tick.when() <= at):
+            return
+        if tick is not None:
+            tick.cancel()
+        assert self._tick_loop is not None
+        self._tick = self._tick_loop.call_at(at, self._on_tick)  # the loop's clock: monotonic
+
+    def _on_tick(self) -> None:
+        self._tick = None
+        if time.monotonic() - self.read_through_at >= READ_TICK_S:
+            self.check_read_through()
+        self._arm_tick(time.monotonic())
 
     def check_read_through(self) -> None:
         """After a read's frames were put, or on the loop's tick: when the port holds no unread
@@ -270,11 +299,18 @@ class RadioLink:
 
 
 async def read_through_loop(link: RadioLink) -> None:
-    """With no read for ``READ_TICK_S``, the loop still says up to when the radio is read
+    """When the clock next needs it (``RadioLink.next_word``: the reorder buffer's next release,
+    the deadline of frames queued for the worker; at least ``READ_TICK_S`` apart), and no read
+    said it within ``READ_TICK_S``, the loop says up to when the radio is read
     (``RadioLink.check_read_through``), so a frame leaves the reorder buffer on time when no
-    later one arrives. A loop turn runs its reader callbacks to the end (frames parsed and put)
-    before this task's next step; a loop that stalls says it late."""
-    while True:
-        await asyncio.sleep(READ_TICK_S)
-        if time.monotonic() - link.read_through_at >= READ_TICK_S:
-            link.check_read_through()
+    later one arrives. Nothing held or queued: it sleeps until a frame is queued
+    (``RadioLink.word_wanted``). A loop turn runs its reader callbacks to the end (frames
+    parsed and put) before this task's next step; a loop that stalls says it late."""
+    link._tick_loop = asyncio.get_running_loop()
+    link._arm_tick(time.monotonic())
+    try:
+        await asyncio.Future()  # the ticks are timer callbacks; this task owns them
+    finally:
+        if link._tick is not None:
+            link._tick.cancel()
+        link._tick_loop = link._tick = None
