@@ -18,6 +18,7 @@ import os
 import signal
 import sys
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +52,9 @@ log = structlog.get_logger("zigloc.daemon")
 WATCHDOG_PROGRESS_S = 60.0  # a loop silent this long stops WATCHDOG=1
 SNAPSHOT_NAME = "snapshot.json"
 JOURNAL_NAME = "raw.journal"
+# Poses from the worker wait for the loop's next word on the radio's input if it comes within
+# this long (s); else the worker wakes the loop for them.
+POSE_PICKUP_S = 0.015
 SLOW_STOP_STEP_S = 1.0  # a shutdown step slower than this is logged by name
 STOP_CANCEL_TRIES = 3  # a task still running after a cancel is cancelled again, this often
 ZONE_LINK_CHECK_S = 1.0  # how often robots gone offline are checked for, to leave their zones
@@ -109,6 +113,8 @@ class Daemon:
         self.link.read_through = self.feed.release.read_through  # the reorder buffer's clock
         self.link.next_word = lambda now: self.feed.release.next_word(now, READ_TICK_S)
         self.feed.release.on_queued = self.link.word_wanted
+        self._outbox: deque[list[dict[str, Any]]] = deque()  # poses from the worker
+        self.link.after_word = self._deliver_poses
         if cfg.radio.protocol == "znp" and cfg.network.manage:
             self.link.driver.keeper = self.network  # type: ignore[attr-defined]
         self.exit_code = 0
@@ -284,11 +290,22 @@ class Daemon:
         self.notifier.notify(status=f"{status}; robots: {len(self.registry.robots)}")
 
     def _publish_poses(self, poses: list[dict[str, Any]]) -> None:
-        """Called on the estimator's worker thread: hand the poses to the bus on the loop."""
+        """Called on the estimator's worker thread: hand the poses to the bus on the loop. The
+        loop takes them at its next word on the radio's input (``RadioLink.after_word``: after
+        a read, or its tick); only when no tick is due within ``POSE_PICKUP_S`` is it woken
+        for them (a wake-up of the loop from the worker is a GIL hand-off)."""
+        self._outbox.append(poses)
         loop = self._loop
-        if loop is not None and not loop.is_closed():
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(self.bus.publish, PosesEstimated(poses=tuple(poses)))
+        if loop is None or loop.is_closed() or self.link.word_due_within(POSE_PICKUP_S):
+            return
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(self._deliver_poses)
+
+    def _deliver_poses(self) -> None:
+        """On the loop: publish what the worker handed over, in order."""
+        out = self._outbox
+        while out:
+            self.bus.publish(PosesEstimated(poses=tuple(out.popleft())))
 
     def _record_history(self, ev: PosesEstimated) -> None:
         if self.history is not None:  # each at its wall time: now, less its age

@@ -67,6 +67,7 @@ class RadioLink:
         self.next_word: Callable[[float], float] = lambda now: now + READ_TICK_S
         self._tick_loop: asyncio.AbstractEventLoop | None = None  # read_through_loop's
         self._tick: asyncio.TimerHandle | None = None  # its next word
+        self.after_word: Callable[[], None] = lambda: None  # run on the loop after each word
         self.driver = DRIVERS[cfg.radio.protocol](cfg.radio)
         self.phase = Phase.DISCONNECTED
         self.status_text = "starting"
@@ -151,6 +152,11 @@ class RadioLink:
         if self._tick_loop is not None:
             self._arm_tick(time.monotonic())
 
+    def word_due_within(self, seconds: float) -> bool:
+        """Whether the tick will run within ``seconds`` (any thread: one attribute read)."""
+        tick = self._tick
+        return tick is not None and tick.when() <= time.monotonic() + seconds
+
     def _arm_tick(self, now: float) -> None:
         """Schedule the tick at ``next_word`` (at least ``READ_TICK_S`` from ``now``), unless
         it comes sooner already; none while nothing is held or queued."""
@@ -167,6 +173,8 @@ class RadioLink:
         self._tick = None
         if time.monotonic() - self.read_through_at >= READ_TICK_S:
             self.check_read_through()
+        else:
+            self.after_word()
         self._arm_tick(time.monotonic())
 
     def check_read_through(self) -> None:
@@ -177,6 +185,7 @@ class RadioLink:
         if (client.unread() if client is not None else 0) == 0:
             self.read_through_at = now = time.monotonic()
             self.read_through(now)
+        self.after_word()
 
     async def _boot_toggle(self, client: RadioClient) -> None:
         """(DTR, RTS) = (F,F), (F,T), (F,F): bootloader-entry-avoiding toggle; a pty refuses."""
