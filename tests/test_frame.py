@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import random
+from collections.abc import Callable
+
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -251,3 +254,34 @@ def test_no_input_makes_parser_raise(data: bytes, times: list[float]) -> None:
         now += times[i % len(times)] if times else 0.01
         p.feed(data[i : i + 37], now=now)
         p.expire(now + 1.0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_a_compiled_layout_decodes_every_payload_as_the_field_list_does(data) -> None:
+    """``Layout.decode`` (fixed-width runs by one ``struct`` each) gives the values and the
+    errors of ``decode_fields``, for any command's payload: whole, cut short, with trailing
+    bytes, or random."""
+    from protocol.commands import LAYOUTS, decode_fields, encode_fields
+    from protocol.wire import PayloadError
+
+    layout = data.draw(st.sampled_from(sorted(LAYOUTS.values(), key=lambda x: x.command.name)))
+    rng = random.Random(data.draw(st.integers(0, 2**32)))
+    whole = encode_fields(layout.fields, {k: t.example(rng) for k, t in layout.fields})
+    payload = data.draw(
+        st.one_of(
+            st.just(whole),
+            st.integers(0, len(whole)).map(lambda n: whole[:n]),
+            st.binary(max_size=4).map(lambda b: whole + b),
+            st.binary(max_size=60),
+        )
+    )
+
+    def result(decode: Callable[[], dict]) -> tuple:
+        try:
+            return ("ok", list(decode().items()))
+        except PayloadError as exc:
+            return ("error", str(exc))
+
+    want = result(lambda: decode_fields(layout.fields, payload, layout.optional_tail))
+    assert result(lambda: layout.decode(payload)) == want

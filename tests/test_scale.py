@@ -491,3 +491,87 @@ def test_unread_counts_the_bytes_waiting_on_the_port_and_none_once_it_closed() -
         return idle, waiting, client.unread()
 
     assert asyncio.run(go()) == (0, 7, 0)
+
+
+def _started_feed() -> EstimatorFeed:
+    """A PSO-FastSLAM feed (0.3 s window, 20 particles) whose worker has loaded its kernels."""
+    feed = EstimatorFeed(FilterConfig(particles=20), "pso-fastslam", 10**4, lambda p: None,
+                         reorder_window_s=0.3)  # fmt: skip
+    feed.start()
+    wait_for(lambda: feed.ready, 120, "kernels loaded")
+    return feed
+
+
+def test_frames_put_while_the_clock_runs_wake_the_worker_once_per_gathering() -> None:
+    """With the reorder clock running (the loop says up to when the radio is read), a put does
+    not wake the worker: the loop's word does, once the oldest queued frame has waited
+    ``GATHER_S``. 41 frames put 1 ms apart, the word after each: a few wake-ups, not one per
+    frame; every frame is applied."""
+    from gateway.runtime.feed import GATHER_S
+
+    feed = _started_feed()
+    taken: list[int] = []
+    process = feed._process
+    feed._process = lambda batch, *a: (taken.append(len(batch)), process(batch, *a))[1]
+    try:
+        feed.release.read_through(time.monotonic())  # a read said it: the clock runs
+        t0 = time.monotonic()
+        events = [AddRobot(t0, 1, (0.0, 0.0, 0.0))]  # frames timed as they arrive
+        events += [Odometry(t0 + 0.001 * k, 1, 0.1, 0.0) for k in range(1, 41)]
+        for ev in events:
+            feed.put(ev, time.monotonic())
+            feed.release.read_through(time.monotonic())
+            time.sleep(0.001)
+        span = time.monotonic() - t0
+        wait_for(lambda: feed.counters["processed"] == len(events), 10, "every frame applied")
+    finally:
+        feed.stop()
+    assert sum(taken) == len(events)
+    assert len(taken) <= span / GATHER_S + 3, (len(taken), span, taken)
+
+
+def test_the_read_through_tick_sleeps_while_nothing_is_held_or_queued() -> None:
+    """The loop's tick (``read_through_loop``) says the word only when the clock needs it: no
+    word while the feed holds and queues nothing (it used to say one every 10 ms); a queued
+    frame gets one at its gathering deadline, its release one its window later, then none."""
+    import asyncio
+
+    from gateway.config import DaemonConfig
+    from gateway.core.bus import StateBus
+    from gateway.runtime.feed import GATHER_S
+    from gateway.runtime.link import READ_TICK_S, RadioLink, read_through_loop
+
+    feed = _started_feed()
+    words: list[float] = []
+
+    def word(now: float) -> None:
+        words.append(now)
+        feed.release.read_through(now)
+
+    async def go() -> tuple[int, float]:
+        link = RadioLink(DaemonConfig(), None, StateBus(), lambda b: None, lambda s: None)
+        link.read_through = word
+        link.next_word = lambda now: feed.release.next_word(now, READ_TICK_S)
+        feed.release.on_queued = link.word_wanted
+        tick = asyncio.create_task(read_through_loop(link))
+        await asyncio.sleep(0.3)
+        idle = len(words)
+        feed.release.read_through(time.monotonic())  # a read said it: the clock runs
+        t0 = time.monotonic()
+        feed.put(AddRobot(t0, 1, (0.0, 0.0, 0.0)), t0)  # frames timed as they arrive
+        feed.put(Odometry(t0, 1, 0.1, 0.0), t0)
+        await asyncio.sleep(1.0)
+        tick.cancel()
+        return idle, t0
+
+    try:
+        idle, t0 = asyncio.run(go())
+        published = feed.counters["published"]
+    finally:
+        feed.stop()
+    after = [w - t0 for w in words]
+    assert idle == 0, f"{idle} words said in 0.3 s with nothing held or queued"
+    assert after and GATHER_S - 0.002 <= after[0] <= 0.2, after
+    assert 0.3 <= after[-1] <= 0.7, after  # the release: the window after the frame
+    assert len(after) <= 20, after  # not one every 10 ms for the second
+    assert published >= 1
