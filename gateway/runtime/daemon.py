@@ -36,7 +36,7 @@ from gateway.datasets.survey import SurveyError, load_survey
 from gateway.logs import setup_logging
 from gateway.radio.znp_session import Phase
 from gateway.runtime.disk import StateHealth
-from gateway.runtime.feed import EstimatorFeed
+from gateway.runtime.feed import EstimatorFeed, ReleaseClock
 from gateway.runtime.history import HistoryStore
 from gateway.runtime.journal import Journal
 from gateway.runtime.link import READ_TICK_S, RadioLink, read_through_loop
@@ -58,6 +58,43 @@ POSE_PICKUP_S = 0.015
 SLOW_STOP_STEP_S = 1.0  # a shutdown step slower than this is logged by name
 STOP_CANCEL_TRIES = 3  # a task still running after a cancel is cancelled again, this often
 ZONE_LINK_CHECK_S = 1.0  # how often robots gone offline are checked for, to leave their zones
+
+
+def wire_clock(link: RadioLink, release: ReleaseClock) -> None:
+    """The reorder buffer's clock (``runtime.feed.ReleaseClock``) on the link: the loop says up
+    to when the radio is read, its tick asks the clock when to say it next, a frame queued for
+    the worker re-arms the tick."""
+    link.read_through = release.read_through
+    link.next_word = lambda now: release.next_word(now, READ_TICK_S)
+    release.on_queued = link.word_wanted
+
+
+class PoseHandover:
+    """Poses from the estimator's worker to the bus, on the event loop. The loop takes them at
+    its next word on the radio's input (``RadioLink.after_word``: after a read, or its tick);
+    only when no tick is due within ``POSE_PICKUP_S`` does the worker wake the loop for them
+    (a wake-up of the loop from the worker is a GIL hand-off)."""
+
+    def __init__(self, bus: StateBus, link: RadioLink) -> None:
+        self.bus, self.link = bus, link
+        self.loop: asyncio.AbstractEventLoop | None = None  # the daemon's, once it runs
+        self.outbox: deque[list[dict[str, Any]]] = deque()
+        link.after_word = self.deliver
+
+    def publish(self, poses: list[dict[str, Any]]) -> None:
+        """On the worker: queue ``poses``; wake the loop unless its tick comes soon."""
+        self.outbox.append(poses)
+        loop = self.loop
+        if loop is None or loop.is_closed() or self.link.word_due_within(POSE_PICKUP_S):
+            return
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(self.deliver)
+
+    def deliver(self) -> None:
+        """On the loop: publish what the worker handed over, in order."""
+        out = self.outbox
+        while out:
+            self.bus.publish(PosesEstimated(poses=tuple(out.popleft())))
 
 
 class Daemon:
@@ -110,11 +147,8 @@ class Daemon:
             else None
         )
         self.link = RadioLink(cfg, self.pipeline, self.bus, self._on_bytes, self._on_phase)
-        self.link.read_through = self.feed.release.read_through  # the reorder buffer's clock
-        self.link.next_word = lambda now: self.feed.release.next_word(now, READ_TICK_S)
-        self.feed.release.on_queued = self.link.word_wanted
-        self._outbox: deque[list[dict[str, Any]]] = deque()  # poses from the worker
-        self.link.after_word = self._deliver_poses
+        wire_clock(self.link, self.feed.release)  # the reorder buffer's clock
+        self.handover = PoseHandover(self.bus, self.link)
         if cfg.radio.protocol == "znp" and cfg.network.manage:
             self.link.driver.keeper = self.network  # type: ignore[attr-defined]
         self.exit_code = 0
@@ -173,7 +207,7 @@ class Daemon:
 
     # --- lifecycle -----------------------------------------------------------------------
     async def run(self) -> int:
-        self._loop = asyncio.get_running_loop()
+        self._loop = self.handover.loop = asyncio.get_running_loop()
         self._loop.set_exception_handler(log_loop_exception)
         for sig in (signal.SIGTERM, signal.SIGINT):
             self._loop.add_signal_handler(sig, self._stop.set)
@@ -290,22 +324,8 @@ class Daemon:
         self.notifier.notify(status=f"{status}; robots: {len(self.registry.robots)}")
 
     def _publish_poses(self, poses: list[dict[str, Any]]) -> None:
-        """Called on the estimator's worker thread: hand the poses to the bus on the loop. The
-        loop takes them at its next word on the radio's input (``RadioLink.after_word``: after
-        a read, or its tick); only when no tick is due within ``POSE_PICKUP_S`` is it woken
-        for them (a wake-up of the loop from the worker is a GIL hand-off)."""
-        self._outbox.append(poses)
-        loop = self._loop
-        if loop is None or loop.is_closed() or self.link.word_due_within(POSE_PICKUP_S):
-            return
-        with contextlib.suppress(RuntimeError):
-            loop.call_soon_threadsafe(self._deliver_poses)
-
-    def _deliver_poses(self) -> None:
-        """On the loop: publish what the worker handed over, in order."""
-        out = self._outbox
-        while out:
-            self.bus.publish(PosesEstimated(poses=tuple(out.popleft())))
+        """Called on the estimator's worker thread: to the bus on the loop (``PoseHandover``)."""
+        self.handover.publish(poses)
 
     def _record_history(self, ev: PosesEstimated) -> None:
         if self.history is not None:  # each at its wall time: now, less its age

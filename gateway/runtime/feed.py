@@ -21,7 +21,7 @@ held, so a frame leaves the buffer its window after its due time even when no la
 arrives to push the buffer's horizon past it (with no clock, only later frames release it).
 With a clock and a window, the event loop also decides when the worker wakes: a put does not
 wake it (a frame is held the window anyway); the loop's word does, once the clock releases
-something or the oldest queued event has waited ``CLOCK_WAKE_GRAIN_S`` (one wake-up for the
+something or the oldest queued event has waited ``GATHER_S`` (one wake-up for the
 frames of that time, not one per frame: fewer GIL hand-offs between the loop and the worker).
 
 Start-up: the estimator (numpy, numba's compiled kernels, LLVM) is built on first use of
@@ -217,13 +217,14 @@ class ReleaseClock:
     ``clock_scale`` > 1 (fleet s per gateway s) shrinks the window's wall time, while the
     gateway's own jitter is in wall seconds."""
 
-    def __init__(self, cv: threading.Condition, gather_s: float = GATHER_S) -> None:
+    def __init__(self, cv: threading.Condition, window_s: float = 0.0) -> None:
         self.cv = cv  # the worker waits on it
         self.through = -math.inf  # gateway s (event loop); -inf: no clock, frames release
         self.used = -math.inf  # gateway s: the newest ``through`` the worker released by
         self.due_at = math.inf  # gateway s: when the clock releases the oldest held event
         self.idle = False  # the worker waits on ``cv`` (else it checks ``due`` before waiting)
-        self.gather_s = gather_s  # 0: every put wakes the worker
+        # with no window nothing is held: every put wakes the worker (0)
+        self.gather_s = GATHER_S if window_s > 0 else 0.0
         self.queued_at = math.inf  # monotonic s: the oldest event queued, not taken (inf: none)
         self.on_queued: Callable[[], None] = lambda: None  # the loop's tick: a new deadline
 
@@ -232,11 +233,14 @@ class ReleaseClock:
         """The loop's word wakes the worker (a clock is running and events are gathered)."""
         return self.gather_s > 0 and self.through > -math.inf
 
-    def queued(self, now: float) -> None:
-        """An event was put at ``now`` (monotonic s, the event loop); the first one queued
-        starts the gathering deadline, and the loop's tick is told."""
-        if self.queued_at == math.inf:
-            self.queued_at = now
+    def put(self) -> None:
+        """An event was put (the event loop, ``cv`` held): with no clock driving, the worker
+        is woken; else the first one queued starts the gathering deadline, and the loop's tick
+        is told."""
+        if not self.drives:
+            self.cv.notify()
+        elif self.queued_at == math.inf:
+            self.queued_at = time.monotonic()
             self.on_queued()
 
     def read_through(self, now: float) -> None:
@@ -283,6 +287,24 @@ class ReleaseClock:
         """The worker has something to release by a ``through`` it has not used yet."""
         return self.through >= self.due_at + CLOCK_WAKE_GRAIN_S and self.through > self.used
 
+    def take_now(self, queued: int, backlog: int) -> bool:
+        """Whether the worker takes its queue (``queued`` events) now: the clock releases
+        something, or events are queued and either every put wakes it (no clock), or the
+        oldest has waited ``gather_s``, or more than a merge's ``backlog`` is queued."""
+        if self.due():
+            return True
+        if not queued:
+            return False
+        gathered = time.monotonic() >= self.queued_at + self.gather_s
+        return not self.drives or gathered or queued > backlog
+
+    def wait_s(self, longest: float, queued: bool) -> float:
+        """How long (s, at most ``longest``) the worker waits for a word: with events queued,
+        until their deadline (the loop's word is due then too; this is the fallback)."""
+        if not queued:
+            return longest
+        return min(longest, max(self.queued_at + self.gather_s - time.monotonic(), 0.0))
+
 
 class EstimatorFeed:
     def __init__(
@@ -314,8 +336,7 @@ class EstimatorFeed:
         # robot -> (arrival, estimate time) of its newest applied, unpublished event
         self._held: dict[int, tuple[float, float]] = {}
         self._in_buffer = BufferedFrames()
-        # with no window nothing is held: every event goes to the worker when put
-        self.release = ReleaseClock(self.cv, GATHER_S if reorder_window_s > 0 else 0.0)
+        self.release = ReleaseClock(self.cv, reorder_window_s)
         self._command_delay_s = config.motion.command_delay_s
         self.counters = FeedCounters()
         self.heartbeat = time.monotonic()
@@ -391,10 +412,7 @@ class EstimatorFeed:
             self.counters["queued"] += 1
             c = self.counters
             c["max_queue_depth"] = max(c["max_queue_depth"], len(self.queue))
-            if self.release.drives:  # the loop's word wakes the worker (``ReleaseClock``)
-                self.release.queued(time.monotonic())
-            else:
-                self.cv.notify()
+            self.release.put()  # wakes the worker, or leaves that to the loop's word
         return True
 
     def depth(self) -> int:
@@ -416,12 +434,7 @@ class EstimatorFeed:
         while True:
             with self.cv:
                 self.release.idle = True  # before ``due`` is checked: no word is missed
-                while not self._stop and not self._work_due():
-                    # Held (rate-limited) poses go out when their gap has passed, no event needed
-                    self.cv.wait(timeout=self._wait_s())
-                    self.heartbeat = time.monotonic()
-                    if self._held and not self.queue:
-                        break
+                _wait_for_work(self)
                 self.release.idle = False
                 if self._stop:
                     return
@@ -437,27 +450,6 @@ class EstimatorFeed:
             finally:
                 self._busy = False
                 self.heartbeat = time.monotonic()
-
-    def _work_due(self) -> bool:
-        """Whether the worker takes the queue now (``cv`` held): the clock releases something,
-        or events are queued and either every put wakes it, or the oldest has waited its
-        gathering time, or a merge's worth is queued."""
-        rel, q = self.release, self.queue
-        if rel.due():
-            return True
-        if not q:
-            return False
-        gathered = time.monotonic() >= rel.queued_at + rel.gather_s
-        return not rel.drives or gathered or len(q) > self.merge_backlog
-
-    def _wait_s(self) -> float:
-        """How long (s) the worker waits for a word: the publishing gap of held poses, the
-        queued events' deadline (the loop's word is due then too; this is the fallback)."""
-        wait = self.min_publish_gap if self._held else 1.0
-        if self.queue:
-            left = self.release.queued_at + self.release.gather_s - time.monotonic()
-            wait = min(wait, max(left, 0.0))
-        return wait
 
     def _process(self, batch: list[Queued], through: float = -math.inf) -> None:
         """Apply ``batch``, release what the window held until ``through`` (gateway s); publish
@@ -610,6 +602,18 @@ class EstimatorFeed:
         with self._lock:
             self.est.flush()
             self._in_buffer.heap.clear()
+
+
+def _wait_for_work(feed: EstimatorFeed) -> None:
+    """With ``feed.cv`` held: wait until the worker has work (``ReleaseClock.take_now``) or is
+    stopped, or its held (rate-limited) poses may go out (their gap passed, no event needed)."""
+    rel = feed.release
+    while not feed._stop and not rel.take_now(len(feed.queue), feed.merge_backlog):
+        wait = feed.min_publish_gap if feed._held else 1.0
+        feed.cv.wait(timeout=rel.wait_s(wait, bool(feed.queue)))
+        feed.heartbeat = time.monotonic()
+        if feed._held and not feed.queue:
+            break
 
 
 def _make_room(queue: deque[Queued], event: EstimatorEvent | OdometryRun, c: Counters) -> bool:
