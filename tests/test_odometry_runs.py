@@ -4,6 +4,8 @@ stamped after it arrived is held the reorder window from its arrival."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -133,3 +135,88 @@ def test_a_robot_stamped_ahead_keeps_its_order_with_a_command_delay() -> None:
     est.flush()
     assert est.counters.late == 0 and est.counters.odometry == 80
     assert est.counters.observations == 8
+
+
+LANDMARKS = {7: (4.0, 3.0), 8: (6.0, -2.0), 9: (10.0, 2.0), 10: (2.0, -3.0)}
+
+
+def _surveyed_world(robots: int, seconds: float, seed: int = 0) -> tuple[list, dict]:
+    """(arrival, event) of robots driving past ``LANDMARKS`` (start poses given): odometry at
+    10 Hz (0.01 noise), range/bearing sightings of the landmarks within 8 m every 0.5 s (5 cm,
+    0.02 rad noise), each arriving at its own time; and each robot's true end position (m)."""
+    rng = np.random.default_rng(seed)
+    out: list[tuple[float, object]] = []
+    truth = {}
+    for r in range(1, robots + 1):
+        x, y, th, v, w = 0.0, r - 1.5, 0.0, 0.3, 0.0
+        out.append((0.0, AddRobot(0.0, r, (x, y, th))))
+        for k in range(1, int(seconds * 10)):
+            t = 0.1 * k
+            x, y, th = x + 0.03 * np.cos(th), y + 0.03 * np.sin(th), th + 0.1 * w
+            w = 0.15 * np.sin(0.3 * t + r)
+            out.append((t, Odometry(t, r, v + rng.normal(0, 0.01), w + rng.normal(0, 0.01))))
+            if k % 5:
+                continue
+            obs = []
+            for lid, (lx, ly) in LANDMARKS.items():
+                d, b = np.hypot(lx - x, ly - y), np.arctan2(ly - y, lx - x) - th
+                b = (b + rng.normal(0, 0.02) + np.pi) % (2 * np.pi) - np.pi
+                if d < 8:
+                    obs.append(Obs(lid, False, d + rng.normal(0, 0.05), float(b)))
+            out.append((t, Observations(t, r, tuple(obs))))
+        truth[r] = np.array([x, y])
+    return sorted(out, key=lambda q: q[0]), truth
+
+
+def _behind_feed(queue: int, events: list, newest_first_s: float):
+    """A feed (PSO-FastSLAM x 50, the surveyed landmarks) given every event at once and run
+    half a second after the last arrived: a backlog as long as the world."""
+    from gateway.runtime.feed import EstimatorFeed
+
+    now = [0.0]
+    feed = EstimatorFeed(FilterConfig(particles=50, seed=2), "pso-fastslam", queue,
+                         lambda p: None, clock=lambda: now[0], reorder_window_s=0.3)  # fmt: skip
+    feed.est.set_surveyed_map({k: (np.array(v), np.eye(2) * 1e-4) for k, v in LANDMARKS.items()})
+    feed.newest_first_s = newest_first_s
+    for arrival, ev in events:
+        now[0] = arrival
+        assert feed.put(ev, arrival)
+    now[0] += 0.5
+    feed.process_pending()
+    feed.flush()
+    return feed
+
+
+def test_a_backlog_deeper_than_the_late_tolerance_applies_newest_first_and_loses_nothing() -> None:
+    """14 s of three robots queued at once (nearly three times the 5 s late tolerance): each
+    robot's odometry is merged across its observations; per span of at most 0.8 x the
+    tolerance its newest sighting is applied at its time and the older ones after it, late
+    and aged. Every sighting and command is applied (none too late), in a third of the events
+    that merging consecutive odometry alone leaves, and every robot ends near the truth."""
+    events, truth = _surveyed_world(3, 14.0)
+    sightings = sum(isinstance(ev, Observations) for _, ev in events)
+    exact = _behind_feed(10**6, events, math.inf)  # behind, not deeper: consecutive merged
+    feed = _behind_feed(10**6, events, 1.0)
+    c, ec = feed.counters, feed.est.counters
+    assert c["dropped_observations"] == c["dropped_odometry"] == 0
+    assert ec.observations == sightings == exact.est.counters.observations
+    assert ec.odometry == exact.est.counters.odometry == 3 * 139 and ec.late == 0
+    # one sighting per robot and span applied at its time, the others late: 3 spans each
+    assert c["newest_first"] == ec.late_applied == sightings - 3 * 3
+    assert exact.counters["newest_first"] == exact.est.counters.late_applied == 0
+    assert c["processed"] * 1.5 < exact.counters["processed"]
+    for r, xy in truth.items():
+        assert np.hypot(*(feed.est.estimate()[r].mean[:2] - xy)) < 0.3, r
+
+
+def test_a_full_queue_merges_odometry_across_observations_before_dropping_one() -> None:
+    """The same 14 s into a queue of 128 events with no worker: merging each robot's
+    consecutive odometry leaves 81 sightings and a run between each two (more than the
+    queue); merged across its sightings it fits, and none is dropped."""
+    events, _ = _surveyed_world(3, 14.0)
+    feed = _behind_feed(128, events, math.inf)
+    c, ec = feed.counters, feed.est.counters
+    assert c["dropped_observations"] == c["dropped_odometry"] == 0 and c["max_queue_depth"] <= 128
+    assert c["newest_first"] > 40 and ec.late == 0 and ec.late_applied == c["newest_first"]
+    assert ec.observations == sum(isinstance(ev, Observations) for _, ev in events)
+    assert ec.odometry == 3 * 139

@@ -218,6 +218,7 @@ def test_ahead_of_time_range_kernels_match_the_jit_ones() -> None:
 def _run_feed(events: list[tuple[float, EstimatorEvent]], merge_backlog: int, chunk: int) -> tuple:
     feed, now = feed_on_a_fake_clock(30)
     feed.merge_backlog = merge_backlog
+    feed.newest_first_s = math.inf  # behind, but never deeper: odometry merged exactly
     for k, (arrival, ev) in enumerate(events):
         now[0] = arrival
         feed.put(ev, arrival)

@@ -122,6 +122,11 @@ class GatewayCollector(Collector):
             "odometry commands merged into one event while the estimator was behind",
             feed.get("merged_odometry", 0),
         )
+        yield _counter(
+            "zigloc_estimator_newest_first_total",
+            "observations applied after their robot's newer ones (late, aged) while behind",
+            feed.get("newest_first", 0),
+        )
         if self.latency is not None:
             buckets, total = self.latency.snapshot()
             h = HistogramMetricFamily(

@@ -45,6 +45,7 @@ from gateway.core.counters import Counters, Histogram
 from gateway.estimator.base import EstimatorError
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.events import EstimatorEvent, Observations, Odometry, OdometryRun, Ranges
+from gateway.runtime.backlog import Queued, merge_odometry, newest_first
 
 if TYPE_CHECKING:
     from gateway.estimator.stream import StreamingEstimator
@@ -53,6 +54,12 @@ log = structlog.get_logger("zigloc.estimator")
 
 LATENCY_SAMPLES = 20000
 MERGE_BACKLOG = 256  # a batch longer than this (events) has its odometry merged
+# A batch whose oldest event waited longer than this (s) has its newest observations first
+# (``backlog.newest_first``): each robot's odometry merged across its observations too.
+NEWEST_FIRST_BACKLOG_S = 1.0
+# Spans of observations reach back this fraction of the late tolerance: room for a robot
+# moved ahead of its run by another robot's sighting of it.
+NEWEST_FIRST_REACH = 0.8
 PUBLISH_EVERY_S = 0.005  # a batch's poses go out after at most this much work (s) each
 # The clock wakes the worker this long (s) after a release is due: a frame put meanwhile wakes
 # it anyway and the release goes with it (one wake-up, not two). Longer gathers more releases
@@ -67,47 +74,11 @@ FEED_COUNTERS = (
     "dropped_observations",
     "dropped_odometry",
     "merged_odometry",
+    "newest_first",
     "rejected",
     "max_queue_depth",
     "published",
 )
-
-
-Queued = tuple[EstimatorEvent | OdometryRun, float]  # (event, arrival gateway monotonic s)
-
-
-def merge_odometry(events: list[Queued]) -> tuple[list[Queued], int]:
-    """Each robot's consecutive odometry (no other event of that robot between, none after a
-    radio loss) as one :class:`OdometryRun` at the place of its first, with the newest
-    arrival; returns the events and how many odometry events were merged into an earlier
-    one."""
-    out: list[Queued] = []
-    runs: dict[int, list[tuple[float, float, float]]] = {}  # index in out -> its commands
-    last: dict[int, int] = {}  # robot -> index in out of its newest event
-    newest: dict[int, float] = {}
-    merged = 0
-    for ev, arrival in events:
-        cmds = _commands(ev)
-        i = last.get(ev.robot)
-        after_loss = isinstance(ev, Odometry | OdometryRun) and ev.after_loss
-        if cmds and not after_loss and i is not None and _commands(out[i][0]):
-            runs.setdefault(i, list(_commands(out[i][0]))).extend(cmds)
-            newest[i] = arrival
-            merged += 1
-            continue
-        last[ev.robot] = len(out)
-        out.append((ev, arrival))
-    for i, commands in runs.items():
-        first = out[i][0]
-        assert isinstance(first, Odometry | OdometryRun)
-        out[i] = (OdometryRun(first.robot, tuple(commands), first.after_loss), newest[i])
-    return out, merged
-
-
-def _commands(ev: EstimatorEvent | OdometryRun) -> tuple[tuple[float, float, float], ...]:
-    if isinstance(ev, OdometryRun):
-        return ev.commands
-    return ((ev.t, ev.v, ev.w),) if isinstance(ev, Odometry) else ()
 
 
 def drained(feed: dict[str, Any]) -> bool:
@@ -275,6 +246,7 @@ class EstimatorFeed:
         self.queue: deque[Queued] = deque()
         self.queue_size = queue_size
         self.merge_backlog = MERGE_BACKLOG
+        self.newest_first_s = NEWEST_FIRST_BACKLOG_S
         self._queued_at_merge = -queue_size  # counters["queued"] at the last merge in put
         self.cv = threading.Condition()
         self.publish = publish
@@ -348,9 +320,7 @@ class EstimatorFeed:
             # size came in since, so that a queue full of the unmergeable costs no O(n) a put).
             fresh = self.counters["queued"] - self._queued_at_merge >= self.queue_size // 10
             if len(self.queue) >= self.queue_size and fresh:
-                merged, n = merge_odometry(list(self.queue))
-                self.queue = deque(merged)
-                self.counters["merged_odometry"] += n
+                self.queue = deque(_compacted(self, list(self.queue), deeper=False))
                 self._queued_at_merge = self.counters["queued"]
             full = len(self.queue) >= self.queue_size
             if full and not _make_room(self.queue, event, self.counters):
@@ -406,8 +376,8 @@ class EstimatorFeed:
         """Apply ``batch``, release what the window held until ``through`` (gateway s); publish
         after every ``PUBLISH_EVERY_S`` of work: a long batch does not hold its first poses."""
         if len(batch) > self.merge_backlog:  # behind: one event per robot's queued commands
-            batch, merged = merge_odometry(batch)
-            self.counters["merged_odometry"] += merged
+            deeper = self.clock() - batch[0][1] > self.newest_first_s
+            batch = _compacted(self, batch, deeper)
         start = 0
         while True:
             with self._lock:
@@ -553,6 +523,21 @@ class EstimatorFeed:
         with self._lock:
             self.est.flush()
             self._in_buffer.heap.clear()
+
+
+def _compacted(feed: EstimatorFeed, events: list[Queued], deeper: bool) -> list[Queued]:
+    """``events`` with each robot's consecutive odometry merged (exact), and, ``deeper``
+    behind or still more than the queue holds, its newest observations first (odometry
+    merged across them, the older ones late within the tolerance); counted."""
+    out, merged = merge_odometry(events)
+    # (in ``put``: not room for the tenth of the queue that comes before the next merge)
+    if deeper or len(out) > feed.queue_size - feed.queue_size // 10:
+        reach = NEWEST_FIRST_REACH * feed._config.late_tolerance_s
+        out, more, late = newest_first(out, reach, feed._command_delay_s)
+        merged += more
+        feed.counters["newest_first"] += late
+    feed.counters["merged_odometry"] += merged
+    return out
 
 
 def _make_room(queue: deque[Queued], event: EstimatorEvent | OdometryRun, c: Counters) -> bool:
