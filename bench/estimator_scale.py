@@ -3,16 +3,27 @@
 20 events (messages) a batch (``--batch 1``: processed after every frame, as the daemon's
 worker does when it keeps up); CPU per frame with the estimator's independent groups on and off.
 
-Run: ``.venv/bin/python bench/estimator_scale.py [--robots 25,254] [--seconds 20] [--batch 20]``.
+``--backlog S``: the estimator behind instead: the events of ``areas:N:F`` (``--factor``)
+queued S s of arrivals at a time and each such backlog applied at once, with each robot's
+odometry merged exactly (newest first off) and with its newest observations first (the
+feed's ``newest_first_s`` 0: every backlog), alternately ``--repeat`` times in one process:
+CPU, events applied, observations applied late, and the error of every robot's end pose
+against the truth.
+
+Run: ``.venv/bin/python bench/estimator_scale.py [--robots 25,254] [--seconds 20] [--batch 20]
+[--backlog S --factor F --repeat K]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -23,11 +34,13 @@ from gateway.runtime.feed import EstimatorFeed
 from gateway.worlds.world import areas_world
 
 
-def feed_events(robots: int, seconds: float) -> tuple[list[tuple[float, object]], int]:
-    """(arrival, event) of every robot frame of ``areas:N``, and the number of frames."""
+def feed_events(
+    robots: int, seconds: float, factor: float = 1.0
+) -> tuple[list[tuple[float, object]], int]:
+    """(arrival, event) of every robot frame of ``areas:N:F``, and the number of frames."""
     events: list[tuple[float, object]] = []
     frames = 0
-    for p in areas_world(robots, seconds).packets:
+    for p in areas_world(robots, seconds, factor).packets:
         m, kind = p.message, type(p.message).__name__
         if kind == "Hello":
             events.append((p.t, AddRobot(m.t, p.robot, m.start_pose)))
@@ -42,7 +55,8 @@ def feed_events(robots: int, seconds: float) -> tuple[list[tuple[float, object]]
     return events, frames
 
 
-def run(events: list[tuple[float, object]], groups: bool, batch: int = 20) -> float:
+def make_feed(groups: bool) -> tuple[EstimatorFeed, list[float]]:
+    """The daemon's feed of the bench's profile (PSO-FastSLAM x 100) on a fake clock ``now``."""
     cfg = FilterConfig(particles=100, independent_groups=groups)
     cfg = cfg.model_copy(
         update={"sensor": cfg.sensor.model_copy(update={"sigma_range_m": 0.1,
@@ -52,6 +66,11 @@ def run(events: list[tuple[float, object]], groups: bool, batch: int = 20) -> fl
     feed = EstimatorFeed(
         cfg, "pso-fastslam", 10**9, lambda p: None, clock=lambda: now[0], reorder_window_s=0.3
     )
+    return feed, now
+
+
+def run(events: list[tuple[float, object]], groups: bool, batch: int = 20) -> float:
+    feed, now = make_feed(groups)
     t0 = time.process_time()
     for k, (arrival, ev) in enumerate(events):
         now[0] = arrival
@@ -62,12 +81,56 @@ def run(events: list[tuple[float, object]], groups: bool, batch: int = 20) -> fl
     return time.process_time() - t0
 
 
+def behind(
+    events: list[tuple[float, object]], truth: dict[int, np.ndarray], backlog_s: float, newest: bool
+) -> str:
+    """The events applied ``backlog_s`` s of arrivals at a time (each backlog at once, a
+    window after its last arrival), newest observations first or not: a line of figures."""
+    feed, now = make_feed(False)
+    feed.newest_first_s = 0.0 if newest else math.inf
+    t0, end = time.process_time(), backlog_s
+    for arrival, ev in events:
+        if arrival > end:
+            now[0], end = end + 0.3, end + backlog_s
+            feed.process_pending()
+        now[0] = arrival
+        feed.put(ev, arrival)
+    now[0] += 0.3
+    feed.process_pending()
+    feed.flush()
+    cpu = time.process_time() - t0
+    est, c, ec = feed.est.estimate(), feed.counters, feed.est.counters
+    err = []
+    for r, tr in truth.items():  # the truth at the robot's own last time
+        i = max(int(np.searchsorted(tr[:, 0], feed.est.tracks[r].t)) - 1, 0)
+        err.append(float(np.hypot(*(est[r].mean[:2] - tr[i, 1:3]))))
+    return (
+        f"newest first {'on ' if newest else 'off'}: CPU {cpu:.2f} s, {c['processed']} events "
+        f"applied of {c['queued']}, {ec.observations} observations ({ec.late_applied} late, "
+        f"{ec.late} dropped late), {ec.odometry} commands | end error median "
+        f"{np.median(err):.3f} m, p90 {np.percentile(err, 90):.3f} m | load "
+        f"{os.getloadavg()[0]:.1f}"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--robots", default="25,254")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--batch", type=int, default=20, help="events a batch (1: every frame)")
+    ap.add_argument("--backlog", type=float, default=0.0, help="s of arrivals a batch (behind)")
+    ap.add_argument("--factor", type=float, default=1.0, help="load factor (--backlog)")
+    ap.add_argument("--repeat", type=int, default=2, help="runs of each (--backlog)")
     a = ap.parse_args()
+    if a.backlog > 0:
+        for n in (int(x) for x in a.robots.split(",")):
+            events, _ = feed_events(n, a.seconds, a.factor)
+            truth = areas_world(n, a.seconds, a.factor).truth
+            for _ in range(a.repeat):
+                for newest in (False, True):
+                    print(f"{n:4d} robots x{a.factor:g}, {a.backlog:g} s behind, "
+                          + behind(events, truth, a.backlog, newest), flush=True)  # fmt: skip
+        return
     for n in (int(x) for x in a.robots.split(",")):
         events, frames = feed_events(n, a.seconds)
         for groups in (False, True):

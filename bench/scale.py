@@ -192,6 +192,8 @@ def run_case(robots: int, factor: float, seconds: float, pin: bool, sends: dict)
         "frames_s": fk["sent"] / seconds, "lost": fk["sent"] - reg["messages"],
         "drop_obs": feed["dropped_observations"], "drop_odo": feed["dropped_odometry"],
         "merged_odo": feed.get("merged_odometry", 0), "backlog_max": feed["max_queue_depth"],
+        "newest_first": feed.get("newest_first", 0),
+        "late": {k: st["counters"]["estimator"].get(k, 0) for k in ("late", "late_applied")},
         "drain_s": drained, "cores": c_world / t_world, "cpu_ms_frame": 1000 * c_world / fk["sent"],
         "rss": rss, "peak_rss": peak, "latency": st.get("latency", {}),
         "out_p50": float(np.percentile(lat, 50)) * 1000 if lat.size else float("nan"),
@@ -225,7 +227,8 @@ def print_case(r: dict) -> None:
     print(
         f"{r['robots']:4d} x{r['factor']:g} {'pinned' if r['pinned'] else 'all   '} "
         f"{r['frames_s']:6.0f} fr/s lost {r['lost']} drops obs {r['drop_obs']} odo "
-        f"{r['drop_odo']} merged {r['merged_odo']} backlog {r['backlog_max']} "
+        f"{r['drop_odo']} merged {r['merged_odo']} newest first {r['newest_first']} (late "
+        f"{r['late']['late']}, applied {r['late']['late_applied']}) backlog {r['backlog_max']} "
         f"(drained {r['drain_s']:.1f} s) | outside p50/p99 {r['out_p50']:.0f}/"
         f"{r['out_p99']:.0f} ms (beyond hold {r['out_p99'] - 1000 * HOLD_S:.0f}, n "
         f"{r['out_n']}) | hold {part('reorder_hold')} est {part('frame_to_estimate')} pub "

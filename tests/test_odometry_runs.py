@@ -188,8 +188,9 @@ def _behind_feed(queue: int, events: list, newest_first_s: float):
 
 
 def test_a_backlog_deeper_than_the_late_tolerance_applies_newest_first_and_loses_nothing() -> None:
-    """14 s of three robots queued at once (nearly three times the 5 s late tolerance): each
-    robot's odometry is merged across its observations; per span of at most 0.8 x the
+    """14 s of three robots queued at once (nearly three times the 5 s late tolerance), newest
+    observations first (the feed's ``newest_first_s``; off by default, a full queue does it):
+    each robot's odometry is merged across its observations; per span of at most 0.8 x the
     tolerance its newest sighting is applied at its time and the older ones after it, late
     and aged. Every sighting and command is applied (none too late), in a third of the events
     that merging consecutive odometry alone leaves, and every robot ends near the truth."""

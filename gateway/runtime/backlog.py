@@ -136,12 +136,11 @@ def _expand(seg: _Segment, tolerance: float, delay: float) -> tuple[list[Queued]
 
 def newest_first(
     events: list[Queued], tolerance: float, delay: float = 0.0
-) -> tuple[list[Queued], int, int]:
+) -> tuple[list[Queued], int]:
     """Each robot's odometry merged across its own observations (module docstring), at the
     place of the robot's first such event; ``tolerance`` the late tolerance (s), ``delay``
-    the command delay (s). Returns the events, how many odometry events were merged into an
-    earlier one, and how many more observations than before follow a command of their robot
-    later than themselves (they will be applied late)."""
+    the command delay (s). Returns the events and how many odometry events were merged into
+    an earlier one."""
     slots: list[Queued | _Segment] = []
     open_: dict[int, _Segment] = {}  # robot -> its segment being gathered
     for ev, arrival in events:
@@ -172,16 +171,17 @@ def newest_first(
         evs, m = _expand(slot, tolerance, delay)
         out.extend(evs)
         merged += m
-    return out, merged, _placed_late(out, delay) - _placed_late(events, delay)
+    return out, merged
 
 
-def _placed_late(events: list[Queued], delay: float) -> int:
-    """Observations after a command of their robot later than themselves (in queue order)."""
+def placed_late(events: list[Queued], delay: float) -> set[int]:
+    """The observations (``id``) after a command of their robot later than themselves (in
+    queue order; ``delay`` the command delay, s)."""
     newest: dict[int, float] = {}  # robot -> its newest command so far (s, delay included)
-    n = 0
+    late = set()
     for ev, _ in events:
         if isinstance(ev, Odometry | OdometryRun):
             newest[ev.robot] = max(newest.get(ev.robot, -math.inf), ev.t + delay)
         elif isinstance(ev, Observations | Ranges) and ev.t < newest.get(ev.robot, -math.inf):
-            n += 1
-    return n
+            late.add(id(ev))
+    return late

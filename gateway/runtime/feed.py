@@ -7,10 +7,13 @@ full queue), each robot's consecutive queued odometry commands are merged into o
 (:class:`OdometryRun`): under the zero-order hold the commands are applied exactly as before,
 one prediction segment each, only the per-event work is saved (``merged_odometry`` counts the
 odometry events merged into an earlier one; an odometry message's samples arrive as one run).
-Only when the queue is full of what cannot be merged is anything dropped: the oldest
-*observation* first (losing a correction only loses information, the filter stays
-consistent), then the new event. Drops are counted by kind; ``depth`` and ``backlog_s`` (the
-oldest queued event's age) say how far behind the estimator is.
+A queue still full after that has its newest observations first (``gateway.runtime.backlog``):
+each robot's odometry merged across its observations too, the older ones applied late within
+the late tolerance (``newest_first`` counts them). Only when the queue is full of what cannot
+be merged is anything dropped: the oldest *observation* first (losing a correction only loses
+information, the filter stays consistent), then the new event. Drops are counted by kind;
+``depth`` and ``backlog_s`` (the oldest queued event's age) say how far behind the estimator
+is.
 
 The worker publishes poses (at most ``publish_hz`` per robot) through a callback, and measures
 frame-arrival -> pose-published latency.
@@ -45,7 +48,7 @@ from gateway.core.counters import Counters, Histogram
 from gateway.estimator.base import EstimatorError
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.events import EstimatorEvent, Observations, Odometry, OdometryRun, Ranges
-from gateway.runtime.backlog import Queued, merge_odometry, newest_first
+from gateway.runtime.backlog import Queued, merge_odometry, newest_first, placed_late
 
 if TYPE_CHECKING:
     from gateway.estimator.stream import StreamingEstimator
@@ -55,8 +58,9 @@ log = structlog.get_logger("zigloc.estimator")
 LATENCY_SAMPLES = 20000
 MERGE_BACKLOG = 256  # a batch longer than this (events) has its odometry merged
 # A batch whose oldest event waited longer than this (s) has its newest observations first
-# (``backlog.newest_first``): each robot's odometry merged across its observations too.
-NEWEST_FIRST_BACKLOG_S = 1.0
+# (``backlog.newest_first``). Off: measured, it costs more CPU than it saves and loses
+# accuracy (README, "Graceful overload"); only a full queue does so, before dropping anything.
+NEWEST_FIRST_BACKLOG_S = math.inf
 # Spans of observations reach back this fraction of the late tolerance: room for a robot
 # moved ahead of its run by another robot's sighting of it.
 NEWEST_FIRST_REACH = 0.8
@@ -247,6 +251,7 @@ class EstimatorFeed:
         self.queue_size = queue_size
         self.merge_backlog = MERGE_BACKLOG
         self.newest_first_s = NEWEST_FIRST_BACKLOG_S
+        self.moved: set[int] = set()  # queued observations (id) placed after newer commands
         self._queued_at_merge = -queue_size  # counters["queued"] at the last merge in put
         self.cv = threading.Condition()
         self.publish = publish
@@ -323,7 +328,7 @@ class EstimatorFeed:
                 self.queue = deque(_compacted(self, list(self.queue), deeper=False))
                 self._queued_at_merge = self.counters["queued"]
             full = len(self.queue) >= self.queue_size
-            if full and not _make_room(self.queue, event, self.counters):
+            if full and not _make_room(self.queue, event, self.counters, self.moved):
                 return False
             self.queue.append((event, arrival))
             self.counters["queued"] += 1
@@ -376,8 +381,8 @@ class EstimatorFeed:
         """Apply ``batch``, release what the window held until ``through`` (gateway s); publish
         after every ``PUBLISH_EVERY_S`` of work: a long batch does not hold its first poses."""
         if len(batch) > self.merge_backlog:  # behind: one event per robot's queued commands
-            deeper = self.clock() - batch[0][1] > self.newest_first_s
-            batch = _compacted(self, batch, deeper)
+            batch = _compacted(self, batch, self.clock() - batch[0][1] > self.newest_first_s)
+        _count_moved(self, batch)
         start = 0
         while True:
             with self._lock:
@@ -532,19 +537,35 @@ def _compacted(feed: EstimatorFeed, events: list[Queued], deeper: bool) -> list[
     out, merged = merge_odometry(events)
     # (in ``put``: not room for the tenth of the queue that comes before the next merge)
     if deeper or len(out) > feed.queue_size - feed.queue_size // 10:
-        reach = NEWEST_FIRST_REACH * feed._config.late_tolerance_s
-        out, more, late = newest_first(out, reach, feed._command_delay_s)
+        reach, d = NEWEST_FIRST_REACH * feed._config.late_tolerance_s, feed._command_delay_s
+        out, more = newest_first(out, reach, d)
         merged += more
-        feed.counters["newest_first"] += late
+        late = placed_late(out, d)  # those the feed placed late (not those that came so)
+        with feed.cv:
+            feed.moved = (feed.moved & late) | (late - placed_late(events, d))
     feed.counters["merged_odometry"] += merged
     return out
 
 
-def _make_room(queue: deque[Queued], event: EstimatorEvent | OdometryRun, c: Counters) -> bool:
+def _count_moved(feed: EstimatorFeed, batch: list[Queued]) -> None:
+    """Count the observations of ``batch`` that the feed placed after newer commands of their
+    robot (``newest_first``), now that they are applied."""
+    if not feed.moved:
+        return
+    with feed.cv:
+        applied = {id(ev) for ev, _ in batch} & feed.moved
+        feed.moved -= applied
+        feed.counters["newest_first"] += len(applied)
+
+
+def _make_room(
+    queue: deque[Queued], event: EstimatorEvent | OdometryRun, c: Counters, moved: set[int]
+) -> bool:
     """A full ``queue``: drop its oldest observation (True: room for ``event``), else drop
     ``event`` (False); counted by kind."""
     victim = next((i for i, q in enumerate(queue) if _correction(q[0])), None)
     if victim is not None:
+        moved.discard(id(queue[victim][0]))
         del queue[victim]
         c["dropped_observations"] += 1
         return True
