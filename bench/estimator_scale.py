@@ -10,8 +10,14 @@ feed's ``newest_first_s`` 0: every backlog), alternately ``--repeat`` times in o
 CPU, events applied, observations applied late, and the error of every robot's end pose
 against the truth.
 
+``--threads``: what a thread pool over independent groups could give at best: the robots
+split by area into two halves that share nothing (each its own feed and estimator, as two
+groups that never merge), applied one after the other on one thread and at once on two,
+alternately ``--repeat`` times: events per second of wall time, and CPU. The kernels are the
+ahead-of-time library's unless ``ZIGLOC_KERNELS=jit`` (numba's JIT, ``nogil``).
+
 Run: ``.venv/bin/python bench/estimator_scale.py [--robots 25,254] [--seconds 20] [--batch 20]
-[--backlog S --factor F --repeat K]``.
+[--backlog S --factor F | --threads] [--repeat K]``.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import argparse
 import math
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -27,6 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from gateway.estimator import compiled
 from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.events import AddRobot, Observations, OdometryRun
@@ -113,6 +121,36 @@ def behind(
     )
 
 
+def halves(events: list[tuple[float, object]]) -> list[list[tuple[float, object]]]:
+    """The events of robots in even areas and in odd ones (``areas_world``: 20 robots an area,
+    each area its own landmarks): two sets that share nothing."""
+    out: list[list[tuple[float, object]]] = [[], []]
+    for arrival, ev in events:
+        out[((ev.robot - 1) // 20) % 2].append((arrival, ev))  # type: ignore[attr-defined]
+    return out
+
+
+def threaded(parts: list[list[tuple[float, object]]], threads: int, batch: int) -> str:
+    """Each part through its own feed, on one thread in turn or on one thread each."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    if threads == 1:
+        for part in parts:
+            run(part, False, batch)
+    else:
+        pool = [threading.Thread(target=run, args=(part, False, batch)) for part in parts]
+        for t in pool:
+            t.start()
+        for t in pool:
+            t.join()
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    n = sum(len(p) for p in parts)
+    return (
+        f"{threads} thread{'s' if threads > 1 else ' '}: {n / wall:7.0f} events/s (wall "
+        f"{wall:.2f} s, CPU {cpu:.2f} s) | kernels {compiled.SOURCE} | load "
+        f"{os.getloadavg()[0]:.1f}"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--robots", default="25,254")
@@ -121,7 +159,17 @@ def main() -> None:
     ap.add_argument("--backlog", type=float, default=0.0, help="s of arrivals a batch (behind)")
     ap.add_argument("--factor", type=float, default=1.0, help="load factor (--backlog)")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each (--backlog)")
+    ap.add_argument("--threads", action="store_true", help="two halves on 1 and 2 threads")
     a = ap.parse_args()
+    if a.threads:
+        for n in (int(x) for x in a.robots.split(",")):
+            parts = halves(feed_events(n, a.seconds)[0])
+            run(parts[0][:2000], False, a.batch)  # the kernels loaded before the first timing
+            for _ in range(a.repeat):
+                for threads in (1, 2):
+                    print(f"{n:4d} robots, two halves, " + threaded(parts, threads, a.batch),
+                          flush=True)  # fmt: skip
+        return
     if a.backlog > 0:
         for n in (int(x) for x in a.robots.split(",")):
             events, _ = feed_events(n, a.seconds, a.factor)
