@@ -66,7 +66,8 @@ def test_a_held_robot_shows_no_fix_and_every_other_series_stays(rig: Rig) -> Non
     assert not sd & {str(r) for r in held}
     names = {s.name for s in got}
     for name in ("zigloc_robot_lqi", "zigloc_robot_state", "zigloc_frames_in_total",
-                 "zigloc_estimator_queue_depth", "zigloc_socket_clients"):  # fmt: skip
+                 "zigloc_estimator_queue_depth", "zigloc_socket_clients",
+                 "zigloc_estimator_newest_first_total"):  # fmt: skip
         assert name in names, name
     assert control(rig.ctl, "stats")  # the fake is still serving
 

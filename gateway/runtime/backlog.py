@@ -6,9 +6,10 @@ order they were put); no I/O, no estimator state.
 - :func:`merge_odometry`: each robot's consecutive queued odometry (no other event of that
   robot between) as one :class:`OdometryRun`: under the zero-order hold the same motion,
   command by command, for the per-event work of one (exact).
-- :func:`newest_first`: a deeper backlog. A robot's odometry is merged across its own
-  observations too: its queued observations are cut into *spans* that each reach back at most
-  ``late_tolerance_s`` from their newest one; per span, the run of the robot's commands up to
+- :func:`newest_first`: a queue that merging leaves full (before an observation is dropped).
+  A robot's odometry is merged across its own observations too: its queued observations are
+  cut into *spans* that each reach back at most ``tolerance`` (the feed gives 0.8 x
+  ``late_tolerance_s``) from their newest one; per span, the run of the robot's commands up to
   that newest observation goes first, then the span's observations, newest first. The
   estimator's reorder buffer releases the run ahead of them, so the older ones arrive late by
   at most the span (never more than the tolerance: none is dropped as too late) and are
@@ -16,6 +17,8 @@ order they were put); no I/O, no estimator state.
   ``late_applied``); the motion itself is the same, command by command. What has to keep its
   place in time is not moved: hellos, events after a radio loss (they start a new span), and
   observations of other robots (their pose at that instant is the measurement's target).
+  Measured, it costs accuracy and, with the joint particle set, CPU (an observation after
+  seconds of prediction makes the set resample): the last step before a drop, not the first.
 """
 
 from __future__ import annotations
