@@ -221,3 +221,44 @@ def test_a_full_queue_merges_odometry_across_observations_before_dropping_one() 
     assert c["newest_first"] > 40 and ec.late == 0 and ec.late_applied == c["newest_first"]
     assert ec.observations == sum(isinstance(ev, Observations) for _, ev in events)
     assert ec.odometry == 3 * 139
+
+
+def test_newest_first_keeps_commands_in_order_and_what_must_keep_its_place_in_it() -> None:
+    """``backlog.newest_first`` on one robot's queue: its commands keep their order, cut into
+    one run per span (at most ``tolerance`` s back from its newest sighting), each followed by
+    the span's sightings newest first; a hello and a sighting of another robot stay where they
+    were and end the robot's segment, and a command after a radio loss starts a new one; a
+    sighting taken during a message's commands cuts its run there."""
+    from gateway.runtime.backlog import newest_first
+
+    def odo(t0: float, after_loss: bool = False) -> tuple[OdometryRun, float]:
+        return OdometryRun(1, tuple((t0 + 0.1 * k, 0.2, 0.0) for k in range(10)), after_loss), t0
+
+    def sight(t: float, subject: int = 7, robot: bool = False) -> tuple[Observations, float]:
+        return Observations(t, 1, (Obs(subject, robot, 2.0, 0.1),)), t
+
+    queue = [odo(0.0), sight(0.95), odo(1.0), sight(1.5), odo(2.0), sight(2.95), odo(3.0)]
+    queue += [sight(3.5, 2, robot=True), odo(4.0), sight(4.5), (AddRobot(5.0, 1, None), 5.0)]
+    queue += [odo(5.0, after_loss=True), sight(5.95), odo(6.0), sight(6.5)]
+    out, merged = newest_first(queue, tolerance=1.0)
+    kinds = [
+        ("run", ev.commands[0][0], ev.t, ev.after_loss)
+        if isinstance(ev, OdometryRun)
+        else (type(ev).__name__, ev.t)
+        for ev, _ in out
+    ]
+    a = pytest.approx
+    assert kinds == [
+        # spans [0.95, 1.5] and [2.95] (1.5 is more than 1 s before 2.95), oldest first
+        ("run", 0.0, a(1.5), False), ("Observations", 1.5), ("Observations", 0.95),
+        ("run", a(1.6), a(2.9), False), ("Observations", 2.95),
+        ("run", 3.0, a(3.9), False),
+        ("Observations", 3.5),  # a sighting of robot 2: in its place, the segment ends
+        ("run", 4.0, a(4.5), False), ("Observations", 4.5), ("run", a(4.6), a(4.9), False),
+        ("AddRobot", 5.0),
+        ("run", 5.0, a(6.5), True), ("Observations", 6.5), ("Observations", 5.95),
+        ("run", a(6.6), a(6.9), False),
+    ]  # fmt: skip
+    cmds = [c for ev, _ in out if isinstance(ev, OdometryRun) for c in ev.commands]
+    assert cmds == [c for ev, _ in queue if isinstance(ev, OdometryRun) for c in ev.commands]
+    assert merged == 4 - 3  # the first segment's; the 4.0 s run is cut at its sighting

@@ -118,7 +118,7 @@ def _expand(seg: _Segment, tolerance: float, delay: float) -> tuple[list[Queued]
     """A segment as events: per span its run up to the span's newest observation (a command
     at ``t`` applies from ``t + delay``), the span newest first, then the rest of the
     commands, each run with its newest command's arrival; with how many odometry events were
-    merged into an earlier one."""
+    merged into an earlier one (none when a run had to be cut at a sighting taken during it)."""
     out: list[Queued] = []
     robot, cmds, arr, after_loss = seg.robot, seg.commands, seg.arrivals, seg.after_loss
     k = 0
@@ -134,7 +134,7 @@ def _expand(seg: _Segment, tolerance: float, delay: float) -> tuple[list[Queued]
     if k < len(cmds):
         out.append((OdometryRun(robot, tuple(cmds[k:]), after_loss), max(arr[k:])))
     runs = sum(1 for ev, _ in out if isinstance(ev, OdometryRun))
-    return out, seg.odometry - runs
+    return out, max(seg.odometry - runs, 0)  # (a message's run cut at a sighting: one more)
 
 
 def newest_first(
