@@ -69,10 +69,12 @@ NEWEST_FIRST_BACKLOG_S = math.inf
 # moved ahead of its run by another robot's sighting of it.
 NEWEST_FIRST_REACH = 0.8
 PUBLISH_EVERY_S = 0.005  # a batch's poses go out after at most this much work (s) each
-# The clock wakes the worker this long (s) after a release is due: a frame put meanwhile wakes
-# it anyway and the release goes with it (one wake-up, not two). Longer gathers more releases
-# per wake-up (less CPU), up to this much later (4 ms: +20 % CPU over no clock; 15 ms: +10 %).
-CLOCK_WAKE_GRAIN_S = 0.015
+# The clock wakes the worker this long (s) after a release is due: the loop's word then takes
+# the frames queued meanwhile with it (one wake-up, not two). Longer gathers more per wake-up,
+# up to this much later. With a wake-up per put (fifth session): 4 ms +20 % CPU over no
+# clock, 15 ms +10 %. With the loop's word waking the worker: 15 ms and 10 ms cost the same CPU
+# within this machine's noise, 10 ms keeps the p99 beyond the hold at 27-42 ms (15 ms: 35-123).
+CLOCK_WAKE_GRAIN_S = 0.010
 # With the clock, a queued event waits at most this long (s, wall) for the worker to take it:
 # well inside the window, so only a frame that is late already (released when pushed) waits.
 GATHER_S = CLOCK_WAKE_GRAIN_S
