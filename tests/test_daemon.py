@@ -101,7 +101,13 @@ def test_port_unplug_and_return_keeps_state(rig: Rig) -> None:
     rig.start_daemon("--clock-scale", "4", config=cfg)
     rig.wait_running()
     robots_online(rig, 5)
-    before = {p["robot"]: p for p in rig.request("POSES")["poses"]}
+    # A robot is online from its first frame, and has a pose once the reorder window released
+    # its hello: the state to keep is every robot's.
+    before = wait_for(
+        lambda: len(b := {p["robot"]: p for p in rig.request("POSES")["poses"]}) == 5 and b,
+        30,
+        "every robot's pose",
+    )
     with rig.client() as watcher:  # a connected client survives the unplug
         watcher.send({"class": "WATCH", "events": ["link"]})
         assert control(rig.ctl, "unplug 1.5")["ok"]
