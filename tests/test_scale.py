@@ -554,6 +554,7 @@ def test_the_read_through_tick_sleeps_while_nothing_is_held_or_queued() -> None:
         link.read_through = word
         link.next_word = lambda now: feed.release.next_word(now, READ_TICK_S)
         feed.release.on_queued = link.word_wanted
+        wait_for(lambda: feed.release.idle, 30, "the worker waiting")  # (busy: ticks run)
         tick = asyncio.create_task(read_through_loop(link))
         await asyncio.sleep(0.3)
         idle = len(words)
