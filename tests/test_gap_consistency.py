@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from gateway.estimator.base import Obs
+from gateway.estimator.gap_floor import GapPosterior
 from gateway.estimator.metrics import nees_band, nees_effective_samples
 from gateway.estimator.stream import StreamingEstimator
 from gateway.worlds.arena import simulate_arena
@@ -131,22 +132,47 @@ def mean_nees_during_outages(seed: int, window_s: float | None = None) -> dict[i
 
 def test_pso_fastslam_sigma_between_repeated_outages_follows_the_gap_posterior() -> None:
     """Between outages the joint particle set has degenerated on the robots' wide post-gap
-    posteriors; the served covariance includes each robot's post-gap Gaussian
-    (``gap_floor.GapPosterior``), and a robot re-found against the map carries the map's own
+    posteriors, sometimes on the wrong part of a landmark's ring; the served covariance
+    covers each robot's post-gap Gaussian (``gap_floor.GapPosterior``, an EKF with its own
+    mean) about the served mean, and a robot re-found against the map carries the map's own
     world-frame error, which the map consider term covers (``map_consider``: the heading
-    error times the range in it). Mean NEES2 over the five robots, seed 0: 6.2 with neither,
-    3.9 with the Gaussian, 2.7 with both (a consistent estimate: 2)."""
+    error times the range in it). Mean NEES2 per robot, seed 0 (a consistent estimate: 2):
+    over the five 6.2 with neither, 3.9 with the Gaussian at the particles' mean, 2.7 with the
+    consider term too (robot 5 at 5.5), 1.8 with the Gaussian's own mean and the re-found
+    robots' sightings as independent errors in the consider term (1.1-2.2; seeds 1-3: 1.7-1.9,
+    at most 2.6 per robot)."""
     per_robot = mean_nees_during_outages(0)
-    assert np.mean(list(per_robot.values())) < 3.3, per_robot
+    assert np.mean(list(per_robot.values())) < 2.5, per_robot
+    assert max(per_robot.values()) < 3.5, per_robot
+
+
+def test_the_served_sigma_covers_the_distance_to_the_post_gap_ekf() -> None:
+    """The particles settled 0.3 m from where the post-gap Gaussian's own EKF update puts the
+    robot (one landmark seen from the truth, at the origin): the Gaussian's mean moves to
+    the measurement, and the served covariance about the particles' mean covers the distance
+    between them, until the two agree."""
+    g = GapPosterior(np.zeros(3), np.diag([0.3**2, 0.3**2, 0.05**2]), 0.0)
+    lm = np.array([[2.0, 0.0]])
+    for _ in range(5):  # the truth: 0.2 m along x, heading 0
+        g.observe(lm, np.full((1, 2, 2), 1e-4), np.array([[1.8, 0.0]]), np.array([1e-4]),
+                  np.array([1e-4]), 50.0)  # fmt: skip
+    assert g.mean[0] == pytest.approx(0.2, abs=0.02)
+    particles = np.array([-0.1, 0.0, 0.0])  # the particles' mean, 0.3 m from the EKF's
+    C = np.diag([0.02**2, 0.02**2, 0.01**2])
+    served = C + g.uncovered(C, particles)
+    assert served[0, 0] >= (g.mean[0] - particles[0]) ** 2
+    assert not g.uncovered(g.cov, g.mean).any()  # the same Gaussian: nothing uncovered
 
 
 def test_the_gap_posterior_changes_served_covariances_only() -> None:
     """The same events with and without the post-gap Gaussian: the same means (no particle,
-    weight or draw depends on it), and served covariances that are never smaller."""
+    weight or draw depends on it), and, the map consider term off (the window also makes a
+    re-found robot's sightings independent errors in it), served covariances that are never
+    smaller."""
     runs = {}
     for window in (10.0, 0.0):
         cfg = scenario_config("mrclam-arena", particles=40, seed=1).model_copy(
-            update={"gap_posterior_window_s": window}
+            update={"gap_posterior_window_s": window, "map_consider": False}
         )
         evs, _, initial, _ = simulate_arena(2, 1, 30.0)
         est = StreamingEstimator(cfg, "pso-fastslam")

@@ -3,6 +3,8 @@ landmark inherits from its observers' poses, heading included, against the truth
 
 from __future__ import annotations
 
+import random
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,7 @@ from gateway.estimator.base import Obs
 from gateway.estimator.map_consider import MapConsider, observer_cov, placement_var
 from gateway.estimator.stream import StreamingEstimator
 from gateway.worlds.arena import simulate_arena
+from gateway.worlds.silence import FleetOutages
 from gateway.worlds.sim import scenario_config
 
 
@@ -120,3 +123,60 @@ def test_a_frame_of_new_landmarks_only_leaves_the_robots_term() -> None:
     mc.sighted(1, 0.02**2, [10, 12], np.full(2, 2.0), np.full(2, 0.01), np.full(2, 1e-4),
                placed_by=np.array([True, False]))  # fmt: skip
     assert mc.robot_var[1] == mc.landmark_var(10)
+
+
+def test_a_re_found_robots_sightings_average_out_and_a_new_landmark_keeps_them() -> None:
+    """A sighting by a robot being re-found after a gap (``independent``): the part of its
+    observer's variance beyond the landmark's persistent sigma goes with the measurement's (it
+    averages out over the gaps), the part up to it is persistent; a landmark nothing else has
+    placed takes all of it as persistent."""
+    mc = MapConsider()
+    r, r11, r22 = np.array([2.0]), np.array([0.01]), np.array([1e-4])
+    for _ in range(20):
+        mc.sighted(1, 0.02**2, [10], r, r11, r22)
+    kept = mc.landmark_var(10)
+    for _ in range(20):  # 20 re-finds at 0.3 m: each one's error is its own
+        mc.sighted(1, 0.3**2, [10], r, r11, r22, independent=True)
+    info = 2.0 / (0.01 + 4.0 * 1e-4)
+    excess = 0.3**2 - 0.02**2
+    assert mc.landmark_var(10) == pytest.approx(
+        0.02**2 + 1.0 / (20 * info + 20 / (1 / info + excess))
+    )
+    assert mc.landmark_var(10) < kept
+    mc.sighted(1, 0.3**2, [11], r, r11, r22, independent=True)
+    assert mc.landmark_var(11) == pytest.approx(0.09 + 1.0 / info)
+
+
+def landmark_sigma_after_outages(outages: int, seed: int = 0) -> float:
+    """Five robots mapping the arena, silent 5.5 s at once ``outages`` times from 40 s on,
+    1.5-9 s apart (as ``bench/faults.py``'s unplugs on the robots' clock), then 30 s more: the
+    landmarks' consider sigma (m, RMS per axis) at the end (the same span without outages for
+    0)."""
+    rng = random.Random(seed)
+    t, quiet = 40.0, []
+    for _ in range(max(outages, 10)):
+        t += rng.uniform(1.5, 9.0)
+        quiet.append((t, t + 5.5))
+        t += 5.5
+    cfg = scenario_config("mrclam-arena", particles=100, seed=seed)
+    evs, _, initial, _ = simulate_arena(5, seed, t + 30.0)
+    est = StreamingEstimator(cfg, "pso-fastslam")
+    for rid, (t0, pose) in initial.items():
+        est.add_robot(rid, t0, pose)
+    radio = FleetOutages(quiet[:outages])
+    for e in evs:
+        if (seen := radio.passes(e)) is not None:
+            est.push(seen)
+    est.flush()
+    mc = est.backend.consider
+    return float(np.sqrt(np.mean([mc.landmark_var(lid) for lid in mc.index])))
+
+
+def test_outages_do_not_widen_the_map_for_good() -> None:
+    """Ten outages leave the map no further off than without them (offline arena, seeds
+    0-11), so its consider sigma stays (seed 0: 0.047 m without, 0.052 m after): counted as
+    persistent, the re-found robots' sightings (half the map's sighting information over the
+    outages) widened it to 0.075 m, and every robot's served sigma with it long after the
+    outages."""
+    without, after = landmark_sigma_after_outages(0), landmark_sigma_after_outages(10)
+    assert after < 1.15 * without, (after, without)

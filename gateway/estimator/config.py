@@ -366,12 +366,15 @@ class FilterConfig(_Section):
         "world, seeds 0-3, README 'Served σ after radio outages')",
     )
     gap_posterior_window_s: float = Field(
-        10.0,
+        30.0,
         ge=0,
         description="particle filters: after a radio gap or a re-localization, a robot's "
-        "posterior is also kept as one Gaussian (the spread, odometry noise and each frame's "
-        "information, gateway/estimator/gap_floor.py) for at most this long (s, robot clock), "
-        "and the served covariance is at least that Gaussian meanwhile (0: off)",
+        "posterior is also kept as one Gaussian (an EKF from the spread, with the odometry "
+        "noise and each frame, gateway/estimator/gap_floor.py) for at most this long (s, robot "
+        "clock): the served covariance covers that Gaussian about the served mean meanwhile, "
+        "and the robot's sightings' error beyond their landmarks' enters the map consider term "
+        "as an independent one; 30 s, "
+        "the time a wrong re-find took to decay offline (0: off)",
     )
     motion: MotionNoise = MotionNoise()
     sensor: SensorNoise = SensorNoise()

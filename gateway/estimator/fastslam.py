@@ -59,7 +59,11 @@ from the observers' poses)^2`` (position error plus heading error times range; p
 the sightings are treated as fully correlated, so they do not average out) ``+ 1 / sum(1 /
 measurement variance)`` (measurement errors do); a robot's reported position covariance adds
 the mean of that over the mapped landmarks of its latest observation, and each landmark's reported
-covariance adds its own. No free parameter; NEES against ground truth checks it.
+covariance adds its own. No free parameter; NEES against ground truth checks it. For
+``gap_posterior_window_s`` after a radio gap or a re-localization the served covariance also
+covers the robot's post-gap Gaussian (an EKF with its own mean) about the served mean
+(:mod:`gap_floor`: the served covariance, and why), and the robot's sightings meanwhile enter
+the consider term with their error beyond the landmark's as an independent one.
 """
 
 from __future__ import annotations
@@ -216,7 +220,8 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             extra = np.array([self.consider.robot_var.get(r, 0.0) for r in rids])
             cov[:, 0, 0] += extra
             cov[:, 1, 1] += extra
-        cov += gap_floors([self.poses[r] for r in rids], cov, self.config.gap_posterior_window_s)
+        window = self.config.gap_posterior_window_s
+        cov += gap_floors([self.poses[r] for r in rids], mean, cov, window)
         n_eff = float(1.0 / np.sum(w * w))
         return {
             r: RobotEstimate(r, self.poses[r].t, mean[k], cov[k], n_eff, self.poses[r].updates)
@@ -444,13 +449,17 @@ def record_sightings(
     updated: what each placement inherits from the observer's persistent pose error
     (:func:`map_consider.observer_cov`: the x-y mixture covariance ``prior_xy_cov`` before the
     update, the heading variance after it), the measurement variances, and which landmarks
-    were ``mapped`` before the frame (the robot's pose rests on those)."""
+    were ``mapped`` before the frame (the robot's pose rests on those). A robot with a live
+    post-gap Gaussian is being re-found: its error beyond the landmark's is a new one,
+    independent of the error its sightings carried before the gap (``MapConsider.sighted``'s
+    ``independent``)."""
     z, r11, r22 = obs_arrays(lm_obs, be.config.sensor)
     heading, heading_var = heading_mixture(rp, be.team.weights())
     var = placement_var(observer_cov(prior_xy_cov, heading_var), heading, z[:, 0], z[:, 1])
     lids = [o.subject for o in lm_obs]
+    refound = live_gap_posterior(rp, be.config.gap_posterior_window_s) is not None
     be.consider.sighted(
-        rid, var, lids, z[:, 0], r11, r22, np.array([lid in mapped for lid in lids])
+        rid, var, lids, z[:, 0], r11, r22, np.array([lid in mapped for lid in lids]), refound
     )
 
 
@@ -462,13 +471,16 @@ def start_gap_posterior(be: ParticleBackend, rid: int, rp: RobotPoses, cov: np.n
         rp.gap_posterior = GapPosterior(served.mean, served.cov + cov, rp.t)
 
 
-def gap_floors(rps: list[RobotPoses], cov: np.ndarray, window_s: float) -> np.ndarray:
-    """For robots ``rps`` with served covariances ``cov`` (R,3,3): what each one's post-gap
-    Gaussian adds to it (zero for a robot without one)."""
+def gap_floors(
+    rps: list[RobotPoses], mean: np.ndarray, cov: np.ndarray, window_s: float
+) -> np.ndarray:
+    """For robots ``rps`` with served means ``mean`` (R,3) and covariances ``cov`` (R,3,3):
+    what each one's post-gap Gaussian adds to the covariance about that mean (zero for a robot
+    without one; ``GapPosterior.uncovered``)."""
     out = np.zeros_like(cov)
     for k, rp in enumerate(rps):
         if (g := live_gap_posterior(rp, window_s)) is not None:
-            out[k] = g.uncovered(cov[k])
+            out[k] = g.uncovered(cov[k], mean[k])
     return out
 
 
@@ -486,14 +498,11 @@ def observe_gap_posterior(
     rb_obs: list[Obs],
 ) -> None:  # fmt: skip
     """A frame's mapped landmarks ``seen`` (measurements ``seen_z``) and seen robots ``rb_obs``
-    as information on the robot's post-gap Gaussian, at the particles' weighted mean pose
-    before the frame; each target's mixture covariance (with the map's consider variance) in
-    the measurement noise."""
+    as an EKF update of the robot's post-gap Gaussian, at its own mean; each target's served
+    covariance (the mixture's, with the map's consider variance) in the measurement noise."""
     g = live_gap_posterior(rp, be.config.gap_posterior_window_s)
     if g is None:
         return
-    w = be.team.weights()
-    mean = weighted_mean_pose(rp.xbar, w)
     pos, cov, zs, r11s, r22s = [], [], [], [], []
     if seen:
         assert seen_z is not None
@@ -508,7 +517,7 @@ def observe_gap_posterior(
         zs.append(z), r11s.append(r11), r22s.append(r22)
     if pos:
         cat = np.concatenate
-        g.observe(mean, np.array(pos), np.array(cov), cat(zs), cat(r11s), cat(r22s),
+        g.observe(np.array(pos), np.array(cov), cat(zs), cat(r11s), cat(r22s),
                   be.config.sensor.gate_nis)  # fmt: skip
 
 

@@ -5,19 +5,36 @@ frames that follow narrow it again. The joint particle set carries every robot a
 weights degenerate on the robot's wide posterior within a frame or two, and a resampling keeps a
 few distinct particles: their mixture covariance is then much narrower than the posterior the
 spread and the frames define (a single landmark, for one, fixes a ring around it, not a point),
-and the served sigma is over-confident while the set sorts itself out.
+and the set may settle on the wrong part of that ring (0.2-0.5 m and 0.1-0.2 rad off, the
+error then taking 20-30 s of frames to decay) with a tight spread.
 
-:class:`GapPosterior` keeps, per robot, that posterior as one Gaussian through the updates, as an
-EKF localizing against the particles' map would: it starts from the served covariance plus the
-gap's spread, grows with the same odometry noise as every particle (``kernels.propagate``), and
-takes each frame's information ``H^T S^-1 H`` (range/bearing of mapped landmarks and of seen
-robots; ``S = R + H_m P_m H_m^T`` with the target's covariance ``P_m``), linearised at the
-particles' weighted mean pose. The served covariance is the particle mixture's with the part of
-this Gaussian it does not cover added: ``C + max(P - C, 0)`` (the positive eigen-part).
+:class:`GapPosterior` keeps, per robot, that posterior as one Gaussian through the updates, an
+EKF localizing against the particles' map with its *own* mean: it starts from the served
+estimate plus the gap's spread, moves and grows with the same odometry and noise as every
+particle (``kernels.propagate``), and each frame updates it with the range/bearing of mapped
+landmarks and of seen robots (``S = R + H_m P_m H_m^T`` with the target's served covariance
+``P_m``, the map consider term in it), linearised at its own mean. Innovations outside the gate
+are left out.
 
-It changes no particle, weight or draw: estimates are exactly those without it, and it exists
-only for ``gap_posterior_window_s`` after a gap (where the frames have narrowed it below the
-mixture it adds nothing). Range-only frames end it (it takes range/bearing information only).
+The served covariance (``ParticleBackend.robot_estimates``) is, about the particles' weighted
+mean ``m``: the particle mixture ``C`` (spread plus each particle's Gaussian, with the map
+consider term), and what the post-gap Gaussian ``N(g, P)`` puts about ``m`` that ``C`` does not
+cover: the positive eigen-part of ``P + (g - m)(g - m)^T - C``. ``P + (g - m)(g - m)^T`` is the
+Gaussian's second moment about the served mean, so where the particles and the EKF agree the
+floor is the EKF's covariance where it is wider, and where the particles settled on another
+part of the ring than the EKF the served sigma covers the distance between them until the
+frames bring the two together. Linearised at the particles' mean instead (its mean reset to
+it every frame, as before), the Gaussian narrowed as fast at a wrong mean as at the right one:
+offline (the arena, 20 outages, twelve schedules), 4.9 % of the poses served between outages
+were beyond NEES2 10 (a consistent estimate: 0.7 %), 0.5 % with its own mean.
+
+It changes no particle, weight or draw: estimates are exactly those without it. It exists for
+``gap_posterior_window_s`` after a gap (30 s: the time a wrong re-find took to decay; where the
+two estimates agree and the frames have narrowed it below the mixture it adds nothing), and
+while it exists the robot's landmark sightings enter the map consider term with their error
+beyond the landmark's as an independent one (``map_consider.MapConsider.sighted``: a re-found
+robot's error is a new one per gap, not the error it carried before). Range-only frames end
+it (it takes range/bearing information only).
 """
 
 from __future__ import annotations
@@ -48,15 +65,14 @@ class GapPosterior:
         self.mean, self.cov = xbar[0], sigma[0]
 
     def observe(
-        self, mean: np.ndarray, targets: np.ndarray, target_cov: np.ndarray, z: np.ndarray,
-        r11: np.ndarray, r22: np.ndarray, gate: float,
+        self, targets: np.ndarray, target_cov: np.ndarray, z: np.ndarray, r11: np.ndarray,
+        r22: np.ndarray, gate: float,
     ) -> None:  # fmt: skip
-        """Range/bearing ``z`` (K,2: m, rad) of targets at ``targets`` (K,2, m) with position
-        covariances ``target_cov`` (K,2,2, m^2) and measurement variances ``r11``, ``r22``,
-        taken from the pose ``mean`` (3,) (the particles' weighted mean before this frame: the
-        linearisation point). Innovations with NIS above ``gate`` are left out (the particles'
-        likelihood gates them too)."""
-        self.mean = np.asarray(mean, float).copy()
+        """An EKF update with range/bearing ``z`` (K,2: m, rad) of targets at ``targets`` (K,2,
+        m) with position covariances ``target_cov`` (K,2,2, m^2) and measurement variances
+        ``r11``, ``r22``, linearised at this Gaussian's mean. Innovations with NIS above
+        ``gate`` are left out (the particles' likelihood gates them too)."""
+        mean = self.mean
         dx, dy = targets[:, 0] - mean[0], targets[:, 1] - mean[1]
         q = np.maximum(dx * dx + dy * dy, 1e-12)
         r = np.sqrt(q)
@@ -75,15 +91,21 @@ class GapPosterior:
         keep = np.einsum("ka,kab,kb->k", nu, S_inv, nu) <= gate
         if not keep.any():
             return
-        # Information of the kept terms.
-        info = np.einsum("kba,kbc,kcd->ad", H[keep], np.linalg.inv(Rm[keep]), H[keep])
-        cov = np.linalg.inv(np.linalg.inv(self.cov) + info)
+        # Information form of the kept terms: P+ = (P^-1 + H^T Rm^-1 H)^-1, and the mean's
+        # step P+ H^T Rm^-1 nu (the Kalman gain's, K = P H^T S^-1 = P+ H^T Rm^-1).
+        H, Rm_inv, nu = H[keep], np.linalg.inv(Rm[keep]), nu[keep]
+        cov = np.linalg.inv(np.linalg.inv(self.cov) + np.einsum("kba,kbc,kcd->ad", H, Rm_inv, H))
         self.cov = 0.5 * (cov + cov.T)
+        step = self.cov @ np.einsum("kba,kbc,kc->a", H, Rm_inv, nu)
+        self.mean = np.array([mean[0] + step[0], mean[1] + step[1], wrap(mean[2] + step[2])])
 
-    def uncovered(self, cov: np.ndarray) -> np.ndarray:
-        """The part of this Gaussian's covariance that ``cov`` (3,3) does not cover: the
-        positive eigen-part of ``self.cov - cov`` (3,3; zero when ``cov`` covers it)."""
-        d = self.cov - cov
+    def uncovered(self, cov: np.ndarray, served_mean: np.ndarray) -> np.ndarray:
+        """What this Gaussian puts about ``served_mean`` (3,) that the covariance ``cov`` (3,3)
+        does not cover: the positive eigen-part of ``P + d d^T - cov``, ``d`` this mean minus
+        ``served_mean`` (heading wrapped) (3,3; zero when ``cov`` covers it)."""
+        d = self.mean - served_mean
+        d[2] = wrap(d[2])
+        d = self.cov + np.outer(d, d) - cov
         vals, vecs = np.linalg.eigh(0.5 * (d + d.T))
         vals = np.where(vals > POSITIVE_EPS, vals, 0.0)
         return (vecs * vals) @ vecs.T

@@ -29,6 +29,21 @@ A landmark's world-frame variance is then ``(weighted mean of those sigmas)^2 + 
 * the measurement errors are independent and do average: ``info`` is the summed per-axis
   information ``2 / (r11 + r^2 r22)`` of the sightings.
 
+A sighting by a robot being re-found after a radio gap (its post-gap Gaussian live,
+``gap_floor``) is the exception: the gap ended the error the robot carried, and the error it
+is re-found with is a new draw per gap, which the next gaps do not repeat. The part of its
+inherited variance beyond the landmark's persistent sigma goes with the measurement's, as an
+independent error (the sighting's information ``1 / (1 / info + excess)``); the part up to it
+is persistent as any sighting's, so a well-placed re-found robot still counts, and a landmark
+nothing else has placed takes all of it. Counted as persistent, the sightings of 20 outages
+(half the map's sighting information over that span, at an observer sigma of 0.08 m against
+0.04 m outside the windows) widened every landmark's term from 0.045 m to 0.075 m and with it
+every robot's served sigma long after the outages, on a map no further off than without them
+(offline arena, seeds 0-11). With all of a re-found sighting independent (a first form), a
+landmark first mapped in a window kept that one sighting's sigma for good
+(``bench/map_consider.py``, seed 0, 10-90 s after 10 outages: the robots' consider sigma
+0.123 m, 0.047 m without outages; 0.049 m with the rule above).
+
 A robot's reported position covariance adds the mean of that variance over the landmarks its
 latest frame placed it by (those already mapped: a landmark first seen in the frame is only as
 good as that one sighting, and the robot's pose does not rest on it); each landmark's reported
@@ -78,6 +93,7 @@ class MapConsider:
     def sighted(
         self, rid: int, observer_var: float | np.ndarray, lids: list[int], r: np.ndarray,
         r11: np.ndarray, r22: np.ndarray, placed_by: np.ndarray | None = None,
+        independent: bool = False,
     ) -> None:  # fmt: skip
         """Robot ``rid`` saw landmarks ``lids`` at ranges ``r`` (m) with range/bearing
         variances ``r11`` (m^2), ``r22`` (rad^2); ``observer_var`` (m^2 per axis, one or one
@@ -85,19 +101,31 @@ class MapConsider:
         ``placed_by`` (bool per sighting; default all): the landmarks the frame placed the robot
         by, those mapped before it. The robot's term is their mean variance; a frame of landmarks
         first seen leaves it as it was (they are only as good as this sighting, and the robot's
-        pose does not rest on them)."""
+        pose does not rest on them). ``independent`` (a robot being re-found after a gap):
+        the part of the observer's variance beyond the landmark's persistent sigma is
+        independent of the other sightings' and goes with the measurement's; the part up to
+        it (all of it for a landmark nothing has placed yet) is persistent as any sighting's."""
         idx = self._slots(lids)
-        sd = np.sqrt(np.maximum(np.broadcast_to(observer_var, r.shape), 0.0))
+        var = np.maximum(np.broadcast_to(observer_var, r.shape), 0.0)
         # Per-axis information of a sighting's position fix: range along, r*bearing across.
         info = 2.0 / (r11 + r * r * r22)
+        if independent:
+            w = self.weight[idx]
+            held = np.divide(self.sd_sum[idx], w, out=np.full(w.shape, np.inf), where=w > 0)
+            excess = np.maximum(var - held * held, 0.0)
+            var = var - excess
+            info_all = 1.0 / (1.0 / info + excess)  # the measurement's, with the excess
+        else:
+            info_all = info
+        sd = np.sqrt(var)
         if len(set(lids)) == len(lids):
             self.sd_sum[idx] += info * sd
             self.weight[idx] += info
-            self.info[idx] += info
+            self.info[idx] += info_all
         else:  # a landmark twice in one batch: unbuffered adds
             np.add.at(self.sd_sum, idx, info * sd)
             np.add.at(self.weight, idx, info)
-            np.add.at(self.info, idx, info)
+            np.add.at(self.info, idx, info_all)
         placed = idx if placed_by is None else idx[np.asarray(placed_by, bool)]
         if placed.size:
             self.robot_var[rid] = float(self._var(placed).mean())
