@@ -7,10 +7,13 @@ full queue), each robot's consecutive queued odometry commands are merged into o
 (:class:`OdometryRun`): under the zero-order hold the commands are applied exactly as before,
 one prediction segment each, only the per-event work is saved (``merged_odometry`` counts the
 odometry events merged into an earlier one; an odometry message's samples arrive as one run).
-Only when the queue is full of what cannot be merged is anything dropped: the oldest
-*observation* first (losing a correction only loses information, the filter stays
-consistent), then the new event. Drops are counted by kind; ``depth`` and ``backlog_s`` (the
-oldest queued event's age) say how far behind the estimator is.
+A queue still full after that has its newest observations first (``gateway.runtime.backlog``):
+each robot's odometry merged across its observations too, the older ones applied late within
+the late tolerance (``newest_first`` counts them). Only when the queue is full of what cannot
+be merged is anything dropped: the oldest *observation* first (losing a correction only loses
+information, the filter stays consistent), then the new event. Drops are counted by kind;
+``depth`` and ``backlog_s`` (the oldest queued event's age) say how far behind the estimator
+is.
 
 The worker publishes poses (at most ``publish_hz`` per robot) through a callback, and measures
 frame-arrival -> pose-published latency.
@@ -19,6 +22,10 @@ The reorder buffer's clock: the event loop tells the feed up to when the radio's
 (``ReleaseClock.read_through``); the worker releases by that clock what the reorder window
 held, so a frame leaves the buffer its window after its due time even when no later frame
 arrives to push the buffer's horizon past it (with no clock, only later frames release it).
+With a clock and a window, the event loop also decides when the worker wakes: a put does not
+wake it (a frame is held the window anyway); the loop's word does, once the clock releases
+something or the oldest queued event has waited ``GATHER_S`` (one wake-up for the
+frames of that time, not one per frame: fewer GIL hand-offs between the loop and the worker).
 
 Start-up: the estimator (numpy, numba's compiled kernels, LLVM) is built on first use of
 :attr:`EstimatorFeed.est`. The daemon lets its worker thread do that (``start``): the worker
@@ -45,6 +52,7 @@ from gateway.core.counters import Counters, Histogram
 from gateway.estimator.base import EstimatorError
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.events import EstimatorEvent, Observations, Odometry, OdometryRun, Ranges
+from gateway.runtime.backlog import Queued, merge_odometry, newest_first, placed_late
 
 if TYPE_CHECKING:
     from gateway.estimator.stream import StreamingEstimator
@@ -53,11 +61,23 @@ log = structlog.get_logger("zigloc.estimator")
 
 LATENCY_SAMPLES = 20000
 MERGE_BACKLOG = 256  # a batch longer than this (events) has its odometry merged
+# A batch whose oldest event waited longer than this (s) has its newest observations first
+# (``backlog.newest_first``). Off: measured, it costs more CPU than it saves and loses
+# accuracy (README, "Graceful overload"); only a full queue does so, before dropping anything.
+NEWEST_FIRST_BACKLOG_S = math.inf
+# Spans of observations reach back this fraction of the late tolerance: room for a robot
+# moved ahead of its run by another robot's sighting of it.
+NEWEST_FIRST_REACH = 0.8
 PUBLISH_EVERY_S = 0.005  # a batch's poses go out after at most this much work (s) each
-# The clock wakes the worker this long (s) after a release is due: a frame put meanwhile wakes
-# it anyway and the release goes with it (one wake-up, not two). Longer gathers more releases
-# per wake-up (less CPU), up to this much later (4 ms: +20 % CPU over no clock; 15 ms: +10 %).
-CLOCK_WAKE_GRAIN_S = 0.015
+# The clock wakes the worker this long (s) after a release is due: the loop's word then takes
+# the frames queued meanwhile with it (one wake-up, not two). Longer gathers more per wake-up,
+# up to this much later. With a wake-up per put (fifth session): 4 ms +20 % CPU over no
+# clock, 15 ms +10 %. With the loop's word waking the worker: 15 ms and 10 ms cost the same CPU
+# within this machine's noise, 10 ms keeps the p99 beyond the hold at 27-42 ms (15 ms: 35-123).
+CLOCK_WAKE_GRAIN_S = 0.010
+# With the clock, a queued event waits at most this long (s, wall) for the worker to take it:
+# well inside the window, so only a frame that is late already (released when pushed) waits.
+GATHER_S = CLOCK_WAKE_GRAIN_S
 
 
 FEED_COUNTERS = (
@@ -67,47 +87,11 @@ FEED_COUNTERS = (
     "dropped_observations",
     "dropped_odometry",
     "merged_odometry",
+    "newest_first",
     "rejected",
     "max_queue_depth",
     "published",
 )
-
-
-Queued = tuple[EstimatorEvent | OdometryRun, float]  # (event, arrival gateway monotonic s)
-
-
-def merge_odometry(events: list[Queued]) -> tuple[list[Queued], int]:
-    """Each robot's consecutive odometry (no other event of that robot between, none after a
-    radio loss) as one :class:`OdometryRun` at the place of its first, with the newest
-    arrival; returns the events and how many odometry events were merged into an earlier
-    one."""
-    out: list[Queued] = []
-    runs: dict[int, list[tuple[float, float, float]]] = {}  # index in out -> its commands
-    last: dict[int, int] = {}  # robot -> index in out of its newest event
-    newest: dict[int, float] = {}
-    merged = 0
-    for ev, arrival in events:
-        cmds = _commands(ev)
-        i = last.get(ev.robot)
-        after_loss = isinstance(ev, Odometry | OdometryRun) and ev.after_loss
-        if cmds and not after_loss and i is not None and _commands(out[i][0]):
-            runs.setdefault(i, list(_commands(out[i][0]))).extend(cmds)
-            newest[i] = arrival
-            merged += 1
-            continue
-        last[ev.robot] = len(out)
-        out.append((ev, arrival))
-    for i, commands in runs.items():
-        first = out[i][0]
-        assert isinstance(first, Odometry | OdometryRun)
-        out[i] = (OdometryRun(first.robot, tuple(commands), first.after_loss), newest[i])
-    return out, merged
-
-
-def _commands(ev: EstimatorEvent | OdometryRun) -> tuple[tuple[float, float, float], ...]:
-    if isinstance(ev, OdometryRun):
-        return ev.commands
-    return ((ev.t, ev.v, ev.w),) if isinstance(ev, Odometry) else ()
 
 
 def drained(feed: dict[str, Any]) -> bool:
@@ -210,21 +194,49 @@ class ReleaseClock:
     ``clock_scale`` > 1 (fleet s per gateway s) shrinks the window's wall time, while the
     gateway's own jitter is in wall seconds."""
 
-    def __init__(self, cv: threading.Condition) -> None:
+    def __init__(self, cv: threading.Condition, window_s: float = 0.0) -> None:
         self.cv = cv  # the worker waits on it
         self.through = -math.inf  # gateway s (event loop); -inf: no clock, frames release
         self.used = -math.inf  # gateway s: the newest ``through`` the worker released by
         self.due_at = math.inf  # gateway s: when the clock releases the oldest held event
         self.idle = False  # the worker waits on ``cv`` (else it checks ``due`` before waiting)
+        # with no window nothing is held: every put wakes the worker (0)
+        self.gather_s = GATHER_S if window_s > 0 else 0.0
+        self.queued_at = math.inf  # monotonic s: the oldest event queued, not taken (inf: none)
+        self.on_queued: Callable[[], None] = lambda: None  # the loop's tick: a new deadline
+
+    @property
+    def drives(self) -> bool:
+        """The loop's word wakes the worker (a clock is running and events are gathered)."""
+        return self.gather_s > 0 and self.through > -math.inf
+
+    def put(self) -> None:
+        """An event was put (the event loop, ``cv`` held): with no clock driving, the worker
+        is woken; else the first one queued starts the gathering deadline, and the loop's tick
+        is told."""
+        if not self.drives:
+            self.cv.notify()
+        elif self.queued_at == math.inf:
+            self.queued_at = time.monotonic()
+            self.on_queued()
 
     def read_through(self, now: float) -> None:
         """Every frame that reached the gateway before ``now`` (monotonic s) was put (the
         event loop's word, ``runtime.link.read_through_loop``). Wakes the worker when that
-        releases its oldest held event."""
+        releases its oldest held event, or when the oldest queued event has waited its
+        ``gather_s``."""
         self.through = now
-        if now >= self.due_at + CLOCK_WAKE_GRAIN_S and self.idle:
+        if self.idle and (self.due() or now >= self.queued_at + self.gather_s):
             with self.cv:
                 self.cv.notify()  # a no-op when the worker is busy: it checks ``due`` next
+
+    def next_word(self, now: float, busy_tick: float) -> float:
+        """When (monotonic s) the loop must next say ``read_through`` for the worker: at the
+        clock's next release or the queued events' deadline; in ``busy_tick`` s while the
+        worker works (it sets its next release when done); inf: nothing is held or queued."""
+        if not self.idle:
+            return now + busy_tick
+        return min(self.due_at + CLOCK_WAKE_GRAIN_S, self.queued_at + self.gather_s)
 
     def advance(self, est: StreamingEstimator, scale: float, through: float) -> bool:
         """Release from ``est`` what its window held until ``through`` (gateway s) if that
@@ -252,6 +264,24 @@ class ReleaseClock:
         """The worker has something to release by a ``through`` it has not used yet."""
         return self.through >= self.due_at + CLOCK_WAKE_GRAIN_S and self.through > self.used
 
+    def take_now(self, queued: int, backlog: int) -> bool:
+        """Whether the worker takes its queue (``queued`` events) now: the clock releases
+        something, or events are queued and either every put wakes it (no clock), or the
+        oldest has waited ``gather_s``, or more than a merge's ``backlog`` is queued."""
+        if self.due():
+            return True
+        if not queued:
+            return False
+        gathered = time.monotonic() >= self.queued_at + self.gather_s
+        return not self.drives or gathered or queued > backlog
+
+    def wait_s(self, longest: float, queued: bool) -> float:
+        """How long (s, at most ``longest``) the worker waits for a word: with events queued,
+        until their deadline (the loop's word is due then too; this is the fallback)."""
+        if not queued:
+            return longest
+        return min(longest, max(self.queued_at + self.gather_s - time.monotonic(), 0.0))
+
 
 class EstimatorFeed:
     def __init__(
@@ -275,6 +305,8 @@ class EstimatorFeed:
         self.queue: deque[Queued] = deque()
         self.queue_size = queue_size
         self.merge_backlog = MERGE_BACKLOG
+        self.newest_first_s = NEWEST_FIRST_BACKLOG_S
+        self.moved: set[int] = set()  # queued observations (id) placed after newer commands
         self._queued_at_merge = -queue_size  # counters["queued"] at the last merge in put
         self.cv = threading.Condition()
         self.publish = publish
@@ -283,7 +315,7 @@ class EstimatorFeed:
         # robot -> (arrival, estimate time) of its newest applied, unpublished event
         self._held: dict[int, tuple[float, float]] = {}
         self._in_buffer = BufferedFrames()
-        self.release = ReleaseClock(self.cv)
+        self.release = ReleaseClock(self.cv, reorder_window_s)
         self._command_delay_s = config.motion.command_delay_s
         self.counters = FeedCounters()
         self.heartbeat = time.monotonic()
@@ -348,18 +380,16 @@ class EstimatorFeed:
             # size came in since, so that a queue full of the unmergeable costs no O(n) a put).
             fresh = self.counters["queued"] - self._queued_at_merge >= self.queue_size // 10
             if len(self.queue) >= self.queue_size and fresh:
-                merged, n = merge_odometry(list(self.queue))
-                self.queue = deque(merged)
-                self.counters["merged_odometry"] += n
+                self.queue = deque(_compacted(self, list(self.queue), deeper=False))
                 self._queued_at_merge = self.counters["queued"]
             full = len(self.queue) >= self.queue_size
-            if full and not _make_room(self.queue, event, self.counters):
+            if full and not _make_room(self.queue, event, self.counters, self.moved):
                 return False
             self.queue.append((event, arrival))
             self.counters["queued"] += 1
             c = self.counters
             c["max_queue_depth"] = max(c["max_queue_depth"], len(self.queue))
-            self.cv.notify()
+            self.release.put()  # wakes the worker, or leaves that to the loop's word
         return True
 
     def depth(self) -> int:
@@ -381,17 +411,13 @@ class EstimatorFeed:
         while True:
             with self.cv:
                 self.release.idle = True  # before ``due`` is checked: no word is missed
-                while not self.queue and not self._stop and not self.release.due():
-                    # Held (rate-limited) poses go out when their gap has passed, no event needed
-                    self.cv.wait(timeout=self.min_publish_gap if self._held else 1.0)
-                    self.heartbeat = time.monotonic()
-                    if self._held and not self.queue:
-                        break
+                _wait_for_work(self)
                 self.release.idle = False
                 if self._stop:
                     return
                 batch = list(self.queue)
                 self.queue.clear()
+                self.release.queued_at = math.inf
                 through = self.release.through  # every frame put before it is in the batch
                 self._busy = True
             try:
@@ -406,8 +432,8 @@ class EstimatorFeed:
         """Apply ``batch``, release what the window held until ``through`` (gateway s); publish
         after every ``PUBLISH_EVERY_S`` of work: a long batch does not hold its first poses."""
         if len(batch) > self.merge_backlog:  # behind: one event per robot's queued commands
-            batch, merged = merge_odometry(batch)
-            self.counters["merged_odometry"] += merged
+            batch = _compacted(self, batch, self.clock() - batch[0][1] > self.newest_first_s)
+        _count_moved(self, batch)
         start = 0
         while True:
             with self._lock:
@@ -555,11 +581,54 @@ class EstimatorFeed:
             self._in_buffer.heap.clear()
 
 
-def _make_room(queue: deque[Queued], event: EstimatorEvent | OdometryRun, c: Counters) -> bool:
+def _wait_for_work(feed: EstimatorFeed) -> None:
+    """With ``feed.cv`` held: wait until the worker has work (``ReleaseClock.take_now``) or is
+    stopped, or its held (rate-limited) poses may go out (their gap passed, no event needed)."""
+    rel = feed.release
+    while not feed._stop and not rel.take_now(len(feed.queue), feed.merge_backlog):
+        wait = feed.min_publish_gap if feed._held else 1.0
+        feed.cv.wait(timeout=rel.wait_s(wait, bool(feed.queue)))
+        feed.heartbeat = time.monotonic()
+        if feed._held and not feed.queue:
+            break
+
+
+def _compacted(feed: EstimatorFeed, events: list[Queued], deeper: bool) -> list[Queued]:
+    """``events`` with each robot's consecutive odometry merged (exact), and, ``deeper``
+    behind or still more than the queue holds, its newest observations first (odometry
+    merged across them, the older ones late within the tolerance); counted."""
+    out, merged = merge_odometry(events)
+    # (in ``put``: not room for the tenth of the queue that comes before the next merge)
+    if deeper or len(out) > feed.queue_size - feed.queue_size // 10:
+        reach, d = NEWEST_FIRST_REACH * feed._config.late_tolerance_s, feed._command_delay_s
+        out, more = newest_first(out, reach, d)
+        merged += more
+        late = placed_late(out, d)  # those the feed placed late (not those that came so)
+        with feed.cv:
+            feed.moved = (feed.moved & late) | (late - placed_late(events, d))
+    feed.counters["merged_odometry"] += merged
+    return out
+
+
+def _count_moved(feed: EstimatorFeed, batch: list[Queued]) -> None:
+    """Count the observations of ``batch`` that the feed placed after newer commands of their
+    robot (``newest_first``), now that they are applied."""
+    if not feed.moved:
+        return
+    with feed.cv:
+        applied = {id(ev) for ev, _ in batch} & feed.moved
+        feed.moved -= applied
+        feed.counters["newest_first"] += len(applied)
+
+
+def _make_room(
+    queue: deque[Queued], event: EstimatorEvent | OdometryRun, c: Counters, moved: set[int]
+) -> bool:
     """A full ``queue``: drop its oldest observation (True: room for ``event``), else drop
     ``event`` (False); counted by kind."""
     victim = next((i for i, q in enumerate(queue) if _correction(q[0])), None)
     if victim is not None:
+        moved.discard(id(queue[victim][0]))
         del queue[victim]
         c["dropped_observations"] += 1
         return True
