@@ -10,8 +10,9 @@ consistent estimate's mean over as many independent samples as the correlated se
 
 Run: ``.venv/bin/python bench/faults.py [--faults 20] [--reset-fraction 0.3]
 [--estimator pso-fastslam] [--world sim:mrclam-arena] [--speed 3] [--seconds-after 30]
-[--seed 0] [--trace FILE]``. ``--faults 100`` is the long soak; ``--reset-fraction 0`` makes
-every fault an unplug.
+[--seed 0] [--trace FILE] [--filter KEY=JSON ...]``. ``--faults 100`` is the long soak;
+``--reset-fraction 0`` makes every fault an unplug; ``--filter serve_gap_posterior=false``
+sets an ``[estimator.filter]`` key for both runs.
 """
 
 from __future__ import annotations
@@ -85,6 +86,12 @@ def scores(c: DaemonClient, ctl: Path, trace: TextIO | None = None) -> list[Scor
     return out
 
 
+def _setting(kv: str) -> tuple[str, object]:
+    """``KEY=JSON`` as (key, value)."""
+    key, _, value = kv.partition("=")
+    return key.strip(), json.loads(value)
+
+
 def run(a: argparse.Namespace, faults: int) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="zigloc-faults-"))
     tty, ctl, sock = tmp / "tty", tmp / "ctl", tmp / "sock"
@@ -92,6 +99,7 @@ def run(a: argparse.Namespace, faults: int) -> dict:
     # The demo's configuration for a simulated world (its noise; no MRCLAM range calibration).
     scenario = a.world.removeprefix("sim:")
     over = scenario_config(scenario).model_dump(include={"motion", "sensor", "robot_sensor"})
+    over.update(a.filter)
     write_config(cfg, over, a.estimator, "generic")
     cfg.write_text(cfg.read_text() + "\n[radio]\nping_interval_s = 2.0\n")
     py = [sys.executable, "-m", "gateway"]
@@ -251,7 +259,15 @@ def main() -> None:
         help="world length: a looping world's restart teleports every robot (a kidnapping, "
         "not a radio fault), so the run must end before it",
     )
+    ap.add_argument(
+        "--filter",
+        action="append",
+        default=[],
+        metavar="KEY=JSON",
+        help="an [estimator.filter] setting for both runs, e.g. serve_gap_posterior=false",
+    )
     a = ap.parse_args()
+    a.filter = dict(_setting(kv) for kv in a.filter)
     clean = run(a, 0)
     faulty = run(a, a.faults)
     summary("no faults", clean)

@@ -164,30 +164,39 @@ def test_the_served_sigma_covers_the_distance_to_the_post_gap_ekf() -> None:
     assert not g.uncovered(g.cov, g.mean).any()  # the same Gaussian: nothing uncovered
 
 
-def test_the_gap_posterior_changes_served_covariances_only() -> None:
-    """The same events with and without the post-gap Gaussian: the same means (no particle,
-    weight or draw depends on it), and, the map consider term off (the window also makes a
-    re-found robot's sightings independent errors in it), served covariances that are never
-    smaller."""
-    runs = {}
-    for window in (10.0, 0.0):
-        cfg = scenario_config("mrclam-arena", particles=40, seed=1).model_copy(
-            update={"gap_posterior_window_s": window, "map_consider": False}
-        )
-        evs, _, initial, _ = simulate_arena(2, 1, 30.0)
-        est = StreamingEstimator(cfg, "pso-fastslam")
-        for rid, (t0, pose) in initial.items():
-            est.add_robot(rid, t0, pose)
-        served = []
-        for e in evs:
-            if 10.0 <= e.t < 16.0:
-                continue  # both robots silent 6 s
-            est.push(replace(e, after_loss=True) if 16.0 <= e.t < 16.1 else e)
-            if 16.0 <= e.t < 26.0:
-                est.flush()
-                served.append(est.estimate())
-        runs[window] = served
+def served_after_a_gap(
+    window: float, serve: bool
+) -> tuple[list[dict], StreamingEstimator, list[dict[int, np.ndarray]]]:
+    """Two arena robots silent 6 s at once (10-16 s), the map consider term off: the served
+    estimates 16-29 s, the estimator, and each robot's particle poses at each of them."""
+    cfg = scenario_config("mrclam-arena", particles=40, seed=1).model_copy(
+        update={"gap_posterior_window_s": window, "map_consider": False,
+                "serve_gap_posterior": serve, "gap_posterior_fade_s": 4.0}
+    )  # fmt: skip
+    evs, _, initial, _ = simulate_arena(2, 1, 30.0)
+    est = StreamingEstimator(cfg, "pso-fastslam")
+    for rid, (t0, pose) in initial.items():
+        est.add_robot(rid, t0, pose)
+    served, particles = [], []
+    for e in evs:
+        if 10.0 <= e.t < 16.0:
+            continue  # both robots silent 6 s
+        est.push(replace(e, after_loss=True) if 16.0 <= e.t < 16.1 else e)
+        if 16.0 <= e.t < 29.0:
+            est.flush()
+            served.append(est.estimate())
+            poses = est.backend.poses  # type: ignore[attr-defined]
+            particles.append({r: poses[r].xbar.copy() for r in initial})
     assert est.counters.gaps == 2
+    return served, est, particles
+
+
+def test_the_gap_posterior_changes_served_covariances_only() -> None:
+    """The same events with and without the post-gap Gaussian, not served itself: the same
+    means (no particle, weight or draw depends on it), and, the map consider term off (the
+    window also makes a re-found robot's sightings independent errors in it), served
+    covariances that are never smaller."""
+    runs = {window: served_after_a_gap(window, False)[0] for window in (10.0, 0.0)}
     for on, off in zip(runs[10.0], runs[0.0], strict=True):
         for rid in on:
             np.testing.assert_array_equal(on[rid].mean, off[rid].mean)
@@ -195,3 +204,46 @@ def test_the_gap_posterior_changes_served_covariances_only() -> None:
     grew = [np.trace(on[r].cov) > np.trace(off[r].cov) + 1e-9
             for on, off in zip(runs[10.0], runs[0.0], strict=True) for r in on]  # fmt: skip
     assert any(grew)
+
+
+def test_serving_the_gap_posterior_changes_served_poses_only() -> None:
+    """The post-gap Gaussian served (its own mean) against not at all: every particle the
+    same, the served means different inside the window, and once the window (10 s, its last
+    4 s a fade) is over the served estimate is the particles' own again."""
+    on, _, parts_on = served_after_a_gap(10.0, True)
+    off, _, parts_off = served_after_a_gap(0.0, False)
+    for a, b in zip(parts_on, parts_off, strict=True):
+        for rid in a:
+            np.testing.assert_array_equal(a[rid], b[rid])
+    moved = [np.abs(a[r].mean - b[r].mean).max() for a, b in zip(on, off, strict=True) for r in a]
+    assert max(moved) > 1e-3
+    after = [(a, b) for a, b in zip(on, off, strict=True) if min(r.t for r in a.values()) > 27.0]
+    assert after
+    for a, b in after:
+        for rid in a:
+            np.testing.assert_array_equal(a[rid].mean, b[rid].mean)
+            np.testing.assert_array_equal(a[rid].cov, b[rid].cov)
+
+
+def test_the_served_gap_posterior_fades_into_the_particles_estimate() -> None:
+    """``GapPosterior.served``: at alpha 1 the EKF's mean with its covariance where that
+    covers the particles' Gaussian about it and that second moment where not, at 0 the
+    particles' estimate, and in between a mean on the segment whose covariance covers both
+    ends (no jump at the hand-over)."""
+    g = GapPosterior(np.array([0.2, 0.0, 0.0]), np.diag([0.01**2, 0.04**2, 0.02**2]), 0.0)
+    m, C = np.array([-0.1, 0.0, 0.0]), np.diag([0.02**2, 0.02**2, 0.01**2])
+    mean1, cov1 = g.served(m, C, 1.0)
+    np.testing.assert_allclose(mean1, g.mean)
+    np.testing.assert_allclose(cov1, np.diag([0.02**2 + 0.3**2, 0.04**2, 0.02**2]), atol=1e-15)
+    mean0, cov0 = g.served(m, C, 0.0)
+    np.testing.assert_allclose(mean0, m)
+    np.testing.assert_allclose(cov0, C)
+    for alpha in (0.25, 0.5, 0.75):
+        mean, cov = g.served(m, C, alpha)
+        assert mean[0] == pytest.approx(-0.1 + alpha * 0.3)
+        for end in (g.mean, m):  # each end's mean within the served covariance's cover
+            e = end - mean
+            assert cov[0, 0] >= e[0] ** 2 * min(alpha, 1 - alpha)
+    a, b = g.served(m, C, 1e-6), g.served(m, C, 0.0)
+    np.testing.assert_allclose(a[0], b[0], atol=1e-6)
+    np.testing.assert_allclose(a[1], b[1], atol=1e-6)

@@ -376,6 +376,20 @@ class FilterConfig(_Section):
         "as an independent one; 30 s, "
         "the time a wrong re-find took to decay offline (0: off)",
     )
+    serve_gap_posterior: bool = Field(
+        True,
+        description="particle filters: inside the post-gap window serve the post-gap EKF's own "
+        "mean and its covariance (at least the particle mixture's) instead of the particles' "
+        "mean with the EKF covered about it (gateway/estimator/gap_floor.py); particles, "
+        "weights and draws are the same either way",
+    )
+    gap_posterior_fade_s: float = Field(
+        10.0,
+        ge=0,
+        description="with serve_gap_posterior: over the post-gap window's last this many "
+        "seconds (robot clock) the served estimate fades from the EKF's to the particles' "
+        "(a mixture of the two), so the served pose does not jump at the window's end",
+    )
     motion: MotionNoise = MotionNoise()
     sensor: SensorNoise = SensorNoise()
     robot_sensor: SensorNoise | None = Field(

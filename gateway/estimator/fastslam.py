@@ -220,8 +220,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             extra = np.array([self.consider.robot_var.get(r, 0.0) for r in rids])
             cov[:, 0, 0] += extra
             cov[:, 1, 1] += extra
-        window = self.config.gap_posterior_window_s
-        cov += gap_floors([self.poses[r] for r in rids], mean, cov, window)
+        gap_served([self.poses[r] for r in rids], mean, cov, self.config)
         n_eff = float(1.0 / np.sum(w * w))
         return {
             r: RobotEstimate(r, self.poses[r].t, mean[k], cov[k], n_eff, self.poses[r].updates)
@@ -471,17 +470,22 @@ def start_gap_posterior(be: ParticleBackend, rid: int, rp: RobotPoses, cov: np.n
         rp.gap_posterior = GapPosterior(served.mean, served.cov + cov, rp.t)
 
 
-def gap_floors(
-    rps: list[RobotPoses], mean: np.ndarray, cov: np.ndarray, window_s: float
-) -> np.ndarray:
-    """For robots ``rps`` with served means ``mean`` (R,3) and covariances ``cov`` (R,3,3):
-    what each one's post-gap Gaussian adds to the covariance about that mean (zero for a robot
-    without one; ``GapPosterior.uncovered``)."""
-    out = np.zeros_like(cov)
+def gap_served(rps: list[RobotPoses], mean: np.ndarray, cov: np.ndarray, cfg: FilterConfig) -> None:
+    """For robots ``rps`` with the particles' means ``mean`` (R,3) and covariances ``cov``
+    (R,3,3), in place: with ``cfg.serve_gap_posterior`` a live post-gap Gaussian's served
+    estimate (``GapPosterior.served``, faded out over the window's last
+    ``gap_posterior_fade_s``), else what it adds to the covariance about the particles' mean
+    (``GapPosterior.uncovered``). Robots without one are left alone."""
+    window, fade = cfg.gap_posterior_window_s, cfg.gap_posterior_fade_s
     for k, rp in enumerate(rps):
-        if (g := live_gap_posterior(rp, window_s)) is not None:
-            out[k] = g.uncovered(cov[k], mean[k])
-    return out
+        if (g := live_gap_posterior(rp, window)) is None:
+            continue
+        if not cfg.serve_gap_posterior:
+            cov[k] += g.uncovered(cov[k], mean[k])
+            continue
+        left = g.t0 + window - rp.t  # s of the window still to come
+        alpha = 1.0 if fade <= 0 else float(np.clip(left / fade, 0.0, 1.0))
+        mean[k], cov[k] = g.served(mean[k], cov[k], alpha)
 
 
 def live_gap_posterior(rp: RobotPoses, window_s: float) -> GapPosterior | None:

@@ -35,6 +35,25 @@ while it exists the robot's landmark sightings enter the map consider term with 
 beyond the landmark's as an independent one (``map_consider.MapConsider.sighted``: a re-found
 robot's error is a new one per gap, not the error it carried before). Range-only frames end
 it (it takes range/bearing information only).
+
+Serving the Gaussian itself (``FilterConfig.serve_gap_posterior``): after a gap the EKF's mean
+is the better estimate (offline, 1.5-3 s after a gap: 0.089 m and 0.044 rad off against the
+particles' 0.151 m and 0.164 rad), so inside the window the served estimate is the EKF's own
+mean ``g`` with the mirror image of the floor above: ``P (+) (C + d d^T) = P + pos(C + d d^T -
+P)``, ``d = g - m`` (:meth:`GapPosterior.served`), the EKF's covariance where it covers the
+particles' Gaussian about ``g``, and that second moment where it does not. Serving ``N(g, P)``
+or ``N(g, P + pos(C - P))`` alone was over-confident offline (between ten outages, seeds 0-2,
+mean NEES2 5.3 / 3.6 / 6.4 and 3.7 / 1.8 / 3.4, a consistent 2): ``P`` narrows with every frame
+against the same landmarks as if their errors were independent, and where the particles and
+the EKF disagree the truth is often between them. The hand-over at the window's end fades, not
+switches: over its last ``gap_posterior_fade_s`` the served estimate is the two-component
+mixture ``alpha N(g, P (+) (C + d d^T)) + (1 - alpha) N(m, C)``, ``alpha`` falling linearly from
+1 to 0, so its mean moves from ``g`` to ``m`` along ``d`` and its covariance (the mixture's,
+with ``alpha (1 - alpha) d d^T`` for the distance between the two) ends at the particles' own
+``C``: neither the served pose nor its covariance jumps when the window ends. A
+covariance-weighted fusion of the two was not chosen: both are conditioned on the same frames,
+so fusing them as independent counts every frame twice (an over-confident served sigma).
+Particles, weights and draws stay those without it; only the served pose and covariance change.
 """
 
 from __future__ import annotations
@@ -99,13 +118,31 @@ class GapPosterior:
         step = self.cov @ np.einsum("kba,kbc,kc->a", H, Rm_inv, nu)
         self.mean = np.array([mean[0] + step[0], mean[1] + step[1], wrap(mean[2] + step[2])])
 
+    def served(
+        self, mean: np.ndarray, cov: np.ndarray, alpha: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The served estimate from this Gaussian and the particles' ``mean`` (3,) and
+        ``cov`` (3,3): the mixture ``alpha N(g, P (+) (C + d d^T)) + (1 - alpha) N(m, C)``
+        (module docstring), ``alpha`` in [0, 1] (1: this Gaussian's mean, 0: the particles')."""
+        d = self.mean - mean
+        d[2] = wrap(d[2])
+        cov_g = self.cov + _positive_part(cov + np.outer(d, d) - self.cov)
+        out_mean = mean + alpha * d
+        out_mean[2] = wrap(out_mean[2])
+        out_cov = alpha * cov_g + (1.0 - alpha) * cov + alpha * (1.0 - alpha) * np.outer(d, d)
+        return out_mean, 0.5 * (out_cov + out_cov.T)
+
     def uncovered(self, cov: np.ndarray, served_mean: np.ndarray) -> np.ndarray:
         """What this Gaussian puts about ``served_mean`` (3,) that the covariance ``cov`` (3,3)
         does not cover: the positive eigen-part of ``P + d d^T - cov``, ``d`` this mean minus
         ``served_mean`` (heading wrapped) (3,3; zero when ``cov`` covers it)."""
         d = self.mean - served_mean
         d[2] = wrap(d[2])
-        d = self.cov + np.outer(d, d) - cov
-        vals, vecs = np.linalg.eigh(0.5 * (d + d.T))
-        vals = np.where(vals > POSITIVE_EPS, vals, 0.0)
-        return (vecs * vals) @ vecs.T
+        return _positive_part(self.cov + np.outer(d, d) - cov)
+
+
+def _positive_part(a: np.ndarray) -> np.ndarray:
+    """The positive eigen-part of the symmetric part of ``a`` (3,3)."""
+    vals, vecs = np.linalg.eigh(0.5 * (a + a.T))
+    vals = np.where(vals > POSITIVE_EPS, vals, 0.0)
+    return (vecs * vals) @ vecs.T
