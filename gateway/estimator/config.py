@@ -377,11 +377,24 @@ class FilterConfig(_Section):
         "the time a wrong re-find took to decay offline (0: off)",
     )
     serve_gap_posterior: bool = Field(
-        True,
+        False,
         description="particle filters: inside the post-gap window serve the post-gap EKF's own "
-        "mean and its covariance (at least the particle mixture's) instead of the particles' "
-        "mean with the EKF covered about it (gateway/estimator/gap_floor.py); particles, "
-        "weights and draws are the same either way",
+        "mean, its covariance covering the particles' Gaussian about it, faded into the "
+        "particles' estimate over the window's last gap_posterior_fade_s, instead of the "
+        "particles' mean with the EKF covered about it (gateway/estimator/gap_floor.py); "
+        "particles, weights and draws are the same either way. Off: through the daemon "
+        "(bench/faults.py, 20 unplugs) it halved the position error during the faults but "
+        "served under-confident sigma (all five robots inside after the faults 0 of 3 runs on, "
+        "1 of 2 off; README, issue 24 item 8)",
+    )
+    gap_posterior_cover: float = Field(
+        1.0,
+        ge=0,
+        le=1,
+        description="with serve_gap_posterior: how much of the particles' Gaussian's second "
+        "moment about the served EKF mean (C + f d d^T, d the distance between the two "
+        "means) the served covariance covers at least (1: all of it; 0: the mixture C only, "
+        "over-confident offline; 0.5 and 1 both under-confident through the daemon)",
     )
     gap_posterior_fade_s: float = Field(
         10.0,

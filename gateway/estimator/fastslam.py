@@ -485,7 +485,7 @@ def gap_served(rps: list[RobotPoses], mean: np.ndarray, cov: np.ndarray, cfg: Fi
             continue
         left = g.t0 + window - rp.t  # s of the window still to come
         alpha = 1.0 if fade <= 0 else float(np.clip(left / fade, 0.0, 1.0))
-        mean[k], cov[k] = g.served(mean[k], cov[k], alpha)
+        mean[k], cov[k] = g.served(mean[k], cov[k], alpha, cfg.gap_posterior_cover)
 
 
 def live_gap_posterior(rp: RobotPoses, window_s: float) -> GapPosterior | None:

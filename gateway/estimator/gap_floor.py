@@ -54,6 +54,11 @@ with ``alpha (1 - alpha) d d^T`` for the distance between the two) ends at the p
 covariance-weighted fusion of the two was not chosen: both are conditioned on the same frames,
 so fusing them as independent counts every frame twice (an over-confident served sigma).
 Particles, weights and draws stay those without it; only the served pose and covariance change.
+``FilterConfig.gap_posterior_cover`` (``f``) scales the ``d d^T``: offline ``f = 1`` gave mean
+NEES2 between outages 1.31 (seeds 0-5; the floor above 1.84) at a position RMSE of 0.127 m
+(0.210), ``f = 0.5`` 1.53 (seeds 0-3), ``f = 0`` 2.58; through the daemon (``bench/faults.py``,
+20 unplugs) both ``f = 1`` and ``0.5`` were under-confident after the faults, so serving is
+off by default (README, issue 24 item 8: the experiment's table).
 """
 
 from __future__ import annotations
@@ -119,14 +124,15 @@ class GapPosterior:
         self.mean = np.array([mean[0] + step[0], mean[1] + step[1], wrap(mean[2] + step[2])])
 
     def served(
-        self, mean: np.ndarray, cov: np.ndarray, alpha: float
+        self, mean: np.ndarray, cov: np.ndarray, alpha: float, cover: float = 1.0
     ) -> tuple[np.ndarray, np.ndarray]:
         """The served estimate from this Gaussian and the particles' ``mean`` (3,) and
         ``cov`` (3,3): the mixture ``alpha N(g, P (+) (C + d d^T)) + (1 - alpha) N(m, C)``
-        (module docstring), ``alpha`` in [0, 1] (1: this Gaussian's mean, 0: the particles')."""
+        (module docstring), ``alpha`` in [0, 1] (1: this Gaussian's mean, 0: the particles');
+        ``cover`` in [0, 1] scales the ``d d^T`` in ``P (+) (C + d d^T)``."""
         d = self.mean - mean
         d[2] = wrap(d[2])
-        cov_g = self.cov + _positive_part(cov + np.outer(d, d) - self.cov)
+        cov_g = self.cov + _positive_part(cov + cover * np.outer(d, d) - self.cov)
         out_mean = mean + alpha * d
         out_mean[2] = wrap(out_mean[2])
         out_cov = alpha * cov_g + (1.0 - alpha) * cov + alpha * (1.0 - alpha) * np.outer(d, d)
