@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -181,10 +182,14 @@ def run_case(robots: int, factor: float, seconds: float, pin: bool, sends: dict)
         rss, peak = rss_mb(daemon.pid), peak_rss_mb(daemon.pid)
         fk = control(ctl, "stats")
         watcher.stop = True
+    except BaseException:
+        print(f"case {spec} failed: its daemon log and state are kept in {tmp}", file=sys.stderr)
+        raise
     finally:
         for p in (daemon, fake):
             p.send_signal(signal.SIGTERM)
             p.wait(30)
+    shutil.rmtree(tmp, ignore_errors=True)  # a case that ran keeps nothing behind
     lat = outside_latency(watcher, offset, sends)
     reg, feed = st["counters"]["registry"], st["counters"]["feed"]
     return {
