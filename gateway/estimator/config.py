@@ -384,7 +384,7 @@ class FilterConfig(_Section):
         "particles' mean with the EKF covered about it (gateway/estimator/gap_floor.py); "
         "particles, weights and draws are the same either way. Off: through the daemon "
         "(bench/faults.py, 20 unplugs) it halved the position error during the faults but "
-        "served under-confident sigma (all five robots inside after the faults 0 of 3 runs on, "
+        "served under-confident sigma (all five robots inside after the faults 0 of 4 runs on, "
         "1 of 2 off; README, issue 24 item 8)",
     )
     gap_posterior_cover: float = Field(
