@@ -39,16 +39,15 @@ from gateway.estimator.base import Obs
 from gateway.estimator.config import FilterConfig
 from gateway.estimator.events import AddRobot, Observations, OdometryRun
 from gateway.runtime.feed import EstimatorFeed
-from gateway.worlds.world import areas_world
+from gateway.worlds.world import World, areas_world
 
 
-def feed_events(
-    robots: int, seconds: float, factor: float = 1.0
-) -> tuple[list[tuple[float, object]], int]:
-    """(arrival, event) of every robot frame of ``areas:N:F``, and the number of frames."""
+def feed_events(world: World) -> tuple[list[tuple[float, object]], int]:
+    """(arrival, event) of every robot frame of ``world`` (``areas_world``), and the number of
+    frames."""
     events: list[tuple[float, object]] = []
     frames = 0
-    for p in areas_world(robots, seconds, factor).packets:
+    for p in world.packets:
         m, kind = p.message, type(p.message).__name__
         if kind == "Hello":
             events.append((p.t, AddRobot(m.t, p.robot, m.start_pose)))
@@ -163,7 +162,7 @@ def main() -> None:
     a = ap.parse_args()
     if a.threads:
         for n in (int(x) for x in a.robots.split(",")):
-            parts = halves(feed_events(n, a.seconds)[0])
+            parts = halves(feed_events(areas_world(n, a.seconds))[0])
             run(parts[0][:2000], False, a.batch)  # the kernels loaded before the first timing
             for _ in range(a.repeat):
                 for threads in (1, 2):
@@ -172,15 +171,15 @@ def main() -> None:
         return
     if a.backlog > 0:
         for n in (int(x) for x in a.robots.split(",")):
-            events, _ = feed_events(n, a.seconds, a.factor)
-            truth = areas_world(n, a.seconds, a.factor).truth
+            world = areas_world(n, a.seconds, a.factor)
+            events, truth = feed_events(world)[0], world.truth
             for _ in range(a.repeat):
                 for newest in (False, True):
                     print(f"{n:4d} robots x{a.factor:g}, {a.backlog:g} s behind, "
                           + behind(events, truth, a.backlog, newest), flush=True)  # fmt: skip
         return
     for n in (int(x) for x in a.robots.split(",")):
-        events, frames = feed_events(n, a.seconds)
+        events, frames = feed_events(areas_world(n, a.seconds))
         for groups in (False, True):
             cpu = run(events, groups, a.batch)
             print(
