@@ -7,6 +7,9 @@ fake's truth (at each pose's own time) before, during and after the faults.
 Consistency: per robot, the mean NEES of x-y (the served 2x2 covariance, dof 2) and of
 x-y-heading (3x3, dof 3) over the samples of a phase, against the 95 % chi-square band of a
 consistent estimate's mean over as many independent samples as the correlated series is worth.
+Beside the per-robot 95 % verdicts, a family-wise one: the fleet's 2 x robots means against
+Sidak-corrected bands (``family_level``), a 95 % test of the whole fleet (ten 95 % verdicts
+pass together only 60 % of the time when every robot is consistent).
 
 Run: ``.venv/bin/python bench/faults.py [--faults 20] [--reset-fraction 0.3]
 [--estimator pso-fastslam] [--world sim:mrclam-arena] [--speed 3] [--seconds-after 30]
@@ -38,7 +41,11 @@ sys.path.insert(0, str(ROOT))
 from _util import wait  # noqa: E402
 
 from gateway.api.client import DaemonClient  # noqa: E402
-from gateway.estimator.metrics import nees_band, nees_effective_samples  # noqa: E402
+from gateway.estimator.metrics import (  # noqa: E402
+    family_level,
+    nees_band,
+    nees_effective_samples,
+)
 from gateway.estimator.models import wrap  # noqa: E402
 from gateway.fake.coordinator import control  # noqa: E402
 from gateway.tools.demo import write_config  # noqa: E402
@@ -202,41 +209,83 @@ def summary(label: str, r: dict) -> None:
             consistency(ph, r["phases"][ph])
 
 
-def consistency(phase: str, xs: list[Score]) -> bool:
+class Verdict(NamedTuple):
+    """One robot's mean NEES of one dof in a phase, against the two-sided band at the
+    per-robot level (95 %) and at the family level (the Sidak level making the fleet's
+    verdict a 95 % test)."""
+
+    robot: int
+    dof: int
+    mean: float
+    n_eff: float
+    band: tuple[float, float]
+    family_band: tuple[float, float]
+
+
+def _call(v: float, band: tuple[float, float]) -> str:
+    lo, hi = band
+    return "ok" if lo <= v <= hi else ("OVER" if v > hi else "UNDER")
+
+
+def verdicts(xs: list[Score], level: float = 0.95) -> list[Verdict]:
+    """Per robot with at least 3 finite scores, its mean NEES2 and NEES3 against the band of
+    ``level`` and against the band of ``family_level(level, tests)``, ``tests`` = 2 per robot,
+    so that a consistent fleet passes every family band with probability ``level``."""
+    mine = {
+        r: [x for x in xs if x.robot == r and math.isfinite(x.nees3)]
+        for r in sorted({x.robot for x in xs})
+    }
+    mine = {r: v for r, v in mine.items() if len(v) >= 3}
+    fam = family_level(level, max(1, 2 * len(mine)))
+    out = []
+    for robot, ys in mine.items():
+        for dof, v, z in (
+            (2, np.array([x.nees2 for x in ys]), np.array([x.z2 for x in ys])),
+            (3, np.array([x.nees3 for x in ys]), np.array([x.z3 for x in ys])),
+        ):
+            n_eff = nees_effective_samples(z)
+            band, fband = nees_band(n_eff, dof, level), nees_band(n_eff, dof, fam)
+            out.append(Verdict(robot, dof, float(v.mean()), n_eff, band, fband))
+    return out
+
+
+def consistency(phase: str, xs: list[Score]) -> tuple[bool, bool]:
     """Per robot, in ``phase``: the mean NEES of x-y (2x2 covariance, dof 2) and of
     x-y-heading (3x3, dof 3) against the two-sided 95 % band of a consistent estimate's mean
     over as many independent samples as the correlated series is worth
     (``nees_effective_samples`` of the whitened errors: the samples of one robot 0.5 s apart
     are far from independent). Each robot's verdict: ok, OVER (over-confident) or UNDER
-    (under-confident). True if every robot's mean is inside its band."""
-    ok = True
+    (under-confident). Beside it, the fleet's family-wise verdict: the same means against
+    the Sidak-corrected band (``family_level``), so that a consistent fleet of five robots
+    passes it 95 % of the time (all ten 95 % verdicts together: ``0.95 ** 10`` = 60 %).
+    Returns (every robot inside its 95 % band, every robot inside its family band)."""
+    vs = verdicts(xs)
     print(f"{phase}, per robot:")
-    for robot in sorted({x.robot for x in xs}):
+    for robot in sorted({v.robot for v in vs}):
         mine = [x for x in xs if x.robot == robot and math.isfinite(x.nees3)]
-        if len(mine) < 3:
-            continue
         worst = max(mine, key=lambda x: x.nees2)
-        parts = []
-        for dof, v, z in (
-            (2, np.array([x.nees2 for x in mine]), np.array([x.z2 for x in mine])),
-            (3, np.array([x.nees3 for x in mine]), np.array([x.z3 for x in mine])),
-        ):
-            n_eff = nees_effective_samples(z)
-            lo, hi = nees_band(n_eff, dof)
-            inside = lo <= v.mean() <= hi
-            ok &= inside
-            verdict = "ok" if inside else ("OVER" if v.mean() > hi else "UNDER")
-            parts.append(
-                f"NEES{dof} {v.mean():.2f} in [{lo:.2f}, {hi:.2f}] (n_eff {n_eff:.1f}) {verdict}"
-            )
+        parts = [
+            f"NEES{v.dof} {v.mean:.2f} in [{v.band[0]:.2f}, {v.band[1]:.2f}] (n_eff "
+            f"{v.n_eff:.1f}) {_call(v.mean, v.band)}, family [{v.family_band[0]:.2f}, "
+            f"{v.family_band[1]:.2f}] {_call(v.mean, v.family_band)}"
+            for v in vs
+            if v.robot == robot
+        ]
         rmse = math.sqrt(sum(x.error_m**2 for x in mine) / len(mine))
         print(
             f"  robot {robot}: {len(mine)} samples, "
             f"RMSE {rmse:.3f} m, {'; '.join(parts)}; worst {worst.error_m:.3f} m at "
             f"NEES2 {worst.nees2:.1f} ({math.sqrt(worst.nees2):.1f} sigma)"
         )
+    ok = all(_call(v.mean, v.band) == "ok" for v in vs)
+    fleet = all(_call(v.mean, v.family_band) == "ok" for v in vs)
+    level = family_level(0.95, max(1, len(vs)))
     print(f"{phase}: every robot consistent (95 % band): {ok}")
-    return ok
+    print(
+        f"{phase}: fleet consistent (family-wise 95 %, Sidak: {len(vs)} tests at "
+        f"{100 * level:.2f} % each): {fleet}"
+    )
+    return ok, fleet
 
 
 def main() -> None:

@@ -226,6 +226,17 @@ def nees_effective_samples(z: np.ndarray) -> float:
     return float(min(n, n / (1.0 + 2.0 * rho_nees)))
 
 
+def family_level(level: float, tests: int) -> float:
+    """The level each of ``tests`` tests needs so that all of them pass together with
+    probability ``level`` when every hypothesis holds (Sidak: ``level ** (1 / tests)``; exact
+    for independent tests, conservative for positively dependent ones, e.g. one robot's NEES2
+    and NEES3). Five robots' two NEES at 95 % each pass together only ``0.95 ** 10`` = 60 % of
+    the time; at ``family_level(0.95, 10)`` = 99.49 % each, 95 %."""
+    if tests < 1:
+        raise ValueError(f"tests must be >= 1, not {tests}")
+    return float(level ** (1.0 / tests))
+
+
 def nees_band(samples: float, dof: int, level: float = 0.95) -> tuple[float, float]:
     """The two-sided ``level`` band of the mean of ``samples`` independent NEES values of a
     consistent ``dof``-dimensional estimate: chi2(samples * dof) quantiles / samples."""
