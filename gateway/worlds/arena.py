@@ -56,9 +56,8 @@ SIGMA_R0, SIGMA_R_PER_M, SIGMA_B = 0.04, 0.03, 0.025
 SPEED_ERROR, TURN_NOISE = 0.05, 0.03
 # The filter's motion noise over the simulated one (variance): the particle filter's own
 # allowance, as ``sim.scenario_config``'s 2 for the paper worlds. Offline (12 worlds, 20
-# outages, per-robot 95 % band after them): at 1 and 3 (no jitter) 27 of 40 and 22 of 60
-# robot-windows over-confident; at 5 with the jitter 6 of 60 over, 3 under (MRCLAM's noise:
-# 3 over, 12 under); README "The demo world's own noise".
+# outages, per-robot 95 % band after them): at 1 and 3, 27 of 40 and 22 of 60 robot-windows
+# over-confident; at 5, 3 of 60 (README "The demo world's own noise").
 FILTER_NOISE_FACTOR = 5.0
 # The filter's own path-length jitter (m^2/s, 7 mm/sqrt(s)): not in this world (a stopped
 # robot stays put), but without it a robot turning on the spot stops diffusing and, between
