@@ -55,21 +55,15 @@ MAX_RANGE = 5.0
 SIGMA_R0, SIGMA_R_PER_M, SIGMA_B = 0.04, 0.03, 0.025
 SPEED_ERROR, TURN_NOISE = 0.05, 0.03
 # The filter's motion noise over the simulated one (variance): the particle filter's own
-# allowance, as ``sim.scenario_config``'s 2 for the paper worlds. Offline (12 worlds, 20
-# outages, per-robot 95 % band after them): at 1 and 3, 27 of 40 and 22 of 60 robot-windows
-# over-confident; at 5, 3 of 60 (README "The demo world's own noise").
+# allowance, as ``sim.scenario_config``'s 2 for the paper worlds. At 1-3 the served sigma
+# was over-confident after radio outages (offline, 12 worlds: 22-27 of 60 robot-windows over
+# the 95 % band); see README "The demo world's own noise".
 FILTER_NOISE_FACTOR = 5.0
-# The filter's own path-length jitter (m^2/s, 7 mm/sqrt(s)): not in this world (a stopped
-# robot stays put), but without it a robot turning on the spot stops diffusing and, between
-# radio outages, the served sigma came out over-confident (``tests/test_gap_consistency.py``:
-# mean NEES2 between outages 3.4, one robot 5.0, against 2.5 and 3.5).
-PATH_JITTER_M2_S = 5e-5
 
 
 def config(particles: int = 100, seed: int = 0) -> FilterConfig:
     """The filter for this world: its own motion noise (the simulated speed and turn-rate
-    errors as white noise, times ``FILTER_NOISE_FACTOR``, and the filter's path-length jitter
-    ``PATH_JITTER_M2_S``), no command lead, this camera's
+    errors as white noise, times ``FILTER_NOISE_FACTOR``), no command lead, this camera's
     (calibrated) noise; the rest (gate, speed limits for the gap diffusion) MRCLAM's."""
     camera = SensorNoise(
         sigma_range_m=SIGMA_R0,
@@ -84,7 +78,7 @@ def config(particles: int = 100, seed: int = 0) -> FilterConfig:
     motion = base.motion.model_copy(
         update={
             "alpha_v": k * SPEED_ERROR**2 * NOISE_HOLD_S,
-            "q_v": PATH_JITTER_M2_S,
+            "q_v": 0.0,  # a stopped robot stays put in this world
             "alpha_w": 0.0,
             "q_w": k * TURN_NOISE**2 * NOISE_HOLD_S,
             "q_xy": 0.0,
