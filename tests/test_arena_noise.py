@@ -3,9 +3,10 @@
 ``simulate_arena`` executes each (v, w) command with a speed error and a turn-rate error held
 0.2 s; the filter's ``MotionNoise`` (continuous white noise: path-length variance
 ``(alpha_v v^2 + q_v) dt``, heading variance ``(alpha_w w^2 + q_w) dt``) must model that
-error, times the filter's own stated inflation (``arena.FILTER_NOISE_FACTOR``). Measured here
-from the simulation itself: over 1 s windows, the executed path length and heading change
-against the commanded ones."""
+error, times the filter's own stated inflation (``arena.FILTER_NOISE_FACTOR``): the
+speed-proportional part ``alpha_v`` and the turn-rate part ``q_w`` (the floor ``q_v`` is the
+filter's, not the world's: ``arena.Q_V_FLOOR``). Measured here from the simulation itself: over
+1 s windows, the executed path length and heading change against the commanded ones."""
 
 from __future__ import annotations
 
@@ -20,8 +21,8 @@ WINDOW_STEPS = 50  # 1 s of 50 Hz commands
 
 def _window_ratios(seed: int) -> tuple[float, float]:
     """Mean over 1 s windows of (executed - commanded)^2 / the filter's variance, for the
-    path length (m; windows the robot moved in) and the heading change (rad), over five robots
-    and 200 s."""
+    path length (m; its speed-proportional part ``alpha_v v^2``, windows the robot moved in)
+    and the heading change (rad; ``alpha_w w^2 + q_w``), over five robots and 200 s."""
     events, truth, _, _ = arena.simulate_arena(5, seed, 200.0)
     mo = arena.config().motion
     dist, head = [], []
@@ -34,7 +35,7 @@ def _window_ratios(seed: int) -> tuple[float, float]:
         dt = arena.DT_ODOM
         d_err = (step[:n] - v * dt).reshape(-1, WINDOW_STEPS).sum(1)
         h_err = (turn[:n] - w * dt).reshape(-1, WINDOW_STEPS).sum(1)
-        d_var = ((mo.alpha_v * v * v + mo.q_v + mo.q_xy) * dt).reshape(-1, WINDOW_STEPS).sum(1)
+        d_var = (mo.alpha_v * v * v * dt).reshape(-1, WINDOW_STEPS).sum(1)
         h_var = ((mo.alpha_w * w * w + mo.q_w) * dt).reshape(-1, WINDOW_STEPS).sum(1)
         moved = d_var > 0
         dist.append(d_err[moved] ** 2 / d_var[moved])

@@ -59,6 +59,9 @@ SPEED_ERROR, TURN_NOISE = 0.05, 0.03
 # was over-confident after radio outages (offline, 12 worlds: 22-27 of 60 robot-windows over
 # the 95 % band); see README "The demo world's own noise".
 FILTER_NOISE_FACTOR = 5.0
+# A path-length variance floor per unit of the factor (m^2/s; 3 mm/sqrt(s)): not in this
+# world (a stopped robot stays put), it keeps a robot turning on the spot diffusing.
+Q_V_FLOOR = 1e-5
 
 
 def config(particles: int = 100, seed: int = 0) -> FilterConfig:
@@ -78,7 +81,7 @@ def config(particles: int = 100, seed: int = 0) -> FilterConfig:
     motion = base.motion.model_copy(
         update={
             "alpha_v": k * SPEED_ERROR**2 * NOISE_HOLD_S,
-            "q_v": 0.0,  # a stopped robot stays put in this world
+            "q_v": k * Q_V_FLOOR,
             "alpha_w": 0.0,
             "q_w": k * TURN_NOISE**2 * NOISE_HOLD_S,
             "q_xy": 0.0,
