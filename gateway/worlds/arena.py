@@ -11,16 +11,7 @@ a forward camera with a +-0.59 rad field of view up to 5 m, one frame every 0.38
 (2.6 Hz, each robot at its own phase), range sigma 0.04 m + 0.03 m per metre, bearing sigma
 0.025 rad, no range bias (the gateway's calibration is MRCLAM-specific; this camera is
 calibrated). Odometry: (v, w) commands at 50 Hz; the robot executes them with a 5 % speed error
-and a 0.03 rad/s turn-rate error, each drawn anew every 0.2 s.
-
-The filter (:func:`config`) models this world's noise, not MRCLAM's: the camera's noise as
-simulated, and the motion noise of those held errors as white noise of the same long-run
-rate (a speed error ``e`` held ``h`` s adds ``v^2 e^2 h`` m^2 of path-length variance per
-second: ``alpha_v = 0.05^2 * 0.2``; the turn error ``q_w = 0.03^2 * 0.2`` rad^2/s), times
-``FILTER_NOISE_FACTOR``. MRCLAM's motion noise (fitted to real robots, whose odometry is far
-worse) overstated this world's by ~280 times in path length and ~25 in heading
-(``tests/test_arena_noise.py``): the served sigma came out larger than the error the
-estimator makes here, and the estimate itself noisier than it need be.
+and turn-rate noise that change every 0.2 s, the error the filter's motion noise models.
 """
 
 from __future__ import annotations
@@ -54,20 +45,11 @@ HALF_FOV = 0.59
 MAX_RANGE = 5.0
 SIGMA_R0, SIGMA_R_PER_M, SIGMA_B = 0.04, 0.03, 0.025
 SPEED_ERROR, TURN_NOISE = 0.05, 0.03
-# The filter's motion noise over the simulated one (variance): the particle filter's own
-# allowance, as ``sim.scenario_config``'s 2 for the paper worlds. At 1-3 the served sigma
-# was over-confident after radio outages (offline, 12 worlds: 22-27 of 60 robot-windows over
-# the 95 % band); see README "The demo world's own noise".
-FILTER_NOISE_FACTOR = 5.0
-# A path-length variance floor per unit of the factor (m^2/s; 3 mm/sqrt(s)): not in this
-# world (a stopped robot stays put), it keeps a robot turning on the spot diffusing.
-Q_V_FLOOR = 1e-5
 
 
 def config(particles: int = 100, seed: int = 0) -> FilterConfig:
-    """The filter for this world: its own motion noise (the simulated speed and turn-rate
-    errors as white noise, times ``FILTER_NOISE_FACTOR``), no command lead, this camera's
-    (calibrated) noise; the rest (gate, speed limits for the gap diffusion) MRCLAM's."""
+    """The filter for this world: MRCLAM's motion noise without its command lead, this
+    camera's (calibrated) noise."""
     camera = SensorNoise(
         sigma_range_m=SIGMA_R0,
         sigma_range_per_m=SIGMA_R_PER_M,
@@ -75,19 +57,9 @@ def config(particles: int = 100, seed: int = 0) -> FilterConfig:
         gate_nis=30.0,
     )
     base = mrclam_config(particles=particles, seed=seed)
-    k = FILTER_NOISE_FACTOR
     # These robots execute a command the moment it is sent (``simulate_arena``): no command
     # lead, unlike MRCLAM's robots (0.2 s). Left at 0.2 s, every estimate trailed the truth.
-    motion = base.motion.model_copy(
-        update={
-            "alpha_v": k * SPEED_ERROR**2 * NOISE_HOLD_S,
-            "q_v": k * Q_V_FLOOR,
-            "alpha_w": 0.0,
-            "q_w": k * TURN_NOISE**2 * NOISE_HOLD_S,
-            "q_xy": 0.0,
-            "command_delay_s": 0.0,
-        }
-    )
+    motion = base.motion.model_copy(update={"command_delay_s": 0.0})
     return base.model_copy(update={"sensor": camera, "robot_sensor": camera, "motion": motion})
 
 
