@@ -11,7 +11,16 @@ a forward camera with a +-0.59 rad field of view up to 5 m, one frame every 0.38
 (2.6 Hz, each robot at its own phase), range sigma 0.04 m + 0.03 m per metre, bearing sigma
 0.025 rad, no range bias (the gateway's calibration is MRCLAM-specific; this camera is
 calibrated). Odometry: (v, w) commands at 50 Hz; the robot executes them with a 5 % speed error
-and turn-rate noise that change every 0.2 s, the error the filter's motion noise models.
+and a 0.03 rad/s turn-rate error, each drawn anew every 0.2 s.
+
+The filter (:func:`config`) takes MRCLAM's motion noise, fitted to real robots, which is far
+larger than this world's: as white noise of the same long-run rate the held errors are
+``alpha_v = 0.05^2 * 0.2`` (m^2 per (m/s)^2 per s) and ``q_w = 0.03^2 * 0.2`` rad^2/s, and
+MRCLAM's noise overstates them 200-280 times in path length and ~25 times in heading (1 s
+windows). Modelled on this world's instead (5 times those rates plus a path-length jitter),
+the fault-free error halved but after radio outages the served sigma came out
+over-confident (README "The demo world's own noise, tried"): the overstated motion noise is
+what keeps it honest after re-finds here, so it stays.
 """
 
 from __future__ import annotations
@@ -48,8 +57,8 @@ SPEED_ERROR, TURN_NOISE = 0.05, 0.03
 
 
 def config(particles: int = 100, seed: int = 0) -> FilterConfig:
-    """The filter for this world: MRCLAM's motion noise without its command lead, this
-    camera's (calibrated) noise."""
+    """The filter for this world: MRCLAM's motion noise (larger than this world's, see the
+    module's docstring) without its command lead, this camera's (calibrated) noise."""
     camera = SensorNoise(
         sigma_range_m=SIGMA_R0,
         sigma_range_per_m=SIGMA_R_PER_M,
