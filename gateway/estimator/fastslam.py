@@ -85,20 +85,93 @@ from gateway.estimator.range_map import RingMap
 
 SIGMA_FLOOR = np.diag([1e-6, 1e-6, 1e-6])  # keeps a just-updated particle's Gaussian invertible
 TARGET_FLOOR = 1e-8  # m^2 added to a robot target's position covariance
+LINEAGE_STEPS = 64  # resamplings a lineage keeps before every robot is brought up to date
+
+
+class Lineage:
+    """The resamplings of one particle set since a generation ``base``: ``steps[k]`` (N,) are
+    the indices of generation ``base + k + 1``'s particles into generation ``base + k``'s.
+
+    A resampling copies every robot's pose arrays by its indices; with hundreds of robots in
+    one set most of them are not touched before the next one. So a robot's arrays follow the
+    set lazily: they stay as they were at their generation, and are brought up to date (one
+    index copy by the composed indices, the same values as one copy per resampling) when the
+    robot is next read or written (:class:`RobotPoses`)."""
+
+    def __init__(self) -> None:
+        self.base = 0
+        self.steps: list[np.ndarray] = []
+
+    @property
+    def gen(self) -> int:
+        """The set's current generation (resamplings so far)."""
+        return self.base + len(self.steps)
+
+    def record(self, idx: np.ndarray) -> None:
+        self.steps.append(idx)
+
+    def since(self, gen: int) -> np.ndarray:
+        """Indices (N,) of the current particles into generation ``gen``'s (``gen`` older than
+        the current one): ``A_now = A_gen[since(gen)]``."""
+        steps = self.steps[gen - self.base :]
+        c = steps[-1]
+        for s in reversed(steps[:-1]):
+            c = s[c]
+        return c
+
+    def restart(self) -> None:
+        """Forget the history (every robot following it is at the current generation)."""
+        self.base, self.steps = self.gen, []
 
 
 @dataclass
 class RobotPoses:
-    """One robot's pose in every team particle (first axis: the particle)."""
+    """One robot's pose in every team particle (first axis: the particle): ``xbar`` (N,3;
+    world frame, m, m, rad) and ``sigma`` (N,3,3), read and written as attributes; they follow
+    the set's ``lineage`` (its resamplings) when read or written."""
 
-    xbar: np.ndarray  # (N,3) world frame, m, m, rad
-    sigma: np.ndarray  # (N,3,3)
+    _xbar: np.ndarray
+    _sigma: np.ndarray
     pending: list[tuple[float, float, float]] = field(default_factory=list)
     t: float = 0.0
     updates: int = 0
     roughen_until: float = -np.inf  # robot clock (s) until which resampling regularizes it
     gap_posterior: GapPosterior | None = None  # the served covariance's floor after a gap
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
+    lineage: Lineage = field(default_factory=Lineage)
+    gen: int = 0  # the lineage's generation the arrays are at
+
+    def sync(self) -> None:
+        """The arrays brought to the lineage's current generation."""
+        if self.gen != self.lineage.gen:
+            idx = self.lineage.since(self.gen)
+            self._xbar, self._sigma = self._xbar[idx], self._sigma[idx]
+            self.gen = self.lineage.gen
+
+    def rebind(self, lineage: Lineage) -> None:
+        """Follow another set's ``lineage`` from now on (the arrays as they are now)."""
+        self.sync()
+        self.lineage, self.gen = lineage, lineage.gen
+
+    @property
+    def xbar(self) -> np.ndarray:
+        self.sync()
+        return self._xbar
+
+    @xbar.setter
+    def xbar(self, value: np.ndarray) -> None:
+        self.sync()
+        self._xbar = value
+
+    @property
+    def sigma(self) -> np.ndarray:
+        self.sync()
+        return self._sigma
+
+    @sigma.setter
+    def sigma(self, value: np.ndarray) -> None:
+        self.sync()
+        self._sigma = value
 
 
 @dataclass
@@ -147,6 +220,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         self.roughenings = 0  # robots' pose sets regularized (jittered) at a resampling
         self.consider = MapConsider()
         self.rings = RingMap()
+        self.lineage = Lineage()  # the set's resamplings, which the robots' arrays follow
 
     # --- robots and motion -------------------------------------------------------------
     def _robot_ids(self) -> list[int]:
@@ -161,6 +235,8 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             np.tile(np.asarray(cov, float), (n, 1, 1)),
             t=t,
             rng=np.random.default_rng([self.config.seed, rid]),
+            lineage=self.lineage,
+            gen=self.lineage.gen,
         )
 
     def reset_robot(self, rid: int, t: float, pose: np.ndarray, cov: np.ndarray) -> None:
@@ -410,13 +486,17 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         idx = low_variance_indices(w, rng)
         # Regularized resampling where the set degenerated on a robot's post-gap posterior.
         few = np.unique(idx).size < self.config.roughen_distinct_fraction * tm.n
-        for rp in self.poses.values():
-            before = rp.xbar
-            rp.xbar, rp.sigma = rp.xbar[idx], rp.sigma[idx]
-            if few and rp.t <= rp.roughen_until:
-                scale = self.config.roughen_bandwidth_scale
-                rp.xbar = roughened(before, rp.xbar, w, scale, rp.rng)
-                self.roughenings += 1
+        rough = [rp for rp in self.poses.values() if rp.t <= rp.roughen_until] if few else []
+        before = [rp.xbar for rp in rough]  # their poses before this resampling
+        # Every robot's arrays follow the indices when next used (Lineage).
+        if len(self.lineage.steps) >= LINEAGE_STEPS:
+            for rp in self.poses.values():
+                rp.sync()
+            self.lineage.restart()
+        self.lineage.record(idx)
+        for rp, b in zip(rough, before, strict=True):
+            rp.xbar = roughened(b, rp.xbar, w, self.config.roughen_bandwidth_scale, rp.rng)
+            self.roughenings += 1
         tm.lm_mu, tm.lm_P = tm.lm_mu[idx], tm.lm_P[idx]
         self.rings.resample(idx)
         tm.logw = np.zeros(tm.n)

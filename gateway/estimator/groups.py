@@ -171,6 +171,7 @@ def merge_particle_sets(a: ParticleBackend, b: ParticleBackend, rng: np.random.G
     ib = rng.permutation(a.team.n)
     logw = a.team.logw + b.team.logw[ib]
     for rid, rp in b.poses.items():
+        rp.rebind(a.lineage)
         rp.xbar, rp.sigma = rp.xbar[ib], rp.sigma[ib]
         a.poses[rid] = rp
     ta, tb = a.team, b.team
