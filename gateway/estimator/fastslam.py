@@ -345,13 +345,14 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             )
         for o in rb_obs:
             self._flush(self.poses[o.subject])
-        seen = [o for o in lm_obs if o.subject in tm.slots]
-        new = [o for o in lm_obs if o.subject not in tm.slots]
-        # A landmark seen twice in one batch: the second sighting waits for the next pass.
-        seen, later = _unique_subjects(seen)
-        new, later_new = _unique_subjects(new)
-        prior_xy_cov = position_mixture_cov(rp, tm.weights()) if lm_obs else None
-        seen_z = obs_arrays(seen, self.config.sensor) if seen else None  # (z, r11, r22)
+        # The landmark sightings' measurements once (z, r11, r22), and which rows are mapped
+        # landmarks, new ones, and repeats: a landmark seen twice in one batch takes the
+        # second sighting after the first.
+        lm_z = obs_arrays(lm_obs, self.config.sensor) if lm_obs else None
+        seen_i, later_i, new_i = _landmark_rows(lm_obs, tm.slots)
+        seen = [lm_obs[i] for i in seen_i]
+        seen_z = _rows(lm_z, seen_i)
+        prior_xy_cov = mixture(rp, tm.weights())[1][:2, :2] if lm_obs else None
         targets = self._targets(seen, seen_z, rb_obs)
         observe_gap_posterior(self, rp, seen, seen_z, rb_obs)
         x, dlogw = self._sample_pose(rp, targets, stats)
@@ -364,16 +365,19 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             self._update_landmarks(x, seen, seen_z)
         rp.xbar = x
         rp.sigma = np.zeros_like(rp.sigma)
-        if prior_xy_cov is not None:
-            record_sightings(self, rid, rp, lm_obs, prior_xy_cov, {o.subject for o in seen})
-        for o in new:
-            self._init_landmark(x, o)
-        if later or later_new:
-            self._update_landmarks(x, later + later_new)
+        w = tm.weights()  # after the frame's weights, before a resampling
+        if lm_z is not None:
+            assert prior_xy_cov is not None
+            mapped = {o.subject for o in seen}
+            record_sightings(self, rid, rp, lm_obs, lm_z, prior_xy_cov, mapped, w)
+        for i in new_i:
+            self._init_landmark(x, lm_obs[i], _rows(lm_z, [i]))
+        if later_i:
+            self._update_landmarks(x, [lm_obs[i] for i in later_i], _rows(lm_z, later_i))
         for o in rb_obs:
             self._condition_observed_robot(self.poses[o.subject], x, o)
         rp.updates += 1
-        stats.resampled, stats.n_eff = self._maybe_resample(rp.rng)
+        stats.resampled, stats.n_eff = self._maybe_resample(rp.rng, w)
         return stats
 
     def _targets(
@@ -453,10 +457,14 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         gate = self.config.sensor.gate_nis
         kernels.update_landmarks(x, tm.lm_mu, tm.lm_P, idx, z, r11, r22, gate)
 
-    def _init_landmark(self, x: np.ndarray, o: Obs) -> None:
+    def _init_landmark(
+        self, x: np.ndarray, o: Obs, oz: tuple[np.ndarray, ...] | None = None
+    ) -> None:
+        """A new landmark's EKF in every particle from the sighting ``o`` (its measurement
+        ``oz``, ``obs_arrays``' form) at the drawn poses ``x`` (N,3)."""
         tm = self.team
         s = tm.slot(o.subject)
-        z, r11, r22 = obs_arrays([o], self.config.sensor)
+        z, r11, r22 = oz or obs_arrays([o], self.config.sensor)
         r, b = z[0]
         phi = x[:, 2] + b
         c, sn = np.cos(phi), np.sin(phi)
@@ -477,9 +485,13 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             self.robot_sensor.gate_nis,
         )  # fmt: skip
 
-    def _maybe_resample(self, rng: np.random.Generator) -> tuple[bool, float]:
+    def _maybe_resample(
+        self, rng: np.random.Generator, w: np.ndarray | None = None
+    ) -> tuple[bool, float]:
+        """Resample when N_eff is low (``w``: the current normalised weights, if known);
+        returns (resampled, N_eff)."""
         tm = self.team
-        w = tm.weights()
+        w = tm.weights() if w is None else w
         n_eff = float(1.0 / np.sum(w * w))
         if n_eff >= self.config.resample_threshold * tm.n:
             return False, n_eff
@@ -504,36 +516,42 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         return True, n_eff
 
 
+def mixture(rp: RobotPoses, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The robot's mixture mean (3,: m, m, circular-mean rad) and covariance (3,3: the
+    particles' spread about the mean, headings wrapped, plus their own Gaussians) under the
+    normalised weights ``w`` (N,), in one compiled pass."""
+    mean, cov = np.empty(3), np.empty((3, 3))
+    kernels.pose_mixture(w, rp.xbar, rp.sigma, mean, cov)
+    return mean, cov
+
+
 def position_mixture_cov(rp: RobotPoses, w: np.ndarray) -> np.ndarray:
     """The robot's x-y mixture covariance (2,2; m^2): the particles' spread about the
     weighted mean plus their own Gaussians."""
-    xy = rp.xbar[:, :2]
-    e = xy - w @ xy
-    return (e.T * w) @ e + np.tensordot(w, rp.sigma[:, :2, :2], 1)
+    return mixture(rp, w)[1][:2, :2]
 
 
 def heading_mixture(rp: RobotPoses, w: np.ndarray) -> tuple[float, float]:
     """The robot's circular-mean heading (rad) and mixture variance about it (rad^2)."""
-    th = rp.xbar[:, 2]
-    mean = float(np.arctan2(w @ np.sin(th), w @ np.cos(th)))
-    d = wrap(th - mean)
-    return mean, float(w @ (d * d) + w @ rp.sigma[:, 2, 2])
+    mean, cov = mixture(rp, w)
+    return float(mean[2]), float(cov[2, 2])
 
 
 def record_sightings(
-    be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs], prior_xy_cov: np.ndarray,
-    mapped: set[int],
+    be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs],
+    lm_z: tuple[np.ndarray, ...], prior_xy_cov: np.ndarray, mapped: set[int], w: np.ndarray,
 ) -> None:  # fmt: skip
     """Feed :class:`MapConsider` with a frame's landmark sightings by robot ``rid``, just
-    updated: what each placement inherits from the observer's persistent pose error
+    updated (their measurements ``lm_z``, ``obs_arrays``' form; ``w`` the weights after the
+    update): what each placement inherits from the observer's persistent pose error
     (:func:`map_consider.observer_cov`: the x-y mixture covariance ``prior_xy_cov`` before the
     update, the heading variance after it), the measurement variances, and which landmarks
     were ``mapped`` before the frame (the robot's pose rests on those). A robot with a live
     post-gap Gaussian is being re-found: its error beyond the landmark's is a new one,
     independent of the error its sightings carried before the gap (``MapConsider.sighted``'s
     ``independent``)."""
-    z, r11, r22 = obs_arrays(lm_obs, be.config.sensor)
-    heading, heading_var = heading_mixture(rp, be.team.weights())
+    z, r11, r22 = lm_z
+    heading, heading_var = heading_mixture(rp, w)
     var = placement_var(observer_cov(prior_xy_cov, heading_var), heading, z[:, 0], z[:, 1])
     lids = [o.subject for o in lm_obs]
     refound = live_gap_posterior(rp, be.config.gap_posterior_window_s) is not None
@@ -639,6 +657,31 @@ def low_variance_indices(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     cum = np.cumsum(w)
     cum[-1] = 1.0
     return np.searchsorted(cum, positions, side="right")
+
+
+def _landmark_rows(lm_obs: list[Obs], slots: dict[int, int]) -> tuple[list[int], ...]:
+    """Rows of ``lm_obs``: first sightings of mapped landmarks (``slots``), first sightings
+    of new ones, and the repeats (a landmark's later sightings in the batch: mapped ones
+    first, then new ones; each group in batch order)."""
+    seen_i, new_i, later_seen, later_new = [], [], [], []
+    first: set[int] = set()
+    for i, o in enumerate(lm_obs):
+        mapped = o.subject in slots
+        if o.subject in first:
+            (later_seen if mapped else later_new).append(i)
+        else:
+            first.add(o.subject)
+            (seen_i if mapped else new_i).append(i)
+    return seen_i, later_seen + later_new, new_i
+
+
+def _rows(z: tuple[np.ndarray, ...] | None, rows: list[int]) -> tuple[np.ndarray, ...] | None:
+    """Rows ``rows`` of measurements ``z`` (``obs_arrays``' form); None for no rows."""
+    if z is None or not rows:
+        return None
+    if rows == list(range(z[0].shape[0])):
+        return z
+    return tuple(a[rows] for a in z)
 
 
 def _unique_subjects(obs: list[Obs]) -> tuple[list[Obs], list[Obs]]:
