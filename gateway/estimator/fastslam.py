@@ -383,33 +383,36 @@ class ParticleBackend(RangeOnlyParticles, Backend):
     def _targets(
         self, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None, rb_obs: list[Obs]
     ) -> Targets | None:
+        """The frame's targets in every particle: the mapped landmarks ``seen`` (measurements
+        ``seen_z``), then the robots ``rb_obs``; None for none."""
         if not seen and not rb_obs:
             return None
         tm = self.team
-        parts_mu, parts_P, zs, r11s, r22s = [], [], [], [], []
+        parts: list[tuple[np.ndarray, ...]] = []  # (mu, p11, p12, p22) of each kind
+        zs, r11s, r22s = [], [], []
         if seen:
-            idx = np.array([tm.slots[o.subject] for o in seen])
-            parts_mu.append(tm.lm_mu[:, idx])
-            parts_P.append(tm.lm_P[:, idx])
+            idx = np.array([tm.slots[o.subject] for o in seen], dtype=np.int64)
+            parts.append(kernels.gather_targets(tm.lm_mu, tm.lm_P, idx))
             assert seen_z is not None
             z, r11, r22 = seen_z
             zs.append(z), r11s.append(r11), r22s.append(r22)
         if rb_obs:
             # Each particle's own pose of the observed robot (its Gaussian) is the target.
-            parts_mu.append(np.stack([self.poses[o.subject].xbar[:, :2] for o in rb_obs], 1))
+            mu = np.stack([self.poses[o.subject].xbar[:, :2] for o in rb_obs], 1)
             P = np.stack([self.poses[o.subject].sigma[:, :2, :2] for o in rb_obs], 1)
-            parts_P.append(P + TARGET_FLOOR * np.eye(2))
+            P = P + TARGET_FLOOR * np.eye(2)
+            parts.append((mu, P[..., 0, 0], P[..., 0, 1], P[..., 1, 1]))
             z, r11, r22 = obs_arrays(rb_obs, self.robot_sensor)
             zs.append(z), r11s.append(r11), r22s.append(r22)
-        cat = np.concatenate
-        return Targets.of(
-            cat(parts_mu, axis=1) if len(parts_mu) > 1 else parts_mu[0],
-            cat(parts_P, axis=1) if len(parts_P) > 1 else parts_P[0],
-            cat(zs),
-            cat(r11s),
-            cat(r22s),
-            self.config.sensor.gate_nis,
-        )
+        if len(parts) == 1:
+            mu, p11, p12, p22 = parts[0]
+            z, r11, r22 = zs[0], r11s[0], r22s[0]
+        else:
+            mu, p11, p12, p22 = (np.concatenate(a, axis=1) for a in zip(*parts, strict=True))
+            z, r11, r22 = np.concatenate(zs), np.concatenate(r11s), np.concatenate(r22s)
+        c = np.ascontiguousarray
+        gate = self.config.sensor.gate_nis
+        return Targets(c(mu), c(p11), c(p12), c(p22), c(z), c(r11), c(r22), gate)
 
     def _sample_pose(
         self, rp: RobotPoses, tg: Targets | RangeTargets | None, stats: UpdateStats

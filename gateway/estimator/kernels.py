@@ -510,3 +510,68 @@ def pose_mixture(w, xbar, sigma, mean, cov):
     for a in range(3):
         for b in range(3):
             cov[a, b] = spread[a, b] + own[a, b]
+
+
+@njit(**KERNEL_OPTIONS)
+def gather_targets(lm_mu, lm_P, idx):
+    """Landmark slots ``idx (K,)`` of every particle's map as targets: means ``mu (N,K,2)``
+    and covariance entries ``p11, p12, p22 (N,K)`` (world frame, m, m^2), contiguous copies
+    of ``lm_mu[:, idx]`` and ``lm_P[:, idx]``'s entries."""
+    n, k = lm_mu.shape[0], idx.shape[0]
+    mu = np.empty((n, k, 2))
+    p11 = np.empty((n, k))
+    p12 = np.empty((n, k))
+    p22 = np.empty((n, k))
+    for i in range(n):
+        for j in range(k):
+            s = idx[j]
+            mu[i, j, 0], mu[i, j, 1] = lm_mu[i, s, 0], lm_mu[i, s, 1]
+            p11[i, j], p12[i, j], p22[i, j] = lm_P[i, s, 0, 0], lm_P[i, s, 0, 1], lm_P[i, s, 1, 1]
+    return mu, p11, p12, p22
+
+
+@njit(**KERNEL_OPTIONS)
+def consider_sighted(sd_sum, weight, info, idx, var, r, r11, r22, placed, independent):
+    """``map_consider.MapConsider.sighted``'s arithmetic for a frame's K sightings: slots
+    ``idx (K,)``, the variance each inherits from the observer ``var (K,)`` (m^2 per axis),
+    ranges ``r`` (m), variances ``r11`` (m^2), ``r22`` (rad^2); the terms ``sd_sum, weight,
+    info`` updated in place (every sighting's addition computed from the terms before the
+    frame; a slot twice in the frame takes them one after the other). Returns the mean
+    variance (m^2) of the slots ``placed`` (bool (K,)) after the frame, NaN if none."""
+    k = idx.shape[0]
+    add_sd = np.empty(k)
+    add_w = np.empty(k)
+    add_info = np.empty(k)
+    for j in range(k):
+        v = var[j] if var[j] > 0.0 else 0.0  # numpy.maximum(var, 0) (NaN stays)
+        if math.isnan(var[j]):
+            v = var[j]
+        # Per-axis information of a sighting's position fix: range along, r*bearing across.
+        inf = 2.0 / (r11[j] + r[j] * r[j] * r22[j])
+        inf_all = inf
+        if independent:  # the part beyond the landmark's persistent sigma is independent
+            s = idx[j]
+            held = sd_sum[s] / weight[s] if weight[s] > 0 else math.inf
+            excess = v - held * held
+            excess = excess if excess > 0.0 else 0.0
+            v = v - excess
+            inf_all = 1.0 / (1.0 / inf + excess)
+        add_sd[j], add_w[j], add_info[j] = inf * math.sqrt(v), inf, inf_all
+    for j in range(k):
+        s = idx[j]
+        sd_sum[s] += add_sd[j]
+        weight[s] += add_w[j]
+        info[s] += add_info[j]
+    # numpy's mean of a few values: the first plus the sum of the rest, over their count
+    first, rest, m = 0.0, 0.0, 0
+    for j in range(k):
+        if placed[j]:
+            s = idx[j]
+            q = sd_sum[s] / weight[s]
+            v = q * q + 1.0 / info[s]
+            if m == 0:
+                first = v
+            else:
+                rest += v
+            m += 1
+    return (first + rest) / m if m else math.nan

@@ -53,7 +53,11 @@ against ground truth checks it (README, "The map's own error").
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from gateway.estimator import compiled as kernels
 
 
 class MapConsider:
@@ -106,29 +110,17 @@ class MapConsider:
         independent of the other sightings' and goes with the measurement's; the part up to
         it (all of it for a landmark nothing has placed yet) is persistent as any sighting's."""
         idx = self._slots(lids)
-        var = np.maximum(np.broadcast_to(observer_var, r.shape), 0.0)
-        # Per-axis information of a sighting's position fix: range along, r*bearing across.
-        info = 2.0 / (r11 + r * r * r22)
-        if independent:
-            w = self.weight[idx]
-            held = np.divide(self.sd_sum[idx], w, out=np.full(w.shape, np.inf), where=w > 0)
-            excess = np.maximum(var - held * held, 0.0)
-            var = var - excess
-            info_all = 1.0 / (1.0 / info + excess)  # the measurement's, with the excess
-        else:
-            info_all = info
-        sd = np.sqrt(var)
-        if len(set(lids)) == len(lids):
-            self.sd_sum[idx] += info * sd
-            self.weight[idx] += info
-            self.info[idx] += info_all
-        else:  # a landmark twice in one batch: unbuffered adds
-            np.add.at(self.sd_sum, idx, info * sd)
-            np.add.at(self.weight, idx, info)
-            np.add.at(self.info, idx, info_all)
-        placed = idx if placed_by is None else idx[np.asarray(placed_by, bool)]
-        if placed.size:
-            self.robot_var[rid] = float(self._var(placed).mean())
+        var = np.empty(r.shape)
+        var[...] = observer_var
+        placed = np.ones(idx.shape, bool) if placed_by is None else np.asarray(placed_by, bool)
+        # One compiled pass (kernels.consider_sighted): per sighting the per-axis information
+        # of its position fix, 2 / (r11 + r^2 r22) (range along, r*bearing across), the
+        # information-weighted sigma added to the landmark's sum; then the placed mean.
+        mean = kernels.consider_sighted(
+            self.sd_sum, self.weight, self.info, idx, var, r, r11, r22, placed, independent
+        )
+        if not math.isnan(mean):
+            self.robot_var[rid] = float(mean)
 
     def merged(self, other: MapConsider) -> MapConsider:
         """One consider term over both terms' landmarks and robots (a landmark both know: this
