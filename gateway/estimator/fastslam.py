@@ -353,7 +353,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         seen = [lm_obs[i] for i in seen_i]
         seen_z = _rows(lm_z, seen_i)
         prior_xy_cov = mixture(rp, tm.weights())[1][:2, :2] if lm_obs else None
-        targets = self._targets(seen, seen_z, rb_obs)
+        targets = frame_targets(self, seen, seen_z, rb_obs)
         observe_gap_posterior(self, rp, seen, seen_z, rb_obs)
         x, dlogw = self._sample_pose(rp, targets, stats)
         bad = ~np.isfinite(dlogw)
@@ -379,40 +379,6 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         rp.updates += 1
         stats.resampled, stats.n_eff = self._maybe_resample(rp.rng, w)
         return stats
-
-    def _targets(
-        self, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None, rb_obs: list[Obs]
-    ) -> Targets | None:
-        """The frame's targets in every particle: the mapped landmarks ``seen`` (measurements
-        ``seen_z``), then the robots ``rb_obs``; None for none."""
-        if not seen and not rb_obs:
-            return None
-        tm = self.team
-        parts: list[tuple[np.ndarray, ...]] = []  # (mu, p11, p12, p22) of each kind
-        zs, r11s, r22s = [], [], []
-        if seen:
-            idx = np.array([tm.slots[o.subject] for o in seen], dtype=np.int64)
-            parts.append(kernels.gather_targets(tm.lm_mu, tm.lm_P, idx))
-            assert seen_z is not None
-            z, r11, r22 = seen_z
-            zs.append(z), r11s.append(r11), r22s.append(r22)
-        if rb_obs:
-            # Each particle's own pose of the observed robot (its Gaussian) is the target.
-            mu = np.stack([self.poses[o.subject].xbar[:, :2] for o in rb_obs], 1)
-            P = np.stack([self.poses[o.subject].sigma[:, :2, :2] for o in rb_obs], 1)
-            P = P + TARGET_FLOOR * np.eye(2)
-            parts.append((mu, P[..., 0, 0], P[..., 0, 1], P[..., 1, 1]))
-            z, r11, r22 = obs_arrays(rb_obs, self.robot_sensor)
-            zs.append(z), r11s.append(r11), r22s.append(r22)
-        if len(parts) == 1:
-            mu, p11, p12, p22 = parts[0]
-            z, r11, r22 = zs[0], r11s[0], r22s[0]
-        else:
-            mu, p11, p12, p22 = (np.concatenate(a, axis=1) for a in zip(*parts, strict=True))
-            z, r11, r22 = np.concatenate(zs), np.concatenate(r11s), np.concatenate(r22s)
-        c = np.ascontiguousarray
-        gate = self.config.sensor.gate_nis
-        return Targets(c(mu), c(p11), c(p12), c(p22), c(z), c(r11), c(r22), gate)
 
     def _sample_pose(
         self, rp: RobotPoses, tg: Targets | RangeTargets | None, stats: UpdateStats
@@ -517,6 +483,42 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         tm.logw = np.zeros(tm.n)
         self.resamples += 1
         return True, n_eff
+
+
+def frame_targets(
+    be: ParticleBackend, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None,
+    rb_obs: list[Obs],
+) -> Targets | None:  # fmt: skip
+    """A frame's targets in every particle of ``be``: the mapped landmarks ``seen`` (measurements
+    ``seen_z``), then the robots ``rb_obs``; None for none."""
+    if not seen and not rb_obs:
+        return None
+    tm = be.team
+    parts: list[tuple[np.ndarray, ...]] = []  # (mu, p11, p12, p22) of each kind
+    zs, r11s, r22s = [], [], []
+    if seen:
+        idx = np.array([tm.slots[o.subject] for o in seen], dtype=np.int64)
+        parts.append(kernels.gather_targets(tm.lm_mu, tm.lm_P, idx))
+        assert seen_z is not None
+        z, r11, r22 = seen_z
+        zs.append(z), r11s.append(r11), r22s.append(r22)
+    if rb_obs:
+        # Each particle's own pose of the observed robot (its Gaussian) is the target.
+        mu = np.stack([be.poses[o.subject].xbar[:, :2] for o in rb_obs], 1)
+        P = np.stack([be.poses[o.subject].sigma[:, :2, :2] for o in rb_obs], 1)
+        P = P + TARGET_FLOOR * np.eye(2)
+        parts.append((mu, P[..., 0, 0], P[..., 0, 1], P[..., 1, 1]))
+        z, r11, r22 = obs_arrays(rb_obs, be.robot_sensor)
+        zs.append(z), r11s.append(r11), r22s.append(r22)
+    if len(parts) == 1:
+        mu, p11, p12, p22 = parts[0]
+        z, r11, r22 = zs[0], r11s[0], r22s[0]
+    else:
+        mu, p11, p12, p22 = (np.concatenate(a, axis=1) for a in zip(*parts, strict=True))
+        z, r11, r22 = np.concatenate(zs), np.concatenate(r11s), np.concatenate(r22s)
+    c = np.ascontiguousarray
+    gate = be.config.sensor.gate_nis
+    return Targets(c(mu), c(p11), c(p12), c(p22), c(z), c(r11), c(r22), gate)
 
 
 def mixture(rp: RobotPoses, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
