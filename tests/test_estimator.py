@@ -333,3 +333,62 @@ def test_a_moved_key_in_the_config_file_names_its_new_place(tmp_path) -> None:
     loaded = load_config(cfg, env={})
     assert loaded.estimator.reorder_window_s == 0.5
     assert loaded.estimator.filter_config().tracking.lost_frames == 4
+
+
+def test_robots_a_resampling_did_not_touch_follow_it_as_if_copied_at_once(monkeypatch) -> None:
+    """Robots left alone over many resamplings (more than a lineage keeps) hold the arrays
+    one index copy per resampling gives, and a robot moved into another set (a group merge)
+    follows that set's resamplings from then on."""
+    from gateway.estimator import fastslam
+    from gateway.estimator.groups import merge_particle_sets
+
+    drawn: list[np.ndarray] = []
+    draw = fastslam.low_variance_indices
+
+    def recorded(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        drawn.append(draw(w, rng))
+        return drawn[-1]
+
+    monkeypatch.setattr(fastslam, "low_variance_indices", recorded)
+    cfg = FilterConfig(particles=30, resample_threshold=1.0)  # every frame resamples
+
+    def backend(rids: list[int]) -> ParticleBackend:
+        be = ParticleBackend(cfg)
+        for rid in rids:
+            be.add_robot(rid, 0.0, np.array([rid, 0.0, 0.0]), np.eye(3) * 1e-3)
+            be.diffuse(rid, np.eye(3) * 0.04)  # every particle its own pose
+            be.poses[rid].roughen_until = -np.inf
+        return be
+
+    def frames(be: ParticleBackend, rid: int, count: int) -> None:
+        for _ in range(count):
+            be.predict(rid, 0.1, 0.2, 0.05)
+            x, y, _ = be.robot_estimate(rid, 0.0).mean
+            d = np.array([2.0, 1.0]) - (x, y)
+            be.update(rid, 0.0, [Obs(100 + rid, False, float(np.hypot(*d)), 0.1)])
+
+    a, b = backend([1, 2, 3]), backend([7, 8])
+    start = {r: (be.poses[r].xbar.copy(), be.poses[r].sigma.copy()) for be in (a, b)
+             for r in be.poses}  # fmt: skip
+    drawn.clear()
+    frames(a, 1, 80)
+    assert len(drawn) > 64  # more than a lineage keeps (fastslam.LINEAGE_STEPS): it restarted
+    xb, sg = start[2]
+    for idx in drawn:
+        xb, sg = xb[idx], sg[idx]
+    np.testing.assert_array_equal(a.poses[2].xbar, xb)
+    np.testing.assert_array_equal(a.poses[2].sigma, sg)
+    drawn.clear()
+    frames(b, 7, 5)
+    x8, s8 = start[8]
+    for idx in drawn:
+        x8, s8 = x8[idx], s8[idx]
+    np.testing.assert_array_equal(b.poses[8].xbar, x8)
+    merge_particle_sets(a, b, np.random.default_rng(1))  # b's particles permuted into a's
+    x8, s8 = a.poses[8].xbar.copy(), a.poses[8].sigma.copy()
+    drawn.clear()
+    frames(a, 1, 4)
+    for idx in drawn:
+        x8, s8 = x8[idx], s8[idx]
+    np.testing.assert_array_equal(a.poses[8].xbar, x8)
+    np.testing.assert_array_equal(a.poses[8].sigma, s8)

@@ -208,3 +208,64 @@ def test_pose_mixture_is_the_weighted_mean_and_mixture_covariance() -> None:
     np.testing.assert_allclose(mean, want_mean, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(cov, want_cov, rtol=1e-12, atol=1e-14)
     assert np.abs(e[:, 2]).max() < 1.0  # the headings straddle +-pi: wrapped, not ~2 pi apart
+
+
+def test_gather_targets_copies_every_particles_landmark_slots() -> None:
+    """A frame's landmark targets: ``lm_mu[:, idx]`` and ``lm_P[:, idx]``'s entries, copied."""
+    n, slots = 9, 12
+    lm_mu = RNG.normal(0, 3, (n, slots, 2))
+    A = RNG.normal(0, 0.2, (n, slots, 2, 2))
+    lm_P = A @ A.transpose(0, 1, 3, 2)
+    idx = np.array([7, 0, 11, 3], dtype=np.int64)
+    mu, p11, p12, p22 = kernels.gather_targets(lm_mu, lm_P, idx)
+    np.testing.assert_array_equal(mu, lm_mu[:, idx])
+    P = lm_P[:, idx]
+    for got, want in ((p11, P[..., 0, 0]), (p12, P[..., 0, 1]), (p22, P[..., 1, 1])):
+        np.testing.assert_array_equal(got, want)
+    assert mu.flags.c_contiguous and p11.flags.c_contiguous
+
+
+def _ref_sighted(sd_sum, weight, info, idx, var, r, r11, r22, placed, independent):
+    """The map consider term's sightings as numpy writes them (the arithmetic
+    ``MapConsider.sighted`` had before its kernel), in place; the placed slots' mean variance
+    (None: no slot placed)."""
+    var = np.maximum(var, 0.0)
+    inf = 2.0 / (r11 + r * r * r22)
+    if independent:
+        w = weight[idx]
+        held = np.divide(sd_sum[idx], w, out=np.full(w.shape, np.inf), where=w > 0)
+        excess = np.maximum(var - held * held, 0.0)
+        var = var - excess
+        inf_all = 1.0 / (1.0 / inf + excess)
+    else:
+        inf_all = inf
+    sd = np.sqrt(var)
+    np.add.at(sd_sum, idx, inf * sd)
+    np.add.at(weight, idx, inf)
+    np.add.at(info, idx, inf_all)
+    p = idx[placed]
+    return ((sd_sum[p] / weight[p]) ** 2 + 1.0 / info[p]).mean() if p.size else None
+
+
+@pytest.mark.parametrize("independent", [False, True])
+def test_consider_sightings_are_the_numpy_formulas_bit_for_bit(independent: bool) -> None:
+    """``kernels.consider_sighted`` against the numpy form, exactly: frames of a few
+    sightings (a landmark twice in one, landmarks not yet placed, a negative variance, none
+    placed) into terms that start empty."""
+    size = 6
+    got = [np.zeros(size) for _ in range(3)]
+    want = [np.zeros(size) for _ in range(3)]
+    for frame in range(40):
+        k = int(RNG.integers(1, 6))
+        idx = RNG.integers(0, size, k).astype(np.int64)
+        if frame == 3:
+            idx[-1] = idx[0]  # a landmark twice in one frame
+        var = RNG.uniform(-1e-4, 4e-3, k)
+        r = RNG.uniform(0.3, 6.0, k)
+        r11, r22 = RNG.uniform(1e-3, 0.05, k), RNG.uniform(1e-5, 1e-3, k)
+        placed = RNG.random(k) < (0.0 if frame == 5 else 0.7)
+        mean = kernels.consider_sighted(*got, idx, var, r, r11, r22, placed, independent)
+        ref = _ref_sighted(*want, idx, var, r, r11, r22, placed, independent)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert (np.isnan(mean) and ref is None) or mean == ref, (frame, mean, ref)

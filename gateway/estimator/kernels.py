@@ -562,16 +562,12 @@ def consider_sighted(sd_sum, weight, info, idx, var, r, r11, r22, placed, indepe
         sd_sum[s] += add_sd[j]
         weight[s] += add_w[j]
         info[s] += add_info[j]
-    # numpy's mean of a few values: the first plus the sum of the rest, over their count
-    first, rest, m = 0.0, 0.0, 0
+    # numpy's mean: the sum in order (as numpy's for fewer than 8), over the count
+    acc, m = 0.0, 0
     for j in range(k):
         if placed[j]:
             s = idx[j]
             q = sd_sum[s] / weight[s]
-            v = q * q + 1.0 / info[s]
-            if m == 0:
-                first = v
-            else:
-                rest += v
+            acc += q * q + 1.0 / info[s]
             m += 1
-    return (first + rest) / m if m else math.nan
+    return acc / m if m else math.nan
