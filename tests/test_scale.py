@@ -128,6 +128,10 @@ def _kernel_inputs(rng) -> dict[str, tuple]:
                        rng.random((n, 3)), 0.7, 1.5, 1.5, np.full((n, 3), 0.3)),
         "swarm_best": (wide, rng.normal(0, 1, n), pose.copy(), rng.normal(0, 1, n)),
         "pose_mixture": (np.full(n, 1.0 / n), wide, sigma, np.empty(3), np.empty((3, 3))),
+        "gather_targets": (rng.normal(2, 1, (n, 4, 2)), lm_P, np.array([3, 0, 2])),
+        "consider_sighted": (np.full(4, 0.1), np.full(4, 2.0), np.full(4, 50.0),
+                             np.array([1, 3, 1]), rng.uniform(0, 0.01, k), z[:, 0], r11, r22,
+                             np.array([True, False, True]), True),
     }  # fmt: skip
 
 
