@@ -211,7 +211,7 @@ def _one_update(pso_enabled: bool, mode: str = "proposal", seed: int = 0):
     for j, m in enumerate(lms):
         d = m - truth[:2]
         obs.append(Obs(10 + j, False, float(np.hypot(*d)), float(np.arctan2(d[1], d[0]))))
-    ps.logw[:] = 0.0
+    ps.logw = np.zeros(ps.n)
     be.config = cfg.model_copy(update={"resample_threshold": 1e-9})  # look before resampling
     stats = be.update(1, 0.0, obs)
     return be.robot_estimate(1, 0.0), stats

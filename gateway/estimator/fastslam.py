@@ -177,20 +177,38 @@ class RobotPoses:
 @dataclass
 class TeamMap:
     """The particles' shared weights and maps: ``lm_mu[i, s]`` is landmark slot ``s`` of
-    particle ``i`` (world frame, m)."""
+    particle ``i`` (world frame, m). ``logw`` (N,) is replaced, never written in place (it is
+    read-only), so the normalised weights are computed once per change (``weights``)."""
 
-    logw: np.ndarray  # (N,)
+    _logw: np.ndarray  # (N,)
     lm_mu: np.ndarray  # (N,L,2)
     lm_P: np.ndarray  # (N,L,2,2)
     slots: dict[int, int] = field(default_factory=dict)
+    _w: np.ndarray | None = field(default=None, repr=False)  # weights() of the current logw
+
+    def __post_init__(self) -> None:
+        self.logw = self._logw
+
+    @property
+    def logw(self) -> np.ndarray:
+        return self._logw
+
+    @logw.setter
+    def logw(self, value: np.ndarray) -> None:
+        value.flags.writeable = False
+        self._logw, self._w = value, None
 
     @property
     def n(self) -> int:
-        return self.logw.shape[0]
+        return self._logw.shape[0]
 
     def weights(self) -> np.ndarray:
-        w = np.exp(self.logw - self.logw.max())
-        return w / w.sum()
+        """The normalised weights (N,), read-only."""
+        if self._w is None:
+            w = np.exp(self._logw - self._logw.max())
+            self._w = w / w.sum()
+            self._w.flags.writeable = False
+        return self._w
 
     def slot(self, lm: int) -> int:
         s = self.slots.get(lm)
@@ -360,7 +378,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         if bad.any():  # a degenerate geometry: such particles lose their weight, not the filter
             dlogw = np.where(bad, -np.inf, dlogw) if not bad.all() else np.zeros_like(dlogw)
             stats.rejected += int(bad.sum())
-        tm.logw += dlogw
+        tm.logw = tm.logw + dlogw
         if seen:
             self._update_landmarks(x, seen, seen_z)
         rp.xbar = x

@@ -83,7 +83,7 @@ class RangeOnlyParticles:
         if bad.any():
             dlogw = np.where(bad, -np.inf, dlogw) if not bad.all() else np.zeros_like(dlogw)
             stats.rejected += int(bad.sum())
-        tm.logw += dlogw
+        tm.logw = tm.logw + dlogw
         if mapped:
             self._range_update_mapped(x, mapped)
         w = tm.weights()
