@@ -185,6 +185,7 @@ class TeamMap:
     lm_P: np.ndarray  # (N,L,2,2)
     slots: dict[int, int] = field(default_factory=dict)
     _w: np.ndarray | None = field(default=None, repr=False)  # weights() of the current logw
+    _n_eff: float = field(default=0.0, repr=False)  # n_eff() of the current logw
 
     def __post_init__(self) -> None:
         self.logw = self._logw
@@ -208,7 +209,13 @@ class TeamMap:
             w = np.exp(self._logw - self._logw.max())
             self._w = w / w.sum()
             self._w.flags.writeable = False
+            self._n_eff = float(1.0 / np.sum(self._w * self._w))
         return self._w
+
+    def n_eff(self) -> float:
+        """The effective sample size ``1 / sum w^2`` of the normalised weights."""
+        self.weights()
+        return self._n_eff
 
     def slot(self, lm: int) -> int:
         s = self.slots.get(lm)
@@ -304,21 +311,23 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         plus each particle's own Gaussian, eq. 18-19) of several robots in one pass."""
         if not rids:
             return {}
-        for r in rids:
-            self._flush(self.poses[r])
+        poses = [self.poses[r] for r in rids]
+        for rp in poses:
+            self._flush(rp)
         w = self.team.weights()
         mean, cov = np.empty((len(rids), 3)), np.empty((len(rids), 3, 3))
-        for k, r in enumerate(rids):  # one compiled pass over the particles per robot
-            kernels.pose_mixture(w, self.poses[r].xbar, self.poses[r].sigma, mean[k], cov[k])
+        for k, rp in enumerate(poses):  # one compiled pass over the particles per robot
+            kernels.pose_mixture(w, rp.xbar, rp.sigma, mean[k], cov[k])
         if self.config.map_consider:
-            extra = np.array([self.consider.robot_var.get(r, 0.0) for r in rids])
+            robot_var = self.consider.robot_var
+            extra = np.array([robot_var.get(r, 0.0) for r in rids])
             cov[:, 0, 0] += extra
             cov[:, 1, 1] += extra
-        gap_served([self.poses[r] for r in rids], mean, cov, self.config)
-        n_eff = float(1.0 / np.sum(w * w))
+        gap_served(poses, mean, cov, self.config)
+        n_eff = self.team.n_eff()
         return {
-            r: RobotEstimate(r, self.poses[r].t, mean[k], cov[k], n_eff, self.poses[r].updates)
-            for k, r in enumerate(rids)
+            r: RobotEstimate(r, rp.t, mean[k], cov[k], n_eff, rp.updates)
+            for k, (r, rp) in enumerate(zip(rids, poses, strict=True))
         }
 
     def landmarks(self, ids: list[int] | None = None) -> dict[int, tuple[np.ndarray, np.ndarray]]:
@@ -395,7 +404,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         for o in rb_obs:
             self._condition_observed_robot(self.poses[o.subject], x, o)
         rp.updates += 1
-        stats.resampled, stats.n_eff = self._maybe_resample(rp.rng, w)
+        stats.resampled, stats.n_eff = self._maybe_resample(rp.rng)
         return stats
 
     def _sample_pose(
@@ -472,14 +481,10 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             self.robot_sensor.gate_nis,
         )  # fmt: skip
 
-    def _maybe_resample(
-        self, rng: np.random.Generator, w: np.ndarray | None = None
-    ) -> tuple[bool, float]:
-        """Resample when N_eff is low (``w``: the current normalised weights, if known);
-        returns (resampled, N_eff)."""
+    def _maybe_resample(self, rng: np.random.Generator) -> tuple[bool, float]:
+        """Resample when N_eff is low; returns (resampled, N_eff)."""
         tm = self.team
-        w = tm.weights() if w is None else w
-        n_eff = float(1.0 / np.sum(w * w))
+        w, n_eff = tm.weights(), tm.n_eff()
         if n_eff >= self.config.resample_threshold * tm.n:
             return False, n_eff
         idx = low_variance_indices(w, rng)
