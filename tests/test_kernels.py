@@ -269,3 +269,16 @@ def test_consider_sightings_are_the_numpy_formulas_bit_for_bit(independent: bool
         for a, b in zip(got, want, strict=True):
             np.testing.assert_array_equal(a, b)
         assert (np.isnan(mean) and ref is None) or mean == ref, (frame, mean, ref)
+
+
+def test_a_placements_inherited_variance_is_the_numpy_formula_bit_for_bit() -> None:
+    """``kernels.placement_var`` against ``trace(J P J^T) / 2`` as numpy writes it, exactly."""
+    A = RNG.normal(0, 0.1, (3, 3))
+    P = A @ A.T
+    r, b = RNG.uniform(0.2, 8.0, 9), RNG.uniform(-3, 3, 9)
+    heading = 2.7
+    phi = heading + b
+    jx, jy = -r * np.sin(phi), r * np.cos(phi)
+    xx = P[0, 0] + 2.0 * jx * P[0, 2] + jx * jx * P[2, 2]
+    yy = P[1, 1] + 2.0 * jy * P[1, 2] + jy * jy * P[2, 2]
+    np.testing.assert_array_equal(kernels.placement_var(P, heading, r, b), 0.5 * (xx + yy))

@@ -132,6 +132,7 @@ def _kernel_inputs(rng) -> dict[str, tuple]:
         "consider_sighted": (np.full(4, 0.1), np.full(4, 2.0), np.full(4, 50.0),
                              np.array([1, 3, 1]), rng.uniform(0, 0.01, k), z[:, 0], r11, r22,
                              np.array([True, False, True]), True),
+        "placement_var": (sigma[0], 0.4, z[:, 0], z[:, 1]),
     }  # fmt: skip
 
 

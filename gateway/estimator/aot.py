@@ -50,6 +50,7 @@ SIGNATURES: dict[str, tuple[str, ...]] = {
     "pose_mixture": ("A1", "A2", "A3", "A1", "A2"),
     "gather_targets": ("A3", "A4", "I1"),
     "consider_sighted": (*["A1"] * 3, "I1", *["A1"] * 4, "B1", "b1"),
+    "placement_var": ("A2", "f8", "A1", "A1"),
 }
 # kernels_range's: targets mu (N,K,B,2) "A4", p11/p12/p22/lw (N,K,B) "A3"; readings z, var
 # "A1", space "I1" (0 m, 1 log m), kb "A1" (bearing scale), rob "A1" ([kind, a, b, c_max]).

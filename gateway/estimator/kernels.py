@@ -571,3 +571,19 @@ def consider_sighted(sd_sum, weight, info, idx, var, r, r11, r22, placed, indepe
             acc += q * q + 1.0 / info[s]
             m += 1
     return acc / m if m else math.nan
+
+
+@njit(**KERNEL_OPTIONS)
+def placement_var(pose_cov, heading, r, b):
+    """``map_consider.placement_var``: per-axis variance (m^2, (K,)) that sightings at ranges
+    ``r`` (m) and bearings ``b`` (rad) inherit from an observer at ``heading`` (rad) with pose
+    covariance ``pose_cov`` (3,3): ``trace(J P J^T) / 2``, ``J = [I, r (-sin phi, cos phi)]``,
+    ``phi = heading + b``."""
+    out = np.empty(r.shape[0])
+    for j in range(r.shape[0]):
+        phi = heading + b[j]
+        jx, jy = -r[j] * math.sin(phi), r[j] * math.cos(phi)
+        xx = pose_cov[0, 0] + 2.0 * jx * pose_cov[0, 2] + jx * jx * pose_cov[2, 2]
+        yy = pose_cov[1, 1] + 2.0 * jy * pose_cov[1, 2] + jy * jy * pose_cov[2, 2]
+        out[j] = 0.5 * (xx + yy)
+    return out

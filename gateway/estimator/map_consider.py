@@ -143,13 +143,9 @@ def placement_var(pose_cov: np.ndarray, heading: float, r: np.ndarray, b: np.nda
     """Per-axis variance (m^2, (K,)) that sightings at ranges ``r`` (m) and bearings ``b``
     (rad) inherit from an observer at heading ``heading`` (rad) with pose covariance
     ``pose_cov`` (3,3; m^2, m rad, rad^2): ``trace(J P J^T) / 2``,
-    ``J = [I, r (-sin phi, cos phi)]``, ``phi = heading + b``."""
-    phi = heading + b
-    jx, jy = -r * np.sin(phi), r * np.cos(phi)
-    P = pose_cov
-    xx = P[0, 0] + 2.0 * jx * P[0, 2] + jx * jx * P[2, 2]
-    yy = P[1, 1] + 2.0 * jy * P[1, 2] + jy * jy * P[2, 2]
-    return 0.5 * (xx + yy)
+    ``J = [I, r (-sin phi, cos phi)]``, ``phi = heading + b`` (one compiled pass)."""
+    f = np.asarray
+    return kernels.placement_var(f(pose_cov, float), float(heading), f(r, float), f(b, float))
 
 
 def observer_cov(prior_xy_cov: np.ndarray, posterior_heading_var: float) -> np.ndarray:
