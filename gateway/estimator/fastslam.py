@@ -145,7 +145,8 @@ class RobotPoses:
         """The arrays brought to the lineage's current generation."""
         if self.gen != self.lineage.gen:
             idx = self.lineage.since(self.gen)
-            self._xbar, self._sigma = self._xbar[idx], self._sigma[idx]
+            self._xbar = np.take(self._xbar, idx, axis=0)
+            self._sigma = np.take(self._sigma, idx, axis=0)
             self.gen = self.lineage.gen
 
     def rebind(self, lineage: Lineage) -> None:
@@ -391,7 +392,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         if seen:
             self._update_landmarks(x, seen, seen_z)
         rp.xbar = x
-        rp.sigma = np.zeros_like(rp.sigma)
+        rp.sigma = np.zeros((x.shape[0], 3, 3))
         w = tm.weights()  # after the frame's weights, before a resampling
         if lm_z is not None:
             assert prior_xy_cov is not None
