@@ -282,3 +282,18 @@ def test_a_placements_inherited_variance_is_the_numpy_formula_bit_for_bit() -> N
     xx = P[0, 0] + 2.0 * jx * P[0, 2] + jx * jx * P[2, 2]
     yy = P[1, 1] + 2.0 * jy * P[1, 2] + jy * jy * P[2, 2]
     np.testing.assert_array_equal(kernels.placement_var(P, heading, r, b), 0.5 * (xx + yy))
+
+
+def test_following_a_lineage_is_one_index_copy_per_resampling() -> None:
+    """``kernels.follow_lineage`` over resamplings ``start..stop-1`` equals indexing the
+    arrays by each resampling's indices in turn, oldest first."""
+    n = 11
+    steps = RNG.integers(0, n, (6, n))
+    xbar, sigma = RNG.normal(0, 1, (n, 3)), RNG.normal(0, 1, (n, 3, 3))
+    for start, stop in ((0, 6), (2, 5), (4, 4)):
+        x, s = kernels.follow_lineage(steps, start, stop, xbar, sigma)
+        want_x, want_s = xbar, sigma
+        for k in range(start, stop):
+            want_x, want_s = want_x[steps[k]], want_s[steps[k]]
+        np.testing.assert_array_equal(x, want_x)
+        np.testing.assert_array_equal(s, want_s)

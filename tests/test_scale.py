@@ -133,6 +133,7 @@ def _kernel_inputs(rng) -> dict[str, tuple]:
                              np.array([1, 3, 1]), rng.uniform(0, 0.01, k), z[:, 0], r11, r22,
                              np.array([True, False, True]), True),
         "placement_var": (sigma[0], 0.4, z[:, 0], z[:, 1]),
+        "follow_lineage": (rng.integers(0, n, (4, n)), 1, 4, wide, sigma),
     }  # fmt: skip
 
 

@@ -32,7 +32,7 @@ KERNELS_RANGE_SOURCE = Path(__file__).with_name("kernels_range.py")
 RANGE_PREFIX = "range_"  # the library's name of kernels_range.<name> is range_<name>
 
 # name -> argument types, in numba's type notation (built in ``_signatures``).
-# "A2" = float64 array of 2 dimensions, any layout; "I1" int64 array; "f8", "i8" scalars;
+# "A2" = float64 array of 2 dimensions, any layout; "I1", "I2" int64 arrays; "f8", "i8" scalars;
 # "T10" the 10-float tuple of path moments; "B1" a bool array, "b1" a bool.
 SIGNATURES: dict[str, tuple[str, ...]] = {
     "loglik": ("A2", "A3", "A2", "A2", "A2", "A2", "A1", "A1", "f8"),
@@ -51,6 +51,7 @@ SIGNATURES: dict[str, tuple[str, ...]] = {
     "gather_targets": ("A3", "A4", "I1"),
     "consider_sighted": (*["A1"] * 3, "I1", *["A1"] * 4, "B1", "b1"),
     "placement_var": ("A2", "f8", "A1", "A1"),
+    "follow_lineage": ("I2", "i8", "i8", "A2", "A3"),
 }
 # kernels_range's: targets mu (N,K,B,2) "A4", p11/p12/p22/lw (N,K,B) "A3"; readings z, var
 # "A1", space "I1" (0 m, 1 log m), kb "A1" (bearing scale), rob "A1" ([kind, a, b, c_max]).
@@ -123,6 +124,7 @@ def _signatures(table_of: dict[str, tuple[str, ...]]) -> dict[str, tuple[object,
         "i8": i8,
         "T10": types.UniTuple(f8, 10),
         "I1": types.Array(i8, 1, "A"),
+        "I2": types.Array(i8, 2, "A"),
         "B1": types.Array(types.boolean, 1, "A"),
         "b1": types.boolean,
         **{f"A{d}": types.Array(f8, d, "A") for d in (1, 2, 3, 4)},

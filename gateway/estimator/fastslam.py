@@ -98,30 +98,34 @@ class Lineage:
     index copy by the composed indices, the same values as one copy per resampling) when the
     robot is next read or written (:class:`RobotPoses`)."""
 
-    def __init__(self) -> None:
+    def __init__(self, n: int, depth: int = LINEAGE_STEPS) -> None:
+        """A lineage of a set of ``n`` particles keeping up to ``depth`` resamplings."""
         self.base = 0
-        self.steps: list[np.ndarray] = []
+        self.count = 0
+        self.steps = np.zeros((depth, n), dtype=np.int64)
 
     @property
     def gen(self) -> int:
         """The set's current generation (resamplings so far)."""
-        return self.base + len(self.steps)
+        return self.base + self.count
+
+    @property
+    def full(self) -> bool:
+        return self.count == self.steps.shape[0]
 
     def record(self, idx: np.ndarray) -> None:
-        self.steps.append(idx)
+        self.steps[self.count] = idx
+        self.count += 1
 
-    def since(self, gen: int) -> np.ndarray:
-        """Indices (N,) of the current particles into generation ``gen``'s (``gen`` older than
-        the current one): ``A_now = A_gen[since(gen)]``."""
-        steps = self.steps[gen - self.base :]
-        c = steps[-1]
-        for s in reversed(steps[:-1]):
-            c = s[c]
-        return c
+    def follow(self, gen: int, xbar: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Arrays of generation ``gen`` (at least ``base``) brought to the current one: each
+        current particle's ancestor in ``gen`` through the recorded indices, copied (one
+        compiled pass, ``kernels.follow_lineage``)."""
+        return kernels.follow_lineage(self.steps, gen - self.base, self.count, xbar, sigma)
 
     def restart(self) -> None:
         """Forget the history (every robot following it is at the current generation)."""
-        self.base, self.steps = self.gen, []
+        self.base, self.count = self.gen, 0
 
 
 @dataclass
@@ -132,21 +136,19 @@ class RobotPoses:
 
     _xbar: np.ndarray
     _sigma: np.ndarray
+    lineage: Lineage
     pending: list[tuple[float, float, float]] = field(default_factory=list)
     t: float = 0.0
     updates: int = 0
     roughen_until: float = -np.inf  # robot clock (s) until which resampling regularizes it
     gap_posterior: GapPosterior | None = None  # the served covariance's floor after a gap
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
-    lineage: Lineage = field(default_factory=Lineage)
     gen: int = 0  # the lineage's generation the arrays are at
 
     def sync(self) -> None:
         """The arrays brought to the lineage's current generation."""
         if self.gen != self.lineage.gen:
-            idx = self.lineage.since(self.gen)
-            self._xbar = np.take(self._xbar, idx, axis=0)
-            self._sigma = np.take(self._sigma, idx, axis=0)
+            self._xbar, self._sigma = self.lineage.follow(self.gen, self._xbar, self._sigma)
             self.gen = self.lineage.gen
 
     def rebind(self, lineage: Lineage) -> None:
@@ -246,7 +248,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         self.roughenings = 0  # robots' pose sets regularized (jittered) at a resampling
         self.consider = MapConsider()
         self.rings = RingMap()
-        self.lineage = Lineage()  # the set's resamplings, which the robots' arrays follow
+        self.lineage = Lineage(n)  # the set's resamplings, which the robots' arrays follow
 
     # --- robots and motion -------------------------------------------------------------
     def _robot_ids(self) -> list[int]:
@@ -259,9 +261,9 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         self.poses[rid] = RobotPoses(
             np.tile(np.asarray(pose, float), (n, 1)),
             np.tile(np.asarray(cov, float), (n, 1, 1)),
+            self.lineage,
             t=t,
             rng=np.random.default_rng([self.config.seed, rid]),
-            lineage=self.lineage,
             gen=self.lineage.gen,
         )
 
@@ -494,7 +496,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         rough = [rp for rp in self.poses.values() if rp.t <= rp.roughen_until] if few else []
         before = [rp.xbar for rp in rough]  # their poses before this resampling
         # Every robot's arrays follow the indices when next used (Lineage).
-        if len(self.lineage.steps) >= LINEAGE_STEPS:
+        if self.lineage.full:
             for rp in self.poses.values():
                 rp.sync()
             self.lineage.restart()

@@ -587,3 +587,24 @@ def placement_var(pose_cov, heading, r, b):
         yy = pose_cov[1, 1] + 2.0 * jy * pose_cov[1, 2] + jy * jy * pose_cov[2, 2]
         out[j] = 0.5 * (xx + yy)
     return out
+
+
+@njit(**KERNEL_OPTIONS)
+def follow_lineage(steps, start, stop, xbar, sigma):
+    """A robot's pose arrays ``xbar (N,3)``, ``sigma (N,3,3)`` of an older generation copied
+    to the current one: ``steps[k] (N,)`` are the indices of resampling ``k``'s particles into
+    the previous generation's, rows ``start`` to ``stop - 1`` the resamplings since; particle
+    ``i`` takes its ancestor through them, newest first (the values of one index copy per
+    resampling)."""
+    n = xbar.shape[0]
+    x = np.empty((n, 3))
+    s = np.empty((n, 3, 3))
+    for i in range(n):
+        j = i
+        for k in range(stop - 1, start - 1, -1):
+            j = steps[k, j]
+        for a in range(3):
+            x[i, a] = xbar[j, a]
+            for b in range(3):
+                s[i, a, b] = sigma[j, a, b]
+    return x, s
