@@ -107,9 +107,14 @@ class CommandRun:
     start: int = 0
     after_loss: bool = False
     stop: int | None = None
+    times: tuple[float, ...] | None = None  # every command's t (None: taken from them)
 
     def end(self) -> int:
         return len(self.commands) if self.stop is None else self.stop
+
+    def all_times(self) -> tuple[float, ...]:
+        """Every command's time (s), the run's whole ``commands``."""
+        return self.times if self.times is not None else tuple(c[0] for c in self.commands)
 
 
 Released = Odometry | Observations | Ranges | Reboot | CommandRun
@@ -120,22 +125,22 @@ def _priority(event: Released) -> int:
     return 1 if isinstance(event, Observations | Ranges) else 0
 
 
-def _parts(event: Released) -> list[float] | None:
+def _parts(event: Released) -> tuple[float, ...] | None:
     """The times (s) of a command run's commands still to release; None for other events."""
     if not isinstance(event, CommandRun):
         return None
-    return [c[0] for c in event.commands[event.start : event.end()]]
+    return event.all_times()[event.start : event.end()]
 
 
 def _split(event: Released, n: int) -> tuple[Released, Released | None]:
     """A command run's next ``n`` commands now, the rest (None: none left)."""
     assert isinstance(event, CommandRun)
-    i, end, cmds = event.start, event.end(), event.commands
+    i, end, cmds, times = event.start, event.end(), event.commands, event.all_times()
     stop = min(i + n, end)
-    now = CommandRun(event.t, event.robot, cmds, i, event.after_loss, stop)
+    now = CommandRun(event.t, event.robot, cmds, i, event.after_loss, stop, times)
     if stop == end:
         return now, None
-    return now, CommandRun(cmds[stop][0], event.robot, cmds, stop, False, event.stop)
+    return now, CommandRun(times[stop], event.robot, cmds, stop, False, event.stop, times)
 
 
 Command = tuple[float, float]  # (v m/s, w rad/s)
@@ -423,7 +428,8 @@ class StreamingEstimator:
             return
         d = self.config.motion.command_delay_s
         cmds = tuple((t + d, v, w) for t, v, w in cmds) if d else cmds
-        run = CommandRun(cmds[0][0], robot, cmds, 0, after_loss)
+        times = tuple(c[0] for c in cmds)
+        run = CommandRun(times[0], robot, cmds, 0, after_loss, None, times)
         self._take_all(self.buffer.push(run, at))
 
     def oldest_held_time(self) -> float:
