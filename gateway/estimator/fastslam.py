@@ -85,39 +85,140 @@ from gateway.estimator.range_map import RingMap
 
 SIGMA_FLOOR = np.diag([1e-6, 1e-6, 1e-6])  # keeps a just-updated particle's Gaussian invertible
 TARGET_FLOOR = 1e-8  # m^2 added to a robot target's position covariance
+LINEAGE_STEPS = 64  # resamplings a lineage keeps before every robot is brought up to date
+
+
+class Lineage:
+    """The resamplings of one particle set since a generation ``base``: ``steps[k]`` (N,) are
+    the indices of generation ``base + k + 1``'s particles into generation ``base + k``'s.
+
+    A resampling copies every robot's pose arrays by its indices; with hundreds of robots in
+    one set most of them are not touched before the next one. So a robot's arrays follow the
+    set lazily: they stay as they were at their generation, and are brought up to date (one
+    index copy by the composed indices, the same values as one copy per resampling) when the
+    robot is next read or written (:class:`RobotPoses`)."""
+
+    def __init__(self, n: int, depth: int = LINEAGE_STEPS) -> None:
+        """A lineage of a set of ``n`` particles keeping up to ``depth`` resamplings."""
+        self.base = 0
+        self.count = 0
+        self.steps = np.zeros((depth, n), dtype=np.int64)
+
+    @property
+    def gen(self) -> int:
+        """The set's current generation (resamplings so far)."""
+        return self.base + self.count
+
+    @property
+    def full(self) -> bool:
+        return self.count == self.steps.shape[0]
+
+    def record(self, idx: np.ndarray) -> None:
+        self.steps[self.count] = idx
+        self.count += 1
+
+    def follow(self, gen: int, xbar: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Arrays of generation ``gen`` (at least ``base``) brought to the current one: each
+        current particle's ancestor in ``gen`` through the recorded indices, copied (one
+        compiled pass, ``kernels.follow_lineage``)."""
+        return kernels.follow_lineage(self.steps, gen - self.base, self.count, xbar, sigma)
+
+    def restart(self) -> None:
+        """Forget the history (every robot following it is at the current generation)."""
+        self.base, self.count = self.gen, 0
 
 
 @dataclass
 class RobotPoses:
-    """One robot's pose in every team particle (first axis: the particle)."""
+    """One robot's pose in every team particle (first axis: the particle): ``xbar`` (N,3;
+    world frame, m, m, rad) and ``sigma`` (N,3,3), read and written as attributes; they follow
+    the set's ``lineage`` (its resamplings) when read or written."""
 
-    xbar: np.ndarray  # (N,3) world frame, m, m, rad
-    sigma: np.ndarray  # (N,3,3)
+    _xbar: np.ndarray
+    _sigma: np.ndarray
+    lineage: Lineage
     pending: list[tuple[float, float, float]] = field(default_factory=list)
     t: float = 0.0
     updates: int = 0
     roughen_until: float = -np.inf  # robot clock (s) until which resampling regularizes it
     gap_posterior: GapPosterior | None = None  # the served covariance's floor after a gap
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
+    gen: int = 0  # the lineage's generation the arrays are at
+
+    def sync(self) -> None:
+        """The arrays brought to the lineage's current generation."""
+        if self.gen != self.lineage.gen:
+            self._xbar, self._sigma = self.lineage.follow(self.gen, self._xbar, self._sigma)
+            self.gen = self.lineage.gen
+
+    def rebind(self, lineage: Lineage) -> None:
+        """Follow another set's ``lineage`` from now on (the arrays as they are now)."""
+        self.sync()
+        self.lineage, self.gen = lineage, lineage.gen
+
+    @property
+    def xbar(self) -> np.ndarray:
+        self.sync()
+        return self._xbar
+
+    @xbar.setter
+    def xbar(self, value: np.ndarray) -> None:
+        self.sync()
+        self._xbar = value
+
+    @property
+    def sigma(self) -> np.ndarray:
+        self.sync()
+        return self._sigma
+
+    @sigma.setter
+    def sigma(self, value: np.ndarray) -> None:
+        self.sync()
+        self._sigma = value
 
 
 @dataclass
 class TeamMap:
     """The particles' shared weights and maps: ``lm_mu[i, s]`` is landmark slot ``s`` of
-    particle ``i`` (world frame, m)."""
+    particle ``i`` (world frame, m). ``logw`` (N,) is replaced, never written in place (it is
+    read-only), so the normalised weights are computed once per change (``weights``)."""
 
-    logw: np.ndarray  # (N,)
+    _logw: np.ndarray  # (N,)
     lm_mu: np.ndarray  # (N,L,2)
     lm_P: np.ndarray  # (N,L,2,2)
     slots: dict[int, int] = field(default_factory=dict)
+    _w: np.ndarray | None = field(default=None, repr=False)  # weights() of the current logw
+    _n_eff: float = field(default=0.0, repr=False)  # n_eff() of the current logw
+
+    def __post_init__(self) -> None:
+        self.logw = self._logw
+
+    @property
+    def logw(self) -> np.ndarray:
+        return self._logw
+
+    @logw.setter
+    def logw(self, value: np.ndarray) -> None:
+        value.flags.writeable = False
+        self._logw, self._w = value, None
 
     @property
     def n(self) -> int:
-        return self.logw.shape[0]
+        return self._logw.shape[0]
 
     def weights(self) -> np.ndarray:
-        w = np.exp(self.logw - self.logw.max())
-        return w / w.sum()
+        """The normalised weights (N,), read-only."""
+        if self._w is None:
+            w = np.exp(self._logw - self._logw.max())
+            self._w = w / w.sum()
+            self._w.flags.writeable = False
+            self._n_eff = float(1.0 / np.sum(self._w * self._w))
+        return self._w
+
+    def n_eff(self) -> float:
+        """The effective sample size ``1 / sum w^2`` of the normalised weights."""
+        self.weights()
+        return self._n_eff
 
     def slot(self, lm: int) -> int:
         s = self.slots.get(lm)
@@ -147,6 +248,7 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         self.roughenings = 0  # robots' pose sets regularized (jittered) at a resampling
         self.consider = MapConsider()
         self.rings = RingMap()
+        self.lineage = Lineage(n)  # the set's resamplings, which the robots' arrays follow
 
     # --- robots and motion -------------------------------------------------------------
     def _robot_ids(self) -> list[int]:
@@ -159,8 +261,10 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         self.poses[rid] = RobotPoses(
             np.tile(np.asarray(pose, float), (n, 1)),
             np.tile(np.asarray(cov, float), (n, 1, 1)),
+            self.lineage,
             t=t,
             rng=np.random.default_rng([self.config.seed, rid]),
+            gen=self.lineage.gen,
         )
 
     def reset_robot(self, rid: int, t: float, pose: np.ndarray, cov: np.ndarray) -> None:
@@ -210,21 +314,23 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         plus each particle's own Gaussian, eq. 18-19) of several robots in one pass."""
         if not rids:
             return {}
-        for r in rids:
-            self._flush(self.poses[r])
+        poses = [self.poses[r] for r in rids]
+        for rp in poses:
+            self._flush(rp)
         w = self.team.weights()
         mean, cov = np.empty((len(rids), 3)), np.empty((len(rids), 3, 3))
-        for k, r in enumerate(rids):  # one compiled pass over the particles per robot
-            kernels.pose_mixture(w, self.poses[r].xbar, self.poses[r].sigma, mean[k], cov[k])
+        for k, rp in enumerate(poses):  # one compiled pass over the particles per robot
+            kernels.pose_mixture(w, rp.xbar, rp.sigma, mean[k], cov[k])
         if self.config.map_consider:
-            extra = np.array([self.consider.robot_var.get(r, 0.0) for r in rids])
+            robot_var = self.consider.robot_var
+            extra = np.array([robot_var.get(r, 0.0) for r in rids])
             cov[:, 0, 0] += extra
             cov[:, 1, 1] += extra
-        gap_served([self.poses[r] for r in rids], mean, cov, self.config)
-        n_eff = float(1.0 / np.sum(w * w))
+        gap_served(poses, mean, cov, self.config)
+        n_eff = self.team.n_eff()
         return {
-            r: RobotEstimate(r, self.poses[r].t, mean[k], cov[k], n_eff, self.poses[r].updates)
-            for k, r in enumerate(rids)
+            r: RobotEstimate(r, rp.t, mean[k], cov[k], n_eff, rp.updates)
+            for k, (r, rp) in enumerate(zip(rids, poses, strict=True))
         }
 
     def landmarks(self, ids: list[int] | None = None) -> dict[int, tuple[np.ndarray, np.ndarray]]:
@@ -269,67 +375,40 @@ class ParticleBackend(RangeOnlyParticles, Backend):
             )
         for o in rb_obs:
             self._flush(self.poses[o.subject])
-        seen = [o for o in lm_obs if o.subject in tm.slots]
-        new = [o for o in lm_obs if o.subject not in tm.slots]
-        # A landmark seen twice in one batch: the second sighting waits for the next pass.
-        seen, later = _unique_subjects(seen)
-        new, later_new = _unique_subjects(new)
-        prior_xy_cov = position_mixture_cov(rp, tm.weights()) if lm_obs else None
-        seen_z = obs_arrays(seen, self.config.sensor) if seen else None  # (z, r11, r22)
-        targets = self._targets(seen, seen_z, rb_obs)
+        # The landmark sightings' measurements once (z, r11, r22), and which rows are mapped
+        # landmarks, new ones, and repeats: a landmark seen twice in one batch takes the
+        # second sighting after the first.
+        lm_z = obs_arrays(lm_obs, self.config.sensor) if lm_obs else None
+        seen_i, later_i, new_i = _landmark_rows(lm_obs, tm.slots)
+        seen = [lm_obs[i] for i in seen_i]
+        seen_z = _rows(lm_z, seen_i)
+        prior_xy_cov = mixture(rp, tm.weights())[1][:2, :2] if lm_obs else None
+        targets = frame_targets(self, seen, seen_z, rb_obs)
         observe_gap_posterior(self, rp, seen, seen_z, rb_obs)
         x, dlogw = self._sample_pose(rp, targets, stats)
         bad = ~np.isfinite(dlogw)
         if bad.any():  # a degenerate geometry: such particles lose their weight, not the filter
             dlogw = np.where(bad, -np.inf, dlogw) if not bad.all() else np.zeros_like(dlogw)
             stats.rejected += int(bad.sum())
-        tm.logw += dlogw
+        tm.logw = tm.logw + dlogw
         if seen:
             self._update_landmarks(x, seen, seen_z)
         rp.xbar = x
-        rp.sigma = np.zeros_like(rp.sigma)
-        if prior_xy_cov is not None:
-            record_sightings(self, rid, rp, lm_obs, prior_xy_cov, {o.subject for o in seen})
-        for o in new:
-            self._init_landmark(x, o)
-        if later or later_new:
-            self._update_landmarks(x, later + later_new)
+        rp.sigma = np.zeros((x.shape[0], 3, 3))
+        w = tm.weights()  # after the frame's weights, before a resampling
+        if lm_z is not None:
+            assert prior_xy_cov is not None
+            mapped = {o.subject for o in seen}
+            record_sightings(self, rid, rp, lm_obs, lm_z, prior_xy_cov, mapped, w)
+        for i in new_i:
+            self._init_landmark(x, lm_obs[i], _rows(lm_z, [i]))
+        if later_i:
+            self._update_landmarks(x, [lm_obs[i] for i in later_i], _rows(lm_z, later_i))
         for o in rb_obs:
             self._condition_observed_robot(self.poses[o.subject], x, o)
         rp.updates += 1
         stats.resampled, stats.n_eff = self._maybe_resample(rp.rng)
         return stats
-
-    def _targets(
-        self, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None, rb_obs: list[Obs]
-    ) -> Targets | None:
-        if not seen and not rb_obs:
-            return None
-        tm = self.team
-        parts_mu, parts_P, zs, r11s, r22s = [], [], [], [], []
-        if seen:
-            idx = np.array([tm.slots[o.subject] for o in seen])
-            parts_mu.append(tm.lm_mu[:, idx])
-            parts_P.append(tm.lm_P[:, idx])
-            assert seen_z is not None
-            z, r11, r22 = seen_z
-            zs.append(z), r11s.append(r11), r22s.append(r22)
-        if rb_obs:
-            # Each particle's own pose of the observed robot (its Gaussian) is the target.
-            parts_mu.append(np.stack([self.poses[o.subject].xbar[:, :2] for o in rb_obs], 1))
-            P = np.stack([self.poses[o.subject].sigma[:, :2, :2] for o in rb_obs], 1)
-            parts_P.append(P + TARGET_FLOOR * np.eye(2))
-            z, r11, r22 = obs_arrays(rb_obs, self.robot_sensor)
-            zs.append(z), r11s.append(r11), r22s.append(r22)
-        cat = np.concatenate
-        return Targets.of(
-            cat(parts_mu, axis=1) if len(parts_mu) > 1 else parts_mu[0],
-            cat(parts_P, axis=1) if len(parts_P) > 1 else parts_P[0],
-            cat(zs),
-            cat(r11s),
-            cat(r22s),
-            self.config.sensor.gate_nis,
-        )
 
     def _sample_pose(
         self, rp: RobotPoses, tg: Targets | RangeTargets | None, stats: UpdateStats
@@ -377,10 +456,14 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         gate = self.config.sensor.gate_nis
         kernels.update_landmarks(x, tm.lm_mu, tm.lm_P, idx, z, r11, r22, gate)
 
-    def _init_landmark(self, x: np.ndarray, o: Obs) -> None:
+    def _init_landmark(
+        self, x: np.ndarray, o: Obs, oz: tuple[np.ndarray, ...] | None = None
+    ) -> None:
+        """A new landmark's EKF in every particle from the sighting ``o`` (its measurement
+        ``oz``, ``obs_arrays``' form) at the drawn poses ``x`` (N,3)."""
         tm = self.team
         s = tm.slot(o.subject)
-        z, r11, r22 = obs_arrays([o], self.config.sensor)
+        z, r11, r22 = oz or obs_arrays([o], self.config.sensor)
         r, b = z[0]
         phi = x[:, 2] + b
         c, sn = np.cos(phi), np.sin(phi)
@@ -402,21 +485,25 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         )  # fmt: skip
 
     def _maybe_resample(self, rng: np.random.Generator) -> tuple[bool, float]:
+        """Resample when N_eff is low; returns (resampled, N_eff)."""
         tm = self.team
-        w = tm.weights()
-        n_eff = float(1.0 / np.sum(w * w))
+        w, n_eff = tm.weights(), tm.n_eff()
         if n_eff >= self.config.resample_threshold * tm.n:
             return False, n_eff
         idx = low_variance_indices(w, rng)
         # Regularized resampling where the set degenerated on a robot's post-gap posterior.
         few = np.unique(idx).size < self.config.roughen_distinct_fraction * tm.n
-        for rp in self.poses.values():
-            before = rp.xbar
-            rp.xbar, rp.sigma = rp.xbar[idx], rp.sigma[idx]
-            if few and rp.t <= rp.roughen_until:
-                scale = self.config.roughen_bandwidth_scale
-                rp.xbar = roughened(before, rp.xbar, w, scale, rp.rng)
-                self.roughenings += 1
+        rough = [rp for rp in self.poses.values() if rp.t <= rp.roughen_until] if few else []
+        before = [rp.xbar for rp in rough]  # their poses before this resampling
+        # Every robot's arrays follow the indices when next used (Lineage).
+        if self.lineage.full:
+            for rp in self.poses.values():
+                rp.sync()
+            self.lineage.restart()
+        self.lineage.record(idx)
+        for rp, b in zip(rough, before, strict=True):
+            rp.xbar = roughened(b, rp.xbar, w, self.config.roughen_bandwidth_scale, rp.rng)
+            self.roughenings += 1
         tm.lm_mu, tm.lm_P = tm.lm_mu[idx], tm.lm_P[idx]
         self.rings.resample(idx)
         tm.logw = np.zeros(tm.n)
@@ -424,36 +511,78 @@ class ParticleBackend(RangeOnlyParticles, Backend):
         return True, n_eff
 
 
+def frame_targets(
+    be: ParticleBackend, seen: list[Obs], seen_z: tuple[np.ndarray, ...] | None,
+    rb_obs: list[Obs],
+) -> Targets | None:  # fmt: skip
+    """A frame's targets in every particle of ``be``: the mapped landmarks ``seen`` (measurements
+    ``seen_z``), then the robots ``rb_obs``; None for none."""
+    if not seen and not rb_obs:
+        return None
+    tm = be.team
+    parts: list[tuple[np.ndarray, ...]] = []  # (mu, p11, p12, p22) of each kind
+    zs, r11s, r22s = [], [], []
+    if seen:
+        idx = np.array([tm.slots[o.subject] for o in seen], dtype=np.int64)
+        parts.append(kernels.gather_targets(tm.lm_mu, tm.lm_P, idx))
+        assert seen_z is not None
+        z, r11, r22 = seen_z
+        zs.append(z), r11s.append(r11), r22s.append(r22)
+    if rb_obs:
+        # Each particle's own pose of the observed robot (its Gaussian) is the target.
+        mu = np.stack([be.poses[o.subject].xbar[:, :2] for o in rb_obs], 1)
+        P = np.stack([be.poses[o.subject].sigma[:, :2, :2] for o in rb_obs], 1)
+        P = P + TARGET_FLOOR * np.eye(2)
+        parts.append((mu, P[..., 0, 0], P[..., 0, 1], P[..., 1, 1]))
+        z, r11, r22 = obs_arrays(rb_obs, be.robot_sensor)
+        zs.append(z), r11s.append(r11), r22s.append(r22)
+    if len(parts) == 1:
+        mu, p11, p12, p22 = parts[0]
+        z, r11, r22 = zs[0], r11s[0], r22s[0]
+    else:
+        mu, p11, p12, p22 = (np.concatenate(a, axis=1) for a in zip(*parts, strict=True))
+        z, r11, r22 = np.concatenate(zs), np.concatenate(r11s), np.concatenate(r22s)
+    c = np.ascontiguousarray
+    gate = be.config.sensor.gate_nis
+    return Targets(c(mu), c(p11), c(p12), c(p22), c(z), c(r11), c(r22), gate)
+
+
+def mixture(rp: RobotPoses, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The robot's mixture mean (3,: m, m, circular-mean rad) and covariance (3,3: the
+    particles' spread about the mean, headings wrapped, plus their own Gaussians) under the
+    normalised weights ``w`` (N,), in one compiled pass."""
+    mean, cov = np.empty(3), np.empty((3, 3))
+    kernels.pose_mixture(w, rp.xbar, rp.sigma, mean, cov)
+    return mean, cov
+
+
 def position_mixture_cov(rp: RobotPoses, w: np.ndarray) -> np.ndarray:
     """The robot's x-y mixture covariance (2,2; m^2): the particles' spread about the
     weighted mean plus their own Gaussians."""
-    xy = rp.xbar[:, :2]
-    e = xy - w @ xy
-    return (e.T * w) @ e + np.tensordot(w, rp.sigma[:, :2, :2], 1)
+    return mixture(rp, w)[1][:2, :2]
 
 
 def heading_mixture(rp: RobotPoses, w: np.ndarray) -> tuple[float, float]:
     """The robot's circular-mean heading (rad) and mixture variance about it (rad^2)."""
-    th = rp.xbar[:, 2]
-    mean = float(np.arctan2(w @ np.sin(th), w @ np.cos(th)))
-    d = wrap(th - mean)
-    return mean, float(w @ (d * d) + w @ rp.sigma[:, 2, 2])
+    mean, cov = mixture(rp, w)
+    return float(mean[2]), float(cov[2, 2])
 
 
 def record_sightings(
-    be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs], prior_xy_cov: np.ndarray,
-    mapped: set[int],
+    be: ParticleBackend, rid: int, rp: RobotPoses, lm_obs: list[Obs],
+    lm_z: tuple[np.ndarray, ...], prior_xy_cov: np.ndarray, mapped: set[int], w: np.ndarray,
 ) -> None:  # fmt: skip
     """Feed :class:`MapConsider` with a frame's landmark sightings by robot ``rid``, just
-    updated: what each placement inherits from the observer's persistent pose error
+    updated (their measurements ``lm_z``, ``obs_arrays``' form; ``w`` the weights after the
+    update): what each placement inherits from the observer's persistent pose error
     (:func:`map_consider.observer_cov`: the x-y mixture covariance ``prior_xy_cov`` before the
     update, the heading variance after it), the measurement variances, and which landmarks
     were ``mapped`` before the frame (the robot's pose rests on those). A robot with a live
     post-gap Gaussian is being re-found: its error beyond the landmark's is a new one,
     independent of the error its sightings carried before the gap (``MapConsider.sighted``'s
     ``independent``)."""
-    z, r11, r22 = obs_arrays(lm_obs, be.config.sensor)
-    heading, heading_var = heading_mixture(rp, be.team.weights())
+    z, r11, r22 = lm_z
+    heading, heading_var = heading_mixture(rp, w)
     var = placement_var(observer_cov(prior_xy_cov, heading_var), heading, z[:, 0], z[:, 1])
     lids = [o.subject for o in lm_obs]
     refound = live_gap_posterior(rp, be.config.gap_posterior_window_s) is not None
@@ -559,6 +688,31 @@ def low_variance_indices(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     cum = np.cumsum(w)
     cum[-1] = 1.0
     return np.searchsorted(cum, positions, side="right")
+
+
+def _landmark_rows(lm_obs: list[Obs], slots: dict[int, int]) -> tuple[list[int], ...]:
+    """Rows of ``lm_obs``: first sightings of mapped landmarks (``slots``), first sightings
+    of new ones, and the repeats (a landmark's later sightings in the batch: mapped ones
+    first, then new ones; each group in batch order)."""
+    seen_i, new_i, later_seen, later_new = [], [], [], []
+    first: set[int] = set()
+    for i, o in enumerate(lm_obs):
+        mapped = o.subject in slots
+        if o.subject in first:
+            (later_seen if mapped else later_new).append(i)
+        else:
+            first.add(o.subject)
+            (seen_i if mapped else new_i).append(i)
+    return seen_i, later_seen + later_new, new_i
+
+
+def _rows(z: tuple[np.ndarray, ...] | None, rows: list[int]) -> tuple[np.ndarray, ...] | None:
+    """Rows ``rows`` of measurements ``z`` (``obs_arrays``' form); None for no rows."""
+    if z is None or not rows:
+        return None
+    if rows == list(range(z[0].shape[0])):
+        return z
+    return tuple(a[rows] for a in z)
 
 
 def _unique_subjects(obs: list[Obs]) -> tuple[list[Obs], list[Obs]]:
