@@ -29,7 +29,9 @@ class RadioClient(asyncio.Protocol, abc.ABC):
     ) -> None:
         self.on_lost = on_lost
         self.on_bytes = on_bytes
-        self.on_read: Callable[[], None] | None = None  # after a read's frames are dispatched
+        # after a read's frames are dispatched, with when the port was last seen empty by that
+        # read itself (monotonic s; None: it cannot say, ask ``unread``)
+        self.on_read: Callable[[float | None], None] | None = None
         self.transport: asyncio.BaseTransport | None = None
         self.connected = asyncio.Event()
         self.closed = asyncio.Event()
@@ -57,7 +59,7 @@ class RadioClient(asyncio.Protocol, abc.ABC):
             self.on_bytes(data)
         self._received(data)
         if self.on_read:
-            self.on_read()
+            self.on_read(getattr(self.transport, "drained_at", None))
 
     # --- for subclasses ------------------------------------------------------------------
     def _made(self) -> None:

@@ -6,19 +6,24 @@ addresses (``gateway.core.addresses``), and the reconnect backoff.
 from __future__ import annotations
 
 import asyncio
+import functools
+import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TypeVar
 
+import serial
 import serial_asyncio_fast
 
 from gateway.core.addresses import SOCKET_SCHEME, parse_host_port
 from gateway.core.backoff import Backoff
 
 TRANSPORT_UP_TIMEOUT_S = 5.0  # a transport that has not called connection_made by then is dead
+READ_BYTES = 4096  # one read's most; a read that returns fewer emptied the port's buffer
 
 P = TypeVar("P", bound=asyncio.Protocol)
-__all__ = ["Backoff", "PortSpec", "open_port", "parse_device", "socket_url"]
+__all__ = ["Backoff", "PortSpec", "PortTransport", "open_port", "parse_device", "socket_url"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,6 +48,63 @@ def socket_url(host: str, port: int) -> str:
     return f"{SOCKET_SCHEME}{host}:{port}"
 
 
+class PortTransport(serial_asyncio_fast.SerialTransport):
+    """serial_asyncio_fast's transport for a port pyserial opened and configured, read from its
+    (non-blocking) descriptor directly: one ``os.read`` when the loop says it is readable, where
+    pyserial's ``read`` adds a ``select`` and a ``FIONREAD`` ioctl, each a system call that
+    hands the GIL over. A read that returned fewer bytes than it asked for emptied the port's
+    buffer: ``drained_at`` (monotonic s, taken before that read; None after a full read) says
+    every byte that reached the port before then was read, so its reader need not ask the
+    port (``RadioClient.unread``) again. Writes, closing and errors are the base class's."""
+
+    def __init__(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        protocol: asyncio.Protocol,
+        serial_instance: serial.Serial,
+    ) -> None:
+        super().__init__(loop, protocol, serial_instance)
+        self._fd = serial_instance.fileno()
+        self.drained_at: float | None = None
+
+    def _read_ready(self) -> None:
+        at = time.monotonic()
+        try:
+            data = os.read(self._fd, READ_BYTES)
+        except (BlockingIOError, InterruptedError):
+            return  # woken for nothing (another reader, a signal): the loop asks again
+        except OSError as exc:  # what pyserial's read raises, so the link sees the same loss
+            self._close(serial.SerialException(f"read failed: {exc}"))
+            return
+        if not data:
+            self._close(
+                serial.SerialException(
+                    "device reports readiness to read but returned no data "
+                    "(device disconnected or multiple access on port?)"
+                )
+            )
+            return
+        self.drained_at = at if len(data) < READ_BYTES else None
+        self._protocol.data_received(data)
+
+
+async def _open_serial(
+    loop: asyncio.AbstractEventLoop, factory: Callable[[], P], device: str, **kwargs: object
+) -> tuple[asyncio.BaseTransport, P]:
+    """pyserial opens and configures the port (in the executor: opening can block); a port
+    with a descriptor is read by ``PortTransport``, any other (a pyserial URL handler) by
+    serial_asyncio_fast's transport."""
+    ser = await loop.run_in_executor(
+        None, functools.partial(serial.serial_for_url, device, **kwargs)
+    )
+    proto = factory()
+    try:
+        ser.fileno()
+    except (AttributeError, serial.SerialException, OSError):
+        return serial_asyncio_fast.SerialTransport(loop, proto, ser), proto
+    return PortTransport(loop, proto, ser), proto
+
+
 async def open_port(
     spec: PortSpec,
     factory: Callable[[], P],
@@ -59,7 +121,7 @@ async def open_port(
     if spec.tcp is not None:
         transport, proto = await loop.create_connection(factory, *spec.tcp)
     else:
-        transport, proto = await serial_asyncio_fast.create_serial_connection(
+        transport, proto = await _open_serial(
             loop, factory, spec.device, baudrate=baudrate, rtscts=rtscts, exclusive=exclusive
         )
     connected: asyncio.Event | None = getattr(proto, "connected", None)

@@ -177,14 +177,19 @@ class RadioLink:
             self.after_word()
         self._arm_tick(time.monotonic())
 
-    def check_read_through(self) -> None:
-        """After a read's frames were put, or on the loop's tick: when the port holds no unread
-        byte, every frame that reached it before now was read and put (``read_through``).
-        A port that cannot say (``RadioClient.unread`` None) never says so."""
-        client = self.client
-        if (client.unread() if client is not None else 0) == 0:
-            self.read_through_at = now = time.monotonic()
-            self.read_through(now)
+    def check_read_through(self, drained_at: float | None = None) -> None:
+        """After a read's frames were put, or on the loop's tick: every frame that reached the
+        port before ``drained_at`` (monotonic s: the read emptied the port then,
+        ``ports.PortTransport``) was read and put (``read_through``); without it, when the
+        port holds no unread byte, every frame before now. A port that cannot say
+        (``RadioClient.unread`` None) never says so."""
+        if drained_at is None:
+            client = self.client
+            if (client.unread() if client is not None else 0) == 0:
+                drained_at = time.monotonic()
+        if drained_at is not None:
+            self.read_through_at = drained_at
+            self.read_through(drained_at)
         self.after_word()
 
     async def _boot_toggle(self, client: RadioClient) -> None:
