@@ -18,7 +18,7 @@ import math
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -163,6 +163,61 @@ class Status(Header):
 RobotMessage = Hello | Odometry | Observations | Status | Ranges
 
 
+class OdomRow(NamedTuple):
+    """One odometry sample as the wire decoder reads it: ``dt`` s after the header time,
+    forward speed ``v`` m/s, turn rate ``w`` rad/s (the fields of :class:`OdomSample`)."""
+
+    dt: float
+    v: float
+    w: float
+
+
+class ObsRow(NamedTuple):
+    """One observation as the wire decoder reads it: ``subject`` id, its ``kind``, ``range``
+    m, ``bearing`` rad, body frame, CCW + (the fields of :class:`Observation`)."""
+
+    subject: int
+    kind: SubjectKind
+    range: float
+    bearing: float
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryFrame:
+    """An odometry message as :func:`decode_frame` gives it: the values of :class:`Odometry`,
+    its samples as rows, no model built per sample. Every constraint of the model holds (the
+    wire decoder checks them all); :meth:`model` builds the validated model."""
+
+    robot_id: int
+    seq: int
+    t: float  # robot clock, s
+    samples: tuple[OdomRow, ...]
+    type: ClassVar[str] = "odometry"
+
+    def model(self) -> Odometry:
+        samples = [s._asdict() for s in self.samples]
+        return Odometry(robot_id=self.robot_id, seq=self.seq, t=self.t, samples=samples)
+
+
+@dataclass(frozen=True, slots=True)
+class ObservationsFrame:
+    """An observations message as :func:`decode_frame` gives it: the values of
+    :class:`Observations`, its items as rows (see :class:`OdometryFrame`)."""
+
+    robot_id: int
+    seq: int
+    t: float  # robot clock, s
+    items: tuple[ObsRow, ...]
+    type: ClassVar[str] = "observations"
+
+    def model(self) -> Observations:
+        items = [o._asdict() for o in self.items]
+        return Observations(robot_id=self.robot_id, seq=self.seq, t=self.t, items=items)
+
+
+WireMessage = Hello | OdometryFrame | ObservationsFrame | Status | Ranges
+
+
 @dataclass(frozen=True, slots=True)
 class RobotMessageError:
     """Why a payload is not a valid robot message: ``field`` names the offending field."""
@@ -265,7 +320,16 @@ def _start_pose(p: tuple[float, float, float] | None) -> tuple[int, int, int]:
 
 
 def decode_message(data: bytes) -> RobotMessage | RobotMessageError:
-    """Decode one AF payload. Never raises for bad input: returns a RobotMessageError."""
+    """Decode one AF payload into its model. Never raises for bad input: returns a
+    RobotMessageError."""
+    msg = decode_frame(data)
+    return msg.model() if isinstance(msg, OdometryFrame | ObservationsFrame) else msg
+
+
+def decode_frame(data: bytes) -> WireMessage | RobotMessageError:
+    """Decode one AF payload as :func:`decode_message` does (the same checks, values and
+    errors), odometry and observations as frames of rows (:class:`OdometryFrame`,
+    :class:`ObservationsFrame`): the gateway's pipeline, once per radio frame."""
     try:
         return _decode(bytes(data))
     except _Invalid as exc:
@@ -283,7 +347,7 @@ def _need(data: bytes, size: int, field: str) -> None:
         raise _Invalid(field, f"truncated: need {size} bytes, have {len(data)}")
 
 
-def _decode(data: bytes) -> RobotMessage:
+def _decode(data: bytes) -> WireMessage:
     if len(data) > MAX_MESSAGE_BYTES:
         raise _Invalid("length", f"{len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
     _need(data, HEADER.size, "header")
@@ -295,11 +359,10 @@ def _decode(data: bytes) -> RobotMessage:
     body_decoder = _DECODERS.get(mtype)
     if body_decoder is None:
         raise _Invalid("msg_type", f"unknown message type {mtype}")
-    head = {"robot_id": robot_id, "seq": seq, "t": t_ms / 1000}
-    return body_decoder(data[HEADER.size :], head)
+    return body_decoder(data[HEADER.size :], (robot_id, seq, t_ms / 1000))
 
 
-def _hello(body: bytes, head: dict) -> Hello:
+def _hello(body: bytes, head: tuple[int, int, float]) -> Hello:
     _exact(body, HELLO.size, "hello")
     fw, rng, fov, rate, flags, sx, sy, syaw = HELLO.unpack(body)
     if rng == INVALID_RANGE_MM:
@@ -313,7 +376,7 @@ def _hello(body: bytes, head: dict) -> Hello:
         raise _Invalid("start_yaw_mrad", f"{syaw} outside [-3142, 3142]")
     start = None if all(unknown) else (sx / 1000, sy / 1000, syaw / 1000)
     return Hello(
-        **head,
+        **_head(head),
         fw_version=fw,
         max_range_m=rng / 1000,
         fov_rad=fov / 1000,
@@ -323,10 +386,17 @@ def _hello(body: bytes, head: dict) -> Hello:
     )
 
 
-def _odometry(body: bytes, head: dict) -> Odometry:
+def _head(head: tuple[int, int, float]) -> dict[str, Any]:
+    return {"robot_id": head[0], "seq": head[1], "t": head[2]}
+
+
+def _odometry(body: bytes, head: tuple[int, int, float]) -> OdometryFrame:
+    """The samples: an offset u16 ms (0..65.535 s), v and w i16 mm/s, mrad/s (|.| <= 32.767
+    once the sentinel is refused): every bound of :class:`OdomSample` holds by the layout."""
     _count(body, 1, MAX_ODOM_SAMPLES, ODOM_SAMPLE.size, "samples")
     samples = []
     last = -1
+    row = tuple.__new__  # a NamedTuple's own __new__ is a Python call; this is the C one
     for i, (off, v, w) in enumerate(ODOM_SAMPLE.iter_unpack(body[1:])):
         if v == INVALID_I16:
             raise _Invalid(f"samples[{i}].v", "invalid value (NaN sentinel)")
@@ -335,8 +405,8 @@ def _odometry(body: bytes, head: dict) -> Odometry:
         if off < last:
             raise _Invalid(f"samples[{i}].offset_ms", "offsets must not decrease")
         last = off
-        samples.append({"dt": off / 1000, "v": v / 1000, "w": w / 1000})
-    return Odometry(**head, samples=samples)  # the samples validated with it, in one call
+        samples.append(row(OdomRow, (off / 1000, v / 1000, w / 1000)))
+    return OdometryFrame(*head, tuple(samples))
 
 
 def _subject(i: int, kind: int, rng: int) -> None:
@@ -346,22 +416,23 @@ def _subject(i: int, kind: int, rng: int) -> None:
         raise _Invalid(f"items[{i}].range_mm", "invalid value 0xFFFF")
 
 
-def _observations(body: bytes, head: dict) -> Observations:
+def _observations(body: bytes, head: tuple[int, int, float]) -> ObservationsFrame:
+    """Subject u8, kind 0/1, range u16 mm (0xFFFF refused), bearing |.| <= 3142 mrad: every
+    bound of :class:`Observation` holds once checked here."""
     _count(body, 1, MAX_OBSERVATIONS, OBS_ITEM.size, "items")
     items = []
+    row = tuple.__new__
     for i, (subject, kind, rng, bearing) in enumerate(OBS_ITEM.iter_unpack(body[1:])):
         _subject(i, kind, rng)
         if bearing == INVALID_I16:
             raise _Invalid(f"items[{i}].bearing_mrad", "invalid value (NaN sentinel)")
         if abs(bearing) > MAX_BEARING_MRAD:
             raise _Invalid(f"items[{i}].bearing_mrad", f"{bearing} outside [-3142, 3142]")
-        items.append(
-            {"subject": subject, "kind": kind, "range": rng / 1000, "bearing": bearing / 1000}
-        )
-    return Observations(**head, items=items)  # the items validated with it, in one call
+        items.append(row(ObsRow, (subject, _KINDS[kind], rng / 1000, bearing / 1000)))
+    return ObservationsFrame(*head, tuple(items))
 
 
-def _ranges(body: bytes, head: dict) -> Ranges:
+def _ranges(body: bytes, head: tuple[int, int, float]) -> Ranges:
     _count(body, 2, MAX_RANGES, RANGE_ITEM.size, "items")
     if body[1] not in RangeQuality.__members__.values():
         raise _Invalid("quality_kind", f"unknown quality kind {body[1]}")
@@ -377,7 +448,7 @@ def _ranges(body: bytes, head: dict) -> Ranges:
                 **_quality_fields(i, quality, value),
             )
         )
-    return Ranges(**head, items=items)
+    return Ranges(**_head(head), items=items)
 
 
 def _quality_fields(i: int, quality: RangeQuality, value: int) -> dict[str, float]:
@@ -395,14 +466,17 @@ def _quality_fields(i: int, quality: RangeQuality, value: int) -> dict[str, floa
     return {}
 
 
-def _status(body: bytes, head: dict) -> Status:
+def _status(body: bytes, head: tuple[int, int, float]) -> Status:
     _exact(body, STATUS.size, "status")
     bat, err, dropped, retries = STATUS.unpack(body)
-    return Status(**head, battery_mv=bat, error_flags=err, odom_dropped=dropped, tx_retries=retries)
+    return Status(
+        **_head(head), battery_mv=bat, error_flags=err, odom_dropped=dropped, tx_retries=retries
+    )
 
 
 # The message table: wire type -> body decoder, model -> (wire type, body encoder).
-_DECODERS: dict[int, Callable[[bytes, dict], RobotMessage]] = {
+_KINDS = (SubjectKind.LANDMARK, SubjectKind.ROBOT)  # a checked kind byte -> its enum
+_DECODERS: dict[int, Callable[[bytes, tuple[int, int, float]], WireMessage]] = {
     MsgType.HELLO: _hello,
     MsgType.ODOMETRY: _odometry,
     MsgType.OBSERVATIONS: _observations,

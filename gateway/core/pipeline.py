@@ -35,12 +35,12 @@ from protocol.robot import (
     ZIGLOC_CLUSTER_ID,
     ZIGLOC_ENDPOINT,
     Hello,
-    Observations,
-    Odometry,
+    ObservationsFrame,
+    OdometryFrame,
     Ranges,
     RobotMessageError,
     SubjectKind,
-    decode_message,
+    decode_frame,
 )
 
 log = structlog.get_logger("zigloc.pipeline")
@@ -166,7 +166,7 @@ class Pipeline:
             self.counters["other_endpoint"] += 1
             return
         self.counters["af_messages"] += 1
-        msg = decode_message(f["data"])
+        msg = decode_frame(f["data"])
         if isinstance(msg, RobotMessageError):
             self._invalid(f, msg)
             return
@@ -208,7 +208,7 @@ class Pipeline:
             # Without a start pose the robot joins by search; for a tracked robot a hello
             # without one is a reboot, and the estimator checks its track.
             self.feed.put(ev.AddRobot(t, rid, msg.start_pose), now)
-        elif isinstance(msg, Odometry):
+        elif isinstance(msg, OdometryFrame):
             # The message's samples as one run (each holds until the next): one event, not
             # one per sample, for the same motion.
             horizon = now * self.scale + FUTURE_TOLERANCE_S
@@ -228,7 +228,7 @@ class Pipeline:
                 run.append((t + s.dt, s.v, s.w))
             if run:  # the first message after a radio loss marks the gap (the next ones do not)
                 self.feed.put(ev.OdometryRun(rid, tuple(run), self._take_loss(rid)), now)
-        elif isinstance(msg, Observations):
+        elif isinstance(msg, ObservationsFrame):
             obs = tuple(
                 Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing) for o in msg.items
             )
@@ -280,7 +280,7 @@ class Pipeline:
 def _span(msg: Any) -> float:
     """How long after its header time an odometry message's newest plausible sample was taken
     (s; it was sent after that): what bounds its robot's clock offset beyond the header."""
-    if not isinstance(msg, Odometry):
+    if not isinstance(msg, OdometryFrame):
         return 0.0
     newest = msg.samples[-1].dt  # offsets do not decrease (the decoder checks)
     if newest <= MAX_SPAN_S:

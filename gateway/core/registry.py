@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from gateway.core.clock import REBOOT_JUMP_S, ClockMap
-from protocol.robot import Hello, Odometry, RobotMessage, Status
+from protocol.robot import Hello, Odometry, OdometryFrame, RobotMessage, Status, WireMessage
 
 SEQ_WINDOW = 64  # sequence numbers remembered for duplicate detection
 RSSI_FLOOR_DBM = -87.0  # CC2530 LQI is linear in RSSI over -87...+10 dBm (mac_radio.c)
@@ -82,7 +82,9 @@ class Registry:
     def leave(self, nwk: int) -> int | None:
         return self.by_nwk.pop(nwk, None)
 
-    def accept(self, msg: RobotMessage, nwk: int, lqi: int, mac_src: int, now: float) -> bool:
+    def accept(
+        self, msg: RobotMessage | WireMessage, nwk: int, lqi: int, mac_src: int, now: float
+    ) -> bool:
         """Account for ``msg``; False if it is a duplicate (to be dropped)."""
         link = self.robots.get(msg.robot_id)
         if link is None:
@@ -133,7 +135,7 @@ class Registry:
             link.firmware = f"{msg.fw_version >> 8}.{msg.fw_version & 0xFF}"
             link.max_range_m = msg.max_range_m
             link.start_pose = msg.start_pose
-        elif isinstance(msg, Odometry):
+        elif isinstance(msg, OdometryFrame | Odometry):
             s = msg.samples[-1]
             link.odometry = (s.v, s.w)
         elif isinstance(msg, Status):
