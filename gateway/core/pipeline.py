@@ -211,23 +211,9 @@ class Pipeline:
         elif isinstance(msg, OdometryFrame):
             # The message's samples as one run (each holds until the next): one event, not
             # one per sample, for the same motion.
-            horizon = now * self.scale + FUTURE_TOLERANCE_S
-            run = []
-            for s in msg.samples:
-                if t + s.dt > horizon:
-                    # A sample "after" it arrived (SPEC allows offsets to 65.535 s; a robot
-                    # cannot report the future). Applied, it would move the estimator's clock
-                    # for every robot; dropped, it costs this robot this sample.
-                    self.counters["future_samples"] += 1
-                    log.warning(
-                        "odometry_sample_in_the_future",
-                        robot=rid,
-                        ahead_s=round(t + s.dt - now * self.scale, 3),
-                    )
-                    continue
-                run.append((t + s.dt, s.v, s.w))
+            run = self._odometry_run(msg, t, now)
             if run:  # the first message after a radio loss marks the gap (the next ones do not)
-                self.feed.put(ev.OdometryRun(rid, tuple(run), self._take_loss(rid)), now)
+                self.feed.put(ev.OdometryRun(rid, run, self._take_loss(rid)), now)
         elif isinstance(msg, ObservationsFrame):
             obs = tuple(
                 Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing) for o in msg.items
@@ -247,6 +233,31 @@ class Pipeline:
             seen = tuple(o.subject for o in msg.items if o.kind == SubjectKind.ROBOT)
             if seen:
                 self.bus.publish(RobotSighted(robot=rid, seen=seen))
+
+    def _odometry_run(
+        self, msg: OdometryFrame, t: float, now: float
+    ) -> tuple[tuple[float, float, float], ...]:
+        """The message's samples (fleet time s, v m/s, w rad/s) from its fleet time ``t``,
+        less any "after" it arrived (``now``, gateway monotonic s)."""
+        horizon = now * self.scale + FUTURE_TOLERANCE_S
+        samples = msg.samples
+        if t + samples[-1].dt <= horizon:  # offsets do not decrease (the decoder checks)
+            return tuple([(t + dt, v, w) for dt, v, w in samples])
+        run = []
+        for dt, v, w in samples:
+            if t + dt > horizon:
+                # A sample "after" it arrived (SPEC allows offsets to 65.535 s; a robot
+                # cannot report the future). Applied, it would move the estimator's clock
+                # for every robot; dropped, it costs this robot this sample.
+                self.counters["future_samples"] += 1
+                log.warning(
+                    "odometry_sample_in_the_future",
+                    robot=msg.robot_id,
+                    ahead_s=round(t + dt - now * self.scale, 3),
+                )
+                continue
+            run.append((t + dt, v, w))
+        return tuple(run)
 
     def _take_loss(self, robot: int) -> bool:
         """Whether messages of ``robot`` were lost just before this one (then cleared: only the
