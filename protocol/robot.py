@@ -8,7 +8,9 @@ Units on the wire: millimetres, milliradians, milliseconds, mm/s, mrad/s. Units 
 pydantic models: metres, radians, seconds (robot clock), m/s, rad/s.
 
 :func:`decode_message` never raises on remote input: it returns a model or a
-:class:`RobotMessageError` naming the offending field.
+:class:`RobotMessageError` naming the offending field. :func:`decode_frame` makes the same
+checks and gives odometry and observations as frames of rows (:class:`OdometryFrame`,
+:class:`ObservationsFrame`), no model per sample: the gateway's pipeline, once per radio frame.
 """
 
 from __future__ import annotations
