@@ -32,6 +32,7 @@ log = structlog.get_logger("zigloc.daemon")
 BOOT_TOGGLE_STEP_S = 0.15  # DTR/RTS sequence step (zigpy-znp's timing)
 REOPEN_PAUSE_S = 0.2  # after a session ends, before the port is opened again
 READ_TICK_S = 0.01  # with no read for this long, the loop still says up to when it has read
+READ_WORD_LAG_S = 0.001  # a read's word older than this after its frames are put: ask the port
 LINK_COUNTERS = (
     "port_opens",
     "port_open_failures",
@@ -180,13 +181,15 @@ class RadioLink:
     def check_read_through(self, drained_at: float | None = None) -> None:
         """After a read's frames were put, or on the loop's tick: every frame that reached the
         port before ``drained_at`` (monotonic s: the read emptied the port then,
-        ``ports.PortTransport``) was read and put (``read_through``); without it, when the
+        ``ports.PortTransport``) was read and put (``read_through``); without it, or when
+        putting them took over ``READ_WORD_LAG_S`` (the loop waited for the GIL), when the
         port holds no unread byte, every frame before now. A port that cannot say
         (``RadioClient.unread`` None) never says so."""
-        if drained_at is None:
-            client = self.client
+        now = time.monotonic()
+        if drained_at is None or now - drained_at > READ_WORD_LAG_S:
+            client = self.client  # the read's own word would be late: ask the port
             if (client.unread() if client is not None else 0) == 0:
-                drained_at = time.monotonic()
+                drained_at = now
         if drained_at is not None:
             self.read_through_at = drained_at
             self.read_through(drained_at)
