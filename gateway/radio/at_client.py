@@ -51,6 +51,11 @@ class AtClient(RadioClient):
         self._pending: asyncio.Future[list[AtValue]] | None = None
         self._values: list[AtValue] = []
 
+    @property
+    def awaiting_answer(self) -> bool:
+        """A command's answer is awaited: its lines are read as soon as they come."""
+        return self._pending is not None and not self._pending.done()
+
     def _lost(self) -> None:
         if self._pending and not self._pending.done():
             self._pending.set_exception(ConnectionError("port lost"))

@@ -90,6 +90,13 @@ class RadioClient(asyncio.Protocol, abc.ABC):
             return None
         return self._unread[0]
 
+    def read_soon(self) -> None:
+        """What waits on the port is read at the loop's next turn (a resting reader,
+        ``ports.PortTransport``, wakes); other transports always read at once."""
+        wake = getattr(self.transport, "read_soon", None)
+        if wake is not None:
+            wake()
+
     def write_raw(self, data: bytes) -> None:
         if self.transport is None:
             raise ConnectionError("serial port is not open")

@@ -21,6 +21,10 @@ from gateway.core.backoff import Backoff
 
 TRANSPORT_UP_TIMEOUT_S = 5.0  # a transport that has not called connection_made by then is dead
 READ_BYTES = 4096  # one read's most; a read that returns fewer emptied the port's buffer
+# After a read that emptied the port, the next read waits this long (s) so a wake-up of the
+# loop takes the frames of that span at once (a wake-up costs more CPU than the frames);
+# never while the client awaits an answer, and ended at once by a write or the clock's tick.
+READ_GATHER_S = 0.01
 
 P = TypeVar("P", bound=asyncio.Protocol)
 __all__ = ["Backoff", "PortSpec", "PortTransport", "open_port", "parse_device", "socket_url"]
@@ -55,7 +59,10 @@ class PortTransport(serial_asyncio_fast.SerialTransport):
     hands the GIL over. A read that returned fewer bytes than it asked for emptied the port's
     buffer: ``drained_at`` (monotonic s, taken before that read; None after a full read) says
     every byte that reached the port before then was read, so its reader need not ask the
-    port (``RadioClient.unread``) again. Writes, closing and errors are the base class's."""
+    port (``RadioClient.unread``) again. After such a read the reader rests ``gather_s``
+    (``READ_GATHER_S``) unless its protocol awaits an answer (``awaiting_answer``); a
+    ``write`` (an answer will follow) or ``read_soon`` (the reorder clock's tick) ends the
+    rest. Writes, closing and errors are the base class's."""
 
     def __init__(
         self,
@@ -66,6 +73,8 @@ class PortTransport(serial_asyncio_fast.SerialTransport):
         super().__init__(loop, protocol, serial_instance)
         self._fd = serial_instance.fileno()
         self.drained_at: float | None = None
+        self.gather_s = READ_GATHER_S
+        self._rest: asyncio.TimerHandle | None = None  # the reader's rest, while it rests
 
     def _read_ready(self) -> None:
         at = time.monotonic()
@@ -86,6 +95,42 @@ class PortTransport(serial_asyncio_fast.SerialTransport):
             return
         self.drained_at = at if len(data) < READ_BYTES else None
         self._protocol.data_received(data)
+        if (
+            self.drained_at is not None
+            and self.gather_s > 0
+            and self._has_reader
+            and not self._closing
+            and not getattr(self._protocol, "awaiting_answer", False)
+        ):
+            self._remove_reader()
+            self._rest = self._loop.call_later(self.gather_s, self.read_soon)
+
+    def read_soon(self) -> None:
+        """End the reader's rest: what waits on the port is read at the loop's next turn."""
+        if self._rest is not None:
+            self._cancel_rest()
+            self._ensure_reader()
+
+    def pause_reading(self) -> None:
+        self._cancel_rest()
+        super().pause_reading()
+
+    def _cancel_rest(self) -> None:
+        if self._rest is not None:
+            self._rest.cancel()
+            self._rest = None
+
+    def write(self, data: bytes | bytearray | memoryview) -> None:
+        self.read_soon()  # a request's answer is read as soon as it comes
+        super().write(data)
+
+    def _close(self, exc: Exception | None = None) -> None:
+        self._cancel_rest()
+        super()._close(exc)
+
+    def _abort(self, exc: BaseException | None) -> None:
+        self._cancel_rest()
+        super()._abort(exc)
 
 
 async def _open_serial(

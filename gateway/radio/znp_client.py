@@ -64,6 +64,11 @@ class ZnpClient(RadioClient):
         self._sreq_lock = asyncio.Lock()
         self._ticker: asyncio.Task[None] | None = None
 
+    @property
+    def awaiting_answer(self) -> bool:
+        """A request or callback is awaited: its frame is read as soon as it comes."""
+        return bool(self._waiters)
+
     def _made(self) -> None:
         self._ticker = asyncio.get_running_loop().create_task(self._tick())
 

@@ -173,6 +173,8 @@ class RadioLink:
     def _on_tick(self) -> None:
         self._tick = None
         if time.monotonic() - self.read_through_at >= READ_TICK_S:
+            if self.client is not None:
+                self.client.read_soon()  # the clock needs the word: a resting reader reads
             self.check_read_through()
         else:
             self.after_word()
