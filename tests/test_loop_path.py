@@ -91,6 +91,53 @@ def test_a_read_that_empties_the_port_says_when_and_a_full_one_does_not(monkeypa
     assert short[-1] > short[0]
 
 
+class _Asking(_Recorder):
+    """A client that awaits an answer (as ``ZnpClient`` does while a request is out)."""
+
+    awaiting_answer = True
+
+
+def test_after_a_read_that_empties_the_port_the_reader_rests_until_a_write_or_a_tick(
+    monkeypatch,
+) -> None:
+    """A read that emptied the port lets the next frames gather (the loop is not woken for
+    each): bytes that come meanwhile wait on the port until the rest ends, which a write (a
+    request's answer follows) or ``read_soon`` (the reorder clock's tick) ends at once; a
+    client awaiting an answer is read at once."""
+    monkeypatch.setattr(ports, "READ_GATHER_S", 30.0)  # a rest that only those can end
+
+    async def go(client: _Recorder) -> tuple[list[int], list[int], list[int], bytes]:
+        master, slave = os.openpty()
+        try:
+            transport, _ = await ports.open_port(
+                ports.parse_device(os.ttyname(slave)), lambda: client
+            )
+            os.write(master, b"12345")
+            await _until(lambda: client.reads)
+            os.write(master, b"678")  # comes while the reader rests
+            await asyncio.sleep(0.2)
+            resting = list(client.reads)
+            client.read_soon()  # the tick: what waits is read
+            await _until(lambda: sum(client.reads) == 8)
+            after_tick = list(client.reads)
+            os.write(master, b"90")
+            await asyncio.sleep(0.2)
+            transport.write(b"\xfe")  # a request: its answer must not wait
+            await _until(lambda: sum(client.reads) == 10)
+            sent = os.read(master, 16)
+            transport.close()
+            return resting, after_tick, list(client.reads), sent
+        finally:
+            os.close(master)
+            os.close(slave)
+
+    resting, after_tick, after_write, sent = asyncio.run(go(_Recorder()))
+    assert resting == [5], resting
+    assert after_tick == [5, 3] and after_write == [5, 3, 2] and sent == b"\xfe"
+    resting, *_ = asyncio.run(go(_Asking()))
+    assert resting == [5, 3], "a client awaiting an answer must not rest"
+
+
 def test_a_port_that_goes_away_closes_its_transport() -> None:
     """The coordinator unplugged (the pty's other end closed): the read fails, the transport
     closes and the client hears the loss as a serial error, as with pyserial's own read."""
