@@ -35,12 +35,12 @@ from protocol.robot import (
     ZIGLOC_CLUSTER_ID,
     ZIGLOC_ENDPOINT,
     Hello,
-    Observations,
-    Odometry,
+    ObservationsFrame,
+    OdometryFrame,
     Ranges,
     RobotMessageError,
     SubjectKind,
-    decode_message,
+    decode_frame,
 )
 
 log = structlog.get_logger("zigloc.pipeline")
@@ -166,7 +166,7 @@ class Pipeline:
             self.counters["other_endpoint"] += 1
             return
         self.counters["af_messages"] += 1
-        msg = decode_message(f["data"])
+        msg = decode_frame(f["data"])
         if isinstance(msg, RobotMessageError):
             self._invalid(f, msg)
             return
@@ -208,27 +208,13 @@ class Pipeline:
             # Without a start pose the robot joins by search; for a tracked robot a hello
             # without one is a reboot, and the estimator checks its track.
             self.feed.put(ev.AddRobot(t, rid, msg.start_pose), now)
-        elif isinstance(msg, Odometry):
+        elif isinstance(msg, OdometryFrame):
             # The message's samples as one run (each holds until the next): one event, not
             # one per sample, for the same motion.
-            horizon = now * self.scale + FUTURE_TOLERANCE_S
-            run = []
-            for s in msg.samples:
-                if t + s.dt > horizon:
-                    # A sample "after" it arrived (SPEC allows offsets to 65.535 s; a robot
-                    # cannot report the future). Applied, it would move the estimator's clock
-                    # for every robot; dropped, it costs this robot this sample.
-                    self.counters["future_samples"] += 1
-                    log.warning(
-                        "odometry_sample_in_the_future",
-                        robot=rid,
-                        ahead_s=round(t + s.dt - now * self.scale, 3),
-                    )
-                    continue
-                run.append((t + s.dt, s.v, s.w))
+            run = self._odometry_run(msg, t, now)
             if run:  # the first message after a radio loss marks the gap (the next ones do not)
-                self.feed.put(ev.OdometryRun(rid, tuple(run), self._take_loss(rid)), now)
-        elif isinstance(msg, Observations):
+                self.feed.put(ev.OdometryRun(rid, run, self._take_loss(rid)), now)
+        elif isinstance(msg, ObservationsFrame):
             obs = tuple(
                 Obs(o.subject, o.kind == SubjectKind.ROBOT, o.range, o.bearing) for o in msg.items
             )
@@ -247,6 +233,31 @@ class Pipeline:
             seen = tuple(o.subject for o in msg.items if o.kind == SubjectKind.ROBOT)
             if seen:
                 self.bus.publish(RobotSighted(robot=rid, seen=seen))
+
+    def _odometry_run(
+        self, msg: OdometryFrame, t: float, now: float
+    ) -> tuple[tuple[float, float, float], ...]:
+        """The message's samples (fleet time s, v m/s, w rad/s) from its fleet time ``t``,
+        less any "after" it arrived (``now``, gateway monotonic s)."""
+        horizon = now * self.scale + FUTURE_TOLERANCE_S
+        samples = msg.samples
+        if t + samples[-1].dt <= horizon:  # offsets do not decrease (the decoder checks)
+            return tuple([(t + dt, v, w) for dt, v, w in samples])
+        run = []
+        for dt, v, w in samples:
+            if t + dt > horizon:
+                # A sample "after" it arrived (SPEC allows offsets to 65.535 s; a robot
+                # cannot report the future). Applied, it would move the estimator's clock
+                # for every robot; dropped, it costs this robot this sample.
+                self.counters["future_samples"] += 1
+                log.warning(
+                    "odometry_sample_in_the_future",
+                    robot=msg.robot_id,
+                    ahead_s=round(t + dt - now * self.scale, 3),
+                )
+                continue
+            run.append((t + dt, v, w))
+        return tuple(run)
 
     def _take_loss(self, robot: int) -> bool:
         """Whether messages of ``robot`` were lost just before this one (then cleared: only the
@@ -280,7 +291,7 @@ class Pipeline:
 def _span(msg: Any) -> float:
     """How long after its header time an odometry message's newest plausible sample was taken
     (s; it was sent after that): what bounds its robot's clock offset beyond the header."""
-    if not isinstance(msg, Odometry):
+    if not isinstance(msg, OdometryFrame):
         return 0.0
     newest = msg.samples[-1].dt  # offsets do not decrease (the decoder checks)
     if newest <= MAX_SPAN_S:

@@ -29,7 +29,9 @@ class RadioClient(asyncio.Protocol, abc.ABC):
     ) -> None:
         self.on_lost = on_lost
         self.on_bytes = on_bytes
-        self.on_read: Callable[[], None] | None = None  # after a read's frames are dispatched
+        # after a read's frames are dispatched, with when the port was last seen empty by that
+        # read itself (monotonic s; None: it cannot say, ask ``unread``)
+        self.on_read: Callable[[float | None], None] | None = None
         self.transport: asyncio.BaseTransport | None = None
         self.connected = asyncio.Event()
         self.closed = asyncio.Event()
@@ -57,7 +59,7 @@ class RadioClient(asyncio.Protocol, abc.ABC):
             self.on_bytes(data)
         self._received(data)
         if self.on_read:
-            self.on_read()
+            self.on_read(getattr(self.transport, "drained_at", None))
 
     # --- for subclasses ------------------------------------------------------------------
     def _made(self) -> None:
@@ -87,6 +89,13 @@ class RadioClient(asyncio.Protocol, abc.ABC):
         except OSError:
             return None
         return self._unread[0]
+
+    def read_soon(self) -> None:
+        """What waits on the port is read at the loop's next turn (a resting reader,
+        ``ports.PortTransport``, wakes); other transports always read at once."""
+        wake = getattr(self.transport, "read_soon", None)
+        if wake is not None:
+            wake()
 
     def write_raw(self, data: bytes) -> None:
         if self.transport is None:

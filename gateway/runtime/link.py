@@ -32,6 +32,7 @@ log = structlog.get_logger("zigloc.daemon")
 BOOT_TOGGLE_STEP_S = 0.15  # DTR/RTS sequence step (zigpy-znp's timing)
 REOPEN_PAUSE_S = 0.2  # after a session ends, before the port is opened again
 READ_TICK_S = 0.01  # with no read for this long, the loop still says up to when it has read
+READ_WORD_LAG_S = 0.001  # a read's word older than this after its frames are put: ask the port
 LINK_COUNTERS = (
     "port_opens",
     "port_open_failures",
@@ -172,19 +173,28 @@ class RadioLink:
     def _on_tick(self) -> None:
         self._tick = None
         if time.monotonic() - self.read_through_at >= READ_TICK_S:
+            if self.client is not None:
+                self.client.read_soon()  # the clock needs the word: a resting reader reads
             self.check_read_through()
         else:
             self.after_word()
         self._arm_tick(time.monotonic())
 
-    def check_read_through(self) -> None:
-        """After a read's frames were put, or on the loop's tick: when the port holds no unread
-        byte, every frame that reached it before now was read and put (``read_through``).
-        A port that cannot say (``RadioClient.unread`` None) never says so."""
-        client = self.client
-        if (client.unread() if client is not None else 0) == 0:
-            self.read_through_at = now = time.monotonic()
-            self.read_through(now)
+    def check_read_through(self, drained_at: float | None = None) -> None:
+        """After a read's frames were put, or on the loop's tick: every frame that reached the
+        port before ``drained_at`` (monotonic s: the read emptied the port then,
+        ``ports.PortTransport``) was read and put (``read_through``); without it, or when
+        putting them took over ``READ_WORD_LAG_S`` (the loop waited for the GIL), when the
+        port holds no unread byte, every frame before now. A port that cannot say
+        (``RadioClient.unread`` None) never says so."""
+        now = time.monotonic()
+        if drained_at is None or now - drained_at > READ_WORD_LAG_S:
+            client = self.client  # the read's own word would be late: ask the port
+            if (client.unread() if client is not None else 0) == 0:
+                drained_at = now
+        if drained_at is not None:
+            self.read_through_at = drained_at
+            self.read_through(drained_at)
         self.after_word()
 
     async def _boot_toggle(self, client: RadioClient) -> None:
