@@ -21,10 +21,12 @@ from gateway.core.backoff import Backoff
 
 TRANSPORT_UP_TIMEOUT_S = 5.0  # a transport that has not called connection_made by then is dead
 READ_BYTES = 4096  # one read's most; a read that returns fewer emptied the port's buffer
-# After a read that emptied the port, the next read waits this long (s) so a wake-up of the
-# loop takes the frames of that span at once (a wake-up costs more CPU than the frames);
-# never while the client awaits an answer, and ended at once by a write or the clock's tick.
-READ_GATHER_S = 0.01
+# After a read that emptied the port, the next read may wait this long (s) so a wake-up of the
+# loop takes the frames of that span at once; never while the client awaits an answer, and
+# ended at once by a write or the clock's tick. Off (0): at 254 robots a 10 ms rest saved no
+# CPU measured side by side (0.195-0.242 against 0.210-0.245 core) and added 7 ms beyond
+# the reorder hold (README "The event loop's side").
+READ_GATHER_S = 0.0
 
 P = TypeVar("P", bound=asyncio.Protocol)
 __all__ = ["Backoff", "PortSpec", "PortTransport", "open_port", "parse_device", "socket_url"]
