@@ -24,6 +24,7 @@ import argparse
 import json
 import math
 import random
+import shutil
 import signal
 import statistics
 import subprocess
@@ -173,12 +174,19 @@ def run(a: argparse.Namespace, faults: int) -> dict:
         fk = control(ctl, "stats")
         alive = daemon.poll() is None
         c.close()
+    except BaseException:
+        print(f"run failed: its daemon log and state are kept in {tmp}", file=sys.stderr)
+        raise
     finally:
         if trace is not None:
             trace.close()
         for p in (daemon, fake):
             p.send_signal(signal.SIGTERM)
             p.wait(20)
+    if alive:  # a run that went through keeps nothing behind
+        shutil.rmtree(tmp, ignore_errors=True)
+    else:
+        print(f"the daemon died: its log and state are kept in {tmp}", file=sys.stderr)
     return {"phases": phases, "recoveries": recoveries, "status": st, "fake": fk, "alive": alive}
 
 
