@@ -543,9 +543,7 @@ def consider_sighted(sd_sum, weight, info, idx, var, r, r11, r22, placed, indepe
     add_w = np.empty(k)
     add_info = np.empty(k)
     for j in range(k):
-        v = var[j] if var[j] > 0.0 else 0.0  # numpy.maximum(var, 0) (NaN stays)
-        if math.isnan(var[j]):
-            v = var[j]
+        v = 0.0 if var[j] < 0.0 else var[j]  # numpy.maximum(var, 0) (NaN stays)
         # Per-axis information of a sighting's position fix: range along, r*bearing across.
         inf = 2.0 / (r11[j] + r[j] * r[j] * r22[j])
         inf_all = inf
